@@ -1,0 +1,131 @@
+"""The one input checker: shape, finiteness, symmetry and positive semidefiniteness.
+
+Tolerances scale with the matrix: a matrix ``S`` is called symmetric when
+``max|S - S^T| <= rtol * max|S|`` and PSD when its smallest eigenvalue is at
+least ``-rtol * max|S|``. Errors name the argument:
+``W: expected (2, 2), found (3, 3)``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from robq_sim.errors import NotFiniteError, NotPSDError, NotSymmetricError, ShapeError
+
+__all__ = [
+    "DEFAULT_RTOL",
+    "as_matrix",
+    "as_psd",
+    "as_scalar",
+    "as_vector",
+    "psd_tolerance",
+]
+
+#: Relative tolerance for symmetry and PSD tests. 1e-9 relative is ~1e7 machine epsilons:
+#: loose enough for matrices that went through a few products, tight enough to catch
+#: any real asymmetry.
+DEFAULT_RTOL = 1e-9
+
+Array = NDArray[np.float64]
+
+
+def _shape_text(shape: Sequence[int | None]) -> str:
+    parts = ["n" if s is None else str(s) for s in shape]
+    return "(" + ", ".join(parts) + (",)" if len(parts) == 1 else ")")
+
+
+def _as_float_array(name: str, value: Any) -> Array:
+    try:
+        arr = np.array(value, dtype=float)
+    except (TypeError, ValueError) as exc:
+        raise ShapeError(f"{name}: expected a numeric array, found {type(value).__name__}") from exc
+    return arr
+
+
+def _check_finite(name: str, arr: Array) -> None:
+    if not np.all(np.isfinite(arr)):
+        bad = np.argwhere(~np.isfinite(arr))[0]
+        where = tuple(int(i) for i in bad)
+        raise NotFiniteError(f"{name}: expected finite values, found {arr[where]} at index {where}")
+
+
+def as_scalar(name: str, value: Any, *, positive: bool = False, nonnegative: bool = False) -> float:
+    """A finite float; optionally > 0 or >= 0."""
+    arr = _as_float_array(name, value)
+    if arr.size != 1:
+        raise ShapeError(f"{name}: expected a scalar, found shape {arr.shape}")
+    x = float(arr.reshape(()))
+    if not np.isfinite(x):
+        raise NotFiniteError(f"{name}: expected a finite number, found {x}")
+    if positive and not x > 0:
+        raise ShapeError(f"{name}: expected a positive number, found {x}")
+    if nonnegative and not x >= 0:
+        raise ShapeError(f"{name}: expected a non-negative number, found {x}")
+    return x
+
+
+def as_vector(name: str, value: Any, n: int | None = None) -> Array:
+    """A finite 1-D float array of length ``n`` (any length if None). Scalars become (1,)."""
+    arr = _as_float_array(name, value)
+    if arr.ndim == 0:
+        arr = arr.reshape(1)
+    elif arr.ndim == 2 and 1 in arr.shape:
+        arr = arr.reshape(-1)
+    if arr.ndim != 1 or (n is not None and arr.shape[0] != n):
+        raise ShapeError(f"{name}: expected {_shape_text((n,))}, found {arr.shape}")
+    _check_finite(name, arr)
+    return arr
+
+
+def as_matrix(name: str, value: Any, shape: tuple[int | None, int | None] = (None, None)) -> Array:
+    """A finite 2-D float array; ``None`` in ``shape`` leaves that side free. Scalars are (1, 1)."""
+    arr = _as_float_array(name, value)
+    if arr.ndim == 0:
+        arr = arr.reshape(1, 1)
+    if arr.ndim != 2 or any(s is not None and s != a for s, a in zip(shape, arr.shape, strict=True)):
+        raise ShapeError(f"{name}: expected {_shape_text(shape)}, found {arr.shape}")
+    _check_finite(name, arr)
+    return arr
+
+
+def psd_tolerance(S: Array, rtol: float = DEFAULT_RTOL) -> float:
+    """Absolute tolerance for eigenvalue tests on ``S``, scaled to its size."""
+    scale = float(np.max(np.abs(S))) if S.size else 0.0
+    return rtol * scale
+
+
+def as_psd(
+    name: str,
+    value: Any,
+    n: int | None = None,
+    *,
+    definite: bool = False,
+    rtol: float = DEFAULT_RTOL,
+) -> Array:
+    """A symmetric positive semidefinite (``definite=True``: definite) ``(n, n)`` matrix.
+
+    The result is the exact symmetric part ``(S + S^T) / 2``. Scalars are (1, 1).
+    """
+    S = as_matrix(name, value, (n, n))
+    if S.shape[0] != S.shape[1]:
+        raise ShapeError(f"{name}: expected a square matrix, found {S.shape}")
+    tol = psd_tolerance(S, rtol)
+    asym = float(np.max(np.abs(S - S.T))) if S.size else 0.0
+    if asym > tol:
+        raise NotSymmetricError(f"{name}: expected a symmetric matrix, found max|S - S^T| = {asym:.3g}")
+    S = 0.5 * (S + S.T)
+    eig = np.linalg.eigvalsh(S) if S.size else np.zeros(0)
+    lo = float(eig[0]) if eig.size else 0.0
+    if definite and not lo > tol:
+        raise NotPSDError(
+            f"{name}: expected a positive definite matrix, found smallest eigenvalue {lo:.3g}"
+        )
+    if lo < -tol:
+        raise NotPSDError(
+            f"{name}: expected a positive semidefinite matrix, found smallest eigenvalue {lo:.3g}"
+        )
+    return S

@@ -1,0 +1,178 @@
+"""The ``robq-sim`` command line: argument parsing only; the work is in the modules."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+from pathlib import Path
+
+os.environ.setdefault("MUJOCO_GL", "disable")
+os.environ.setdefault("MPLBACKEND", "Agg")
+
+from robq_sim.errors import RobqError  # noqa: E402
+
+__all__ = ["build_parser", "main"]
+
+_EPILOG = """\
+Units: the arm and paper-example2 use mm and mm/s for states, mm for commands,
+seconds for time. Outputs of `run`: DIR/trajectory.parquet (one row per axis and
+step), DIR/summary.json (total cost J_o, containment rate, timings, versions) and
+PNG figures. Examples:
+  robq-sim run paper-example2 --seed 7 --out runs/ex2
+  robq-sim verify runs/ex2
+  robq-sim bench --quick
+"""
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from robq_sim.control import BACKENDS, CONTROLLERS
+    from robq_sim.noise import NOISE_MODELS
+
+    ap = argparse.ArgumentParser(
+        prog="robq-sim",
+        description="Robust quadratic output-feedback control under bounded noise "
+        "(Huang et al. 2022): set-membership filter + Theorem-1 SDP controller.",
+        epilog=_EPILOG,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    sub = ap.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    r = sub.add_parser("run", help="one seeded closed-loop run; writes table, summary, figures",
+                       formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    r.add_argument("scenario", help="built-in name (paper-example1, paper-example2, arm) or a TOML path")
+    r.add_argument("--seed", type=int, default=0, help="seed of every random source (w, v, x(0))")
+    r.add_argument("--controller", choices=sorted(CONTROLLERS), default="robust",
+                   help="robust = Theorem 1; ce = certainty equivalence (no compensation term)")
+    r.add_argument("--backend", choices=list(BACKENDS), default="fast",
+                   help="robust controller's solver path: fast (exact, microseconds) or cvxpy")
+    r.add_argument("--solver", choices=["clarabel", "scs"], default="clarabel",
+                   help="CVXPY solver (cvxpy backend, fast's fallback, ofrmpc)")
+    r.add_argument("--noise", choices=list(NOISE_MODELS), default=None,
+                   help="noise model for w, v, x(0) (default: the scenario's)")
+    r.add_argument("--steps", type=int, default=None, help="number of control steps N (default: the scenario's)")
+    r.add_argument("--out", required=True, type=Path, help="output directory")
+    r.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
+    r.add_argument("--rerun", type=Path, default=None, metavar="PATH.rrd",
+                   help="also write a Rerun recording to this file")
+    r.add_argument("--rerun-spawn", action="store_true", help="stream to a spawned Rerun viewer")
+    r.add_argument("--rerun-connect", default=None, metavar="ADDR", help="stream to a running viewer")
+
+    v = sub.add_parser("verify", help="independently recompute every filter update and SDP of a run")
+    v.add_argument("run_dir", type=Path)
+    v.add_argument("--max-lambda", type=int, default=None, help="recompute at most this many SDPs")
+
+    b = sub.add_parser("bench", help="measure per-step latencies, agreement, whole-run speed")
+    b.add_argument("--json", type=Path, default=None, metavar="PATH", help="also write the figures as JSON")
+    b.add_argument("--quick", action="store_true", help="fewer repetitions (a smoke run)")
+
+    s = sub.add_parser("scenarios", help="list the built-in scenarios")
+    s.set_defaults(_dummy=True)
+
+    vd = sub.add_parser("validate-decoupling", help="test the decoupled-axis assumption on the arm")
+    vd.add_argument("--out", type=Path, default=Path("decoupling"), help="output directory")
+    vd.add_argument("--seed", type=int, default=3)
+    vd.add_argument("--quick", action="store_true", help="shorter experiments")
+
+    vw = sub.add_parser("view", help="build a Rerun recording from a saved run directory")
+    vw.add_argument("run_dir", type=Path)
+    vw.add_argument("--rerun", type=Path, default=None, metavar="PATH.rrd",
+                    help="write here (default RUN_DIR/recording.rrd)")
+
+    c = sub.add_parser("campaign", help="a grid of seeded runs on Dask, appended to results.parquet")
+    c.add_argument("spec", help="campaign TOML (or the built-in 'paper')")
+    c.add_argument("--out", required=True, type=Path)
+    c.add_argument("--scheduler", default=None, metavar="ADDRESS",
+                   help="Dask scheduler address (default: an in-process LocalCluster)")
+    c.add_argument("--workers", type=int, default=None, help="LocalCluster worker processes")
+
+    rp = sub.add_parser("report", help="report.md and figures from a campaign directory")
+    rp.add_argument("campaign_dir", type=Path)
+    return ap
+
+
+def _cmd_run(args: argparse.Namespace) -> int:
+    from robq_sim.runner import run
+
+    result = run(args.scenario, seed=args.seed, controller=args.controller, backend=args.backend,
+                 solver=args.solver, noise=args.noise, steps=args.steps, out=args.out,
+                 figures=not args.no_figures)
+    if args.rerun or args.rerun_spawn or args.rerun_connect:
+        from robq_sim.recording import record_run
+
+        record_run(result.table, result.summary, path=args.rerun, spawn=args.rerun_spawn,
+                   connect=args.rerun_connect)
+    s = result.summary
+    print(f"{s['scenario']} seed={s['seed']} controller={s['controller']} backend={s['backend']} "
+          f"noise={s['noise']} steps={s['steps']}")
+    print(f"  J_o = {s['J_o']:.6g}   containment = {100 * s['containment_rate']:.1f}%   "
+          f"median solve = {s['median_solve_ms'] * 1e3:.1f} us   filter = {s['median_filter_ms'] * 1e3:.1f} us")
+    print(f"  wrote {args.out}/trajectory.parquet, summary.json" + (", figures" if not args.no_figures else ""))
+    return 0
+
+
+def _cmd_verify(args: argparse.Namespace) -> int:
+    from robq_sim.verify import verify_run
+
+    rep = verify_run(args.run_dir, max_lambda=args.max_lambda)
+    print(json.dumps(rep.as_dict(), indent=2, default=float))
+    return 0 if rep.ok else 1
+
+
+def _cmd_bench(args: argparse.Namespace) -> int:
+    from robq_sim.bench import format_table, run_benchmarks
+
+    res = run_benchmarks(quick=args.quick)
+    print(format_table(res))
+    if args.json:
+        from robq_sim.results import write_summary
+
+        write_summary(args.json, res)
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        if args.command == "run":
+            return _cmd_run(args)
+        if args.command == "verify":
+            return _cmd_verify(args)
+        if args.command == "bench":
+            return _cmd_bench(args)
+        if args.command == "scenarios":
+            from robq_sim.scenarios import builtin_scenarios, load_scenario
+
+            for name in builtin_scenarios():
+                print(f"{name:16s} {load_scenario(name).description}")
+            return 0
+        if args.command == "validate-decoupling":
+            from robq_sim.validation import validate_decoupling
+
+            validate_decoupling(args.out, seed=args.seed, quick=args.quick)
+            return 0
+        if args.command == "view":
+            from robq_sim.recording import view_run
+
+            path = view_run(args.run_dir, args.rerun)
+            print(f"wrote {path}")
+            return 0
+        if args.command == "campaign":
+            from robq_sim.campaign import run_campaign
+
+            run_campaign(args.spec, args.out, scheduler=args.scheduler, workers=args.workers)
+            return 0
+        if args.command == "report":
+            from robq_sim.campaign import write_report
+
+            print(f"wrote {write_report(args.campaign_dir)}")
+            return 0
+    except RobqError as exc:
+        print(f"robq-sim: error: {exc}", file=sys.stderr)
+        return 2
+    return 2
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

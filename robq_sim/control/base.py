@@ -1,0 +1,97 @@
+"""The controller interface shared by every control law, and its per-step input and result."""
+
+from __future__ import annotations
+
+import math
+from abc import ABC, abstractmethod
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+
+from robq_sim.errors import InputError
+
+__all__ = ["ControlResult", "ControlStep", "Controller"]
+
+Array = NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class ControlStep:
+    """Everything a controller may use at step k (all arrays already validated).
+
+    Shapes: xhat (n,), P (n, n), W (n, n), A (n, n), B (n, m), Q (n, n) (weight on
+    x(k+1)), R (m, m); y (p,) the measurement at k (NaN at k = 0), C (p, n), V (p, p).
+    """
+
+    k: int
+    xhat: Array
+    P: Array
+    W: Array
+    A: Array
+    B: Array
+    Q: Array
+    R: Array
+    y: Array | None = None
+    C: Array | None = None
+    V: Array | None = None
+    u_prev: Array | None = None
+
+    @property
+    def n(self) -> int:
+        return int(self.A.shape[0])
+
+    @property
+    def m(self) -> int:
+        return int(self.B.shape[1])
+
+
+@dataclass(frozen=True)
+class ControlResult:
+    """One control decision.
+
+    u (m,) the control applied; lam the SDP's lambda (worst-case bound on the reduced
+    cost J~; NaN for laws without one); tau (2,) the S-procedure multipliers
+    (tau1 for w, tau2 for eta); z (m,) the compensation variable; bound the upper bound
+    on the one-step cost x(k+1)'Qx(k+1) + u'Ru; status the solver's word ("optimal",
+    ...); solve_ms the wall time of the solve; backend which code produced it;
+    fallback True when a fast solve failed its own check and the oracle answered.
+    """
+
+    u: Array
+    lam: float = math.nan
+    tau: Array = field(default_factory=lambda: np.full(2, np.nan))
+    z: Array = field(default_factory=lambda: np.zeros(0))
+    bound: float = math.nan
+    status: str = "optimal"
+    solve_ms: float = 0.0
+    backend: str = ""
+    fallback: bool = False
+
+    def __post_init__(self) -> None:
+        u = np.asarray(self.u, dtype=float)
+        if u.ndim != 1:
+            raise InputError(f"ControlResult.u: expected (m,), found {u.shape}")
+        if not np.all(np.isfinite(u)):
+            raise InputError(f"ControlResult.u: expected finite values, found {u}")
+        object.__setattr__(self, "u", u)
+
+
+class Controller(ABC):
+    """A control law: ``control(step) -> ControlResult``.
+
+    Controllers with internal state (an estimator of their own) reset it in ``reset``;
+    the runner calls ``reset`` once before each run.
+    """
+
+    #: Short name used on the command line and in tables.
+    name: str = "controller"
+    #: The backend label written to summaries (e.g. "cvxpy", "fast", "closed-form").
+    backend: str = ""
+
+    def reset(self) -> None:  # noqa: B027 - stateless controllers need nothing here
+        """Forget any state from a previous run."""
+
+    @abstractmethod
+    def control(self, step: ControlStep) -> ControlResult:
+        """The control for step k."""

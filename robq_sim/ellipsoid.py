@@ -1,0 +1,330 @@
+"""The ellipsoid value E(c, S) = {z : (z - c)^T S^+ (z - c) <= 1, z - c in range(S)} and its calculus.
+
+S may be singular (a degenerate, flat ellipsoid). Operations: membership, support
+function, seeded sampling (inside, on the boundary, truncated Gaussian), affine map,
+the outer Minkowski sum with the minimum-volume or minimum-trace parameter, and the
+fusion with a measurement set {x : (y - Cx)^T V^-1 (y - Cx) <= 1}.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy.optimize import brentq
+
+from robq_sim.checks import as_matrix, as_psd, as_vector, psd_tolerance
+from robq_sim.errors import InputError
+from robq_sim.linalg import sqrt_factor, sym
+
+__all__ = [
+    "Ellipsoid",
+    "FusionResult",
+    "fuse_measurement",
+    "minkowski_parameter",
+    "outer_minkowski_sum",
+    "sample_ball",
+]
+
+Array = NDArray[np.float64]
+#: Largest q * sigma_max the fusion uses (see fuse_measurement).
+Q_CAP = 1e10
+SampleKind = Literal["uniform", "boundary", "truncated-gaussian"]
+
+
+def sample_ball(rng: np.random.Generator, n: int, count: int, kind: SampleKind = "uniform") -> Array:
+    """``count`` seeded points (count, n) of the unit ball: uniform inside, uniform on the
+    sphere, or a Gaussian N(0, I/9) truncated to the ball (resampled until inside)."""
+    if kind == "truncated-gaussian":
+        out = np.empty((count, n))
+        filled = 0
+        while filled < count:
+            cand = rng.standard_normal((max(count - filled, 1) * 2, n)) / 3.0
+            cand = cand[np.sum(cand * cand, axis=1) <= 1.0]
+            take = min(len(cand), count - filled)
+            out[filled : filled + take] = cand[:take]
+            filled += take
+        return out
+    d = rng.standard_normal((count, n))
+    norms = np.linalg.norm(d, axis=1, keepdims=True)
+    norms[norms == 0.0] = 1.0
+    d = d / norms
+    if kind == "boundary":
+        return d
+    if kind == "uniform":
+        return d * rng.random((count, 1)) ** (1.0 / n)
+    raise InputError(
+        f"kind: expected 'uniform', 'boundary' or 'truncated-gaussian', found {kind!r}"
+    )
+
+
+@dataclass(frozen=True)
+class Ellipsoid:
+    """E(c, S): centre c (n,), shape S (n, n) symmetric PSD (singular allowed)."""
+
+    center: Array
+    shape: Array
+
+    def __post_init__(self) -> None:
+        c = as_vector("center", self.center)
+        S = as_psd("shape", self.shape, c.shape[0])
+        object.__setattr__(self, "center", c)
+        object.__setattr__(self, "shape", S)
+
+    @property
+    def n(self) -> int:
+        return int(self.center.shape[0])
+
+    def factor(self) -> Array:
+        """L (n, n) with L L^T = S: E = {c + L s : |s| <= 1}."""
+        return sqrt_factor(self.shape)
+
+    def contains(self, points: Array, rtol: float = 1e-9) -> bool | NDArray[np.bool_]:
+        """Membership of one point (n,) or many (count, n); a relative slack ``rtol``
+        absorbs round-off (points within (1 + rtol) of the boundary count as inside,
+        and a component outside range(S) must be below rtol * scale)."""
+        pts = np.atleast_2d(np.asarray(points, dtype=float))
+        d = pts - self.center
+        w, U = np.linalg.eigh(self.shape)
+        tol = psd_tolerance(self.shape, 1e-12) + 1e-300
+        coords = d @ U  # (count, n)
+        pos = w > tol
+        val = np.sum(coords[:, pos] ** 2 / w[pos], axis=1)
+        scale = math.sqrt(max(float(np.max(w)), 0.0)) if w.size else 0.0
+        off = np.sqrt(np.sum(coords[:, ~pos] ** 2, axis=1))
+        inside = (val <= 1.0 + rtol) & (off <= rtol * max(scale, 1e-300) + 1e-12 * scale)
+        if np.ndim(points) == 1:
+            return bool(inside[0])
+        return inside
+
+    def mahalanobis_sq(self, point: Array) -> float:
+        """(z - c)^T S^+ (z - c) for one point (inf if z - c leaves range(S))."""
+        d = as_vector("point", point, self.n) - self.center
+        w, U = np.linalg.eigh(self.shape)
+        tol = psd_tolerance(self.shape, 1e-12)
+        coords = U.T @ d
+        pos = w > tol
+        if np.any(np.abs(coords[~pos]) > 1e-9 * max(1.0, float(np.linalg.norm(d)))):
+            return math.inf
+        return float(np.sum(coords[pos] ** 2 / w[pos]))
+
+    def support(self, direction: Array) -> float:
+        """h(d) = max_{z in E} d^T z = d^T c + sqrt(d^T S d)."""
+        d = as_vector("direction", direction, self.n)
+        return float(d @ self.center + math.sqrt(max(float(d @ self.shape @ d), 0.0)))
+
+    def sample(self, rng: np.random.Generator, count: int, kind: SampleKind = "uniform") -> Array:
+        """``count`` seeded points (count, n) of E (see :func:`sample_ball`)."""
+        s = sample_ball(rng, self.n, count, kind)
+        return self.center + s @ self.factor().T
+
+    def affine(self, M: Array, t: Array | None = None) -> Ellipsoid:
+        """The image {M z + t : z in E} = E(M c + t, M S M^T); M (k, n), t (k,)."""
+        M = as_matrix("M", M, (None, self.n))
+        c = M @ self.center
+        if t is not None:
+            c = c + as_vector("t", t, M.shape[0])
+        return Ellipsoid(c, sym(M @ self.shape @ M.T))
+
+    def volume_log(self) -> float:
+        """log det S (-inf when singular); the volume is proportional to sqrt(det S)."""
+        sign, logdet = np.linalg.slogdet(self.shape)
+        return float(logdet) if sign > 0 else -math.inf
+
+    def __add__(self, other: Ellipsoid) -> Ellipsoid:
+        """The minimum-volume outer ellipsoid of the Minkowski sum (same as outer_minkowski_sum)."""
+        return outer_minkowski_sum(self, other)
+
+
+def minkowski_parameter(X: Array, Y: Array, criterion: str = "volume") -> float:
+    """The parameter p > 0 of the outer sum (1 + 1/p) X + (1 + p) Y of E(0, X) + E(0, Y).
+
+    ``criterion="volume"`` solves sum_i 1/(g_i + p) = n / (p (p + 1)), g_i = eig(X Y^-1),
+    by a bracketed root (the root lies in [sqrt(min g), sqrt(max g)]);
+    ``"trace"`` gives p = sqrt(tr X / tr Y). Returns inf when Y = 0 (the sum is X) and
+    0 when X = 0 (the sum is Y). When Y is singular but not zero, the log-volume is
+    minimised over p through the generalised eigenvalues of (Y, X) if X is definite;
+    if both are singular so that every sum is flat, the trace criterion is used.
+    """
+    n = X.shape[0]
+    tX, tY = float(np.trace(X)), float(np.trace(Y))
+    if tY <= psd_tolerance(Y, 1e-14) or tY == 0.0:
+        return math.inf
+    if tX <= psd_tolerance(X, 1e-14) or tX == 0.0:
+        return 0.0
+    if criterion == "trace":
+        return math.sqrt(tX / tY)
+    if criterion != "volume":
+        raise InputError(f"criterion: expected 'volume' or 'trace', found {criterion!r}")
+    wY = np.linalg.eigvalsh(Y)
+    if wY[0] > 1e-12 * wY[-1]:
+        Linv = np.linalg.inv(np.linalg.cholesky(Y))
+        g = np.linalg.eigvalsh(sym(Linv @ X @ Linv.T))
+        g = np.clip(g, 0.0, None)
+        if g[-1] <= 0.0:
+            return 0.0
+
+        def f(p: float) -> float:
+            return p * (p + 1.0) * float(np.sum(1.0 / (g + p))) - n
+
+        lo, hi = math.sqrt(max(g[0], 0.0)), math.sqrt(g[-1])
+        if lo == 0.0:
+            lo = hi * 1e-12
+        if hi - lo <= 1e-15 * hi:
+            return hi
+        flo, fhi = f(lo), f(hi)
+        if flo >= 0.0:
+            return lo
+        if fhi <= 0.0:
+            return hi
+        return float(brentq(f, lo, hi, xtol=1e-14 * hi, rtol=1e-14))
+    wX = np.linalg.eigvalsh(X)
+    if wX[0] > 1e-12 * wX[-1]:
+        # Y singular, X definite: log det = log det X + sum log((1 + 1/p) + (1 + p) h_i),
+        # h = eig(Y X^-1) >= 0 with some zeros. d/dp = sum (h_i - 1/p^2) / ((1+1/p) + (1+p) h_i).
+        Linv = np.linalg.inv(np.linalg.cholesky(X))
+        h = np.clip(np.linalg.eigvalsh(sym(Linv @ Y @ Linv.T)), 0.0, None)
+
+        def df(p: float) -> float:
+            return float(np.sum((h - 1.0 / p**2) / ((1.0 + 1.0 / p) + (1.0 + p) * h)))
+
+        lo, hi = 1e-8, 1.0
+        while df(hi) < 0.0 and hi < 1e16:
+            hi *= 4.0
+        while df(lo) > 0.0 and lo > 1e-300:
+            lo /= 4.0
+        if df(hi) < 0.0:
+            return hi
+        return float(brentq(df, lo, hi, xtol=1e-14 * hi, rtol=1e-14))
+    return math.sqrt(tX / tY)
+
+
+def outer_minkowski_sum(e1: Ellipsoid, e2: Ellipsoid, criterion: str = "volume") -> Ellipsoid:
+    """An outer ellipsoid of E1 + E2: E(c1 + c2, (1 + 1/p) S1 + (1 + p) S2)."""
+    if e1.n != e2.n:
+        raise InputError(f"e2: expected dimension {e1.n}, found {e2.n}")
+    p = minkowski_parameter(e1.shape, e2.shape, criterion)
+    return Ellipsoid(e1.center + e2.center, _sum_shape(e1.shape, e2.shape, p))
+
+
+def _sum_shape(X: Array, Y: Array, p: float) -> Array:
+    if math.isinf(p):
+        return X.copy()
+    if p == 0.0:
+        return Y.copy()
+    return sym((1.0 + 1.0 / p) * X + (1.0 + p) * Y)
+
+
+@dataclass(frozen=True)
+class FusionResult:
+    """The fused ellipsoid and its parameters: q >= 0 the weight on the measurement
+    (0 = the measurement was not used), beta = beta(q), beta_min = min over q > 0 of
+    beta(q) (<= 0 means the measurement set misses the prior ellipsoid)."""
+
+    ellipsoid: Ellipsoid
+    q: float
+    beta: float
+    beta_min: float
+
+
+def _beta_parts(P: Array, C: Array, V: Array, delta: Array) -> tuple[Array, Array]:
+    """sigma (r,), e (r,): with V^{-1/2} C P C^T V^{-1/2} = U diag(sigma) U^T and
+    e = U^T V^{-1/2} delta, beta(q) = 1 + q - sum e_i^2 q / (1 + q sigma_i)."""
+    wV, UV = np.linalg.eigh(V)
+    Vis = (UV / np.sqrt(wV)) @ UV.T
+    M = sym(Vis @ C @ P @ C.T @ Vis)
+    sigma, U = np.linalg.eigh(M)
+    sigma = np.clip(sigma, 0.0, None)
+    e = U.T @ (Vis @ delta)
+    return sigma, e
+
+
+def fuse_measurement(
+    prior: Ellipsoid,
+    C: Array,
+    V: Array,
+    y: Array,
+    criterion: str = "volume",
+) -> FusionResult:
+    """Fuse E(xhat, P) with {x : (y - C x)^T V^-1 (y - C x) <= 1} (V definite).
+
+    For q > 0: S = C P C^T + V/q, K = P C^T S^-1, xhat+ = xhat + K delta,
+    beta = 1 + q - delta^T S^-1 delta, P+ = beta (P - K S K^T); q minimises
+    log det P+ (``criterion="volume"``: n log beta - sum log(1 + q sigma_i)) or
+    tr P+ (``"trace"``) over the range where beta > 0. beta(q) is convex in q with
+    beta(0) = 1, so the admissible range is an interval and its emptiness is exact.
+    """
+    n = prior.n
+    C = as_matrix("C", C, (None, n))
+    V = as_psd("V", V, C.shape[0], definite=True)
+    y = as_vector("y", y, C.shape[0])
+    P, xh = prior.shape, prior.center
+    delta = y - C @ xh
+    sigma, e = _beta_parts(P, C, V, delta)
+    e2 = e * e
+
+    def beta(q: float) -> float:
+        return 1.0 + q - float(np.sum(e2 * q / (1.0 + q * sigma)))
+
+    def dbeta(q: float) -> float:
+        return 1.0 - float(np.sum(e2 / (1.0 + q * sigma) ** 2))
+
+    # Minimum of the convex beta(q): q = 0 if beta'(0) >= 0, else the root of beta'.
+    if dbeta(0.0) >= 0.0:
+        q_bmin, beta_min = 0.0, 1.0
+    else:
+        hi = 1.0
+        while dbeta(hi) < 0.0 and hi < 1e300:
+            hi *= 4.0
+        if dbeta(hi) < 0.0:  # beta decreases forever: sigma_i = 0 with e_i^2 > 1
+            q_bmin, beta_min = math.inf, -math.inf
+        else:
+            q_bmin = float(brentq(dbeta, 0.0, hi, xtol=1e-15 * hi, rtol=1e-15))
+            beta_min = beta(q_bmin)
+    if beta_min <= 0.0:
+        return FusionResult(prior, math.nan, math.nan, beta_min)
+
+    if criterion == "volume":
+        # d/dq [n log beta - sum log(1 + q sigma)] = n beta'/beta - sum sigma / (1 + q sigma)
+        def dphi(q: float) -> float:
+            return n * dbeta(q) / beta(q) - float(np.sum(sigma / (1.0 + q * sigma)))
+    elif criterion == "trace":
+        def dphi(q: float) -> float:
+            h = 1e-7 * max(q, 1e-7)
+            return (_fused_trace(P, C, V, delta, q + h, beta) - _fused_trace(
+                P, C, V, delta, max(q - h, 0.0), beta)) / (q + h - max(q - h, 0.0))
+    else:
+        raise InputError(f"criterion: expected 'volume' or 'trace', found {criterion!r}")
+
+    # q * sigma_max above Q_CAP: V/q is below 1e-10 of C P C' in every measured
+    # direction, the volume has converged (when C has full column rank the log-volume
+    # decreases to a finite limit as q -> inf) and larger q only loses precision.
+    q_cap = Q_CAP / max(float(sigma[-1]) if sigma.size else 0.0, 1e-300)
+    if dphi(0.0) >= 0.0:
+        q = 0.0
+    else:
+        hi = min(1.0, q_cap)
+        # beta > 0 on all of q > 0 here (beta_min > 0), so the search is unconstrained.
+        while dphi(hi) < 0.0 and hi < q_cap:
+            hi = min(4.0 * hi, q_cap)
+        q = hi if dphi(hi) < 0.0 else float(brentq(dphi, 0.0, hi, xtol=1e-14 * hi, rtol=1e-14))
+    if q == 0.0:
+        return FusionResult(prior, 0.0, 1.0, beta_min)
+    S = C @ P @ C.T + V / q
+    K = np.linalg.solve(S, C @ P).T  # P C^T S^-1 (S symmetric)
+    b = 1.0 + q - float(delta @ np.linalg.solve(S, delta))
+    IKC = np.eye(n) - K @ C
+    # Joseph form: PSD by construction, equal to P - K S K^T in exact arithmetic.
+    Pn = b * sym(IKC @ P @ IKC.T + K @ (V / q) @ K.T)
+    return FusionResult(Ellipsoid(xh + K @ delta, Pn), q, b, beta_min)
+
+
+def _fused_trace(P: Array, C: Array, V: Array, delta: Array, q: float, beta) -> float:
+    if q == 0.0:
+        return float(np.trace(P))
+    S = C @ P @ C.T + V / q
+    K = np.linalg.solve(S, C @ P).T
+    return beta(q) * float(np.trace(P - K @ S @ K.T))

@@ -1,0 +1,68 @@
+"""One root exception for robq-sim, and the specific failures beneath it."""
+
+from __future__ import annotations
+
+__all__ = [
+    "ConfigError",
+    "DivergenceError",
+    "InconsistentMeasurementError",
+    "InputError",
+    "NotFiniteError",
+    "NotPSDError",
+    "NotSymmetricError",
+    "RobqError",
+    "ShapeError",
+    "SolverError",
+]
+
+
+class RobqError(Exception):
+    """Root of every error raised on purpose by robq-sim."""
+
+
+class InputError(RobqError, ValueError):
+    """An argument is not what the function expects."""
+
+
+class ShapeError(InputError):
+    """An array has the wrong shape, e.g. ``W: expected (2, 2), found (3, 3)``."""
+
+
+class NotFiniteError(InputError):
+    """An array holds NaN or inf."""
+
+
+class NotSymmetricError(InputError):
+    """A matrix that must be symmetric is not (beyond a scale-aware tolerance)."""
+
+
+class NotPSDError(InputError):
+    """A matrix that must be positive semidefinite (or definite) is not."""
+
+
+class ConfigError(RobqError, ValueError):
+    """A scenario, campaign spec or command-line option is wrong: unknown key, bad value."""
+
+
+class InconsistentMeasurementError(RobqError):
+    """A measurement is inconsistent with the bounds: the feasible set would be empty.
+
+    ``beta_min`` is the smallest value of the filter's beta(q) over q > 0 (<= 0 here).
+    """
+
+    def __init__(self, message: str, *, k: int | None = None, beta_min: float = float("nan")):
+        super().__init__(message)
+        self.k = k
+        self.beta_min = beta_min
+
+
+class SolverError(RobqError):
+    """An optimisation solver failed or returned an inaccurate answer; carries its status."""
+
+    def __init__(self, message: str, *, status: str = "unknown"):
+        super().__init__(message)
+        self.status = status
+
+
+class DivergenceError(RobqError):
+    """A simulation diverged (NaN state, physics warnings); the rows so far are kept."""

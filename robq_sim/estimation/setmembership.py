@@ -1,0 +1,122 @@
+"""The ellipsoidal set-membership filter of Huang et al. 2022, Section 3.1.
+
+Predict: xhat(k|k-1) = A xhat + B u,  P(k|k-1) = (1 + 1/p) A P A^T + (1 + p) W;
+update with y(k), V(k): the fusion in :func:`robq_sim.ellipsoid.fuse_measurement`.
+p and q minimise the volume (default) or the trace. A, B, C, W and V are passed at
+every call, so all of them may vary with k. W = 0 gives the exact image (p = inf).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+from numpy.typing import NDArray
+
+from robq_sim.checks import as_matrix, as_psd, as_vector
+from robq_sim.ellipsoid import Ellipsoid, _sum_shape, fuse_measurement, minkowski_parameter
+from robq_sim.errors import InconsistentMeasurementError, InputError
+from robq_sim.linalg import sym
+
+__all__ = ["FilterStep", "InconsistencyPolicy", "SetMembershipFilter"]
+
+Array = NDArray[np.float64]
+InconsistencyPolicy = Literal["raise", "skip", "inflate"]
+
+#: Factor by which V is inflated per try under the "inflate" policy.
+INFLATE_FACTOR = 1.5
+
+
+@dataclass(frozen=True)
+class FilterStep:
+    """The estimate after one predict + update: xhat (n,), P (n, n), the parameters p
+    (prediction), q (fusion; 0 = measurement unused), beta, and ``event``: "" normally,
+    "skipped" or "inflated:<factor>" when the measurement was inconsistent."""
+
+    xhat: Array
+    P: Array
+    p: float
+    q: float
+    beta: float
+    event: str = ""
+
+
+class SetMembershipFilter:
+    """Holds E(xhat(k), P(k)) and advances it by ``step(u, y, ...)``.
+
+    ``on_inconsistent``: "raise" (default) raises InconsistentMeasurementError when the
+    measurement set misses the predicted ellipsoid (beta <= 0); "skip" keeps the
+    prediction; "inflate" scales V by 1.5 until the sets meet. Both record the event.
+    """
+
+    def __init__(
+        self,
+        xhat0: Array,
+        P0: Array,
+        *,
+        criterion: str = "volume",
+        on_inconsistent: InconsistencyPolicy = "raise",
+    ) -> None:
+        if criterion not in ("volume", "trace"):
+            raise InputError(f"criterion: expected 'volume' or 'trace', found {criterion!r}")
+        if on_inconsistent not in ("raise", "skip", "inflate"):
+            raise InputError(
+                f"on_inconsistent: expected 'raise', 'skip' or 'inflate', found {on_inconsistent!r}"
+            )
+        self.criterion = criterion
+        self.on_inconsistent = on_inconsistent
+        self.estimate = Ellipsoid(xhat0, P0)
+        self.k = 0
+
+    @property
+    def xhat(self) -> Array:
+        return self.estimate.center
+
+    @property
+    def P(self) -> Array:
+        return self.estimate.shape
+
+    def predict(self, u: Array, A: Array, B: Array, W: Array) -> tuple[Ellipsoid, float]:
+        """The predicted set E(A xhat + B u, (1 + 1/p) A P A^T + (1 + p) W) and p."""
+        n = self.estimate.n
+        A = as_matrix("A", A, (n, n))
+        B = as_matrix("B", B, (n, None))
+        u = as_vector("u", u, B.shape[1])
+        W = as_psd("W", W, n)
+        X = sym(A @ self.P @ A.T)
+        p = minkowski_parameter(X, W, self.criterion)
+        return Ellipsoid(A @ self.xhat + B @ u, _sum_shape(X, W, p)), p
+
+    def step(
+        self, u: Array, y: Array, *, A: Array, B: Array, C: Array, W: Array, V: Array
+    ) -> FilterStep:
+        """Predict with (A, B, u, W(k)) then update with y(k+1), C, V(k+1)."""
+        prior, p = self.predict(u, A, B, W)
+        y = as_vector("y", y)
+        V = as_psd("V", V, y.shape[0], definite=True)
+        fused = fuse_measurement(prior, C, V, y, self.criterion)
+        event = ""
+        if fused.beta_min <= 0.0:
+            if self.on_inconsistent == "raise":
+                raise InconsistentMeasurementError(
+                    f"measurement at k={self.k + 1} is inconsistent with the bounds: the set "
+                    f"{{x: (y - Cx)' V^-1 (y - Cx) <= 1}} misses the predicted ellipsoid "
+                    f"(min beta = {fused.beta_min:.4g} <= 0)",
+                    k=self.k + 1,
+                    beta_min=fused.beta_min,
+                )
+            if self.on_inconsistent == "skip":
+                event = "skipped"
+                self.estimate = prior
+                self.k += 1
+                return FilterStep(prior.center, prior.shape, p, 0.0, math.nan, event)
+            factor = 1.0
+            while fused.beta_min <= 0.0:
+                factor *= INFLATE_FACTOR
+                fused = fuse_measurement(prior, C, V * factor, y, self.criterion)
+            event = f"inflated:{factor:.6g}"
+        self.estimate = fused.ellipsoid
+        self.k += 1
+        return FilterStep(self.xhat, self.P, p, fused.q, fused.beta, event)

@@ -1,0 +1,131 @@
+"""Noise models for w(k), v(k) and x(0): uniform, boundary, truncated Gaussian, adversarial.
+
+Every draw comes from a numpy Generator the runner seeds; w, v and x(0) draw from
+separate streams (SeedSequence.spawn), so the same seed gives every controller the
+same realisation wherever the noise does not depend on the controller.
+
+- ``uniform``: uniform inside the ellipsoid (default).
+- ``boundary``: uniform on its boundary.
+- ``truncated-gaussian``: N(0, S/9) rejected outside E(0, S) (so the 1-D edge is 3 sigma).
+- ``adversarial``: w(k) on the boundary of E(0, W) maximising the next-step cost
+  (c + w)'Q(c + w), c = A x(k) + B u(k), solved exactly as a trust-region maximisation;
+  v(k) on the boundary of E(0, V) chosen to push the updated estimate away from the
+  truth: for a scalar output the two boundary points +-sqrt(V) are both tried through
+  the real filter update and the one with the larger |x - xhat| is kept; for vector
+  outputs the candidates are the maximisers of |e - K(Ce + v)| with the gain K at
+  q = 1, and both signs. x(0) is drawn on the boundary of E(xhat0, P0).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy.optimize import brentq
+
+from robq_sim.ellipsoid import Ellipsoid, sample_ball
+from robq_sim.errors import ConfigError
+from robq_sim.linalg import sqrt_factor
+
+__all__ = ["NOISE_MODELS", "NoiseModel", "make_noise", "maximise_quadratic_on_ball"]
+
+Array = NDArray[np.float64]
+NOISE_MODELS = ("uniform", "boundary", "truncated-gaussian", "adversarial")
+
+
+def maximise_quadratic_on_ball(L: Array, Q: Array, c: Array) -> Array:
+    """s* maximising (c + L s)' Q (c + L s) over |s| <= 1 (returns s on the unit sphere).
+
+    Written as min s'Hs + 2g's with H = -L'QL, g = -L'Qc: the trust-region subproblem,
+    solved exactly by the secular equation sum g_i^2/(l_i + mu)^2 = 1 (hard case included).
+    """
+    H = -(L.T @ Q @ L)
+    g = -(L.T @ Q @ c)
+    lam, U = np.linalg.eigh(0.5 * (H + H.T))
+    gp = U.T @ g
+    lmin = float(lam[0])
+    scale = max(1.0, float(np.max(np.abs(lam))), float(np.max(np.abs(gp))))
+    if float(np.max(np.abs(lam))) == 0.0 and float(np.max(np.abs(gp))) == 0.0:
+        s = np.zeros(L.shape[1])
+        s[0] = 1.0
+        return s
+    mu_lo = max(0.0, -lmin)
+
+    def norm_minus_one(mu: float) -> float:
+        return float(np.sum((gp / (lam + mu)) ** 2)) - 1.0
+
+    lo = mu_lo + 1e-15 * scale
+    if norm_minus_one(lo) > 0.0:  # the root of the secular equation lies above lo
+        hi = mu_lo + float(np.linalg.norm(gp)) + scale
+        while norm_minus_one(hi) > 0.0:
+            hi *= 2.0
+        mu = float(brentq(norm_minus_one, lo, hi, xtol=1e-14 * scale))
+        s = -U @ (gp / (lam + mu))
+    else:  # hard case: the eigenvector of the smallest eigenvalue fills the sphere
+        denom = lam[1:] + mu_lo
+        part = np.zeros_like(gp)
+        part[1:] = -gp[1:] / np.where(denom == 0.0, 1.0, denom)
+        t = math.sqrt(max(0.0, 1.0 - float(part @ part)))
+        part[0] = t
+        s = U @ part
+    nrm = float(np.linalg.norm(s))
+    return s / nrm if nrm > 0 else s
+
+
+class NoiseModel:
+    """Draws w, v and x(0) for one noise model (see the module docstring)."""
+
+    def __init__(self, name: str) -> None:
+        if name not in NOISE_MODELS:
+            raise ConfigError(f"noise: expected one of {list(NOISE_MODELS)}, found {name!r}")
+        self.name = name
+        self._kind = "boundary" if name == "adversarial" else name
+
+    @property
+    def adversarial(self) -> bool:
+        return self.name == "adversarial"
+
+    def x0(self, rng: np.random.Generator, prior: Ellipsoid) -> Array:
+        """The true x(0), drawn in (or on) E(xhat0, P0)."""
+        return prior.sample(rng, 1, self._kind)[0]  # type: ignore[arg-type]
+
+    def w(
+        self, rng: np.random.Generator, W: Array, *, c: Array | None = None, Q: Array | None = None
+    ) -> Array:
+        """w(k) in E(0, W). Adversarial: needs c = A x + B u and Q (the next-step weight)."""
+        n = W.shape[0]
+        L = sqrt_factor(W)
+        if self.adversarial:
+            if c is None or Q is None:
+                raise ConfigError("adversarial noise needs the next-state mean c and weight Q")
+            return L @ maximise_quadratic_on_ball(L, Q, c)
+        return L @ sample_ball(rng, n, 1, self._kind)[0]  # type: ignore[arg-type]
+
+    def v(
+        self,
+        rng: np.random.Generator,
+        V: Array,
+        *,
+        error_after: Callable[[Array], float] | None = None,
+        candidates: list[Array] | None = None,
+    ) -> Array:
+        """v(k) in E(0, V). Adversarial: the candidate with the largest ``error_after(v)``."""
+        L = sqrt_factor(V)
+        if self.adversarial:
+            if error_after is None:
+                raise ConfigError("adversarial noise needs error_after(v) from the runner")
+            if candidates is None:
+                p = V.shape[0]
+                if p != 1:
+                    raise ConfigError("adversarial v for vector outputs needs candidates")
+                candidates = [L @ np.ones(1), -(L @ np.ones(1))]
+            errors = [error_after(cand) for cand in candidates]
+            return candidates[int(np.argmax(errors))]
+        return L @ sample_ball(rng, V.shape[0], 1, self._kind)[0]  # type: ignore[arg-type]
+
+
+def make_noise(name: str) -> NoiseModel:
+    """The noise model by name: uniform, boundary, truncated-gaussian, adversarial."""
+    return NoiseModel(name)

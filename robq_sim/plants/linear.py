@@ -1,0 +1,59 @@
+"""The linear plant x(k+1) = A x(k) + B u(k) + w(k) with the sensor y = C x + v."""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+
+import numpy as np
+from numpy.typing import NDArray
+
+from robq_sim.noise import NoiseModel
+from robq_sim.plants.base import Measurement, Plant
+from robq_sim.scenarios import AxisSpec
+
+__all__ = ["LinearPlant"]
+
+Array = NDArray[np.float64]
+
+
+class LinearPlant(Plant):
+    """One or more independent linear systems (one per axis) and their sensors.
+
+    v(k) is drawn from ``noise`` inside E(0, V(k)) of each axis; an adversarial v
+    asks ``adversary(axis_index, V) -> candidates`` and the noise model picks one.
+    """
+
+    def __init__(self, axes: Sequence[AxisSpec], noise: NoiseModel) -> None:
+        self.specs = tuple(axes)
+        self.axes = tuple(a.name for a in axes)
+        self.noise = noise
+        self._x: list[Array] = [np.zeros(a.system.n) for a in self.specs]
+
+    def reset(self, x0: Sequence[Array]) -> None:
+        self._x = [np.array(x, dtype=float) for x in x0]
+
+    def step(self, us: Sequence[Array], ws: Sequence[Array] | None) -> None:
+        for j, spec in enumerate(self.specs):
+            w = ws[j] if ws is not None else 0.0
+            self._x[j] = spec.system.A @ self._x[j] + spec.system.B @ us[j] + w
+
+    def states(self) -> list[Array]:
+        return [x.copy() for x in self._x]
+
+    def measure(
+        self,
+        rng: np.random.Generator,
+        k: int,
+        adversary: Callable[[int, Array], list[Array]] | None = None,
+    ) -> Measurement:
+        out: Measurement = []
+        for j, spec in enumerate(self.specs):
+            assert spec.V is not None
+            V = spec.V(k)
+            if self.noise.adversarial and adversary is not None:
+                cands, err = adversary(j, V)  # type: ignore[misc]
+                v = self.noise.v(rng, V, error_after=err, candidates=cands)
+            else:
+                v = self.noise.v(rng, V)
+            out.append((spec.system.C @ self._x[j] + v, V))
+        return out

@@ -1,0 +1,340 @@
+"""Scenario files (TOML): the shipped ``paper-example1``, ``paper-example2`` and ``arm``,
+or a user's own path; loaded into a validated :class:`Scenario`.
+
+Minimal linear scenario (every other key is optional)::
+
+    steps = 30
+    dt = 0.01                      # s
+    [system]                       # discrete time unless continuous = true
+    A = [[...]]  B = [[...]]  C = [[...]]
+    [cost]
+    Q = [[...]]  R = [[...]]
+    [bounds]
+    W = [[...]]  V = [[...]]       # constant bounds
+    [initial]
+    xhat = [...]  P = [[...]]
+
+Optional: ``name``, ``description``, ``plant = "linear" | "arm"``; in ``[system]``
+``continuous = true`` with ``discretisation = "euler" | "zoh"`` (A, B are then the
+continuous-time matrices); ``[noise] model``; ``[filter] criterion``
+(``"volume"``/``"trace"``) and ``on_inconsistent`` (``"raise"``/``"skip"``/``"inflate"``).
+
+Time-varying bounds: instead of a matrix, a bound may be an inline table
+``{ form = "atan-squared", scale = s, matrix = M }`` meaning (s * atan k)^2 M (the
+paper's Example 1), or ``{ form = "sequence", values = [M0, M1, ...] }`` giving M_k,
+the last one repeated after the list ends.
+
+Arm scenarios (``plant = "arm"``) replace ``[system]`` by ``[axes]`` (per-axis (a, b)
+of x'' = a (u - x) - b x' and a ``discretisation``), take V from the laser tracker
+(``V = "tracker"``) and add an ``[arm]`` table passed to the arm plant.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from robq_sim.checks import as_matrix, as_psd, as_scalar, as_vector
+from robq_sim.errors import ConfigError, InputError
+from robq_sim.estimation.setmembership import InconsistencyPolicy
+from robq_sim.noise import NOISE_MODELS
+from robq_sim.systems import DISCRETISATIONS, DiscreteSystem, discretise, second_order_axis
+
+__all__ = [
+    "AxisSpec",
+    "Scenario",
+    "Schedule",
+    "builtin_scenarios",
+    "load_scenario",
+    "parse_scenario",
+]
+
+Array = NDArray[np.float64]
+
+_TOP_KEYS = {"name", "description", "steps", "dt", "plant", "system", "axes", "cost", "bounds",
+             "initial", "noise", "filter", "arm"}
+_TABLE_KEYS = {
+    "system": {"A", "B", "C", "continuous", "discretisation"},
+    "cost": {"Q", "R"},
+    "bounds": {"W", "V"},
+    "initial": {"xhat", "P"},
+    "noise": {"model"},
+    "filter": {"criterion", "on_inconsistent"},
+}
+
+
+@dataclass(frozen=True)
+class Schedule:
+    """A matrix that may vary with the step k: ``schedule(k) -> (d, d)``; ``form`` is
+    "constant", "atan-squared" or "sequence" (``values`` holds the matrices)."""
+
+    form: str
+    values: tuple[Array, ...]
+    scale: float = 1.0
+    spec: Any = field(default=None, compare=False, repr=False)
+
+    def __call__(self, k: int) -> Array:
+        if self.form == "constant":
+            return self.values[0]
+        if self.form == "atan-squared":
+            return (self.scale * math.atan(k)) ** 2 * self.values[0]
+        return self.values[min(k, len(self.values) - 1)]
+
+    @property
+    def dim(self) -> int:
+        return int(self.values[0].shape[0])
+
+    @classmethod
+    def constant(cls, M: Array) -> Schedule:
+        return cls("constant", (np.asarray(M, dtype=float),))
+
+
+def _schedule(name: str, value: Any, d: int, *, definite: bool) -> Schedule:
+    if isinstance(value, Mapping):
+        form = value.get("form")
+        if form == "atan-squared":
+            _only(name, value, {"form", "scale", "matrix"})
+            M = as_psd(f"{name}.matrix", _need(name, value, "matrix"), d, definite=definite)
+            s = as_scalar(f"{name}.scale", value.get("scale", 1.0), positive=True)
+            return Schedule("atan-squared", (M,), s, dict(value))
+        if form == "sequence":
+            _only(name, value, {"form", "values"})
+            vals = _need(name, value, "values")
+            if not isinstance(vals, list) or not vals:
+                raise ConfigError(f"{name}.values: expected a non-empty list of matrices, found {vals!r}")
+            mats = tuple(as_psd(f"{name}.values[{i}]", v, d, definite=definite) for i, v in enumerate(vals))
+            return Schedule("sequence", mats, 1.0, dict(value))
+        raise ConfigError(
+            f"{name}.form: expected 'atan-squared' or 'sequence', found {form!r}"
+        )
+    return Schedule("constant", (as_psd(name, value, d, definite=definite),), 1.0, value)
+
+
+@dataclass(frozen=True)
+class AxisSpec:
+    """One linear system (one Cartesian axis on the arm): the discrete model, weights,
+    bounds W(k) (n, n) and V(k) (p, p) (None: from the sensor), and the initial set."""
+
+    name: str
+    system: DiscreteSystem
+    Q: Array
+    R: Array
+    W: Schedule
+    V: Schedule | None
+    xhat0: Array
+    P0: Array
+    continuous: tuple[Array, Array, Array] | None = None
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """A validated scenario: its axes, steps N, period dt (s), noise model, filter options."""
+
+    name: str
+    description: str
+    steps: int
+    dt: float
+    plant: str
+    axes: tuple[AxisSpec, ...]
+    noise: str = "uniform"
+    criterion: str = "volume"
+    on_inconsistent: InconsistencyPolicy = "raise"
+    discretisation: str = "discrete"
+    arm: Mapping[str, Any] = field(default_factory=dict)
+    source: str = ""
+
+    def with_overrides(self, **changes: Any) -> Scenario:
+        """A copy with some fields replaced (steps, noise, ...), re-validated."""
+        from dataclasses import replace
+
+        out = replace(self, **changes)
+        _check_top(out)
+        return out
+
+
+def _check_top(s: Scenario) -> None:
+    if s.steps < 1:
+        raise ConfigError(f"steps: expected a whole number >= 1, found {s.steps}")
+    if s.noise not in NOISE_MODELS:
+        raise ConfigError(f"noise: expected one of {list(NOISE_MODELS)}, found {s.noise!r}")
+
+
+def _only(where: str, table: Mapping[str, Any], allowed: set[str]) -> None:
+    unknown = sorted(set(table) - allowed)
+    if unknown:
+        raise ConfigError(
+            f"{where}: unknown key(s) {unknown}; expected some of {sorted(allowed)}"
+        )
+
+
+def _need(where: str, table: Mapping[str, Any], key: str) -> Any:
+    if key not in table:
+        raise ConfigError(f"{where}.{key}: missing (required)")
+    return table[key]
+
+
+def _table(doc: Mapping[str, Any], key: str, required: bool = True) -> Mapping[str, Any]:
+    if key not in doc:
+        if required:
+            raise ConfigError(f"[{key}]: missing table (required)")
+        return {}
+    val = doc[key]
+    if not isinstance(val, Mapping):
+        raise ConfigError(f"[{key}]: expected a table, found {type(val).__name__}")
+    if key in _TABLE_KEYS:
+        _only(f"[{key}]", val, _TABLE_KEYS[key])
+    return val
+
+
+def _wrap(fn: Callable[[], Any]) -> Any:
+    try:
+        return fn()
+    except InputError as exc:
+        raise ConfigError(str(exc)) from exc
+
+
+def parse_scenario(doc: Mapping[str, Any], source: str = "<dict>") -> Scenario:
+    """Validate a parsed TOML document into a Scenario (errors name the key)."""
+    _only("scenario", doc, _TOP_KEYS)
+    steps = doc.get("steps")
+    if not isinstance(steps, int) or isinstance(steps, bool) or steps < 1:
+        raise ConfigError(f"steps: expected a whole number >= 1, found {steps!r}")
+    dt = _wrap(lambda: as_scalar("dt", _need("scenario", doc, "dt"), positive=True))
+    plant = doc.get("plant", "linear")
+    if plant not in ("linear", "arm"):
+        raise ConfigError(f"plant: expected 'linear' or 'arm', found {plant!r}")
+    cost = _table(doc, "cost")
+    bounds = _table(doc, "bounds")
+    init = _table(doc, "initial")
+    noise = _table(doc, "noise", required=False)
+    filt = _table(doc, "filter", required=False)
+    model = noise.get("model", "uniform")
+    if model not in NOISE_MODELS:
+        raise ConfigError(f"[noise].model: expected one of {list(NOISE_MODELS)}, found {model!r}")
+    criterion = filt.get("criterion", "volume")
+    if criterion not in ("volume", "trace"):
+        raise ConfigError(f"[filter].criterion: expected 'volume' or 'trace', found {criterion!r}")
+    policy = filt.get("on_inconsistent", "raise")
+    if policy not in ("raise", "skip", "inflate"):
+        raise ConfigError(
+            f"[filter].on_inconsistent: expected 'raise', 'skip' or 'inflate', found {policy!r}"
+        )
+
+    systems: list[tuple[str, DiscreteSystem, tuple[Array, Array, Array] | None]] = []
+    disc = "discrete"
+    if plant == "linear":
+        if "axes" in doc or "arm" in doc:
+            raise ConfigError("[axes]/[arm]: only for plant = 'arm'")
+        sysd = _table(doc, "system")
+        cont = sysd.get("continuous", False)
+        if not isinstance(cont, bool):
+            raise ConfigError(f"[system].continuous: expected true or false, found {cont!r}")
+        A = _wrap(lambda: as_matrix("[system].A", _need("[system]", sysd, "A")))
+        if A.shape[0] != A.shape[1]:
+            raise ConfigError(f"[system].A: expected a square matrix, found {A.shape}")
+        n = A.shape[0]
+        B = _wrap(lambda: as_matrix("[system].B", _need("[system]", sysd, "B"), (n, None)))
+        C = _wrap(lambda: as_matrix("[system].C", _need("[system]", sysd, "C"), (None, n)))
+        if cont:
+            disc = sysd.get("discretisation", "euler")
+            if disc not in DISCRETISATIONS:
+                raise ConfigError(
+                    f"[system].discretisation: expected one of {list(DISCRETISATIONS)}, found {disc!r}"
+                )
+            systems.append(("x", discretise(A, B, C, dt, disc), (A, B, C)))
+        else:
+            if "discretisation" in sysd:
+                raise ConfigError("[system].discretisation: only with continuous = true")
+            systems.append(("x", DiscreteSystem(A, B, C), None))
+    else:
+        if "system" in doc:
+            raise ConfigError("[system]: not used with plant = 'arm'; give [axes]")
+        axes = _table(doc, "axes")
+        disc = axes.get("discretisation", "zoh")
+        if disc not in DISCRETISATIONS:
+            raise ConfigError(
+                f"[axes].discretisation: expected one of {list(DISCRETISATIONS)}, found {disc!r}"
+            )
+        names = [k for k in axes if k != "discretisation"]
+        if not names:
+            raise ConfigError("[axes]: expected per-axis tables such as X = { a = ..., b = ... }")
+        for nm in names:
+            spec = axes[nm]
+            if not isinstance(spec, Mapping):
+                raise ConfigError(f"[axes].{nm}: expected a table {{ a = ..., b = ... }}")
+            _only(f"[axes].{nm}", spec, {"a", "b"})
+            a = _wrap(lambda spec=spec, nm=nm: as_scalar(f"[axes].{nm}.a", _need(f"[axes].{nm}", spec, "a"), positive=True))
+            b = _wrap(lambda spec=spec, nm=nm: as_scalar(f"[axes].{nm}.b", _need(f"[axes].{nm}", spec, "b"), nonnegative=True))
+            Ac, Bc, Cc = second_order_axis(a, b)
+            systems.append((nm, discretise(Ac, Bc, Cc, dt, disc), (Ac, Bc, Cc)))
+        arm_table = doc.get("arm", {})
+        if not isinstance(arm_table, Mapping):
+            raise ConfigError("[arm]: expected a table")
+
+    n, m, p = systems[0][1].n, systems[0][1].m, systems[0][1].p
+    Q = _wrap(lambda: as_psd("[cost].Q", _need("[cost]", cost, "Q"), n))
+    R = _wrap(lambda: as_psd("[cost].R", _need("[cost]", cost, "R"), m, definite=True))
+    W = _wrap(lambda: _schedule("[bounds].W", _need("[bounds]", bounds, "W"), n, definite=False))
+    Vraw = _need("[bounds]", bounds, "V")
+    if Vraw == "tracker":
+        if plant != "arm":
+            raise ConfigError("[bounds].V: 'tracker' only for plant = 'arm'")
+        V = None
+    else:
+        V = _wrap(lambda: _schedule("[bounds].V", Vraw, p, definite=False))
+    xhat0 = _wrap(lambda: as_vector("[initial].xhat", _need("[initial]", init, "xhat"), n))
+    P0 = _wrap(lambda: as_psd("[initial].P", _need("[initial]", init, "P"), n))
+    axes_out = tuple(
+        AxisSpec(nm, sysd_, Q, R, W, V, xhat0, P0, cont_) for nm, sysd_, cont_ in systems
+    )
+    name = doc.get("name", Path(source).stem if source else "scenario")
+    return Scenario(
+        name=str(name),
+        description=str(doc.get("description", "")),
+        steps=steps,
+        dt=dt,
+        plant=plant,
+        axes=axes_out,
+        noise=model,
+        criterion=criterion,
+        on_inconsistent=policy,
+        discretisation=disc,
+        arm=dict(doc.get("arm", {})),
+        source=source,
+    )
+
+
+def builtin_scenarios() -> list[str]:
+    """Names of the scenarios shipped in the package."""
+    root = resources.files("robq_sim.scenarios")
+    return sorted(p.name[:-5] for p in root.iterdir() if p.name.endswith(".toml"))
+
+
+def load_scenario(name_or_path: str | Path) -> Scenario:
+    """A shipped scenario by name (``paper-example1``, ``paper-example2``, ``arm``) or a path."""
+    text: str
+    key = str(name_or_path)
+    if key in builtin_scenarios():
+        text = (resources.files("robq_sim.scenarios") / f"{key}.toml").read_text()
+        source = f"builtin:{key}"
+    else:
+        path = Path(key)
+        if not path.is_file():
+            raise ConfigError(
+                f"scenario: expected a built-in name {builtin_scenarios()} or a TOML file, found {key!r}"
+            )
+        text = path.read_text()
+        source = str(path)
+    try:
+        doc = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"scenario {key!r}: not valid TOML: {exc}") from exc
+    return parse_scenario(doc, source)

@@ -1,0 +1,71 @@
+"""Linear systems: discrete-time models, continuous models and their discretisation."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy.signal import cont2discrete
+
+from robq_sim.checks import as_matrix, as_scalar
+from robq_sim.errors import ConfigError
+
+__all__ = ["DISCRETISATIONS", "DiscreteSystem", "discretise", "second_order_axis"]
+
+Array = NDArray[np.float64]
+DISCRETISATIONS = ("euler", "zoh")
+
+
+@dataclass(frozen=True)
+class DiscreteSystem:
+    """x(k+1) = A x(k) + B u(k) + w(k), y(k) = C x(k) + v(k). A (n, n), B (n, m), C (p, n)."""
+
+    A: Array
+    B: Array
+    C: Array
+
+    def __post_init__(self) -> None:
+        A = as_matrix("A", self.A)
+        if A.shape[0] != A.shape[1]:
+            raise ConfigError(f"A: expected a square matrix, found {A.shape}")
+        n = A.shape[0]
+        object.__setattr__(self, "A", A)
+        object.__setattr__(self, "B", as_matrix("B", self.B, (n, None)))
+        object.__setattr__(self, "C", as_matrix("C", self.C, (None, n)))
+
+    @property
+    def n(self) -> int:
+        return int(self.A.shape[0])
+
+    @property
+    def m(self) -> int:
+        return int(self.B.shape[1])
+
+    @property
+    def p(self) -> int:
+        return int(self.C.shape[0])
+
+
+def discretise(Ac: Array, Bc: Array, Cc: Array, dt: float, method: str = "euler") -> DiscreteSystem:
+    """Discretise x' = Ac x + Bc u with period ``dt`` (s): forward Euler (the paper's choice,
+    A = I + dt Ac, B = dt Bc) or exact zero-order hold (scipy.signal.cont2discrete)."""
+    dt = as_scalar("dt", dt, positive=True)
+    Ac = as_matrix("A", Ac)
+    n = Ac.shape[0]
+    Bc = as_matrix("B", Bc, (n, None))
+    Cc = as_matrix("C", Cc, (None, n))
+    if method == "euler":
+        return DiscreteSystem(np.eye(n) + dt * Ac, dt * Bc, Cc)
+    if method == "zoh":
+        Ad, Bd, Cd, _, _ = cont2discrete((Ac, Bc, Cc, np.zeros((Cc.shape[0], Bc.shape[1]))), dt, "zoh")
+        return DiscreteSystem(np.asarray(Ad), np.asarray(Bd), np.asarray(Cd))
+    raise ConfigError(f"method: expected one of {list(DISCRETISATIONS)}, found {method!r}")
+
+
+def second_order_axis(a: float, b: float) -> tuple[Array, Array, Array]:
+    """One Cartesian axis x'' = a (u - x) - b x': A_c = [[0, 1], [-a, -b]], B_c = [0, a]^T,
+    C = [1, 0] (state [position mm, velocity mm/s], u a position command in mm)."""
+    a = as_scalar("a", a, positive=True)
+    b = as_scalar("b", b, nonnegative=True)
+    return np.array([[0.0, 1.0], [-a, -b]]), np.array([[0.0], [a]]), np.array([[1.0, 0.0]])
