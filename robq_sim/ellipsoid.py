@@ -74,6 +74,14 @@ class Ellipsoid:
         object.__setattr__(self, "center", c)
         object.__setattr__(self, "shape", S)
 
+    @classmethod
+    def trusted(cls, center: Array, shape: Array) -> Ellipsoid:
+        """Build without validation: for results that are symmetric PSD by construction."""
+        obj = object.__new__(cls)
+        object.__setattr__(obj, "center", center)
+        object.__setattr__(obj, "shape", shape)
+        return obj
+
     @property
     def n(self) -> int:
         return int(self.center.shape[0])
@@ -167,20 +175,7 @@ def minkowski_parameter(X: Array, Y: Array, criterion: str = "volume") -> float:
         if g[-1] <= 0.0:
             return 0.0
 
-        def f(p: float) -> float:
-            return p * (p + 1.0) * float(np.sum(1.0 / (g + p))) - n
-
-        lo, hi = math.sqrt(max(g[0], 0.0)), math.sqrt(g[-1])
-        if lo == 0.0:
-            lo = hi * 1e-12
-        if hi - lo <= 1e-15 * hi:
-            return hi
-        flo, fhi = f(lo), f(hi)
-        if flo >= 0.0:
-            return lo
-        if fhi <= 0.0:
-            return hi
-        return float(brentq(f, lo, hi, xtol=1e-14 * hi, rtol=1e-14))
+        return _volume_root(g.tolist(), n)
     wX = np.linalg.eigvalsh(X)
     if wX[0] > 1e-12 * wX[-1]:
         # Y singular, X definite: log det = log det X + sum log((1 + 1/p) + (1 + p) h_i),
@@ -202,12 +197,47 @@ def minkowski_parameter(X: Array, Y: Array, criterion: str = "volume") -> float:
     return math.sqrt(tX / tY)
 
 
+def _volume_root(g: list[float], n: int) -> float:
+    """The positive root of f(p) = p (p + 1) sum 1/(g_i + p) - n, g_i >= 0 not all 0.
+
+    f < 0 below sqrt(min g) and f > 0 above sqrt(max g), and f is increasing there, so
+    a Newton iteration safeguarded by bisection inside that bracket converges."""
+    gmax = max(g)
+    lo, hi = math.sqrt(max(min(g), 0.0)), math.sqrt(gmax)
+    if hi - lo <= 1e-15 * hi:
+        return hi
+    if lo == 0.0:
+        lo = 0.0
+    p = 0.5 * (lo + hi)
+    for _ in range(100):
+        s1 = 0.0
+        s2 = 0.0
+        for gi in g:
+            r = 1.0 / (gi + p)
+            s1 += r
+            s2 += r * r
+        f = p * (p + 1.0) * s1 - n
+        if f > 0.0:
+            hi = p
+        else:
+            lo = p
+        df = (2.0 * p + 1.0) * s1 - p * (p + 1.0) * s2
+        step = f / df if df > 0.0 else math.inf
+        p_new = p - step
+        if not (lo < p_new < hi):
+            p_new = 0.5 * (lo + hi)
+        if abs(p_new - p) <= 1e-15 * p_new or hi - lo <= 1e-15 * hi:
+            return p_new
+        p = p_new
+    return p
+
+
 def outer_minkowski_sum(e1: Ellipsoid, e2: Ellipsoid, criterion: str = "volume") -> Ellipsoid:
     """An outer ellipsoid of E1 + E2: E(c1 + c2, (1 + 1/p) S1 + (1 + p) S2)."""
     if e1.n != e2.n:
         raise InputError(f"e2: expected dimension {e1.n}, found {e2.n}")
     p = minkowski_parameter(e1.shape, e2.shape, criterion)
-    return Ellipsoid(e1.center + e2.center, _sum_shape(e1.shape, e2.shape, p))
+    return Ellipsoid.trusted(e1.center + e2.center, _sum_shape(e1.shape, e2.shape, p))
 
 
 def _sum_shape(X: Array, Y: Array, p: float) -> Array:
@@ -248,6 +278,8 @@ def fuse_measurement(
     V: Array,
     y: Array,
     criterion: str = "volume",
+    *,
+    check: bool = True,
 ) -> FusionResult:
     """Fuse E(xhat, P) with {x : (y - C x)^T V^-1 (y - C x) <= 1} (V definite).
 
@@ -258,11 +290,14 @@ def fuse_measurement(
     beta(0) = 1, so the admissible range is an interval and its emptiness is exact.
     """
     n = prior.n
-    C = as_matrix("C", C, (None, n))
-    V = as_psd("V", V, C.shape[0], definite=True)
-    y = as_vector("y", y, C.shape[0])
+    if check:
+        C = as_matrix("C", C, (None, n))
+        V = as_psd("V", V, C.shape[0], definite=True)
+        y = as_vector("y", y, C.shape[0])
     P, xh = prior.shape, prior.center
     delta = y - C @ xh
+    if C.shape[0] == 1 and criterion == "volume":
+        return _fuse_scalar(prior, C, float(V[0, 0]), float(delta[0]))
     sigma, e = _beta_parts(P, C, V, delta)
     e2 = e * e
 
@@ -319,7 +354,52 @@ def fuse_measurement(
     IKC = np.eye(n) - K @ C
     # Joseph form: PSD by construction, equal to P - K S K^T in exact arithmetic.
     Pn = b * sym(IKC @ P @ IKC.T + K @ (V / q) @ K.T)
-    return FusionResult(Ellipsoid(xh + K @ delta, Pn), q, b, beta_min)
+    return FusionResult(Ellipsoid.trusted(xh + K @ delta, Pn), q, b, beta_min)
+
+
+def _fuse_scalar(prior: Ellipsoid, C: Array, V: float, delta: float) -> FusionResult:
+    """Closed form of the minimum-volume fusion for one scalar measurement (p = 1).
+
+    With sigma = c P c'/V and e^2 = delta^2/V: beta(q) = 1 + q - e^2 q/(1 + q sigma),
+    min beta = 1 - (|e| - 1)^2/sigma when |e| > 1 (at 1 + q sigma = |e|), else 1 at q = 0.
+    The log-volume derivative has the sign of h(t) = (n-1) t^2 + (1 - sigma + e^2) t
+    - (n+1) e^2 in t = 1 + q sigma: one positive root t*, so q = (t* - 1)/sigma if t* > 1.
+    """
+    n = prior.n
+    P, xh = prior.shape, prior.center
+    c = C[0]
+    Pc = P @ c
+    cPc = float(c @ Pc)
+    sigma = max(cPc / V, 0.0)
+    e2 = delta * delta / V
+    ae = math.sqrt(e2)
+    if ae <= 1.0:
+        beta_min = 1.0
+    elif sigma <= 0.0:
+        beta_min = -math.inf
+    else:
+        beta_min = 1.0 - (ae - 1.0) ** 2 / sigma
+    if beta_min <= 0.0:
+        return FusionResult(prior, math.nan, math.nan, beta_min)
+    if sigma <= 0.0:
+        return FusionResult(prior, 0.0, 1.0, beta_min)
+    bq = 1.0 - sigma + e2
+    if n >= 2:
+        a2 = n - 1.0
+        t = (-bq + math.sqrt(bq * bq + 4.0 * a2 * (n + 1.0) * e2)) / (2.0 * a2)
+        q = (t - 1.0) / sigma
+    else:
+        q = (2.0 * e2 / bq - 1.0) / sigma if bq > 0.0 else math.inf
+    q = min(q, Q_CAP / sigma)
+    if not q > 0.0:
+        return FusionResult(prior, 0.0, 1.0, beta_min)
+    S = cPc + V / q
+    K = Pc / S
+    beta = 1.0 + q - delta * delta / S
+    IKC = np.eye(n) - np.outer(K, c)
+    Pn = IKC @ P @ IKC.T + (V / q) * np.outer(K, K)
+    Pn = beta * 0.5 * (Pn + Pn.T)
+    return FusionResult(Ellipsoid.trusted(xh + K * delta, Pn), q, beta, beta_min)
 
 
 def _fused_trace(P: Array, C: Array, V: Array, delta: Array, q: float, beta) -> float:

@@ -181,7 +181,7 @@ def run(
             for j, ax in enumerate(sc.axes):
                 t0 = time.perf_counter()
                 fs = filters[j].step(us[j], meas[j][0], A=ax.system.A, B=ax.system.B,
-                                     C=ax.system.C, W=ax.W(k), V=meas[j][1])
+                                     C=ax.system.C, W=ax.W(k), V=meas[j][1], check=False)
                 filter_ms.append((time.perf_counter() - t0) * 1e3)
                 steps_f.append(fs)
                 if fs.event:
@@ -268,12 +268,12 @@ def _adversary(sc: Scenario, filters: Sequence[SetMembershipFilter], us: Sequenc
 
     def adversary(j: int, V: Array) -> tuple[list[Array] | None, Callable[[Array], float]]:
         ax = sc.axes[j]
-        prior, _ = filters[j].predict(us[j], ax.system.A, ax.system.B, ax.W(k))
+        prior, _ = filters[j].predict(us[j], ax.system.A, ax.system.B, ax.W(k), check=False)
         x = states[j]
         Cx = ax.system.C @ x
 
         def err(v: Array) -> float:
-            fused = fuse_measurement(prior, ax.system.C, V, Cx + v, sc.criterion)
+            fused = fuse_measurement(prior, ax.system.C, V, Cx + v, sc.criterion, check=False)
             return float(np.linalg.norm(fused.ellipsoid.center - x))
 
         return None, err

@@ -18,7 +18,6 @@ from numpy.typing import NDArray
 from robq_sim.checks import as_matrix, as_psd, as_vector
 from robq_sim.ellipsoid import Ellipsoid, _sum_shape, fuse_measurement, minkowski_parameter
 from robq_sim.errors import InconsistentMeasurementError, InputError
-from robq_sim.linalg import sym
 
 __all__ = ["FilterStep", "InconsistencyPolicy", "SetMembershipFilter"]
 
@@ -78,25 +77,40 @@ class SetMembershipFilter:
     def P(self) -> Array:
         return self.estimate.shape
 
-    def predict(self, u: Array, A: Array, B: Array, W: Array) -> tuple[Ellipsoid, float]:
-        """The predicted set E(A xhat + B u, (1 + 1/p) A P A^T + (1 + p) W) and p."""
-        n = self.estimate.n
-        A = as_matrix("A", A, (n, n))
-        B = as_matrix("B", B, (n, None))
-        u = as_vector("u", u, B.shape[1])
-        W = as_psd("W", W, n)
-        X = sym(A @ self.P @ A.T)
+    def predict(
+        self, u: Array, A: Array, B: Array, W: Array, *, check: bool = True
+    ) -> tuple[Ellipsoid, float]:
+        """The predicted set E(A xhat + B u, (1 + 1/p) A P A^T + (1 + p) W) and p.
+
+        ``check=False`` skips the input validation (for callers whose inputs were
+        validated once, like the runner with a loaded scenario)."""
+        if check:
+            n = self.estimate.n
+            A = as_matrix("A", A, (n, n))
+            B = as_matrix("B", B, (n, None))
+            u = as_vector("u", u, B.shape[1])
+            W = as_psd("W", W, n)
+        X = A @ self.P @ A.T
+        X = 0.5 * (X + X.T)
         p = minkowski_parameter(X, W, self.criterion)
-        return Ellipsoid(A @ self.xhat + B @ u, _sum_shape(X, W, p)), p
+        return Ellipsoid.trusted(A @ self.xhat + B @ u, _sum_shape(X, W, p)), p
 
     def step(
-        self, u: Array, y: Array, *, A: Array, B: Array, C: Array, W: Array, V: Array
+        self, u: Array, y: Array, *, A: Array, B: Array, C: Array, W: Array, V: Array,
+        check: bool = True,
     ) -> FilterStep:
-        """Predict with (A, B, u, W(k)) then update with y(k+1), C, V(k+1)."""
-        prior, p = self.predict(u, A, B, W)
-        y = as_vector("y", y)
-        V = as_psd("V", V, y.shape[0], definite=True)
-        fused = fuse_measurement(prior, C, V, y, self.criterion)
+        """Predict with (A, B, u, W(k)) then update with y(k+1), C, V(k+1).
+
+        NaN or inf in y is always an error; ``check=False`` skips the shape and PSD
+        validation of the other inputs (validated once by the caller)."""
+        prior, p = self.predict(u, A, B, W, check=check)
+        if check:
+            y = as_vector("y", y)
+            C = as_matrix("C", C, (y.shape[0], prior.n))
+            V = as_psd("V", V, y.shape[0], definite=True)
+        elif not np.all(np.isfinite(y)):
+            y = as_vector("y", y)  # raises NotFiniteError naming y
+        fused = fuse_measurement(prior, C, V, y, self.criterion, check=False)
         event = ""
         if fused.beta_min <= 0.0:
             if self.on_inconsistent == "raise":
@@ -115,7 +129,7 @@ class SetMembershipFilter:
             factor = 1.0
             while fused.beta_min <= 0.0:
                 factor *= INFLATE_FACTOR
-                fused = fuse_measurement(prior, C, V * factor, y, self.criterion)
+                fused = fuse_measurement(prior, C, V * factor, y, self.criterion, check=False)
             event = f"inflated:{factor:.6g}"
         self.estimate = fused.ellipsoid
         self.k += 1
