@@ -1,0 +1,549 @@
+"""The UR5 arm plant: MuJoCo physics plus an operational-space inner loop at physics rate.
+
+Each Cartesian axis j (world X, Y, Z) of the tool-centre point follows
+
+    x_j'' = a_j (u_j - x_j) - b_j x_j'
+
+where x_j (m) is the tool's deviation from the setpoint and u_j (m) the commanded position
+offset, held constant over one control period. The orientation is held at the home orientation
+by a PD law. The inner loop is inverse dynamics on the 6-D task (J from ``mj_jacSite``,
+Jdot qdot from ``mj_jacDot``, M from ``mj_fullM``, gravity/Coriolis from ``qfrc_bias``, the
+known joint damping from ``qfrc_passive``):
+
+    tau = M J#(xdd_des - Jdot qdot) + qfrc_bias - qfrc_passive
+
+with J# = V diag(s / (s^2 + lam^2)) U^T (SVD of J); lam = 0 while the smallest singular value
+s_min >= ``singular_threshold`` (the exact inverse), rising smoothly to ``inverse_damping``
+as s_min -> 0. Torques are clipped to the actuator limits and every clip is counted.
+
+The public interface is in mm and mm/s (axis states, commands); forces in N, torques in N m.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, fields
+from pathlib import Path
+from typing import Any
+
+import mujoco
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+from scipy.linalg.lapack import dgesdd as _dgesdd
+
+from robq_sim.checks import as_matrix, as_scalar, as_vector
+from robq_sim.errors import ConfigError, DivergenceError, InputError
+from robq_sim.plants.arm_model import (
+    HOME_QPOS,
+    JOINT_NAMES,
+    TCP_SITE,
+    TOOL_BODY,
+    TRACKER_BODY,
+    scene_path,
+)
+
+__all__ = ["ArmConfig", "ArmPlant", "ForceSampler"]
+
+Array = NDArray[np.float64]
+#: ``fn(k, t) -> (3,)`` external force on the tool (N, world frame) for control step k at time t s.
+ForceSampler = Callable[[int, float], ArrayLike]
+
+_MM = 1000.0
+_IK_TOL_M = 1e-12  # IK position tolerance (m) = 1e-9 mm
+_IK_TOL_RAD = 1e-11
+_IK_MAX_ITER = 200
+_IK_STEP_MAX = 0.3  # rad per Newton step
+_IK_LAMBDA = 1e-4
+_MULTIPLE_RTOL = 1e-9
+
+
+def _vec_field(name: str, value: Any, n: int) -> tuple[float, ...]:
+    try:
+        return tuple(float(v) for v in as_vector(name, value, n))
+    except InputError as exc:
+        raise ConfigError(str(exc)) from exc
+
+
+def _scalar_field(name: str, value: Any, **kw: bool) -> float:
+    try:
+        return as_scalar(name, value, **kw)
+    except InputError as exc:
+        raise ConfigError(str(exc)) from exc
+
+
+@dataclass(frozen=True)
+class ArmConfig:
+    """Arm plant settings (SI units unless stated).
+
+    physics_dt s; control_period s (a whole multiple of physics_dt); a (3,) 1/s^2 and b (3,) 1/s
+    the X, Y, Z axis gains; orient_kp 1/s^2 and orient_kd 1/s the orientation PD gains;
+    home_qpos (6,) rad; setpoint (3,) m tool position (None: the tool position at home);
+    tracker_position (3,) m (None: the scene's ``laser_tracker`` body); inverse_damping the
+    largest damping lam of the damped inverse; singular_threshold the smallest singular value of
+    the 6x6 tool Jacobian below which damping starts (start poses must be above it);
+    force_bound N, the bound on the optional external force on the tool (0: none allowed).
+    """
+
+    physics_dt: float = 0.001
+    control_period: float = 0.01
+    a: tuple[float, float, float] = (1172.5, 536.8, 2285.8)
+    b: tuple[float, float, float] = (46.2, 38.9, 132.2)
+    orient_kp: float = 2500.0
+    orient_kd: float = 100.0
+    home_qpos: tuple[float, ...] = HOME_QPOS
+    setpoint: tuple[float, float, float] | None = None
+    tracker_position: tuple[float, float, float] | None = None
+    inverse_damping: float = 0.02
+    singular_threshold: float = 0.03
+    force_bound: float = 0.0
+
+    def __post_init__(self) -> None:
+        set_ = object.__setattr__
+        dt = _scalar_field("physics_dt", self.physics_dt, positive=True)
+        cp = _scalar_field("control_period", self.control_period, positive=True)
+        ratio = cp / dt
+        n = round(ratio)
+        if n < 1 or abs(ratio - n) > _MULTIPLE_RTOL * max(1.0, ratio):
+            raise ConfigError(
+                f"control_period: expected a whole multiple of physics_dt={dt:g} s, found {cp:g} s"
+            )
+        set_(self, "physics_dt", dt)
+        set_(self, "control_period", cp)
+        for name in ("a", "b"):
+            v = _vec_field(name, getattr(self, name), 3)
+            if min(v) <= 0:
+                raise ConfigError(f"{name}: expected positive gains, found {v}")
+            set_(self, name, v)
+        set_(self, "orient_kp", _scalar_field("orient_kp", self.orient_kp, positive=True))
+        set_(self, "orient_kd", _scalar_field("orient_kd", self.orient_kd, positive=True))
+        set_(self, "home_qpos", _vec_field("home_qpos", self.home_qpos, 6))
+        for name in ("setpoint", "tracker_position"):
+            v = getattr(self, name)
+            if v is not None:
+                set_(self, name, _vec_field(name, v, 3))
+        set_(
+            self,
+            "inverse_damping",
+            _scalar_field("inverse_damping", self.inverse_damping, nonnegative=True),
+        )
+        set_(
+            self,
+            "singular_threshold",
+            _scalar_field("singular_threshold", self.singular_threshold, positive=True),
+        )
+        set_(self, "force_bound", _scalar_field("force_bound", self.force_bound, nonnegative=True))
+
+    @property
+    def substeps(self) -> int:
+        """Physics steps per control period."""
+        return round(self.control_period / self.physics_dt)
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain dict of the fields (tuples become lists)."""
+        out: dict[str, Any] = {}
+        for f in fields(self):
+            v = getattr(self, f.name)
+            out[f.name] = list(v) if isinstance(v, tuple) else v
+        return out
+
+
+class ArmPlant:
+    """The UR5 with its Cartesian inner loop; one :meth:`step` is one control period.
+
+    ``ArmPlant(config=None, scene=None)``: ``scene`` is the scene XML path (default
+    :func:`robq_sim.plants.arm_model.scene_path`). The plant starts reset to x0 = 0.
+    Raises ConfigError for a singular home pose or an unreachable setpoint.
+    """
+
+    def __init__(self, config: ArmConfig | None = None, scene: str | Path | None = None):
+        self.config = config if config is not None else ArmConfig()
+        cfg = self.config
+        path = Path(scene) if scene is not None else scene_path()
+        if not path.is_file():
+            raise ConfigError(f"scene: file not found: {path}")
+        self.model = mujoco.MjModel.from_xml_path(str(path))
+        self.data = mujoco.MjData(self.model)
+        m = self.model
+        m.opt.timestep = cfg.physics_dt
+        m.opt.integrator = mujoco.mjtIntegrator.mjINT_IMPLICITFAST
+        nv = m.nv
+        if m.nq != 6 or nv != 6 or m.nu != 6:
+            raise ConfigError(f"scene: expected nq = nv = nu = 6, found {m.nq}, {nv}, {m.nu}")
+        for i, name in enumerate(JOINT_NAMES):
+            jid = m.joint(name).id
+            if m.jnt_dofadr[jid] != i or m.actuator_trnid[i, 0] != jid:
+                raise ConfigError(f"scene: actuator {i} does not drive joint {name} (dof {i})")
+            if m.actuator_gear[i, 0] != 1.0:
+                raise ConfigError(f"scene: actuator {i} gear {m.actuator_gear[i, 0]}, expected 1")
+        self._site = m.site(TCP_SITE).id
+        self._tool_body = m.body(TOOL_BODY).id
+        self._nsub = cfg.substeps
+
+        #: Torque limits (6,) N m, from the actuators' ctrlrange.
+        self.torque_limits = np.abs(m.actuator_ctrlrange[:, 1]).astype(np.float64)
+        self._lim_lo = m.actuator_ctrlrange[:, 0].astype(np.float64).copy()
+        self._lim_hi = m.actuator_ctrlrange[:, 1].astype(np.float64).copy()
+
+        # Preallocated work arrays (float64).
+        self._J = np.zeros((6, nv))
+        self._Jd = np.zeros((6, nv))
+        self._M = np.zeros((nv, nv))
+        self._acc = np.zeros(6)
+        self._r = np.zeros(6)
+        self._quat = np.zeros(4)
+        self._eo = np.zeros(3)
+        self._eo_w = np.zeros(3)
+        self._qdd = np.zeros(nv)
+        self._tau_raw = np.zeros(nv)
+        self._tau = np.zeros(nv)
+        self._u = np.zeros(3)
+        self._aa = np.array(cfg.a, dtype=np.float64)
+        self._bb = np.array(cfg.b, dtype=np.float64)
+        self._force = np.zeros(3)
+        self._sat = np.zeros(nv, dtype=bool)
+        self._clipped = np.zeros(nv, dtype=bool)
+        self._clip_counts = np.zeros(nv, dtype=np.int64)
+        self.physics_clip_count = 0
+        self._sampler: ForceSampler | None = None
+
+        # Home pose: orientation reference, default setpoint, conditioning.
+        self._home = np.array(cfg.home_qpos, dtype=np.float64)
+        d = self.data
+        d.qpos[:] = self._home
+        d.qvel[:] = 0.0
+        mujoco.mj_forward(m, d)
+        s_home = self._sigma_min()
+        if s_home < cfg.singular_threshold:
+            raise ConfigError(
+                f"home_qpos: near-singular pose, smallest singular value of the tool Jacobian "
+                f"{s_home:.4g} < singular_threshold={cfg.singular_threshold:g}"
+            )
+        self.home_tool_position = d.site_xpos[self._site].copy()
+        self._qref = np.zeros(4)
+        mujoco.mju_mat2Quat(self._qref, d.site_xmat[self._site])
+        self.setpoint = (
+            np.array(cfg.setpoint, dtype=np.float64)
+            if cfg.setpoint is not None
+            else self.home_tool_position.copy()
+        )
+        if cfg.tracker_position is not None:
+            self.tracker_position = np.array(cfg.tracker_position, dtype=np.float64)
+        else:
+            try:
+                tid = m.body(TRACKER_BODY).id
+            except KeyError as exc:
+                raise ConfigError(
+                    f"tracker_position: not given and the scene has no body {TRACKER_BODY!r}"
+                ) from exc
+            self.tracker_position = d.xpos[tid].copy()
+        self._shoulder = d.xpos[m.body("upper_arm_link").id].copy()
+        try:
+            self._q_setpoint = self._solve_ik(self.setpoint, self._home, "setpoint")
+        except InputError as exc:
+            raise ConfigError(str(exc)) from exc
+        self.reset(np.zeros((3, 2)))
+
+    # ------------------------------------------------------------------ kinematics helpers
+    def _jac(self) -> Array:
+        J = self._J
+        mujoco.mj_jacSite(self.model, self.data, J[:3], J[3:], self._site)
+        return J
+
+    def _sigma_min(self) -> float:
+        return float(np.linalg.svd(self._jac(), compute_uv=False)[-1])
+
+    def _pose_error(self, target: Array, err: Array) -> None:
+        d = self.data
+        err[:3] = target - d.site_xpos[self._site]
+        mujoco.mju_mat2Quat(self._quat, d.site_xmat[self._site])
+        mujoco.mju_subQuat(self._eo, self._qref, self._quat)
+        err[3:] = d.site_xmat[self._site].reshape(3, 3) @ self._eo
+
+    def _solve_ik(self, target: Array, q0: Array, what: str) -> Array:
+        """Joint angles (6,) putting the tcp at ``target`` (3,) m with the home orientation."""
+        m, d = self.model, self.data
+        reach = float(np.linalg.norm(target - self._shoulder))
+        max_reach = 0.425 + 0.39225 + 0.09465 + 0.0823 + 0.13585  # generous upper bound (m)
+        if reach > max_reach:
+            raise InputError(
+                f"{what}: unreachable: tool target {np.round(target, 6).tolist()} m is "
+                f"{reach:.4f} m from the shoulder, the arm reaches at most {max_reach:.4f} m"
+            )
+        q = q0.copy()
+        err = np.zeros(6)
+        eye = np.eye(6)
+        res_p = res_o = math.inf
+        for _ in range(_IK_MAX_ITER):
+            d.qpos[:] = q
+            mujoco.mj_kinematics(m, d)
+            mujoco.mj_comPos(m, d)
+            self._pose_error(target, err)
+            res_p = float(np.linalg.norm(err[:3]))
+            res_o = float(np.linalg.norm(err[3:]))
+            if res_p < _IK_TOL_M and res_o < _IK_TOL_RAD:
+                break
+            J = self._jac()
+            dq = J.T @ np.linalg.solve(J @ J.T + _IK_LAMBDA**2 * eye, err)
+            nrm = float(np.linalg.norm(dq))
+            if nrm > _IK_STEP_MAX:
+                dq *= _IK_STEP_MAX / nrm
+            q += dq
+        else:
+            raise InputError(
+                f"{what}: unreachable: IK for tool target {np.round(target, 6).tolist()} m "
+                f"with the home orientation stopped at position residual {res_p * _MM:.3g} mm, "
+                f"orientation residual {res_o:.3g} rad after {_IK_MAX_ITER} iterations"
+            )
+        return q
+
+    # ------------------------------------------------------------------ public interface
+    def reset(self, x0: ArrayLike) -> None:
+        """Place the arm: ``x0`` (3, 2), row j = [deviation mm, velocity mm/s] of axis X, Y, Z.
+
+        The tool goes to setpoint + deviation with the home orientation (damped Newton IK) and
+        qdot = J^-1 [v; 0]. Time, clip counters and warnings restart from zero.
+        Raises InputError for an unreachable target or a near-singular start pose.
+        """
+        x0 = as_matrix("x0", x0, (3, 2))
+        m, d = self.model, self.data
+        cfg = self.config
+        target = self.setpoint + x0[:, 0] / _MM
+        q = self._solve_ik(target, self._q_setpoint, "x0")
+        mujoco.mj_resetData(m, d)
+        d.qpos[:] = q
+        d.qvel[:] = 0.0
+        mujoco.mj_forward(m, d)
+        J = self._jac()
+        s = np.linalg.svd(J, compute_uv=False)
+        if s[-1] < cfg.singular_threshold:
+            raise InputError(
+                f"x0: near-singular start pose: smallest singular value of the tool Jacobian "
+                f"{s[-1]:.4g} < singular_threshold={cfg.singular_threshold:g} "
+                f"(tool at {np.round(target, 6).tolist()} m)"
+            )
+        twist = np.zeros(6)
+        twist[:3] = x0[:, 1] / _MM
+        d.qvel[:] = np.linalg.solve(J, twist)
+        mujoco.mj_forward(m, d)
+        self._u[:] = 0.0
+        self._tau[:] = 0.0
+        self._sat[:] = False
+        self._clip_counts[:] = 0
+        self.physics_clip_count = 0
+        self._force[:] = 0.0
+        d.xfrc_applied[:] = 0.0
+        self._k = 0
+        self._i = 0
+        self._warn0 = self._warning_total()
+        self._warn_counts = self.data.warning.number.copy()
+
+    def set_external_force_sampler(self, fn: ForceSampler | None) -> None:
+        """Install ``fn(k, t) -> (3,)`` N, the external force on the tool during control step k
+        (held over the period); None removes it. Each value must satisfy |f| <= force_bound."""
+        if fn is not None and not callable(fn):
+            raise InputError(f"fn: expected a callable or None, found {type(fn).__name__}")
+        self._sampler = fn
+
+    def _check_force(self, f: ArrayLike) -> Array:
+        fv = as_vector("force", f, 3)
+        bound = self.config.force_bound
+        nrm = float(np.linalg.norm(fv))
+        if nrm > bound * (1.0 + 1e-9) + 1e-12:
+            raise InputError(
+                f"force: |f| = {nrm:.6g} N exceeds force_bound={bound:g} N (ArmConfig.force_bound)"
+            )
+        return fv
+
+    def step(self, u_mm: ArrayLike, force: ArrayLike | None = None) -> None:
+        """Advance one control period with command ``u_mm`` (3,) mm (commanded position offset
+        from the setpoint). ``force`` (3,) N on the tool for this period overrides the sampler.
+        Raises DivergenceError (attributes ``k``, ``time``) on NaN/inf or physics warnings."""
+        u = as_vector("u_mm", u_mm, 3)
+        self._u[:] = u / _MM
+        if force is not None:
+            self._force[:] = self._check_force(force)
+        elif self._sampler is not None:
+            self._force[:] = self._check_force(self._sampler(self._k, self.time))
+        else:
+            self._force[:] = 0.0
+        self.data.xfrc_applied[self._tool_body, :3] = self._force
+        self._sat[:] = False
+        for i in range(self._nsub):
+            self._i = i
+            self._physics_step()
+        self._clip_counts += self._sat
+        mujoco.mj_forward(self.model, self.data)
+        self._i = self._nsub
+        self._check_divergence()
+        self._k += 1
+
+    def _physics_step(self) -> None:
+        m, d = self.model, self.data
+        mujoco.mj_step1(m, d)
+        J, Jd, M = self._J, self._Jd, self._M
+        sid = self._site
+        pos = d.site_xpos[sid]
+        mujoco.mj_jacSite(m, d, J[:3], J[3:], sid)
+        mujoco.mj_jacDot(m, d, Jd[:3], Jd[3:], pos, self._tool_body)
+        mujoco.mj_fullM(m, d, M)
+        qd = d.qvel
+        cfg = self.config
+        acc = self._acc
+        v = J @ qd
+        # Translational task: x'' = a (u - x) - b x'.
+        acc[:3] = self._aa * (self._u - (pos - self.setpoint)) - self._bb * v[:3]
+        # Orientation task: PD on the world-frame rotation error to the home orientation.
+        mujoco.mju_mat2Quat(self._quat, d.site_xmat[sid])
+        mujoco.mju_subQuat(self._eo, self._qref, self._quat)
+        np.dot(d.site_xmat[sid].reshape(3, 3), self._eo, out=self._eo_w)
+        acc[3:] = cfg.orient_kp * self._eo_w - cfg.orient_kd * v[3:]
+        r = acc - Jd @ qd
+        U, s, Vt, info = _dgesdd(J)
+        if info != 0:
+            self._raise_divergence(f"SVD of the tool Jacobian failed (LAPACK info={info})")
+        smin = s[5]
+        thr = cfg.singular_threshold
+        if smin >= thr:
+            w = (U.T @ r) / s
+        else:
+            lam2 = cfg.inverse_damping**2 * (1.0 - (smin / thr) ** 2)
+            w = (U.T @ r) * (s / (s * s + lam2))
+        np.dot(Vt.T, w, out=self._qdd)
+        tau_raw = self._tau_raw
+        np.dot(M, self._qdd, out=tau_raw)
+        tau_raw += d.qfrc_bias
+        tau_raw -= d.qfrc_passive
+        if not math.isfinite(tau_raw.sum()):
+            self._raise_divergence("non-finite torque from the inner loop")
+        tau = self._tau
+        np.minimum(tau_raw, self._lim_hi, out=tau)
+        np.maximum(tau, self._lim_lo, out=tau)
+        clipped = self._clipped
+        np.not_equal(tau, tau_raw, out=clipped)
+        if clipped.any():
+            self._sat |= clipped
+            self.physics_clip_count += int(clipped.sum())
+        d.ctrl[:] = tau
+        mujoco.mj_step2(m, d)
+        if d.warning.number.sum() != self._warn0:
+            self._check_divergence()
+
+    def _warning_total(self) -> int:
+        return int(self.data.warning.number.sum())
+
+    def _raise_divergence(self, reason: str) -> None:
+        cfg = self.config
+        n = self._k * self._nsub + self._i
+        t = n * cfg.physics_dt
+        exc = DivergenceError(
+            f"arm diverged in control step k={self._k}, physics step {n} (t={t:.4f} s): {reason}"
+        )
+        exc.k = self._k  # type: ignore[attr-defined]
+        exc.physics_step = n  # type: ignore[attr-defined]
+        exc.time = t  # type: ignore[attr-defined]
+        raise exc
+
+    def _check_divergence(self) -> None:
+        d = self.data
+        total = self._warning_total()
+        if total != self._warn0:
+            counts = d.warning.number
+            names = [
+                mujoco.mjtWarning(i).name.removeprefix("mjWARN_")
+                for i in range(len(counts))
+                if counts[i] > self._warn_counts[i]
+            ]
+            self._warn0 = total
+            self._warn_counts = counts.copy()
+            self._raise_divergence(f"MuJoCo warnings {names} (MuJoCo reset its state)")
+        for name in ("qpos", "qvel", "qacc"):
+            arr = getattr(d, name)
+            if not np.isfinite(arr).all():
+                self._raise_divergence(f"non-finite {name} {arr.tolist()}")
+
+    # ------------------------------------------------------------------ read-outs
+    def axis_states(self) -> Array:
+        """True axis states (3, 2): row j = [deviation from setpoint mm, velocity mm/s]."""
+        d = self.data
+        out = np.empty((3, 2))
+        out[:, 0] = (d.site_xpos[self._site] - self.setpoint) * _MM
+        J = self._jac()
+        out[:, 1] = (J[:3] @ d.qvel) * _MM
+        return out
+
+    def tool_position(self) -> Array:
+        """Tool-centre-point position (3,) m, world frame."""
+        return self.data.site_xpos[self._site].copy()
+
+    def tool_quat(self) -> Array:
+        """Tool orientation (4,) unit quaternion, wxyz."""
+        q = np.zeros(4)
+        mujoco.mju_mat2Quat(q, self.data.site_xmat[self._site])
+        return q
+
+    def orientation_error(self) -> float:
+        """Angle (rad) between the tool orientation and the home orientation."""
+        e = np.zeros(3)
+        mujoco.mju_subQuat(e, self._qref, self.tool_quat())
+        return float(np.linalg.norm(e))
+
+    def tracker_distance(self) -> float:
+        """Distance (m) from the laser tracker to the tool."""
+        return float(np.linalg.norm(self.data.site_xpos[self._site] - self.tracker_position))
+
+    @property
+    def qpos(self) -> Array:
+        """Joint angles (6,) rad."""
+        return self.data.qpos.copy()
+
+    @property
+    def qvel(self) -> Array:
+        """Joint velocities (6,) rad/s."""
+        return self.data.qvel.copy()
+
+    @property
+    def torques(self) -> Array:
+        """Torques (6,) N m applied at the last physics step (after clipping)."""
+        return self._tau.copy()
+
+    @property
+    def saturated(self) -> NDArray[np.bool_]:
+        """Flags (6,): joint j's torque was clipped at some physics step of the last period."""
+        return self._sat.copy()
+
+    @property
+    def clip_counts(self) -> NDArray[np.int64]:
+        """Per joint (6,): number of control periods since reset in which it was clipped."""
+        return self._clip_counts.copy()
+
+    @property
+    def clip_count(self) -> int:
+        """Total (joint, control period) clip events since reset (sum of :attr:`clip_counts`).
+        :attr:`physics_clip_count` counts (joint, physics step) events."""
+        return int(self._clip_counts.sum())
+
+    @property
+    def time(self) -> float:
+        """Simulated time s since reset (k * control_period, no float drift)."""
+        return self._k * self.config.control_period
+
+    @property
+    def k(self) -> int:
+        """Control steps taken since reset."""
+        return self._k
+
+    @property
+    def force(self) -> Array:
+        """External force (3,) N applied on the tool during the last control period."""
+        return self._force.copy()
+
+    def run(self, u_seq: Sequence[ArrayLike] | Array) -> Array:
+        """Convenience: step through ``u_seq`` (N, 3) mm; return axis states (N + 1, 3, 2)."""
+        u_arr = as_matrix("u_seq", u_seq, (None, 3))
+        out = np.empty((u_arr.shape[0] + 1, 3, 2))
+        out[0] = self.axis_states()
+        for i, u in enumerate(u_arr):
+            self.step(u)
+            out[i + 1] = self.axis_states()
+        return out
