@@ -11,7 +11,7 @@ from pathlib import Path
 os.environ.setdefault("MUJOCO_GL", "disable")
 os.environ.setdefault("MPLBACKEND", "Agg")
 
-from robq_sim.errors import RobqError  # noqa: E402
+from robq_sim.errors import RobqError
 
 __all__ = ["build_parser", "main"]
 
@@ -51,7 +51,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="CVXPY solver (cvxpy backend, fast's fallback, ofrmpc)")
     r.add_argument("--noise", choices=list(NOISE_MODELS), default=None,
                    help="noise model for w, v, x(0) (default: the scenario's)")
-    r.add_argument("--steps", type=int, default=None, help="number of control steps N (default: the scenario's)")
+    r.add_argument("--steps", type=int, default=None,
+                   help="number of control steps N (default: the scenario's)")
     r.add_argument("--out", required=True, type=Path, help="output directory")
     r.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
     r.add_argument("--rerun", type=Path, default=None, metavar="PATH.rrd",
@@ -107,8 +108,10 @@ def _cmd_run(args: argparse.Namespace) -> int:
     print(f"{s['scenario']} seed={s['seed']} controller={s['controller']} backend={s['backend']} "
           f"noise={s['noise']} steps={s['steps']}")
     print(f"  J_o = {s['J_o']:.6g}   containment = {100 * s['containment_rate']:.1f}%   "
-          f"median solve = {s['median_solve_ms'] * 1e3:.1f} us   filter = {s['median_filter_ms'] * 1e3:.1f} us")
-    print(f"  wrote {args.out}/trajectory.parquet, summary.json" + (", figures" if not args.no_figures else ""))
+          f"median solve = {s['median_solve_ms'] * 1e3:.1f} us   "
+          f"filter = {s['median_filter_ms'] * 1e3:.1f} us")
+    figs = ", figures" if not args.no_figures else ""
+    print(f"  wrote {args.out}/trajectory.parquet, summary.json{figs}")
     return 0
 
 

@@ -33,6 +33,22 @@ def package_versions() -> dict[str, str]:
     return out
 
 
+#: The table's leading columns, in order (prefix + "_" for indexed families).
+COLUMN_ORDER = ("axis", "k", "t", "x_", "y_", "xhat_", "P_", "W_", "V_", "u_", "lambda",
+                "cost_bound", "stage_cost", "p", "q", "beta", "contained", "solve_ms", "filter_ms")
+
+
+def _column_rank(key: str) -> tuple[int, str]:
+    for i, name in enumerate(COLUMN_ORDER):
+        if name.endswith("_"):
+            rest = key[len(name):]
+            if key.startswith(name) and rest.replace("_", "").isdigit():
+                return (i, "".join(f"{int(t):06d}" for t in rest.split("_")))
+        elif key == name:
+            return (i, "")
+    return (len(COLUMN_ORDER), "")  # plant extras keep their order of appearance
+
+
 class TrajectoryRecorder:
     """Collects rows (dicts of scalars / small arrays, flattened to x_0, P_0_1, ...) and
     writes them as one Parquet table. Column order is the order of first appearance."""
@@ -65,7 +81,8 @@ class TrajectoryRecorder:
 
     def table(self) -> pa.Table:
         arrays = {}
-        for key, col in self.columns.items():
+        for key in sorted(self.columns, key=_column_rank):
+            col = self.columns[key]
             sample = next((v for v in col if v is not None), None)
             if isinstance(sample, str):
                 arrays[key] = pa.array(col, type=pa.string())

@@ -27,7 +27,7 @@ from robq_sim.ellipsoid import Ellipsoid, fuse_measurement
 from robq_sim.errors import ConfigError, RobqError
 from robq_sim.estimation.setmembership import SetMembershipFilter
 from robq_sim.noise import NOISE_MODELS, NoiseModel
-from robq_sim.plants.base import Plant
+from robq_sim.plants.base import Adversary, Plant
 from robq_sim.results import TrajectoryRecorder, package_versions, write_summary
 from robq_sim.scenarios import Scenario, load_scenario
 
@@ -58,7 +58,7 @@ def build_plant(scenario: Scenario, noise: NoiseModel, seed: int) -> Plant:
         return LinearPlant(scenario.axes, noise)
     from robq_sim.plants.arm_run import ArmRunPlant
 
-    return ArmRunPlant(scenario, noise)
+    return ArmRunPlant(scenario, noise, seed)
 
 
 def _progress(total: int, enabled: bool | None, desc: str) -> Any:
@@ -107,8 +107,8 @@ def run(
     noise_model = NoiseModel(sc.noise)
     rng_x0, rng_w, rng_v = (np.random.default_rng(s) for s in np.random.SeedSequence(seed).spawn(3))
     controllers = [make_controller(controller, backend, solver) for _ in sc.axes]
-    for c in controllers:
-        c.reset()
+    for ctrl in controllers:
+        ctrl.reset()
     plant = build_plant(sc, noise_model, seed)
     filters = [
         SetMembershipFilter(ax.xhat0, ax.P0, criterion=sc.criterion, on_inconsistent=sc.on_inconsistent)
@@ -121,7 +121,7 @@ def run(
         "scenario_source": sc.source,
         "seed": seed,
         "controller": controller,
-        "backend": controllers[0].backend if controller == "robust" else controllers[0].backend,
+        "backend": controllers[0].backend,
         "solver": solver,
         "noise": sc.noise,
         "steps": sc.steps,
@@ -136,15 +136,20 @@ def run(
         "filter_events": [],
         "fallbacks": 0,
     }
+    if hasattr(plant, "describe"):
+        summary["arm"] = plant.describe()
     bar = _progress(sc.steps, progress, f"{sc.name}/{controller}")
     error: BaseException | None = None
+    pending: list[dict[str, Any]] = []
+    results: list[ControlResult] = []
+    results_k = -1
+    extras: dict[str, Any] = {}
     t_start = time.perf_counter()
     compute_s = 0.0
     try:
         plant.reset(x0)
         states = plant.states()
         meas0 = [(np.full(ax.system.p, np.nan), ax.V(0) if ax.V is not None else None) for ax in sc.axes]
-        pending: list[dict[str, Any]] = []
         for j, ax in enumerate(sc.axes):
             pending.append(_state_row(ax.name, 0, sc.dt, states[j], meas0[j][0], filters[j].estimate,
                                       ax.W(0), meas0[j][1], math.nan, math.nan, math.nan, math.nan))
@@ -154,7 +159,8 @@ def run(
         u_prev: list[Array | None] = [None] * len(sc.axes)
         for k in range(sc.steps):
             tk = time.perf_counter()
-            results: list[ControlResult] = []
+            results = []
+            results_k = k
             for j, ax in enumerate(sc.axes):
                 f = filters[j]
                 step = ControlStep(
@@ -170,8 +176,8 @@ def run(
             if plant.uses_disturbance:
                 ws = []
                 for j, ax in enumerate(sc.axes):
-                    c = ax.system.A @ states[j] + ax.system.B @ us[j]
-                    ws.append(noise_model.w(rng_w, ax.W(k), c=c, Q=ax.Q))
+                    mean_next = ax.system.A @ states[j] + ax.system.B @ us[j]
+                    ws.append(noise_model.w(rng_w, ax.W(k), c=mean_next, Q=ax.Q))
             plant.step(us, ws)
             new_states = plant.states()
             adversary = _adversary(sc, filters, us, k, new_states) if noise_model.adversarial else None
@@ -217,8 +223,17 @@ def run(
             row.update(_control_part(None, math.nan, m))
             row.update(extras)
             recorder.append(row)
+        pending = []
     except (RobqError, FloatingPointError, np.linalg.LinAlgError) as exc:
         error = exc
+        # keep what the run had: the rows of the step that failed, with the control
+        # decided there when it got that far
+        for j, row in enumerate(pending):
+            if "u" not in row:
+                r_ = results[j] if len(results) > j and results_k == row["k"] else None
+                row.update(_control_part(r_, math.nan, sc.axes[j].system.B.shape[1]))
+            row.update(extras)
+            recorder.append(row)
         summary["status"] = f"error: {type(exc).__name__}: {exc}"
         summary["failed_at_step"] = recorder.rows // max(len(sc.axes), 1)
     finally:
@@ -263,7 +278,7 @@ def _control_part(r: ControlResult | None, stage: float, m: int = 1) -> dict[str
 
 
 def _adversary(sc: Scenario, filters: Sequence[SetMembershipFilter], us: Sequence[Array], k: int,
-               states: Sequence[Array]) -> Callable[[int, Array], Any]:
+               states: Sequence[Array]) -> Adversary:
     """For adversarial v: candidates and |x - xhat after the update with v| per axis."""
 
     def adversary(j: int, V: Array) -> tuple[list[Array] | None, Callable[[Array], float]]:

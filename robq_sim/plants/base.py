@@ -9,12 +9,14 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-__all__ = ["Measurement", "Plant"]
+__all__ = ["Adversary", "Measurement", "Plant"]
 
 Array = NDArray[np.float64]
 
 #: Per axis: (y (p,), V (p, p)).
 Measurement = list[tuple[Array, Array]]
+#: ``adversary(axis_index, V) -> (candidates or None, error_after(v))`` for adversarial v.
+Adversary = Callable[[int, Array], tuple[list[Array] | None, Callable[[Array], float]]]
 
 
 class Plant(ABC):
@@ -45,7 +47,7 @@ class Plant(ABC):
         self,
         rng: np.random.Generator,
         k: int,
-        adversary: Callable[[int, Array], list[Array]] | None = None,
+        adversary: Adversary | None = None,
     ) -> Measurement:
         """Readings y(k) and bounds V(k) per axis at the current state."""
 

@@ -2,13 +2,13 @@
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 
 import numpy as np
 from numpy.typing import NDArray
 
 from robq_sim.noise import NoiseModel
-from robq_sim.plants.base import Measurement, Plant
+from robq_sim.plants.base import Adversary, Measurement, Plant
 from robq_sim.scenarios import AxisSpec
 
 __all__ = ["LinearPlant"]
@@ -44,14 +44,14 @@ class LinearPlant(Plant):
         self,
         rng: np.random.Generator,
         k: int,
-        adversary: Callable[[int, Array], list[Array]] | None = None,
+        adversary: Adversary | None = None,
     ) -> Measurement:
         out: Measurement = []
         for j, spec in enumerate(self.specs):
             assert spec.V is not None
             V = spec.V(k)
             if self.noise.adversarial and adversary is not None:
-                cands, err = adversary(j, V)  # type: ignore[misc]
+                cands, err = adversary(j, V)
                 v = self.noise.v(rng, V, error_after=err, candidates=cands)
             else:
                 v = self.noise.v(rng, V)

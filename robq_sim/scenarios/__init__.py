@@ -271,8 +271,9 @@ def parse_scenario(doc: Mapping[str, Any], source: str = "<dict>") -> Scenario:
             if not isinstance(spec, Mapping):
                 raise ConfigError(f"[axes].{nm}: expected a table {{ a = ..., b = ... }}")
             _only(f"[axes].{nm}", spec, {"a", "b"})
-            a = _wrap(lambda spec=spec, nm=nm: as_scalar(f"[axes].{nm}.a", _need(f"[axes].{nm}", spec, "a"), positive=True))
-            b = _wrap(lambda spec=spec, nm=nm: as_scalar(f"[axes].{nm}.b", _need(f"[axes].{nm}", spec, "b"), nonnegative=True))
+            where = f"[axes].{nm}"
+            a = _wrap(lambda w=where, t=spec: as_scalar(f"{w}.a", _need(w, t, "a"), positive=True))
+            b = _wrap(lambda w=where, t=spec: as_scalar(f"{w}.b", _need(w, t, "b"), nonnegative=True))
             Ac, Bc, Cc = second_order_axis(a, b)
             systems.append((nm, discretise(Ac, Bc, Cc, dt, disc), (Ac, Bc, Cc)))
         arm_table = doc.get("arm", {})
