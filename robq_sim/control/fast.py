@@ -1,0 +1,660 @@
+"""Theorem 1 without an SDP solver: a certified 2-variable convex solve (the "fast" backend).
+
+Eliminating z and lambda from the SDP (17) by Schur complements leaves (NOTES.md, "Derived")
+  min_{tau >= 0}  f(tau) = tau1 + tau2 + h' T(tau)^-1 h,  T = tau1 M1 + tau2 M2 - Gt + F'F,
+  s.t.  tau1 M1 + tau2 M2 >= Gt,
+with z* = -F T^-1 h and lambda* = f(tau*). Whitening by Q^{1/2} (Wh = Q^½ W Q^½,
+Xh = Q^½ A P A' Q^½, ah = Q^½ a, U = Q^½ B, Qr = I - U Bt^-1 U', g = Qr ah) gives the n x n form
+  f = tau1 + tau2 + g' S y,  y = (I - Qr S)^-1 g,  S(tau) = Wh/tau1 + Xh/tau2,  s.t. S <= I,
+and z* = -Bt^{-1/2} U' S y. Both forms are convex in theta = log tau, which makes the
+iteration scale-free. The solve:
+
+* boundary: the curve lambda_max(S) = 1 is parametrised by r = log(tau1/tau2)
+  (tau = l(r) (e^r, 1), l(r) = lambda_max(Wh e^-r + Xh)); the stationary point of f along it is
+  found by safeguarded false position on df/dr = (1 - alpha) g1 - alpha g2, where
+  g = df/dtheta and alpha = v' (Wh/tau1) v for the top eigenvector v of S;
+* if the multiplier nu of that point is negative the optimum is interior: damped Newton in
+  theta with the analytic Hessian, staying feasible;
+* a block that is exactly zero (W = 0, or P = 0) has tau = 0 and drops out (1-D problem).
+
+Certificate: with Z = nu v v', L(tau) = f(tau) + nu (v' S(tau) v - 1) <= f on the feasible set
+and is convex, so f* >= L(t) + min over the triangle {tau >= 0, tau1 + tau2 <= f(t)}
+(which holds tau*) of grad L(t)'(tau - t). ``gap`` = f(t) - that bound >= f(t) - f*.
+The n = 2, m = 1 path is closed-form float algebra; other shapes use numpy in the 2n form.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from robq_sim.control.base import Controller, ControlResult, ControlStep
+from robq_sim.control.sdp_cvxpy import _SOLVERS, CvxpyTheorem1, solve_theorem1_cvxpy
+from robq_sim.control.theorem1 import Theorem1Data, theorem1_data
+from robq_sim.errors import InputError, SolverError
+
+__all__ = [
+    "DEFAULT_MAX_ITER",
+    "DEFAULT_TOL",
+    "FastRobustController",
+    "FastSolution",
+    "solve_step_fast",
+    "solve_theorem1_fast",
+]
+
+Array = NDArray[np.float64]
+
+#: Certified relative gap required for status "optimal": (f(tau) - lower bound) <= tol * f(tau).
+DEFAULT_TOL = 1e-9
+#: Cap on the iterations (function evaluations of the boundary search + Newton steps).
+DEFAULT_MAX_ITER = 200
+#: Primal feasibility slack allowed on lambda_max(S(tau)) <= 1 (relative, round-off level).
+FEAS_TOL = 1e-12
+
+
+@dataclass(frozen=True)
+class FastSolution:
+    """A certified solve of Theorem 1.
+
+    lam the optimal lambda (bound on the reduced cost J~); tau (2,) the multipliers; z (m,)
+    the compensation variable; u (m,) the control; bound = lam + const, the bound on the
+    one-step cost; status "optimal" when certified, else the reason; iterations used;
+    gap the certified optimality gap (lam - gap <= lambda* <= lam); active whether the
+    constraint tau1 M1 + tau2 M2 >= Gt is active (boundary solution); feas lambda_max(S).
+    """
+
+    lam: float
+    tau: Array
+    z: Array
+    u: Array
+    bound: float
+    status: str
+    iterations: int
+    gap: float
+    active: bool
+    feas: float
+
+
+class _Fail(Exception):
+    """Internal: the iteration could not proceed (domain, cap); carries a status word."""
+
+    def __init__(self, status: str, iterations: int = 0):
+        super().__init__(status)
+        self.status = status
+        self.iterations = iterations
+
+
+# --------------------------------------------------------------------------- kernels
+class _Kernel22:
+    """n = 2, m = 1 in the whitened n x n form, in Python floats."""
+
+    __slots__ = ("g1", "g2", "p1", "p2", "q11", "q12", "q22", "tr1", "tr2", "u1", "u2",
+                 "w11", "w12", "w22", "x11", "x12", "x22")
+
+    def __init__(self, Wh, Xh, Qr, g, U):
+        self.w11, self.w12, self.w22 = Wh
+        self.x11, self.x12, self.x22 = Xh
+        self.q11, self.q12, self.q22 = Qr
+        self.g1, self.g2 = g
+        self.u1, self.u2 = U
+        self.tr1 = self.w11 + self.w22
+        self.tr2 = self.x11 + self.x22
+        self.p1 = self.w11 != 0.0 or self.w12 != 0.0 or self.w22 != 0.0
+        self.p2 = self.x11 != 0.0 or self.x12 != 0.0 or self.x22 != 0.0
+
+    def _S(self, t1, t2):
+        if self.p1:
+            a11, a12, a22 = self.w11 / t1, self.w12 / t1, self.w22 / t1
+        else:
+            a11 = a12 = a22 = 0.0
+        if self.p2:
+            b11, b12, b22 = self.x11 / t2, self.x12 / t2, self.x22 / t2
+        else:
+            b11 = b12 = b22 = 0.0
+        return a11, a12, a22, b11, b12, b22
+
+    def lmax(self, t1, t2):
+        """(lambda_max(S), alpha = v'A1 v / lambda_max)."""
+        a11, a12, a22, b11, b12, b22 = self._S(t1, t2)
+        s11, s12, s22 = a11 + b11, a12 + b12, a22 + b22
+        hd = 0.5 * (s11 - s22)
+        d = math.hypot(hd, s12)
+        lam = 0.5 * (s11 + s22) + d
+        if hd >= 0.0:
+            v1, v2 = hd + d, s12
+        else:
+            v1, v2 = s12, d - hd
+        nv = v1 * v1 + v2 * v2
+        if nv == 0.0:
+            v1, v2, nv = 1.0, 0.0, 1.0
+        wa = a11 * v1 * v1 + 2.0 * a12 * v1 * v2 + a22 * v2 * v2
+        alpha = wa / (nv * lam) if lam > 0.0 else 0.5
+        return lam, alpha
+
+    def feasible(self, t1, t2):
+        """lambda_max(S) <= 1 + FEAS_TOL, via trace and determinant of (1 + FEAS_TOL) I - S."""
+        a11, a12, a22, b11, b12, b22 = self._S(t1, t2)
+        c = 1.0 + FEAS_TOL
+        d11, d22, s12 = c - a11 - b11, c - a22 - b22, a12 + b12
+        return d11 >= 0.0 and d22 >= 0.0 and d11 * d22 - s12 * s12 >= 0.0
+
+    def _solve_y(self, t1, t2):
+        a11, a12, a22, b11, b12, b22 = self._S(t1, t2)
+        s11, s12, s22 = a11 + b11, a12 + b12, a22 + b22
+        q11, q12, q22 = self.q11, self.q12, self.q22
+        m11 = 1.0 - (q11 * s11 + q12 * s12)
+        m12 = -(q11 * s12 + q12 * s22)
+        m21 = -(q12 * s11 + q22 * s12)
+        m22 = 1.0 - (q12 * s12 + q22 * s22)
+        det = m11 * m22 - m12 * m21
+        if not det > 0.0:
+            raise _Fail("domain")
+        g1, g2 = self.g1, self.g2
+        y1 = (m22 * g1 - m12 * g2) / det
+        y2 = (m11 * g2 - m21 * g1) / det
+        term = g1 * (s11 * y1 + s12 * y2) + g2 * (s12 * y1 + s22 * y2)
+        ya = a11 * y1 * y1 + 2.0 * a12 * y1 * y2 + a22 * y2 * y2
+        yb = b11 * y1 * y1 + 2.0 * b12 * y1 * y2 + b22 * y2 * y2
+        return (t1 + t2 + term, t1 - ya, t2 - yb, ya, yb, y1, y2,
+                (a11, a12, a22, b11, b12, b22, m11, m12, m21, m22, det))
+
+    def grad(self, t1, t2):
+        """(f, df/dtheta1, df/dtheta2)."""
+        r = self._solve_y(t1, t2)
+        return r[0], r[1], r[2]
+
+    def hess(self, t1, t2):
+        """(f, g1, g2, h11, h12, h22) in theta = log tau."""
+        f, g1, g2, ya, yb, y1, y2, m = self._solve_y(t1, t2)
+        a11, a12, a22, b11, b12, b22, m11, m12, m21, m22, det = m
+        q11, q12, q22 = self.q11, self.q12, self.q22
+        # G = M^-1 Qr, symmetric in exact arithmetic
+        G11 = (m22 * q11 - m12 * q12) / det
+        G12 = 0.5 * ((m22 * q12 - m12 * q22) + (m11 * q12 - m21 * q11)) / det
+        G22 = (m11 * q22 - m21 * q12) / det
+        p1, p2 = a11 * y1 + a12 * y2, a12 * y1 + a22 * y2
+        r1, r2 = b11 * y1 + b12 * y2, b12 * y1 + b22 * y2
+        h11 = t1 + ya + 2.0 * (G11 * p1 * p1 + 2.0 * G12 * p1 * p2 + G22 * p2 * p2)
+        h22 = t2 + yb + 2.0 * (G11 * r1 * r1 + 2.0 * G12 * r1 * r2 + G22 * r2 * r2)
+        h12 = 2.0 * (G11 * p1 * r1 + G12 * (p1 * r2 + p2 * r1) + G22 * p2 * r2)
+        return f, g1, g2, h11, h12, h22
+
+    def usy(self, t1, t2):
+        """U' S y (the z numerator)."""
+        _, _, _, _, _, y1, y2, m = self._solve_y(t1, t2)
+        a11, a12, a22, b11, b12, b22 = m[:6]
+        s11, s12, s22 = a11 + b11, a12 + b12, a22 + b22
+        return self.u1 * (s11 * y1 + s12 * y2) + self.u2 * (s12 * y1 + s22 * y2)
+
+
+class _KernelN:
+    """Any n, m in the 2n square-root form of Theorem1Data, with numpy."""
+
+    def __init__(self, data: Theorem1Data):
+        n = data.n
+        Gt = 0.5 * (data.Gt + data.Gt.T)
+        H0 = Gt - data.F.T @ data.F
+        H0 = 0.5 * (H0 + H0.T)
+        self.p1 = bool(np.any(Gt[:n, :n] != 0.0))
+        self.p2 = bool(np.any(Gt[n:, n:] != 0.0))
+        idx = ([*range(n)] if self.p1 else []) + ([*range(n, 2 * n)] if self.p2 else [])
+        self.idx = np.array(idx, dtype=int)
+        self.n1 = n if self.p1 else 0
+        ix = np.ix_(self.idx, self.idx)
+        self.Gt, self.H0 = Gt[ix], H0[ix]
+        self.h = data.h[self.idx]
+        self.F = data.F[:, self.idx]
+        self.tr1 = float(np.trace(Gt[:n, :n]))
+        self.tr2 = float(np.trace(Gt[n:, n:]))
+
+    def _tvec(self, t1, t2):
+        k = self.idx.size
+        tv = np.empty(k)
+        tv[: self.n1] = t1
+        tv[self.n1 :] = t2
+        return tv
+
+    def lmax(self, t1, t2):
+        dv = 1.0 / np.sqrt(self._tvec(t1, t2))
+        w, V = np.linalg.eigh(dv[:, None] * self.Gt * dv[None, :])
+        v = V[:, -1]
+        return float(w[-1]), float(v[: self.n1] @ v[: self.n1])
+
+    def feasible(self, t1, t2):
+        return self.lmax(t1, t2)[0] <= 1.0 + FEAS_TOL
+
+    def _solve_y(self, t1, t2):
+        T = np.diag(self._tvec(t1, t2)) - self.H0
+        try:
+            L = np.linalg.cholesky(T)
+        except np.linalg.LinAlgError as exc:
+            raise _Fail("domain") from exc
+        y = _cho_solve(L, self.h)
+        return L, y
+
+    def grad(self, t1, t2):
+        _, y = self._solve_y(t1, t2)
+        n1 = self.n1
+        f = t1 * self.p1 + t2 * self.p2 + float(self.h @ y)
+        y1, y2 = y[:n1], y[n1:]
+        return f, t1 - t1 * float(y1 @ y1), t2 - t2 * float(y2 @ y2)
+
+    def hess(self, t1, t2):
+        L, y = self._solve_y(t1, t2)
+        n1 = self.n1
+        f = t1 * self.p1 + t2 * self.p2 + float(self.h @ y)
+        c1 = float(y[:n1] @ y[:n1])
+        c2 = float(y[n1:] @ y[n1:])
+        m1 = np.zeros_like(y)
+        m2 = np.zeros_like(y)
+        m1[:n1], m2[n1:] = y[:n1], y[n1:]
+        s1, s2 = _cho_solve(L, m1), _cho_solve(L, m2)
+        h11 = t1 - t1 * c1 + 2.0 * t1 * t1 * float(m1 @ s1)
+        h22 = t2 - t2 * c2 + 2.0 * t2 * t2 * float(m2 @ s2)
+        h12 = 2.0 * t1 * t2 * float(m1 @ s2)
+        return f, t1 - t1 * c1, t2 - t2 * c2, h11, h12, h22
+
+    def z(self, t1, t2):
+        _, y = self._solve_y(t1, t2)
+        return -(self.F @ y)
+
+
+def _cho_solve(L: Array, b: Array) -> Array:
+    from scipy.linalg import solve_triangular
+
+    return solve_triangular(L.T, solve_triangular(L, b, lower=True), lower=False)
+
+
+# --------------------------------------------------------------------------- the solve
+class _Counter:
+    __slots__ = ("cap", "n")
+
+    def __init__(self, cap: int):
+        self.n = 0
+        self.cap = cap
+
+    def tick(self) -> None:
+        self.n += 1
+        if self.n > self.cap:
+            raise _Fail("max_iter", self.n - 1)
+
+
+def _certify(ker, t1, t2, nu, f, g1, g2, lam, alpha):
+    """Certified gap f(t) - lower bound (see module docstring); tau of an absent block is 0."""
+    L = f + nu * (lam - 1.0)
+    d1 = (g1 - nu * lam * alpha) / t1 if ker.p1 else 0.0
+    d2 = (g2 - nu * lam * (1.0 - alpha)) / t2 if ker.p2 else 0.0
+    U = f
+    base = -(d1 * t1 if ker.p1 else 0.0) - (d2 * t2 if ker.p2 else 0.0)
+    low = min(0.0, d1 * U if ker.p1 else 0.0, d2 * U if ker.p2 else 0.0)
+    return f - (L + base + low)
+
+
+def _feasible(ker, t1, t2):
+    return ker.lmax(t1, t2)[0] <= 1.0 + FEAS_TOL
+
+
+def _newton_2d(ker, t1, t2, cnt, stop_at_boundary=False):
+    """Damped Newton in theta = log tau from a feasible point, staying feasible.
+
+    Returns (t1, t2, f, g1, g2, None) at convergence, or, with ``stop_at_boundary``, the
+    infeasible full-step target as (t1, t2, f, g1, g2, r) with r = log(tau1/tau2) there.
+    """
+    th1, th2 = math.log(t1), math.log(t2)
+    f, g1, g2, h11, h12, h22 = ker.hess(t1, t2)
+    e1, e2 = t1, t2
+    blocked = False
+    while True:
+        cnt.tick()
+        det = h11 * h22 - h12 * h12
+        if not det > 0.0:
+            raise _Fail("hessian")
+        d1 = -(h22 * g1 - h12 * g2) / det
+        d2 = -(h11 * g2 - h12 * g1) / det
+        dec = -(g1 * d1 + g2 * d2)
+        if dec <= 1e-24 * abs(f):
+            return e1, e2, f, g1, g2, None
+        a = 1.0
+        for _ in range(60):
+            n1, n2 = th1 + a * d1, th2 + a * d2
+            x1, x2 = math.exp(n1), math.exp(n2)
+            if ker.feasible(x1, x2):
+                H = ker.hess(x1, x2)
+                fn = H[0]
+                if fn <= f - 1e-4 * a * dec or (dec <= 1e-14 * abs(f) and fn <= f + 1e-14 * abs(f)):
+                    break
+            elif a == 1.0:
+                if stop_at_boundary and blocked:
+                    return e1, e2, f, g1, g2, n1 - n2
+                blocked = True
+            a *= 0.5
+        else:
+            raise _Fail("line_search")
+        if a == 1.0:
+            blocked = False
+        th1, th2, e1, e2 = n1, n2, x1, x2
+        f, g1, g2, h11, h12, h22 = H
+        if dec <= 1e-12 * abs(f) and a == 1.0:
+            # a full Newton step from decrement 1e-12 f lands at ~1e-24 f (quadratic rate)
+            return e1, e2, f, g1, g2, None
+
+
+def _boundary_point(ker, r):
+    lam, alpha = ker.lmax(math.exp(r), 1.0)
+    t1, t2 = lam * math.exp(r), lam
+    f, g1, g2 = ker.grad(t1, t2)
+    return t1, t2, alpha, f, g1, g2, (1.0 - alpha) * g1 - alpha * g2
+
+
+def _solve_2d(ker, cnt, warm):
+    """Both blocks present. Returns (t1, t2, nu, f, g1, g2, active).
+
+    ``warm`` = (active, tau1, tau2) of a previous, similar solve, or None.
+    """
+    step0 = 1.0
+    if warm is not None and warm[0]:
+        r0, step0 = math.log(warm[1] / warm[2]), 0.05
+    else:
+        if warm is not None and ker.lmax(warm[1], warm[2])[0] < 1.0:
+            t1, t2 = warm[1], warm[2]
+        else:
+            # twice the trace-majorised "natural" point (lambda_max(S) <= 1/2 there)
+            s1, s2 = math.sqrt(ker.tr1), math.sqrt(ker.tr2)
+            t1, t2 = 2.0 * s1 * (s1 + s2), 2.0 * s2 * (s1 + s2)
+        t1, t2, f, g1, g2, r0 = _newton_2d(ker, t1, t2, cnt, stop_at_boundary=True)
+        if r0 is None:
+            return t1, t2, 0.0, f, g1, g2, False
+    cnt.tick()
+    P0 = _boundary_point(ker, r0)
+    best = P0
+    # bracket the zero of dphi/dr: it is < 0 as r -> -inf and > 0 as r -> +inf
+    if P0[6] < 0.0:
+        lo, Plo = r0, P0
+        step = step0
+        while True:
+            cnt.tick()
+            hi = r0 + step
+            Phi = _boundary_point(ker, hi)
+            if Phi[6] >= 0.0:
+                break
+            lo, Plo = hi, Phi
+            step *= 2.0
+    else:
+        hi, Phi = r0, P0
+        step = step0
+        while True:
+            cnt.tick()
+            lo = r0 - step
+            Plo = _boundary_point(ker, lo)
+            if Plo[6] <= 0.0:
+                break
+            hi, Phi = lo, Plo
+            step *= 2.0
+    dlo, dhi = Plo[6], Phi[6]
+    best = Plo if abs(dlo) < abs(dhi) else Phi
+    side = 0
+    while hi - lo > 1e-13 * max(1.0, abs(lo), abs(hi)):
+        if abs(best[6]) <= 1e-15 * abs(best[3]):
+            break
+        cnt.tick()
+        if dhi != dlo:
+            r = (lo * dhi - hi * dlo) / (dhi - dlo)
+        else:
+            r = 0.5 * (lo + hi)
+        if not lo < r < hi:
+            r = 0.5 * (lo + hi)
+        P = _boundary_point(ker, r)
+        if abs(P[6]) < abs(best[6]):
+            best = P
+        if P[6] < 0.0:
+            lo, dlo = r, P[6]
+            if side == -1:
+                dhi *= 0.5
+            side = -1
+        elif P[6] > 0.0:
+            hi, dhi = r, P[6]
+            if side == 1:
+                dlo *= 0.5
+            side = 1
+        else:
+            break
+    t1, t2, alpha, f, g1, g2, _ = best
+    nu = (alpha * g1 + (1.0 - alpha) * g2) / (alpha * alpha + (1.0 - alpha) ** 2)
+    if nu >= 0.0:
+        return t1, t2, nu, f, g1, g2, True
+    # the optimum is interior: Newton from a point moved inside C
+    s = math.exp(0.25)
+    t1, t2, f, g1, g2, _ = _newton_2d(ker, t1 * s, t2 * s, cnt)
+    return t1, t2, 0.0, f, g1, g2, False
+
+
+def _solve_1d(ker, cnt):
+    """One block present (the other has tau = 0). Returns (t1, t2, nu, f, g1, g2, active)."""
+    first = ker.p1
+    lam0, _ = ker.lmax(1.0, 1.0)
+    tb = lam0  # boundary: tau = lambda_max of the block
+
+    def pack(t):
+        return (t, 0.0) if first else (0.0, t)
+
+    def gh(t):
+        f, g1, g2, h11, _, h22 = ker.hess(*pack(t))
+        return (f, g1, h11) if first else (f, g2, h22)
+
+    cnt.tick()
+    f, g, h = gh(tb)
+    if g >= 0.0:
+        t1, t2 = pack(tb)
+        return t1, t2, g, f, (g if first else 0.0), (0.0 if first else g), True
+    lo, th = math.log(tb), math.log(tb)
+    hi = math.inf
+    while True:
+        cnt.tick()
+        step = -g / h if h > 0.0 else 1.0
+        new = th + step
+        if not (lo < new < hi):
+            new = 0.5 * (lo + hi) if hi < math.inf else th + max(1.0, 2.0 * abs(step))
+        f, g, h = gh(math.exp(new))
+        if g < 0.0:
+            lo = new
+        else:
+            hi = new
+        done = abs(new - th) <= 1e-13 * max(1.0, abs(new)) or abs(g) <= 1e-15 * abs(f)
+        th = new
+        if done:
+            break
+    t1, t2 = pack(math.exp(th))
+    return t1, t2, 0.0, f, (g if first else 0.0), (0.0 if first else g), False
+
+
+def _core(ker, tol: float, max_iter: int, warm=None):
+    """(t1, t2, lam, gap, iterations, status, active, feas) for a kernel."""
+    cnt = _Counter(max_iter)
+    if not ker.p1 and not ker.p2:
+        if max_iter < 1:
+            return 0.0, 0.0, math.nan, math.inf, 0, "max_iter", False, 0.0
+        return 0.0, 0.0, 0.0, 0.0, 0, "optimal", False, 0.0
+    try:
+        if ker.p1 and ker.p2:
+            t1, t2, nu, f, g1, g2, active = _solve_2d(ker, cnt, warm)
+        else:
+            t1, t2, nu, f, g1, g2, active = _solve_1d(ker, cnt)
+        lam, alpha = ker.lmax(t1 if ker.p1 else 1.0, t2 if ker.p2 else 1.0)
+    except _Fail as exc:
+        return math.nan, math.nan, math.nan, math.inf, cnt.n, exc.status, False, math.nan
+    except (ArithmeticError, ValueError, np.linalg.LinAlgError) as exc:
+        return math.nan, math.nan, math.nan, math.inf, cnt.n, f"error: {exc}", False, math.nan
+    gap = _certify(ker, t1, t2, nu, f, g1, g2, lam, alpha)
+    if not (math.isfinite(f) and math.isfinite(gap)):
+        status = "not finite"
+    elif lam > 1.0 + FEAS_TOL:
+        status = "infeasible"
+    elif gap > tol * abs(f) or gap < -1e-12 * abs(f):
+        status = "inaccurate"
+    else:
+        status = "optimal"
+    return t1, t2, f, max(gap, 0.0), cnt.n, status, active, lam
+
+
+def solve_theorem1_fast(
+    data: Theorem1Data, *, tol: float = DEFAULT_TOL, max_iter: int = DEFAULT_MAX_ITER,
+    _warm: tuple[bool, float, float] | None = None,
+) -> FastSolution:
+    """Solve Theorem 1 for any (n, m) from its square-root data (2n form, numpy).
+
+    Never raises for numerical trouble: the status says "optimal" only when the answer is
+    primal feasible and its certified relative gap is <= tol.
+    """
+    ker = _KernelN(data)
+    t1, t2, lam, gap, its, status, active, feas = _core(ker, tol, max_iter, _warm)
+    if status == "optimal":
+        z = ker.z(t1, t2) if (ker.p1 or ker.p2) else np.zeros(data.m)
+    else:
+        z = np.full(data.m, np.nan)
+    u = data.control_from_z(z)
+    return FastSolution(lam=lam, tau=np.array([t1, t2]), z=z, u=u,
+                        bound=data.bound_from_lambda(lam), status=status, iterations=its,
+                        gap=gap, active=active, feas=feas)
+
+
+def _sqrt22(a, b, c):
+    """Symmetric PSD square root of [[a, b], [b, c]] (floats)."""
+    s = math.sqrt(max(a * c - b * b, 0.0))
+    t = math.sqrt(max(a + c + 2.0 * s, 0.0))
+    if t == 0.0:
+        return 0.0, 0.0, 0.0
+    return (a + s) / t, b / t, (c + s) / t
+
+
+def _congr(h, M):
+    """h M h for symmetric 2x2 given as (m11, m12, m22) triples."""
+    h11, h12, h22 = h
+    m11, m12, m22 = M
+    a11, a12 = h11 * m11 + h12 * m12, h11 * m12 + h12 * m22
+    a21, a22 = h12 * m11 + h22 * m12, h12 * m12 + h22 * m22
+    return (a11 * h11 + a12 * h12, a11 * h12 + a12 * h22, a21 * h12 + a22 * h22)
+
+
+def _solve_22(step: ControlStep, tol: float, max_iter: int, warm=None) -> FastSolution:
+    """n = 2, m = 1 from the step's matrices, float algebra only."""
+    (A11, A12), (A21, A22) = step.A.tolist()
+    (B1,), (B2,) = step.B.tolist()
+    (P11, P12), (_, P22) = step.P.tolist()
+    (W11, W12), (_, W22) = step.W.tolist()
+    (Q11, Q12), (_, Q22) = step.Q.tolist()
+    R = step.R.item()
+    x1, x2 = step.xhat.tolist()
+    h = _sqrt22(Q11, Q12, Q22)
+    # A P A'
+    r11, r12 = A11 * P11 + A12 * P12, A11 * P12 + A12 * P22
+    r21, r22 = A21 * P11 + A22 * P12, A21 * P12 + A22 * P22
+    X = (r11 * A11 + r12 * A12, r11 * A21 + r12 * A22, r21 * A21 + r22 * A22)
+    Wh = _congr(h, (W11, W12, W22))
+    Xh = _congr(h, X)
+    a1, a2 = A11 * x1 + A12 * x2, A21 * x1 + A22 * x2
+    ah1, ah2 = h[0] * a1 + h[1] * a2, h[1] * a1 + h[2] * a2
+    u1, u2 = h[0] * B1 + h[1] * B2, h[1] * B1 + h[2] * B2
+    bt = u1 * u1 + u2 * u2 + R
+    if not bt > 0.0:
+        raise InputError(f"B'QB + R: expected a positive number, found {bt}")
+    b = u1 * ah1 + u2 * ah2
+    Qr = (1.0 - u1 * u1 / bt, -u1 * u2 / bt, 1.0 - u2 * u2 / bt)
+    gv = (ah1 - u1 * b / bt, ah2 - u2 * b / bt)
+    const = ah1 * ah1 + ah2 * ah2 - b * b / bt
+    ker = _Kernel22(Wh, Xh, Qr, gv, (u1, u2))
+    t1, t2, lam, gap, its, status, active, feas = _core(ker, tol, max_iter, warm)
+    if status == "optimal":
+        zv = -ker.usy(t1, t2) / math.sqrt(bt) if (ker.p1 or ker.p2) else 0.0
+    else:
+        zv = math.nan
+    uv = -b / bt + zv / math.sqrt(bt)
+    return FastSolution(lam=lam, tau=np.array([t1, t2]), z=np.array([zv]), u=np.array([uv]),
+                        bound=lam + const, status=status, iterations=its, gap=gap,
+                        active=active, feas=feas)
+
+
+def solve_step_fast(
+    step: ControlStep,
+    *,
+    tol: float = DEFAULT_TOL,
+    max_iter: int = DEFAULT_MAX_ITER,
+    warm: FastSolution | None = None,
+) -> FastSolution:
+    """Solve Theorem 1 at a control step: closed-form floats for n = 2, m = 1, else the
+    numpy path on ``theorem1_data``. ``warm``: a previous solution to start from (only a
+    starting point; the answer is certified the same way)."""
+    hint = None
+    if warm is not None and warm.status == "optimal" and warm.tau[0] > 0 and warm.tau[1] > 0:
+        hint = (warm.active, float(warm.tau[0]), float(warm.tau[1]))
+    if step.A.shape == (2, 2) and step.B.shape == (2, 1):
+        return _solve_22(step, tol, max_iter, hint)
+    data = theorem1_data(step.xhat, step.P, step.W, step.A, step.B, step.Q, step.R)
+    return solve_theorem1_fast(data, tol=tol, max_iter=max_iter, _warm=hint)
+
+
+class FastRobustController(Controller):
+    """The robust controller with the certified fast solve; falls back to CVXPY when the
+    fast answer fails its own check (``fallback=True``) or raises SolverError."""
+
+    name = "robust"
+    backend = "fast"
+
+    def __init__(
+        self,
+        solver: str = "clarabel",
+        fallback: bool = True,
+        *,
+        tol: float = DEFAULT_TOL,
+        max_iter: int = DEFAULT_MAX_ITER,
+    ) -> None:
+        if solver.lower() not in _SOLVERS:
+            raise InputError(f"solver: expected one of {sorted(_SOLVERS)}, found {solver!r}")
+        if not tol > 0.0:
+            raise InputError(f"tol: expected a positive number, found {tol!r}")
+        self.solver = solver
+        self.fallback = fallback
+        self.tol = tol
+        self.max_iter = int(max_iter)
+        self._problems: dict[tuple[int, int, str], CvxpyTheorem1] = {}
+        #: How many steps fell back to the oracle since construction / reset.
+        self.fallbacks = 0
+        #: Warm start: the previous step's solution (cleared by reset).
+        self._last: FastSolution | None = None
+
+    def reset(self) -> None:
+        self.fallbacks = 0
+        self._last = None
+
+    def control(self, step: ControlStep) -> ControlResult:
+        t0 = time.perf_counter()
+        try:
+            sol = solve_step_fast(step, tol=self.tol, max_iter=self.max_iter, warm=self._last)
+            self._last = sol
+            why = f"status {sol.status!r}, certified gap {sol.gap:.3g}, lambda {sol.lam:.6g}"
+            ok = sol.status == "optimal"
+        except (ArithmeticError, ValueError, np.linalg.LinAlgError) as exc:
+            ok, why = False, f"{type(exc).__name__}: {exc}"
+        if ok:
+            return ControlResult(
+                u=sol.u, lam=sol.lam, tau=sol.tau, z=sol.z, bound=sol.bound, status="optimal",
+                solve_ms=(time.perf_counter() - t0) * 1e3, backend="fast",
+            )
+        self._last = None
+        if not self.fallback:
+            raise SolverError(
+                f"fast Theorem-1 solve at k={step.k}: expected a certified optimum "
+                f"(relative gap <= {self.tol:g}), found {why}; fallback disabled",
+                status=why,
+            )
+        self.fallbacks += 1
+        data = theorem1_data(step.xhat, step.P, step.W, step.A, step.B, step.Q, step.R)
+        lam, tau, z, status = solve_theorem1_cvxpy(data, self.solver, _cache=self._problems)
+        return ControlResult(
+            u=data.control_from_z(z), lam=lam, tau=tau, z=z, bound=data.bound_from_lambda(lam),
+            status=status, solve_ms=(time.perf_counter() - t0) * 1e3,
+            backend=f"fast->cvxpy/{self.solver.lower()}", fallback=True,
+        )
