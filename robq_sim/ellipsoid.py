@@ -396,8 +396,10 @@ def _fuse_scalar(prior: Ellipsoid, C: Array, V: float, delta: float) -> FusionRe
     S = cPc + V / q
     K = Pc / S
     beta = 1.0 + q - delta * delta / S
-    IKC = np.eye(n) - np.outer(K, c)
-    Pn = IKC @ P @ IKC.T + (V / q) * np.outer(K, K)
+    # The Joseph form (I - K c') P (I - K c')' + K (V/q) K' equals P - Pc Pc'/S here
+    # (K = Pc/S). The rank-one form is cheaper; with q sigma <= Q_CAP the eigenvalue it
+    # shrinks stays >= c'Pc/(1 + Q_CAP), far above the round-off of P's entries.
+    Pn = P - np.outer(Pc, Pc) / S
     Pn = beta * 0.5 * (Pn + Pn.T)
     return FusionResult(Ellipsoid.trusted(xh + K * delta, Pn), q, beta, beta_min)
 

@@ -16,7 +16,13 @@ import numpy as np
 from numpy.typing import NDArray
 
 from robq_sim.checks import as_matrix, as_psd, as_vector
-from robq_sim.ellipsoid import Ellipsoid, _sum_shape, fuse_measurement, minkowski_parameter
+from robq_sim.ellipsoid import (
+    Ellipsoid,
+    _sum_shape,
+    _volume_root,
+    fuse_measurement,
+    minkowski_parameter,
+)
 from robq_sim.errors import InconsistentMeasurementError, InputError
 
 __all__ = ["FilterStep", "InconsistencyPolicy", "SetMembershipFilter"]
@@ -40,6 +46,27 @@ class FilterStep:
     q: float
     beta: float
     event: str = ""
+
+
+def _volume_parameter_2x2(X: Array, W: Array) -> float:
+    """Minimum-volume p for n = 2 with W definite, in scalar arithmetic: the eigenvalues
+    of W^-1 X from its trace and determinant, then the same bracketed root as the
+    generic path. NaN where W is not safely definite or X is zero (generic path)."""
+    w00, w01, w11 = float(W[0, 0]), float(W[0, 1]), float(W[1, 1])
+    x00, x01, x11 = float(X[0, 0]), float(X[0, 1]), float(X[1, 1])
+    detW = w00 * w11 - w01 * w01
+    trW = w00 + w11
+    if not (trW > 0.0 and detW > 1e-12 * trW * trW) or x00 + x11 <= 0.0:
+        return math.nan
+    # tr(W^-1 X) and det(W^-1 X)
+    tr = (w11 * x00 - 2.0 * w01 * x01 + w00 * x11) / detW
+    det = max((x00 * x11 - x01 * x01) / detW, 0.0)
+    disc = math.sqrt(max(tr * tr - 4.0 * det, 0.0))
+    g1 = max(0.5 * (tr + disc), 0.0)
+    g2 = max(det / g1, 0.0) if g1 > 0.0 else 0.0
+    if g1 <= 0.0:
+        return math.nan
+    return _volume_root([g2, g1], 2)
 
 
 class SetMembershipFilter:
@@ -92,7 +119,11 @@ class SetMembershipFilter:
             W = as_psd("W", W, n)
         X = A @ self.P @ A.T
         X = 0.5 * (X + X.T)
-        p = minkowski_parameter(X, W, self.criterion)
+        p = math.nan
+        if X.shape[0] == 2 and self.criterion == "volume":
+            p = _volume_parameter_2x2(X, W)
+        if math.isnan(p):
+            p = minkowski_parameter(X, W, self.criterion)
         return Ellipsoid.trusted(A @ self.xhat + B @ u, _sum_shape(X, W, p)), p
 
     def step(
