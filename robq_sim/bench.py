@@ -158,22 +158,30 @@ def _agreement(count: int, seed: int) -> dict[str, Any]:
 
 
 # --------------------------------------------------------------------------- hooks
-def bench_paper_run() -> dict[str, Any] | None:
-    """Wall time of a full paper-scenario run (the lead wires this to robq_sim.runner)."""
-    try:
-        import robq_sim.runner  # noqa: F401
-    except ImportError:
-        return None
-    return None
+def bench_paper_run(repeat: int = 20) -> dict[str, Any]:
+    """Compute time of a whole 30-step ``paper-example2`` run (fast backend), I/O excluded:
+    the runner's own clock around the loop (controller, plant, sensor, filter, rows)."""
+    from robq_sim.runner import run
+
+    times = []
+    for i in range(repeat):
+        r = run("paper-example2", seed=i, figures=False, progress=False)
+        times.append(r.summary["compute_s"] * 1e3)
+    arr = np.asarray(times)
+    return {"steps": 30, "runs": repeat, "median_compute_ms": float(np.median(arr)),
+            "max_compute_ms": float(np.max(arr))}
 
 
-def bench_arm_run() -> dict[str, Any] | None:
-    """Wall time of a MuJoCo arm run (the lead wires this to robq_sim.runner)."""
-    try:
-        import robq_sim.runner  # noqa: F401
-    except ImportError:
-        return None
-    return None
+def bench_arm_run(steps: int = 1000) -> dict[str, Any]:
+    """A ``steps``-step arm run (10 s at T = 0.01 s by default; 10 physics steps per control
+    step) with the fast backend: compute time and the real-time factor."""
+    from robq_sim.runner import run
+
+    r = run("arm", seed=3, steps=steps, figures=False, progress=False)
+    sim_s = steps * r.summary["dt"]
+    comp = r.summary["compute_s"]
+    return {"steps": steps, "sim_s": sim_s, "compute_s": comp, "wall_s": r.summary["wall_s"],
+            "realtime_factor": sim_s / comp, "containment_rate": r.summary["containment_rate"]}
 
 
 # --------------------------------------------------------------------------- driver
@@ -202,7 +210,7 @@ def run_benchmarks(*, quick: bool = False, agreement_count: int = 1000, seed: in
     def fstep(args: dict[str, Any]) -> None:
         filt.estimate = args["est"]  # replay the recorded run step by step
         filt.step(args["u"], args["y"], A=args["A"], B=args["B"], C=args["C"], W=args["W"],
-                  V=args["V"])
+                  V=args["V"], check=False)  # as the runner calls it: inputs validated once
 
     lat["filter_step"] = _latency(fstep, fsteps[:100], repeat=3 if quick else 10)
 
@@ -215,8 +223,8 @@ def run_benchmarks(*, quick: bool = False, agreement_count: int = 1000, seed: in
         "latency": lat,
         "agreement": agreement,
         "speedup_fast_vs_param_clarabel": speedup,
-        "paper_run": bench_paper_run(),
-        "arm_run": bench_arm_run(),
+        "paper_run": bench_paper_run(5 if quick else 20),
+        "arm_run": bench_arm_run(200 if quick else 1000),
     }
 
 
@@ -253,7 +261,17 @@ def format_table(results: dict) -> str:
     lines.append(f"  fast not certified: {ag['fast_not_optimal']}, oracle failed: "
                  f"{ag['oracle_failed']}, fallbacks in the Example-2 run: "
                  f"{results['meta']['fast_fallbacks']}")
-    for key in ("paper_run", "arm_run"):
-        val = results.get(key)
-        lines.append(f"{key}: {'not wired yet' if val is None else val}")
+    pr = results.get("paper_run")
+    if pr:
+        lines.append(f"whole 30-step paper-example2 run (compute, I/O excluded): median "
+                     f"{pr['median_compute_ms']:.2f} ms, max {pr['max_compute_ms']:.2f} ms "
+                     f"over {pr['runs']} runs")
+    ar = results.get("arm_run")
+    if ar:
+        lines.append(f"arm run, {ar['steps']} control steps = {ar['sim_s']:.1f} s simulated: "
+                     f"{ar['compute_s']:.2f} s compute, {ar['realtime_factor']:.1f}x faster than "
+                     f"real time (containment {100 * ar['containment_rate']:.0f}%)")
+    cp = results.get("campaign")
+    if cp:
+        lines.append(f"campaign throughput: {cp}")
     return "\n".join(lines)
