@@ -1,0 +1,77 @@
+"""The arm under the robust controller end to end: containment, independent recomputation,
+the decoupled-axis residuals against W, bad inputs."""
+
+import json
+
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+from scipy.linalg import expm
+
+from robq_sim.errors import ConfigError
+from robq_sim.runner import run
+from robq_sim.scenarios import load_scenario, parse_scenario
+from robq_sim.verify import verify_run
+
+
+@pytest.fixture(scope="module")
+def arm_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("arm")
+    run("arm", seed=3, steps=300, out=out, figures=False, progress=False)
+    return out
+
+
+def test_arm_run_contains_every_axis_and_verifies(arm_run):
+    t = pq.read_table(arm_run / "trajectory.parquet")
+    s = json.loads((arm_run / "summary.json").read_text())
+    assert sorted(set(t.column("axis").to_pylist())) == ["X", "Y", "Z"]
+    assert t.num_rows == 3 * 301
+    for name, ax in s["per_axis"].items():
+        assert ax["containment_rate"] == 1.0, name
+    for col in ("tool_pos_0", "tool_quat_3", "qpos_5", "torque_0", "saturated", "clip_count"):
+        assert col in t.column_names
+    # recompute every filter update and the first 60 SDPs per run (all 900 take ~15 s;
+    # the per-step code path is the same at every k)
+    rep = verify_run(arm_run, max_lambda=60)
+    assert rep.ok, rep.failures
+
+
+def test_arm_residuals_lie_inside_W(arm_run):
+    """d(k) = x(k+1) - A x(k) - B u(k) with the scenario's (ZOH) model: d'W^-1 d <= 1."""
+    t = pq.read_table(arm_run / "trajectory.parquet")
+    sc = load_scenario("arm")
+    axis = np.asarray(t.column("axis").to_pylist())
+    Winv = np.linalg.inv(sc.axes[0].W(0))
+    worst = 0.0
+    for ax in sc.axes:
+        sel = axis == ax.name
+        x = np.stack([t.column("x_0").to_numpy()[sel], t.column("x_1").to_numpy()[sel]], 1)
+        u = t.column("u_0").to_numpy()[sel][:-1]
+        d = x[1:] - x[:-1] @ ax.system.A.T - np.outer(u, ax.system.B[:, 0])
+        worst = max(worst, float(np.max(np.einsum("ij,jk,ik->i", d, Winv, d))))
+        # the scenario's model is the exact ZOH of x'' = a (u - x) - b x'
+        Ac = ax.continuous[0]
+        np.testing.assert_allclose(ax.system.A, expm(Ac * sc.dt), rtol=1e-10)
+    assert worst <= 1.0
+
+
+def test_arm_scenario_bad_keys_are_named():
+    doc = {"plant": "arm", "steps": 5, "dt": 0.01,
+           "axes": {"X": {"a": 1.0, "b": 1.0, "c": 2.0}},
+           "cost": {"Q": [[1, 0], [0, 1]], "R": [[1]]}, "bounds": {"W": [[1, 0], [0, 1]], "V": "tracker"},
+           "initial": {"xhat": [0, 0], "P": [[1, 0], [0, 1]]}}
+    with pytest.raises(ConfigError, match=r"\[axes\].X: unknown key\(s\) \['c'\]"):
+        parse_scenario(doc)
+
+
+def test_control_period_must_be_a_multiple_of_the_physics_step():
+    sc = load_scenario("arm").with_overrides(dt=0.0105)
+    with pytest.raises(ConfigError, match="control_period: expected a whole multiple of physics_dt"):
+        run(sc, seed=0, steps=2, figures=False)
+
+
+def test_unreachable_setpoint_fails_before_the_run(tmp_path):
+    sc = load_scenario("arm")
+    far = sc.with_overrides(arm={**sc.arm, "setpoint_m": [3.0, 0.0, 0.5]})
+    with pytest.raises(ConfigError):
+        run(far, seed=0, steps=2, out=tmp_path / "far", figures=False)
