@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 
-from robq_sim.control.base import ControlResult, Controller, ControlStep
+from robq_sim.control.base import Controller, ControlResult, ControlStep
 from robq_sim.errors import ConfigError
 
 __all__ = [

@@ -6,7 +6,7 @@ import time
 
 import numpy as np
 
-from robq_sim.control.base import ControlResult, Controller, ControlStep
+from robq_sim.control.base import Controller, ControlResult, ControlStep
 
 __all__ = ["CertaintyEquivalentController"]
 

@@ -8,7 +8,7 @@ from typing import Any
 import cvxpy as cp
 import numpy as np
 
-from robq_sim.control.base import ControlResult, Controller, ControlStep
+from robq_sim.control.base import Controller, ControlResult, ControlStep
 from robq_sim.control.theorem1 import Theorem1Data, theorem1_data
 from robq_sim.errors import InputError, SolverError
 
