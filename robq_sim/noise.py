@@ -14,6 +14,11 @@ same realisation wherever the noise does not depend on the controller.
   the real filter update and the one with the larger |x - xhat| is kept; for vector
   outputs the candidates are the maximisers of |e - K(Ce + v)| with the gain K at
   q = 1, and both signs. x(0) is drawn on the boundary of E(xhat0, P0).
+  The adversary is greedy (one step ahead), as specified: it maximises every next-step
+  cost given the state, but over a run it need not cost more than random boundary
+  noise; on Example 2 it costs less, because the damped, non-normal A contracts the
+  directions it pushes into. It is a stress of the estimator (errors about twice as
+  large), not an upper bound on J_o.
 """
 
 from __future__ import annotations
