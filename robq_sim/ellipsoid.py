@@ -280,13 +280,15 @@ def fuse_measurement(
     criterion: str = "volume",
     *,
     check: bool = True,
+    closed_form: bool = True,
 ) -> FusionResult:
     """Fuse E(xhat, P) with {x : (y - C x)^T V^-1 (y - C x) <= 1} (V definite).
 
     For q > 0: S = C P C^T + V/q, K = P C^T S^-1, xhat+ = xhat + K delta,
     beta = 1 + q - delta^T S^-1 delta, P+ = beta (P - K S K^T); q minimises
     log det P+ (``criterion="volume"``: n log beta - sum log(1 + q sigma_i)) or
-    tr P+ (``"trace"``) over the range where beta > 0. beta(q) is convex in q with
+    tr P+ (``"trace"``) over the range where beta > 0. A scalar measurement uses the
+    closed form of :func:`_fuse_scalar` unless ``closed_form=False``. beta(q) is convex in q with
     beta(0) = 1, so the admissible range is an interval and its emptiness is exact.
     """
     n = prior.n
@@ -296,7 +298,7 @@ def fuse_measurement(
         y = as_vector("y", y, C.shape[0])
     P, xh = prior.shape, prior.center
     delta = y - C @ xh
-    if C.shape[0] == 1 and criterion == "volume":
+    if closed_form and C.shape[0] == 1 and criterion == "volume":
         return _fuse_scalar(prior, C, float(V[0, 0]), float(delta[0]))
     sigma, e = _beta_parts(P, C, V, delta)
     e2 = e * e
@@ -396,10 +398,10 @@ def _fuse_scalar(prior: Ellipsoid, C: Array, V: float, delta: float) -> FusionRe
     S = cPc + V / q
     K = Pc / S
     beta = 1.0 + q - delta * delta / S
-    # The Joseph form (I - K c') P (I - K c')' + K (V/q) K' equals P - Pc Pc'/S here
-    # (K = Pc/S). The rank-one form is cheaper; with q sigma <= Q_CAP the eigenvalue it
-    # shrinks stays >= c'Pc/(1 + Q_CAP), far above the round-off of P's entries.
-    Pn = P - np.outer(Pc, Pc) / S
+    # Joseph form, as a product: PSD by construction and accurate when q sigma is large
+    # (the rank-one form P - Pc Pc'/S loses ~log10(q sigma) digits to cancellation).
+    M = np.eye(n) - np.outer(K, c)
+    Pn = M @ P @ M.T + (V / q) * np.outer(K, K)
     Pn = beta * 0.5 * (Pn + Pn.T)
     return FusionResult(Ellipsoid.trusted(xh + K * delta, Pn), q, beta, beta_min)
 
