@@ -1,0 +1,1 @@
+"""Built-in campaign specs (TOML), loaded by name with :func:`robq_sim.campaign.load_spec`."""

@@ -1,0 +1,309 @@
+"""Campaigns: the grid on Dask, skipping stored keys, recording failures, resuming, report."""
+
+from __future__ import annotations
+
+import importlib
+import json
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.compute as pc
+import pyarrow.parquet as pq
+import pytest
+
+from robq_sim.campaign import (
+    KEY_COLUMNS,
+    CampaignSpec,
+    _paired_ratio,
+    campaign_throughput,
+    load_spec,
+    read_results,
+    read_steps,
+    run_campaign,
+    write_report,
+)
+from robq_sim.errors import ConfigError
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _importable(module: str) -> bool:
+    try:
+        importlib.import_module(module)
+    except Exception:
+        return False
+    return True
+
+
+BACKEND = "fast" if _importable("robq_sim.control.fast") else "cvxpy"
+_CANDIDATES = [("robust", None), ("ce", "robq_sim.control.ce"), ("lqg", "robq_sim.control.lqg"),
+               ("ofrmpc", "robq_sim.control.ofrmpc"), ("ofrmpc-qb", "robq_sim.control.ofrmpc")]
+CONTROLLERS = [c for c, m in _CANDIDATES if m is None or _importable(m)][:4]
+
+
+def _write_spec(path: Path, **kw: object) -> Path:
+    doc = {"scenarios": ["paper-example1", "paper-example2"], "controllers": CONTROLLERS,
+           "noise": ["uniform", "adversarial"], "seeds": 5, "steps": 10, "backend": BACKEND}
+    doc.update(kw)
+    lines = [f"{k} = {json.dumps(v)}" for k, v in doc.items() if v is not None]
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+def _keys(table: pa.Table) -> list[tuple]:
+    return list(zip(*(table.column(c).to_pylist() for c in KEY_COLUMNS), strict=True))
+
+
+@pytest.fixture(scope="module")
+def cluster():
+    from distributed import LocalCluster
+
+    with LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
+                      dashboard_address=":0", silence_logs=40) as c:
+        yield c.scheduler_address
+
+
+@pytest.fixture(scope="module")
+def grid(tmp_path_factory, cluster):
+    d = tmp_path_factory.mktemp("grid")
+    spec = _write_spec(d / "spec.toml")
+    out = d / "out"
+    first = run_campaign(spec, out, scheduler=cluster, progress=False)
+    second = run_campaign(spec, out, scheduler=cluster, progress=False)
+    return out, first, second
+
+
+def test_grid_runs_every_key_once(grid):
+    out, first, _ = grid
+    n = 2 * len(CONTROLLERS) * 2 * 5
+    assert first.num_rows == n
+    assert len(set(_keys(first))) == n
+    assert set(first.column("status").to_pylist()) == {"ok"}
+    assert first.schema.metadata[b"executed"] == str(n).encode()
+    stored = pq.read_table(out / "results.parquet")  # a plain Parquet dataset directory
+    assert stored.num_rows == n
+    steps = read_steps(out)
+    assert set(_keys(steps)) == set(_keys(first))
+    assert steps.num_rows == n * 11  # k = 0..10 for one axis
+    assert {"axis", "k", "err_0", "err_1", "stage_cost"} <= set(steps.column_names)
+    assert np.all(np.isfinite(first.column("J_o").to_numpy()))
+
+
+def test_rerun_executes_nothing(grid):
+    _, first, second = grid
+    assert second.schema.metadata[b"executed"] == b"0"
+    assert second.schema.metadata[b"skipped"] == str(first.num_rows).encode()
+    assert _keys(second) == _keys(first)
+
+
+def test_failing_run_is_recorded_and_others_go_on(tmp_path, cluster):
+    text = (ROOT / "robq_sim/scenarios/paper-example1.toml").read_text()
+    lines = [("A = [[1e150, 0.0], [0.0, 1e150]]" if ln.startswith("A =") else ln)
+             for ln in text.splitlines()]
+    bad = tmp_path / "diverge.toml"
+    bad.write_text("\n".join(ln for ln in lines if not ln.startswith("name")) + "\n")
+    spec = _write_spec(tmp_path / "spec.toml", scenarios=["paper-example1", "diverge.toml"],
+                       controllers=["ce"], noise=["uniform"], seeds=3)
+    table = run_campaign(spec, tmp_path / "out", scheduler=cluster, progress=False)
+    assert table.num_rows == 6
+    rows = table.to_pylist()
+    good = [r for r in rows if r["scenario"] == "paper-example1"]
+    broken = [r for r in rows if r["scenario"] != "paper-example1"]
+    assert all(r["status"] == "ok" for r in good)
+    assert all(r["status"].startswith("error: ") for r in broken)
+    assert all(np.isnan(r["J_o"]) for r in broken)
+    again = run_campaign(spec, tmp_path / "out", scheduler=cluster, progress=False,
+                         retry_failed=True)
+    assert again.schema.metadata[b"executed"] == b"3"
+    assert read_results(tmp_path / "out").num_rows == 6
+
+
+def test_resume_runs_only_missing_keys(tmp_path, cluster):
+    out = tmp_path / "out"
+    small = _write_spec(tmp_path / "small.toml", scenarios=["paper-example2"], controllers=["ce"],
+                        noise=["uniform"], seeds=[0, 2])
+    run_campaign(small, out, scheduler=cluster, progress=False)
+    # what kill -9 can leave behind: a half-written hidden part, and a steps part whose
+    # results row never made it
+    (out / "results.parquet" / ".part-00077.parquet.tmp").write_bytes(b"PAR1 garbage")
+    steps = read_steps(out).filter(pc.field("seed") == 0)
+    orphan = steps.set_column(steps.schema.get_field_index("seed"), "seed",
+                              pa.array([1] * steps.num_rows, pa.int64()))
+    pq.write_table(orphan, out / "steps.parquet" / "part-00050.parquet")
+    assert read_results(out).num_rows == 2
+    full = _write_spec(tmp_path / "full.toml", scenarios=["paper-example2"], controllers=["ce"],
+                       noise=["uniform"], seeds=4)
+    table = run_campaign(full, out, scheduler=cluster, progress=False)
+    assert table.schema.metadata[b"executed"] == b"2"
+    assert [k[3] for k in _keys(table)] == [0, 1, 2, 3]
+    assert not list((out / "results.parquet").glob(".*"))
+    st = read_steps(out)
+    assert st.num_rows == 4 * 11  # the orphan rows of seed 1 replaced by the real run
+    assert len(set(_keys(st))) == 4
+
+
+def test_default_local_cluster(tmp_path):
+    spec = CampaignSpec(name="tiny", scenarios=("paper-example1",), controllers=("ce",),
+                        noise=("boundary",), seeds=(0, 1, 2), steps=5, backend=BACKEND)
+    table = run_campaign(spec, tmp_path, workers=1, progress=False)
+    assert table.num_rows == 3
+    assert set(table.column("status").to_pylist()) == {"ok"}
+    meta = json.loads((tmp_path / "campaign.json").read_text())
+    assert meta["invocations"][-1]["workers"] == 1
+
+
+def test_kill9_loses_nothing_finished(tmp_path):
+    out = tmp_path / "out"
+    spec = _write_spec(tmp_path / "spec.toml", scenarios=["paper-example1"], controllers=["ce"],
+                       noise=["uniform"], seeds=400, steps=30)
+    script = textwrap.dedent(f"""
+        from robq_sim.campaign import run_campaign
+        run_campaign({str(spec)!r}, {str(out)!r}, workers=2, progress=False, batch_size=5)
+    """)
+    proc = subprocess.Popen([sys.executable, "-c", script], start_new_session=True,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        deadline = time.time() + 60
+        while time.time() < deadline:
+            parts = list((out / "results.parquet").glob("part-*.parquet"))
+            if len(parts) >= 3 or proc.poll() is not None:
+                break
+            time.sleep(0.05)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)  # the campaign and its worker processes
+        proc.wait()
+    before = read_results(out)
+    assert 0 < before.num_rows < 400, before.num_rows
+    table = run_campaign(spec, out, workers=2, progress=False)
+    assert table.num_rows == 400
+    assert len(set(_keys(table))) == 400
+    assert int(table.schema.metadata[b"executed"]) == 400 - before.num_rows
+    assert read_steps(out).num_rows == 400 * 31
+
+
+def test_report(grid):
+    out, _, _ = grid
+    path = write_report(out)
+    text = path.read_text()
+    assert path == out / "report.md"
+    for section in ("## Findings", "## Beside the paper", "49.753", "281.3348",
+                    "## Estimation error over time", "## Containment", "bootstrap"):
+        assert section in text
+    figs = {p.name for p in (out / "figures").glob("*.png")}
+    assert {"cost_distributions.png", "containment.png", "estimation_error_paper-example1.png",
+            "estimation_error_paper-example2.png"} <= figs
+    if "ofrmpc" in CONTROLLERS:
+        assert "cost_ratio.png" in figs
+        assert "| paper-example2 | uniform | ofrmpc | 5 |" in text
+
+
+def test_report_without_results(tmp_path):
+    with pytest.raises(ConfigError, match=r"results\.parquet"):
+        write_report(tmp_path)
+
+
+def test_paired_ratio_bootstrap():
+    rng = np.random.default_rng(0)
+    b = {s: float(v) for s, v in enumerate(rng.uniform(10, 20, 50))}
+    a = {s: 0.8 * v for s, v in b.items()}
+    a[99] = 1e9  # unpaired seeds are ignored
+    r = _paired_ratio(a, b)
+    assert r["n"] == 50
+    assert r["ratio"] == pytest.approx(0.8)
+    assert r["lo"] == pytest.approx(0.8) and r["hi"] == pytest.approx(0.8)
+    assert r["win"] == 1.0
+    c = {s: v * rng.uniform(0.5, 1.5) for s, v in b.items()}
+    r1, r2 = _paired_ratio(c, b), _paired_ratio(c, b)
+    assert r1 == r2  # seeded
+    assert r1["lo"] < r1["ratio"] < r1["hi"]
+
+
+def test_throughput_small(cluster):
+    res = campaign_throughput(8, scheduler=cluster, backend=BACKEND)
+    assert res["executed"] == 8 and res["ok"] == 8
+    assert res["runs_per_s"] > 0
+
+
+def test_builtin_paper_spec():
+    spec = load_spec("paper")
+    assert spec.scenarios == ("paper-example1", "paper-example2")
+    assert spec.controllers == ("robust", "ofrmpc", "ofrmpc-qb", "ce", "lqg")
+    assert spec.noise == ("uniform", "boundary", "adversarial")
+    assert spec.seeds == tuple(range(100))
+    assert spec.n_runs == 3000 and len(spec.keys()) == 3000
+    assert (spec.backend, spec.solver, spec.steps) == ("fast", "clarabel", None)
+
+
+def test_spec_seed_list_and_relative_path(tmp_path):
+    sc = tmp_path / "sub" / "mine.toml"
+    sc.parent.mkdir()
+    sc.write_text((ROOT / "robq_sim/scenarios/paper-example2.toml").read_text())
+    spec = load_spec(_write_spec(tmp_path / "s.toml", scenarios=["sub/mine.toml"], seeds=[4, 9],
+                                 name="mine"))
+    assert spec.scenarios == (str(sc.resolve()),)
+    assert spec.seeds == (4, 9)
+    assert spec.name == "mine"
+
+
+@pytest.mark.parametrize(
+    ("change", "match"),
+    [
+        ({"colour": "blue"}, r"unknown key\(s\) \['colour'\]"),
+        ({"seeds": None}, "seeds: missing"),
+        ({"seeds": 0}, "seeds: expected a count >= 1"),
+        ({"seeds": [1, -2]}, "seeds: expected .*found \\[1, -2\\]"),
+        ({"seeds": [1, 1]}, "seeds: expected distinct"),
+        ({"seeds": "ten"}, "seeds: expected .*found 'ten'"),
+        ({"controllers": ["robust", "pid"]}, "controllers: expected entries from .*found 'pid'"),
+        ({"controllers": []}, "controllers: expected a non-empty list"),
+        ({"noise": ["pink"]}, "noise: expected entries from .*found 'pink'"),
+        ({"scenarios": ["nowhere.toml"]}, r"scenarios\[0\]: expected a built-in name"),
+        ({"scenarios": "paper-example1"}, "scenarios: expected a non-empty list"),
+        ({"backend": "gpu"}, "backend: expected one of .*found 'gpu'"),
+        ({"solver": "mosek"}, "solver: expected one of .*found 'mosek'"),
+        ({"steps": 0}, "steps: expected a whole number >= 1, found 0"),
+        ({"name": 3}, "name: expected a non-empty string, found 3"),
+    ],
+)
+def test_spec_validation(tmp_path, change, match):
+    with pytest.raises(ConfigError, match=match):
+        load_spec(_write_spec(tmp_path / "bad.toml", **change))
+
+
+def test_spec_file_errors(tmp_path):
+    with pytest.raises(ConfigError, match="expected a built-in name"):
+        load_spec(tmp_path / "missing.toml")
+    bad = tmp_path / "broken.toml"
+    bad.write_text("seeds = [1,\n")
+    with pytest.raises(ConfigError, match="not valid TOML"):
+        load_spec(bad)
+    sc = tmp_path / "badsc.toml"
+    sc.write_text("steps = 0\n")
+    with pytest.raises(ConfigError, match=r"scenarios\[0\] \(badsc.toml\): steps"):
+        load_spec(_write_spec(tmp_path / "s.toml", scenarios=["badsc.toml"]))
+
+
+def test_incompatible_directory(tmp_path, cluster):
+    out = tmp_path / "out"
+    run_campaign(_write_spec(tmp_path / "a.toml", scenarios=["paper-example1"],
+                             controllers=["ce"], noise=["uniform"], seeds=1, steps=3),
+                 out, scheduler=cluster, progress=False)
+    with pytest.raises(ConfigError, match="steps: the directory holds runs with steps=3, found"):
+        run_campaign(_write_spec(tmp_path / "b.toml", scenarios=["paper-example1"],
+                                 controllers=["ce"], noise=["uniform"], seeds=1, steps=4),
+                     out, scheduler=cluster, progress=False)
+
+
+def test_bad_workers(tmp_path):
+    spec = CampaignSpec(name="x", scenarios=("paper-example1",), controllers=("ce",),
+                        noise=("uniform",), seeds=(0,))
+    with pytest.raises(ConfigError, match="workers: expected a whole number >= 1, found 0"):
+        run_campaign(spec, tmp_path, workers=0)
