@@ -192,6 +192,13 @@ def run(
                 steps_f.append(fs)
                 if fs.event:
                     summary["filter_events"].append({"k": k + 1, "axis": ax.name, "event": fs.event})
+            shifts = plant.frame_shift(k + 1)
+            if shifts is not None:  # a new setpoint: move the origin of state and estimate
+                for j, ax in enumerate(sc.axes):
+                    est = filters[j].estimate
+                    filters[j].estimate = Ellipsoid.trusted(est.center - shifts[j], est.shape)
+                    meas[j] = (meas[j][0] - ax.system.C @ shifts[j], meas[j][1])
+                new_states = plant.states()
             compute_s += time.perf_counter() - tk
             # complete rows k (control part) and write them, then start rows k+1
             for j, ax in enumerate(sc.axes):

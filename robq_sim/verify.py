@@ -157,6 +157,20 @@ def _row_vec(cols: dict[str, np.ndarray], r: int, key: str, a: int) -> np.ndarra
     return np.array([cols[f"{key}_{i}"][r] for i in range(a)])
 
 
+_AXIS_INDEX = {"X": 0, "Y": 1, "Z": 2}
+
+
+def _origin_shift(cols: dict[str, np.ndarray], r: int, r1: int, axis: str, n: int) -> np.ndarray:
+    """The shift s (n,) of the state origin between rows r and r1 (arm waypoints: the
+    setpoint_* columns in m; the position component moves by the setpoint change in mm)."""
+    s = np.zeros(n)
+    j = _AXIS_INDEX.get(axis)
+    key = f"setpoint_{j}"
+    if j is not None and key in cols:
+        s[0] = (cols[key][r1] - cols[key][r]) * 1000.0
+    return s
+
+
 def verify_run(run_dir: str | Path, *, max_lambda: int | None = None) -> VerifyReport:
     """Recompute every filter update and SDP solve of the run in ``run_dir``."""
     import json
@@ -187,7 +201,11 @@ def verify_run(run_dir: str | Path, *, max_lambda: int | None = None) -> VerifyR
                 r1 = rows[idx + 1]
                 y = _row_vec(cols, r1, "y", p)
                 V = _row_mats(cols, r1, "V", p, p)
-                xn, Pn = recompute_filter_update(xh, P, u, A, B, C, W, V, y)
+                shift = _origin_shift(cols, r, r1, name, n)
+                # rows after a setpoint change are in the new frame: undo it for the
+                # update, which happened in the old one, then apply it to the result
+                xn, Pn = recompute_filter_update(xh, P, u, A, B, C, W, V, y + C @ shift)
+                xn = xn - shift
                 xt = _row_vec(cols, r1, "xhat", n)
                 Pt = _row_mats(cols, r1, "P", n, n)
                 sc_x = max(float(np.sqrt(np.max(np.abs(np.diag(Pt))))), float(np.max(np.abs(xt))), 1e-12)

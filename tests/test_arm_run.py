@@ -75,3 +75,32 @@ def test_unreachable_setpoint_fails_before_the_run(tmp_path):
     far = sc.with_overrides(arm={**sc.arm, "setpoint_m": [3.0, 0.0, 0.5]})
     with pytest.raises(ConfigError):
         run(far, seed=0, steps=2, out=tmp_path / "far", figures=False)
+
+
+def test_waypoints_move_the_origin_and_keep_the_guarantee(tmp_path):
+    sc = load_scenario("arm-waypoints")
+    out = tmp_path / "wp"
+    run(sc, seed=1, steps=220, out=out, figures=False, progress=False)  # two switches
+    t = pq.read_table(out / "trajectory.parquet")
+    s = json.loads((out / "summary.json").read_text())
+    assert s["containment_rate"] == 1.0
+    axis = np.asarray(t.column("axis").to_pylist())
+    sp = t.column("setpoint_0").to_numpy()[axis == "X"]
+    k = t.column("k").to_numpy()[axis == "X"]
+    # waypoint 1 (+20 mm in X) takes effect at k = 100, waypoint 2 keeps X at +20 mm
+    assert np.all(sp[k < 100] == sp[0])
+    np.testing.assert_allclose(sp[k >= 100] - sp[0], 0.020, atol=1e-12)
+    # the true position in the new frame jumps by -20 mm at the switch, as does xhat
+    x = t.column("x_0").to_numpy()[axis == "X"]
+    xh = t.column("xhat_0").to_numpy()[axis == "X"]
+    assert x[100] - x[99] == pytest.approx(-20.0, abs=1.0)
+    assert abs((xh[100] - xh[99]) - (x[100] - x[99])) < 0.5
+    rep = verify_run(out, max_lambda=10)
+    assert rep.ok, rep.failures
+
+
+def test_unreachable_waypoint_fails_before_the_run():
+    sc = load_scenario("arm-waypoints")
+    bad = sc.with_overrides(arm={**sc.arm, "waypoints_mm": [[0.0, 0.0, 0.0], [2500.0, 0.0, 0.0]]})
+    with pytest.raises(ConfigError, match=r"waypoints_mm \(the one taking effect at k=200\).*unreachable"):
+        run(bad, seed=0, steps=2, figures=False)

@@ -244,6 +244,26 @@ class ArmPlant:
             raise ConfigError(str(exc)) from exc
         self.reset(np.zeros((3, 2)))
 
+    def check_reachable(self, target_m: ArrayLike, what: str) -> None:
+        """ConfigError unless the tool can reach ``target_m`` (3,) m with the home orientation
+        at a pose whose Jacobian is not singular. Overwrites the kinematic state: call it
+        before :meth:`reset`, as the run set-up does."""
+        target = np.asarray(target_m, dtype=float).reshape(3)
+        try:
+            q = self._solve_ik(target, self._q_setpoint, what)
+        except InputError as exc:
+            raise ConfigError(str(exc)) from exc
+        self.data.qpos[:] = q
+        mujoco.mj_kinematics(self.model, self.data)
+        mujoco.mj_comPos(self.model, self.data)
+        smin = self._sigma_min()
+        if smin < self.config.singular_threshold:
+            raise ConfigError(
+                f"{what}: expected a pose away from singularities (smallest Jacobian singular "
+                f"value >= {self.config.singular_threshold:g}), found {smin:.4g} at "
+                f"{np.round(target, 6).tolist()} m"
+            )
+
     # ------------------------------------------------------------------ kinematics helpers
     def _jac(self) -> Array:
         J = self._J

@@ -11,6 +11,10 @@ truncated-gaussian -> uniform in the ball (the tracker has no Gaussian model);
 ``[arm] tracker_error_model`` overrides. The arm's disturbance is its own dynamics: the
 runner's w is not applied. ``[arm] force_bound_N > 0`` adds a process force on the tool
 drawn uniformly in the ball of that radius (N), constant over each control period.
+``[arm] waypoints_mm`` (offsets from the setpoint) are visited in turn, each for
+``waypoint_period_s``: at a switch the axis states' origin moves (x -> x - [delta, 0]) and
+the runner shifts the estimates by the same amount; the table's ``setpoint_*`` columns
+(m) record the setpoint in force at each row.
 """
 
 from __future__ import annotations
@@ -22,7 +26,8 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from robq_sim.errors import ConfigError
+from robq_sim.checks import as_vector
+from robq_sim.errors import ConfigError, InputError
 from robq_sim.noise import NoiseModel
 from robq_sim.plants.arm import ArmConfig, ArmPlant
 from robq_sim.plants.base import Adversary, Measurement, Plant
@@ -40,6 +45,8 @@ ARM_KEYS = {
     "setpoint_m": "(3,) m, the Cartesian setpoint (default: the tool at the home pose)",
     "force_bound_N": "N, bound on an external process force on the tool (default 0)",
     "home_qpos": "(6,) rad, the home joint configuration",
+    "waypoints_mm": "list of (3,) mm offsets from the setpoint, visited in turn (default none)",
+    "waypoint_period_s": "s, time at each waypoint before the next (default 1.0)",
 }
 _NOISE_TO_TRACKER = {"uniform": "uniform", "boundary": "sphere", "adversarial": "worst",
                      "truncated-gaussian": "uniform"}
@@ -83,7 +90,11 @@ class ArmRunPlant(Plant):
             )
         self.tracker = LaserTracker(self.arm.tracker_position, model=model)
         self.axes = tuple(ax.name for ax in scenario.axes)
-        self._setpoint_mm = np.asarray(self.arm.setpoint, dtype=float) * 1000.0
+        self._base_setpoint = np.asarray(self.arm.setpoint, dtype=float).copy()  # m
+        self._setpoint_mm = self._base_setpoint * 1000.0
+        self._switches = self._waypoint_schedule(scenario)
+        for k_sw, target in self._switches.items():
+            self.arm.check_reachable(target, f"[arm].waypoints_mm (the one taking effect at k={k_sw})")
         self._force_rng = np.random.default_rng(np.random.SeedSequence([seed, 0xF0]))
         if self.config.force_bound > 0:
             fb = self.config.force_bound
@@ -94,6 +105,39 @@ class ArmRunPlant(Plant):
                 return fb * self._force_rng.random() ** (1.0 / 3.0) * d
 
             self.arm.set_external_force_sampler(sampler)
+
+    def _waypoint_schedule(self, scenario: Any) -> dict[int, Array]:
+        """{k: new setpoint (3,) m}: waypoint i takes effect at k = round((i + 1) T_w / dt)."""
+        arm = scenario.arm
+        wps = arm.get("waypoints_mm", [])
+        if not isinstance(wps, list):
+            raise ConfigError(f"[arm].waypoints_mm: expected a list of [dx, dy, dz] in mm, found {wps!r}")
+        period = arm.get("waypoint_period_s", 1.0)
+        if not isinstance(period, (int, float)) or not period > 0:
+            raise ConfigError(f"[arm].waypoint_period_s: expected a positive number of s, found {period!r}")
+        per = round(float(period) / scenario.dt)
+        if per < 1 or abs(per * scenario.dt - period) > 1e-9 * period:
+            raise ConfigError(
+                f"[arm].waypoint_period_s: expected a whole multiple of dt={scenario.dt:g} s, "
+                f"found {period!r}"
+            )
+        out: dict[int, Array] = {}
+        for i, wp in enumerate(wps):
+            try:
+                off = as_vector(f"[arm].waypoints_mm[{i}]", wp, 3)
+            except InputError as exc:
+                raise ConfigError(str(exc)) from exc
+            out[(i + 1) * per] = self._base_setpoint + off / 1000.0
+        return out
+
+    def frame_shift(self, k: int) -> list[Array] | None:
+        target = self._switches.get(k)
+        if target is None:
+            return None
+        delta_mm = (target - self.arm.setpoint) * 1000.0
+        self.arm.setpoint = target.copy()
+        self._setpoint_mm = target * 1000.0
+        return [np.array([delta_mm[j], 0.0]) for j in range(3)]
 
     @property
     def uses_disturbance(self) -> bool:
@@ -142,6 +186,7 @@ class ArmRunPlant(Plant):
             "saturated": bool(np.any(a.saturated)),   # any joint clipped in the last period
             "clip_count": int(a.clip_count),          # (joint, period) clips so far
             "tracker_r_mm": float(self.tracker.radius_mm(a.tool_position())),
+            "setpoint": np.asarray(a.setpoint, dtype=float).copy(),  # m, the current setpoint
         }
 
     def describe(self) -> dict[str, Any]:

@@ -51,6 +51,12 @@ class Plant(ABC):
     ) -> Measurement:
         """Readings y(k) and bounds V(k) per axis at the current state."""
 
+    def frame_shift(self, k: int) -> list[Array] | None:
+        """Per-axis shifts s (n,) of the state's origin taking effect at step k (a new
+        setpoint: x -> x - s), or None. The runner applies the same exact shift to the
+        estimate, so the filter's guarantee is untouched."""
+        return None
+
     @property
     def uses_disturbance(self) -> bool:
         """True when ``step`` applies the runner's drawn w (linear plants)."""
