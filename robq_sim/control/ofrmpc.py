@@ -85,7 +85,9 @@ def solver_options(solver: str, tol: float) -> dict[str, Any]:
 CERT_RTOL = 1e-6
 
 #: The coarse alpha grid of the quadratic-boundedness line search (open interval (0, 1)).
-DEFAULT_ALPHA_GRID: tuple[float, ...] = (0.02, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 0.98)
+#: Five points then 7 golden-section steps leave a bracket of 0.4 * 0.618^7 ~ 0.014 in
+#: alpha (the former 11-point grid + 6 steps left ~0.011) with 12 solves instead of 18.
+DEFAULT_ALPHA_GRID: tuple[float, ...] = (0.1, 0.3, 0.5, 0.7, 0.9)
 
 #: Floor on the scaled X (see KBMProblem.set_data): X >= eps s^2 I, s^2 = |xhat|^2 + tr P
 #: + tr W. Keeps X invertible (u = Y X^-1 xhat) without cutting the feasible set noticeably.
@@ -340,7 +342,7 @@ class OFRMPCController(Controller):
         solver: str = "clarabel",
         *,
         alpha_grid: Sequence[float] = DEFAULT_ALPHA_GRID,
-        golden_iters: int = 6,
+        golden_iters: int = 7,
         one_step_bound: bool = True,
     ) -> None:
         _solver_key(solver)
@@ -399,10 +401,13 @@ class OFRMPCController(Controller):
 
     def _alpha_search(self, prob: KBMProblem, k: int) -> KBMSolution:
         seen: dict[float, tuple[float, str]] = {}
+        kept: dict[float, KBMSolution] = {}  # the solution at each feasible alpha (no re-solve)
 
         def f(a: float) -> float:
             if a not in seen:
                 seen[a] = prob.solve_at(a)
+                if math.isfinite(seen[a][0]):
+                    kept[a] = prob.solution(a, seen[a][1], 0)
             return seen[a][0]
 
         grid = self.alpha_grid
@@ -427,13 +432,10 @@ class OFRMPCController(Controller):
             else:
                 lo, c = c, d
                 d = lo + _GOLDEN * (hi - lo)
-        best = min((a for a in seen if math.isfinite(seen[a][0])), key=lambda a: (seen[a][0], a))
-        gamma, status = prob.solve_at(best)  # re-solve so the variables hold the best alpha
-        if not math.isfinite(gamma):  # pragma: no cover - the same data solved before
-            raise SolverError(
-                f"{prob.solver}: re-solve at alpha={best} returned {status!r}", status=status
-            )
-        return prob.solution(best, status, len(seen) + 1)
+        best = min(kept, key=lambda a: (seen[a][0], a))
+        sol = kept[best]
+        return KBMSolution(gamma=sol.gamma, X=sol.X, Y=sol.Y, K=sol.K, mu=sol.mu, alpha=sol.alpha,
+                           status=sol.status, solves=len(seen), tol=sol.tol)
 
     def control(self, step: ControlStep) -> ControlResult:
         t0 = time.perf_counter()
