@@ -273,5 +273,7 @@ def format_table(results: dict) -> str:
                      f"real time (containment {100 * ar['containment_rate']:.0f}%)")
     cp = results.get("campaign")
     if cp:
-        lines.append(f"campaign throughput: {cp}")
+        lines.append(f"campaign of {cp['n_runs']} paper-example2 runs on {cp['workers']} Dask workers: "
+                     f"{cp['wall_s']:.1f} s wall (cluster start-up included), "
+                     f"{cp['runs_per_s']:.1f} runs/s, {cp['ok']} ok")
     return "\n".join(lines)

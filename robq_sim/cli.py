@@ -67,6 +67,9 @@ def build_parser() -> argparse.ArgumentParser:
     b = sub.add_parser("bench", help="measure per-step latencies, agreement, whole-run speed")
     b.add_argument("--json", type=Path, default=None, metavar="PATH", help="also write the figures as JSON")
     b.add_argument("--quick", action="store_true", help="fewer repetitions (a smoke run)")
+    b.add_argument("--campaign-runs", type=int, default=0, metavar="N",
+                   help="also time a Dask campaign of N paper-example2 runs (runs per second; "
+                   "the reference figure uses 10000, about 2-3 minutes)")
 
     s = sub.add_parser("scenarios", help="list the built-in scenarios")
     s.set_defaults(_dummy=True)
@@ -127,6 +130,10 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     from robq_sim.bench import format_table, run_benchmarks
 
     res = run_benchmarks(quick=args.quick)
+    if args.campaign_runs:
+        from robq_sim.campaign import campaign_throughput
+
+        res["campaign"] = campaign_throughput(args.campaign_runs)
     print(format_table(res))
     if args.json:
         from robq_sim.results import write_summary

@@ -104,3 +104,55 @@ def test_unreachable_waypoint_fails_before_the_run():
     bad = sc.with_overrides(arm={**sc.arm, "waypoints_mm": [[0.0, 0.0, 0.0], [2500.0, 0.0, 0.0]]})
     with pytest.raises(ConfigError, match=r"waypoints_mm \(the one taking effect at k=200\).*unreachable"):
         run(bad, seed=0, steps=2, figures=False)
+
+
+def test_divergence_stops_the_run_and_keeps_the_rows(tmp_path, monkeypatch):
+    """A diverging arm (here: NaN joint velocities injected at k = 5) raises
+    DivergenceError from the plant's own check; the rows up to it stay on disk."""
+    from robq_sim.errors import DivergenceError
+    from robq_sim.plants.arm import ArmPlant
+
+    orig = ArmPlant.step
+
+    def step(self, u_mm, force=None):
+        if self.k == 5:
+            self.data.qvel[:] = np.nan
+        return orig(self, u_mm, force)
+
+    monkeypatch.setattr(ArmPlant, "step", step)
+    out = tmp_path / "div"
+    with pytest.raises(DivergenceError):
+        run("arm", seed=0, steps=20, out=out, figures=False)
+    t = pq.read_table(out / "trajectory.parquet")
+    s = json.loads((out / "summary.json").read_text())
+    assert s["status"].startswith("error: DivergenceError")
+    ks = sorted(set(t.column("k").to_pylist()))
+    assert ks == list(range(6))  # rows 0..5 kept, row 5 with the control decided there
+    assert np.all(np.isfinite(t.column("x_0").to_numpy()))
+
+
+def _residual_max(table, sc):
+    axis = np.asarray(table.column("axis").to_pylist())
+    Winv = np.linalg.inv(sc.axes[0].W(0))
+    worst = 0.0
+    for ax in sc.axes:
+        sel = axis == ax.name
+        x = np.stack([table.column("x_0").to_numpy()[sel], table.column("x_1").to_numpy()[sel]], 1)
+        u = table.column("u_0").to_numpy()[sel][:-1]
+        d = x[1:] - x[:-1] @ ax.system.A.T - np.outer(u, ax.system.B[:, 0])
+        worst = max(worst, float(np.max(np.einsum("ij,jk,ik->i", d, Winv, d))))
+    return worst
+
+
+def test_bounded_process_force_within_W_keeps_the_guarantee():
+    """A process force on the tool of at most 2 N stays inside the paper's W on this arm
+    (measured max d'W^-1 d 0.69-0.78 over seeds 2, 3); 5 N already gives ~4.8, so larger
+    forces need a larger W (arm.toml says so)."""
+    sc = load_scenario("arm")
+    forced = sc.with_overrides(arm={**sc.arm, "force_bound_N": 2.0})
+    r = run(forced, seed=2, steps=100, figures=False)
+    assert r.summary["arm"]["config"]["force_bound"] == 2.0
+    assert _residual_max(r.table, sc) <= 1.0
+    assert r.summary["containment_rate"] == 1.0
+    free = run(sc, seed=2, steps=100, figures=False)
+    assert _residual_max(free.table, sc) < _residual_max(r.table, sc)  # the force is applied
