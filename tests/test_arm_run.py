@@ -40,19 +40,9 @@ def test_arm_residuals_lie_inside_W(arm_run):
     """d(k) = x(k+1) - A x(k) - B u(k) with the scenario's (ZOH) model: d'W^-1 d <= 1."""
     t = pq.read_table(arm_run / "trajectory.parquet")
     sc = load_scenario("arm")
-    axis = np.asarray(t.column("axis").to_pylist())
-    Winv = np.linalg.inv(sc.axes[0].W(0))
-    worst = 0.0
-    for ax in sc.axes:
-        sel = axis == ax.name
-        x = np.stack([t.column("x_0").to_numpy()[sel], t.column("x_1").to_numpy()[sel]], 1)
-        u = t.column("u_0").to_numpy()[sel][:-1]
-        d = x[1:] - x[:-1] @ ax.system.A.T - np.outer(u, ax.system.B[:, 0])
-        worst = max(worst, float(np.max(np.einsum("ij,jk,ik->i", d, Winv, d))))
-        # the scenario's model is the exact ZOH of x'' = a (u - x) - b x'
-        Ac = ax.continuous[0]
-        np.testing.assert_allclose(ax.system.A, expm(Ac * sc.dt), rtol=1e-10)
-    assert worst <= 1.0
+    for ax in sc.axes:  # the scenario's model is the exact ZOH of x'' = a (u - x) - b x'
+        np.testing.assert_allclose(ax.system.A, expm(ax.continuous[0] * sc.dt), rtol=1e-10)
+    assert _residual_max(t, sc) <= 1.0
 
 
 def test_arm_scenario_bad_keys_are_named():
