@@ -359,41 +359,27 @@ def fuse_measurement(
     return FusionResult(Ellipsoid.trusted(xh + K @ delta, Pn), q, b, beta_min)
 
 
-def _fuse_scalar(prior: Ellipsoid, C: Array, V: float, delta: float) -> FusionResult:
+def _fuse_scalar(prior: Ellipsoid, C: Array, V: float, delta: float, small: bool = True) -> FusionResult:
     """Closed form of the minimum-volume fusion for one scalar measurement (p = 1).
 
     With sigma = c P c'/V and e^2 = delta^2/V: beta(q) = 1 + q - e^2 q/(1 + q sigma),
     min beta = 1 - (|e| - 1)^2/sigma when |e| > 1 (at 1 + q sigma = |e|), else 1 at q = 0.
     The log-volume derivative has the sign of h(t) = (n-1) t^2 + (1 - sigma + e^2) t
     - (n+1) e^2 in t = 1 + q sigma: one positive root t*, so q = (t* - 1)/sigma if t* > 1.
+    ``small``: n = 2 in scalar arithmetic (:func:`_fuse_scalar_2`; the same formulas).
     """
     n = prior.n
     P, xh = prior.shape, prior.center
+    if n == 2 and small:
+        return _fuse_scalar_2(prior, C, V, delta)
     c = C[0]
     Pc = P @ c
     cPc = float(c @ Pc)
     sigma = max(cPc / V, 0.0)
-    e2 = delta * delta / V
-    ae = math.sqrt(e2)
-    if ae <= 1.0:
-        beta_min = 1.0
-    elif sigma <= 0.0:
-        beta_min = -math.inf
-    else:
-        beta_min = 1.0 - (ae - 1.0) ** 2 / sigma
-    if beta_min <= 0.0:
+    beta_min, q = _scalar_q(n, sigma, delta * delta / V)
+    if math.isnan(q):
         return FusionResult(prior, math.nan, math.nan, beta_min)
-    if sigma <= 0.0:
-        return FusionResult(prior, 0.0, 1.0, beta_min)
-    bq = 1.0 - sigma + e2
-    if n >= 2:
-        a2 = n - 1.0
-        t = (-bq + math.sqrt(bq * bq + 4.0 * a2 * (n + 1.0) * e2)) / (2.0 * a2)
-        q = (t - 1.0) / sigma
-    else:
-        q = (2.0 * e2 / bq - 1.0) / sigma if bq > 0.0 else math.inf
-    q = min(q, Q_CAP / sigma)
-    if not q > 0.0:
+    if q == 0.0:
         return FusionResult(prior, 0.0, 1.0, beta_min)
     S = cPc + V / q
     K = Pc / S
@@ -404,6 +390,63 @@ def _fuse_scalar(prior: Ellipsoid, C: Array, V: float, delta: float) -> FusionRe
     Pn = M @ P @ M.T + (V / q) * np.outer(K, K)
     Pn = beta * 0.5 * (Pn + Pn.T)
     return FusionResult(Ellipsoid.trusted(xh + K * delta, Pn), q, beta, beta_min)
+
+
+def _scalar_q(n: int, sigma: float, e2: float) -> tuple[float, float]:
+    """(beta_min, q) of the scalar-measurement fusion (see _fuse_scalar); q = nan when the
+    measurement is inconsistent (beta_min <= 0), 0 when it does not shrink the volume."""
+    ae = math.sqrt(e2)
+    if ae <= 1.0:
+        beta_min = 1.0
+    elif sigma <= 0.0:
+        beta_min = -math.inf
+    else:
+        beta_min = 1.0 - (ae - 1.0) ** 2 / sigma
+    if beta_min <= 0.0:
+        return beta_min, math.nan
+    if sigma <= 0.0:
+        return beta_min, 0.0
+    bq = 1.0 - sigma + e2
+    if n >= 2:
+        a2 = n - 1.0
+        t = (-bq + math.sqrt(bq * bq + 4.0 * a2 * (n + 1.0) * e2)) / (2.0 * a2)
+        q = (t - 1.0) / sigma
+    else:
+        q = (2.0 * e2 / bq - 1.0) / sigma if bq > 0.0 else math.inf
+    q = min(q, Q_CAP / sigma)
+    return beta_min, (q if q > 0.0 else 0.0)
+
+
+def _fuse_scalar_2(prior: Ellipsoid, C: Array, V: float, delta: float) -> FusionResult:
+    """_fuse_scalar for n = 2 in scalar arithmetic (same formulas, Joseph product form)."""
+    P, xh = prior.shape, prior.center
+    c0, c1 = float(C[0, 0]), float(C[0, 1])
+    p00, p01, p11 = float(P[0, 0]), float(0.5 * (P[0, 1] + P[1, 0])), float(P[1, 1])
+    pc0 = p00 * c0 + p01 * c1
+    pc1 = p01 * c0 + p11 * c1
+    cPc = c0 * pc0 + c1 * pc1
+    sigma = max(cPc / V, 0.0)
+    beta_min, q = _scalar_q(2, sigma, delta * delta / V)
+    if math.isnan(q):
+        return FusionResult(prior, math.nan, math.nan, beta_min)
+    if q == 0.0:
+        return FusionResult(prior, 0.0, 1.0, beta_min)
+    S = cPc + V / q
+    k0, k1 = pc0 / S, pc1 / S
+    beta = 1.0 + q - delta * delta / S
+    # M = I - K c'; Pn = M P M' + (V/q) K K'
+    m00, m01, m10, m11 = 1.0 - k0 * c0, -k0 * c1, -k1 * c0, 1.0 - k1 * c1
+    a00 = m00 * p00 + m01 * p01
+    a01 = m00 * p01 + m01 * p11
+    a10 = m10 * p00 + m11 * p01
+    a11 = m10 * p01 + m11 * p11
+    vq = V / q
+    n00 = a00 * m00 + a01 * m01 + vq * k0 * k0
+    n01 = 0.5 * ((a00 * m10 + a01 * m11) + (a10 * m00 + a11 * m01)) + vq * k0 * k1
+    n11 = a10 * m10 + a11 * m11 + vq * k1 * k1
+    Pn = np.array([[beta * n00, beta * n01], [beta * n01, beta * n11]])
+    center = np.array([float(xh[0]) + k0 * delta, float(xh[1]) + k1 * delta])
+    return FusionResult(Ellipsoid.trusted(center, Pn), q, beta, beta_min)
 
 
 def _fused_trace(P: Array, C: Array, V: Array, delta: Array, q: float, beta) -> float:

@@ -101,18 +101,33 @@ def recompute_filter_update(xhat, P, u, A, B, C, W, V, y) -> tuple[np.ndarray, n
 
 
 def recompute_lambda(xhat, P, W, A, B, Q, R) -> float:
-    """lambda of the SDP (17) from a fresh CVXPY model in the paper's variables."""
+    """lambda of the SDP (17) from a fresh CVXPY model in the paper's variables.
+
+    The paper's form (M1 = blkdiag(W^-1, 0), M2 = blkdiag(0, P^-1)) is tried first when W
+    and P are definite; when it is singular or ill-conditioned enough that the solver
+    does not report "optimal", the square-root form (w = L_W s, eta = L_P r) built here
+    is used, with Clarabel then SCS. NaN if no form is solved to optimality."""
+    def definite(M: np.ndarray) -> bool:
+        w = np.linalg.eigvalsh(M)
+        return bool(w[0] > 1e-9 * max(w[-1], 1e-300))
+
+    forms = (["paper"] if definite(W) and definite(P) else []) + ["sqrt"]
+    for form in forms:
+        for solver in ("CLARABEL", "SCS"):
+            lam, status = _lambda_sdp(xhat, P, W, A, B, Q, R, form, solver)
+            if status == "optimal":
+                return lam
+    return math.nan
+
+
+def _lambda_sdp(xhat, P, W, A, B, Q, R, form: str, solver: str) -> tuple[float, str]:
     n, m = A.shape[0], B.shape[1]
     G = np.hstack([np.eye(n), A])
     a = A @ xhat
     Bt = B.T @ Q @ B + R
     wB, UB = np.linalg.eigh(Bt)
     Bis = (UB / np.sqrt(wB)) @ UB.T
-    def definite(M: np.ndarray) -> bool:
-        w = np.linalg.eigvalsh(M)
-        return bool(w[0] > 1e-9 * max(w[-1], 1e-300))
-
-    if definite(W) and definite(P):
+    if form == "paper":
         Lr = np.eye(2 * n)
         M1 = np.zeros((2 * n, 2 * n))
         M1[:n, :n] = np.linalg.inv(W)
@@ -132,7 +147,10 @@ def recompute_lambda(xhat, P, W, A, B, Q, R) -> float:
     Gt = Gr.T @ Q @ Gr
     F = Bis @ D
     h = c - D.T @ np.linalg.solve(Bt, b)
-    scale = max(1.0, float(np.max(np.abs(Gt))), float(np.max(np.abs(h))) ** 2)
+    # divide the cost by s (an exact change of units: lambda and tau scale by 1/s, z by
+    # 1/sqrt(s), so F -> F/sqrt(s), h -> h/s, Gt -> Gt/s) to make the data O(1)
+    s = max(float(np.max(np.abs(Gt))), float(np.sqrt(h @ h)), 1e-300)
+    F, h, Gt = F / math.sqrt(s), h / s, Gt / s
     lam = cp.Variable()
     t1 = cp.Variable(nonneg=True)
     t2 = cp.Variable(nonneg=True)
@@ -140,13 +158,19 @@ def recompute_lambda(xhat, P, W, A, B, Q, R) -> float:
     Hm = F.T @ F - Gt
     Hm = 0.5 * (Hm + Hm.T)
     corner = cp.reshape(lam - t1 - t2, (1, 1), order="F")
-    LMI = cp.bmat([[np.eye(m), z, F], [z.T, corner, -h.reshape(-1, 1).T],
-                   [F.T, -h.reshape(-1, 1), t1 * M1 + t2 * M2 + Hm]])
-    prob = cp.Problem(cp.Minimize(lam / scale), [0.5 * (LMI + LMI.T) >> 0])
-    prob.solve(solver="CLARABEL", tol_gap_abs=1e-9, tol_gap_rel=1e-9, tol_feas=1e-9)
-    if prob.status not in ("optimal",):
-        prob.solve(solver="SCS", eps_abs=1e-10, eps_rel=1e-10, max_iters=100000)
-    return float(lam.value)
+    hc = h.reshape(-1, 1)
+    LMI = cp.bmat([[np.eye(m), z, F], [z.T, corner, -hc.T], [F.T, -hc, t1 * M1 + t2 * M2 + Hm]])
+    prob = cp.Problem(cp.Minimize(lam), [0.5 * (LMI + LMI.T) >> 0])
+    try:
+        if solver == "CLARABEL":
+            prob.solve(solver="CLARABEL", tol_gap_abs=1e-10, tol_gap_rel=1e-10, tol_feas=1e-10)
+        else:
+            prob.solve(solver="SCS", eps_abs=1e-10, eps_rel=1e-10, max_iters=200000)
+    except cp.SolverError:
+        return math.nan, "error"
+    if prob.status != "optimal" or lam.value is None:
+        return math.nan, str(prob.status)
+    return float(lam.value) * s, "optimal"
 
 
 def _row_mats(cols: dict[str, np.ndarray], r: int, key: str, a: int, b: int) -> np.ndarray:
@@ -219,6 +243,10 @@ def verify_run(run_dir: str | Path, *, max_lambda: int | None = None) -> VerifyR
             lam_t = cols["lambda"][r]
             if robust and np.isfinite(lam_t) and (max_lambda is None or rep.lambda_checked < max_lambda):
                 lam = recompute_lambda(xh, P, W, A, B, Q, R)
+                if not math.isfinite(lam):
+                    rep.failures.append(f"axis {name} k={int(cols['k'][r])}: lambda could not be "
+                                        f"recomputed (no independent SDP solved to optimality)")
+                    continue
                 e = abs(lam - lam_t) / max(abs(lam), 1e-12)
                 rep.lambda_checked += 1
                 rep.worst_lambda_rel = max(rep.worst_lambda_rel, e)

@@ -1,6 +1,8 @@
 """The filter's closed forms agree with its generic path, and whole runs agree between the
 fast and CVXPY backends of the robust controller."""
 
+import math
+
 import numpy as np
 import pytest
 from hypothesis import given, settings
@@ -46,6 +48,28 @@ def test_scalar_fusion_closed_form_matches_the_generic_search(seed, n):
     np.testing.assert_allclose(closed.ellipsoid.shape, generic.ellipsoid.shape, rtol=1e-6, atol=1e-9 * scale)
     np.testing.assert_allclose(closed.ellipsoid.center, generic.ellipsoid.center,
                                rtol=1e-6, atol=1e-7 * np.sqrt(scale))
+
+
+@settings(max_examples=200, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1))
+def test_2x2_scalar_arithmetic_fusion_matches_the_numpy_form(seed):
+    from robq_sim.ellipsoid import _fuse_scalar
+
+    rng = np.random.default_rng(seed)
+    prior = Ellipsoid(rng.standard_normal(2), spd(rng, 2, 10 ** rng.uniform(-3, 3)))
+    C = rng.standard_normal((1, 2))
+    V = 10 ** rng.uniform(-4, 0)
+    delta = float(np.sqrt(V) * rng.uniform(-1.5, 1.5) + rng.standard_normal() * 0.1)
+    a = _fuse_scalar(prior, C, V, delta, small=True)
+    b = _fuse_scalar(prior, C, V, delta, small=False)
+    assert a.q == pytest.approx(b.q, rel=1e-12, nan_ok=True)
+    assert a.beta_min == pytest.approx(b.beta_min, rel=1e-12)
+    if math.isfinite(b.q) and b.q > 0:
+        scale = np.max(np.abs(b.ellipsoid.shape))
+        # same formulas, different summation order: round-off only (1e-12 of the scale)
+        np.testing.assert_allclose(a.ellipsoid.shape, b.ellipsoid.shape, rtol=1e-10, atol=1e-12 * scale)
+        np.testing.assert_allclose(a.ellipsoid.center, b.ellipsoid.center, rtol=1e-10,
+                                   atol=1e-12 * np.sqrt(scale))
 
 
 @pytest.mark.parametrize("scenario", ["paper-example1", "paper-example2"])

@@ -66,6 +66,21 @@ def _volume_parameter_2x2(X: Array, W: Array) -> float:
     g2 = max(det / g1, 0.0) if g1 > 0.0 else 0.0
     if g1 <= 0.0:
         return math.nan
+    # For n = 2 the stationarity condition sum 1/(g_i + p) = 2/(p(p + 1)) is the cubic
+    # f(p) = 2p^3 + s p^2 - s p - 2 g = 0 (s = g1 + g2, g = g1 g2), convex for p > 0,
+    # with its one positive root in [sqrt(g2), sqrt(g1)] where f(sqrt(g1)) >= 0: Newton
+    # from sqrt(g1) decreases monotonically to the root.
+    sg, pg = g1 + g2, g1 * g2
+    p = math.sqrt(g1)
+    for _ in range(60):
+        f = ((2.0 * p + sg) * p - sg) * p - 2.0 * pg
+        df = (6.0 * p + 2.0 * sg) * p - sg
+        if not df > 0.0:
+            return _volume_root([g2, g1], 2)
+        step = f / df
+        p -= step
+        if abs(step) <= 4e-16 * p:
+            return p
     return _volume_root([g2, g1], 2)
 
 
