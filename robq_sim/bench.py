@@ -127,7 +127,8 @@ def _agreement(count: int, seed: int) -> dict[str, Any]:
     """Fast vs oracle (Clarabel at tol 1e-11) on random instances; the oracle is solved on
     the (Q, R)-normalised instance (lambda ~ 1, see tests/test_fast.py for why)."""
     rng = np.random.default_rng(seed)
-    worst_lam = worst_u = worst_gap = 0.0
+    worst_lam = worst_u = worst_gap = worst_u_scs = 0.0
+    scs_failed = 0
     not_optimal = 0
     oracle_failed = 0
     for _ in range(count):
@@ -151,8 +152,17 @@ def _agreement(count: int, seed: int) -> dict[str, Any]:
         un = float(np.linalg.norm(u_o)) + np.linalg.norm(d0.Bt_isqrt, 2) * math.sqrt(sol.lam)
         if un > 0:
             worst_u = max(worst_u, float(np.linalg.norm(sol.u - u_o)) / un)
+            # Clarabel's z is only accurate to about the square root of its gap; SCS at
+            # eps 1e-9 is the sharper oracle for u
+            try:
+                _, _, z_s, _ = solve_theorem1_cvxpy(ds, "scs")
+                u_s = ds.control_from_z(z_s)
+                worst_u_scs = max(worst_u_scs, float(np.linalg.norm(sol.u - u_s)) / un)
+            except Exception:  # counted, not fatal
+                scs_failed += 1
         worst_gap = max(worst_gap, sol.gap / max(sol.lam, 1e-300))
     return {"count": count, "worst_lam_rel": worst_lam, "worst_u_rel": worst_u,
+            "worst_u_rel_scs": worst_u_scs, "scs_failed": scs_failed,
             "worst_certified_gap_rel": worst_gap, "fast_not_optimal": not_optimal,
             "oracle_failed": oracle_failed}
 
@@ -256,8 +266,10 @@ def format_table(results: dict) -> str:
                  f"{results['speedup_fast_vs_param_clarabel']:.0f}x")
     ag = results["agreement"]
     lines.append(f"agreement over {ag['count']} random instances: worst |dlambda|/lambda = "
-                 f"{ag['worst_lam_rel']:.2e}, worst |du|/|u| = {ag['worst_u_rel']:.2e}, "
-                 f"worst certified gap = {ag['worst_certified_gap_rel']:.2e}")
+                 f"{ag['worst_lam_rel']:.2e} (Clarabel); worst |du|/scale(u) = "
+                 f"{ag['worst_u_rel']:.2e} vs Clarabel, {ag['worst_u_rel_scs']:.2e} vs SCS "
+                 f"({ag['scs_failed']} SCS failures); worst certified gap = "
+                 f"{ag['worst_certified_gap_rel']:.2e}")
     lines.append(f"  fast not certified: {ag['fast_not_optimal']}, oracle failed: "
                  f"{ag['oracle_failed']}, fallbacks in the Example-2 run: "
                  f"{results['meta']['fast_fallbacks']}")
