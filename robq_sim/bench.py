@@ -9,6 +9,7 @@ fast robust controller.
 from __future__ import annotations
 
 import math
+import warnings
 import platform
 import time
 from collections.abc import Callable
@@ -155,7 +156,9 @@ def _agreement(count: int, seed: int) -> dict[str, Any]:
             # Clarabel's z is only accurate to about the square root of its gap; SCS at
             # eps 1e-9 is the sharper oracle for u
             try:
-                _, _, z_s, _ = solve_theorem1_cvxpy(ds, "scs")
+                with warnings.catch_warnings():  # an inaccurate SCS solve raises; counted
+                    warnings.simplefilter("ignore", UserWarning)
+                    _, _, z_s, _ = solve_theorem1_cvxpy(ds, "scs")
                 u_s = ds.control_from_z(z_s)
                 worst_u_scs = max(worst_u_scs, float(np.linalg.norm(sol.u - u_s)) / un)
             except Exception:  # counted, not fatal
