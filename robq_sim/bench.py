@@ -9,9 +9,9 @@ fast robust controller.
 from __future__ import annotations
 
 import math
-import warnings
 import platform
 import time
+import warnings
 from collections.abc import Callable
 from typing import Any
 
