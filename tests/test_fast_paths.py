@@ -100,3 +100,20 @@ def test_fast_and_cvxpy_backends_give_the_same_table(scenario):
     for col in ("lambda", "u_0", "x_0", "x_1", "xhat_0", "xhat_1", "P_0_0", "P_1_1"):
         va, vb = a.column(col).to_numpy()[:-1], b.column(col).to_numpy()[:-1]
         assert np.max(np.abs(va - vb)) <= 1e-4 * np.max(np.abs(vb)), col
+
+
+@pytest.mark.parametrize("scenario", ["paper-example1", "paper-example2"])
+def test_fast_and_cvxpy_scs_closed_loop_tables_agree_tightly(scenario):
+    """With SCS at eps 1e-9 as the CVXPY solver the closed-loop tables agree to the issue's
+    tolerances everywhere (measured ~1e-9): lambda 1e-7 and u 1e-6 relative, and the
+    states, estimates and sets to 1e-6 of their scale."""
+    a = run(scenario, seed=7, backend="fast", figures=False).table
+    b = run(scenario, seed=7, backend="cvxpy", solver="scs", figures=False).table
+    np.testing.assert_allclose(a.column("lambda").to_numpy()[:-1], b.column("lambda").to_numpy()[:-1],
+                               rtol=1e-7)
+    np.testing.assert_allclose(a.column("u_0").to_numpy()[:-1], b.column("u_0").to_numpy()[:-1],
+                               rtol=1e-6, atol=1e-9 * np.max(np.abs(b.column("u_0").to_numpy()[:-1])))
+    for col in ("x_0", "x_1", "xhat_0", "xhat_1", "P_0_0", "P_0_1", "P_1_1", "cost_bound"):
+        va, vb = a.column(col).to_numpy(), b.column(col).to_numpy()
+        ok = np.isfinite(vb)
+        assert np.max(np.abs(va[ok] - vb[ok])) <= 1e-6 * np.max(np.abs(vb[ok])), col
