@@ -13,6 +13,7 @@ issue's acceptance figures; the scalar minimisations reach ~1e-8 in p and q).
 from __future__ import annotations
 
 import math
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -162,10 +163,12 @@ def _lambda_sdp(xhat, P, W, A, B, Q, R, form: str, solver: str) -> tuple[float, 
     LMI = cp.bmat([[np.eye(m), z, F], [z.T, corner, -hc.T], [F.T, -hc, t1 * M1 + t2 * M2 + Hm]])
     prob = cp.Problem(cp.Minimize(lam), [0.5 * (LMI + LMI.T) >> 0])
     try:
-        if solver == "CLARABEL":
-            prob.solve(solver="CLARABEL", tol_gap_abs=1e-10, tol_gap_rel=1e-10, tol_feas=1e-10)
-        else:
-            prob.solve(solver="SCS", eps_abs=1e-10, eps_rel=1e-10, max_iters=200000)
+        with warnings.catch_warnings():  # "inaccurate" is read from the status below
+            warnings.simplefilter("ignore", UserWarning)
+            if solver == "CLARABEL":
+                prob.solve(solver="CLARABEL", tol_gap_abs=1e-10, tol_gap_rel=1e-10, tol_feas=1e-10)
+            else:
+                prob.solve(solver="SCS", eps_abs=1e-10, eps_rel=1e-10, max_iters=200000)
     except cp.SolverError:
         return math.nan, "error"
     if prob.status != "optimal" or lam.value is None:
