@@ -69,12 +69,15 @@ class ControlResult:
     fallback: bool = False
 
     def __post_init__(self) -> None:
-        u = np.asarray(self.u, dtype=float)
+        u = self.u
+        if type(u) is not np.ndarray or u.dtype != np.float64:
+            u = np.asarray(u, dtype=float)
+            object.__setattr__(self, "u", u)
         if u.ndim != 1:
             raise InputError(f"ControlResult.u: expected (m,), found {u.shape}")
-        if not np.all(np.isfinite(u)):
+        # math.isfinite over a short list is ~10x cheaper than np.isfinite for m <= 3
+        if not all(map(math.isfinite, u.tolist())):
             raise InputError(f"ControlResult.u: expected finite values, found {u}")
-        object.__setattr__(self, "u", u)
 
 
 class Controller(ABC):

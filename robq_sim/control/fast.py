@@ -634,8 +634,8 @@ class FastRobustController(Controller):
         try:
             sol = solve_step_fast(step, tol=self.tol, max_iter=self.max_iter, warm=self._last)
             self._last = sol
-            why = f"status {sol.status!r}, certified gap {sol.gap:.3g}, lambda {sol.lam:.6g}"
             ok = sol.status == "optimal"
+            why = "" if ok else f"status {sol.status!r}, certified gap {sol.gap:.3g}, lambda {sol.lam:.6g}"
         except (ArithmeticError, ValueError, np.linalg.LinAlgError) as exc:
             ok, why = False, f"{type(exc).__name__}: {exc}"
         if ok:
