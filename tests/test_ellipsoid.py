@@ -140,3 +140,30 @@ def test_seeded_sampling_is_deterministic():
     a = e.sample(np.random.default_rng(5), 10)
     b = e.sample(np.random.default_rng(5), 10)
     np.testing.assert_array_equal(a, b)
+
+
+@settings(max_examples=30, deadline=None)
+@given(seed=seeds, n=st.integers(min_value=2, max_value=3))
+def test_trace_criterion_fusion_contains_and_is_a_local_trace_minimum(seed, n):
+    rng = np.random.default_rng(seed)
+    prior = Ellipsoid(np.zeros(n), random_spd(rng, n, 10 ** rng.uniform(0, 2)))
+    C = rng.standard_normal((1, n))
+    V = np.array([[10 ** rng.uniform(-2, 0)]])
+    x_true = prior.sample(rng, 1)[0]
+    y = C @ x_true + math.sqrt(V[0, 0]) * rng.uniform(-1, 1, 1)
+    res = fuse_measurement(prior, C, V, y, criterion="trace")
+    assert res.ellipsoid.contains(x_true, rtol=1e-8)
+    if res.q == 0.0:
+        return
+
+    def trace_at(q):
+        S = C @ prior.shape @ C.T + V / q
+        K = prior.shape @ C.T @ np.linalg.inv(S)
+        d = y - C @ prior.center
+        beta = 1 + q - float(d @ np.linalg.solve(S, d))
+        return beta * np.trace(prior.shape - K @ S @ K.T)
+
+    t0 = trace_at(res.q)
+    for f in (0.98, 1.02):
+        # the q search uses a central difference of the trace: 1e-7 relative slack
+        assert t0 <= trace_at(res.q * f) * (1 + 1e-7)

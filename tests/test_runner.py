@@ -211,3 +211,34 @@ def test_euler_and_zoh_discretisations():
     z = parse_scenario(d).axes[0].system
     from scipy.linalg import expm
     np.testing.assert_allclose(z.A, expm(np.array([[0.0, 1.0], [-1172.5, -46.2]]) * 0.01), rtol=1e-10)
+
+
+def test_inconsistent_measurements_are_skipped_and_recorded_when_asked():
+    doc = _minimal_doc()
+    doc["steps"] = 10
+    doc["filter"] = {"on_inconsistent": "skip"}
+    sc = parse_scenario(doc)
+    import robq_sim.plants.linear as lin
+    import robq_sim.runner as runner_mod
+
+    class KickedPlant(lin.LinearPlant):
+        def step(self, us, ws):
+            super().step(us, ws)
+            if self._k == 4:  # an unmodelled kick of 50 mm, far outside W
+                self._x[0] = self._x[0] + np.array([50.0, 0.0])
+            self._k += 1
+
+    def build(sc_, noise, seed):
+        p = KickedPlant(sc_.axes, noise)
+        p._k = 0
+        return p
+
+    orig = runner_mod.build_plant
+    runner_mod.build_plant = build
+    try:
+        r = run(sc, seed=0, controller="ce", figures=False)
+    finally:
+        runner_mod.build_plant = orig
+    events = r.summary["filter_events"]
+    assert events and events[0]["k"] == 5 and events[0]["event"] == "skipped"
+    assert r.table.num_rows == 11  # the run went on
