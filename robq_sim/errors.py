@@ -13,6 +13,7 @@ __all__ = [
     "RobqError",
     "ShapeError",
     "SolverError",
+    "ViewerError",
 ]
 
 
@@ -66,3 +67,7 @@ class SolverError(RobqError):
 
 class DivergenceError(RobqError):
     """A simulation diverged (NaN state, physics warnings); the rows so far are kept."""
+
+
+class ViewerError(RobqError):
+    """A Rerun viewer could not be spawned or reached (the run's files are unaffected)."""

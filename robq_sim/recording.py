@@ -63,7 +63,7 @@ import rerun as rr
 import rerun.blueprint as rrb
 from numpy.typing import NDArray
 
-from robq_sim.errors import InputError
+from robq_sim.errors import InputError, ViewerError
 
 __all__ = [
     "APPLICATION_ID",
@@ -632,6 +632,14 @@ def record_run(
         raise InputError(f"ellipse_points: expected a whole number >= 8, found {ellipse_points!r}")
     plant = summary.get("plant", "linear")
     axes = _parse_axes(table, summary)
+    if path is not None and (spawn or connect is not None):
+        # the file first, on its own stream: an unreachable viewer must not cost it
+        record_run(table, summary, path=path, feasible_set_scale=feasible_set_scale,
+                   trail_steps=trail_steps, ellipse_points=ellipse_points)
+        record_run(table, summary, spawn=spawn, connect=connect,
+                   feasible_set_scale=feasible_set_scale, trail_steps=trail_steps,
+                   ellipse_points=ellipse_points)
+        return Path(path)
 
     rec = rr.RecordingStream(APPLICATION_ID, recording_id=None)
     sinks: list[Any] = []
@@ -641,7 +649,11 @@ def record_run(
         sinks.append(rr.FileSink(str(out)))
     if spawn:
         port = 9876
-        rec.spawn(port=port, connect=False)
+        try:
+            rec.spawn(port=port, connect=False)
+        except (RuntimeError, OSError) as exc:
+            raise ViewerError(f"--rerun-spawn: could not start a Rerun viewer ({exc}); "
+                              f"expected the `rerun` viewer and a display") from exc
         sinks.append(rr.GrpcSink(f"rerun+http://127.0.0.1:{port}/proxy"))
     if connect is not None:
         url = connect if "://" in connect else f"rerun+http://{connect}/proxy"
@@ -659,7 +671,12 @@ def record_run(
         bp = build_blueprint([a.name for a in axes], plant=plant, n=axes[0].n,
                              eye=extra.get("eye"))
         rec.send_blueprint(bp, make_active=True, make_default=True)
-        rec.flush()
+        try:
+            rec.flush()
+        except RuntimeError as exc:
+            where = connect if connect is not None else "the spawned viewer"
+            raise ViewerError(f"Rerun viewer at {where}: expected a viewer listening, found none "
+                              f"({exc})") from exc
     finally:
         rec.disconnect()
     return out

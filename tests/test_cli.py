@@ -38,3 +38,20 @@ def test_help_lists_commands(capsys):
     text = capsys.readouterr().out
     for cmd in ("run", "verify", "bench", "validate-decoupling", "view", "campaign", "report"):
         assert cmd in text
+
+
+def test_unreachable_viewer_is_a_named_error_and_keeps_the_file(tmp_path, capsys):
+    """No viewer listens on this loopback port: exit 2 naming it, the .rrd and the run's
+    files are written anyway (the gRPC client gives up after ~6 s)."""
+    import socket
+
+    with socket.socket() as s:  # a free loopback port, closed again: nobody listens
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    out = tmp_path / "ex1"
+    rrd = tmp_path / "ex1.rrd"
+    code = main(["run", "paper-example1", "--out", str(out), "--no-figures", "--rerun", str(rrd),
+                 "--rerun-connect", f"127.0.0.1:{port}"])
+    assert code == 2
+    assert f"Rerun viewer at 127.0.0.1:{port}" in capsys.readouterr().err
+    assert rrd.stat().st_size > 0 and (out / "trajectory.parquet").exists()
