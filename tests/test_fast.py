@@ -266,7 +266,7 @@ def test_fallback_on_bad_certificate(monkeypatch) -> None:
     good = fast.solve_step_fast(step)
 
     def broken(*args, **kwargs):
-        return FastSolution(**{**good.__dict__, "status": "inaccurate", "gap": 1.0})
+        return good._replace(status="inaccurate", gap=1.0)
 
     monkeypatch.setattr(fast, "solve_step_fast", broken)
     res = fast.FastRobustController().control(step)

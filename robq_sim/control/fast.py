@@ -27,7 +27,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 from numpy.typing import NDArray
@@ -56,8 +56,7 @@ DEFAULT_MAX_ITER = 200
 FEAS_TOL = 1e-12
 
 
-@dataclass(frozen=True)
-class FastSolution:
+class FastSolution(NamedTuple):
     """A certified solve of Theorem 1.
 
     lam the optimal lambda (bound on the reduced cost J~); tau (2,) the multipliers; z (m,)
@@ -119,7 +118,17 @@ class _Kernel22:
 
     def lmax(self, t1, t2):
         """(lambda_max(S), alpha = v'A1 v / lambda_max)."""
-        a11, a12, a22, b11, b12, b22 = self._S(t1, t2)
+        # S(tau) = A1/tau1 + A2/tau2, inlined (this is the hot loop)
+        if self.p1:
+            i1 = 1.0 / t1
+            a11, a12, a22 = self.w11 * i1, self.w12 * i1, self.w22 * i1
+        else:
+            a11 = a12 = a22 = 0.0
+        if self.p2:
+            i2 = 1.0 / t2
+            b11, b12, b22 = self.x11 * i2, self.x12 * i2, self.x22 * i2
+        else:
+            b11 = b12 = b22 = 0.0
         s11, s12, s22 = a11 + b11, a12 + b12, a22 + b22
         hd = 0.5 * (s11 - s22)
         d = math.hypot(hd, s12)
@@ -137,13 +146,33 @@ class _Kernel22:
 
     def feasible(self, t1, t2):
         """lambda_max(S) <= 1 + FEAS_TOL, via trace and determinant of (1 + FEAS_TOL) I - S."""
-        a11, a12, a22, b11, b12, b22 = self._S(t1, t2)
+        # S(tau) = A1/tau1 + A2/tau2, inlined (this is the hot loop)
+        if self.p1:
+            i1 = 1.0 / t1
+            a11, a12, a22 = self.w11 * i1, self.w12 * i1, self.w22 * i1
+        else:
+            a11 = a12 = a22 = 0.0
+        if self.p2:
+            i2 = 1.0 / t2
+            b11, b12, b22 = self.x11 * i2, self.x12 * i2, self.x22 * i2
+        else:
+            b11 = b12 = b22 = 0.0
         c = 1.0 + FEAS_TOL
         d11, d22, s12 = c - a11 - b11, c - a22 - b22, a12 + b12
         return d11 >= 0.0 and d22 >= 0.0 and d11 * d22 - s12 * s12 >= 0.0
 
     def _solve_y(self, t1, t2):
-        a11, a12, a22, b11, b12, b22 = self._S(t1, t2)
+        # S(tau) = A1/tau1 + A2/tau2, inlined (this is the hot loop)
+        if self.p1:
+            i1 = 1.0 / t1
+            a11, a12, a22 = self.w11 * i1, self.w12 * i1, self.w22 * i1
+        else:
+            a11 = a12 = a22 = 0.0
+        if self.p2:
+            i2 = 1.0 / t2
+            b11, b12, b22 = self.x11 * i2, self.x12 * i2, self.x22 * i2
+        else:
+            b11 = b12 = b22 = 0.0
         s11, s12, s22 = a11 + b11, a12 + b12, a22 + b22
         q11, q12, q22 = self.q11, self.q12, self.q22
         m11 = 1.0 - (q11 * s11 + q12 * s12)
@@ -182,6 +211,49 @@ class _Kernel22:
         h22 = t2 + yb + 2.0 * (G11 * r1 * r1 + 2.0 * G12 * r1 * r2 + G22 * r2 * r2)
         h12 = 2.0 * (G11 * p1 * r1 + G12 * (p1 * r2 + p2 * r1) + G22 * p2 * r2)
         return f, g1, g2, h11, h12, h22
+
+    def hess_feasible(self, t1, t2):
+        """``hess(t1, t2)`` if ``feasible(t1, t2)``, else None: one evaluation of S for both
+        (the line search's inner step)."""
+        if self.p1:
+            i1 = 1.0 / t1
+            a11, a12, a22 = self.w11 * i1, self.w12 * i1, self.w22 * i1
+        else:
+            a11 = a12 = a22 = 0.0
+        if self.p2:
+            i2 = 1.0 / t2
+            b11, b12, b22 = self.x11 * i2, self.x12 * i2, self.x22 * i2
+        else:
+            b11 = b12 = b22 = 0.0
+        s11, s12, s22 = a11 + b11, a12 + b12, a22 + b22
+        c = 1.0 + FEAS_TOL
+        d11, d22 = c - s11, c - s22
+        if not (d11 >= 0.0 and d22 >= 0.0 and d11 * d22 - s12 * s12 >= 0.0):
+            return None
+        q11, q12, q22 = self.q11, self.q12, self.q22
+        m11 = 1.0 - (q11 * s11 + q12 * s12)
+        m12 = -(q11 * s12 + q12 * s22)
+        m21 = -(q12 * s11 + q22 * s12)
+        m22 = 1.0 - (q12 * s12 + q22 * s22)
+        det = m11 * m22 - m12 * m21
+        if not det > 0.0:
+            raise _Fail("domain")
+        g1, g2 = self.g1, self.g2
+        y1 = (m22 * g1 - m12 * g2) / det
+        y2 = (m11 * g2 - m21 * g1) / det
+        term = g1 * (s11 * y1 + s12 * y2) + g2 * (s12 * y1 + s22 * y2)
+        ya = a11 * y1 * y1 + 2.0 * a12 * y1 * y2 + a22 * y2 * y2
+        yb = b11 * y1 * y1 + 2.0 * b12 * y1 * y2 + b22 * y2 * y2
+        f, gr1, gr2 = t1 + t2 + term, t1 - ya, t2 - yb
+        G11 = (m22 * q11 - m12 * q12) / det
+        G12 = 0.5 * ((m22 * q12 - m12 * q22) + (m11 * q12 - m21 * q11)) / det
+        G22 = (m11 * q22 - m21 * q12) / det
+        p1, p2 = a11 * y1 + a12 * y2, a12 * y1 + a22 * y2
+        r1, r2 = b11 * y1 + b12 * y2, b12 * y1 + b22 * y2
+        h11 = t1 + ya + 2.0 * (G11 * p1 * p1 + 2.0 * G12 * p1 * p2 + G22 * p2 * p2)
+        h22 = t2 + yb + 2.0 * (G11 * r1 * r1 + 2.0 * G12 * r1 * r2 + G22 * r2 * r2)
+        h12 = 2.0 * (G11 * p1 * r1 + G12 * (p1 * r2 + p2 * r1) + G22 * p2 * r2)
+        return f, gr1, gr2, h11, h12, h22
 
     def usy(self, t1, t2):
         """U' S y (the z numerator)."""
@@ -242,6 +314,10 @@ class _KernelN:
         f = t1 * self.p1 + t2 * self.p2 + float(self.h @ y)
         y1, y2 = y[:n1], y[n1:]
         return f, t1 - t1 * float(y1 @ y1), t2 - t2 * float(y2 @ y2)
+
+    def hess_feasible(self, t1, t2):
+        """``hess(t1, t2)`` if ``feasible(t1, t2)``, else None."""
+        return self.hess(t1, t2) if self.feasible(t1, t2) else None
 
     def hess(self, t1, t2):
         L, y = self._solve_y(t1, t2)
@@ -322,8 +398,8 @@ def _newton_2d(ker, t1, t2, cnt, stop_at_boundary=False):
         for _ in range(60):
             n1, n2 = th1 + a * d1, th2 + a * d2
             x1, x2 = math.exp(n1), math.exp(n2)
-            if ker.feasible(x1, x2):
-                H = ker.hess(x1, x2)
+            H = ker.hess_feasible(x1, x2)
+            if H is not None:
                 fn = H[0]
                 if fn <= f - 1e-4 * a * dec or (dec <= 1e-14 * abs(f) and fn <= f + 1e-14 * abs(f)):
                     break
