@@ -385,7 +385,9 @@ def _newton_2d(ker, t1, t2, cnt, stop_at_boundary=False):
     e1, e2 = t1, t2
     blocked = False
     while True:
-        cnt.tick()
+        cnt.n += 1  # cnt.tick(), inlined in the hot loop
+        if cnt.n > cnt.cap:
+            raise _Fail("max_iter", cnt.n - 1)
         det = h11 * h22 - h12 * h12
         if not det > 0.0:
             raise _Fail("hessian")
@@ -606,6 +608,10 @@ def _sqrt22(a, b, c):
     return (a + s) / t, b / t, (c + s) / t
 
 
+#: Q^{1/2} by the exact entries of Q (floats); bounded, cleared when it grows past 64.
+_SQRT_CACHE: dict[tuple[float, float, float], tuple[float, float, float]] = {}
+
+
 def _congr(h, M):
     """h M h for symmetric 2x2 given as (m11, m12, m22) triples."""
     h11, h12, h22 = h
@@ -624,7 +630,12 @@ def _solve_22(step: ControlStep, tol: float, max_iter: int, warm=None) -> FastSo
     (Q11, Q12), (_, Q22) = step.Q.tolist()
     R = step.R.item()
     x1, x2 = step.xhat.tolist()
-    h = _sqrt22(Q11, Q12, Q22)
+    qkey = (Q11, Q12, Q22)
+    h = _SQRT_CACHE.get(qkey)
+    if h is None:  # Q is constant in a run: its square root is computed once
+        if len(_SQRT_CACHE) > 64:
+            _SQRT_CACHE.clear()
+        h = _SQRT_CACHE[qkey] = _sqrt22(Q11, Q12, Q22)
     # A P A'
     r11, r12 = A11 * P11 + A12 * P12, A11 * P12 + A12 * P22
     r21, r22 = A21 * P11 + A22 * P12, A21 * P12 + A22 * P22
