@@ -105,17 +105,6 @@ class _Kernel22:
         self.p1 = self.w11 != 0.0 or self.w12 != 0.0 or self.w22 != 0.0
         self.p2 = self.x11 != 0.0 or self.x12 != 0.0 or self.x22 != 0.0
 
-    def _S(self, t1, t2):
-        if self.p1:
-            a11, a12, a22 = self.w11 / t1, self.w12 / t1, self.w22 / t1
-        else:
-            a11 = a12 = a22 = 0.0
-        if self.p2:
-            b11, b12, b22 = self.x11 / t2, self.x12 / t2, self.x22 / t2
-        else:
-            b11 = b12 = b22 = 0.0
-        return a11, a12, a22, b11, b12, b22
-
     def lmax(self, t1, t2):
         """(lambda_max(S), alpha = v'A1 v / lambda_max)."""
         # S(tau) = A1/tau1 + A2/tau2, inlined (this is the hot loop)
