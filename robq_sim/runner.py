@@ -83,7 +83,6 @@ def run(
     out: str | Path | None = None,
     figures: bool = True,
     progress: bool | None = None,
-    recorder_hook: Callable[[dict[str, Any]], None] | None = None,
 ) -> RunResult:
     """Run one seeded closed loop; write ``trajectory.parquet``, ``summary.json`` and
     figures to ``out`` when given. The same seed gives the same table bit for bit
@@ -209,8 +208,6 @@ def run(
                 row.update(_control_part(r, stage))
                 row.update(extras)
                 recorder.append(row)
-                if recorder_hook is not None:
-                    recorder_hook(row)
             extras = plant.extras()
             pending = []
             for j, ax in enumerate(sc.axes):
@@ -307,7 +304,6 @@ def _metrics(table: pa.Table, sc: Scenario) -> dict[str, Any]:
     """J_o, containment rate, estimation errors, solve time, from the table."""
     if table.num_rows == 0:
         return {"J_o": math.nan, "containment_rate": math.nan, "median_solve_ms": math.nan}
-    cols = table.column_names
     out: dict[str, Any] = {}
     axis = np.asarray(table.column("axis").to_pylist())
     k = table.column("k").to_numpy()
@@ -341,5 +337,4 @@ def _metrics(table: pa.Table, sc: Scenario) -> dict[str, Any]:
     out["mean_estimation_error"] = float(np.mean([a["mean_estimation_error"] for a in per_axis.values()]))
     out["max_estimation_error"] = float(np.max([a["max_estimation_error"] for a in per_axis.values()]))
     out["per_axis"] = per_axis
-    _ = cols
     return out
