@@ -39,32 +39,52 @@ def build_parser() -> argparse.ArgumentParser:
     )
     sub = ap.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
+    from robq_sim.scenarios import builtin_scenarios
+
     r = sub.add_parser("run", help="one seeded closed-loop run; writes table, summary, figures",
-                       formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    r.add_argument("scenario", help="built-in name (paper-example1, paper-example2, arm) or a TOML path")
-    r.add_argument("--seed", type=int, default=0, help="seed of every random source (w, v, x(0))")
+                       description="One seeded closed-loop run. Writes OUT/trajectory.parquet, "
+                       "OUT/summary.json and PNG figures; states in mm and mm/s on the arm and "
+                       "paper-example2, time in s.")
+    r.add_argument("scenario", help=f"built-in name ({', '.join(builtin_scenarios())}) or a TOML path")
+    r.add_argument("--seed", type=int, default=0,
+                   help="seed of every random source: w, v and x(0) (default 0)")
     r.add_argument("--controller", choices=sorted(CONTROLLERS), default="robust",
-                   help="robust = Theorem 1; ce = certainty equivalence (no compensation term)")
+                   help="robust = the paper's Theorem 1 (default); ce = certainty equivalence "
+                   "(the same law without its compensation term); ofrmpc, ofrmpc-qb = "
+                   "output-feedback robust MPC without / with quadratic boundedness; lqg = "
+                   "Kalman filter + LQR")
     r.add_argument("--backend", choices=list(BACKENDS), default="fast",
-                   help="robust controller's solver path: fast (exact, microseconds) or cvxpy")
+                   help="the robust controller's solver: fast (exact, certified, ~25 us; "
+                   "default) or cvxpy (the SDP through CVXPY)")
     r.add_argument("--solver", choices=["clarabel", "scs"], default="clarabel",
-                   help="CVXPY solver (cvxpy backend, fast's fallback, ofrmpc)")
+                   help="CVXPY solver for --backend cvxpy, fast's fallback and ofrmpc "
+                   "(default clarabel)")
     r.add_argument("--noise", choices=list(NOISE_MODELS), default=None,
-                   help="noise model for w, v, x(0) (default: the scenario's)")
+                   help="noise model for w, v and x(0) (default: the scenario's, usually uniform)")
     r.add_argument("--steps", type=int, default=None,
                    help="number of control steps N (default: the scenario's)")
-    r.add_argument("--out", required=True, type=Path, help="output directory")
+    r.add_argument("--out", required=True, type=Path, help="output directory (created)")
     r.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
     r.add_argument("--rerun", type=Path, default=None, metavar="PATH.rrd",
                    help="also write a Rerun recording to this file")
-    r.add_argument("--rerun-spawn", action="store_true", help="stream to a spawned Rerun viewer")
-    r.add_argument("--rerun-connect", default=None, metavar="ADDR", help="stream to a running viewer")
+    r.add_argument("--rerun-spawn", action="store_true",
+                   help="send the recording to a spawned Rerun viewer (needs a display)")
+    r.add_argument("--rerun-connect", default=None, metavar="ADDR",
+                   help="send the recording to a running viewer at HOST:PORT")
 
-    v = sub.add_parser("verify", help="independently recompute every filter update and SDP of a run")
-    v.add_argument("run_dir", type=Path)
-    v.add_argument("--max-lambda", type=int, default=None, help="recompute at most this many SDPs")
+    v = sub.add_parser("verify", help="independently recompute every filter update and SDP of a run",
+                       description="Recompute every filter update (tolerance 1e-5 relative) and "
+                       "every SDP lambda (1e-4) of a saved run with independent code; prints the "
+                       "worst disagreements as JSON and exits 1 if any step fails.")
+    v.add_argument("run_dir", type=Path, help="a directory written by `robq-sim run`")
+    v.add_argument("--max-lambda", type=int, default=None, metavar="N",
+                   help="recompute at most N SDPs (default: all)")
 
-    b = sub.add_parser("bench", help="measure per-step latencies, agreement, whole-run speed")
+    b = sub.add_parser("bench", help="measure per-step latencies, agreement, whole-run speed",
+                       description="Per-step latency (median, p99) of the robust controller "
+                       "through CVXPY rebuilt, CVXPY parametrised (Clarabel, SCS) and fast; the "
+                       "filter step; fast-vs-CVXPY agreement over 1000 random instances; a 30-step "
+                       "paper-example2 run; a 10 s arm run. About 1-2 minutes.")
     b.add_argument("--json", type=Path, default=None, metavar="PATH", help="also write the figures as JSON")
     b.add_argument("--quick", action="store_true", help="fewer repetitions (a smoke run)")
     b.add_argument("--campaign-runs", type=int, default=0, metavar="N",
@@ -74,25 +94,41 @@ def build_parser() -> argparse.ArgumentParser:
     s = sub.add_parser("scenarios", help="list the built-in scenarios")
     s.set_defaults(_dummy=True)
 
-    vd = sub.add_parser("validate-decoupling", help="test the decoupled-axis assumption on the arm")
-    vd.add_argument("--out", type=Path, default=Path("decoupling"), help="output directory")
-    vd.add_argument("--seed", type=int, default=3)
-    vd.add_argument("--quick", action="store_true", help="shorter experiments")
+    vd = sub.add_parser("validate-decoupling", help="test the decoupled-axis assumption on the arm",
+                        description="Step and chirp identification of (a, b) per axis, "
+                        "cross-axis coupling and a step-size sweep into torque saturation, "
+                        "closed-loop residuals d'W^-1 d for Euler and ZOH, the tightest W and a "
+                        "rerun with it. Writes OUT/report.md, OUT/decoupling.json and figures.")
+    vd.add_argument("--out", type=Path, default=Path("decoupling"),
+                    help="output directory (default ./decoupling)")
+    vd.add_argument("--seed", type=int, default=3, help="seed of the closed-loop runs (default 3)")
+    vd.add_argument("--quick", action="store_true", help="shorter experiments (a smoke run)")
 
-    vw = sub.add_parser("view", help="build a Rerun recording from a saved run directory")
-    vw.add_argument("run_dir", type=Path)
+    vw = sub.add_parser("view", help="build a Rerun recording from a saved run directory",
+                        description="Build the Rerun recording of a saved run from its "
+                        "trajectory.parquet and summary.json, without simulating again. "
+                        "Open it with `rerun PATH.rrd`.")
+    vw.add_argument("run_dir", type=Path, help="a directory written by `robq-sim run`")
     vw.add_argument("--rerun", type=Path, default=None, metavar="PATH.rrd",
                     help="write here (default RUN_DIR/recording.rrd)")
 
-    c = sub.add_parser("campaign", help="a grid of seeded runs on Dask, appended to results.parquet")
-    c.add_argument("spec", help="campaign TOML (or the built-in 'paper')")
-    c.add_argument("--out", required=True, type=Path)
+    c = sub.add_parser("campaign", help="a grid of seeded runs on Dask, appended to results.parquet",
+                       description="Run scenarios x controllers x noise x seeds on Dask "
+                       "distributed. Each finished run is stored at once under OUT/results.parquet/; "
+                       "running the same spec again skips what is stored, and a failing run "
+                       "records its error while the others go on. A spec needs `scenarios`, "
+                       "`controllers`, `noise` (lists) and `seeds` (a count or a list).")
+    c.add_argument("spec", help="campaign TOML path, or the built-in 'paper'")
+    c.add_argument("--out", required=True, type=Path, help="campaign directory (created or resumed)")
     c.add_argument("--scheduler", default=None, metavar="ADDRESS",
                    help="Dask scheduler address (default: an in-process LocalCluster)")
     c.add_argument("--workers", type=int, default=None, help="LocalCluster worker processes")
 
-    rp = sub.add_parser("report", help="report.md and figures from a campaign directory")
-    rp.add_argument("campaign_dir", type=Path)
+    rp = sub.add_parser("report", help="report.md and figures from a campaign directory",
+                        description="Cost distributions, robust/OFRMPC ratios with bootstrap 95% "
+                        "intervals, estimation error over time, containment, and the paper's "
+                        "figures beside ours: DIR/report.md and DIR/figures/*.png.")
+    rp.add_argument("campaign_dir", type=Path, help="a directory written by `robq-sim campaign`")
     return ap
 
 
