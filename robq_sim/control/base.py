@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import math
 from abc import ABC, abstractmethod
-from dataclasses import dataclass, field
+from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 from numpy.typing import NDArray
@@ -46,9 +47,29 @@ class ControlStep:
         return int(self.B.shape[1])
 
 
-@dataclass(frozen=True)
-class ControlResult:
-    """One control decision.
+def _readonly(a: Array) -> Array:
+    a.setflags(write=False)
+    return a
+
+
+_NO_TAU = _readonly(np.full(2, np.nan))
+_NO_Z = _readonly(np.zeros(0))
+
+
+class _ControlResultFields(NamedTuple):
+    u: Array
+    lam: float
+    tau: Array
+    z: Array
+    bound: float
+    status: str
+    solve_ms: float
+    backend: str
+    fallback: bool
+
+
+class ControlResult(_ControlResultFields):
+    """One control decision (immutable; validated on construction).
 
     u (m,) the control applied; lam the SDP's lambda (worst-case bound on the reduced
     cost J~; NaN for laws without one); tau (2,) the S-procedure multipliers
@@ -56,28 +77,32 @@ class ControlResult:
     on the one-step cost x(k+1)'Qx(k+1) + u'Ru; status the solver's word ("optimal",
     ...); solve_ms the wall time of the solve; backend which code produced it;
     fallback True when a fast solve failed its own check and the oracle answered.
+    A validated NamedTuple rather than a frozen dataclass: one is built at every control
+    step of every run, and this costs about half as much (~1 us).
     """
 
-    u: Array
-    lam: float = math.nan
-    tau: Array = field(default_factory=lambda: np.full(2, np.nan))
-    z: Array = field(default_factory=lambda: np.zeros(0))
-    bound: float = math.nan
-    status: str = "optimal"
-    solve_ms: float = 0.0
-    backend: str = ""
-    fallback: bool = False
+    __slots__ = ()
 
-    def __post_init__(self) -> None:
-        u = self.u
+    def __new__(
+        cls,
+        u: Array,
+        lam: float = math.nan,
+        tau: Array = _NO_TAU,
+        z: Array = _NO_Z,
+        bound: float = math.nan,
+        status: str = "optimal",
+        solve_ms: float = 0.0,
+        backend: str = "",
+        fallback: bool = False,
+    ) -> ControlResult:
         if type(u) is not np.ndarray or u.dtype != np.float64:
             u = np.asarray(u, dtype=float)
-            object.__setattr__(self, "u", u)
         if u.ndim != 1:
             raise InputError(f"ControlResult.u: expected (m,), found {u.shape}")
         # math.isfinite over a short list is ~10x cheaper than np.isfinite for m <= 3
         if not all(map(math.isfinite, u.tolist())):
             raise InputError(f"ControlResult.u: expected finite values, found {u}")
+        return super().__new__(cls, u, lam, tau, z, bound, status, solve_ms, backend, fallback)
 
 
 class Controller(ABC):

@@ -664,8 +664,10 @@ def solve_step_fast(
     numpy path on ``theorem1_data``. ``warm``: a previous solution to start from (only a
     starting point; the answer is certified the same way)."""
     hint = None
-    if warm is not None and warm.status == "optimal" and warm.tau[0] > 0 and warm.tau[1] > 0:
-        hint = (warm.active, float(warm.tau[0]), float(warm.tau[1]))
+    if warm is not None and warm.status == "optimal":
+        w1, w2 = warm.tau.tolist()
+        if w1 > 0.0 and w2 > 0.0:
+            hint = (warm.active, w1, w2)
     if step.A.shape == (2, 2) and step.B.shape == (2, 1):
         return _solve_22(step, tol, max_iter, hint)
     data = theorem1_data(step.xhat, step.P, step.W, step.A, step.B, step.Q, step.R)
