@@ -383,7 +383,8 @@ def _newton_2d(ker, t1, t2, cnt, stop_at_boundary=False):
         d1 = -(h22 * g1 - h12 * g2) / det
         d2 = -(h11 * g2 - h12 * g1) / det
         dec = -(g1 * d1 + g2 * d2)
-        if dec <= 1e-24 * abs(f):
+        af = abs(f)
+        if dec <= 1e-24 * af:
             return e1, e2, f, g1, g2, None
         a = 1.0
         for _ in range(60):
@@ -392,7 +393,7 @@ def _newton_2d(ker, t1, t2, cnt, stop_at_boundary=False):
             H = ker.hess_feasible(x1, x2)
             if H is not None:
                 fn = H[0]
-                if fn <= f - 1e-4 * a * dec or (dec <= 1e-14 * abs(f) and fn <= f + 1e-14 * abs(f)):
+                if fn <= f - 1e-4 * a * dec or (dec <= 1e-14 * af and fn <= f + 1e-14 * af):
                     break
             elif a == 1.0:
                 if stop_at_boundary and blocked:
