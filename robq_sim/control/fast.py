@@ -598,8 +598,8 @@ def _sqrt22(a, b, c):
     return (a + s) / t, b / t, (c + s) / t
 
 
-#: Q^{1/2} by the exact entries of Q (floats); bounded, cleared when it grows past 64.
-_SQRT_CACHE: dict[tuple[float, float, float], tuple[float, float, float]] = {}
+#: Per (Q, W, B, R) entries: (Q^{1/2}, Q^{1/2} W Q^{1/2}, Q^{1/2} B, B'QB + R, Q_r).
+_FIXED_CACHE: dict[tuple[float, ...], tuple] = {}
 
 
 def _congr(h, M):
@@ -620,26 +620,29 @@ def _solve_22(step: ControlStep, tol: float, max_iter: int, warm=None) -> FastSo
     (Q11, Q12), (_, Q22) = step.Q.tolist()
     R = step.R.item()
     x1, x2 = step.xhat.tolist()
-    qkey = (Q11, Q12, Q22)
-    h = _SQRT_CACHE.get(qkey)
-    if h is None:  # Q is constant in a run: its square root is computed once
-        if len(_SQRT_CACHE) > 64:
-            _SQRT_CACHE.clear()
-        h = _SQRT_CACHE[qkey] = _sqrt22(Q11, Q12, Q22)
+    # Everything that depends only on (Q, W, B, R) is constant within a run: cached by
+    # the exact entries (bounded; cleared when it grows past 64 keys).
+    ckey = (Q11, Q12, Q22, W11, W12, W22, B1, B2, R)
+    fixed = _FIXED_CACHE.get(ckey)
+    if fixed is None:
+        if len(_FIXED_CACHE) > 64:
+            _FIXED_CACHE.clear()
+        h = _sqrt22(Q11, Q12, Q22)
+        u1, u2 = h[0] * B1 + h[1] * B2, h[1] * B1 + h[2] * B2
+        bt = u1 * u1 + u2 * u2 + R
+        if not bt > 0.0:
+            raise InputError(f"B'QB + R: expected a positive number, found {bt}")
+        Qr = (1.0 - u1 * u1 / bt, -u1 * u2 / bt, 1.0 - u2 * u2 / bt)
+        fixed = _FIXED_CACHE[ckey] = (h, _congr(h, (W11, W12, W22)), u1, u2, bt, Qr)
+    h, Wh, u1, u2, bt, Qr = fixed
     # A P A'
     r11, r12 = A11 * P11 + A12 * P12, A11 * P12 + A12 * P22
     r21, r22 = A21 * P11 + A22 * P12, A21 * P12 + A22 * P22
     X = (r11 * A11 + r12 * A12, r11 * A21 + r12 * A22, r21 * A21 + r22 * A22)
-    Wh = _congr(h, (W11, W12, W22))
     Xh = _congr(h, X)
     a1, a2 = A11 * x1 + A12 * x2, A21 * x1 + A22 * x2
     ah1, ah2 = h[0] * a1 + h[1] * a2, h[1] * a1 + h[2] * a2
-    u1, u2 = h[0] * B1 + h[1] * B2, h[1] * B1 + h[2] * B2
-    bt = u1 * u1 + u2 * u2 + R
-    if not bt > 0.0:
-        raise InputError(f"B'QB + R: expected a positive number, found {bt}")
     b = u1 * ah1 + u2 * ah2
-    Qr = (1.0 - u1 * u1 / bt, -u1 * u2 / bt, 1.0 - u2 * u2 / bt)
     gv = (ah1 - u1 * b / bt, ah2 - u2 * b / bt)
     const = ah1 * ah1 + ah2 * ah2 - b * b / bt
     ker = _Kernel22(Wh, Xh, Qr, gv, (u1, u2))
