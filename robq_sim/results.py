@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import json
 import math
 from collections.abc import Mapping
@@ -22,7 +23,13 @@ __all__ = [
 
 
 def package_versions() -> dict[str, str]:
-    """Versions of robq-sim and the libraries whose numbers a result depends on."""
+    """Versions of robq-sim and the libraries whose numbers a result depends on (a copy of
+    a per-process cache: reading package metadata costs ~6 ms, half a short run)."""
+    return dict(_package_versions())
+
+
+@functools.lru_cache(maxsize=1)
+def _package_versions() -> dict[str, str]:
     out: dict[str, str] = {}
     for pkg in ("robq-sim", "numpy", "scipy", "cvxpy", "clarabel", "scs", "pyarrow", "mujoco",
                 "dm-control", "example-robot-data", "rerun-sdk"):
