@@ -133,23 +133,6 @@ class _Kernel22:
         alpha = wa / (nv * lam) if lam > 0.0 else 0.5
         return lam, alpha
 
-    def feasible(self, t1, t2):
-        """lambda_max(S) <= 1 + FEAS_TOL, via trace and determinant of (1 + FEAS_TOL) I - S."""
-        # S(tau) = A1/tau1 + A2/tau2, inlined (this is the hot loop)
-        if self.p1:
-            i1 = 1.0 / t1
-            a11, a12, a22 = self.w11 * i1, self.w12 * i1, self.w22 * i1
-        else:
-            a11 = a12 = a22 = 0.0
-        if self.p2:
-            i2 = 1.0 / t2
-            b11, b12, b22 = self.x11 * i2, self.x12 * i2, self.x22 * i2
-        else:
-            b11 = b12 = b22 = 0.0
-        c = 1.0 + FEAS_TOL
-        d11, d22, s12 = c - a11 - b11, c - a22 - b22, a12 + b12
-        return d11 >= 0.0 and d22 >= 0.0 and d11 * d22 - s12 * s12 >= 0.0
-
     def _solve_y(self, t1, t2):
         # S(tau) = A1/tau1 + A2/tau2, inlined (this is the hot loop)
         if self.p1:
@@ -187,23 +170,12 @@ class _Kernel22:
 
     def hess(self, t1, t2):
         """(f, g1, g2, h11, h12, h22) in theta = log tau."""
-        f, g1, g2, ya, yb, y1, y2, m = self._solve_y(t1, t2)
-        a11, a12, a22, b11, b12, b22, m11, m12, m21, m22, det = m
-        q11, q12, q22 = self.q11, self.q12, self.q22
-        # G = M^-1 Qr, symmetric in exact arithmetic
-        G11 = (m22 * q11 - m12 * q12) / det
-        G12 = 0.5 * ((m22 * q12 - m12 * q22) + (m11 * q12 - m21 * q11)) / det
-        G22 = (m11 * q22 - m21 * q12) / det
-        p1, p2 = a11 * y1 + a12 * y2, a12 * y1 + a22 * y2
-        r1, r2 = b11 * y1 + b12 * y2, b12 * y1 + b22 * y2
-        h11 = t1 + ya + 2.0 * (G11 * p1 * p1 + 2.0 * G12 * p1 * p2 + G22 * p2 * p2)
-        h22 = t2 + yb + 2.0 * (G11 * r1 * r1 + 2.0 * G12 * r1 * r2 + G22 * r2 * r2)
-        h12 = 2.0 * (G11 * p1 * r1 + G12 * (p1 * r2 + p2 * r1) + G22 * p2 * r2)
-        return f, g1, g2, h11, h12, h22
+        return self.hess_feasible(t1, t2, check=False)
 
-    def hess_feasible(self, t1, t2):
-        """``hess(t1, t2)`` if ``feasible(t1, t2)``, else None: one evaluation of S for both
-        (the line search's inner step)."""
+    def hess_feasible(self, t1, t2, check=True):
+        """(f, g1, g2, h11, h12, h22) in theta = log tau if lambda_max(S) <= 1 + FEAS_TOL
+        (checked via trace and determinant of (1 + FEAS_TOL) I - S; skipped when ``check``
+        is false), else None. One evaluation of S serves both: the line search's step."""
         if self.p1:
             i1 = 1.0 / t1
             a11, a12, a22 = self.w11 * i1, self.w12 * i1, self.w22 * i1
@@ -215,10 +187,11 @@ class _Kernel22:
         else:
             b11 = b12 = b22 = 0.0
         s11, s12, s22 = a11 + b11, a12 + b12, a22 + b22
-        c = 1.0 + FEAS_TOL
-        d11, d22 = c - s11, c - s22
-        if not (d11 >= 0.0 and d22 >= 0.0 and d11 * d22 - s12 * s12 >= 0.0):
-            return None
+        if check:
+            c = 1.0 + FEAS_TOL
+            d11, d22 = c - s11, c - s22
+            if not (d11 >= 0.0 and d22 >= 0.0 and d11 * d22 - s12 * s12 >= 0.0):
+                return None
         q11, q12, q22 = self.q11, self.q12, self.q22
         m11 = 1.0 - (q11 * s11 + q12 * s12)
         m12 = -(q11 * s12 + q12 * s22)
@@ -357,10 +330,6 @@ def _certify(ker, t1, t2, nu, f, g1, g2, lam, alpha):
     base = -(d1 * t1 if ker.p1 else 0.0) - (d2 * t2 if ker.p2 else 0.0)
     low = min(0.0, d1 * U if ker.p1 else 0.0, d2 * U if ker.p2 else 0.0)
     return f - (L + base + low)
-
-
-def _feasible(ker, t1, t2):
-    return ker.lmax(t1, t2)[0] <= 1.0 + FEAS_TOL
 
 
 def _newton_2d(ker, t1, t2, cnt, stop_at_boundary=False):
