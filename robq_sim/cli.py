@@ -29,6 +29,7 @@ PNG figures. Examples:
 def build_parser() -> argparse.ArgumentParser:
     from robq_sim.control import BACKENDS, CONTROLLERS
     from robq_sim.noise import NOISE_MODELS
+    from robq_sim.solvers import SOLVERS
 
     ap = argparse.ArgumentParser(
         prog="robq-sim",
@@ -56,7 +57,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--backend", choices=list(BACKENDS), default="fast",
                    help="the robust controller's solver: fast (exact, certified, ~25 us; "
                    "default) or cvxpy (the SDP through CVXPY)")
-    r.add_argument("--solver", choices=["clarabel", "scs"], default="clarabel",
+    r.add_argument("--solver", choices=list(SOLVERS), default="clarabel",
                    help="CVXPY solver for --backend cvxpy, fast's fallback and ofrmpc "
                    "(default clarabel)")
     r.add_argument("--noise", choices=list(NOISE_MODELS), default=None,

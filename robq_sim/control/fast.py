@@ -33,9 +33,10 @@ import numpy as np
 from numpy.typing import NDArray
 
 from robq_sim.control.base import Controller, ControlResult, ControlStep
-from robq_sim.control.sdp_cvxpy import _SOLVERS, CvxpyTheorem1, solve_theorem1_cvxpy
+from robq_sim.control.sdp_cvxpy import CvxpyTheorem1, solve_theorem1_cvxpy
 from robq_sim.control.theorem1 import Theorem1Data, theorem1_data
 from robq_sim.errors import InputError, SolverError
+from robq_sim.solvers import CVXPY_SOLVER_NAMES as _SOLVERS
 
 __all__ = [
     "DEFAULT_MAX_ITER",

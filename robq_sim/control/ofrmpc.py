@@ -43,6 +43,7 @@ from numpy.typing import NDArray
 from robq_sim.control.base import Controller, ControlResult, ControlStep
 from robq_sim.errors import InputError, SolverError
 from robq_sim.linalg import sqrt_factor, sym
+from robq_sim.solvers import cvxpy_solver_name
 
 __all__ = [
     "CERT_RTOL",
@@ -56,8 +57,6 @@ __all__ = [
 ]
 
 Array = NDArray[np.float64]
-
-_SOLVERS = {"clarabel": "CLARABEL", "scs": "SCS"}
 
 #: Solver tolerance ladder: each solve runs at the first rung; a status other than
 #: 'optimal' / 'infeasible' (Clarabel's "AlmostSolved" -> 'optimal_inaccurate', or a
@@ -94,13 +93,6 @@ DEFAULT_ALPHA_GRID: tuple[float, ...] = (0.1, 0.3, 0.5, 0.7, 0.9)
 _EPS_REL = 1e-9
 
 _GOLDEN = (math.sqrt(5.0) - 1.0) / 2.0
-
-
-def _solver_key(solver: str) -> str:
-    key = solver.lower()
-    if key not in _SOLVERS:
-        raise InputError(f"solver: expected one of {sorted(_SOLVERS)}, found {solver!r}")
-    return _SOLVERS[key]
 
 
 def _solve_ladder(problem: cp.Problem, solver: str) -> tuple[str, float]:
@@ -151,7 +143,7 @@ class KBMProblem:
     """
 
     def __init__(self, n: int, m: int, quadratic_boundedness: bool, solver: str = "clarabel"):
-        self.solver = _solver_key(solver)
+        self.solver = cvxpy_solver_name(solver)
         self.n, self.m, self.qb = n, m, quadratic_boundedness
         In, Im = np.eye(n), np.eye(m)
         Znn, Znm, Zn1 = np.zeros((n, n)), np.zeros((n, m)), np.zeros((n, 1))
@@ -294,7 +286,7 @@ class OneStepBoundProblem:
     """
 
     def __init__(self, n: int, solver: str = "clarabel") -> None:
-        self.solver = _solver_key(solver)
+        self.solver = cvxpy_solver_name(solver)
         self.n = n
         self.q = cp.Parameter((n, 1), name="q")
         self.H = cp.Parameter((n, 2 * n), name="H")
@@ -345,7 +337,7 @@ class OFRMPCController(Controller):
         golden_iters: int = 7,
         one_step_bound: bool = True,
     ) -> None:
-        _solver_key(solver)
+        cvxpy_solver_name(solver)
         grid = np.asarray(sorted(float(a) for a in alpha_grid))
         if grid.size == 0 or not np.all((grid > 0.0) & (grid < 1.0)):
             raise InputError(

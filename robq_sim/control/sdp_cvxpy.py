@@ -10,7 +10,8 @@ import numpy as np
 
 from robq_sim.control.base import Controller, ControlResult, ControlStep
 from robq_sim.control.theorem1 import Theorem1Data, theorem1_data
-from robq_sim.errors import InputError, SolverError
+from robq_sim.errors import SolverError
+from robq_sim.solvers import cvxpy_solver_name
 
 __all__ = ["SOLVER_OPTIONS", "CvxpyTheorem1", "RobustSDPController", "solve_theorem1_cvxpy"]
 
@@ -27,7 +28,6 @@ SOLVER_OPTIONS: dict[str, dict[str, Any]] = {
     },
     "SCS": {"eps_abs": 1e-9, "eps_rel": 1e-9, "max_iters": 200000},
 }
-_SOLVERS = {"clarabel": "CLARABEL", "scs": "SCS"}
 
 
 class CvxpyTheorem1:
@@ -37,10 +37,7 @@ class CvxpyTheorem1:
     """
 
     def __init__(self, n: int, m: int, solver: str = "clarabel") -> None:
-        key = solver.lower()
-        if key not in _SOLVERS:
-            raise InputError(f"solver: expected one of {sorted(_SOLVERS)}, found {solver!r}")
-        self.solver = _SOLVERS[key]
+        self.solver = cvxpy_solver_name(solver)
         self.n, self.m = n, m
         d = 2 * n
         self.F = cp.Parameter((m, d), name="F")
@@ -114,8 +111,7 @@ class RobustSDPController(Controller):
     def __init__(self, solver: str = "clarabel") -> None:
         self.solver = solver
         self._problems: dict[tuple[int, int, str], CvxpyTheorem1] = {}
-        if solver.lower() not in _SOLVERS:
-            raise InputError(f"solver: expected one of {sorted(_SOLVERS)}, found {solver!r}")
+        cvxpy_solver_name(solver)  # the named error at construction, not at the first step
 
     def control(self, step: ControlStep) -> ControlResult:
         t0 = time.perf_counter()
