@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from collections.abc import Callable
+from typing import NamedTuple
 
 from robq_sim.control.base import Controller, ControlResult, ControlStep
 from robq_sim.errors import ConfigError
@@ -13,6 +14,7 @@ __all__ = [
     "ControlResult",
     "ControlStep",
     "Controller",
+    "ControllerEntry",
     "make_controller",
 ]
 
@@ -32,44 +34,57 @@ def _robust(backend: str, solver: str) -> Controller:
     raise ConfigError(f"backend: expected one of {list(BACKENDS)}, found {backend!r}")
 
 
-def _ce(backend: str, solver: str) -> Controller:
+def _ce() -> Controller:
     from robq_sim.control.ce import CertaintyEquivalentController
 
     return CertaintyEquivalentController()
 
 
-def _ofrmpc(backend: str, solver: str) -> Controller:
+def _ofrmpc(solver: str) -> Controller:
     from robq_sim.control.ofrmpc import OFRMPCController
 
     return OFRMPCController(quadratic_boundedness=False, solver=solver)
 
 
-def _ofrmpc_qb(backend: str, solver: str) -> Controller:
+def _ofrmpc_qb(solver: str) -> Controller:
     from robq_sim.control.ofrmpc import OFRMPCController
 
     return OFRMPCController(quadratic_boundedness=True, solver=solver)
 
 
-def _lqg(backend: str, solver: str) -> Controller:
+def _lqg() -> Controller:
     from robq_sim.control.lqg import LQGController
 
     return LQGController()
 
 
-#: name -> factory(backend, solver)
-CONTROLLERS: dict[str, Callable[[str, str], Controller]] = {
-    "robust": _robust,
-    "ce": _ce,
-    "ofrmpc": _ofrmpc,
-    "ofrmpc-qb": _ofrmpc_qb,
-    "lqg": _lqg,
+class ControllerEntry(NamedTuple):
+    """A registered controller: its factory, called with the keyword ``options`` it declares
+    (a subset of "backend", "solver"; the others do not apply to this controller)."""
+
+    factory: Callable[..., Controller]
+    options: tuple[str, ...]
+
+
+#: name -> how to build it (the classes are imported on first use: cvxpy is slow to import).
+CONTROLLERS: dict[str, ControllerEntry] = {
+    "robust": ControllerEntry(_robust, ("backend", "solver")),
+    "ce": ControllerEntry(_ce, ()),
+    "ofrmpc": ControllerEntry(_ofrmpc, ("solver",)),
+    "ofrmpc-qb": ControllerEntry(_ofrmpc_qb, ("solver",)),
+    "lqg": ControllerEntry(_lqg, ()),
 }
 
 
 def make_controller(name: str, backend: str = "fast", solver: str = "clarabel") -> Controller:
-    """Build a controller by name: robust, ce, ofrmpc, ofrmpc-qb, lqg."""
+    """Build a controller by name: robust, ce, ofrmpc, ofrmpc-qb, lqg.
+
+    ``backend`` (robust only) and ``solver`` (robust and the OFRMPC variants) are passed to
+    the controllers that declare them; ``backend`` is checked for every name."""
     if name not in CONTROLLERS:
         raise ConfigError(f"controller: expected one of {sorted(CONTROLLERS)}, found {name!r}")
     if backend not in BACKENDS:
         raise ConfigError(f"backend: expected one of {list(BACKENDS)}, found {backend!r}")
-    return CONTROLLERS[name](backend, solver)
+    entry = CONTROLLERS[name]
+    given = {"backend": backend, "solver": solver}
+    return entry.factory(**{option: given[option] for option in entry.options})
