@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import importlib
 import json
 import os
 import signal
@@ -21,31 +20,24 @@ import pytest
 from robq_sim.campaign import (
     KEY_COLUMNS,
     CampaignSpec,
-    _paired_ratio,
     campaign_throughput,
     load_spec,
+    paired_ratio,
     read_results,
     read_steps,
     run_campaign,
     write_report,
 )
+from robq_sim.control import CONTROLLERS as REGISTRY
 from robq_sim.errors import ConfigError
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def _importable(module: str) -> bool:
-    try:
-        importlib.import_module(module)
-    except Exception:
-        return False
-    return True
-
-
-BACKEND = "fast" if _importable("robq_sim.control.fast") else "cvxpy"
-_CANDIDATES = [("robust", None), ("ce", "robq_sim.control.ce"), ("lqg", "robq_sim.control.lqg"),
-               ("ofrmpc", "robq_sim.control.ofrmpc"), ("ofrmpc-qb", "robq_sim.control.ofrmpc")]
-CONTROLLERS = [c for c, m in _CANDIDATES if m is None or _importable(m)][:4]
+BACKEND = "fast"
+#: Every registered controller runs in the grid (a controller that fails to import or to
+#: run fails the test); 10-step scenarios and 5 seeds keep it short.
+CONTROLLERS = ["robust", "ce", "lqg", "ofrmpc", "ofrmpc-qb"]
 
 
 def _write_spec(path: Path, **kw: object) -> Path:
@@ -80,6 +72,10 @@ def grid(tmp_path_factory, cluster):
     return out, first, second
 
 
+def test_grid_covers_every_registered_controller():
+    assert sorted(CONTROLLERS) == sorted(REGISTRY)
+
+
 def test_grid_runs_every_key_once(grid):
     out, first, _ = grid
     n = 2 * len(CONTROLLERS) * 2 * 5
@@ -94,6 +90,7 @@ def test_grid_runs_every_key_once(grid):
     assert steps.num_rows == n * 11  # k = 0..10 for one axis
     assert {"axis", "k", "err_0", "err_1", "stage_cost"} <= set(steps.column_names)
     assert np.all(np.isfinite(first.column("J_o").to_numpy()))
+    assert set(first.column("controller").to_pylist()) == set(CONTROLLERS)
 
 
 def test_rerun_executes_nothing(grid):
@@ -200,9 +197,9 @@ def test_report(grid):
     figs = {p.name for p in (out / "figures").glob("*.png")}
     assert {"cost_distributions.png", "containment.png", "estimation_error_paper-example1.png",
             "estimation_error_paper-example2.png"} <= figs
-    if "ofrmpc" in CONTROLLERS:
-        assert "cost_ratio.png" in figs
-        assert "| paper-example2 | uniform | ofrmpc | 5 |" in text
+    assert "cost_ratio.png" in figs
+    for variant in ("ofrmpc", "ofrmpc-qb"):  # robust paired with both variants on every seed
+        assert f"| paper-example2 | uniform | {variant} | 5 |" in text
 
 
 def test_report_without_results(tmp_path):
@@ -215,13 +212,13 @@ def test_paired_ratio_bootstrap():
     b = {s: float(v) for s, v in enumerate(rng.uniform(10, 20, 50))}
     a = {s: 0.8 * v for s, v in b.items()}
     a[99] = 1e9  # unpaired seeds are ignored
-    r = _paired_ratio(a, b)
+    r = paired_ratio(a, b)
     assert r["n"] == 50
     assert r["ratio"] == pytest.approx(0.8)
     assert r["lo"] == pytest.approx(0.8) and r["hi"] == pytest.approx(0.8)
     assert r["win"] == 1.0
     c = {s: v * rng.uniform(0.5, 1.5) for s, v in b.items()}
-    r1, r2 = _paired_ratio(c, b), _paired_ratio(c, b)
+    r1, r2 = paired_ratio(c, b), paired_ratio(c, b)
     assert r1 == r2  # seeded
     assert r1["lo"] < r1["ratio"] < r1["hi"]
 

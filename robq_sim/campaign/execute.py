@@ -1,0 +1,333 @@
+"""Campaign execution on Dask: batches of runs on workers, streamed back and stored.
+
+Workers stream each finished run to the client through a Dask Queue and the client
+writes what has arrived every ~0.1 s (see :mod:`robq_sim.campaign.store` for the layout).
+Running a spec again skips the keys already stored.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import logging
+import math
+import os
+import sys
+import time
+import uuid
+import warnings
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import pyarrow as pa
+
+from robq_sim.campaign.spec import CampaignSpec, Key, load_spec
+from robq_sim.campaign.store import (
+    KEY_COLUMNS,
+    METRIC_COLUMNS,
+    RunWriter,
+    compact,
+    key_list,
+    read_results,
+    write_json,
+)
+from robq_sim.errors import ConfigError, RobqError
+
+__all__ = ["run_campaign"]
+
+_WORKER_ENV = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1",
+               "MUJOCO_GL": "disable", "MPLBACKEND": "Agg"}
+#: Rough seconds per 30-step run (measured on 2 cores), used only to size batches.
+_EST_RUN_S = {"ofrmpc-qb": 2.0, "ofrmpc": 0.2, "lqg": 0.06, "robust": 0.03, "ce": 0.02}
+_TARGET_TASK_S = 2.0
+_MAX_BATCH = 20
+
+
+# --------------------------------------------------------------------------- worker side
+
+
+def _run_one(key: Key, cfg: Mapping[str, Any]) -> tuple[dict[str, Any], dict[str, Any] | None]:
+    """One run -> (results row, steps columns or None); never raises."""
+    from robq_sim.runner import run
+
+    scenario, controller, noise, seed = key
+    row: dict[str, Any] = dict(zip(KEY_COLUMNS, key, strict=True))
+    row.update({m: math.nan for m in METRIC_COLUMNS})
+    row.update({"steps": cfg["steps"], "backend": cfg["backend"] if controller == "robust" else "",
+                "solver": cfg["solver"], "fallbacks": None})
+    steps_cols: dict[str, Any] | None = None
+    t0 = time.perf_counter()
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            res = run(scenario, seed=seed, controller=controller, backend=cfg["backend"],
+                      solver=cfg["solver"], noise=noise, steps=cfg["steps"], out=None,
+                      figures=False, progress=False)
+        s = res.summary
+        row["status"] = "ok"
+        for m in METRIC_COLUMNS:
+            v = s.get(m, math.nan)
+            row[m] = float(v) if v is not None else math.nan
+        row["steps"] = int(s.get("steps", cfg["steps"] or 0))
+        row["backend"] = str(s.get("backend", row["backend"]) or "")
+        row["fallbacks"] = int(s.get("fallbacks", 0))
+        steps_cols = _steps_columns(res.table, key)
+    except Exception as exc:  # record every failure; the campaign goes on
+        msg = str(exc).strip().replace("\n", " ")
+        row["status"] = f"error: {type(exc).__name__}: {msg}"[:2000]
+    row["wall_s"] = time.perf_counter() - t0
+    return row, steps_cols
+
+
+def _steps_columns(table: pa.Table, key: Key) -> dict[str, Any]:
+    names = table.column_names
+    n = 0
+    while f"x_{n}" in names and f"xhat_{n}" in names:
+        n += 1
+    rows = table.num_rows
+    cols: dict[str, Any] = {c: [v] * rows for c, v in zip(KEY_COLUMNS, key, strict=True)}
+    cols["axis"] = table.column("axis").to_pylist()
+    cols["k"] = [int(v) for v in table.column("k").to_pylist()]
+    for i in range(n):
+        e = table.column(f"x_{i}").to_numpy() - table.column(f"xhat_{i}").to_numpy()
+        cols[f"err_{i}"] = e.tolist()
+    cols["stage_cost"] = table.column("stage_cost").to_numpy().tolist()
+    cols["contained"] = [bool(v) for v in table.column("contained").to_pylist()]
+    return cols
+
+
+def _run_batch(keys: list[Key], cfg: Mapping[str, Any], queue_name: str | None) -> list[Any]:
+    """Dask task: run each key, stream each finished run to the client's queue, and
+    return them all (the client keeps whichever copy arrives first)."""
+    for k, v in _WORKER_ENV.items():
+        os.environ.setdefault(k, v)
+    queue = None
+    if queue_name is not None:
+        with contextlib.suppress(Exception):
+            from distributed import Queue
+
+            queue = Queue(queue_name)
+    out = []
+    for key in keys:
+        rec = _run_one(tuple(key), cfg)  # type: ignore[arg-type]
+        if queue is not None:
+            try:
+                queue.put(list(rec))
+            except Exception:  # the return value still carries it
+                queue = None
+        out.append(list(rec))
+    return out
+
+
+# --------------------------------------------------------------------------- client side
+
+
+def _batches(keys: Sequence[Key], steps_of: Mapping[str, int], batch_size: int | None
+             ) -> list[tuple[float, list[Key]]]:
+    """Group by (scenario, controller, noise) and cut into tasks of about 2 s (at most
+    20 runs), or of ``batch_size`` runs; returned slowest first (est. seconds, keys)."""
+    groups: dict[tuple[str, str, str], list[Key]] = {}
+    for k in keys:
+        groups.setdefault(k[:3], []).append(k)
+    out: list[tuple[float, list[Key]]] = []
+    for (sc, ctrl, _), ks in groups.items():
+        est = _EST_RUN_S.get(ctrl, 0.1) * steps_of.get(sc, 30) / 30.0
+        size = batch_size or max(1, min(_MAX_BATCH, int(_TARGET_TASK_S / max(est, 1e-6))))
+        for i in range(0, len(ks), size):
+            chunk = ks[i:i + size]
+            out.append((est * len(chunk), chunk))
+    out.sort(key=lambda b: -b[0])
+    return out
+
+
+def _check_compatible(meta_path: Path, spec: CampaignSpec) -> dict[str, Any]:
+    meta: dict[str, Any] = {}
+    if meta_path.is_file():
+        try:
+            meta = json.loads(meta_path.read_text())
+        except (OSError, json.JSONDecodeError):
+            meta = {}
+        for field in ("backend", "solver", "steps"):
+            if field in meta and meta[field] != getattr(spec, field):
+                raise ConfigError(
+                    f"{meta_path.parent}: {field}: the directory holds runs with "
+                    f"{field}={meta[field]!r}, found {field}={getattr(spec, field)!r} in the spec "
+                    "(use another output directory)"
+                )
+    return meta
+
+
+def _scenario_steps(spec: CampaignSpec) -> dict[str, int]:
+    from robq_sim.scenarios import load_scenario
+
+    out = {}
+    for s in spec.scenarios:
+        try:
+            out[s] = spec.steps or load_scenario(s).steps
+        except RobqError:
+            out[s] = spec.steps or 30
+    return out
+
+
+def run_campaign(
+    spec: CampaignSpec | str | Path,
+    out_dir: str | Path,
+    *,
+    scheduler: str | None = None,
+    workers: int | None = None,
+    progress: bool | None = None,
+    batch_size: int | None = None,
+    retry_failed: bool = False,
+) -> pa.Table:
+    """Run every (scenario, controller, noise, seed) of ``spec`` not yet in ``out_dir``.
+
+    On an in-process LocalCluster (``workers`` processes, default 2, one thread each)
+    or on the Dask scheduler at address ``scheduler``. Each finished run is appended to
+    ``out_dir/results.parquet`` (and its steps to ``steps.parquet``) at once; failed
+    runs are recorded with their error as ``status`` (``retry_failed`` runs those
+    again). Returns the results of the spec's keys; the schema metadata ``executed``
+    and ``skipped`` count this call's runs."""
+    spec = load_spec(spec)
+    if workers is not None and (not isinstance(workers, int) or isinstance(workers, bool)
+                                or workers < 1):
+        raise ConfigError(f"workers: expected a whole number >= 1, found {workers!r}")
+    if batch_size is not None and (not isinstance(batch_size, int) or batch_size < 1):
+        raise ConfigError(f"batch_size: expected a whole number >= 1, found {batch_size!r}")
+    root = Path(out_dir)
+    root.mkdir(parents=True, exist_ok=True)
+    meta_path = root / "campaign.json"
+    meta = _check_compatible(meta_path, spec)
+    meta.update({"name": spec.name, "source": spec.source, "backend": spec.backend,
+                 "solver": spec.solver, "steps": spec.steps})
+    grid = meta.setdefault("grid", {"scenarios": [], "controllers": [], "noise": [], "seeds": []})
+    for field in ("scenarios", "controllers", "noise", "seeds"):
+        grid[field] = list(dict.fromkeys([*grid.get(field, []), *getattr(spec, field)]))
+
+    write_json(meta_path, meta)  # before running: a later call checks compatibility
+    existing = read_results(root)
+    done: set[Key] = set()
+    if existing.num_rows:
+        status = existing.column("status").to_pylist()
+        done = {k for k, s in zip(key_list(existing), status, strict=True)
+                if s == "ok" or not retry_failed}
+    todo = [k for k in spec.keys() if k not in done]
+    t0 = time.perf_counter()
+    writer = RunWriter(root)
+    executed = 0
+    n_workers = None
+    if todo:
+        cfg = {"backend": spec.backend, "solver": spec.solver, "steps": spec.steps}
+        batches = _batches(todo, _scenario_steps(spec), batch_size)
+        bar = _bar(len(todo), progress, spec.name)
+        try:
+            with _client(scheduler, workers) as client:
+                n_workers = len(client.scheduler_info().get("workers", {}))
+                executed = _drive(client, batches, cfg, writer, bar)
+        finally:
+            if bar is not None:
+                bar.close()
+    compact(root)
+    meta.setdefault("invocations", []).append({
+        "started": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "executed": executed,
+        "skipped": spec.n_runs - len(todo), "wall_s": round(time.perf_counter() - t0, 3),
+        "workers": n_workers, "scheduler": scheduler or "LocalCluster",
+    })
+    write_json(meta_path, meta)
+    table = read_results(root)
+    wanted = set(spec.keys())
+    order = {k: i for i, k in enumerate(spec.keys())}
+    idx = [(order[k], i) for i, k in enumerate(key_list(table)) if k in wanted]
+    table = table.take(pa.array([i for _, i in sorted(idx)], pa.int64()))
+    return table.replace_schema_metadata({"executed": str(executed),
+                                          "skipped": str(spec.n_runs - len(todo))})
+
+
+def _bar(total: int, enabled: bool | None, desc: str) -> Any:
+    if enabled is None:
+        enabled = sys.stderr.isatty()
+    if not enabled:
+        return None
+    from tqdm import tqdm
+
+    return tqdm(total=total, desc=desc, unit="run", smoothing=0.05)
+
+
+@contextlib.contextmanager
+def _client(scheduler: str | None, workers: int | None) -> Any:
+    from distributed import Client, LocalCluster
+
+    if scheduler is not None:
+        client = Client(scheduler)
+        try:
+            yield client
+        finally:
+            client.close()
+        return
+    old = {k: os.environ.get(k) for k in _WORKER_ENV}
+    os.environ.update(_WORKER_ENV)  # inherited by the spawned worker processes
+    try:
+        cluster = LocalCluster(n_workers=workers or 2, threads_per_worker=1, processes=True,
+                               dashboard_address=":0", silence_logs=logging.ERROR,
+                               env=dict(_WORKER_ENV))
+    finally:
+        for k, v in old.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+    try:
+        with Client(cluster) as client:
+            yield client
+    finally:
+        cluster.close()
+
+
+def _drive(client: Any, batches: Sequence[tuple[float, list[Key]]], cfg: Mapping[str, Any],
+           writer: RunWriter, bar: Any) -> int:
+    """Submit the batches and write runs as they arrive; returns the runs written."""
+    from distributed import Queue
+
+    qname = f"robq-campaign-{uuid.uuid4().hex}"
+    try:
+        queue: Any = Queue(qname, client=client)
+    except Exception:  # pragma: no cover - streaming is an optimisation only
+        queue = None
+    futures = {}
+    for rank, (_, keys) in enumerate(batches):
+        fut = client.submit(_run_batch, keys, dict(cfg), qname if queue is not None else None,
+                            pure=False, priority=len(batches) - rank,
+                            key=f"robq-batch-{qname[-8:]}-{rank}")
+        futures[fut] = keys
+    pending = set(futures)
+    total = 0
+    while pending:
+        done = {f for f in pending if f.done()}
+        records: list[Any] = []
+        if queue is not None:
+            with contextlib.suppress(Exception):
+                records.extend(queue.get(batch=True))
+        for f in done:
+            try:
+                records.extend(f.result())
+            except Exception as exc:  # a lost worker or a broken task: record, go on
+                msg = f"error: task failed: {type(exc).__name__}: {exc}"
+                for key in futures[f]:
+                    row = dict(zip(KEY_COLUMNS, key, strict=True))
+                    row.update({m: math.nan for m in METRIC_COLUMNS})
+                    row.update({"status": msg[:2000], "steps": cfg["steps"], "solver": cfg["solver"],
+                                "backend": cfg["backend"] if key[1] == "robust" else "",
+                                "fallbacks": None, "wall_s": math.nan})
+                    records.append((row, None))
+        pending -= done
+        n = writer.write(records)
+        total += n
+        if bar is not None and n:
+            bar.update(n)
+        if not n and pending:
+            time.sleep(0.1)
+    if queue is not None:  # leave nothing behind on a long-lived scheduler
+        with contextlib.suppress(Exception):
+            queue.get(batch=True)
+    return total
+

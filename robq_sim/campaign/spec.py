@@ -1,0 +1,182 @@
+"""Campaign specs: the grid (scenarios x controllers x noise x seeds) and its run options.
+
+Spec (TOML; the built-in ``paper`` is ``robq_sim/campaign/specs/paper.toml``)::
+
+    name = "mine"                          # optional (default: the file's stem)
+    scenarios = ["paper-example1", "my.toml"]   # built-in names or paths (relative to the spec)
+    controllers = ["robust", "ofrmpc", "ce"]
+    noise = ["uniform", "adversarial"]
+    seeds = 100                            # a count (seeds 0..99) or a list [3, 7, 11]
+    backend = "fast"                       # optional: robust controller's backend
+    solver = "clarabel"                    # optional: CVXPY solver
+    steps = 30                             # optional: override every scenario's N
+"""
+
+from __future__ import annotations
+
+import tomllib
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from importlib import resources
+from importlib.resources.abc import Traversable
+from pathlib import Path
+from typing import Any
+
+from robq_sim.errors import ConfigError
+from robq_sim.solvers import SOLVERS
+
+__all__ = ["CampaignSpec", "Key", "builtin_specs", "load_spec", "parse_spec", "scenario_label"]
+
+#: One run of the grid: (scenario, controller, noise, seed).
+Key = tuple[str, str, str, int]
+
+_SPEC_KEYS = {"name", "scenarios", "controllers", "noise", "seeds", "backend", "solver", "steps"}
+
+
+@dataclass(frozen=True)
+class CampaignSpec:
+    """A validated campaign: the grid and the run options shared by every run.
+
+    ``scenarios`` holds built-in names or absolute paths; ``seeds`` the seed list;
+    ``steps`` None keeps each scenario's own N."""
+
+    name: str
+    scenarios: tuple[str, ...]
+    controllers: tuple[str, ...]
+    noise: tuple[str, ...]
+    seeds: tuple[int, ...]
+    backend: str = "fast"
+    solver: str = "clarabel"
+    steps: int | None = None
+    source: str = ""
+
+    def keys(self) -> list[Key]:
+        """Every (scenario, controller, noise, seed) of the grid, in grid order."""
+        return [(s, c, n, int(k)) for s in self.scenarios for c in self.controllers
+                for n in self.noise for k in self.seeds]
+
+    @property
+    def n_runs(self) -> int:
+        return len(self.scenarios) * len(self.controllers) * len(self.noise) * len(self.seeds)
+
+
+def _specs_dir() -> Traversable:
+    """The directory of the built-in specs (package data)."""
+    return resources.files("robq_sim.campaign") / "specs"
+
+
+def builtin_specs() -> list[str]:
+    """Names of the campaign specs shipped in the package (``paper``)."""
+    return sorted(p.name[:-5] for p in _specs_dir().iterdir() if p.name.endswith(".toml"))
+
+
+def load_spec(path_or_name: str | Path | CampaignSpec) -> CampaignSpec:
+    """A campaign spec by built-in name (``paper``) or TOML path, validated."""
+    if isinstance(path_or_name, CampaignSpec):
+        return path_or_name
+    key = str(path_or_name)
+    base: Path | None
+    if key in builtin_specs():
+        text = (_specs_dir() / f"{key}.toml").read_text()
+        source, base, stem = f"builtin:{key}", None, key
+    else:
+        path = Path(key)
+        if not path.is_file():
+            raise ConfigError(
+                f"campaign spec: expected a built-in name {builtin_specs()} or a TOML file, "
+                f"found {key!r}"
+            )
+        text = path.read_text()
+        source, base, stem = str(path), path.resolve().parent, path.stem
+    try:
+        doc = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"campaign spec {key!r}: not valid TOML: {exc}") from exc
+    return parse_spec(doc, source=source, base_dir=base, default_name=stem)
+
+
+
+def _str_list(where: str, value: Any, allowed: Sequence[str] | None = None) -> tuple[str, ...]:
+    if not isinstance(value, list) or not value or not all(isinstance(v, str) for v in value):
+        raise ConfigError(f"{where}: expected a non-empty list of strings, found {value!r}")
+    if len(set(value)) != len(value):
+        raise ConfigError(f"{where}: expected distinct entries, found duplicates in {value!r}")
+    if allowed is not None:
+        for v in value:
+            if v not in allowed:
+                raise ConfigError(f"{where}: expected entries from {list(allowed)}, found {v!r}")
+    return tuple(value)
+
+
+def parse_spec(doc: Mapping[str, Any], *, source: str = "<dict>", base_dir: Path | None = None,
+               default_name: str = "campaign") -> CampaignSpec:
+    """Validate a parsed spec document (errors name the key, what was expected and found)."""
+    from robq_sim.control import BACKENDS, CONTROLLERS
+    from robq_sim.noise import NOISE_MODELS
+    from robq_sim.scenarios import builtin_scenarios, load_scenario
+
+    unknown = sorted(set(doc) - _SPEC_KEYS)
+    if unknown:
+        raise ConfigError(f"campaign spec: unknown key(s) {unknown}; expected some of "
+                          f"{sorted(_SPEC_KEYS)}")
+    for req in ("scenarios", "controllers", "noise", "seeds"):
+        if req not in doc:
+            raise ConfigError(f"campaign spec: {req}: missing (required)")
+    name = doc.get("name", default_name)
+    if not isinstance(name, str) or not name:
+        raise ConfigError(f"name: expected a non-empty string, found {name!r}")
+    raw_sc = _str_list("scenarios", doc["scenarios"])
+    builtins = builtin_scenarios()
+    scenarios: list[str] = []
+    for i, s in enumerate(raw_sc):
+        if s in builtins:
+            scenarios.append(s)
+            continue
+        p = Path(s)
+        if not p.is_absolute() and base_dir is not None:
+            p = base_dir / p
+        if not p.is_file():
+            raise ConfigError(f"scenarios[{i}]: expected a built-in name {builtins} or a TOML "
+                              f"file, found {s!r}")
+        try:
+            load_scenario(p)
+        except ConfigError as exc:
+            raise ConfigError(f"scenarios[{i}] ({s}): {exc}") from exc
+        scenarios.append(str(p.resolve()))
+    if len(set(scenarios)) != len(scenarios):
+        raise ConfigError(f"scenarios: expected distinct entries, found duplicates in {raw_sc!r}")
+    controllers = _str_list("controllers", doc["controllers"], sorted(CONTROLLERS))
+    noise = _str_list("noise", doc["noise"], NOISE_MODELS)
+    seeds_raw = doc["seeds"]
+    if isinstance(seeds_raw, int) and not isinstance(seeds_raw, bool):
+        if seeds_raw < 1:
+            raise ConfigError(f"seeds: expected a count >= 1 or a list of seeds, found {seeds_raw!r}")
+        seeds = tuple(range(seeds_raw))
+    elif (isinstance(seeds_raw, list) and seeds_raw
+          and all(isinstance(v, int) and not isinstance(v, bool) and v >= 0 for v in seeds_raw)):
+        if len(set(seeds_raw)) != len(seeds_raw):
+            raise ConfigError(f"seeds: expected distinct seeds, found duplicates in {seeds_raw!r}")
+        seeds = tuple(seeds_raw)
+    else:
+        raise ConfigError(
+            f"seeds: expected a count >= 1 or a non-empty list of whole numbers >= 0, "
+            f"found {seeds_raw!r}"
+        )
+    backend = doc.get("backend", "fast")
+    if backend not in BACKENDS:
+        raise ConfigError(f"backend: expected one of {list(BACKENDS)}, found {backend!r}")
+    solver = doc.get("solver", "clarabel")
+    if solver not in SOLVERS:
+        raise ConfigError(f"solver: expected one of {list(SOLVERS)}, found {solver!r}")
+    steps = doc.get("steps")
+    if steps is not None and (not isinstance(steps, int) or isinstance(steps, bool) or steps < 1):
+        raise ConfigError(f"steps: expected a whole number >= 1, found {steps!r}")
+    return CampaignSpec(name=name, scenarios=tuple(scenarios), controllers=controllers,
+                        noise=noise, seeds=seeds, backend=backend, solver=solver, steps=steps,
+                        source=source)
+
+
+
+def scenario_label(scenario: str) -> str:
+    """A short name for a scenario key (paths by their stem)."""
+    return Path(scenario).stem if ("/" in scenario or scenario.endswith(".toml")) else scenario
