@@ -10,8 +10,8 @@ import pytest
 
 from robq_sim.validation import (
     PAPER_AB,
-    _khachiyan_centred,
     fit_accel_model,
+    khachiyan_centred,
     min_volume_centred_ellipsoid,
     model_response,
 )
@@ -87,12 +87,12 @@ def test_fitted_W_contains_every_residual(quick_run):
 
     from robq_sim.scenarios import load_scenario
     from robq_sim.systems import discretise
-    from robq_sim.validation import _axis_xu, residuals
+    from robq_sim.validation import axis_trajectory, residuals
 
     sc = load_scenario("arm")
     table = pq.read_table(out / "closed_loop_paper_W" / "trajectory.parquet")
     for ax in sc.axes:
-        x, u = _axis_xu(table, ax.name)
+        x, u = axis_trajectory(table, ax.name)
         d = discretise(*ax.continuous, sc.dt, "zoh")
         D = residuals(x, u, d.A, d.B)
         Wf = np.asarray(res[ax.name]["fitted_W"])
@@ -116,7 +116,7 @@ def test_mvee_matches_khachiyan_and_handles_degenerate_points():
     rng = np.random.default_rng(0)
     D = rng.standard_normal((200, 2)) @ np.array([[2.0, 0.0], [0.7, 0.3]])
     fit = min_volume_centred_ellipsoid(D, np.eye(2))
-    Wk = _khachiyan_centred(D, tol=1e-9)
+    Wk = khachiyan_centred(D, tol=1e-9)
     assert np.linalg.det(fit["W"]) == pytest.approx(np.linalg.det(Wk), rel=1e-3)
     q = np.einsum("ij,jk,ik->i", D, np.linalg.inv(fit["W"]), D)
     assert q.max() == pytest.approx(1.0)
