@@ -57,6 +57,7 @@ class CampaignSpec:
 
     @property
     def n_runs(self) -> int:
+        """The number of runs of the grid."""
         return len(self.scenarios) * len(self.controllers) * len(self.noise) * len(self.seeds)
 
 

@@ -134,6 +134,7 @@ class PartStore:
 
 
 def _fsync_dir(path: Path) -> None:
+    """Make a directory's renames and unlinks durable (best effort: not every OS allows it)."""
     with contextlib.suppress(OSError):
         fd = os.open(path, os.O_RDONLY)
         try:
@@ -143,6 +144,7 @@ def _fsync_dir(path: Path) -> None:
 
 
 def key_list(table: pa.Table) -> list[Key]:
+    """The (scenario, controller, noise, seed) of every row of ``table``, in row order."""
     cols = [table.column(c).to_pylist() for c in KEY_COLUMNS]
     return [(a, b, c, int(d)) for a, b, c, d in zip(*cols, strict=True)]
 
