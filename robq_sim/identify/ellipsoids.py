@@ -1,0 +1,189 @@
+"""Minimum-volume centred ellipsoids: around points (Khachiyan's algorithm with away steps)
+and around ellipsoids (a log-det SDP).
+
+An ellipsoid is E(0, W) = {d : d' W^-1 d <= 1}. Both results are rescaled so that the
+containment they promise holds on the computed numbers (not only in exact arithmetic).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import NamedTuple
+
+import numpy as np
+from numpy.typing import NDArray
+
+from robq_sim.checks import as_matrix, as_psd
+from robq_sim.errors import InputError, SolverError
+
+__all__ = ["PointEllipsoid", "covering_centred_ellipsoid", "min_volume_centred_ellipsoid", "quad_form"]
+
+Array = NDArray[np.float64]
+_EPS = float(np.finfo(float).eps)
+
+
+class PointEllipsoid(NamedTuple):
+    """``W`` (n, n) of the minimum-volume E(0, W) containing the points; ``rank`` the
+    dimension the points resolve (numpy's matrix_rank rule: singular values above
+    max(N, n) eps s_max; W is thin but positive definite in the other directions),
+    ``support`` the number of points on the boundary (to 1e-6),
+    ``iterations`` of Khachiyan's algorithm, ``gap`` its final optimality gap
+    max_i d_i' S^-1 d_i / r - 1 (0 at the optimum)."""
+
+    W: Array
+    rank: int
+    support: int
+    iterations: int
+    gap: float
+
+
+def quad_form(D: Array, W: Array) -> Array:
+    """d_i' W^-1 d_i for each row of ``D`` (N, n), by a Cholesky solve."""
+    L = np.linalg.cholesky(W)
+    Z = np.linalg.solve(L, D.T)
+    return np.sum(Z * Z, axis=0)
+
+
+def _initial_weights(Z: Array) -> Array:
+    """Start on a few extreme points (Kumar-Yildirim style): in coordinates whitened by the
+    sample second moment, the largest |coordinate| per axis and the largest norm. Far fewer
+    iterations than starting from all N points; all N if those do not span."""
+    N, r = Z.shape
+    L = np.linalg.cholesky(Z.T @ Z / N)
+    Zw = np.linalg.solve(L, Z.T).T
+    idx = {int(np.argmax(np.abs(Zw[:, i]))) for i in range(r)}
+    idx.add(int(np.argmax(np.sum(Zw * Zw, axis=1))))
+    sel = sorted(idx)
+    if np.linalg.matrix_rank(Z[sel]) < r:
+        return np.full(N, 1.0 / N)
+    u = np.zeros(N)
+    u[sel] = 1.0 / len(sel)
+    return u
+
+
+def _khachiyan(Z: Array, tol: float, max_iter: int) -> tuple[Array, int, float]:
+    """Weights u (N,) of the D-optimal design on the rows of Z (N, r) (Fedorov-Wynn /
+    Khachiyan steps with Todd-Yildirim away steps): S = sum u_i z_i z_i', E(0, r S)."""
+    r = Z.shape[1]
+    u = _initial_weights(Z)
+    gap = np.inf
+    it = 0
+    while it < max_iter:
+        it += 1
+        S = (Z * u[:, None]).T @ Z
+        L = np.linalg.cholesky(S)
+        G = np.linalg.solve(L, Z.T)
+        M = np.sum(G * G, axis=0)
+        j = int(np.argmax(M))
+        gap = M[j] / r - 1.0
+        if gap <= tol:
+            break
+        on = np.flatnonzero(u > 0)
+        k = int(on[np.argmin(M[on])])
+        if M[j] - r >= r - M[k]:
+            lam = (M[j] - r) / (r * (M[j] - 1.0))
+            u *= 1.0 - lam
+            u[j] += lam
+        else:  # away step: move weight off the worst support point, dropping it if it empties
+            lam_min = -u[k] / (1.0 - u[k])
+            lam = (M[k] - r) / (r * (M[k] - 1.0)) if M[k] > 1.0 else lam_min
+            lam = max(lam, lam_min)
+            u *= 1.0 - lam
+            u[k] += lam
+            if lam == lam_min:
+                u[k] = 0.0
+    return u, it, float(gap)
+
+
+def min_volume_centred_ellipsoid(
+    points: Array, *, tol: float = 1e-7, max_iter: int = 50000
+) -> PointEllipsoid:
+    """Smallest E(0, W) containing every row of ``points`` (N, n) (and so their mirror images).
+
+    Directions the points do not resolve (singular values of ``points`` at or below
+    max(N, n) eps s_max, numpy's rank rule) get twice the data's extent there, at least
+    the smallest eigenvalue double precision carries beside the others (64 n eps
+    lambda_max), so W stays positive definite without a floor tied to the data. The
+    result is scaled so that max_i d_i' W^-1 d_i <= 1 holds on the computed numbers.
+    """
+    D = as_matrix("points", points)
+    N, n = D.shape
+    if N < 1:
+        raise InputError("points: expected at least one point, found none")
+    _, s, Vt = np.linalg.svd(D, full_matrices=True)
+    if not s[0] > 0:
+        raise InputError("points: expected a nonzero point, found all zeros (no ellipsoid is defined)")
+    res = max(N, n) * _EPS * s[0]
+    rank = int(np.sum(s > res))
+    V = Vt.T
+    Z = D @ V[:, :rank]
+    u, it, gap = _khachiyan(Z, tol, max_iter)
+    Wr = rank * ((Z * u[:, None]).T @ Z)
+    Wf = np.zeros((n, n))
+    Wf[:rank, :rank] = Wr
+    # Unresolved directions: the data's own extent there doubled (adding at most 1/4 to
+    # any d' W^-1 d before rescaling), and at least the smallest eigenvalue a double-
+    # precision W of this size carries with a few digits (64 n eps lambda_max), so that W
+    # stays positive definite and factorisable.
+    floor = 64.0 * n * _EPS * float(np.max(np.linalg.eigvalsh(Wr)))
+    for i in range(rank, n):
+        w = float(np.max(np.abs(D @ V[:, i])))
+        Wf[i, i] = max((2.0 * w) ** 2, floor)
+    W = V @ Wf @ V.T
+    W = 0.5 * (W + W.T)
+    W = _contain(D, W)
+    q = quad_form(D, W)
+    return PointEllipsoid(W, rank, int(np.sum(q >= 1.0 - 1e-6)), it, gap)
+
+
+def _contain(D: Array, W: Array) -> Array:
+    """W scaled so max d' W^-1 d <= 1 on the computed numbers (a few ulps of slack)."""
+    for _ in range(8):
+        qmax = float(np.max(quad_form(D, W)))
+        if not np.isfinite(qmax) or qmax <= 0:
+            raise SolverError("minimum-volume ellipsoid: no finite answer", status="khachiyan")
+        if qmax <= 1.0:
+            return W
+        W = W * (qmax * (1.0 + 4.0 * W.shape[0] * _EPS))
+    raise SolverError("minimum-volume ellipsoid: containment not reached by rescaling", status="khachiyan")
+
+
+def covering_centred_ellipsoid(shapes: Sequence[Array]) -> Array:
+    """Smallest E(0, W) containing every E(0, W_i) (each (n, n) PSD): maximise log det X
+    over X = W^-1 subject to L_i' X L_i <= I (L_i L_i' = W_i), with CVXPY and Clarabel.
+    The result is scaled so every max eigenvalue of L_i' W^-1 L_i is <= 1 on the computed
+    numbers. One shape, or equal shapes, come back unchanged."""
+    Ws = [as_psd(f"shapes[{i}]", S) for i, S in enumerate(shapes)]
+    if not Ws:
+        raise InputError("shapes: expected at least one matrix, found none")
+    n = Ws[0].shape[0]
+    for i, S in enumerate(Ws):
+        if S.shape != (n, n):
+            raise InputError(f"shapes[{i}]: expected ({n}, {n}) like shapes[0], found {S.shape}")
+    if all(np.array_equal(S, Ws[0]) for S in Ws):
+        return Ws[0].copy()
+    Ls = []
+    for S in Ws:
+        ev, U = np.linalg.eigh(S)
+        Ls.append(U * np.sqrt(np.maximum(ev, 0.0)))
+    import cvxpy as cp
+
+    scale = max(float(np.max(np.linalg.eigvalsh(S))) for S in Ws)
+    X = cp.Variable((n, n), PSD=True)
+    cons = [(L.T / np.sqrt(scale)) @ X @ (L / np.sqrt(scale)) << np.eye(n) for L in Ls]
+    prob = cp.Problem(cp.Maximize(cp.log_det(X)), cons)
+    try:
+        prob.solve(solver="CLARABEL")
+    except cp.error.SolverError as exc:
+        raise SolverError(f"covering ellipsoid: {exc}", status="error") from exc
+    if prob.status != "optimal" or X.value is None:
+        raise SolverError(f"covering ellipsoid: solver status {prob.status}", status=str(prob.status))
+    Xv = 0.5 * (X.value + X.value.T) / scale
+    W = np.linalg.inv(Xv)
+    W = 0.5 * (W + W.T)
+    for _ in range(8):
+        worst = max(float(np.max(np.linalg.eigvalsh(L.T @ np.linalg.solve(W, L)))) for L in Ls)
+        if worst <= 1.0:
+            return W
+        W = W * (worst * (1.0 + 4.0 * n * _EPS))
+    raise SolverError("covering ellipsoid: containment not reached by rescaling", status="rescale")
