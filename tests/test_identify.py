@@ -19,6 +19,7 @@ from robq_sim.errors import ConfigError, InputError, NotFiniteError, ShapeError
 from robq_sim.identify import (
     DEFAULT_MARGIN,
     Record,
+    axis_record,
     covering_centred_ellipsoid,
     fit_axis,
     fit_coupled,
@@ -97,6 +98,40 @@ def test_axis_fit_simulation_error_also_within_0p1_pct():
     f = fit_axis(_record(A, B, _axis_excitation().signal, 20), T, criterion="simulation")
     assert f.criterion == "simulation"
     assert abs(f.a / a - 1.0) < 1e-3 and abs(f.b / b - 1.0) < 1e-3
+
+
+def test_axis_fit_from_prbs_and_from_simultaneous_three_axis_excitation():
+    """PRBS (4000 steps, 2 mm, 30 ms bits) on one axis, and the interleaved three-axis
+    multisine on a decoupled three-axis plant read per axis: both within 0.1 %."""
+    a, b = PAPER["X"]
+    A, B = zoh_axis(a, b, T)
+    ex = prbs(N_PERIOD * PERIODS, T, AMPLITUDE_MM, 3, m=1, seed=2)
+    f = fit_axis(_record(A, B, ex.signal, 23), T)
+    assert abs(f.a / a - 1.0) < 1e-3 and abs(f.b / b - 1.0) < 1e-3
+    blocks = [zoh_axis(a_, b_, T) for a_, b_ in PAPER.values()]
+    A3 = np.zeros((6, 6))
+    B3 = np.zeros((6, 3))
+    for i, (Ai, Bi) in enumerate(blocks):
+        A3[2 * i:2 * i + 2, 2 * i:2 * i + 2], B3[2 * i:2 * i + 2, i:i + 1] = Ai, Bi
+    ex3 = multisine(N_PERIOD, T, AMPLITUDE_MM, BAND_HZ, periods=PERIODS, m=3)
+    r3 = _record(A3, B3, ex3.signal, 24)
+    for i, (a_, b_) in enumerate(PAPER.values()):
+        fi = fit_axis(axis_record(r3, i), T)
+        assert abs(fi.a / a_ - 1.0) < 1e-3 and abs(fi.b / b_ - 1.0) < 1e-3
+
+
+def test_axis_fit_is_exact_without_noise_and_deterministic():
+    a, b = PAPER["Z"]
+    A, B = zoh_axis(a, b, T)
+    u = _axis_excitation().signal[:1000]
+    x = np.zeros((1001, 2))
+    for k in range(1000):
+        x[k + 1] = A @ x[k] + B[:, 0] * u[k]
+    f = fit_axis(Record(x, u), T)
+    # Noise-free data: only rounding remains (the solver's tolerances are 1e-14 relative).
+    assert abs(f.a / a - 1.0) < 1e-9 and abs(f.b / b - 1.0) < 1e-9
+    g = fit_axis(Record(x, u), T)
+    assert (f.a, f.b) == (g.a, g.b)
 
 
 def test_axis_fit_detects_wrong_model_structure():
@@ -402,3 +437,7 @@ def test_bad_inputs_name_the_argument():
         prbs(100, T, 1.0, 0)
     with pytest.raises(InputError, match=r"^n_samples: expected at least 2 clock periods"):
         prbs(5, T, 1.0, 4)
+    with pytest.raises(InputError, match=r"^axis: expected an axis index in \[0, 3\)"):
+        axis_record(Record(np.zeros((11, 6)), np.zeros((10, 3))), 3)
+    with pytest.raises(ShapeError, match=r"^record.states: expected \(N \+ 1, 6\)"):
+        axis_record(Record(np.zeros((11, 4)), np.zeros((10, 3))), 0)

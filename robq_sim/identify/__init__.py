@@ -17,7 +17,7 @@ from robq_sim.identify.ellipsoids import (
 )
 from robq_sim.identify.excitation import Excitation, multisine, prbs
 from robq_sim.identify.quality import FitQuality, fit_quality
-from robq_sim.identify.records import DEFAULT_HOLDOUT, Record, make_record, split_record
+from robq_sim.identify.records import DEFAULT_HOLDOUT, Record, axis_record, make_record, split_record
 from robq_sim.identify.serialise import (
     excitation_json,
     identification_json,
@@ -36,6 +36,7 @@ __all__ = [
     "FitQuality",
     "PointEllipsoid",
     "Record",
+    "axis_record",
     "covering_centred_ellipsoid",
     "excitation_json",
     "fit_axis",

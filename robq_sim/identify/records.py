@@ -23,7 +23,7 @@ from numpy.typing import NDArray
 from robq_sim.checks import as_matrix, as_scalar
 from robq_sim.errors import InputError, ShapeError
 
-__all__ = ["DEFAULT_HOLDOUT", "Record", "as_records", "make_record", "split_record"]
+__all__ = ["DEFAULT_HOLDOUT", "Record", "as_records", "axis_record", "make_record", "split_record"]
 
 Array = NDArray[np.float64]
 
@@ -88,3 +88,16 @@ def split_record(record: Record, holdout: float = DEFAULT_HOLDOUT) -> tuple[Reco
     fit = Record(record.states[: k + 1], record.inputs[:k])
     val = Record(record.states[k:], record.inputs[k:])
     return fit, val
+
+
+def axis_record(record: Record, axis: int) -> Record:
+    """Axis ``axis``'s part of a multi-axis record (states [pos, vel] per axis, one input per
+    axis): states (N + 1, 2) = columns 2 axis, 2 axis + 1 and inputs (N, 1) = column axis."""
+    q = record.inputs.shape[1]
+    if not isinstance(axis, int) or isinstance(axis, bool) or not 0 <= axis < q:
+        raise InputError(f"axis: expected an axis index in [0, {q}), found {axis!r}")
+    if record.states.shape[1] != 2 * q:
+        raise ShapeError(
+            f"record.states: expected (N + 1, {2 * q}) for {q} axes, found {record.states.shape}"
+        )
+    return Record(record.states[:, 2 * axis:2 * axis + 2], record.inputs[:, axis:axis + 1])
