@@ -52,11 +52,11 @@ BAND_HZ = (0.2, 15.0)  # covers sqrt(a) / 2 pi = 3.7 ... 7.6 Hz with a decade of
 N_PERIOD, PERIODS = 500, 8  # 5 s periods (0.2 Hz lines), 40 s in all
 
 
-def _record(A, B, u, seed):
+def _record(A, B, u, seed, w_bound=W_BOUND):
     """States of x(k+1) = A x + B u + w from rest, plus measurement noise; n = 2 per axis."""
     rng = np.random.default_rng(seed)
     n = A.shape[0]
-    wb, vb = np.tile(W_BOUND, n // 2), np.tile(V_BOUND, n // 2)
+    wb, vb = np.tile(w_bound, n // 2), np.tile(V_BOUND, n // 2)
     x = np.zeros((u.shape[0] + 1, n))
     for k in range(u.shape[0]):
         x[k + 1] = A @ x[k] + B @ u[k] + rng.uniform(-1.0, 1.0, n) * wb
@@ -250,6 +250,16 @@ def test_w_contains_fit_residuals_and_fresh_data(axis_fits, name):
     # Fresh record: other phases, other noise seed, same bounds.
     fresh = _record(A, B, _axis_excitation(phases="random", seed=5).signal, 40)
     assert np.max(quad_form(one_step_residuals(fresh, f.A, f.B), wb.W)) <= 1.0
+
+
+def test_w_validation_detects_a_larger_disturbance(axis_fits):
+    """Tamper: fresh data whose process noise is 1.5x the bound the W was fitted under
+    must show validation max > 1 (so the <= 1 check above can fail)."""
+    _, fits = axis_fits
+    f, A, B = fits["X"]
+    wb = fit_disturbance_bound(f.residuals_fit)
+    big = _record(A, B, _axis_excitation(phases="random", seed=6).signal, 41, w_bound=1.5 * W_BOUND)
+    assert np.max(quad_form(one_step_residuals(big, f.A, f.B), wb.W)) > 1.0
 
 
 def test_mvee_agrees_with_cvxpy_log_det():
