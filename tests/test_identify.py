@@ -437,6 +437,8 @@ def test_bad_inputs_name_the_argument():
         min_volume_centred_ellipsoid(np.zeros((5, 2)))
     with pytest.raises(InputError, match=r"^band_hz: expected 0 < lo < hi < Nyquist 50 Hz"):
         multisine(N_PERIOD, T, 1.0, (1.0, 60.0))
+    with pytest.raises(InputError, match=r"^band_hz: expected \(lo, hi\) in Hz"):
+        multisine(N_PERIOD, T, 1.0, 10.0)
     with pytest.raises(InputError, match=r"^band_hz: expected at least 6 DFT lines"):
         multisine(20, T, 1.0, (1.0, 10.0))
     with pytest.raises(ShapeError, match=r"^amplitude_mm: expected a positive number"):

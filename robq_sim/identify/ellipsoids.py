@@ -71,7 +71,11 @@ def _khachiyan(Z: Array, tol: float, max_iter: int) -> tuple[Array, int, float]:
     while it < max_iter:
         it += 1
         S = (Z * u[:, None]).T @ Z
-        L = np.linalg.cholesky(S)
+        try:
+            L = np.linalg.cholesky(S)
+        except np.linalg.LinAlgError as exc:
+            raise SolverError(f"minimum-volume ellipsoid: design matrix lost rank at iteration {it}",
+                              status="khachiyan") from exc
         G = np.linalg.solve(L, Z.T)
         M = np.sum(G * G, axis=0)
         j = int(np.argmax(M))

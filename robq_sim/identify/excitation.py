@@ -100,6 +100,8 @@ def multisine(
     m = _count("m", m, 1)
     T = as_scalar("T", T, positive=True)
     amp = as_scalar("amplitude_mm", amplitude_mm, positive=True)
+    if not isinstance(band_hz, tuple | list) or len(band_hz) != 2:
+        raise InputError(f"band_hz: expected (lo, hi) in Hz, found {band_hz!r}")
     lo, hi = (as_scalar("band_hz[0]", band_hz[0], positive=True), as_scalar("band_hz[1]", band_hz[1]))
     nyq = 0.5 / T
     if not lo < hi < nyq:
