@@ -1,0 +1,601 @@
+"""The UR5 as an industrial robot: Cartesian position commands, IK, filtered joint PD servos.
+
+Every control period T the outer loop sends a tool-position command, setpoint + u (u in mm),
+with the orientation held at the home orientation. The robot's controller
+
+1. turns the command into joint targets by inverse kinematics (:mod:`robq_sim.plants.servo_ik`,
+   warm-started from the previous targets, converged to 1 nm / 1 nrad by default),
+2. smooths the targets with a first-order command filter inside the actuators
+   (MuJoCo dyntype ``filterexact``, time constant ``filter_tau``), and
+3. drives each joint with a PD servo, torque = kp (target_filtered - q) - kv q', limited to the
+   URDF effort limits, plus gravity compensation if enabled (:mod:`robq_sim.plants.servo_model`).
+
+No model-based decoupling: no M(q), no J^-1 on accelerations; each joint servo sees only its
+own angle and velocity. The physics between commands is one ``mujoco.mj_step(m, d, nstep)``
+call (nstep = T / physics_dt), with no Python per physics step.
+
+:class:`ServoPlant` has the public interface of :class:`robq_sim.plants.arm.ArmPlant` (axis
+states in mm and mm/s, commands in mm) plus :attr:`ServoPlant.joint_targets`,
+:attr:`ServoPlant.filtered_targets` and :attr:`ServoPlant.servo_torques`.
+
+Defaults of :class:`ServoConfig` and their sources
+--------------------------------------------------
+* ``armature`` 0.1 kg m^2 on the three size-3 joints (base, shoulder, elbow), 0.05 on the wrist:
+  reflected rotor inertia = gear ratio^2 x rotor inertia. UR joints use ~100:1 strain-wave
+  gears; a rotor of ~1e-5 kg m^2 (size 3) reflects to ~0.1 kg m^2, the value MuJoCo
+  Menagerie's UR5e model uses for every joint (our reference). The wrist motor is smaller;
+  half the size-3 value is our estimate.
+* ``damping`` 2.0 N m s/rad (size 3) and 0.5 (wrist): the viscous friction of a strain-wave
+  gear plus bearing at the output side, an order-of-magnitude estimate (identified UR/KUKA LWR
+  joint viscous coefficients are of order 1-10 N m s/rad for the large joints). Menagerie's
+  200 / 15 N m s/rad is not friction: its position actuators have no kv, so the joint damping
+  stands in for the servo's D term. Here the D term is ``kv`` and the damping is the drive's.
+* ``frictionloss`` 0.3 N m (size 3) and 0.1 N m (wrist): dry friction left after the drive's
+  own friction feed-forward. A UR5's raw Coulomb friction is several N m per joint, but the
+  controller compensates most of it; what remains here gives a steady-state position error of
+  at most frictionloss / kp per joint (a few um at the tool), the dead band a real robot has.
+* ``kp``, ``kv``: tuned so that the closed-loop Cartesian bandwidths at the home pose are of
+  the order of the per-axis model's sqrt(a) (34, 23, 48 rad/s for X, Y, Z) with a damping ratio
+  near 0.7; measured by :mod:`robq_sim.plants.servo_tuning` (``robq-sim`` reports the numbers).
+  For reference, Menagerie's UR5e uses kp = 3500 / 3000 N m/rad.
+* ``filter_tau`` 0.005 s = T/2: a step command is 86% realised within one 10 ms period
+  (1 - e^-2), so the joint targets move smoothly rather than jumping every period, and the
+  filter's corner (200 rad/s) is four times above the fastest target bandwidth (48 rad/s), so
+  it costs little phase there.
+* ``gravity_compensation`` True: industrial controllers feed the model gravity torque forward;
+  without it a PD servo sags by g(q) / kp (~mrad here).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, fields
+from pathlib import Path
+from typing import Any
+
+import mujoco
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from robq_sim.checks import as_matrix, as_scalar, as_vector
+from robq_sim.errors import ConfigError, DivergenceError, InputError
+from robq_sim.plants.arm_model import (
+    HOME_QPOS,
+    JOINT_NAMES,
+    TCP_SITE,
+    TOOL_BODY,
+    TRACKER_BODY,
+    scene_path,
+)
+from robq_sim.plants.servo_ik import IK_SOLVERS, IKResult, make_ik
+from robq_sim.plants.servo_model import ServoParams, servo_model
+
+__all__ = ["INNER_LOOP", "ForceSampler", "ServoConfig", "ServoPlant"]
+
+Array = NDArray[np.float64]
+#: ``fn(k, t) -> (3,)`` external force on the tool (N, world frame) for control step k at time t s.
+ForceSampler = Callable[[int, float], ArrayLike]
+#: The scenario's ``[arm] inner_loop`` value this plant stands for.
+INNER_LOOP = "joint-servo"
+
+_MM = 1000.0
+_MULTIPLE_RTOL = 1e-9
+# Generous upper bound of the distance from the shoulder joint to the tool (m): the sum of the
+# UR5's link lengths and offsets. Beyond it a target is unreachable without trying IK.
+_MAX_REACH = 0.425 + 0.39225 + 0.09465 + 0.0823 + 0.13585
+# A force equal to the limit within round-off counts as saturated.
+_SAT_RTOL = 1e-9
+
+
+def _cfg_err(exc: InputError) -> ConfigError:
+    return ConfigError(str(exc))
+
+
+def _vec(name: str, value: Any, n: int, *, positive: bool = False, nonneg: bool = False) -> tuple[float, ...]:
+    try:
+        v = as_vector(name, value, n)
+    except InputError as exc:
+        raise _cfg_err(exc) from exc
+    if positive and not np.all(v > 0):
+        raise ConfigError(f"{name}: expected positive values, found {v.tolist()}")
+    if nonneg and not np.all(v >= 0):
+        raise ConfigError(f"{name}: expected non-negative values, found {v.tolist()}")
+    return tuple(float(x) for x in v)
+
+
+def _scalar(name: str, value: Any, **kw: bool) -> float:
+    if isinstance(value, bool):
+        raise ConfigError(f"{name}: expected a number, found {value!r}")
+    try:
+        return as_scalar(name, value, **kw)
+    except InputError as exc:
+        raise _cfg_err(exc) from exc
+
+
+def _flag(name: str, value: Any) -> bool:
+    if not isinstance(value, bool):
+        raise ConfigError(f"{name}: expected true or false, found {value!r}")
+    return value
+
+
+@dataclass(frozen=True)
+class ServoConfig:
+    """Joint-servo arm settings (SI units unless stated; (6,) tuples run base to wrist).
+
+    physics_dt s; control_period s (a whole multiple of physics_dt); kp (6,) N m/rad and
+    kv (6,) N m s/rad the joint PD gains (> 0); filter_tau s the command filter's time constant
+    (>= 0, 0: none, targets jump every period); armature (6,) kg m^2, damping (6,) N m s/rad,
+    frictionloss (6,) N m (>= 0); gravity_compensation; contacts (False: the floor contact
+    is disabled, see :mod:`robq_sim.plants.servo_model`); ik_solver "newton" | "mink";
+    ik_tol_m m and ik_tol_rad rad the IK convergence tolerances; ik_max_iter; home_qpos (6,) rad;
+    setpoint (3,) m (None: the tool at home); tracker_position (3,) m (None: the scene's);
+    singular_threshold: start poses and checked targets need the 6x6 tool Jacobian's smallest
+    singular value above it; force_bound N (0: no external force allowed);
+    check_each_physics_step: True steps the physics one step at a time from Python to count
+    torque clipping at every physics step (slower); False checks at the end of each period.
+    Sources of the defaults: the module docstring.
+    """
+
+    physics_dt: float = 0.001
+    control_period: float = 0.01
+    kp: tuple[float, ...] = (660.0, 2960.0, 3420.0, 1050.0, 1090.0, 242.0)
+    kv: tuple[float, ...] = (42.0, 142.0, 89.0, 27.5, 28.6, 5.9)
+    filter_tau: float = 0.005
+    armature: tuple[float, ...] = (0.1, 0.1, 0.1, 0.05, 0.05, 0.05)
+    damping: tuple[float, ...] = (2.0, 2.0, 2.0, 0.5, 0.5, 0.5)
+    frictionloss: tuple[float, ...] = (0.05, 0.05, 0.05, 0.02, 0.02, 0.02)
+    gravity_compensation: bool = True
+    contacts: bool = False
+    ik_solver: str = "newton"
+    ik_tol_m: float = 1e-9
+    ik_tol_rad: float = 1e-9
+    ik_max_iter: int = 50
+    home_qpos: tuple[float, ...] = HOME_QPOS
+    setpoint: tuple[float, float, float] | None = None
+    tracker_position: tuple[float, float, float] | None = None
+    singular_threshold: float = 0.03
+    force_bound: float = 0.0
+    check_each_physics_step: bool = False
+
+    def __post_init__(self) -> None:
+        set_ = object.__setattr__
+        dt = _scalar("physics_dt", self.physics_dt, positive=True)
+        cp = _scalar("control_period", self.control_period, positive=True)
+        ratio = cp / dt
+        n = round(ratio)
+        if n < 1 or abs(ratio - n) > _MULTIPLE_RTOL * max(1.0, ratio):
+            raise ConfigError(
+                f"control_period: expected a whole multiple of physics_dt={dt:g} s, found {cp:g} s"
+            )
+        set_(self, "physics_dt", dt)
+        set_(self, "control_period", cp)
+        for name in ("kp", "kv"):
+            set_(self, name, _vec(name, getattr(self, name), 6, positive=True))
+        for name in ("armature", "damping", "frictionloss"):
+            set_(self, name, _vec(name, getattr(self, name), 6, nonneg=True))
+        set_(self, "filter_tau", _scalar("filter_tau", self.filter_tau, nonnegative=True))
+        set_(self, "gravity_compensation", _flag("gravity_compensation", self.gravity_compensation))
+        set_(self, "contacts", _flag("contacts", self.contacts))
+        set_(self, "check_each_physics_step", _flag("check_each_physics_step", self.check_each_physics_step))
+        if not isinstance(self.ik_solver, str) or self.ik_solver not in IK_SOLVERS:
+            raise ConfigError(f"ik_solver: expected one of {list(IK_SOLVERS)}, found {self.ik_solver!r}")
+        set_(self, "ik_tol_m", _scalar("ik_tol_m", self.ik_tol_m, positive=True))
+        set_(self, "ik_tol_rad", _scalar("ik_tol_rad", self.ik_tol_rad, positive=True))
+        if isinstance(self.ik_max_iter, bool) or not isinstance(self.ik_max_iter, int) or self.ik_max_iter < 1:
+            raise ConfigError(f"ik_max_iter: expected a positive integer, found {self.ik_max_iter!r}")
+        set_(self, "home_qpos", _vec("home_qpos", self.home_qpos, 6))
+        for name in ("setpoint", "tracker_position"):
+            v = getattr(self, name)
+            if v is not None:
+                set_(self, name, _vec(name, v, 3))
+        set_(
+            self,
+            "singular_threshold",
+            _scalar("singular_threshold", self.singular_threshold, positive=True),
+        )
+        set_(self, "force_bound", _scalar("force_bound", self.force_bound, nonnegative=True))
+
+    @property
+    def substeps(self) -> int:
+        """Physics steps per control period."""
+        return round(self.control_period / self.physics_dt)
+
+    def servo_params(self) -> ServoParams:
+        """The model-building subset of the settings."""
+        return ServoParams(
+            kp=self.kp,
+            kv=self.kv,
+            filter_tau=self.filter_tau,
+            armature=self.armature,
+            damping=self.damping,
+            frictionloss=self.frictionloss,
+            gravity_compensation=self.gravity_compensation,
+            contacts=self.contacts,
+        )
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain dict of the fields (tuples become lists)."""
+        out: dict[str, Any] = {}
+        for f in fields(self):
+            v = getattr(self, f.name)
+            out[f.name] = list(v) if isinstance(v, tuple) else v
+        return out
+
+
+class ServoPlant:
+    """The joint-servo UR5; one :meth:`step` is one control period (drop-in for ArmPlant).
+
+    ``ServoPlant(config=None, scene=None)``: ``scene`` is the scene XML path (default
+    :func:`robq_sim.plants.arm_model.scene_path`). The plant starts reset to x0 = 0.
+    Raises ConfigError for a singular home pose or an unreachable setpoint.
+    """
+
+    def __init__(self, config: ServoConfig | None = None, scene: str | Path | None = None):
+        self.config = config if config is not None else ServoConfig()
+        if not isinstance(self.config, ServoConfig):
+            raise ConfigError(f"config: expected a ServoConfig, found {type(self.config).__name__}")
+        cfg = self.config
+        path = Path(scene) if scene is not None else scene_path()
+        self.model = servo_model(cfg.servo_params(), path, cfg.physics_dt)
+        self.data = mujoco.MjData(self.model)
+        m, d = self.model, self.data
+        if m.nq != 6 or m.nv != 6 or m.nu != 6:
+            raise ConfigError(f"scene: expected nq = nv = nu = 6, found {m.nq}, {m.nv}, {m.nu}")
+        for i, name in enumerate(JOINT_NAMES):
+            jid = m.joint(name).id
+            if m.jnt_dofadr[jid] != i or m.actuator_trnid[i, 0] != jid:
+                raise ConfigError(f"scene: servo {i} does not drive joint {name} (dof {i})")
+        self._site = m.site(TCP_SITE).id
+        self._tool_body = m.body(TOOL_BODY).id
+        self._nsub = cfg.substeps
+        #: Torque limits (6,) N m (the URDF effort limits, the servos' forcerange).
+        self.torque_limits = m.actuator_forcerange[:, 1].astype(np.float64).copy()
+        self._sat_level = self.torque_limits * (1.0 - _SAT_RTOL)
+        self._jnt_range = m.jnt_range.copy()
+        self._jnt_limited = m.jnt_limited.astype(bool).copy()
+
+        self._J = np.zeros((6, m.nv))
+        self._force = np.zeros(3)
+        self._sat = np.zeros(6, dtype=bool)
+        self._clip_counts = np.zeros(6, dtype=np.int64)
+        self.physics_clip_count = 0
+        self._sampler: ForceSampler | None = None
+        self._tau = np.zeros(6)
+        self._tau_servo = np.zeros(6)
+
+        self._home = np.array(cfg.home_qpos, dtype=np.float64)
+        d.qpos[:] = self._home
+        mujoco.mj_forward(m, d)
+        s_home = self._sigma_min()
+        if s_home < cfg.singular_threshold:
+            raise ConfigError(
+                f"home_qpos: near-singular pose, smallest singular value of the tool Jacobian "
+                f"{s_home:.4g} < singular_threshold={cfg.singular_threshold:g}"
+            )
+        self.home_tool_position = d.site_xpos[self._site].copy()
+        self._qref = np.zeros(4)
+        mujoco.mju_mat2Quat(self._qref, d.site_xmat[self._site])
+        self.ik = make_ik(
+            cfg.ik_solver,
+            m,
+            TCP_SITE,
+            self._qref,
+            tol_m=cfg.ik_tol_m,
+            tol_rad=cfg.ik_tol_rad,
+            max_iter=cfg.ik_max_iter,
+        )
+        self.setpoint = (
+            np.array(cfg.setpoint, dtype=np.float64)
+            if cfg.setpoint is not None
+            else self.home_tool_position.copy()
+        )
+        if cfg.tracker_position is not None:
+            self.tracker_position = np.array(cfg.tracker_position, dtype=np.float64)
+        else:
+            try:
+                tid = m.body(TRACKER_BODY).id
+            except KeyError as exc:
+                raise ConfigError(
+                    f"tracker_position: not given and the scene has no body {TRACKER_BODY!r}"
+                ) from exc
+            self.tracker_position = d.xpos[tid].copy()
+        self._shoulder = d.xpos[m.body("upper_arm_link").id].copy()
+        try:
+            self._q_setpoint = self._ik_or_raise(self.setpoint, self._home, "setpoint", InputError)
+        except InputError as exc:
+            raise ConfigError(str(exc)) from exc
+        self._q_target = self._q_setpoint.copy()
+        self.last_ik: IKResult | None = None
+        self.reset(np.zeros((3, 2)))
+
+    # ------------------------------------------------------------------ kinematics helpers
+    def _jac(self) -> Array:
+        J = self._J
+        mujoco.mj_jacSite(self.model, self.data, J[:3], J[3:], self._site)
+        return J
+
+    def _sigma_min(self) -> float:
+        return float(np.linalg.svd(self._jac(), compute_uv=False)[-1])
+
+    def _ik_or_raise(
+        self, target: Array, q0: Array, what: str, error: type[Exception]
+    ) -> Array:
+        """IK joint angles (6,) for ``target`` (3,) m, or ``error`` with a one-line reason."""
+        where = np.round(target, 6).tolist()
+        reach = float(np.linalg.norm(target - self._shoulder))
+        if reach > _MAX_REACH:
+            raise error(
+                f"{what}: unreachable: tool target {where} m is {reach:.4f} m from the shoulder, "
+                f"the arm reaches at most {_MAX_REACH:.4f} m"
+            )
+        res = self.ik.solve(target, q0)
+        self.last_ik = res
+        if not res.converged:
+            raise error(
+                f"{what}: IK did not converge for tool target {where} m with the home orientation: "
+                f"position residual {res.residual_m * _MM:.3g} mm, orientation residual "
+                f"{res.residual_rad:.3g} rad after {res.iterations} iterations"
+            )
+        lo, hi = self._jnt_range[:, 0], self._jnt_range[:, 1]
+        out = self._jnt_limited & ((res.q < lo) | (res.q > hi))
+        if out.any():
+            j = int(np.argmax(out))
+            raise error(
+                f"{what}: unreachable: tool target {where} m needs {JOINT_NAMES[j]} = "
+                f"{res.q[j]:.4f} rad, outside its range [{lo[j]:.4f}, {hi[j]:.4f}] rad"
+            )
+        return res.q
+
+    def check_reachable(self, target_m: ArrayLike, what: str) -> None:
+        """ConfigError unless the tool can reach ``target_m`` (3,) m with the home orientation
+        at a pose whose Jacobian is not singular. Overwrites the kinematic state: call it
+        before :meth:`reset`, as the run set-up does."""
+        target = as_vector(what, target_m, 3)
+        q = self._ik_or_raise(target, self._q_setpoint, what, ConfigError)
+        self.data.qpos[:] = q
+        mujoco.mj_kinematics(self.model, self.data)
+        mujoco.mj_comPos(self.model, self.data)
+        smin = self._sigma_min()
+        if smin < self.config.singular_threshold:
+            raise ConfigError(
+                f"{what}: expected a pose away from singularities (smallest Jacobian singular "
+                f"value >= {self.config.singular_threshold:g}), found {smin:.4g} at "
+                f"{np.round(target, 6).tolist()} m"
+            )
+
+    # ------------------------------------------------------------------ public interface
+    def reset(self, x0: ArrayLike) -> None:
+        """Place the arm: ``x0`` (3, 2), row j = [deviation mm, velocity mm/s] of axis X, Y, Z.
+
+        The tool goes to setpoint + deviation with the home orientation, qdot = J^-1 [v; 0];
+        the joint targets and the command filter's state start at that pose. Time, clip
+        counters and warnings restart from zero. Raises InputError for an unreachable target
+        or a near-singular start pose.
+        """
+        x0 = as_matrix("x0", x0, (3, 2))
+        m, d = self.model, self.data
+        cfg = self.config
+        target = self.setpoint + x0[:, 0] / _MM
+        q = self._ik_or_raise(target, self._q_setpoint, "x0", InputError)
+        mujoco.mj_resetData(m, d)
+        d.qpos[:] = q
+        d.qvel[:] = 0.0
+        d.ctrl[:] = q
+        d.act[:] = q
+        mujoco.mj_forward(m, d)
+        J = self._jac()
+        s = np.linalg.svd(J, compute_uv=False)
+        if s[-1] < cfg.singular_threshold:
+            raise InputError(
+                f"x0: near-singular start pose: smallest singular value of the tool Jacobian "
+                f"{s[-1]:.4g} < singular_threshold={cfg.singular_threshold:g} "
+                f"(tool at {np.round(target, 6).tolist()} m)"
+            )
+        twist = np.zeros(6)
+        twist[:3] = x0[:, 1] / _MM
+        d.qvel[:] = np.linalg.solve(J, twist)
+        mujoco.mj_forward(m, d)
+        self._q_target = q.copy()
+        self._tau[:] = d.qfrc_actuator
+        self._tau_servo[:] = d.actuator_force
+        self._sat[:] = False
+        self._clip_counts[:] = 0
+        self.physics_clip_count = 0
+        self._force[:] = 0.0
+        d.xfrc_applied[:] = 0.0
+        self._k = 0
+        self._warn0 = int(d.warning.number.sum())
+        self._warn_counts = d.warning.number.copy()
+
+    def set_external_force_sampler(self, fn: ForceSampler | None) -> None:
+        """Install ``fn(k, t) -> (3,)`` N, the external force on the tool during control step k
+        (held over the period); None removes it. Each value must satisfy |f| <= force_bound."""
+        if fn is not None and not callable(fn):
+            raise InputError(f"fn: expected a callable or None, found {type(fn).__name__}")
+        self._sampler = fn
+
+    def _check_force(self, f: ArrayLike) -> Array:
+        fv = as_vector("force", f, 3)
+        bound = self.config.force_bound
+        nrm = float(np.linalg.norm(fv))
+        if nrm > bound * (1.0 + 1e-9) + 1e-12:
+            raise InputError(
+                f"force: |f| = {nrm:.6g} N exceeds force_bound={bound:g} N (ServoConfig.force_bound)"
+            )
+        return fv
+
+    def _saturation(self) -> NDArray[np.bool_]:
+        """Joints whose servo force or total actuator torque is at its limit now."""
+        d = self.data
+        return (np.abs(d.actuator_force) >= self._sat_level) | (
+            np.abs(d.qfrc_actuator) >= self._sat_level
+        )
+
+    def step(self, u_mm: ArrayLike, force: ArrayLike | None = None) -> None:
+        """Advance one control period with command ``u_mm`` (3,) mm (commanded position offset
+        from the setpoint). ``force`` (3,) N on the tool for this period overrides the sampler.
+        Raises DivergenceError (attributes ``k``, ``time``) when the IK fails for the command
+        (unreachable, not converged, out of joint range), on NaN/inf or on physics warnings."""
+        u = as_vector("u_mm", u_mm, 3)
+        target = self.setpoint + u / _MM
+        try:
+            q_t = self._ik_or_raise(target, self._q_target, "command", InputError)
+        except InputError as exc:
+            self._raise_divergence(str(exc))
+        self._q_target = q_t
+        if force is not None:
+            self._force[:] = self._check_force(force)
+        elif self._sampler is not None:
+            self._force[:] = self._check_force(self._sampler(self._k, self.time))
+        else:
+            self._force[:] = 0.0
+        m, d = self.model, self.data
+        d.xfrc_applied[self._tool_body, :3] = self._force
+        d.ctrl[:] = q_t
+        if self.config.check_each_physics_step:
+            sat = np.zeros(6, dtype=bool)
+            for _ in range(self._nsub):
+                mujoco.mj_step(m, d)
+                s = self._saturation()
+                self.physics_clip_count += int(s.sum())
+                sat |= s
+        else:
+            mujoco.mj_step(m, d, self._nsub)
+            sat = self._saturation()
+            self.physics_clip_count += int(sat.sum())
+        self._sat[:] = sat
+        self._clip_counts += sat
+        # Forces applied during the last physics step (mj_forward below recomputes them).
+        self._tau[:] = d.qfrc_actuator
+        self._tau_servo[:] = d.actuator_force
+        mujoco.mj_forward(m, d)
+        self._check_divergence()
+        self._k += 1
+
+    def _raise_divergence(self, reason: str) -> None:
+        t = self._k * self.config.control_period
+        exc = DivergenceError(f"arm (joint-servo) failed in control step k={self._k} (t={t:.4f} s): {reason}")
+        exc.k = self._k  # type: ignore[attr-defined]
+        exc.time = t  # type: ignore[attr-defined]
+        raise exc
+
+    def _check_divergence(self) -> None:
+        d = self.data
+        total = int(d.warning.number.sum())
+        if total != self._warn0:
+            counts = d.warning.number
+            names = [
+                mujoco.mjtWarning(i).name.removeprefix("mjWARN_")
+                for i in range(len(counts))
+                if counts[i] > self._warn_counts[i]
+            ]
+            self._warn0 = total
+            self._warn_counts = counts.copy()
+            self._raise_divergence(f"MuJoCo warnings {names} (MuJoCo reset its state)")
+        for name in ("qpos", "qvel", "qacc"):
+            arr = getattr(d, name)
+            if not np.isfinite(arr).all():
+                self._raise_divergence(f"non-finite {name} {arr.tolist()}")
+
+    # ------------------------------------------------------------------ read-outs
+    def axis_states(self) -> Array:
+        """True axis states (3, 2): row j = [deviation from setpoint mm, velocity mm/s]."""
+        d = self.data
+        out = np.empty((3, 2))
+        out[:, 0] = (d.site_xpos[self._site] - self.setpoint) * _MM
+        J = self._jac()
+        out[:, 1] = (J[:3] @ d.qvel) * _MM
+        return out
+
+    def tool_position(self) -> Array:
+        """Tool-centre-point position (3,) m, world frame."""
+        return self.data.site_xpos[self._site].copy()
+
+    def tool_quat(self) -> Array:
+        """Tool orientation (4,) unit quaternion, wxyz."""
+        q = np.zeros(4)
+        mujoco.mju_mat2Quat(q, self.data.site_xmat[self._site])
+        return q
+
+    def orientation_error(self) -> float:
+        """Angle (rad) between the tool orientation and the home orientation."""
+        e = np.zeros(3)
+        mujoco.mju_subQuat(e, self._qref, self.tool_quat())
+        return float(np.linalg.norm(e))
+
+    def tracker_distance(self) -> float:
+        """Distance (m) from the laser tracker to the tool."""
+        return float(np.linalg.norm(self.data.site_xpos[self._site] - self.tracker_position))
+
+    @property
+    def qpos(self) -> Array:
+        """Joint angles (6,) rad."""
+        return self.data.qpos.copy()
+
+    @property
+    def qvel(self) -> Array:
+        """Joint velocities (6,) rad/s."""
+        return self.data.qvel.copy()
+
+    @property
+    def joint_targets(self) -> Array:
+        """Joint targets (6,) rad from the IK of the last command (before the filter)."""
+        return self._q_target.copy()
+
+    @property
+    def filtered_targets(self) -> Array:
+        """The command filter's output (6,) rad now: what the PD servos track."""
+        return self.data.act.copy()
+
+    @property
+    def servo_torques(self) -> Array:
+        """PD servo torques (6,) N m at the last physics step (after the forcerange clamp)."""
+        return self._tau_servo.copy()
+
+    @property
+    def torques(self) -> Array:
+        """Joint torques (6,) N m from the drives at the last physics step: servo plus gravity
+        compensation, after the effort-limit clamp."""
+        return self._tau.copy()
+
+    @property
+    def saturated(self) -> NDArray[np.bool_]:
+        """Flags (6,): joint j's torque was at its limit in the last period (at its last
+        physics step; at any physics step with ``check_each_physics_step``)."""
+        return self._sat.copy()
+
+    @property
+    def clip_counts(self) -> NDArray[np.int64]:
+        """Per joint (6,): number of control periods since reset in which it was clipped."""
+        return self._clip_counts.copy()
+
+    @property
+    def clip_count(self) -> int:
+        """Total (joint, control period) clip events since reset (sum of :attr:`clip_counts`)."""
+        return int(self._clip_counts.sum())
+
+    @property
+    def time(self) -> float:
+        """Simulated time s since reset (k * control_period, no float drift)."""
+        return self._k * self.config.control_period
+
+    @property
+    def k(self) -> int:
+        """Control steps taken since reset."""
+        return self._k
+
+    @property
+    def force(self) -> Array:
+        """External force (3,) N applied on the tool during the last control period."""
+        return self._force.copy()
+
+    def run(self, u_seq: Sequence[ArrayLike] | Array) -> Array:
+        """Convenience: step through ``u_seq`` (N, 3) mm; return axis states (N + 1, 3, 2)."""
+        u_arr = as_matrix("u_seq", u_seq, (None, 3))
+        out = np.empty((u_arr.shape[0] + 1, 3, 2))
+        out[0] = self.axis_states()
+        for i, u in enumerate(u_arr):
+            self.step(u)
+            out[i + 1] = self.axis_states()
+        return out
+

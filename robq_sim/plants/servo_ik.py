@@ -1,0 +1,158 @@
+"""Inverse kinematics for the joint-servo arm: tool position target, orientation held.
+
+Two solvers behind one small base, both on their own :class:`mujoco.MjData` (they never touch
+the physics state):
+
+* :class:`NewtonIK`: damped Gauss-Newton on the 6-D pose error (position, and the rotation
+  vector to the held orientation in the world frame), J from ``mj_jacSite``; the default.
+* :class:`MinkIK`: the same iteration through mink (``FrameTask`` on the tool site,
+  ``ConfigurationLimit``, ``solve_ik`` with the daqp QP solver), kept for comparison.
+
+Both stop when the position residual is below ``tol_m`` and the orientation residual below
+``tol_rad``; :meth:`IKSolver.solve` returns an :class:`IKResult` either way and the caller
+decides (``converged`` False is an error in the plant).
+"""
+
+from __future__ import annotations
+
+import abc
+import math
+from typing import NamedTuple
+
+import mujoco
+import numpy as np
+from numpy.typing import NDArray
+
+from robq_sim.errors import ConfigError
+
+__all__ = ["IK_SOLVERS", "IKResult", "IKSolver", "MinkIK", "NewtonIK", "make_ik"]
+
+Array = NDArray[np.float64]
+IK_SOLVERS: tuple[str, ...] = ("newton", "mink")
+_STEP_MAX = 0.3  # rad, the largest joint step per iteration (keeps far targets on one branch)
+_LAMBDA = 1e-6  # damping of the least-squares step; tiny against the Jacobian's s_min (> 0.03)
+
+
+class IKResult(NamedTuple):
+    """q (6,) rad; iterations; position residual m; orientation residual rad; converged."""
+
+    q: Array
+    iterations: int
+    residual_m: float
+    residual_rad: float
+    converged: bool
+
+
+class IKSolver(abc.ABC):
+    """``solve(target_pos (3,) m, q0 (6,) rad) -> IKResult`` with the orientation ``quat_ref``
+    (wxyz) held at site ``site``."""
+
+    def __init__(
+        self,
+        model: mujoco.MjModel,
+        site: str,
+        quat_ref: Array,
+        *,
+        tol_m: float,
+        tol_rad: float,
+        max_iter: int,
+    ) -> None:
+        self.model = model
+        self.site_id = model.site(site).id
+        self.site = site
+        self.quat_ref = np.asarray(quat_ref, dtype=float).copy()
+        self.tol_m = tol_m
+        self.tol_rad = tol_rad
+        self.max_iter = max_iter
+
+    @abc.abstractmethod
+    def solve(self, target_pos: Array, q0: Array) -> IKResult:
+        """Joint angles putting the site at ``target_pos`` with the held orientation."""
+
+
+class NewtonIK(IKSolver):
+    """Damped Gauss-Newton: dq = J^T (J J^T + lam^2 I)^-1 e, steps capped at 0.3 rad."""
+
+    def __init__(self, *args: object, **kw: object) -> None:
+        super().__init__(*args, **kw)  # type: ignore[arg-type]
+        self.data = mujoco.MjData(self.model)
+        self._J = np.zeros((6, self.model.nv))
+        self._err = np.zeros(6)
+        self._quat = np.zeros(4)
+        self._eo = np.zeros(3)
+        self._reg = _LAMBDA**2 * np.eye(6)
+
+    def _error(self, target: Array) -> tuple[float, float]:
+        d, sid, err = self.data, self.site_id, self._err
+        np.subtract(target, d.site_xpos[sid], out=err[:3])
+        mujoco.mju_mat2Quat(self._quat, d.site_xmat[sid])
+        mujoco.mju_subQuat(self._eo, self.quat_ref, self._quat)  # body-frame rotation vector
+        np.dot(d.site_xmat[sid].reshape(3, 3), self._eo, out=err[3:])
+        return math.sqrt(err[0] ** 2 + err[1] ** 2 + err[2] ** 2), math.sqrt(
+            err[3] ** 2 + err[4] ** 2 + err[5] ** 2
+        )
+
+    def solve(self, target_pos: Array, q0: Array) -> IKResult:
+        m, d, J = self.model, self.data, self._J
+        q = np.array(q0, dtype=float)
+        res_p = res_o = math.inf
+        for it in range(self.max_iter + 1):
+            d.qpos[:] = q
+            mujoco.mj_kinematics(m, d)
+            mujoco.mj_comPos(m, d)
+            res_p, res_o = self._error(target_pos)
+            if res_p < self.tol_m and res_o < self.tol_rad:
+                return IKResult(q, it, res_p, res_o, True)
+            if it == self.max_iter:
+                break
+            mujoco.mj_jacSite(m, d, J[:3], J[3:], self.site_id)
+            dq = J.T @ np.linalg.solve(J @ J.T + self._reg, self._err)
+            nrm = float(np.linalg.norm(dq))
+            if nrm > _STEP_MAX:
+                dq *= _STEP_MAX / nrm
+            q += dq
+        return IKResult(q, self.max_iter, res_p, res_o, False)
+
+
+class MinkIK(IKSolver):
+    """mink: FrameTask (position and orientation cost 1, gain 1) plus ConfigurationLimit, one
+    ``solve_ik`` (daqp, dt = 1 s so a step is a full Gauss-Newton step) per iteration."""
+
+    def __init__(self, *args: object, **kw: object) -> None:
+        super().__init__(*args, **kw)  # type: ignore[arg-type]
+        import mink  # imported here: only this solver needs it
+
+        self._mink = mink
+        self.configuration = mink.Configuration(self.model)
+        self.task = mink.FrameTask(
+            self.site, "site", position_cost=1.0, orientation_cost=1.0, lm_damping=0.0
+        )
+        self.limits = [mink.ConfigurationLimit(self.model)]
+        self._rot = mink.SO3(wxyz=self.quat_ref)
+
+    def solve(self, target_pos: Array, q0: Array) -> IKResult:
+        mink = self._mink
+        cfg = self.configuration
+        cfg.update(np.array(q0, dtype=float))
+        self.task.set_target(mink.SE3.from_rotation_and_translation(self._rot, target_pos))
+        res_p = res_o = math.inf
+        for it in range(self.max_iter + 1):
+            err = self.task.compute_error(cfg)  # (6,) [position; rotation], m and rad
+            res_p = float(np.linalg.norm(err[:3]))
+            res_o = float(np.linalg.norm(err[3:]))
+            if res_p < self.tol_m and res_o < self.tol_rad:
+                return IKResult(cfg.q.copy(), it, res_p, res_o, True)
+            if it == self.max_iter:
+                break
+            vel = mink.solve_ik(cfg, [self.task], 1.0, "daqp", damping=1e-12, limits=self.limits)
+            cfg.integrate_inplace(vel, 1.0)
+        return IKResult(cfg.q.copy(), self.max_iter, res_p, res_o, False)
+
+
+def make_ik(name: str, *args: object, **kw: object) -> IKSolver:
+    """The IK solver called ``name`` (one of :data:`IK_SOLVERS`)."""
+    if name == "newton":
+        return NewtonIK(*args, **kw)
+    if name == "mink":
+        return MinkIK(*args, **kw)
+    raise ConfigError(f"ik_solver: expected one of {list(IK_SOLVERS)}, found {name!r}")

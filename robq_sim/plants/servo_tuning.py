@@ -1,0 +1,121 @@
+"""Measuring the joint-servo arm per Cartesian axis: step responses, (a, b) fits, bandwidth.
+
+A small step ``amp_mm`` on one Cartesian axis' command (the others held) from rest at a pose;
+the sampled response of that axis is fitted, by least squares (``scipy.optimize``), to the
+exact zero-order-hold step response of the per-axis model x'' = a (u - x) - b x' (u held
+over each period T, sampled every T). The -3 dB bandwidth is that of the fitted model:
+|a / (a - w^2 + i b w)| = 1/sqrt(2) at w^2 = (a - b^2/2) + sqrt((a - b^2/2)^2 + a^2).
+The peak cross response of axis i to a step on axis j is max_k |x_i(k)| / amp as a percentage.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from robq_sim.checks import as_scalar, as_vector
+from robq_sim.errors import InputError
+
+__all__ = [
+    "AxisFit",
+    "StepStudy",
+    "bandwidth_3db",
+    "fit_second_order",
+    "step_study",
+    "zoh_step_response",
+]
+
+Array = NDArray[np.float64]
+AXES = ("X", "Y", "Z")
+
+
+class AxisFit(NamedTuple):
+    """a 1/s^2, b 1/s, bandwidth rad/s (-3 dB of the fit), nrmse (fit residual / response
+    range), final_error (|1 - x(end)/amp|, the fraction of the step not reached at the end)."""
+
+    a: float
+    b: float
+    bandwidth: float
+    nrmse: float
+    final_error: float
+
+
+class StepStudy(NamedTuple):
+    """fits: per commanded axis; cross_pct (3, 3): row j = step on axis j, column i = peak
+    |x_i| / amp in % (the diagonal is the on-axis peak); orientation_max rad over all steps."""
+
+    fits: tuple[AxisFit, AxisFit, AxisFit]
+    cross_pct: Array
+    orientation_max: float
+
+
+def bandwidth_3db(a: float, b: float) -> float:
+    """-3 dB bandwidth (rad/s) of a / (s^2 + b s + a)."""
+    c = a - 0.5 * b * b
+    return math.sqrt(c + math.sqrt(c * c + a * a))
+
+
+def zoh_step_response(a: float, b: float, T: float, n: int) -> Array:
+    """Samples x(kT), k = 0..n, of x'' = a (1 - x) - b x' from rest (exact, unit step)."""
+    from scipy.linalg import expm  # scipy imported where used (import cost)
+
+    A = np.array([[0.0, 1.0], [-a, -b]])
+    B = np.array([0.0, a])
+    M = np.zeros((3, 3))
+    M[:2, :2] = A * T
+    M[:2, 2] = B * T
+    E = expm(M)
+    Ad, Bd = E[:2, :2], E[:2, 2]
+    z = np.zeros(2)
+    out = np.empty(n + 1)
+    out[0] = 0.0
+    for k in range(n):
+        z = Ad @ z + Bd
+        out[k + 1] = z[0]
+    return out
+
+
+def fit_second_order(y: ArrayLike, T: float, a0: float = 1000.0, b0: float = 40.0) -> AxisFit:
+    """Least-squares (a, b) of the unit-step samples ``y`` (n + 1,) (x(0) = 0) at period T s."""
+    from scipy.optimize import least_squares
+
+    yy = as_vector("y", y)
+    T = as_scalar("T", T, positive=True)
+    if yy.size < 5:
+        raise InputError(f"y: expected at least 5 samples, found {yy.size}")
+    n = yy.size - 1
+
+    def resid(p: Array) -> Array:
+        return zoh_step_response(math.exp(p[0]), math.exp(p[1]), T, n) - yy
+
+    sol = least_squares(resid, np.log([a0, b0]), method="lm", xtol=1e-12, ftol=1e-12)
+    a, b = (float(math.exp(v)) for v in sol.x)
+    rng = float(np.ptp(yy)) or 1.0
+    nrmse = float(np.sqrt(np.mean(sol.fun**2))) / rng
+    return AxisFit(a, b, bandwidth_3db(a, b), nrmse, abs(1.0 - float(yy[-1])))
+
+
+def step_study(plant: object, amp_mm: float = 1.0, n: int = 60) -> StepStudy:
+    """Per axis: reset ``plant`` (a ServoPlant or ArmPlant) at rest, command ``amp_mm`` on that
+    axis for ``n`` periods; fit (a, b), record peak cross responses and the orientation error."""
+    amp = as_scalar("amp_mm", amp_mm, positive=True)
+    T = plant.config.control_period  # type: ignore[attr-defined]
+    fits = []
+    cross = np.zeros((3, 3))
+    omax = 0.0
+    for j in range(3):
+        plant.reset(np.zeros((3, 2)))  # type: ignore[attr-defined]
+        u = np.zeros(3)
+        u[j] = amp
+        xs = np.empty((n + 1, 3))
+        xs[0] = plant.axis_states()[:, 0]  # type: ignore[attr-defined]
+        for k in range(n):
+            plant.step(u)  # type: ignore[attr-defined]
+            xs[k + 1] = plant.axis_states()[:, 0]  # type: ignore[attr-defined]
+            omax = max(omax, plant.orientation_error())  # type: ignore[attr-defined]
+        cross[j] = np.max(np.abs(xs), axis=0) / amp * 100.0
+        fits.append(fit_second_order(xs[:, j] / amp, T))
+    return StepStudy((fits[0], fits[1], fits[2]), cross, omax)
