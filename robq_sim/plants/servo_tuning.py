@@ -119,3 +119,69 @@ def step_study(plant: object, amp_mm: float = 1.0, n: int = 60) -> StepStudy:
         cross[j] = np.max(np.abs(xs), axis=0) / amp * 100.0
         fits.append(fit_second_order(xs[:, j] / amp, T))
     return StepStudy((fits[0], fits[1], fits[2]), cross, omax)
+
+
+#: Poses of the cross-coupling study besides the home pose: tool positions (m), tool down.
+STUDY_SETPOINTS: tuple[tuple[float, float, float], ...] = (
+    (0.35, -0.30, 0.30),
+    (0.65, 0.25, 0.55),
+    (0.25, 0.40, 0.20),
+)
+
+
+def main() -> None:
+    """Print the step study at the home pose and at :data:`STUDY_SETPOINTS`, the IK solvers'
+    time per call and accuracy, and the wall time of 1,000 control steps
+    (``python -m robq_sim.plants.servo_tuning``)."""
+    import time
+
+    from robq_sim.plants.servo import ServoConfig, ServoPlant
+
+    poses: list[tuple[float, float, float] | None] = [None, *STUDY_SETPOINTS]
+    for sp in poses:
+        plant = ServoPlant(ServoConfig(setpoint=sp))
+        smin = float(np.linalg.svd(plant._jac(), compute_uv=False)[-1])
+        study = step_study(plant)
+        where = np.round(plant.setpoint, 4).tolist()
+        print(f"pose {where} m (sigma_min {smin:.3f}), 1 mm steps:")
+        for name, f in zip(AXES, study.fits, strict=True):
+            print(
+                f"  {name}: a = {f.a:8.1f} 1/s^2 (sqrt a = {math.sqrt(f.a):5.1f} rad/s), "
+                f"b = {f.b:6.1f} 1/s, -3 dB {f.bandwidth:5.1f} rad/s, NRMSE {f.nrmse:.4f}, "
+                f"unreached after 0.6 s {100 * f.final_error:.2f}%"
+            )
+        off = study.cross_pct[~np.eye(3, dtype=bool)]
+        print("  peak response (% of the step), row = stepped axis, columns X Y Z:")
+        for name, row in zip(AXES, study.cross_pct, strict=True):
+            print(f"    {name}: " + "  ".join(f"{v:6.1f}" for v in row))
+        print(f"  largest cross response {off.max():.1f}%; orientation error max "
+              f"{study.orientation_max:.2e} rad")
+    rng = np.random.default_rng(0)
+    for solver in ("newton", "mink"):
+        plant = ServoPlant(ServoConfig(ik_solver=solver))
+        q0 = plant.joint_targets
+        targets = plant.setpoint + rng.uniform(-0.001, 0.001, (300, 3))
+        t0 = time.perf_counter()
+        res = [plant.ik.solve(tg, q0) for tg in targets]
+        per = (time.perf_counter() - t0) / len(targets)
+        err = 0.0
+        for tg, r in zip(targets, res, strict=True):
+            plant.data.qpos[:] = r.q
+            import mujoco
+
+            mujoco.mj_kinematics(plant.model, plant.data)
+            err = max(err, float(np.linalg.norm(plant.data.site_xpos[plant._site] - tg)))
+        plant.reset(np.zeros((3, 2)))
+        u = rng.uniform(-1.0, 1.0, (1000, 3))
+        t0 = time.perf_counter()
+        plant.run(u)
+        wall = time.perf_counter() - t0
+        print(
+            f"IK {solver}: {per * 1e6:.0f} us per call (targets within 1 mm), position error "
+            f"max {err:.2e} m (forward kinematics); 1,000 control steps {wall:.3f} s wall = "
+            f"{10.0 / wall:.0f}x real time"
+        )
+
+
+if __name__ == "__main__":
+    main()
