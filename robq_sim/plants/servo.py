@@ -181,7 +181,8 @@ class ServoConfig:
             raise ConfigError(f"ik_solver: expected one of {list(IK_SOLVERS)}, found {self.ik_solver!r}")
         set_(self, "ik_tol_m", _scalar("ik_tol_m", self.ik_tol_m, positive=True))
         set_(self, "ik_tol_rad", _scalar("ik_tol_rad", self.ik_tol_rad, positive=True))
-        if isinstance(self.ik_max_iter, bool) or not isinstance(self.ik_max_iter, int) or self.ik_max_iter < 1:
+        it = self.ik_max_iter
+        if isinstance(it, bool) or not isinstance(it, int) or it < 1:
             raise ConfigError(f"ik_max_iter: expected a positive integer, found {self.ik_max_iter!r}")
         set_(self, "home_qpos", _vec("home_qpos", self.home_qpos, 6))
         for name in ("setpoint", "tracker_position"):
