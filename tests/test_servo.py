@@ -12,7 +12,13 @@ from robq_sim.errors import ConfigError, DivergenceError, InputError
 from robq_sim.plants.arm import ArmPlant
 from robq_sim.plants.servo import ServoConfig, ServoPlant
 from robq_sim.plants.servo_ik import MinkIK, NewtonIK
-from robq_sim.plants.servo_tuning import bandwidth_3db, fit_second_order, step_study, zoh_step_response
+from robq_sim.plants.servo_tuning import (
+    bandwidth_3db,
+    fit_second_order,
+    frequency_response,
+    step_study,
+    zoh_step_response,
+)
 
 #: The per-axis model's sqrt(a) (rad/s) for X, Y, Z: the order the servo bandwidths aim at.
 TARGET_SQRT_A = (math.sqrt(1172.5), math.sqrt(536.8), math.sqrt(2285.8))
@@ -126,12 +132,22 @@ def test_one_mm_step_settles_within_the_friction_dead_band() -> None:
 
 
 def test_step_response_bandwidth_is_of_the_order_of_sqrt_a(study) -> None:
-    # "Of the order of": the fitted sqrt(a) within a factor 1.5 of the paper's sqrt(a), the
-    # -3 dB bandwidth within a factor 2. The fit itself must describe the data (NRMSE < 5%).
+    # "Of the order of": the fitted model's -3 dB bandwidth within a factor 1.5 of the paper's
+    # sqrt(a) (the tuning puts it at 0.9-1.05 of it). The fit must describe the data (NRMSE
+    # < 5% of the response range; friction and coupling make it imperfect).
     for fit, target in zip(study.fits, TARGET_SQRT_A, strict=True):
-        assert target / 1.5 <= math.sqrt(fit.a) <= target * 1.5
-        assert target / 2.0 <= fit.bandwidth <= target * 2.0
+        assert target / 1.5 <= fit.bandwidth <= target * 1.5
         assert fit.nrmse < 0.05
+
+
+def test_sine_tests_agree_with_the_step_fit(plant: ServoPlant, study) -> None:
+    # Two independent measurements of the -3 dB bandwidth: sine tests (gain read off the
+    # response) and the step fit. They differ by the fit's model error: within 15%.
+    omega = np.geomspace(8.0, 100.0, 10)
+    for j, (fit, target) in enumerate(zip(study.fits, TARGET_SQRT_A, strict=True)):
+        fr = frequency_response(plant, j, omega, periods=3, settle=1)
+        assert target / 1.5 <= fr.bandwidth <= target * 1.5
+        assert fr.bandwidth == pytest.approx(fit.bandwidth, rel=0.15)
 
 
 def test_cross_coupling_is_real_but_bounded_at_home(study) -> None:
@@ -283,3 +299,12 @@ def test_gravity_compensation_option_is_what_holds_the_arm_up() -> None:
         sag.append(float(np.linalg.norm(p.axis_states()[:, 0])))
     assert sag[0] < 0.01  # mm
     assert sag[1] > 0.5  # mm
+
+
+def test_default_gains_follow_the_stated_tuning_rule(plant: ServoPlant) -> None:
+    from robq_sim.plants.servo_tuning import pd_gains
+
+    kp, kv = pd_gains(plant)
+    # The defaults are these numbers rounded to 3 significant digits: within 0.5%.
+    np.testing.assert_allclose(plant.config.kp, kp, rtol=5e-3)
+    np.testing.assert_allclose(plant.config.kv, kv, rtol=5e-3)

@@ -34,10 +34,15 @@ Defaults of :class:`ServoConfig` and their sources
   own friction feed-forward. A UR5's raw Coulomb friction is several N m per joint, but the
   controller compensates most of it; what remains here gives a steady-state position error of
   at most frictionloss / kp per joint (a few um at the tool), the dead band a real robot has.
-* ``kp``, ``kv``: tuned so that the closed-loop Cartesian bandwidths at the home pose are of
-  the order of the per-axis model's sqrt(a) (34, 23, 48 rad/s for X, Y, Z) with a damping ratio
-  near 0.7; measured by :mod:`robq_sim.plants.servo_tuning` (``robq-sim`` reports the numbers).
-  For reference, Menagerie's UR5e uses kp = 3500 / 3000 N m/rad.
+* ``kp``, ``kv``: per joint, kp_j = wn_j^2 I_j and kv_j = 2 zeta wn_j I_j - damping_j, with I_j
+  the joint's own diagonal inertia (armature included) at the home pose, a constant per joint
+  (no M(q) in the control law), zeta = 0.75 and wn = (30, 42, 60, 70, 70, 70) rad/s
+  (:data:`robq_sim.plants.servo_tuning.DEFAULT_WN`), rounded to 3 digits. The three wn of the
+  arm joints were chosen by trial so that the measured Cartesian -3 dB bandwidths at home are
+  close to the per-axis model's sqrt(a) = 34, 23, 48 rad/s on X, Y, Z (sine tests: 32.5, 24.1,
+  42 rad/s); raising the elbow further brings Z to 48 rad/s but raises the X -> Z coupling
+  (35% peak). ``python -m robq_sim.plants.servo_tuning`` prints the measurements. For
+  reference, Menagerie's UR5e uses kp = 3500 / 3000 N m/rad (size 3 / wrist).
 * ``filter_tau`` 0.005 s = T/2: a step command is 86% realised within one 10 ms period
   (1 - e^-2), so the joint targets move smoothly rather than jumping every period, and the
   filter's corner (200 rad/s) is four times above the fastest target bandwidth (48 rad/s), so
@@ -138,8 +143,8 @@ class ServoConfig:
 
     physics_dt: float = 0.001
     control_period: float = 0.01
-    kp: tuple[float, ...] = (660.0, 2960.0, 3420.0, 1050.0, 1090.0, 242.0)
-    kv: tuple[float, ...] = (42.0, 142.0, 89.0, 27.5, 28.6, 5.9)
+    kp: tuple[float, ...] = (1030.0, 4800.0, 3420.0, 1430.0, 1490.0, 330.0)
+    kv: tuple[float, ...] = (49.5, 169.0, 83.6, 30.1, 31.3, 6.55)
     filter_tau: float = 0.005
     armature: tuple[float, ...] = (0.1, 0.1, 0.1, 0.05, 0.05, 0.05)
     damping: tuple[float, ...] = (2.0, 2.0, 2.0, 0.5, 0.5, 0.5)

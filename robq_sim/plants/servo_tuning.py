@@ -20,16 +20,42 @@ from robq_sim.checks import as_scalar, as_vector
 from robq_sim.errors import InputError
 
 __all__ = [
+    "DEFAULT_WN",
+    "DEFAULT_ZETA",
     "AxisFit",
+    "FrequencyResponse",
     "StepStudy",
     "bandwidth_3db",
     "fit_second_order",
+    "frequency_response",
+    "pd_gains",
     "step_study",
     "zoh_step_response",
 ]
 
 Array = NDArray[np.float64]
 AXES = ("X", "Y", "Z")
+#: Joint natural frequencies (rad/s) and damping ratio behind ServoConfig's default gains.
+DEFAULT_WN: tuple[float, ...] = (30.0, 42.0, 60.0, 70.0, 70.0, 70.0)
+DEFAULT_ZETA = 0.75
+
+
+def pd_gains(plant: object, wn: ArrayLike = DEFAULT_WN, zeta: float = DEFAULT_ZETA) -> tuple[Array, Array]:
+    """(kp (6,) N m/rad, kv (6,) N m s/rad) giving each joint alone the natural frequency wn_j
+    (rad/s) and damping ratio zeta: kp = wn^2 I, kv = 2 zeta wn I - damping, where I (6,) is the
+    diagonal of the joint-space inertia (armature included) at the plant's home pose."""
+    import mujoco
+
+    w = as_vector("wn", wn, 6)
+    z = as_scalar("zeta", zeta, positive=True)
+    m = plant.model  # type: ignore[attr-defined]
+    d = mujoco.MjData(m)
+    d.qpos[:] = plant.config.home_qpos  # type: ignore[attr-defined]
+    mujoco.mj_forward(m, d)
+    M = np.zeros((m.nv, m.nv))
+    mujoco.mj_fullM(m, d, M)
+    inertia = np.diag(M).copy()
+    return w * w * inertia, 2.0 * z * w * inertia - m.dof_damping
 
 
 class AxisFit(NamedTuple):
@@ -129,6 +155,61 @@ STUDY_SETPOINTS: tuple[tuple[float, float, float], ...] = (
 )
 
 
+class FrequencyResponse(NamedTuple):
+    """omega (n,) rad/s; gain (n, 3): |X_i / U_j| for the driven axis j, per axis i;
+    bandwidth rad/s: where the driven axis' gain first falls below 1/sqrt(2) (log-interpolated;
+    nan if it never does)."""
+
+    omega: Array
+    gain: Array
+    bandwidth: float
+
+
+def frequency_response(
+    plant: object,
+    axis: int,
+    omega: ArrayLike,
+    amp_mm: float = 0.5,
+    periods: int = 4,
+    settle: int = 2,
+) -> FrequencyResponse:
+    """Sine tests on one axis' command: u_j = amp sin(w k T), the others held at 0; per
+    frequency, run ``settle + periods`` sine periods from rest and fit a sine and cosine of w
+    (least squares) to the last ``periods`` of every axis' position."""
+    w = as_vector("omega", omega)
+    amp = as_scalar("amp_mm", amp_mm, positive=True)
+    if axis not in (0, 1, 2):
+        raise InputError(f"axis: expected 0, 1 or 2, found {axis!r}")
+    T = plant.config.control_period  # type: ignore[attr-defined]
+    gain = np.empty((w.size, 3))
+    for i, wi in enumerate(w):
+        n_per = 2.0 * math.pi / (wi * T)
+        n_fit = math.ceil(periods * n_per)
+        n_all = math.ceil(settle * n_per) + n_fit
+        plant.reset(np.zeros((3, 2)))  # type: ignore[attr-defined]
+        u = np.zeros(3)
+        xs = np.empty((n_all, 3))
+        for k in range(n_all):
+            u[axis] = amp * math.sin(wi * k * T)
+            plant.step(u)  # type: ignore[attr-defined]
+            xs[k] = plant.axis_states()[:, 0]  # type: ignore[attr-defined]
+        # x(k) is sampled at (k + 1) T; the phase does not matter for the gain.
+        t = (np.arange(n_all - n_fit, n_all) + 1) * T
+        basis = np.column_stack([np.sin(wi * t), np.cos(wi * t), np.ones_like(t)])
+        coef, *_ = np.linalg.lstsq(basis, xs[n_all - n_fit :], rcond=None)
+        gain[i] = np.hypot(coef[0], coef[1]) / amp
+    g = gain[:, axis]
+    bw = math.nan
+    below = np.nonzero(g < 1.0 / math.sqrt(2.0))[0]
+    if below.size and below[0] > 0:
+        k = below[0]
+        lg = np.log(g[k - 1 : k + 1])
+        lw = np.log(w[k - 1 : k + 1])
+        target = math.log(1.0 / math.sqrt(2.0))
+        bw = float(math.exp(lw[0] + (target - lg[0]) * (lw[1] - lw[0]) / (lg[1] - lg[0])))
+    return FrequencyResponse(w, gain, bw)
+
+
 def main() -> None:
     """Print the step study at the home pose and at :data:`STUDY_SETPOINTS`, the IK solvers'
     time per call and accuracy, and the wall time of 1,000 control steps
@@ -156,6 +237,16 @@ def main() -> None:
             print(f"    {name}: " + "  ".join(f"{v:6.1f}" for v in row))
         print(f"  largest cross response {off.max():.1f}%; orientation error max "
               f"{study.orientation_max:.2e} rad")
+        if sp is None:
+            omega = np.geomspace(5.0, 120.0, 16)
+            for j, name in enumerate(AXES):
+                fr = frequency_response(plant, j, omega)
+                cross = np.delete(fr.gain, j, axis=1).max()
+                print(
+                    f"  {name}: sine tests 0.5 mm, -3 dB at {fr.bandwidth:5.1f} rad/s, peak gain "
+                    f"{fr.gain[:, j].max():.2f}, largest cross gain {100 * cross:.1f}% "
+                    f"(over {omega[0]:g}-{omega[-1]:g} rad/s)"
+                )
     rng = np.random.default_rng(0)
     for solver in ("newton", "mink"):
         plant = ServoPlant(ServoConfig(ik_solver=solver))
