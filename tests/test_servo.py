@@ -308,3 +308,18 @@ def test_default_gains_follow_the_stated_tuning_rule(plant: ServoPlant) -> None:
     # The defaults are these numbers rounded to 3 significant digits: within 0.5%.
     np.testing.assert_allclose(plant.config.kp, kp, rtol=5e-3)
     np.testing.assert_allclose(plant.config.kv, kv, rtol=5e-3)
+
+
+def test_servo_config_from_an_arm_table_names_the_key() -> None:
+    from robq_sim.plants.servo import servo_config_from_arm
+
+    cfg = servo_config_from_arm(
+        {"servo_kp": [1000.0] * 6, "gravity_compensation": False, "waypoints_mm": []}, 0.01
+    )
+    assert cfg.kp == (1000.0,) * 6 and cfg.gravity_compensation is False
+    with pytest.raises(ConfigError, match=r"^\[arm\]\.servo_kv: expected positive values"):
+        servo_config_from_arm({"servo_kv": [0.0] * 6}, 0.01)
+    with pytest.raises(ConfigError, match=r"^\[arm\]\.ik_solver: expected one of"):
+        servo_config_from_arm({"ik_solver": "pinv"}, 0.01)
+    with pytest.raises(ConfigError, match=r"^control_period: expected a whole multiple"):
+        servo_config_from_arm({}, 0.0105)

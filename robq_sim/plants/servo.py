@@ -53,7 +53,7 @@ Defaults of :class:`ServoConfig` and their sources
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any
@@ -75,7 +75,14 @@ from robq_sim.plants.arm_model import (
 from robq_sim.plants.servo_ik import IK_SOLVERS, IKResult, make_ik
 from robq_sim.plants.servo_model import ServoParams, servo_model
 
-__all__ = ["INNER_LOOP", "ForceSampler", "ServoConfig", "ServoPlant"]
+__all__ = [
+    "INNER_LOOP",
+    "SERVO_ARM_KEYS",
+    "ForceSampler",
+    "ServoConfig",
+    "ServoPlant",
+    "servo_config_from_arm",
+]
 
 Array = NDArray[np.float64]
 #: ``fn(k, t) -> (3,)`` external force on the tool (N, world frame) for control step k at time t s.
@@ -226,6 +233,49 @@ class ServoConfig:
             v = getattr(self, f.name)
             out[f.name] = list(v) if isinstance(v, tuple) else v
         return out
+
+
+#: Scenario ``[arm]`` keys of the joint-servo robot -> (ServoConfig field, meaning).
+SERVO_ARM_KEYS: dict[str, tuple[str, str]] = {
+    "servo_kp": ("kp", "(6,) N m/rad, joint PD stiffness, base to wrist"),
+    "servo_kv": ("kv", "(6,) N m s/rad, joint PD damping"),
+    "command_filter_tau_s": ("filter_tau", "s, first-order command filter (0: none)"),
+    "armature": ("armature", "(6,) kg m^2, reflected rotor inertia"),
+    "joint_damping": ("damping", "(6,) N m s/rad, viscous joint friction"),
+    "frictionloss": ("frictionloss", "(6,) N m, dry joint friction"),
+    "gravity_compensation": ("gravity_compensation", "true | false (default true)"),
+    "ik_solver": ("ik_solver", "newton | mink (default newton)"),
+}
+#: ``[arm]`` keys shared with the inverse-dynamics arm -> ServoConfig field.
+_SHARED_ARM_KEYS = {
+    "physics_dt": "physics_dt",
+    "tracker_position_m": "tracker_position",
+    "setpoint_m": "setpoint",
+    "force_bound_N": "force_bound",
+    "home_qpos": "home_qpos",
+}
+
+
+def servo_config_from_arm(arm: Mapping[str, Any], control_period: float) -> ServoConfig:
+    """The ServoConfig of a scenario's ``[arm]`` table (``control_period`` = the scenario's dt):
+    reads :data:`SERVO_ARM_KEYS` and the keys shared with the inverse-dynamics arm, ignores the
+    rest (the caller checks for unknown keys). ConfigError names the ``[arm]`` key."""
+    kw: dict[str, Any] = {"control_period": control_period}
+    names: dict[str, str] = {}
+    table = {**_SHARED_ARM_KEYS, **{k: v[0] for k, v in SERVO_ARM_KEYS.items()}}
+    for key, field in table.items():
+        if key in arm:
+            value = arm[key]
+            kw[field] = tuple(value) if isinstance(value, list) else value
+            names[field] = key
+    try:
+        return ServoConfig(**kw)
+    except ConfigError as exc:
+        msg = str(exc)
+        field = msg.split(":", 1)[0]
+        if field in names:
+            raise ConfigError(f"[arm].{names[field]}{msg[len(field):]}") from exc
+        raise
 
 
 class ServoPlant:

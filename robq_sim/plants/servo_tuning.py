@@ -11,7 +11,7 @@ The peak cross response of axis i to a step on axis j is max_k |x_i(k)| / amp as
 from __future__ import annotations
 
 import math
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -28,6 +28,7 @@ __all__ = [
     "bandwidth_3db",
     "fit_second_order",
     "frequency_response",
+    "loop_speed",
     "pd_gains",
     "step_study",
     "zoh_step_response",
@@ -210,6 +211,51 @@ def frequency_response(
     return FrequencyResponse(w, gain, bw)
 
 
+def loop_speed(steps: int = 1000, repeats: int = 2) -> dict[str, dict[str, float]]:
+    """Whole closed loops of the ``arm`` scenario (filters, robust controllers, tracker, table
+    rows), once on the inverse-dynamics ArmPlant and once on the joint-servo plant, alternated
+    ``repeats`` times; per inner loop the best compute time s, the real-time factor and the
+    containment rate. Until ``[arm] inner_loop`` is wired into the runner, the servo run swaps
+    the plant class inside :mod:`robq_sim.plants.arm_run` (``unittest.mock.patch``), with the
+    scenario's control period, physics step, setpoint, tracker, force bound and home pose."""
+    from unittest import mock
+
+    from robq_sim.plants import arm_run
+    from robq_sim.plants.servo import ServoConfig, ServoPlant
+    from robq_sim.runner import run
+
+    def servo_factory(cfg: Any) -> ServoPlant:
+        return ServoPlant(
+            ServoConfig(
+                physics_dt=cfg.physics_dt,
+                control_period=cfg.control_period,
+                setpoint=cfg.setpoint,
+                tracker_position=cfg.tracker_position,
+                force_bound=cfg.force_bound,
+                home_qpos=cfg.home_qpos,
+            )
+        )
+
+    out: dict[str, dict[str, float]] = {}
+    for _ in range(repeats):
+        for name in ("inverse-dynamics", "joint-servo"):
+            if name == "joint-servo":
+                with mock.patch.object(arm_run, "ArmPlant", servo_factory):
+                    r = run("arm", seed=3, steps=steps, figures=False, progress=False)
+            else:
+                r = run("arm", seed=3, steps=steps, figures=False, progress=False)
+            comp = float(r.summary["compute_s"])
+            best = out.get(name, {}).get("compute_s", math.inf)
+            if comp < best:
+                sim_s = steps * float(r.summary["dt"])
+                out[name] = {
+                    "compute_s": comp,
+                    "realtime_factor": sim_s / comp,
+                    "containment_rate": float(r.summary["containment_rate"]),
+                }
+    return out
+
+
 def main() -> None:
     """Print the step study at the home pose and at :data:`STUDY_SETPOINTS`, the IK solvers'
     time per call and accuracy, and the wall time of 1,000 control steps
@@ -273,6 +319,12 @@ def main() -> None:
             f"{10.0 / wall:.0f}x real time"
         )
 
+    for name, speed in loop_speed().items():
+        comp, rtf, cont = speed["compute_s"], speed["realtime_factor"], speed["containment_rate"]
+        print(
+            f"whole loop, arm scenario, 1,000 control steps, {name}: {comp:.3f} s "
+            f"= {rtf:.0f}x real time (containment {cont:.4f})"
+        )
 
 if __name__ == "__main__":
     main()
