@@ -30,17 +30,20 @@ Defaults of :class:`ServoConfig` and their sources
   joint viscous coefficients are of order 1-10 N m s/rad for the large joints). Menagerie's
   200 / 15 N m s/rad is not friction: its position actuators have no kv, so the joint damping
   stands in for the servo's D term. Here the D term is ``kv`` and the damping is the drive's.
-* ``frictionloss`` 0.3 N m (size 3) and 0.1 N m (wrist): dry friction left after the drive's
+* ``frictionloss`` 0.05 N m (size 3) and 0.02 N m (wrist): dry friction left after the drive's
   own friction feed-forward. A UR5's raw Coulomb friction is several N m per joint, but the
-  controller compensates most of it; what remains here gives a steady-state position error of
-  at most frictionloss / kp per joint (a few um at the tool), the dead band a real robot has.
+  controller compensates most of it; what remains holds each joint anywhere within
+  frictionloss / kp of its target, a dead band of ~25 um at the tool here (0.05 / 1030 rad on
+  the base joint at 0.49 m reach), well inside the UR5's stated +-0.1 mm repeatability. Larger
+  values (0.3 N m was tried) leave 10-20% of a 1 mm step unreached for seconds under MuJoCo's
+  soft dry-friction model.
 * ``kp``, ``kv``: per joint, kp_j = wn_j^2 I_j and kv_j = 2 zeta wn_j I_j - damping_j, with I_j
   the joint's own diagonal inertia (armature included) at the home pose, a constant per joint
   (no M(q) in the control law), zeta = 0.75 and wn = (30, 42, 60, 70, 70, 70) rad/s
   (:data:`robq_sim.plants.servo_tuning.DEFAULT_WN`), rounded to 3 digits. The three wn of the
   arm joints were chosen by trial so that the measured Cartesian -3 dB bandwidths at home are
-  close to the per-axis model's sqrt(a) = 34, 23, 48 rad/s on X, Y, Z (sine tests: 32.5, 24.1,
-  42 rad/s); raising the elbow further brings Z to 48 rad/s but raises the X -> Z coupling
+  close to the per-axis model's sqrt(a) = 34, 23, 48 rad/s on X, Y, Z (sine tests: 32.7, 24.2,
+  42.3 rad/s); raising the elbow further brings Z to 48 rad/s but raises the X -> Z coupling
   (35% peak). ``python -m robq_sim.plants.servo_tuning`` prints the measurements. For
   reference, Menagerie's UR5e uses kp = 3500 / 3000 N m/rad (size 3 / wrist).
 * ``filter_tau`` 0.005 s = T/2: a step command is 86% realised within one 10 ms period

@@ -99,12 +99,12 @@ class NewtonIK(IKSolver):
         for it in range(self.max_iter + 1):
             d.qpos[:] = q
             mujoco.mj_kinematics(m, d)
-            mujoco.mj_comPos(m, d)
             res_p, res_o = self._error(target_pos)
             if res_p < self.tol_m and res_o < self.tol_rad:
                 return IKResult(q, it, res_p, res_o, True)
             if it == self.max_iter:
                 break
+            mujoco.mj_comPos(m, d)  # the Jacobian needs it; the error check does not
             mujoco.mj_jacSite(m, d, J[:3], J[3:], self.site_id)
             dq = J.T @ np.linalg.solve(J @ J.T + self._reg, self._err)
             nrm = float(np.linalg.norm(dq))
