@@ -86,7 +86,10 @@ def servo_model(params: ServoParams, scene: str | Path, physics_dt: float) -> mu
     for i, name in enumerate(JOINT_NAMES):
         j = joints[name]
         j.armature = params.armature[i]
-        j.damping = np.array([params.damping[i], 0.0, 0.0])  # [linear, higher orders unused]
+        try:  # MuJoCo 4 takes [linear, higher-order terms]; 3.x a scalar
+            j.damping = np.array([params.damping[i], 0.0, 0.0])
+        except TypeError:
+            j.damping = params.damping[i]
         j.frictionloss = params.frictionloss[i]
         j.actgravcomp = params.gravity_compensation
         j.actfrclimited = mujoco.mjtLimited.mjLIMITED_TRUE
