@@ -27,7 +27,7 @@ Defaults of :class:`ServoConfig` and their sources
   half the size-3 value is our estimate.
 * ``damping`` 2.0 N m s/rad (size 3) and 0.5 (wrist): the viscous friction of a strain-wave
   gear plus bearing at the output side: our order-of-magnitude estimate (Universal Robots
-  publish no friction data), small against kv (~2-4%), so its exact value matters little. Menagerie's
+  publish no friction data), small against kv (1-8% of it), so its exact value matters little. Menagerie's
   200 / 15 N m s/rad is not friction: its position actuators have no kv, so the joint damping
   stands in for the servo's D term. Here the D term is ``kv`` and the damping is the drive's.
 * ``frictionloss`` 0.05 N m (size 3) and 0.02 N m (wrist): dry friction left after the drive's
