@@ -12,6 +12,7 @@
     <mesh name="wrist3" content_type="model/stl" file="wrist3-cb08185341c0a1eb18988a17e8ac247cd3e3de39.stl" />
     <texture name="grid" type="2d" builtin="checker" rgb1="0.2 0.3 0.4" rgb2="0.1 0.15 0.2" width="256" height="256" />
     <material name="grid" texture="grid" texrepeat="4 4" reflectance="0.1" />
+    <material name="robot" specular="0.3" shininess="0.3" rgba="0.7 0.72 0.75 1" />
   </asset>
   <worldbody>
     <body name="base_link">
@@ -49,18 +50,26 @@
                     <inertial pos="0 0 0" mass="0" diaginertia="0 0 0" />
                     <site name="tcp" group="2" pos="0 0 0" size="0.004" rgba="1 0 0 1" />
                   </body>
+                  <geom name="wrist_3_link_visual" type="mesh" contype="0" conaffinity="0" group="2" material="robot" mass="0" quat="1 0 0 0" mesh="wrist3" />
                 </body>
+                <geom name="wrist_2_link_visual" type="mesh" contype="0" conaffinity="0" group="2" material="robot" mass="0" pos="0 0 0" quat="1 0 0 0" mesh="wrist2" />
               </body>
+              <geom name="wrist_1_link_visual" type="mesh" contype="0" conaffinity="0" group="2" material="robot" mass="0" quat="1 0 0 0" mesh="wrist1" />
             </body>
+            <geom name="forearm_link_visual" type="mesh" contype="0" conaffinity="0" group="2" material="robot" mass="0" quat="1 0 0 0" mesh="forearm" />
           </body>
+          <geom name="upper_arm_link_visual" type="mesh" contype="0" conaffinity="0" group="2" material="robot" mass="0" quat="1 0 0 0" mesh="upperarm" />
         </body>
+        <geom name="shoulder_link_visual" type="mesh" contype="0" conaffinity="0" group="2" material="robot" mass="0" mesh="shoulder" />
       </body>
       <body name="base" quat="0 0 0 -1">
         <inertial pos="0 0 0" mass="0" diaginertia="0 0 0" />
       </body>
+      <geom name="base_link_visual" type="mesh" contype="0" conaffinity="0" group="2" material="robot" mass="0" quat="1 0 0 0" mesh="base" />
     </body>
     <light name="top" directional="true" pos="0 0 3" dir="0 0 -1" />
-    <geom name="floor" type="plane" contype="1" conaffinity="1" size="3 3 0.05" material="grid" />
+    <light name="key" pos="1.5 -1.5 2" dir="-0.5 0.5 -0.6" diffuse="0.6 0.6 0.6" />
+    <geom name="floor" type="plane" contype="1" conaffinity="1" size="1 1 0.05" material="grid" />
     <body name="laser_tracker" pos="1.95 0.1 0.8">
       <geom name="tracker_head" type="sphere" contype="0" conaffinity="0" group="1" size="0.06" mass="0" rgba="0.9 0.6 0.1 1" />
       <site name="tracker" group="2" pos="0 0 0" size="0.01" />

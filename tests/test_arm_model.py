@@ -134,3 +134,39 @@ def test_scene_path_builds_into_cache_when_nothing_is_shipped(
     assert p == tmp_path / "robq-sim" / "models" / SCENE_FILE
     assert p.is_file()
     mujoco.MjModel.from_xml_path(str(p))
+
+
+def test_every_link_mesh_has_a_visible_visual_twin_without_contacts_or_mass(
+    model: mujoco.MjModel,
+) -> None:
+    from robq_sim.plants.arm_model import COLLISION_GROUP, VISUAL_GROUP
+
+    mesh_geoms = [g for g in range(model.ngeom) if model.geom_type[g] == mujoco.mjtGeom.mjGEOM_MESH]
+    collision = [g for g in mesh_geoms if model.geom_group[g] == COLLISION_GROUP]
+    visual = [g for g in mesh_geoms if model.geom_group[g] == VISUAL_GROUP]
+    assert len(collision) == len(visual) == 7
+    assert VISUAL_GROUP < 3 <= COLLISION_GROUP  # MuJoCo's viewers show groups 0-2 by default
+    pairs = {model.geom_bodyid[g]: g for g in collision}
+    for g in visual:
+        twin = pairs[model.geom_bodyid[g]]
+        assert model.geom_dataid[g] == model.geom_dataid[twin]  # the same mesh
+        np.testing.assert_array_equal(model.geom_pos[g], model.geom_pos[twin])
+        np.testing.assert_array_equal(model.geom_quat[g], model.geom_quat[twin])
+        assert model.geom_contype[g] == 0 and model.geom_conaffinity[g] == 0
+    assert model.nlight >= 1
+
+
+def test_body_masses_are_the_urdf_inertials(model: mujoco.MjModel) -> None:
+    """The geoms (collision or visual) add no mass: every link's mass is its URDF <inertial>."""
+    import xml.etree.ElementTree as ET
+
+    urdf = ET.fromstring((robot_package_dir() / "urdf" / "ur5_robot.urdf").read_text())
+    masses = {
+        link.attrib["name"]: float(link.find("inertial/mass").attrib["value"])  # type: ignore[union-attr]
+        for link in urdf.iter("link")
+        if link.find("inertial/mass") is not None
+    }
+    for name, mass in masses.items():
+        if name == "world":
+            continue
+        assert model.body(name).mass[0] == pytest.approx(mass, rel=1e-9), name

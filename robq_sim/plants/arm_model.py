@@ -2,16 +2,20 @@
 
 The robot is converted by MuJoCo's own URDF compiler (collision STL meshes, resolved from the
 installed ``example-robot-data`` package at build time; the .dae visuals are dropped because
-MuJoCo cannot read them). The scene adds, with :mod:`dm_control.mjcf`:
+MuJoCo cannot read them). Each link mesh appears twice: ``<link>_collision`` in group 3 (hidden
+by default viewers) and ``<link>_visual`` in group 2 (shown; no contacts, no mass: every link's
+inertial is explicit). The scene adds, with :mod:`dm_control.mjcf`:
 
-* a floor plane (z = 0; collides with the robot, the robot does not self-collide, because MuJoCo
-  replaces each collision mesh by its convex hull and the hulls of non-adjacent links would touch),
+* a floor plane (z = 0, drawn :data:`FLOOR_HALF_SIZE` m each way; collides with the robot, the
+  robot does not self-collide, because MuJoCo replaces each collision mesh by its convex hull
+  and the hulls of non-adjacent links would touch),
 * a site ``"tcp"`` at the tool frame ``tool0`` (``fusestatic="false"`` keeps the frame as a body),
 * the laser tracker: a static body ``"laser_tracker"`` with a small visual sphere (no collision)
   and a site ``"tracker"`` at its centre, default position :data:`DEFAULT_TRACKER_POS` (m),
   about 1.5 m from the tool at the home pose,
 * torque motors ``"<joint>_motor"`` on the 6 joints, gear 1, ``ctrlrange`` = the URDF effort
   limits (150 N m on the three base joints, 28 N m on the wrist),
+* two lights (one overhead, one key light in front) and a camera ``"overview"`` on the arm,
 * ``implicitfast`` integrator, 1 ms timestep, gravity on (-9.81 m/s^2 along z),
 * joint damping: the URDF value, or :data:`DEFAULT_JOINT_DAMPING` (N m s/rad) where it is zero.
 
@@ -35,8 +39,10 @@ from robq_sim.checks import as_scalar, as_vector
 from robq_sim.errors import ConfigError
 
 __all__ = [
+    "COLLISION_GROUP",
     "DEFAULT_JOINT_DAMPING",
     "DEFAULT_TRACKER_POS",
+    "FLOOR_HALF_SIZE",
     "HOME_QPOS",
     "JOINT_NAMES",
     "MESH_SUBDIR",
@@ -45,6 +51,7 @@ __all__ = [
     "TOOL_BODY",
     "TRACKER_BODY",
     "TRACKER_SITE",
+    "VISUAL_GROUP",
     "build_scene",
     "robot_package_dir",
     "scene_path",
@@ -67,6 +74,11 @@ HOME_QPOS: tuple[float, ...] = (0.0, -np.pi / 2, np.pi / 2, -np.pi / 2, -np.pi /
 DEFAULT_TRACKER_POS: tuple[float, float, float] = (1.95, 0.10, 0.80)
 #: Viscous joint damping (N m s/rad) used where the URDF gives zero.
 DEFAULT_JOINT_DAMPING = 0.1
+#: Geom groups: MuJoCo's viewers show groups 0-2 and hide 3 by default.
+VISUAL_GROUP = 2
+COLLISION_GROUP = 3
+#: Half side of the drawn floor (m); the plane collides everywhere whatever its drawn size.
+FLOOR_HALF_SIZE = 1.0
 
 SCENE_FILE = "ur5_scene.xml"
 MESH_SUBDIR = "meshes"
@@ -184,13 +196,33 @@ def _compose(
     root.option.integrator = "implicitfast"
     root.option.gravity = [0.0, 0.0, -9.81]
 
-    # Robot geoms: collide with the floor only; give them stable names.
+    # Robot geoms: collide with the floor only; give them stable names. Every link states its
+    # inertial explicitly, so no geom (collision or visual) contributes mass.
+    for body in root.find_all("body"):
+        if body.inertial is None:
+            raise ConfigError(f"URDF: link {body.name} has no <inertial>; its mass would come "
+                              "from the geoms")
     for geom in root.find_all("geom"):
         body = geom.parent
         geom.name = f"{body.name}_collision" if geom.type == "mesh" else f"{body.name}_box"
         geom.contype = 1
         geom.conaffinity = 0
-        geom.group = 3
+        geom.group = COLLISION_GROUP
+        if geom.type == "mesh":
+            # The same STL, shown: the default viewers hide group 3. No contacts, no mass.
+            body.add(
+                "geom",
+                name=f"{body.name}_visual",
+                type="mesh",
+                mesh=geom.mesh,
+                pos=geom.pos,
+                quat=geom.quat,
+                contype=0,
+                conaffinity=0,
+                group=VISUAL_GROUP,
+                mass=0,
+                material="robot",
+            )
 
     efforts = urdf_effort_limits(urdf_text)
     damping = _urdf_damping(urdf_text)
@@ -228,12 +260,17 @@ def _compose(
         rgb2=[0.1, 0.15, 0.2],
     )
     root.asset.add("material", name="grid", texture="grid", texrepeat=[4, 4], reflectance=0.1)
+    root.asset.add("material", name="robot", rgba=[0.7, 0.72, 0.75, 1], specular=0.3, shininess=0.3)
     root.worldbody.add("light", name="top", pos=[0, 0, 3], dir=[0, 0, -1], directional="true")
+    # A key light in front of the arm, so that its sides are not black in a default viewer.
+    root.worldbody.add(
+        "light", name="key", pos=[1.5, -1.5, 2.0], dir=[-0.5, 0.5, -0.6], diffuse=[0.6, 0.6, 0.6]
+    )
     root.worldbody.add(
         "geom",
         name="floor",
         type="plane",
-        size=[3, 3, 0.05],
+        size=[FLOOR_HALF_SIZE, FLOOR_HALF_SIZE, 0.05],
         material="grid",
         contype=1,
         conaffinity=1,
