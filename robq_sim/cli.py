@@ -27,8 +27,13 @@ PNG figures. Examples:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from robq_sim.control import BACKENDS, CONTROLLERS
-    from robq_sim.noise import NOISE_MODELS
+    # Names only, from a standard-library module: --help must not import numpy, scipy, solvers.
+    from robq_sim.choices import (
+        BACKEND_NAMES,
+        CONTROLLER_NAMES,
+        NOISE_MODEL_NAMES,
+        builtin_scenario_names,
+    )
 
     ap = argparse.ArgumentParser(
         prog="robq-sim",
@@ -39,27 +44,25 @@ def build_parser() -> argparse.ArgumentParser:
     )
     sub = ap.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
-    from robq_sim.scenarios import builtin_scenarios
-
     r = sub.add_parser("run", help="one seeded closed-loop run; writes table, summary, figures",
                        description="One seeded closed-loop run. Writes OUT/trajectory.parquet, "
                        "OUT/summary.json and PNG figures; states in mm and mm/s on the arm and "
                        "paper-example2, time in s.")
-    r.add_argument("scenario", help=f"built-in name ({', '.join(builtin_scenarios())}) or a TOML path")
+    r.add_argument("scenario", help=f"built-in name ({', '.join(builtin_scenario_names())}) or a TOML path")
     r.add_argument("--seed", type=int, default=0,
                    help="seed of every random source: w, v and x(0) (default 0)")
-    r.add_argument("--controller", choices=sorted(CONTROLLERS), default="robust",
+    r.add_argument("--controller", choices=sorted(CONTROLLER_NAMES), default="robust",
                    help="robust = the paper's Theorem 1 (default); ce = certainty equivalence "
                    "(the same law without its compensation term); ofrmpc, ofrmpc-qb = "
                    "output-feedback robust MPC without / with quadratic boundedness; lqg = "
                    "Kalman filter + LQR")
-    r.add_argument("--backend", choices=list(BACKENDS), default="fast",
+    r.add_argument("--backend", choices=list(BACKEND_NAMES), default="fast",
                    help="the robust controller's solver: fast (exact, certified, ~25 us; "
                    "default) or cvxpy (the SDP through CVXPY)")
     r.add_argument("--solver", choices=["clarabel", "scs"], default="clarabel",
                    help="CVXPY solver for --backend cvxpy, fast's fallback and ofrmpc "
                    "(default clarabel)")
-    r.add_argument("--noise", choices=list(NOISE_MODELS), default=None,
+    r.add_argument("--noise", choices=list(NOISE_MODEL_NAMES), default=None,
                    help="noise model for w, v and x(0) (default: the scenario's, usually uniform)")
     r.add_argument("--steps", type=int, default=None,
                    help="number of control steps N (default: the scenario's)")

@@ -1,0 +1,87 @@
+"""The command line starts light: building the parser and ``--help`` import no heavy library.
+
+The time itself is measured by ``robq-sim bench``, not here; this checks the cause (what is
+imported) in a fresh interpreter, where ``sys.modules`` starts empty of them.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+HEAVY = ("cvxpy", "scipy", "mujoco", "dask", "distributed", "pyarrow", "matplotlib", "rerun",
+         "dm_control", "numpy")
+
+_PROBE = """
+import contextlib, io, json, sys
+{code}
+heavy = {heavy!r}
+print(json.dumps(sorted({{m.split(".")[0] for m in sys.modules}} & set(heavy))))
+"""
+
+
+def _heavy_imported_by(code: str) -> list[str]:
+    env = {**os.environ, "PYTHONPATH": str(REPO)}
+    proc = subprocess.run(
+        [sys.executable, "-c", _PROBE.format(code=code, heavy=HEAVY)],
+        capture_output=True, text=True, env=env, timeout=120, check=False,
+    )
+    assert proc.returncode == 0, proc.stderr
+    return list(json.loads(proc.stdout.strip().splitlines()[-1]))
+
+
+def test_build_parser_imports_no_heavy_library() -> None:
+    code = "from robq_sim.cli import build_parser\nbuild_parser()"
+    assert _heavy_imported_by(code) == []
+
+
+@pytest.mark.parametrize("argv", [["--help"], ["run", "--help"], ["campaign", "--help"]])
+def test_help_imports_no_heavy_library(argv: list[str]) -> None:
+    code = (
+        "from robq_sim.cli import main\n"
+        "with contextlib.redirect_stdout(io.StringIO()):\n"
+        "    try:\n"
+        f"        main({argv!r})\n"
+        "    except SystemExit as exc:\n"
+        "        assert exc.code == 0, exc.code\n"
+    )
+    assert _heavy_imported_by(code) == []
+
+
+def test_the_probe_sees_a_heavy_import() -> None:
+    """Tamper: the same probe reports scipy and numpy when a module that needs them loads."""
+    found = _heavy_imported_by("import robq_sim.scenarios")
+    assert "scipy" in found and "numpy" in found
+
+
+def test_package_root_names_load_on_first_use() -> None:
+    import robq_sim
+
+    assert robq_sim.Ellipsoid.__module__ == "robq_sim.ellipsoid"
+    assert robq_sim.SetMembershipFilter.__name__ == "SetMembershipFilter"
+    assert set(robq_sim.__all__) <= set(dir(robq_sim))
+    with pytest.raises(AttributeError, match="no_such_name"):
+        robq_sim.no_such_name  # noqa: B018
+
+
+def test_cli_names_agree_with_the_registries() -> None:
+    from robq_sim.choices import (
+        BACKEND_NAMES,
+        CONTROLLER_NAMES,
+        NOISE_MODEL_NAMES,
+        builtin_scenario_names,
+    )
+    from robq_sim.control import BACKENDS, CONTROLLERS
+    from robq_sim.noise import NOISE_MODELS
+    from robq_sim.scenarios import builtin_scenarios
+
+    assert tuple(CONTROLLERS) == CONTROLLER_NAMES
+    assert tuple(BACKENDS) == BACKEND_NAMES
+    assert tuple(NOISE_MODELS) == NOISE_MODEL_NAMES
+    assert builtin_scenario_names() == builtin_scenarios()
