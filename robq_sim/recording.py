@@ -374,6 +374,8 @@ def _log_arm(rec: rr.RecordingStream, table: pa.Table, summary: dict[str, Any],
             rec.send_columns(ent, indexes=_times(k, t), columns=rr.Transform3D.columns(
                 translation=xpos[:, b], quaternion=_quat_xyzw(xquat[:, b])))
     for g in range(model.ngeom):
+        if int(model.geom_group[g]) >= 3:  # collision geoms: hidden, as in MuJoCo's viewers
+            continue
         arch = _geom_archetype(model, g)
         if arch is None:
             continue

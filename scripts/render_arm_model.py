@@ -6,7 +6,8 @@ Usage: ``python scripts/render_arm_model.py [--gl egl|osmesa] [--model XML] [--o
 Renders the frame twice from the ``overview`` camera: with MuJoCo's default geom groups (0-2
 shown, 3 hidden) and with the robot's visual group hidden as well. The pixels that differ by
 more than :data:`PIXEL_TOLERANCE` (of 255) in any channel are the robot's. ``--out`` writes the
-default frame as a PNG (``docs/ur5_scene.png`` is made by ``--out docs/ur5_scene.png``);
+default frame as a PNG (``docs/ur5_scene.png`` is made by
+``--width 400 --height 300 --out docs/ur5_scene.png``);
 ``--json`` prints ``{"backend", "width", "height", "robot_pixels", "robot_fraction"}``.
 """
 
