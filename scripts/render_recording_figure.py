@@ -53,8 +53,8 @@ def _arm_panel(ax3d, table, summary, axes, step: int, trail: int) -> dict:
     tracker_id = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, TRACKER_BODY)
     tracker = np.asarray(summary["arm"].get("tracker_position_m", model.body_pos[tracker_id]))
     for g in range(model.ngeom):
-        if int(model.geom_type[g]) != int(mujoco.mjtGeom.mjGEOM_MESH):
-            continue
+        if int(model.geom_type[g]) != int(mujoco.mjtGeom.mjGEOM_MESH) or model.geom_group[g] >= 3:
+            continue  # meshes only, each once: the collision twins (group 3) are skipped
         mid = int(model.geom_dataid[g])
         va, vn = model.mesh_vertadr[mid], model.mesh_vertnum[mid]
         fa, fn = model.mesh_faceadr[mid], model.mesh_facenum[mid]
