@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 from pathlib import Path
@@ -72,13 +71,19 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--rerun-connect", default=None, metavar="ADDR",
                    help="send the recording to a running viewer at HOST:PORT")
 
-    v = sub.add_parser("verify", help="independently recompute every filter update and SDP of a run",
-                       description="Recompute every filter update (tolerance 1e-5 relative) and "
-                       "every SDP lambda (1e-4) of a saved run with independent code; prints the "
-                       "worst disagreements as JSON and exits 1 if any step fails.")
+    v = sub.add_parser("verify", help="independently recheck every row of a run",
+                       description="Recheck a saved run with independent code, under the run's "
+                       "own settings (filter criterion, skip/inflate events, waypoint frames): "
+                       "each filter update; for the robust law the SDP's lambda and the "
+                       "worst-case bound at the APPLIED u against the optimum (1e-6 relative); "
+                       "recorded bounds; stage costs and stage cost <= bound; `contained` "
+                       "against a Cholesky test. Prints each check's worst disagreement and its "
+                       "row, then a one-line summary; exits 1 if any check fails.")
     v.add_argument("run_dir", type=Path, help="a directory written by `robq-sim run`")
     v.add_argument("--max-lambda", type=int, default=None, metavar="N",
-                   help="recompute at most N SDPs (default: all)")
+                   help="solve the SDPs on the first N control rows only (default: all)")
+    v.add_argument("--json", type=Path, default=None, metavar="PATH",
+                   help="also write the report as JSON")
 
     b = sub.add_parser("bench", help="measure per-step latencies, agreement, whole-run speed",
                        description="Per-step latency (median, p99) of the robust controller "
@@ -155,10 +160,14 @@ def _cmd_run(args: argparse.Namespace) -> int:
 
 
 def _cmd_verify(args: argparse.Namespace) -> int:
-    from robq_sim.verify import verify_run
+    from robq_sim.verify import format_report, verify_run
 
     rep = verify_run(args.run_dir, max_lambda=args.max_lambda)
-    print(json.dumps(rep.as_dict(), indent=2, default=float))
+    print(format_report(rep))
+    if args.json:
+        from robq_sim.results import write_summary
+
+        write_summary(args.json, rep.as_dict())
     return 0 if rep.ok else 1
 
 

@@ -15,8 +15,9 @@ def test_run_verify_and_view(tmp_path, capsys):
     assert "containment = 100.0%" in text and "J_o" in text
     assert (out / "trajectory.parquet").exists() and (out / "summary.json").exists()
     assert (tmp_path / "ex1.rrd").stat().st_size > 0
-    assert main(["verify", str(out)]) == 0
-    rep = json.loads(capsys.readouterr().out)
+    assert main(["verify", str(out), "--json", str(tmp_path / "verify.json")]) == 0
+    assert capsys.readouterr().out.splitlines()[-1].startswith("verify: OK")
+    rep = json.loads((tmp_path / "verify.json").read_text())
     assert rep["ok"] and rep["filter_checked"] == 30
     assert main(["view", str(out)]) == 0
     assert (out / "recording.rrd").exists()
