@@ -3,7 +3,7 @@ costs, containment, the run's own settings (see :mod:`robq_sim.verify.run`)."""
 
 from robq_sim.verify.bounds import Bound, bound_at_control, optimal_bound
 from robq_sim.verify.filter_model import FilterRecompute, recompute_filter_update
-from robq_sim.verify.geometry import mahalanobis
+from robq_sim.verify.geometry import Mahalanobis, mahalanobis
 from robq_sim.verify.run import TOLERANCES, Check, VerifyReport, format_report, verify_run
 
 __all__ = [
@@ -11,6 +11,7 @@ __all__ = [
     "Bound",
     "Check",
     "FilterRecompute",
+    "Mahalanobis",
     "VerifyReport",
     "bound_at_control",
     "format_report",

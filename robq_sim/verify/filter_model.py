@@ -86,7 +86,7 @@ def _fused(Pp: Array, C: Array, V: Array, d: Array, q: float) -> tuple[Array, Ar
     beta = 1.0 + q - float(d @ np.linalg.solve(S, d))
     IKC = np.eye(Pp.shape[0]) - K @ C
     Pn = beta * (IKC @ Pp @ IKC.T + K @ (V / q) @ K.T)
-    return K, np.asarray(0.5 * (Pn + Pn.T), dtype=float), beta
+    return np.asarray(K, dtype=float), np.asarray(0.5 * (Pn + Pn.T), dtype=float), beta
 
 
 def _grid_criterion(Pp: Array, C: Array, V: Array, d: Array, qs: Array, criterion: str) -> Array:

@@ -37,7 +37,7 @@ from numpy.typing import NDArray
 from robq_sim.errors import InputError
 from robq_sim.verify.bounds import bound_at_control, optimal_bound
 from robq_sim.verify.filter_model import recompute_filter_update
-from robq_sim.verify.geometry import mahalanobis
+from robq_sim.verify.geometry import CONTAINED_SLACK, mahalanobis
 
 __all__ = ["TOLERANCES", "Check", "VerifyReport", "format_report", "verify_run"]
 
@@ -62,9 +62,10 @@ TOLERANCES: dict[str, tuple[float, str]] = {
     "stage<=bound": (1e-8, "relative to the bound, plus 1e3 eps (a'Qa + stage): the bound is "
                      "lambda (to ~1e-10) plus a'Qa - b'Bt^-1 b, whose cancellation costs "
                      "~eps a'Qa"),
-    "contained": (math.nan, "a flag; undecided within 16 n eps cond(P scaled to unit "
-                  "diagonal) + 1e-9 of the boundary (the run's own slack), where either "
-                  "answer is accepted"),
+    "contained": (math.nan, "a flag, judged where round-off decides it: the interval of "
+                  "(x-xhat)'P^-1(x-xhat) that eigenvalues known to 16 n eps lambda_max (P "
+                  "scaled to unit diagonal) allow lies wholly below 1 - 1e-9 or above "
+                  "1 + 1e-9 (the run's own slack); elsewhere either answer is accepted"),
     "summary": (1e-12, "relative: the same sums"),
 }
 _P_FLOOR = 1e-9
@@ -326,14 +327,14 @@ def verify_run(run_dir: str | Path, *, max_lambda: int | None = None) -> VerifyR
             W = _mat(cols, r, "W", n, n)
             u = _vec(cols, r, "u", m)
             # ---- containment
-            mval, margin = mahalanobis(x - xh, P, float(np.max(np.abs(x)) + np.max(np.abs(xh))))
+            mh = mahalanobis(x - xh, P)
             cont = bool(cols["contained"][r])
-            indep_in = mval <= 1.0
-            unsure = abs(mval - 1.0) <= margin * max(1.0, mval)
-            undecided += int(unsure and cont != indep_in)
-            rep.checks["contained"].add(0.0 if (cont == indep_in or unsure) else 1.0, where,
-                                        not (cont == indep_in or unsure),
-                                        f"recorded contained={cont}, (x-xhat)'P^-1(x-xhat) = {mval:.9g}")
+            decided = mh.inside()
+            undecided += int(decided is None)
+            wrong = decided is not None and decided != cont
+            rep.checks["contained"].add(float(wrong), where, wrong,
+                                        f"recorded contained={cont}, (x-xhat)'P^-1(x-xhat) = "
+                                        f"{mh.m:.9g} (in [{mh.lo:.9g}, {mh.hi:.9g}])")
             if idx + 1 >= len(rows) or not np.all(np.isfinite(u)):
                 continue
             r1 = rows[idx + 1]
@@ -434,9 +435,9 @@ def verify_run(run_dir: str | Path, *, max_lambda: int | None = None) -> VerifyR
                                         f"is {bu.bound:.10g}")
             bnd = cb if bounded else bu.bound
             # ---- the bound holds where its premises do
-            mw, margin_w = mahalanobis(wk, W, float(np.max(np.abs(x1_old)) + np.max(np.abs(A @ x))
-                                                    + np.max(np.abs(B @ u))))
-            premises = (mval <= 1.0 + margin) and (mw <= 1.0 + max(margin_w, 1e-9))
+            w_err = 8.0 * _EPS * float(np.max(np.abs(x1_old)) + np.max(np.abs(A @ x)) + np.max(np.abs(B @ u)))
+            mw = mahalanobis(wk, W, w_err)
+            premises = mh.lo <= 1.0 + CONTAINED_SLACK and mw.lo <= 1.0 + CONTAINED_SLACK
             a = A @ xh
             tol = (TOLERANCES["stage<=bound"][0] * abs(bnd)
                    + 1e3 * _EPS * (float(a @ Q @ a) + abs(st_old)))
