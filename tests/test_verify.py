@@ -308,3 +308,28 @@ def test_cli_prints_each_check_and_a_summary_line(ex2, tmp_path, capsys):
     assert main(["verify", str(d)]) == 1
     last = capsys.readouterr().out.splitlines()[-1]
     assert last.startswith("verify: FAILED") and "control" in last
+
+
+@pytest.mark.parametrize("criterion", ["volume", "trace"])
+def test_three_states_and_two_outputs_pass(tmp_path, criterion):
+    """n = 3, p = 2 (the matrix paths of the fusion and the SDPs), either criterion."""
+    from robq_sim.scenarios import parse_scenario
+
+    doc = {
+        "name": "n3", "steps": 12, "dt": 0.01,
+        "system": {"A": [[1.0, 0.1, 0.0], [0.0, 0.9, 0.1], [0.05, 0.0, 0.8]],
+                   "B": [[0.0], [0.1], [1.0]], "C": [[1.0, 0.0, 0.0], [0.0, 0.0, 1.0]]},
+        "cost": {"Q": np.diag([1.0, 0.5, 0.1]).tolist(), "R": [[0.3]]},
+        "bounds": {"W": np.diag([0.01, 0.04, 0.02]).tolist(), "V": np.diag([1e-3, 4e-3]).tolist()},
+        "initial": {"xhat": [1.0, -1.0, 0.5], "P": np.eye(3).tolist()},
+        "filter": {"criterion": criterion},
+    }
+    out = tmp_path / criterion
+    run(parse_scenario(doc), seed=6, backend="cvxpy", out=out, figures=False, progress=False)
+    rep = verify_run(out)
+    assert rep.ok, rep.failures
+    # and the other criterion in the summary fails
+    s = json.loads((out / "summary.json").read_text())
+    s["filter"]["criterion"] = "trace" if criterion == "volume" else "volume"
+    (out / "summary.json").write_text(json.dumps(s))
+    assert "filter" in _failed(verify_run(out, max_lambda=0))

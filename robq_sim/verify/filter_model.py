@@ -73,7 +73,11 @@ def predict(P: Array, A: Array, W: Array, criterion: str) -> tuple[Array, float]
         lo *= 2.0
     while dcrit(hi) < 0.0 and hi < 700.0:
         hi *= 2.0
-    t = float(brentq(dcrit, lo, hi, xtol=1e-15, rtol=1e-15, maxiter=400))
+    flo, fhi = dcrit(lo), dcrit(hi)
+    if flo > 0.0 or fhi < 0.0:  # no interior minimiser in e^-700..e^700: the end it tends to
+        t = lo if flo > 0.0 else hi
+    else:
+        t = float(brentq(dcrit, lo, hi, xtol=1e-15, rtol=1e-15, maxiter=400))
     p = math.exp(t)
     S = shape(p)
     return 0.5 * (S + S.T), p
