@@ -333,3 +333,41 @@ def test_three_states_and_two_outputs_pass(tmp_path, criterion):
     s["filter"]["criterion"] = "trace" if criterion == "volume" else "volume"
     (out / "summary.json").write_text(json.dumps(s))
     assert "filter" in _failed(verify_run(out, max_lambda=0))
+
+
+def test_containment_verdicts_match_exact_arithmetic_on_an_ill_conditioned_run(tmp_path):
+    """A double integrator measured in velocity only: position is unobservable, P grows
+    along it and its condition number passes 1e20 within 30 steps. On every row, verify's
+    decision about (x-xhat)'P^-1(x-xhat) <= 1 equals the exact rational value's (Fraction
+    arithmetic on the stored floats), and its `contained` check fails exactly on the rows
+    where the recorded flag disagrees with the exact value (whatever the filter records)."""
+    from fractions import Fraction
+
+    from robq_sim.scenarios import parse_scenario
+
+    doc = {
+        "name": "di", "steps": 30, "dt": 0.1,
+        "system": {"A": [[1.0, 0.1], [0.0, 1.0]], "B": [[0.005], [0.1]], "C": [[0.0, 1.0]]},
+        "cost": {"Q": [[1.0, 0.0], [0.0, 1.0]], "R": [[1.0]]},
+        "bounds": {"W": [[1e-4, 0.0], [0.0, 1e-4]], "V": [[1e-6]]},
+        "initial": {"xhat": [0.0, 0.0], "P": [[1.0, 0.0], [0.0, 1.0]]},
+    }
+    out = tmp_path / "di"
+    run(parse_scenario(doc), seed=0, out=out, figures=False, progress=False)
+    t = pq.read_table(out / "trajectory.parquet")
+    col = {c: t.column(c).to_numpy(zero_copy_only=False) for c in t.column_names}
+    disagree = 0
+    for r in range(t.num_rows):
+        d = [Fraction(float(col[f"x_{i}"][r])) - Fraction(float(col[f"xhat_{i}"][r])) for i in (0, 1)]
+        a, b, c, e = (Fraction(float(col[k][r])) for k in ("P_0_0", "P_0_1", "P_1_0", "P_1_1"))
+        b = (b + c) / 2  # the symmetric part, as every test of P uses
+        m_exact = (e * d[0] ** 2 - 2 * b * d[0] * d[1] + a * d[1] ** 2) / (a * e - b * b)
+        P = np.array([[float(a), float(b)], [float(b), float(e)]])
+        mh = mahalanobis(np.array([float(v) for v in d]), P)
+        exact_inside = m_exact <= 1
+        assert mh.inside() in (exact_inside, None), (r, float(m_exact), mh)
+        if abs(float(m_exact) - 1.0) > 1e-6:
+            assert mh.inside() is exact_inside, (r, float(m_exact), mh)
+            disagree += int(bool(col["contained"][r]) != exact_inside)
+    rep = verify_run(out, max_lambda=0)
+    assert rep.checks["contained"].failed == disagree
