@@ -1,20 +1,16 @@
-"""The arm as a runner plant: ArmPlant (physics + inner loop) read by the laser tracker.
+"""The arm as a plant: ArmPlant (physics + inner loop) read by the laser tracker.
 
 Axis j's state is [deviation of the tool from the setpoint along world axis j in mm,
 its velocity in mm/s]; u_j is the commanded position offset in mm; y_j is the tracker's
 reading minus the setpoint (mm) and V_j(k) = r(k)^2 mm^2 with r(k) = 15 um + 5 um per
 metre of tracker-to-tool distance: each component of an error inside the ball of radius
-r is bounded by r. Tracker error model by noise model: uniform -> uniform in the ball,
-boundary -> on the sphere, adversarial -> "worst" (each axis' sign chosen by the
-runner's adversary to push the estimate away, along (+-1, +-1, +-1)/sqrt 3 times r),
-truncated-gaussian -> uniform in the ball (the tracker has no Gaussian model);
-``[arm] tracker_error_model`` overrides. The arm's disturbance is its own dynamics: the
-runner's w is not applied. ``[arm] force_bound_N > 0`` adds a process force on the tool
-drawn uniformly in the ball of that radius (N), constant over each control period.
-``[arm] waypoints_mm`` (offsets from the setpoint) are visited in turn, each for
-``waypoint_period_s``: at a switch the axis states' origin moves (x -> x - [delta, 0]) and
-the runner shifts the estimates by the same amount; the table's ``setpoint_*`` columns
-(m) record the setpoint in force at each row.
+r is bounded by r. Tracker error models: uniform -> uniform in the ball, sphere -> on
+the sphere, worst -> each axis' sign chosen by the adversary to push the estimate away,
+along (+-1, +-1, +-1)/sqrt 3 times r. The arm's disturbance is its own dynamics: it draws
+no w. ``force_bound > 0`` in the config adds a process force on the tool drawn uniformly
+in the ball of that radius (N), constant over each control period, from its own seeded
+stream. The setpoint is the task's reference: :meth:`TrackedArmPlant.move_reference`
+moves it, and the axis states' origin with it (x -> x - [delta mm, 0]).
 """
 
 from __future__ import annotations
@@ -26,75 +22,32 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from robq_sim.checks import as_vector
-from robq_sim.errors import ConfigError, InputError
-from robq_sim.noise import NoiseModel
+from robq_sim.errors import ConfigError
 from robq_sim.plants.arm import ArmConfig, ArmPlant
 from robq_sim.plants.base import Adversary, Measurement, Plant
 from robq_sim.plants.tracker import TRACKER_MODELS, LaserTracker
 
-__all__ = ["ARM_KEYS", "ArmRunPlant", "arm_config_from_scenario"]
+__all__ = ["TrackedArmPlant", "arm_config_from_scenario"]
 
 Array = NDArray[np.float64]
 
-#: Keys allowed in a scenario's [arm] table.
-ARM_KEYS = {
-    "physics_dt": "s, physics step (default 0.001)",
-    "tracker_position_m": "(3,) m, tracker position (default: the scene's)",
-    "tracker_error_model": "uniform | sphere | worst (default: from the noise model)",
-    "setpoint_m": "(3,) m, the Cartesian setpoint (default: the tool at the home pose)",
-    "force_bound_N": "N, bound on an external process force on the tool (default 0)",
-    "home_qpos": "(6,) rad, the home joint configuration",
-    "waypoints_mm": "list of (3,) mm offsets from the setpoint, visited in turn (default none)",
-    "waypoint_period_s": "s, time at each waypoint before the next (default 1.0)",
-}
-_NOISE_TO_TRACKER = {"uniform": "uniform", "boundary": "sphere", "adversarial": "worst",
-                     "truncated-gaussian": "uniform"}
+class TrackedArmPlant(Plant):
+    """:class:`ArmPlant` read by a :class:`LaserTracker`: ``TrackedArmPlant(config,
+    tracker_model="uniform", seed=0)`` (``seed`` seeds the process-force stream)."""
 
+    name = "arm"
 
-def arm_config_from_scenario(scenario: Any) -> ArmConfig:
-    """The ArmConfig a scenario describes (axes' a, b; dt as the control period)."""
-    arm = dict(scenario.arm)
-    unknown = sorted(set(arm) - set(ARM_KEYS))
-    if unknown:
-        raise ConfigError(f"[arm]: unknown key(s) {unknown}; expected some of {sorted(ARM_KEYS)}")
-    names = [ax.name for ax in scenario.axes]
-    if names != ["X", "Y", "Z"]:
-        raise ConfigError(f"[axes]: expected the axes X, Y, Z in that order, found {names}")
-    a = tuple(-float(ax.continuous[0][1, 0]) for ax in scenario.axes)
-    b = tuple(-float(ax.continuous[0][1, 1]) for ax in scenario.axes)
-    kw: dict[str, Any] = {"control_period": scenario.dt, "a": a, "b": b}
-    if "physics_dt" in arm:
-        kw["physics_dt"] = arm["physics_dt"]
-    if "tracker_position_m" in arm:
-        kw["tracker_position"] = arm["tracker_position_m"]
-    if "setpoint_m" in arm:
-        kw["setpoint"] = arm["setpoint_m"]
-    if "force_bound_N" in arm:
-        kw["force_bound"] = arm["force_bound_N"]
-    if "home_qpos" in arm:
-        kw["home_qpos"] = arm["home_qpos"]
-    return ArmConfig(**kw)
-
-
-class ArmRunPlant(Plant):
-    """Adapter of :class:`ArmPlant` and :class:`LaserTracker` to the runner's Plant."""
-
-    def __init__(self, scenario: Any, noise: NoiseModel, seed: int = 0) -> None:
-        self.config = arm_config_from_scenario(scenario)
+    def __init__(self, config: ArmConfig, tracker_model: str = "uniform", seed: int = 0) -> None:
+        self.config = config
         self.arm = ArmPlant(self.config)
-        model = scenario.arm.get("tracker_error_model", _NOISE_TO_TRACKER[noise.name])
-        if model not in TRACKER_MODELS:
+        if tracker_model not in TRACKER_MODELS:
             raise ConfigError(
-                f"[arm].tracker_error_model: expected one of {list(TRACKER_MODELS)}, found {model!r}"
+                f"[arm].tracker_error_model: expected one of {list(TRACKER_MODELS)}, "
+                f"found {tracker_model!r}"
             )
-        self.tracker = LaserTracker(self.arm.tracker_position, model=model)
-        self.axes = tuple(ax.name for ax in scenario.axes)
-        self._base_setpoint = np.asarray(self.arm.setpoint, dtype=float).copy()  # m
-        self._setpoint_mm = self._base_setpoint * 1000.0
-        self._switches = self._waypoint_schedule(scenario)
-        for k_sw, target in self._switches.items():
-            self.arm.check_reachable(target, f"[arm].waypoints_mm (the one taking effect at k={k_sw})")
+        self.tracker = LaserTracker(self.arm.tracker_position, model=tracker_model)
+        self.axes = ("X", "Y", "Z")
+        self._setpoint_mm = np.asarray(self.arm.setpoint, dtype=float) * 1000.0
         self._force_rng = np.random.default_rng(np.random.SeedSequence([seed, 0xF0]))
         if self.config.force_bound > 0:
             fb = self.config.force_bound
@@ -106,42 +59,19 @@ class ArmRunPlant(Plant):
 
             self.arm.set_external_force_sampler(sampler)
 
-    def _waypoint_schedule(self, scenario: Any) -> dict[int, Array]:
-        """{k: new setpoint (3,) m}: waypoint i takes effect at k = round((i + 1) T_w / dt)."""
-        arm = scenario.arm
-        wps = arm.get("waypoints_mm", [])
-        if not isinstance(wps, list):
-            raise ConfigError(f"[arm].waypoints_mm: expected a list of [dx, dy, dz] in mm, found {wps!r}")
-        period = arm.get("waypoint_period_s", 1.0)
-        if not isinstance(period, (int, float)) or not period > 0:
-            raise ConfigError(f"[arm].waypoint_period_s: expected a positive number of s, found {period!r}")
-        per = round(float(period) / scenario.dt)
-        if per < 1 or abs(per * scenario.dt - period) > 1e-9 * period:
-            raise ConfigError(
-                f"[arm].waypoint_period_s: expected a whole multiple of dt={scenario.dt:g} s, "
-                f"found {period!r}"
-            )
-        out: dict[int, Array] = {}
-        for i, wp in enumerate(wps):
-            try:
-                off = as_vector(f"[arm].waypoints_mm[{i}]", wp, 3)
-            except InputError as exc:
-                raise ConfigError(str(exc)) from exc
-            out[(i + 1) * per] = self._base_setpoint + off / 1000.0
-        return out
+    def reference(self) -> Array | None:
+        """The current setpoint (3,) m, world frame (a copy)."""
+        return np.asarray(self.arm.setpoint, dtype=float).copy()
 
-    def frame_shift(self, k: int) -> list[Array] | None:
-        target = self._switches.get(k)
-        if target is None:
-            return None
+    def check_reference(self, target: Array, what: str) -> None:
+        """ConfigError unless the tool can reach ``target`` (3,) m with the home orientation."""
+        self.arm.check_reachable(target, what)
+
+    def move_reference(self, target: Array) -> list[Array]:
         delta_mm = (target - self.arm.setpoint) * 1000.0
         self.arm.setpoint = target.copy()
         self._setpoint_mm = target * 1000.0
         return [np.array([delta_mm[j], 0.0]) for j in range(3)]
-
-    @property
-    def uses_disturbance(self) -> bool:
-        return False
 
     def reset(self, x0: Sequence[Array]) -> None:
         self.arm.reset(np.stack([np.asarray(x, dtype=float) for x in x0]))
@@ -197,3 +127,11 @@ class ArmRunPlant(Plant):
             "tracker_error_model": self.tracker.model,
             "config": self.config.to_dict(),
         }
+
+
+def arm_config_from_scenario(scenario: Any) -> ArmConfig:
+    """The ArmConfig a scenario describes: kept here for callers of the old path; the
+    scenario builder (robq_sim.scenarios.build) owns it."""
+    from robq_sim.scenarios.build import arm_config_from_scenario as build
+
+    return build(scenario)

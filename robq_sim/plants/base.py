@@ -1,4 +1,6 @@
-"""The plant interface: true per-axis states, one control period at a time, and its sensor."""
+"""The plant interface: physics and sensors, with true per-axis states, one control period
+at a time. A plant knows nothing of scenarios, estimates or tasks: it takes plain models,
+and the environment (robq_sim.environment) drives it."""
 
 from __future__ import annotations
 
@@ -8,6 +10,8 @@ from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
+
+from robq_sim.errors import ConfigError
 
 __all__ = ["Adversary", "Measurement", "Plant"]
 
@@ -20,14 +24,17 @@ Adversary = Callable[[int, Array], tuple[list[Array] | None, Callable[[Array], f
 
 
 class Plant(ABC):
-    """A plant with named axes, each with a true state (n,) the runner reads.
+    """A plant with named axes, each with a true state (n,).
 
     ``step(us, ws)`` advances one control period with the controls u (m,) per axis;
-    a linear plant adds the drawn disturbances ws (n,) per axis, a physical plant
-    ignores them (its disturbance is its own dynamics). ``measure(rng, k, ...)`` returns
-    the sensor's readings and bounds V(k) per axis.
+    a plant whose ``uses_disturbance`` is True adds the disturbances ws (n,) per axis the
+    environment draws inside ``disturbance_bound(k)``; a physical plant ignores them (its
+    disturbance is its own dynamics). ``measure(rng, k, ...)`` returns the sensor's
+    readings and bounds V(k) per axis.
     """
 
+    #: The plant's kind, as a scenario's ``plant`` key names it.
+    name: str = "plant"
     axes: tuple[str, ...]
 
     @abstractmethod
@@ -51,17 +58,43 @@ class Plant(ABC):
     ) -> Measurement:
         """Readings y(k) and bounds V(k) per axis at the current state."""
 
-    def frame_shift(self, k: int) -> list[Array] | None:
-        """Per-axis shifts s (n,) of the state's origin taking effect at step k (a new
-        setpoint: x -> x - s), or None. The runner applies the same exact shift to the
-        estimate, so the filter's guarantee is untouched."""
-        return None
+    def bounds(self, k: int) -> list[Array | None]:
+        """Per axis the sensor bound V(k) (p, p) known before a reading, or None when the
+        sensor sets it at reading time (the tracker's depends on the tool's distance)."""
+        return [None] * len(self.axes)
 
     @property
     def uses_disturbance(self) -> bool:
-        """True when ``step`` applies the runner's drawn w (linear plants)."""
-        return True
+        """True when ``step`` applies the environment's drawn w (linear plants)."""
+        return False
+
+    def disturbance_bound(self, j: int, k: int) -> Array:
+        """W(k) (n, n) of axis j: the set the environment draws w(k) in."""
+        raise ConfigError(f"plant {self.name!r}: draws no disturbance")
+
+    def predicted_mean(self, j: int, u: Array) -> Array:
+        """A x + B u of axis j at the current state (the adversarial w's centre)."""
+        raise ConfigError(f"plant {self.name!r}: draws no disturbance")
+
+    def reference(self) -> Array | None:
+        """The reference the axis states are measured from now (None: the origin)."""
+        return None
+
+    def check_reference(self, target: Array, what: str) -> None:
+        """ConfigError (naming ``what``) unless the plant can take ``target`` as its
+        reference; call it before :meth:`reset`."""
+        raise ConfigError(f"{what}: plant {self.name!r} has no reference")
+
+    def move_reference(self, target: Array) -> list[Array]:
+        """Make ``target`` the reference the axis states are measured from; returns the
+        per-axis shifts s (n,) of the state's origin (x -> x - s). The environment applies
+        the same exact shift to the loops' estimates and readings."""
+        raise ConfigError(f"plant {self.name!r}: has no reference to move")
 
     def extras(self) -> dict[str, Any]:
         """Plant-specific per-step values for the trajectory table (scalars or arrays)."""
+        return {}
+
+    def describe(self) -> dict[str, Any]:
+        """Static facts for the run summary (empty when the scenario says it all)."""
         return {}

@@ -2,18 +2,29 @@
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
+from typing import NamedTuple
 
 import numpy as np
 from numpy.typing import NDArray
 
 from robq_sim.noise import NoiseModel
 from robq_sim.plants.base import Adversary, Measurement, Plant
-from robq_sim.scenarios import AxisSpec
+from robq_sim.systems import DiscreteSystem
 
-__all__ = ["LinearPlant"]
+__all__ = ["LinearModel", "LinearPlant"]
 
 Array = NDArray[np.float64]
+
+
+class LinearModel(NamedTuple):
+    """One true linear system: its name, the discrete model, and the bounds of its
+    disturbance W(k) (n, n) and of its sensor noise V(k) (p, p), as functions of k."""
+
+    name: str
+    system: DiscreteSystem
+    W: Callable[[int], Array]
+    V: Callable[[int], Array]
 
 
 class LinearPlant(Plant):
@@ -23,7 +34,9 @@ class LinearPlant(Plant):
     asks ``adversary(axis_index, V) -> candidates`` and the noise model picks one.
     """
 
-    def __init__(self, axes: Sequence[AxisSpec], noise: NoiseModel) -> None:
+    name = "linear"
+
+    def __init__(self, axes: Sequence[LinearModel], noise: NoiseModel) -> None:
         self.specs = tuple(axes)
         self.axes = tuple(a.name for a in axes)
         self.noise = noise
@@ -40,6 +53,20 @@ class LinearPlant(Plant):
     def states(self) -> list[Array]:
         return [x.copy() for x in self._x]
 
+    def bounds(self, k: int) -> list[Array | None]:
+        return [spec.V(k) for spec in self.specs]
+
+    @property
+    def uses_disturbance(self) -> bool:
+        return True
+
+    def disturbance_bound(self, j: int, k: int) -> Array:
+        return self.specs[j].W(k)
+
+    def predicted_mean(self, j: int, u: Array) -> Array:
+        s = self.specs[j].system
+        return s.A @ self._x[j] + s.B @ u
+
     def measure(
         self,
         rng: np.random.Generator,
@@ -48,7 +75,6 @@ class LinearPlant(Plant):
     ) -> Measurement:
         out: Measurement = []
         for j, spec in enumerate(self.specs):
-            assert spec.V is not None
             V = spec.V(k)
             if self.noise.adversarial and adversary is not None:
                 cands, err = adversary(j, V)

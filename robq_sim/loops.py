@@ -1,0 +1,137 @@
+"""A loop: one (model, filter, controller) triple. A run holds a list of them (the per-axis
+arm: three loops of n = 2; a linear scenario: one per system). A loop sees only its own
+readings and bounds, never the plant."""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable, Sequence
+from typing import NamedTuple
+
+import numpy as np
+from numpy.typing import NDArray
+
+from robq_sim.control.base import Controller, ControlResult, ControlStep
+from robq_sim.ellipsoid import Ellipsoid, fuse_measurement
+from robq_sim.estimation.setmembership import FilterStep, SetMembershipFilter
+from robq_sim.plants.base import Adversary
+from robq_sim.systems import DiscreteSystem
+
+__all__ = ["Loop", "LoopModel", "LoopState", "adversary_for"]
+
+Array = NDArray[np.float64]
+
+
+class LoopModel(NamedTuple):
+    """What a loop assumes: its name, the discrete model (A, B, C), the weights Q (n, n)
+    on x(k+1) and R (m, m), and the disturbance bound W(k) (n, n) as a function of k."""
+
+    name: str
+    system: DiscreteSystem
+    Q: Array
+    R: Array
+    W: Callable[[int], Array]
+
+
+class LoopState(NamedTuple):
+    """One loop at step k, as the table records it: the true state x (n,), the reading y
+    (p,) (NaN at k = 0), its bound V (p, p) or None, the estimate E(xhat, P), W(k), the
+    filter's step into k (None at k = 0) and its wall time (ms, NaN at k = 0)."""
+
+    x: Array
+    y: Array
+    V: Array | None
+    estimate: Ellipsoid
+    W: Array
+    filter: FilterStep | None
+    filter_ms: float
+
+
+class Loop:
+    """``Loop(model, filter, controller)``: ``control(k)`` decides u(k) from the estimate
+    and the last reading; ``update(k, u, obs)`` fuses the reading at k + 1."""
+
+    def __init__(self, model: LoopModel, filter: SetMembershipFilter, controller: Controller) -> None:
+        self.model = model
+        self.filter = filter
+        self.controller = controller
+        self.y: Array = np.full(model.system.p, np.nan)
+        self.V: Array | None = None
+        self.u_prev: Array | None = None
+        self.last: FilterStep | None = None
+        self.last_ms = math.nan
+
+    @property
+    def name(self) -> str:
+        return self.model.name
+
+    @property
+    def m(self) -> int:
+        return self.model.system.m
+
+    def reset(self, V0: Array | None) -> None:
+        """Start at k = 0: no reading yet, the sensor bound V(0) if known."""
+        self.y = np.full(self.model.system.p, np.nan)
+        self.V = V0
+        self.u_prev = None
+        self.last = None
+        self.last_ms = math.nan
+
+    def control(self, k: int) -> ControlResult:
+        """u(k) from the estimate at k, W(k) and the reading y(k)."""
+        mod, f = self.model, self.filter
+        s = mod.system
+        step = ControlStep(k=k, xhat=f.xhat, P=f.P, W=mod.W(k), A=s.A, B=s.B, Q=mod.Q, R=mod.R,
+                           y=self.y, C=s.C, V=self.V, u_prev=self.u_prev)
+        return self.controller.control(step)
+
+    def update(self, k: int, u: Array, y: Array, V: Array, shift: Array | None) -> None:
+        """Fuse the reading y(k + 1) (bound V) after u(k); then move the estimate's origin
+        and the reading by ``shift`` (n,) exactly when the reference changed."""
+        s = self.model.system
+        t0 = time.perf_counter()
+        fs = self.filter.step(u, y, A=s.A, B=s.B, C=s.C, W=self.model.W(k), V=V, check=False)
+        self.last_ms = (time.perf_counter() - t0) * 1e3
+        self.last = fs
+        if shift is not None:
+            est = self.filter.estimate
+            self.filter.estimate = Ellipsoid.trusted(est.center - shift, est.shape)
+            y = y - s.C @ shift
+        self.y, self.V, self.u_prev = y, V, u
+
+    def state(self, k: int, x: Array) -> LoopState:
+        """The loop at step k with the true state x, for the record."""
+        return LoopState(x, self.y, self.V, self.filter.estimate, self.model.W(k), self.last, self.last_ms)
+
+    def stage_cost(self, x_next: Array, u: Array) -> float:
+        """x(k+1)' Q x(k+1) + u' R u."""
+        return float(x_next @ self.model.Q @ x_next + u @ self.model.R @ u)
+
+    def error_after(self, u: Array, k: int, x: Array, V: Array) -> Callable[[Array], float]:
+        """|x - xhat| after this loop's update with the reading C x + v: for adversarial v."""
+        s = self.model.system
+        prior, _ = self.filter.predict(u, s.A, s.B, self.model.W(k), check=False)
+        Cx = s.C @ x
+        criterion = self.filter.criterion
+
+        def err(v: Array) -> float:
+            fused = fuse_measurement(prior, s.C, V, Cx + v, criterion, check=False)
+            return float(np.linalg.norm(fused.ellipsoid.center - x))
+
+        return err
+
+
+def adversary_for(
+    loops: Sequence[Loop], us: Sequence[Array], k: int
+) -> Callable[[Sequence[Array]], Adversary]:
+    """The adversary of step k for the environment: given the true states at k + 1, per
+    loop j and bound V, the candidates (None: the noise model's own) and error_after(v)."""
+
+    def at(states: Sequence[Array]) -> Adversary:
+        def adversary(j: int, V: Array) -> tuple[list[Array] | None, Callable[[Array], float]]:
+            return None, loops[j].error_after(us[j], k, states[j], V)
+
+        return adversary
+
+    return at

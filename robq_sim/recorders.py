@@ -1,0 +1,204 @@
+"""Recorders: listeners that the runner hands each finished step to, as a
+:class:`StepRecord` (nothing else is shared). :class:`TableRecorder` writes the Parquet
+rows, the summary and the figures; :class:`ProgressRecorder` drives a progress bar. A
+live stream subscribes here by being one more Recorder."""
+
+from __future__ import annotations
+
+import math
+import sys
+from abc import ABC, abstractmethod
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any, NamedTuple
+
+import numpy as np
+import pyarrow as pa
+
+from robq_sim.control.base import ControlResult
+from robq_sim.loops import LoopModel, LoopState
+from robq_sim.results import TrajectoryRecorder, package_versions, write_summary
+
+__all__ = ["LoopRecord", "ProgressRecorder", "Recorder", "RunEnd", "StepRecord", "TableRecorder"]
+
+
+class LoopRecord(NamedTuple):
+    """One loop at step k: its name, its state at k, the control decided at k (None after
+    the last step, or when the run failed before it), the stage cost x(k+1)'Qx(k+1) + u'Ru
+    (NaN without a completed step) and m, the width of u."""
+
+    name: str
+    state: LoopState
+    control: ControlResult | None
+    stage_cost: float
+    m: int
+
+
+class StepRecord(NamedTuple):
+    """Step k of a run (t = k dt in s): every loop's record and the plant's extras at k."""
+
+    k: int
+    t: float
+    loops: tuple[LoopRecord, ...]
+    extras: dict[str, Any]
+
+
+class RunEnd(NamedTuple):
+    """How a run ended: ``error`` is None when it finished; wall and compute time (s);
+    ``interrupted`` when an exception other than a run failure (e.g. Ctrl-C) stopped it."""
+
+    error: BaseException | None
+    wall_s: float
+    compute_s: float
+    interrupted: bool = False
+
+
+class Recorder(ABC):
+    """A listener of a run: ``on_step`` for every finished step, ``close`` once at the end
+    (also after a failure, with the error)."""
+
+    @abstractmethod
+    def on_step(self, record: StepRecord) -> None:
+        """Take one finished step."""
+
+    def close(self, end: RunEnd) -> None:  # noqa: B027 - a listener may keep nothing
+        """The run ended."""
+
+
+class ProgressRecorder(Recorder):
+    """A tqdm bar over the steps (by default only on a terminal)."""
+
+    def __init__(self, total: int, desc: str, enabled: bool | None = None) -> None:
+        if enabled is None:
+            enabled = sys.stderr.isatty()
+        self.total = total
+        self.bar: Any = None
+        if enabled:
+            from tqdm import tqdm
+
+            self.bar = tqdm(total=total, desc=desc, unit="step", leave=False)
+
+    def on_step(self, record: StepRecord) -> None:
+        if self.bar is not None and record.k < self.total:
+            self.bar.update(1)
+
+    def close(self, end: RunEnd) -> None:
+        if self.bar is not None:
+            self.bar.close()
+
+
+def _row(rec: LoopRecord, k: int, t: float, extras: dict[str, Any]) -> dict[str, Any]:
+    """One table row: state part, control part, plant extras (this order fixes the columns)."""
+    s = rec.state
+    fs = s.filter
+    V = s.V if s.V is not None else np.full((s.y.shape[0], s.y.shape[0]), np.nan)
+    est = s.estimate
+    row: dict[str, Any] = {
+        "axis": rec.name, "k": k, "t": t, "x": s.x, "y": s.y, "xhat": est.center, "P": est.shape,
+        "W": s.W, "V": V,
+        "p": fs.p if fs is not None else math.nan, "q": fs.q if fs is not None else math.nan,
+        "beta": fs.beta if fs is not None else math.nan,
+        "contained": bool(est.contains(s.x)), "filter_ms": s.filter_ms,
+    }
+    r = rec.control
+    if r is None:
+        row.update({"u": np.full(rec.m, np.nan), "lambda": math.nan, "cost_bound": math.nan,
+                    "stage_cost": math.nan, "solve_ms": math.nan})
+    else:
+        row.update({"u": r.u, "lambda": r.lam, "cost_bound": r.bound, "stage_cost": rec.stage_cost,
+                    "solve_ms": r.solve_ms})
+    row.update(extras)
+    return row
+
+
+class TableRecorder(Recorder):
+    """The trajectory table (one row per loop and step), the summary and the figures.
+
+    ``summary`` starts as the run's header (scenario, seed, loops' models, ...); filter
+    events and fallbacks are counted from the records; ``close`` adds the status, timing,
+    metrics and versions, and writes ``trajectory.parquet``, ``summary.json`` and (with
+    ``figures``) the PNGs to ``out_dir`` when given.
+    """
+
+    def __init__(self, summary: dict[str, Any], models: Sequence[LoopModel],
+                 out_dir: Path | None = None, figures: bool = True) -> None:
+        self.summary = summary
+        self.summary.setdefault("filter_events", [])
+        self.summary.setdefault("fallbacks", 0)
+        self.models = tuple(models)
+        self.out_dir = out_dir
+        self.figures = figures
+        self.rows = TrajectoryRecorder()
+        self.table: pa.Table | None = None
+
+    def on_step(self, record: StepRecord) -> None:
+        for rec in record.loops:
+            fs = rec.state.filter
+            if fs is not None and fs.event:
+                self.summary["filter_events"].append({"k": record.k, "axis": rec.name, "event": fs.event})
+            if rec.control is not None and rec.control.fallback:
+                self.summary["fallbacks"] += 1
+            self.rows.append(_row(rec, record.k, record.t, record.extras))
+
+    def close(self, end: RunEnd) -> None:
+        if end.interrupted:  # as before the reshaping: an interrupted run writes nothing
+            return
+        summary = self.summary
+        if end.error is not None:
+            summary["status"] = f"error: {type(end.error).__name__}: {end.error}"
+            summary["failed_at_step"] = self.rows.rows // max(len(self.models), 1)
+        summary.setdefault("status", "ok")
+        summary["wall_s"] = end.wall_s
+        summary["compute_s"] = end.compute_s
+        table = self.table = self.rows.table()
+        summary.update(metrics(table, self.models))
+        summary["versions"] = package_versions()
+        if self.out_dir is None:
+            return
+        self.rows.write(self.out_dir / "trajectory.parquet")
+        write_summary(self.out_dir / "summary.json", summary)
+        if self.figures and table.num_rows:
+            from robq_sim.figures import write_figures
+
+            summary["figures"] = write_figures(table, summary, self.out_dir)
+            write_summary(self.out_dir / "summary.json", summary)
+
+
+def metrics(table: pa.Table, models: Sequence[LoopModel]) -> dict[str, Any]:
+    """J_o, containment rate, estimation errors, solve time, from the table."""
+    if table.num_rows == 0:
+        return {"J_o": math.nan, "containment_rate": math.nan, "median_solve_ms": math.nan}
+    out: dict[str, Any] = {}
+    axis = np.asarray(table.column("axis").to_pylist())
+    k = table.column("k").to_numpy()
+    stage = table.column("stage_cost").to_numpy()
+    J = 0.0
+    per_axis: dict[str, Any] = {}
+    for mod in models:
+        sel = axis == mod.name
+        n = mod.system.n
+        x = np.stack([table.column(f"x_{i}").to_numpy()[sel] for i in range(n)], axis=1)
+        xh = np.stack([table.column(f"xhat_{i}").to_numpy()[sel] for i in range(n)], axis=1)
+        k0 = k[sel] == 0
+        Jx = float(x[k0][0] @ mod.Q @ x[k0][0]) + float(np.nansum(stage[sel]))
+        J += Jx
+        err = np.linalg.norm(x - xh, axis=1)
+        per_axis[mod.name] = {
+            "J_o": Jx,
+            "containment_rate": float(np.mean(table.column("contained").to_numpy(zero_copy_only=False)[sel])),
+            "mean_estimation_error": float(np.mean(err)),
+            "max_estimation_error": float(np.max(err)),
+        }
+    out["J_o"] = J
+    contained = table.column("contained").to_numpy(zero_copy_only=False)
+    out["containment_rate"] = float(np.mean(contained))
+    lam = table.column("lambda").to_numpy()
+    solve = table.column("solve_ms").to_numpy()
+    out["max_lambda"] = float(np.nanmax(lam)) if np.any(np.isfinite(lam)) else math.nan
+    out["median_solve_ms"] = float(np.nanmedian(solve)) if np.any(np.isfinite(solve)) else math.nan
+    fm = table.column("filter_ms").to_numpy()
+    out["median_filter_ms"] = float(np.nanmedian(fm)) if np.any(np.isfinite(fm)) else math.nan
+    out["mean_estimation_error"] = float(np.mean([a["mean_estimation_error"] for a in per_axis.values()]))
+    out["max_estimation_error"] = float(np.max([a["max_estimation_error"] for a in per_axis.values()]))
+    out["per_axis"] = per_axis
+    return out

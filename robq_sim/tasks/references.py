@@ -1,0 +1,69 @@
+"""Tasks with a fixed reference: regulate to the origin, hold a setpoint, visit waypoints."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from typing import Any
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from robq_sim.checks import as_vector
+from robq_sim.tasks.base import Task
+
+__all__ = ["Regulate", "Setpoint", "Waypoints"]
+
+Array = NDArray[np.float64]
+
+
+class Regulate(Task):
+    """Drive every state to the origin: no reference (the linear scenarios)."""
+
+    name = "regulate"
+
+    def reference(self, k: int) -> Array | None:
+        return None
+
+    def change(self, k: int) -> Array | None:
+        return None
+
+
+class Setpoint(Task):
+    """Hold ``setpoint`` (d,) for the whole run."""
+
+    name = "setpoint"
+
+    def __init__(self, setpoint: ArrayLike) -> None:
+        self.setpoint = as_vector("setpoint", setpoint)
+
+    def reference(self, k: int) -> Array | None:
+        return self.setpoint
+
+    def change(self, k: int) -> Array | None:
+        return None
+
+
+class Waypoints(Task):
+    """Hold ``start`` (d,), then each target in turn: ``switches`` maps the step k at
+    which a target takes effect to that target (d,)."""
+
+    name = "waypoints"
+
+    def __init__(self, start: ArrayLike, switches: Mapping[int, ArrayLike]) -> None:
+        self.start = as_vector("start", start)
+        d = self.start.shape[0]
+        self.switches = {int(k): as_vector(f"switches[{k}]", v, d) for k, v in sorted(switches.items())}
+
+    def change(self, k: int) -> Array | None:
+        return self.switches.get(k)
+
+    def reference(self, k: int) -> Array | None:
+        ref = self.start
+        for k_sw, target in self.switches.items():
+            if k_sw > k:
+                break
+            ref = target
+        return ref
+
+    def describe(self) -> dict[str, Any]:
+        return {"switches": {str(k): v for k, v in self.switches.items()}}
