@@ -19,6 +19,10 @@ Optional: ``name``, ``description``, ``plant = "linear" | "arm"``; in ``[system]
 continuous-time matrices); ``[noise] model``; ``[filter] criterion``
 (``"volume"``/``"trace"``) and ``on_inconsistent`` (``"raise"``/``"skip"``/``"inflate"``).
 
+Several independent linear systems, one loop each (the table's ``axis`` names them):
+``[systems.NAME]`` tables with the keys of ``[system]`` instead of ``[system]``; they share
+``[cost]``, ``[bounds]`` and ``[initial]``, so their (n, m, p) must agree.
+
 Time-varying bounds: instead of a matrix, a bound may be an inline table
 ``{ form = "atan-squared", scale = s, matrix = M }`` meaning (s * atan k)^2 M (the
 paper's Example 1), or ``{ form = "sequence", values = [M0, M1, ...] }`` giving M_k,
@@ -59,7 +63,7 @@ __all__ = [
 
 Array = NDArray[np.float64]
 
-_TOP_KEYS = {"name", "description", "steps", "dt", "plant", "system", "axes", "cost", "bounds",
+_TOP_KEYS = {"name", "description", "steps", "dt", "plant", "system", "systems", "axes", "cost", "bounds",
              "initial", "noise", "filter", "arm"}
 _TABLE_KEYS = {
     "system": {"A", "B", "C", "continuous", "discretisation"},
@@ -201,6 +205,31 @@ def _wrap(fn: Callable[[], Any]) -> Any:
         raise ConfigError(str(exc)) from exc
 
 
+def _linear_system(
+    where: str, sysd: Mapping[str, Any], dt: float
+) -> tuple[DiscreteSystem, tuple[Array, Array, Array] | None, str]:
+    """One linear system table (A, B, C; ``continuous`` with a ``discretisation``)."""
+    cont = sysd.get("continuous", False)
+    if not isinstance(cont, bool):
+        raise ConfigError(f"{where}.continuous: expected true or false, found {cont!r}")
+    A = _wrap(lambda: as_matrix(f"{where}.A", _need(where, sysd, "A")))
+    if A.shape[0] != A.shape[1]:
+        raise ConfigError(f"{where}.A: expected a square matrix, found {A.shape}")
+    n = A.shape[0]
+    B = _wrap(lambda: as_matrix(f"{where}.B", _need(where, sysd, "B"), (n, None)))
+    C = _wrap(lambda: as_matrix(f"{where}.C", _need(where, sysd, "C"), (None, n)))
+    if cont:
+        disc = sysd.get("discretisation", "euler")
+        if disc not in DISCRETISATIONS:
+            raise ConfigError(
+                f"{where}.discretisation: expected one of {list(DISCRETISATIONS)}, found {disc!r}"
+            )
+        return discretise(A, B, C, dt, disc), (A, B, C), disc
+    if "discretisation" in sysd:
+        raise ConfigError(f"{where}.discretisation: only with continuous = true")
+    return DiscreteSystem(A, B, C), None, "discrete"
+
+
 def parse_scenario(doc: Mapping[str, Any], source: str = "<dict>") -> Scenario:
     """Validate a parsed TOML document into a Scenario (errors name the key)."""
     _only("scenario", doc, _TOP_KEYS)
@@ -233,30 +262,31 @@ def parse_scenario(doc: Mapping[str, Any], source: str = "<dict>") -> Scenario:
     if plant == "linear":
         if "axes" in doc or "arm" in doc:
             raise ConfigError("[axes]/[arm]: only for plant = 'arm'")
-        sysd = _table(doc, "system")
-        cont = sysd.get("continuous", False)
-        if not isinstance(cont, bool):
-            raise ConfigError(f"[system].continuous: expected true or false, found {cont!r}")
-        A = _wrap(lambda: as_matrix("[system].A", _need("[system]", sysd, "A")))
-        if A.shape[0] != A.shape[1]:
-            raise ConfigError(f"[system].A: expected a square matrix, found {A.shape}")
-        n = A.shape[0]
-        B = _wrap(lambda: as_matrix("[system].B", _need("[system]", sysd, "B"), (n, None)))
-        C = _wrap(lambda: as_matrix("[system].C", _need("[system]", sysd, "C"), (None, n)))
-        if cont:
-            disc = sysd.get("discretisation", "euler")
-            if disc not in DISCRETISATIONS:
-                raise ConfigError(
-                    f"[system].discretisation: expected one of {list(DISCRETISATIONS)}, found {disc!r}"
-                )
-            systems.append(("x", discretise(A, B, C, dt, disc), (A, B, C)))
+        if "system" in doc and "systems" in doc:
+            raise ConfigError("[system]/[systems]: give one system or named systems, not both")
+        if "systems" in doc:
+            named = _table(doc, "systems")
+            if not named or not all(isinstance(v, Mapping) for v in named.values()):
+                raise ConfigError("[systems]: expected named tables such as [systems.a] with A, B, C")
+            for nm in named:
+                where = f"[systems.{nm}]"
+                _only(where, named[nm], _TABLE_KEYS["system"])
+                sys_, cont_, disc = _linear_system(where, named[nm], dt)
+                systems.append((str(nm), sys_, cont_))
+            first = systems[0][1]
+            for nm, sys_, _ in systems[1:]:
+                if (sys_.n, sys_.m, sys_.p) != (first.n, first.m, first.p):
+                    raise ConfigError(
+                        f"[systems.{nm}]: expected (n, m, p) = {(first.n, first.m, first.p)} as the "
+                        f"first system (cost, bounds and initial set are shared), "
+                        f"found {(sys_.n, sys_.m, sys_.p)}"
+                    )
         else:
-            if "discretisation" in sysd:
-                raise ConfigError("[system].discretisation: only with continuous = true")
-            systems.append(("x", DiscreteSystem(A, B, C), None))
+            sys_, cont_, disc = _linear_system("[system]", _table(doc, "system"), dt)
+            systems.append(("x", sys_, cont_))
     else:
-        if "system" in doc:
-            raise ConfigError("[system]: not used with plant = 'arm'; give [axes]")
+        if "system" in doc or "systems" in doc:
+            raise ConfigError("[system]/[systems]: not used with plant = 'arm'; give [axes]")
         axes = _table(doc, "axes")
         disc = axes.get("discretisation", "zoh")
         if disc not in DISCRETISATIONS:
