@@ -21,6 +21,7 @@ import numpy as np
 import pyarrow as pa
 from numpy.typing import NDArray
 
+from robq_sim.checks import as_matrix, as_vector
 from robq_sim.control.base import ControlResult
 from robq_sim.environment import Environment, Observation
 from robq_sim.errors import ConfigError, RobqError
@@ -60,6 +61,13 @@ def _checked(sc: Scenario, seed: int, noise: str | None, steps: int | None) -> S
         sc = sc.with_overrides(noise=noise)
     if not isinstance(seed, int) or seed < 0:
         raise ConfigError(f"seed: expected a whole number >= 0, found {seed!r}")
+    for ax in sc.axes:  # a Scenario built in code skips the loader: check its shapes once
+        n, m, p, where = ax.system.n, ax.system.m, ax.system.p, f"scenario.axes[{ax.name!r}]"
+        as_vector(f"{where}.xhat0", ax.xhat0, n)
+        for name, val, shape in (("P0", ax.P0, (n, n)), ("Q", ax.Q, (n, n)), ("R", ax.R, (m, m)),
+                                 ("W(0)", ax.W(0), (n, n)), ("V(0)", ax.V(0) if ax.V else None, (p, p))):
+            if val is not None:
+                as_matrix(f"{where}.{name}", val, shape)
     return sc
 
 

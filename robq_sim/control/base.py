@@ -10,9 +10,10 @@ from typing import NamedTuple
 import numpy as np
 from numpy.typing import NDArray
 
-from robq_sim.errors import InputError
+from robq_sim.checks import as_matrix, as_vector
+from robq_sim.errors import InputError, ShapeError
 
-__all__ = ["ControlResult", "ControlStep", "Controller"]
+__all__ = ["ControlResult", "ControlStep", "Controller", "check_step"]
 
 Array = NDArray[np.float64]
 
@@ -45,6 +46,71 @@ class ControlStep:
     @property
     def m(self) -> int:
         return int(self.B.shape[1])
+
+
+def _bad(name: str, value: object, shape: tuple[int, ...]) -> ShapeError:
+    """The named error for ``value`` that is not an array of ``shape`` (the message
+    comes from the one input checker; only the cheap comparison is done here)."""
+    try:
+        if len(shape) == 1:
+            as_vector(name, value, shape[0])
+        else:
+            as_matrix(name, value, (shape[0], shape[1]))
+    except ShapeError as exc:
+        if value is not None:
+            return exc
+    return ShapeError(f"{name}: expected a numpy array {shape}, found {type(value).__name__}")
+
+
+def check_step(step: ControlStep) -> None:
+    """ShapeError naming the first field of ``step`` whose shape does not fit A (n, n),
+    B (n, m) and C (p, n): xhat (n,), P, W, Q (n, n), R (m, m), y (p,), V (p, p),
+    u_prev (m,). Compares shape tuples only (about a microsecond at n = 2): finiteness
+    and definiteness are the caller's (the scenario loader checks them once per run)."""
+    try:
+        n, n2 = step.A.shape
+        nb, m = step.B.shape
+        nn = (n, n)
+        ok = (n == n2 and nb == n and step.xhat.shape == (n,) and step.P.shape == nn
+              and step.W.shape == nn and step.Q.shape == nn and step.R.shape == (m, m))
+        C = step.C
+        if ok and C is not None:
+            p, nc = C.shape
+            ok = (nc == n and (step.y is None or step.y.shape == (p,))
+                  and (step.V is None or step.V.shape == (p, p)))
+        if ok and step.u_prev is not None:
+            ok = step.u_prev.shape == (m,)
+    except (AttributeError, ValueError, TypeError):
+        ok = False
+    if not ok:
+        _explain(step)
+
+
+def _explain(step: ControlStep) -> None:
+    """Raise the named error for the first misfit field of ``step`` (the slow path)."""
+    A, B, C = step.A, step.B, step.C
+    sa = getattr(A, "shape", None)
+    if sa is None or len(sa) != 2 or sa[0] != sa[1]:
+        found = sa if sa is not None else type(A).__name__
+        raise ShapeError(f"A: expected a square matrix, found {found}")
+    n = sa[0]
+    sb = getattr(B, "shape", None)
+    if sb is None or len(sb) != 2 or sb[0] != n:
+        raise _bad("B", B, (n, sb[1] if sb is not None and len(sb) == 2 else 1))
+    m = sb[1]
+    fields: list[tuple[str, object, tuple[int, ...]]] = [
+        ("xhat", step.xhat, (n,)), ("P", step.P, (n, n)), ("W", step.W, (n, n)),
+        ("Q", step.Q, (n, n)), ("R", step.R, (m, m)), ("u_prev", step.u_prev, (m,)),
+    ]
+    if C is not None:
+        sc = getattr(C, "shape", None)
+        if sc is None or len(sc) != 2 or sc[1] != n:
+            raise _bad("C", C, (sc[0] if sc is not None and len(sc) == 2 else 1, n))
+        fields += [("y", step.y, (sc[0],)), ("V", step.V, (sc[0], sc[0]))]
+    optional = ("y", "V", "u_prev")
+    for name, val, want in fields:
+        if (val is not None or name not in optional) and getattr(val, "shape", None) != want:
+            raise _bad(name, val, want)
 
 
 def _readonly(a: Array) -> Array:
@@ -120,6 +186,30 @@ class Controller(ABC):
     def reset(self) -> None:  # noqa: B027 - stateless controllers need nothing here
         """Forget any state from a previous run."""
 
+    def check(self, step: ControlStep) -> None:
+        """The entry check every ``control`` makes first: :func:`check_step`, in full when
+        the model arrays (A, B, C, Q, R) are new objects, else only the per-step fields'
+        shape tuples against the ones the model fixed (a run passes the same model
+        arrays at every step)."""
+        c = self.__dict__.get("_checked_model")
+        if (c is None or c[0] is not step.A or c[1] is not step.B or c[2] is not step.Q
+                or c[3] is not step.R or c[4] is not step.C):
+            check_step(step)
+            n, m = step.B.shape
+            p = step.C.shape[0] if step.C is not None else -1
+            self._checked_model = (step.A, step.B, step.Q, step.R, step.C, (n,), (n, n), (m,), (p,), (p, p))
+            return
+        y, V, u = step.y, step.V, step.u_prev
+        try:
+            bad = (step.xhat.shape != c[5] or step.P.shape != c[6] or step.W.shape != c[6]
+                   or (y is not None and y.shape != c[8]) or (V is not None and V.shape != c[9])
+                   or (u is not None and u.shape != c[7]))
+        except AttributeError:
+            bad = True
+        if bad:
+            check_step(step)
+
     @abstractmethod
     def control(self, step: ControlStep) -> ControlResult:
-        """The control for step k."""
+        """The control for step k. Implementations call :meth:`check` first: a
+        step of the wrong shapes is a ShapeError naming the field."""

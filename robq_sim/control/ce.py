@@ -21,6 +21,7 @@ class CertaintyEquivalentController(Controller):
     backend = "closed-form"
 
     def control(self, step: ControlStep) -> ControlResult:
+        self.check(step)
         t0 = time.perf_counter()
         QB = step.Q @ step.B
         Bt = step.B.T @ QB + step.R

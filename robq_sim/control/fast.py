@@ -681,6 +681,7 @@ class FastRobustController(Controller):
         self._last = None
 
     def control(self, step: ControlStep) -> ControlResult:
+        self.check(step)
         t0 = time.perf_counter()
         try:
             sol = solve_step_fast(step, tol=self.tol, max_iter=self.max_iter, warm=self._last)

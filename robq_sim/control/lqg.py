@@ -111,6 +111,7 @@ class LQGController(Controller):
         return mean
 
     def control(self, step: ControlStep) -> ControlResult:
+        self.check(step)
         t0 = time.perf_counter()
         mean = self._estimate(step)
         u = -self.gain(step.A, step.B, step.Q, step.R) @ mean

@@ -438,6 +438,7 @@ class OFRMPCController(Controller):
                            status=sol.status, solves=len(seen), tol=sol.tol)
 
     def control(self, step: ControlStep) -> ControlResult:
+        self.check(step)
         t0 = time.perf_counter()
         sol = self.solve(step)
         u = sol.K @ step.xhat

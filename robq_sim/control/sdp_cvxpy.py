@@ -118,6 +118,7 @@ class RobustSDPController(Controller):
             raise InputError(f"solver: expected one of {sorted(_SOLVERS)}, found {solver!r}")
 
     def control(self, step: ControlStep) -> ControlResult:
+        self.check(step)
         t0 = time.perf_counter()
         data = theorem1_data(step.xhat, step.P, step.W, step.A, step.B, step.Q, step.R)
         lam, tau, z, status = solve_theorem1_cvxpy(data, self.solver, _cache=self._problems)
