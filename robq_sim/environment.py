@@ -80,11 +80,6 @@ class Environment:
         self._rng_v = np.random.default_rng(0)
         self._x0: list[Array] | None = None
 
-    @property
-    def loop_names(self) -> tuple[str, ...]:
-        """The names of the loops the environment serves (the table's ``axis`` column)."""
-        return self.plant.axes
-
     def seed(self, seed: int) -> None:
         """Seed the streams and draw the true x(0) (the plant is not touched yet)."""
         rng_x0, self._rng_w, self._rng_v = (

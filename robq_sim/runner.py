@@ -161,7 +161,7 @@ def run_loops(env: Environment, loops: Sequence[Loop], steps: int, dt: float,
             us = [r.u for r in cur.controls]
             obs = env.step(us, adversary_for(loops, us, k))
             for lp, lo, u in zip(loops, obs.loops, us, strict=True):
-                lp.update(k, u, lo.y, lo.V, lo.shift)  # type: ignore[arg-type]
+                lp.update(k, u, lo.y, lo.V, lo.shift)  # type: ignore[arg-type]  # y, V set after a step
             compute_s += time.perf_counter() - tk
             _emit(recorders, loops, cur, dt, obs.states)
             cur = _observed(loops, obs)

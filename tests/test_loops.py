@@ -117,3 +117,25 @@ def test_bad_systems_tables_name_the_key(mutate, message):
     mutate(doc)
     with pytest.raises(ConfigError, match=message):
         parse_scenario(doc)
+
+
+def test_waypoint_task_and_registries():
+    from robq_sim.noise import NoiseModel
+    from robq_sim.scenarios.build import PLANTS, TASKS, build_plant, build_task
+    from robq_sim.tasks import Regulate, Waypoints
+
+    wp = Waypoints([0.0, 0.0, 0.0], {200: [0.0, 1.0, 0.0], 100: [1.0, 0.0, 0.0]})
+    assert wp.change(99) is None and list(wp.change(100)) == [1.0, 0.0, 0.0]
+    assert list(wp.reference(0)) == [0.0] * 3 and list(wp.reference(150)) == [1.0, 0.0, 0.0]
+    assert list(wp.reference(10_000)) == [0.0, 1.0, 0.0]
+    assert set(PLANTS) == {"linear", "arm"} and {"regulate", "setpoint", "waypoints"} <= set(TASKS)
+    sc = load_scenario("paper-example2")
+    plant = build_plant(sc, NoiseModel("uniform"), 0)
+    assert plant.describe() == {} and plant.reference() is None
+    assert isinstance(build_task(sc, plant), Regulate)
+    import dataclasses
+
+    with pytest.raises(ConfigError, match=r"plant: expected one of \['arm', 'linear'\], found 'crane'"):
+        build_plant(dataclasses.replace(sc, plant="crane"), NoiseModel("uniform"), 0)
+    with pytest.raises(ConfigError, match="plant 'linear': has no reference to move"):
+        plant.move_reference([1.0, 0.0])

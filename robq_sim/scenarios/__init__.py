@@ -30,7 +30,8 @@ the last one repeated after the list ends.
 
 Arm scenarios (``plant = "arm"``) replace ``[system]`` by ``[axes]`` (per-axis (a, b)
 of x'' = a (u - x) - b x' and a ``discretisation``), take V from the laser tracker
-(``V = "tracker"``) and add an ``[arm]`` table passed to the arm plant.
+(``V = "tracker"``) and add an ``[arm]`` table that the scenario builder (``build.py``) reads for the arm
+plant and its task (a setpoint, or ``waypoints_mm``).
 """
 
 from __future__ import annotations
