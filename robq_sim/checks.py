@@ -2,7 +2,11 @@
 
 Tolerances scale with the matrix: a matrix ``S`` is called symmetric when
 ``max|S - S^T| <= rtol * max|S|`` and PSD when its smallest eigenvalue is at
-least ``-rtol * max|S|``. Errors name the argument:
+least ``-rtol * max|S|``. "Definite" is decided by what double precision resolves,
+whatever the scale: S is scaled to unit diagonal (D S D, D = diag(S_ii^-1/2)) and is
+definite when the smallest eigenvalue of that scaling exceeds 16 n eps (see
+:mod:`robq_sim.linalg`), so diag(1e-6, 1e6) is definite and a matrix singular to
+round-off is refused as "numerically singular". Errors name the argument:
 ``W: expected (2, 2), found (3, 3)``.
 """
 
@@ -15,6 +19,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from robq_sim.errors import NotFiniteError, NotPSDError, NotSymmetricError, ShapeError
+from robq_sim.linalg import roundoff_tolerance, scaled_min_eigenvalue
 
 __all__ = [
     "DEFAULT_RTOL",
@@ -22,6 +27,7 @@ __all__ = [
     "as_psd",
     "as_scalar",
     "as_vector",
+    "expect_shape",
     "psd_tolerance",
 ]
 
@@ -92,6 +98,16 @@ def as_matrix(name: str, value: Any, shape: tuple[int | None, int | None] = (Non
     return arr
 
 
+def expect_shape(name: str, value: Any, shape: Sequence[int | None]) -> None:
+    """Raise ShapeError unless ``value.shape`` matches ``shape`` (None = any size): the
+    cheap check for inputs whose values were validated once by the caller."""
+    found = getattr(value, "shape", None)
+    if found is None:
+        found = np.shape(value)
+    if len(found) != len(shape) or any(s is not None and s != f for s, f in zip(shape, found, strict=False)):
+        raise ShapeError(f"{name}: expected {_shape_text(tuple(shape))}, found {tuple(found)}")
+
+
 def psd_tolerance(S: Array, rtol: float = DEFAULT_RTOL) -> float:
     """Absolute tolerance for eigenvalue tests on ``S``, scaled to its size."""
     scale = float(np.max(np.abs(S))) if S.size else 0.0
@@ -120,12 +136,19 @@ def as_psd(
     S = 0.5 * (S + S.T)
     eig = np.linalg.eigvalsh(S) if S.size else np.zeros(0)
     lo = float(eig[0]) if eig.size else 0.0
-    if definite and not lo > tol:
-        raise NotPSDError(
-            f"{name}: expected a positive definite matrix, found smallest eigenvalue {lo:.3g}"
-        )
     if lo < -tol:
+        kind = "definite" if definite else "semidefinite"
         raise NotPSDError(
-            f"{name}: expected a positive semidefinite matrix, found smallest eigenvalue {lo:.3g}"
+            f"{name}: expected a positive {kind} matrix, found smallest eigenvalue {lo:.3g} "
+            f"(not positive semidefinite)"
         )
+    if definite and S.size:
+        n = S.shape[0]
+        scaled = scaled_min_eigenvalue(S)
+        if not scaled > roundoff_tolerance(n):
+            raise NotPSDError(
+                f"{name}: expected a positive definite matrix, found a numerically singular one "
+                f"(smallest eigenvalue {lo:.3g}; scaled to unit diagonal, {scaled:.3g} is within "
+                f"round-off {roundoff_tolerance(n):.2g} of zero)"
+            )
     return S

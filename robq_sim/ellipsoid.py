@@ -4,35 +4,100 @@ S may be singular (a degenerate, flat ellipsoid). Operations: membership, suppor
 function, seeded sampling (inside, on the boundary, truncated Gaussian), affine map,
 the outer Minkowski sum with the minimum-volume or minimum-trace parameter, and the
 fusion with a measurement set {x : (y - Cx)^T V^-1 (y - Cx) <= 1}.
+
+Scale. Nothing here decides by a fixed ratio of eigenvalues. Membership solves with a
+Cholesky factor and treats S as flat only when it is numerically singular (see
+:mod:`robq_sim.linalg`). The Minkowski parameter works in the balanced basis of the
+pencil (X, Y) (scaled so that X + Y has unit diagonal), so it is the same for any
+diagonal rescaling of the state and defined whenever X + Y is. The fusion works in the
+basis that whitens V and P (an SVD of V^-1/2 C P^1/2), where beta(q), the log-volume and
+the result are sums of positive terms, and its q has no cap: it stops at infinity
+only when the remaining decrease of log det is below :data:`FAR_GAP`.
+
+Outward-safe rounding. Any p > 0 and any q > 0 give an outer ellipsoid in exact
+arithmetic, so only the evaluation of the formulas at the chosen p and q can lose
+containment. Each result is therefore inflated, S <- (1 + eps_k) S, by a bound eps_k
+on its own floating-point error (returned as ``inflation``): with u = eps/2 and
+gamma_k = k u / (1 - k u) (the standard model), an entrywise bound E on the error of S
+and e on the error of the centre give, in the unit-diagonal scaling D S D,
+eps_S = ||D E D||_F / lambda_min(D S D) and eta = ||D e|| / sqrt(lambda_min(D S D)), and
+eps_k = 2 [(1 + eps_beta)(1 + eps_S)(1 + eta)^2 - 1], the factor 2 covering the
+second-order terms; eps_beta = |error of beta| / beta is the cancellation in
+beta = 1 + q - delta' S^-1 delta, the only large term (about 1e-7 when beta ~ 1e-8, as at
+Example 1's first update). In the paper's runs eps_k is 1e-15 .. 1e-7, below the
+1e-6 the results may move. For a flat S the matrix term uses its entrywise scale only
+(off-range membership is then judged by :meth:`Ellipsoid.contains`' slack).
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Literal
 
 import numpy as np
 from numpy.typing import NDArray
+from scipy.linalg import lapack
 from scipy.optimize import brentq
 
-from robq_sim.checks import as_matrix, as_psd, as_vector, psd_tolerance
-from robq_sim.errors import InputError
-from robq_sim.linalg import sqrt_factor, sym
+from robq_sim.checks import as_matrix, as_psd, as_vector
+from robq_sim.errors import InputError, NotPSDError
+from robq_sim.linalg import EPS, cholesky_lower, roundoff_tolerance, scaled_min_eigenvalue, sqrt_factor, sym
 
 __all__ = [
+    "FAR_GAP",
     "Ellipsoid",
     "FusionResult",
     "fuse_measurement",
+    "gamma",
     "minkowski_parameter",
+    "minkowski_sum_shape",
     "outer_minkowski_sum",
+    "pencil_weights",
+    "rounding_cover",
     "sample_ball",
+    "volume_parameter",
+    "volume_root",
 ]
 
 Array = NDArray[np.float64]
-#: Largest q * sigma_max the fusion uses (see fuse_measurement).
-Q_CAP = 1e10
+#: The fusion takes q as infinite (stops increasing it) once log det P+ is within this of its limit.
+FAR_GAP = 1e-12
 SampleKind = Literal["uniform", "boundary", "truncated-gaussian"]
+_U = 0.5 * EPS  # unit round-off
+
+
+def gamma(k: int) -> float:
+    """gamma_k = k u / (1 - k u), u = eps/2: the relative error bound of k floating-point
+    operations in the standard model (Higham, Accuracy and Stability, ch. 3)."""
+    return k * _U / (1.0 - k * _U)
+
+
+def rounding_cover(S: Array, E: Array | None = None, center_err: Array | None = None,
+                   rel_beta: float = 0.0) -> float:
+    """The relative inflation eps with (1 + eps) S covering an error of at most E
+    (entrywise, (n, n)) in S, ``center_err`` (n,) in its centre and a relative error
+    ``rel_beta`` of a scalar factor of S (see the module docstring). 0 when all are 0."""
+    n = S.shape[0]
+    d = np.sqrt(np.clip(np.diagonal(S), 0.0, None))
+    lam = scaled_min_eigenvalue(S)
+    flat = not (lam > roundoff_tolerance(n)) or not np.all(d > 0.0)
+    eps_s = 0.0
+    eta = 0.0
+    if flat:
+        scale = float(np.max(d)) if d.size else 0.0
+        if scale > 0.0:
+            if E is not None:
+                eps_s = float(np.max(E)) / scale**2
+            if center_err is not None:
+                eta = float(np.max(np.abs(center_err))) / scale
+    else:
+        if E is not None:
+            eps_s = float(np.linalg.norm(E / np.outer(d, d))) / lam
+        if center_err is not None:
+            eta = float(np.linalg.norm(center_err / d)) / math.sqrt(lam)
+    return 2.0 * ((1.0 + rel_beta) * (1.0 + eps_s) * (1.0 + eta) ** 2 - 1.0)
 
 
 def sample_ball(rng: np.random.Generator, n: int, count: int, kind: SampleKind = "uniform") -> Array:
@@ -92,32 +157,53 @@ class Ellipsoid:
 
     def contains(self, points: Array, rtol: float = 1e-9) -> bool | NDArray[np.bool_]:
         """Membership of one point (n,) or many (count, n); a relative slack ``rtol``
-        absorbs round-off (points within (1 + rtol) of the boundary count as inside,
-        and a component outside range(S) must be below rtol * scale)."""
+        absorbs round-off (points within (1 + rtol) of the boundary count as inside).
+
+        Solves with a Cholesky factor of S whenever S is numerically definite (whatever
+        its condition number); only a numerically singular S is treated as flat, and then
+        a component outside range(S) must be below (rtol + 16 n eps) * sqrt(max eig S)."""
         pts = np.atleast_2d(np.asarray(points, dtype=float))
-        d = pts - self.center
-        w, U = np.linalg.eigh(self.shape)
-        tol = psd_tolerance(self.shape, 1e-12) + 1e-300
-        coords = d @ U  # (count, n)
-        pos = w > tol
-        val = np.sum(coords[:, pos] ** 2 / w[pos], axis=1)
-        scale = math.sqrt(max(float(np.max(w)), 0.0)) if w.size else 0.0
-        off = np.sqrt(np.sum(coords[:, ~pos] ** 2, axis=1))
-        inside = (val <= 1.0 + rtol) & (off <= rtol * max(scale, 1e-300) + 1e-12 * scale)
+        inside = self._mahalanobis_rows(pts - self.center, rtol) <= 1.0 + rtol
         if np.ndim(points) == 1:
             return bool(inside[0])
         return inside
 
+    def _mahalanobis_rows(self, d: Array, rtol: float) -> Array:
+        """(z - c)^T S^+ (z - c) for rows d = z - c (count, n); inf off range(S)."""
+        S = self.shape
+        n = S.shape[0]
+        if n == 2:
+            s00, s01, s11 = float(S[0, 0]), float(S[0, 1]), float(S[1, 1])
+            if s00 > 0.0 and s11 > 0.0:
+                l00 = math.sqrt(s00)
+                l10 = s01 / l00
+                piv = s11 - l10 * l10
+                if piv > roundoff_tolerance(2) * s11:
+                    z0 = d[:, 0] / l00
+                    z1 = (d[:, 1] - l10 * z0) / math.sqrt(piv)
+                    out: Array = z0 * z0 + z1 * z1
+                    return out
+        elif n > 0:
+            L = cholesky_lower(S)
+            if L is not None:
+                z = lapack.dtrtrs(L, np.ascontiguousarray(d.T), lower=1)[0]
+                return np.asarray(np.sum(z * z, axis=0))
+        # numerically singular: a flat ellipsoid, judged in its eigenbasis
+        w, U = np.linalg.eigh(S)
+        wmax = max(float(w[-1]), 0.0) if w.size else 0.0
+        pos = w > roundoff_tolerance(n) * wmax
+        coords = d @ U
+        val = np.sum(coords[:, pos] ** 2 / w[pos], axis=1)
+        off = np.sqrt(np.sum(coords[:, ~pos] ** 2, axis=1))
+        scale = math.sqrt(wmax)
+        val[off > (rtol + roundoff_tolerance(n)) * scale] = math.inf
+        return np.asarray(val)
+
     def mahalanobis_sq(self, point: Array) -> float:
-        """(z - c)^T S^+ (z - c) for one point (inf if z - c leaves range(S))."""
+        """(z - c)^T S^+ (z - c) for one point (inf if z - c leaves range(S) beyond a
+        1e-9 relative slack); decided as in :meth:`contains`."""
         d = as_vector("point", point, self.n) - self.center
-        w, U = np.linalg.eigh(self.shape)
-        tol = psd_tolerance(self.shape, 1e-12)
-        coords = U.T @ d
-        pos = w > tol
-        if np.any(np.abs(coords[~pos]) > 1e-9 * max(1.0, float(np.linalg.norm(d)))):
-            return math.inf
-        return float(np.sum(coords[pos] ** 2 / w[pos]))
+        return float(self._mahalanobis_rows(d.reshape(1, -1), 1e-9)[0])
 
     def support(self, direction: Array) -> float:
         """h(d) = max_{z in E} d^T z = d^T c + sqrt(d^T S d)."""
@@ -147,57 +233,101 @@ class Ellipsoid:
         return outer_minkowski_sum(self, other)
 
 
-def minkowski_parameter(X: Array, Y: Array, criterion: str = "volume") -> float:
-    """The parameter p > 0 of the outer sum (1 + 1/p) X + (1 + p) Y of E(0, X) + E(0, Y).
+def pencil_weights(X: Array, Y: Array) -> tuple[list[float], list[float]]:
+    """(a, b): the pencil (X, Y) of PSD (n, n) matrices in its balanced basis, a_i + b_i = 1.
 
-    ``criterion="volume"`` solves sum_i 1/(g_i + p) = n / (p (p + 1)), g_i = eig(X Y^-1),
-    by a bracketed root (the root lies in [sqrt(min g), sqrt(max g)]);
-    ``"trace"`` gives p = sqrt(tr X / tr Y). Returns inf when Y = 0 (the sum is X) and
-    0 when X = 0 (the sum is Y). When Y is singular but not zero, the log-volume is
-    minimised over p through the generalised eigenvalues of (Y, X) if X is definite;
-    if both are singular so that every sum is flat, the trace criterion is used.
-    """
-    n = X.shape[0]
-    tX, tY = float(np.trace(X)), float(np.trace(Y))
-    if tY <= psd_tolerance(Y, 1e-14) or tY == 0.0:
+    X and Y are scaled so that X + Y has unit diagonal, then T with T^T (X + Y) T = I on
+    range(X + Y) (an eigen-decomposition, directions below 16 n eps dropped: every sum
+    is flat there) and an eigenbasis of T^T Y T give T^T X T = diag(a),
+    T^T Y T = diag(b). The generalised eigenvalues are g_i = a_i / b_i (0 and inf
+    allowed), and log det((1 + 1/p) X + (1 + p) Y) = const + sum log((1 + 1/p) a_i + (1 + p) b_i)."""
+    z = np.diagonal(X) + np.diagonal(Y)
+    keep = z > 0.0
+    if not np.all(keep):
+        X, Y, z = X[np.ix_(keep, keep)], Y[np.ix_(keep, keep)], z[keep]
+    k = z.shape[0]
+    if k == 0:
+        return [], []
+    s = 1.0 / np.sqrt(z)
+    Xs = X * s[:, None] * s[None, :]
+    Ys = Y * s[:, None] * s[None, :]
+    w, Q = np.linalg.eigh(sym(Xs + Ys))
+    r = w > roundoff_tolerance(k) * w[-1]
+    T = Q[:, r] / np.sqrt(w[r])
+    b, Vb = np.linalg.eigh(sym(T.T @ Ys @ T))
+    TV = T @ Vb
+    a = np.einsum("ji,jk,ki->i", TV, Xs, TV)
+    return np.clip(a, 0.0, None).tolist(), np.clip(b, 0.0, None).tolist()
+
+
+def volume_parameter(a: Sequence[float], b: Sequence[float]) -> float:
+    """The p > 0 minimising sum log((1 + 1/p) a_i + (1 + p) b_i) (see :func:`pencil_weights`).
+
+    Stationarity is F(p) = sum (b_i p^2 - a_i) / (a_i + p b_i) = 0, F increasing (F' > 0)
+    from F(0) < 0 to F(inf) > 0; solved by Newton's method in log p inside a bracket.
+    inf when every b_i is 0 (Y = 0 on the range), 0 when every a_i is 0."""
+    pairs = [(ai, bi) for ai, bi in zip(a, b, strict=True) if ai > 0.0 or bi > 0.0]
+    if not any(bi > 0.0 for _, bi in pairs):
         return math.inf
-    if tX <= psd_tolerance(X, 1e-14) or tX == 0.0:
+    if not any(ai > 0.0 for ai, _ in pairs):
         return 0.0
-    if criterion == "trace":
-        return math.sqrt(tX / tY)
-    if criterion != "volume":
-        raise InputError(f"criterion: expected 'volume' or 'trace', found {criterion!r}")
-    wY = np.linalg.eigvalsh(Y)
-    if wY[0] > 1e-12 * wY[-1]:
-        Linv = np.linalg.inv(np.linalg.cholesky(Y))
-        g = np.linalg.eigvalsh(sym(Linv @ X @ Linv.T))
-        g = np.clip(g, 0.0, None)
-        if g[-1] <= 0.0:
-            return 0.0
+    g = [ai / bi for ai, bi in pairs if ai > 0.0 and bi > 0.0]
+    p = math.exp(0.25 * (math.log(min(g)) + math.log(max(g)))) if g else 1.0
 
-        return _volume_root(g.tolist(), n)
-    wX = np.linalg.eigvalsh(X)
-    if wX[0] > 1e-12 * wX[-1]:
-        # Y singular, X definite: log det = log det X + sum log((1 + 1/p) + (1 + p) h_i),
-        # h = eig(Y X^-1) >= 0 with some zeros. d/dp = sum (h_i - 1/p^2) / ((1+1/p) + (1+p) h_i).
-        Linv = np.linalg.inv(np.linalg.cholesky(X))
-        h = np.clip(np.linalg.eigvalsh(sym(Linv @ Y @ Linv.T)), 0.0, None)
+    def fun(p: float) -> tuple[float, float]:
+        f = 0.0
+        df = 0.0
+        for ai, bi in pairs:
+            den = ai + p * bi
+            f += (bi * p * p - ai) / den
+            df += (bi * bi * p * p + 2.0 * ai * bi * p + ai * bi) / (den * den)
+        return f, p * df
 
-        def df(p: float) -> float:
-            return float(np.sum((h - 1.0 / p**2) / ((1.0 + 1.0 / p) + (1.0 + p) * h)))
-
-        lo, hi = 1e-8, 1.0
-        while df(hi) < 0.0 and hi < 1e16:
-            hi *= 4.0
-        while df(lo) > 0.0 and lo > 1e-300:
-            lo /= 4.0
-        if df(hi) < 0.0:
-            return hi
-        return float(brentq(df, lo, hi, xtol=1e-14 * hi, rtol=1e-14))
-    return math.sqrt(tX / tY)
+    return _root_log(fun, p)
 
 
-def _volume_root(g: list[float], n: int) -> float:
+def _root_log(fun: Callable[[float], tuple[float, float]], q: float,
+              far: Callable[[float], bool] | None = None, q_far: float = math.inf) -> float:
+    """A sign change (negative to positive) of f(q), for q > 0, by Newton's method in
+    u = log q safeguarded by bisection (fun returns f and df/du). Steps are at most a
+    factor e^4 while no bracket is known. ``far(q)``, when given, may stop the search
+    at a q where f < 0 (the minimum is at infinity and q is close enough to it);
+    ``q_far`` is a guess of that q, tried once the search has passed it."""
+    lo, hi = 0.0, math.inf
+    for _ in range(400):
+        f, df = fun(q)
+        if f > 0.0:
+            hi = q
+        elif f < 0.0:
+            lo = q
+            if far is not None and far(q):
+                return q
+        else:
+            return q
+        step = -f / df if df > 0.0 else (4.0 if f < 0.0 else -4.0)
+        if hi == math.inf and f < 0.0:
+            step = max(step, 0.5)
+        step = min(max(step, -4.0), 4.0)
+        qn = q * math.exp(step)
+        if f < 0.0 and hi == math.inf and far is not None and q_far < math.inf:
+            qn = max(qn, q_far)
+            q_far = math.inf  # once
+        if not lo < qn < hi:
+            if lo > 0.0 and hi < math.inf:
+                qn = math.sqrt(lo * hi)
+            elif hi < math.inf:
+                qn = hi * math.exp(-4.0)
+            else:
+                qn = lo * math.exp(4.0)
+        if abs(math.log(qn / q)) <= 1e-13 or (lo > 0.0 and hi <= lo * (1.0 + 4e-16)):
+            return qn
+        if qn > 1e300 or qn < 1e-300:
+            return q
+        q = qn
+    return q
+
+
+def volume_root(g: list[float], n: int) -> float:
     """The positive root of f(p) = p (p + 1) sum 1/(g_i + p) - n, g_i >= 0 not all 0.
 
     f < 0 below sqrt(min g) and f > 0 above sqrt(max g), and f is increasing there, so
@@ -206,8 +336,6 @@ def _volume_root(g: list[float], n: int) -> float:
     lo, hi = math.sqrt(max(min(g), 0.0)), math.sqrt(gmax)
     if hi - lo <= 1e-15 * hi:
         return hi
-    if lo == 0.0:
-        lo = 0.0
     p = 0.5 * (lo + hi)
     for _ in range(100):
         s1 = 0.0
@@ -232,15 +360,30 @@ def _volume_root(g: list[float], n: int) -> float:
     return p
 
 
-def outer_minkowski_sum(e1: Ellipsoid, e2: Ellipsoid, criterion: str = "volume") -> Ellipsoid:
-    """An outer ellipsoid of E1 + E2: E(c1 + c2, (1 + 1/p) S1 + (1 + p) S2)."""
-    if e1.n != e2.n:
-        raise InputError(f"e2: expected dimension {e1.n}, found {e2.n}")
-    p = minkowski_parameter(e1.shape, e2.shape, criterion)
-    return Ellipsoid.trusted(e1.center + e2.center, _sum_shape(e1.shape, e2.shape, p))
+def minkowski_parameter(X: Array, Y: Array, criterion: str = "volume") -> float:
+    """The parameter p > 0 of the outer sum (1 + 1/p) X + (1 + p) Y of E(0, X) + E(0, Y).
+
+    ``criterion="volume"`` minimises log det over p in the balanced basis of the pencil
+    (:func:`pencil_weights`, :func:`volume_parameter`): the same answer for any diagonal
+    rescaling of the state, and defined for singular X or Y as long as the sum is
+    (if X + Y itself is singular, over its range). ``"trace"`` gives p = sqrt(tr X / tr Y).
+    Returns inf when Y = 0 (the sum is X) and 0 when X = 0 (the sum is Y).
+    """
+    tX, tY = float(np.trace(X)), float(np.trace(Y))
+    if not tY > 0.0:
+        return math.inf
+    if not tX > 0.0:
+        return 0.0
+    if criterion == "trace":
+        return math.sqrt(tX / tY)
+    if criterion != "volume":
+        raise InputError(f"criterion: expected 'volume' or 'trace', found {criterion!r}")
+    a, b = pencil_weights(X, Y)
+    return volume_parameter(a, b)
 
 
-def _sum_shape(X: Array, Y: Array, p: float) -> Array:
+def minkowski_sum_shape(X: Array, Y: Array, p: float) -> Array:
+    """(1 + 1/p) X + (1 + p) Y, with the limits X (p = inf) and Y (p = 0)."""
     if math.isinf(p):
         return X.copy()
     if p == 0.0:
@@ -248,28 +391,41 @@ def _sum_shape(X: Array, Y: Array, p: float) -> Array:
     return sym((1.0 + 1.0 / p) * X + (1.0 + p) * Y)
 
 
+def minkowski_sum_error(Xabs: Array, Y: Array, p: float, k: int) -> Array:
+    """Entrywise bound on the rounding error of minkowski_sum_shape(X, Y, p) when X was
+    itself computed with an error of at most gamma_k * Xabs (Xabs >= |X| entrywise)."""
+    if math.isinf(p):
+        return gamma(k) * Xabs
+    if p == 0.0:
+        return np.zeros_like(Y)
+    return gamma(k + 4) * ((1.0 + 1.0 / p) * Xabs + (1.0 + p) * np.abs(Y))
+
+
+def outer_minkowski_sum(e1: Ellipsoid, e2: Ellipsoid, criterion: str = "volume") -> Ellipsoid:
+    """An outer ellipsoid of E1 + E2: E(c1 + c2, (1 + eps)((1 + 1/p) S1 + (1 + p) S2)),
+    eps covering the rounding of the sum (see the module docstring)."""
+    if e1.n != e2.n:
+        raise InputError(f"e2: expected dimension {e1.n}, found {e2.n}")
+    p = minkowski_parameter(e1.shape, e2.shape, criterion)
+    S = minkowski_sum_shape(e1.shape, e2.shape, p)
+    c = e1.center + e2.center
+    eps = rounding_cover(S, minkowski_sum_error(np.abs(e1.shape), e2.shape, p, 0),
+                         _U * np.abs(c))
+    return Ellipsoid.trusted(c, S * (1.0 + eps))
+
+
 @dataclass(frozen=True)
 class FusionResult:
     """The fused ellipsoid and its parameters: q >= 0 the weight on the measurement
     (0 = the measurement was not used), beta = beta(q), beta_min = min over q > 0 of
-    beta(q) (<= 0 means the measurement set misses the prior ellipsoid)."""
+    beta(q) (<= 0 means the measurement set misses the prior ellipsoid), and
+    ``inflation``: the relative inflation applied to cover the rounding error."""
 
     ellipsoid: Ellipsoid
     q: float
     beta: float
     beta_min: float
-
-
-def _beta_parts(P: Array, C: Array, V: Array, delta: Array) -> tuple[Array, Array]:
-    """sigma (r,), e (r,): with V^{-1/2} C P C^T V^{-1/2} = U diag(sigma) U^T and
-    e = U^T V^{-1/2} delta, beta(q) = 1 + q - sum e_i^2 q / (1 + q sigma_i)."""
-    wV, UV = np.linalg.eigh(V)
-    Vis = (UV / np.sqrt(wV)) @ UV.T
-    M = sym(Vis @ C @ P @ C.T @ Vis)
-    sigma, U = np.linalg.eigh(M)
-    sigma = np.clip(sigma, 0.0, None)
-    e = U.T @ (Vis @ delta)
-    return sigma, e
+    inflation: float = 0.0
 
 
 def fuse_measurement(
@@ -287,76 +443,232 @@ def fuse_measurement(
     For q > 0: S = C P C^T + V/q, K = P C^T S^-1, xhat+ = xhat + K delta,
     beta = 1 + q - delta^T S^-1 delta, P+ = beta (P - K S K^T); q minimises
     log det P+ (``criterion="volume"``: n log beta - sum log(1 + q sigma_i)) or
-    tr P+ (``"trace"``) over the range where beta > 0. A scalar measurement uses the
-    closed form of :func:`_fuse_scalar` unless ``closed_form=False``. beta(q) is convex in q with
+    tr P+ (``"trace"``) over q > 0, with no cap on q. beta(q) is convex in q with
     beta(0) = 1, so the admissible range is an interval and its emptiness is exact.
+
+    A scalar measurement uses the closed form of :func:`_fuse_scalar` unless
+    ``closed_form=False``; otherwise the whitened basis (an SVD of V^-1/2 C L, L L^T = P)
+    gives beta, the volume, the trace and the result as sums of positive terms, and q
+    by Newton's method on the stationarity condition. P+ is inflated by its rounding
+    bound (see the module docstring).
     """
     n = prior.n
     if check:
         C = as_matrix("C", C, (None, n))
         V = as_psd("V", V, C.shape[0], definite=True)
         y = as_vector("y", y, C.shape[0])
+    if criterion not in ("volume", "trace"):
+        raise InputError(f"criterion: expected 'volume' or 'trace', found {criterion!r}")
     P, xh = prior.shape, prior.center
     delta = y - C @ xh
     if closed_form and C.shape[0] == 1 and criterion == "volume":
         return _fuse_scalar(prior, C, float(V[0, 0]), float(delta[0]))
-    sigma, e = _beta_parts(P, C, V, delta)
-    e2 = e * e
+    return _fuse_whitened(prior, C, V, delta, criterion)
 
-    def beta(q: float) -> float:
-        return 1.0 + q - float(np.sum(e2 * q / (1.0 + q * sigma)))
 
-    def dbeta(q: float) -> float:
-        return 1.0 - float(np.sum(e2 / (1.0 + q * sigma) ** 2))
+class _Whitened:
+    """beta(q) and the fusion's criteria in the whitened basis: sigma_i = s_i^2 (the
+    singular values s of M = Lv^-1 C L), e = U^T Lv^-1 delta, c0 = 1 - sum of e_i^2 over
+    the measured directions that P does not reach (sigma = 0)."""
 
-    # Minimum of the convex beta(q): q = 0 if beta'(0) >= 0, else the root of beta'.
-    if dbeta(0.0) >= 0.0:
-        q_bmin, beta_min = 0.0, 1.0
-    else:
-        hi = 1.0
-        while dbeta(hi) < 0.0 and hi < 1e300:
-            hi *= 4.0
-        if dbeta(hi) < 0.0:  # beta decreases forever: sigma_i = 0 with e_i^2 > 1
-            q_bmin, beta_min = math.inf, -math.inf
-        else:
-            q_bmin = float(brentq(dbeta, 0.0, hi, xtol=1e-15 * hi, rtol=1e-15))
-            beta_min = beta(q_bmin)
+    def __init__(self, n: int, s: Array, e: Array, r: int) -> None:
+        k = s.shape[0]
+        sig = (s * s).tolist()
+        e2 = (e * e).tolist()
+        self.n = n
+        self.pos = [(sg, ee) for sg, ee in zip(sig, e2[:k], strict=True) if sg > 0.0]
+        self.m = len(self.pos)
+        self.c0 = 1.0 - sum(ee for sg, ee in zip(sig + [0.0] * (r - k), e2, strict=True) if sg == 0.0)
+        self.ee = sum(e2)
+        self.sig_sum = sum(sig)
+
+    def beta(self, q: float) -> float:
+        b = 1.0 + q * self.c0
+        for sg, ee in self.pos:
+            b -= ee * q / (1.0 + q * sg)
+        return b
+
+    def dbeta_log(self, q: float) -> tuple[float, float]:
+        """beta'(q) and its derivative in log q (beta' is increasing)."""
+        f = self.c0
+        df = 0.0
+        for sg, ee in self.pos:
+            pi = 1.0 / (1.0 + q * sg)
+            f -= ee * pi * pi
+            df += 2.0 * ee * q * sg * pi * pi * pi
+        return f, df
+
+    def dvol_log(self, q: float) -> tuple[float, float]:
+        """D = d/d(log q) of n log beta - sum log(1 + q sigma) and dD/d(log q), as sums
+        without cancellation: D = n N / beta + (n - m) + sum pi_i, N = q beta' - beta."""
+        n = self.n
+        beta = 1.0 + q * self.c0
+        N = -1.0
+        dN = 0.0
+        sp = 0.0
+        stp = 0.0
+        for sg, ee in self.pos:
+            pi = 1.0 / (1.0 + q * sg)
+            tau = q * sg * pi
+            beta -= ee * q * pi
+            N += ee * q * pi * tau
+            dN += 2.0 * ee * q * pi * pi * tau
+            sp += pi
+            stp += tau * pi
+        D = n * N / beta + (n - self.m) + sp
+        dD = n * dN / beta - n * N * (N + beta) / (beta * beta) - stp
+        return D, dD
+
+    def vol_gap(self, q: float) -> float:
+        """log det P+(q) - its limit at q = inf (defined when m = n)."""
+        t = 1.0 / q
+        for sg, ee in self.pos:
+            t -= ee / (1.0 + q * sg)
+        if not t / self.c0 > -1.0:  # beta <= 0: not reached when beta_min > 0
+            return math.inf
+        gap = self.n * math.log1p(t / self.c0)
+        for sg, _ in self.pos:
+            gap -= math.log1p(1.0 / (q * sg))
+        return gap
+
+    def beta_min(self) -> float:
+        if self.ee <= 1.0:  # beta'(0) = 1 - |e|^2 >= 0
+            return 1.0
+        if self.c0 < 0.0:
+            return -math.inf
+        if self.c0 == 0.0:
+            return 0.0
+        # each term alone gives a lower bound on the root of beta' (beta' <= c0 - e_i^2 pi_i^2)
+        rc = math.sqrt(self.c0)
+        q0 = max(((math.sqrt(ee) / rc - 1.0) / sg for sg, ee in self.pos if ee > self.c0), default=0.0)
+        if not q0 > 0.0:
+            q0 = 1.0 / max((sg for sg, _ in self.pos), default=1.0)
+        qb = _root_log(self.dbeta_log, q0)
+        return self.beta(qb)
+
+    def volume_q(self) -> float:
+        n = self.n
+        if n * (1.0 - self.ee) - self.sig_sum >= 0.0:  # d/dq log det at q = 0
+            return 0.0
+        sg_max = max((sg for sg, _ in self.pos), default=0.0)
+        q0 = _scalar_volume_q(n, sg_max, self.ee) if sg_max > 0.0 else 1.0
+        if not (0.0 < q0 < math.inf):
+            q0 = 1.0 / sg_max if sg_max > 0.0 else 1.0
+        if self.m != n:
+            return _root_log(self.dvol_log, q0)
+        # q D(q) -> L as q -> inf, so log det P+(q) - its limit ~ -L/q when L < 0
+        L = sum(1.0 / sg for sg, _ in self.pos)
+        L += n * (sum(ee / sg for sg, ee in self.pos) - 1.0) / self.c0
+        q_far = -2.0 * L / FAR_GAP if L < 0.0 else math.inf
+        return _root_log(self.dvol_log, q0, lambda q: self.vol_gap(q) <= FAR_GAP, q_far)
+
+
+def _fuse_whitened(prior: Ellipsoid, C: Array, V: Array, delta: Array, criterion: str) -> FusionResult:
+    n = prior.n
+    r = C.shape[0]
+    P, xh = prior.shape, prior.center
+    Lp = cholesky_lower(P)
+    if Lp is None:
+        Lp = sqrt_factor(P)
+    Lv, info = lapack.dpotrf(V, lower=1, clean=1)
+    if info != 0:
+        raise NotPSDError("V: expected a positive definite matrix (its Cholesky factorisation failed)")
+    M = lapack.dtrtrs(Lv, C @ Lp, lower=1)[0]
+    et = lapack.dtrtrs(Lv, delta, lower=1)[0]
+    U, s, Wt, info = lapack.dgesdd(M)
+    if info != 0:  # pragma: no cover - LAPACK's SVD does not fail on finite input
+        U, s, Wt = np.linalg.svd(M)
+    e = U.T @ et
+    wb = _Whitened(n, s, e, r)
+    beta_min = wb.beta_min()
     if beta_min <= 0.0:
         return FusionResult(prior, math.nan, math.nan, beta_min)
-
+    G = Lp @ Wt.T
+    k = s.shape[0]
+    sig = np.concatenate([s * s, np.zeros(n - k)])
     if criterion == "volume":
-        # d/dq [n log beta - sum log(1 + q sigma)] = n beta'/beta - sum sigma / (1 + q sigma)
-        def dphi(q: float) -> float:
-            return n * dbeta(q) / beta(q) - float(np.sum(sigma / (1.0 + q * sigma)))
-    elif criterion == "trace":
-        def dphi(q: float) -> float:
-            h = 1e-7 * max(q, 1e-7)
-            return (_fused_trace(P, C, V, delta, q + h, beta) - _fused_trace(
-                P, C, V, delta, max(q - h, 0.0), beta)) / (q + h - max(q - h, 0.0))
+        q = wb.volume_q()
     else:
-        raise InputError(f"criterion: expected 'volume' or 'trace', found {criterion!r}")
-
-    # q * sigma_max above Q_CAP: V/q is below 1e-10 of C P C' in every measured
-    # direction, the volume has converged (when C has full column rank the log-volume
-    # decreases to a finite limit as q -> inf) and larger q only loses precision.
-    q_cap = Q_CAP / max(float(sigma[-1]) if sigma.size else 0.0, 1e-300)
-    if dphi(0.0) >= 0.0:
-        q = 0.0
-    else:
-        hi = min(1.0, q_cap)
-        # beta > 0 on all of q > 0 here (beta_min > 0), so the search is unconstrained.
-        while dphi(hi) < 0.0 and hi < q_cap:
-            hi = min(4.0 * hi, q_cap)
-        q = hi if dphi(hi) < 0.0 else float(brentq(dphi, 0.0, hi, xtol=1e-14 * hi, rtol=1e-14))
+        q = _trace_q(wb, np.sum(G * G, axis=0), sig)
     if q == 0.0:
         return FusionResult(prior, 0.0, 1.0, beta_min)
-    S = C @ P @ C.T + V / q
-    K = np.linalg.solve(S, C @ P).T  # P C^T S^-1 (S symmetric)
-    b = 1.0 + q - float(delta @ np.linalg.solve(S, delta))
-    IKC = np.eye(n) - K @ C
-    # Joseph form: PSD by construction, equal to P - K S K^T in exact arithmetic.
-    Pn = b * sym(IKC @ P @ IKC.T + K @ (V / q) @ K.T)
-    return FusionResult(Ellipsoid.trusted(xh + K @ delta, Pn), q, b, beta_min)
+    pi = 1.0 / (1.0 + q * sig)
+    b = wb.beta(q)
+    w = np.zeros(n)
+    w[:k] = q * s * pi[:k] * e[:k]
+    Gs = G * np.sqrt(b * pi)
+    Pn = Gs @ Gs.T
+    center = xh + G @ w
+    # rounding: beta's cancellation, then the factor, whitening, SVD and products, each
+    # backward stable with an error of a modest multiple of (n + r) eps relative to the
+    # unit-diagonal scaling of the result
+    big = 1.0 + q * abs(wb.c0) + q * sum(ee / (1.0 + q * sg) for sg, ee in wb.pos)
+    rel_beta = gamma(4 * r + 2 * n + 8) * big / b
+    kk = (n + r + 2) ** 2
+    E = gamma(kk) * np.sqrt(np.outer(np.diagonal(Pn), np.diagonal(Pn)))
+    cerr = gamma(kk) * (np.abs(xh) + np.abs(G) @ np.abs(w))
+    eps = rounding_cover(Pn, E, cerr, rel_beta)
+    return FusionResult(Ellipsoid.trusted(center, Pn * (1.0 + eps)), q, b, beta_min, eps)
+
+
+def _trace_q(wb: _Whitened, g: Array, sig: Array) -> float:
+    """q minimising beta(q) sum_j g_j / (1 + q sigma_j) (tr P+), g_j = |G e_j|^2."""
+    gl = g.tolist()
+    sl = sig.tolist()
+
+    def dtrace_log(u: float) -> float:
+        q = math.exp(u)
+        beta = wb.beta(q)
+        N = -1.0
+        for sg, ee in wb.pos:
+            pi = 1.0 / (1.0 + q * sg)
+            N += ee * q * pi * q * sg * pi
+        s1 = 0.0
+        s2 = 0.0
+        for gj, sj in zip(gl, sl, strict=True):
+            pj = 1.0 / (1.0 + q * sj)
+            s1 += gj * pj
+            s2 += gj * q * sj * pj * pj
+        # d tr / d log q = (beta + N) s1 - beta s2, normalised by beta s1
+        return (beta + N) / beta - s2 / s1 if s1 > 0.0 else 0.0
+
+    if not sum(gl) > 0.0:
+        return 0.0
+    sg_max = float(np.max(sig)) if sig.size else 0.0
+    u0 = -math.log(sg_max) if sg_max > 0.0 else 0.0
+    if dtrace_log(u0 - 60.0) >= 0.0:
+        return 0.0
+    all_seen = bool(np.all(sig > 0.0))
+    t_inf = wb.c0 * sum(gj / sj for gj, sj in zip(gl, sl, strict=True)) if all_seen else math.inf
+    lo = u0 - 60.0
+    hi = u0
+    while dtrace_log(hi) < 0.0:
+        q = math.exp(hi)
+        if all_seen:
+            t = wb.beta(q) * sum(gj / (1.0 + q * sj) for gj, sj in zip(gl, sl, strict=True))
+            if t - t_inf <= FAR_GAP * t_inf:
+                return q
+        lo = hi
+        hi += 2.0
+        if hi > 690.0:
+            return math.exp(lo)
+    return math.exp(float(brentq(dtrace_log, lo, hi, xtol=1e-13, rtol=1e-13)))
+
+
+def _scalar_volume_q(n: int, sigma: float, e2: float) -> float:
+    """The minimum-volume q of a scalar measurement (sigma > 0; see _fuse_scalar): the
+    positive root of (n-1) sigma q^2 + (2n - 1 - sigma + e^2) q - (1 + n (e^2 - 1)/sigma),
+    in the form without cancellation; 0 when the constant term is >= 0, and for n = 1
+    inf when the volume decreases for ever (the linear coefficient is <= 0)."""
+    cc = -(1.0 + n * (e2 - 1.0) / sigma)
+    if cc >= 0.0:
+        return 0.0
+    bc = 2.0 * n - 1.0 - sigma + e2
+    ac = (n - 1.0) * sigma
+    if ac == 0.0:
+        return -cc / bc if bc > 0.0 else math.inf
+    disc = math.sqrt(bc * bc - 4.0 * ac * cc)
+    return (-bc + disc) / (2.0 * ac) if bc <= 0.0 else (-2.0 * cc) / (bc + disc)
 
 
 def _fuse_scalar(prior: Ellipsoid, C: Array, V: float, delta: float, small: bool = True) -> FusionResult:
@@ -365,7 +677,8 @@ def _fuse_scalar(prior: Ellipsoid, C: Array, V: float, delta: float, small: bool
     With sigma = c P c'/V and e^2 = delta^2/V: beta(q) = 1 + q - e^2 q/(1 + q sigma),
     min beta = 1 - (|e| - 1)^2/sigma when |e| > 1 (at 1 + q sigma = |e|), else 1 at q = 0.
     The log-volume derivative has the sign of h(t) = (n-1) t^2 + (1 - sigma + e^2) t
-    - (n+1) e^2 in t = 1 + q sigma: one positive root t*, so q = (t* - 1)/sigma if t* > 1.
+    - (n+1) e^2 in t = 1 + q sigma: one positive root, q from :func:`_scalar_volume_q`
+    (no cap; for n = 1 the minimum may be at q = inf, then q stops within FAR_GAP of it).
     ``small``: n = 2 in scalar arithmetic (:func:`_fuse_scalar_2`; the same formulas).
     """
     n = prior.n
@@ -389,7 +702,33 @@ def _fuse_scalar(prior: Ellipsoid, C: Array, V: float, delta: float, small: bool
     M = np.eye(n) - np.outer(K, c)
     Pn = M @ P @ M.T + (V / q) * np.outer(K, K)
     Pn = beta * 0.5 * (Pn + Pn.T)
-    return FusionResult(Ellipsoid.trusted(xh + K * delta, Pn), q, beta, beta_min)
+    center = xh + K * delta
+    eps = _scalar_cover(P, c, V, q, delta, S, K, beta, M, xh, Pn)
+    return FusionResult(Ellipsoid.trusted(center, Pn * (1.0 + eps)), q, beta, beta_min, eps)
+
+
+def _scalar_cover(P: Array, c: Array, V: float, q: float, delta: float, S: float, K: Array,
+                  beta: float, M: Array, xh: Array, Pn: Array) -> float:
+    """Rounding bound of the scalar fusion (module docstring): beta's cancellation, the
+    Joseph product (first-order insensitive to the error of K, except through the
+    centre) and the centre xhat + K delta."""
+    n = P.shape[0]
+    Pa = np.abs(P)
+    ca = np.abs(c)
+    Pca = Pa @ ca
+    vq = V / q
+    e_s = gamma(2 * n) * float(ca @ Pca) + gamma(2) * (abs(S) + vq)  # error of S
+    rel_s = e_s / S
+    d2s = delta * delta / S
+    rel_beta = (gamma(3) * (1.0 + q) + d2s * (rel_s + gamma(3))) / beta
+    Ma = np.abs(M)
+    Ka = np.abs(K)
+    X = np.outer(Ka, Pca) @ Ma.T  # |K||c'||P||M'|: the error of M = I - K c' (first order)
+    E = abs(beta) * (gamma(2 * n + 4) * (Ma @ Pa @ Ma.T) + gamma(2) * (X + X.T)
+                     + gamma(4) * vq * np.outer(Ka, Ka))
+    dK = gamma(n + 1) * Pca / S + Ka * rel_s
+    cerr = gamma(2) * (np.abs(xh) + Ka * abs(delta)) + dK * abs(delta)
+    return rounding_cover(Pn, E, cerr, rel_beta)
 
 
 def _scalar_q(n: int, sigma: float, e2: float) -> tuple[float, float]:
@@ -406,14 +745,9 @@ def _scalar_q(n: int, sigma: float, e2: float) -> tuple[float, float]:
         return beta_min, math.nan
     if sigma <= 0.0:
         return beta_min, 0.0
-    bq = 1.0 - sigma + e2
-    if n >= 2:
-        a2 = n - 1.0
-        t = (-bq + math.sqrt(bq * bq + 4.0 * a2 * (n + 1.0) * e2)) / (2.0 * a2)
-        q = (t - 1.0) / sigma
-    else:
-        q = (2.0 * e2 / bq - 1.0) / sigma if bq > 0.0 else math.inf
-    q = min(q, Q_CAP / sigma)
+    q = _scalar_volume_q(n, sigma, e2)
+    if math.isinf(q):  # n = 1: the volume decreases to its limit at q = inf
+        q = _Whitened(1, np.array([math.sqrt(sigma)]), np.array([ae]), 1).volume_q()
     return beta_min, (q if q > 0.0 else 0.0)
 
 
@@ -444,14 +778,54 @@ def _fuse_scalar_2(prior: Ellipsoid, C: Array, V: float, delta: float) -> Fusion
     n00 = a00 * m00 + a01 * m01 + vq * k0 * k0
     n01 = 0.5 * ((a00 * m10 + a01 * m11) + (a10 * m00 + a11 * m01)) + vq * k0 * k1
     n11 = a10 * m10 + a11 * m11 + vq * k1 * k1
-    Pn = np.array([[beta * n00, beta * n01], [beta * n01, beta * n11]])
+    # rounding bound (as _scalar_cover, in scalars)
+    ac0, ac1 = abs(c0), abs(c1)
+    ap00, ap01, ap11 = abs(p00), abs(p01), abs(p11)
+    pa0 = ap00 * ac0 + ap01 * ac1
+    pa1 = ap01 * ac0 + ap11 * ac1
+    rel_s = (gamma(4) * (ac0 * pa0 + ac1 * pa1) + gamma(2) * (abs(S) + vq)) / S
+    d2s = delta * delta / S
+    rel_beta = (gamma(3) * (1.0 + q) + d2s * (rel_s + gamma(3))) / beta
+    # Joseph product: gamma_{2n+4} |M||P||M'| for the products, and M = I - K c' itself
+    # within u |M| + gamma_2 |K||c'| (first order: 2 sym(gamma_2 |K||c'| |P| |M'|))
+    ak0, ak1 = abs(k0), abs(k1)
+    b00, b01, b10, b11 = abs(m00), abs(m01), abs(m10), abs(m11)
+    t00 = b00 * ap00 + b01 * ap01  # |M||P|
+    t01 = b00 * ap01 + b01 * ap11
+    t10 = b10 * ap00 + b11 * ap01
+    t11 = b10 * ap01 + b11 * ap11
+    # |K||c'||P| = |K| (|P||c|)'
+    u00, u01, u10, u11 = ak0 * pa0, ak0 * pa1, ak1 * pa0, ak1 * pa1
+    x00 = u00 * b00 + u01 * b01  # |K||c'||P||M'|
+    x01 = u00 * b10 + u01 * b11
+    x10 = u10 * b00 + u11 * b01
+    x11 = u10 * b10 + u11 * b11
+    g8, g4, g2 = gamma(8), gamma(4), gamma(2)
+    e00 = g8 * (t00 * b00 + t01 * b01) + g2 * 2.0 * x00 + g4 * vq * ak0 * ak0
+    e01 = g8 * (t00 * b10 + t01 * b11) + g2 * (x01 + x10) + g4 * vq * ak0 * ak1
+    e11 = g8 * (t10 * b10 + t11 * b11) + g2 * 2.0 * x11 + g4 * vq * ak1 * ak1
+    ad = abs(delta)
+    g3 = gamma(3)
+    ce0 = g2 * (abs(float(xh[0])) + ak0 * ad) + (g3 * pa0 / S + ak0 * rel_s) * ad
+    ce1 = g2 * (abs(float(xh[1])) + ak1 * ad) + (g3 * pa1 / S + ak1 * rel_s) * ad
+    # cover in the unit-diagonal scaling of beta * N (E scales with beta too)
+    eps = _cover_2(n00, n01, n11, e00, e01, e11, ce0 / math.sqrt(abs(beta)),
+                   ce1 / math.sqrt(abs(beta)), rel_beta)
+    f = beta * (1.0 + eps)
+    Pn = np.array([[f * n00, f * n01], [f * n01, f * n11]])
     center = np.array([float(xh[0]) + k0 * delta, float(xh[1]) + k1 * delta])
-    return FusionResult(Ellipsoid.trusted(center, Pn), q, beta, beta_min)
+    return FusionResult(Ellipsoid.trusted(center, Pn), q, beta, beta_min, eps)
 
 
-def _fused_trace(P: Array, C: Array, V: Array, delta: Array, q: float, beta) -> float:
-    if q == 0.0:
-        return float(np.trace(P))
-    S = C @ P @ C.T + V / q
-    K = np.linalg.solve(S, C @ P).T
-    return beta(q) * float(np.trace(P - K @ S @ K.T))
+def _cover_2(s00: float, s01: float, s11: float, e00: float, e01: float, e11: float,
+             c0: float, c1: float, rel_beta: float) -> float:
+    """rounding_cover for n = 2 in scalar arithmetic."""
+    if s00 > 0.0 and s11 > 0.0:
+        d0, d1 = math.sqrt(s00), math.sqrt(s11)
+        lam = 1.0 - abs(s01) / (d0 * d1)
+        if lam > roundoff_tolerance(2):
+            eps_s = math.sqrt((e00 / s00) ** 2 + 2.0 * (e01 / (d0 * d1)) ** 2 + (e11 / s11) ** 2) / lam
+            eta = math.sqrt((c0 / d0) ** 2 + (c1 / d1) ** 2) / math.sqrt(lam)
+            return 2.0 * ((1.0 + rel_beta) * (1.0 + eps_s) * (1.0 + eta) ** 2 - 1.0)
+    S = np.array([[s00, s01], [s01, s11]])
+    return rounding_cover(S, np.array([[e00, e01], [e01, e11]]), np.array([c0, c1]), rel_beta)

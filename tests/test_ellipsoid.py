@@ -10,7 +10,7 @@ from hypothesis import strategies as st
 
 from robq_sim.ellipsoid import (
     Ellipsoid,
-    _sum_shape,
+    minkowski_sum_shape as _sum_shape,
     fuse_measurement,
     minkowski_parameter,
     outer_minkowski_sum,
@@ -58,7 +58,9 @@ def test_degenerate_sums():
     assert math.isinf(minkowski_parameter(X, np.zeros((2, 2))))
     assert minkowski_parameter(np.zeros((2, 2)), X) == 0.0
     e = outer_minkowski_sum(Ellipsoid([0, 0], X), Ellipsoid([1, 1], np.zeros((2, 2))))
-    np.testing.assert_array_equal(e.shape, X)
+    # the exact image, up to the inflation covering the rounding of the centre's sum
+    # (a few eps: 1e-14 relative)
+    np.testing.assert_allclose(e.shape, X, rtol=1e-14, atol=0)
     # singular but nonzero W: the flat ellipsoid's points still lie in the sum
     rng = np.random.default_rng(1)
     Wsing = np.diag([0.0, 3.0])

@@ -29,9 +29,10 @@ def test_example1_first_step_has_zero_process_noise():
     assert np.all(ax.W(0) == 0.0)
     f = SetMembershipFilter(ax.xhat0, ax.P0)
     prior, p = f.predict(np.zeros(1), ax.system.A, ax.system.B, ax.W(0))
-    # W(0) = 0: the prediction is the exact image A E(xhat0, P0) + B u (p = inf).
+    # W(0) = 0: the prediction is the exact image A E(xhat0, P0) + B u (p = inf), up to
+    # the inflation covering the rounding of A P A' (4e-14 here: 1e-12 is ample).
     assert math.isinf(p)
-    np.testing.assert_allclose(prior.shape, ax.system.A @ ax.P0 @ ax.system.A.T, rtol=1e-14)
+    np.testing.assert_allclose(prior.shape, ax.system.A @ ax.P0 @ ax.system.A.T, rtol=1e-12)
     y = ax.system.C @ prior.center + 0.5 * math.sqrt(ax.V(1)[0, 0])
     step = f.step(np.zeros(1), y, A=ax.system.A, B=ax.system.B, C=ax.system.C, W=ax.W(0), V=ax.V(1))
     assert step.q > 0 and step.beta > 0

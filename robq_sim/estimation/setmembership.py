@@ -4,6 +4,17 @@ Predict: xhat(k|k-1) = A xhat + B u,  P(k|k-1) = (1 + 1/p) A P A^T + (1 + p) W;
 update with y(k), V(k): the fusion in :func:`robq_sim.ellipsoid.fuse_measurement`.
 p and q minimise the volume (default) or the trace. A, B, C, W and V are passed at
 every call, so all of them may vary with k. W = 0 gives the exact image (p = inf).
+
+Outward-safe: both halves inflate their result by a bound on its own rounding error
+(:mod:`robq_sim.ellipsoid`'s module docstring gives the bound). For the prediction,
+A P A^T is two products of n terms each, so its error is at most gamma_{2n} |A||P||A^T|
+entrywise, the sum with W adds gamma_4 of each term, and the centre A xhat + B u is
+within gamma_{n+m+1} (|A||xhat| + |B||u|); P(k|k-1) is scaled by 1 + eps_pred with
+eps_pred from :func:`robq_sim.ellipsoid.rounding_cover`. The prior used by the fusion
+therefore contains the exact predicted set, and the fusion's own inflation covers its
+rounding, so the true state stays inside whatever the round-off. ``FilterStep.inflation``
+reports (1 + eps_pred)(1 + eps_fuse) - 1; on the paper's examples it is about 1e-15
+except at the first updates of Example 1 (beta ~ 1e-8: up to ~1e-7), always below 1e-6.
 """
 
 from __future__ import annotations
@@ -15,13 +26,16 @@ from typing import Literal
 import numpy as np
 from numpy.typing import NDArray
 
-from robq_sim.checks import as_matrix, as_psd, as_vector
+from robq_sim.checks import as_matrix, as_psd, as_vector, expect_shape
 from robq_sim.ellipsoid import (
     Ellipsoid,
-    _sum_shape,
-    _volume_root,
     fuse_measurement,
+    gamma,
     minkowski_parameter,
+    minkowski_sum_error,
+    minkowski_sum_shape,
+    rounding_cover,
+    volume_root,
 )
 from robq_sim.errors import InconsistentMeasurementError, InputError
 
@@ -37,8 +51,9 @@ INFLATE_FACTOR = 1.5
 @dataclass(frozen=True)
 class FilterStep:
     """The estimate after one predict + update: xhat (n,), P (n, n), the parameters p
-    (prediction), q (fusion; 0 = measurement unused), beta, and ``event``: "" normally,
-    "skipped" or "inflated:<factor>" when the measurement was inconsistent."""
+    (prediction), q (fusion; 0 = measurement unused), beta, ``event``: "" normally,
+    "skipped" or "inflated:<factor>" when the measurement was inconsistent, and
+    ``inflation``: the relative enlargement of P that covers this step's rounding."""
 
     xhat: Array
     P: Array
@@ -46,20 +61,28 @@ class FilterStep:
     q: float
     beta: float
     event: str = ""
+    inflation: float = 0.0
 
 
 def _volume_parameter_2x2(X: Array, W: Array) -> float:
-    """Minimum-volume p for n = 2 with W definite, in scalar arithmetic: the eigenvalues
+    """Minimum-volume p for n = 2 with W definite, in scalar arithmetic: W and X scaled
+    so that W has unit diagonal (the eigenvalues of W^-1 X do not change, and the
+    scaling removes any difference of units between the two states), the eigenvalues
     of W^-1 X from its trace and determinant, then the same bracketed root as the
-    generic path. NaN where W is not safely definite or X is zero (generic path)."""
+    generic path. NaN where the scaled W is within 1e-8 of singular (its correlation
+    above 1 - 5e-9) or X is zero: the generic, balanced path handles those."""
     w00, w01, w11 = float(W[0, 0]), float(W[0, 1]), float(W[1, 1])
     x00, x01, x11 = float(X[0, 0]), float(X[0, 1]), float(X[1, 1])
-    detW = w00 * w11 - w01 * w01
-    trW = w00 + w11
-    if not (trW > 0.0 and detW > 1e-12 * trW * trW) or x00 + x11 <= 0.0:
+    if not (w00 > 0.0 and w11 > 0.0) or x00 + x11 <= 0.0:
         return math.nan
-    # tr(W^-1 X) and det(W^-1 X)
-    tr = (w11 * x00 - 2.0 * w01 * x01 + w00 * x11) / detW
+    s0, s1 = 1.0 / math.sqrt(w00), 1.0 / math.sqrt(w11)
+    rho = w01 * s0 * s1
+    detW = 1.0 - rho * rho
+    if not detW > 1e-8:
+        return math.nan
+    x00, x01, x11 = x00 * s0 * s0, x01 * s0 * s1, x11 * s1 * s1
+    # tr(W^-1 X) and det(W^-1 X) in the scaled basis
+    tr = (x00 - 2.0 * rho * x01 + x11) / detW
     det = max((x00 * x11 - x01 * x01) / detW, 0.0)
     disc = math.sqrt(max(tr * tr - 4.0 * det, 0.0))
     g1 = max(0.5 * (tr + disc), 0.0)
@@ -76,12 +99,12 @@ def _volume_parameter_2x2(X: Array, W: Array) -> float:
         f = ((2.0 * p + sg) * p - sg) * p - 2.0 * pg
         df = (6.0 * p + 2.0 * sg) * p - sg
         if not df > 0.0:
-            return _volume_root([g2, g1], 2)
+            return volume_root([g2, g1], 2)
         step = f / df
         p -= step
         if abs(step) <= 4e-16 * p:
             return p
-    return _volume_root([g2, g1], 2)
+    return volume_root([g2, g1], 2)
 
 
 class SetMembershipFilter:
@@ -110,6 +133,7 @@ class SetMembershipFilter:
         self.on_inconsistent = on_inconsistent
         self.estimate = Ellipsoid(xhat0, P0)
         self.k = 0
+        self._pred_inflation = 0.0
 
     @property
     def xhat(self) -> Array:
@@ -122,40 +146,60 @@ class SetMembershipFilter:
     def predict(
         self, u: Array, A: Array, B: Array, W: Array, *, check: bool = True
     ) -> tuple[Ellipsoid, float]:
-        """The predicted set E(A xhat + B u, (1 + 1/p) A P A^T + (1 + p) W) and p.
+        """The predicted set E(A xhat + B u, (1 + eps)((1 + 1/p) A P A^T + (1 + p) W)) and
+        p; A (n, n), B (n, m), u (m,), W (n, n); eps covers the rounding (module docstring).
 
-        ``check=False`` skips the input validation (for callers whose inputs were
-        validated once, like the runner with a loaded scenario)."""
+        ``check=False`` skips the value validation (for callers whose inputs were
+        validated once, like the runner with a loaded scenario); shapes are always
+        compared, each mismatch a ShapeError naming the argument."""
+        n = self.estimate.n
         if check:
-            n = self.estimate.n
             A = as_matrix("A", A, (n, n))
             B = as_matrix("B", B, (n, None))
             u = as_vector("u", u, B.shape[1])
             W = as_psd("W", W, n)
-        X = A @ self.P @ A.T
+        else:
+            expect_shape("A", A, (n, n))
+            expect_shape("B", B, (n, None))
+            expect_shape("u", u, (B.shape[1],))
+            expect_shape("W", W, (n, n))
+        P = self.P
+        X = A @ P @ A.T
         X = 0.5 * (X + X.T)
         p = math.nan
-        if X.shape[0] == 2 and self.criterion == "volume":
+        if n == 2 and self.criterion == "volume":
             p = _volume_parameter_2x2(X, W)
         if math.isnan(p):
             p = minkowski_parameter(X, W, self.criterion)
-        return Ellipsoid.trusted(A @ self.xhat + B @ u, _sum_shape(X, W, p)), p
+        S = minkowski_sum_shape(X, W, p)
+        center = A @ self.xhat + B @ u
+        Aa = np.abs(A)
+        E = minkowski_sum_error(Aa @ np.abs(P) @ Aa.T, W, p, 2 * n)
+        cerr = gamma(n + B.shape[1] + 1) * (Aa @ np.abs(self.xhat) + np.abs(B) @ np.abs(u))
+        eps = rounding_cover(S, E, cerr)
+        self._pred_inflation = eps
+        return Ellipsoid.trusted(center, S * (1.0 + eps)), p
 
     def step(
         self, u: Array, y: Array, *, A: Array, B: Array, C: Array, W: Array, V: Array,
         check: bool = True,
     ) -> FilterStep:
-        """Predict with (A, B, u, W(k)) then update with y(k+1), C, V(k+1).
+        """Predict with (A, B, u, W(k)) then update with y(k+1) (r,), C (r, n), V(k+1) (r, r).
 
-        NaN or inf in y is always an error; ``check=False`` skips the shape and PSD
-        validation of the other inputs (validated once by the caller)."""
+        NaN or inf in y is always an error, and shapes are always compared (ShapeError
+        naming the argument); ``check=False`` skips the finiteness, symmetry and
+        definiteness validation of the other inputs (validated once by the caller)."""
         prior, p = self.predict(u, A, B, W, check=check)
         if check:
             y = as_vector("y", y)
             C = as_matrix("C", C, (y.shape[0], prior.n))
             V = as_psd("V", V, y.shape[0], definite=True)
-        elif not np.all(np.isfinite(y)):
-            y = as_vector("y", y)  # raises NotFiniteError naming y
+        else:
+            if not np.all(np.isfinite(y)):
+                y = as_vector("y", y)  # raises NotFiniteError naming y
+            expect_shape("y", y, (None,))
+            expect_shape("C", C, (y.shape[0], prior.n))
+            expect_shape("V", V, (y.shape[0], y.shape[0]))
         fused = fuse_measurement(prior, C, V, y, self.criterion, check=False)
         event = ""
         if fused.beta_min <= 0.0:
@@ -171,7 +215,8 @@ class SetMembershipFilter:
                 event = "skipped"
                 self.estimate = prior
                 self.k += 1
-                return FilterStep(prior.center, prior.shape, p, 0.0, math.nan, event)
+                return FilterStep(prior.center, prior.shape, p, 0.0, math.nan, event,
+                                  self._pred_inflation)
             factor = 1.0
             while fused.beta_min <= 0.0:
                 factor *= INFLATE_FACTOR
@@ -179,4 +224,5 @@ class SetMembershipFilter:
             event = f"inflated:{factor:.6g}"
         self.estimate = fused.ellipsoid
         self.k += 1
-        return FilterStep(self.xhat, self.P, p, fused.q, fused.beta, event)
+        infl = (1.0 + self._pred_inflation) * (1.0 + fused.inflation) - 1.0
+        return FilterStep(self.xhat, self.P, p, fused.q, fused.beta, event, infl)
