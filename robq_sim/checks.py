@@ -4,7 +4,7 @@ Tolerances scale with the matrix: a matrix ``S`` is called symmetric when
 ``max|S - S^T| <= rtol * max|S|`` and PSD when its smallest eigenvalue is at
 least ``-rtol * max|S|``. "Definite" is decided by what double precision resolves,
 whatever the scale: S is scaled to unit diagonal (D S D, D = diag(S_ii^-1/2)) and is
-definite when the smallest eigenvalue of that scaling exceeds 16 n eps (see
+definite when the smallest eigenvalue of that scaling exceeds 2 n eps (see
 :mod:`robq_sim.linalg`), so diag(1e-6, 1e6) is definite and a matrix singular to
 round-off is refused as "numerically singular". Errors name the argument:
 ``W: expected (2, 2), found (3, 3)``.

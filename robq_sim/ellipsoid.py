@@ -161,7 +161,7 @@ class Ellipsoid:
 
         Solves with a Cholesky factor of S whenever S is numerically definite (whatever
         its condition number); only a numerically singular S is treated as flat, and then
-        a component outside range(S) must be below (rtol + 16 n eps) * sqrt(max eig S)."""
+        a component outside range(S) must be below (rtol + 2 n eps) * sqrt(max eig S)."""
         pts = np.atleast_2d(np.asarray(points, dtype=float))
         inside = self._mahalanobis_rows(pts - self.center, rtol) <= 1.0 + rtol
         if np.ndim(points) == 1:
@@ -237,7 +237,7 @@ def pencil_weights(X: Array, Y: Array) -> tuple[list[float], list[float]]:
     """(a, b): the pencil (X, Y) of PSD (n, n) matrices in its balanced basis, a_i + b_i = 1.
 
     X and Y are scaled so that X + Y has unit diagonal, then T with T^T (X + Y) T = I on
-    range(X + Y) (an eigen-decomposition, directions below 16 n eps dropped: every sum
+    range(X + Y) (an eigen-decomposition, directions below 2 n eps dropped: every sum
     is flat there) and an eigenbasis of T^T Y T give T^T X T = diag(a),
     T^T Y T = diag(b). The generalised eigenvalues are g_i = a_i / b_i (0 and inf
     allowed), and log det((1 + 1/p) X + (1 + p) Y) = const + sum log((1 + 1/p) a_i + (1 + p) b_i)."""

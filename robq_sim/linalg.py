@@ -35,9 +35,12 @@ EPS = float(np.finfo(float).eps)
 
 
 def roundoff_tolerance(n: int) -> float:
-    """16 n eps: the round-off level of an eigenvalue or pivot of a unit-diagonal n x n
-    symmetric matrix (backward error of Cholesky / eigh is a modest multiple of n eps)."""
-    return 16.0 * max(int(n), 1) * EPS
+    """2 n eps: the round-off level of an eigenvalue or pivot of a unit-diagonal n x n
+    symmetric matrix (its entries are known to eps, and the backward error of Cholesky or
+    eigh is a small multiple of n eps). Below it the smallest eigenvalue is not resolved
+    (its relative error would exceed ~1/2); above it a Cholesky solve gives a Mahalanobis
+    value with relative error ~ n eps / lambda_min, below 1."""
+    return 2.0 * max(int(n), 1) * EPS
 
 
 def sym(S: Array) -> Array:

@@ -169,3 +169,141 @@ def test_trace_criterion_fusion_contains_and_is_a_local_trace_minimum(seed, n):
     for f in (0.98, 1.02):
         # the q search uses a central difference of the trace: 1e-7 relative slack
         assert t0 <= trace_at(res.q * f) * (1 + 1e-7)
+
+
+# --------------------------------------------------------------------------- every scale
+# Each case of issue 11 section 4, against an independent scan: a bounded scalar
+# minimisation of log det P+(q) in log q, with P+ written in information form,
+# beta(q) (P^-1 + q C' V^-1 C)^-1, a formula the implementation does not use.
+
+
+def _scan_fused_logdet(P, C, V, xh, y):
+    from scipy.optimize import minimize_scalar
+
+    d = y - C @ xh
+    Vi = np.linalg.inv(V)
+
+    def logdet(u):
+        q = math.exp(u)
+        S = C @ P @ C.T + V / q
+        beta = 1.0 + q - float(d @ np.linalg.solve(S, d))
+        info = np.linalg.inv(P) + q * C.T @ Vi @ C
+        return P.shape[0] * math.log(beta) - np.linalg.slogdet(info)[1]
+
+    best = minimize_scalar(logdet, bounds=(-40.0, 80.0), method="bounded",
+                           options={"xatol": 1e-9, "maxiter": 2000})
+    # the scan's minimum or its value at its upper end (q = e^80, effectively infinite)
+    return min(float(best.fun), logdet(80.0)), math.exp(best.x)
+
+
+SCALE_CASES = {
+    # (xhat, P, C, V, y); the capped code of before gave 5x, 384x and 101x the volume
+    "P=diag(1,1e6), C=e2, V=1e-6": (np.zeros(2), np.diag([1.0, 1e6]), np.array([[0.0, 1.0]]),
+                                    np.array([[1e-6]]), np.zeros(1)),
+    "n=3, P=diag(1e-6,1,1e6), C=[e1;e3], V=1e-8 I": (
+        np.zeros(3), np.diag([1e-6, 1.0, 1e6]), np.array([[1.0, 0, 0], [0, 0, 1.0]]),
+        1e-8 * np.eye(2), np.zeros(2)),
+    "P=I, C=I, V=1e-12 I": (np.zeros(2), np.eye(2), np.eye(2), 1e-12 * np.eye(2), np.zeros(2)),
+}
+
+
+@pytest.mark.parametrize("case", list(SCALE_CASES))
+@pytest.mark.parametrize("closed_form", [True, False])
+def test_fusion_reaches_the_minimum_volume_at_every_scale(case, closed_form):
+    xh, P, C, V, y = SCALE_CASES[case]
+    res = fuse_measurement(Ellipsoid(xh, P), C, V, y, closed_form=closed_form)
+    scan, _ = _scan_fused_logdet(P, C, V, xh, y)
+    # 1e-6 in log det (the issue's target); the result also carries its inflation
+    # (n log(1 + eps), eps ~ 1e-14 here)
+    assert res.ellipsoid.volume_log() == pytest.approx(scan, abs=1e-6)
+    assert res.inflation < 1e-12
+
+
+def test_fusion_at_infinite_q_is_the_measurement_set():
+    # P = I, C = I, V = 1e-12 I: the optimum is E(y, V) itself (q -> inf)
+    res = fuse_measurement(Ellipsoid([0.0, 0.0], np.eye(2)), np.eye(2), 1e-12 * np.eye(2),
+                           np.array([1e-7, -2e-7]))
+    np.testing.assert_allclose(res.ellipsoid.shape, 1e-12 * np.eye(2) * (1 - 5e-2), rtol=6e-2)
+    np.testing.assert_allclose(res.ellipsoid.center, [1e-7, -2e-7], rtol=1e-9)
+
+
+def test_minkowski_parameter_is_scale_invariant_and_minimises_the_volume():
+    from scipy.optimize import minimize_scalar
+
+    from robq_sim.estimation import SetMembershipFilter
+
+    # the issue's example: A P A' = diag(1e-6, 1e6), W = diag(1e9, 1e-4)
+    f = SetMembershipFilter([0.0, 0.0], np.diag([1e-6, 1e6]))
+    prior, p = f.predict(u=[0.0], A=np.eye(2), B=np.zeros((2, 1)), W=np.diag([1e9, 1e-4]))
+    X, W = np.diag([1e-6, 1e6]), np.diag([1e9, 1e-4])
+
+    def logdet(u):
+        return np.linalg.slogdet((1 + math.exp(-u)) * X + (1 + math.exp(u)) * W)[1]
+
+    scan = minimize_scalar(logdet, bounds=(-40, 40), method="bounded", options={"xatol": 1e-10})
+    assert p == pytest.approx(1.0, rel=1e-6)  # was 0.0316 (the trace fallback), 2.9x the volume
+    assert prior.volume_log() == pytest.approx(scan.fun, abs=1e-6)
+    # states in mm against m: p does not depend on a diagonal change of units
+    rng = np.random.default_rng(3)
+    for _ in range(20):
+        X = random_spd(rng, 2, 10 ** rng.uniform(0, 3))
+        W = random_spd(rng, 2, 10 ** rng.uniform(0, 3))
+        D = np.diag([1e-3, 1e3])
+        p0 = minkowski_parameter(X, W)
+        # 1e-9: the balanced basis removes the scaling up to round-off of the scaled entries
+        assert minkowski_parameter(D @ X @ D, D @ W @ D) == pytest.approx(p0, rel=1e-9)
+        from robq_sim.estimation.setmembership import _volume_parameter_2x2
+
+        assert _volume_parameter_2x2(D @ X @ D, D @ W @ D) == pytest.approx(p0, rel=1e-9)
+
+
+def _double_integrator_run(steps=30):
+    """A double integrator measured in velocity only: P grows along position (cond ~1e15)."""
+    from robq_sim.estimation import SetMembershipFilter
+
+    A = np.array([[1.0, 1.0], [0.0, 1.0]])
+    B = np.array([[0.5], [1.0]])
+    C = np.array([[0.0, 1.0]])
+    W = np.diag([1e-4, 1e-2])
+    V = np.array([[1e-6]])
+    rng = np.random.default_rng(11)
+    f = SetMembershipFilter([0.0, 0.0], np.diag([1.0, 1.0]))
+    x = Ellipsoid([0.0, 0.0], np.diag([1.0, 1.0])).sample(rng, 1)[0]
+    out = []
+    for _ in range(steps):
+        u = np.array([0.1])
+        x = A @ x + B @ u + Ellipsoid([0.0, 0.0], W).sample(rng, 1, "uniform")[0]
+        y = C @ x + 1e-3 * rng.uniform(-1, 1, 1)
+        f.step(u, y, A=A, B=B, C=C, W=W, V=V)
+        out.append((x.copy(), f.estimate))
+    return out
+
+
+def test_contains_agrees_with_mahalanobis_at_any_condition_number():
+    conds = []
+    for x, est in _double_integrator_run():
+        d = x - est.center
+        m = float(d @ np.linalg.solve(est.shape, d))  # independent: an LU solve
+        conds.append(np.linalg.cond(est.shape))
+        assert est.contains(x) == (m <= 1 + 1e-9)
+        assert est.contains(x), m  # the filter's guarantee
+    assert max(conds) > 1e14  # the regime of the issue (was: contained False from k = 21)
+    # random rotated ellipsoids up to cond 1e15 (beyond, a rotated S's smallest eigenvalue
+    # is below the round-off of its entries) and graded (diagonal) ones up to cond 1e30
+    rng = np.random.default_rng(5)
+    for n in (2, 3, 5):
+        for _ in range(30):
+            Q, _ = np.linalg.qr(rng.standard_normal((n, n)))
+            rotated = rng.random() < 0.5
+            w = np.geomspace(1.0, 10 ** -rng.uniform(0, 15 if rotated else 30), n)
+            S = (Q * w) @ Q.T if rotated else np.diag(w)
+            S = 0.5 * (S + S.T)
+            e = Ellipsoid(rng.standard_normal(n), S)
+            L = np.linalg.cholesky(S)
+            for r in (0.1, 0.9, 1.1, 10.0):
+                s = rng.standard_normal(n)
+                pt = e.center + L @ (math.sqrt(r) * s / np.linalg.norm(s))
+                d = pt - e.center
+                m = float(d @ np.linalg.solve(S, d))
+                if abs(m - 1.0) > 1e-3:  # away from the boundary, where both are decisive
+                    assert e.contains(pt) == (m <= 1.0), (n, w[-1], r, m)

@@ -101,3 +101,113 @@ def test_bad_options_named():
         SetMembershipFilter(np.zeros(2), np.eye(2), on_inconsistent="ignore")
     with pytest.raises(ValueError, match="criterion: expected"):
         SetMembershipFilter(np.zeros(2), np.eye(2), criterion="area")
+
+
+def _replay(scenario, seed, noise):
+    """The run's table, and its filter replayed from the table's u and y (the same inputs,
+    so the same P) to read each step's inflation."""
+    r = run(scenario, seed=seed, controller="robust", noise=noise, figures=False, progress=False)
+    ax = load_scenario(scenario).axes[0]
+    t = r.table
+    u = t.column("u_0").to_numpy()
+    y = t.column("y_0").to_numpy()
+    f = SetMembershipFilter(ax.xhat0, ax.P0)
+    infl = []
+    for k in range(t.num_rows - 1):
+        s = f.step(np.array([u[k]]), np.array([y[k + 1]]), A=ax.system.A, B=ax.system.B,
+                   C=ax.system.C, W=ax.W(k), V=ax.V(k + 1))
+        infl.append(s.inflation)
+        P = np.array([[t.column("P_0_0")[k + 1].as_py(), t.column("P_0_1")[k + 1].as_py()],
+                      [t.column("P_1_0")[k + 1].as_py(), t.column("P_1_1")[k + 1].as_py()]])
+        np.testing.assert_array_equal(f.P, P)  # the replay is the run's filter
+    return r, np.array(infl)
+
+
+def test_seed_503_is_contained_because_of_the_inflation(monkeypatch):
+    # issue 11: at k = 1 beta = 5.9e-9 and the true state sat at 1 + 1.1e-7 in ellipsoid
+    # units (96.8% containment). The inflation covers beta's cancellation.
+    r, infl = _replay("paper-example1", 503, "boundary")
+    assert r.table.column("contained").to_numpy(zero_copy_only=False).all()
+    assert np.all(infl > 0.0) and np.all(infl < 1e-6)  # applied, and below 1e-6 relative
+    assert infl.max() > 1e-8  # the first updates need it (beta ~ 1e-8)
+    # tamper: without the inflation (prediction and fusion) the same run escapes again
+    import robq_sim.ellipsoid as ell
+    import robq_sim.estimation.setmembership as sm
+
+    monkeypatch.setattr(ell, "_cover_2", lambda *a: 0.0)
+    monkeypatch.setattr(sm, "rounding_cover", lambda *a, **k: 0.0)
+    bare = run("paper-example1", seed=503, controller="robust", noise="boundary", figures=False,
+               progress=False)
+    assert not bare.table.column("contained").to_numpy(zero_copy_only=False).all()
+
+
+@pytest.mark.parametrize("scenario", ["paper-example1", "paper-example2"])
+def test_inflation_is_small_on_the_paper_examples(scenario):
+    for seed in (0, 1, 2):
+        _, infl = _replay(scenario, seed, "boundary")
+        # the stated bound: below 1e-6 relative, so the tables do not move beyond it
+        assert np.all(infl < 1e-6), infl.max()
+
+
+def test_fusion_inflation_covers_the_exact_result():
+    """The inflated float result contains the same formulas evaluated at the same q in
+    60-digit arithmetic (mpmath), on near-tangent measurements (beta ~ 1e-9 .. 1e-3)
+    where beta's cancellation dominates; the uninflated result does not always."""
+    mp = pytest.importorskip("mpmath")
+    mp.mp.dps = 60
+    from robq_sim.ellipsoid import Ellipsoid, fuse_measurement as fuse
+    rng = np.random.default_rng(8)
+    escapes_bare = 0
+    for _ in range(200):
+        P = random_spd_2(rng)
+        c = rng.standard_normal(2)
+        V = 10 ** rng.uniform(-4, 0)
+        xh = rng.standard_normal(2)
+        # y just inside the tangent: |e| close to 1 + sqrt(sigma) (beta_min ~ 0)
+        sigma = float(c @ P @ c) / V
+        gap = 10 ** rng.uniform(-9, -3)
+        y = float(c @ xh) + math.sqrt(V) * (1.0 + math.sqrt(sigma)) * (1.0 - gap) * rng.choice([-1, 1])
+        res = fuse(Ellipsoid(xh, P), c[None, :], np.array([[V]]), np.array([y]))
+        if not res.q > 0.0:
+            continue
+        q = mp.mpf(res.q)
+        Pm = mp.matrix(P.tolist())
+        cm = mp.matrix(c.tolist())
+        d = mp.mpf(y) - (cm.T * mp.matrix(xh.tolist()))[0]
+        Pc = Pm * cm
+        S = (cm.T * Pc)[0] + mp.mpf(V) / q
+        K = Pc / S
+        beta = 1 + q - d * d / S
+        Pex = beta * (Pm - K * K.T * S)
+        cex = mp.matrix(xh.tolist()) + K * d
+        # the exact ellipsoid lies in the computed one: support functions in 64 directions
+        for theta in np.linspace(0, np.pi * 2, 64, endpoint=False):
+            dv = np.array([math.cos(theta), math.sin(theta)])
+            dm = mp.matrix(dv.tolist())
+            h_ex = (dm.T * cex)[0] + mp.sqrt((dm.T * Pex * dm)[0])
+            Pf = res.ellipsoid.shape
+            h = mp.mpf(float(dv @ res.ellipsoid.center)) + mp.sqrt(mp.mpf(float(dv @ Pf @ dv)))
+            assert h_ex <= h, (gap, res.inflation)
+            bare = Pf / (1.0 + res.inflation)
+            hb = mp.mpf(float(dv @ res.ellipsoid.center)) + mp.sqrt(mp.mpf(float(dv @ bare @ dv)))
+            escapes_bare += bool(h_ex > hb)
+        assert res.inflation < 1e-6 or gap < 1e-8
+    assert escapes_bare > 0  # the inflation is needed, not decoration
+
+
+def random_spd_2(rng):
+    Q, _ = np.linalg.qr(rng.standard_normal((2, 2)))
+    return (Q * (10 ** rng.uniform(-2, 2)) * np.array([1.0, 10 ** -rng.uniform(0, 3)])) @ Q.T
+
+
+def test_step_checks_shapes_even_without_value_checks():
+    ax, f = _ex2_filter()
+    kw = dict(A=ax.system.A, B=ax.system.B, C=ax.system.C, W=ax.W(0), V=ax.V(0))
+    with pytest.raises(ShapeError, match=r"C: expected \(1, 2\), found \(2, 2\)"):
+        f.step(np.zeros(1), np.array([0.0]), **{**kw, "C": np.eye(2)}, check=False)
+    with pytest.raises(ShapeError, match=r"V: expected \(1, 1\), found \(2, 2\)"):
+        f.step(np.zeros(1), np.array([0.0]), **{**kw, "V": np.eye(2)}, check=False)
+    with pytest.raises(ShapeError, match=r"A: expected \(2, 2\), found \(3, 3\)"):
+        f.step(np.zeros(1), np.array([0.0]), **{**kw, "A": np.eye(3)}, check=False)
+    with pytest.raises(ShapeError, match=r"u: expected \(1,\), found \(2,\)"):
+        f.step(np.zeros(2), np.array([0.0]), **kw, check=False)
