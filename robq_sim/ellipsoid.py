@@ -74,6 +74,10 @@ def gamma(k: int) -> float:
     return k * _U / (1.0 - k * _U)
 
 
+#: gamma_k for small k, precomputed for the scalar paths
+_G = {k: gamma(k) for k in range(1, 17)}
+
+
 def rounding_cover(S: Array, E: Array | None = None, center_err: Array | None = None,
                    rel_beta: float = 0.0) -> float:
     """The relative inflation eps with (1 + eps) S covering an error of at most E
@@ -543,8 +547,23 @@ class _Whitened:
         q0 = max(((math.sqrt(ee) / rc - 1.0) / sg for sg, ee in self.pos if ee > self.c0), default=0.0)
         if not q0 > 0.0:
             q0 = 1.0 / max((sg for sg, _ in self.pos), default=1.0)
-        qb = _root_log(self.dbeta_log, q0)
-        return self.beta(qb)
+        # beta' is increasing and concave in q, so Newton's method from below the root
+        # increases monotonically to it
+        q = q0
+        for _ in range(200):
+            f = self.c0
+            df = 0.0
+            for sg, ee in self.pos:
+                pi = 1.0 / (1.0 + q * sg)
+                f -= ee * pi * pi
+                df += 2.0 * ee * sg * pi * pi * pi
+            if not (f < 0.0 and df > 0.0):
+                break
+            step = -f / df
+            q += step
+            if step <= 1e-15 * q:
+                break
+        return self.beta(q)
 
     def volume_q(self) -> float:
         n = self.n
@@ -605,9 +624,17 @@ def _fuse_whitened(prior: Ellipsoid, C: Array, V: Array, delta: Array, criterion
     big = 1.0 + q * abs(wb.c0) + q * sum(ee / (1.0 + q * sg) for sg, ee in wb.pos)
     rel_beta = gamma(4 * r + 2 * n + 8) * big / b
     kk = (n + r + 2) ** 2
-    E = gamma(kk) * np.sqrt(np.outer(np.diagonal(Pn), np.diagonal(Pn)))
     cerr = gamma(kk) * (np.abs(xh) + np.abs(G) @ np.abs(w))
-    eps = rounding_cover(Pn, E, cerr, rel_beta)
+    # E = gamma_kk sqrt(P+_ii P+_jj): in the unit-diagonal scaling its Frobenius norm is
+    # gamma_kk n (rounding_cover with that E, written out)
+    lam = scaled_min_eigenvalue(Pn)
+    dg = np.sqrt(np.diagonal(Pn))
+    if lam > roundoff_tolerance(n) and np.all(dg > 0.0):
+        eta = float(np.linalg.norm(cerr / dg)) / math.sqrt(lam)
+        eps = 2.0 * ((1.0 + rel_beta) * (1.0 + gamma(kk) * n / lam) * (1.0 + eta) ** 2 - 1.0)
+    else:
+        E = gamma(kk) * np.sqrt(np.outer(np.diagonal(Pn), np.diagonal(Pn)))
+        eps = rounding_cover(Pn, E, cerr, rel_beta)
     return FusionResult(Ellipsoid.trusted(center, Pn * (1.0 + eps)), q, b, beta_min, eps)
 
 
@@ -717,17 +744,17 @@ def _scalar_cover(P: Array, c: Array, V: float, q: float, delta: float, S: float
     ca = np.abs(c)
     Pca = Pa @ ca
     vq = V / q
-    e_s = gamma(2 * n) * float(ca @ Pca) + gamma(2) * (abs(S) + vq)  # error of S
+    e_s = gamma(2 * n) * float(ca @ Pca) + _G[2] * (abs(S) + vq)  # error of S
     rel_s = e_s / S
     d2s = delta * delta / S
-    rel_beta = (gamma(3) * (1.0 + q) + d2s * (rel_s + gamma(3))) / beta
+    rel_beta = (_G[3] * (1.0 + q) + d2s * (rel_s + _G[3])) / beta
     Ma = np.abs(M)
     Ka = np.abs(K)
     X = np.outer(Ka, Pca) @ Ma.T  # |K||c'||P||M'|: the error of M = I - K c' (first order)
-    E = abs(beta) * (gamma(2 * n + 4) * (Ma @ Pa @ Ma.T) + gamma(2) * (X + X.T)
-                     + gamma(4) * vq * np.outer(Ka, Ka))
+    E = abs(beta) * (gamma(2 * n + 4) * (Ma @ Pa @ Ma.T) + _G[2] * (X + X.T)
+                     + _G[4] * vq * np.outer(Ka, Ka))
     dK = gamma(n + 1) * Pca / S + Ka * rel_s
-    cerr = gamma(2) * (np.abs(xh) + Ka * abs(delta)) + dK * abs(delta)
+    cerr = _G[2] * (np.abs(xh) + Ka * abs(delta)) + dK * abs(delta)
     return rounding_cover(Pn, E, cerr, rel_beta)
 
 
@@ -783,9 +810,9 @@ def _fuse_scalar_2(prior: Ellipsoid, C: Array, V: float, delta: float) -> Fusion
     ap00, ap01, ap11 = abs(p00), abs(p01), abs(p11)
     pa0 = ap00 * ac0 + ap01 * ac1
     pa1 = ap01 * ac0 + ap11 * ac1
-    rel_s = (gamma(4) * (ac0 * pa0 + ac1 * pa1) + gamma(2) * (abs(S) + vq)) / S
+    rel_s = (_G[4] * (ac0 * pa0 + ac1 * pa1) + _G[2] * (abs(S) + vq)) / S
     d2s = delta * delta / S
-    rel_beta = (gamma(3) * (1.0 + q) + d2s * (rel_s + gamma(3))) / beta
+    rel_beta = (_G[3] * (1.0 + q) + d2s * (rel_s + _G[3])) / beta
     # Joseph product: gamma_{2n+4} |M||P||M'| for the products, and M = I - K c' itself
     # within u |M| + gamma_2 |K||c'| (first order: 2 sym(gamma_2 |K||c'| |P| |M'|))
     ak0, ak1 = abs(k0), abs(k1)
@@ -800,12 +827,12 @@ def _fuse_scalar_2(prior: Ellipsoid, C: Array, V: float, delta: float) -> Fusion
     x01 = u00 * b10 + u01 * b11
     x10 = u10 * b00 + u11 * b01
     x11 = u10 * b10 + u11 * b11
-    g8, g4, g2 = gamma(8), gamma(4), gamma(2)
+    g8, g4, g2 = _G[8], _G[4], _G[2]
     e00 = g8 * (t00 * b00 + t01 * b01) + g2 * 2.0 * x00 + g4 * vq * ak0 * ak0
     e01 = g8 * (t00 * b10 + t01 * b11) + g2 * (x01 + x10) + g4 * vq * ak0 * ak1
     e11 = g8 * (t10 * b10 + t11 * b11) + g2 * 2.0 * x11 + g4 * vq * ak1 * ak1
     ad = abs(delta)
-    g3 = gamma(3)
+    g3 = _G[3]
     ce0 = g2 * (abs(float(xh[0])) + ak0 * ad) + (g3 * pa0 / S + ak0 * rel_s) * ad
     ce1 = g2 * (abs(float(xh[1])) + ak1 * ad) + (g3 * pa1 / S + ak1 * rel_s) * ad
     # cover in the unit-diagonal scaling of beta * N (E scales with beta too)

@@ -29,6 +29,8 @@ from numpy.typing import NDArray
 from robq_sim.checks import as_matrix, as_psd, as_vector, expect_shape
 from robq_sim.ellipsoid import (
     Ellipsoid,
+    _G,
+    _cover_2,
     fuse_measurement,
     gamma,
     minkowski_parameter,
@@ -107,6 +109,41 @@ def _volume_parameter_2x2(X: Array, W: Array) -> float:
     return volume_root([g2, g1], 2)
 
 
+def _prediction_cover_2(A: Array, P: Array, W: Array, p: float, S: Array, xhat: Array,
+                        B: Array, u: Array) -> float:
+    """The prediction's rounding cover for n = 2 in scalar arithmetic: the same bound as the
+    generic path (minkowski_sum_error with k = 2n, then rounding_cover), without numpy calls."""
+    a00, a01, a10, a11 = abs(float(A[0, 0])), abs(float(A[0, 1])), abs(float(A[1, 0])), abs(float(A[1, 1]))
+    p00, p01, p11 = abs(float(P[0, 0])), abs(float(P[0, 1])), abs(float(P[1, 1]))
+    t00, t01 = a00 * p00 + a01 * p01, a00 * p01 + a01 * p11  # |A||P|
+    t10, t11 = a10 * p00 + a11 * p01, a10 * p01 + a11 * p11
+    x00 = t00 * a00 + t01 * a01  # |A||P||A'|
+    x01 = t00 * a10 + t01 * a11
+    x11 = t10 * a10 + t11 * a11
+    if math.isinf(p):
+        g = _G[4]
+        e00, e01, e11 = g * x00, g * x01, g * x11
+    elif p == 0.0:
+        e00 = e01 = e11 = 0.0
+    else:
+        g, fx, fw = _G[8], 1.0 + 1.0 / p, 1.0 + p
+        e00 = g * (fx * x00 + fw * abs(float(W[0, 0])))
+        e01 = g * (fx * x01 + fw * abs(float(W[0, 1])))
+        e11 = g * (fx * x11 + fw * abs(float(W[1, 1])))
+    m = B.shape[1]
+    if m == 1:
+        au = abs(float(u[0]))
+        bu0, bu1 = abs(float(B[0, 0])) * au, abs(float(B[1, 0])) * au
+    else:
+        bu = np.abs(B) @ np.abs(u)
+        bu0, bu1 = float(bu[0]), float(bu[1])
+    ax0, ax1 = abs(float(xhat[0])), abs(float(xhat[1]))
+    gc = gamma(2 + m + 1)
+    c0 = gc * (a00 * ax0 + a01 * ax1 + bu0)
+    c1 = gc * (a10 * ax0 + a11 * ax1 + bu1)
+    return _cover_2(float(S[0, 0]), float(S[0, 1]), float(S[1, 1]), e00, e01, e11, c0, c1, 0.0)
+
+
 class SetMembershipFilter:
     """Holds E(xhat(k), P(k)) and advances it by ``step(u, y, ...)``.
 
@@ -173,10 +210,13 @@ class SetMembershipFilter:
             p = minkowski_parameter(X, W, self.criterion)
         S = minkowski_sum_shape(X, W, p)
         center = A @ self.xhat + B @ u
-        Aa = np.abs(A)
-        E = minkowski_sum_error(Aa @ np.abs(P) @ Aa.T, W, p, 2 * n)
-        cerr = gamma(n + B.shape[1] + 1) * (Aa @ np.abs(self.xhat) + np.abs(B) @ np.abs(u))
-        eps = rounding_cover(S, E, cerr)
+        if n == 2:
+            eps = _prediction_cover_2(A, P, W, p, S, self.xhat, B, u)
+        else:
+            Aa = np.abs(A)
+            E = minkowski_sum_error(Aa @ np.abs(P) @ Aa.T, W, p, 2 * n)
+            cerr = gamma(n + B.shape[1] + 1) * (Aa @ np.abs(self.xhat) + np.abs(B) @ np.abs(u))
+            eps = rounding_cover(S, E, cerr)
         self._pred_inflation = eps
         return Ellipsoid.trusted(center, S * (1.0 + eps)), p
 
