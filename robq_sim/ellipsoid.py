@@ -463,7 +463,7 @@ def fuse_measurement(
         y = as_vector("y", y, C.shape[0])
     if criterion not in ("volume", "trace"):
         raise InputError(f"criterion: expected 'volume' or 'trace', found {criterion!r}")
-    P, xh = prior.shape, prior.center
+    xh = prior.center
     delta = y - C @ xh
     if closed_form and C.shape[0] == 1 and criterion == "volume":
         return _fuse_scalar(prior, C, float(V[0, 0]), float(delta[0]))

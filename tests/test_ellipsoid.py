@@ -10,11 +10,11 @@ from hypothesis import strategies as st
 
 from robq_sim.ellipsoid import (
     Ellipsoid,
-    minkowski_sum_shape as _sum_shape,
     fuse_measurement,
     minkowski_parameter,
     outer_minkowski_sum,
 )
+from robq_sim.ellipsoid import minkowski_sum_shape as _sum_shape
 from robq_sim.errors import ShapeError
 
 

@@ -155,7 +155,8 @@ def test_fusion_inflation_covers_the_exact_result():
     where beta's cancellation dominates; the uninflated result does not always."""
     mp = pytest.importorskip("mpmath")
     mp.mp.dps = 60
-    from robq_sim.ellipsoid import Ellipsoid, fuse_measurement as fuse
+    from robq_sim.ellipsoid import Ellipsoid
+    from robq_sim.ellipsoid import fuse_measurement as fuse
     rng = np.random.default_rng(8)
     escapes_bare = 0
     for _ in range(200):

@@ -28,8 +28,8 @@ from numpy.typing import NDArray
 
 from robq_sim.checks import as_matrix, as_psd, as_vector, expect_shape
 from robq_sim.ellipsoid import (
-    Ellipsoid,
     _G,
+    Ellipsoid,
     _cover_2,
     fuse_measurement,
     gamma,
