@@ -56,6 +56,7 @@ __all__ = [
     "outer_minkowski_sum",
     "pencil_weights",
     "rounding_cover",
+    "rounding_cover_2x2",
     "sample_ball",
     "volume_parameter",
     "volume_root",
@@ -836,7 +837,7 @@ def _fuse_scalar_2(prior: Ellipsoid, C: Array, V: float, delta: float) -> Fusion
     ce0 = g2 * (abs(float(xh[0])) + ak0 * ad) + (g3 * pa0 / S + ak0 * rel_s) * ad
     ce1 = g2 * (abs(float(xh[1])) + ak1 * ad) + (g3 * pa1 / S + ak1 * rel_s) * ad
     # cover in the unit-diagonal scaling of beta * N (E scales with beta too)
-    eps = _cover_2(n00, n01, n11, e00, e01, e11, ce0 / math.sqrt(abs(beta)),
+    eps = rounding_cover_2x2(n00, n01, n11, e00, e01, e11, ce0 / math.sqrt(abs(beta)),
                    ce1 / math.sqrt(abs(beta)), rel_beta)
     f = beta * (1.0 + eps)
     Pn = np.array([[f * n00, f * n01], [f * n01, f * n11]])
@@ -844,9 +845,10 @@ def _fuse_scalar_2(prior: Ellipsoid, C: Array, V: float, delta: float) -> Fusion
     return FusionResult(Ellipsoid.trusted(center, Pn), q, beta, beta_min, eps)
 
 
-def _cover_2(s00: float, s01: float, s11: float, e00: float, e01: float, e11: float,
+def rounding_cover_2x2(s00: float, s01: float, s11: float, e00: float, e01: float, e11: float,
              c0: float, c1: float, rel_beta: float) -> float:
-    """rounding_cover for n = 2 in scalar arithmetic."""
+    """:func:`rounding_cover` for n = 2 in scalar arithmetic: S = [[s00, s01], [s01, s11]],
+    E = [[e00, e01], [e01, e11]], centre error (c0, c1), scalar factor error rel_beta."""
     if s00 > 0.0 and s11 > 0.0:
         d0, d1 = math.sqrt(s00), math.sqrt(s11)
         lam = 1.0 - abs(s01) / (d0 * d1)

@@ -134,7 +134,7 @@ def test_seed_503_is_contained_because_of_the_inflation(monkeypatch):
     import robq_sim.ellipsoid as ell
     import robq_sim.estimation.setmembership as sm
 
-    monkeypatch.setattr(ell, "_cover_2", lambda *a: 0.0)
+    monkeypatch.setattr(ell, "rounding_cover_2x2", lambda *a: 0.0)
     monkeypatch.setattr(sm, "_prediction_cover_2", lambda *a, **k: 0.0)
     bare = run("paper-example1", seed=503, controller="robust", noise="boundary", figures=False,
                progress=False)

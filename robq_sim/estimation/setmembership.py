@@ -28,15 +28,14 @@ from numpy.typing import NDArray
 
 from robq_sim.checks import as_matrix, as_psd, as_vector, expect_shape
 from robq_sim.ellipsoid import (
-    _G,
     Ellipsoid,
-    _cover_2,
     fuse_measurement,
     gamma,
     minkowski_parameter,
     minkowski_sum_error,
     minkowski_sum_shape,
     rounding_cover,
+    rounding_cover_2x2,
     volume_root,
 )
 from robq_sim.errors import InconsistentMeasurementError, InputError
@@ -45,6 +44,8 @@ __all__ = ["FilterStep", "InconsistencyPolicy", "SetMembershipFilter"]
 
 Array = NDArray[np.float64]
 InconsistencyPolicy = Literal["raise", "skip", "inflate"]
+
+_G4, _G8 = gamma(4), gamma(8)
 
 #: Factor by which V is inflated per try under the "inflate" policy.
 INFLATE_FACTOR = 1.5
@@ -121,12 +122,12 @@ def _prediction_cover_2(A: Array, P: Array, W: Array, p: float, S: Array, xhat: 
     x01 = t00 * a10 + t01 * a11
     x11 = t10 * a10 + t11 * a11
     if math.isinf(p):
-        g = _G[4]
+        g = _G4
         e00, e01, e11 = g * x00, g * x01, g * x11
     elif p == 0.0:
         e00 = e01 = e11 = 0.0
     else:
-        g, fx, fw = _G[8], 1.0 + 1.0 / p, 1.0 + p
+        g, fx, fw = _G8, 1.0 + 1.0 / p, 1.0 + p
         e00 = g * (fx * x00 + fw * abs(float(W[0, 0])))
         e01 = g * (fx * x01 + fw * abs(float(W[0, 1])))
         e11 = g * (fx * x11 + fw * abs(float(W[1, 1])))
@@ -141,7 +142,7 @@ def _prediction_cover_2(A: Array, P: Array, W: Array, p: float, S: Array, xhat: 
     gc = gamma(2 + m + 1)
     c0 = gc * (a00 * ax0 + a01 * ax1 + bu0)
     c1 = gc * (a10 * ax0 + a11 * ax1 + bu1)
-    return _cover_2(float(S[0, 0]), float(S[0, 1]), float(S[1, 1]), e00, e01, e11, c0, c1, 0.0)
+    return rounding_cover_2x2(float(S[0, 0]), float(S[0, 1]), float(S[1, 1]), e00, e01, e11, c0, c1, 0.0)
 
 
 class SetMembershipFilter:
