@@ -23,10 +23,17 @@ and e on the error of the centre give, in the unit-diagonal scaling D S D,
 eps_S = ||D E D||_F / lambda_min(D S D) and eta = ||D e|| / sqrt(lambda_min(D S D)), and
 eps_k = 2 [(1 + eps_beta)(1 + eps_S)(1 + eta)^2 - 1], the factor 2 covering the
 second-order terms; eps_beta = |error of beta| / beta is the cancellation in
-beta = 1 + q - delta' S^-1 delta, the only large term (about 1e-7 when beta ~ 1e-8, as at
-Example 1's first update). In the paper's runs eps_k is 1e-15 .. 1e-7, below the
-1e-6 the results may move. For a flat S the matrix term uses its entrywise scale only
-(off-range membership is then judged by :meth:`Ellipsoid.contains`' slack).
+beta = 1 + q - delta' S^-1 delta, the only large term (4.6e-7 at Example 1's first
+update with boundary noise, seed 503, where beta = 5.9e-9). On the paper's examples eps_k
+is about 1e-12 otherwise, below the 1e-6 the results may move. Note that beta itself
+is ill-conditioned near tangency (relative condition ~ (1 + q) / beta): an inflation of
+the prior by eps moves beta, and so P+, by about eps / beta (7.6e-6 in that seed-503
+step, from a 4e-14 prediction cover); that is the problem's conditioning, and the
+containment it buys is needed (without it that run contains 96.8% of its states).
+For a flat S the matrix term uses its entrywise scale only (off-range membership is then
+judged by :meth:`Ellipsoid.contains`' slack). The p >= 2 path's matrix term is a
+first-order estimate, gamma_{(n+r+2)^2} per entry of the unit-diagonal scaling, for the
+Cholesky factors, triangular solves and SVD (all backward stable).
 """
 
 from __future__ import annotations

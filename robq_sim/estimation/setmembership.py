@@ -13,8 +13,9 @@ within gamma_{n+m+1} (|A||xhat| + |B||u|); P(k|k-1) is scaled by 1 + eps_pred wi
 eps_pred from :func:`robq_sim.ellipsoid.rounding_cover`. The prior used by the fusion
 therefore contains the exact predicted set, and the fusion's own inflation covers its
 rounding, so the true state stays inside whatever the round-off. ``FilterStep.inflation``
-reports (1 + eps_pred)(1 + eps_fuse) - 1; on the paper's examples it is about 1e-15
-except at the first updates of Example 1 (beta ~ 1e-8: up to ~1e-7), always below 1e-6.
+reports (1 + eps_pred)(1 + eps_fuse) - 1; on the paper's examples it is about 1e-12,
+4.6e-7 at most (Example 1's first update with boundary noise, where beta ~ 6e-9),
+below 1e-6.
 """
 
 from __future__ import annotations
