@@ -581,13 +581,17 @@ class _Whitened:
         q0 = _scalar_volume_q(n, sg_max, self.ee) if sg_max > 0.0 else 1.0
         if not (0.0 < q0 < math.inf):
             q0 = 1.0 / sg_max if sg_max > 0.0 else 1.0
-        if self.m != n:
+        if self.m != n:  # log det -> +inf as q -> inf: a finite minimiser
             return _root_log(self.dvol_log, q0)
-        # q D(q) -> L as q -> inf, so log det P+(q) - its limit ~ -L/q when L < 0
+        # q D(q) -> L as q -> inf. L > 0: log det approaches its limit from below, so the
+        # minimiser is finite. L < 0: from above, log det(q) - limit ~ -L/q, and the
+        # minimum is at infinity once the search has passed any finite one
         L = sum(1.0 / sg for sg, _ in self.pos)
         L += n * (sum(ee / sg for sg, ee in self.pos) - 1.0) / self.c0
-        q_far = -2.0 * L / FAR_GAP if L < 0.0 else math.inf
-        return _root_log(self.dvol_log, q0, lambda q: self.vol_gap(q) <= FAR_GAP, q_far)
+        if L >= 0.0:
+            return _root_log(self.dvol_log, q0)
+        return _root_log(self.dvol_log, q0, lambda q: 0.0 <= self.vol_gap(q) <= FAR_GAP,
+                         -2.0 * L / FAR_GAP)
 
 
 def _fuse_whitened(prior: Ellipsoid, C: Array, V: Array, delta: Array, criterion: str) -> FusionResult:

@@ -177,7 +177,7 @@ def test_trace_criterion_fusion_contains_and_is_a_local_trace_minimum(seed, n):
 # beta(q) (P^-1 + q C' V^-1 C)^-1, a formula the implementation does not use.
 
 
-def _scan_fused_logdet(P, C, V, xh, y):
+def _scan_fused_logdet(P, C, V, xh, y, u_max=80.0):
     from scipy.optimize import minimize_scalar
 
     d = y - C @ xh
@@ -185,15 +185,20 @@ def _scan_fused_logdet(P, C, V, xh, y):
 
     def logdet(u):
         q = math.exp(u)
-        S = C @ P @ C.T + V / q
-        beta = 1.0 + q - float(d @ np.linalg.solve(S, d))
+        # delta' (C P C' + V/q)^-1 delta = q delta' (q C P C' + V)^-1 delta (V definite)
+        try:
+            beta = 1.0 + q - q * float(d @ np.linalg.solve(q * C @ P @ C.T + V, d))
+        except np.linalg.LinAlgError:  # q so large that q C P C' swamps V: out of reach
+            return math.inf
+        if not beta > 0.0:  # cancellation in this float formula at huge q
+            return math.inf
         info = np.linalg.inv(P) + q * C.T @ Vi @ C
         return P.shape[0] * math.log(beta) - np.linalg.slogdet(info)[1]
 
-    best = minimize_scalar(logdet, bounds=(-40.0, 80.0), method="bounded",
+    best = minimize_scalar(logdet, bounds=(-40.0, u_max), method="bounded",
                            options={"xatol": 1e-9, "maxiter": 2000})
-    # the scan's minimum or its value at its upper end (q = e^80, effectively infinite)
-    return min(float(best.fun), logdet(80.0)), math.exp(best.x)
+    # the scan's minimum or its value at its upper end (effectively infinite q)
+    return min(float(best.fun), logdet(u_max)), math.exp(best.x)
 
 
 SCALE_CASES = {
@@ -307,3 +312,37 @@ def test_contains_agrees_with_mahalanobis_at_any_condition_number():
                 m = float(d @ np.linalg.solve(S, d))
                 if abs(m - 1.0) > 1e-3:  # away from the boundary, where both are decisive
                     assert e.contains(pt) == (m <= 1.0), (n, w[-1], r, m)
+
+
+@settings(max_examples=25, deadline=None)
+@given(seed=seeds, n=st.integers(min_value=1, max_value=4), r=st.integers(min_value=2, max_value=3))
+def test_vector_fusion_matches_the_independent_scan(seed, n, r):
+    rng = np.random.default_rng(seed)
+    P = random_spd(rng, n, 10 ** rng.uniform(0, 4), 10 ** rng.uniform(-3, 3))
+    xh = rng.standard_normal(n)
+    C = rng.standard_normal((r, n))
+    V = random_spd(rng, r, 10, 10 ** rng.uniform(-6, 0))
+    x = Ellipsoid(xh, P).sample(rng, 1)[0]
+    y = C @ x + Ellipsoid(np.zeros(r), V).sample(rng, 1)[0]
+    res = fuse_measurement(Ellipsoid(xh, P), C, V, y)
+    assert res.beta_min > 0 and res.ellipsoid.contains(x)
+    # the scan in 40-digit arithmetic: the float formula for beta cancels at large q
+    # (error ~ q sigma eps), which would blur a minimum at q -> inf
+    mp = pytest.importorskip("mpmath")
+    from scipy.optimize import minimize_scalar
+
+    mp.mp.dps = 40
+    Pm, Cm, Vm = mp.matrix(P.tolist()), mp.matrix(C.tolist()), mp.matrix(V.tolist())
+    dm = mp.matrix((y - C @ xh).tolist())
+    info0, G = Pm ** -1, Cm.T * Vm ** -1 * Cm
+
+    def logdet(u):
+        q = mp.e ** mp.mpf(u)
+        beta = 1 + q - q * (dm.T * (q * Cm * Pm * Cm.T + Vm) ** -1 * dm)[0]
+        return float(n * mp.log(beta) - mp.log(mp.det(info0 + q * G)))
+
+    best = minimize_scalar(logdet, bounds=(-40.0, 40.0), method="bounded",
+                           options={"xatol": 1e-9, "maxiter": 2000})
+    scan = min(float(best.fun), logdet(40.0))
+    # 1e-6 in log det, the issue's tolerance
+    assert res.ellipsoid.volume_log() == pytest.approx(scan, abs=1e-6)
