@@ -102,6 +102,8 @@ def expect_shape(name: str, value: Any, shape: Sequence[int | None]) -> None:
     """Raise ShapeError unless ``value.shape`` matches ``shape`` (None = any size): the
     cheap check for inputs whose values were validated once by the caller."""
     found = getattr(value, "shape", None)
+    if found == shape:
+        return
     if found is None:
         found = np.shape(value)
     if len(found) != len(shape) or any(s is not None and s != f for s, f in zip(shape, found, strict=False)):

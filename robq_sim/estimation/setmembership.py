@@ -198,10 +198,13 @@ class SetMembershipFilter:
             u = as_vector("u", u, B.shape[1])
             W = as_psd("W", W, n)
         else:
-            expect_shape("A", A, (n, n))
-            expect_shape("B", B, (n, None))
-            expect_shape("u", u, (B.shape[1],))
-            expect_shape("W", W, (n, n))
+            nn = (n, n)
+            if (np.shape(A) != nn or np.shape(W) != nn or np.ndim(B) != 2 or B.shape[0] != n
+                    or np.shape(u) != (B.shape[1],)):
+                expect_shape("A", A, nn)
+                expect_shape("B", B, (n, None))
+                expect_shape("u", u, (B.shape[1],))
+                expect_shape("W", W, nn)
         P = self.P
         X = A @ P @ A.T
         X = 0.5 * (X + X.T)
@@ -239,9 +242,12 @@ class SetMembershipFilter:
         else:
             if not np.all(np.isfinite(y)):
                 y = as_vector("y", y)  # raises NotFiniteError naming y
-            expect_shape("y", y, (None,))
-            expect_shape("C", C, (y.shape[0], prior.n))
-            expect_shape("V", V, (y.shape[0], y.shape[0]))
+            ys = np.shape(y)
+            r = ys[0] if len(ys) == 1 else -1
+            if r < 0 or np.shape(C) != (r, prior.n) or np.shape(V) != (r, r):
+                expect_shape("y", y, (None,))
+                expect_shape("C", C, (r, prior.n))
+                expect_shape("V", V, (r, r))
         fused = fuse_measurement(prior, C, V, y, self.criterion, check=False)
         event = ""
         if fused.beta_min <= 0.0:
