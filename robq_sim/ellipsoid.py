@@ -33,7 +33,10 @@ containment it buys is needed (without it that run contains 96.8% of its states)
 For a flat S the matrix term uses its entrywise scale only (off-range membership is then
 judged by :meth:`Ellipsoid.contains`' slack). The p >= 2 path's matrix term is a
 first-order estimate, gamma_{(n+r+2)^2} per entry of the unit-diagonal scaling, for the
-Cholesky factors, triangular solves and SVD (all backward stable).
+Cholesky factors, triangular solves and SVD (all backward stable). It is conservative:
+divided by the smallest eigenvalue of that scaling, it exceeds 1e-6 when the fused
+shape's scaled condition number passes ~1e8 (seen on random ill-conditioned instances,
+not on the paper's scalar-measurement examples).
 """
 
 from __future__ import annotations

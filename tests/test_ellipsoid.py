@@ -344,5 +344,8 @@ def test_vector_fusion_matches_the_independent_scan(seed, n, r):
     best = minimize_scalar(logdet, bounds=(-40.0, 40.0), method="bounded",
                            options={"xatol": 1e-9, "maxiter": 2000})
     scan = min(float(best.fun), logdet(40.0))
-    # 1e-6 in log det, the tolerance
-    assert res.ellipsoid.volume_log() == pytest.approx(scan, abs=1e-6)
+    # 1e-6 in log det, the tolerance, for the choice of q: the result before its
+    # rounding inflation (n log(1 + inflation) is added on purpose; for p >= 2 the bound
+    # is conservative on results whose unit-diagonal scaling is ill-conditioned)
+    v = res.ellipsoid.volume_log() - n * math.log1p(res.inflation)
+    assert v == pytest.approx(scan, abs=1e-6)
