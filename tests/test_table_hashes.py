@@ -5,6 +5,12 @@ These hashes were recorded from the code before the environment/task/loop reshap
 same table bit for bit. A change of any value, column name or column order changes the
 hash. A deliberate change of the numbers (a new solver path, a new column) must re-pin
 them and say why in its commit.
+
+Re-pinned once since: the filter's outward-safe rounding inflation and its uncapped
+Newton q (issue 11) moved the tables by round-off only: largest change relative to each
+column's scale 4.3e-12 on the paper examples (P), 6.8e-7 on the arm (torque_4, a wrist
+torque near zero whose round-off the inverse-dynamics loop amplifies), 1.3e-9 on the
+tool quaternion.
 """
 
 from __future__ import annotations
@@ -44,17 +50,17 @@ def table_digest(table: pa.Table) -> str:
 # waypoint switches (k = 100, 200) and their exact frame shifts are pinned.
 PINNED = {
     ("paper-example1", None, 3, None):
-        "d94aab7d722e94deffb8c17ec94d6cf9106246dad8cf5442546940c655fcec8f",
+        "68f718d5f08f1075ac4f409420df35efbeec8c82c45730e03a0f9f4918ca648a",
     ("paper-example2", None, 3, None):
-        "cd1d6425840803ffceb5bb1173847324b80f6d4683df121bd2500e77370b6c6a",
+        "c5579c7e99fc30d60623bf4972a5a79b37eeac2787f125bd62e98cbb996b4fcf",
     ("paper-example2", None, 3, "adversarial"):
-        "49a383190df017170e7f5bf167bde78017c3c3282ba0a4e4df9d7ac81281b9e5",
+        "69ef8618f131150ceaa426a19821a95214ed99901e82bf9927947b14cb66969b",
     ("arm", 60, 3, None):
-        "714f2f4cb2d11990926a6ad0fd0e809e6707f3fd94474845e7de7ff890b86182",
+        "de92fa0b1c072238474ff01f9fbd4b695bddb8df4f5e54896c4a1bdbfd38c67c",
     ("arm", 30, 3, "adversarial"):
-        "54b06afac7b0d4680cb3636ec283beb2bc9563dc54b7881a48d60a9165568d18",
+        "1461734b042add2cfc2974f0a0d3d3fbef86820dfe30332294105bbb83dd8a6b",
     ("arm-waypoints", 260, 3, None):
-        "bfd7a5426d5e5d8b8e0123e6ab0275a5876c9846598312b14ef1cc12a2991b46",
+        "37c38d48f4f3757a1eb818c27f88a7ce031c00773b37b4c8e9e234ba36c0fa88",
 }
 
 
