@@ -21,6 +21,7 @@ from robq_sim.control.base import ControlStep
 from robq_sim.control.fast import FastRobustController, solve_step_fast
 from robq_sim.control.sdp_cvxpy import RobustSDPController, solve_theorem1_cvxpy
 from robq_sim.control.theorem1 import theorem1_data
+from robq_sim.errors import SolverError
 
 __all__ = [
     "bench_arm_run",
@@ -170,31 +171,148 @@ def _agreement(count: int, seed: int) -> dict[str, Any]:
             "oracle_failed": oracle_failed}
 
 
+#: The n-sweep: (n, m) pairs timed side by side, fast against parametrised CVXPY + Clarabel.
+SWEEP_SHAPES: tuple[tuple[int, int], ...] = ((2, 1), (3, 1), (4, 2), (6, 3), (8, 4), (12, 6))
+
+
+def sweep_instance(rng: np.random.Generator, n: int, m: int) -> ControlStep:
+    """A random well-posed instance of shape (n, m): spectral radius of A in [0.7, 1.3],
+    Q, R, W, P SPD with condition numbers up to 1e2 and scales over 0.1..10 (lambda of order
+    one, where Clarabel's absolute tolerances are meaningful; the hard cases are in the
+    agreement tests)."""
+    A = rng.standard_normal((n, n))
+    A *= rng.uniform(0.7, 1.3) / max(abs(np.linalg.eigvals(A)))
+    B = rng.standard_normal((n, m))
+    Q = _spd(rng, n, 10 ** rng.uniform(0, 2), 10 ** rng.uniform(-1, 1))
+    btqb = float(np.trace(B.T @ Q @ B))
+    R = _spd(rng, m, 10 ** rng.uniform(0, 2), btqb * 10 ** rng.uniform(-1, 1))
+    sw, sp = 10 ** rng.uniform(-1, 1), 10 ** rng.uniform(-1, 1)
+    W = _spd(rng, n, 10 ** rng.uniform(0, 2), sw)
+    P = _spd(rng, n, 10 ** rng.uniform(0, 2), sp)
+    xhat = rng.standard_normal(n) * math.sqrt(max(sw, sp)) * 10 ** rng.uniform(-1, 1)
+    return ControlStep(0, xhat, P, W, A, B, Q, R)
+
+
+def bench_sweep(count: int = 200, seed: int = 0,
+                shapes: tuple[tuple[int, int], ...] = SWEEP_SHAPES) -> dict[str, Any]:
+    """Per-step latency of ``FastRobustController.control`` against the parametrised CVXPY +
+    Clarabel controller at each (n, m), side by side: ``count`` random well-posed instances
+    per size, cold start (the fast controller is reset before every call, so no warm
+    start), the two backends interleaved call by call. Medians in us and their ratio."""
+    out: dict[str, Any] = {}
+    clock = time.perf_counter
+    for n, m in shapes:
+        rng = np.random.default_rng([seed, n, m])
+        items = [sweep_instance(rng, n, m) for _ in range(count)]
+        fast = FastRobustController()
+        cvx = RobustSDPController("clarabel")
+        fast.control(items[0])  # warm-up: compiles the CVXPY problem for this shape
+        cvx.control(items[0])
+        tf, tc = [], []
+        cvx_failed = 0
+        for st in items:
+            fast.reset()
+            t0 = clock()
+            fast.control(st)
+            t1 = clock()
+            try:
+                cvx.control(st)
+            except SolverError:  # Clarabel "inaccurate": its time still counts
+                cvx_failed += 1
+            t2 = clock()
+            tf.append(t1 - t0)
+            tc.append(t2 - t1)
+        f_med = float(np.median(tf)) * 1e6
+        c_med = float(np.median(tc)) * 1e6
+        out[f"{n},{m}"] = {"n": n, "m": m, "count": count, "fast_median_us": f_med,
+                           "fast_p99_us": float(np.percentile(tf, 99)) * 1e6,
+                           "cvxpy_median_us": c_med, "ratio": c_med / f_med,
+                           "fast_fallbacks": fast.fallbacks, "cvxpy_failed": cvx_failed}
+    return out
+
+
+def bench_filter_outputs(n: int = 6, outputs: tuple[int, ...] = (1, 2, 3), steps: int = 100,
+                         repeat: int = 10, seed: int = 0) -> dict[str, Any]:
+    """``SetMembershipFilter.step`` (minimum-volume criterion, ``check=False`` as the runner
+    calls it) on an n-state system measured through a C with p rows, for each p in
+    ``outputs``: a recorded closed-loop run of ``steps`` steps replayed ``repeat`` times,
+    the p values interleaved step by step. Median and p99 in us per step."""
+    from robq_sim.estimation import SetMembershipFilter
+
+    rng = np.random.default_rng([seed, n])
+    A = rng.standard_normal((n, n))
+    A *= 0.95 / max(abs(np.linalg.eigvals(A)))
+    B = rng.standard_normal((n, 1))
+    W = _spd(rng, n, 10.0, 1e-2)
+    LW = np.linalg.cholesky(W)
+    runs: dict[int, list[dict[str, Any]]] = {}
+    for p in outputs:
+        C = rng.standard_normal((p, n))
+        V = _spd(rng, p, 10.0, 1e-2)
+        LV = np.linalg.cholesky(V)
+        filt = SetMembershipFilter(np.zeros(n), np.eye(n), on_inconsistent="inflate")
+        x = 0.5 * rng.standard_normal(n) / math.sqrt(n)
+        rec = []
+        for _ in range(steps):
+            u = -0.1 * x[:1]
+            s = rng.standard_normal(n)
+            x = A @ x + B @ u + LW @ (s / np.linalg.norm(s) * rng.uniform() ** (1 / n))
+            e = rng.standard_normal(p)
+            y = C @ x + LV @ (e / np.linalg.norm(e) * rng.uniform() ** (1 / p))
+            rec.append({"est": filt.estimate, "u": u, "y": y, "A": A, "B": B, "C": C, "W": W,
+                        "V": V})
+            filt.step(u, y, A=A, B=B, C=C, W=W, V=V, check=False)
+        runs[p] = rec
+    filt = SetMembershipFilter(np.zeros(n), np.eye(n), on_inconsistent="inflate")
+    times: dict[int, list[float]] = {p: [] for p in outputs}
+    clock = time.perf_counter
+    for _ in range(repeat):
+        for i in range(steps):
+            for p in outputs:
+                a = runs[p][i]
+                filt.estimate = a["est"]  # replay the recorded run step by step
+                t0 = clock()
+                filt.step(a["u"], a["y"], A=a["A"], B=a["B"], C=a["C"], W=a["W"], V=a["V"],
+                          check=False)
+                times[p].append(clock() - t0)
+    out = {}
+    for p in outputs:
+        arr = np.asarray(times[p]) * 1e6
+        out[f"p={p}"] = {"n": n, "p": p, "median_us": float(np.median(arr)),
+                         "p99_us": float(np.percentile(arr, 99)), "count": int(arr.size)}
+    base = out[f"p={outputs[0]}"]["median_us"]
+    for p in outputs:
+        out[f"p={p}"]["ratio_to_first"] = out[f"p={p}"]["median_us"] / base
+    return out
+
+
 # --------------------------------------------------------------------------- hooks
 def bench_paper_run(repeat: int = 20) -> dict[str, Any]:
-    """Compute time of a whole 30-step ``paper-example2`` run (fast backend), I/O excluded:
-    the runner's own clock around the loop (controller, plant, sensor, filter, rows)."""
+    """A whole 30-step ``paper-example2`` run (fast backend), ``repeat`` seeds: the wall time
+    of the runner's loop (controller, plant, sensor, filter and building the table rows;
+    scenario loading and writing files excluded), in ms."""
     from robq_sim.runner import run
 
-    times = []
+    wall, comp = [], []
     for i in range(repeat):
         r = run("paper-example2", seed=i, figures=False, progress=False)
-        times.append(r.summary["compute_s"] * 1e3)
-    arr = np.asarray(times)
-    return {"steps": 30, "runs": repeat, "median_compute_ms": float(np.median(arr)),
-            "max_compute_ms": float(np.max(arr))}
+        wall.append(r.summary["wall_s"] * 1e3)
+        comp.append(r.summary["compute_s"] * 1e3)
+    return {"steps": 30, "runs": repeat, "median_wall_ms": float(np.median(wall)),
+            "max_wall_ms": float(np.max(wall)), "median_compute_ms": float(np.median(comp))}
 
 
 def bench_arm_run(steps: int = 1000) -> dict[str, Any]:
     """A ``steps``-step arm run (10 s at T = 0.01 s by default; 10 physics steps per control
-    step) with the fast backend: compute time and the real-time factor."""
+    step; inverse-dynamics servo) with the fast backend. The real-time factor divides the
+    simulated time by the wall time of the whole loop, building the table rows included."""
     from robq_sim.runner import run
 
     r = run("arm", seed=3, steps=steps, figures=False, progress=False)
     sim_s = steps * r.summary["dt"]
-    comp = r.summary["compute_s"]
-    return {"steps": steps, "sim_s": sim_s, "compute_s": comp, "wall_s": r.summary["wall_s"],
-            "realtime_factor": sim_s / comp, "containment_rate": r.summary["containment_rate"]}
+    wall = r.summary["wall_s"]
+    return {"steps": steps, "sim_s": sim_s, "wall_s": wall, "compute_s": r.summary["compute_s"],
+            "realtime_factor": sim_s / wall, "containment_rate": r.summary["containment_rate"]}
 
 
 # --------------------------------------------------------------------------- driver

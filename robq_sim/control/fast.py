@@ -32,6 +32,10 @@ from typing import NamedTuple
 import numpy as np
 from numpy.typing import NDArray
 
+from scipy.linalg.lapack import dpotrf as _dpotrf
+from scipy.linalg.lapack import dpotrs as _dpotrs
+from scipy.linalg.lapack import dsyevr as _dsyevr
+
 from robq_sim.control.base import Controller, ControlResult, ControlStep
 from robq_sim.control.sdp_cvxpy import _SOLVERS, CvxpyTheorem1, solve_theorem1_cvxpy
 from robq_sim.control.theorem1 import Theorem1Data, theorem1_data
@@ -299,6 +303,180 @@ class _KernelN:
     def z(self, t1, t2):
         _, y = self._solve_y(t1, t2)
         return -(self.F @ y)
+
+
+class _Whitened(NamedTuple):
+    """What the n x n whitened form needs from (A, B, Q, R, W) alone (cached per run).
+
+    With L'L-whitening by Q = L L' and Qr = I - U Bt^-1 U' = N N' (U = L'B, Bt = U'U + R):
+    Lt = L' A (k, n), E = N' L' A (k, n), Wh = L'W L, Wt = N' Wh N, and the stacked
+    coefficient matrices Zf = [(1 + FEAS_TOL) I; -Wh; -Xh-slot] / Zo = [I; -Wt; -Xt-slot]
+    that turn one dot product into (1 + FEAS_TOL) I - S(tau) and I - S~(tau).
+    """
+
+    k: int
+    Lt: Array
+    E: Array
+    Wh: Array
+    Wt: Array
+    U: Array
+    N: Array
+    Bt: Array
+    Bt_isqrt: Array
+    UtBt: Array  # Bt^-1 U' (m, k)
+    p1: bool
+    tr1: float
+
+
+#: Per (A, B, Q, R, W) bytes: the _Whitened data (bounded; cleared past 64 keys).
+_WHITE_CACHE: dict[bytes, _Whitened] = {}
+
+
+def _whitened(A: Array, B: Array, Q: Array, R: Array, W: Array) -> _Whitened:
+    key = b"".join((A.tobytes(), B.tobytes(), Q.tobytes(), R.tobytes(), W.tobytes(),
+                    bytes(A.shape + B.shape)))
+    hit = _WHITE_CACHE.get(key)
+    if hit is not None:
+        return hit
+    from robq_sim.linalg import inv_sqrt_pd, sqrt_factor, sym
+
+    Qs = sym(Q)
+    c, info = _dpotrf(Qs, lower=1, clean=1)
+    if info == 0:
+        L = c
+    else:  # a singular Q: an exact square factor, null columns dropped
+        Lf = sqrt_factor(Qs)
+        keep = np.linalg.norm(Lf, axis=0) > 0.0
+        L = Lf[:, keep]
+    k = L.shape[1]
+    U = L.T @ B
+    Bt = sym(U.T @ U + R)
+    if not np.all(np.isfinite(Bt)):
+        raise InputError("B'QB + R: expected finite entries, found a non-finite one")
+    try:
+        Bt_isqrt = inv_sqrt_pd(Bt)
+        UtBt = np.linalg.solve(Bt, U.T)
+    except np.linalg.LinAlgError as exc:
+        raise InputError(f"B'QB + R: expected a positive definite matrix ({exc})") from exc
+    Qr = sym(np.eye(k) - U @ UtBt)
+    Nc, info = _dpotrf(Qr, lower=1, clean=1)
+    if info != 0:  # Qr = (I + U R^-1 U')^-1 is definite; round-off can still break it
+        Nc = sqrt_factor(Qr)
+    N = Nc
+    Lt = L.T @ A
+    E = N.T @ Lt
+    Wh = sym(L.T @ W @ L)
+    Wt = sym(N.T @ Wh @ N)
+    hit = _Whitened(k, Lt, E, Wh, Wt, U, N, Bt, Bt_isqrt, UtBt, bool(np.any(Wh != 0.0)),
+                    float(np.trace(Wh)))
+    if len(_WHITE_CACHE) > 64:
+        _WHITE_CACHE.clear()
+    _WHITE_CACHE[key] = hit
+    return hit
+
+
+class _KernelW:
+    """Any (n, m) in the whitened k x k form (k = rank Q), plain LAPACK calls.
+
+    f = tau1 + tau2 + c'(I - S~)^-1 c - c'c, S~ = Wt/tau1 + Xt/tau2 (its domain), and
+    feasibility lambda_max(S) <= 1 with S = Wh/tau1 + Xh/tau2 (see module docstring).
+    """
+
+    __slots__ = ("I", "Wh", "Wt", "Xh", "Xt", "Zf", "Zo", "c", "cc", "k", "p1", "p2", "tr1", "__dict__",
+                 "tr2", "wd")
+
+    def __init__(self, wd: _Whitened, P: Array, xhat: Array):
+        self.wd = wd
+        k = self.k = wd.k
+        Xh = wd.Lt @ P @ wd.Lt.T
+        Xh = 0.5 * (Xh + Xh.T)
+        Xt = wd.E @ P @ wd.E.T
+        Xt = 0.5 * (Xt + Xt.T)
+        self.Wh, self.Wt, self.Xh, self.Xt = wd.Wh, wd.Wt, Xh, Xt
+        self.c = wd.E @ xhat
+        # c'(I - S~)^-1 c - c'c = y'S~ c, summed without cancellation
+        self.cc = np.vstack([wd.Wt @ self.c, Xt @ self.c])
+        self.p1 = wd.p1
+        self.p2 = bool(np.any(Xh != 0.0))
+        self.tr1 = wd.tr1
+        self.tr2 = float(np.trace(Xh))
+        eye = np.eye(k).reshape(1, k * k)
+        self.Zf = np.vstack([(1.0 + FEAS_TOL) * eye, -wd.Wh.reshape(1, -1), -Xh.reshape(1, -1)])
+        self.Zo = np.vstack([eye, -wd.Wt.reshape(1, -1), -Xt.reshape(1, -1)])
+        self.I = eye
+
+    def _coef(self, t1, t2):
+        return np.array((1.0, 1.0 / t1 if self.p1 else 0.0, 1.0 / t2 if self.p2 else 0.0))
+
+    def lmax(self, t1, t2):
+        """(lambda_max(S), alpha = v'(Wh/tau1) v / lambda_max) for the top eigenvector v."""
+        cf = self._coef(t1, t2)
+        cf[0] = 0.0
+        negS = (cf @ self.Zf).reshape(self.k, self.k)  # -S, its smallest eigenpair
+        w, v, _, _, info = _dsyevr(negS, compute_v=1, range="I", il=1, iu=1, overwrite_a=1)
+        if info != 0:
+            raise _Fail("eigen")
+        lam = -w[0]
+        if not self.p1 or not lam > 0.0:
+            return lam, (0.0 if not self.p1 else 0.5)
+        v = v[:, 0]
+        return lam, float(v @ (self.Wh @ v)) * cf[1] / lam
+
+    def feasible(self, t1, t2):
+        M = (self._coef(t1, t2) @ self.Zf).reshape(self.k, self.k)
+        return _dpotrf(M, lower=1, clean=0, overwrite_a=1)[1] == 0
+
+    def _solve_y(self, t1, t2):
+        cf = self._coef(t1, t2)
+        M = (cf @ self.Zo).reshape(self.k, self.k)
+        Lc, info = _dpotrf(M, lower=1, clean=0, overwrite_a=1)
+        if info != 0:
+            raise _Fail("domain")
+        y, info = _dpotrs(Lc, self.c, lower=1)
+        return cf, Lc, y
+
+    def grad(self, t1, t2):
+        cf, _, y = self._solve_y(t1, t2)
+        f = (t1 if self.p1 else 0.0) + (t2 if self.p2 else 0.0) + float(cf[1:] @ (self.cc @ y))
+        ya = float(y @ (self.Wt @ y)) * cf[1]
+        yb = float(y @ (self.Xt @ y)) * cf[2]
+        return f, t1 - ya, t2 - yb
+
+    def hess_feasible(self, t1, t2):
+        """``hess(t1, t2)`` if ``feasible(t1, t2)``, else None."""
+        return self.hess(t1, t2) if self.feasible(t1, t2) else None
+
+    def hess(self, t1, t2):
+        cf, Lc, y = self._solve_y(t1, t2)
+        f = (t1 if self.p1 else 0.0) + (t2 if self.p2 else 0.0) + float(cf[1:] @ (self.cc @ y))
+        pq = np.empty((self.k, 2), order="F")
+        pq[:, 0] = self.Wt @ y
+        pq[:, 0] *= cf[1]
+        pq[:, 1] = self.Xt @ y
+        pq[:, 1] *= cf[2]
+        ya = float(y @ pq[:, 0])
+        yb = float(y @ pq[:, 1])
+        s, _ = _dpotrs(Lc, pq, lower=1)
+        G = pq.T @ s
+        h11 = t1 + ya + 2.0 * G[0, 0]
+        h22 = t2 + yb + 2.0 * G[1, 1]
+        h12 = (G[0, 1] + G[1, 0])
+        return f, t1 - ya, t2 - yb, h11, h12, h22
+
+    def control(self, xhat_a: Array, t1, t2) -> tuple[Array, Array, float]:
+        """(u, z, const) at tau; ``xhat_a`` = L'A xhat. u = -Bt^-1 U'(ah + S N y) and
+        z = -Bt^{-1/2} U' S N y (y = (I - S~)^-1 c), const = |ah|^2 - b'Bt^-1 b, b = U'ah."""
+        wd = self.wd
+        b = wd.U.T @ xhat_a
+        const = float(xhat_a @ xhat_a - b @ (wd.UtBt @ xhat_a))
+        if not (self.p1 or self.p2):
+            return -(wd.UtBt @ xhat_a), np.zeros(wd.U.shape[1]), const
+        cf, _, y = self._solve_y(t1, t2)
+        Ny = wd.N @ y
+        SNy = (self.Wh @ Ny) * cf[1] + (self.Xh @ Ny) * cf[2]
+        u = -(wd.UtBt @ (xhat_a + SNy))
+        z = -(wd.Bt_isqrt @ (wd.U.T @ SNy))
+        return u, z, const
 
 
 def _cho_solve(L: Array, b: Array) -> Array:
@@ -643,8 +821,26 @@ def solve_step_fast(
             hint = (warm.active, w1, w2)
     if step.A.shape == (2, 2) and step.B.shape == (2, 1):
         return _solve_22(step, tol, max_iter, hint)
-    data = theorem1_data(step.xhat, step.P, step.W, step.A, step.B, step.Q, step.R)
-    return solve_theorem1_fast(data, tol=tol, max_iter=max_iter, _warm=hint)
+    return _solve_whitened(step, tol, max_iter, hint)
+
+
+def _solve_whitened(step: ControlStep, tol: float, max_iter: int, warm=None) -> FastSolution:
+    """Any (n, m) in the whitened form, (A, B, Q, R, W)-only work cached per run."""
+    wd = _whitened(step.A, step.B, step.Q, step.R, step.W)
+    ker = _KernelW(wd, step.P, step.xhat)
+    t1, t2, lam, gap, its, status, active, feas = _core(ker, tol, max_iter, warm)
+    ah = wd.Lt @ step.xhat
+    if status == "optimal":
+        u, z, const = ker.control(ah, t1, t2)
+    else:
+        _, _, const = ker.control(ah, 1.0, 1.0) if not (ker.p1 or ker.p2) else (None, None, 0.0)
+        m = step.B.shape[1]
+        b = wd.U.T @ ah
+        const = float(ah @ ah - b @ (wd.UtBt @ ah))
+        z = np.full(m, np.nan)
+        u = -(wd.UtBt @ ah) + wd.Bt_isqrt @ z
+    return FastSolution(lam=lam, tau=np.array([t1, t2]), z=z, u=u, bound=lam + const,
+                        status=status, iterations=its, gap=gap, active=active, feas=feas)
 
 
 class FastRobustController(Controller):
