@@ -479,6 +479,114 @@ class _KernelW:
         return u, z, const
 
 
+class _Compiled(NamedTuple):
+    """The (A, B, Q, R, W)-only arrays of the compiled kernel (cached per run)."""
+
+    Lt: Array
+    E: Array
+    Wh: Array
+    Wt: Array
+    U: Array
+    N: Array
+    Bi: Array
+    UtBt: Array
+    p1: bool
+    tr1: float
+
+
+#: Per (A, B, Q, R, W) bytes: the _Compiled data (bounded; cleared past 64 keys).
+_COMPILED_CACHE: dict[bytes, _Compiled | None] = {}
+
+
+def _compiled(A: Array, B: Array, Q: Array, R: Array, W: Array) -> _Compiled | None:
+    """The whitening for the compiled kernel, or None when Bt or Qr is not definite."""
+    key = b"".join((A.tobytes(), B.tobytes(), Q.tobytes(), R.tobytes(), W.tobytes(),
+                    bytes(A.shape + B.shape)))
+    try:
+        return _COMPILED_CACHE[key]
+    except KeyError:
+        pass
+    from robq_sim.control import _fast_kernels as nb
+
+    f64 = np.ascontiguousarray
+    A, B, Q, R, W = (f64(x, dtype=np.float64) for x in (A, B, Q, R, W))
+    ok, L = nb.cholesky(Q)
+    if not ok:  # a singular Q: an exact square factor, null columns dropped
+        from robq_sim.linalg import sqrt_factor
+
+        Lf = sqrt_factor(Q)
+        L = f64(Lf[:, np.linalg.norm(Lf, axis=0) > 0.0])
+    ok, Lt, E, Wh, Wt, U, N, _Bt, Bi, UtBt = nb.whiten(L, A, B, R, W)
+    hit = _Compiled(Lt, E, Wh, Wt, U, N, Bi, UtBt, bool(np.any(Wh != 0.0)),
+                    float(np.trace(Wh))) if ok else None
+    if len(_COMPILED_CACHE) > 64:
+        _COMPILED_CACHE.clear()
+    _COMPILED_CACHE[key] = hit
+    return hit
+
+
+class _KernelNB:
+    """The whitened k x k kernel of ``_KernelW`` with each evaluation one compiled call."""
+
+    __slots__ = ("Wh", "Wt", "Xh", "Xt", "ah", "c", "cd", "ev", "nb", "p1", "p2", "tr1",
+                 "tr2", "wc", "xc")
+
+    def __init__(self, cd: _Compiled, P: Array, xhat: Array):
+        from robq_sim.control import _fast_kernels as nb
+
+        self.nb, self.cd, self.ev = nb, cd, nb.evaluate
+        self.Xh, self.Xt, self.c, self.wc, self.xc, self.ah = nb.per_step(
+            cd.Lt, cd.E, cd.Wt, np.ascontiguousarray(P, dtype=np.float64),
+            np.ascontiguousarray(xhat, dtype=np.float64))
+        self.Wh, self.Wt = cd.Wh, cd.Wt
+        self.p1 = cd.p1
+        self.p2 = bool(np.any(self.Xh != 0.0))
+        self.tr1 = cd.tr1
+        self.tr2 = float(np.trace(self.Xh))
+
+    def _inv(self, t1, t2):
+        return (1.0 / t1 if self.p1 else 0.0), (1.0 / t2 if self.p2 else 0.0)
+
+    def lmax(self, t1, t2):
+        i1, i2 = self._inv(t1, t2)
+        lam, alpha = self.nb.lmax(self.Wh, self.Xh, i1, i2)
+        return lam, (alpha if self.p1 else 0.0)
+
+    def grad(self, t1, t2):
+        i1, i2 = self._inv(t1, t2)
+        r = self.ev(self.Wh, self.Wt, self.Xh, self.Xt, self.c, self.wc, self.xc, i1, i2,
+                    FEAS_TOL, False, False)
+        if r[0]:
+            raise _Fail("domain")
+        return r[1], r[2], r[3]
+
+    def hess(self, t1, t2):
+        i1, i2 = self._inv(t1, t2)
+        r = self.ev(self.Wh, self.Wt, self.Xh, self.Xt, self.c, self.wc, self.xc, i1, i2,
+                    FEAS_TOL, False, True)
+        if r[0]:
+            raise _Fail("domain")
+        return r[1:]
+
+    def hess_feasible(self, t1, t2):
+        """``hess(t1, t2)`` if lambda_max(S) <= 1 + FEAS_TOL (by Cholesky), else None."""
+        i1, i2 = self._inv(t1, t2)
+        r = self.ev(self.Wh, self.Wt, self.Xh, self.Xt, self.c, self.wc, self.xc, i1, i2,
+                    FEAS_TOL, True, True)
+        if r[0] == 1:
+            return None
+        if r[0]:
+            raise _Fail("domain")
+        return r[1:]
+
+    def control(self, t1, t2) -> tuple[bool, Array, Array, float]:
+        """(ok, u, z, const) at tau (see ``_fast_kernels.solve_control``)."""
+        cd = self.cd
+        i1, i2 = self._inv(t1, t2)
+        return self.nb.solve_control(self.Wh, self.Wt, self.Xh, self.Xt, self.c, cd.N, cd.U,
+                                     cd.UtBt, cd.Bi, self.ah, i1, i2)
+
+
 def _cho_solve(L: Array, b: Array) -> Array:
     from scipy.linalg import solve_triangular
 
@@ -510,16 +618,17 @@ def _certify(ker, t1, t2, nu, f, g1, g2, lam, alpha):
     return f - (L + base + low)
 
 
-def _newton_2d(ker, t1, t2, cnt, stop_at_boundary=False):
+def _newton_2d(ker, t1, t2, cnt, stop_at_boundary=0):
     """Damped Newton in theta = log tau from a feasible point, staying feasible.
 
-    Returns (t1, t2, f, g1, g2, None) at convergence, or, with ``stop_at_boundary``, the
-    infeasible full-step target as (t1, t2, f, g1, g2, r) with r = log(tau1/tau2) there.
+    Returns (t1, t2, f, g1, g2, None) at convergence, or, once ``stop_at_boundary`` (> 0)
+    full steps in a row have left the feasible set, the infeasible full-step target as
+    (t1, t2, f, g1, g2, r) with r = log(tau1/tau2) there.
     """
     th1, th2 = math.log(t1), math.log(t2)
     f, g1, g2, h11, h12, h22 = ker.hess(t1, t2)
     e1, e2 = t1, t2
-    blocked = False
+    blocked = 0
     while True:
         cnt.n += 1  # cnt.tick(), inlined in the hot loop
         if cnt.n > cnt.cap:
@@ -543,14 +652,14 @@ def _newton_2d(ker, t1, t2, cnt, stop_at_boundary=False):
                 if fn <= f - 1e-4 * a * dec or (dec <= 1e-14 * af and fn <= f + 1e-14 * af):
                     break
             elif a == 1.0:
-                if stop_at_boundary and blocked:
+                blocked += 1
+                if blocked == stop_at_boundary:
                     return e1, e2, f, g1, g2, n1 - n2
-                blocked = True
             a *= 0.5
         else:
             raise _Fail("line_search")
         if a == 1.0:
-            blocked = False
+            blocked = 0
         th1, th2, e1, e2 = n1, n2, x1, x2
         f, g1, g2, h11, h12, h22 = H
         if dec <= 1e-12 * abs(f) and a == 1.0:
@@ -580,9 +689,40 @@ def _solve_2d(ker, cnt, warm):
             # twice the trace-majorised "natural" point (lambda_max(S) <= 1/2 there)
             s1, s2 = math.sqrt(ker.tr1), math.sqrt(ker.tr2)
             t1, t2 = 2.0 * s1 * (s1 + s2), 2.0 * s2 * (s1 + s2)
-        t1, t2, f, g1, g2, r0 = _newton_2d(ker, t1, t2, cnt, stop_at_boundary=True)
+        t1, t2, f, g1, g2, r0 = _newton_2d(ker, t1, t2, cnt, stop_at_boundary=2)
         if r0 is None:
             return t1, t2, 0.0, f, g1, g2, False
+    # The boundary curve need not carry a single stationary point of f: one with a
+    # negative multiplier sends the search inside, and a Newton run that the boundary
+    # blocks again restarts the boundary search at its target (a few rounds at most).
+    for _ in range(_BOUNDARY_ROUNDS):
+        best = _boundary_search(ker, cnt, r0, step0)
+        t1, t2, alpha, f, g1, g2, _ = best
+        nu = (alpha * g1 + (1.0 - alpha) * g2) / (alpha * alpha + (1.0 - alpha) ** 2)
+        if nu >= 0.0:
+            return t1, t2, nu, f, g1, g2, True
+        # the optimum is not here: Newton from a point moved inside C
+        s = math.exp(0.25)
+        t1, t2, f, g1, g2, r0 = _newton_2d(ker, t1 * s, t2 * s, cnt,
+                                           stop_at_boundary=_BLOCKED_RESTART)
+        if r0 is None:
+            return t1, t2, 0.0, f, g1, g2, False
+        step0 = 0.25
+    raise _Fail("boundary_rounds", cnt.n)
+
+
+#: Boundary searches allowed in one solve (see ``_solve_2d``).
+_BOUNDARY_ROUNDS = 4
+#: Full Newton steps in a row blocked by the boundary after which an interior run goes
+#: back to the boundary search (a full step far from the optimum may leave C once or
+#: twice; creeping along C for this many steps means the optimum is on it).
+_BLOCKED_RESTART = 6
+
+
+def _boundary_search(ker, cnt, r0, step0):
+    """A zero of dphi/dr on the boundary curve near r0 (bracketed from r0 with first step
+    ``step0``, then safeguarded false position); the boundary point with the smallest
+    |dphi/dr| found, as returned by ``_boundary_point``."""
     cnt.tick()
     P0 = _boundary_point(ker, r0)
     best = P0
@@ -637,14 +777,7 @@ def _solve_2d(ker, cnt, warm):
             side = 1
         else:
             break
-    t1, t2, alpha, f, g1, g2, _ = best
-    nu = (alpha * g1 + (1.0 - alpha) * g2) / (alpha * alpha + (1.0 - alpha) ** 2)
-    if nu >= 0.0:
-        return t1, t2, nu, f, g1, g2, True
-    # the optimum is interior: Newton from a point moved inside C
-    s = math.exp(0.25)
-    t1, t2, f, g1, g2, _ = _newton_2d(ker, t1 * s, t2 * s, cnt)
-    return t1, t2, 0.0, f, g1, g2, False
+    return best
 
 
 def _solve_1d(ker, cnt):
@@ -825,7 +958,30 @@ def solve_step_fast(
 
 
 def _solve_whitened(step: ControlStep, tol: float, max_iter: int, warm=None) -> FastSolution:
-    """Any (n, m) in the whitened form, (A, B, Q, R, W)-only work cached per run."""
+    """Any (n, m) in the whitened form: compiled kernel, (A, B, Q, R, W)-only work cached
+    per run; the plain-LAPACK kernel where the compiled whitening finds Bt or Qr not
+    numerically definite (it then reports the input error)."""
+    cd = _compiled(step.A, step.B, step.Q, step.R, step.W)
+    if cd is None:
+        return _solve_lapack(step, tol, max_iter, warm)
+    ker = _KernelNB(cd, step.P, step.xhat)
+    t1, t2, lam, gap, its, status, active, feas = _core(ker, tol, max_iter, warm)
+    m = step.B.shape[1]
+    if status == "optimal":
+        ok, u, z, const = ker.control(t1, t2)
+        if not ok:
+            status = "domain"
+    if status != "optimal":
+        b = cd.U.T @ ker.ah
+        const = float(ker.ah @ ker.ah - b @ (cd.UtBt @ ker.ah))
+        z = np.full(m, np.nan)
+        u = -(cd.UtBt @ ker.ah) + cd.Bi @ z
+    return FastSolution(lam=lam, tau=np.array([t1, t2]), z=z, u=u, bound=lam + const,
+                        status=status, iterations=its, gap=gap, active=active, feas=feas)
+
+
+def _solve_lapack(step: ControlStep, tol: float, max_iter: int, warm=None) -> FastSolution:
+    """Any (n, m) in the whitened form with the plain-LAPACK reference kernel."""
     wd = _whitened(step.A, step.B, step.Q, step.R, step.W)
     ker = _KernelW(wd, step.P, step.xhat)
     t1, t2, lam, gap, its, status, active, feas = _core(ker, tol, max_iter, warm)
@@ -833,11 +989,9 @@ def _solve_whitened(step: ControlStep, tol: float, max_iter: int, warm=None) -> 
     if status == "optimal":
         u, z, const = ker.control(ah, t1, t2)
     else:
-        _, _, const = ker.control(ah, 1.0, 1.0) if not (ker.p1 or ker.p2) else (None, None, 0.0)
-        m = step.B.shape[1]
         b = wd.U.T @ ah
         const = float(ah @ ah - b @ (wd.UtBt @ ah))
-        z = np.full(m, np.nan)
+        z = np.full(step.B.shape[1], np.nan)
         u = -(wd.UtBt @ ah) + wd.Bt_isqrt @ z
     return FastSolution(lam=lam, tau=np.array([t1, t2]), z=z, u=u, bound=lam + const,
                         status=status, iterations=its, gap=gap, active=active, feas=feas)
