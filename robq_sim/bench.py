@@ -126,7 +126,7 @@ def _latency(fn: Callable[[Any], Any], items: list[Any], repeat: int = 1) -> dic
 
 
 def _agreement(count: int, seed: int) -> dict[str, Any]:
-    """Fast vs oracle (Clarabel at tol 1e-11) on random instances; the oracle is solved on
+    """Fast vs oracle (Clarabel at tol 1e-10) on random instances; the oracle is solved on
     the (Q, R)-normalised instance (lambda ~ 1, see tests/test_fast.py for why)."""
     rng = np.random.default_rng(seed)
     worst_lam = worst_u = worst_gap = worst_u_scs = 0.0
@@ -315,9 +315,45 @@ def bench_arm_run(steps: int = 1000) -> dict[str, Any]:
             "realtime_factor": sim_s / wall, "containment_rate": r.summary["containment_rate"]}
 
 
+# --------------------------------------------------------------------------- recorded
+#: Figures measured BEFORE the whitened compiled kernel of the fast backend. They are
+#: recorded numbers, not computations: this module's own harness (``bench_sweep``,
+#: ``bench_filter_outputs``, ``bench_paper_run``, ``bench_arm_run``, full sizes) run twice
+#: on the code of commit 425c4a2 on 2026-12-14, on the shared 2-core machine (load 1-17
+#: from other jobs; that is why each figure is the pair (run 1, run 2)). Times in us,
+#: ratios CVXPY/fast, the arm's real-time factor by the loop's wall time.
+BASELINE_COMMIT = "425c4a2"
+BASELINE_DATE = "2026-12-14"
+BASELINE_SWEEP: dict[str, dict[str, tuple[float, float]]] = {
+    "2,1": {"fast_us": (63.7, 77.7), "cvxpy_us": (2026.5, 2505.1), "ratio": (31.8, 32.2)},
+    "3,1": {"fast_us": (1164.8, 1403.8), "cvxpy_us": (2341.1, 2872.6), "ratio": (2.0, 2.0)},
+    "4,2": {"fast_us": (1114.8, 1793.8), "cvxpy_us": (3361.6, 5730.1), "ratio": (3.0, 3.2)},
+    "6,3": {"fast_us": (2122.6, 2027.1), "cvxpy_us": (10931.7, 11860.8), "ratio": (5.2, 5.9)},
+    "8,4": {"fast_us": (2232.7, 1942.7), "cvxpy_us": (27275.4, 21184.0), "ratio": (12.2, 10.9)},
+    "12,6": {"fast_us": (2335.7, 2608.3), "cvxpy_us": (114052.4, 115771.7),
+             "ratio": (48.8, 44.4)},
+}
+BASELINE_FILTER_US: dict[str, tuple[float, float]] = {
+    "p=1": (147.9, 147.0),
+    "p=2": (562.5, 531.0),
+    "p=3": (572.6, 562.0),
+}
+#: Whole 30-step paper-example2 run, loop wall time, median over 20 seeds (ms); measured
+#: under load 11-17 (the first run of the harness recorded only compute time, 7.28 ms).
+BASELINE_PAPER_RUN_MS: tuple[float, float] = (24.1, 36.5)
+#: 10 s arm run (1000 control steps), real-time factor by the loop's wall time (1.54 s and
+#: 4.22 s of wall time; the second under load ~11).
+BASELINE_ARM_RTF: tuple[float, float] = (6.5, 2.4)
+
+
+def _pair(v: tuple[float, float], fmt: str) -> str:
+    return "/".join(format(x, fmt) for x in v if not math.isnan(x))
+
+
 # --------------------------------------------------------------------------- driver
 def run_benchmarks(*, quick: bool = False, agreement_count: int = 1000, seed: int = 0) -> dict:
-    """Measure latencies (us per call) and the agreement sweep; see module docstring."""
+    """Measure latencies (us per call), the n-sweep, the filter at p = 1..3, the agreement
+    sweep and the two whole runs; ``quick`` does fewer of each (a smoke run for CI)."""
     n_steps = 100 if quick else 500
     steps, fsteps = example2_steps(n_steps, seed)
     lat: dict[str, dict[str, float]] = {}
@@ -326,13 +362,13 @@ def run_benchmarks(*, quick: bool = False, agreement_count: int = 1000, seed: in
         d = theorem1_data(st.xhat, st.P, st.W, st.A, st.B, st.Q, st.R)
         solve_theorem1_cvxpy(d, rebuild=True)
 
-    lat["cvxpy_rebuild_clarabel"] = _latency(rebuild, steps[: 5 if quick else 30])
+    lat["cvxpy_rebuild_clarabel"] = _latency(rebuild, steps[: 3 if quick else 30])
     clar = RobustSDPController("clarabel")
-    lat["cvxpy_param_clarabel"] = _latency(clar.control, steps[: 50 if quick else 300])
+    lat["cvxpy_param_clarabel"] = _latency(clar.control, steps[: 30 if quick else 300])
     scs = RobustSDPController("scs")
-    lat["cvxpy_param_scs"] = _latency(scs.control, steps[: 20 if quick else 100])
+    lat["cvxpy_param_scs"] = _latency(scs.control, steps[: 10 if quick else 100])
     fast = FastRobustController()
-    lat["fast"] = _latency(fast.control, steps, repeat=5 if quick else 40)
+    lat["fast"] = _latency(fast.control, steps, repeat=3 if quick else 40)
 
     from robq_sim.estimation import SetMembershipFilter
 
@@ -343,18 +379,22 @@ def run_benchmarks(*, quick: bool = False, agreement_count: int = 1000, seed: in
         filt.step(args["u"], args["y"], A=args["A"], B=args["B"], C=args["C"], W=args["W"],
                   V=args["V"], check=False)  # as the runner calls it: inputs validated once
 
-    lat["filter_step"] = _latency(fstep, fsteps[:100], repeat=3 if quick else 10)
+    lat["filter_step"] = _latency(fstep, fsteps[:100], repeat=2 if quick else 10)
 
-    agreement = _agreement(min(agreement_count, 100) if quick else agreement_count, seed + 1)
+    agreement = _agreement(min(agreement_count, 20) if quick else agreement_count, seed + 1)
     speedup = lat["cvxpy_param_clarabel"]["median_us"] / lat["fast"]["median_us"]
     return {
         "meta": {"quick": quick, "seed": seed, "python": platform.python_version(),
                  "machine": platform.machine(), "example2_steps": len(steps),
-                 "fast_fallbacks": fast.fallbacks},
+                 "fast_fallbacks": fast.fallbacks, "baseline_commit": BASELINE_COMMIT,
+                 "baseline_date": BASELINE_DATE},
         "latency": lat,
+        "sweep": bench_sweep(20 if quick else 200, seed),
+        "filter_outputs": bench_filter_outputs(steps=30 if quick else 100,
+                                               repeat=2 if quick else 10, seed=seed),
         "agreement": agreement,
         "speedup_fast_vs_param_clarabel": speedup,
-        "paper_run": bench_paper_run(5 if quick else 20),
+        "paper_run": bench_paper_run(3 if quick else 20),
         "arm_run": bench_arm_run(200 if quick else 1000),
     }
 
@@ -363,8 +403,8 @@ _LABELS = {
     "cvxpy_rebuild_clarabel": "CVXPY rebuilt each step (Clarabel)",
     "cvxpy_param_clarabel": "CVXPY parametrised, Clarabel",
     "cvxpy_param_scs": "CVXPY parametrised, SCS",
-    "fast": "fast (FastRobustController.control)",
-    "filter_step": "set-membership filter step (n=2, m=1)",
+    "fast": "fast (FastRobustController.control), warm",
+    "filter_step": "set-membership filter step (Example 2: n=2, p=1)",
 }
 
 
@@ -377,15 +417,45 @@ def _fmt_time(us: float) -> str:
 
 
 def format_table(results: dict) -> str:
-    """A plain-text table of the results of ``run_benchmarks``."""
-    lines = [f"{'per-step latency':<42} {'median':>11} {'p99':>11} {'calls':>7}", "-" * 74]
+    """A plain-text table of the results of ``run_benchmarks``; "before" columns are the
+    recorded ``BASELINE_*`` figures (run 1/run 2), not measured in this run."""
+    lines = [f"per-step latency on Example-2 steps ({results['meta']['example2_steps']} steps "
+             f"of closed-loop runs)", f"{'':<46} {'median':>11} {'p99':>11} {'calls':>7}",
+             "-" * 78]
     for key, row in results["latency"].items():
-        lines.append(f"{_LABELS.get(key, key):<42} {_fmt_time(row['median_us']):>11} "
+        lines.append(f"{_LABELS.get(key, key):<46} {_fmt_time(row['median_us']):>11} "
                      f"{_fmt_time(row['p99_us']):>11} {row['count']:>7d}")
-    lines.append("-" * 74)
+    lines.append("-" * 78)
     lines.append(f"speed-up fast vs parametrised Clarabel (median): "
                  f"{results['speedup_fast_vs_param_clarabel']:.0f}x")
+    sw = results.get("sweep")
+    if sw:
+        cnt = next(iter(sw.values()))["count"]
+        lines += ["", f"n-sweep: FastRobustController.control (cold: reset before each call) vs "
+                  f"CVXPY parametrised + Clarabel,", f"  {cnt} random well-posed instances per "
+                  f"size, interleaved call by call; medians. before = recorded on "
+                  f"{BASELINE_COMMIT} ({BASELINE_DATE}), run 1/run 2",
+                  f"{'n, m':<6} {'fast':>10} {'CVXPY':>10} {'ratio':>7}   {'before: fast':>15} "
+                  f"{'CVXPY':>15} {'ratio':>10}", "-" * 78]
+        for key, row in sw.items():
+            b = BASELINE_SWEEP.get(key)
+            before = (f"{_pair(b['fast_us'], '.0f'):>15} {_pair(b['cvxpy_us'], '.0f'):>15} "
+                      f"{_pair(b['ratio'], '.1f'):>10}") if b else ""
+            flag = f"  ({row['fast_fallbacks']} fallbacks)" if row["fast_fallbacks"] else ""
+            flag += f"  ({row['cvxpy_failed']} CVXPY inaccurate)" if row["cvxpy_failed"] else ""
+            lines.append(f"{row['n']:>2}, {row['m']:<2} {row['fast_median_us']:>8.1f}us "
+                         f"{row['cvxpy_median_us']:>8.0f}us {row['ratio']:>6.1f}x   {before}{flag}")
+    fo = results.get("filter_outputs")
+    if fo:
+        lines += ["", "SetMembershipFilter.step, n = 6, p outputs (minimum volume, check=False), "
+                  "median us; before = recorded", "-" * 78]
+        for key, row in fo.items():
+            b = BASELINE_FILTER_US.get(key)
+            lines.append(f"p = {row['p']}: {row['median_us']:8.1f} us  (p99 {row['p99_us']:.1f}, "
+                         f"{row['ratio_to_first']:.2f}x p = 1)   before: "
+                         f"{_pair(b, '.1f') if b else '-'} us")
     ag = results["agreement"]
+    lines.append("")
     lines.append(f"agreement over {ag['count']} random instances: worst |dlambda|/lambda = "
                  f"{ag['worst_lam_rel']:.2e} (Clarabel); worst |du|/scale(u) = "
                  f"{ag['worst_u_rel']:.2e} vs Clarabel, {ag['worst_u_rel_scs']:.2e} vs SCS "
@@ -396,14 +466,17 @@ def format_table(results: dict) -> str:
                  f"{results['meta']['fast_fallbacks']}")
     pr = results.get("paper_run")
     if pr:
-        lines.append(f"whole 30-step paper-example2 run (compute, I/O excluded): median "
-                     f"{pr['median_compute_ms']:.2f} ms, max {pr['max_compute_ms']:.2f} ms "
-                     f"over {pr['runs']} runs")
+        lines.append(f"whole 30-step paper-example2 run, loop wall time (controller, plant, "
+                     f"filter, table rows; files excluded): median {pr['median_wall_ms']:.2f} ms, "
+                     f"max {pr['max_wall_ms']:.2f} ms over {pr['runs']} seeds; before: "
+                     f"{_pair(BASELINE_PAPER_RUN_MS, '.2f')} ms")
     ar = results.get("arm_run")
     if ar:
-        lines.append(f"arm run, {ar['steps']} control steps = {ar['sim_s']:.1f} s simulated: "
-                     f"{ar['compute_s']:.2f} s compute, {ar['realtime_factor']:.1f}x faster than "
-                     f"real time (containment {100 * ar['containment_rate']:.0f}%)")
+        lines.append(f"arm run (inverse dynamics), {ar['steps']} control steps = {ar['sim_s']:.1f} s "
+                     f"simulated: {ar['wall_s']:.2f} s loop wall time (table rows included), "
+                     f"{ar['realtime_factor']:.1f}x real time (containment "
+                     f"{100 * ar['containment_rate']:.0f}%); before (1000 steps): "
+                     f"{_pair(BASELINE_ARM_RTF, '.1f')}x")
     cp = results.get("campaign")
     if cp:
         lines.append(f"campaign of {cp['n_runs']} paper-example2 runs on {cp['workers']} Dask workers: "

@@ -1,7 +1,7 @@
 """The fast Theorem-1 backend against the CVXPY oracle, its certificate, and its fallback.
 
 Accuracy contract (why these tolerances):
-* The oracle runs Clarabel at tol 1e-11 (gap_abs, gap_rel, feas). Its *absolute* gap
+* The oracle runs Clarabel at tol 1e-10 (gap_abs, gap_rel, feas). Its *absolute* gap
   tolerance means that for lambda far from 1 its relative accuracy degrades, so the
   oracle is always solved on the scale-normalised instance (Q, R) -> alpha (Q, R) with
   alpha = 1 / lambda_fast. That scaling is exact: lambda -> alpha lambda, tau -> alpha tau,
@@ -10,7 +10,7 @@ Accuracy contract (why these tolerances):
 * u: the oracle's z is only as accurate as sqrt(its gap) (lambda is flat to first order
   in z). The bound Lambda(z) = min_tau (S-procedure bound with z fixed) is 2-strongly
   convex in z, so |z_o - z*|^2 <= Lambda(z_o) - lambda* <= (lambda_o - lambda_f) + gap_f +
-  slack, slack = 1e-9 covering Clarabel's 1e-11 LMI feasibility residual (normalised
+  slack, slack = 1e-9 covering Clarabel's 1e-10 LMI feasibility residual (normalised
   units). u is compared to 1e-6 relative OR within that proven bound mapped through
   Bt^{-1/2}, whichever is larger; the larger allowance is what Clarabel can certify, not a
   loosening of the fast solver (its own gap is checked separately to 1e-9).
@@ -57,7 +57,7 @@ def random_step(rng: np.random.Generator, n: int, m: int, *, kind: str = "generi
     A has spectral radius in [0.7, 1.3]; Q, R, W, P are SPD with condition numbers up to
     1e3 (Q, R), 1e6 (W) and 1e12 (P) and scales 1e-6..1e6. ``kind``: "generic",
     "W0" (W = 0), "x0" (xhat = 0), "singular" (rank-deficient W and P), "illP" (cond P =
-    1e12), "P0" (P = 0).
+    1e12), "P0" (P = 0), "iso" (W, P, Q, A multiples of I).
     """
     A = rng.standard_normal((n, n))
     A *= rng.uniform(0.7, 1.3) / max(abs(np.linalg.eigvals(A)))
@@ -80,6 +80,9 @@ def random_step(rng: np.random.Generator, n: int, m: int, *, kind: str = "generi
         P = _spd(rng, n, 1e12, sp)
     elif kind == "P0":
         P = np.zeros((n, n))
+    elif kind == "iso":  # multiple eigenvalues everywhere: S(tau) = I on the boundary
+        W, P, Q = sw * np.eye(n), sp * np.eye(n), Q[0, 0] * np.eye(n)
+        A = 0.9 * np.eye(n)
     return ControlStep(k=0, xhat=xhat, P=P, W=W, A=A, B=B, Q=Q, R=R)
 
 
@@ -307,3 +310,227 @@ def test_kernel_derivatives_match_finite_differences() -> None:
         assert (fp[0] - fm[0]) / (2 * eps) == pytest.approx(gj, rel=1e-6, abs=1e-9 * abs(f))
         assert (fp[1] - fm[1]) / (2 * eps) == pytest.approx(hj[0], rel=1e-5, abs=1e-8 * abs(f))
         assert (fp[2] - fm[2]) / (2 * eps) == pytest.approx(hj[1], rel=1e-5, abs=1e-8 * abs(f))
+
+
+# --------------------------------------------------------------------------- every sweep size
+# The sizes ``robq-sim bench`` times (bench.SWEEP_SHAPES), each on seeded random instances of
+# every hard kind: scales 1e-6..1e6 (random_step), cond(P) = 1e12, rank-deficient W and P,
+# W = 0, P = 0, xhat = 0, and isotropic W, P, Q, A (eigenvalues of S all equal).
+SWEEP_KINDS = ["generic", "generic", "illP", "singular", "W0", "P0", "x0", "iso"]
+#: SCS at eps 1e-10 (abs and rel, SCS_OPTIONS) on the instance normalised to lambda ~ 1;
+#: 1e-9 is the target the fast solver is held to (its own certified gap is <= 1e-9).
+LAM_RTOL_SCS = 1e-9
+#: The bound at the returned u (lambda minimised over tau with z fixed) may exceed the optimum
+#: only by round-off: the fast z comes from a tau certified to 1e-9 and the bound is
+#: quadratic in z - z*, so the excess is far below 1e-9; the fixed-z SDP itself (Clarabel,
+#: normalised, gap 1e-10) is good to ~1e-9 relative, hence 1e-8.
+U_BOUND_RTOL = 1e-8
+
+
+class _FixedZBound:
+    """min lambda over tau >= 0 with z fixed (Schur complement of the I block of (17)):
+    [[lambda - tau1 - tau2 - z'z, -(h + F'z)'], [-(h + F'z), tau1 M1 + tau2 M2 - Gt]] >= 0."""
+
+    def __init__(self, n: int) -> None:
+        import cvxpy as cp
+
+        d = 2 * n
+        self.cp = cp
+        self.zz = cp.Parameter(nonneg=True)
+        self.hz = cp.Parameter((d, 1))
+        self.G = cp.Parameter((d, d), symmetric=True)
+        self.lam = cp.Variable()
+        self.tau = cp.Variable(2, nonneg=True)
+        M1 = np.zeros((d, d))
+        M1[:n, :n] = np.eye(n)
+        M2 = np.zeros((d, d))
+        M2[n:, n:] = np.eye(n)
+        corner = cp.reshape(self.lam - self.tau[0] - self.tau[1] - self.zz, (1, 1), order="F")
+        lmi = cp.bmat([[corner, -self.hz.T],
+                       [-self.hz, self.tau[0] * M1 + self.tau[1] * M2 - self.G]])
+        self.problem = cp.Problem(cp.Minimize(self.lam), [lmi >> 0])
+        self.retries = 0
+
+    def __call__(self, data, z) -> float:
+        from robq_sim.control.sdp_cvxpy import SOLVER_OPTIONS
+
+        self.zz.value = float(z @ z)
+        self.hz.value = (data.h + data.F.T @ z).reshape(-1, 1)
+        self.G.value = 0.5 * (data.Gt + data.Gt.T)
+        import warnings
+
+        # Clarabel at the oracle's 1e-10; where it stops at "inaccurate" (seen at n = 12 with
+        # cond(P) = 1e12), SCS at eps 1e-10, then 1e-9. Each fallback is counted.
+        for solver, opts in (("CLARABEL", SOLVER_OPTIONS["CLARABEL"]), ("SCS", SCS_OPTIONS),
+                             ("SCS", SCS_RETRY)):
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", UserWarning)
+                self.problem.solve(solver=solver, **opts)
+            if self.problem.status == self.cp.OPTIMAL:
+                return float(self.lam.value)
+            self.retries += 1
+        raise AssertionError(f"fixed-z bound: no solver reached optimal ({self.problem.status})")
+
+
+_SCS: dict[tuple[int, int], object] = {}
+#: SCS tighter than the library's oracle setting (eps 1e-9): at 1e-9 its lambda was seen
+#: 1.1e-9 relative below the certified optimum on an n = 12 instance (first-order method,
+#: slightly infeasible); at 1e-10 it is good to a few 1e-11.
+SCS_OPTIONS = {"eps_abs": 1e-10, "eps_rel": 1e-10, "max_iters": 500000}
+
+
+def _scs_lambda(data, options=SCS_OPTIONS) -> float | None:
+    """lambda of the SDP (17) by SCS at ``options`` (the same compiled problem as the
+    oracle), or None when SCS does not report "optimal"."""
+    import cvxpy as cp
+
+    from robq_sim.control.sdp_cvxpy import CvxpyTheorem1
+
+    key = (data.n, data.m)
+    if key not in _SCS:
+        _SCS[key] = CvxpyTheorem1(data.n, data.m, "scs")
+    pr = _SCS[key]
+    assert isinstance(pr, CvxpyTheorem1)
+    pr.F.value = data.F
+    pr.h.value = data.h.reshape(-1, 1)
+    H = data.F.T @ data.F - data.Gt
+    pr.H.value = 0.5 * (H + H.T)
+    import warnings
+
+    with warnings.catch_warnings():  # SCS's "inaccurate" warning: the status is checked
+        warnings.simplefilter("ignore", UserWarning)
+        pr.problem.solve(solver="SCS", **options)
+    if pr.problem.status != cp.OPTIMAL:
+        return None
+    return float(pr.lam.value)
+
+
+#: Where SCS at eps 1e-10 stops short ("optimal_inaccurate", seen at n = 12), the instance is
+#: re-solved at the library's eps 1e-9 and judged at 2e-9: SCS's own error at 1e-9 was seen
+#: at 1.1e-9. Such instances are counted and printed, and at most a third may need it.
+SCS_RETRY = {"eps_abs": 1e-9, "eps_rel": 1e-9, "max_iters": 200000}
+LAM_RTOL_SCS_RETRY = 2e-9
+
+
+@pytest.mark.parametrize("shape", [(2, 1), (3, 1), (4, 2), (6, 3), (8, 4), (12, 6)])
+def test_agreement_every_sweep_size(shape) -> None:
+    """lambda against SCS at tight tolerance, u by its bound, on every size the bench times."""
+    from robq_sim.bench import SWEEP_SHAPES
+
+    assert shape in SWEEP_SHAPES
+    n, m = shape
+    rng = np.random.default_rng([71, n, m])
+    bound = _FixedZBound(n)
+    worst_lam = worst_sub = 0.0
+    retried = 0
+    for i, kind in enumerate(SWEEP_KINDS * 2):
+        step = random_step(rng, n, m, kind=kind)
+        sol = solve_step_fast(step)
+        label = f"n={n} m={m} case {i} {kind}"
+        assert sol.status == "optimal", (label, sol)
+        assert sol.gap <= 1e-9 * abs(sol.lam) + 1e-300, (label, sol.gap)
+        if sol.lam == 0.0:  # no noise reaches x(k+1) (P = 0 and W = 0): nothing to compare
+            continue
+        alpha = 1.0 / sol.lam
+        ds = _data(step, alpha)
+        tol = LAM_RTOL_SCS
+        lam_n = _scs_lambda(ds)
+        if lam_n is None:
+            retried += 1
+            tol = LAM_RTOL_SCS_RETRY
+            lam_n = _scs_lambda(ds, SCS_RETRY)
+            assert lam_n is not None, (label, "SCS failed at eps 1e-9 too")
+        lam_s = lam_n / alpha
+        rel = abs(sol.lam - lam_s) / lam_s
+        assert rel <= tol, (label, sol.lam, lam_s, rel)
+        # u by its bound: z (normalised units) from the returned u, u = -Bt^-1 b + Bt^-1/2 z
+        z = np.linalg.solve(ds.Bt_isqrt, sol.u + np.linalg.solve(ds.Bt, ds.b))
+        lam_u = bound(ds, z) / alpha
+        lam_o = min(lam_s, sol.lam)
+        sub = (lam_u - lam_o) / lam_o
+        assert sub <= U_BOUND_RTOL, (label, lam_u, lam_o, sub)
+        worst_lam, worst_sub = max(worst_lam, rel), max(worst_sub, sub)
+    assert retried <= len(SWEEP_KINDS) * 2 // 3, retried
+    assert bound.retries <= len(SWEEP_KINDS) * 2 // 3, bound.retries
+    print(f"n={n} m={m}: worst |lambda - lambda_SCS|/lambda = {worst_lam:.2e}, "
+          f"worst bound suboptimality of u = {worst_sub:.2e}, SCS retried at 1e-9: {retried}, "
+          f"bound solver fallbacks: {bound.retries}")
+
+
+def test_u_bound_check_catches_a_wrong_u() -> None:
+    """The bound at u is a real check: a u scaled by 1.01 or sign-flipped z is suboptimal."""
+    rng = np.random.default_rng(81)
+    step = random_step(rng, 4, 2)
+    sol = solve_step_fast(step)
+    alpha = 1.0 / sol.lam
+    ds = _data(step, alpha)
+    bound = _FixedZBound(4)
+    z = np.linalg.solve(ds.Bt_isqrt, sol.u + np.linalg.solve(ds.Bt, ds.b))
+    good = bound(ds, z)
+    u_bad = 1.01 * sol.u
+    z_bad = np.linalg.solve(ds.Bt_isqrt, u_bad + np.linalg.solve(ds.Bt, ds.b))
+    assert (bound(ds, z_bad) - good) / good > U_BOUND_RTOL
+    assert (bound(ds, -z) - good) / good > U_BOUND_RTOL or np.allclose(z, 0.0)
+
+
+@pytest.mark.parametrize("shape", [(2, 2), (3, 1), (6, 3), (12, 6)])
+def test_compiled_kernel_matches_lapack_and_2n_kernels(shape) -> None:
+    """Three implementations of the same solve agree: the compiled whitened kernel, the
+    plain-LAPACK whitened kernel and the 2n square-root kernel (tolerance: each certifies
+    its lambda to 1e-9; the three are the same algebra, so they agree far closer)."""
+    from robq_sim.control import fast
+
+    rng = np.random.default_rng([91, *shape])
+    for kind in SWEEP_KINDS:
+        step = random_step(rng, *shape, kind=kind)
+        a = fast._solve_whitened(step, fast.DEFAULT_TOL, fast.DEFAULT_MAX_ITER)
+        b = fast._solve_lapack(step, fast.DEFAULT_TOL, fast.DEFAULT_MAX_ITER)
+        c = solve_theorem1_fast(_data(step))
+        for other in (b, c):
+            assert a.status == other.status == "optimal", (kind, a.status, other.status)
+            assert abs(a.lam - other.lam) <= 1e-9 * abs(other.lam) + 1e-300, (kind, a.lam, other.lam)
+            assert abs(a.bound - other.bound) <= 1e-9 * abs(other.bound) + 1e-12 * abs(a.lam)
+            un = np.linalg.norm(other.u) + 1e-300
+            assert np.linalg.norm(a.u - other.u) <= 1e-6 * un, (kind, a.u, other.u)
+
+
+def test_controller_sequence_n6_warm_start() -> None:
+    """A closed-loop-like sequence at n = 6, m = 3 (P shrinking, xhat moving): the warm
+    started controller stays certified (no fallback) and matches a cold solve."""
+    rng = np.random.default_rng(101)
+    base = random_step(rng, 6, 3)
+    ctrl = FastRobustController()
+    for k in range(20):
+        f = 0.9 ** k
+        step = ControlStep(k, base.xhat * (1.0 + 0.1 * np.sin(k)), base.P * f, base.W, base.A,
+                           base.B, base.Q, base.R)
+        res = ctrl.control(step)
+        cold = solve_step_fast(step)
+        assert not res.fallback and res.backend == "fast"
+        assert res.lam == pytest.approx(cold.lam, rel=1e-9)
+    assert ctrl.fallbacks == 0
+
+
+def test_compiled_kernels_are_cached_on_disk(tmp_path) -> None:
+    """A fresh process loads the compiled kernels from numba's cache instead of compiling."""
+    import os
+    import subprocess
+    import sys
+
+    code = ("import numpy as np\n"
+            "from robq_sim.control import fast, _fast_kernels as nb\n"
+            "from robq_sim.control.base import ControlStep\n"
+            "rng = np.random.default_rng(0)\n"
+            "n, m = 3, 1\n"
+            "st = ControlStep(0, rng.standard_normal(n), np.eye(n), np.eye(n), 0.5 * np.eye(n),\n"
+            "                 rng.standard_normal((n, m)), np.eye(n), np.eye(m))\n"
+            "assert fast.solve_step_fast(st).status == 'optimal'\n"
+            "print(len(nb.evaluate.stats.cache_misses), len(nb.evaluate.stats.cache_hits))\n")
+    env = dict(os.environ, NUMBA_CACHE_DIR=str(tmp_path))
+    out = []
+    for _ in range(2):
+        r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env,
+                           timeout=600, check=False)
+        assert r.returncode == 0, r.stderr
+        out.append(r.stdout.split())
+    assert out[1][1] != "0" and out[1][0] == "0", out  # second process: hits, no misses

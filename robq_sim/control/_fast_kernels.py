@@ -73,13 +73,136 @@ def _quad(M, a, b):  # pragma: no cover - compiled
 
 
 @njit(cache=True)
-def evaluate(Wh, Wt, Xh, Xt, c, wc, xc, i1, i2, feas_tol, check, hess):  # pragma: no cover
-    """(code, f, g1, g2, h11, h12, h22) at 1/tau = (i1, i2) (0 for an absent block).
+def _mm(A, B):  # pragma: no cover - compiled
+    """A @ B by loops (small matrices: no BLAS call overhead)."""
+    r, k = A.shape
+    c = B.shape[1]
+    out = np.zeros((r, c))
+    for i in range(r):
+        for p in range(k):
+            a = A[i, p]
+            if a != 0.0:
+                for j in range(c):
+                    out[i, j] += a * B[p, j]
+    return out
+
+
+@njit(cache=True)
+def _mtm(A, B):  # pragma: no cover - compiled
+    """A' @ B by loops."""
+    k, r = A.shape
+    c = B.shape[1]
+    out = np.zeros((r, c))
+    for p in range(k):
+        for i in range(r):
+            a = A[p, i]
+            if a != 0.0:
+                for j in range(c):
+                    out[i, j] += a * B[p, j]
+    return out
+
+
+@njit(cache=True)
+def _congruence(E, P):  # pragma: no cover - compiled
+    """E P E' (symmetrised) for E (r, k), P (k, k)."""
+    EP = _mm(E, P)
+    r = E.shape[0]
+    k = E.shape[1]
+    out = np.empty((r, r))
+    for i in range(r):
+        for j in range(i + 1):
+            s = 0.0
+            for p in range(k):
+                s += EP[i, p] * E[j, p]
+            out[i, j] = s
+    for i in range(r):
+        for j in range(i):
+            v = 0.5 * (out[i, j] + EP[j, :] @ E[i, :])
+            out[i, j] = v
+            out[j, i] = v
+    return out
+
+
+@njit(cache=True)
+def _mv(A, x):  # pragma: no cover - compiled
+    r, k = A.shape
+    out = np.zeros(r)
+    for i in range(r):
+        s = 0.0
+        for p in range(k):
+            s += A[i, p] * x[p]
+        out[i] = s
+    return out
+
+
+@njit(cache=True)
+def _mtv(A, x):  # pragma: no cover - compiled
+    k, r = A.shape
+    out = np.zeros(r)
+    for p in range(k):
+        xp = x[p]
+        for i in range(r):
+            out[i] += A[p, i] * xp
+    return out
+
+
+@njit(cache=True)
+def _jacobi(S):  # pragma: no cover - compiled
+    """Eigenvalues (unsorted) and eigenvectors (columns) of the symmetric S by cyclic
+    Jacobi rotations, to full relative accuracy; S is not modified."""
+    k = S.shape[0]
+    A = S.copy()
+    V = np.eye(k)
+    for _sweep in range(60):
+        off = 0.0
+        diag = 0.0
+        for i in range(k):
+            diag += A[i, i] * A[i, i]
+            for j in range(i + 1, k):
+                off += A[i, j] * A[i, j]
+        if off <= 1e-34 * diag or off == 0.0:
+            break
+        for p in range(k - 1):
+            for q in range(p + 1, k):
+                apq = A[p, q]
+                if apq == 0.0:
+                    continue
+                app, aqq = A[p, p], A[q, q]
+                theta = (aqq - app) / (2.0 * apq)
+                t = (1.0 if theta >= 0.0 else -1.0) / (abs(theta) + math.sqrt(theta * theta + 1.0))
+                c = 1.0 / math.sqrt(t * t + 1.0)
+                s = t * c
+                for r in range(k):
+                    arp, arq = A[r, p], A[r, q]
+                    A[r, p] = c * arp - s * arq
+                    A[r, q] = s * arp + c * arq
+                for r in range(k):
+                    apr, aqr = A[p, r], A[q, r]
+                    A[p, r] = c * apr - s * aqr
+                    A[q, r] = s * apr + c * aqr
+                A[p, q] = 0.0
+                A[q, p] = 0.0
+                for r in range(k):
+                    vrp, vrq = V[r, p], V[r, q]
+                    V[r, p] = c * vrp - s * vrq
+                    V[r, q] = s * vrp + c * vrq
+    w = np.empty(k)
+    for i in range(k):
+        w[i] = A[i, i]
+    return w, V
+
+
+@njit(cache=True)
+def evaluate(K, C, i1, i2, feas_tol, check, hess):  # pragma: no cover - compiled
+    """(code, f, g1, g2, h11, h12, h22) at 1/tau = (i1, i2) (0 for an absent block);
+    K = [Wh, Wt, Xh, Xt] (4, k, k), C = [c, wc, xc] (3, k) as made by ``per_step``.
 
     g = df/dtheta, h its Hessian in theta = log tau (only when ``hess``). ``check``: first
     test lambda_max(S) <= 1 + feas_tol by a Cholesky factorisation (code INFEASIBLE if not).
     code DOMAIN when I - S~ is not positive definite.
     """
+    Wh, Wt, Xh, Xt = K[0], K[1], K[2], K[3]
+    c, wc, xc = C[0], C[1], C[2]
     k = Wt.shape[0]
     M = np.empty((k, k))
     L = np.zeros((k, k))
@@ -137,20 +260,25 @@ def evaluate(Wh, Wt, Xh, Xt, c, wc, xc, i1, i2, feas_tol, check, hess):  # pragm
 
 
 @njit(cache=True)
-def lmax(Wh, Xh, i1, i2):  # pragma: no cover - compiled
+def lmax(K, i1, i2):  # pragma: no cover - compiled
     """(lambda_max(S), alpha = v'(Wh i1) v / lambda_max) for the top unit eigenvector v."""
+    Wh, Xh = K[0], K[2]
     k = Wh.shape[0]
     S = np.empty((k, k))
     for i in range(k):
         for j in range(k):
             S[i, j] = Wh[i, j] * i1 + Xh[i, j] * i2
-    w, V = np.linalg.eigh(S)
-    lam = w[k - 1]
+    w, V = _jacobi(S)
+    top = 0
+    for i in range(1, k):
+        if w[i] > w[top]:
+            top = i
+    lam = w[top]
     if i1 == 0.0:
         return lam, 0.0
     if not lam > 0.0:
         return lam, 0.5
-    v = np.ascontiguousarray(V[:, k - 1])
+    v = np.ascontiguousarray(V[:, top])
     return lam, _quad(Wh, v, v) * i1 / lam
 
 
@@ -161,12 +289,14 @@ def whiten(L, A, B, R, W):  # pragma: no cover - compiled
     Qr = I - U Bt^-1 U'. ok False when Bt or Qr is not numerically positive definite."""
     k = L.shape[1]
     m = B.shape[1]
-    Lt = L.T @ A
-    U = L.T @ B
-    Bt = U.T @ U + R
+    Lt = _mtm(L, A)
+    U = _mtm(L, B)
+    Bt = _mtm(U, U) + R
     Bt = 0.5 * (Bt + Bt.T)
-    w, V = np.linalg.eigh(Bt)
-    ok = w[0] > 0.0
+    w, V = _jacobi(Bt)
+    ok = True
+    for p in range(m):
+        ok = ok and w[p] > 0.0
     Bi = np.zeros((m, m))
     if ok:
         for i in range(m):
@@ -175,17 +305,16 @@ def whiten(L, A, B, R, W):  # pragma: no cover - compiled
                 for p in range(m):
                     s += V[i, p] * V[j, p] / math.sqrt(w[p])
                 Bi[i, j] = s
-    UtBt = (Bi @ Bi) @ U.T
-    Qr = np.eye(k) - U @ UtBt
+    UtBt = _mm(_mm(Bi, Bi), np.ascontiguousarray(U.T))
+    Qr = np.eye(k) - _mm(U, UtBt)
     Qr = 0.5 * (Qr + Qr.T)
     N = np.zeros((k, k))
     if ok:
         ok = _chol(Qr, N)
-    Wh = L.T @ W @ L
-    Wh = 0.5 * (Wh + Wh.T)
-    Wt = N.T @ Wh @ N
-    Wt = 0.5 * (Wt + Wt.T)
-    E = N.T @ Lt
+    Wh = _congruence(np.ascontiguousarray(L.T), W)
+    Nt = np.ascontiguousarray(N.T)
+    Wt = _congruence(Nt, Wh)
+    E = _mm(Nt, Lt)
     return ok, Lt, E, Wh, Wt, U, N, Bt, Bi, UtBt
 
 
@@ -198,23 +327,37 @@ def cholesky(Q):  # pragma: no cover - compiled
 
 
 @njit(cache=True)
-def per_step(Lt, E, Wt, P, xhat):  # pragma: no cover - compiled
-    """(Xh = Lt P Lt', Xt = E P E', c = E xhat, wc = Wt c, xc = Xt c, ah = Lt xhat)."""
-    Xh = Lt @ P @ Lt.T
-    Xh = 0.5 * (Xh + Xh.T)
-    Xt = E @ P @ E.T
-    Xt = 0.5 * (Xt + Xt.T)
-    c = E @ xhat
-    return Xh, Xt, c, Wt @ c, Xt @ c, Lt @ xhat
+def per_step(Lt, E, Wh, Wt, P, xhat):  # pragma: no cover - compiled
+    """(K = [Wh, Wt, Xh, Xt], C = [c, wc, xc], ah, p2, tr2) with Xh = Lt P Lt', Xt = E P E',
+    c = E xhat, wc = Wt c, xc = Xt c, ah = Lt xhat; p2 whether Xh != 0, tr2 its trace."""
+    k = Wh.shape[0]
+    K = np.empty((4, k, k))
+    K[0] = Wh
+    K[1] = Wt
+    K[2] = _congruence(Lt, P)
+    K[3] = _congruence(E, P)
+    C = np.empty((3, k))
+    C[0] = _mv(E, xhat)
+    C[1] = _mv(Wt, C[0])
+    C[2] = _mv(K[3], C[0])
+    p2 = False
+    tr2 = 0.0
+    for i in range(k):
+        tr2 += K[2, i, i]
+        for j in range(k):
+            p2 = p2 or K[2, i, j] != 0.0
+    return K, C, _mv(Lt, xhat), p2, tr2
 
 
 @njit(cache=True)
-def solve_control(Wh, Wt, Xh, Xt, c, N, U, UtBt, Bi, ah, i1, i2):  # pragma: no cover
+def solve_control(K, C, N, U, UtBt, Bi, ah, i1, i2):  # pragma: no cover - compiled
     """(ok, u, z, const) at 1/tau = (i1, i2): y = (I - S~)^-1 c, u = -Bt^-1 U'(ah + S N y),
     z = -Bt^{-1/2} U' S N y, const = |ah|^2 - b'Bt^-1 b with b = U'ah."""
+    Wh, Wt, Xh, Xt = K[0], K[1], K[2], K[3]
+    c = C[0]
     k = Wt.shape[0]
-    b = U.T @ ah
-    const = ah @ ah - b @ (UtBt @ ah)
+    b = _mtv(U, ah)
+    const = ah @ ah - b @ _mv(UtBt, ah)
     SNy = np.zeros(k)
     if i1 != 0.0 or i2 != 0.0:
         M = np.empty((k, k))
@@ -227,8 +370,8 @@ def solve_control(Wh, Wt, Xh, Xt, c, N, U, UtBt, Bi, ah, i1, i2):  # pragma: no 
             return False, np.zeros(U.shape[1]), np.zeros(U.shape[1]), const
         y = np.empty(k)
         _chol_solve(L, c, y)
-        Ny = N @ y
-        SNy = (Wh @ Ny) * i1 + (Xh @ Ny) * i2
-    u = -(UtBt @ (ah + SNy))
-    z = -(Bi @ (U.T @ SNy))
+        Ny = _mv(N, y)
+        SNy = _mv(Wh, Ny) * i1 + _mv(Xh, Ny) * i2
+    u = -_mv(UtBt, ah + SNy)
+    z = -_mv(Bi, _mtv(U, SNy))
     return True, u, z, const

@@ -528,41 +528,31 @@ def _compiled(A: Array, B: Array, Q: Array, R: Array, W: Array) -> _Compiled | N
 class _KernelNB:
     """The whitened k x k kernel of ``_KernelW`` with each evaluation one compiled call."""
 
-    __slots__ = ("Wh", "Wt", "Xh", "Xt", "ah", "c", "cd", "ev", "nb", "p1", "p2", "tr1",
-                 "tr2", "wc", "xc")
+    __slots__ = ("C", "K", "ah", "cd", "ev", "lm", "nb", "p1", "p2", "tr1", "tr2")
 
     def __init__(self, cd: _Compiled, P: Array, xhat: Array):
         from robq_sim.control import _fast_kernels as nb
 
-        self.nb, self.cd, self.ev = nb, cd, nb.evaluate
-        self.Xh, self.Xt, self.c, self.wc, self.xc, self.ah = nb.per_step(
-            cd.Lt, cd.E, cd.Wt, np.ascontiguousarray(P, dtype=np.float64),
+        self.nb, self.cd, self.ev, self.lm = nb, cd, nb.evaluate, nb.lmax
+        self.K, self.C, self.ah, self.p2, self.tr2 = nb.per_step(
+            cd.Lt, cd.E, cd.Wh, cd.Wt, np.ascontiguousarray(P, dtype=np.float64),
             np.ascontiguousarray(xhat, dtype=np.float64))
-        self.Wh, self.Wt = cd.Wh, cd.Wt
         self.p1 = cd.p1
-        self.p2 = bool(np.any(self.Xh != 0.0))
         self.tr1 = cd.tr1
-        self.tr2 = float(np.trace(self.Xh))
-
-    def _inv(self, t1, t2):
-        return (1.0 / t1 if self.p1 else 0.0), (1.0 / t2 if self.p2 else 0.0)
 
     def lmax(self, t1, t2):
-        i1, i2 = self._inv(t1, t2)
-        lam, alpha = self.nb.lmax(self.Wh, self.Xh, i1, i2)
+        lam, alpha = self.lm(self.K, 1.0 / t1 if self.p1 else 0.0, 1.0 / t2 if self.p2 else 0.0)
         return lam, (alpha if self.p1 else 0.0)
 
     def grad(self, t1, t2):
-        i1, i2 = self._inv(t1, t2)
-        r = self.ev(self.Wh, self.Wt, self.Xh, self.Xt, self.c, self.wc, self.xc, i1, i2,
+        r = self.ev(self.K, self.C, 1.0 / t1 if self.p1 else 0.0, 1.0 / t2 if self.p2 else 0.0,
                     FEAS_TOL, False, False)
         if r[0]:
             raise _Fail("domain")
         return r[1], r[2], r[3]
 
     def hess(self, t1, t2):
-        i1, i2 = self._inv(t1, t2)
-        r = self.ev(self.Wh, self.Wt, self.Xh, self.Xt, self.c, self.wc, self.xc, i1, i2,
+        r = self.ev(self.K, self.C, 1.0 / t1 if self.p1 else 0.0, 1.0 / t2 if self.p2 else 0.0,
                     FEAS_TOL, False, True)
         if r[0]:
             raise _Fail("domain")
@@ -570,8 +560,7 @@ class _KernelNB:
 
     def hess_feasible(self, t1, t2):
         """``hess(t1, t2)`` if lambda_max(S) <= 1 + FEAS_TOL (by Cholesky), else None."""
-        i1, i2 = self._inv(t1, t2)
-        r = self.ev(self.Wh, self.Wt, self.Xh, self.Xt, self.c, self.wc, self.xc, i1, i2,
+        r = self.ev(self.K, self.C, 1.0 / t1 if self.p1 else 0.0, 1.0 / t2 if self.p2 else 0.0,
                     FEAS_TOL, True, True)
         if r[0] == 1:
             return None
@@ -582,9 +571,9 @@ class _KernelNB:
     def control(self, t1, t2) -> tuple[bool, Array, Array, float]:
         """(ok, u, z, const) at tau (see ``_fast_kernels.solve_control``)."""
         cd = self.cd
-        i1, i2 = self._inv(t1, t2)
-        return self.nb.solve_control(self.Wh, self.Wt, self.Xh, self.Xt, self.c, cd.N, cd.U,
-                                     cd.UtBt, cd.Bi, self.ah, i1, i2)
+        i1 = 1.0 / t1 if self.p1 and t1 > 0.0 else 0.0
+        i2 = 1.0 / t2 if self.p2 and t2 > 0.0 else 0.0
+        return self.nb.solve_control(self.K, self.C, cd.N, cd.U, cd.UtBt, cd.Bi, self.ah, i1, i2)
 
 
 def _cho_solve(L: Array, b: Array) -> Array:
@@ -680,23 +669,32 @@ def _solve_2d(ker, cnt, warm):
     ``warm`` = (active, tau1, tau2) of a previous, similar solve, or None.
     """
     step0 = 1.0
+    inner = None  # the last feasible interior point (t1, t2) of a Newton run
     if warm is not None and warm[0]:
         r0, step0 = math.log(warm[1] / warm[2]), 0.05
     else:
         if warm is not None and ker.lmax(warm[1], warm[2])[0] < 1.0:
             t1, t2 = warm[1], warm[2]
         else:
-            # twice the trace-majorised "natural" point (lambda_max(S) <= 1/2 there)
-            s1, s2 = math.sqrt(ker.tr1), math.sqrt(ker.tr2)
-            t1, t2 = 2.0 * s1 * (s1 + s2), 2.0 * s2 * (s1 + s2)
+            t1, t2 = _natural_point(ker)
         t1, t2, f, g1, g2, r0 = _newton_2d(ker, t1, t2, cnt, stop_at_boundary=2)
         if r0 is None:
             return t1, t2, 0.0, f, g1, g2, False
+        inner = (t1, t2)
     # The boundary curve need not carry a single stationary point of f: one with a
     # negative multiplier sends the search inside, and a Newton run that the boundary
     # blocks again restarts the boundary search at its target (a few rounds at most).
     for _ in range(_BOUNDARY_ROUNDS):
-        best = _boundary_search(ker, cnt, r0, step0)
+        try:
+            best = _boundary_search(ker, cnt, r0, step0)
+        except _Fail as exc:
+            if exc.status != "domain":
+                raise
+            # f is infinite on that part of the boundary (I - S~ singular there, e.g. an
+            # isotropic S = I with m < n): the optimum is interior; plain damped Newton
+            t1, t2 = inner if inner is not None else _natural_point(ker)
+            t1, t2, f, g1, g2, _ = _newton_2d(ker, t1, t2, cnt)
+            return t1, t2, 0.0, f, g1, g2, False
         t1, t2, alpha, f, g1, g2, _ = best
         nu = (alpha * g1 + (1.0 - alpha) * g2) / (alpha * alpha + (1.0 - alpha) ** 2)
         if nu >= 0.0:
@@ -707,8 +705,15 @@ def _solve_2d(ker, cnt, warm):
                                            stop_at_boundary=_BLOCKED_RESTART)
         if r0 is None:
             return t1, t2, 0.0, f, g1, g2, False
+        inner = (t1, t2)
         step0 = 0.25
     raise _Fail("boundary_rounds", cnt.n)
+
+
+def _natural_point(ker):
+    """Twice the trace-majorised "natural" point (lambda_max(S) <= 1/2 there)."""
+    s1, s2 = math.sqrt(ker.tr1), math.sqrt(ker.tr2)
+    return 2.0 * s1 * (s1 + s2), 2.0 * s2 * (s1 + s2)
 
 
 #: Boundary searches allowed in one solve (see ``_solve_2d``).
