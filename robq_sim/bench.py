@@ -216,8 +216,10 @@ def bench_sweep(count: int = 200, seed: int = 0,
             fast.control(st)
             t1 = clock()
             try:
-                cvx.control(st)
-            except SolverError:  # Clarabel "inaccurate": its time still counts
+                with warnings.catch_warnings():  # Clarabel "inaccurate": counted below
+                    warnings.simplefilter("ignore", UserWarning)
+                    cvx.control(st)
+            except SolverError:  # its time still counts
                 cvx_failed += 1
             t2 = clock()
             tf.append(t1 - t0)
@@ -431,8 +433,8 @@ def format_table(results: dict) -> str:
     sw = results.get("sweep")
     if sw:
         cnt = next(iter(sw.values()))["count"]
-        lines += ["", f"n-sweep: FastRobustController.control (cold: reset before each call) vs "
-                  f"CVXPY parametrised + Clarabel,", f"  {cnt} random well-posed instances per "
+        lines += ["", "n-sweep: FastRobustController.control (cold: reset before each call) vs "
+                  "CVXPY parametrised + Clarabel,", f"  {cnt} random well-posed instances per "
                   f"size, interleaved call by call; medians. before = recorded on "
                   f"{BASELINE_COMMIT} ({BASELINE_DATE}), run 1/run 2",
                   f"{'n, m':<6} {'fast':>10} {'CVXPY':>10} {'ratio':>7}   {'before: fast':>15} "

@@ -83,10 +83,14 @@ def build_parser() -> argparse.ArgumentParser:
     b = sub.add_parser("bench", help="measure per-step latencies, agreement, whole-run speed",
                        description="Per-step latency (median, p99) of the robust controller "
                        "through CVXPY rebuilt, CVXPY parametrised (Clarabel, SCS) and fast; the "
-                       "filter step; fast-vs-CVXPY agreement over 1000 random instances; a 30-step "
-                       "paper-example2 run; a 10 s arm run. About 1-2 minutes.")
+                       "n-sweep (n = 2..12, fast vs CVXPY side by side, 200 instances per size); "
+                       "the filter step at p = 1, 2, 3 outputs; fast-vs-CVXPY agreement over 1000 "
+                       "random instances; a 30-step paper-example2 run; a 10 s arm run. Each "
+                       "beside the figure recorded before the compiled fast kernel. About 3-5 "
+                       "minutes; --quick well under a minute.")
     b.add_argument("--json", type=Path, default=None, metavar="PATH", help="also write the figures as JSON")
-    b.add_argument("--quick", action="store_true", help="fewer repetitions (a smoke run)")
+    b.add_argument("--quick", action="store_true",
+                   help="fewer repetitions and instances (a smoke run, as in CI)")
     b.add_argument("--campaign-runs", type=int, default=0, metavar="N",
                    help="also time a Dask campaign of N paper-example2 runs (runs per second; "
                    "the reference figure uses 10000, about 2-3 minutes)")

@@ -20,7 +20,18 @@ iteration scale-free. The solve:
 Certificate: with Z = nu v v', L(tau) = f(tau) + nu (v' S(tau) v - 1) <= f on the feasible set
 and is convex, so f* >= L(t) + min over the triangle {tau >= 0, tau1 + tau2 <= f(t)}
 (which holds tau*) of grad L(t)'(tau - t). ``gap`` = f(t) - that bound >= f(t) - f*.
-The n = 2, m = 1 path is closed-form float algebra; other shapes use numpy in the 2n form.
+Kernels (one driver, ``_core``, for all):
+* n = 2, m = 1: closed-form float algebra (``_Kernel22``).
+* every other shape (``solve_step_fast``): the whitened form in k = rank(Q) dimensions with
+  a second whitening by Qr = N N' so that the objective is symmetric,
+  f = tau1 + tau2 + y'S~c, S~ = N'S N, y = (I - S~)^-1 c, c = N'ah,
+  evaluated by compiled loops (``_fast_kernels``, numba, cached on disk): one call per
+  function/gradient/Hessian evaluation, Jacobi for lambda_max. What depends only on
+  (A, B, Q, R, W) is cached per run (``_COMPILED_CACHE``). ``_KernelW`` is the same algebra
+  on plain LAPACK calls (dpotrf, dpotrs, dsyevr), the reference the compiled kernel is
+  tested against and the path where the compiled whitening finds B'QB + R or Qr not
+  numerically definite.
+* ``solve_theorem1_fast`` (from ``Theorem1Data``): the 2n square-root form with numpy.
 """
 
 from __future__ import annotations
@@ -31,7 +42,6 @@ from typing import NamedTuple
 
 import numpy as np
 from numpy.typing import NDArray
-
 from scipy.linalg.lapack import dpotrf as _dpotrf
 from scipy.linalg.lapack import dpotrs as _dpotrs
 from scipy.linalg.lapack import dsyevr as _dsyevr
@@ -382,7 +392,7 @@ class _KernelW:
     feasibility lambda_max(S) <= 1 with S = Wh/tau1 + Xh/tau2 (see module docstring).
     """
 
-    __slots__ = ("I", "Wh", "Wt", "Xh", "Xt", "Zf", "Zo", "c", "cc", "k", "p1", "p2", "tr1", "__dict__",
+    __slots__ = ("I", "Wh", "Wt", "Xh", "Xt", "Zf", "Zo", "c", "cc", "k", "p1", "p2", "tr1",
                  "tr2", "wd")
 
     def __init__(self, wd: _Whitened, P: Array, xhat: Array):

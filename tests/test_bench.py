@@ -1,0 +1,38 @@
+"""``robq-sim bench --quick``: runs end to end and its JSON has every row (no timing asserted:
+speed goals live in the benchmark's output, not in a test)."""
+
+from __future__ import annotations
+
+import json
+import math
+
+from robq_sim.bench import BASELINE_FILTER_US, BASELINE_SWEEP, SWEEP_SHAPES
+from robq_sim.cli import main
+
+
+def test_bench_quick_writes_every_row(tmp_path, capsys) -> None:
+    out = tmp_path / "bench.json"
+    assert main(["bench", "--quick", "--json", str(out)]) == 0
+    text = capsys.readouterr().out
+    res = json.loads(out.read_text())
+    assert res["meta"]["quick"] is True
+    for key in ("cvxpy_rebuild_clarabel", "cvxpy_param_clarabel", "cvxpy_param_scs", "fast",
+                "filter_step"):
+        row = res["latency"][key]
+        assert row["count"] > 0 and math.isfinite(row["median_us"]) and row["median_us"] > 0
+    # the n-sweep: every size, both backends timed, each beside a recorded "before" figure
+    assert [(r["n"], r["m"]) for r in res["sweep"].values()] == list(SWEEP_SHAPES)
+    assert set(res["sweep"]) == set(BASELINE_SWEEP)
+    for row in res["sweep"].values():
+        assert row["fast_median_us"] > 0 and row["cvxpy_median_us"] > 0
+        assert math.isclose(row["ratio"], row["cvxpy_median_us"] / row["fast_median_us"])
+    assert set(res["filter_outputs"]) == set(BASELINE_FILTER_US) == {"p=1", "p=2", "p=3"}
+    ag = res["agreement"]
+    assert ag["count"] > 0 and ag["fast_not_optimal"] == 0
+    pr, ar = res["paper_run"], res["arm_run"]
+    assert pr["runs"] > 0 and pr["median_wall_ms"] > 0
+    # the real-time factor divides by the loop's whole wall time, not a compute time
+    assert math.isclose(ar["realtime_factor"], ar["sim_s"] / ar["wall_s"])
+    assert ar["wall_s"] >= ar["compute_s"]
+    for label in ("n-sweep", "before", "p = 3", "paper-example2", "arm run", "12, 6"):
+        assert label in text
