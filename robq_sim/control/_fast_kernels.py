@@ -17,7 +17,7 @@ import math
 import numpy as np
 from numba import njit
 
-__all__ = ["evaluate", "lmax", "per_step", "solve_control", "whiten"]
+__all__ = ["boundary_point", "evaluate", "lmax", "per_step", "solve_control", "whiten", "whiten_q"]
 
 #: Return codes of ``evaluate``.
 OK, INFEASIBLE, DOMAIN = 0, 1, 2
@@ -375,3 +375,28 @@ def solve_control(K, C, N, U, UtBt, Bi, ah, i1, i2):  # pragma: no cover - compi
     u = -_mv(UtBt, ah + SNy)
     z = -_mv(Bi, _mtv(U, SNy))
     return True, u, z, const
+
+
+@njit(cache=True)
+def whiten_q(A, B, Q, R, W):  # pragma: no cover - compiled
+    """``whiten`` with L the Cholesky factor of Q; (False, ...) also when Q is not definite
+    (the caller then passes an exact square factor of the singular Q to ``whiten``)."""
+    L = np.zeros(Q.shape)
+    if not _chol(0.5 * (Q + Q.T), L):
+        z = np.zeros((1, 1))
+        return False, z, z, z, z, z, z, z, z, z
+    return whiten(L, A, B, R, W)
+
+
+@njit(cache=True)
+def boundary_point(K, C, r, p1, p2, feas_tol):  # pragma: no cover - compiled
+    """The point of the boundary curve lambda_max(S) = 1 at r = log(tau1/tau2):
+    (code, t1, t2, alpha, f, g1, g2, dphi/dr = (1 - alpha) g1 - alpha g2)."""
+    e = math.exp(r)
+    lam, alpha = lmax(K, 1.0 / e if p1 else 0.0, 1.0 if p2 else 0.0)
+    if not p1:
+        alpha = 0.0
+    t1, t2 = lam * e, lam
+    code, f, g1, g2, _, _, _ = evaluate(K, C, 1.0 / t1 if p1 else 0.0, 1.0 / t2 if p2 else 0.0,
+                                        feas_tol, False, False)
+    return code, t1, t2, alpha, f, g1, g2, (1.0 - alpha) * g1 - alpha * g2

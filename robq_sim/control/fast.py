@@ -508,6 +508,19 @@ class _Compiled(NamedTuple):
 _COMPILED_CACHE: dict[bytes, _Compiled | None] = {}
 
 
+_NB = None
+
+
+def _nb():
+    """The compiled kernels module (imported, and numba with it, on first use)."""
+    global _NB
+    if _NB is None:
+        from robq_sim.control import _fast_kernels
+
+        _NB = _fast_kernels
+    return _NB
+
+
 def _compiled(A: Array, B: Array, Q: Array, R: Array, W: Array) -> _Compiled | None:
     """The whitening for the compiled kernel, or None when Bt or Qr is not definite."""
     key = b"".join((A.tobytes(), B.tobytes(), Q.tobytes(), R.tobytes(), W.tobytes(),
@@ -516,17 +529,17 @@ def _compiled(A: Array, B: Array, Q: Array, R: Array, W: Array) -> _Compiled | N
         return _COMPILED_CACHE[key]
     except KeyError:
         pass
-    from robq_sim.control import _fast_kernels as nb
-
+    nb = _nb()
     f64 = np.ascontiguousarray
-    A, B, Q, R, W = (f64(x, dtype=np.float64) for x in (A, B, Q, R, W))
-    ok, L = nb.cholesky(Q)
-    if not ok:  # a singular Q: an exact square factor, null columns dropped
+    A, B, Q, R, W = f64(A, np.float64), f64(B, np.float64), f64(Q, np.float64), \
+        f64(R, np.float64), f64(W, np.float64)
+    ok, Lt, E, Wh, Wt, U, N, _Bt, Bi, UtBt = nb.whiten_q(A, B, Q, R, W)
+    if not ok:  # a singular Q (or Bt, Qr not definite): an exact square factor of Q
         from robq_sim.linalg import sqrt_factor
 
         Lf = sqrt_factor(Q)
         L = f64(Lf[:, np.linalg.norm(Lf, axis=0) > 0.0])
-    ok, Lt, E, Wh, Wt, U, N, _Bt, Bi, UtBt = nb.whiten(L, A, B, R, W)
+        ok, Lt, E, Wh, Wt, U, N, _Bt, Bi, UtBt = nb.whiten(L, A, B, R, W)
     hit = _Compiled(Lt, E, Wh, Wt, U, N, Bi, UtBt, bool(np.any(Wh != 0.0)),
                     float(np.trace(Wh))) if ok else None
     if len(_COMPILED_CACHE) > 64:
@@ -541,8 +554,7 @@ class _KernelNB:
     __slots__ = ("C", "K", "ah", "cd", "ev", "lm", "nb", "p1", "p2", "tr1", "tr2")
 
     def __init__(self, cd: _Compiled, P: Array, xhat: Array):
-        from robq_sim.control import _fast_kernels as nb
-
+        nb = _nb()
         self.nb, self.cd, self.ev, self.lm = nb, cd, nb.evaluate, nb.lmax
         self.K, self.C, self.ah, self.p2, self.tr2 = nb.per_step(
             cd.Lt, cd.E, cd.Wh, cd.Wt, np.ascontiguousarray(P, dtype=np.float64),
@@ -577,6 +589,13 @@ class _KernelNB:
         if r[0]:
             raise _Fail("domain")
         return r[1:]
+
+    def boundary_point(self, r):
+        """``_boundary_point(self, r)`` in one compiled call."""
+        res = self.nb.boundary_point(self.K, self.C, r, self.p1, self.p2, FEAS_TOL)
+        if res[0]:
+            raise _Fail("domain")
+        return res[1:]
 
     def control(self, t1, t2) -> tuple[bool, Array, Array, float]:
         """(ok, u, z, const) at tau (see ``_fast_kernels.solve_control``)."""
@@ -667,6 +686,10 @@ def _newton_2d(ker, t1, t2, cnt, stop_at_boundary=0):
 
 
 def _boundary_point(ker, r):
+    """(t1, t2, alpha, f, g1, g2, dphi/dr) at the boundary point with log(tau1/tau2) = r."""
+    bp = getattr(ker, "boundary_point", None)
+    if bp is not None:
+        return bp(r)
     lam, alpha = ker.lmax(math.exp(r), 1.0)
     t1, t2 = lam * math.exp(r), lam
     f, g1, g2 = ker.grad(t1, t2)
