@@ -511,6 +511,7 @@ def test_controller_sequence_n6_warm_start() -> None:
     assert ctrl.fallbacks == 0
 
 
+@pytest.mark.slow  # compiles every kernel from scratch into an empty cache: 20-50 s
 def test_compiled_kernels_are_cached_on_disk(tmp_path) -> None:
     """A fresh process loads the compiled kernels from numba's cache instead of compiling."""
     import os
@@ -525,7 +526,7 @@ def test_compiled_kernels_are_cached_on_disk(tmp_path) -> None:
             "st = ControlStep(0, rng.standard_normal(n), np.eye(n), np.eye(n), 0.5 * np.eye(n),\n"
             "                 rng.standard_normal((n, m)), np.eye(n), np.eye(m))\n"
             "assert fast.solve_step_fast(st).status == 'optimal'\n"
-            "print(len(nb.evaluate.stats.cache_misses), len(nb.evaluate.stats.cache_hits))\n")
+            "print(len(nb.solve.stats.cache_misses), len(nb.solve.stats.cache_hits))\n")
     env = dict(os.environ, NUMBA_CACHE_DIR=str(tmp_path))
     out = []
     for _ in range(2):

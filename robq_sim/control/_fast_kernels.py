@@ -400,3 +400,292 @@ def boundary_point(K, C, r, p1, p2, feas_tol):  # pragma: no cover - compiled
     code, f, g1, g2, _, _, _ = evaluate(K, C, 1.0 / t1 if p1 else 0.0, 1.0 / t2 if p2 else 0.0,
                                         feas_tol, False, False)
     return code, t1, t2, alpha, f, g1, g2, (1.0 - alpha) * g1 - alpha * g2
+
+
+# --------------------------------------------------------------------------- the driver
+# A compiled port of fast._core / _solve_2d / _solve_1d / _newton_2d / _boundary_search /
+# _certify for this kernel (same steps, same constants; failures are return codes).
+#: Status codes of ``solve`` (fast.STATUS_NAMES maps them to the words of _core).
+S_OPTIMAL, S_MAX_ITER, S_DOMAIN, S_HESSIAN, S_LINE_SEARCH, S_ROUNDS = 0, 1, 2, 3, 4, 5
+S_NOT_FINITE, S_INFEASIBLE, S_INACCURATE = 6, 7, 8
+_BOUNDARY_ROUNDS = 4
+_BLOCKED_RESTART = 6
+
+
+@njit(cache=True)
+def _inv(t, present):  # pragma: no cover - compiled
+    return 1.0 / t if present else 0.0
+
+
+@njit(cache=True)
+def _newton(K, C, p1, p2, t1, t2, cnt, cap, stop, feas_tol):  # pragma: no cover - compiled
+    """fast._newton_2d: (code, cnt, e1, e2, f, g1, g2, blocked_out, r)."""
+    th1, th2 = math.log(t1), math.log(t2)
+    code, f, g1, g2, h11, h12, h22 = evaluate(K, C, _inv(t1, p1), _inv(t2, p2), feas_tol,
+                                              False, True)
+    if code:
+        return S_DOMAIN, cnt, 0.0, 0.0, 0.0, 0.0, 0.0, False, 0.0
+    e1, e2 = t1, t2
+    blocked = 0
+    while True:
+        cnt += 1
+        if cnt > cap:
+            return S_MAX_ITER, cnt, 0.0, 0.0, 0.0, 0.0, 0.0, False, 0.0
+        det = h11 * h22 - h12 * h12
+        if not det > 0.0:
+            return S_HESSIAN, cnt, 0.0, 0.0, 0.0, 0.0, 0.0, False, 0.0
+        d1 = -(h22 * g1 - h12 * g2) / det
+        d2 = -(h11 * g2 - h12 * g1) / det
+        dec = -(g1 * d1 + g2 * d2)
+        af = abs(f)
+        if dec <= 1e-24 * af:
+            return S_OPTIMAL, cnt, e1, e2, f, g1, g2, False, 0.0
+        a = 1.0
+        found = False
+        n1 = n2 = x1 = x2 = 0.0
+        fn = gn1 = gn2 = hn11 = hn12 = hn22 = 0.0
+        for _ in range(60):
+            n1, n2 = th1 + a * d1, th2 + a * d2
+            x1, x2 = math.exp(n1), math.exp(n2)
+            code, fn, gn1, gn2, hn11, hn12, hn22 = evaluate(K, C, _inv(x1, p1), _inv(x2, p2),
+                                                            feas_tol, True, True)
+            if code == DOMAIN:
+                return S_DOMAIN, cnt, 0.0, 0.0, 0.0, 0.0, 0.0, False, 0.0
+            if code == OK:
+                if fn <= f - 1e-4 * a * dec or (dec <= 1e-14 * af and fn <= f + 1e-14 * af):
+                    found = True
+                    break
+            elif a == 1.0:
+                blocked += 1
+                if blocked == stop:
+                    return S_OPTIMAL, cnt, e1, e2, f, g1, g2, True, n1 - n2
+            a *= 0.5
+        if not found:
+            return S_LINE_SEARCH, cnt, 0.0, 0.0, 0.0, 0.0, 0.0, False, 0.0
+        if a == 1.0:
+            blocked = 0
+        th1, th2, e1, e2 = n1, n2, x1, x2
+        f, g1, g2, h11, h12, h22 = fn, gn1, gn2, hn11, hn12, hn22
+        if dec <= 1e-12 * abs(f) and a == 1.0:
+            return S_OPTIMAL, cnt, e1, e2, f, g1, g2, False, 0.0
+
+
+@njit(cache=True)
+def _bsearch(K, C, p1, p2, r0, step0, cnt, cap, feas_tol):  # pragma: no cover - compiled
+    """fast._boundary_search: (code, cnt, t1, t2, alpha, f, g1, g2, dphi)."""
+    z = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+    cnt += 1
+    if cnt > cap:
+        return S_MAX_ITER, cnt, z
+    P0 = boundary_point(K, C, r0, p1, p2, feas_tol)
+    if P0[0]:
+        return S_DOMAIN, cnt, z
+    P0t = (P0[1], P0[2], P0[3], P0[4], P0[5], P0[6], P0[7])
+    if P0t[6] < 0.0:
+        lo, Plo = r0, P0t
+        step = step0
+        while True:
+            cnt += 1
+            if cnt > cap:
+                return S_MAX_ITER, cnt, z
+            hi = r0 + step
+            Ph = boundary_point(K, C, hi, p1, p2, feas_tol)
+            if Ph[0]:
+                return S_DOMAIN, cnt, z
+            Phi = (Ph[1], Ph[2], Ph[3], Ph[4], Ph[5], Ph[6], Ph[7])
+            if Phi[6] >= 0.0:
+                break
+            lo, Plo = hi, Phi
+            step *= 2.0
+    else:
+        hi, Phi = r0, P0t
+        step = step0
+        while True:
+            cnt += 1
+            if cnt > cap:
+                return S_MAX_ITER, cnt, z
+            lo = r0 - step
+            Pl = boundary_point(K, C, lo, p1, p2, feas_tol)
+            if Pl[0]:
+                return S_DOMAIN, cnt, z
+            Plo = (Pl[1], Pl[2], Pl[3], Pl[4], Pl[5], Pl[6], Pl[7])
+            if Plo[6] <= 0.0:
+                break
+            hi, Phi = lo, Plo
+            step *= 2.0
+    dlo, dhi = Plo[6], Phi[6]
+    best = Plo if abs(dlo) < abs(dhi) else Phi
+    side = 0
+    while hi - lo > 1e-13 * max(1.0, abs(lo), abs(hi)):
+        if abs(best[6]) <= 1e-15 * abs(best[3]):
+            break
+        cnt += 1
+        if cnt > cap:
+            return S_MAX_ITER, cnt, z
+        if dhi != dlo:
+            r = (lo * dhi - hi * dlo) / (dhi - dlo)
+        else:
+            r = 0.5 * (lo + hi)
+        if not lo < r < hi:
+            r = 0.5 * (lo + hi)
+        Pp = boundary_point(K, C, r, p1, p2, feas_tol)
+        if Pp[0]:
+            return S_DOMAIN, cnt, z
+        P = (Pp[1], Pp[2], Pp[3], Pp[4], Pp[5], Pp[6], Pp[7])
+        if abs(P[6]) < abs(best[6]):
+            best = P
+        if P[6] < 0.0:
+            lo, dlo = r, P[6]
+            if side == -1:
+                dhi *= 0.5
+            side = -1
+        elif P[6] > 0.0:
+            hi, dhi = r, P[6]
+            if side == 1:
+                dlo *= 0.5
+            side = 1
+        else:
+            break
+    return S_OPTIMAL, cnt, best
+
+
+@njit(cache=True)
+def _natural(tr1, tr2):  # pragma: no cover - compiled
+    s1, s2 = math.sqrt(tr1), math.sqrt(tr2)
+    return 2.0 * s1 * (s1 + s2), 2.0 * s2 * (s1 + s2)
+
+
+@njit(cache=True)
+def _solve2(K, C, tr1, tr2, cap, has_warm, w_active, w1, w2, feas_tol):  # pragma: no cover
+    """fast._solve_2d: (code, cnt, t1, t2, nu, f, g1, g2, active)."""
+    p1 = p2 = True
+    cnt = 0
+    step0 = 1.0
+    have_inner = False
+    i1 = i2 = 0.0
+    r0 = 0.0
+    if has_warm and w_active:
+        r0, step0 = math.log(w1 / w2), 0.05
+    else:
+        if has_warm and lmax(K, 1.0 / w1, 1.0 / w2)[0] < 1.0:
+            t1, t2 = w1, w2
+        else:
+            t1, t2 = _natural(tr1, tr2)
+        code, cnt, t1, t2, f, g1, g2, hit, r0 = _newton(K, C, p1, p2, t1, t2, cnt, cap, 2,
+                                                         feas_tol)
+        if code:
+            return code, cnt, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, False
+        if not hit:
+            return S_OPTIMAL, cnt, t1, t2, 0.0, f, g1, g2, False
+        have_inner, i1, i2 = True, t1, t2
+    for _ in range(_BOUNDARY_ROUNDS):
+        code, cnt, best = _bsearch(K, C, p1, p2, r0, step0, cnt, cap, feas_tol)
+        if code == S_DOMAIN:
+            if have_inner:
+                t1, t2 = i1, i2
+            else:
+                t1, t2 = _natural(tr1, tr2)
+            code, cnt, t1, t2, f, g1, g2, hit, r0 = _newton(K, C, p1, p2, t1, t2, cnt, cap, 0,
+                                                             feas_tol)
+            if code:
+                return code, cnt, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, False
+            return S_OPTIMAL, cnt, t1, t2, 0.0, f, g1, g2, False
+        if code:
+            return code, cnt, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, False
+        t1, t2, alpha, f, g1, g2 = best[0], best[1], best[2], best[3], best[4], best[5]
+        nu = (alpha * g1 + (1.0 - alpha) * g2) / (alpha * alpha + (1.0 - alpha) ** 2)
+        if nu >= 0.0:
+            return S_OPTIMAL, cnt, t1, t2, nu, f, g1, g2, True
+        s = math.exp(0.25)
+        code, cnt, t1, t2, f, g1, g2, hit, r0 = _newton(K, C, p1, p2, t1 * s, t2 * s, cnt, cap,
+                                                         _BLOCKED_RESTART, feas_tol)
+        if code:
+            return code, cnt, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, False
+        if not hit:
+            return S_OPTIMAL, cnt, t1, t2, 0.0, f, g1, g2, False
+        have_inner, i1, i2 = True, t1, t2
+        step0 = 0.25
+    return S_ROUNDS, cnt, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, False
+
+
+@njit(cache=True)
+def _solve1(K, C, p1, p2, cap, feas_tol):  # pragma: no cover - compiled
+    """fast._solve_1d: (code, cnt, t1, t2, nu, f, g1, g2, active)."""
+    cnt = 0
+    first = p1
+    lam0 = lmax(K, 1.0 if p1 else 0.0, 1.0 if p2 else 0.0)[0]
+    tb = lam0
+    cnt += 1
+    if cnt > cap:
+        return S_MAX_ITER, cnt, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, False
+    t1, t2 = (tb, 0.0) if first else (0.0, tb)
+    code, f, g1, g2, h11, _, h22 = evaluate(K, C, _inv(t1, p1), _inv(t2, p2), feas_tol, False,
+                                            True)
+    if code:
+        return S_DOMAIN, cnt, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, False
+    g, h = (g1, h11) if first else (g2, h22)
+    if g >= 0.0:
+        return S_OPTIMAL, cnt, t1, t2, g, f, (g if first else 0.0), (0.0 if first else g), True
+    lo = th = math.log(tb)
+    hi = math.inf
+    while True:
+        cnt += 1
+        if cnt > cap:
+            return S_MAX_ITER, cnt, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, False
+        step = -g / h if h > 0.0 else 1.0
+        new = th + step
+        if not (lo < new < hi):
+            new = 0.5 * (lo + hi) if hi < math.inf else th + max(1.0, 2.0 * abs(step))
+        t = math.exp(new)
+        t1, t2 = (t, 0.0) if first else (0.0, t)
+        code, f, g1, g2, h11, _, h22 = evaluate(K, C, _inv(t1, p1), _inv(t2, p2), feas_tol,
+                                                False, True)
+        if code:
+            return S_DOMAIN, cnt, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, False
+        g, h = (g1, h11) if first else (g2, h22)
+        if g < 0.0:
+            lo = new
+        else:
+            hi = new
+        done = abs(new - th) <= 1e-13 * max(1.0, abs(new)) or abs(g) <= 1e-15 * abs(f)
+        th = new
+        if done:
+            break
+    t = math.exp(th)
+    t1, t2 = (t, 0.0) if first else (0.0, t)
+    return S_OPTIMAL, cnt, t1, t2, 0.0, f, (g if first else 0.0), (0.0 if first else g), False
+
+
+@njit(cache=True)
+def solve(K, C, p1, p2, tr1, tr2, tol, cap, has_warm, w_active, w1, w2,
+          feas_tol):  # pragma: no cover - compiled
+    """fast._core for this kernel: (t1, t2, lam, gap, iterations, code, active, feas)."""
+    nan = math.nan
+    if not p1 and not p2:
+        if cap < 1:
+            return 0.0, 0.0, nan, math.inf, 0, S_MAX_ITER, False, 0.0
+        return 0.0, 0.0, 0.0, 0.0, 0, S_OPTIMAL, False, 0.0
+    if p1 and p2:
+        code, cnt, t1, t2, nu, f, g1, g2, active = _solve2(K, C, tr1, tr2, cap, has_warm,
+                                                          w_active, w1, w2, feas_tol)
+    else:
+        code, cnt, t1, t2, nu, f, g1, g2, active = _solve1(K, C, p1, p2, cap, feas_tol)
+    if code:
+        return nan, nan, nan, math.inf, cnt, code, False, nan
+    lam, alpha = lmax(K, 1.0 / t1 if p1 else 0.0, 1.0 / t2 if p2 else 0.0)
+    if not p1:
+        alpha = 0.0
+    # fast._certify
+    L = f + nu * (lam - 1.0)
+    d1 = (g1 - nu * lam * alpha) / t1 if p1 else 0.0
+    d2 = (g2 - nu * lam * (1.0 - alpha)) / t2 if p2 else 0.0
+    base = -(d1 * t1 if p1 else 0.0) - (d2 * t2 if p2 else 0.0)
+    low = min(0.0, d1 * f if p1 else 0.0, d2 * f if p2 else 0.0)
+    gap = f - (L + base + low)
+    if not (math.isfinite(f) and math.isfinite(gap)):
+        code = S_NOT_FINITE
+    elif lam > 1.0 + feas_tol:
+        code = S_INFEASIBLE
+    elif gap > tol * abs(f) or gap < -1e-12 * abs(f):
+        code = S_INACCURATE
+    return t1, t2, f, max(gap, 0.0), cnt, code, active, lam

@@ -504,6 +504,11 @@ class _Compiled(NamedTuple):
     tr1: float
 
 
+#: The words of ``_core``'s statuses, by the codes of the compiled driver
+#: (``_fast_kernels.solve``, a port of ``_core`` for the compiled kernel).
+STATUS_NAMES = ("optimal", "max_iter", "domain", "hessian", "line_search", "boundary_rounds",
+                "not finite", "infeasible", "inaccurate")
+
 #: Per (A, B, Q, R, W) bytes: the _Compiled data (bounded; cleared past 64 keys).
 _COMPILED_CACHE: dict[bytes, _Compiled | None] = {}
 
@@ -1003,7 +1008,11 @@ def _solve_whitened(step: ControlStep, tol: float, max_iter: int, warm=None) -> 
     if cd is None:
         return _solve_lapack(step, tol, max_iter, warm)
     ker = _KernelNB(cd, step.P, step.xhat)
-    t1, t2, lam, gap, its, status, active, feas = _core(ker, tol, max_iter, warm)
+    hw = warm is not None
+    wa, w1, w2 = warm if warm is not None else (False, 1.0, 1.0)
+    t1, t2, lam, gap, its, code, active, feas = ker.nb.solve(
+        ker.K, ker.C, ker.p1, ker.p2, ker.tr1, ker.tr2, tol, max_iter, hw, wa, w1, w2, FEAS_TOL)
+    status = STATUS_NAMES[code]
     m = step.B.shape[1]
     if status == "optimal":
         ok, u, z, const = ker.control(t1, t2)
