@@ -3,8 +3,9 @@
 Private to ``robq_sim.control.fast``, imported on first use of a shape other than
 (n, m) = (2, 1). Each function is ``@njit(cache=True)``: the first process compiles and
 writes the machine code beside this file (or under ``NUMBA_CACHE_DIR``); later processes
-load it. The algebra is the one of ``fast._KernelW`` (the plain-LAPACK reference kernel),
-written out as loops so that one call does a whole evaluation without Python overhead:
+load it (first compile ~20 s of CPU; loading ~0.4 s with numba's import). The algebra is
+the one of ``fast._KernelW`` (the plain-LAPACK reference kernel), written out as loops, and
+``solve`` runs the whole certified solve (a port of ``fast._core``) in one call:
   S(tau) = Wh/tau1 + Xh/tau2 (feasibility: lambda_max(S) <= 1),
   S~(tau) = Wt/tau1 + Xt/tau2, y = (I - S~)^-1 c, f = tau1 + tau2 + y'S~c.
 Shapes: Wh, Wt, Xh, Xt (k, k); c, wc = Wt c, xc = Xt c (k,).

@@ -25,9 +25,10 @@ Kernels (one driver, ``_core``, for all):
 * every other shape (``solve_step_fast``): the whitened form in k = rank(Q) dimensions with
   a second whitening by Qr = N N' so that the objective is symmetric,
   f = tau1 + tau2 + y'S~c, S~ = N'S N, y = (I - S~)^-1 c, c = N'ah,
-  evaluated by compiled loops (``_fast_kernels``, numba, cached on disk): one call per
-  function/gradient/Hessian evaluation, Jacobi for lambda_max. What depends only on
-  (A, B, Q, R, W) is cached per run (``_COMPILED_CACHE``). ``_KernelW`` is the same algebra
+  solved by compiled code (``_fast_kernels``, numba, cached on disk): the whole solve is
+  one call (``_fast_kernels.solve``, a port of ``_core`` with the same steps and constants),
+  with loops for the small Cholesky factorisations and cyclic Jacobi for lambda_max. What
+  depends only on (A, B, Q, R, W) is cached per run (``_COMPILED_CACHE``). ``_KernelW`` is the same algebra
   on plain LAPACK calls (dpotrf, dpotrs, dsyevr), the reference the compiled kernel is
   tested against and the path where the compiled whitening finds B'QB + R or Qr not
   numerically definite.
