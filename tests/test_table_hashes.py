@@ -10,7 +10,10 @@ Re-pinned once since: the filter's outward-safe rounding inflation and its uncap
 Newton q (issue 11) moved the tables by round-off only: largest change relative to each
 column's scale 4.3e-12 on the paper examples (P), 6.8e-7 on the arm (torque_4, a wrist
 torque near zero whose round-off the inverse-dynamics loop amplifies), 1.3e-9 on the
-tool quaternion.
+tool quaternion. And arm-waypoints once more for the fast solver's driver fixes
+(issue 14): at k = 168 a step the old driver left to the CVXPY fallback is now certified
+by the fast path; lambda agrees to 1e-10 there, u (flat optimum, ill-determined) moves by
+2e-6 relative, and the later rows by up to 1.5e-7.
 """
 
 from __future__ import annotations
@@ -60,7 +63,7 @@ PINNED = {
     ("arm", 30, 3, "adversarial"):
         "1461734b042add2cfc2974f0a0d3d3fbef86820dfe30332294105bbb83dd8a6b",
     ("arm-waypoints", 260, 3, None):
-        "37c38d48f4f3757a1eb818c27f88a7ce031c00773b37b4c8e9e234ba36c0fa88",
+        "6dc84ac0f4d4e4d17530c21e6a690c1b5384b157b9c360697f6603af7f3a2ec9",
 }
 
 
