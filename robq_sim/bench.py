@@ -21,6 +21,7 @@ from robq_sim.control.base import ControlStep
 from robq_sim.control.fast import FastRobustController, solve_step_fast
 from robq_sim.control.sdp_cvxpy import RobustSDPController, solve_theorem1_cvxpy
 from robq_sim.control.theorem1 import theorem1_data
+from robq_sim.progress import progress_bar
 
 __all__ = [
     "bench_arm_run",
@@ -198,23 +199,41 @@ def bench_arm_run(steps: int = 1000) -> dict[str, Any]:
 
 
 # --------------------------------------------------------------------------- driver
-def run_benchmarks(*, quick: bool = False, agreement_count: int = 1000, seed: int = 0) -> dict:
-    """Measure latencies (us per call) and the agreement sweep; see module docstring."""
+#: The sections run_benchmarks measures, in order (the progress bar counts them).
+BENCH_SECTIONS = ("cvxpy_rebuild_clarabel", "cvxpy_param_clarabel", "cvxpy_param_scs", "fast",
+                  "filter_step", "agreement", "paper_run", "arm_run")
+
+
+def run_benchmarks(*, quick: bool = False, agreement_count: int = 1000, seed: int = 0,
+                   progress: bool | None = None) -> dict:
+    """Measure latencies (us per call) and the agreement sweep; see module docstring.
+    ``progress``: a bar over the sections (None: on a terminal, see robq_sim.progress)."""
+    bar = progress_bar(len(BENCH_SECTIONS), "bench", "section", enabled=progress)
+    bar.set_description(f"bench: {BENCH_SECTIONS[0]}")
     n_steps = 100 if quick else 500
     steps, fsteps = example2_steps(n_steps, seed)
     lat: dict[str, dict[str, float]] = {}
+
+    def done(section: str) -> None:  # the bar names the section running next
+        bar.update()
+        i = BENCH_SECTIONS.index(section) + 1
+        bar.set_description(f"bench: {BENCH_SECTIONS[i] if i < len(BENCH_SECTIONS) else 'done'}")
 
     def rebuild(st: ControlStep) -> None:
         d = theorem1_data(st.xhat, st.P, st.W, st.A, st.B, st.Q, st.R)
         solve_theorem1_cvxpy(d, rebuild=True)
 
     lat["cvxpy_rebuild_clarabel"] = _latency(rebuild, steps[: 5 if quick else 30])
+    done("cvxpy_rebuild_clarabel")
     clar = RobustSDPController("clarabel")
     lat["cvxpy_param_clarabel"] = _latency(clar.control, steps[: 50 if quick else 300])
+    done("cvxpy_param_clarabel")
     scs = RobustSDPController("scs")
     lat["cvxpy_param_scs"] = _latency(scs.control, steps[: 20 if quick else 100])
+    done("cvxpy_param_scs")
     fast = FastRobustController()
     lat["fast"] = _latency(fast.control, steps, repeat=5 if quick else 40)
+    done("fast")
 
     from robq_sim.estimation import SetMembershipFilter
 
@@ -226,8 +245,15 @@ def run_benchmarks(*, quick: bool = False, agreement_count: int = 1000, seed: in
                   V=args["V"], check=False)  # as the runner calls it: inputs validated once
 
     lat["filter_step"] = _latency(fstep, fsteps[:100], repeat=3 if quick else 10)
+    done("filter_step")
 
     agreement = _agreement(min(agreement_count, 100) if quick else agreement_count, seed + 1)
+    done("agreement")
+    paper_run = bench_paper_run(5 if quick else 20)
+    done("paper_run")
+    arm_run = bench_arm_run(200 if quick else 1000)
+    done("arm_run")
+    bar.close()
     speedup = lat["cvxpy_param_clarabel"]["median_us"] / lat["fast"]["median_us"]
     return {
         "meta": {"quick": quick, "seed": seed, "python": platform.python_version(),
@@ -236,8 +262,8 @@ def run_benchmarks(*, quick: bool = False, agreement_count: int = 1000, seed: in
         "latency": lat,
         "agreement": agreement,
         "speedup_fast_vs_param_clarabel": speedup,
-        "paper_run": bench_paper_run(5 if quick else 20),
-        "arm_run": bench_arm_run(200 if quick else 1000),
+        "paper_run": paper_run,
+        "arm_run": arm_run,
     }
 
 

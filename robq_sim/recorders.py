@@ -6,7 +6,6 @@ live stream subscribes here by being one more Recorder."""
 from __future__ import annotations
 
 import math
-import sys
 from abc import ABC, abstractmethod
 from collections.abc import Sequence
 from pathlib import Path
@@ -17,6 +16,7 @@ import pyarrow as pa
 
 from robq_sim.control.base import ControlResult
 from robq_sim.loops import LoopModel, LoopState
+from robq_sim.progress import progress_bar
 from robq_sim.results import TrajectoryRecorder, package_versions, write_summary
 
 __all__ = ["LoopRecord", "ProgressRecorder", "Recorder", "RunEnd", "StepRecord", "TableRecorder"]
@@ -66,25 +66,19 @@ class Recorder(ABC):
 
 
 class ProgressRecorder(Recorder):
-    """A tqdm bar over the steps (by default only on a terminal)."""
+    """A progress bar over the steps (:func:`robq_sim.progress.progress_bar`: by default
+    only on a terminal, and never after ``--quiet``)."""
 
     def __init__(self, total: int, desc: str, enabled: bool | None = None) -> None:
-        if enabled is None:
-            enabled = sys.stderr.isatty()
         self.total = total
-        self.bar: Any = None
-        if enabled:
-            from tqdm import tqdm
-
-            self.bar = tqdm(total=total, desc=desc, unit="step", leave=False)
+        self.bar = progress_bar(total, desc, "step", enabled=enabled)
 
     def on_step(self, record: StepRecord) -> None:
-        if self.bar is not None and record.k < self.total:
+        if record.k < self.total:
             self.bar.update(1)
 
     def close(self, end: RunEnd) -> None:
-        if self.bar is not None:
-            self.bar.close()
+        self.bar.close()
 
 
 def _row(rec: LoopRecord, k: int, t: float, extras: dict[str, Any]) -> dict[str, Any]:

@@ -12,7 +12,6 @@ import json
 import logging
 import math
 import os
-import sys
 import time
 import uuid
 import warnings
@@ -33,6 +32,7 @@ from robq_sim.campaign.store import (
     write_json,
 )
 from robq_sim.errors import ConfigError, RobqError
+from robq_sim.progress import progress_bar
 
 __all__ = ["run_campaign"]
 
@@ -219,14 +219,14 @@ def run_campaign(
     if todo:
         cfg = {"backend": spec.backend, "solver": spec.solver, "steps": spec.steps}
         batches = _batches(todo, _scenario_steps(spec), batch_size)
-        bar = _bar(len(todo), progress, spec.name)
+        bar = progress_bar(len(todo), f"campaign {spec.name}", "run", enabled=progress)
+        bar.set_postfix(failed=0)
         try:
             with _client(scheduler, workers) as client:
                 n_workers = len(client.scheduler_info().get("workers", {}))
                 executed = _drive(client, batches, cfg, writer, bar)
         finally:
-            if bar is not None:
-                bar.close()
+            bar.close()
     compact(root)
     meta.setdefault("invocations", []).append({
         "started": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "executed": executed,
@@ -241,16 +241,6 @@ def run_campaign(
     table = table.take(pa.array([i for _, i in sorted(idx)], pa.int64()))
     return table.replace_schema_metadata({"executed": str(executed),
                                           "skipped": str(spec.n_runs - len(todo))})
-
-
-def _bar(total: int, enabled: bool | None, desc: str) -> Any:
-    if enabled is None:
-        enabled = sys.stderr.isatty()
-    if not enabled:
-        return None
-    from tqdm import tqdm
-
-    return tqdm(total=total, desc=desc, unit="run", smoothing=0.05)
 
 
 @contextlib.contextmanager
@@ -322,8 +312,9 @@ def _drive(client: Any, batches: Sequence[tuple[float, list[Key]]], cfg: Mapping
         pending -= done
         n = writer.write(records)
         total += n
-        if bar is not None and n:
+        if n:
             bar.update(n)
+            bar.set_postfix(failed=writer.failed)
         if not n and pending:
             time.sleep(0.1)
     if queue is not None:  # leave nothing behind on a long-lived scheduler

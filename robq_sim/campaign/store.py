@@ -212,6 +212,8 @@ class RunWriter:
         self.results = PartStore(root / "results.parquet")
         self.steps = PartStore(root / "steps.parquet")
         self.written: set[Key] = set()
+        #: runs written with a status other than "ok"
+        self.failed = 0
 
     def write(self, records: Iterable[Sequence[Any]]) -> int:
         fresh: dict[Key, tuple[dict[str, Any], dict[str, Any] | None]] = {}
@@ -226,5 +228,6 @@ class RunWriter:
             self.steps.append(_steps_table(steps))
         self.results.append(_results_table(r for r, _ in fresh.values()))
         self.written.update(fresh)
+        self.failed += sum(1 for r, _ in fresh.values() if r["status"] != "ok")
         return len(fresh)
 

@@ -18,6 +18,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from robq_sim.errors import ConfigError, RobqError
+from robq_sim.progress import progress_bar
 from robq_sim.scenarios import Scenario, Schedule, load_scenario
 from robq_sim.systems import discretise
 from robq_sim.validation.coupling import (
@@ -140,14 +141,16 @@ def _fitted_W_rerun(sc: Scenario, new_axes: list[Any], seed: int, steps: int, ba
 
 
 def validate_decoupling(
-    out_dir: Path, *, seed: int = 3, quick: bool = False, backend: str = "fast"
+    out_dir: Path, *, seed: int = 3, quick: bool = False, backend: str = "fast",
+    progress: bool | None = None,
 ) -> dict[str, Any]:
     """Run the decoupling experiments on the arm scenario and write ``report.md``,
     ``decoupling.json`` and figures into ``out_dir``.
 
     Step sizes in mm, states in mm and mm/s, times in s. ``quick``: shorter step/chirp
     records, three sweep sizes and a 100-step closed loop (300 otherwise). ``backend``: the
-    robust controller's ("fast" or "cvxpy").
+    robust controller's ("fast" or "cvxpy"). ``progress``: a bar over the experiments
+    (None: on a terminal, see :mod:`robq_sim.progress`).
     Returns the JSON object (keys "X", "Y", "Z" and "meta").
     """
     if not isinstance(seed, int) or isinstance(seed, bool) or seed < 0:
@@ -169,17 +172,25 @@ def validate_decoupling(
 
     result: dict[str, Any] = {}
     traces: dict[str, Any] = {}
+    bar = progress_bar(len(AXES) + 3, "validate-decoupling", "experiment", enabled=progress)
     for j, name in enumerate(AXES):
+        bar.set_description(f"validate-decoupling: {name} open loop")
         result[name], traces[name] = open_loop_axis(plant, j, ab[name], h, T, step_T, chirp_T, sweep)
+        bar.update()
 
     # ---- closed loop with the paper's W: residuals for Euler and ZOH
+    bar.set_description("validate-decoupling: closed loop, paper W")
     res0, err0 = _closed_loop(sc, seed, steps, backend, out_dir / "closed_loop_paper_W")
+    bar.update()
     if res0 is None:
         raise RobqError(f"closed-loop arm run failed: {err0}")
     resid, new_axes = _paper_W_residuals(sc, res0, err0, result, T)
 
     # ---- rerun with the fitted W (scenario's filter policy; if that fails, "inflate")
+    bar.set_description("validate-decoupling: closed loop, fitted W")
     res1, err1 = _fitted_W_rerun(sc, new_axes, seed, steps, backend, out_dir, result, T)
+    bar.update()
+    bar.set_description("validate-decoupling: figures")
     keys = ("J_o", "containment_rate", "mean_estimation_error")
     result["meta"] = {
         "seed": seed,
@@ -202,6 +213,8 @@ def validate_decoupling(
     result["meta"]["figures"] = figs
     (out_dir / "decoupling.json").write_text(json.dumps(jsonable(result), indent=2, allow_nan=True))
     (out_dir / "report.md").write_text(report_markdown(result))
+    bar.update()
+    bar.close()
     print(summary_table(result))
     return result
 

@@ -35,6 +35,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from robq_sim.errors import InputError
+from robq_sim.progress import progress_bar
 from robq_sim.verify.bounds import bound_at_control, optimal_bound
 from robq_sim.verify.filter_model import recompute_filter_update
 from robq_sim.verify.geometry import CONTAINED_SLACK, mahalanobis
@@ -259,9 +260,11 @@ def _filter_error(xn: Array, Pn: Array, xt: Array, Pt: Array) -> float:
     return max(eP, ex)
 
 
-def verify_run(run_dir: str | Path, *, max_lambda: int | None = None) -> VerifyReport:
+def verify_run(run_dir: str | Path, *, max_lambda: int | None = None,
+               progress: bool | None = None) -> VerifyReport:
     """Recheck the run in ``run_dir`` (see the module docstring); ``max_lambda`` limits the
-    rows whose SDPs are solved (the first N control rows), None = all."""
+    rows whose SDPs are solved (the first N control rows), None = all; ``progress``: a bar
+    over the rows (None: on a terminal, see :mod:`robq_sim.progress`)."""
     t_start = time.perf_counter()
     run_dir = Path(run_dir)
     cols, axis, summary = _load(run_dir)
@@ -314,11 +317,13 @@ def verify_run(run_dir: str | Path, *, max_lambda: int | None = None) -> VerifyR
     sdp_rows = 0
     undecided = premise_failed = 0
     subopt_info: list[float] = []
+    bar = progress_bar(nrows, "verify", "row", enabled=progress)
     for name in names:
         A, B, C, Q, R = (mats[name][k] for k in ("A", "B", "C", "Q", "R"))
         n, m, p = A.shape[0], B.shape[1], C.shape[0]
         rows = [r for r in range(nrows) if axis[r] == name]
         for idx, r in enumerate(rows):
+            bar.update()
             k = int(kcol[r])
             where = f"axis {name} k={k}"
             x = _vec(cols, r, "x", n)
@@ -447,6 +452,7 @@ def verify_run(run_dir: str | Path, *, max_lambda: int | None = None) -> VerifyR
                                                f"stage cost {st_old:.10g} > bound {bnd:.10g}")
             else:
                 premise_failed += 1
+    bar.close()
     for (name, k), ev in sorted(events.items()):
         rep.checks["events"].add(1.0, f"axis {name} k={k}", True,
                                  f"summary lists event {ev!r} with no matching update row")
