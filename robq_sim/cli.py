@@ -25,6 +25,9 @@ PNG figures. Examples:
 """
 
 
+_QUIET_HELP = "no progress bars (shown on stderr when it is a terminal); results still print"
+
+
 def build_parser() -> argparse.ArgumentParser:
     # Names only, from a standard-library module: --help must not import numpy, scipy, solvers.
     from robq_sim.choices import (
@@ -42,6 +45,7 @@ def build_parser() -> argparse.ArgumentParser:
         epilog=_EPILOG,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
+    ap.add_argument("--quiet", action="store_true", help=_QUIET_HELP)
     sub = ap.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
     r = sub.add_parser("run", help="one seeded closed-loop run; writes table, summary, figures",
@@ -74,6 +78,13 @@ def build_parser() -> argparse.ArgumentParser:
                    help="send the recording to a spawned Rerun viewer (needs a display)")
     r.add_argument("--rerun-connect", default=None, metavar="ADDR",
                    help="send the recording to a running viewer at HOST:PORT")
+    r.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", dest="set",
+                   help="override one scenario value, KEY dotted, VALUE a TOML value, e.g. "
+                   "--set cost.Q='[[1, 0], [0, 0.001]]' --set filter.criterion=trace "
+                   "(repeatable; applied after --overlay)")
+    r.add_argument("--overlay", action="append", default=[], metavar="FILE.toml",
+                   help="a small TOML file merged over the scenario (tables key by key; "
+                   "repeatable)")
 
     v = sub.add_parser("verify", help="independently recheck every row of a run",
                        description="Recheck a saved run with independent code, under the run's "
@@ -138,13 +149,22 @@ def build_parser() -> argparse.ArgumentParser:
                         "intervals, estimation error over time, containment, and the paper's "
                         "figures beside ours: DIR/report.md and DIR/figures/*.png.")
     rp.add_argument("campaign_dir", type=Path, help="a directory written by `robq-sim campaign`")
+    for cmd in sub.choices.values():  # every command takes --quiet after its name too
+        if not any("--quiet" in a.option_strings for a in cmd._actions):
+            cmd.add_argument("--quiet", action="store_true", default=argparse.SUPPRESS,
+                             help=_QUIET_HELP)
     return ap
 
 
 def _cmd_run(args: argparse.Namespace) -> int:
+    from robq_sim.outcome import run_line
     from robq_sim.runner import run
+    from robq_sim.scenarios import load_scenario
 
-    result = run(args.scenario, seed=args.seed, controller=args.controller, backend=args.backend,
+    scenario = args.scenario
+    if args.set or args.overlay:
+        scenario = load_scenario(args.scenario, overrides=args.set, overlay=args.overlay)
+    result = run(scenario, seed=args.seed, controller=args.controller, backend=args.backend,
                  solver=args.solver, noise=args.noise, steps=args.steps, out=args.out,
                  figures=not args.no_figures)
     if args.rerun or args.rerun_spawn or args.rerun_connect:
@@ -152,14 +172,14 @@ def _cmd_run(args: argparse.Namespace) -> int:
 
         record_run(result.table, result.summary, path=args.rerun, spawn=args.rerun_spawn,
                    connect=args.rerun_connect)
+    viewer = "spawned" if args.rerun_spawn else args.rerun_connect
     s = result.summary
     print(f"{s['scenario']} seed={s['seed']} controller={s['controller']} backend={s['backend']} "
           f"noise={s['noise']} steps={s['steps']}")
     print(f"  J_o = {s['J_o']:.6g}   containment = {100 * s['containment_rate']:.1f}%   "
           f"median solve = {s['median_solve_ms'] * 1e3:.1f} us   "
           f"filter = {s['median_filter_ms'] * 1e3:.1f} us")
-    figs = ", figures" if not args.no_figures else ""
-    print(f"  wrote {args.out}/trajectory.parquet, summary.json{figs}")
+    print(run_line(s, result.table.num_rows, args.out, args.rerun, viewer))
     return 0
 
 
@@ -167,32 +187,39 @@ def _cmd_verify(args: argparse.Namespace) -> int:
     from robq_sim.verify import format_report, verify_run
 
     rep = verify_run(args.run_dir, max_lambda=args.max_lambda)
-    print(format_report(rep))
+    text = format_report(rep)
     if args.json:
         from robq_sim.results import write_summary
 
         write_summary(args.json, rep.as_dict())
+        text += f"; wrote {args.json}"  # the verdict stays the last line
+    print(text)
     return 0 if rep.ok else 1
 
 
 def _cmd_bench(args: argparse.Namespace) -> int:
     from robq_sim.bench import format_table, run_benchmarks
+    from robq_sim.outcome import bench_line
 
     res = run_benchmarks(quick=args.quick)
     if args.campaign_runs:
         from robq_sim.campaign import campaign_throughput
 
-        res["campaign"] = campaign_throughput(args.campaign_runs)
+        res["campaign"] = campaign_throughput(args.campaign_runs, progress=None)
     print(format_table(res))
     if args.json:
         from robq_sim.results import write_summary
 
         write_summary(args.json, res)
+    print(bench_line(res, args.json))
     return 0
 
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    from robq_sim.progress import set_progress
+
+    set_progress(False if args.quiet else None)
     try:
         if args.command == "run":
             return _cmd_run(args)
@@ -207,29 +234,36 @@ def main(argv: list[str] | None = None) -> int:
                 print(f"{name:16s} {load_scenario(name).description}")
             return 0
         if args.command == "validate-decoupling":
+            from robq_sim.outcome import decoupling_line
             from robq_sim.validation import validate_decoupling
 
-            validate_decoupling(args.out, seed=args.seed, quick=args.quick)
+            vres = validate_decoupling(args.out, seed=args.seed, quick=args.quick)
+            print(decoupling_line(vres, args.out))
             return 0
         if args.command == "view":
             from robq_sim.recording import view_run
 
             path = view_run(args.run_dir, args.rerun)
-            print(f"wrote {path}")
+            print(f"wrote {path} ({path.stat().st_size} bytes) from {args.run_dir}")
             return 0
         if args.command == "campaign":
             from robq_sim.campaign import run_campaign
+            from robq_sim.outcome import campaign_line
 
-            run_campaign(args.spec, args.out, scheduler=args.scheduler, workers=args.workers)
+            table = run_campaign(args.spec, args.out, scheduler=args.scheduler, workers=args.workers)
+            print(campaign_line(table, args.out))
             return 0
         if args.command == "report":
             from robq_sim.campaign import write_report
 
-            print(f"wrote {write_report(args.campaign_dir)}")
+            report = write_report(args.campaign_dir)
+            print(f"wrote {report} and {report.parent / 'figures'}/")
             return 0
     except RobqError as exc:
         print(f"robq-sim: error: {exc}", file=sys.stderr)
         return 2
+    finally:
+        set_progress(None)
     return 2
 
 

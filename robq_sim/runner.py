@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, NamedTuple
@@ -22,11 +22,12 @@ import pyarrow as pa
 from numpy.typing import NDArray
 
 from robq_sim.checks import as_matrix, as_vector
-from robq_sim.control.base import ControlResult
+from robq_sim.control.base import Controller, ControlResult
 from robq_sim.environment import Environment, Observation
 from robq_sim.errors import ConfigError, RobqError
 from robq_sim.loops import Loop, LoopState, adversary_for
 from robq_sim.noise import NOISE_MODELS, NoiseModel
+from robq_sim.plants.base import Plant
 from robq_sim.recorders import LoopRecord, ProgressRecorder, Recorder, RunEnd, StepRecord, TableRecorder
 from robq_sim.scenarios import Scenario, load_scenario
 from robq_sim.scenarios.build import build_environment, build_loops, build_plant
@@ -83,6 +84,7 @@ def _header(sc: Scenario, seed: int, controller: str, backend: str, solver: str)
         "filter": {"criterion": sc.criterion, "on_inconsistent": sc.on_inconsistent},
         "filter_events": [],
         "fallbacks": 0,
+        **({"overrides": dict(sc.overrides)} if sc.overrides else {}),
     }
 
 
@@ -90,7 +92,7 @@ def run(
     scenario: Scenario | str | Path,
     *,
     seed: int = 0,
-    controller: str = "robust",
+    controller: str | Controller | Callable[[], Controller] = "robust",
     backend: str = "fast",
     solver: str = "clarabel",
     noise: str | None = None,
@@ -98,24 +100,33 @@ def run(
     out: str | Path | None = None,
     figures: bool = True,
     progress: bool | None = None,
+    plant: Plant | None = None,
 ) -> RunResult:
     """Run one seeded closed loop; write ``trajectory.parquet``, ``summary.json`` and
     figures to ``out`` when given. The same seed gives the same table bit for bit
     (timing columns ``solve_ms``/``filter_ms`` aside). Raises after writing what it had
-    when the run fails (RunResult.error holds the error for callers that catch it)."""
+    when the run fails (RunResult.error holds the error for callers that catch it).
+
+    ``controller``: a registered name (robust, ce, ofrmpc, ofrmpc-qb, lqg), a Controller
+    class or factory (one instance per loop), or an instance (scenarios of one loop).
+    ``plant``: a Plant to drive instead of the one the scenario builds (one axis per
+    scenario axis). ``progress``: a bar over the steps (None: on a terminal)."""
     sc = scenario if isinstance(scenario, Scenario) else load_scenario(scenario)
     sc = _checked(sc, seed, noise, steps)
     out_dir = Path(out) if out is not None else None
     if out_dir is not None:
         out_dir.mkdir(parents=True, exist_ok=True)
     noise_model = NoiseModel(sc.noise)
-    loops = build_loops(sc, controller, backend, solver)
-    env = build_environment(sc, noise_model, build_plant(sc, noise_model, seed))
-    summary = _header(sc, seed, controller, loops[0].controller.backend, solver)
+    loops = build_loops(sc, *_controller_choice(sc, controller, backend), solver)
+    if plant is None:
+        plant = build_plant(sc, noise_model, seed)
+    env = build_environment(sc, noise_model, plant)
+    label = controller if isinstance(controller, str) else loops[0].controller.name
+    summary = _header(sc, seed, label, loops[0].controller.backend, solver)
     if described := env.describe():
         summary[env.plant.name] = described
     table_rec = TableRecorder(summary, [lp.model for lp in loops], out_dir, figures)
-    progress_rec = ProgressRecorder(sc.steps, f"{sc.name}/{controller}", progress)
+    progress_rec = ProgressRecorder(sc.steps, f"{sc.name}/{label}", progress)
     env.seed(seed)
     error = run_loops(env, loops, sc.steps, sc.dt, [table_rec, progress_rec])
     assert table_rec.table is not None
@@ -123,6 +134,22 @@ def run(
     if error is not None:
         raise error
     return result
+
+
+def _controller_choice(sc: Scenario, controller: str | Controller | Callable[[], Controller],
+                       backend: str) -> tuple[str | Callable[[], Controller], str]:
+    """(name or per-loop factory, backend) for :func:`build_loops`."""
+    if isinstance(controller, str):
+        return controller, backend
+    if isinstance(controller, Controller):
+        if len(sc.axes) != 1:
+            raise ConfigError(f"controller: a Controller instance serves one loop; scenario "
+                              f"{sc.name!r} has {len(sc.axes)}: pass its class or a factory")
+        return (lambda: controller), backend
+    if callable(controller):
+        return controller, backend
+    raise ConfigError(f"controller: expected a name, a Controller or a Controller factory, "
+                      f"found {type(controller).__name__}")
 
 
 class _Step(NamedTuple):

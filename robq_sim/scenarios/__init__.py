@@ -38,7 +38,7 @@ from __future__ import annotations
 
 import math
 import tomllib
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
@@ -155,6 +155,8 @@ class Scenario:
     discretisation: str = "discrete"
     arm: Mapping[str, Any] = field(default_factory=dict)
     source: str = ""
+    #: What was changed over the source: {"overlay": [files], "set": {dotted key: value}}.
+    overrides: Mapping[str, Any] = field(default_factory=dict)
 
     def with_overrides(self, **changes: Any) -> Scenario:
         """A copy with some fields replaced (steps, noise, ...), re-validated."""
@@ -350,8 +352,17 @@ def builtin_scenarios() -> list[str]:
     return sorted(p.name[:-5] for p in root.iterdir() if p.name.endswith(".toml"))
 
 
-def load_scenario(name_or_path: str | Path) -> Scenario:
-    """A shipped scenario by name (``paper-example1``, ``paper-example2``, ``arm``) or a path."""
+def load_scenario(
+    name_or_path: str | Path,
+    *,
+    overrides: Mapping[str, Any] | Sequence[str] = (),
+    overlay: str | Path | Sequence[str | Path] = (),
+) -> Scenario:
+    """A shipped scenario by name (``paper-example1``, ``paper-example2``, ``arm``) or a path.
+
+    ``overrides``: values replacing the file's, as {"cost.Q": [[1, 0], [0, 0.001]]} or
+    ["cost.Q=[[1, 0], [0, 0.001]]"] (TOML values); ``overlay``: TOML file(s) merged over
+    it; validated as the file is (see :mod:`robq_sim.scenarios.overrides`)."""
     text: str
     key = str(name_or_path)
     if key in builtin_scenarios():
@@ -369,4 +380,9 @@ def load_scenario(name_or_path: str | Path) -> Scenario:
         doc = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"scenario {key!r}: not valid TOML: {exc}") from exc
+    if overrides or overlay:
+        from robq_sim.scenarios.overrides import apply_overrides
+
+        files = [overlay] if isinstance(overlay, (str, Path)) else list(overlay)
+        return apply_overrides(doc, source, overrides, files)
     return parse_scenario(doc, source)

@@ -9,7 +9,7 @@ from collections.abc import Callable
 from typing import TYPE_CHECKING, Any
 
 from robq_sim.checks import as_vector
-from robq_sim.control import make_controller
+from robq_sim.control import Controller, make_controller
 from robq_sim.ellipsoid import Ellipsoid
 from robq_sim.environment import Environment
 from robq_sim.errors import ConfigError, InputError
@@ -180,11 +180,17 @@ def loop_models(scenario: Scenario) -> list[LoopModel]:
     return [LoopModel(ax.name, ax.system, ax.Q, ax.R, ax.W) for ax in scenario.axes]
 
 
-def build_loops(scenario: Scenario, controller: str, backend: str, solver: str) -> list[Loop]:
-    """One (model, filter, controller) loop per scenario axis, controllers reset."""
+def build_loops(scenario: Scenario, controller: str | Callable[[], Controller], backend: str,
+                solver: str) -> list[Loop]:
+    """One (model, filter, controller) loop per scenario axis, controllers reset;
+    ``controller`` a registered name or a factory called once per loop."""
     loops = []
     for ax, model in zip(scenario.axes, loop_models(scenario), strict=True):
-        ctrl = make_controller(controller, backend, solver)
+        ctrl = (make_controller(controller, backend, solver) if isinstance(controller, str)
+                else controller())
+        if not isinstance(ctrl, Controller):
+            raise ConfigError(f"controller: expected the factory to return a Controller, "
+                              f"found {type(ctrl).__name__}")
         ctrl.reset()
         filt = SetMembershipFilter(ax.xhat0, ax.P0, criterion=scenario.criterion,
                                    on_inconsistent=scenario.on_inconsistent)

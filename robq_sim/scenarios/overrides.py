@@ -1,0 +1,177 @@
+"""Overriding a scenario's values without copying its TOML: ``--set KEY=VALUE`` and overlay
+files, merged into the parsed document before the loader validates it.
+
+- ``--set cost.Q='[[1, 0], [0, 0.001]]'``: the dotted KEY addresses the scenario's tables
+  (``cost.Q``, ``bounds.W``, ``filter.criterion``, ``axes.X.a``, ``arm.force_bound_N``,
+  ``steps``); VALUE is a TOML value (a number, a matrix as nested arrays, ``true``, a
+  quoted string). A bare word such as ``trace`` is taken as the string "trace".
+- ``--overlay FILE.toml``: a small TOML document merged over the scenario: tables merge
+  key by key, any other value (a number, a matrix, a bound written as ``{ form = ... }``)
+  replaces the scenario's.
+
+Overlays apply first (in order), then the ``--set`` values (in order). The merged document
+is validated by the loader like any scenario; its error then also names the override
+behind it, e.g. ``[cost].Q: expected (2, 2), found (3, 3) (from --set cost.Q)``.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+import tomllib
+from collections.abc import Iterable, Mapping, Sequence
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+from robq_sim.errors import ConfigError
+
+if TYPE_CHECKING:
+    from robq_sim.scenarios import Scenario
+
+__all__ = ["Override", "apply_overrides", "merge", "parse_set", "parse_value"]
+
+_BARE_WORD = re.compile(r"[A-Za-z_][A-Za-z0-9_\-]*")
+_KEY_PART = re.compile(r"[A-Za-z0-9_\-]+")
+
+#: One override: the dotted key as written, its path, its value.
+Override = tuple[str, tuple[str, ...], Any]
+
+
+def parse_value(key: str, text: str) -> Any:
+    """``text`` as a TOML value (a bare word is a string); ConfigError naming ``key``."""
+    try:
+        return tomllib.loads(f"v = {text}")["v"]
+    except tomllib.TOMLDecodeError as exc:
+        if _BARE_WORD.fullmatch(text.strip()):
+            return text.strip()
+        raise ConfigError(
+            f"--set {key}: expected a TOML value (a number, [[1, 0], [0, 1]], true, \"text\"), "
+            f"found {text!r} ({exc})"
+        ) from exc
+
+
+def _path(key: str, what: str) -> tuple[str, ...]:
+    parts = tuple(key.split("."))
+    if not key or not all(_KEY_PART.fullmatch(p) for p in parts):
+        raise ConfigError(f"{what}: expected a dotted key such as cost.Q, found {key!r}")
+    return parts
+
+
+def parse_set(text: str) -> Override:
+    """``"cost.Q=[[1, 0], [0, 0.001]]"`` -> ("cost.Q", ("cost", "Q"), [[1, 0], [0, 0.001]])."""
+    key, sep, value = text.partition("=")
+    key = key.strip()
+    if not sep:
+        raise ConfigError(f"--set: expected KEY=VALUE such as cost.Q='[[1, 0], [0, 0.001]]', "
+                          f"found {text!r}")
+    return key, _path(key, "--set"), parse_value(key, value.strip())
+
+
+def merge(base: Mapping[str, Any], over: Mapping[str, Any]) -> dict[str, Any]:
+    """``over`` merged into a copy of ``base``: tables (dicts) key by key, other values
+    replace; a bound schedule (a table with ``form``) replaces as one value."""
+    out = dict(base)
+    for k, v in over.items():
+        old = out.get(k)
+        if isinstance(v, Mapping) and isinstance(old, Mapping) and "form" not in v:
+            out[k] = merge(old, v)
+        else:
+            out[k] = v
+    return out
+
+
+def _set(doc: Mapping[str, Any], key: str, path: tuple[str, ...], value: Any) -> dict[str, Any]:
+    """A copy of ``doc`` with the value at ``path`` replaced by ``value`` (missing tables
+    are created; a key cannot pass through a value)."""
+    out = dict(doc)
+    node = out
+    for i, part in enumerate(path[:-1]):
+        child = node.get(part)
+        if child is None:
+            child = {}
+        elif not isinstance(child, Mapping):
+            raise ConfigError(f"--set {key}: {'.'.join(path[:i + 1])} is a value ({child!r}), "
+                              "not a table")
+        child = dict(child)
+        node[part] = child
+        node = child
+    node[path[-1]] = value
+    return out
+
+
+def _loader_names(path: tuple[str, ...]) -> set[str]:
+    """How the loader names the key at ``path`` in its errors: ("steps",) -> "steps",
+    ("cost",) -> "[cost]", ("cost", "Q") -> "[cost].Q", ("systems", "a", "A") -> "[systems.a].A"."""
+    if not path:
+        return {"scenario"}
+    if len(path) == 1:
+        return {f"[{path[0]}]", path[0]}
+    if path[0] == "systems":
+        return {f"[systems.{path[1]}]" + "".join(f".{p}" for p in path[2:])}
+    return {f"[{path[0]}]" + "".join(f".{p}" for p in path[1:])}
+
+
+def _blame(message: str, overrides: Sequence[Override], overlays: Sequence[str]) -> str:
+    """``message`` with the overrides it concerns: those whose key (or a key inside it) it
+    names, or whose key it calls unknown; all of them when it names none."""
+    head = message.split(":", 1)[0]
+    hits = []
+    for key, path, _ in overrides:
+        names = _loader_names(path)
+        inside = any(head.startswith(n + sep) for n in names for sep in ".[")
+        unknown = head in _loader_names(path[:-1]) and f"'{path[-1]}'" in message
+        if head in names or inside or unknown:
+            hits.append(f"--set {key}")
+    if not hits:
+        hits = [f"--overlay {o}" for o in overlays] + [f"--set {k}" for k, _, _ in overrides]
+    return f"{message} (from {', '.join(hits)})"
+
+
+def _read_overlay(path: str | Path) -> dict[str, Any]:
+    p = Path(path)
+    if not p.is_file():
+        raise ConfigError(f"--overlay: expected a TOML file, found {str(p)!r} (no such file)")
+    try:
+        return tomllib.loads(p.read_text())
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"--overlay {p}: not valid TOML: {exc}") from exc
+
+
+def _as_overrides(sets: Mapping[str, Any] | Iterable[str]) -> list[Override]:
+    if isinstance(sets, Mapping):
+        return [(str(k), _path(str(k), "--set"), v) for k, v in sets.items()]
+    if isinstance(sets, str):
+        return [parse_set(sets)]
+    return [parse_set(s) for s in sets]
+
+
+def apply_overrides(
+    doc: Mapping[str, Any],
+    source: str,
+    sets: Mapping[str, Any] | Iterable[str] = (),
+    overlays: Iterable[str | Path] = (),
+) -> Scenario:
+    """Merge ``overlays`` (TOML files, in order) then ``sets`` (``"KEY=VALUE"`` strings,
+    or a mapping of dotted key -> value) into the parsed scenario ``doc``, and validate
+    the result. The Scenario's ``overrides`` records them ({"overlay": [...], "set": {...}}).
+    ConfigError: a malformed override, or the loader's error naming the override too."""
+    from robq_sim.scenarios import parse_scenario
+
+    ovs = _as_overrides(sets)
+    files = [str(o) for o in overlays]
+    merged: dict[str, Any] = dict(doc)
+    for f in files:
+        merged = merge(merged, _read_overlay(f))
+    for key, path, value in ovs:
+        merged = _set(merged, key, path, value)
+    try:
+        sc = parse_scenario(merged, source)
+    except ConfigError as exc:
+        raise ConfigError(_blame(str(exc), ovs, files)) from exc
+    record = {"overlay": files, "set": {k: _jsonable(v) for k, _, v in ovs}}
+    return sc.with_overrides(overrides=record)
+
+
+def _jsonable(value: Any) -> Any:
+    """TOML values as JSON takes them (dates as text)."""
+    return json.loads(json.dumps(value, default=lambda v: v.tolist() if hasattr(v, "tolist") else str(v)))
