@@ -1,0 +1,184 @@
+"""Progress bars and final lines: a bar on stderr under a terminal (a pseudo-terminal here),
+none when stderr is piped or with --quiet, and every command's one-line summary last on
+stdout."""
+
+from __future__ import annotations
+
+import fcntl
+import os
+import pty
+import re
+import select
+import struct
+import subprocess
+import sys
+import termios
+import time
+from pathlib import Path
+
+import pytest
+
+from robq_sim.progress import progress_bar, progress_enabled, set_progress
+
+REPO = Path(__file__).resolve().parents[1]
+ENV = {**os.environ, "PYTHONPATH": str(REPO), "MUJOCO_GL": "disable", "MPLBACKEND": "Agg"}
+CLI = [sys.executable, "-m", "robq_sim.cli"]
+#: tqdm's counter as it draws it: "| 12/30 [" (then elapsed<remaining, rate).
+BAR = re.compile(r"\| *\d+/(\d+) \[")
+
+
+def _in_pty(argv: list[str], cwd: Path, timeout: float = 300.0,
+            command: list[str] = CLI) -> tuple[str, str, int]:
+    """Run the CLI (or ``command``) with stderr on a pseudo-terminal (100 columns) and
+    stdout on a pipe; returns (what the terminal showed, stdout, exit code)."""
+    master, slave = pty.openpty()
+    fcntl.ioctl(slave, termios.TIOCSWINSZ, struct.pack("HHHH", 24, 100, 0, 0))
+    proc = subprocess.Popen([*command, *argv], cwd=cwd, env=ENV, stdin=subprocess.DEVNULL,
+                            stdout=subprocess.PIPE, stderr=slave)
+    os.close(slave)
+    chunks: list[bytes] = []
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        ready, _, _ = select.select([master], [], [], 0.2)
+        if ready:
+            try:
+                data = os.read(master, 65536)
+            except OSError:  # EIO: the child closed the terminal
+                break
+            if not data:
+                break
+            chunks.append(data)
+        elif proc.poll() is not None:
+            break
+    else:
+        proc.kill()
+        raise AssertionError(f"{argv} did not finish in {timeout} s")
+    os.close(master)
+    out = proc.stdout.read().decode() if proc.stdout else ""
+    return b"".join(chunks).decode(errors="replace"), out, proc.wait(timeout=30)
+
+
+def _piped(argv: list[str], cwd: Path) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([*CLI, *argv], cwd=cwd, env=ENV, capture_output=True, text=True,
+                          timeout=300, check=False)
+
+
+# --------------------------------------------------------------------------- the helper
+
+
+def test_helper_follows_the_terminal_the_default_and_the_argument(capsys) -> None:
+    assert not progress_enabled()  # pytest's captured stderr is not a terminal
+    assert progress_enabled(True) and not progress_enabled(False)
+    try:
+        set_progress(True)
+        assert progress_enabled() and not progress_enabled(False)
+        set_progress(False)
+        assert not progress_enabled() and progress_enabled(True)
+    finally:
+        set_progress(None)
+    with progress_bar(3, "nothing", "thing") as bar:  # no terminal: the no-op bar
+        bar.update()
+        bar.set_postfix(failed=0)
+        bar.set_description("still nothing")
+    assert capsys.readouterr().err == ""
+    with progress_bar(3, "forced", "thing", enabled=True, leave=True) as bar:
+        for _ in range(3):
+            bar.update()
+    err = capsys.readouterr().err
+    assert "forced" in err and "3/3" in err and "thing" in err
+
+
+# --------------------------------------------------------------------------- run
+
+
+def test_run_shows_a_bar_on_a_terminal_and_ends_with_its_line(tmp_path: Path) -> None:
+    shown, out, code = _in_pty(["run", "paper-example2", "--out", "ex2", "--no-figures",
+                                "--rerun", "ex2.rrd"], tmp_path)
+    assert code == 0, shown
+    totals = set(BAR.findall(shown))
+    assert totals == {"30"}, shown  # the bar counts the 30 control steps
+    assert "step" in shown and "paper-example2/robust" in shown
+    last = out.splitlines()[-1]
+    assert last.startswith("wrote ex2: trajectory.parquet (31 rows), summary.json, recording ex2.rrd;")
+    assert "J_o = " in last and "containment 100.0%" in last
+    assert not BAR.search(out)  # the bar never reaches stdout
+
+
+def test_run_piped_or_quiet_shows_no_bar(tmp_path: Path) -> None:
+    piped = _piped(["run", "paper-example1", "--out", "a", "--no-figures"], tmp_path)
+    assert piped.returncode == 0, piped.stderr
+    assert piped.stderr == ""
+    assert piped.stdout.splitlines()[-1].startswith("wrote a: trajectory.parquet")
+    for argv in (["run", "paper-example1", "--out", "b", "--no-figures", "--quiet"],
+                 ["--quiet", "run", "paper-example1", "--out", "c", "--no-figures"]):
+        shown, out, code = _in_pty(argv, tmp_path)
+        assert code == 0, shown
+        assert not BAR.search(shown) and shown.strip() == "", shown
+        assert out.splitlines()[-1].startswith("wrote ")
+
+
+def test_the_pty_probe_sees_a_bar_that_is_there(tmp_path: Path) -> None:
+    """Tamper for the two tests above: the same probe, on a command that only draws a bar
+    (forced on), finds it; so an empty terminal above means no bar was drawn."""
+    code = ("from robq_sim.progress import progress_bar\n"
+            "with progress_bar(5, 'x', enabled=True) as b:\n    b.update(5)\n")
+    shown, _, rc = _in_pty(["-c", code], tmp_path, command=[sys.executable])
+    assert rc == 0 and BAR.search(shown), shown
+
+
+# --------------------------------------------------------------------------- verify, campaign
+
+
+@pytest.fixture(scope="module")
+def ex1(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    d = tmp_path_factory.mktemp("verify")
+    assert _piped(["run", "paper-example1", "--out", "ex1", "--no-figures"], d).returncode == 0
+    return d
+
+
+def test_verify_bar_counts_rows(ex1: Path) -> None:
+    shown, out, code = _in_pty(["verify", "ex1", "--max-lambda", "3", "--json", "v.json"], ex1)
+    assert code == 0, shown
+    assert "row" in shown and set(BAR.findall(shown)) == {"31"}, shown  # 30 steps + the last state
+    last = out.splitlines()[-1]
+    assert last.startswith("verify: OK") and last.endswith("; wrote v.json")
+    shown, out, code = _in_pty(["verify", "ex1", "--max-lambda", "3", "--quiet"], ex1)
+    assert code == 0 and not BAR.search(shown), shown
+
+
+def test_campaign_bar_counts_runs_and_failures(tmp_path: Path) -> None:
+    """Three 5-step runs on one worker: the bar counts them (with failed=0) and the final
+    line says what was stored."""
+    spec = tmp_path / "tiny.toml"
+    spec.write_text('name = "tiny"\nscenarios = ["paper-example1"]\ncontrollers = ["ce"]\n'
+                    'noise = ["boundary"]\nseeds = 3\nsteps = 5\n')
+    shown, out, code = _in_pty(["campaign", str(spec), "--out", "camp", "--workers", "1"], tmp_path)
+    assert code == 0, shown
+    assert set(BAR.findall(shown)) == {"3"} and "failed=0" in shown and "run" in shown, shown
+    last = out.splitlines()[-1]
+    assert last.startswith("wrote camp: results.parquet, steps.parquet, campaign.json; 3 runs "
+                           "this call (0 of the spec's 3 failed), 0 skipped as stored; 3 of 3 ok"), last
+    again = _piped(["campaign", str(spec), "--out", "camp", "--workers", "1"], tmp_path)
+    assert again.returncode == 0 and not BAR.search(again.stderr), again.stderr
+    assert "0 runs this call" in again.stdout.splitlines()[-1]
+    assert "3 skipped as stored" in again.stdout.splitlines()[-1]
+
+
+# --------------------------------------------------------------------------- slow commands
+
+
+@pytest.mark.slow
+def test_validate_decoupling_bar_counts_experiments(tmp_path: Path) -> None:
+    shown, out, code = _in_pty(["validate-decoupling", "--quick", "--out", "dec"], tmp_path, 900)
+    assert code == 0, shown
+    assert set(BAR.findall(shown)) == {"6"} and "experiment" in shown, shown
+    assert out.splitlines()[-1].startswith("wrote dec: report.md, decoupling.json, ")
+
+
+@pytest.mark.slow
+def test_bench_bar_counts_sections(tmp_path: Path) -> None:
+    shown, out, code = _in_pty(["bench", "--quick", "--json", "b.json"], tmp_path, 900)
+    assert code == 0, shown
+    assert set(BAR.findall(shown)) == {"8"} and "section" in shown, shown
+    last = out.splitlines()[-1]
+    assert last.startswith("bench: fast ") and last.endswith("; wrote b.json")
