@@ -18,7 +18,8 @@ _EPILOG = """\
 Units: the arm and paper-example2 use mm and mm/s for states, mm for commands,
 seconds for time. Outputs of `run`: DIR/trajectory.parquet (one row per axis and
 step), DIR/summary.json (total cost J_o, containment rate, timings, versions) and
-PNG figures. Examples:
+PNG figures. Progress bars go to stderr when it is a terminal (--quiet: none); the last
+line on stdout says what the command wrote. Examples:
   robq-sim run paper-example2 --seed 7 --out runs/ex2
   robq-sim verify runs/ex2
   robq-sim bench --quick

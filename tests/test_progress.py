@@ -146,6 +146,13 @@ def test_verify_bar_counts_rows(ex1: Path) -> None:
     assert code == 0 and not BAR.search(shown), shown
 
 
+def test_view_ends_with_what_it_wrote(ex1: Path) -> None:
+    done = _piped(["view", "ex1"], ex1)
+    assert done.returncode == 0, done.stderr
+    size = (ex1 / "ex1" / "recording.rrd").stat().st_size
+    assert done.stdout.splitlines()[-1] == f"wrote ex1/recording.rrd ({size} bytes) from ex1"
+
+
 def test_campaign_bar_counts_runs_and_failures(tmp_path: Path) -> None:
     """Three 5-step runs on one worker: the bar counts them (with failed=0) and the final
     line says what was stored."""
@@ -162,6 +169,9 @@ def test_campaign_bar_counts_runs_and_failures(tmp_path: Path) -> None:
     assert again.returncode == 0 and not BAR.search(again.stderr), again.stderr
     assert "0 runs this call" in again.stdout.splitlines()[-1]
     assert "3 skipped as stored" in again.stdout.splitlines()[-1]
+    report = _piped(["report", "camp"], tmp_path)
+    assert report.returncode == 0, report.stderr
+    assert report.stdout.splitlines()[-1] == "wrote camp/report.md and camp/figures/"
 
 
 # --------------------------------------------------------------------------- slow commands
