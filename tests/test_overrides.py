@@ -129,8 +129,12 @@ def test_bad_overlays_are_named_errors(tmp_path: Path) -> None:
         load_scenario("paper-example2", overlay=broken)
     unknown = tmp_path / "unknown.toml"
     unknown.write_text("[cost]\nS = [[1.0]]\n")
-    with pytest.raises(ConfigError, match=rf"\[cost\]: unknown key\(s\) \['S'\].*\(from --overlay {unknown}\)"):
-        load_scenario("paper-example2", overlay=unknown)
+    with pytest.raises(ConfigError, match=rf"\[cost\]: unknown key\(s\) \['S'\].*\(from --overlay {unknown} \(cost.S\)\)"):
+        load_scenario("paper-example2", overlay=unknown, overrides=["cost.R=[[2.0]]"])
+    shape = tmp_path / "shape.toml"
+    shape.write_text("[filter]\ncriterion = 'trace'\n[initial]\nP = [[1.0]]\n")
+    with pytest.raises(ConfigError, match=rf"\[initial\]\.P: expected \(2, 2\).*\(from --overlay {shape} \(initial.P\)\)$"):
+        load_scenario("paper-example2", overlay=shape)
 
 
 def test_parse_set_reads_toml_values() -> None:

@@ -32,6 +32,8 @@ __all__ = ["Override", "apply_overrides", "merge", "parse_set", "parse_value"]
 
 _BARE_WORD = re.compile(r"[A-Za-z_][A-Za-z0-9_\-]*")
 _KEY_PART = re.compile(r"[A-Za-z0-9_\-]+")
+#: The loader's "unknown key(s) ['a', 'b']" (the list only, not the expected keys after it).
+_UNKNOWN = re.compile(r"unknown key\(s\) (\[[^\]]*\])")
 
 #: One override: the dotted key as written, its path, its value.
 Override = tuple[str, tuple[str, ...], Any]
@@ -111,19 +113,38 @@ def _loader_names(path: tuple[str, ...]) -> set[str]:
     return {f"[{path[0]}]" + "".join(f".{p}" for p in path[1:])}
 
 
-def _blame(message: str, overrides: Sequence[Override], overlays: Sequence[str]) -> str:
-    """``message`` with the overrides it concerns: those whose key (or a key inside it) it
-    names, or whose key it calls unknown; all of them when it names none."""
+def _names_key(message: str, path: tuple[str, ...]) -> bool:
+    """Whether a loader error names the key at ``path``: the key itself, a key inside it,
+    or the key as unknown in its table."""
     head = message.split(":", 1)[0]
-    hits = []
-    for key, path, _ in overrides:
-        names = _loader_names(path)
-        inside = any(head.startswith(n + sep) for n in names for sep in ".[")
-        unknown = head in _loader_names(path[:-1]) and f"'{path[-1]}'" in message
-        if head in names or inside or unknown:
-            hits.append(f"--set {key}")
+    names = _loader_names(path)
+    inside = any(head.startswith(n + sep) for n in names for sep in ".[")
+    listed = _UNKNOWN.search(message)
+    unknown = head in _loader_names(path[:-1]) and listed is not None and f"'{path[-1]}'" in listed[1]
+    return head in names or inside or unknown
+
+
+def _leaf_paths(doc: Mapping[str, Any], prefix: tuple[str, ...] = ()) -> list[tuple[str, ...]]:
+    out: list[tuple[str, ...]] = []
+    for k, v in doc.items():
+        if isinstance(v, Mapping) and "form" not in v:
+            out += _leaf_paths(v, (*prefix, str(k))) or [(*prefix, str(k))]
+        else:
+            out.append((*prefix, str(k)))
+    return out
+
+
+def _blame(message: str, overrides: Sequence[Override],
+           overlays: Sequence[tuple[str, Mapping[str, Any]]]) -> str:
+    """``message`` with the overrides it concerns (a --set key, or an overlay's key); all
+    of them when it names none."""
+    hits = [f"--set {key}" for key, path, _ in overrides if _names_key(message, path)]
+    for name, doc in overlays:
+        keys = [".".join(p) for p in _leaf_paths(doc) if _names_key(message, p)]
+        if keys:
+            hits.append(f"--overlay {name} ({', '.join(keys)})")
     if not hits:
-        hits = [f"--overlay {o}" for o in overlays] + [f"--set {k}" for k, _, _ in overrides]
+        hits = [f"--overlay {o}" for o, _ in overlays] + [f"--set {k}" for k, _, _ in overrides]
     return f"{message} (from {', '.join(hits)})"
 
 
@@ -159,15 +180,16 @@ def apply_overrides(
 
     ovs = _as_overrides(sets)
     files = [str(o) for o in overlays]
+    docs = [(f, _read_overlay(f)) for f in files]
     merged: dict[str, Any] = dict(doc)
-    for f in files:
-        merged = merge(merged, _read_overlay(f))
+    for _, over in docs:
+        merged = merge(merged, over)
     for key, path, value in ovs:
         merged = _set(merged, key, path, value)
     try:
         sc = parse_scenario(merged, source)
     except ConfigError as exc:
-        raise ConfigError(_blame(str(exc), ovs, files)) from exc
+        raise ConfigError(_blame(str(exc), ovs, docs)) from exc
     record = {"overlay": files, "set": {k: _jsonable(v) for k, _, v in ovs}}
     return sc.with_overrides(overrides=record)
 
