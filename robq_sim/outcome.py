@@ -5,7 +5,7 @@ errors go to stderr, so stdout stays a clean record of the results."""
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
@@ -78,12 +78,15 @@ def bench_line(results: Mapping[str, Any], json_path: Path | None) -> str:
     return line + (f"; wrote {json_path}" if json_path is not None else "; wrote nothing")
 
 
-def decoupling_line(result: Mapping[str, Any], out: Path, axes: Sequence[str] = ("X", "Y", "Z")) -> str:
-    """``wrote decoupling: report.md, decoupling.json, 7 figures, closed-loop runs; containment
-    100.0% with the paper's W, 100.0% with the fitted W``."""
-    meta = result.get("meta", {})
+def decoupling_line(result: Mapping[str, Any], out: Path) -> str:
+    """``wrote decoupling: report.md, decoupling.json, 7 figures; containment 100.0% with the
+    paper's W, 100.0% with the fitted W`` (the parts the result holds)."""
+    meta = result.get("meta", {}) if isinstance(result.get("meta"), Mapping) else {}
     figs = meta.get("figures") or []
-    tot = meta.get("closed_loop_total", {})
-    return (f"wrote {out}: report.md, decoupling.json, {len(figs)} figures, closed-loop runs; "
-            f"containment {_pct(tot.get('paper_W', {}).get('containment_rate'))} with the paper's W, "
-            f"{_pct(tot.get('fitted_W', {}).get('containment_rate'))} with the fitted W")
+    what = ["report.md", "decoupling.json"] + ([f"{len(figs)} figures"] if figs else [])
+    line = f"wrote {out}: {', '.join(what)}"
+    tot = meta.get("closed_loop_total")
+    if isinstance(tot, Mapping):
+        line += (f"; containment {_pct(tot.get('paper_W', {}).get('containment_rate'))} with the "
+                 f"paper's W, {_pct(tot.get('fitted_W', {}).get('containment_rate'))} with the fitted W")
+    return line

@@ -192,3 +192,36 @@ def test_bench_bar_counts_sections(tmp_path: Path) -> None:
     assert set(BAR.findall(shown)) == {"8"} and "section" in shown, shown
     last = out.splitlines()[-1]
     assert last.startswith("bench: fast ") and last.endswith("; wrote b.json")
+
+
+# --------------------------------------------------------------------------- the lines themselves
+
+
+def test_final_lines_say_what_was_written() -> None:
+    import pyarrow as pa
+
+    from robq_sim.outcome import bench_line, campaign_line, decoupling_line, run_line
+
+    summary = {"J_o": 604.1, "containment_rate": 1.0, "figures": ["a.png"] * 5}
+    assert run_line(summary, 3003, Path("runs/arm"), Path("runs/arm.rrd")) == (
+        "wrote runs/arm: trajectory.parquet (3003 rows), summary.json, 5 figures, recording "
+        "runs/arm.rrd; J_o = 604.1, containment 100.0%")
+    over = {**summary, "figures": [], "containment_rate": 0.5,
+            "overrides": {"overlay": ["o.toml"], "set": {"cost.Q": [[1]]}}}
+    assert run_line(over, 31, Path("r"), viewer="127.0.0.1:9876") == (
+        "wrote r: trajectory.parquet (31 rows), summary.json, sent to the viewer (127.0.0.1:9876); "
+        "J_o = 604.1, containment 50.0%; overrides --overlay o.toml --set cost.Q")
+    table = pa.table({"status": ["ok", "error: SolverError: x", "ok"]}).replace_schema_metadata(
+        {"executed": "2", "skipped": "1"})
+    assert campaign_line(table, Path("c")) == (
+        "wrote c: results.parquet, steps.parquet, campaign.json; 2 runs this call (1 of the "
+        "spec's 3 failed), 1 skipped as stored; 2 of 3 ok")
+    res = {"latency": {"fast": {"median_us": 25.0}}, "speedup_fast_vs_param_clarabel": 80.0,
+           "arm_run": {"realtime_factor": 14.9}}
+    assert bench_line(res, None) == ("bench: fast 25 us per step, 80x CVXPY parametrised "
+                                     "(Clarabel); arm real-time factor 14.9; wrote nothing")
+    dec = {"meta": {"figures": ["f.png"] * 7, "closed_loop_total": {
+        "paper_W": {"containment_rate": 1.0}, "fitted_W": {"status": "error: x"}}}}
+    assert decoupling_line(dec, Path("d")) == ("wrote d: report.md, decoupling.json, 7 figures; "
+                                               "containment 100.0% with the paper's W, n/a with the fitted W")
+    assert decoupling_line({"X": {}}, Path("d")) == "wrote d: report.md, decoupling.json"
