@@ -66,7 +66,12 @@ def build_parser() -> argparse.ArgumentParser:
                    help="noise model for w, v and x(0) (default: the scenario's, usually uniform)")
     r.add_argument("--steps", type=int, default=None,
                    help="number of control steps N (default: the scenario's)")
-    r.add_argument("--out", required=True, type=Path, help="output directory (created)")
+    r.add_argument("--out", required=True, type=Path,
+                   help="output directory (created; one that holds a run is refused without "
+                   "--overwrite, a non-empty one that holds none is always refused)")
+    r.add_argument("--overwrite", action="store_true",
+                   help="replace the run in --out: its files (table, summary, figures, "
+                   "recording) are removed first, anything else there is kept")
     r.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
     r.add_argument("--rerun", type=Path, default=None, metavar="PATH.rrd",
                    help="also write a Rerun recording to this file")
@@ -146,7 +151,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
 
     result = run(args.scenario, seed=args.seed, controller=args.controller, backend=args.backend,
                  solver=args.solver, noise=args.noise, steps=args.steps, out=args.out,
-                 figures=not args.no_figures)
+                 figures=not args.no_figures, overwrite=args.overwrite)
     if args.rerun or args.rerun_spawn or args.rerun_connect:
         from robq_sim.recording import record_run
 
@@ -191,45 +196,93 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     return 0
 
 
+def _raise_on_sigterm(signum: int, frame: object) -> None:
+    from robq_sim.errors import RunInterrupted
+
+    raise RunInterrupted(signum)
+
+
+def _one_line(exc: BaseException) -> str:
+    return " ".join(str(exc).split())
+
+
 def main(argv: list[str] | None = None) -> int:
+    """The command line; returns the exit code: 0 done, 1 verify found a failure or an
+    unexpected error (one line; ROBQ_DEBUG=1 shows its traceback), 2 bad input or a file
+    that cannot be read or written, 130 / 143 interrupted by SIGINT / SIGTERM (what the
+    run had is kept)."""
     args = build_parser().parse_args(argv)
+    import signal
+    import threading
+
+    if threading.current_thread() is threading.main_thread():  # SIGTERM as Ctrl-C: clean up
+        signal.signal(signal.SIGTERM, _raise_on_sigterm)
+    debug = os.environ.get("ROBQ_DEBUG", "") not in ("", "0")
     try:
-        if args.command == "run":
-            return _cmd_run(args)
-        if args.command == "verify":
-            return _cmd_verify(args)
-        if args.command == "bench":
-            return _cmd_bench(args)
-        if args.command == "scenarios":
-            from robq_sim.scenarios import builtin_scenarios, load_scenario
-
-            for name in builtin_scenarios():
-                print(f"{name:16s} {load_scenario(name).description}")
-            return 0
-        if args.command == "validate-decoupling":
-            from robq_sim.validation import validate_decoupling
-
-            validate_decoupling(args.out, seed=args.seed, quick=args.quick)
-            return 0
-        if args.command == "view":
-            from robq_sim.recording import view_run
-
-            path = view_run(args.run_dir, args.rerun)
-            print(f"wrote {path}")
-            return 0
-        if args.command == "campaign":
-            from robq_sim.campaign import run_campaign
-
-            run_campaign(args.spec, args.out, scheduler=args.scheduler, workers=args.workers)
-            return 0
-        if args.command == "report":
-            from robq_sim.campaign import write_report
-
-            print(f"wrote {write_report(args.campaign_dir)}")
-            return 0
+        return _dispatch(args)
+    except KeyboardInterrupt as exc:
+        code = int(getattr(exc, "exit_code", 130))
+        what = str(exc) if str(exc) else "interrupted by SIGINT"
+        kept = (f"; what it had is kept in {args.out}"
+                if getattr(exc, "k", None) is not None and getattr(args, "out", None) else "")
+        print(f"robq-sim: {what}{kept}", file=sys.stderr)
+        return code
     except RobqError as exc:
-        print(f"robq-sim: error: {exc}", file=sys.stderr)
+        if debug:
+            raise
+        print(f"robq-sim: error: {_one_line(exc)}", file=sys.stderr)
         return 2
+    except OSError as exc:
+        if debug:
+            raise
+        where = exc.filename if exc.filename is not None else "?"
+        also = f" -> {exc.filename2}" if exc.filename2 is not None else ""
+        reason = exc.strerror or _one_line(exc) or type(exc).__name__
+        print(f"robq-sim: error: {where}{also}: {reason}", file=sys.stderr)
+        return 2
+    except Exception as exc:
+        if debug:
+            raise
+        print(f"robq-sim: internal error: {type(exc).__name__}: {_one_line(exc)[:300]} "
+              "(a bug: please report it; ROBQ_DEBUG=1 shows the traceback)", file=sys.stderr)
+        return 1
+
+
+def _dispatch(args: argparse.Namespace) -> int:
+    """Run the chosen command."""
+    if args.command == "run":
+        return _cmd_run(args)
+    if args.command == "verify":
+        return _cmd_verify(args)
+    if args.command == "bench":
+        return _cmd_bench(args)
+    if args.command == "scenarios":
+        from robq_sim.scenarios import builtin_scenarios, load_scenario
+
+        for name in builtin_scenarios():
+            print(f"{name:16s} {load_scenario(name).description}")
+        return 0
+    if args.command == "validate-decoupling":
+        from robq_sim.validation import validate_decoupling
+
+        validate_decoupling(args.out, seed=args.seed, quick=args.quick)
+        return 0
+    if args.command == "view":
+        from robq_sim.recording import view_run
+
+        path = view_run(args.run_dir, args.rerun)
+        print(f"wrote {path}")
+        return 0
+    if args.command == "campaign":
+        from robq_sim.campaign import run_campaign
+
+        run_campaign(args.spec, args.out, scheduler=args.scheduler, workers=args.workers)
+        return 0
+    if args.command == "report":
+        from robq_sim.campaign import write_report
+
+        print(f"wrote {write_report(args.campaign_dir)}")
+        return 0
     return 2
 
 

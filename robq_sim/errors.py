@@ -11,6 +11,7 @@ __all__ = [
     "NotPSDError",
     "NotSymmetricError",
     "RobqError",
+    "RunInterrupted",
     "ShapeError",
     "SolverError",
     "ViewerError",
@@ -66,7 +67,31 @@ class SolverError(RobqError):
 
 
 class DivergenceError(RobqError):
-    """A simulation diverged (NaN state, physics warnings); the rows so far are kept."""
+    """A simulation diverged (a non-finite value, a state or estimate beyond its bound,
+    physics warnings) at step ``k``; the rows so far are kept."""
+
+    def __init__(self, message: str, *, k: int | None = None):
+        super().__init__(message)
+        self.k = k
+
+
+class RunInterrupted(KeyboardInterrupt):
+    """A run or campaign stopped by a signal (SIGINT: Ctrl-C, or SIGTERM) after keeping
+    what it had. A KeyboardInterrupt, so that ``except KeyboardInterrupt`` sees both;
+    ``signum`` is the signal, ``exit_code`` the shell's convention (128 + signum)."""
+
+    def __init__(self, signum: int, k: int | None = None, detail: str = ""):
+        import signal
+
+        self.signum = int(signum)
+        self.k = k
+        self.signame = signal.Signals(self.signum).name
+        at = f" at step {k}" if k is not None else ""
+        super().__init__(f"interrupted by {self.signame}{at}{detail}")
+
+    @property
+    def exit_code(self) -> int:
+        return 128 + self.signum
 
 
 class ViewerError(RobqError):

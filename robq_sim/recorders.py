@@ -141,10 +141,15 @@ class TableRecorder(Recorder):
             self.rows.append(_row(rec, record.k, record.t, record.extras))
 
     def close(self, end: RunEnd) -> None:
-        if end.interrupted:  # as before the reshaping: an interrupted run writes nothing
-            return
         summary = self.summary
-        if end.error is not None:
+        if end.interrupted:  # Ctrl-C / SIGTERM: the whole steps so far, no figures
+            self._whole_steps()
+            summary["status"] = "interrupted"
+            summary["interrupted_by"] = getattr(end.error, "signame", "SIGINT")
+            k = getattr(end.error, "k", None)
+            summary["interrupted_at_step"] = (k if k is not None
+                                              else self.rows.rows // max(len(self.models), 1))
+        elif end.error is not None:
             summary["status"] = f"error: {type(end.error).__name__}: {end.error}"
             summary["failed_at_step"] = self.rows.rows // max(len(self.models), 1)
         summary.setdefault("status", "ok")
@@ -157,11 +162,20 @@ class TableRecorder(Recorder):
             return
         self.rows.write(self.out_dir / "trajectory.parquet")
         write_summary(self.out_dir / "summary.json", summary)
-        if self.figures and table.num_rows:
+        if self.figures and table.num_rows and not end.interrupted:
             from robq_sim.figures import write_figures
 
             summary["figures"] = write_figures(table, summary, self.out_dir)
             write_summary(self.out_dir / "summary.json", summary)
+
+
+    def _whole_steps(self) -> None:
+        """Drop a step that a second signal cut short while its rows were being added."""
+        rows = self.rows
+        keep = rows.rows - rows.rows % max(len(self.models), 1)
+        for key in list(rows.columns):
+            del rows.columns[key][keep:]
+        rows.rows = keep
 
 
 def metrics(table: pa.Table, models: Sequence[LoopModel]) -> dict[str, Any]:

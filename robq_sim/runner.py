@@ -11,6 +11,8 @@ control decided at k. A run that fails keeps the rows it had and records the err
 from __future__ import annotations
 
 import math
+import signal
+import threading
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -24,14 +26,15 @@ from numpy.typing import NDArray
 from robq_sim.checks import as_matrix, as_vector
 from robq_sim.control.base import ControlResult
 from robq_sim.environment import Environment, Observation
-from robq_sim.errors import ConfigError, RobqError
+from robq_sim.errors import ConfigError, DivergenceError, RobqError, RunInterrupted
 from robq_sim.loops import Loop, LoopState, adversary_for
 from robq_sim.noise import NOISE_MODELS, NoiseModel
 from robq_sim.recorders import LoopRecord, ProgressRecorder, Recorder, RunEnd, StepRecord, TableRecorder
+from robq_sim.rundir import prepare_run_dir
 from robq_sim.scenarios import Scenario, load_scenario
 from robq_sim.scenarios.build import build_environment, build_loops, build_plant
 
-__all__ = ["RunResult", "build_plant", "run", "run_loops"]
+__all__ = ["DIVERGENCE_FACTOR", "RunResult", "build_plant", "run", "run_loops"]
 
 Array = NDArray[np.float64]
 
@@ -98,19 +101,22 @@ def run(
     out: str | Path | None = None,
     figures: bool = True,
     progress: bool | None = None,
+    overwrite: bool = False,
 ) -> RunResult:
     """Run one seeded closed loop; write ``trajectory.parquet``, ``summary.json`` and
-    figures to ``out`` when given. The same seed gives the same table bit for bit
-    (timing columns ``solve_ms``/``filter_ms`` aside). Raises after writing what it had
-    when the run fails (RunResult.error holds the error for callers that catch it)."""
+    figures to ``out`` when given (a directory that holds a run is refused unless
+    ``overwrite``: :func:`robq_sim.rundir.prepare_run_dir`). The same seed gives the same
+    table bit for bit (timing columns ``solve_ms``/``filter_ms`` aside). Raises after writing what it had
+    when the run fails (RunResult.error holds the error for callers that catch it), or
+    RunInterrupted after SIGINT / SIGTERM (the summary's status is "interrupted")."""
     sc = scenario if isinstance(scenario, Scenario) else load_scenario(scenario)
     sc = _checked(sc, seed, noise, steps)
-    out_dir = Path(out) if out is not None else None
-    if out_dir is not None:
-        out_dir.mkdir(parents=True, exist_ok=True)
     noise_model = NoiseModel(sc.noise)
     loops = build_loops(sc, controller, backend, solver)
     env = build_environment(sc, noise_model, build_plant(sc, noise_model, seed))
+    # the output directory is settled (refused, emptied, checked writable) after every
+    # input is validated and before the first step
+    out_dir = prepare_run_dir(out, overwrite=overwrite) if out is not None else None
     summary = _header(sc, seed, controller, loops[0].controller.backend, solver)
     if described := env.describe():
         summary[env.plant.name] = described
@@ -140,41 +146,140 @@ def _observed(loops: Sequence[Loop], obs: Observation) -> _Step:
                  obs.extras, [])
 
 
+_EPS = float(np.finfo(float).eps)
+#: Divergence: a state, an estimate's centre (max |entry|) or the set's half-width
+#: (sqrt of P's largest diagonal entry) beyond DIVERGENCE_FACTOR x S, where S is the
+#: problem's own scale (the initial set and W(k): max of |xhat0|, sqrt(P0_ii),
+#: sqrt(W_ii)). 1/sqrt(eps) = 6.7e7: the cost x'Qx, P and the SDP work with squares, and
+#: beyond S/sqrt(eps) the noise's part of those squares (order S^2) is below their
+#: round-off, so every later number is meaningless. A stabilised run stays within a few
+#: orders of magnitude of S.
+DIVERGENCE_FACTOR = 1.0 / math.sqrt(_EPS)
+
+
+class _Signals:
+    """SIGINT / SIGTERM during a run (main thread only): the first sets ``signum`` and the
+    loop stops at the end of the step; a second one interrupts at once; after ``final``
+    (the recorders are writing) further signals are ignored until the run has closed."""
+
+    def __init__(self) -> None:
+        self.signum: int | None = None
+        self.final = False
+        self._old: dict[int, Any] = {}
+
+    def _handle(self, signum: int, frame: Any) -> None:
+        if self.final:
+            return
+        if self.signum is not None:
+            raise RunInterrupted(signum)
+        self.signum = signum
+
+    def __enter__(self) -> _Signals:
+        if threading.current_thread() is threading.main_thread():
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                try:
+                    if signal.getsignal(sig) is signal.SIG_IGN:  # e.g. nohup, a background job
+                        continue
+                    self._old[sig] = signal.signal(sig, self._handle)
+                except (ValueError, OSError):  # pragma: no cover - no signals here
+                    pass
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        for sig, handler in self._old.items():
+            signal.signal(sig, handler)
+
+
+def _scale(x0: Array, P0: Array) -> float:
+    """The initial set's size: max(|xhat0|, sqrt(P0_ii))."""
+    return max(float(np.max(np.abs(x0), initial=0.0)), math.sqrt(max(float(np.max(np.diag(P0))), 0.0)))
+
+
+def _check_values(k: int, name: str, what: str, v: Array, limit: float, S: float) -> None:
+    if not np.all(np.isfinite(v)):
+        raise DivergenceError(f"axis {name}: diverged at k={k}: {what} is not finite", k=k)
+    big = float(np.max(np.abs(v))) if what != "P" else math.sqrt(max(float(np.max(np.diag(v))), 0.0))
+    if S > 0.0 and big > limit:
+        label = "max |" + what + "|" if what != "P" else "sqrt(max P_ii)"
+        raise DivergenceError(
+            f"axis {name}: diverged at k={k}: {label} = {big:.3g} > {limit:.3g} (1/sqrt(eps) x "
+            f"S = {S:.3g}, the scale of the initial set and W; beyond it the noise is below the "
+            f"round-off of x'Qx and P)", k=k)
+
+
 def run_loops(env: Environment, loops: Sequence[Loop], steps: int, dt: float,
               recorders: Sequence[Recorder]) -> BaseException | None:
     """Step ``loops`` and ``env`` (seeded) for ``steps`` periods of ``dt`` s, handing every
     finished step to ``recorders``; close them all at the end. Returns the error that
-    stopped the run (the rows so far are recorded), or None."""
+    stopped the run (the rows so far are recorded), or None.
+
+    Stops with :class:`DivergenceError` when a state or estimate is not finite or beyond
+    :data:`DIVERGENCE_FACTOR` x the problem's scale; with :class:`RunInterrupted`
+    (returned, ``RunEnd.interrupted``) on SIGINT / SIGTERM, at the end of the step."""
     error: BaseException | None = None
-    interrupted = True
+    interrupted = False
     cur: _Step | None = None
     t_start = time.perf_counter()
     compute_s = 0.0
-    try:
-        obs = env.reset()
-        for lp, lo in zip(loops, obs.loops, strict=True):
-            lp.reset(lo.V)
-        cur = _observed(loops, obs)
-        for k in range(steps):
-            tk = time.perf_counter()
-            cur.controls.extend(lp.control(k) for lp in loops)
-            us = [r.u for r in cur.controls]
-            obs = env.step(us, adversary_for(loops, us, k))
-            for lp, lo, u in zip(loops, obs.loops, us, strict=True):
-                lp.update(k, u, lo.y, lo.V, lo.shift)  # type: ignore[arg-type]  # y, V set after a step
-            compute_s += time.perf_counter() - tk
-            _emit(recorders, loops, cur, dt, obs.states)
+    emitting = False
+    with _Signals() as sigs:
+        try:
+            obs = env.reset()
+            for lp, lo in zip(loops, obs.loops, strict=True):
+                lp.reset(lo.V)
+            scales = [_scale(lp.filter.xhat, lp.filter.P) for lp in loops]
             cur = _observed(loops, obs)
-        _emit(recorders, loops, cur, dt, None)
-        cur, interrupted = None, False
-    except (RobqError, FloatingPointError, np.linalg.LinAlgError) as exc:
-        error, interrupted = exc, False
-        if cur is not None:  # keep the step that failed, with the controls decided there
+            for k in range(steps):
+                if sigs.signum is not None:
+                    raise RunInterrupted(sigs.signum, k)
+                tk = time.perf_counter()
+                cur.controls.extend(lp.control(k) for lp in loops)
+                us = [r.u for r in cur.controls]
+                obs = env.step(us, adversary_for(loops, us, k))
+                S = [max(s0, math.sqrt(max(float(np.max(np.diag(lp.model.W(k)))), 0.0)))
+                     for s0, lp in zip(scales, loops, strict=True)]
+                for lp, x, s in zip(loops, obs.states, S, strict=True):
+                    _check_values(k + 1, lp.name, "x", x, DIVERGENCE_FACTOR * s, s)
+                for lp, lo, u in zip(loops, obs.loops, us, strict=True):
+                    lp.update(k, u, lo.y, lo.V, lo.shift)  # type: ignore[arg-type]  # y, V set after a step
+                for lp, s in zip(loops, S, strict=True):
+                    _check_values(k + 1, lp.name, "xhat", lp.filter.xhat, DIVERGENCE_FACTOR * s, s)
+                    _check_values(k + 1, lp.name, "P", lp.filter.P, (DIVERGENCE_FACTOR * s), s)
+                compute_s += time.perf_counter() - tk
+                # the stage cost in the frame its bound covers: before a reference change moved
+                # the origin (x(k+1) + shift, the same point)
+                x_old = [x if lo.shift is None else x + lo.shift
+                         for x, lo in zip(obs.states, obs.loops, strict=True)]
+                emitting = True
+                _emit(recorders, loops, cur, dt, x_old)
+                emitting = False
+                cur = _observed(loops, obs)
+            if sigs.signum is not None:
+                raise RunInterrupted(sigs.signum, steps)
+            emitting = True
             _emit(recorders, loops, cur, dt, None)
-    finally:
-        end = RunEnd(error, time.perf_counter() - t_start, compute_s, interrupted)
-        for rec in recorders:
-            rec.close(end)
+            emitting = False
+            cur = None
+        except KeyboardInterrupt as exc:  # Ctrl-C / SIGTERM: keep the rows, say where
+            sigs.final = True
+            k_at = cur.k if cur is not None else 0
+            if isinstance(exc, RunInterrupted):
+                error = exc if exc.k is not None else RunInterrupted(exc.signum, k_at)
+            else:  # Ctrl-C outside the loop's own handler (another thread's handler, ...)
+                error = RunInterrupted(signal.SIGINT, k_at)
+            interrupted = True
+            if cur is not None and not emitting:
+                _emit(recorders, loops, cur, dt, None)
+        except (RobqError, FloatingPointError, np.linalg.LinAlgError) as exc:
+            sigs.final = True
+            error = exc
+            if cur is not None and not emitting:  # keep the step that failed, with its controls
+                _emit(recorders, loops, cur, dt, None)
+        finally:
+            sigs.final = True
+            end = RunEnd(error, time.perf_counter() - t_start, compute_s, interrupted)
+            for rec in recorders:
+                rec.close(end)
     return error
 
 

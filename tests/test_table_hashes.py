@@ -41,7 +41,9 @@ def table_digest(table: pa.Table) -> str:
 # (scenario, steps or None for the file's own, seed, noise or None for the file's own)
 # -> sha256 of the table. The adversarial runs pin the path where the noise reads the
 # filters (the runner's adversary); arm-waypoints runs 260 steps at 0.01 s so that two
-# waypoint switches (k = 100, 200) and their exact frame shifts are pinned.
+# waypoint switches (k = 100, 200) and their exact frame shifts are pinned. Re-pinned
+# once (issue 11): the stage cost of a switch row (k = 99, 199) is now measured in the
+# frame its bound covers, before the origin moves; no other value changed.
 PINNED = {
     ("paper-example1", None, 3, None):
         "d94aab7d722e94deffb8c17ec94d6cf9106246dad8cf5442546940c655fcec8f",
@@ -54,7 +56,7 @@ PINNED = {
     ("arm", 30, 3, "adversarial"):
         "54b06afac7b0d4680cb3636ec283beb2bc9563dc54b7881a48d60a9165568d18",
     ("arm-waypoints", 260, 3, None):
-        "bfd7a5426d5e5d8b8e0123e6ab0275a5876c9846598312b14ef1cc12a2991b46",
+        "408cb7ed9de6c7aeb1a5c84b49e8186cd7639b6151245ea11fe9f2cbb63f919b",
 }
 
 

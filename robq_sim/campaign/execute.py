@@ -12,6 +12,7 @@ import json
 import logging
 import math
 import os
+import signal
 import sys
 import time
 import uuid
@@ -32,7 +33,7 @@ from robq_sim.campaign.store import (
     read_results,
     write_json,
 )
-from robq_sim.errors import ConfigError, RobqError
+from robq_sim.errors import ConfigError, RobqError, RunInterrupted
 
 __all__ = ["run_campaign"]
 
@@ -224,6 +225,21 @@ def run_campaign(
             with _client(scheduler, workers) as client:
                 n_workers = len(client.scheduler_info().get("workers", {}))
                 executed = _drive(client, batches, cfg, writer, bar)
+        except KeyboardInterrupt as exc:  # Ctrl-C / SIGTERM: every stored run is kept
+            stop = exc if isinstance(exc, RunInterrupted) else RunInterrupted(signal.SIGINT)
+            n = len(writer.written)
+            with _signals_ignored():  # let the store and campaign.json be finished
+                compact(root)
+                meta.setdefault("invocations", []).append({
+                    "started": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "executed": n,
+                    "skipped": spec.n_runs - len(todo), "wall_s": round(time.perf_counter() - t0, 3),
+                    "workers": n_workers, "scheduler": scheduler or "LocalCluster",
+                    "interrupted": stop.signame,
+                })
+                write_json(meta_path, meta)
+            raise RunInterrupted(stop.signum, detail=(
+                f"; {n} run{'s' if n != 1 else ''} stored in {root}, run the same command again "
+                "to resume")) from None
         finally:
             if bar is not None:
                 bar.close()
@@ -267,9 +283,12 @@ def _client(scheduler: str | None, workers: int | None) -> Any:
     old = {k: os.environ.get(k) for k in _WORKER_ENV}
     os.environ.update(_WORKER_ENV)  # inherited by the spawned worker processes
     try:
-        cluster = LocalCluster(n_workers=workers or 2, threads_per_worker=1, processes=True,
-                               dashboard_address=":0", silence_logs=logging.ERROR,
-                               env=dict(_WORKER_ENV))
+        # the workers start with SIGINT ignored (inherited): a Ctrl-C at the terminal, sent
+        # to the whole process group, stops the client, which then closes the cluster
+        with _signals_ignored((signal.SIGINT,)):
+            cluster = LocalCluster(n_workers=workers or 2, threads_per_worker=1, processes=True,
+                                   dashboard_address=":0", silence_logs=logging.ERROR,
+                                   env=dict(_WORKER_ENV))
     finally:
         for k, v in old.items():
             if v is None:
@@ -281,6 +300,23 @@ def _client(scheduler: str | None, workers: int | None) -> Any:
             yield client
     finally:
         cluster.close()
+
+
+@contextlib.contextmanager
+def _signals_ignored(sigs: Sequence[int] = (signal.SIGINT, signal.SIGTERM)) -> Any:
+    """Ignore ``sigs`` inside the block (main thread only; elsewhere a no-op)."""
+    import threading
+
+    old: dict[int, Any] = {}
+    if threading.current_thread() is threading.main_thread():
+        for sig in sigs:
+            with contextlib.suppress(ValueError, OSError):
+                old[sig] = signal.signal(sig, signal.SIG_IGN)
+    try:
+        yield
+    finally:
+        for sig, handler in old.items():
+            signal.signal(sig, handler)
 
 
 def _drive(client: Any, batches: Sequence[tuple[float, list[Key]]], cfg: Mapping[str, Any],

@@ -14,7 +14,8 @@ Checks (tolerances with their reasons in ``TOLERANCES``):
   relative to the optimal lambda: u is judged by what it guarantees, not by its digits.
 - ``bound`` (robust, ofrmpc, ofrmpc-qb): the recorded cost_bound against the worst-case
   bound at the applied u.
-- ``stage``: the recorded stage cost against x(k+1)'Q x(k+1) + u'R u from the table.
+- ``stage``: the recorded stage cost against x(k+1)'Q x(k+1) + u'R u from the table, in
+  row k's frame (across a waypoint switch: x(k+1) + shift, the frame its bound covers).
 - ``stage<=bound``: the realised stage cost below the recorded bound (for laws without
   one, below the worst-case bound of their applied u), on every row where its premises
   hold (x(k) in the set, w(k) = x(k+1) - A x(k) - B u(k) in E(0, W(k)) to round-off).
@@ -340,10 +341,12 @@ def verify_run(run_dir: str | Path, *, max_lambda: int | None = None) -> VerifyR
             r1 = rows[idx + 1]
             shift = _shift(cols, r, r1, name, n)
             x1 = _vec(cols, r1, "x", n)
-            # ---- stage cost as recorded (the table's frame at row k+1)
+            # ---- stage cost as recorded: in row k's frame, the one its bound covers
+            # (x(k+1) + shift: row k+1 is in the new frame after a reference change)
+            x1_old = x1 + shift
             st_rec = float(cols["stage_cost"][r])
-            st = float(x1 @ Q @ x1 + u @ R @ u)
-            sc = float(np.abs(x1) @ np.abs(Q) @ np.abs(x1) + np.abs(u) @ np.abs(R) @ np.abs(u))
+            st = float(x1_old @ Q @ x1_old + u @ R @ u)
+            sc = float(np.abs(x1_old) @ np.abs(Q) @ np.abs(x1_old) + np.abs(u) @ np.abs(R) @ np.abs(u))
             e = abs(st_rec - st) / max(sc, 1e-300)
             rep.checks["stage"].add(e, where, not e <= TOLERANCES["stage"][0],
                                     f"recorded {st_rec:.12g}, x(k+1)'Qx(k+1) + u'Ru = {st:.12g}")
@@ -400,7 +403,6 @@ def verify_run(run_dir: str | Path, *, max_lambda: int | None = None) -> VerifyR
             chk_f.add(ef, where1, not ef <= TOLERANCES["filter"][0],
                       f"recomputed update ({criterion}{', ' + ev if ev else ''}) differs by {ef:.3g}")
             # ---- bounds at the applied u
-            x1_old = x1 + shift
             wk = x1_old - A @ x - B @ u
             st_old = float(x1_old @ Q @ x1_old + u @ R @ u)
             if max_lambda is not None and sdp_rows >= max_lambda:
