@@ -195,16 +195,20 @@ def _scale(x0: Array, P0: Array) -> float:
     return max(float(np.max(np.abs(x0), initial=0.0)), math.sqrt(max(float(np.max(np.diag(P0))), 0.0)))
 
 
-def _check_values(k: int, name: str, what: str, v: Array, limit: float, S: float) -> None:
-    if not np.all(np.isfinite(v)):
+def _check_values(k: int, name: str, what: str, v: Array, S: float) -> None:
+    """Raise DivergenceError when ``v`` (x, xhat: max |entry|; P: sqrt of the largest
+    diagonal entry) is not finite or beyond DIVERGENCE_FACTOR x S (no bound when S = 0)."""
+    big = float(np.abs(v).max()) if what != "P" else math.sqrt(abs(float(v.diagonal().max())))
+    limit = DIVERGENCE_FACTOR * S if S > 0.0 else math.inf
+    if big <= limit:  # False for NaN
+        return
+    if not (math.isfinite(big) and np.all(np.isfinite(v))):
         raise DivergenceError(f"axis {name}: diverged at k={k}: {what} is not finite", k=k)
-    big = float(np.max(np.abs(v))) if what != "P" else math.sqrt(max(float(np.max(np.diag(v))), 0.0))
-    if S > 0.0 and big > limit:
-        label = "max |" + what + "|" if what != "P" else "sqrt(max P_ii)"
-        raise DivergenceError(
-            f"axis {name}: diverged at k={k}: {label} = {big:.3g} > {limit:.3g} (1/sqrt(eps) x "
-            f"S = {S:.3g}, the scale of the initial set and W; beyond it the noise is below the "
-            f"round-off of x'Qx and P)", k=k)
+    label = f"max |{what}|" if what != "P" else "sqrt(max P_ii)"
+    raise DivergenceError(
+        f"axis {name}: diverged at k={k}: {label} = {big:.3g} > {limit:.3g} (1/sqrt(eps) x "
+        f"S = {S:.3g}, the scale of the initial set and W; beyond it the noise is below the "
+        f"round-off of x'Qx and P)", k=k)
 
 
 def run_loops(env: Environment, loops: Sequence[Loop], steps: int, dt: float,
@@ -236,15 +240,15 @@ def run_loops(env: Environment, loops: Sequence[Loop], steps: int, dt: float,
                 cur.controls.extend(lp.control(k) for lp in loops)
                 us = [r.u for r in cur.controls]
                 obs = env.step(us, adversary_for(loops, us, k))
-                S = [max(s0, math.sqrt(max(float(np.max(np.diag(lp.model.W(k)))), 0.0)))
+                S = [max(s0, math.sqrt(abs(float(lp.model.W(k).diagonal().max()))))
                      for s0, lp in zip(scales, loops, strict=True)]
                 for lp, x, s in zip(loops, obs.states, S, strict=True):
-                    _check_values(k + 1, lp.name, "x", x, DIVERGENCE_FACTOR * s, s)
+                    _check_values(k + 1, lp.name, "x", x, s)
                 for lp, lo, u in zip(loops, obs.loops, us, strict=True):
                     lp.update(k, u, lo.y, lo.V, lo.shift)  # type: ignore[arg-type]  # y, V set after a step
                 for lp, s in zip(loops, S, strict=True):
-                    _check_values(k + 1, lp.name, "xhat", lp.filter.xhat, DIVERGENCE_FACTOR * s, s)
-                    _check_values(k + 1, lp.name, "P", lp.filter.P, (DIVERGENCE_FACTOR * s), s)
+                    _check_values(k + 1, lp.name, "xhat", lp.filter.xhat, s)
+                    _check_values(k + 1, lp.name, "P", lp.filter.P, s)
                 compute_s += time.perf_counter() - tk
                 # the stage cost in the frame its bound covers: before a reference change moved
                 # the origin (x(k+1) + shift, the same point)
