@@ -31,7 +31,7 @@ from robq_sim.loops import Loop, LoopState, adversary_for
 from robq_sim.noise import NOISE_MODELS, NoiseModel
 from robq_sim.recorders import LoopRecord, ProgressRecorder, Recorder, RunEnd, StepRecord, TableRecorder
 from robq_sim.rundir import prepare_run_dir
-from robq_sim.scenarios import Scenario, load_scenario
+from robq_sim.scenarios import Scenario, check_range, load_scenario
 from robq_sim.scenarios.build import build_environment, build_loops, build_plant
 
 __all__ = ["DIVERGENCE_FACTOR", "RunResult", "build_plant", "run", "run_loops"]
@@ -67,10 +67,13 @@ def _checked(sc: Scenario, seed: int, noise: str | None, steps: int | None) -> S
     for ax in sc.axes:  # a Scenario built in code skips the loader: check its shapes once
         n, m, p, where = ax.system.n, ax.system.m, ax.system.p, f"scenario.axes[{ax.name!r}]"
         as_vector(f"{where}.xhat0", ax.xhat0, n)
+        for name, val in (("xhat0", ax.xhat0), ("A", ax.system.A), ("B", ax.system.B), ("C", ax.system.C)):
+            check_range(f"{where}.{name}", val)
         for name, val, shape in (("P0", ax.P0, (n, n)), ("Q", ax.Q, (n, n)), ("R", ax.R, (m, m)),
                                  ("W(0)", ax.W(0), (n, n)), ("V(0)", ax.V(0) if ax.V else None, (p, p))):
             if val is not None:
                 as_matrix(f"{where}.{name}", val, shape)
+                check_range(f"{where}.{name}", val)
     return sc
 
 

@@ -124,8 +124,8 @@ def test_failing_run_is_recorded_and_others_go_on(tmp_path, cluster):
 
 def test_resume_runs_only_missing_keys(tmp_path, cluster):
     out = tmp_path / "out"
-    small = _write_spec(tmp_path / "small.toml", scenarios=["paper-example2"], controllers=["ce"],
-                        noise=["uniform"], seeds=[0, 2])
+    small = _write_spec(tmp_path / "small.toml", name="grow", scenarios=["paper-example2"],
+                        controllers=["ce"], noise=["uniform"], seeds=[0, 2])
     run_campaign(small, out, scheduler=cluster, progress=False)
     # what kill -9 can leave behind: a half-written hidden part, and a steps part whose
     # results row never made it
@@ -135,8 +135,8 @@ def test_resume_runs_only_missing_keys(tmp_path, cluster):
                               pa.array([1] * steps.num_rows, pa.int64()))
     pq.write_table(orphan, out / "steps.parquet" / "part-00050.parquet")
     assert read_results(out).num_rows == 2
-    full = _write_spec(tmp_path / "full.toml", scenarios=["paper-example2"], controllers=["ce"],
-                       noise=["uniform"], seeds=4)
+    full = _write_spec(tmp_path / "full.toml", name="grow", scenarios=["paper-example2"],
+                       controllers=["ce"], noise=["uniform"], seeds=4)
     table = run_campaign(full, out, scheduler=cluster, progress=False)
     assert table.schema.metadata[b"executed"] == b"2"
     assert [k[3] for k in _keys(table)] == [0, 1, 2, 3]
@@ -297,6 +297,40 @@ def test_incompatible_directory(tmp_path, cluster):
         run_campaign(_write_spec(tmp_path / "b.toml", scenarios=["paper-example1"],
                                  controllers=["ce"], noise=["uniform"], seeds=1, steps=4),
                      out, scheduler=cluster, progress=False)
+    # the same settings under another spec's name: refused, naming both
+    with pytest.raises(ConfigError, match=r"name: the directory holds the runs of spec 'a', found "
+                                          r"spec 'b' \(use another output directory"):
+        run_campaign(_write_spec(tmp_path / "b.toml", scenarios=["paper-example1"],
+                                 controllers=["ce"], noise=["uniform"], seeds=1, steps=3),
+                     out, scheduler=cluster, progress=False)
+    # a scenario file whose content changed under the same path: its keys would lie
+    sc = tmp_path / "mine.toml"
+    sc.write_text(_MINE)
+    out2 = tmp_path / "out2"
+    spec = _write_spec(tmp_path / "m.toml", scenarios=["mine.toml"], controllers=["ce"],
+                       noise=["uniform"], seeds=1, steps=3)
+    run_campaign(spec, out2, scheduler=cluster, progress=False)
+    sc.write_text(_MINE.replace("R = [[1.0]]", "R = [[2.0]]"))
+    with pytest.raises(ConfigError, match=r"scenarios: .*mine.toml changed since its runs were stored"):
+        run_campaign(spec, out2, scheduler=cluster, progress=False)
+
+
+_MINE = """steps = 3
+dt = 0.01
+[system]
+A = [[1.0, 0.01], [-11.725, 0.538]]
+B = [[0.0], [11.725]]
+C = [[1.0, 0.0]]
+[cost]
+Q = [[0.001, 0.0], [0.0, 0.001]]
+R = [[1.0]]
+[bounds]
+W = [[9.0, 0.0], [0.0, 25.0]]
+V = [[4e-4]]
+[initial]
+xhat = [2.0, 10.0]
+P = [[100.0, 0.0], [0.0, 100.0]]
+"""
 
 
 def test_bad_workers(tmp_path):

@@ -156,7 +156,40 @@ def _check_compatible(meta_path: Path, spec: CampaignSpec) -> dict[str, Any]:
                     f"{field}={meta[field]!r}, found {field}={getattr(spec, field)!r} in the spec "
                     "(use another output directory)"
                 )
+        if "name" in meta and meta["name"] != spec.name:
+            raise ConfigError(
+                f"{meta_path.parent}: name: the directory holds the runs of spec {meta['name']!r}, "
+                f"found spec {spec.name!r} (use another output directory, or the same name to "
+                "extend that spec's grid)"
+            )
+        stored = meta.get("scenario_sha256", {})
+        for sc, digest in _scenario_digests(spec).items():
+            if sc in stored and stored[sc] != digest:
+                raise ConfigError(
+                    f"{meta_path.parent}: scenarios: {sc} changed since its runs were stored "
+                    f"(sha256 {stored[sc][:12]}... then, {digest[:12]}... now); its keys would "
+                    "mean different runs (use another output directory)"
+                )
     return meta
+
+
+def _scenario_digests(spec: CampaignSpec) -> dict[str, str]:
+    """sha256 of each scenario file's bytes (built-ins by their packaged file)."""
+    import hashlib
+    from importlib import resources
+
+    from robq_sim.scenarios import builtin_scenarios
+
+    builtins = set(builtin_scenarios())
+    out = {}
+    for sc in spec.scenarios:
+        try:
+            data = ((resources.files("robq_sim.scenarios") / f"{sc}.toml").read_bytes()
+                    if sc in builtins else Path(sc).read_bytes())
+        except OSError:
+            continue
+        out[sc] = hashlib.sha256(data).hexdigest()
+    return out
 
 
 def _scenario_steps(spec: CampaignSpec) -> dict[str, int]:
@@ -201,6 +234,7 @@ def run_campaign(
     meta = _check_compatible(meta_path, spec)
     meta.update({"name": spec.name, "source": spec.source, "backend": spec.backend,
                  "solver": spec.solver, "steps": spec.steps})
+    meta.setdefault("scenario_sha256", {}).update(_scenario_digests(spec))
     grid = meta.setdefault("grid", {"scenarios": [], "controllers": [], "noise": [], "seeds": []})
     for field in ("scenarios", "controllers", "noise", "seeds"):
         grid[field] = list(dict.fromkeys([*grid.get(field, []), *getattr(spec, field)]))

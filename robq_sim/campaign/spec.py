@@ -25,10 +25,16 @@ from typing import Any
 from robq_sim.errors import ConfigError
 from robq_sim.solvers import SOLVERS
 
-__all__ = ["CampaignSpec", "Key", "builtin_specs", "load_spec", "parse_spec", "scenario_label"]
+__all__ = ["MAX_RUNS", "CampaignSpec", "Key", "builtin_specs", "load_spec", "parse_spec", "scenario_label"]
 
 #: One run of the grid: (scenario, controller, noise, seed).
 Key = tuple[str, str, str, int]
+
+#: The largest grid (and seed count): the grid's keys and the results are held in memory
+#: (about 200 bytes a run), and a million runs is days of compute on a few cores.
+MAX_RUNS = 1_000_000
+#: Seeds are stored as int64.
+MAX_SEED = 2**63 - 1
 
 _SPEC_KEYS = {"name", "scenarios", "controllers", "noise", "seeds", "backend", "solver", "steps"}
 
@@ -87,7 +93,9 @@ def load_spec(path_or_name: str | Path | CampaignSpec) -> CampaignSpec:
                 f"campaign spec: expected a built-in name {builtin_specs()} or a TOML file, "
                 f"found {key!r}"
             )
-        text = path.read_text()
+        from robq_sim.scenarios import read_toml_text
+
+        text = read_toml_text(path, "campaign spec")
         source, base, stem = str(path), path.resolve().parent, path.stem
     try:
         doc = tomllib.loads(text)
@@ -150,11 +158,18 @@ def parse_spec(doc: Mapping[str, Any], *, source: str = "<dict>", base_dir: Path
     noise = _str_list("noise", doc["noise"], NOISE_MODELS)
     seeds_raw = doc["seeds"]
     if isinstance(seeds_raw, int) and not isinstance(seeds_raw, bool):
-        if seeds_raw < 1:
-            raise ConfigError(f"seeds: expected a count >= 1 or a list of seeds, found {seeds_raw!r}")
+        if not 1 <= seeds_raw <= MAX_RUNS:
+            raise ConfigError(f"seeds: expected a count from 1 to {MAX_RUNS} (or a list of seeds), "
+                              f"found {seeds_raw!r}")
         seeds = tuple(range(seeds_raw))
     elif (isinstance(seeds_raw, list) and seeds_raw
           and all(isinstance(v, int) and not isinstance(v, bool) and v >= 0 for v in seeds_raw)):
+        if len(seeds_raw) > MAX_RUNS:
+            raise ConfigError(f"seeds: expected at most {MAX_RUNS} seeds, found {len(seeds_raw)}")
+        for i, v in enumerate(seeds_raw):
+            if v > MAX_SEED:
+                raise ConfigError(f"seeds[{i}]: expected a seed <= 2**63 - 1 (stored as int64), "
+                                  f"found {v}")
         if len(set(seeds_raw)) != len(seeds_raw):
             raise ConfigError(f"seeds: expected distinct seeds, found duplicates in {seeds_raw!r}")
         seeds = tuple(seeds_raw)
@@ -172,6 +187,11 @@ def parse_spec(doc: Mapping[str, Any], *, source: str = "<dict>", base_dir: Path
     steps = doc.get("steps")
     if steps is not None and (not isinstance(steps, int) or isinstance(steps, bool) or steps < 1):
         raise ConfigError(f"steps: expected a whole number >= 1, found {steps!r}")
+    n_runs = len(scenarios) * len(controllers) * len(noise) * len(seeds)
+    if n_runs > MAX_RUNS:
+        raise ConfigError(
+            f"campaign spec: expected at most {MAX_RUNS} runs, found {n_runs} = {len(scenarios)} "
+            f"scenarios x {len(controllers)} controllers x {len(noise)} noise x {len(seeds)} seeds")
     return CampaignSpec(name=name, scenarios=tuple(scenarios), controllers=controllers,
                         noise=noise, seeds=seeds, backend=backend, solver=solver, steps=steps,
                         source=source)

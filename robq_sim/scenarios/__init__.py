@@ -54,12 +54,15 @@ from robq_sim.noise import NOISE_MODELS
 from robq_sim.systems import DISCRETISATIONS, DiscreteSystem, discretise, second_order_axis
 
 __all__ = [
+    "MAX_ENTRY",
     "AxisSpec",
     "Scenario",
     "Schedule",
     "builtin_scenarios",
+    "check_range",
     "load_scenario",
     "parse_scenario",
+    "read_toml_text",
 ]
 
 Array = NDArray[np.float64]
@@ -199,11 +202,72 @@ def _table(doc: Mapping[str, Any], key: str, required: bool = True) -> Mapping[s
     return val
 
 
+#: Largest magnitude of a scenario's entries (A, B, C, Q, R, W, V, xhat, P; after
+#: discretisation, and for a schedule its largest value). The filter and the SDP multiply
+#: up to four of them (B'Q A P A'Q B), and 1e75^4 = 1e300 stays below the largest double
+#: (1.8e308) with room for the sums; beyond it a product overflows to inf and the solver
+#: fails far from the cause. Small entries are not limited (zero is common).
+MAX_ENTRY = 1e75
+
+
+def check_range(name: str, value: Any) -> None:
+    """ConfigError naming ``name`` and the entry when an entry exceeds :data:`MAX_ENTRY`
+    in magnitude (or is not finite)."""
+    a = np.asarray(value, dtype=float)
+    if a.size == 0:
+        return
+    mag = np.abs(a)
+    i = int(np.argmax(np.where(np.isnan(mag), np.inf, mag)))
+    big = float(mag.flat[i])
+    if not big <= MAX_ENTRY:
+        where = "" if a.ndim == 0 else f" at {list(int(j) for j in np.unravel_index(i, a.shape))}"
+        raise ConfigError(
+            f"{name}: expected entries of magnitude <= {MAX_ENTRY:.0e} (the filter and the SDP "
+            f"multiply up to four of them; more overflows double precision), found "
+            f"{float(a.flat[i]):.3g}{where}; rescale the units"
+        )
+
+
+def _check_ranges(axes: tuple[AxisSpec, ...], plant: str) -> None:
+    for ax in axes:
+        where = (f"[axes].{ax.name}" if plant == "arm" else "[system]" if len(axes) == 1
+                 else f"[systems.{ax.name}]")
+        if ax.continuous is not None:
+            for nm, M in zip("ABC", ax.continuous, strict=True):
+                check_range(f"{where}.{nm}", M)
+        disc = " (discretised)" if ax.continuous is not None else ""
+        for nm, M in (("A", ax.system.A), ("B", ax.system.B), ("C", ax.system.C)):
+            check_range(f"{where}.{nm}{disc}", M)
+    ax = axes[0]
+    check_range("[cost].Q", ax.Q)
+    check_range("[cost].R", ax.R)
+    check_range("[initial].xhat", ax.xhat0)
+    check_range("[initial].P", ax.P0)
+    for nm, sched in (("W", ax.W), ("V", ax.V)):
+        if sched is None:
+            continue
+        top = (sched.scale * math.pi / 2) ** 2 if sched.form == "atan-squared" else 1.0
+        for i, M in enumerate(sched.values):
+            check_range(f"[bounds].{nm}" + (f".values[{i}]" if sched.form == "sequence" else ""),
+                        top * M)
+
+
 def _wrap(fn: Callable[[], Any]) -> Any:
     try:
         return fn()
     except InputError as exc:
         raise ConfigError(str(exc)) from exc
+
+
+def _discretised(where: str, A: Array, B: Array, C: Array, dt: float, disc: str) -> DiscreteSystem:
+    """discretise(), its overflow named by the scenario's key."""
+    try:
+        with np.errstate(over="ignore", invalid="ignore"):
+            return discretise(A, B, C, dt, disc)
+    except InputError as exc:
+        raise ConfigError(f"{where}.A (discretised, {disc}, dt = {dt:g} s): expected entries of "
+                          f"magnitude <= {MAX_ENTRY:.0e}, found a non-finite one ({exc}); "
+                          "rescale the units or shorten dt") from None
 
 
 def _linear_system(
@@ -225,7 +289,7 @@ def _linear_system(
             raise ConfigError(
                 f"{where}.discretisation: expected one of {list(DISCRETISATIONS)}, found {disc!r}"
             )
-        return discretise(A, B, C, dt, disc), (A, B, C), disc
+        return _discretised(where, A, B, C, dt, disc), (A, B, C), disc
     if "discretisation" in sysd:
         raise ConfigError(f"{where}.discretisation: only with continuous = true")
     return DiscreteSystem(A, B, C), None, "discrete"
@@ -306,7 +370,7 @@ def parse_scenario(doc: Mapping[str, Any], source: str = "<dict>") -> Scenario:
             a = _wrap(lambda w=where, t=spec: as_scalar(f"{w}.a", _need(w, t, "a"), positive=True))
             b = _wrap(lambda w=where, t=spec: as_scalar(f"{w}.b", _need(w, t, "b"), nonnegative=True))
             Ac, Bc, Cc = second_order_axis(a, b)
-            systems.append((nm, discretise(Ac, Bc, Cc, dt, disc), (Ac, Bc, Cc)))
+            systems.append((nm, _discretised(where, Ac, Bc, Cc, dt, disc), (Ac, Bc, Cc)))
         arm_table = doc.get("arm", {})
         if not isinstance(arm_table, Mapping):
             raise ConfigError("[arm]: expected a table")
@@ -327,6 +391,7 @@ def parse_scenario(doc: Mapping[str, Any], source: str = "<dict>") -> Scenario:
     axes_out = tuple(
         AxisSpec(nm, sysd_, Q, R, W, V, xhat0, P0, cont_) for nm, sysd_, cont_ in systems
     )
+    _check_ranges(axes_out, plant)
     name = doc.get("name", Path(source).stem if source else "scenario")
     return Scenario(
         name=str(name),
@@ -350,6 +415,18 @@ def builtin_scenarios() -> list[str]:
     return sorted(p.name[:-5] for p in root.iterdir() if p.name.endswith(".toml"))
 
 
+def read_toml_text(path: Path, what: str) -> str:
+    """A TOML file's text; ConfigError naming the file when it is not UTF-8 (TOML's
+    encoding) and OSError (with the path) when it cannot be read."""
+    data = path.read_bytes()
+    try:
+        return data.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        line = data[: exc.start].count(b"\n") + 1
+        raise ConfigError(f"{what} {str(path)!r}: expected UTF-8 text (TOML), found byte "
+                          f"0x{data[exc.start]:02x} at offset {exc.start} (line {line})") from None
+
+
 def load_scenario(name_or_path: str | Path) -> Scenario:
     """A shipped scenario by name (``paper-example1``, ``paper-example2``, ``arm``) or a path."""
     text: str
@@ -363,7 +440,7 @@ def load_scenario(name_or_path: str | Path) -> Scenario:
             raise ConfigError(
                 f"scenario: expected a built-in name {builtin_scenarios()} or a TOML file, found {key!r}"
             )
-        text = path.read_text()
+        text = read_toml_text(path, "scenario")
         source = str(path)
     try:
         doc = tomllib.loads(text)
