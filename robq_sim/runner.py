@@ -67,8 +67,8 @@ def _checked(sc: Scenario, seed: int, noise: str | None, steps: int | None) -> S
     for ax in sc.axes:  # a Scenario built in code skips the loader: check its shapes once
         n, m, p, where = ax.system.n, ax.system.m, ax.system.p, f"scenario.axes[{ax.name!r}]"
         as_vector(f"{where}.xhat0", ax.xhat0, n)
-        for name, val in (("xhat0", ax.xhat0), ("A", ax.system.A), ("B", ax.system.B), ("C", ax.system.C)):
-            check_range(f"{where}.{name}", val)
+        for label, arr in (("xhat0", ax.xhat0), ("A", ax.system.A), ("B", ax.system.B), ("C", ax.system.C)):
+            check_range(f"{where}.{label}", arr)
         for name, val, shape in (("P0", ax.P0, (n, n)), ("Q", ax.Q, (n, n)), ("R", ax.R, (m, m)),
                                  ("W(0)", ax.W(0), (n, n)), ("V(0)", ax.V(0) if ax.V else None, (p, p))):
             if val is not None:
