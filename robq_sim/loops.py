@@ -15,6 +15,7 @@ from numpy.typing import NDArray
 from robq_sim.control.base import Controller, ControlResult, ControlStep
 from robq_sim.ellipsoid import Ellipsoid, fuse_measurement
 from robq_sim.estimation.setmembership import FilterStep, SetMembershipFilter
+from robq_sim.noise import vector_v_candidates
 from robq_sim.plants.base import Adversary
 from robq_sim.systems import DiscreteSystem
 
@@ -121,16 +122,25 @@ class Loop:
 
         return err
 
+    def v_candidates(self, u: Array, k: int, x: Array, V: Array) -> list[Array]:
+        """Adversarial v candidates for a vector reading at k + 1 (noise.vector_v_candidates)."""
+        s = self.model.system
+        prior, _ = self.filter.predict(u, s.A, s.B, self.model.W(k), check=False)
+        return vector_v_candidates(prior.center, prior.shape, s.C, V, x)
+
 
 def adversary_for(
     loops: Sequence[Loop], us: Sequence[Array], k: int
 ) -> Callable[[Sequence[Array]], Adversary]:
     """The adversary of step k for the environment: given the true states at k + 1, per
-    loop j and bound V, the candidates (None: the noise model's own) and error_after(v)."""
+    loop j and bound V, the candidates (None for a scalar reading: the noise model's own
+    +-sqrt(V); a vector reading: :meth:`Loop.v_candidates`) and error_after(v)."""
 
     def at(states: Sequence[Array]) -> Adversary:
         def adversary(j: int, V: Array) -> tuple[list[Array] | None, Callable[[Array], float]]:
-            return None, loops[j].error_after(us[j], k, states[j], V)
+            lp = loops[j]
+            cands = lp.v_candidates(us[j], k, states[j], V) if V.shape[0] > 1 else None
+            return cands, lp.error_after(us[j], k, states[j], V)
 
         return adversary
 

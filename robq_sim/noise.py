@@ -12,8 +12,11 @@ same realisation wherever the noise does not depend on the controller.
   v(k) on the boundary of E(0, V) chosen to push the updated estimate away from the
   truth: for a scalar output the two boundary points +-sqrt(V) are both tried through
   the real filter update and the one with the larger |x - xhat| is kept; for vector
-  outputs the candidates are the maximisers of |e - K(Ce + v)| with the gain K at
-  q = 1, and both signs. x(0) is drawn on the boundary of E(xhat0, P0).
+  outputs (:func:`vector_v_candidates`) the candidates are the exact maximiser v* of the
+  linearised error |e - K(Ce + v)| over E(0, V), with the gain K = P C'(C P C' + V)^-1
+  of the fusion at q = 1, -v*, and the 2p ends of E(0, V)'s axes, each tried through
+  the real filter update (the filter's q depends on v, so the linearisation only picks
+  the candidates). x(0) is drawn on the boundary of E(xhat0, P0).
   The adversary is greedy (one step ahead), as specified: it maximises every next-step
   cost given the state, but over a run it need not cost more than random boundary
   noise; on Example 2 it costs less, because the damped, non-normal A contracts the
@@ -34,7 +37,7 @@ from robq_sim.ellipsoid import Ellipsoid, sample_ball
 from robq_sim.errors import ConfigError
 from robq_sim.linalg import sqrt_factor
 
-__all__ = ["NOISE_MODELS", "NoiseModel", "make_noise", "maximise_quadratic_on_ball"]
+__all__ = ["NOISE_MODELS", "NoiseModel", "make_noise", "maximise_quadratic_on_ball", "vector_v_candidates"]
 
 Array = NDArray[np.float64]
 NOISE_MODELS = ("uniform", "boundary", "truncated-gaussian", "adversarial")
@@ -77,6 +80,25 @@ def maximise_quadratic_on_ball(L: Array, Q: Array, c: Array) -> Array:
         s = U @ part
     nrm = float(np.linalg.norm(s))
     return s / nrm if nrm > 0 else s
+
+
+def vector_v_candidates(xhat: Array, P: Array, C: Array, V: Array, x: Array) -> list[Array]:
+    """Adversarial v candidates for a reading y = C x + v, v in E(0, V) (p >= 1), against
+    the predicted set E(xhat, P) (n,), (n, n) and the true x (n,): v* maximising
+    |e - K(C e + v)|, e = x - xhat, K = P C'(C P C' + V)^-1 (the fusion's gain at q = 1),
+    solved exactly as a trust-region problem; then -v* and +-L e_i (L L' = V), all on
+    the boundary of E(0, V)."""
+    L = sqrt_factor(V)
+    S = C @ P @ C.T + V
+    K = np.linalg.solve(0.5 * (S + S.T), C @ P).T  # (n, p): P C' S^-1, S symmetric
+    e = x - xhat
+    c = e - K @ (C @ e)
+    s = maximise_quadratic_on_ball(-K @ L, np.eye(len(x)), c)
+    v = L @ s
+    cands = [v, -v]
+    for i in range(V.shape[0]):
+        cands.extend((L[:, i].copy(), -L[:, i]))
+    return cands
 
 
 class NoiseModel:
@@ -124,7 +146,8 @@ class NoiseModel:
             if candidates is None:
                 p = V.shape[0]
                 if p != 1:
-                    raise ConfigError("adversarial v for vector outputs needs candidates")
+                    raise ConfigError("adversarial v for vector outputs needs candidates "
+                                      "(vector_v_candidates)")
                 candidates = [L @ np.ones(1), -(L @ np.ones(1))]
             errors = [error_after(cand) for cand in candidates]
             return candidates[int(np.argmax(errors))]

@@ -103,3 +103,69 @@ def test_adversarial_run_plays_the_greedy_worst_w_at_every_step():
 def test_unknown_noise_model_is_named():
     with pytest.raises(ConfigError, match="noise: expected one of"):
         NoiseModel("brown")
+
+
+def _vector_output_doc(steps=25):
+    """Example 2's plant with both states measured (p = 2): the case noise.py's adversarial
+    v for vector outputs covers."""
+    return {
+        "steps": steps, "dt": 0.01,
+        "system": {"A": [[1.0, 0.01], [-11.725, 0.538]], "B": [[0.0], [11.725]],
+                   "C": [[1.0, 0.0], [0.0, 1.0]]},
+        "cost": {"Q": [[0.001, 0.0], [0.0, 0.001]], "R": [[1.0]]},
+        "bounds": {"W": [[9.0, 0.0], [0.0, 25.0]], "V": [[0.04, 0.01], [0.01, 0.25]]},
+        "initial": {"xhat": [2.0, 10.0], "P": [[100.0, 0.0], [0.0, 100.0]]},
+        "noise": {"model": "adversarial"},
+    }
+
+
+@settings(max_examples=40, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1), n=st.integers(1, 4), p=st.integers(1, 3))
+def test_vector_v_candidate_maximises_the_linearised_error(seed, n, p):
+    from robq_sim.noise import vector_v_candidates
+
+    rng = np.random.default_rng(seed)
+    M = rng.standard_normal((n, n))
+    P = M @ M.T + 0.1 * np.eye(n)
+    N = rng.standard_normal((p, p))
+    V = N @ N.T + 0.1 * np.eye(p)
+    C = rng.standard_normal((p, n))
+    xhat, x = rng.standard_normal(n), rng.standard_normal(n) * 3
+    cands = vector_v_candidates(xhat, P, C, V, x)
+    assert len(cands) == 2 + 2 * p
+    Vinv = np.linalg.inv(V)
+    for v in cands:  # every candidate on the boundary of E(0, V)
+        assert abs(v @ Vinv @ v - 1.0) < 1e-9
+    K = P @ C.T @ np.linalg.inv(C @ P @ C.T + V)
+    e = x - xhat
+
+    def lin_err(v):
+        return float(np.linalg.norm(e - K @ (C @ e + v)))
+
+    # against dense samples of the boundary: the first candidate is the maximiser
+    L = np.linalg.cholesky(V)
+    d = rng.standard_normal((4000, p))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    best = max(lin_err(L @ s) for s in d)
+    # 1e-9 relative: the secular equation is solved to 1e-14; sampling only undershoots
+    assert lin_err(cands[0]) >= best * (1 - 1e-9)
+
+
+def test_adversarial_noise_on_a_vector_output_runs_and_plays_its_candidates():
+    from robq_sim.scenarios import parse_scenario
+
+    sc = parse_scenario(_vector_output_doc())
+    a = run(sc, seed=4, figures=False, progress=False).table
+    b = run(sc, seed=4, figures=False, progress=False).table
+    assert np.array_equal(a.column("y_1").to_numpy(), b.column("y_1").to_numpy(),
+                          equal_nan=True)  # a seed reproduces it
+    x = np.stack([a.column(f"x_{i}").to_numpy() for i in range(2)], 1)
+    y = np.stack([a.column(f"y_{i}").to_numpy() for i in range(2)], 1)
+    V = np.array(_vector_output_doc()["bounds"]["V"])
+    v = (y - x)[1:]
+    # every v on the boundary of E(0, V) (to round-off of y = C x + v)
+    assert np.allclose(np.einsum("ij,jk,ik->i", v, np.linalg.inv(V), v), 1.0, atol=1e-8)
+    assert np.all(a.column("contained").to_numpy(zero_copy_only=False))
+    # and it is not the boundary model's draw: the adversary chose it from the estimate
+    c = run(sc.with_overrides(noise="boundary"), seed=4, figures=False, progress=False).table
+    assert not np.allclose(c.column("y_0").to_numpy()[1:], a.column("y_0").to_numpy()[1:])
