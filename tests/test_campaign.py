@@ -102,7 +102,8 @@ def test_rerun_executes_nothing(grid):
 
 def test_failing_run_is_recorded_and_others_go_on(tmp_path, cluster):
     text = (ROOT / "robq_sim/scenarios/paper-example1.toml").read_text()
-    lines = [("A = [[1e150, 0.0], [0.0, 1e150]]" if ln.startswith("A =") else ln)
+    # 1e3 x per step: beyond the divergence bound (6.7e7 x the problem's scale) at k = 3
+    lines = [("A = [[1e3, 0.0], [0.0, 1e3]]" if ln.startswith("A =") else ln)
              for ln in text.splitlines()]
     bad = tmp_path / "diverge.toml"
     bad.write_text("\n".join(ln for ln in lines if not ln.startswith("name")) + "\n")
@@ -114,7 +115,7 @@ def test_failing_run_is_recorded_and_others_go_on(tmp_path, cluster):
     good = [r for r in rows if r["scenario"] == "paper-example1"]
     broken = [r for r in rows if r["scenario"] != "paper-example1"]
     assert all(r["status"] == "ok" for r in good)
-    assert all(r["status"].startswith("error: ") for r in broken)
+    assert all(r["status"].startswith("error: DivergenceError: axis x: diverged at k=") for r in broken)
     assert all(np.isnan(r["J_o"]) for r in broken)
     again = run_campaign(spec, tmp_path / "out", scheduler=cluster, progress=False,
                          retry_failed=True)
@@ -255,7 +256,7 @@ def test_spec_seed_list_and_relative_path(tmp_path):
     [
         ({"colour": "blue"}, r"unknown key\(s\) \['colour'\]"),
         ({"seeds": None}, "seeds: missing"),
-        ({"seeds": 0}, "seeds: expected a count >= 1"),
+        ({"seeds": 0}, "seeds: expected a count from 1 to 1000000"),
         ({"seeds": [1, -2]}, "seeds: expected .*found \\[1, -2\\]"),
         ({"seeds": [1, 1]}, "seeds: expected distinct"),
         ({"seeds": "ten"}, "seeds: expected .*found 'ten'"),

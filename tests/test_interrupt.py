@@ -120,7 +120,8 @@ def test_signal_during_arm_run_keeps_rows_and_says_interrupted(tmp_path, sig, co
     assert not list(out.glob("*.tmp"))
 
 
-def test_sigint_during_campaign_leaves_a_clean_directory(tmp_path):
+@pytest.mark.parametrize(("sig", "code"), [(signal.SIGINT, 130), (signal.SIGTERM, 143)])
+def test_signal_during_campaign_leaves_a_clean_directory(tmp_path, sig, code):
     spec = tmp_path / "c.toml"
     spec.write_text('name = "c"\nscenarios = ["paper-example2"]\ncontrollers = ["robust"]\n'
                     'noise = ["uniform"]\nseeds = 400\n')
@@ -132,23 +133,25 @@ def test_sigint_during_campaign_leaves_a_clean_directory(tmp_path):
         while time.monotonic() < end and not list((out / "results.parquet").glob("part-*.parquet")):
             time.sleep(0.2)
         assert list((out / "results.parquet").glob("part-*.parquet")), "no run stored"
-        # Ctrl-C at a terminal: SIGINT to the whole process group, the Dask workers included
-        os.killpg(proc.pid, signal.SIGINT)
+        # as at a terminal (Ctrl-C) or from a job manager: the signal reaches the whole
+        # process group, the Dask workers included
+        os.killpg(proc.pid, sig)
         _, err_b = proc.communicate(timeout=180)
     finally:
         if proc.poll() is None:
             proc.kill()
     err = err_b.decode(errors="replace")
-    assert proc.returncode == 130, err
+    assert proc.returncode == code, err
+    name = signal.Signals(sig).name
     assert "Traceback" not in err
     lines = [ln for ln in err.splitlines() if ln.strip()]
     assert len(lines) == 1, lines
-    assert re.fullmatch(r"robq-sim: interrupted by SIGINT; \d+ runs? stored in .*, run the same "
+    assert re.fullmatch(rf"robq-sim: interrupted by {name}; \d+ runs? stored in .*, run the same "
                         r"command again to resume", lines[0]), lines[0]
     n = int(re.search(r"(\d+) runs? stored", lines[0]).group(1))  # type: ignore[union-attr]
     assert n >= 1
     assert not [p for p in out.rglob(".*") if p.is_file()]  # no temporary part left
     assert read_results(out).num_rows == n
     meta = json.loads((out / "campaign.json").read_text())
-    assert meta["invocations"][-1]["interrupted"] == "SIGINT"
+    assert meta["invocations"][-1]["interrupted"] == name
     assert meta["invocations"][-1]["executed"] == n

@@ -208,6 +208,42 @@ def test_waypoint_run_passes(tmp_path):
     assert any("k=20:" in m for m in rep.checks["filter"].messages)
 
 
+def test_switch_row_stage_cost_is_in_the_frame_its_bound_covers(tmp_path):
+    sc = load_scenario("arm-waypoints")
+    sc = sc.with_overrides(arm={**sc.arm, "waypoint_period_s": 0.2})  # switches at k = 20, 40
+    out = tmp_path / "wp"
+    run(sc, seed=1, steps=45, out=out, figures=False, progress=False)
+    t = pq.read_table(out / "trajectory.parquet")
+    axis = np.asarray(t.column("axis").to_pylist())
+    k = t.column("k").to_numpy()
+    stage = t.column("stage_cost").to_numpy()
+    bound = t.column("cost_bound").to_numpy()
+    Q = np.diag([0.001, 0.001])
+    moved = 0
+    for j, ax in enumerate(("X", "Y", "Z")):
+        sel = np.flatnonzero(axis == ax)
+        sp = t.column(f"setpoint_{j}").to_numpy()[sel] * 1000.0  # m -> mm
+        x = np.stack([t.column(f"x_{i}").to_numpy()[sel] for i in range(2)], 1)
+        u = t.column("u_0").to_numpy()[sel]
+        for r in np.flatnonzero(np.diff(sp) != 0.0):  # row r = k before a switch of this axis
+            moved += 1
+            x1_old = x[r + 1] + np.array([sp[r + 1] - sp[r], 0.0])  # undo the origin's move
+            x1_new = x[r + 1]
+            rec = stage[sel][r]
+            assert rec == pytest.approx(float(x1_old @ Q @ x1_old + u[r] ** 2), rel=1e-12)
+            assert rec != pytest.approx(float(x1_new @ Q @ x1_new + u[r] ** 2), rel=1e-6)
+            assert rec <= bound[sel][r] and k[sel][r] in (19, 39)
+    assert moved >= 2
+    # tamper: the stage cost of a switch row in the new frame (the old behaviour) fails verify
+    sel = np.flatnonzero((axis == "X") & (k == 19))[0]
+    x1 = np.array([t.column(f"x_{i}").to_numpy()[sel + 3] for i in range(2)])
+    vals = stage.copy()
+    vals[sel] = float(x1 @ Q @ x1 + t.column("u_0").to_numpy()[sel] ** 2)
+    t = t.set_column(t.column_names.index("stage_cost"), "stage_cost", pa.array(vals))
+    pq.write_table(t, out / "trajectory.parquet")
+    assert "stage" in _failed(verify_run(out, max_lambda=0))
+
+
 @pytest.mark.parametrize("controller", ["ce", "lqg", "ofrmpc"])
 def test_baseline_controller_runs_pass(tmp_path, controller):
     out = tmp_path / controller
