@@ -146,10 +146,12 @@ def test_signal_during_campaign_leaves_a_clean_directory(tmp_path, sig, code):
     assert "Traceback" not in err
     lines = [ln for ln in err.splitlines() if ln.strip()]
     assert len(lines) == 1, lines
-    assert re.fullmatch(rf"robq-sim: interrupted by {name}; \d+ runs? stored in .*, run the same "
-                        r"command again to resume", lines[0]), lines[0]
-    n = int(re.search(r"(\d+) runs? stored", lines[0]).group(1))  # type: ignore[union-attr]
-    assert n >= 1
+    m = re.fullmatch(rf"robq-sim: interrupted by {name}; (\d+) new runs? stored in "
+                     rf"{re.escape(str(out))} \((\d+) of the spec's 400\), run the same command "
+                     r"again to resume", lines[0])
+    assert m, lines[0]
+    n, total = int(m.group(1)), int(m.group(2))
+    assert 1 <= n == total < 400  # a fresh directory: every stored run is new
     assert not [p for p in out.rglob(".*") if p.is_file()]  # no temporary part left
     assert read_results(out).num_rows == n
     meta = json.loads((out / "campaign.json").read_text())

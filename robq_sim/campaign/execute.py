@@ -13,7 +13,6 @@ import logging
 import math
 import os
 import signal
-import sys
 import time
 import uuid
 import warnings
@@ -34,6 +33,7 @@ from robq_sim.campaign.store import (
     write_json,
 )
 from robq_sim.errors import ConfigError, RobqError, RunInterrupted
+from robq_sim.progress import progress_bar
 
 __all__ = ["run_campaign"]
 
@@ -254,16 +254,21 @@ def run_campaign(
     if todo:
         cfg = {"backend": spec.backend, "solver": spec.solver, "steps": spec.steps}
         batches = _batches(todo, _scenario_steps(spec), batch_size)
-        bar = _bar(len(todo), progress, spec.name)
+        bar = progress_bar(len(todo), f"campaign {spec.name}", "run", enabled=progress)
+        bar.set_postfix(failed=0)
         try:
             with _client(scheduler, workers) as client:
                 n_workers = len(client.scheduler_info().get("workers", {}))
                 executed = _drive(client, batches, cfg, writer, bar)
         except KeyboardInterrupt as exc:  # Ctrl-C / SIGTERM: every stored run is kept
             stop = exc if isinstance(exc, RunInterrupted) else RunInterrupted(signal.SIGINT)
-            n = len(writer.written)
             with _signals_ignored():  # let the store and campaign.json be finished
                 compact(root)
+                # counted from the store: the signal may have come between a part's rename
+                # and the writer's own count
+                stored = set(key_list(read_results(root)))
+                n = len(stored & set(todo))
+                total = len(stored & set(spec.keys()))
                 meta.setdefault("invocations", []).append({
                     "started": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "executed": n,
                     "skipped": spec.n_runs - len(todo), "wall_s": round(time.perf_counter() - t0, 3),
@@ -272,11 +277,10 @@ def run_campaign(
                 })
                 write_json(meta_path, meta)
             raise RunInterrupted(stop.signum, detail=(
-                f"; {n} run{'s' if n != 1 else ''} stored in {root}, run the same command again "
-                "to resume")) from None
+                f"; {n} new run{'s' if n != 1 else ''} stored in {root} ({total} of the spec's "
+                f"{spec.n_runs}), run the same command again to resume")) from None
         finally:
-            if bar is not None:
-                bar.close()
+            bar.close()
     compact(root)
     meta.setdefault("invocations", []).append({
         "started": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "executed": executed,
@@ -291,16 +295,6 @@ def run_campaign(
     table = table.take(pa.array([i for _, i in sorted(idx)], pa.int64()))
     return table.replace_schema_metadata({"executed": str(executed),
                                           "skipped": str(spec.n_runs - len(todo))})
-
-
-def _bar(total: int, enabled: bool | None, desc: str) -> Any:
-    if enabled is None:
-        enabled = sys.stderr.isatty()
-    if not enabled:
-        return None
-    from tqdm import tqdm
-
-    return tqdm(total=total, desc=desc, unit="run", smoothing=0.05)
 
 
 @contextlib.contextmanager
@@ -392,8 +386,9 @@ def _drive(client: Any, batches: Sequence[tuple[float, list[Key]]], cfg: Mapping
         pending -= done
         n = writer.write(records)
         total += n
-        if bar is not None and n:
+        if n:
             bar.update(n)
+            bar.set_postfix(failed=writer.failed)
         if not n and pending:
             time.sleep(0.1)
     if queue is not None:  # leave nothing behind on a long-lived scheduler

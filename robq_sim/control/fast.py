@@ -20,7 +20,19 @@ iteration scale-free. The solve:
 Certificate: with Z = nu v v', L(tau) = f(tau) + nu (v' S(tau) v - 1) <= f on the feasible set
 and is convex, so f* >= L(t) + min over the triangle {tau >= 0, tau1 + tau2 <= f(t)}
 (which holds tau*) of grad L(t)'(tau - t). ``gap`` = f(t) - that bound >= f(t) - f*.
-The n = 2, m = 1 path is closed-form float algebra; other shapes use numpy in the 2n form.
+Kernels (one driver, ``_core``, for all):
+* n = 2, m = 1: closed-form float algebra (``_Kernel22``).
+* every other shape (``solve_step_fast``): the whitened form in k = rank(Q) dimensions with
+  a second whitening by Qr = N N' so that the objective is symmetric,
+  f = tau1 + tau2 + y'S~c, S~ = N'S N, y = (I - S~)^-1 c, c = N'ah,
+  solved by compiled code (``_fast_kernels``, numba, cached on disk): the whole solve is
+  one call (``_fast_kernels.solve``, a port of ``_core`` with the same steps and constants),
+  with loops for the small Cholesky factorisations and cyclic Jacobi for lambda_max. What
+  depends only on (A, B, Q, R, W) is cached per run (``_COMPILED_CACHE``). ``_KernelW`` is the same algebra
+  on plain LAPACK calls (dpotrf, dpotrs, dsyevr), the reference the compiled kernel is
+  tested against and the path where the compiled whitening finds B'QB + R or Qr not
+  numerically definite.
+* ``solve_theorem1_fast`` (from ``Theorem1Data``): the 2n square-root form with numpy.
 """
 
 from __future__ import annotations
@@ -31,6 +43,9 @@ from typing import NamedTuple
 
 import numpy as np
 from numpy.typing import NDArray
+from scipy.linalg.lapack import dpotrf as _dpotrf
+from scipy.linalg.lapack import dpotrs as _dpotrs
+from scipy.linalg.lapack import dsyevr as _dsyevr
 
 from robq_sim.control.base import Controller, ControlResult, ControlStep
 from robq_sim.control.sdp_cvxpy import CvxpyTheorem1, solve_theorem1_cvxpy
@@ -302,6 +317,301 @@ class _KernelN:
         return -(self.F @ y)
 
 
+class _Whitened(NamedTuple):
+    """What the n x n whitened form needs from (A, B, Q, R, W) alone (cached per run).
+
+    With L'L-whitening by Q = L L' and Qr = I - U Bt^-1 U' = N N' (U = L'B, Bt = U'U + R):
+    Lt = L' A (k, n), E = N' L' A (k, n), Wh = L'W L, Wt = N' Wh N, and the stacked
+    coefficient matrices Zf = [(1 + FEAS_TOL) I; -Wh; -Xh-slot] / Zo = [I; -Wt; -Xt-slot]
+    that turn one dot product into (1 + FEAS_TOL) I - S(tau) and I - S~(tau).
+    """
+
+    k: int
+    Lt: Array
+    E: Array
+    Wh: Array
+    Wt: Array
+    U: Array
+    N: Array
+    Bt: Array
+    Bt_isqrt: Array
+    UtBt: Array  # Bt^-1 U' (m, k)
+    p1: bool
+    tr1: float
+
+
+#: Per (A, B, Q, R, W) bytes: the _Whitened data (bounded; cleared past 64 keys).
+_WHITE_CACHE: dict[bytes, _Whitened] = {}
+
+
+def _whitened(A: Array, B: Array, Q: Array, R: Array, W: Array) -> _Whitened:
+    key = b"".join((A.tobytes(), B.tobytes(), Q.tobytes(), R.tobytes(), W.tobytes(),
+                    bytes(A.shape + B.shape)))
+    hit = _WHITE_CACHE.get(key)
+    if hit is not None:
+        return hit
+    from robq_sim.linalg import inv_sqrt_pd, sqrt_factor, sym
+
+    Qs = sym(Q)
+    c, info = _dpotrf(Qs, lower=1, clean=1)
+    if info == 0:
+        L = c
+    else:  # a singular Q: an exact square factor, null columns dropped
+        Lf = sqrt_factor(Qs)
+        keep = np.linalg.norm(Lf, axis=0) > 0.0
+        L = Lf[:, keep]
+    k = L.shape[1]
+    U = L.T @ B
+    Bt = sym(U.T @ U + R)
+    if not np.all(np.isfinite(Bt)):
+        raise InputError("B'QB + R: expected finite entries, found a non-finite one")
+    try:
+        Bt_isqrt = inv_sqrt_pd(Bt)
+        UtBt = np.linalg.solve(Bt, U.T)
+    except np.linalg.LinAlgError as exc:
+        raise InputError(f"B'QB + R: expected a positive definite matrix ({exc})") from exc
+    Qr = sym(np.eye(k) - U @ UtBt)
+    Nc, info = _dpotrf(Qr, lower=1, clean=1)
+    if info != 0:  # Qr = (I + U R^-1 U')^-1 is definite; round-off can still break it
+        Nc = sqrt_factor(Qr)
+    N = Nc
+    Lt = L.T @ A
+    E = N.T @ Lt
+    Wh = sym(L.T @ W @ L)
+    Wt = sym(N.T @ Wh @ N)
+    hit = _Whitened(k, Lt, E, Wh, Wt, U, N, Bt, Bt_isqrt, UtBt, bool(np.any(Wh != 0.0)),
+                    float(np.trace(Wh)))
+    if len(_WHITE_CACHE) > 64:
+        _WHITE_CACHE.clear()
+    _WHITE_CACHE[key] = hit
+    return hit
+
+
+class _KernelW:
+    """Any (n, m) in the whitened k x k form (k = rank Q), plain LAPACK calls.
+
+    f = tau1 + tau2 + c'(I - S~)^-1 c - c'c, S~ = Wt/tau1 + Xt/tau2 (its domain), and
+    feasibility lambda_max(S) <= 1 with S = Wh/tau1 + Xh/tau2 (see module docstring).
+    """
+
+    __slots__ = ("I", "Wh", "Wt", "Xh", "Xt", "Zf", "Zo", "c", "cc", "k", "p1", "p2", "tr1",
+                 "tr2", "wd")
+
+    def __init__(self, wd: _Whitened, P: Array, xhat: Array):
+        self.wd = wd
+        k = self.k = wd.k
+        Xh = wd.Lt @ P @ wd.Lt.T
+        Xh = 0.5 * (Xh + Xh.T)
+        Xt = wd.E @ P @ wd.E.T
+        Xt = 0.5 * (Xt + Xt.T)
+        self.Wh, self.Wt, self.Xh, self.Xt = wd.Wh, wd.Wt, Xh, Xt
+        self.c = wd.E @ xhat
+        # c'(I - S~)^-1 c - c'c = y'S~ c, summed without cancellation
+        self.cc = np.vstack([wd.Wt @ self.c, Xt @ self.c])
+        self.p1 = wd.p1
+        self.p2 = bool(np.any(Xh != 0.0))
+        self.tr1 = wd.tr1
+        self.tr2 = float(np.trace(Xh))
+        eye = np.eye(k).reshape(1, k * k)
+        self.Zf = np.vstack([(1.0 + FEAS_TOL) * eye, -wd.Wh.reshape(1, -1), -Xh.reshape(1, -1)])
+        self.Zo = np.vstack([eye, -wd.Wt.reshape(1, -1), -Xt.reshape(1, -1)])
+        self.I = eye
+
+    def _coef(self, t1, t2):
+        return np.array((1.0, 1.0 / t1 if self.p1 else 0.0, 1.0 / t2 if self.p2 else 0.0))
+
+    def lmax(self, t1, t2):
+        """(lambda_max(S), alpha = v'(Wh/tau1) v / lambda_max) for the top eigenvector v."""
+        cf = self._coef(t1, t2)
+        cf[0] = 0.0
+        negS = (cf @ self.Zf).reshape(self.k, self.k)  # -S, its smallest eigenpair
+        w, v, _, _, info = _dsyevr(negS, compute_v=1, range="I", il=1, iu=1, overwrite_a=1)
+        if info != 0:
+            raise _Fail("eigen")
+        lam = -w[0]
+        if not self.p1 or not lam > 0.0:
+            return lam, (0.0 if not self.p1 else 0.5)
+        v = v[:, 0]
+        return lam, float(v @ (self.Wh @ v)) * cf[1] / lam
+
+    def feasible(self, t1, t2):
+        M = (self._coef(t1, t2) @ self.Zf).reshape(self.k, self.k)
+        return _dpotrf(M, lower=1, clean=0, overwrite_a=1)[1] == 0
+
+    def _solve_y(self, t1, t2):
+        cf = self._coef(t1, t2)
+        M = (cf @ self.Zo).reshape(self.k, self.k)
+        Lc, info = _dpotrf(M, lower=1, clean=0, overwrite_a=1)
+        if info != 0:
+            raise _Fail("domain")
+        y, info = _dpotrs(Lc, self.c, lower=1)
+        return cf, Lc, y
+
+    def grad(self, t1, t2):
+        cf, _, y = self._solve_y(t1, t2)
+        f = (t1 if self.p1 else 0.0) + (t2 if self.p2 else 0.0) + float(cf[1:] @ (self.cc @ y))
+        ya = float(y @ (self.Wt @ y)) * cf[1]
+        yb = float(y @ (self.Xt @ y)) * cf[2]
+        return f, t1 - ya, t2 - yb
+
+    def hess_feasible(self, t1, t2):
+        """``hess(t1, t2)`` if ``feasible(t1, t2)``, else None."""
+        return self.hess(t1, t2) if self.feasible(t1, t2) else None
+
+    def hess(self, t1, t2):
+        cf, Lc, y = self._solve_y(t1, t2)
+        f = (t1 if self.p1 else 0.0) + (t2 if self.p2 else 0.0) + float(cf[1:] @ (self.cc @ y))
+        pq = np.empty((self.k, 2), order="F")
+        pq[:, 0] = self.Wt @ y
+        pq[:, 0] *= cf[1]
+        pq[:, 1] = self.Xt @ y
+        pq[:, 1] *= cf[2]
+        ya = float(y @ pq[:, 0])
+        yb = float(y @ pq[:, 1])
+        s, _ = _dpotrs(Lc, pq, lower=1)
+        G = pq.T @ s
+        h11 = t1 + ya + 2.0 * G[0, 0]
+        h22 = t2 + yb + 2.0 * G[1, 1]
+        h12 = (G[0, 1] + G[1, 0])
+        return f, t1 - ya, t2 - yb, h11, h12, h22
+
+    def control(self, xhat_a: Array, t1, t2) -> tuple[Array, Array, float]:
+        """(u, z, const) at tau; ``xhat_a`` = L'A xhat. u = -Bt^-1 U'(ah + S N y) and
+        z = -Bt^{-1/2} U' S N y (y = (I - S~)^-1 c), const = |ah|^2 - b'Bt^-1 b, b = U'ah."""
+        wd = self.wd
+        b = wd.U.T @ xhat_a
+        const = float(xhat_a @ xhat_a - b @ (wd.UtBt @ xhat_a))
+        if not (self.p1 or self.p2):
+            return -(wd.UtBt @ xhat_a), np.zeros(wd.U.shape[1]), const
+        cf, _, y = self._solve_y(t1, t2)
+        Ny = wd.N @ y
+        SNy = (self.Wh @ Ny) * cf[1] + (self.Xh @ Ny) * cf[2]
+        u = -(wd.UtBt @ (xhat_a + SNy))
+        z = -(wd.Bt_isqrt @ (wd.U.T @ SNy))
+        return u, z, const
+
+
+class _Compiled(NamedTuple):
+    """The (A, B, Q, R, W)-only arrays of the compiled kernel (cached per run)."""
+
+    Lt: Array
+    E: Array
+    Wh: Array
+    Wt: Array
+    U: Array
+    N: Array
+    Bi: Array
+    UtBt: Array
+    p1: bool
+    tr1: float
+
+
+#: The words of ``_core``'s statuses, by the codes of the compiled driver
+#: (``_fast_kernels.solve``, a port of ``_core`` for the compiled kernel).
+STATUS_NAMES = ("optimal", "max_iter", "domain", "hessian", "line_search", "boundary_rounds",
+                "not finite", "infeasible", "inaccurate")
+
+#: Per (A, B, Q, R, W) bytes: the _Compiled data (bounded; cleared past 64 keys).
+_COMPILED_CACHE: dict[bytes, _Compiled | None] = {}
+
+
+_NB = None
+
+
+def _nb():
+    """The compiled kernels module (imported, and numba with it, on first use)."""
+    global _NB
+    if _NB is None:
+        from robq_sim.control import _fast_kernels
+
+        _NB = _fast_kernels
+    return _NB
+
+
+def _compiled(A: Array, B: Array, Q: Array, R: Array, W: Array) -> _Compiled | None:
+    """The whitening for the compiled kernel, or None when Bt or Qr is not definite."""
+    key = b"".join((A.tobytes(), B.tobytes(), Q.tobytes(), R.tobytes(), W.tobytes(),
+                    bytes(A.shape + B.shape)))
+    try:
+        return _COMPILED_CACHE[key]
+    except KeyError:
+        pass
+    nb = _nb()
+    f64 = np.ascontiguousarray
+    A, B, Q, R, W = f64(A, np.float64), f64(B, np.float64), f64(Q, np.float64), \
+        f64(R, np.float64), f64(W, np.float64)
+    ok, Lt, E, Wh, Wt, U, N, _Bt, Bi, UtBt = nb.whiten_q(A, B, Q, R, W)
+    if not ok:  # a singular Q (or Bt, Qr not definite): an exact square factor of Q
+        from robq_sim.linalg import sqrt_factor
+
+        Lf = sqrt_factor(Q)
+        L = f64(Lf[:, np.linalg.norm(Lf, axis=0) > 0.0])
+        ok, Lt, E, Wh, Wt, U, N, _Bt, Bi, UtBt = nb.whiten(L, A, B, R, W)
+    hit = _Compiled(Lt, E, Wh, Wt, U, N, Bi, UtBt, bool(np.any(Wh != 0.0)),
+                    float(np.trace(Wh))) if ok else None
+    if len(_COMPILED_CACHE) > 64:
+        _COMPILED_CACHE.clear()
+    _COMPILED_CACHE[key] = hit
+    return hit
+
+
+class _KernelNB:
+    """The whitened k x k kernel of ``_KernelW`` with each evaluation one compiled call."""
+
+    __slots__ = ("C", "K", "ah", "cd", "ev", "lm", "nb", "p1", "p2", "tr1", "tr2")
+
+    def __init__(self, cd: _Compiled, P: Array, xhat: Array):
+        nb = _nb()
+        self.nb, self.cd, self.ev, self.lm = nb, cd, nb.evaluate, nb.lmax
+        self.K, self.C, self.ah, self.p2, self.tr2 = nb.per_step(
+            cd.Lt, cd.E, cd.Wh, cd.Wt, np.ascontiguousarray(P, dtype=np.float64),
+            np.ascontiguousarray(xhat, dtype=np.float64))
+        self.p1 = cd.p1
+        self.tr1 = cd.tr1
+
+    def lmax(self, t1, t2):
+        lam, alpha = self.lm(self.K, 1.0 / t1 if self.p1 else 0.0, 1.0 / t2 if self.p2 else 0.0)
+        return lam, (alpha if self.p1 else 0.0)
+
+    def grad(self, t1, t2):
+        r = self.ev(self.K, self.C, 1.0 / t1 if self.p1 else 0.0, 1.0 / t2 if self.p2 else 0.0,
+                    FEAS_TOL, False, False)
+        if r[0]:
+            raise _Fail("domain")
+        return r[1], r[2], r[3]
+
+    def hess(self, t1, t2):
+        r = self.ev(self.K, self.C, 1.0 / t1 if self.p1 else 0.0, 1.0 / t2 if self.p2 else 0.0,
+                    FEAS_TOL, False, True)
+        if r[0]:
+            raise _Fail("domain")
+        return r[1:]
+
+    def hess_feasible(self, t1, t2):
+        """``hess(t1, t2)`` if lambda_max(S) <= 1 + FEAS_TOL (by Cholesky), else None."""
+        r = self.ev(self.K, self.C, 1.0 / t1 if self.p1 else 0.0, 1.0 / t2 if self.p2 else 0.0,
+                    FEAS_TOL, True, True)
+        if r[0] == 1:
+            return None
+        if r[0]:
+            raise _Fail("domain")
+        return r[1:]
+
+    def boundary_point(self, r):
+        """``_boundary_point(self, r)`` in one compiled call."""
+        res = self.nb.boundary_point(self.K, self.C, r, self.p1, self.p2, FEAS_TOL)
+        if res[0]:
+            raise _Fail("domain")
+        return res[1:]
+
+    def control(self, t1, t2) -> tuple[bool, Array, Array, float]:
+        """(ok, u, z, const) at tau (see ``_fast_kernels.solve_control``)."""
+        cd = self.cd
+        i1 = 1.0 / t1 if self.p1 and t1 > 0.0 else 0.0
+        i2 = 1.0 / t2 if self.p2 and t2 > 0.0 else 0.0
+        return self.nb.solve_control(self.K, self.C, cd.N, cd.U, cd.UtBt, cd.Bi, self.ah, i1, i2)
+
+
 def _cho_solve(L: Array, b: Array) -> Array:
     from scipy.linalg import solve_triangular
 
@@ -333,16 +643,17 @@ def _certify(ker, t1, t2, nu, f, g1, g2, lam, alpha):
     return f - (L + base + low)
 
 
-def _newton_2d(ker, t1, t2, cnt, stop_at_boundary=False):
+def _newton_2d(ker, t1, t2, cnt, stop_at_boundary=0):
     """Damped Newton in theta = log tau from a feasible point, staying feasible.
 
-    Returns (t1, t2, f, g1, g2, None) at convergence, or, with ``stop_at_boundary``, the
-    infeasible full-step target as (t1, t2, f, g1, g2, r) with r = log(tau1/tau2) there.
+    Returns (t1, t2, f, g1, g2, None) at convergence, or, once ``stop_at_boundary`` (> 0)
+    full steps in a row have left the feasible set, the infeasible full-step target as
+    (t1, t2, f, g1, g2, r) with r = log(tau1/tau2) there.
     """
     th1, th2 = math.log(t1), math.log(t2)
     f, g1, g2, h11, h12, h22 = ker.hess(t1, t2)
     e1, e2 = t1, t2
-    blocked = False
+    blocked = 0
     while True:
         cnt.n += 1  # cnt.tick(), inlined in the hot loop
         if cnt.n > cnt.cap:
@@ -366,14 +677,14 @@ def _newton_2d(ker, t1, t2, cnt, stop_at_boundary=False):
                 if fn <= f - 1e-4 * a * dec or (dec <= 1e-14 * af and fn <= f + 1e-14 * af):
                     break
             elif a == 1.0:
-                if stop_at_boundary and blocked:
+                blocked += 1
+                if blocked == stop_at_boundary:
                     return e1, e2, f, g1, g2, n1 - n2
-                blocked = True
             a *= 0.5
         else:
             raise _Fail("line_search")
         if a == 1.0:
-            blocked = False
+            blocked = 0
         th1, th2, e1, e2 = n1, n2, x1, x2
         f, g1, g2, h11, h12, h22 = H
         if dec <= 1e-12 * abs(f) and a == 1.0:
@@ -382,6 +693,10 @@ def _newton_2d(ker, t1, t2, cnt, stop_at_boundary=False):
 
 
 def _boundary_point(ker, r):
+    """(t1, t2, alpha, f, g1, g2, dphi/dr) at the boundary point with log(tau1/tau2) = r."""
+    bp = getattr(ker, "boundary_point", None)
+    if bp is not None:
+        return bp(r)
     lam, alpha = ker.lmax(math.exp(r), 1.0)
     t1, t2 = lam * math.exp(r), lam
     f, g1, g2 = ker.grad(t1, t2)
@@ -394,18 +709,65 @@ def _solve_2d(ker, cnt, warm):
     ``warm`` = (active, tau1, tau2) of a previous, similar solve, or None.
     """
     step0 = 1.0
+    inner = None  # the last feasible interior point (t1, t2) of a Newton run
     if warm is not None and warm[0]:
         r0, step0 = math.log(warm[1] / warm[2]), 0.05
     else:
         if warm is not None and ker.lmax(warm[1], warm[2])[0] < 1.0:
             t1, t2 = warm[1], warm[2]
         else:
-            # twice the trace-majorised "natural" point (lambda_max(S) <= 1/2 there)
-            s1, s2 = math.sqrt(ker.tr1), math.sqrt(ker.tr2)
-            t1, t2 = 2.0 * s1 * (s1 + s2), 2.0 * s2 * (s1 + s2)
-        t1, t2, f, g1, g2, r0 = _newton_2d(ker, t1, t2, cnt, stop_at_boundary=True)
+            t1, t2 = _natural_point(ker)
+        t1, t2, f, g1, g2, r0 = _newton_2d(ker, t1, t2, cnt, stop_at_boundary=2)
         if r0 is None:
             return t1, t2, 0.0, f, g1, g2, False
+        inner = (t1, t2)
+    # The boundary curve need not carry a single stationary point of f: one with a
+    # negative multiplier sends the search inside, and a Newton run that the boundary
+    # blocks again restarts the boundary search at its target (a few rounds at most).
+    for _ in range(_BOUNDARY_ROUNDS):
+        try:
+            best = _boundary_search(ker, cnt, r0, step0)
+        except _Fail as exc:
+            if exc.status != "domain":
+                raise
+            # f is infinite on that part of the boundary (I - S~ singular there, e.g. an
+            # isotropic S = I with m < n): the optimum is interior; plain damped Newton
+            t1, t2 = inner if inner is not None else _natural_point(ker)
+            t1, t2, f, g1, g2, _ = _newton_2d(ker, t1, t2, cnt)
+            return t1, t2, 0.0, f, g1, g2, False
+        t1, t2, alpha, f, g1, g2, _ = best
+        nu = (alpha * g1 + (1.0 - alpha) * g2) / (alpha * alpha + (1.0 - alpha) ** 2)
+        if nu >= 0.0:
+            return t1, t2, nu, f, g1, g2, True
+        # the optimum is not here: Newton from a point moved inside C
+        s = math.exp(0.25)
+        t1, t2, f, g1, g2, r0 = _newton_2d(ker, t1 * s, t2 * s, cnt,
+                                           stop_at_boundary=_BLOCKED_RESTART)
+        if r0 is None:
+            return t1, t2, 0.0, f, g1, g2, False
+        inner = (t1, t2)
+        step0 = 0.25
+    raise _Fail("boundary_rounds", cnt.n)
+
+
+def _natural_point(ker):
+    """Twice the trace-majorised "natural" point (lambda_max(S) <= 1/2 there)."""
+    s1, s2 = math.sqrt(ker.tr1), math.sqrt(ker.tr2)
+    return 2.0 * s1 * (s1 + s2), 2.0 * s2 * (s1 + s2)
+
+
+#: Boundary searches allowed in one solve (see ``_solve_2d``).
+_BOUNDARY_ROUNDS = 4
+#: Full Newton steps in a row blocked by the boundary after which an interior run goes
+#: back to the boundary search (a full step far from the optimum may leave C once or
+#: twice; creeping along C for this many steps means the optimum is on it).
+_BLOCKED_RESTART = 6
+
+
+def _boundary_search(ker, cnt, r0, step0):
+    """A zero of dphi/dr on the boundary curve near r0 (bracketed from r0 with first step
+    ``step0``, then safeguarded false position); the boundary point with the smallest
+    |dphi/dr| found, as returned by ``_boundary_point``."""
     cnt.tick()
     P0 = _boundary_point(ker, r0)
     best = P0
@@ -460,14 +822,7 @@ def _solve_2d(ker, cnt, warm):
             side = 1
         else:
             break
-    t1, t2, alpha, f, g1, g2, _ = best
-    nu = (alpha * g1 + (1.0 - alpha) * g2) / (alpha * alpha + (1.0 - alpha) ** 2)
-    if nu >= 0.0:
-        return t1, t2, nu, f, g1, g2, True
-    # the optimum is interior: Newton from a point moved inside C
-    s = math.exp(0.25)
-    t1, t2, f, g1, g2, _ = _newton_2d(ker, t1 * s, t2 * s, cnt)
-    return t1, t2, 0.0, f, g1, g2, False
+    return best
 
 
 def _solve_1d(ker, cnt):
@@ -644,8 +999,51 @@ def solve_step_fast(
             hint = (warm.active, w1, w2)
     if step.A.shape == (2, 2) and step.B.shape == (2, 1):
         return _solve_22(step, tol, max_iter, hint)
-    data = theorem1_data(step.xhat, step.P, step.W, step.A, step.B, step.Q, step.R)
-    return solve_theorem1_fast(data, tol=tol, max_iter=max_iter, _warm=hint)
+    return _solve_whitened(step, tol, max_iter, hint)
+
+
+def _solve_whitened(step: ControlStep, tol: float, max_iter: int, warm=None) -> FastSolution:
+    """Any (n, m) in the whitened form: compiled kernel, (A, B, Q, R, W)-only work cached
+    per run; the plain-LAPACK kernel where the compiled whitening finds Bt or Qr not
+    numerically definite (it then reports the input error)."""
+    cd = _compiled(step.A, step.B, step.Q, step.R, step.W)
+    if cd is None:
+        return _solve_lapack(step, tol, max_iter, warm)
+    ker = _KernelNB(cd, step.P, step.xhat)
+    hw = warm is not None
+    wa, w1, w2 = warm if warm is not None else (False, 1.0, 1.0)
+    t1, t2, lam, gap, its, code, active, feas = ker.nb.solve(
+        ker.K, ker.C, ker.p1, ker.p2, ker.tr1, ker.tr2, tol, max_iter, hw, wa, w1, w2, FEAS_TOL)
+    status = STATUS_NAMES[code]
+    m = step.B.shape[1]
+    if status == "optimal":
+        ok, u, z, const = ker.control(t1, t2)
+        if not ok:
+            status = "domain"
+    if status != "optimal":
+        b = cd.U.T @ ker.ah
+        const = float(ker.ah @ ker.ah - b @ (cd.UtBt @ ker.ah))
+        z = np.full(m, np.nan)
+        u = -(cd.UtBt @ ker.ah) + cd.Bi @ z
+    return FastSolution(lam=lam, tau=np.array([t1, t2]), z=z, u=u, bound=lam + const,
+                        status=status, iterations=its, gap=gap, active=active, feas=feas)
+
+
+def _solve_lapack(step: ControlStep, tol: float, max_iter: int, warm=None) -> FastSolution:
+    """Any (n, m) in the whitened form with the plain-LAPACK reference kernel."""
+    wd = _whitened(step.A, step.B, step.Q, step.R, step.W)
+    ker = _KernelW(wd, step.P, step.xhat)
+    t1, t2, lam, gap, its, status, active, feas = _core(ker, tol, max_iter, warm)
+    ah = wd.Lt @ step.xhat
+    if status == "optimal":
+        u, z, const = ker.control(ah, t1, t2)
+    else:
+        b = wd.U.T @ ah
+        const = float(ah @ ah - b @ (wd.UtBt @ ah))
+        z = np.full(step.B.shape[1], np.nan)
+        u = -(wd.UtBt @ ah) + wd.Bt_isqrt @ z
+    return FastSolution(lam=lam, tau=np.array([t1, t2]), z=z, u=u, bound=lam + const,
+                        status=status, iterations=its, gap=gap, active=active, feas=feas)
 
 
 class FastRobustController(Controller):
