@@ -143,3 +143,11 @@ def test_grid_and_seed_values_have_named_limits():
     with pytest.raises(ConfigError, match=r"seeds\[1\]: expected a seed <= 2\*\*63 - 1"):
         parse_spec(_spec(seeds=[1, 2**70]))
     assert parse_spec(_spec(seeds=MAX_RUNS)).n_runs == MAX_RUNS  # the limit itself is accepted
+
+
+def test_non_utf8_overlay_names_the_file(tmp_path, capsys):
+    f = tmp_path / "ov.toml"
+    f.write_bytes(b"steps = 5 # \xff\n")
+    line = _one_line(capsys, ["run", "paper-example2", "--overlay", str(f), "--out", str(tmp_path / "o")])
+    assert line == (f"robq-sim: error: --overlay '{f}': expected UTF-8 text (TOML), found byte 0xff "
+                    "at offset 12 (line 1)")
