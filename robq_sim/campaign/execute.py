@@ -12,6 +12,7 @@ import json
 import logging
 import math
 import os
+import signal
 import time
 import uuid
 import warnings
@@ -31,7 +32,7 @@ from robq_sim.campaign.store import (
     read_results,
     write_json,
 )
-from robq_sim.errors import ConfigError, RobqError
+from robq_sim.errors import ConfigError, RobqError, RunInterrupted
 from robq_sim.progress import progress_bar
 
 __all__ = ["run_campaign"]
@@ -155,7 +156,40 @@ def _check_compatible(meta_path: Path, spec: CampaignSpec) -> dict[str, Any]:
                     f"{field}={meta[field]!r}, found {field}={getattr(spec, field)!r} in the spec "
                     "(use another output directory)"
                 )
+        if "name" in meta and meta["name"] != spec.name:
+            raise ConfigError(
+                f"{meta_path.parent}: name: the directory holds the runs of spec {meta['name']!r}, "
+                f"found spec {spec.name!r} (use another output directory, or the same name to "
+                "extend that spec's grid)"
+            )
+        stored = meta.get("scenario_sha256", {})
+        for sc, digest in _scenario_digests(spec).items():
+            if sc in stored and stored[sc] != digest:
+                raise ConfigError(
+                    f"{meta_path.parent}: scenarios: {sc} changed since its runs were stored "
+                    f"(sha256 {stored[sc][:12]}... then, {digest[:12]}... now); its keys would "
+                    "mean different runs (use another output directory)"
+                )
     return meta
+
+
+def _scenario_digests(spec: CampaignSpec) -> dict[str, str]:
+    """sha256 of each scenario file's bytes (built-ins by their packaged file)."""
+    import hashlib
+    from importlib import resources
+
+    from robq_sim.scenarios import builtin_scenarios
+
+    builtins = set(builtin_scenarios())
+    out = {}
+    for sc in spec.scenarios:
+        try:
+            data = ((resources.files("robq_sim.scenarios") / f"{sc}.toml").read_bytes()
+                    if sc in builtins else Path(sc).read_bytes())
+        except OSError:
+            continue
+        out[sc] = hashlib.sha256(data).hexdigest()
+    return out
 
 
 def _scenario_steps(spec: CampaignSpec) -> dict[str, int]:
@@ -200,6 +234,7 @@ def run_campaign(
     meta = _check_compatible(meta_path, spec)
     meta.update({"name": spec.name, "source": spec.source, "backend": spec.backend,
                  "solver": spec.solver, "steps": spec.steps})
+    meta.setdefault("scenario_sha256", {}).update(_scenario_digests(spec))
     grid = meta.setdefault("grid", {"scenarios": [], "controllers": [], "noise": [], "seeds": []})
     for field in ("scenarios", "controllers", "noise", "seeds"):
         grid[field] = list(dict.fromkeys([*grid.get(field, []), *getattr(spec, field)]))
@@ -225,6 +260,25 @@ def run_campaign(
             with _client(scheduler, workers) as client:
                 n_workers = len(client.scheduler_info().get("workers", {}))
                 executed = _drive(client, batches, cfg, writer, bar)
+        except KeyboardInterrupt as exc:  # Ctrl-C / SIGTERM: every stored run is kept
+            stop = exc if isinstance(exc, RunInterrupted) else RunInterrupted(signal.SIGINT)
+            with _signals_ignored():  # let the store and campaign.json be finished
+                compact(root)
+                # counted from the store: the signal may have come between a part's rename
+                # and the writer's own count
+                stored = set(key_list(read_results(root)))
+                n = len(stored & set(todo))
+                total = len(stored & set(spec.keys()))
+                meta.setdefault("invocations", []).append({
+                    "started": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "executed": n,
+                    "skipped": spec.n_runs - len(todo), "wall_s": round(time.perf_counter() - t0, 3),
+                    "workers": n_workers, "scheduler": scheduler or "LocalCluster",
+                    "interrupted": stop.signame,
+                })
+                write_json(meta_path, meta)
+            raise RunInterrupted(stop.signum, detail=(
+                f"; {n} new run{'s' if n != 1 else ''} stored in {root} ({total} of the spec's "
+                f"{spec.n_runs}), run the same command again to resume")) from None
         finally:
             bar.close()
     compact(root)
@@ -257,9 +311,12 @@ def _client(scheduler: str | None, workers: int | None) -> Any:
     old = {k: os.environ.get(k) for k in _WORKER_ENV}
     os.environ.update(_WORKER_ENV)  # inherited by the spawned worker processes
     try:
-        cluster = LocalCluster(n_workers=workers or 2, threads_per_worker=1, processes=True,
-                               dashboard_address=":0", silence_logs=logging.ERROR,
-                               env=dict(_WORKER_ENV))
+        # the workers start with SIGINT ignored (inherited): a Ctrl-C at the terminal, sent
+        # to the whole process group, stops the client, which then closes the cluster
+        with _signals_ignored((signal.SIGINT,)):
+            cluster = LocalCluster(n_workers=workers or 2, threads_per_worker=1, processes=True,
+                                   dashboard_address=":0", silence_logs=logging.ERROR,
+                                   env=dict(_WORKER_ENV))
     finally:
         for k, v in old.items():
             if v is None:
@@ -271,6 +328,23 @@ def _client(scheduler: str | None, workers: int | None) -> Any:
             yield client
     finally:
         cluster.close()
+
+
+@contextlib.contextmanager
+def _signals_ignored(sigs: Sequence[int] = (signal.SIGINT, signal.SIGTERM)) -> Any:
+    """Ignore ``sigs`` inside the block (main thread only; elsewhere a no-op)."""
+    import threading
+
+    old: dict[int, Any] = {}
+    if threading.current_thread() is threading.main_thread():
+        for sig in sigs:
+            with contextlib.suppress(ValueError, OSError):
+                old[sig] = signal.signal(sig, signal.SIG_IGN)
+    try:
+        yield
+    finally:
+        for sig, handler in old.items():
+            signal.signal(sig, handler)
 
 
 def _drive(client: Any, batches: Sequence[tuple[float, list[Key]]], cfg: Mapping[str, Any],

@@ -153,7 +153,9 @@ def _read_overlay(path: str | Path) -> dict[str, Any]:
     if not p.is_file():
         raise ConfigError(f"--overlay: expected a TOML file, found {str(p)!r} (no such file)")
     try:
-        return tomllib.loads(p.read_text())
+        from robq_sim.scenarios import read_toml_text
+
+        return tomllib.loads(read_toml_text(p, "--overlay"))
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"--overlay {p}: not valid TOML: {exc}") from exc
 
