@@ -16,6 +16,14 @@ with J# = V diag(s / (s^2 + lam^2)) U^T (SVD of J); lam = 0 while the smallest s
 s_min >= ``singular_threshold`` (the exact inverse), rising smoothly to ``inverse_damping``
 as s_min -> 0. Torques are clipped to the actuator limits and every clip is counted.
 
+Per physics step, MuJoCo computes the terms (``mj_step1``, ``mj_jacSite``, ``mj_jacDot``,
+``mj_fullM`` into preallocated arrays) and one compiled call (numba, cached on disk:
+:mod:`robq_sim.plants._arm_kernel`) evaluates the law into ``ctrl``: J^-1 by LU while
+s_min >= threshold is proven by ||J^-1||_F, the SVD otherwise. MuJoCo's contact pass runs
+only at a step where a link's bounding sphere is within the contact margin of the floor
+(:class:`_FloorGuard`); the floor is the only thing the robot could touch, so elsewhere
+skipping it changes nothing (``contact_steps`` counts the steps that needed it).
+
 The public interface is in mm and mm/s (axis states, commands); forces in N, torques in N m.
 """
 
@@ -30,10 +38,9 @@ from typing import Any
 import mujoco
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
-from scipy.linalg.lapack import dgesdd as _dgesdd
-
 from robq_sim.checks import as_matrix, as_scalar, as_vector
 from robq_sim.errors import ConfigError, DivergenceError, InputError
+from robq_sim.plants import _arm_kernel
 from robq_sim.plants.arm_model import (
     HOME_QPOS,
     JOINT_NAMES,
@@ -70,6 +77,140 @@ def _scalar_field(name: str, value: Any, **kw: bool) -> float:
         return as_scalar(name, value, **kw)
     except InputError as exc:
         raise ConfigError(str(exc)) from exc
+
+
+#: Added to each floor guard level (m): far above the round-off of a height (~1e-16 m) and far
+#: below any clearance that matters, so that "clear" never rests on a last-bit comparison.
+_GUARD_SAFETY_M = 1e-9
+#: |axis x normal| below this (unit vectors) counts as parallel: a few ulps of the axis.
+_PARALLEL_TOL = 64 * np.finfo(np.float64).eps
+
+
+class _FloorGuard:
+    """Decides when MuJoCo's contact pass can be skipped without changing the physics.
+
+    At load, the candidate contact pairs are the geom pairs MuJoCo would test: contype /
+    conaffinity compatible, on bodies of different weld groups (MuJoCo never collides one weld
+    group with itself). If every such pair is a plane on a static body against a geom that
+    moves, and the scene has no explicit ``<pair>``, contacts are switched off
+    (``mjDSBL_CONTACT``) and, at every physics step, turned back on for that step only when a
+    geom's bounding sphere comes within the contact margin of its plane (the exact test then
+    being MuJoCo's own collision pass). A contact forms only when the distance falls below the
+    margin, and the distance from the plane is at least the sphere's, so a step the guard clears
+    would have formed no contact: skipping the pass changes nothing, to the bit.
+
+    A geom whose height above its plane cannot change (every joint between it and the world is
+    a hinge about the plane's normal) and whose lowest vertex clears the plane at home is never
+    within reach; it is left out of the per-step test (the UR5's shoulder link: its bounding
+    sphere dips below the floor, its mesh never does). Any other candidate pair keeps contacts
+    on at every step (``active`` False).
+    """
+
+    def __init__(self, m: Any, d: Any, q_home: Array) -> None:
+        self.active = False
+        #: (k, 5) rows [geom id, plane normal (3,), level m] of the per-step test.
+        self.rows = np.zeros((0, 5))
+        #: Geoms left out of the per-step test, with their constant clearance (m).
+        self.invariant: dict[str, float] = {}
+        flag = int(mujoco.mjtDisableBit.mjDSBL_CONTACT)
+        if m.opt.disableflags & flag:
+            return  # the scene has contacts off already
+        self._flag = flag
+        d.qpos[:] = q_home
+        mujoco.mj_kinematics(m, d)
+        weld = m.body_weldid
+        rows: list[tuple[int, Array, float]] = []
+        for g1 in range(m.ngeom):
+            for g2 in range(g1 + 1, m.ngeom):
+                if not ((m.geom_contype[g1] & m.geom_conaffinity[g2])
+                        or (m.geom_contype[g2] & m.geom_conaffinity[g1])):
+                    continue
+                b1, b2 = m.geom_bodyid[g1], m.geom_bodyid[g2]
+                if weld[b1] == weld[b2]:
+                    continue
+                plane, other = (g1, g2) if m.geom_type[g1] == mujoco.mjtGeom.mjGEOM_PLANE else (g2, g1)
+                pb = m.geom_bodyid[plane]
+                if (m.geom_type[plane] != mujoco.mjtGeom.mjGEOM_PLANE or weld[pb] != 0
+                        or self._mocap_in_chain(m, pb)
+                        or m.geom_type[other] == mujoco.mjtGeom.mjGEOM_PLANE):
+                    return  # a pair the guard cannot judge: contacts stay on
+                n = d.geom_xmat[plane].reshape(3, 3)[:, 2].copy()
+                offset = float(n @ d.geom_xpos[plane])
+                margin = max(float(m.geom_margin[plane]), float(m.geom_margin[other]))
+                radius = self._radius(m, other)
+                if self._height_invariant(m, d, m.geom_bodyid[other], n):
+                    clearance = self._lowest(m, d, other, n) - offset
+                    if clearance > margin + _GUARD_SAFETY_M:
+                        self.invariant[m.geom(other).name] = clearance
+                        continue
+                rows.append((other, n, offset + radius + margin + _GUARD_SAFETY_M))
+        if m.npair:
+            return
+        self.active = True
+        if rows:
+            self.rows = np.array([[g, *n, level] for g, n, level in rows], dtype=np.float64)
+        m.opt.disableflags |= flag
+
+    @staticmethod
+    def _mocap_in_chain(m: Any, b: int) -> bool:
+        while b > 0:
+            if m.body_mocapid[b] >= 0:
+                return True
+            b = m.body_parentid[b]
+        return False
+
+    @staticmethod
+    def _radius(m: Any, g: int) -> float:
+        """A bounding radius (m) of geom g about its frame origin (for a mesh, its vertices')."""
+        r = float(m.geom_rbound[g])
+        if m.geom_type[g] == mujoco.mjtGeom.mjGEOM_MESH:
+            v = _mesh_vertices(m, g)
+            r = max(r, float(np.sqrt((v * v).sum(axis=1)).max()))
+        return r
+
+    @staticmethod
+    def _lowest(m: Any, d: Any, g: int, n: Array) -> float:
+        """Lowest point of geom g along n (m): a mesh's lowest vertex (MuJoCo collides its
+        convex hull), otherwise the bottom of its bounding sphere."""
+        h = float(n @ d.geom_xpos[g])
+        if m.geom_type[g] != mujoco.mjtGeom.mjGEOM_MESH:
+            return h - float(m.geom_rbound[g])
+        R = d.geom_xmat[g].reshape(3, 3)
+        return h + float((_mesh_vertices(m, g) @ (R.T @ n)).min())
+
+    @staticmethod
+    def _height_invariant(m: Any, d: Any, b: int, n: Array) -> bool:
+        """True if body b's height along n is the same at every joint configuration: each joint
+        from b up to the world is a hinge about an axis parallel to n (a rotation about n keeps
+        heights along n, and keeps the axes below it parallel to n)."""
+        if b == 0 or m.body_mocapid[b] >= 0:
+            return b == 0
+        while b > 0:
+            for j in range(m.body_jntadr[b], m.body_jntadr[b] + m.body_jntnum[b]):
+                if m.jnt_type[j] != mujoco.mjtJoint.mjJNT_HINGE:
+                    return False
+                if np.linalg.norm(np.cross(d.xaxis[j], n)) > _PARALLEL_TOL:
+                    return False
+            b = m.body_parentid[b]
+            if b > 0 and m.body_mocapid[b] >= 0:
+                return False
+        return True
+
+    def enable(self, m: Any) -> None:
+        """Contacts on (for the step whose test failed)."""
+        m.opt.disableflags &= ~self._flag
+
+    def disable(self, m: Any) -> None:
+        """Contacts off again."""
+        m.opt.disableflags |= self._flag
+
+
+def _mesh_vertices(m: Any, g: int) -> Array:
+    """Vertices (nv, 3) m of mesh geom g in the geom's frame."""
+    mid = m.geom_dataid[g]
+    a = m.mesh_vertadr[mid]
+    return np.asarray(m.mesh_vert[a:a + m.mesh_vertnum[mid]], dtype=np.float64)
+
 
 
 @dataclass(frozen=True)
@@ -185,31 +326,41 @@ class ArmPlant:
         self._lim_lo = m.actuator_ctrlrange[:, 0].astype(np.float64).copy()
         self._lim_hi = m.actuator_ctrlrange[:, 1].astype(np.float64).copy()
 
-        # Preallocated work arrays (float64).
-        self._J = np.zeros((6, nv))
-        self._Jd = np.zeros((6, nv))
-        self._M = np.zeros((nv, nv))
-        self._acc = np.zeros(6)
-        self._r = np.zeros(6)
+        # Preallocated work arrays (float64); the *_v names are views into MjData's memory,
+        # which MuJoCo never moves for the life of ``data``.
+        # One (18, 6) block for the kernel: J, Jdot and M, each filled in place by MuJoCo.
+        self._JJM = np.zeros((3 * 6, nv))
+        self._J, self._Jd, self._M = self._JJM[0:6], self._JJM[6:12], self._JJM[12:18]
+        self._Jp, self._Jr = self._J[:3], self._J[3:]
+        self._Jdp, self._Jdr = self._Jd[:3], self._Jd[3:]
         self._quat = np.zeros(4)
         self._eo = np.zeros(3)
-        self._eo_w = np.zeros(3)
-        self._qdd = np.zeros(nv)
-        self._tau_raw = np.zeros(nv)
-        self._tau = np.zeros(nv)
-        self._u = np.zeros(3)
-        self._aa = np.array(cfg.a, dtype=np.float64)
-        self._bb = np.array(cfg.b, dtype=np.float64)
+        self._tau = self.data.ctrl  # the torques the last physics step applied
         self._force = np.zeros(3)
         self._sat = np.zeros(nv, dtype=bool)
-        self._clipped = np.zeros(nv, dtype=bool)
         self._clip_counts = np.zeros(nv, dtype=np.int64)
         self.physics_clip_count = 0
         self._sampler: ForceSampler | None = None
+        d = self.data
+        self._pos_v = d.site_xpos[self._site]
+        self._xmat_v = d.site_xmat[self._site]
+        self._warn_v = d.warning.number
+        self._par = np.zeros(_arm_kernel.PAR_SIZE)
+        par = self._par
+        par[6:9] = cfg.a
+        par[9:12] = cfg.b
+        par[12] = cfg.orient_kp
+        par[13] = cfg.orient_kd
+        par[14] = cfg.singular_threshold
+        par[15] = cfg.inverse_damping
+        par[16:22] = self._lim_lo
+        par[22:28] = self._lim_hi
+        self._home = np.array(cfg.home_qpos, dtype=np.float64)
+        self._guard = _FloorGuard(m, d, self._home)
+        #: Physics steps at which the floor guard failed, so that contacts were computed.
+        self.contact_steps = 0
 
         # Home pose: orientation reference, default setpoint, conditioning.
-        self._home = np.array(cfg.home_qpos, dtype=np.float64)
-        d = self.data
         d.qpos[:] = self._home
         d.qvel[:] = 0.0
         mujoco.mj_forward(m, d)
@@ -222,6 +373,7 @@ class ArmPlant:
         self.home_tool_position = d.site_xpos[self._site].copy()
         self._qref = np.zeros(4)
         mujoco.mju_mat2Quat(self._qref, d.site_xmat[self._site])
+        self._par[28:32] = self._qref
         self.setpoint = (
             np.array(cfg.setpoint, dtype=np.float64)
             if cfg.setpoint is not None
@@ -346,7 +498,7 @@ class ArmPlant:
         twist[:3] = x0[:, 1] / _MM
         d.qvel[:] = np.linalg.solve(J, twist)
         mujoco.mj_forward(m, d)
-        self._u[:] = 0.0
+        self._par[0:3] = 0.0
         self._tau[:] = 0.0
         self._sat[:] = False
         self._clip_counts[:] = 0
@@ -357,6 +509,7 @@ class ArmPlant:
         self._i = 0
         self._warn0 = self._warning_total()
         self._warn_counts = self.data.warning.number.copy()
+        self._warn_bytes = self._warn_counts.tobytes()
 
     def set_external_force_sampler(self, fn: ForceSampler | None) -> None:
         """Install ``fn(k, t) -> (3,)`` N, the external force on the tool during control step k
@@ -380,7 +533,9 @@ class ArmPlant:
         from the setpoint). ``force`` (3,) N on the tool for this period overrides the sampler.
         Raises DivergenceError (attributes ``k``, ``time``) on NaN/inf or physics warnings."""
         u = as_vector("u_mm", u_mm, 3)
-        self._u[:] = u / _MM
+        par = self._par
+        par[0:3] = u / _MM
+        par[3:6] = self.setpoint  # an attribute: the waypoint task moves it between periods
         if force is not None:
             self._force[:] = self._check_force(force)
         elif self._sampler is not None:
@@ -389,65 +544,55 @@ class ArmPlant:
             self._force[:] = 0.0
         self.data.xfrc_applied[self._tool_body, :3] = self._force
         self._sat[:] = False
-        for i in range(self._nsub):
-            self._i = i
-            self._physics_step()
+        self._physics_steps()
         self._clip_counts += self._sat
         mujoco.mj_forward(self.model, self.data)
         self._i = self._nsub
         self._check_divergence()
         self._k += 1
 
-    def _physics_step(self) -> None:
+    def _physics_steps(self) -> None:
+        """The control period's physics steps: MuJoCo's kinematics and dynamics terms (C), the
+        inverse-dynamics law in one compiled call (:mod:`robq_sim.plants._arm_kernel`, which
+        writes ``ctrl``), MuJoCo's integration. Names are bound once per period."""
         m, d = self.model, self.data
-        mujoco.mj_step1(m, d)
-        J, Jd, M = self._J, self._Jd, self._M
-        sid = self._site
-        pos = d.site_xpos[sid]
-        mujoco.mj_jacSite(m, d, J[:3], J[3:], sid)
-        mujoco.mj_jacDot(m, d, Jd[:3], Jd[3:], pos, self._tool_body)
-        mujoco.mj_fullM(m, d, M)
-        qd = d.qvel
-        cfg = self.config
-        acc = self._acc
-        v = J @ qd
-        # Translational task: x'' = a (u - x) - b x'.
-        acc[:3] = self._aa * (self._u - (pos - self.setpoint)) - self._bb * v[:3]
-        # Orientation task: PD on the world-frame rotation error to the home orientation.
-        mujoco.mju_mat2Quat(self._quat, d.site_xmat[sid])
-        mujoco.mju_subQuat(self._eo, self._qref, self._quat)
-        np.dot(d.site_xmat[sid].reshape(3, 3), self._eo, out=self._eo_w)
-        acc[3:] = cfg.orient_kp * self._eo_w - cfg.orient_kd * v[3:]
-        r = acc - Jd @ qd
-        U, s, Vt, info = _dgesdd(J)
-        if info != 0:
-            self._raise_divergence(f"SVD of the tool Jacobian failed (LAPACK info={info})")
-        smin = s[5]
-        thr = cfg.singular_threshold
-        if smin >= thr:
-            w = (U.T @ r) / s
-        else:
-            lam2 = cfg.inverse_damping**2 * (1.0 - (smin / thr) ** 2)
-            w = (U.T @ r) * (s / (s * s + lam2))
-        np.dot(Vt.T, w, out=self._qdd)
-        tau_raw = self._tau_raw
-        np.dot(M, self._qdd, out=tau_raw)
-        tau_raw += d.qfrc_bias
-        tau_raw -= d.qfrc_passive
-        if not math.isfinite(tau_raw.sum()):
-            self._raise_divergence("non-finite torque from the inner loop")
-        tau = self._tau
-        np.minimum(tau_raw, self._lim_hi, out=tau)
-        np.maximum(tau, self._lim_lo, out=tau)
-        clipped = self._clipped
-        np.not_equal(tau, tau_raw, out=clipped)
-        if clipped.any():
-            self._sat |= clipped
-            self.physics_clip_count += int(clipped.sum())
-        d.ctrl[:] = tau
-        mujoco.mj_step2(m, d)
-        if d.warning.number.sum() != self._warn0:
-            self._check_divergence()
+        step1, step2 = mujoco.mj_step1, mujoco.mj_step2
+        jac_site, jac_dot, full_m = mujoco.mj_jacSite, mujoco.mj_jacDot, mujoco.mj_fullM
+        law = _arm_kernel.inner_law
+        JJM, Jp, Jr, Jdp, Jdr, M = self._JJM, self._Jp, self._Jr, self._Jdp, self._Jdr, self._M
+        pos, xmat, par, sat = self._pos_v, self._xmat_v, self._par, self._sat
+        qvel, bias, passive, ctrl, geom_xpos = d.qvel, d.qfrc_bias, d.qfrc_passive, d.ctrl, d.geom_xpos
+        guard = self._guard
+        rows = guard.rows
+        warn = self._warn_v
+        sid, body = self._site, self._tool_body
+        for i in range(self._nsub):
+            self._i = i
+            step1(m, d)
+            jac_site(m, d, Jp, Jr, sid)
+            jac_dot(m, d, Jdp, Jdr, pos, body)
+            full_m(m, d, M)
+            try:
+                code = law(JJM, qvel, pos, xmat, bias, passive, par, ctrl, sat, geom_xpos, rows)
+            except np.linalg.LinAlgError as exc:
+                self._raise_divergence(f"SVD of the tool Jacobian failed ({exc})")
+            contact = False
+            if code:
+                if code < 0:
+                    self._raise_divergence("non-finite torque from the inner loop")
+                if code >= _arm_kernel.CONTACT_NEEDED:
+                    # A link is within reach of the floor: this step computes contacts.
+                    contact = True
+                    code -= _arm_kernel.CONTACT_NEEDED
+                    guard.enable(m)
+                    step1(m, d)
+                    self.contact_steps += 1
+                self.physics_clip_count += code
+            step2(m, d)
+            if contact:
+                guard.disable(m)
+            if warn.tobytes() != self._warn_bytes:
+                self._check_divergence()
 
     def _warning_total(self) -> int:
         return int(self.data.warning.number.sum())
@@ -476,6 +621,7 @@ class ArmPlant:
             ]
             self._warn0 = total
             self._warn_counts = counts.copy()
+            self._warn_bytes = self._warn_counts.tobytes()
             self._raise_divergence(f"MuJoCo warnings {names} (MuJoCo reset its state)")
         for name in ("qpos", "qvel", "qacc"):
             arr = getattr(d, name)

@@ -1,0 +1,234 @@
+"""Compiled (numba) kernel of the arm's inverse-dynamics law, one call per physics step.
+
+Private to :mod:`robq_sim.plants.arm`. ``@njit(cache=True)``: the first process compiles
+(a few seconds) and writes the machine code beside this file (or under ``NUMBA_CACHE_DIR``);
+later processes load it. The law is the one stated in :mod:`robq_sim.plants.arm`:
+
+    e_o  = R rotvec(conj(q) q_ref)          (q the tool quaternion, R its rotation matrix)
+    acc  = [a (u - (p - p_set)) - b (J qd)_trans ;  kp e_o - kd (J qd)_rot]
+    qdd  = J# (acc - Jdot qd),  J# = V diag(s / (s^2 + lam^2)) U^T  (lam = 0 while s_min >= thr)
+    tau  = clip(M qdd + qfrc_bias - qfrc_passive, lo, hi)
+
+``JJM`` (18, 6): rows 0-5 the site Jacobian J (translation, rotation), 6-11 its time
+derivative, 12-17 the joint-space inertia M. Parameter vector ``par`` (float64,
+:data:`PAR_SIZE`): [0:3] u (m), [3:6] the setpoint (m), [6:9] a (1/s^2), [9:12] b (1/s),
+[12] kp (1/s^2), [13] kd (1/s), [14] the singular threshold, [15] the largest damping lam,
+[16:22] the lower and [22:28] the upper torque limits (N m), [28:32] q_ref (wxyz).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+__all__ = ["CONTACT_NEEDED", "NON_FINITE", "PAR_SIZE", "floor_clear", "inner_law",
+           "mat_to_quat", "orientation_error"]
+
+PAR_SIZE = 32
+#: Return code of :func:`inner_law`: the torque is not finite (nothing written).
+NON_FINITE = -1
+#: Flag added to the return code of :func:`inner_law` when :func:`floor_clear` fails.
+CONTACT_NEEDED = 64
+#: Below this norm (MuJoCo's mjMINVAL) a rotation axis is taken as (1, 0, 0).
+_MIN_NORM = 1e-15
+
+
+@njit(cache=True)
+def floor_clear(geom_xpos, guard):  # pragma: no cover - compiled
+    """True when every guarded geom's bounding sphere is above its plane by more than the
+    contact margin. ``guard`` (k, 5): rows [geom id, n_x, n_y, n_z, level] with the test
+    ``geom_xpos[g] . n > level``."""
+    for i in range(guard.shape[0]):
+        g = int(guard[i, 0])
+        h = geom_xpos[g, 0] * guard[i, 1] + geom_xpos[g, 1] * guard[i, 2] + geom_xpos[g, 2] * guard[i, 3]
+        if not h > guard[i, 4]:
+            return False
+    return True
+
+
+@njit(cache=True)
+def mat_to_quat(mat, q):  # pragma: no cover - compiled
+    """Unit quaternion q (4,) wxyz of the rotation matrix ``mat`` (9,) row-major (Shepperd:
+    the largest of w, x, y, z is found from the diagonal, the others from off-diagonal sums)."""
+    tr = mat[0] + mat[4] + mat[8]
+    if tr > 0.0:
+        q[0] = 0.5 * math.sqrt(1.0 + tr)
+        q[1] = 0.25 * (mat[7] - mat[5]) / q[0]
+        q[2] = 0.25 * (mat[2] - mat[6]) / q[0]
+        q[3] = 0.25 * (mat[3] - mat[1]) / q[0]
+    elif mat[0] > mat[4] and mat[0] > mat[8]:
+        q[1] = 0.5 * math.sqrt(1.0 + mat[0] - mat[4] - mat[8])
+        q[0] = 0.25 * (mat[7] - mat[5]) / q[1]
+        q[2] = 0.25 * (mat[1] + mat[3]) / q[1]
+        q[3] = 0.25 * (mat[2] + mat[6]) / q[1]
+    elif mat[4] > mat[8]:
+        q[2] = 0.5 * math.sqrt(1.0 - mat[0] + mat[4] - mat[8])
+        q[0] = 0.25 * (mat[2] - mat[6]) / q[2]
+        q[1] = 0.25 * (mat[1] + mat[3]) / q[2]
+        q[3] = 0.25 * (mat[5] + mat[7]) / q[2]
+    else:
+        q[3] = 0.5 * math.sqrt(1.0 - mat[0] - mat[4] + mat[8])
+        q[0] = 0.25 * (mat[3] - mat[1]) / q[3]
+        q[1] = 0.25 * (mat[2] + mat[6]) / q[3]
+        q[2] = 0.25 * (mat[5] + mat[7]) / q[3]
+    nrm = math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
+    for i in range(4):
+        q[i] /= nrm
+
+
+@njit(cache=True)
+def orientation_error(qref, q, e):  # pragma: no cover - compiled
+    """Rotation vector e (3,) rad taking q to qref (q * quat(e) = qref), angle in (-pi, pi]:
+    e = angle * axis of conj(q) qref."""
+    w = q[0] * qref[0] + q[1] * qref[1] + q[2] * qref[2] + q[3] * qref[3]
+    x = q[0] * qref[1] - q[1] * qref[0] - q[2] * qref[3] + q[3] * qref[2]
+    y = q[0] * qref[2] + q[1] * qref[3] - q[2] * qref[0] - q[3] * qref[1]
+    z = q[0] * qref[3] - q[1] * qref[2] + q[2] * qref[1] - q[3] * qref[0]
+    s = math.sqrt(x * x + y * y + z * z)
+    if s < _MIN_NORM:
+        x, y, z = 1.0, 0.0, 0.0
+    else:
+        x, y, z = x / s, y / s, z / s
+    angle = 2.0 * math.atan2(s, w)
+    if angle > math.pi:
+        angle -= 2.0 * math.pi
+    e[0] = x * angle
+    e[1] = y * angle
+    e[2] = z * angle
+
+
+@njit(cache=True)
+def inner_law(JJM, qvel, pos, xmat, bias, passive, par, ctrl, sat, geom_xpos,
+              guard):  # pragma: no cover - compiled
+    """Torques of one physics step into ``ctrl`` (clipped) and ``sat[j] |= clipped``. Returns
+    the number of joints clipped (0..6), plus :data:`CONTACT_NEEDED` when the floor guard
+    fails; :data:`NON_FINITE` (nothing written) on a non-finite torque. Shapes: JJM (18, 6);
+    qvel, bias, passive, ctrl, sat (6,); pos (3,); xmat (9,) row-major; the guard as in
+    :func:`floor_clear`. Raises LinAlgError when an SVD of J is needed and fails."""
+    J = JJM[0:6]
+    r = np.empty(6)
+    v = np.empty(6)
+    for i in range(6):
+        acc = 0.0
+        for j in range(6):
+            acc += J[i, j] * qvel[j]
+        v[i] = acc
+    q = np.empty(4)
+    eo = np.empty(3)
+    mat_to_quat(xmat, q)
+    orientation_error(par[28:32], q, eo)
+    kp = par[12]
+    kd = par[13]
+    for i in range(3):
+        r[i] = par[6 + i] * (par[i] - (pos[i] - par[3 + i])) - par[9 + i] * v[i]
+        eo_w = xmat[3 * i] * eo[0] + xmat[3 * i + 1] * eo[1] + xmat[3 * i + 2] * eo[2]
+        r[3 + i] = kp * eo_w - kd * v[3 + i]
+    for i in range(6):
+        acc = 0.0
+        for j in range(6):
+            acc += JJM[6 + i, j] * qvel[j]
+        r[i] -= acc
+    qdd = np.empty(6)
+    if not _exact_inverse(J, r, par[14], qdd):
+        # s_min may be below the threshold: the SVD decides, and damps if so.
+        U, s, Vt = np.linalg.svd(J)
+        w = U.T @ r
+        smin = s[5]
+        thr = par[14]
+        if smin >= thr:
+            w /= s
+        else:
+            lam2 = par[15] ** 2 * (1.0 - (smin / thr) ** 2)
+            w *= s / (s * s + lam2)
+        qdd[:] = Vt.T @ w
+    tr = np.empty(6)
+    total = 0.0
+    for i in range(6):
+        acc = 0.0
+        for j in range(6):
+            acc += JJM[12 + i, j] * qdd[j]
+        tr[i] = acc + bias[i] - passive[i]
+        total += tr[i]
+    if not math.isfinite(total):
+        return NON_FINITE
+    n = 0
+    for j in range(6):
+        t = max(min(tr[j], par[22 + j]), par[16 + j])
+        ctrl[j] = t
+        if t != tr[j]:
+            sat[j] = True
+            n += 1
+    if not floor_clear(geom_xpos, guard):
+        n += CONTACT_NEEDED
+    return n
+
+
+@njit(cache=True)
+def _exact_inverse(J, r, thr, out):  # pragma: no cover - compiled
+    """``out = J^-1 r`` by LU with partial pivoting when s_min(J) >= thr is proven, else False.
+
+    The proof: s_min = 1 / ||J^-1||_2 >= 1 / ||J^-1||_F. The computed ||J^-1||_F carries a
+    relative error of about cond(J) eps (~1e-14 here); no margin is added, because at
+    s_min = thr the damping lam^2 = lam_max^2 (1 - (s_min / thr)^2) is zero, so the two
+    branches agree there and a decision that close to the threshold changes the torque only
+    by about lam_max^2 1e-14. Where the bound does not hold the SVD decides."""
+    n = 6
+    A = J.copy()
+    piv = np.empty(n, dtype=np.int64)
+    for i in range(n):
+        piv[i] = i
+    for c in range(n):
+        p = c
+        big = abs(A[c, c])
+        for i in range(c + 1, n):
+            if abs(A[i, c]) > big:
+                big = abs(A[i, c])
+                p = i
+        if not big > 0.0:
+            return False
+        if p != c:
+            for j in range(n):
+                t = A[c, j]
+                A[c, j] = A[p, j]
+                A[p, j] = t
+            t2 = piv[c]
+            piv[c] = piv[p]
+            piv[p] = t2
+        for i in range(c + 1, n):
+            f = A[i, c] / A[c, c]
+            A[i, c] = f
+            for j in range(c + 1, n):
+                A[i, j] -= f * A[c, j]
+    # ||J^-1||_F^2 column by column (P J = L U, so J^-1 e_k = U^-1 L^-1 P e_k).
+    fro2 = 0.0
+    x = np.empty(n)
+    for k in range(n):
+        for i in range(n):
+            x[i] = 1.0 if piv[i] == k else 0.0
+        _lu_solve(A, x)
+        for i in range(n):
+            fro2 += x[i] * x[i]
+    if not fro2 * thr * thr <= 1.0:
+        return False
+    for i in range(n):
+        out[i] = r[piv[i]]
+    _lu_solve(A, out)
+    return True
+
+
+@njit(cache=True)
+def _lu_solve(A, x):  # pragma: no cover - compiled
+    """x <- U^-1 L^-1 x in place, for the packed unit-lower L and upper U in A."""
+    n = A.shape[0]
+    for i in range(n):
+        acc = x[i]
+        for j in range(i):
+            acc -= A[i, j] * x[j]
+        x[i] = acc
+    for i in range(n - 1, -1, -1):
+        acc = x[i]
+        for j in range(i + 1, n):
+            acc -= A[i, j] * x[j]
+        x[i] = acc / A[i, i]
