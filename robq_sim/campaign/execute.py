@@ -1,13 +1,16 @@
 """Campaign execution on Dask: batches of runs on workers, streamed back and stored.
 
-Workers stream each finished run to the client through a Dask Queue and the client
-writes what has arrived every ~0.1 s (see :mod:`robq_sim.campaign.store` for the layout).
-Running a spec again skips the keys already stored.
+Workers stream finished runs to the client through a Dask Queue, at most every
+:data:`_STREAM_S` s (one message for the runs finished since the last), and return them all
+with the task (the queue is only a shortcut); the client writes what has arrived at most every :data:`_WRITE_S` s, one part
+per dataset (see :mod:`robq_sim.campaign.store` for the layout). Running a spec again skips
+the keys already stored.
 """
 
 from __future__ import annotations
 
 import contextlib
+import functools
 import json
 import logging
 import math
@@ -20,6 +23,7 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pyarrow as pa
 
 from robq_sim.campaign.spec import CampaignSpec, Key, load_spec
@@ -42,9 +46,36 @@ _WORKER_ENV = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THR
 _EST_RUN_S = {"ofrmpc-qb": 2.0, "ofrmpc": 0.2, "lqg": 0.06, "robust": 0.03, "ce": 0.02}
 _TARGET_TASK_S = 2.0
 _MAX_BATCH = 20
+#: A worker sends its finished runs at most this often (s): one Queue message (a scheduler
+#: round trip, 1-2 ms) for each run cost about a tenth of a 30-step run.
+_STREAM_S = 0.25
+#: The client writes a part per dataset at most this often (s): each part costs two fsyncs
+#: and a Parquet file, and the final compaction reads every part back.
+_WRITE_S = 0.5
 
 
 # --------------------------------------------------------------------------- worker side
+
+
+@functools.lru_cache(maxsize=16)
+def _scenario(name: str, stamp: tuple[int, int] | None) -> Any:
+    """The parsed scenario ``name``, once per worker process and file version (``stamp`` is
+    a scenario file's (mtime_ns, size), None for a built-in name)."""
+    from robq_sim.scenarios import load_scenario
+
+    return load_scenario(name)
+
+
+def _file_stamp(name: str) -> tuple[int, int] | None:
+    from robq_sim.scenarios import builtin_scenarios
+
+    if name in builtin_scenarios():
+        return None
+    try:
+        st = os.stat(name)
+    except OSError:
+        return None  # load_scenario names the missing file
+    return (st.st_mtime_ns, st.st_size)
 
 
 def _run_one(key: Key, cfg: Mapping[str, Any]) -> tuple[dict[str, Any], dict[str, Any] | None]:
@@ -61,7 +92,8 @@ def _run_one(key: Key, cfg: Mapping[str, Any]) -> tuple[dict[str, Any], dict[str
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", RuntimeWarning)
-            res = run(scenario, seed=seed, controller=controller, backend=cfg["backend"],
+            sc = _scenario(scenario, _file_stamp(scenario))
+            res = run(sc, seed=seed, controller=controller, backend=cfg["backend"],
                       solver=cfg["solver"], noise=noise, steps=cfg["steps"], out=None,
                       figures=False, progress=False)
         s = res.summary
@@ -81,25 +113,29 @@ def _run_one(key: Key, cfg: Mapping[str, Any]) -> tuple[dict[str, Any], dict[str
 
 
 def _steps_columns(table: pa.Table, key: Key) -> dict[str, Any]:
+    """The steps columns of one run: numbers as numpy arrays (one buffer each when pickled,
+    where a list is one object per value), strings as lists (pickled once, then referenced)."""
     names = table.column_names
     n = 0
     while f"x_{n}" in names and f"xhat_{n}" in names:
         n += 1
     rows = table.num_rows
-    cols: dict[str, Any] = {c: [v] * rows for c, v in zip(KEY_COLUMNS, key, strict=True)}
+    cols: dict[str, Any] = {}
+    for c, v in zip(KEY_COLUMNS, key, strict=True):
+        cols[c] = np.full(rows, v, dtype=np.int64) if c == "seed" else [v] * rows
     cols["axis"] = table.column("axis").to_pylist()
-    cols["k"] = [int(v) for v in table.column("k").to_pylist()]
+    cols["k"] = table.column("k").to_numpy().astype(np.int64)
     for i in range(n):
-        e = table.column(f"x_{i}").to_numpy() - table.column(f"xhat_{i}").to_numpy()
-        cols[f"err_{i}"] = e.tolist()
-    cols["stage_cost"] = table.column("stage_cost").to_numpy().tolist()
-    cols["contained"] = [bool(v) for v in table.column("contained").to_pylist()]
+        cols[f"err_{i}"] = table.column(f"x_{i}").to_numpy() - table.column(f"xhat_{i}").to_numpy()
+    cols["stage_cost"] = table.column("stage_cost").to_numpy().astype(np.float64)
+    cols["contained"] = table.column("contained").to_numpy(zero_copy_only=False).astype(bool)
     return cols
 
 
 def _run_batch(keys: list[Key], cfg: Mapping[str, Any], queue_name: str | None) -> list[Any]:
-    """Dask task: run each key, stream each finished run to the client's queue, and
-    return them all (the client keeps whichever copy arrives first)."""
+    """Dask task: run each key; send the runs finished since the last message to the
+    client's queue at most every ``_STREAM_S`` s (one message, a list of runs); return them
+    all (the client keeps whichever copy arrives first)."""
     for k, v in _WORKER_ENV.items():
         os.environ.setdefault(k, v)
     queue = None
@@ -108,15 +144,18 @@ def _run_batch(keys: list[Key], cfg: Mapping[str, Any], queue_name: str | None) 
             from distributed import Queue
 
             queue = Queue(queue_name)
-    out = []
+    out: list[Any] = []
+    sent = 0
+    last = time.perf_counter()
     for key in keys:
-        rec = _run_one(tuple(key), cfg)  # type: ignore[arg-type]
-        if queue is not None:
+        out.append(list(_run_one(tuple(key), cfg)))  # type: ignore[arg-type]
+        if queue is not None and time.perf_counter() - last >= _STREAM_S:
             try:
-                queue.put(list(rec))
-            except Exception:  # the return value still carries it
+                queue.put(out[sent:])
+                sent = len(out)
+            except Exception:  # the return value still carries them
                 queue = None
-        out.append(list(rec))
+            last = time.perf_counter()
     return out
 
 
@@ -301,12 +340,14 @@ def _drive(client: Any, batches: Sequence[tuple[float, list[Key]]], cfg: Mapping
         futures[fut] = keys
     pending = set(futures)
     total = 0
+    records: list[Any] = []
+    last_write = time.perf_counter()
     while pending:
         done = {f for f in pending if f.done()}
-        records: list[Any] = []
         if queue is not None:
             with contextlib.suppress(Exception):
-                records.extend(queue.get(batch=True))
+                for message in queue.get(batch=True):
+                    records.extend(message)
         for f in done:
             try:
                 records.extend(f.result())
@@ -320,11 +361,15 @@ def _drive(client: Any, batches: Sequence[tuple[float, list[Key]]], cfg: Mapping
                                 "fallbacks": None, "wall_s": math.nan})
                     records.append((row, None))
         pending -= done
-        n = writer.write(records)
+        n = 0
+        if records and (not pending or time.perf_counter() - last_write >= _WRITE_S):
+            n = writer.write(records)
+            records = []
+            last_write = time.perf_counter()
         total += n
         if bar is not None and n:
             bar.update(n)
-        if not n and pending:
+        if pending:
             time.sleep(0.1)
     if queue is not None:  # leave nothing behind on a long-lived scheduler
         with contextlib.suppress(Exception):
