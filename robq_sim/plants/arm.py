@@ -113,9 +113,9 @@ class _FloorGuard:
         #: Geoms left out of the per-step test, with their constant clearance (m).
         self.invariant: dict[str, float] = {}
         flag = int(mujoco.mjtDisableBit.mjDSBL_CONTACT)
+        self._flag = flag
         if m.opt.disableflags & flag:
             return  # the scene has contacts off already
-        self._flag = flag
         d.qpos[:] = q_home
         mujoco.mj_kinematics(m, d)
         weld = m.body_weldid
