@@ -11,6 +11,13 @@ Newton q (issue 11) moved the tables by round-off only: largest change relative 
 column's scale 4.3e-12 on the paper examples (P), 6.8e-7 on the arm (torque_4, a wrist
 torque near zero whose round-off the inverse-dynamics loop amplifies), 1.3e-9 on the
 tool quaternion.
+
+Re-pinned the arm rows for the compiled inner loop (issue 14): J^-1 by LU instead of the
+SVD where s_min >= threshold is proven, another summation order. Round-off only; against
+the previous loop (which reproduces the previous pins bit for bit), largest change
+relative to each column's scale: 5e-14 on the states, 4e-13 on u, 9e-14 on the torques
+relative to the largest torque (3.7e-7 of torque_4's own peak, under 1e-6 N m), 1.5e-9
+on the tool quaternion's near-zero components.
 """
 
 from __future__ import annotations
@@ -56,11 +63,11 @@ PINNED = {
     ("paper-example2", None, 3, "adversarial"):
         "69ef8618f131150ceaa426a19821a95214ed99901e82bf9927947b14cb66969b",
     ("arm", 60, 3, None):
-        "de92fa0b1c072238474ff01f9fbd4b695bddb8df4f5e54896c4a1bdbfd38c67c",
+        "0d12f5ce2ac4f99af3851642503cc79203fc80bc8c92561e2e2c771f9d48976f",
     ("arm", 30, 3, "adversarial"):
-        "1461734b042add2cfc2974f0a0d3d3fbef86820dfe30332294105bbb83dd8a6b",
+        "8ce7118151b8a74c4c1974d7a8cddf10c1d72b8bfd388fc19db7a0345c09789a",
     ("arm-waypoints", 260, 3, None):
-        "37c38d48f4f3757a1eb818c27f88a7ce031c00773b37b4c8e9e234ba36c0fa88",
+        "56be6eb1252be20d3ef6ef17e10a15d36e8c13eccf1e8ecf1aa210a1acf1c4e6",
 }
 
 
