@@ -367,8 +367,9 @@ def _drive(client: Any, batches: Sequence[tuple[float, list[Key]]], cfg: Mapping
             records = []
             last_write = time.perf_counter()
         total += n
-        if bar is not None and n:
+        if n:
             bar.update(n)
+            bar.set_postfix(failed=writer.failed)
         if pending:
             time.sleep(0.1)
     if queue is not None:  # leave nothing behind on a long-lived scheduler
