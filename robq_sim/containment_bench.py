@@ -27,6 +27,7 @@ from typing import Any, NamedTuple
 import numpy as np
 
 from robq_sim.errors import ConfigError
+from robq_sim.progress import progress_bar
 
 __all__ = ["DEFAULT_NOISES", "DEFAULT_SCENARIOS", "ContainmentResult", "containment_benchmark",
            "mahalanobis_rows"]
@@ -126,7 +127,7 @@ def containment_benchmark(
     workers: int | None = None,
     scheduler: str | None = None,
     batch_size: int = 100,
-    progress: bool = False,
+    progress: bool | None = False,
 ) -> ContainmentResult:
     """Run ``n_runs`` seeded runs, key i = (scenarios x noises)[i mod len] with seed
     i // len, in Dask tasks of ``batch_size`` runs; count rows and containment misses.
@@ -165,11 +166,7 @@ def containment_benchmark(
         with Client(cluster if cluster is not None else scheduler) as client:
             n_workers = len(client.scheduler_info().get("workers", {}))
             futures = [client.submit(_run_keys, b, controller, backend, pure=False) for b in batches]
-            bar = None
-            if progress:
-                from tqdm import tqdm
-
-                bar = tqdm(total=n_runs, unit="run", desc="containment")
+            bar = progress_bar(n_runs, "containment", "run", enabled=progress)
             for fut in as_completed(futures):
                 agg = fut.result()
                 for k in ("ok", "failed", "rows", "misses", "table_misses"):
@@ -178,10 +175,9 @@ def containment_benchmark(
                 if total["first_miss"] is None and agg["first_miss"] is not None:
                     total["first_miss"] = tuple(agg["first_miss"])
                 total["errors"].extend(agg["errors"][: 5 - len(total["errors"])])
-                if bar is not None:
-                    bar.update(agg["ok"] + agg["failed"])
-            if bar is not None:
-                bar.close()
+                bar.update(agg["ok"] + agg["failed"])
+                bar.set_postfix(misses=total["misses"], failed=total["failed"])
+            bar.close()
     finally:
         if cluster is not None:
             cluster.close()

@@ -25,13 +25,15 @@ from robq_sim.plants.arm import ArmConfig, ArmPlant
 from robq_sim.runner import run
 
 #: Largest difference between the compiled loop and the reference, relative to each column's
-#: largest magnitude, over 300 closed-loop steps (3000 physics steps). Measured on the arm and
-#: arm-waypoints scenarios: 5e-14 on the X/Y/Z states, 5e-13 on u, 1e-13 on the torques, 1e-14
-#: on qpos (LU against SVD for J^-1 r and another summation order, each ~cond(J) eps ~ 1e-14
-#: per step, carried by a stable loop; u is the controller's response to the filtered
-#: states). 1e-9 leaves three orders of magnitude for another BLAS or CPU and stays three
-#: below any change of the law (a 1e-6 relative change of a gain moves them by ~1e-6).
-AGREEMENT_RTOL = 1e-9
+#: largest magnitude, over 300 closed-loop steps (3000 physics steps). Measured: on arm
+#: 6e-14 on the X/Y/Z states, 5e-13 on u, 1e-13 on the torques, 3e-14 on qpos; on
+#: arm-waypoints 1e-11 on the states, 1.7e-10 on u, 1e-11 on the torques, where a step at a
+#: flat optimum of the controller (k = 168, u ill-determined there) carries the round-off
+#: into the rest of the run. The sources: LU against SVD for J^-1 r and another summation
+#: order, each ~cond(J) eps ~ 1e-14 per step. 1e-8 leaves 50x over the worst measured for
+#: another BLAS or CPU and stays two orders below any change of the law (a 1e-6 relative
+#: change of a gain moves these by ~1e-6).
+AGREEMENT_RTOL = 1e-8
 
 
 class ReferencePlant(ArmPlant):

@@ -10,14 +10,18 @@ Re-pinned once since: the filter's outward-safe rounding inflation and its uncap
 Newton q (issue 11) moved the tables by round-off only: largest change relative to each
 column's scale 4.3e-12 on the paper examples (P), 6.8e-7 on the arm (torque_4, a wrist
 torque near zero whose round-off the inverse-dynamics loop amplifies), 1.3e-9 on the
-tool quaternion.
+tool quaternion. And arm-waypoints once more for the fast solver's driver fixes
+(issue 14): at k = 168 a step the old driver left to the CVXPY fallback is now certified
+by the fast path; lambda agrees to 1e-10 there, u (flat optimum, ill-determined) moves by
+2e-6 relative, and the later rows by up to 1.5e-7.
 
 Re-pinned the arm rows for the compiled inner loop (issue 14): J^-1 by LU instead of the
 SVD where s_min >= threshold is proven, another summation order. Round-off only; against
 the previous loop (which reproduces the previous pins bit for bit), largest change
-relative to each column's scale: 5e-14 on the states, 4e-13 on u, 9e-14 on the torques
-relative to the largest torque (3.7e-7 of torque_4's own peak, under 1e-6 N m), 1.5e-9
-on the tool quaternion's near-zero components.
+relative to each column's scale: 5e-14 on the states, 4e-13 on u (1.7e-10 on
+arm-waypoints, after the flat optimum at k = 168), 1e-11 on the torques relative to the
+largest torque (3.9e-7 of torque_4's own peak, under 1e-6 N m), 1.6e-9 on the tool
+quaternion's near-zero components.
 """
 
 from __future__ import annotations
@@ -67,7 +71,7 @@ PINNED = {
     ("arm", 30, 3, "adversarial"):
         "8ce7118151b8a74c4c1974d7a8cddf10c1d72b8bfd388fc19db7a0345c09789a",
     ("arm-waypoints", 260, 3, None):
-        "56be6eb1252be20d3ef6ef17e10a15d36e8c13eccf1e8ecf1aa210a1acf1c4e6",
+        "2be4768eefe26b3313599cb5105bf0a207192e55927ab1e9d0091578c9916a4e",
 }
 
 
