@@ -25,6 +25,7 @@ from robq_sim.errors import SolverError
 from robq_sim.progress import progress_bar
 
 __all__ = [
+    "bench_arm_loop",
     "bench_arm_run",
     "bench_paper_run",
     "example2_steps",
@@ -318,6 +319,31 @@ def bench_arm_run(steps: int = 1000) -> dict[str, Any]:
             "realtime_factor": sim_s / wall, "containment_rate": r.summary["containment_rate"]}
 
 
+def bench_arm_loop(steps: int = 1000, repeat: int = 3) -> dict[str, Any]:
+    """The arm's inverse-dynamics inner loop alone: ``ArmPlant.step`` over the commands of a
+    closed-loop ``arm`` run (seed 3), ``steps`` control steps of 10 physics steps; median and
+    spread over ``repeat`` passes, in us per physics step."""
+    from robq_sim.plants.arm import ArmPlant
+    from robq_sim.runner import run
+
+    table = run("arm", seed=3, steps=steps, figures=False, progress=False).table
+    axis = np.asarray(table.column("axis").to_pylist())
+    u = table.column("u_0").to_numpy()
+    us = np.stack([u[axis == a][:steps] for a in ("X", "Y", "Z")], axis=1)
+    plant = ArmPlant()
+    n_phys = steps * plant.config.substeps
+    per = []
+    for _ in range(repeat):
+        plant.reset(np.zeros((3, 2)))
+        t0 = time.perf_counter()
+        for uk in us:
+            plant.step(uk)
+        per.append((time.perf_counter() - t0) / n_phys * 1e6)
+    return {"steps": steps, "physics_steps": n_phys, "median_us": float(np.median(per)),
+            "min_us": float(np.min(per)), "max_us": float(np.max(per)), "repeat": repeat,
+            "contact_steps": plant.contact_steps}
+
+
 # --------------------------------------------------------------------------- recorded
 #: Figures measured BEFORE the whitened compiled kernel of the fast backend. They are
 #: recorded numbers, not computations: this module's own harness (``bench_sweep``,
@@ -347,6 +373,16 @@ BASELINE_PAPER_RUN_MS: tuple[float, float] = (24.1, 36.5)
 #: 10 s arm run (1000 control steps), real-time factor by the loop's wall time (1.54 s and
 #: 4.22 s of wall time; the second under load ~11).
 BASELINE_ARM_RTF: tuple[float, float] = (6.5, 2.4)
+#: The arm's inner loop BEFORE the compiled kernel and the floor guard (commit 8cc39ed):
+#: ``scripts/arm_speed_side_by_side.py --repeats 5`` on 2026-12-14 (shared 2-core machine,
+#: load ~20 from other jobs), that commit's ``plants/arm.py`` and the new one alternating in
+#: one process over the same 1000 commands. us per physics step (median, min, max over the
+#: before passes), and the paired before/after ratios of the loop alone and of the whole
+#: 1000-step arm run's compute time (median, min, max).
+ARM_LOOP_BASELINE_COMMIT = "8cc39ed"
+ARM_LOOP_BASELINE_US: tuple[float, float, float] = (159.4, 130.6, 179.5)
+ARM_LOOP_RATIO: tuple[float, float, float] = (4.37, 3.30, 5.22)
+ARM_RUN_RATIO: tuple[float, float, float] = (1.76, 1.64, 1.99)
 
 
 def _pair(v: tuple[float, float], fmt: str) -> str:
@@ -356,7 +392,8 @@ def _pair(v: tuple[float, float], fmt: str) -> str:
 # --------------------------------------------------------------------------- driver
 #: The sections run_benchmarks measures, in order (the progress bar counts them).
 BENCH_SECTIONS = ("cvxpy_rebuild_clarabel", "cvxpy_param_clarabel", "cvxpy_param_scs", "fast",
-                  "filter_step", "sweep", "filter_outputs", "agreement", "paper_run", "arm_run")
+                  "filter_step", "sweep", "filter_outputs", "agreement", "paper_run", "arm_run",
+                  "arm_loop")
 
 
 def run_benchmarks(*, quick: bool = False, agreement_count: int = 1000, seed: int = 0,
@@ -413,6 +450,8 @@ def run_benchmarks(*, quick: bool = False, agreement_count: int = 1000, seed: in
     done("paper_run")
     arm_run = bench_arm_run(200 if quick else 1000)
     done("arm_run")
+    arm_loop = bench_arm_loop(200 if quick else 1000, repeat=1 if quick else 3)
+    done("arm_loop")
     bar.close()
     speedup = lat["cvxpy_param_clarabel"]["median_us"] / lat["fast"]["median_us"]
     return {
@@ -427,6 +466,7 @@ def run_benchmarks(*, quick: bool = False, agreement_count: int = 1000, seed: in
         "speedup_fast_vs_param_clarabel": speedup,
         "paper_run": paper_run,
         "arm_run": arm_run,
+        "arm_loop": arm_loop,
     }
 
 
@@ -508,6 +548,15 @@ def format_table(results: dict) -> str:
                      f"{ar['realtime_factor']:.1f}x real time (containment "
                      f"{100 * ar['containment_rate']:.0f}%); before (1000 steps): "
                      f"{_pair(BASELINE_ARM_RTF, '.1f')}x")
+    al = results.get("arm_loop")
+    if al:
+        lines.append(f"arm inner loop alone (ArmPlant.step, {al['physics_steps']} physics steps): "
+                     f"{al['median_us']:.1f} us per physics step (median of {al['repeat']}, "
+                     f"{al['min_us']:.1f}-{al['max_us']:.1f}); before ({ARM_LOOP_BASELINE_COMMIT}, "
+                     f"recorded): {ARM_LOOP_BASELINE_US[0]:.1f} us ({ARM_LOOP_BASELINE_US[1]:.1f}-"
+                     f"{ARM_LOOP_BASELINE_US[2]:.1f}); side by side {ARM_LOOP_RATIO[0]:.2f}x "
+                     f"({ARM_LOOP_RATIO[1]:.2f}-{ARM_LOOP_RATIO[2]:.2f}x), whole arm run "
+                     f"{ARM_RUN_RATIO[0]:.2f}x ({ARM_RUN_RATIO[1]:.2f}-{ARM_RUN_RATIO[2]:.2f}x)")
     cp = results.get("campaign")
     if cp:
         lines.append(f"campaign of {cp['n_runs']} paper-example2 runs on {cp['workers']} Dask workers: "

@@ -34,5 +34,9 @@ def test_bench_quick_writes_every_row(tmp_path, capsys) -> None:
     # the real-time factor divides by the loop's whole wall time, not a compute time
     assert math.isclose(ar["realtime_factor"], ar["sim_s"] / ar["wall_s"])
     assert ar["wall_s"] >= ar["compute_s"]
-    for label in ("n-sweep", "before", "p = 3", "paper-example2", "arm run", "12, 6"):
+    al = res["arm_loop"]
+    assert al["physics_steps"] == 10 * al["steps"] and al["median_us"] > 0
+    assert al["contact_steps"] == 0  # the floor guard never handed a step to contacts
+    for label in ("n-sweep", "before", "p = 3", "paper-example2", "arm run", "12, 6",
+                  "arm inner loop"):
         assert label in text

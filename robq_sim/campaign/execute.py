@@ -2,9 +2,9 @@
 
 Workers stream finished runs to the client through a Dask Queue, at most every
 :data:`_STREAM_S` s (one message for the runs finished since the last), and return them all
-with the task (the queue is only a shortcut); the client writes what has arrived at most every :data:`_WRITE_S` s, one part
-per dataset (see :mod:`robq_sim.campaign.store` for the layout). Running a spec again skips
-the keys already stored.
+with the task (the queue is only a shortcut); the client writes what has arrived at most
+every :data:`_WRITE_S` s, one part per dataset (see :mod:`robq_sim.campaign.store` for the
+layout). Running a spec again skips the keys already stored.
 """
 
 from __future__ import annotations

@@ -5,6 +5,7 @@ from __future__ import annotations
 import contextlib
 import json
 import math
+import resource
 import tempfile
 import time
 from pathlib import Path
@@ -27,7 +28,11 @@ def campaign_throughput(n_runs: int = 10000, *, controller: str = "robust", back
 
     Wall time includes starting the cluster and writing results; ``out_dir`` None uses
     a temporary directory removed afterwards. Returns n_runs, wall_s (s), runs_per_s,
-    mean_run_s (s, in the worker), workers, ok (runs with status ok)."""
+    mean_run_s (s, in the worker), workers, ok (runs with status ok), and cpu_ms_per_run:
+    the CPU time of this process (client, and the scheduler of a LocalCluster) plus that of
+    the LocalCluster's worker processes, per run (ms; None on an external ``scheduler``,
+    whose workers are not ours to measure). On a shared machine it moves much less with
+    the load than runs_per_s does."""
     if not isinstance(n_runs, int) or n_runs < 1:
         raise ConfigError(f"n_runs: expected a whole number >= 1, found {n_runs!r}")
     spec = CampaignSpec(name=f"throughput-{n_runs}", scenarios=("paper-example2",),
@@ -38,9 +43,14 @@ def campaign_throughput(n_runs: int = 10000, *, controller: str = "robust", back
             root = Path(stack.enter_context(tempfile.TemporaryDirectory(prefix="robq-tp-")))
         else:
             root = Path(out_dir)
+        cpu0 = time.process_time()
+        kids0 = resource.getrusage(resource.RUSAGE_CHILDREN)
         t0 = time.perf_counter()
         table = run_campaign(spec, root, scheduler=scheduler, workers=workers, progress=progress)
         wall = time.perf_counter() - t0
+        kids1 = resource.getrusage(resource.RUSAGE_CHILDREN)  # the closed cluster's processes
+        cpu = time.process_time() - cpu0 + (kids1.ru_utime + kids1.ru_stime
+                                            - kids0.ru_utime - kids0.ru_stime)
         meta = json.loads((root / "campaign.json").read_text())
     run_s = table.column("wall_s").to_numpy()
     executed = int(table.schema.metadata[b"executed"])
@@ -51,5 +61,6 @@ def campaign_throughput(n_runs: int = 10000, *, controller: str = "robust", back
         "workers": meta["invocations"][-1]["workers"],
         "ok": int(sum(s == "ok" for s in table.column("status").to_pylist())),
         "controller": controller, "backend": backend,
+        "cpu_ms_per_run": 1e3 * cpu / executed if scheduler is None and executed else None,
     }
 

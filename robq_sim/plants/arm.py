@@ -38,6 +38,7 @@ from typing import Any
 import mujoco
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
+
 from robq_sim.checks import as_matrix, as_scalar, as_vector
 from robq_sim.errors import ConfigError, DivergenceError, InputError
 from robq_sim.plants import _arm_kernel
