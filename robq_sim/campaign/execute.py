@@ -49,8 +49,9 @@ _MAX_BATCH = 20
 #: A worker sends its finished runs at most this often (s): one Queue message (a scheduler
 #: round trip, 1-2 ms) for each run cost about a tenth of a 30-step run.
 _STREAM_S = 0.25
-#: The client writes a part per dataset at most this often (s): each part costs two fsyncs
-#: and a Parquet file, and the final compaction reads every part back.
+#: The client writes a part per dataset at most this often (s), and between writes sleeps
+#: until a task finishes or this time has passed: each part costs two fsyncs and a Parquet
+#: file, the final compaction reads every part back, and each wake-up is a Queue round trip.
 _WRITE_S = 0.5
 
 
@@ -315,7 +316,7 @@ def _client(scheduler: str | None, workers: int | None) -> Any:
 def _drive(client: Any, batches: Sequence[tuple[float, list[Key]]], cfg: Mapping[str, Any],
            writer: RunWriter, bar: Any) -> int:
     """Submit the batches and write runs as they arrive; returns the runs written."""
-    from distributed import Queue
+    from distributed import Queue, wait
 
     qname = f"robq-campaign-{uuid.uuid4().hex}"
     try:
@@ -360,8 +361,9 @@ def _drive(client: Any, batches: Sequence[tuple[float, list[Key]]], cfg: Mapping
         if n:
             bar.update(n)
             bar.set_postfix(failed=writer.failed)
-        if pending:
-            time.sleep(0.1)
+        if pending:  # sleep until a task finishes or the next write is due (no busy polling)
+            with contextlib.suppress(TimeoutError):
+                wait(list(pending), timeout=_WRITE_S, return_when="FIRST_COMPLETED")
     if queue is not None:  # leave nothing behind on a long-lived scheduler
         with contextlib.suppress(Exception):
             queue.get(batch=True)
