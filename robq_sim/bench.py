@@ -561,5 +561,7 @@ def format_table(results: dict) -> str:
     if cp:
         lines.append(f"campaign of {cp['n_runs']} paper-example2 runs on {cp['workers']} Dask workers: "
                      f"{cp['wall_s']:.1f} s wall (cluster start-up included), "
-                     f"{cp['runs_per_s']:.1f} runs/s, {cp['ok']} ok")
+                     f"{cp['runs_per_s']:.1f} runs/s, {cp['ok']} ok"
+                     + (f", {cp['cpu_ms_per_run']:.1f} ms CPU per run (client, scheduler, workers)"
+                        if cp.get("cpu_ms_per_run") is not None else ""))
     return "\n".join(lines)
