@@ -189,7 +189,9 @@ def test_validate_decoupling_bar_counts_experiments(tmp_path: Path) -> None:
 def test_bench_bar_counts_sections(tmp_path: Path) -> None:
     shown, out, code = _in_pty(["bench", "--quick", "--json", "b.json"], tmp_path, 900)
     assert code == 0, shown
-    assert set(BAR.findall(shown)) == {"8"} and "section" in shown, shown
+    from robq_sim.bench import BENCH_SECTIONS
+
+    assert set(BAR.findall(shown)) == {str(len(BENCH_SECTIONS))} and "section" in shown, shown
     last = out.splitlines()[-1]
     assert last.startswith("bench: fast ") and last.endswith("; wrote b.json")
 
