@@ -41,7 +41,6 @@ from numpy.typing import ArrayLike, NDArray
 
 from robq_sim.checks import as_matrix, as_scalar, as_vector
 from robq_sim.errors import ConfigError, DivergenceError, InputError
-from robq_sim.plants import _arm_kernel
 from robq_sim.plants.arm_model import (
     HOME_QPOS,
     JOINT_NAMES,
@@ -346,6 +345,11 @@ class ArmPlant:
         self._pos_v = d.site_xpos[self._site]
         self._xmat_v = d.site_xmat[self._site]
         self._warn_v = d.warning.number
+        # The compiled kernel (numba, ~0.5 s to import, its machine code cached on disk) is
+        # imported by the first plant, not by importing this module.
+        from robq_sim.plants import _arm_kernel
+
+        self._kernel = _arm_kernel
         self._par = np.zeros(_arm_kernel.PAR_SIZE)
         par = self._par
         par[6:9] = cfg.a
@@ -559,7 +563,9 @@ class ArmPlant:
         m, d = self.model, self.data
         step1, step2 = mujoco.mj_step1, mujoco.mj_step2
         jac_site, jac_dot, full_m = mujoco.mj_jacSite, mujoco.mj_jacDot, mujoco.mj_fullM
-        law = _arm_kernel.inner_law
+        kernel = self._kernel
+        law = kernel.inner_law
+        contact_needed = kernel.CONTACT_NEEDED
         JJM, Jp, Jr, Jdp, Jdr, M = self._JJM, self._Jp, self._Jr, self._Jdp, self._Jdr, self._M
         pos, xmat, par, sat = self._pos_v, self._xmat_v, self._par, self._sat
         qvel, bias, passive, ctrl, geom_xpos = d.qvel, d.qfrc_bias, d.qfrc_passive, d.ctrl, d.geom_xpos
@@ -581,10 +587,10 @@ class ArmPlant:
             if code:
                 if code < 0:
                     self._raise_divergence("non-finite torque from the inner loop")
-                if code >= _arm_kernel.CONTACT_NEEDED:
+                if code >= contact_needed:
                     # A link is within reach of the floor: this step computes contacts.
                     contact = True
-                    code -= _arm_kernel.CONTACT_NEEDED
+                    code -= contact_needed
                     guard.enable(m)
                     step1(m, d)
                     self.contact_steps += 1
