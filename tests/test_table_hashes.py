@@ -14,6 +14,14 @@ tool quaternion. And arm-waypoints once more for the fast solver's driver fixes
 (issue 14): at k = 168 a step the old driver left to the CVXPY fallback is now certified
 by the fast path; lambda agrees to 1e-10 there, u (flat optimum, ill-determined) moves by
 2e-6 relative, and the later rows by up to 1.5e-7.
+
+Re-pinned the arm rows for the compiled inner loop (issue 14): J^-1 by LU instead of the
+SVD where s_min >= threshold is proven, another summation order. Round-off only; against
+the previous loop (which reproduces the previous pins bit for bit), largest change
+relative to each column's scale: 5e-14 on the states, 4e-13 on u (1.7e-10 on
+arm-waypoints, after the flat optimum at k = 168), 1e-11 on the torques relative to the
+largest torque (3.9e-7 of torque_4's own peak, under 1e-6 N m), 1.6e-9 on the tool
+quaternion's near-zero components.
 """
 
 from __future__ import annotations
@@ -61,11 +69,11 @@ PINNED = {
     ("paper-example2", None, 3, "adversarial"):
         "69ef8618f131150ceaa426a19821a95214ed99901e82bf9927947b14cb66969b",
     ("arm", 60, 3, None):
-        "de92fa0b1c072238474ff01f9fbd4b695bddb8df4f5e54896c4a1bdbfd38c67c",
+        "0d12f5ce2ac4f99af3851642503cc79203fc80bc8c92561e2e2c771f9d48976f",
     ("arm", 30, 3, "adversarial"):
-        "1461734b042add2cfc2974f0a0d3d3fbef86820dfe30332294105bbb83dd8a6b",
+        "8ce7118151b8a74c4c1974d7a8cddf10c1d72b8bfd388fc19db7a0345c09789a",
     ("arm-waypoints", 260, 3, None):
-        "a801b8c81b40517e7f5e73a4334068cd94e1ddffe32946ae418c6604b40f8177",
+        "b498d55dd446e37b6b4438d967e77b468043fd889da64028db4c53f2d9642926",
 }
 
 
