@@ -13,7 +13,8 @@ later processes load it. The law is the one stated in :mod:`robq_sim.plants.arm`
 derivative, 12-17 the joint-space inertia M. Parameter vector ``par`` (float64,
 :data:`PAR_SIZE`): [0:3] u (m), [3:6] the setpoint (m), [6:9] a (1/s^2), [9:12] b (1/s),
 [12] kp (1/s^2), [13] kd (1/s), [14] the singular threshold, [15] the largest damping lam,
-[16:22] the lower and [22:28] the upper torque limits (N m), [28:32] q_ref (wxyz).
+[16:22] the lower and [22:28] the upper torque limits (N m), [28:32] q_ref (wxyz), [32:35] the
+feed-forward acceleration b r' + r'' of a moving reference (m/s^2; 0 for a fixed setpoint).
 """
 
 from __future__ import annotations
@@ -26,7 +27,7 @@ from numba import njit
 __all__ = ["CONTACT_NEEDED", "NON_FINITE", "PAR_SIZE", "floor_clear", "inner_law",
            "mat_to_quat", "orientation_error"]
 
-PAR_SIZE = 32
+PAR_SIZE = 35
 #: Return code of :func:`inner_law`: the torque is not finite (nothing written).
 NON_FINITE = -1
 #: Flag added to the return code of :func:`inner_law` when :func:`floor_clear` fails.
@@ -122,7 +123,7 @@ def inner_law(JJM, qvel, pos, xmat, bias, passive, par, ctrl, sat, geom_xpos,
     kp = par[12]
     kd = par[13]
     for i in range(3):
-        r[i] = par[6 + i] * (par[i] - (pos[i] - par[3 + i])) - par[9 + i] * v[i]
+        r[i] = par[6 + i] * (par[i] - (pos[i] - par[3 + i])) - par[9 + i] * v[i] + par[32 + i]
         eo_w = xmat[3 * i] * eo[0] + xmat[3 * i + 1] * eo[1] + xmat[3 * i + 2] * eo[2]
         r[3 + i] = kp * eo_w - kd * v[3 + i]
     for i in range(6):

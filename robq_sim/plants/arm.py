@@ -362,6 +362,10 @@ class ArmPlant:
         par[22:28] = self._lim_hi
         self._home = np.array(cfg.home_qpos, dtype=np.float64)
         self._guard = _FloorGuard(m, d, self._home)
+        #: A moving reference over the next period: (velocity (3,) m/s, acceleration (3,) m/s^2)
+        #: of the reference at the setpoint, or None (a fixed setpoint). The inner loop then
+        #: tracks r(tau) = setpoint + v tau + a tau^2 / 2 with the feed-forward b r' + r''.
+        self.reference_motion: tuple[Array, Array] | None = None
         #: Physics steps at which the floor guard failed, so that contacts were computed.
         self.contact_steps = 0
 
@@ -541,6 +545,7 @@ class ArmPlant:
         par = self._par
         par[0:3] = u / _MM
         par[3:6] = self.setpoint  # an attribute: the waypoint task moves it between periods
+        par[32:35] = 0.0
         if force is not None:
             self._force[:] = self._check_force(force)
         elif self._sampler is not None:
@@ -573,8 +578,16 @@ class ArmPlant:
         rows = guard.rows
         warn = self._warn_v
         sid, body = self._site, self._tool_body
+        motion = self.reference_motion
+        if motion is not None:
+            rv, ra = motion
+            sp, bb, h = self.setpoint.copy(), par[9:12].copy(), self.config.physics_dt
         for i in range(self._nsub):
             self._i = i
+            if motion is not None:  # r(tau) and its feed-forward at this physics step
+                t_in = i * h
+                par[3:6] = sp + rv * t_in + (0.5 * t_in * t_in) * ra
+                par[32:35] = bb * (rv + t_in * ra) + ra
             step1(m, d)
             jac_site(m, d, Jp, Jr, sid)
             jac_dot(m, d, Jdp, Jdr, pos, body)
