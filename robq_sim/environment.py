@@ -5,9 +5,12 @@ origin, and the true states for the table. The environment never sees an estimat
 adversarial noise model reaches the loops only through the ``adversary`` callback the
 runner passes in.
 
-Loops and plant axes: loop i is plant axis i (the per-axis arm: three loops of n = 2;
-a linear scenario: one loop per system). A coupled design (one loop over several axes)
-maps here, in :meth:`Environment.step` and :meth:`Environment.observe`.
+Loops and plant axes: by default loop i is plant axis i (the per-axis arm: three loops of
+n = 2; a linear scenario: one loop per system). ``groups`` maps a coupled design: loop i
+owns the plant axes ``groups[i]`` in that order; its state, reading and shift are theirs
+stacked ([x_X, v_X, x_Y, v_Y, ...] on the arm), its bound V the block diagonal of theirs
+(the tracker's ball r^2 I on the arm), and its command u is cut into equal consecutive
+parts, one per axis (:func:`split_commands`, :meth:`Environment.observe`).
 """
 
 from __future__ import annotations
@@ -18,13 +21,15 @@ from typing import Any, NamedTuple
 import numpy as np
 from numpy.typing import NDArray
 
+from scipy.linalg import block_diag
+
 from robq_sim.ellipsoid import Ellipsoid
 from robq_sim.errors import ConfigError
 from robq_sim.noise import NoiseModel
 from robq_sim.plants.base import Adversary, Plant
 from robq_sim.tasks.base import Task
 
-__all__ = ["Environment", "LoopObservation", "Observation"]
+__all__ = ["Environment", "LoopObservation", "Observation", "split_commands"]
 
 Array = NDArray[np.float64]
 
@@ -54,7 +59,9 @@ class Environment:
 
     ``initial_sets`` (one Ellipsoid per plant axis) is where the true x(0) is drawn;
     ``weights`` (n, n) per axis are the next-step weights Q the adversarial w maximises.
-    The seed's streams x(0), w, v are ``SeedSequence(seed).spawn(3)``.
+    The seed's streams x(0), w, v are ``SeedSequence(seed).spawn(3)``, so a seed gives the
+    same x(0), w and v whatever the ``groups`` (plant-axis indices per loop; default one
+    loop per axis): a coupled and a decoupled run of one seed are paired.
     """
 
     def __init__(
@@ -64,7 +71,19 @@ class Environment:
         noise: NoiseModel,
         initial_sets: Sequence[Ellipsoid],
         weights: Sequence[Array],
+        groups: Sequence[Sequence[int]] | None = None,
     ) -> None:
+        n_axes = len(plant.axes)
+        self.groups = tuple(tuple(g) for g in groups) if groups is not None else tuple(
+            (j,) for j in range(n_axes))
+        flat = sorted(j for g in self.groups for j in g)
+        if flat != list(range(n_axes)) or any(not g for g in self.groups):
+            raise ConfigError(f"environment: groups: expected every plant axis 0..{n_axes - 1} in "
+                              f"exactly one non-empty group, found {self.groups}")
+        self.grouped = any(len(g) > 1 for g in self.groups)
+        if self.grouped and noise.adversarial:
+            raise ConfigError("noise: the adversarial model works per plant axis; a coupled loop "
+                              "(a group of several axes) takes uniform, boundary or truncated-gaussian")
         if len(initial_sets) != len(plant.axes) or len(weights) != len(plant.axes):
             raise ConfigError(
                 f"environment: expected one initial set and one weight per plant axis "
@@ -98,8 +117,25 @@ class Environment:
         bounds = self.plant.bounds(0)
         return self.observe(tuple(LoopObservation(None, V) for V in bounds))
 
-    def observe(self, loops: tuple[LoopObservation, ...]) -> Observation:
-        return Observation(self.k, loops, tuple(self.plant.states()), self.plant.extras())
+    def observe(self, axes: tuple[LoopObservation, ...]) -> Observation:
+        """The observation from the plant axes' own readings (one per plant axis), grouped
+        per loop."""
+        states = tuple(self.plant.states())
+        if not self.grouped:
+            return Observation(self.k, axes, states, self.plant.extras())
+        loops = []
+        for g in self.groups:
+            ys = [axes[j].y for j in g]
+            Vs = [axes[j].V for j in g]
+            ss = [axes[j].shift for j in g]
+            y = None if any(v is None for v in ys) else np.concatenate(ys)  # type: ignore[arg-type]
+            V = None if any(v is None for v in Vs) else block_diag(*Vs)
+            sh = None if all(v is None for v in ss) else np.concatenate(
+                [v if v is not None else np.zeros_like(states[j]) for v, j in zip(ss, g, strict=True)])
+            loops.append(LoopObservation(y, V, sh))
+        return Observation(self.k, tuple(loops),
+                           tuple(np.concatenate([states[j] for j in g]) for g in self.groups),
+                           self.plant.extras())
 
     def step(
         self,
@@ -109,6 +145,8 @@ class Environment:
         """Apply the loops' commands u(k) for one control period and read the sensors at
         k + 1; ``adversary(true states) -> Adversary`` serves adversarial v."""
         plant, k = self.plant, self.k
+        if self.grouped:
+            commands = split_commands(commands, self.groups)
         ws = None
         if plant.uses_disturbance:
             ws = [
@@ -129,3 +167,17 @@ class Environment:
     def describe(self) -> dict[str, Any]:
         """The plant's static facts for the summary."""
         return self.plant.describe()
+
+
+def split_commands(commands: Sequence[Array], groups: Sequence[Sequence[int]]) -> list[Array]:
+    """Per plant axis its command: loop i's u (m_i,) cut into len(groups[i]) equal
+    consecutive parts, part r going to axis groups[i][r]."""
+    out: list[Array | None] = [None] * sum(len(g) for g in groups)
+    for u, g in zip(commands, groups, strict=True):
+        u = np.asarray(u, dtype=float)
+        if u.shape[0] % len(g):
+            raise ConfigError(f"environment: a loop over {len(g)} axes gave a command of width "
+                              f"{u.shape[0]}, expected a multiple of {len(g)}")
+        for part, j in zip(np.split(u, len(g)), g, strict=True):
+            out[j] = part
+    return out  # type: ignore[return-value]

@@ -61,7 +61,7 @@ def _checked(sc: Scenario, seed: int, noise: str | None, steps: int | None) -> S
         sc = sc.with_overrides(noise=noise)
     if not isinstance(seed, int) or seed < 0:
         raise ConfigError(f"seed: expected a whole number >= 0, found {seed!r}")
-    for ax in sc.axes:  # a Scenario built in code skips the loader: check its shapes once
+    for ax in sc.loop_axes:  # a Scenario built in code skips the loader: check its shapes once
         n, m, p, where = ax.system.n, ax.system.m, ax.system.p, f"scenario.axes[{ax.name!r}]"
         as_vector(f"{where}.xhat0", ax.xhat0, n)
         for name, val, shape in (("P0", ax.P0, (n, n)), ("Q", ax.Q, (n, n)), ("R", ax.R, (m, m)),
@@ -78,7 +78,7 @@ def _header(sc: Scenario, seed: int, controller: str, backend: str, solver: str)
         "plant": sc.plant, "discretisation": sc.discretisation,
         "axes": {
             ax.name: {"A": ax.system.A, "B": ax.system.B, "C": ax.system.C, "Q": ax.Q, "R": ax.R}
-            for ax in sc.axes
+            for ax in sc.loop_axes
         },
         "filter": {"criterion": sc.criterion, "on_inconsistent": sc.on_inconsistent},
         "filter_events": [],

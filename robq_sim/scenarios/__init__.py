@@ -32,6 +32,20 @@ Arm scenarios (``plant = "arm"``) replace ``[system]`` by ``[axes]`` (per-axis (
 of x'' = a (u - x) - b x' and a ``discretisation``), take V from the laser tracker
 (``V = "tracker"``) and add an ``[arm]`` table that the scenario builder (``build.py``) reads for the arm
 plant and its task (a setpoint, or ``waypoints_mm``).
+
+A coupled design (one loop over every axis: one filter, one controller) is a ``[coupled]``
+table beside the per-axis ones, which still describe the plant and the initial set the
+true x(0) is drawn from::
+
+    [coupled]                      # state [x_1, v_1, x_2, v_2, ...]: the axes' in order
+    A = [[...]]  B = [[...]]       # (n, n), (n, m); n, m the sums over the axes
+    W = [[...]]                    # (n, n) or a time-varying form, as [bounds].W
+
+Optional there: ``C`` (default: the block diagonal of the axes' C), ``Q``, ``R`` (default:
+the block diagonal of [cost]'s), ``xhat`` (default: the axes' stacked) and ``P`` (default:
+q x the block diagonal of the axes' P for q axes: the smallest such multiple containing
+every x(0) the per-axis sets allow, since a point of the product of q ellipsoids has
+sum_i (x_i - c_i)' P_i^-1 (x_i - c_i) <= q), ``name`` (default: the axis names joined, "XYZ").
 """
 
 from __future__ import annotations
@@ -65,7 +79,7 @@ __all__ = [
 Array = NDArray[np.float64]
 
 _TOP_KEYS = {"name", "description", "steps", "dt", "plant", "system", "systems", "axes", "cost", "bounds",
-             "initial", "noise", "filter", "arm"}
+             "initial", "noise", "filter", "arm", "coupled"}
 _TABLE_KEYS = {
     "system": {"A", "B", "C", "continuous", "discretisation"},
     "cost": {"Q", "R"},
@@ -155,6 +169,12 @@ class Scenario:
     discretisation: str = "discrete"
     arm: Mapping[str, Any] = field(default_factory=dict)
     source: str = ""
+    coupled: AxisSpec | None = None
+
+    @property
+    def loop_axes(self) -> tuple[AxisSpec, ...]:
+        """The loops' systems: the one coupled system when given, else every axis."""
+        return (self.coupled,) if self.coupled is not None else self.axes
 
     def with_overrides(self, **changes: Any) -> Scenario:
         """A copy with some fields replaced (steps, noise, ...), re-validated."""
@@ -327,6 +347,7 @@ def parse_scenario(doc: Mapping[str, Any], source: str = "<dict>") -> Scenario:
     axes_out = tuple(
         AxisSpec(nm, sysd_, Q, R, W, V, xhat0, P0, cont_) for nm, sysd_, cont_ in systems
     )
+    coupled = _coupled(doc["coupled"], axes_out, dt) if "coupled" in doc else None
     name = doc.get("name", Path(source).stem if source else "scenario")
     return Scenario(
         name=str(name),
@@ -341,7 +362,35 @@ def parse_scenario(doc: Mapping[str, Any], source: str = "<dict>") -> Scenario:
         discretisation=disc,
         arm=dict(doc.get("arm", {})),
         source=source,
+        coupled=coupled,
     )
+
+
+def _coupled(table: Any, axes: tuple[AxisSpec, ...], dt: float) -> AxisSpec:
+    """The ``[coupled]`` system over every axis (see the module docstring)."""
+    from scipy.linalg import block_diag
+
+    if not isinstance(table, Mapping):
+        raise ConfigError("[coupled]: expected a table with A, B, W")
+    _only("[coupled]", table, {"A", "B", "C", "W", "Q", "R", "xhat", "P", "name"})
+    n = sum(ax.system.n for ax in axes)
+    m = sum(ax.system.m for ax in axes)
+    A = _wrap(lambda: as_matrix("[coupled].A", _need("[coupled]", table, "A"), (n, n)))
+    B = _wrap(lambda: as_matrix("[coupled].B", _need("[coupled]", table, "B"), (n, m)))
+    C0 = block_diag(*[ax.system.C for ax in axes])
+    C = _wrap(lambda: as_matrix("[coupled].C", table.get("C", C0), (C0.shape[0], n)))
+    W = _wrap(lambda: _schedule("[coupled].W", _need("[coupled]", table, "W"), n, definite=False))
+    Q = _wrap(lambda: as_psd("[coupled].Q", table.get("Q", block_diag(*[ax.Q for ax in axes])), n))
+    R = _wrap(lambda: as_psd("[coupled].R", table.get("R", block_diag(*[ax.R for ax in axes])), m,
+                             definite=True))
+    xhat = _wrap(lambda: as_vector("[coupled].xhat",
+                                   table.get("xhat", np.concatenate([ax.xhat0 for ax in axes])), n))
+    P = _wrap(lambda: as_psd("[coupled].P",
+                             table.get("P", len(axes) * block_diag(*[ax.P0 for ax in axes])), n))
+    name = table.get("name", "".join(ax.name for ax in axes))
+    if not isinstance(name, str) or not name:
+        raise ConfigError(f"[coupled].name: expected a non-empty string, found {name!r}")
+    return AxisSpec(name, DiscreteSystem(A, B, C), Q, R, W, None, xhat, P, None)
 
 
 def builtin_scenarios() -> list[str]:

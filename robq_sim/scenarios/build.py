@@ -172,18 +172,20 @@ def build_environment(scenario: Scenario, noise: NoiseModel, plant: Plant) -> En
     """Plant + task + noise; the true x(0) drawn in the scenario's initial set per axis."""
     task = build_task(scenario, plant)
     initial = [Ellipsoid(ax.xhat0, ax.P0) for ax in scenario.axes]
-    return Environment(plant, task, noise, initial, [ax.Q for ax in scenario.axes])
+    groups = [tuple(range(len(scenario.axes)))] if scenario.coupled is not None else None
+    return Environment(plant, task, noise, initial, [ax.Q for ax in scenario.axes], groups)
 
 
 def loop_models(scenario: Scenario) -> list[LoopModel]:
-    """One loop model per scenario axis."""
-    return [LoopModel(ax.name, ax.system, ax.Q, ax.R, ax.W) for ax in scenario.axes]
+    """One loop model per scenario axis (or the one coupled system)."""
+    return [LoopModel(ax.name, ax.system, ax.Q, ax.R, ax.W) for ax in scenario.loop_axes]
 
 
 def build_loops(scenario: Scenario, controller: str, backend: str, solver: str) -> list[Loop]:
-    """One (model, filter, controller) loop per scenario axis, controllers reset."""
+    """One (model, filter, controller) loop per scenario axis (or one over them all when the
+    scenario is coupled), controllers reset."""
     loops = []
-    for ax, model in zip(scenario.axes, loop_models(scenario), strict=True):
+    for ax, model in zip(scenario.loop_axes, loop_models(scenario), strict=True):
         ctrl = make_controller(controller, backend, solver)
         ctrl.reset()
         filt = SetMembershipFilter(ax.xhat0, ax.P0, criterion=scenario.criterion,

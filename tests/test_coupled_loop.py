@@ -1,0 +1,88 @@
+"""The coupled design: one loop (n = 6, m = 3) over the arm's X, Y, Z through the same
+runner, filter, verify and table as the per-axis loops."""
+
+from __future__ import annotations
+
+import tomllib
+from importlib import resources
+
+import numpy as np
+import pytest
+from scipy.linalg import block_diag
+
+from robq_sim.environment import split_commands
+from robq_sim.errors import ConfigError
+from robq_sim.runner import run
+from robq_sim.scenarios import load_scenario, parse_scenario
+
+
+def _arm_doc() -> dict:
+    return tomllib.loads((resources.files("robq_sim.scenarios") / "arm.toml").read_text())
+
+
+def _coupled_doc() -> dict:
+    """The arm scenario with a [coupled] system: the per-axis ZOH models stacked, and a W
+    containing the product of the per-axis sets E(0, W_i) (3 x their block diagonal: a point
+    of the product has sum_i d_i' W_i^-1 d_i <= 3)."""
+    sc = load_scenario("arm")
+    doc = _arm_doc()
+    A = block_diag(*[ax.system.A for ax in sc.axes])
+    B = block_diag(*[ax.system.B for ax in sc.axes])
+    W = 3.0 * block_diag(*[ax.W(0) for ax in sc.axes])
+    doc["coupled"] = {"A": A.tolist(), "B": B.tolist(), "W": W.tolist()}
+    return doc
+
+
+def test_coupled_arm_runs_contains_and_verifies(tmp_path):
+    from robq_sim.verify import verify_run
+
+    sc = parse_scenario(_coupled_doc(), "coupled-arm")
+    assert sc.coupled is not None and sc.coupled.system.n == 6 and sc.coupled.system.m == 3
+    res = run(sc, seed=3, steps=120, out=tmp_path / "c", figures=False, progress=False)
+    axis = set(res.table.column("axis").to_pylist())
+    assert axis == {"XYZ"}
+    assert res.summary["containment_rate"] == 1.0
+    assert {f"x_{i}" for i in range(6)} <= set(res.table.column_names)
+    rep = verify_run(tmp_path / "c", max_lambda=40)
+    assert rep.ok
+
+
+def test_coupled_and_decoupled_runs_of_a_seed_share_x0_and_noise():
+    """Paired by seed: the true x(0) and the tracker readings at k = 0..1 are the same."""
+    sc_c = parse_scenario(_coupled_doc(), "coupled-arm")
+    sc_d = load_scenario("arm")
+    rc = run(sc_c, seed=5, steps=2, progress=False, figures=False)
+    rd = run(sc_d, seed=5, steps=2, progress=False, figures=False)
+    k = np.asarray(rd.table.column("k").to_pylist())
+    xd = np.concatenate([[rd.table.column(f"x_{i}").to_numpy()[k == 0][j] for i in range(2)]
+                         for j in range(3)])
+    xc = np.array([rc.table.column(f"x_{i}").to_numpy()[0] for i in range(6)])
+    np.testing.assert_array_equal(xc, xd)
+
+
+def test_coupled_scenario_bad_input_names_the_key():
+    doc = _coupled_doc()
+    doc["coupled"]["B"] = np.zeros((6, 2)).tolist()
+    with pytest.raises(ConfigError, match=r"\[coupled\]\.B"):
+        parse_scenario(doc, "bad")
+    doc = _coupled_doc()
+    del doc["coupled"]["W"]
+    with pytest.raises(ConfigError, match=r"\[coupled\]\.W: missing"):
+        parse_scenario(doc, "bad")
+    doc = _coupled_doc()
+    doc["coupled"]["D"] = 1
+    with pytest.raises(ConfigError, match="unknown key"):
+        parse_scenario(doc, "bad")
+
+
+def test_coupled_loop_refuses_adversarial_noise():
+    sc = parse_scenario(_coupled_doc(), "coupled-arm")
+    with pytest.raises(ConfigError, match="adversarial"):
+        run(sc, seed=0, steps=2, noise="adversarial", progress=False, figures=False)
+
+
+def test_split_commands():
+    out = split_commands([np.array([1.0, 2.0, 3.0]), np.array([4.0])], [(2, 0, 3), (1,)])
+    assert [float(u[0]) for u in out] == [2.0, 4.0, 1.0, 3.0]
+    with pytest.raises(ConfigError, match="multiple of 2"):
+        split_commands([np.array([1.0, 2.0, 3.0])], [(0, 1)])
