@@ -21,8 +21,6 @@ from typing import Any, NamedTuple
 import numpy as np
 from numpy.typing import NDArray
 
-from scipy.linalg import block_diag
-
 from robq_sim.ellipsoid import Ellipsoid
 from robq_sim.errors import ConfigError
 from robq_sim.noise import NoiseModel
@@ -167,6 +165,17 @@ class Environment:
     def describe(self) -> dict[str, Any]:
         """The plant's static facts for the summary."""
         return self.plant.describe()
+
+
+def block_diag(*blocks: Array) -> Array:
+    """The block-diagonal matrix of square ``blocks``."""
+    n = sum(b.shape[0] for b in blocks)
+    out = np.zeros((n, n))
+    i = 0
+    for b in blocks:
+        out[i:i + b.shape[0], i:i + b.shape[0]] = b
+        i += b.shape[0]
+    return out
 
 
 def split_commands(commands: Sequence[Array], groups: Sequence[Sequence[int]]) -> list[Array]:
