@@ -111,7 +111,16 @@ def build_parser() -> argparse.ArgumentParser:
     vd.add_argument("--out", type=Path, default=Path("decoupling"),
                     help="output directory (default ./decoupling)")
     vd.add_argument("--seed", type=int, default=3, help="seed of the closed-loop runs (default 3)")
-    vd.add_argument("--quick", action="store_true", help="shorter experiments (a smoke run)")
+    vd.add_argument("--quick", action="store_true", help="shorter experiments (a smoke run; with "
+                    "joint-servo: at most 8 poses, 3 feed rates, short closed loops)")
+    vd.add_argument("--inner-loop", choices=("inverse-dynamics", "joint-servo"), default="inverse-dynamics",
+                    help="the arm's inner loop: inverse-dynamics (default; the assumption holds by "
+                    "construction there) or joint-servo (the workspace, feed-rate and payload map, "
+                    "with the coupled 6-state design beside the decoupled loops, on Dask; an "
+                    "interrupted map resumes from OUT)")
+    vd.add_argument("--scheduler", default=None, metavar="ADDRESS",
+                    help="joint-servo map: Dask scheduler address (default: a LocalCluster)")
+    vd.add_argument("--workers", type=int, default=None, help="joint-servo map: LocalCluster workers")
 
     vw = sub.add_parser("view", help="build a Rerun recording from a saved run directory",
                         description="Build the Rerun recording of a saved run from its "
@@ -209,7 +218,13 @@ def main(argv: list[str] | None = None) -> int:
         if args.command == "validate-decoupling":
             from robq_sim.validation import validate_decoupling
 
-            validate_decoupling(args.out, seed=args.seed, quick=args.quick)
+            doc = validate_decoupling(args.out, seed=args.seed, quick=args.quick,
+                                      inner_loop=args.inner_loop, scheduler=args.scheduler,
+                                      workers=args.workers)
+            if args.inner_loop == "joint-servo":
+                for reg, v in doc["verdict"]["regions"].items():
+                    print(f"  {reg:9s} {v['verdict']}: {'; '.join(v.get('reasons', [])) or '-'}")
+                print(f"  wrote {args.out}/decoupling.json, report.md, figures")
             return 0
         if args.command == "view":
             from robq_sim.recording import view_run

@@ -168,13 +168,12 @@ class Environment:
 
 
 def block_diag(*blocks: Array) -> Array:
-    """The block-diagonal matrix of square ``blocks``."""
-    n = sum(b.shape[0] for b in blocks)
-    out = np.zeros((n, n))
-    i = 0
+    """The block-diagonal matrix of the 2-D ``blocks`` (each (r_i, c_i))."""
+    out = np.zeros((sum(b.shape[0] for b in blocks), sum(b.shape[1] for b in blocks)))
+    i = j = 0
     for b in blocks:
-        out[i:i + b.shape[0], i:i + b.shape[0]] = b
-        i += b.shape[0]
+        out[i:i + b.shape[0], j:j + b.shape[1]] = b
+        i, j = i + b.shape[0], j + b.shape[1]
     return out
 
 

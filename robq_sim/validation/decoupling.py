@@ -36,7 +36,7 @@ from robq_sim.validation.residuals import (
     residuals,
 )
 
-__all__ = ["validate_decoupling"]
+__all__ = ["INNER_LOOPS", "validate_decoupling"]
 
 Array = NDArray[np.float64]
 
@@ -139,17 +139,34 @@ def _fitted_W_rerun(sc: Scenario, new_axes: list[Any], seed: int, steps: int, ba
     return res1, err1
 
 
+#: The arm inner loops validate-decoupling measures.
+INNER_LOOPS = ("inverse-dynamics", "joint-servo")
+
+
 def validate_decoupling(
-    out_dir: Path, *, seed: int = 3, quick: bool = False, backend: str = "fast"
+    out_dir: Path, *, seed: int = 3, quick: bool = False, backend: str = "fast",
+    inner_loop: str = "inverse-dynamics", scheduler: str | None = None, workers: int | None = None,
 ) -> dict[str, Any]:
     """Run the decoupling experiments on the arm scenario and write ``report.md``,
     ``decoupling.json`` and figures into ``out_dir``.
 
+    ``inner_loop="joint-servo"`` runs the workspace / speed / payload / closed-loop map of
+    the joint-servo robot instead, on Dask (``scheduler``: an address; default a
+    LocalCluster of ``workers`` processes), resuming a map already in ``out_dir``
+    (:func:`robq_sim.validation.joint_servo.validate_decoupling_servo`).
+
     Step sizes in mm, states in mm and mm/s, times in s. ``quick``: shorter step/chirp
     records, three sweep sizes and a 100-step closed loop (300 otherwise). ``backend``: the
     robust controller's ("fast" or "cvxpy").
-    Returns the JSON object (keys "X", "Y", "Z" and "meta").
+    Returns the JSON object (keys "X", "Y", "Z" and "meta"; on the inverse-dynamics loop
+    also "inner_loop").
     """
+    if inner_loop not in INNER_LOOPS:
+        raise ConfigError(f"inner_loop: expected one of {list(INNER_LOOPS)}, found {inner_loop!r}")
+    if inner_loop == "joint-servo":
+        from robq_sim.validation.joint_servo import validate_decoupling_servo
+
+        return validate_decoupling_servo(Path(out_dir), quick=quick, scheduler=scheduler, workers=workers)
     if not isinstance(seed, int) or isinstance(seed, bool) or seed < 0:
         raise ConfigError(f"seed: expected a whole number >= 0, found {seed!r}")
     out_dir = Path(out_dir)
@@ -181,6 +198,7 @@ def validate_decoupling(
     # ---- rerun with the fitted W (scenario's filter policy; if that fails, "inflate")
     res1, err1 = _fitted_W_rerun(sc, new_axes, seed, steps, backend, out_dir, result, T)
     keys = ("J_o", "containment_rate", "mean_estimation_error")
+    result["inner_loop"] = "inverse-dynamics"
     result["meta"] = {
         "seed": seed,
         "quick": quick,

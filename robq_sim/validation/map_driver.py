@@ -1,0 +1,245 @@
+"""The decoupling map's tasks on Dask distributed, stored as they finish, resumable.
+
+A map is a set of independent tasks, each a key string:
+
+- ``pose|NAME|PAYLOAD``: the robot at a workspace pose with a payload (kinematics and the
+  identification, :func:`robq_sim.validation.servo_map.identify_pose`), or the reason the
+  pose is skipped;
+- ``speed|NAME|PATH|FEED``: a path at a feed rate at that pose;
+- ``closed|NAME|SEED|DESIGN``: a robust closed-loop run there.
+
+Speed and closed-loop tasks need their pose's identification, so they run in a second
+phase with the stored pose results as their input. Every finished task is written at once
+as one row (key, kind, JSON result) of ``DIR/map.parquet/``, the campaign store's crash-safe
+part files (:class:`robq_sim.campaign.store.PartStore`: hidden temporary file, fsync,
+rename); running the map again skips every stored key, so an interrupted map resumes
+without redoing finished tasks. The cluster: an in-process LocalCluster (2 worker
+processes, one thread each) by default, or the scheduler at ``scheduler``.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import time
+import traceback
+import uuid
+from collections.abc import Callable, Mapping, Sequence
+from pathlib import Path
+from typing import Any, NamedTuple
+
+import pyarrow as pa
+
+from robq_sim.errors import ConfigError
+
+__all__ = ["MapPlan", "MapRun", "read_map", "run_map", "task_key"]
+
+_WORKER_ENV = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1",
+               "MUJOCO_GL": "disable", "MPLBACKEND": "Agg"}
+_SCHEMA = pa.schema([("key", pa.string()), ("kind", pa.string()), ("status", pa.string()),
+                     ("wall_s", pa.float64()), ("result", pa.string())])
+
+
+class MapPlan(NamedTuple):
+    """What a map runs: ``poses`` (PoseSpec, by name), ``payload_poses`` (names measured
+    with every payload), ``speed_poses`` (names), ``paths``, ``closed_poses`` (names),
+    ``seeds`` of the closed loop, and the experiments' ``settings`` (MapSettings)."""
+
+    poses: tuple[Any, ...]
+    payload_poses: tuple[str, ...]
+    speed_poses: tuple[str, ...]
+    paths: tuple[str, ...]
+    closed_poses: tuple[str, ...]
+    seeds: tuple[int, ...]
+    settings: Any
+
+
+class MapRun(NamedTuple):
+    """A finished map call: every stored result by key, and this call's counts and wall time."""
+
+    results: dict[str, dict[str, Any]]
+    executed: int
+    skipped: int
+    wall_s: float
+
+
+def task_key(*parts: object) -> str:
+    return "|".join(str(p) for p in parts)
+
+
+# ----------------------------------------------------------------------------- worker side
+
+
+def _pose_by_name(plan_poses: Sequence[Any], name: str) -> Any:
+    for p in plan_poses:
+        if p.name == name:
+            return p
+    raise ConfigError(f"pose: expected one of the map's poses, found {name!r}")
+
+
+def run_task(key: str, spec: Any, settings: Any, ident: Mapping[str, Any] | None) -> dict[str, Any]:
+    """One task (module docstring) -> its row; never raises (errors become its status)."""
+    for k, v in _WORKER_ENV.items():
+        os.environ.setdefault(k, v)
+    from robq_sim.validation.servo_map import closed_loop_case, identify_pose, speed_case
+    from robq_sim.validation.workspace import PAYLOADS, kinematics, pose_plant
+
+    t0 = time.perf_counter()
+    kind = key.split("|", 1)[0]
+    parts = key.split("|")
+    result: dict[str, Any] = {}
+    status = "ok"
+    try:
+        payload = PAYLOADS[parts[2]] if kind == "pose" else PAYLOADS["0kg"]
+        plant, why = pose_plant(spec, payload)
+        if plant is None:
+            status, result = "skipped", {"reason": why}
+        elif kind == "pose":
+            result = {"kinematics": kinematics(plant), "position_m": plant.setpoint.tolist(),
+                      "payload": payload.describe(), "identification": identify_pose(plant, settings)}
+        elif kind == "speed":
+            assert ident is not None
+            result = speed_case(plant, ident, parts[2], float(parts[3]), settings)
+        elif kind == "closed":
+            assert ident is not None
+            result = closed_loop_case(plant, ident, int(parts[2]), parts[3], settings)
+        else:
+            raise ConfigError(f"task: unknown kind {kind!r}")
+    except Exception as exc:  # every failure is recorded; the map goes on
+        status = f"error: {type(exc).__name__}: {exc}"[:2000]
+        result = {"traceback": traceback.format_exc()[-2000:]}
+    return {"key": key, "kind": kind, "status": status, "wall_s": time.perf_counter() - t0,
+            "result": json.dumps(_plain(result), allow_nan=True)}
+
+
+def _plain(obj: Any) -> Any:
+    import numpy as np
+
+    if isinstance(obj, dict):
+        return {str(k): _plain(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [_plain(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return _plain(obj.tolist())
+    if isinstance(obj, np.bool_):
+        return bool(obj)
+    if isinstance(obj, np.integer):
+        return int(obj)
+    if isinstance(obj, np.floating | float):
+        v = float(obj)
+        return v if math.isfinite(v) else None
+    return obj
+
+
+# ----------------------------------------------------------------------------- client side
+
+
+def read_map(out_dir: str | Path) -> dict[str, dict[str, Any]]:
+    """Every stored task of a map directory: key -> {kind, status, wall_s, result (dict)};
+    for a key stored twice, the last row."""
+    from robq_sim.campaign.store import PartStore
+
+    root = Path(out_dir) / "map.parquet"
+    if not root.is_dir():
+        return {}
+    table = PartStore(root).read()
+    if table is None:
+        return {}
+    out: dict[str, dict[str, Any]] = {}
+    for row in table.drop_columns(["_part"]).to_pylist():
+        out[row["key"]] = {"kind": row["kind"], "status": row["status"], "wall_s": row["wall_s"],
+                           "result": json.loads(row["result"])}
+    return out
+
+
+def _phase1(plan: MapPlan) -> list[tuple[str, Any, Any]]:
+    from robq_sim.validation.workspace import PAYLOADS
+
+    tasks = [(task_key("pose", p.name, "0kg"), p, None) for p in plan.poses]
+    for name in plan.payload_poses:
+        for pl in PAYLOADS:
+            if pl != "0kg":
+                tasks.append((task_key("pose", name, pl), _pose_by_name(plan.poses, name), None))
+    return tasks
+
+
+def _phase2(plan: MapPlan, stored: Mapping[str, dict[str, Any]]) -> list[tuple[str, Any, Any]]:
+    tasks = []
+    for name in dict.fromkeys([*plan.speed_poses, *plan.closed_poses]):
+        rec = stored.get(task_key("pose", name, "0kg"))
+        if rec is None or rec["status"] != "ok":
+            continue  # skipped or failed: the pose's own row says why
+        spec, ident = _pose_by_name(plan.poses, name), rec["result"]["identification"]
+        if name in plan.speed_poses:
+            for path in plan.paths:
+                for v in plan.settings.feeds_mm_s:
+                    tasks.append((task_key("speed", name, path, f"{v:g}"), spec, ident))
+        if name in plan.closed_poses:
+            for seed in plan.seeds:
+                for design in ("decoupled", "coupled"):
+                    tasks.append((task_key("closed", name, seed, design), spec, ident))
+    return tasks
+
+
+def run_map(
+    plan: MapPlan,
+    out_dir: str | Path,
+    *,
+    scheduler: str | None = None,
+    workers: int | None = None,
+    on_result: Callable[[dict[str, Any]], None] | None = None,
+) -> MapRun:
+    """Run every task of ``plan`` not yet stored in ``out_dir`` (module docstring) and return
+    all stored results. ``on_result(row)`` is called on the client for each new row after
+    it is stored (a progress bar; an exception there stops the map, keeping what is stored)."""
+    from robq_sim.campaign.store import PartStore
+
+    if workers is not None and (not isinstance(workers, int) or isinstance(workers, bool) or workers < 1):
+        raise ConfigError(f"workers: expected a whole number >= 1, found {workers!r}")
+    root = Path(out_dir)
+    root.mkdir(parents=True, exist_ok=True)
+    store = PartStore(root / "map.parquet")
+    t0 = time.perf_counter()
+    stored = read_map(root)
+    executed = skipped = 0
+    client_ctx = None
+    try:
+        for phase in (1, 2):
+            tasks = _phase1(plan) if phase == 1 else _phase2(plan, stored)
+            todo = [t for t in tasks if t[0] not in stored]
+            skipped += len(tasks) - len(todo)
+            if not todo:
+                continue
+            if client_ctx is None:
+                from robq_sim.campaign.execute import _client
+
+                client_ctx = _client(scheduler, workers)
+                client = client_ctx.__enter__()
+            from distributed import as_completed
+
+            futs = [client.submit(run_task, key, spec, plan.settings, ident, pure=False,
+                                  key=f"robq-map-{uuid.uuid4().hex}") for key, spec, ident in todo]
+            for fut in as_completed(futs):
+                row = fut.result()
+                store.append(pa.Table.from_pylist([row], schema=_SCHEMA))
+                stored[row["key"]] = {"kind": row["kind"], "status": row["status"],
+                                      "wall_s": row["wall_s"], "result": json.loads(row["result"])}
+                executed += 1
+                if on_result is not None:
+                    on_result(row)
+    finally:
+        if client_ctx is not None:
+            client_ctx.__exit__(None, None, None)
+    _compact(store)
+    return MapRun(stored, executed, skipped, time.perf_counter() - t0)
+
+
+def _compact(store: Any) -> None:
+    """Merge the parts into one (crash-safe: the merged part is written first)."""
+    if len(store.parts()) <= 1:
+        return
+    table = store.read()
+    rows = table.drop_columns(["_part"]).to_pylist()
+    last = {r["key"]: r for r in rows}
+    store.rewrite(pa.Table.from_pylist(list(last.values()), schema=_SCHEMA))

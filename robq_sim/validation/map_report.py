@@ -1,0 +1,391 @@
+"""The decoupling map's results: ``decoupling.json`` (assembled from the stored tasks), the
+verdict per region, the figures and ``report.md``.
+
+Verdict criteria (:data:`CRITERIA`), per region of poses (grid, shoulder, elbow, wrist):
+the decoupled-axis assumption **holds** there when at every pose of the region
+
+1. every off-axis response is below ``coupling_pct`` of the on-axis one (peak in time),
+2. every axis' identified W covers its held-out residuals (validation max d'W^-1 d <= 1),
+
+and, at the region's closed-loop cases, the decoupled loops (3) keep 100% containment and
+(4) their J_o is at most ``jo_ratio`` times the coupled design's (median over the cases).
+Otherwise it **does not hold**, with the numbers that failed. At speed: the feed rate at
+which an axis' residual max d'W^-1 d passes 1 (log-interpolated between feeds). With a
+payload: the change of (a, b) and of the coupling.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from robq_sim.validation.report import jsonable
+
+__all__ = ["CRITERIA", "INVERSE_DYNAMICS_STATEMENT", "assemble", "write_map_outputs"]
+
+AXES = ("X", "Y", "Z")
+#: The verdict's thresholds (module docstring): choices of this map, stated in the JSON.
+CRITERIA = {"coupling_pct": 10.0, "W_validation_max": 1.0, "containment_rate": 1.0, "jo_ratio": 1.25}
+INVERSE_DYNAMICS_STATEMENT = (
+    "On the inverse-dynamics inner loop (inner_loop = \"inverse-dynamics\", the default) the "
+    "assumption holds by construction: that loop computes M(q), J and the bias forces and imposes "
+    "x'' = a (u - x) - b x' on each Cartesian axis with the given (a, b), so identification returns "
+    "those (a, b) and the cross-coupling is at round-off level. Only the joint-servo robot, whose "
+    "servos see only their own joint, can test the assumption.")
+
+
+def _offdiag_max(M: Any) -> float:
+    A = np.array(M, dtype=float)
+    return float(np.max(A[~np.eye(3, dtype=bool)]))
+
+
+def _crossing(feeds: list[float], vals: list[float | None]) -> float | str | None:
+    """The feed at which vals pass 1 (log-log interpolation), "<first" / ">last" otherwise."""
+    pts = [(f, v) for f, v in zip(feeds, vals, strict=True) if v is not None and v > 0]
+    if not pts:
+        return None
+    if pts[0][1] > 1.0:
+        return f"<{pts[0][0]:g}"
+    for (f0, v0), (f1, v1) in zip(pts, pts[1:], strict=False):
+        if v0 <= 1.0 < v1:
+            s = (0.0 - math.log(v0)) / (math.log(v1) - math.log(v0))
+            return float(math.exp(math.log(f0) + s * (math.log(f1) - math.log(f0))))
+    return f">{pts[-1][0]:g}"
+
+
+def assemble(results: dict[str, dict[str, Any]], plan: Any, meta: dict[str, Any]) -> dict[str, Any]:
+    """The ``decoupling.json`` object from the stored task results (module docstring)."""
+    out: dict[str, Any] = {"inner_loop": "joint-servo"}
+    poses = []
+    by_name: dict[str, dict[str, Any]] = {}
+    for spec in plan.poses:
+        rec = results.get(f"pose|{spec.name}|0kg")
+        entry: dict[str, Any] = {"name": spec.name, "region": spec.region,
+                                 "position_m": list(spec.position_m) if spec.position_m else None}
+        if rec is None:
+            entry.update({"status": "missing"})
+        elif rec["status"] != "ok":
+            entry.update({"status": "skipped" if rec["status"] == "skipped" else rec["status"],
+                          "reason": rec["result"].get("reason", rec["status"])})
+        else:
+            r = rec["result"]
+            idn = r["identification"]
+            kin = r["kinematics"]
+            entry.update({
+                "status": "ok", "position_m": r["position_m"],
+                "sigma_min": kin["sigma_min"], "sigma_min_J6": kin["sigma_min_J6"],
+                "sigma_min_Jp": kin["sigma_min_Jp"], "manipulability": kin["manipulability"],
+                "q": kin["q"], "q5": kin["q5"], "wrist_axis_distance_m": kin["wrist_axis_distance_m"],
+                "reach_m": kin["reach_m"],
+                "axes": {n: {k: idn["axes"][n][k] for k in
+                             ("a", "b", "fit", "W", "W_validation_max", "paper_W_max", "paper_W_covers")}
+                         for n in AXES},
+                "cross_coupling_pct": idn["cross_coupling_pct"],
+                "cross_coupling_gain_pct": idn["cross_coupling_gain_pct"],
+                "cross_coupling_max_pct": _offdiag_max(idn["cross_coupling_pct"]),
+                "coupled": {k: idn["coupled"][k] for k in ("W", "W_validation_max", "fit", "A_ratio", "B_ratio")},
+                "clip_count": idn["clip_count"],
+                "wall_s": rec["wall_s"],
+            })
+            entry["holds"] = bool(entry["cross_coupling_max_pct"] < CRITERIA["coupling_pct"] and all(
+                (entry["axes"][n]["W_validation_max"] or math.inf) <= CRITERIA["W_validation_max"]
+                for n in AXES))
+        poses.append(entry)
+        by_name[spec.name] = entry
+    out["poses"] = poses
+    home = by_name.get("home", {})
+    for n in AXES:  # today's top-level keys: the default pose
+        if home.get("status") == "ok":
+            out[n] = {**home["axes"][n], "cross_coupling_pct": max(
+                home["cross_coupling_pct"][i][AXES.index(n)] for i in range(3) if i != AXES.index(n))}
+        else:
+            out[n] = {"status": home.get("status", "missing")}
+
+    # ---- speeds
+    speeds = []
+    limits = []
+    feeds = list(plan.settings.feeds_mm_s)
+    for name in plan.speed_poses:
+        for path in plan.paths:
+            rows = [results.get(f"speed|{name}|{path}|{v:g}") for v in feeds]
+            for v, rec in zip(feeds, rows, strict=True):
+                if rec is None:
+                    continue
+                r = rec["result"]
+                speeds.append({"pose": name, "path": path, "feed_mm_s": v, "status": rec["status"],
+                               "residual_max": r.get("residual_max"),
+                               "tracking_max_mm": r.get("tracking_max_mm"),
+                               "clip_count": r.get("clip_count"), "run_status": r.get("status")})
+            if all(rec is not None and rec["status"] == "ok" for rec in rows):
+                lim = {n: _crossing(feeds, [rec["result"]["residual_max"][n] for rec in rows])  # type: ignore[index]
+                       for n in AXES}
+                limits.append({"pose": name, "path": path, "feed_mm_s_where_residual_passes_1": lim})
+    out["speeds"] = speeds
+    out["speed_limits"] = limits
+
+    # ---- payloads
+    payloads = []
+    for name in plan.payload_poses:
+        r0, r5 = results.get(f"pose|{name}|0kg"), results.get(f"pose|{name}|5kg")
+        if r0 is None or r5 is None or r0["status"] != "ok" or r5["status"] != "ok":
+            payloads.append({"pose": name, "status": "incomplete"})
+            continue
+        i0, i5 = r0["result"]["identification"], r5["result"]["identification"]
+        change = {n: {"a_pct": 100.0 * (i5["axes"][n]["a"] / i0["axes"][n]["a"] - 1.0),
+                      "b_pct": 100.0 * (i5["axes"][n]["b"] / i0["axes"][n]["b"] - 1.0)} for n in AXES}
+        payloads.append({
+            "pose": name, "status": "ok", "payload": r5["result"]["payload"],
+            "0kg": {n: {"a": i0["axes"][n]["a"], "b": i0["axes"][n]["b"]} for n in AXES},
+            "5kg": {n: {"a": i5["axes"][n]["a"], "b": i5["axes"][n]["b"]} for n in AXES},
+            "change": change,
+            "cross_coupling_pct": {"0kg": i0["cross_coupling_pct"], "5kg": i5["cross_coupling_pct"]},
+            "cross_coupling_max_pct": {"0kg": _offdiag_max(i0["cross_coupling_pct"]),
+                                       "5kg": _offdiag_max(i5["cross_coupling_pct"])},
+            "clip_count_5kg": i5["clip_count"],
+        })
+    out["payloads"] = payloads
+
+    # ---- closed loop
+    closed = []
+    for name in plan.closed_poses:
+        for seed in plan.seeds:
+            d = results.get(f"closed|{name}|{seed}|decoupled")
+            c = results.get(f"closed|{name}|{seed}|coupled")
+            if d is None or c is None:
+                continue
+            keys = ("status", "J_o", "containment_rate", "tracking_rms_mm", "tracking_final_rms_mm",
+                    "median_solve_ms")
+            dd = {k: d["result"].get(k) for k in keys} if d["status"] == "ok" else {"status": d["status"]}
+            cc = {k: c["result"].get(k) for k in keys} if c["status"] == "ok" else {"status": c["status"]}
+            ratio = (dd["J_o"] / cc["J_o"]) if dd.get("J_o") and cc.get("J_o") else None
+            closed.append({"pose": name, "region": by_name.get(name, {}).get("region"), "seed": seed,
+                           "decoupled": dd, "coupled": cc, "J_o_ratio_decoupled_to_coupled": ratio})
+    out["closed_loop"] = closed
+    out["verdict"] = _verdict(poses, closed, limits, payloads)
+    out["meta"] = meta
+    return out
+
+
+def _verdict(poses: list[dict[str, Any]], closed: list[dict[str, Any]], limits: list[dict[str, Any]],
+             payloads: list[dict[str, Any]]) -> dict[str, Any]:
+    regions: dict[str, Any] = {}
+    for reg in dict.fromkeys(p["region"] for p in poses):
+        ok = [p for p in poses if p["region"] == reg and p.get("status") == "ok"]
+        skipped = [p["name"] for p in poses if p["region"] == reg and p.get("status") != "ok"]
+        cases = [c for c in closed if c["region"] == reg]
+        if not ok:
+            regions[reg] = {"verdict": "not measured", "skipped": skipped}
+            continue
+        cpl = [p["cross_coupling_max_pct"] for p in ok]
+        wv = [max(p["axes"][n]["W_validation_max"] or math.inf for n in AXES) for p in ok]
+        paper = [all(p["axes"][n]["paper_W_covers"] for n in AXES) for p in ok]
+        cont = [c["decoupled"].get("containment_rate") for c in cases]
+        ratios = [c["J_o_ratio_decoupled_to_coupled"] for c in cases if c["J_o_ratio_decoupled_to_coupled"]]
+        reasons = []
+        if max(cpl) >= CRITERIA["coupling_pct"]:
+            reasons.append(f"cross-coupling up to {max(cpl):.3g}% (>= {CRITERIA['coupling_pct']:g}%) "
+                           f"at {sum(c >= CRITERIA['coupling_pct'] for c in cpl)} of {len(ok)} poses")
+        if max(wv) > CRITERIA["W_validation_max"]:
+            reasons.append(f"identified W misses held-out residuals (max d'W^-1 d {max(wv):.3g})")
+        if cont and min(x if x is not None else 0.0 for x in cont) < CRITERIA["containment_rate"]:
+            reasons.append(f"decoupled containment down to {min(x or 0.0 for x in cont):.4g}")
+        if ratios and float(np.median(ratios)) > CRITERIA["jo_ratio"]:
+            reasons.append(f"decoupled J_o {float(np.median(ratios)):.3g}x the coupled design's (median)")
+        regions[reg] = {
+            "verdict": "holds" if not reasons else "does not hold",
+            "reasons": reasons,
+            "poses": len(ok), "skipped": skipped,
+            "cross_coupling_max_pct": {"min": min(cpl), "median": float(np.median(cpl)), "max": max(cpl)},
+            "sigma_min_range": [min(p["sigma_min"] for p in ok), max(p["sigma_min"] for p in ok)],
+            "W_validation_max": max(wv),
+            "paper_W_covers_fraction": float(np.mean(paper)),
+            "closed_loop_cases": len(cases),
+            "decoupled_containment_min": min((x for x in cont if x is not None), default=None),
+            "J_o_ratio_median": float(np.median(ratios)) if ratios else None,
+        }
+    speed = [{"pose": lim["pose"], "path": lim["path"], **lim["feed_mm_s_where_residual_passes_1"]}
+             for lim in limits]
+    pay = [{"pose": p["pose"], "a_change_pct": {n: p["change"][n]["a_pct"] for n in AXES},
+            "b_change_pct": {n: p["change"][n]["b_pct"] for n in AXES},
+            "coupling_max_pct_0kg": p["cross_coupling_max_pct"]["0kg"],
+            "coupling_max_pct_5kg": p["cross_coupling_max_pct"]["5kg"]} for p in payloads if p["status"] == "ok"]
+    return {"criteria": CRITERIA, "regions": regions, "speed": speed, "payload": pay,
+            "inverse_dynamics": INVERSE_DYNAMICS_STATEMENT}
+
+
+# ----------------------------------------------------------------------------- figures, report
+
+
+def _figures(doc: dict[str, Any], out_dir: Path) -> list[str]:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    written: list[str] = []
+
+    def save(fig: Any, name: str) -> None:
+        fig.tight_layout()
+        fig.savefig(out_dir / name, dpi=110)
+        plt.close(fig)
+        written.append(name)
+
+    ok = [p for p in doc["poses"] if p.get("status") == "ok"]
+    bad = [p for p in doc["poses"] if p.get("status") != "ok" and p.get("position_m")]
+    marks = {"grid": "o", "shoulder": "s", "elbow": "^", "wrist": "D"}
+    if ok:
+        cpl = np.array([p["cross_coupling_max_pct"] for p in ok])
+        pos = np.array([p["position_m"] for p in ok])
+        fig, axs = plt.subplots(1, 2, figsize=(11.5, 4.8))
+        rho = np.hypot(pos[:, 0], pos[:, 1])
+        for ax, (xs, ys, xl, yl) in zip(axs, ((pos[:, 0], pos[:, 1], "x [m]", "y [m]"),
+                                              (rho, pos[:, 2], "distance from the base axis [m]", "z [m]")),
+                                        strict=True):
+            sc = None
+            for reg, mk in marks.items():
+                sel = np.array([p["region"] == reg for p in ok])
+                if sel.any():
+                    sc = ax.scatter(xs[sel], ys[sel], c=cpl[sel], cmap="viridis", marker=mk, s=60,
+                                    vmin=0, vmax=max(float(cpl.max()), 1.0), edgecolors="k", label=reg)
+            if bad:
+                b = np.array([p["position_m"] for p in bad])
+                bx = b[:, 0] if xl.startswith("x") else np.hypot(b[:, 0], b[:, 1])
+                by = b[:, 1] if xl.startswith("x") else b[:, 2]
+                ax.scatter(bx, by, marker="x", c="r", s=40, label="skipped (unreachable/singular)")
+            ax.set_xlabel(xl)
+            ax.set_ylabel(yl)
+            ax.grid(alpha=0.3)
+            ax.set_aspect("equal", adjustable="datalim")
+        axs[0].legend(fontsize=7, loc="best")
+        if sc is not None:
+            fig.colorbar(sc, ax=axs, label="max cross-coupling, peak [% of on-axis]")
+        fig.suptitle("workspace map: coupling over the tool positions (tool down; wrist series tilted)")
+        fig.savefig(out_dir / "workspace_map.png", dpi=110)
+        plt.close(fig)
+        written.append("workspace_map.png")
+
+        fig, ax = plt.subplots(figsize=(6.4, 4.4))
+        for reg, mk in marks.items():
+            sel = [p for p in ok if p["region"] == reg]
+            if sel:
+                ax.scatter([p["sigma_min"] for p in sel], [p["cross_coupling_max_pct"] for p in sel],
+                           marker=mk, label=reg)
+        ax.axhline(CRITERIA["coupling_pct"], color="k", ls="--", lw=0.8, label="verdict threshold")
+        ax.set_xscale("log")
+        ax.set_xlabel("sigma_min of the position Jacobian, orientation held [m/rad]")
+        ax.set_ylabel("max cross-coupling, peak [%]")
+        ax.grid(alpha=0.3, which="both")
+        ax.legend(fontsize=8)
+        save(fig, "coupling_vs_sigma_min.png")
+
+    if doc["speeds"]:
+        fig, axs = plt.subplots(1, 3, figsize=(13.0, 4.2), sharey=True)
+        for j, n in enumerate(AXES):
+            ax = axs[j]
+            for key in dict.fromkeys((s["pose"], s["path"]) for s in doc["speeds"]):
+                rows = [s for s in doc["speeds"] if (s["pose"], s["path"]) == key and s["residual_max"]]
+                if rows:
+                    ax.plot([s["feed_mm_s"] for s in rows], [s["residual_max"][n] for s in rows], "o-",
+                            label=f"{key[0]} {key[1]}", ms=3)
+            ax.axhline(1.0, color="k", ls="--", lw=0.8)
+            ax.set_xscale("log")
+            ax.set_yscale("log")
+            ax.set_title(f"axis {n}")
+            ax.set_xlabel("feed rate [mm/s]")
+            ax.grid(alpha=0.3, which="both")
+        axs[0].set_ylabel("max d' W^-1 d (W identified at rest)")
+        axs[0].legend(fontsize=7)
+        save(fig, "residual_vs_feed.png")
+
+    pairs = [c for c in doc["closed_loop"] if c["decoupled"].get("J_o") and c["coupled"].get("J_o")]
+    if pairs:
+        fig, ax = plt.subplots(figsize=(5.6, 5.0))
+        xd = np.array([c["coupled"]["J_o"] for c in pairs])
+        yd = np.array([c["decoupled"]["J_o"] for c in pairs])
+        ax.scatter(xd, yd)
+        lo, hi = float(min(xd.min(), yd.min())), float(max(xd.max(), yd.max()))
+        ax.plot([lo, hi], [lo, hi], "k--", lw=0.8, label="equal")
+        ax.set_xscale("log")
+        ax.set_yscale("log")
+        ax.set_xlabel("coupled design J_o")
+        ax.set_ylabel("three decoupled loops J_o")
+        ax.grid(alpha=0.3, which="both")
+        ax.legend()
+        save(fig, "jo_decoupled_vs_coupled.png")
+    return written
+
+
+def _fmt(v: Any, spec: str = ".3g") -> str:
+    if v is None:
+        return "n/a"
+    if isinstance(v, str):
+        return v
+    return format(v, spec)
+
+
+def _markdown(doc: dict[str, Any], figs: list[str]) -> str:
+    L = ["# Does the decoupled-axis assumption hold? (joint-servo robot)", ""]
+    meta = doc["meta"]
+    L += [f"Command: `{meta.get('command', '')}`; {meta.get('tasks', 0)} tasks, map wall time "
+          f"{_fmt(meta.get('wall_s'))} s (this call), {meta.get('executed', 0)} run now and "
+          f"{meta.get('skipped_stored', 0)} taken from the store.", ""]
+    L += ["## Verdict per region", "",
+          "| region | verdict | poses | max coupling % (median) | sigma_min [m/rad] | paper W covers | "
+          "closed-loop cases | decoupled containment | J_o decoupled / coupled | why |",
+          "|---|---|---|---|---|---|---|---|---|---|"]
+    for reg, v in doc["verdict"]["regions"].items():
+        if v["verdict"] == "not measured":
+            L.append(f"| {reg} | not measured | 0 | | | | | | | skipped: {', '.join(v['skipped'])} |")
+            continue
+        c = v["cross_coupling_max_pct"]
+        L.append(f"| {reg} | **{v['verdict']}** | {v['poses']} | {_fmt(c['max'])} ({_fmt(c['median'])}) | "
+                 f"{_fmt(v['sigma_min_range'][0])}-{_fmt(v['sigma_min_range'][1])} | "
+                 f"{100 * v['paper_W_covers_fraction']:.0f}% | {v['closed_loop_cases']} | "
+                 f"{_fmt(v['decoupled_containment_min'])} | {_fmt(v['J_o_ratio_median'])} | "
+                 f"{'; '.join(v['reasons']) or '-'} |")
+    L += ["", f"Criteria: {json.dumps(doc['verdict']['criteria'])} (see robq_sim/validation/map_report.py).",
+          "", doc["verdict"]["inverse_dynamics"], ""]
+    if doc["verdict"]["speed"]:
+        L += ["## Speed: feed rate (mm/s) at which max d'W^-1 d passes 1", "",
+              "| pose | path | X | Y | Z |", "|---|---|---|---|---|"]
+        for s in doc["verdict"]["speed"]:
+            L.append(f"| {s['pose']} | {s['path']} | " + " | ".join(_fmt(s[n], ".3g") for n in AXES) + " |")
+        L.append("")
+    if doc["verdict"]["payload"]:
+        L += ["## Payload (5 kg cylinder, see decoupling.json payloads)", "",
+              "| pose | a change % X/Y/Z | b change % X/Y/Z | max coupling % 0 kg -> 5 kg |", "|---|---|---|---|"]
+        for p in doc["verdict"]["payload"]:
+            L.append(f"| {p['pose']} | " + "/".join(_fmt(p["a_change_pct"][n], ".2g") for n in AXES) + " | "
+                     + "/".join(_fmt(p["b_change_pct"][n], ".2g") for n in AXES)
+                     + f" | {_fmt(p['coupling_max_pct_0kg'])} -> {_fmt(p['coupling_max_pct_5kg'])} |")
+        L.append("")
+    if doc["closed_loop"]:
+        L += ["## Closed loop out of sample, decoupled vs coupled (paired by seed)", "",
+              "| pose | seed | J_o dec | J_o coupled | containment dec / coupled | tracking RMS mm dec / coupled | "
+              "solve ms dec / coupled |", "|---|---|---|---|---|---|---|"]
+        for c in doc["closed_loop"]:
+            d, cc = c["decoupled"], c["coupled"]
+            L.append(f"| {c['pose']} | {c['seed']} | {_fmt(d.get('J_o'))} | {_fmt(cc.get('J_o'))} | "
+                     f"{_fmt(d.get('containment_rate'))} / {_fmt(cc.get('containment_rate'))} | "
+                     f"{_fmt(d.get('tracking_rms_mm'))} / {_fmt(cc.get('tracking_rms_mm'))} | "
+                     f"{_fmt(d.get('median_solve_ms'))} / {_fmt(cc.get('median_solve_ms'))} |")
+        L.append("")
+    L += ["## Figures", ""] + [f"![{f}]({f})" for f in figs] + [""]
+    skipped = [p for p in doc["poses"] if p.get("status") != "ok"]
+    if skipped:
+        L += ["## Skipped poses", ""] + [f"- {p['name']}: {p.get('reason', p.get('status'))}" for p in skipped]
+    return "\n".join(L) + "\n"
+
+
+def write_map_outputs(doc: dict[str, Any], out_dir: Path) -> dict[str, Any]:
+    """Write ``decoupling.json``, the figures and ``report.md``; returns the JSON object."""
+    figs = _figures(doc, out_dir)
+    doc["meta"]["figures"] = figs
+    doc = jsonable(doc)
+    (out_dir / "decoupling.json").write_text(json.dumps(doc, indent=1, allow_nan=False))
+    (out_dir / "report.md").write_text(_markdown(doc, figs))
+    return doc

@@ -1,0 +1,346 @@
+"""The experiments of the decoupling map on the joint-servo robot at one pose.
+
+Units: mm, mm/s, s; the state of axis j is [tool position - pose along world axis j (mm),
+its velocity (mm/s)], its input the commanded position offset (mm); the stacked state of
+the coupled model is [x, vx, y, vy, z, vz].
+
+- :func:`identify_pose`: four multisine records from rest at the pose (each axis alone with
+  the others held at 0, then all three at once with interleaved, uncorrelated lines);
+  per axis the grey-box fit of (a, b) (:func:`robq_sim.identify.fit_axis`, on its own
+  record, the last 30% held out), its W (:func:`robq_sim.identify.fit_disturbance_bound`
+  on the axis' one-step residuals over all four records: the fit part fits, the held-out
+  part validates) and whether the paper's W = diag(9, 25) covers every residual; the
+  cross-coupling matrix; the coupled 6-state model (:func:`robq_sim.identify.fit_coupled`)
+  with its own 6x6 W.
+- :func:`speed_case`: a line or circle at a feed rate, the command the reference plus the
+  per-axis model's feed-forward; per axis the largest d' W^-1 d of the identified model's
+  one-step residuals against the W identified at rest.
+- :func:`closed_loop_case`: the robust loop at the pose (set-membership filter, Theorem 1,
+  laser tracker), decoupled (three loops with the identified per-axis models and W) or
+  coupled (one loop with the identified 6-state model and its W), on a seed not used for
+  identification (the identification is deterministic and draws no random numbers).
+
+Cross-coupling ``cross_coupling_pct[i][j]``: the response of axis i to the excitation of
+axis j alone, in % of axis j's own response; ``peak`` = max_k |x_i(k)| / max_k |x_j(k)|
+over the whole record, ``gain`` = the largest |X_i(f)| / |X_j(f)| over axis j's multisine
+lines, from the DFT of the record's last period (steady state).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from robq_sim.errors import RobqError
+
+__all__ = ["PAPER_W", "MapSettings", "closed_loop_case", "identify_pose", "speed_case"]
+
+Array = NDArray[np.float64]
+AXES = ("X", "Y", "Z")
+#: The paper's Example 2 bound on each axis' one-step disturbance [mm^2, (mm/s)^2].
+PAPER_W = np.diag([9.0, 25.0])
+
+
+@dataclass(frozen=True)
+class MapSettings:
+    """The experiments' settings. Excitation: a Schroeder multisine of ``amplitude_mm`` per
+    axis over ``band_hz``, period ``n_period`` samples of T = ``dt`` s, ``periods`` times.
+    Paths: ``feeds_mm_s``, a ``line_mm`` long line along (1, 1, 0)/sqrt 2 and a circle of
+    ``circle_radius_mm`` in the horizontal plane, each with cosine speed ramps of at most
+    ``ramp_s`` and at most ``cruise_s`` at the feed rate. Closed loop: ``closed_loop_steps``
+    steps, the initial set E(xhat0, P0) per axis, weights Q, R per axis."""
+
+    dt: float = 0.01
+    amplitude_mm: float = 1.0
+    band_hz: tuple[float, float] = (0.4, 10.0)
+    n_period: int = 256
+    periods: int = 2
+    feeds_mm_s: tuple[float, ...] = (10.0, 25.0, 50.0, 100.0, 200.0, 300.0, 500.0, 750.0)
+    line_mm: float = 100.0
+    circle_radius_mm: float = 30.0
+    ramp_s: float = 0.15
+    cruise_s: float = 2.0
+    closed_loop_steps: int = 300
+    xhat0: tuple[float, float] = (0.0, 0.0)
+    P0: tuple[float, float] = (1.0, 25.0)
+    Q: float = 1e-3
+    R: float = 1.0
+
+    @classmethod
+    def quick(cls) -> MapSettings:
+        return cls(n_period=128, feeds_mm_s=(10.0, 100.0, 500.0), cruise_s=0.6, closed_loop_steps=100)
+
+    def describe(self) -> dict[str, Any]:
+        from dataclasses import asdict
+
+        return asdict(self)
+
+
+# ----------------------------------------------------------------------------- identification
+
+
+def _record(plant: Any, signal: Array) -> Any:
+    """Run the command sequence (N, 3) mm from rest at the pose: Record(states (N + 1, 6), inputs)."""
+    from robq_sim.identify import make_record
+
+    plant.reset(np.zeros((3, 2)))
+    X = np.empty((signal.shape[0] + 1, 6))
+    X[0] = plant.axis_states().ravel()
+    for k in range(signal.shape[0]):
+        plant.step(signal[k])
+        X[k + 1] = plant.axis_states().ravel()
+    return make_record(X, signal, n=6, m=3)
+
+
+def _cross_coupling(rec: Any, j: int, lines_hz: Array, dt: float, n_period: int) -> tuple[Array, Array]:
+    """(peak %, gain %) (3,) of every axis' response to axis j's excitation (module docstring)."""
+    pos = rec.states[1:, 0::2]  # (N, 3) positions
+    peak = 100.0 * np.max(np.abs(pos), axis=0) / np.max(np.abs(pos[:, j]))
+    last = pos[-n_period:]
+    F = np.fft.rfft(last - last.mean(axis=0), axis=0)
+    idx = np.rint(np.asarray(lines_hz) * n_period * dt).astype(int)
+    ratio = np.abs(F[idx]) / np.abs(F[idx, j])[:, None]
+    return peak, 100.0 * np.max(ratio, axis=0)
+
+
+def identify_pose(plant: Any, s: MapSettings) -> dict[str, Any]:
+    """The identification at the plant's pose (module docstring). Returns a JSON-ready dict:
+    per axis ``a``, ``b``, ``fit`` (held-out NRMSE, VAF %), ``W``, ``W_validation_max``,
+    ``paper_W_max`` (largest d' diag(9, 25)^-1 d), ``paper_W_covers``; ``cross_coupling_pct``
+    and ``cross_coupling_gain_pct`` (3, 3); ``coupled`` (A (6, 6), B (6, 3), W (6, 6), fit,
+    block ratios); ``clip_count`` (torque saturation events); ``wall_s``."""
+    from robq_sim.identify import (
+        axis_record,
+        fit_axis,
+        fit_coupled,
+        fit_disturbance_bound,
+        multisine,
+        one_step_residuals,
+        split_record,
+    )
+    from robq_sim.identify.ellipsoids import quad_form
+
+    t0 = time.perf_counter()
+    recs, exs, clips = [], [], 0
+    for act in ((0,), (1,), (2,), (0, 1, 2)):
+        ex = multisine(s.n_period, s.dt, s.amplitude_mm, s.band_hz, periods=s.periods, m=3, active=act)
+        recs.append(_record(plant, ex.signal))
+        clips += plant.clip_count
+        exs.append(ex)
+    axes: dict[str, Any] = {}
+    peak = np.zeros((3, 3))
+    gain = np.zeros((3, 3))
+    for j, name in enumerate(AXES):
+        fit = fit_axis(axis_record(recs[j], j), s.dt)
+        parts = [split_record(axis_record(r, j)) for r in recs]
+        d_fit = np.concatenate([one_step_residuals(p[0], fit.A, fit.B) for p in parts])
+        d_val = np.concatenate([one_step_residuals(p[1], fit.A, fit.B) for p in parts])
+        wb = fit_disturbance_bound(d_fit, d_val)
+        paper_max = float(np.max(quad_form(np.vstack([d_fit, d_val]), PAPER_W)))
+        axes[name] = {
+            "a": fit.a, "b": fit.b,
+            "fit": {"nrmse": fit.quality_validation.nrmse, "vaf_pct": fit.quality_validation.vaf_pct,
+                    "nrmse_fit": fit.quality_fit.nrmse},
+            "W": wb.W.tolist(), "W_validation_max": wb.validation_max, "W_margin": wb.margin,
+            "paper_W_max": paper_max, "paper_W_covers": bool(paper_max <= 1.0),
+            "A": fit.A.tolist(), "B": fit.B.tolist(),
+        }
+        pk, gn = _cross_coupling(recs[j], j, exs[j].lines_hz[0], s.dt, s.n_period)
+        peak[:, j], gain[:, j] = pk, gn
+    cf = fit_coupled(recs)
+    cw = fit_disturbance_bound(cf.residuals_fit, cf.residuals_validation)
+    coupled = {"A": cf.A.tolist(), "B": cf.B.tolist(), "W": cw.W.tolist(),
+               "W_validation_max": cw.validation_max,
+               "fit": {"nrmse": cf.quality_validation.nrmse, "vaf_pct": cf.quality_validation.vaf_pct},
+               "A_ratio": cf.A_ratio.tolist(), "B_ratio": cf.B_ratio.tolist(),
+               "cross_gain_dc_pct": None if cf.cross_gain_pct is None else cf.cross_gain_pct.tolist()}
+    return {"axes": axes, "cross_coupling_pct": peak.tolist(), "cross_coupling_gain_pct": gain.tolist(),
+            "coupled": coupled, "clip_count": int(clips),
+            "excitation": {"kind": "multisine", "amplitude_mm": s.amplitude_mm,
+                           "band_hz": list(exs[0].band_hz), "n_period": s.n_period, "periods": s.periods},
+            "wall_s": time.perf_counter() - t0}
+
+
+# ----------------------------------------------------------------------------- paths at speed
+
+
+def _profile(length: float, v: float, ramp: float, cruise: float, dt: float) -> tuple[Array, Array, Array, Array]:
+    """Arc length s, s', s'' at t_k = k dt (and the t_k), cosine ramps up and down of
+    tr = min(ramp, length / (2 v)) s and a cruise at v of at most ``cruise`` s (the path is
+    cut short when ``length`` would take longer)."""
+    tr = min(ramp, length / (2.0 * v))
+    tc = min(cruise, max(length / v - tr, 0.0))
+    T = 2.0 * tr + tc
+    n = round(T / dt) + 1
+    t = np.arange(n + 40) * dt  # 0.4 s of hold at the end
+    sd = np.where(t < tr, 0.5 * v * (1 - np.cos(np.pi * t / tr)),
+                  np.where(t < tr + tc, v, np.where(t < T, 0.5 * v * (1 + np.cos(np.pi * (t - tr - tc) / tr)), 0.0)))
+    sdd = np.where(t < tr, 0.5 * v * np.pi / tr * np.sin(np.pi * t / tr),
+                   np.where(t < tr + tc, 0.0,
+                            np.where(t < T, -0.5 * v * np.pi / tr * np.sin(np.pi * (t - tr - tc) / tr), 0.0)))
+    s1 = 0.5 * v * (t - tr / np.pi * np.sin(np.pi * t / tr))
+    s_tr = 0.5 * v * tr
+    s2 = s_tr + v * (t - tr)
+    tt = t - tr - tc
+    s3 = s_tr + v * tc + 0.5 * v * (tt + tr / np.pi * np.sin(np.pi * tt / tr))
+    s_end = 2.0 * s_tr + v * tc
+    sv = np.where(t < tr, s1, np.where(t < tr + tc, s2, np.where(t < T, s3, s_end)))
+    return t, sv, sd, sdd
+
+
+def path_reference(path: str, v: float, s: MapSettings, t_shift: float = 0.0) -> tuple[Array, Array, Array]:
+    """Reference position, velocity, acceleration (N, 3) (mm, mm/s, mm/s^2) of ``path``
+    ("line" | "circle") at feed ``v`` mm/s, sampled at t_k + ``t_shift``, from the pose."""
+    length = s.line_mm if path == "line" else 2.0 * math.pi * s.circle_radius_mm
+    t, sv, sd, sdd = _profile(length, v, s.ramp_s, s.cruise_s, s.dt)
+    if t_shift:
+        tq = t + t_shift
+        sv, sd, sdd = (np.interp(tq, t, a) for a in (sv, sd, sdd))
+    n = t.shape[0]
+    p, pd, pdd = np.zeros((n, 3)), np.zeros((n, 3)), np.zeros((n, 3))
+    if path == "line":
+        e = np.array([1.0, 1.0, 0.0]) / math.sqrt(2.0)
+        p, pd, pdd = np.outer(sv, e), np.outer(sd, e), np.outer(sdd, e)
+    elif path == "circle":
+        R = s.circle_radius_mm
+        th = sv / R
+        p[:, 0], p[:, 1] = R * (np.cos(th) - 1.0), R * np.sin(th)
+        w, wd = sd / R, sdd / R
+        pd[:, 0], pd[:, 1] = -R * np.sin(th) * w, R * np.cos(th) * w
+        pdd[:, 0] = -R * (np.cos(th) * w * w + np.sin(th) * wd)
+        pdd[:, 1] = R * (-np.sin(th) * w * w + np.cos(th) * wd)
+    else:
+        raise RobqError(f"path: expected 'line' or 'circle', found {path!r}")
+    return p, pd, pdd
+
+
+def speed_case(plant: Any, ident: dict[str, Any], path: str, v: float, s: MapSettings) -> dict[str, Any]:
+    """The path at feed ``v`` mm/s (module docstring): per axis ``residual_max`` (the
+    largest d' W^-1 d with the W identified at rest), ``tracking_max_mm`` (the largest
+    |tool - reference|); ``clip_count``; ``status`` ("ok" or the error that stopped it)."""
+    from robq_sim.identify.ellipsoids import quad_form
+
+    t0 = time.perf_counter()
+    ref, _, _ = path_reference(path, v, s)
+    mid, vmid, amid = path_reference(path, v, s, 0.5 * s.dt)  # mid-period: the held command's best
+    a = np.array([ident["axes"][n]["a"] for n in AXES])
+    b = np.array([ident["axes"][n]["b"] for n in AXES])
+    cmd = mid + (b * vmid + amid) / a  # x'' = a (c - x) - b x' followed exactly at mid-period
+    N = cmd.shape[0] - 1
+    plant.reset(np.zeros((3, 2)))
+    X = np.full((N + 1, 3, 2), np.nan)
+    X[0] = plant.axis_states()
+    status = "ok"
+    try:
+        for k in range(N):
+            plant.step(cmd[k])
+            X[k + 1] = plant.axis_states()
+    except RobqError as exc:
+        status = f"error: {type(exc).__name__}: {exc}"
+    ok = np.all(np.isfinite(X.reshape(N + 1, -1)), axis=1)
+    n_ok = int(np.argmin(ok)) if not ok.all() else N + 1
+    out: dict[str, Any] = {"path": path, "feed_mm_s": v, "steps": N, "status": status,
+                           "clip_count": int(plant.clip_count), "residual_max": {}, "tracking_max_mm": {}}
+    for j, name in enumerate(AXES):
+        A = np.array(ident["axes"][name]["A"])
+        B = np.array(ident["axes"][name]["B"])
+        W = np.array(ident["axes"][name]["W"])
+        x = X[:n_ok, j]
+        d = x[1:] - x[:-1] @ A.T - np.outer(cmd[: n_ok - 1, j], B[:, 0])
+        out["residual_max"][name] = float(np.max(quad_form(d, W))) if d.shape[0] else None
+        out["tracking_max_mm"][name] = float(np.max(np.abs(x[:, 0] - ref[:n_ok, j])))
+    out["wall_s"] = time.perf_counter() - t0
+    return out
+
+
+# ----------------------------------------------------------------------------- closed loop
+
+
+def _tracked(plant: Any, seed: int) -> Any:
+    """The servo robot read by the laser tracker, as a runner plant (the inverse-dynamics
+    arm's TrackedArmPlant with the ServoPlant in its place: the same interface)."""
+    from robq_sim.plants.arm_run import TrackedArmPlant
+    from robq_sim.plants.tracker import LaserTracker
+
+    tp = TrackedArmPlant.__new__(TrackedArmPlant)
+    tp.config = plant.config  # type: ignore[assignment]
+    tp.arm = plant
+    tp.tracker = LaserTracker(plant.tracker_position, model="uniform")
+    tp.axes = AXES
+    tp._setpoint_mm = np.asarray(plant.setpoint, dtype=float) * 1000.0
+    tp._force_rng = np.random.default_rng(np.random.SeedSequence([seed, 0xF0]))
+    return tp
+
+
+def closed_loop_case(plant: Any, ident: dict[str, Any], seed: int, design: str, s: MapSettings,
+                     backend: str = "fast") -> dict[str, Any]:
+    """One robust closed-loop run at the pose holding it (module docstring); ``design``
+    "decoupled" | "coupled". Returns J_o, containment_rate, tracking_rms_mm (tool position
+    error, all axes), median_solve_ms (the control decision per step: the three loops'
+    sum when decoupled), status."""
+    from robq_sim.control import make_controller
+    from robq_sim.ellipsoid import Ellipsoid
+    from robq_sim.environment import Environment, block_diag
+    from robq_sim.estimation.setmembership import SetMembershipFilter
+    from robq_sim.loops import Loop, LoopModel
+    from robq_sim.noise import NoiseModel
+    from robq_sim.recorders import TableRecorder
+    from robq_sim.runner import run_loops
+    from robq_sim.systems import DiscreteSystem
+    from robq_sim.tasks import Setpoint
+
+    t0 = time.perf_counter()
+    tp = _tracked(plant, seed)
+    P0 = np.diag(s.P0)
+    xhat0 = np.array(s.xhat0)
+    Q, R = s.Q * np.eye(2), s.R * np.eye(1)
+    C = np.array([[1.0, 0.0]])
+    initial = [Ellipsoid(xhat0, P0) for _ in AXES]
+    if design == "decoupled":
+        specs = [(n, np.array(ident["axes"][n]["A"]), np.array(ident["axes"][n]["B"]), C,
+                  np.array(ident["axes"][n]["W"]), Q, R, xhat0, P0) for n in AXES]
+        groups = None
+    elif design == "coupled":
+        c = ident["coupled"]
+        specs = [("XYZ", np.array(c["A"]), np.array(c["B"]), block_diag(C, C, C), np.array(c["W"]),
+                  block_diag(Q, Q, Q), block_diag(R, R, R), np.tile(xhat0, 3), 3.0 * block_diag(P0, P0, P0))]
+        groups = [(0, 1, 2)]
+    else:
+        raise RobqError(f"design: expected 'decoupled' or 'coupled', found {design!r}")
+    loops = []
+    for name, A, B, Cm, W, Qm, Rm, x0, Pm in specs:
+        ctrl = make_controller("robust", backend, "clarabel")
+        ctrl.reset()
+        loops.append(Loop(LoopModel(name, DiscreteSystem(A, B, Cm), Qm, Rm, lambda k, W=W: W),
+                          SetMembershipFilter(x0, Pm, criterion="volume", on_inconsistent="raise"), ctrl))
+    env = Environment(tp, Setpoint(tp.reference()), NoiseModel("uniform"), initial, [Q] * 3, groups)
+    env.seed(seed)
+    rec = TableRecorder({}, [lp.model for lp in loops])
+    err = run_loops(env, loops, s.closed_loop_steps, s.dt, [rec])
+    out: dict[str, Any] = {"design": design, "seed": seed, "status": "ok" if err is None else
+                           f"error: {type(err).__name__}: {err}"}
+    summ, table = rec.summary, rec.table
+    out["J_o"] = summ.get("J_o")
+    out["containment_rate"] = summ.get("containment_rate")
+    if table is not None and table.num_rows:
+        k = table.column("k").to_numpy()
+        axis = np.asarray(table.column("axis").to_pylist())
+        if design == "coupled":
+            pos = np.stack([table.column(f"x_{i}").to_numpy() for i in (0, 2, 4)], axis=1)
+            solve = table.column("solve_ms").to_numpy()
+        else:
+            pos = np.stack([table.column("x_0").to_numpy()[axis == n] for n in AXES], axis=1)
+            sm = np.stack([table.column("solve_ms").to_numpy()[axis == n] for n in AXES], axis=1)
+            solve = np.sum(sm, axis=1)
+        del k
+        out["tracking_rms_mm"] = float(np.sqrt(np.mean(np.sum(pos**2, axis=1))))
+        out["tracking_final_rms_mm"] = float(np.sqrt(np.mean(np.sum(pos[pos.shape[0] // 2:] ** 2, axis=1))))
+        out["median_solve_ms"] = float(np.nanmedian(solve)) if np.any(np.isfinite(solve)) else None
+        out["steps"] = int(pos.shape[0] - 1)
+    out["wall_s"] = time.perf_counter() - t0
+    return out
