@@ -126,8 +126,10 @@ class Environment:
             ys = [axes[j].y for j in g]
             Vs = [axes[j].V for j in g]
             ss = [axes[j].shift for j in g]
-            y = None if any(v is None for v in ys) else np.concatenate(ys)  # type: ignore[arg-type]
-            V = None if any(v is None for v in Vs) else block_diag(*Vs)
+            y: Array | None = None
+            if not any(v is None for v in ys):
+                y = np.concatenate([v for v in ys if v is not None])
+            V = None if any(v is None for v in Vs) else block_diag(*[v for v in Vs if v is not None])
             sh = None if all(v is None for v in ss) else np.concatenate(
                 [v if v is not None else np.zeros_like(states[j]) for v, j in zip(ss, g, strict=True)])
             loops.append(LoopObservation(y, V, sh))

@@ -16,6 +16,7 @@ payload: the change of (a, b) and of the coupling.
 
 from __future__ import annotations
 
+import itertools
 import json
 import math
 from pathlib import Path
@@ -50,7 +51,7 @@ def _crossing(feeds: list[float], vals: list[float | None]) -> float | str | Non
         return None
     if pts[0][1] > 1.0:
         return f"<{pts[0][0]:g}"
-    for (f0, v0), (f1, v1) in zip(pts, pts[1:], strict=False):
+    for (f0, v0), (f1, v1) in itertools.pairwise(pts):
         if v0 <= 1.0 < v1:
             s = (0.0 - math.log(v0)) / (math.log(v1) - math.log(v0))
             return float(math.exp(math.log(f0) + s * (math.log(f1) - math.log(f0))))
@@ -87,7 +88,8 @@ def assemble(results: dict[str, dict[str, Any]], plan: Any, meta: dict[str, Any]
                 "cross_coupling_pct": idn["cross_coupling_pct"],
                 "cross_coupling_gain_pct": idn["cross_coupling_gain_pct"],
                 "cross_coupling_max_pct": _offdiag_max(idn["cross_coupling_pct"]),
-                "coupled": {k: idn["coupled"][k] for k in ("W", "W_validation_max", "fit", "A_ratio", "B_ratio")},
+                "coupled": {k: idn["coupled"][k]
+                            for k in ("W", "W_validation_max", "fit", "A_ratio", "B_ratio")},
                 "clip_count": idn["clip_count"],
                 "wall_s": rec["wall_s"],
             })
@@ -212,7 +214,8 @@ def _verdict(poses: list[dict[str, Any]], closed: list[dict[str, Any]], limits: 
     pay = [{"pose": p["pose"], "a_change_pct": {n: p["change"][n]["a_pct"] for n in AXES},
             "b_change_pct": {n: p["change"][n]["b_pct"] for n in AXES},
             "coupling_max_pct_0kg": p["cross_coupling_max_pct"]["0kg"],
-            "coupling_max_pct_5kg": p["cross_coupling_max_pct"]["5kg"]} for p in payloads if p["status"] == "ok"]
+            "coupling_max_pct_5kg": p["cross_coupling_max_pct"]["5kg"]}
+           for p in payloads if p["status"] == "ok"]
     return {"criteria": CRITERIA, "regions": regions, "speed": speed, "payload": pay,
             "inverse_dynamics": INVERSE_DYNAMICS_STATEMENT}
 
@@ -270,9 +273,9 @@ def _figures(doc: dict[str, Any], out_dir: Path) -> list[str]:
 
         fig, ax = plt.subplots(figsize=(6.4, 4.4))
         for reg, mk in marks.items():
-            sel = [p for p in ok if p["region"] == reg]
-            if sel:
-                ax.scatter([p["sigma_min"] for p in sel], [p["cross_coupling_max_pct"] for p in sel],
+            grp = [p for p in ok if p["region"] == reg]
+            if grp:
+                ax.scatter([p["sigma_min"] for p in grp], [p["cross_coupling_max_pct"] for p in grp],
                            marker=mk, label=reg)
         ax.axhline(CRITERIA["coupling_pct"], color="k", ls="--", lw=0.8, label="verdict threshold")
         ax.set_xscale("log")
@@ -357,7 +360,8 @@ def _markdown(doc: dict[str, Any], figs: list[str]) -> str:
         L.append("")
     if doc["verdict"]["payload"]:
         L += ["## Payload (5 kg cylinder, see decoupling.json payloads)", "",
-              "| pose | a change % X/Y/Z | b change % X/Y/Z | max coupling % 0 kg -> 5 kg |", "|---|---|---|---|"]
+              "| pose | a change % X/Y/Z | b change % X/Y/Z | max coupling % 0 kg -> 5 kg |",
+              "|---|---|---|---|"]
         for p in doc["verdict"]["payload"]:
             L.append(f"| {p['pose']} | " + "/".join(_fmt(p["a_change_pct"][n], ".2g") for n in AXES) + " | "
                      + "/".join(_fmt(p["b_change_pct"][n], ".2g") for n in AXES)
@@ -365,8 +369,8 @@ def _markdown(doc: dict[str, Any], figs: list[str]) -> str:
         L.append("")
     if doc["closed_loop"]:
         L += ["## Closed loop out of sample, decoupled vs coupled (paired by seed)", "",
-              "| pose | seed | J_o dec | J_o coupled | containment dec / coupled | tracking RMS mm dec / coupled | "
-              "solve ms dec / coupled |", "|---|---|---|---|---|---|---|"]
+              "| pose | seed | J_o dec | J_o coupled | containment dec / coupled | "
+              "tracking RMS mm dec / coupled | solve ms dec / coupled |", "|---|---|---|---|---|---|---|"]
         for c in doc["closed_loop"]:
             d, cc = c["decoupled"], c["coupled"]
             L.append(f"| {c['pose']} | {c['seed']} | {_fmt(d.get('J_o'))} | {_fmt(cc.get('J_o'))} | "
@@ -377,7 +381,8 @@ def _markdown(doc: dict[str, Any], figs: list[str]) -> str:
     L += ["## Figures", ""] + [f"![{f}]({f})" for f in figs] + [""]
     skipped = [p for p in doc["poses"] if p.get("status") != "ok"]
     if skipped:
-        L += ["## Skipped poses", ""] + [f"- {p['name']}: {p.get('reason', p.get('status'))}" for p in skipped]
+        L += ["## Skipped poses", ""]
+        L += [f"- {p['name']}: {p.get('reason', p.get('status'))}" for p in skipped]
     return "\n".join(L) + "\n"
 
 

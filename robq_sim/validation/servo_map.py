@@ -169,7 +169,8 @@ def identify_pose(plant: Any, s: MapSettings) -> dict[str, Any]:
 # ----------------------------------------------------------------------------- paths at speed
 
 
-def _profile(length: float, v: float, ramp: float, cruise: float, dt: float) -> tuple[Array, Array, Array, Array]:
+def _profile(length: float, v: float, ramp: float, cruise: float, dt: float
+             ) -> tuple[Array, Array, Array, Array]:
     """Arc length s, s', s'' at t_k = k dt (and the t_k), cosine ramps up and down of
     tr = min(ramp, length / (2 v)) s and a cruise at v of at most ``cruise`` s (the path is
     cut short when ``length`` would take longer)."""
@@ -177,9 +178,10 @@ def _profile(length: float, v: float, ramp: float, cruise: float, dt: float) -> 
     tc = min(cruise, max(length / v - tr, 0.0))
     T = 2.0 * tr + tc
     n = round(T / dt) + 1
-    t = np.arange(n + 40) * dt  # 0.4 s of hold at the end
+    t = np.arange(n + 40, dtype=np.float64) * dt  # 0.4 s of hold at the end
+    down = 0.5 * v * (1 + np.cos(np.pi * (t - tr - tc) / tr))
     sd = np.where(t < tr, 0.5 * v * (1 - np.cos(np.pi * t / tr)),
-                  np.where(t < tr + tc, v, np.where(t < T, 0.5 * v * (1 + np.cos(np.pi * (t - tr - tc) / tr)), 0.0)))
+                  np.where(t < tr + tc, v, np.where(t < T, down, 0.0)))
     sdd = np.where(t < tr, 0.5 * v * np.pi / tr * np.sin(np.pi * t / tr),
                    np.where(t < tr + tc, 0.0,
                             np.where(t < T, -0.5 * v * np.pi / tr * np.sin(np.pi * (t - tr - tc) / tr), 0.0)))
@@ -190,7 +192,7 @@ def _profile(length: float, v: float, ramp: float, cruise: float, dt: float) -> 
     s3 = s_tr + v * tc + 0.5 * v * (tt + tr / np.pi * np.sin(np.pi * tt / tr))
     s_end = 2.0 * s_tr + v * tc
     sv = np.where(t < tr, s1, np.where(t < tr + tc, s2, np.where(t < T, s3, s_end)))
-    return t, sv, sd, sdd
+    return t, np.asarray(sv, dtype=float), np.asarray(sd, dtype=float), np.asarray(sdd, dtype=float)
 
 
 def path_reference(path: str, v: float, s: MapSettings, t_shift: float = 0.0) -> tuple[Array, Array, Array]:
