@@ -1,0 +1,319 @@
+"""An identification experiment on an arm plant: designed excitation around a tool pose,
+then the per-axis fits, the coupled fit and W, validated on data held out from every fit.
+
+:func:`run_experiment` is a pure function of (plant config or factory, pose, settings,
+seed, payload): it builds its own plant, so a decoupling map can call it per pose on Dask
+workers (the configs are frozen dataclasses and pickle). Units: mm, mm/s, s, kg.
+
+The experiments (each from rest at the pose, x(0) = 0):
+
+- ``"X"``, ``"Y"``, ``"Z"``: a multisine on that axis' command, the others held at 0;
+- ``"XYZ"``: multisines on all three at once, on interleaved DFT lines (exactly
+  uncorrelated over a period, see :mod:`robq_sim.identify.excitation`);
+- ``"validation"``: all three at once again, with a different seed (other random phases:
+  a signal no fit has seen), used only to validate.
+
+Records hold the plant's true per-axis state [deviation from the pose mm, velocity mm/s]
+(the tool velocity J(q) q' from the physics, see :mod:`robq_sim.identify.records`) and the
+commands u (mm). Axis j's (a, b) is fitted on its own experiment (the clean single-input
+response) through the exact ZOH by one-step prediction error. W_j is the margin times the
+minimum-volume centred ellipsoid of axis j's one-step residuals over every fit experiment
+(its own, the other axes' and the joint one), so it covers what axis j receives from the
+others as well as its own model error; its validation max d'W^-1 d is taken on the
+``"validation"`` experiment. The coupled 6-state, 3-input model is fitted on all four fit
+experiments and validated on the same held-out one.
+
+Cross coupling (3, 3), row i = responding axis, column j = excited axis, in % of axis j's
+own response in experiment j: ``cross_peak_pct`` by peak |x_i| in time, ``cross_gain_pct``
+by the mean DFT magnitude ratio over axis j's excited lines (gain over the band).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from robq_sim.checks import as_scalar, as_vector
+from robq_sim.errors import ConfigError, InputError
+from robq_sim.identify.axis import AxisFit, fit_axis, one_step_residuals
+from robq_sim.identify.coupled import CoupledFit, fit_coupled
+from robq_sim.identify.disturbance import DEFAULT_MARGIN, DisturbanceBound, fit_disturbance_bound
+from robq_sim.identify.excitation import Excitation, multisine
+from robq_sim.identify.records import Record, axis_record
+
+__all__ = [
+    "AXES",
+    "ExperimentResult",
+    "ExperimentSettings",
+    "Payload",
+    "PlantFactory",
+    "add_payload",
+    "make_arm_plant",
+    "run_experiment",
+]
+
+Array = NDArray[np.float64]
+AXES = ("X", "Y", "Z")
+_FIT_EXPERIMENTS = ("X", "Y", "Z", "XYZ")
+
+
+class ArmLike(Protocol):
+    """What an experiment needs of a plant (ArmPlant and ServoPlant both have it)."""
+
+    model: Any
+    config: Any
+    setpoint: Array
+
+    def reset(self, x0: ArrayLike) -> None: ...
+
+    def step(self, u_mm: ArrayLike) -> None: ...
+
+    def axis_states(self) -> Array: ...
+
+
+#: ``factory(pose (3,) m or None) -> plant`` for plants not built from a config.
+PlantFactory = Callable[[tuple[float, float, float] | None], ArmLike]
+
+
+@dataclass(frozen=True)
+class Payload:
+    """A payload on the tool: ``mass_kg`` and principal inertia ``inertia_kg_m2`` (3,)
+    about its centre of mass, placed at the tool body's centre of mass (the added mass moves
+    nothing, so the combined inertia is the sum in the body's inertial frame)."""
+
+    mass_kg: float
+    inertia_kg_m2: tuple[float, float, float] = (0.0, 0.0, 0.0)
+
+    def __post_init__(self) -> None:
+        m = as_scalar("payload.mass_kg", self.mass_kg, nonnegative=True)
+        inertia = as_vector("payload.inertia_kg_m2", self.inertia_kg_m2, 3)
+        if not np.all(inertia >= 0):
+            raise InputError(f"payload.inertia_kg_m2: expected values >= 0, found {inertia.tolist()}")
+        object.__setattr__(self, "mass_kg", m)
+        object.__setattr__(self, "inertia_kg_m2", tuple(float(v) for v in inertia))
+
+
+@dataclass(frozen=True)
+class ExperimentSettings:
+    """The excitation and the fits: multisine ``amplitude_mm`` (peak per excited axis) over
+    ``band_hz`` (lo, hi) Hz, period ``n_period`` samples repeated ``periods`` times (every
+    experiment is ``n_period * periods`` control periods); the first ``settle_periods`` of
+    them are discarded (the start from rest is a transient the periodic signal is not);
+    ``margin`` the factor on W's shape (>= 1)."""
+
+    amplitude_mm: float = 2.0
+    band_hz: tuple[float, float] = (0.2, 8.0)
+    n_period: int = 250
+    periods: int = 3
+    settle_periods: int = 0
+    margin: float = DEFAULT_MARGIN
+
+    def __post_init__(self) -> None:
+        as_scalar("amplitude_mm", self.amplitude_mm, positive=True)
+        if not isinstance(self.band_hz, tuple | list) or len(self.band_hz) != 2:
+            raise InputError(f"band_hz: expected (lo, hi) in Hz, found {self.band_hz!r}")
+        object.__setattr__(self, "band_hz", (float(self.band_hz[0]), float(self.band_hz[1])))
+        for name, lo in (("n_period", 4), ("periods", 1), ("settle_periods", 0)):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < lo:
+                raise InputError(f"{name}: expected a whole number >= {lo}, found {v!r}")
+        if self.settle_periods >= self.periods:
+            raise InputError(
+                f"settle_periods: expected fewer than periods={self.periods}, found {self.settle_periods}"
+            )
+        if not as_scalar("margin", self.margin) >= 1.0:
+            raise InputError(f"margin: expected a factor >= 1 on the shape, found {self.margin!r}")
+
+    def to_dict(self) -> dict[str, Any]:
+        d = dataclasses.asdict(self)
+        d["band_hz"] = list(self.band_hz)
+        return d
+
+
+@dataclass(frozen=True)
+class ExperimentResult:
+    """One pose's identification. ``pose_m`` (3,) the tool position; ``inner_loop``;
+    ``T`` s; ``seed``; ``settings``; ``payload`` (None: none); ``excitations`` and
+    ``records`` by experiment name (module docstring; records (N + 1, 6) states and
+    (N, 3) commands); ``fits`` and ``bounds`` by axis "X", "Y", "Z"; ``coupled``;
+    ``cross_peak_pct`` and ``cross_gain_pct`` (3, 3) (module docstring)."""
+
+    pose_m: tuple[float, float, float]
+    inner_loop: str
+    T: float
+    seed: int
+    settings: ExperimentSettings
+    payload: Payload | None
+    excitations: Mapping[str, Excitation]
+    records: Mapping[str, Record]
+    fits: Mapping[str, AxisFit]
+    bounds: Mapping[str, DisturbanceBound]
+    coupled: CoupledFit
+    cross_peak_pct: Array = field(repr=False)
+    cross_gain_pct: Array = field(repr=False)
+
+    def axis_records(self, axis: str, experiments: tuple[str, ...] = _FIT_EXPERIMENTS) -> list[Record]:
+        """Axis ``axis``' part of the named experiments' records."""
+        j = AXES.index(axis)
+        return [axis_record(self.records[e], j) for e in experiments]
+
+    def summary(self) -> dict[str, Any]:
+        """Per axis a, b, held-out NRMSE and VAF, W and its validation max (plain floats)."""
+        out: dict[str, Any] = {}
+        for nm in AXES:
+            f, wb = self.fits[nm], self.bounds[nm]
+            out[nm] = {
+                "a": f.a, "b": f.b,
+                "nrmse_validation": f.quality_validation.nrmse,
+                "vaf_validation_pct": f.quality_validation.vaf_pct,
+                "W": np.asarray(wb.W).tolist(),
+                "validation_max": wb.validation_max,
+            }
+        return out
+
+
+def _inner_loop(plant: Any) -> str:
+    from robq_sim.plants.servo import INNER_LOOP, ServoPlant
+
+    return INNER_LOOP if isinstance(plant, ServoPlant) else "inverse-dynamics"
+
+
+def make_arm_plant(config: Any, pose_m: tuple[float, float, float] | None) -> ArmLike:
+    """An ArmPlant (``ArmConfig``) or ServoPlant (``ServoConfig``) with its setpoint at
+    ``pose_m`` (None: the config's)."""
+    from robq_sim.plants.arm import ArmConfig, ArmPlant
+    from robq_sim.plants.servo import ServoConfig, ServoPlant
+
+    if pose_m is not None:
+        config = dataclasses.replace(config, setpoint=tuple(pose_m))
+    if isinstance(config, ServoConfig):
+        return ServoPlant(config)
+    if isinstance(config, ArmConfig):
+        return ArmPlant(config)
+    raise ConfigError(
+        f"plant: expected an ArmConfig, a ServoConfig or a factory, found {type(config).__name__}"
+    )
+
+
+def add_payload(plant: Any, payload: Payload) -> None:
+    """Add ``payload`` to the tool body of ``plant``'s MuJoCo model in place (mass, inertia;
+    derived constants recomputed with ``mj_setConst``). Gravity compensation, where enabled,
+    compensates the payload too (MuJoCo's gravcomp acts on the body mass)."""
+    import mujoco
+
+    from robq_sim.plants.arm_model import TOOL_BODY
+
+    m = plant.model
+    bid = m.body(TOOL_BODY).id
+    m.body_mass[bid] += payload.mass_kg
+    m.body_inertia[bid] += np.asarray(payload.inertia_kg_m2)
+    d = mujoco.MjData(m)
+    mujoco.mj_setConst(m, d)
+
+
+def _run(plant: ArmLike, signal: Array) -> Record:
+    plant.reset(np.zeros((3, 2)))
+    N = signal.shape[0]
+    X = np.empty((N + 1, 6))
+    X[0] = plant.axis_states().ravel()
+    for k in range(N):
+        plant.step(signal[k])
+        X[k + 1] = plant.axis_states().ravel()
+    return Record(X, signal.copy())
+
+
+def _cross(records: Mapping[str, Record], ex: Mapping[str, Excitation]) -> tuple[Array, Array]:
+    """(peak %, band gain %) (3, 3) from the single-axis experiments (module docstring).
+    Each record spans whole multisine periods, so every excited line is one DFT bin."""
+    peak = np.zeros((3, 3))
+    gain = np.zeros((3, 3))
+    for j, nm in enumerate(AXES):
+        r, e = records[nm], ex[nm]
+        pos = r.states[1:, 0::2]  # (N, 3) positions
+        peak[:, j] = 100.0 * np.max(np.abs(pos), axis=0) / np.max(np.abs(pos[:, j]))
+        N = pos.shape[0]
+        F = np.fft.rfft(pos, axis=0)
+        bins = np.rint(e.lines_hz[0] * N * e.T).astype(int)
+        mag = np.abs(F[bins])
+        gain[:, j] = 100.0 * np.mean(mag / mag[:, j:j + 1], axis=0)
+    return peak, gain
+
+
+def run_experiment(
+    plant: Any,
+    pose_m: ArrayLike | None = None,
+    settings: ExperimentSettings | None = None,
+    seed: int = 0,
+    payload: Payload | None = None,
+) -> ExperimentResult:
+    """Identify the arm around the tool position ``pose_m`` (3,) m (None: the config's
+    setpoint). ``plant``: an ``ArmConfig`` (inverse dynamics) or ``ServoConfig`` (joint
+    servo), or a :data:`PlantFactory`. ``seed`` sets the multisines' random phases (the
+    result is the same for the same arguments, bit for bit). See the module docstring."""
+    st = settings if settings is not None else ExperimentSettings()
+    if not isinstance(st, ExperimentSettings):
+        raise InputError(f"settings: expected ExperimentSettings, found {type(st).__name__}")
+    if isinstance(seed, bool) or not isinstance(seed, int | np.integer) or seed < 0:
+        raise InputError(f"seed: expected a whole number >= 0, found {seed!r}")
+    seed = int(seed)
+    pose: tuple[float, float, float] | None = None
+    if pose_m is not None:
+        pv = as_vector("pose_m", pose_m, 3)
+        pose = (float(pv[0]), float(pv[1]), float(pv[2]))
+    if payload is not None and not isinstance(payload, Payload):
+        raise InputError(f"payload: expected a Payload or None, found {type(payload).__name__}")
+    arm = plant(pose) if callable(plant) else make_arm_plant(plant, pose)
+    if payload is not None:
+        add_payload(arm, payload)
+    T = float(arm.config.control_period)
+    seeds = np.random.SeedSequence(seed).generate_state(5)
+    ex: dict[str, Excitation] = {}
+    for j, nm in enumerate(AXES):
+        ex[nm] = multisine(st.n_period, T, st.amplitude_mm, st.band_hz, periods=st.periods, m=3,
+                           active=(j,), phases="random", seed=int(seeds[j]))
+    ex["XYZ"] = multisine(st.n_period, T, st.amplitude_mm, st.band_hz, periods=st.periods, m=3,
+                          phases="random", seed=int(seeds[3]))
+    ex["validation"] = multisine(st.n_period, T, st.amplitude_mm, st.band_hz, periods=st.periods, m=3,
+                                 phases="random", seed=int(seeds[4]))
+    skip = st.settle_periods * st.n_period
+    records: dict[str, Record] = {}
+    for nm, e in ex.items():
+        r = _run(arm, e.signal)
+        records[nm] = Record(r.states[skip:], r.inputs[skip:]) if skip else r
+    val = records["validation"]
+    fits: dict[str, AxisFit] = {}
+    bounds: dict[str, DisturbanceBound] = {}
+    for j, nm in enumerate(AXES):
+        own = axis_record(records[nm], j)
+        f = fit_axis(own, T, validation=axis_record(val, j))
+        fits[nm] = f
+        res_fit = np.concatenate([one_step_residuals(axis_record(records[e], j), f.A, f.B)
+                                  for e in _FIT_EXPERIMENTS])
+        res_val = one_step_residuals(axis_record(val, j), f.A, f.B)
+        bounds[nm] = fit_disturbance_bound(res_fit, res_val, margin=st.margin)
+    coupled = fit_coupled([records[e] for e in _FIT_EXPERIMENTS], validation=val, axes=3)
+    peak, gain = _cross(records, ex)
+    if not (np.all(np.isfinite(peak)) and np.all(np.isfinite(gain))):
+        raise InputError("experiment: the on-axis response was zero; the axis did not move")
+    pose_out = pose if pose is not None else tuple(float(v) for v in arm.setpoint)
+    return ExperimentResult(
+        pose_m=pose_out,  # type: ignore[arg-type]
+        inner_loop=_inner_loop(arm),
+        T=T,
+        seed=seed,
+        settings=st,
+        payload=payload,
+        excitations=ex,
+        records=records,
+        fits=fits,
+        bounds=bounds,
+        coupled=coupled,
+        cross_peak_pct=peak,
+        cross_gain_pct=gain,
+    )
+
