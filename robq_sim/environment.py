@@ -93,6 +93,9 @@ class Environment:
             self.seed(seed)
         if self._x0 is None:
             raise ConfigError("environment: reset needs a seed")
+        motion = self.task.motion(0)
+        if motion is not None:  # a path: the plant starts on the moving reference
+            self.plant.follow(motion)
         self.plant.reset(self._x0)
         self.k = 0
         bounds = self.plant.bounds(0)
@@ -116,6 +119,9 @@ class Environment:
                              c=plant.predicted_mean(j, commands[j]), Q=self.weights[j])
                 for j in range(len(plant.axes))
             ]
+        motion = self.task.motion(k + 1)
+        if motion is not None:  # a path: the reference at k + 1, for the feed-forward
+            plant.follow(motion)
         plant.step(commands, ws)
         adv = adversary(plant.states()) if self.noise.adversarial and adversary is not None else None
         meas = plant.measure(self._rng_v, k + 1, adv)

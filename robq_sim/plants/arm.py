@@ -206,6 +206,10 @@ class ArmPlant:
         self._clip_counts = np.zeros(nv, dtype=np.int64)
         self.physics_clip_count = 0
         self._sampler: ForceSampler | None = None
+        #: A moving reference over the next period: (velocity (3,) m/s, acceleration (3,) m/s^2)
+        #: of the reference at the setpoint, or None (a fixed setpoint). The inner loop then
+        #: tracks r(tau) = setpoint + v tau + a tau^2 / 2 with the feed-forward b r' + r''.
+        self.reference_motion: tuple[Array, Array] | None = None
 
         # Home pose: orientation reference, default setpoint, conditioning.
         self._home = np.array(cfg.home_qpos, dtype=np.float64)
@@ -412,7 +416,13 @@ class ArmPlant:
         acc = self._acc
         v = J @ qd
         # Translational task: x'' = a (u - x) - b x'.
-        acc[:3] = self._aa * (self._u - (pos - self.setpoint)) - self._bb * v[:3]
+        if self.reference_motion is None:
+            acc[:3] = self._aa * (self._u - (pos - self.setpoint)) - self._bb * v[:3]
+        else:  # a moving reference r(tau) from the setpoint, with its feed-forward b r' + r''
+            rv, ra = self.reference_motion
+            t_in = self._i * cfg.physics_dt
+            ref = self.setpoint + rv * t_in + (0.5 * t_in * t_in) * ra
+            acc[:3] = self._aa * (self._u - (pos - ref)) - self._bb * (v[:3] - (rv + t_in * ra)) + ra
         # Orientation task: PD on the world-frame rotation error to the home orientation.
         mujoco.mju_mat2Quat(self._quat, d.site_xmat[sid])
         mujoco.mju_subQuat(self._eo, self._qref, self._quat)

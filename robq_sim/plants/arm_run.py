@@ -26,20 +26,46 @@ from robq_sim.errors import ConfigError
 from robq_sim.plants.arm import ArmConfig, ArmPlant
 from robq_sim.plants.base import Adversary, Measurement, Plant
 from robq_sim.plants.tracker import TRACKER_MODELS, LaserTracker
+from robq_sim.tasks.base import Motion
 
 __all__ = ["TrackedArmPlant", "arm_config_from_scenario"]
 
 Array = NDArray[np.float64]
 
 class TrackedArmPlant(Plant):
-    """:class:`ArmPlant` read by a :class:`LaserTracker`: ``TrackedArmPlant(config,
-    tracker_model="uniform", seed=0)`` (``seed`` seeds the process-force stream)."""
+    """An arm read by a :class:`LaserTracker`: ``TrackedArmPlant(config, tracker_model="uniform",
+    seed=0)`` (``seed`` seeds the process-force stream). ``config`` is an :class:`ArmConfig`
+    (the inverse-dynamics inner loop, :class:`ArmPlant`) or a
+    :class:`~robq_sim.plants.servo.ServoConfig` (the joint-servo robot,
+    :class:`~robq_sim.plants.servo.ServoPlant`).
+
+    A moving reference (a path task) reaches the robot through :meth:`follow`, as its
+    controller's feed-forward would: the inverse-dynamics loop tracks the reference's
+    position, velocity and acceleration inside the period (x'' = a (u - x) - b x' holds
+    for the deviation exactly); the joint-servo robot receives, every period, the Cartesian
+    target r(k+1) + u (the reference one period ahead: the staircase of targets then leads
+    the reference by T/2 on average, which the command filter's lag tau = T/2 takes back)
+    and the joint target velocity J^-1 [r'(k+1); 0] through its servos' kv (no M(q), no
+    acceleration feed-forward). What the feed-forward leaves is part of the disturbance W.
+    """
 
     name = "arm"
 
-    def __init__(self, config: ArmConfig, tracker_model: str = "uniform", seed: int = 0) -> None:
+    def __init__(self, config: Any, tracker_model: str = "uniform", seed: int = 0) -> None:
+        from robq_sim.plants.servo import INNER_LOOP, ServoConfig, ServoPlant
+
         self.config = config
-        self.arm = ArmPlant(self.config)
+        self.arm: Any
+        if isinstance(config, ServoConfig):
+            self.arm = ServoPlant(config)
+            self.inner_loop = INNER_LOOP
+        elif isinstance(config, ArmConfig):
+            self.arm = ArmPlant(config)
+            self.inner_loop = "inverse-dynamics"
+        else:
+            raise ConfigError(
+                f"config: expected an ArmConfig or a ServoConfig, found {type(config).__name__}"
+            )
         if tracker_model not in TRACKER_MODELS:
             raise ConfigError(
                 f"[arm].tracker_error_model: expected one of {list(TRACKER_MODELS)}, "
@@ -47,7 +73,10 @@ class TrackedArmPlant(Plant):
             )
         self.tracker = LaserTracker(self.arm.tracker_position, model=tracker_model)
         self.axes = ("X", "Y", "Z")
+        self._anchor = np.asarray(self.arm.setpoint, dtype=float).copy()
         self._setpoint_mm = np.asarray(self.arm.setpoint, dtype=float) * 1000.0
+        self._motion: Motion | None = None  # the reference the states are measured from
+        self._next: Motion | None = None  # the reference at the end of the next step
         self._force_rng = np.random.default_rng(np.random.SeedSequence([seed, 0xF0]))
         if self.config.force_bound > 0:
             fb = self.config.force_bound
@@ -70,17 +99,58 @@ class TrackedArmPlant(Plant):
     def move_reference(self, target: Array) -> list[Array]:
         delta_mm = (target - self.arm.setpoint) * 1000.0
         self.arm.setpoint = target.copy()
+        self._anchor = target.copy()
         self._setpoint_mm = target * 1000.0
         return [np.array([delta_mm[j], 0.0]) for j in range(3)]
 
+    def follow(self, motion: Motion) -> None:
+        """The moving reference at the end of the next step (before :meth:`reset`: at the
+        start); the axis states are the deviation from it (class docstring)."""
+        self._next = Motion(*(np.asarray(v, dtype=float).copy() for v in motion))
+
+    def _take_next(self) -> None:
+        if self._next is not None:
+            self._motion = self._next
+            self._next = None
+            self.arm.setpoint = self._motion.position.copy()
+            self._setpoint_mm = self._motion.position * 1000.0
+
     def reset(self, x0: Sequence[Array]) -> None:
-        self.arm.reset(np.stack([np.asarray(x, dtype=float) for x in x0]))
+        X0 = np.stack([np.asarray(x, dtype=float) for x in x0])
+        self._motion = None
+        if self._next is not None:
+            self._take_next()
+            assert self._motion is not None
+            X0 = X0.copy()
+            X0[:, 1] += self._motion.velocity * 1000.0
+            self._set_feedforward()
+        self.arm.reset(X0)
+
+    def _set_feedforward(self) -> None:
+        """The current motion's feed-forward for the next period (inverse-dynamics arm)."""
+        if self.inner_loop == "inverse-dynamics" and self._motion is not None:
+            self.arm.reference_motion = (self._motion.velocity, self._motion.acceleration)
 
     def step(self, us: Sequence[Array], ws: Sequence[Array] | None) -> None:
-        self.arm.step(np.array([float(u[0]) for u in us]))
+        u = np.array([float(v[0]) for v in us])
+        if self._motion is None or self._next is None:
+            self.arm.step(u)
+            return
+        if self.inner_loop == "inverse-dynamics":
+            self.arm.step(u)  # tracks r(tau) from r(k) with the feed-forward set at k
+            self._take_next()
+            self._set_feedforward()
+        else:
+            nxt = self._next
+            self.arm.setpoint = nxt.position.copy()  # the target r(k+1) + u
+            self.arm.velocity_feedforward = nxt.velocity
+            self.arm.step(u)
+            self._take_next()
 
     def states(self) -> list[Array]:
         s = self.arm.axis_states()
+        if self._motion is not None:
+            s[:, 1] -= self._motion.velocity * 1000.0
         return [s[j].copy() for j in range(3)]
 
     def measure(
@@ -108,7 +178,7 @@ class TrackedArmPlant(Plant):
 
     def extras(self) -> dict[str, Any]:
         a = self.arm
-        return {
+        out: dict[str, Any] = {
             "tool_pos": a.tool_position(),            # m, world frame
             "tool_quat": a.tool_quat(),               # wxyz
             "qpos": a.qpos.copy(),                    # rad
@@ -116,8 +186,17 @@ class TrackedArmPlant(Plant):
             "saturated": bool(np.any(a.saturated)),   # any joint clipped in the last period
             "clip_count": int(a.clip_count),          # (joint, period) clips so far
             "tracker_r_mm": float(self.tracker.radius_mm(a.tool_position())),
-            "setpoint": np.asarray(a.setpoint, dtype=float).copy(),  # m, the current setpoint
+            "setpoint": self._anchor.copy(),  # m, the current setpoint (a path's start)
         }
+        if self.inner_loop != "inverse-dynamics":
+            out["joint_target"] = a.joint_targets  # rad, IK of the last command
+            out["servo_torque"] = a.servo_torques  # N m, PD servo (after its clamp)
+        if self._motion is not None:
+            out["reference"] = self._motion.position.copy()  # m, the moving reference
+            out["reference_velocity"] = self._motion.velocity.copy()  # m/s
+            if self.inner_loop != "inverse-dynamics":
+                out["feedforward_torque"] = a.feedforward_torques  # N m, kv J^-1 r'
+        return out
 
     def describe(self) -> dict[str, Any]:
         """Static facts for the summary: setpoint, tracker, config."""
@@ -125,11 +204,12 @@ class TrackedArmPlant(Plant):
             "setpoint_m": np.asarray(self.arm.setpoint, dtype=float),
             "tracker_position_m": np.asarray(self.arm.tracker_position, dtype=float),
             "tracker_error_model": self.tracker.model,
+            "inner_loop": self.inner_loop,
             "config": self.config.to_dict(),
         }
 
 
-def arm_config_from_scenario(scenario: Any) -> ArmConfig:
+def arm_config_from_scenario(scenario: Any) -> Any:
     """The ArmConfig a scenario describes: kept here for callers of the old path; the
     scenario builder (robq_sim.scenarios.build) owns it."""
     from robq_sim.scenarios.build import arm_config_from_scenario as build

@@ -91,6 +91,12 @@ class Plant(ABC):
         the same exact shift to the loops' estimates and readings."""
         raise ConfigError(f"plant {self.name!r}: has no reference to move")
 
+    def follow(self, motion: Any) -> None:
+        """Take ``motion`` (a :class:`robq_sim.tasks.base.Motion`) as the moving reference at
+        the end of the next step (before ``reset``: at the start). The axis states are the
+        deviation from it; its origin moves continuously (no shift)."""
+        raise ConfigError(f"plant {self.name!r}: cannot follow a moving reference")
+
     def extras(self) -> dict[str, Any]:
         """Plant-specific per-step values for the trajectory table (scalars or arrays)."""
         return {}

@@ -321,6 +321,12 @@ class ServoPlant:
         self._sampler: ForceSampler | None = None
         self._tau = np.zeros(6)
         self._tau_servo = np.zeros(6)
+        self._tau_ff = np.zeros(6)
+        #: Tool velocity feed-forward (3,) m/s for the next command, or None: the joint
+        #: target velocity J(q_target)^-1 [v; 0] enters each servo through its kv (module doc).
+        self.velocity_feedforward: Array | None = None
+        self._ff_data = mujoco.MjData(m)
+        self._J_ff = np.zeros((6, m.nv))
 
         self._home = np.array(cfg.home_qpos, dtype=np.float64)
         d.qpos[:] = self._home
@@ -457,6 +463,7 @@ class ServoPlant:
         self._q_target = q.copy()
         self._tau[:] = d.qfrc_actuator
         self._tau_servo[:] = d.actuator_force
+        self._tau_ff[:] = 0.0
         self._sat[:] = False
         self._clip_counts[:] = 0
         self.physics_clip_count = 0
@@ -511,6 +518,12 @@ class ServoPlant:
         m, d = self.model, self.data
         d.xfrc_applied[self._tool_body, :3] = self._force
         d.ctrl[:] = q_t
+        if self.velocity_feedforward is not None:
+            self._feedforward(q_t, self.velocity_feedforward)
+            d.qfrc_applied[:] = self._tau_ff
+        elif self._tau_ff.any():
+            self._tau_ff[:] = 0.0
+            d.qfrc_applied[:] = 0.0
         if self.config.check_each_physics_step:
             sat = np.zeros(6, dtype=bool)
             for _ in range(self._nsub):
@@ -530,6 +543,20 @@ class ServoPlant:
         mujoco.mj_forward(m, d)
         self._check_divergence()
         self._k += 1
+
+    def _feedforward(self, q_t: Array, v_tool: Array) -> None:
+        """kv (J(q_t)^-1 [v_tool; 0]) (6,) N m into ``_tau_ff``, each joint's share clipped to
+        its effort limit: the servo's D term on the target velocity, no M(q)."""
+        m, fd, J = self.model, self._ff_data, self._J_ff
+        fd.qpos[:] = q_t
+        mujoco.mj_kinematics(m, fd)
+        mujoco.mj_comPos(m, fd)
+        mujoco.mj_jacSite(m, fd, J[:3], J[3:], self._site)
+        twist = np.zeros(6)
+        twist[:3] = v_tool
+        qd_t = np.linalg.solve(J, twist)
+        lim = self.torque_limits
+        np.clip(np.asarray(self.config.kv) * qd_t, -lim, lim, out=self._tau_ff)
 
     def _raise_divergence(self, reason: str) -> None:
         t = self._k * self.config.control_period
@@ -610,6 +637,11 @@ class ServoPlant:
     def servo_torques(self) -> Array:
         """PD servo torques (6,) N m at the last physics step (after the forcerange clamp)."""
         return self._tau_servo.copy()
+
+    @property
+    def feedforward_torques(self) -> Array:
+        """Velocity feed-forward torques (6,) N m held over the last period (0 without one)."""
+        return self._tau_ff.copy()
 
     @property
     def torques(self) -> Array:

@@ -30,7 +30,8 @@ the last one repeated after the list ends.
 
 Arm scenarios (``plant = "arm"``) replace ``[system]`` by ``[axes]`` (per-axis (a, b)
 of x'' = a (u - x) - b x' and a ``discretisation``), take V from the laser tracker
-(``V = "tracker"``) and add an ``[arm]`` table that the scenario builder (``build.py``) reads for the arm
+(``V = "tracker"``; a per-axis ``W`` in ``[axes].X = { a, b, W }`` replaces ``[bounds].W`` for
+that axis) and add an ``[arm]`` table that the scenario builder (``build.py``) reads for the arm
 plant and its task (a setpoint, or ``waypoints_mm``).
 """
 
@@ -259,6 +260,7 @@ def parse_scenario(doc: Mapping[str, Any], source: str = "<dict>") -> Scenario:
         )
 
     systems: list[tuple[str, DiscreteSystem, tuple[Array, Array, Array] | None]] = []
+    axis_W: dict[str, Any] = {}  # arm: per-axis W replacing [bounds].W
     disc = "discrete"
     if plant == "linear":
         if "axes" in doc or "arm" in doc:
@@ -301,7 +303,9 @@ def parse_scenario(doc: Mapping[str, Any], source: str = "<dict>") -> Scenario:
             spec = axes[nm]
             if not isinstance(spec, Mapping):
                 raise ConfigError(f"[axes].{nm}: expected a table {{ a = ..., b = ... }}")
-            _only(f"[axes].{nm}", spec, {"a", "b"})
+            _only(f"[axes].{nm}", spec, {"a", "b", "W"})
+            if "W" in spec:
+                axis_W[nm] = spec["W"]
             where = f"[axes].{nm}"
             a = _wrap(lambda w=where, t=spec: as_scalar(f"{w}.a", _need(w, t, "a"), positive=True))
             b = _wrap(lambda w=where, t=spec: as_scalar(f"{w}.b", _need(w, t, "b"), nonnegative=True))
@@ -314,7 +318,11 @@ def parse_scenario(doc: Mapping[str, Any], source: str = "<dict>") -> Scenario:
     n, m, p = systems[0][1].n, systems[0][1].m, systems[0][1].p
     Q = _wrap(lambda: as_psd("[cost].Q", _need("[cost]", cost, "Q"), n))
     R = _wrap(lambda: as_psd("[cost].R", _need("[cost]", cost, "R"), m, definite=True))
-    W = _wrap(lambda: _schedule("[bounds].W", _need("[bounds]", bounds, "W"), n, definite=False))
+    W: Schedule | None = None
+    if "W" in bounds or len(axis_W) < len(systems):
+        W = _wrap(lambda: _schedule("[bounds].W", _need("[bounds]", bounds, "W"), n, definite=False))
+    Ws = {nm: _wrap(lambda w=w, nm=nm: _schedule(f"[axes].{nm}.W", w, n, definite=False))
+          for nm, w in axis_W.items()}
     Vraw = _need("[bounds]", bounds, "V")
     if Vraw == "tracker":
         if plant != "arm":
@@ -325,7 +333,8 @@ def parse_scenario(doc: Mapping[str, Any], source: str = "<dict>") -> Scenario:
     xhat0 = _wrap(lambda: as_vector("[initial].xhat", _need("[initial]", init, "xhat"), n))
     P0 = _wrap(lambda: as_psd("[initial].P", _need("[initial]", init, "P"), n))
     axes_out = tuple(
-        AxisSpec(nm, sysd_, Q, R, W, V, xhat0, P0, cont_) for nm, sysd_, cont_ in systems
+        AxisSpec(nm, sysd_, Q, R, Ws[nm] if nm in Ws else W, V, xhat0, P0, cont_)  # type: ignore[arg-type]
+        for nm, sysd_, cont_ in systems
     )
     name = doc.get("name", Path(source).stem if source else "scenario")
     return Scenario(

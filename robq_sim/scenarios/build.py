@@ -8,6 +8,8 @@ from __future__ import annotations
 from collections.abc import Callable
 from typing import TYPE_CHECKING, Any
 
+import numpy as np
+
 from robq_sim.checks import as_vector
 from robq_sim.control import make_controller
 from robq_sim.ellipsoid import Ellipsoid
@@ -22,9 +24,11 @@ from robq_sim.tasks import Regulate, Setpoint, Task, Waypoints
 
 if TYPE_CHECKING:  # mujoco is imported only for arm scenarios
     from robq_sim.plants.arm import ArmConfig
+    from robq_sim.plants.servo import ServoConfig
 
 __all__ = [
     "ARM_KEYS",
+    "INNER_LOOPS",
     "PLANTS",
     "TASKS",
     "arm_config_from_scenario",
@@ -32,6 +36,7 @@ __all__ = [
     "build_loops",
     "build_plant",
     "build_task",
+    "inner_loop",
     "loop_models",
 ]
 
@@ -45,23 +50,56 @@ ARM_KEYS = {
     "home_qpos": "(6,) rad, the home joint configuration",
     "waypoints_mm": "list of (3,) mm offsets from the setpoint, visited in turn (default none)",
     "waypoint_period_s": "s, time at each waypoint before the next (default 1.0)",
+    "inner_loop": "inverse-dynamics | joint-servo (default inverse-dynamics)",
+    "path": "line | circle: follow a path from the setpoint (default: none)",
+    "path_feed_mm_s": "mm/s, the path's feed rate (required with path)",
+    "path_end_mm": "(3,) mm, a line's end as an offset from the setpoint",
+    "path_radius_mm": "mm, a circle's radius",
+    "path_plane": "xy | yz | xz, a circle's plane (default xy)",
+    "path_turns": "a circle's number of turns (default 1)",
+    "path_ramp_s": "s, the cosine speed ramp at each end of the path (default 0.5)",
+    "path_start_s": "s, time at the start point before the path starts (default 0)",
 }
+#: The inner loops a scenario's ``[arm] inner_loop`` may name.
+INNER_LOOPS = ("inverse-dynamics", "joint-servo")
+_LINE_KEYS = {"path_end_mm"}
+_CIRCLE_KEYS = {"path_radius_mm", "path_plane", "path_turns"}
 #: Tracker error model by noise model (the tracker has no Gaussian model).
 _NOISE_TO_TRACKER = {"uniform": "uniform", "boundary": "sphere", "adversarial": "worst",
                      "truncated-gaussian": "uniform"}
 
 
-def arm_config_from_scenario(scenario: Scenario) -> ArmConfig:
-    """The ArmConfig a scenario describes (axes' a, b; dt as the control period)."""
+def inner_loop(scenario: Scenario) -> str:
+    """The scenario's ``[arm] inner_loop`` (default "inverse-dynamics"), checked."""
+    value = scenario.arm.get("inner_loop", "inverse-dynamics")
+    if value not in INNER_LOOPS:
+        raise ConfigError(f"[arm].inner_loop: expected one of {list(INNER_LOOPS)}, found {value!r}")
+    return str(value)
+
+
+def arm_config_from_scenario(scenario: Scenario) -> ArmConfig | ServoConfig:
+    """The plant config a scenario describes: an ArmConfig (inverse dynamics: the axes' a, b
+    imposed; dt as the control period) or, with ``inner_loop = "joint-servo"``, a ServoConfig
+    from the ``[arm]`` servo keys (the axes' a, b are then the loops' model only)."""
     from robq_sim.plants.arm import ArmConfig
+    from robq_sim.plants.servo import SERVO_ARM_KEYS, servo_config_from_arm
 
     arm = dict(scenario.arm)
-    unknown = sorted(set(arm) - set(ARM_KEYS))
+    allowed = set(ARM_KEYS) | set(SERVO_ARM_KEYS)
+    unknown = sorted(set(arm) - allowed)
     if unknown:
-        raise ConfigError(f"[arm]: unknown key(s) {unknown}; expected some of {sorted(ARM_KEYS)}")
+        raise ConfigError(f"[arm]: unknown key(s) {unknown}; expected some of {sorted(allowed)}")
     names = [ax.name for ax in scenario.axes]
     if names != ["X", "Y", "Z"]:
         raise ConfigError(f"[axes]: expected the axes X, Y, Z in that order, found {names}")
+    loop = inner_loop(scenario)
+    if loop == "joint-servo":
+        return servo_config_from_arm(arm, scenario.dt)
+    servo_only = sorted(set(arm) & set(SERVO_ARM_KEYS))
+    if servo_only:
+        raise ConfigError(
+            f"[arm]: key(s) {servo_only} need inner_loop = \"joint-servo\", found {loop!r}"
+        )
     assert all(ax.continuous is not None for ax in scenario.axes)
     a = tuple(-float(ax.continuous[0][1, 0]) for ax in scenario.axes)  # type: ignore[index]
     b = tuple(-float(ax.continuous[0][1, 1]) for ax in scenario.axes)  # type: ignore[index]
@@ -147,19 +185,62 @@ def _waypoints(scenario: Scenario, plant: Plant) -> Task:
     return Waypoints(start, switches)
 
 
+def _path(scenario: Scenario, plant: Plant) -> Task:
+    """A line or circle from the plant's setpoint (``[arm] path*`` keys, mm, mm/s, s). Every
+    point of it, 1 mm apart, is checked reachable before the run."""
+    from robq_sim.tasks.paths import Circle, Line
+
+    arm = scenario.arm
+    kind = arm["path"]
+    if kind not in ("line", "circle"):
+        raise ConfigError(f"[arm].path: expected 'line' or 'circle', found {kind!r}")
+    if "waypoints_mm" in arm:
+        raise ConfigError("[arm].path: expected either a path or waypoints_mm, found both")
+    other = sorted(set(arm) & (_CIRCLE_KEYS if kind == "line" else _LINE_KEYS))
+    if other:
+        raise ConfigError(f"[arm]: key(s) {other} do not apply to path = {kind!r}")
+    if "path_feed_mm_s" not in arm:
+        raise ConfigError("[arm].path_feed_mm_s: expected the feed rate in mm/s, found none")
+    ref = plant.reference()
+    if ref is None:
+        raise ConfigError(f"[arm].path: plant {plant.name!r} has no reference")
+    common = {"feed_mm_s": arm["path_feed_mm_s"], "dt": scenario.dt,
+              "ramp_s": arm.get("path_ramp_s", 0.5), "start_s": arm.get("path_start_s", 0.0)}
+    task: Line | Circle
+    if kind == "line":
+        if "path_end_mm" not in arm:
+            raise ConfigError("[arm].path_end_mm: expected a line's end offset (3,) mm, found none")
+        try:
+            end = ref + as_vector("[arm].path_end_mm", arm["path_end_mm"], 3) / 1000.0
+        except InputError as exc:
+            raise ConfigError(str(exc)) from exc
+        task = Line(ref, end, **common)
+    else:
+        if "path_radius_mm" not in arm:
+            raise ConfigError("[arm].path_radius_mm: expected a circle's radius in mm, found none")
+        task = Circle(ref, arm["path_radius_mm"], arm.get("path_plane", "xy"),
+                      turns=arm.get("path_turns", 1.0), **common)
+    for i, pt in enumerate(task.points(1e-3)):
+        plant.check_reference(pt, f"[arm].path (point {i} of the {kind}, at {np.round(pt, 6).tolist()} m)")
+    return task
+
+
 #: Task kind -> factory(scenario, plant).
 TASKS: dict[str, Callable[[Scenario, Plant], Task]] = {
     "regulate": _regulate,
     "setpoint": _setpoint,
     "waypoints": _waypoints,
+    "path": _path,
 }
 
 
 def scenario_task(scenario: Scenario) -> str:
     """The task kind a scenario describes: linear plants regulate; the arm holds its
-    setpoint, or visits ``[arm] waypoints_mm`` when given."""
+    setpoint, visits ``[arm] waypoints_mm`` when given, or follows ``[arm] path``."""
     if scenario.plant == "linear":
         return "regulate"
+    if "path" in scenario.arm:
+        return "path"
     return "waypoints" if "waypoints_mm" in scenario.arm else "setpoint"
 
 

@@ -1,18 +1,27 @@
 """The task interface: what the tool must do. A task owns the reference (a setpoint,
-waypoints, later a path) and says when it changes; the environment applies it to the
-plant."""
+waypoints, a path) and says when it jumps (:meth:`Task.change`) or how it moves
+(:meth:`Task.motion`); the environment applies it to the plant."""
 
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 from numpy.typing import NDArray
 
-__all__ = ["Task"]
+__all__ = ["Motion", "Task"]
 
 Array = NDArray[np.float64]
+
+
+class Motion(NamedTuple):
+    """A moving reference at one instant: ``position`` (d,) m, ``velocity`` (d,) m/s and
+    ``acceleration`` (d,) m/s^2 (world frame)."""
+
+    position: Array
+    velocity: Array
+    acceleration: Array
 
 
 class Task(ABC):
@@ -34,3 +43,9 @@ class Task(ABC):
     def describe(self) -> dict[str, Any]:
         """Static facts for the run summary."""
         return {}
+
+    def motion(self, k: int) -> Motion | None:
+        """The moving reference at step k (a path), or None for a reference that only
+        jumps. A task with a motion never jumps: the axis states are the deviation from
+        the moving reference, whose origin moves continuously (no shift)."""
+        return None
