@@ -12,8 +12,9 @@ Speed and closed-loop tasks need their pose's identification, so they run in a s
 phase with the stored pose results as their input. Every finished task is written at once
 as one row (key, kind, JSON result) of ``DIR/map.parquet/``, the campaign store's crash-safe
 part files (:class:`robq_sim.campaign.store.PartStore`: hidden temporary file, fsync,
-rename); running the map again skips every stored key, so an interrupted map resumes
-without redoing finished tasks. The cluster: an in-process LocalCluster (2 worker
+rename); running the map again skips every key stored as done ("ok", or "skipped" with
+its reason) and runs the rest, including those stored with an error, so an interrupted map
+resumes without redoing finished tasks. The cluster: an in-process LocalCluster (2 worker
 processes, one thread each) by default, or the scheduler at ``scheduler``.
 """
 
@@ -31,7 +32,7 @@ from typing import Any, NamedTuple
 
 import pyarrow as pa
 
-from robq_sim.errors import ConfigError
+from robq_sim.errors import ConfigError, RobqError
 
 __all__ = ["MapPlan", "MapRun", "read_map", "run_map", "task_key"]
 
@@ -96,8 +97,16 @@ def run_task(key: str, spec: Any, settings: Any, ident: Mapping[str, Any] | None
         if plant is None:
             status, result = "skipped", {"reason": why}
         elif kind == "pose":
-            result = {"kinematics": kinematics(plant), "position_m": plant.setpoint.tolist(),
-                      "payload": payload.describe(), "identification": identify_pose(plant, settings)}
+            kin = kinematics(plant)
+            try:
+                idn = identify_pose(plant, settings)
+            except RobqError as exc:  # the robot cannot run the experiment here: a finding
+                status = "skipped"
+                result = {"reason": f"the identification experiment failed at the pose: "
+                                    f"{type(exc).__name__}: {exc}", "kinematics": kin}
+            else:
+                result = {"kinematics": kin, "position_m": plant.setpoint.tolist(),
+                          "payload": payload.describe(), "identification": idn}
         elif kind == "speed":
             assert ident is not None
             result = speed_case(plant, ident, parts[2], float(parts[3]), settings)
@@ -201,7 +210,7 @@ def run_map(
     root.mkdir(parents=True, exist_ok=True)
     store = PartStore(root / "map.parquet")
     t0 = time.perf_counter()
-    stored = read_map(root)
+    stored = {k: v for k, v in read_map(root).items() if v["status"] in ("ok", "skipped")}
     executed = skipped = 0
     client_ctx = None
     try:

@@ -264,19 +264,11 @@ def speed_case(plant: Any, ident: dict[str, Any], path: str, v: float, s: MapSet
 
 
 def _tracked(plant: Any, seed: int) -> Any:
-    """The servo robot read by the laser tracker, as a runner plant (the inverse-dynamics
-    arm's TrackedArmPlant with the ServoPlant in its place: the same interface)."""
+    """The servo robot at the plant's pose read by the laser tracker, as a runner plant (a
+    fresh TrackedArmPlant of the pose plant's ServoConfig: no payload)."""
     from robq_sim.plants.arm_run import TrackedArmPlant
-    from robq_sim.plants.tracker import LaserTracker
 
-    tp = TrackedArmPlant.__new__(TrackedArmPlant)
-    tp.config = plant.config  # type: ignore[assignment]
-    tp.arm = plant
-    tp.tracker = LaserTracker(plant.tracker_position, model="uniform")
-    tp.axes = AXES
-    tp._setpoint_mm = np.asarray(plant.setpoint, dtype=float) * 1000.0
-    tp._force_rng = np.random.default_rng(np.random.SeedSequence([seed, 0xF0]))
-    return tp
+    return TrackedArmPlant(plant.config, "uniform", seed)
 
 
 def closed_loop_case(plant: Any, ident: dict[str, Any], seed: int, design: str, s: MapSettings,
