@@ -17,6 +17,13 @@ disturbance w(k) in the ellipsoid E(0, W). This package measures on the MuJoCo p
    (:mod:`~robq_sim.validation.report`).
 
 :func:`validate_decoupling` (:mod:`~robq_sim.validation.decoupling`) runs them all.
+
+On the joint-servo robot (``inner_loop="joint-servo"``) it runs the decoupling map instead:
+workspace poses and singularity measures (:mod:`~robq_sim.validation.workspace`), per-pose
+identification, paths at feed rates and closed loops decoupled and coupled
+(:mod:`~robq_sim.validation.servo_map`), on Dask with a resumable store
+(:mod:`~robq_sim.validation.map_driver`), and the verdict, figures and report
+(:mod:`~robq_sim.validation.map_report`); :mod:`~robq_sim.validation.joint_servo` is the entry.
 """
 
 from __future__ import annotations
