@@ -304,6 +304,21 @@ def _geom_archetype(model: Any, g: int) -> Any:
     return None
 
 
+def _split_coupled(axes: list[_Axis]) -> list[_Axis]:
+    """One coupled arm loop (state [x, vx, y, vy, z, vz], reading (3,), command (3,)) as the
+    three per-axis views X, Y, Z; any other list unchanged."""
+    if len(axes) != 1 or axes[0].n != 6 or axes[0].y.shape[1] != 3 or axes[0].u.shape[1] != 3:
+        return axes
+    a = axes[0]
+    out = []
+    for j, nm in enumerate(("X", "Y", "Z")):
+        s = slice(2 * j, 2 * j + 2)
+        out.append(_Axis(nm, a.k, a.t, a.x[:, s], a.xhat[:, s], a.P[:, s, s], a.y[:, j:j + 1],
+                         a.V[:, j:j + 1, j:j + 1], a.u[:, j:j + 1], a.lam, a.bound,
+                         None if a.C is None else a.C[j:j + 1, s]))
+    return out
+
+
 def _log_arm(rec: rr.RecordingStream, table: pa.Table, summary: dict[str, Any],
              axes: list[_Axis], *, scale: float | None, trail_steps: int) -> dict[str, Any]:
     import mujoco
@@ -319,9 +334,12 @@ def _log_arm(rec: rr.RecordingStream, table: pa.Table, summary: dict[str, Any],
     if not isinstance(arm, dict) or "setpoint_m" not in arm:
         raise InputError("arm summary: expected an 'arm' entry with 'setpoint_m', "
                          f"found {sorted(arm) if isinstance(arm, dict) else arm!r}")
+    row_axis = axes[0].name if axes else ""  # the rows carrying the per-step columns
+    axes = _split_coupled(axes)
     names = [a.name for a in axes]
     if names != ["X", "Y", "Z"]:
-        raise InputError(f"arm trajectory table: expected the axes ['X', 'Y', 'Z'], found {names}")
+        raise InputError(f"arm trajectory table: expected the axes ['X', 'Y', 'Z'] or one coupled "
+                         f"loop over them, found {names}")
     setpoint = np.asarray(arm["setpoint_m"], dtype=float).reshape(3)
 
     model = mujoco.MjModel.from_xml_path(str(scene_path()))
@@ -335,7 +353,7 @@ def _log_arm(rec: rr.RecordingStream, table: pa.Table, summary: dict[str, Any],
                              dtype=float).reshape(3)
 
     # per-step rows: the first axis' rows carry the per-step columns
-    first = np.asarray(table.column("axis").to_pylist(), dtype=object) == names[0]
+    first = np.asarray(table.column("axis").to_pylist(), dtype=object) == row_axis
     kk = np.asarray(table.column("k").to_numpy(), dtype=np.int64)[first]
     order = np.argsort(kk, kind="stable")
     k = kk[order]

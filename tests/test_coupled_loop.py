@@ -47,6 +47,16 @@ def test_coupled_arm_runs_contains_and_verifies(tmp_path):
     assert rep.ok
 
 
+def test_coupled_arm_run_records(tmp_path):
+    """The Rerun recording reads a coupled arm run (one XYZ loop) as the three axes."""
+    from robq_sim.recording import view_run
+
+    sc = parse_scenario(_coupled_doc(), "coupled-arm")
+    run(sc, seed=3, steps=20, out=tmp_path / "c", figures=False, progress=False)
+    path = view_run(tmp_path / "c", tmp_path / "c.rrd")
+    assert path.is_file() and path.stat().st_size > 0
+
+
 def test_coupled_and_decoupled_runs_of_a_seed_share_x0_and_noise():
     """Paired by seed: the true x(0) and the tracker readings at k = 0..1 are the same."""
     sc_c = parse_scenario(_coupled_doc(), "coupled-arm")
