@@ -179,3 +179,15 @@ def test_bad_inner_loop_is_a_named_error(tmp_path):
 
     with pytest.raises(ConfigError, match="inner_loop: expected one of"):
         validate_decoupling(tmp_path, inner_loop="magic")
+
+
+def test_map_runs_on_an_external_scheduler(tmp_path):
+    """``scheduler=ADDRESS``: the same map on a cluster the caller started."""
+    from distributed import LocalCluster
+
+    from robq_sim.validation.map_driver import run_map
+
+    plan = _tiny_plan()._replace(poses=_tiny_plan().poses[1:], speed_poses=())
+    with LocalCluster(n_workers=1, threads_per_worker=1, processes=False, dashboard_address=":0") as cl:
+        res = run_map(plan, tmp_path, scheduler=cl.scheduler_address)
+    assert res.executed == 1 and res.results["pose|inside-d4|0kg"]["status"] == "skipped"
