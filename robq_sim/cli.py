@@ -100,6 +100,41 @@ def build_parser() -> argparse.ArgumentParser:
                    help="also time a Dask campaign of N paper-example2 runs (runs per second; "
                    "the reference figure uses 10000, about 2-3 minutes)")
 
+    idn = sub.add_parser(
+        "identify", help="identify an arm scenario's robot per axis; writes a scenario for it",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        description="Identify the robot of an arm scenario (either [arm] inner_loop) around its "
+        "setpoint, along its path if it has one.\n\n"
+        "Excitation: random-phase multisines on the Cartesian position command u (mm), peak "
+        "--amplitude-mm per axis, lines on the DFT grid over --band-hz LO HI (Hz); experiments: each "
+        "axis alone (the others held at 0), all three at once (uncorrelated: interleaved lines), and "
+        "a held-out all-axes experiment with other phases. Each experiment is --periods x --n-period "
+        "control periods (T = the scenario's dt) from rest.\n\n"
+        "Per axis: (a 1/s^2, b 1/s) of x'' = a (u - x) - b x' (x mm, x' mm/s) through the exact "
+        "ZOH by one-step prediction error; fit quality (NRMSE, VAF %) of the free-run position on "
+        "the held-out experiment; W (mm^2, mm^2/s, (mm/s)^2) = --margin x the minimum-volume "
+        "centred ellipsoid of the axis' one-step residuals on every fit experiment, and its max "
+        "d'W^-1 d on the held-out one. Also a coupled 6-state, 3-input least-squares model and the "
+        "cross coupling in %.\n\n"
+        "Writes DIR/identified.toml (the scenario with each axis' identified a, b and own W, "
+        "which `robq-sim run` accepts as it is), DIR/identification.json (per axis X, Y, Z: a, b, "
+        "fit quality, W, validation max, excitation amplitude and band), DIR/report.md, "
+        "DIR/response.png and DIR/residuals.png. The same arguments give the same files.")
+    idn.add_argument("scenario", help="an arm scenario: built-in name or a TOML path")
+    idn.add_argument("--out", required=True, type=Path, help="output directory (created)")
+    idn.add_argument("--seed", type=int, default=0, help="seed of the multisines' phases (default 0)")
+    idn.add_argument("--amplitude-mm", type=float, default=None, metavar="MM",
+                     help="peak command excitation per axis, mm (default 2)")
+    idn.add_argument("--band-hz", type=float, nargs=2, default=None, metavar=("LO", "HI"),
+                     help="excited band in Hz, below the Nyquist frequency 1/(2 dt) (default 0.2 8)")
+    idn.add_argument("--n-period", type=int, default=None, metavar="N",
+                     help="multisine period in control steps (default 250)")
+    idn.add_argument("--periods", type=int, default=None, metavar="P",
+                     help="periods per experiment (default 3)")
+    idn.add_argument("--margin", type=float, default=None,
+                     help="factor >= 1 on W's shape over the residuals' ellipsoid (default 1.2)")
+    idn.add_argument("--overwrite", action="store_true", help="replace the outputs in an existing DIR")
+
     s = sub.add_parser("scenarios", help="list the built-in scenarios")
     s.set_defaults(_dummy=True)
 
@@ -191,6 +226,33 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_identify(args: argparse.Namespace) -> int:
+    import shlex
+
+    from robq_sim.identify.command import identify_scenario
+    from robq_sim.identify.experiment import ExperimentSettings
+
+    kw = {k: v for k, v in (("amplitude_mm", args.amplitude_mm), ("n_period", args.n_period),
+                            ("periods", args.periods), ("margin", args.margin)) if v is not None}
+    if args.band_hz is not None:
+        kw["band_hz"] = tuple(args.band_hz)
+    settings = ExperimentSettings(**kw)
+    argv = [a for a in sys.argv[1:]] if sys.argv and sys.argv[0] else []
+    command = "robq-sim " + " ".join(shlex.quote(a) for a in argv) if argv else "robq-sim identify"
+    out = identify_scenario(args.scenario, args.out, seed=args.seed, settings=settings,
+                            overwrite=args.overwrite, command=command)
+    res = out.result
+    print(f"{args.scenario} ({res.inner_loop}) identified at {[round(v, 4) for v in res.pose_m]} m, "
+          f"seed {res.seed}")
+    for nm in ("X", "Y", "Z"):
+        f, wb = res.fits[nm], res.bounds[nm]
+        q = f.quality_validation
+        print(f"  {nm}: a = {f.a:.2f} 1/s^2  b = {f.b:.2f} 1/s  held-out NRMSE = {q.nrmse:.4f} "
+              f"(VAF {q.vaf_pct:.2f} %)  held-out max d'W^-1 d = {wb.validation_max:.3f}")
+    print(f"  wrote {args.out}/identified.toml, identification.json, report.md, response.png, residuals.png")
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
@@ -198,6 +260,8 @@ def main(argv: list[str] | None = None) -> int:
             return _cmd_run(args)
         if args.command == "verify":
             return _cmd_verify(args)
+        if args.command == "identify":
+            return _cmd_identify(args)
         if args.command == "bench":
             return _cmd_bench(args)
         if args.command == "scenarios":

@@ -8,8 +8,13 @@ workers (the configs are frozen dataclasses and pickle). Units: mm, mm/s, s, kg.
 The experiments (each from rest at the pose, x(0) = 0):
 
 - ``"X"``, ``"Y"``, ``"Z"``: a multisine on that axis' command, the others held at 0;
-- ``"XYZ"``: multisines on all three at once, on interleaved DFT lines (exactly
-  uncorrelated over a period, see :mod:`robq_sim.identify.excitation`);
+- ``"XYZ"`` (and ``"XYZ-2"``, ... up to ``settings.joint_experiments``): multisines on all
+  three at once, on interleaved DFT lines (exactly uncorrelated over a period, see
+  :mod:`robq_sim.identify.excitation`), each with its own random phases;
+- ``"step-X"``, ``"step-Y"``, ``"step-Z"`` (``settings.step_experiments``): a square wave
+  of command steps on one axis, and ``"step-+++"``, ``"step-++-"``, ``"step-+-+"``,
+  ``"step--++"``: on all three at once with those relative signs, for W only (see
+  :class:`ExperimentSettings`);
 - ``"validation"``: all three at once again, with a different seed (other random phases:
   a signal no fit has seen), used only to validate.
 
@@ -18,9 +23,9 @@ Records hold the plant's true per-axis state [deviation from the pose mm, veloci
 commands u (mm). Axis j's (a, b) is fitted on its own experiment (the clean single-input
 response) through the exact ZOH by one-step prediction error. W_j is the margin times the
 minimum-volume centred ellipsoid of axis j's one-step residuals over every fit experiment
-(its own, the other axes' and the joint one), so it covers what axis j receives from the
+(its own, the other axes' and the joint ones), so it covers what axis j receives from the
 others as well as its own model error; its validation max d'W^-1 d is taken on the
-``"validation"`` experiment. The coupled 6-state, 3-input model is fitted on all four fit
+``"validation"`` experiment. The coupled 6-state, 3-input model is fitted on all the fit
 experiments and validated on the same held-out one.
 
 Cross coupling (3, 3), row i = responding axis, column j = excited axis, in % of axis j's
@@ -59,7 +64,6 @@ __all__ = [
 
 Array = NDArray[np.float64]
 AXES = ("X", "Y", "Z")
-_FIT_EXPERIMENTS = ("X", "Y", "Z", "XYZ")
 
 
 class ArmLike(Protocol):
@@ -104,7 +108,14 @@ class ExperimentSettings:
     ``band_hz`` (lo, hi) Hz, period ``n_period`` samples repeated ``periods`` times (every
     experiment is ``n_period * periods`` control periods); the first ``settle_periods`` of
     them are discarded (the start from rest is a transient the periodic signal is not);
-    ``margin`` the factor on W's shape (>= 1)."""
+    ``margin`` the factor on W's shape (>= 1); ``joint_experiments`` the number of
+    all-axes fit experiments (each with its own random phases: the cross-axis residuals
+    depend on how the axes' motions combine, so W needs several combinations to cover
+    them); ``step_experiments``: also, per axis, a square wave between 0 and
+    ``amplitude_mm`` (steps from rest every n_period / 2 samples), alone and on all three
+    axes at once with every relative sign, in W's data (not in the (a, b) fit): a closed
+    loop's first correction is a command step from rest, where the command filter's lag is
+    largest against the second-order model, and W covers it only if it has seen one."""
 
     amplitude_mm: float = 2.0
     band_hz: tuple[float, float] = (0.2, 8.0)
@@ -112,16 +123,20 @@ class ExperimentSettings:
     periods: int = 3
     settle_periods: int = 0
     margin: float = DEFAULT_MARGIN
+    joint_experiments: int = 3
+    step_experiments: bool = True
 
     def __post_init__(self) -> None:
         as_scalar("amplitude_mm", self.amplitude_mm, positive=True)
         if not isinstance(self.band_hz, tuple | list) or len(self.band_hz) != 2:
             raise InputError(f"band_hz: expected (lo, hi) in Hz, found {self.band_hz!r}")
         object.__setattr__(self, "band_hz", (float(self.band_hz[0]), float(self.band_hz[1])))
-        for name, lo in (("n_period", 4), ("periods", 1), ("settle_periods", 0)):
+        for name, lo in (("n_period", 4), ("periods", 1), ("settle_periods", 0), ("joint_experiments", 1)):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < lo:
                 raise InputError(f"{name}: expected a whole number >= {lo}, found {v!r}")
+        if not isinstance(self.step_experiments, bool):
+            raise InputError(f"step_experiments: expected true or false, found {self.step_experiments!r}")
         if self.settle_periods >= self.periods:
             raise InputError(
                 f"settle_periods: expected fewer than periods={self.periods}, found {self.settle_periods}"
@@ -138,9 +153,10 @@ class ExperimentSettings:
 @dataclass(frozen=True)
 class ExperimentResult:
     """One pose's identification. ``pose_m`` (3,) the tool position; ``inner_loop``;
-    ``T`` s; ``seed``; ``settings``; ``payload`` (None: none); ``excitations`` and
-    ``records`` by experiment name (module docstring; records (N + 1, 6) states and
-    (N, 3) commands); ``fits`` and ``bounds`` by axis "X", "Y", "Z"; ``coupled``;
+    ``T`` s; ``seed``; ``settings``; ``payload`` (None: none); ``task`` the path's
+    description (None: at rest); ``excitations`` and ``records`` by experiment name
+    (module docstring; records (N + 1, 6) states and (N, 3) commands), ``fit_experiments``
+    the names W is fitted on; ``fits`` and ``bounds`` by axis "X", "Y", "Z"; ``coupled``;
     ``cross_peak_pct`` and ``cross_gain_pct`` (3, 3) (module docstring)."""
 
     pose_m: tuple[float, float, float]
@@ -149,7 +165,9 @@ class ExperimentResult:
     seed: int
     settings: ExperimentSettings
     payload: Payload | None
+    task: Mapping[str, Any] | None
     excitations: Mapping[str, Excitation]
+    fit_experiments: tuple[str, ...]
     records: Mapping[str, Record]
     fits: Mapping[str, AxisFit]
     bounds: Mapping[str, DisturbanceBound]
@@ -157,10 +175,11 @@ class ExperimentResult:
     cross_peak_pct: Array = field(repr=False)
     cross_gain_pct: Array = field(repr=False)
 
-    def axis_records(self, axis: str, experiments: tuple[str, ...] = _FIT_EXPERIMENTS) -> list[Record]:
-        """Axis ``axis``' part of the named experiments' records."""
+    def axis_records(self, axis: str, experiments: tuple[str, ...] | None = None) -> list[Record]:
+        """Axis ``axis``' part of the named experiments' records (default: the fit ones)."""
         j = AXES.index(axis)
-        return [axis_record(self.records[e], j) for e in experiments]
+        names = self.fit_experiments if experiments is None else experiments
+        return [axis_record(self.records[e], j) for e in names]
 
     def summary(self) -> dict[str, Any]:
         """Per axis a, b, held-out NRMSE and VAF, W and its validation max (plain floats)."""
@@ -227,6 +246,21 @@ def _run(plant: ArmLike, signal: Array) -> Record:
     return Record(X, signal.copy())
 
 
+def _run_path(plant: Any, task: Any, signal: Array) -> Record:
+    """The experiment along a moving reference: ``plant`` a TrackedArmPlant following
+    ``task.motion(k)`` (its feed-forward as in a run), states the deviation from it."""
+    plant.follow(task.motion(0))
+    plant.reset([np.zeros(2)] * 3)
+    N = signal.shape[0]
+    X = np.empty((N + 1, 6))
+    X[0] = np.concatenate(plant.states())
+    for k in range(N):
+        plant.follow(task.motion(k + 1))
+        plant.step([signal[k, j:j + 1] for j in range(3)], None)
+        X[k + 1] = np.concatenate(plant.states())
+    return Record(X, signal.copy())
+
+
 def _cross(records: Mapping[str, Record], ex: Mapping[str, Excitation]) -> tuple[Array, Array]:
     """(peak %, band gain %) (3, 3) from the single-axis experiments (module docstring).
     Each record spans whole multisine periods, so every excited line is one DFT bin."""
@@ -250,11 +284,15 @@ def run_experiment(
     settings: ExperimentSettings | None = None,
     seed: int = 0,
     payload: Payload | None = None,
+    task: Any = None,
 ) -> ExperimentResult:
     """Identify the arm around the tool position ``pose_m`` (3,) m (None: the config's
     setpoint). ``plant``: an ``ArmConfig`` (inverse dynamics) or ``ServoConfig`` (joint
     servo), or a :data:`PlantFactory`. ``seed`` sets the multisines' random phases (the
-    result is the same for the same arguments, bit for bit). See the module docstring."""
+    result is the same for the same arguments, bit for bit). ``task``: a path task
+    (:class:`robq_sim.tasks.paths.Path`, built around the same pose) to run every experiment
+    along its moving reference, with the run's feed-forward, so W covers the path's
+    residuals too. See the module docstring."""
     st = settings if settings is not None else ExperimentSettings()
     if not isinstance(st, ExperimentSettings):
         raise InputError(f"settings: expected ExperimentSettings, found {type(st).__name__}")
@@ -267,11 +305,21 @@ def run_experiment(
         pose = (float(pv[0]), float(pv[1]), float(pv[2]))
     if payload is not None and not isinstance(payload, Payload):
         raise InputError(f"payload: expected a Payload or None, found {type(payload).__name__}")
-    arm = plant(pose) if callable(plant) else make_arm_plant(plant, pose)
+    tracked: Any = None
+    if task is not None and task.motion(0) is not None:
+        if callable(plant):
+            raise InputError("task: a moving reference needs a plant config (ArmConfig or ServoConfig)")
+        from robq_sim.plants.arm_run import TrackedArmPlant
+
+        cfg = dataclasses.replace(plant, setpoint=pose) if pose is not None else plant
+        tracked = TrackedArmPlant(cfg)
+        arm = tracked.arm
+    else:
+        arm = plant(pose) if callable(plant) else make_arm_plant(plant, pose)
     if payload is not None:
         add_payload(arm, payload)
     T = float(arm.config.control_period)
-    seeds = np.random.SeedSequence(seed).generate_state(5)
+    seeds = np.random.SeedSequence(seed).generate_state(4 + st.joint_experiments)
     ex: dict[str, Excitation] = {}
     for j, nm in enumerate(AXES):
         ex[nm] = multisine(st.n_period, T, st.amplitude_mm, st.band_hz, periods=st.periods, m=3,
@@ -280,10 +328,28 @@ def run_experiment(
                           phases="random", seed=int(seeds[3]))
     ex["validation"] = multisine(st.n_period, T, st.amplitude_mm, st.band_hz, periods=st.periods, m=3,
                                  phases="random", seed=int(seeds[4]))
+    for i in range(2, st.joint_experiments + 1):
+        ex[f"XYZ-{i}"] = multisine(st.n_period, T, st.amplitude_mm, st.band_hz, periods=st.periods, m=3,
+                                   phases="random", seed=int(seeds[3 + i]))
+    if st.step_experiments:
+        n_half = max(st.n_period // 2, 1)
+        k = np.arange(st.n_period * st.periods)
+        square = np.where((k // n_half) % 2 == 0, st.amplitude_mm, 0.0)
+        for j, nm in enumerate(AXES):
+            sig = np.zeros((k.size, 3))
+            sig[:, j] = square
+            ex[f"step-{nm}"] = Excitation(sig, T, (1.0 / (2 * n_half * T), 0.5 / T), st.amplitude_mm,
+                                          "steps", (j,), seed)
+        for signs in ((1, 1, 1), (1, 1, -1), (1, -1, 1), (-1, 1, 1)):  # every relative sign
+            sig = np.outer(square, np.asarray(signs, dtype=float))
+            name = "step-" + "".join("+" if v > 0 else "-" for v in signs)
+            ex[name] = Excitation(sig, T, (1.0 / (2 * n_half * T), 0.5 / T), st.amplitude_mm,
+                                  "steps", (0, 1, 2), seed)
+    fit_names = tuple(nm for nm in ex if nm != "validation")
     skip = st.settle_periods * st.n_period
     records: dict[str, Record] = {}
     for nm, e in ex.items():
-        r = _run(arm, e.signal)
+        r = _run(arm, e.signal) if tracked is None else _run_path(tracked, task, e.signal)
         records[nm] = Record(r.states[skip:], r.inputs[skip:]) if skip else r
     val = records["validation"]
     fits: dict[str, AxisFit] = {}
@@ -293,10 +359,10 @@ def run_experiment(
         f = fit_axis(own, T, validation=axis_record(val, j))
         fits[nm] = f
         res_fit = np.concatenate([one_step_residuals(axis_record(records[e], j), f.A, f.B)
-                                  for e in _FIT_EXPERIMENTS])
+                                  for e in fit_names])
         res_val = one_step_residuals(axis_record(val, j), f.A, f.B)
         bounds[nm] = fit_disturbance_bound(res_fit, res_val, margin=st.margin)
-    coupled = fit_coupled([records[e] for e in _FIT_EXPERIMENTS], validation=val, axes=3)
+    coupled = fit_coupled([records[e] for e in fit_names], validation=val, axes=3)
     peak, gain = _cross(records, ex)
     if not (np.all(np.isfinite(peak)) and np.all(np.isfinite(gain))):
         raise InputError("experiment: the on-axis response was zero; the axis did not move")
@@ -308,7 +374,9 @@ def run_experiment(
         seed=seed,
         settings=st,
         payload=payload,
+        task=None if tracked is None else dict(task.describe()),
         excitations=ex,
+        fit_experiments=fit_names,
         records=records,
         fits=fits,
         bounds=bounds,

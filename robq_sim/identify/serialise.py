@@ -1,9 +1,11 @@
 """Identification results as JSON and as a complete scenario TOML for the identified robot.
 
-The scenario loader takes one disturbance bound ``[bounds].W`` for every axis and per-axis
-(a, b) in ``[axes]``. The identified scenario therefore gets each axis' (a, b) and, as the
-common W, the smallest centred ellipsoid containing every axis' identified W (so each axis'
-bound is kept or enlarged, never shrunk); the per-axis W are written beside it as comments.
+The scenario loader takes per-axis (a, b) in ``[axes]`` and either one disturbance bound
+``[bounds].W`` for every axis or, on the arm, a per-axis ``[axes].X = { a, b, W }``. The
+identified scenario gets each axis' (a, b) and either its own W (``per_axis_W``, what
+``robq-sim identify`` writes: the identified axes differ) or, as the common W, the smallest
+centred ellipsoid containing every axis' identified W (each axis' bound kept or enlarged,
+never shrunk), the per-axis W written beside it as comments.
 """
 
 from __future__ import annotations
@@ -113,11 +115,14 @@ def identified_scenario(
     *,
     name: str | None = None,
     description: str | None = None,
+    per_axis_W: bool = False,
 ) -> dict[str, Any]:
     """The base scenario (TOML text or parsed dict, with an ``[axes]`` table holding every
     axis of ``fits``) with each axis' identified (a, b), ``discretisation = "zoh"`` (the
     model was identified through the exact ZOH) and ``[bounds].W`` the common W (module
-    docstring). The result is validated by the scenario loader before it is returned."""
+    docstring); with ``per_axis_W`` each axis gets its own ``[axes].X = { a, b, W }`` and
+    ``[bounds].W`` is dropped. The result is validated by the scenario loader before it is
+    returned."""
     from robq_sim.scenarios import parse_scenario
 
     doc: dict[str, Any] = json.loads(json.dumps(tomllib.loads(base) if isinstance(base, str) else dict(base)))
@@ -133,9 +138,14 @@ def identified_scenario(
         if not math.isclose(fits[nm].T, T, rel_tol=1e-12):
             raise ConfigError(f"base dt: expected the identification period {fits[nm].T} s, found {T}")
         axes[nm] = {"a": fits[nm].a, "b": fits[nm].b}
+        if per_axis_W:
+            axes[nm]["W"] = np.asarray(bounds[nm].W).tolist()
     axes["discretisation"] = "zoh"
-    W = covering_centred_ellipsoid([bounds[nm].W for nm in names])
-    doc.setdefault("bounds", {})["W"] = W.tolist()
+    if per_axis_W:
+        doc.setdefault("bounds", {}).pop("W", None)
+    else:
+        W = covering_centred_ellipsoid([bounds[nm].W for nm in names])
+        doc.setdefault("bounds", {})["W"] = W.tolist()
     if name is not None:
         doc["name"] = name
     if description is not None:
@@ -198,6 +208,8 @@ def write_identified_scenario(
     name: str | None = None,
     description: str | None = None,
     overwrite: bool = False,
+    per_axis_W: bool = False,
+    header: str = "",
 ) -> Path:
     """Write :func:`identified_scenario` to ``path`` as TOML, with a header listing each
     axis' (a, b), own W and validation max; an existing file is an error unless
@@ -205,9 +217,12 @@ def write_identified_scenario(
     p = Path(path)
     if p.exists() and not overwrite:
         raise InputError(f"path: expected a new file, found an existing {p} (pass overwrite=True)")
-    doc = identified_scenario(base, fits, bounds, name=name, description=description)
-    head = ["Identified robot: per-axis (a, b) from excitation data through the exact ZOH.",
-            "[bounds].W is the smallest centred ellipsoid containing every axis' own W:"]
+    doc = identified_scenario(base, fits, bounds, name=name, description=description,
+                              per_axis_W=per_axis_W)
+    head = [h for h in header.splitlines()]
+    head += ["Identified robot: per-axis (a, b) from excitation data through the exact ZOH.",
+             "Each axis' own W:" if per_axis_W else
+             "[bounds].W is the smallest centred ellipsoid containing every axis' own W:"]
     for nm in fits:
         wb = bounds[nm]
         vm = "n/a" if wb.validation_max is None else f"{wb.validation_max:.4g}"
