@@ -6,6 +6,7 @@ beside the decoupled one (:mod:`~robq_sim.validation.workspace`,
 
 from __future__ import annotations
 
+import json
 import sys
 import time
 from pathlib import Path
@@ -44,7 +45,9 @@ def map_plan(quick: bool = False) -> Any:
 def validate_decoupling_servo(out_dir: Path, *, quick: bool = False, scheduler: str | None = None,
                               workers: int | None = None, progress: bool | None = None) -> dict[str, Any]:
     """Run (or resume) the map into ``out_dir`` and write ``decoupling.json``, ``report.md``
-    and the figures there. Returns the JSON object."""
+    and the figures there; ``map.json`` keeps one entry per call (tasks executed and taken
+    from the store, wall time). Returns the JSON object."""
+    from robq_sim.campaign.store import write_json
     from robq_sim.validation.map_driver import run_map
     from robq_sim.validation.map_report import assemble, write_map_outputs
 
@@ -58,6 +61,7 @@ def validate_decoupling_servo(out_dir: Path, *, quick: bool = False, scheduler: 
 
         bar = tqdm(desc="decoupling map", unit="task")
     t0 = time.perf_counter()
+    start = time.time()
     try:
         res = run_map(plan, out_dir, scheduler=scheduler, workers=workers,
                       on_result=(lambda row: bar.update(1)) if bar is not None else None)
@@ -77,5 +81,19 @@ def validate_decoupling_servo(out_dir: Path, *, quick: bool = False, scheduler: 
         "payload_model": "gravity compensation includes the payload (every body has gravcomp = 1); "
                          "servo gains unchanged",
     }
+    log_path = out_dir / "map.json"
+    log: dict[str, Any] = {}
+    if log_path.is_file():
+        try:
+            log = json.loads(log_path.read_text())
+        except (OSError, json.JSONDecodeError):
+            log = {}
+    log.setdefault("invocations", []).append({
+        "started": time.strftime("%Y-%m-%dT%H:%M:%S%z", time.localtime(start)),
+        "executed": res.executed, "skipped": res.skipped, "wall_s": round(res.wall_s, 3),
+        "scheduler": scheduler or "LocalCluster"})
+    write_json(log_path, log)
+    meta["invocations"] = log["invocations"]
+    meta["wall_s_all_invocations"] = sum(i["wall_s"] for i in log["invocations"])
     doc = assemble(res.results, plan, meta)
     return write_map_outputs(doc, out_dir)

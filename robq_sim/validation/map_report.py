@@ -335,7 +335,20 @@ def _markdown(doc: dict[str, Any], figs: list[str]) -> str:
     meta = doc["meta"]
     L += [f"Command: `{meta.get('command', '')}`; {meta.get('tasks', 0)} tasks, map wall time "
           f"{_fmt(meta.get('wall_s'))} s (this call), {meta.get('executed', 0)} run now and "
-          f"{meta.get('skipped_stored', 0)} taken from the store.", ""]
+          f"{meta.get('skipped_stored', 0)} taken from the store; "
+          f"{_fmt(meta.get('wall_s_all_invocations'))} s over the {len(meta.get('invocations', []))} "
+          "calls recorded in map.json.", ""]
+    st = meta.get("settings", {})
+    if st:
+        L += [f"Setup: per pose a Schroeder multisine of {st['amplitude_mm']:g} mm over {st['band_hz']} "
+              f"Hz, period {st['n_period']} x {st['dt']:g} s, {st['periods']} periods, on each axis alone "
+              "and on all three (W: margin 1.2 on the minimum-volume ellipsoid of the one-step residuals "
+              "of every record, validated on their held-out last 30%); paths with the per-axis model's "
+              "feed-forward "
+              f"(line {st['line_mm']:g} mm along (1, 1, 0), circle of radius {st['circle_radius_mm']:g} mm); "
+              f"closed loops of {st['closed_loop_steps']} steps holding the pose, x(0) per axis in "
+              f"E({st['xhat0']}, diag({st['P0']})) (mm, mm/s), Q = {st['Q']:g} I, R = {st['R']:g}, "
+              f"the coupled loop's prior 3 x the block diagonal (it contains every per-axis start).", ""]
     L += ["## Verdict per region", "",
           "| region | verdict | poses | max coupling % (median) | sigma_min [m/rad] | paper W covers | "
           "closed-loop cases | decoupled containment | J_o decoupled / coupled | why |",
