@@ -21,6 +21,8 @@ from robq_sim.control.base import ControlStep
 from robq_sim.control.fast import FastRobustController, solve_step_fast
 from robq_sim.control.sdp_cvxpy import RobustSDPController, solve_theorem1_cvxpy
 from robq_sim.control.theorem1 import theorem1_data
+from robq_sim.errors import SolverError
+from robq_sim.progress import progress_bar
 
 __all__ = [
     "bench_arm_run",
@@ -125,7 +127,7 @@ def _latency(fn: Callable[[Any], Any], items: list[Any], repeat: int = 1) -> dic
 
 
 def _agreement(count: int, seed: int) -> dict[str, Any]:
-    """Fast vs oracle (Clarabel at tol 1e-11) on random instances; the oracle is solved on
+    """Fast vs oracle (Clarabel at tol 1e-10) on random instances; the oracle is solved on
     the (Q, R)-normalised instance (lambda ~ 1, see tests/test_fast.py for why)."""
     rng = np.random.default_rng(seed)
     worst_lam = worst_u = worst_gap = worst_u_scs = 0.0
@@ -170,51 +172,224 @@ def _agreement(count: int, seed: int) -> dict[str, Any]:
             "oracle_failed": oracle_failed}
 
 
+#: The n-sweep: (n, m) pairs timed side by side, fast against parametrised CVXPY + Clarabel.
+SWEEP_SHAPES: tuple[tuple[int, int], ...] = ((2, 1), (3, 1), (4, 2), (6, 3), (8, 4), (12, 6))
+
+
+def sweep_instance(rng: np.random.Generator, n: int, m: int) -> ControlStep:
+    """A random well-posed instance of shape (n, m): spectral radius of A in [0.7, 1.3],
+    Q, R, W, P SPD with condition numbers up to 1e2 and scales over 0.1..10 (lambda of order
+    one, where Clarabel's absolute tolerances are meaningful; the hard cases are in the
+    agreement tests)."""
+    A = rng.standard_normal((n, n))
+    A *= rng.uniform(0.7, 1.3) / max(abs(np.linalg.eigvals(A)))
+    B = rng.standard_normal((n, m))
+    Q = _spd(rng, n, 10 ** rng.uniform(0, 2), 10 ** rng.uniform(-1, 1))
+    btqb = float(np.trace(B.T @ Q @ B))
+    R = _spd(rng, m, 10 ** rng.uniform(0, 2), btqb * 10 ** rng.uniform(-1, 1))
+    sw, sp = 10 ** rng.uniform(-1, 1), 10 ** rng.uniform(-1, 1)
+    W = _spd(rng, n, 10 ** rng.uniform(0, 2), sw)
+    P = _spd(rng, n, 10 ** rng.uniform(0, 2), sp)
+    xhat = rng.standard_normal(n) * math.sqrt(max(sw, sp)) * 10 ** rng.uniform(-1, 1)
+    return ControlStep(0, xhat, P, W, A, B, Q, R)
+
+
+def bench_sweep(count: int = 200, seed: int = 0,
+                shapes: tuple[tuple[int, int], ...] = SWEEP_SHAPES) -> dict[str, Any]:
+    """Per-step latency of ``FastRobustController.control`` against the parametrised CVXPY +
+    Clarabel controller at each (n, m), side by side: ``count`` random well-posed instances
+    per size, cold start (the fast controller is reset before every call, so no warm
+    start), the two backends interleaved call by call. Medians in us and their ratio."""
+    out: dict[str, Any] = {}
+    clock = time.perf_counter
+    for n, m in shapes:
+        rng = np.random.default_rng([seed, n, m])
+        items = [sweep_instance(rng, n, m) for _ in range(count)]
+        fast = FastRobustController()
+        cvx = RobustSDPController("clarabel")
+        fast.control(items[0])  # warm-up: compiles the CVXPY problem for this shape
+        cvx.control(items[0])
+        tf, tc = [], []
+        cvx_failed = 0
+        for st in items:
+            fast.reset()
+            t0 = clock()
+            fast.control(st)
+            t1 = clock()
+            try:
+                with warnings.catch_warnings():  # Clarabel "inaccurate": counted below
+                    warnings.simplefilter("ignore", UserWarning)
+                    cvx.control(st)
+            except SolverError:  # its time still counts
+                cvx_failed += 1
+            t2 = clock()
+            tf.append(t1 - t0)
+            tc.append(t2 - t1)
+        f_med = float(np.median(tf)) * 1e6
+        c_med = float(np.median(tc)) * 1e6
+        out[f"{n},{m}"] = {"n": n, "m": m, "count": count, "fast_median_us": f_med,
+                           "fast_p99_us": float(np.percentile(tf, 99)) * 1e6,
+                           "cvxpy_median_us": c_med, "ratio": c_med / f_med,
+                           "fast_fallbacks": fast.fallbacks, "cvxpy_failed": cvx_failed}
+    return out
+
+
+def bench_filter_outputs(n: int = 6, outputs: tuple[int, ...] = (1, 2, 3), steps: int = 100,
+                         repeat: int = 10, seed: int = 0) -> dict[str, Any]:
+    """``SetMembershipFilter.step`` (minimum-volume criterion, ``check=False`` as the runner
+    calls it) on an n-state system measured through a C with p rows, for each p in
+    ``outputs``: a recorded closed-loop run of ``steps`` steps replayed ``repeat`` times,
+    the p values interleaved step by step. Median and p99 in us per step."""
+    from robq_sim.estimation import SetMembershipFilter
+
+    rng = np.random.default_rng([seed, n])
+    A = rng.standard_normal((n, n))
+    A *= 0.95 / max(abs(np.linalg.eigvals(A)))
+    B = rng.standard_normal((n, 1))
+    W = _spd(rng, n, 10.0, 1e-2)
+    LW = np.linalg.cholesky(W)
+    runs: dict[int, list[dict[str, Any]]] = {}
+    for p in outputs:
+        C = rng.standard_normal((p, n))
+        V = _spd(rng, p, 10.0, 1e-2)
+        LV = np.linalg.cholesky(V)
+        filt = SetMembershipFilter(np.zeros(n), np.eye(n), on_inconsistent="inflate")
+        x = 0.5 * rng.standard_normal(n) / math.sqrt(n)
+        rec = []
+        for _ in range(steps):
+            u = -0.1 * x[:1]
+            s = rng.standard_normal(n)
+            x = A @ x + B @ u + LW @ (s / np.linalg.norm(s) * rng.uniform() ** (1 / n))
+            e = rng.standard_normal(p)
+            y = C @ x + LV @ (e / np.linalg.norm(e) * rng.uniform() ** (1 / p))
+            rec.append({"est": filt.estimate, "u": u, "y": y, "A": A, "B": B, "C": C, "W": W,
+                        "V": V})
+            filt.step(u, y, A=A, B=B, C=C, W=W, V=V, check=False)
+        runs[p] = rec
+    filt = SetMembershipFilter(np.zeros(n), np.eye(n), on_inconsistent="inflate")
+    times: dict[int, list[float]] = {p: [] for p in outputs}
+    clock = time.perf_counter
+    for _ in range(repeat):
+        for i in range(steps):
+            for p in outputs:
+                a = runs[p][i]
+                filt.estimate = a["est"]  # replay the recorded run step by step
+                t0 = clock()
+                filt.step(a["u"], a["y"], A=a["A"], B=a["B"], C=a["C"], W=a["W"], V=a["V"],
+                          check=False)
+                times[p].append(clock() - t0)
+    out = {}
+    for p in outputs:
+        arr = np.asarray(times[p]) * 1e6
+        out[f"p={p}"] = {"n": n, "p": p, "median_us": float(np.median(arr)),
+                         "p99_us": float(np.percentile(arr, 99)), "count": int(arr.size)}
+    base = out[f"p={outputs[0]}"]["median_us"]
+    for p in outputs:
+        out[f"p={p}"]["ratio_to_first"] = out[f"p={p}"]["median_us"] / base
+    return out
+
+
 # --------------------------------------------------------------------------- hooks
 def bench_paper_run(repeat: int = 20) -> dict[str, Any]:
-    """Compute time of a whole 30-step ``paper-example2`` run (fast backend), I/O excluded:
-    the runner's own clock around the loop (controller, plant, sensor, filter, rows)."""
+    """A whole 30-step ``paper-example2`` run (fast backend), ``repeat`` seeds: the wall time
+    of the runner's loop (controller, plant, sensor, filter and building the table rows;
+    scenario loading and writing files excluded), in ms."""
     from robq_sim.runner import run
 
-    times = []
+    wall, comp = [], []
     for i in range(repeat):
         r = run("paper-example2", seed=i, figures=False, progress=False)
-        times.append(r.summary["compute_s"] * 1e3)
-    arr = np.asarray(times)
-    return {"steps": 30, "runs": repeat, "median_compute_ms": float(np.median(arr)),
-            "max_compute_ms": float(np.max(arr))}
+        wall.append(r.summary["wall_s"] * 1e3)
+        comp.append(r.summary["compute_s"] * 1e3)
+    return {"steps": 30, "runs": repeat, "median_wall_ms": float(np.median(wall)),
+            "max_wall_ms": float(np.max(wall)), "median_compute_ms": float(np.median(comp))}
 
 
 def bench_arm_run(steps: int = 1000) -> dict[str, Any]:
     """A ``steps``-step arm run (10 s at T = 0.01 s by default; 10 physics steps per control
-    step) with the fast backend: compute time and the real-time factor."""
+    step; inverse-dynamics servo) with the fast backend. The real-time factor divides the
+    simulated time by the wall time of the whole loop, building the table rows included."""
     from robq_sim.runner import run
 
     r = run("arm", seed=3, steps=steps, figures=False, progress=False)
     sim_s = steps * r.summary["dt"]
-    comp = r.summary["compute_s"]
-    return {"steps": steps, "sim_s": sim_s, "compute_s": comp, "wall_s": r.summary["wall_s"],
-            "realtime_factor": sim_s / comp, "containment_rate": r.summary["containment_rate"]}
+    wall = r.summary["wall_s"]
+    return {"steps": steps, "sim_s": sim_s, "wall_s": wall, "compute_s": r.summary["compute_s"],
+            "realtime_factor": sim_s / wall, "containment_rate": r.summary["containment_rate"]}
+
+
+# --------------------------------------------------------------------------- recorded
+#: Figures measured BEFORE the whitened compiled kernel of the fast backend. They are
+#: recorded numbers, not computations: this module's own harness (``bench_sweep``,
+#: ``bench_filter_outputs``, ``bench_paper_run``, ``bench_arm_run``, full sizes) run twice
+#: on the code of commit 425c4a2 on 2026-12-14, on the shared 2-core machine (load 1-17
+#: from other jobs; that is why each figure is the pair (run 1, run 2)). Times in us,
+#: ratios CVXPY/fast, the arm's real-time factor by the loop's wall time.
+BASELINE_COMMIT = "425c4a2"
+BASELINE_DATE = "2026-12-14"
+BASELINE_SWEEP: dict[str, dict[str, tuple[float, float]]] = {
+    "2,1": {"fast_us": (63.7, 77.7), "cvxpy_us": (2026.5, 2505.1), "ratio": (31.8, 32.2)},
+    "3,1": {"fast_us": (1164.8, 1403.8), "cvxpy_us": (2341.1, 2872.6), "ratio": (2.0, 2.0)},
+    "4,2": {"fast_us": (1114.8, 1793.8), "cvxpy_us": (3361.6, 5730.1), "ratio": (3.0, 3.2)},
+    "6,3": {"fast_us": (2122.6, 2027.1), "cvxpy_us": (10931.7, 11860.8), "ratio": (5.2, 5.9)},
+    "8,4": {"fast_us": (2232.7, 1942.7), "cvxpy_us": (27275.4, 21184.0), "ratio": (12.2, 10.9)},
+    "12,6": {"fast_us": (2335.7, 2608.3), "cvxpy_us": (114052.4, 115771.7),
+             "ratio": (48.8, 44.4)},
+}
+BASELINE_FILTER_US: dict[str, tuple[float, float]] = {
+    "p=1": (147.9, 147.0),
+    "p=2": (562.5, 531.0),
+    "p=3": (572.6, 562.0),
+}
+#: Whole 30-step paper-example2 run, loop wall time, median over 20 seeds (ms); measured
+#: under load 11-17 (the first run of the harness recorded only compute time, 7.28 ms).
+BASELINE_PAPER_RUN_MS: tuple[float, float] = (24.1, 36.5)
+#: 10 s arm run (1000 control steps), real-time factor by the loop's wall time (1.54 s and
+#: 4.22 s of wall time; the second under load ~11).
+BASELINE_ARM_RTF: tuple[float, float] = (6.5, 2.4)
+
+
+def _pair(v: tuple[float, float], fmt: str) -> str:
+    return "/".join(format(x, fmt) for x in v if not math.isnan(x))
 
 
 # --------------------------------------------------------------------------- driver
-def run_benchmarks(*, quick: bool = False, agreement_count: int = 1000, seed: int = 0) -> dict:
-    """Measure latencies (us per call) and the agreement sweep; see module docstring."""
+#: The sections run_benchmarks measures, in order (the progress bar counts them).
+BENCH_SECTIONS = ("cvxpy_rebuild_clarabel", "cvxpy_param_clarabel", "cvxpy_param_scs", "fast",
+                  "filter_step", "sweep", "filter_outputs", "agreement", "paper_run", "arm_run")
+
+
+def run_benchmarks(*, quick: bool = False, agreement_count: int = 1000, seed: int = 0,
+                   progress: bool | None = None) -> dict:
+    """Measure latencies (us per call), the n-sweep, the filter at p = 1..3, the agreement
+    sweep and the two whole runs; ``quick`` does fewer of each (a smoke run for CI).
+    ``progress``: a bar over the sections (None: on a terminal, see robq_sim.progress)."""
+    bar = progress_bar(len(BENCH_SECTIONS), "bench", "section", enabled=progress)
+    bar.set_description(f"bench: {BENCH_SECTIONS[0]}")
     n_steps = 100 if quick else 500
     steps, fsteps = example2_steps(n_steps, seed)
     lat: dict[str, dict[str, float]] = {}
+
+    def done(section: str) -> None:  # the bar names the section running next
+        bar.update()
+        i = BENCH_SECTIONS.index(section) + 1
+        bar.set_description(f"bench: {BENCH_SECTIONS[i] if i < len(BENCH_SECTIONS) else 'done'}")
 
     def rebuild(st: ControlStep) -> None:
         d = theorem1_data(st.xhat, st.P, st.W, st.A, st.B, st.Q, st.R)
         solve_theorem1_cvxpy(d, rebuild=True)
 
-    lat["cvxpy_rebuild_clarabel"] = _latency(rebuild, steps[: 5 if quick else 30])
+    lat["cvxpy_rebuild_clarabel"] = _latency(rebuild, steps[: 3 if quick else 30])
+    done("cvxpy_rebuild_clarabel")
     clar = RobustSDPController("clarabel")
-    lat["cvxpy_param_clarabel"] = _latency(clar.control, steps[: 50 if quick else 300])
+    lat["cvxpy_param_clarabel"] = _latency(clar.control, steps[: 30 if quick else 300])
+    done("cvxpy_param_clarabel")
     scs = RobustSDPController("scs")
-    lat["cvxpy_param_scs"] = _latency(scs.control, steps[: 20 if quick else 100])
+    lat["cvxpy_param_scs"] = _latency(scs.control, steps[: 10 if quick else 100])
+    done("cvxpy_param_scs")
     fast = FastRobustController()
-    lat["fast"] = _latency(fast.control, steps, repeat=5 if quick else 40)
+    lat["fast"] = _latency(fast.control, steps, repeat=3 if quick else 40)
+    done("fast")
 
     from robq_sim.estimation import SetMembershipFilter
 
@@ -225,19 +400,33 @@ def run_benchmarks(*, quick: bool = False, agreement_count: int = 1000, seed: in
         filt.step(args["u"], args["y"], A=args["A"], B=args["B"], C=args["C"], W=args["W"],
                   V=args["V"], check=False)  # as the runner calls it: inputs validated once
 
-    lat["filter_step"] = _latency(fstep, fsteps[:100], repeat=3 if quick else 10)
-
-    agreement = _agreement(min(agreement_count, 100) if quick else agreement_count, seed + 1)
+    lat["filter_step"] = _latency(fstep, fsteps[:100], repeat=2 if quick else 10)
+    done("filter_step")
+    sweep = bench_sweep(20 if quick else 200, seed)
+    done("sweep")
+    filter_outputs = bench_filter_outputs(steps=30 if quick else 100, repeat=2 if quick else 10,
+                                          seed=seed)
+    done("filter_outputs")
+    agreement = _agreement(min(agreement_count, 20) if quick else agreement_count, seed + 1)
+    done("agreement")
+    paper_run = bench_paper_run(3 if quick else 20)
+    done("paper_run")
+    arm_run = bench_arm_run(200 if quick else 1000)
+    done("arm_run")
+    bar.close()
     speedup = lat["cvxpy_param_clarabel"]["median_us"] / lat["fast"]["median_us"]
     return {
         "meta": {"quick": quick, "seed": seed, "python": platform.python_version(),
                  "machine": platform.machine(), "example2_steps": len(steps),
-                 "fast_fallbacks": fast.fallbacks},
+                 "fast_fallbacks": fast.fallbacks, "baseline_commit": BASELINE_COMMIT,
+                 "baseline_date": BASELINE_DATE},
         "latency": lat,
+        "sweep": sweep,
+        "filter_outputs": filter_outputs,
         "agreement": agreement,
         "speedup_fast_vs_param_clarabel": speedup,
-        "paper_run": bench_paper_run(5 if quick else 20),
-        "arm_run": bench_arm_run(200 if quick else 1000),
+        "paper_run": paper_run,
+        "arm_run": arm_run,
     }
 
 
@@ -245,8 +434,8 @@ _LABELS = {
     "cvxpy_rebuild_clarabel": "CVXPY rebuilt each step (Clarabel)",
     "cvxpy_param_clarabel": "CVXPY parametrised, Clarabel",
     "cvxpy_param_scs": "CVXPY parametrised, SCS",
-    "fast": "fast (FastRobustController.control)",
-    "filter_step": "set-membership filter step (n=2, m=1)",
+    "fast": "fast (FastRobustController.control), warm",
+    "filter_step": "set-membership filter step (Example 2: n=2, p=1)",
 }
 
 
@@ -259,15 +448,45 @@ def _fmt_time(us: float) -> str:
 
 
 def format_table(results: dict) -> str:
-    """A plain-text table of the results of ``run_benchmarks``."""
-    lines = [f"{'per-step latency':<42} {'median':>11} {'p99':>11} {'calls':>7}", "-" * 74]
+    """A plain-text table of the results of ``run_benchmarks``; "before" columns are the
+    recorded ``BASELINE_*`` figures (run 1/run 2), not measured in this run."""
+    lines = [f"per-step latency on Example-2 steps ({results['meta']['example2_steps']} steps "
+             f"of closed-loop runs)", f"{'':<46} {'median':>11} {'p99':>11} {'calls':>7}",
+             "-" * 78]
     for key, row in results["latency"].items():
-        lines.append(f"{_LABELS.get(key, key):<42} {_fmt_time(row['median_us']):>11} "
+        lines.append(f"{_LABELS.get(key, key):<46} {_fmt_time(row['median_us']):>11} "
                      f"{_fmt_time(row['p99_us']):>11} {row['count']:>7d}")
-    lines.append("-" * 74)
+    lines.append("-" * 78)
     lines.append(f"speed-up fast vs parametrised Clarabel (median): "
                  f"{results['speedup_fast_vs_param_clarabel']:.0f}x")
+    sw = results.get("sweep")
+    if sw:
+        cnt = next(iter(sw.values()))["count"]
+        lines += ["", "n-sweep: FastRobustController.control (cold: reset before each call) vs "
+                  "CVXPY parametrised + Clarabel,", f"  {cnt} random well-posed instances per "
+                  f"size, interleaved call by call; medians. before = recorded on "
+                  f"{BASELINE_COMMIT} ({BASELINE_DATE}), run 1/run 2",
+                  f"{'n, m':<6} {'fast':>10} {'CVXPY':>10} {'ratio':>7}   {'before: fast':>15} "
+                  f"{'CVXPY':>15} {'ratio':>10}", "-" * 78]
+        for key, row in sw.items():
+            b = BASELINE_SWEEP.get(key)
+            before = (f"{_pair(b['fast_us'], '.0f'):>15} {_pair(b['cvxpy_us'], '.0f'):>15} "
+                      f"{_pair(b['ratio'], '.1f'):>10}") if b else ""
+            flag = f"  ({row['fast_fallbacks']} fallbacks)" if row["fast_fallbacks"] else ""
+            flag += f"  ({row['cvxpy_failed']} CVXPY inaccurate)" if row["cvxpy_failed"] else ""
+            lines.append(f"{row['n']:>2}, {row['m']:<2} {row['fast_median_us']:>8.1f}us "
+                         f"{row['cvxpy_median_us']:>8.0f}us {row['ratio']:>6.1f}x   {before}{flag}")
+    fo = results.get("filter_outputs")
+    if fo:
+        lines += ["", "SetMembershipFilter.step, n = 6, p outputs (minimum volume, check=False), "
+                  "median us; before = recorded", "-" * 78]
+        for key, row in fo.items():
+            b = BASELINE_FILTER_US.get(key)
+            lines.append(f"p = {row['p']}: {row['median_us']:8.1f} us  (p99 {row['p99_us']:.1f}, "
+                         f"{row['ratio_to_first']:.2f}x p = 1)   before: "
+                         f"{_pair(b, '.1f') if b else '-'} us")
     ag = results["agreement"]
+    lines.append("")
     lines.append(f"agreement over {ag['count']} random instances: worst |dlambda|/lambda = "
                  f"{ag['worst_lam_rel']:.2e} (Clarabel); worst |du|/scale(u) = "
                  f"{ag['worst_u_rel']:.2e} vs Clarabel, {ag['worst_u_rel_scs']:.2e} vs SCS "
@@ -278,14 +497,17 @@ def format_table(results: dict) -> str:
                  f"{results['meta']['fast_fallbacks']}")
     pr = results.get("paper_run")
     if pr:
-        lines.append(f"whole 30-step paper-example2 run (compute, I/O excluded): median "
-                     f"{pr['median_compute_ms']:.2f} ms, max {pr['max_compute_ms']:.2f} ms "
-                     f"over {pr['runs']} runs")
+        lines.append(f"whole 30-step paper-example2 run, loop wall time (controller, plant, "
+                     f"filter, table rows; files excluded): median {pr['median_wall_ms']:.2f} ms, "
+                     f"max {pr['max_wall_ms']:.2f} ms over {pr['runs']} seeds; before: "
+                     f"{_pair(BASELINE_PAPER_RUN_MS, '.2f')} ms")
     ar = results.get("arm_run")
     if ar:
-        lines.append(f"arm run, {ar['steps']} control steps = {ar['sim_s']:.1f} s simulated: "
-                     f"{ar['compute_s']:.2f} s compute, {ar['realtime_factor']:.1f}x faster than "
-                     f"real time (containment {100 * ar['containment_rate']:.0f}%)")
+        lines.append(f"arm run (inverse dynamics), {ar['steps']} control steps = {ar['sim_s']:.1f} s "
+                     f"simulated: {ar['wall_s']:.2f} s loop wall time (table rows included), "
+                     f"{ar['realtime_factor']:.1f}x real time (containment "
+                     f"{100 * ar['containment_rate']:.0f}%); before (1000 steps): "
+                     f"{_pair(BASELINE_ARM_RTF, '.1f')}x")
     cp = results.get("campaign")
     if cp:
         lines.append(f"campaign of {cp['n_runs']} paper-example2 runs on {cp['workers']} Dask workers: "

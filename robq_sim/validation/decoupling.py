@@ -18,6 +18,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from robq_sim.errors import ConfigError, RobqError
+from robq_sim.progress import progress_bar
 from robq_sim.scenarios import Scenario, Schedule, load_scenario
 from robq_sim.systems import discretise
 from robq_sim.validation.coupling import (
@@ -145,6 +146,7 @@ INNER_LOOPS = ("inverse-dynamics", "joint-servo")
 
 def validate_decoupling(
     out_dir: Path, *, seed: int = 3, quick: bool = False, backend: str = "fast",
+    progress: bool | None = None,
     inner_loop: str = "inverse-dynamics", scheduler: str | None = None, workers: int | None = None,
 ) -> dict[str, Any]:
     """Run the decoupling experiments on the arm scenario and write ``report.md``,
@@ -157,7 +159,8 @@ def validate_decoupling(
 
     Step sizes in mm, states in mm and mm/s, times in s. ``quick``: shorter step/chirp
     records, three sweep sizes and a 100-step closed loop (300 otherwise). ``backend``: the
-    robust controller's ("fast" or "cvxpy").
+    robust controller's ("fast" or "cvxpy"). ``progress``: a bar over the experiments
+    (None: on a terminal, see :mod:`robq_sim.progress`).
     Returns the JSON object (keys "X", "Y", "Z" and "meta"; on the inverse-dynamics loop
     also "inner_loop").
     """
@@ -166,7 +169,8 @@ def validate_decoupling(
     if inner_loop == "joint-servo":
         from robq_sim.validation.joint_servo import validate_decoupling_servo
 
-        return validate_decoupling_servo(Path(out_dir), quick=quick, scheduler=scheduler, workers=workers)
+        return validate_decoupling_servo(Path(out_dir), quick=quick, scheduler=scheduler, workers=workers,
+                                         progress=progress)
     if not isinstance(seed, int) or isinstance(seed, bool) or seed < 0:
         raise ConfigError(f"seed: expected a whole number >= 0, found {seed!r}")
     out_dir = Path(out_dir)
@@ -186,17 +190,25 @@ def validate_decoupling(
 
     result: dict[str, Any] = {}
     traces: dict[str, Any] = {}
+    bar = progress_bar(len(AXES) + 3, "validate-decoupling", "experiment", enabled=progress)
     for j, name in enumerate(AXES):
+        bar.set_description(f"validate-decoupling: {name} open loop")
         result[name], traces[name] = open_loop_axis(plant, j, ab[name], h, T, step_T, chirp_T, sweep)
+        bar.update()
 
     # ---- closed loop with the paper's W: residuals for Euler and ZOH
+    bar.set_description("validate-decoupling: closed loop, paper W")
     res0, err0 = _closed_loop(sc, seed, steps, backend, out_dir / "closed_loop_paper_W")
+    bar.update()
     if res0 is None:
         raise RobqError(f"closed-loop arm run failed: {err0}")
     resid, new_axes = _paper_W_residuals(sc, res0, err0, result, T)
 
     # ---- rerun with the fitted W (scenario's filter policy; if that fails, "inflate")
+    bar.set_description("validate-decoupling: closed loop, fitted W")
     res1, err1 = _fitted_W_rerun(sc, new_axes, seed, steps, backend, out_dir, result, T)
+    bar.update()
+    bar.set_description("validate-decoupling: figures")
     keys = ("J_o", "containment_rate", "mean_estimation_error")
     result["inner_loop"] = "inverse-dynamics"
     result["meta"] = {
@@ -220,6 +232,8 @@ def validate_decoupling(
     result["meta"]["figures"] = figs
     (out_dir / "decoupling.json").write_text(json.dumps(jsonable(result), indent=2, allow_nan=True))
     (out_dir / "report.md").write_text(report_markdown(result))
+    bar.update()
+    bar.close()
     print(summary_table(result))
     return result
 
