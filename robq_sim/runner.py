@@ -65,7 +65,7 @@ def _checked(sc: Scenario, seed: int, noise: str | None, steps: int | None) -> S
         sc = sc.with_overrides(noise=noise)
     if not isinstance(seed, int) or seed < 0:
         raise ConfigError(f"seed: expected a whole number >= 0, found {seed!r}")
-    for ax in sc.axes:  # a Scenario built in code skips the loader: check its shapes once
+    for ax in sc.loop_axes:  # a Scenario built in code skips the loader: check its shapes once
         n, m, p, where = ax.system.n, ax.system.m, ax.system.p, f"scenario.axes[{ax.name!r}]"
         as_vector(f"{where}.xhat0", ax.xhat0, n)
         for label, arr in (("xhat0", ax.xhat0), ("A", ax.system.A), ("B", ax.system.B), ("C", ax.system.C)):
@@ -85,7 +85,7 @@ def _header(sc: Scenario, seed: int, controller: str, backend: str, solver: str)
         "plant": sc.plant, "discretisation": sc.discretisation,
         "axes": {
             ax.name: {"A": ax.system.A, "B": ax.system.B, "C": ax.system.C, "Q": ax.Q, "R": ax.R}
-            for ax in sc.axes
+            for ax in sc.loop_axes
         },
         "filter": {"criterion": sc.criterion, "on_inconsistent": sc.on_inconsistent},
         "filter_events": [],
@@ -152,9 +152,9 @@ def _controller_choice(sc: Scenario, controller: str | Controller | Callable[[],
     if isinstance(controller, str):
         return controller, backend
     if isinstance(controller, Controller):
-        if len(sc.axes) != 1:
+        if len(sc.loop_axes) != 1:
             raise ConfigError(f"controller: a Controller instance serves one loop; scenario "
-                              f"{sc.name!r} has {len(sc.axes)}: pass its class or a factory")
+                              f"{sc.name!r} has {len(sc.loop_axes)}: pass its class or a factory")
         return (lambda: controller), backend
     if callable(controller):
         return controller, backend
