@@ -1,0 +1,122 @@
+"""Screenshot of a recording in the real Rerun viewer: docs/rerun.png.
+
+The web viewer that ships with rerun-sdk (``rerun --serve-web``, bound to 127.0.0.1 on free
+ports) serves the .rrd; headless Chromium with software rendering (SwiftShader) opens it
+and takes the screenshot after about 20 s of virtual time. Nothing else is needed: no
+display, no GPU.
+
+Usage::
+
+    MUJOCO_GL=disable python scripts/screenshot_recording.py [RRD] [--out docs/rerun.png]
+        [--size 1600,1000] [--budget-ms 20000] [--chromium chromium]
+
+Without RRD an arm run (seed 0, 300 steps) is made in a temporary folder and recorded with
+``robq-sim view``; that is the run behind docs/rerun.png.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import shutil
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+import urllib.parse
+import urllib.request
+from pathlib import Path
+
+os.environ.setdefault("MUJOCO_GL", "disable")
+os.environ.setdefault("MPLBACKEND", "Agg")
+# this checkout's package, whatever else is installed
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+__all__ = ["main", "screenshot"]
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def _wait_http(url: str, timeout_s: float) -> None:
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end:
+        try:
+            with urllib.request.urlopen(url, timeout=2):
+                return
+        except OSError:
+            time.sleep(0.3)
+    raise RuntimeError(f"web viewer at {url}: expected it to answer within {timeout_s:g} s")
+
+
+def screenshot(rrd: Path, out: Path, *, size: tuple[int, int] = (1600, 1000),
+               budget_ms: int = 20000, chromium: str = "chromium") -> Path:
+    """Serve ``rrd`` with the web viewer and write the viewer's screenshot to ``out``."""
+    rerun_bin = shutil.which("rerun")
+    chromium_bin = shutil.which(chromium)
+    if rerun_bin is None or chromium_bin is None:
+        raise SystemExit(f"expected `rerun` and `{chromium}` on PATH, found "
+                         f"rerun={rerun_bin}, {chromium}={chromium_bin}")
+    web_port, grpc_port = _free_port(), _free_port()
+    env = {**os.environ, "RERUN_ANALYTICS": "0"}
+    server = subprocess.Popen(
+        [rerun_bin, "--serve-web", "--bind", "127.0.0.1", "--web-viewer-port", str(web_port),
+         "--port", str(grpc_port), str(rrd)],
+        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env)
+    profile = tempfile.mkdtemp(prefix="robq-chromium-")
+    try:
+        _wait_http(f"http://127.0.0.1:{web_port}/", 60.0)
+        proxy = f"rerun+http://127.0.0.1:{grpc_port}/proxy"
+        url = f"http://127.0.0.1:{web_port}/?url={urllib.parse.quote(proxy, safe='')}"
+        out.parent.mkdir(parents=True, exist_ok=True)
+        subprocess.run(
+            [chromium_bin, "--headless=new", "--no-sandbox", "--use-angle=swiftshader",
+             "--enable-unsafe-swiftshader", "--disable-background-networking",
+             "--disable-component-update", "--disable-sync", "--no-first-run",
+             f"--user-data-dir={profile}", f"--window-size={size[0]},{size[1]}",
+             f"--virtual-time-budget={budget_ms}", f"--screenshot={out}", url],
+            check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, timeout=300)
+    finally:
+        server.terminate()
+        try:
+            server.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            server.kill()
+        shutil.rmtree(profile, ignore_errors=True)
+    if not out.is_file():
+        raise SystemExit(f"chromium: expected a screenshot at {out}, found none")
+    return out
+
+
+def _default_recording(tmp: Path) -> Path:
+    from robq_sim.recording import view_run
+    from robq_sim.runner import run
+
+    run("arm", seed=0, steps=300, out=tmp / "arm", figures=False, progress=False)
+    return view_run(tmp / "arm")
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("rrd", nargs="?", type=Path, default=None,
+                    help="recording to show (default: record a 300-step arm run)")
+    ap.add_argument("--out", type=Path, default=Path("docs/rerun.png"))
+    ap.add_argument("--size", default="1600,1000", help="window W,H in px")
+    ap.add_argument("--budget-ms", type=int, default=20000, help="Chromium virtual time (ms)")
+    ap.add_argument("--chromium", default="chromium")
+    args = ap.parse_args(argv)
+    w, h = (int(v) for v in args.size.split(","))
+    with tempfile.TemporaryDirectory() as tmp:
+        rrd = args.rrd if args.rrd is not None else _default_recording(Path(tmp))
+        out = screenshot(rrd, args.out, size=(w, h), budget_ms=args.budget_ms,
+                         chromium=args.chromium)
+    print(f"wrote {out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
