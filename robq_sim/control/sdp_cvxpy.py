@@ -114,6 +114,7 @@ class RobustSDPController(Controller):
         cvxpy_solver_name(solver)  # the named error at construction, not at the first step
 
     def control(self, step: ControlStep) -> ControlResult:
+        self.check(step)
         t0 = time.perf_counter()
         data = theorem1_data(step.xhat, step.P, step.W, step.A, step.B, step.Q, step.R)
         lam, tau, z, status = solve_theorem1_cvxpy(data, self.solver, _cache=self._problems)
