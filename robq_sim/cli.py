@@ -69,11 +69,13 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--out", required=True, type=Path, help="output directory (created)")
     r.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
     r.add_argument("--rerun", type=Path, default=None, metavar="PATH.rrd",
-                   help="also write a Rerun recording to this file")
+                   help="also write a Rerun recording to this file (after the run)")
     r.add_argument("--rerun-spawn", action="store_true",
-                   help="send the recording to a spawned Rerun viewer (needs a display)")
+                   help="stream the run live, step by step, to a spawned Rerun viewer "
+                   "(needs a display)")
     r.add_argument("--rerun-connect", default=None, metavar="ADDR",
-                   help="send the recording to a running viewer at HOST:PORT")
+                   help="stream the run live to a running Rerun viewer at HOST:PORT "
+                   "(or a rerun+http:// URL)")
 
     v = sub.add_parser("verify", help="independently recheck every row of a run",
                        description="Recheck a saved run with independent code, under the run's "
@@ -144,14 +146,19 @@ def build_parser() -> argparse.ArgumentParser:
 def _cmd_run(args: argparse.Namespace) -> int:
     from robq_sim.runner import run
 
+    live: list = []  # a LiveRecorder when streaming
+    if args.rerun_spawn or args.rerun_connect:  # rerun is imported only here
+        from robq_sim.recording.live import LiveRecorder
+
+        live.append(LiveRecorder(spawn=args.rerun_spawn, connect=args.rerun_connect,
+                                 raise_errors=False))
     result = run(args.scenario, seed=args.seed, controller=args.controller, backend=args.backend,
                  solver=args.solver, noise=args.noise, steps=args.steps, out=args.out,
-                 figures=not args.no_figures)
-    if args.rerun or args.rerun_spawn or args.rerun_connect:
+                 figures=not args.no_figures, recorders=live)
+    if args.rerun:
         from robq_sim.recording import record_run
 
-        record_run(result.table, result.summary, path=args.rerun, spawn=args.rerun_spawn,
-                   connect=args.rerun_connect)
+        record_run(result.table, result.summary, path=args.rerun)
     s = result.summary
     print(f"{s['scenario']} seed={s['seed']} controller={s['controller']} backend={s['backend']} "
           f"noise={s['noise']} steps={s['steps']}")
@@ -159,7 +166,11 @@ def _cmd_run(args: argparse.Namespace) -> int:
           f"median solve = {s['median_solve_ms'] * 1e3:.1f} us   "
           f"filter = {s['median_filter_ms'] * 1e3:.1f} us")
     figs = ", figures" if not args.no_figures else ""
-    print(f"  wrote {args.out}/trajectory.parquet, summary.json{figs}")
+    rrd = f", Rerun recording {args.rerun}" if args.rerun else ""
+    streamed = f"; streamed live to {live[0].where}" if live and live[0].error is None else ""
+    print(f"  wrote {args.out}/trajectory.parquet, summary.json{figs}{rrd}{streamed}")
+    if live and live[0].error is not None:
+        raise live[0].error
     return 0
 
 

@@ -57,6 +57,9 @@ class Recorder(ABC):
     """A listener of a run: ``on_step`` for every finished step, ``close`` once at the end
     (also after a failure, with the error)."""
 
+    def start(self, summary: dict[str, Any]) -> None:  # noqa: B027 - optional
+        """The run's header (scenario, plant, loops' models, plant facts), before step 0."""
+
     @abstractmethod
     def on_step(self, record: StepRecord) -> None:
         """Take one finished step."""

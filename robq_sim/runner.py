@@ -98,11 +98,14 @@ def run(
     out: str | Path | None = None,
     figures: bool = True,
     progress: bool | None = None,
+    recorders: Sequence[Recorder] = (),
 ) -> RunResult:
     """Run one seeded closed loop; write ``trajectory.parquet``, ``summary.json`` and
     figures to ``out`` when given. The same seed gives the same table bit for bit
     (timing columns ``solve_ms``/``filter_ms`` aside). Raises after writing what it had
-    when the run fails (RunResult.error holds the error for callers that catch it)."""
+    when the run fails (RunResult.error holds the error for callers that catch it).
+    ``recorders``: more listeners of the steps (e.g. a live Rerun stream); each gets the
+    run's header through :meth:`Recorder.start` before the first step."""
     sc = scenario if isinstance(scenario, Scenario) else load_scenario(scenario)
     sc = _checked(sc, seed, noise, steps)
     out_dir = Path(out) if out is not None else None
@@ -116,8 +119,10 @@ def run(
         summary[env.plant.name] = described
     table_rec = TableRecorder(summary, [lp.model for lp in loops], out_dir, figures)
     progress_rec = ProgressRecorder(sc.steps, f"{sc.name}/{controller}", progress)
+    for rec in recorders:
+        rec.start(summary)
     env.seed(seed)
-    error = run_loops(env, loops, sc.steps, sc.dt, [table_rec, progress_rec])
+    error = run_loops(env, loops, sc.steps, sc.dt, [table_rec, progress_rec, *recorders])
     assert table_rec.table is not None
     result = RunResult(table_rec.table, table_rec.summary, out_dir, error)
     if error is not None:

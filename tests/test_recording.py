@@ -1,18 +1,27 @@
-"""Rerun recordings built post hoc from a run: entity tree, archetypes, row counts, size."""
+"""Rerun recordings, post hoc and live: entity tree, archetypes, row counts, size, what the
+default blueprint frames, units and colours, and a live stream equal to the post-hoc one."""
 
 from __future__ import annotations
 
+import functools
 import json
+import math
 import re
+import subprocess
+import sys
 from collections import defaultdict
 from pathlib import Path
+from typing import Any
 
+import numpy as np
+import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 from rerun.chunk import RrdReader
 
 from robq_sim.errors import InputError
 from robq_sim.recording import RECORDING_FILE, record_run, view_run
+from robq_sim.recording.live import LiveRecorder
 from robq_sim.runner import run
 
 ARM_STEPS = 30
@@ -20,6 +29,9 @@ ARM_STEPS = 30
 MOVING_BODIES = ("shoulder_link", "upper_arm_link", "forearm_link", "wrist_1_link",
                  "wrist_2_link", "wrist_3_link", "ee_link", "tool0")
 _LINE = re.compile(r"^(\S+)\s+rows=(\d+)\s+static=(True|False)\s+timelines=\[(.*?)\]\s+cols=\[(.*)\]$")
+
+
+# --------------------------------------------------------------------------- readers
 
 
 def _contents(path: Path) -> dict[tuple[str, bool], dict[str, int]]:
@@ -35,82 +47,244 @@ def _contents(path: Path) -> dict[tuple[str, bool], dict[str, int]]:
     return out
 
 
+@functools.lru_cache(maxsize=16)
+def _rows(path: Path, store: str = "recording") -> list[tuple[str, int | None, str, Any]]:
+    """Every logged value: (entity, step or None when static, component, value), sorted."""
+    reader = RrdReader(path)
+    entries = reader.recordings() if store == "recording" else reader.blueprints()
+    out = []
+    for entry in entries:
+        for chunk in reader.stream(store=entry).to_chunks():
+            rb = chunk.to_record_batch()
+            data = [f.name for f in rb.schema
+                    if (f.metadata or {}).get(b"rerun:kind") == b"data"]
+            steps = rb.column("step").to_pylist() if "step" in rb.schema.names else [None] * rb.num_rows
+            for name in data:
+                for i, v in enumerate(rb.column(name).to_pylist()):
+                    if v is not None:
+                        out.append((chunk.entity_path, steps[i], name, v))
+    return sorted(out, key=lambda r: (r[0], -1 if r[1] is None else r[1], r[2], repr(r[3])))
+
+
+def _by_entity(rows: list[tuple[str, int | None, str, Any]]) -> dict[str, dict[str, list[tuple[int | None, Any]]]]:
+    out: dict[str, dict[str, list[tuple[int | None, Any]]]] = defaultdict(lambda: defaultdict(list))
+    for ent, step, comp, v in rows:
+        out[ent][comp].append((step, v))
+    return out
+
+
+def _views(path: Path) -> list[dict[str, Any]]:
+    """The blueprint's views: class, name, origin, contents query, eye controls."""
+    ents = _by_entity(_rows(path, "blueprint"))
+    views = []
+    for ent, comps in ents.items():
+        if not ent.startswith("/view/") or ent.count("/") != 2:
+            continue
+        def one(comps: dict[str, Any], key: str, default: Any = None) -> Any:
+            return comps[key][0][1][0] if key in comps else default
+
+        view = {"class": one(comps, "ViewBlueprint:class_identifier"),
+                "name": one(comps, "ViewBlueprint:display_name", ""),
+                "origin": "/" + one(comps, "ViewBlueprint:space_origin").strip("/")}
+        view["contents"] = ents.get(f"{ent}/ViewContents", {}).get("ViewContents:query", [(None, [])])[0][1]
+        eye = ents.get(f"{ent}/EyeControls3D", {})
+        view["eye"] = {k.split(":")[1]: np.asarray(v[0][1][0]) for k, v in eye.items()}
+        view["legend_visible"] = one(ents.get(f"{ent}/PlotLegend", {}), "PlotLegend:visible")
+        views.append(view)
+    return views
+
+
+def _scalars(ents: dict[str, Any], entity: str) -> tuple[list[int], np.ndarray]:
+    pts = ents[entity]["Scalars:scalars"]
+    return [s for s, _ in pts], np.array([v[0] for _, v in pts])
+
+
+# --------------------------------------------------------------------------- fixtures
+
+
 @pytest.fixture(scope="module")
 def arm_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
     d = tmp_path_factory.mktemp("arm")
-    run("arm", seed=3, steps=ARM_STEPS, backend="cvxpy", out=d, figures=False, progress=False)
+    run("arm", seed=3, steps=ARM_STEPS, out=d, figures=False, progress=False)
     return d
+
+
+@pytest.fixture(scope="module")
+def arm_rrd(arm_run: Path) -> Path:
+    return view_run(arm_run)
+
+
+@pytest.fixture(scope="module")
+def arm_table(arm_run: Path) -> tuple[pa.Table, dict[str, Any]]:
+    return pq.read_table(arm_run / "trajectory.parquet"), json.loads((arm_run / "summary.json").read_text())
 
 
 @pytest.fixture(scope="module")
 def ex1_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
     d = tmp_path_factory.mktemp("ex1")
-    run("paper-example1", seed=7, backend="cvxpy", out=d, figures=False, progress=False)
+    run("paper-example1", seed=7, out=d, figures=False, progress=False)
     return d
 
 
-def test_arm_recording_entities_and_rows(arm_run: Path, tmp_path: Path) -> None:
-    table = pq.read_table(arm_run / "trajectory.parquet")
-    summary = json.loads((arm_run / "summary.json").read_text())
-    out = record_run(table, summary, path=tmp_path / "arm.rrd")
-    assert out == tmp_path / "arm.rrd" and out.stat().st_size > 0
-    c = _contents(out)
+def _axis_col(table: pa.Table, axis: str, name: str) -> np.ndarray:
+    sel = np.asarray(table.column("axis").to_pylist()) == axis
+    k = table.column("k").to_numpy()[sel]
+    return np.asarray(table.column(name).to_numpy(zero_copy_only=False), dtype=float)[sel][np.argsort(k)]
+
+
+# --------------------------------------------------------------------------- post hoc
+
+
+def test_arm_recording_entities_and_rows(arm_rrd: Path) -> None:
+    c = _contents(arm_rrd)
     steps = ARM_STEPS + 1  # rows k = 0..N
-    # geometry once (static): a Mesh3D per link, the tracker and floor as primitives
     meshes = [e for (e, s), a in c.items() if s and "Mesh3D" in a]
     assert len(meshes) == 7 and all(e.startswith("/world/robot/") for e in meshes)
     assert all(c[(e, True)]["Mesh3D"] == 1 for e in meshes)
     assert "Ellipsoids3D" in c[("/world/tracker/tracker_head", True)]
-    assert "Transform3D" in c[("/world/tracker", True)]
     assert "Boxes3D" in c[("/world/floor", True)]
-    # body transforms: one row per step per moving body, none static for them
     for b in MOVING_BODIES:
         assert c[(f"/world/robot/{b}", False)]["Transform3D"] == steps, b
     assert c[("/world/robot/base_link", True)]["Transform3D"] == 1
-    # tool points and trails; no reading at k = 0
     for key, n in (("true", steps), ("estimate", steps), ("measured", steps - 1)):
         assert c[(f"/world/tool/{key}", False)]["Points3D"] == n
         assert c[(f"/world/tool/{key}/trail", False)]["LineStrips3D"] == n
-    assert c[("/world/tool/feasible_set", False)]["Ellipsoids3D"] == steps
+    assert c[("/world/tool/feasible_set", False)]["Boxes3D"] == steps
     assert c[("/world/tool/feasible_set_scale", True)]["Scalars"] == 1
-    # phase planes and signals per axis
+    # the close-up frame and its content, per step
+    assert c[("/world/tool/closeup", False)]["Transform3D"] == steps
+    assert c[("/world/tool/closeup/feasible_set", False)]["Boxes3D"] == steps
+    assert c[("/world/tool/closeup/true", False)]["Points3D"] == steps
+    assert c[("/world/tool/closeup/measured", False)]["Points3D"] == steps - 1
+    assert c[("/world/tool/closeup/tracker_bound", False)]["Boxes3D"] == steps - 1
     for ax in "XYZ":
-        for ent, arch in (("feasible_set", "LineStrips2D"), ("true", "Points2D"),
-                          ("estimate", "Points2D")):
-            assert c[(f"/axes/{ax}/phase/{ent}", False)][arch] == steps
+        ph = f"/axes/{ax}/phase"
+        for ent, arch in (("feasible_set", "LineStrips2D"), ("true", "Points2D"), ("scale", "Points2D")):
+            assert c[(f"{ph}/{ent}", False)][arch] == steps
+        assert "Points2D" in c[(f"{ph}/legend", True)]
         s = f"/signals/{ax}"
         for name in ("u", "lambda", "cost_bound"):  # NaN at k = N is left out
             assert c[(f"{s}/{name}", False)]["Scalars"] == steps - 1
             assert "SeriesLines" in c[(f"{s}/{name}", True)]
-        for q in ("position", "velocity"):
-            for suffix in ("", "_bound_plus", "_bound_minus"):
-                assert c[(f"{s}/error_{q}{suffix}", False)]["Scalars"] == steps
-        for suffix in ("", "_bound_plus", "_bound_minus"):
-            assert c[(f"{s}/tracker_error{suffix}", False)]["Scalars"] == steps - 1
+        for base in ("error_position_um", "error_velocity", "tracker_error_um"):
+            for suffix in ("", "_bound_plus", "_bound_minus"):  # from k = 1: no prior row
+                assert c[(f"{s}/{base}{suffix}", False)]["Scalars"] == steps - 1, base + suffix
     assert "TextDocument" in c[("/info", True)]
-    assert RrdReader(out).blueprints(), "default blueprint missing"
 
 
-def test_arm_recording_size_budget(arm_run: Path) -> None:
+def test_arm_series_units_colours_and_values(arm_rrd: Path, arm_table: tuple[pa.Table, dict[str, Any]]) -> None:
+    table, _ = arm_table
+    ents = _by_entity(_rows(arm_rrd))
+
+    def style(entity: str, comp: str) -> Any:
+        return ents[entity][f"SeriesLines:{comp}"][0][1][0]
+
+    for ax in "XYZ":
+        s = f"/signals/{ax}"
+        # lambda and the cost bound: own names, colours apart from each other and the axis colour
+        assert "lambda" in style(f"{s}/lambda", "names") and "cost bound" in style(f"{s}/cost_bound", "names")
+        colours = {style(f"{s}/lambda", "colors"), style(f"{s}/cost_bound", "colors"),
+                   style(f"{s}/u", "colors")}
+        assert len(colours) == 3
+        # units in the legend names
+        assert style(f"{s}/error_position_um", "names").endswith("(um)")
+        assert style(f"{s}/error_velocity", "names").endswith("(mm/s)")
+        assert style(f"{s}/tracker_error_um", "names").endswith("(um)")
+        assert style(f"{s}/u", "names").endswith("(mm)")
+        # the position error in um is x_0 - xhat_0 (mm) x 1000 from k = 1, inside +-sqrt(P_00)
+        steps, err = _scalars(ents, f"{s}/error_position_um")
+        _, bound = _scalars(ents, f"{s}/error_position_um_bound_plus")
+        x0, xh0, P00 = (_axis_col(table, ax, c) for c in ("x_0", "xhat_0", "P_0_0"))
+        assert steps == list(range(1, ARM_STEPS + 1))
+        np.testing.assert_allclose(err, (x0 - xh0)[1:] * 1000.0, rtol=1e-12)
+        np.testing.assert_allclose(bound, np.sqrt(P00[1:]) * 1000.0, rtol=1e-12)
+        # the bound is tens of um, so a plot of this series is not set by the 10 mm prior
+        assert np.all(np.abs(err) <= bound) and float(np.max(bound)) < 100.0
+        assert math.sqrt(P00[0]) * 1000.0 > 100 * float(np.max(bound))
+
+
+def test_arm_phase_plane_is_normalised(arm_rrd: Path, arm_table: tuple[pa.Table, dict[str, Any]]) -> None:
+    table, _ = arm_table
+    ents = _by_entity(_rows(arm_rrd))
+    for ax in "XYZ":
+        ph = f"/axes/{ax}/phase"
+        pts = ents[f"{ph}/true"]["Points2D:positions"]
+        z = np.array([v[0] for _, v in pts])
+        x, xh = (np.stack([_axis_col(table, ax, f"{c}_{i}") for i in range(2)], axis=1) for c in ("x", "xhat"))
+        sig = np.sqrt(np.stack([_axis_col(table, ax, f"P_{i}_{i}") for i in range(2)], axis=1))
+        np.testing.assert_allclose(z, (x - xh) / sig, rtol=1e-5, atol=1e-6)  # float32 positions
+        assert np.all(np.abs(z) <= 1.0 + 1e-6)  # contained: inside the unit box
+        # the set's boundary touches the unit box and stays in it
+        strips = np.array([v[0] for _, v in ents[f"{ph}/feasible_set"]["LineStrips2D:strips"]])
+        assert np.allclose(np.max(np.abs(strips), axis=1), 1.0, atol=1e-2)
+        # labels: what 1 stands for, with units, at every step; a legend for the dots
+        labels = ents[f"{ph}/scale"]["Points2D:labels"]
+        assert len(labels) == ARM_STEPS + 1
+        assert all("um" in lab[0] and "mm/s" in lab[1] for _, lab in labels)
+        assert ents[f"{ph}/legend"]["Points2D:labels"][0][1] == ["true x", "estimate, set E"]
+        # vertical axis up, not shrunk
+        assert ents[ph]["Transform3D:scale"][0][1] == [[1.0, -1.0, 1.0]]
+
+
+def test_arm_blueprint_frames_the_tool(arm_rrd: Path, arm_table: tuple[pa.Table, dict[str, Any]]) -> None:
+    _, summary = arm_table
+    setpoint = np.asarray(summary["arm"]["setpoint_m"])
+    tracker = np.asarray(summary["arm"]["tracker_position_m"])
+    views = _views(arm_rrd)
+    main = [v for v in views if v["class"] == "3D" and v["origin"] == "/world"]
+    follow = [v for v in views if v["class"] == "3D" and v["origin"] == "/world/tool/closeup"]
+    assert len(main) == 1 and len(follow) == 1
+    eye, target = main[0]["eye"]["position"], main[0]["eye"]["look_target"]
+    # framed on the tool: the camera within 0.5 m of it, the tool and the tracker both ahead
+    # and within 30 degrees of the line of sight (the viewer's field of view is wider)
+    assert np.linalg.norm(eye - setpoint) < 0.5
+    sight = (target - eye) / np.linalg.norm(target - eye)
+    for p in (setpoint, tracker):
+        to = (p - eye) / np.linalg.norm(p - eye)
+        assert float(sight @ to) > math.cos(math.radians(30)), p
+    assert "- /world/tool/closeup/**" in main[0]["contents"]
+    # the follow view: the close-up frame only (no robot), camera some 100 um away
+    assert follow[0]["contents"] == ["$origin/**"]
+    assert 50 < np.linalg.norm(follow[0]["eye"]["position"]) < 300
+    assert np.allclose(follow[0]["eye"]["look_target"], 0.0)
+    # short titles for the phase planes, no legend over the time series
+    phases = [v for v in views if v["class"] == "2D"]
+    assert sorted(v["name"] for v in phases) == ["X phase", "Y phase", "Z phase"]
+    series = [v for v in views if v["class"] == "TimeSeries"]
+    assert len(series) == 3 * 5 and all(v["legend_visible"] is False for v in series)
+    assert any("um" in v["name"] for v in series)
+
+
+def test_closeup_follows_the_estimate(arm_rrd: Path, arm_table: tuple[pa.Table, dict[str, Any]]) -> None:
+    table, summary = arm_table
+    ents = _by_entity(_rows(arm_rrd))
+    tr = np.array([v[0] for _, v in ents["/world/tool/closeup"]["Transform3D:translation"]])
+    scale = np.array([v[0] for _, v in ents["/world/tool/closeup"]["Transform3D:scale"]])
+    sp = np.stack([_axis_col(table, "X", f"setpoint_{i}") for i in range(3)], axis=1)
+    xh = np.stack([_axis_col(table, a, "xhat_0") for a in "XYZ"], axis=1)
+    np.testing.assert_allclose(tr, sp + xh * 1e-3, atol=1e-7)  # float32 of ~0.5 m
+    assert np.all(scale == np.float32(1e-6))
+    half = np.array([v[0] for _, v in ents["/world/tool/closeup/feasible_set"]["Boxes3D:half_sizes"]])
+    P00 = np.stack([_axis_col(table, a, "P_0_0") for a in "XYZ"], axis=1)
+    np.testing.assert_allclose(half, np.sqrt(P00) * 1000.0, rtol=1e-6)
+    floor = ents["/world/floor"]["Boxes3D:half_sizes"][0][1][0]
+    assert max(floor[:2]) <= 0.5  # a small patch, not the scene's 2 m plane
+
+
+def test_arm_recording_size_budget(arm_table: tuple[pa.Table, dict[str, Any]], tmp_path: Path) -> None:
     """A 1000-step (10 s) arm recording stays under 50 MB.
 
-    Everything per step is logged once per step (transforms, points, one ellipsoid, three
-    64-point ellipses, scalars) except the trails, whose per-step strips grow up to
+    Everything per step is logged once per step except the trails, whose strips grow up to
     DEFAULT_TRAIL_STEPS = 100 points and then stay that long. So the file is static +
-    per_step x steps with per_step bounded by the per-step cost of a run longer than the
-    trail: we record this 30-step run twice, with trails of 1 and of 100 steps, and bound
-    bytes per step by (size(trail 1) - static) / 30 + 3 trails x 100 points x 12 bytes
-    (float32 xyz, uncompressed), then extrapolate: static + 1000 x per_step < 50 MB."""
-    table = pq.read_table(arm_run / "trajectory.parquet")
-    summary = json.loads((arm_run / "summary.json").read_text())
-    d = arm_run / "size"
-    short = record_run(table, summary, path=d / "t1.rrd", trail_steps=1)
-    static = record_run(table.filter(table.column("k").to_numpy() == 0), summary,
-                        path=d / "static.rrd", trail_steps=1)
+    per_step x steps with per_step bounded by the per-step cost of this run with trails of
+    1 step plus 3 trails x 100 points x 12 bytes (float32 xyz, uncompressed)."""
+    table, summary = arm_table
+    short = record_run(table, summary, path=tmp_path / "t1.rrd", trail_steps=1)
+    static = record_run(table.filter(pa.compute.less_equal(table.column("k"), 1)), summary,
+                        path=tmp_path / "static.rrd", trail_steps=1)
     assert short is not None and static is not None
-    s_static = static.stat().st_size
-    per_step = (short.stat().st_size - s_static) / ARM_STEPS + 3 * 100 * 12
-    estimate = s_static + 1000 * per_step
+    per_step = (short.stat().st_size - static.stat().st_size) / (ARM_STEPS - 1) + 3 * 100 * 12
+    estimate = static.stat().st_size + 1000 * per_step
     assert estimate < 50e6, f"estimated 1000-step recording {estimate / 1e6:.1f} MB"
 
 
@@ -119,12 +293,13 @@ def test_linear_recording(ex1_run: Path) -> None:
     assert out == ex1_run / RECORDING_FILE and out.is_file()
     c = _contents(out)
     steps = 31  # paper-example1: N = 30
-    assert not any(e.startswith("/world/robot") for e, _ in c)
+    assert not any(e.startswith("/world") for e, _ in c)
     assert c[("/axes/x/phase/feasible_set", False)]["LineStrips2D"] == steps
     assert c[("/axes/x/phase/true", False)]["Points2D"] == steps
-    assert c[("/signals/x/error_position", False)]["Scalars"] == steps
+    assert c[("/signals/x/error_position", False)]["Scalars"] == steps - 1
     assert c[("/signals/x/measurement_error", False)]["Scalars"] == steps - 1
     assert c[("/signals/x/u", False)]["Scalars"] == steps - 1
+    assert not any(v["class"] == "3D" for v in _views(out))
 
 
 def test_errors(tmp_path: Path, ex1_run: Path) -> None:
@@ -138,3 +313,103 @@ def test_errors(tmp_path: Path, ex1_run: Path) -> None:
         record_run(table.drop_columns(["P_0_0"]), summary, path=tmp_path / "x.rrd")
     with pytest.raises(InputError, match="qpos_0"):
         record_run(table, {**summary, "plant": "arm"}, path=tmp_path / "y.rrd")
+    with pytest.raises(InputError, match="trail_steps"):
+        record_run(table, summary, path=tmp_path / "z.rrd", trail_steps=0)
+    with pytest.raises(InputError, match="flush_s"):
+        LiveRecorder(path=tmp_path / "w.rrd", flush_s=-1.0)
+
+
+# --------------------------------------------------------------------------- live
+
+
+def _data_rows(path: Path) -> list[tuple[str, int | None, str, Any]]:
+    return [r for r in _rows(path) if r[0] != "/__properties"]
+
+
+@pytest.mark.parametrize("flush_s", [0.0, 1e9])
+def test_live_stream_equals_post_hoc(tmp_path: Path, flush_s: float) -> None:
+    """A LiveRecorder attached to an arm run receives every step once, in order, and what it
+    streams (one batch per step with flush_s = 0; one batch at the end with 1e9) is, value
+    for value, the post-hoc recording of the saved table."""
+    steps = 12
+    live = LiveRecorder(path=tmp_path / "live.rrd", flush_s=flush_s)
+    res = run("arm", seed=5, steps=steps, out=tmp_path / "run", figures=False, progress=False,
+              recorders=[live])
+    assert live.steps_seen == list(range(steps + 1)) and live.closed
+    post = record_run(res.table, res.summary, path=tmp_path / "post.rrd")
+    assert post is not None
+    a, b = _data_rows(tmp_path / "live.rrd"), _data_rows(post)
+    assert len(a) == len(b) and a == b
+    # the comparison sees a difference: a post-hoc recording with shorter trails differs
+    other = record_run(res.table, res.summary, path=tmp_path / "other.rrd", trail_steps=5)
+    assert other is not None and _data_rows(other) != b
+
+
+def test_live_stream_keeps_a_failed_run(tmp_path: Path) -> None:
+    """A run stopped mid-way (an interruption, as Ctrl-C) keeps what it had in the live
+    recording: the recorder is closed and the steps up to the stop are in the file."""
+    from robq_sim.recorders import Recorder, StepRecord
+
+    class Stop(BaseException):
+        pass
+
+    class StopAt4(Recorder):
+        def on_step(self, record: StepRecord) -> None:
+            if record.k == 4:
+                raise Stop
+
+    live = LiveRecorder(path=tmp_path / "live.rrd", flush_s=1e9)  # everything sent at close
+    with pytest.raises(Stop):
+        run("paper-example1", seed=1, out=None, figures=False, progress=False,
+            recorders=[live, StopAt4()])
+    assert live.closed and live.steps_seen == [0, 1, 2, 3, 4]
+    steps, _ = _scalars(_by_entity(_rows(tmp_path / "live.rrd")), "/signals/x/u")
+    assert steps == [0, 1, 2, 3, 4]
+
+
+def test_run_without_rerun_never_imports_it(tmp_path: Path) -> None:
+    code = ("import sys\n"
+            "from robq_sim.cli import main\n"
+            f"rc = main(['run', 'paper-example1', '--steps', '3', '--out', {str(tmp_path / 'r')!r},"
+            " '--no-figures'])\n"
+            "assert rc == 0, rc\n"
+            "bad = sorted(m for m in sys.modules if m == 'rerun' or m.startswith('rerun.')"
+            " or m.startswith('robq_sim.recording'))\n"
+            "print('IMPORTED', bad)\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
+                         cwd=Path(__file__).resolve().parents[1])
+    assert "IMPORTED []" in out.stdout, out.stdout + out.stderr
+
+
+# --------------------------------------------------------------------------- command line
+
+
+def test_cli_run_names_the_recording(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from robq_sim.cli import main
+
+    rrd = tmp_path / "ex1.rrd"
+    assert main(["run", "paper-example1", "--steps", "4", "--out", str(tmp_path / "r"),
+                 "--no-figures", "--rerun", str(rrd)]) == 0
+    last = capsys.readouterr().out.strip().splitlines()[-1]
+    assert last.startswith("  wrote ") and str(rrd) in last and rrd.stat().st_size > 0
+
+
+@pytest.mark.slow
+def test_cli_live_viewer_absent_keeps_the_files(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """--rerun-connect to an address nobody listens on: the run's files and the .rrd are
+    written, the summary line is printed, then a named error and exit code 2 (about 13 s:
+    the SDK's gRPC connection timeouts)."""
+    import socket
+
+    from robq_sim.cli import main
+
+    with socket.socket() as s:  # a port that was free a moment ago, and nothing listens on
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    out, rrd = tmp_path / "r", tmp_path / "ex1.rrd"
+    assert main(["run", "paper-example1", "--steps", "4", "--out", str(out), "--no-figures",
+                 "--rerun", str(rrd), "--rerun-connect", f"127.0.0.1:{port}"]) == 2
+    cap = capsys.readouterr()
+    assert f"Rerun viewer at 127.0.0.1:{port}: expected a viewer listening" in cap.err
+    assert str(rrd) in cap.out.strip().splitlines()[-1] and rrd.stat().st_size > 0
+    assert (out / "trajectory.parquet").is_file()

@@ -125,7 +125,7 @@ def per_step(table: pa.Table, first_axis: str) -> tuple[NDArray[np.int64], Array
 def align(k: NDArray[np.int64], src_k: NDArray[np.int64], values: Array) -> Array:
     """``values`` (len(src_k), ...), given on the sorted steps ``src_k``, placed on the sorted
     steps ``k`` (NaN where ``src_k`` has no row)."""
-    out = np.full((len(k),) + values.shape[1:], np.nan)
+    out = np.full((len(k), *values.shape[1:]), np.nan)
     if len(k) == 0 or len(src_k) == 0:
         return out
     m = np.searchsorted(k, src_k)
