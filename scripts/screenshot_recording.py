@@ -53,9 +53,20 @@ def _wait_http(url: str, timeout_s: float) -> None:
     raise RuntimeError(f"web viewer at {url}: expected it to answer within {timeout_s:g} s")
 
 
+def _rendered(png: Path) -> bool:
+    """True when the screenshot shows the viewer, not its loading screen (a handful of
+    colours): the viewer's plots, meshes and text give thousands."""
+    from PIL import Image
+
+    with Image.open(png) as img:
+        return img.convert("RGB").getcolors(maxcolors=2000) is None
+
+
 def screenshot(rrd: Path, out: Path, *, size: tuple[int, int] = (1600, 1000),
-               budget_ms: int = 20000, chromium: str = "chromium") -> Path:
-    """Serve ``rrd`` with the web viewer and write the viewer's screenshot to ``out``."""
+               budget_ms: int = 20000, chromium: str = "chromium", attempts: int = 3) -> Path:
+    """Serve ``rrd`` with the web viewer and write the viewer's screenshot to ``out``. On a
+    busy machine the viewer may still be loading when the virtual time runs out: then the
+    shot is taken again with twice the budget, up to ``attempts`` times."""
     rerun_bin = shutil.which("rerun")
     chromium_bin = shutil.which(chromium)
     if rerun_bin is None or chromium_bin is None:
@@ -73,13 +84,19 @@ def screenshot(rrd: Path, out: Path, *, size: tuple[int, int] = (1600, 1000),
         proxy = f"rerun+http://127.0.0.1:{grpc_port}/proxy"
         url = f"http://127.0.0.1:{web_port}/?url={urllib.parse.quote(proxy, safe='')}"
         out.parent.mkdir(parents=True, exist_ok=True)
-        subprocess.run(
-            [chromium_bin, "--headless=new", "--no-sandbox", "--use-angle=swiftshader",
-             "--enable-unsafe-swiftshader", "--disable-background-networking",
-             "--disable-component-update", "--disable-sync", "--no-first-run",
-             f"--user-data-dir={profile}", f"--window-size={size[0]},{size[1]}",
-             f"--virtual-time-budget={budget_ms}", f"--screenshot={out}", url],
-            check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, timeout=300)
+        for attempt in range(attempts):
+            subprocess.run(
+                [chromium_bin, "--headless=new", "--no-sandbox", "--use-angle=swiftshader",
+                 "--enable-unsafe-swiftshader", "--disable-background-networking",
+                 "--disable-component-update", "--disable-sync", "--no-first-run",
+                 f"--user-data-dir={profile}", f"--window-size={size[0]},{size[1]}",
+                 f"--virtual-time-budget={budget_ms * 2 ** attempt}", f"--screenshot={out}", url],
+                check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, timeout=600)
+            if out.is_file() and _rendered(out):
+                break
+        else:
+            raise SystemExit(f"chromium: the viewer was still loading after {attempts} attempts "
+                             f"(last budget {budget_ms * 2 ** (attempts - 1)} ms); see {out}")
     finally:
         server.terminate()
         try:
