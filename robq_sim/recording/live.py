@@ -25,17 +25,21 @@ from robq_sim.recording.writer import (
 )
 from robq_sim.results import TrajectoryRecorder
 
-__all__ = ["DEFAULT_FLUSH_S", "LiveRecorder"]
+__all__ = ["DEFAULT_FLUSH_S", "SEND_SHARE", "LiveRecorder"]
 
 #: Wall time (s) between two batches sent to the viewer: 10 updates a second.
 DEFAULT_FLUSH_S = 0.1
+#: At most this share of the run's wall time goes to sending: after a batch that took d s,
+#: the next waits at least d / share - d s (so a slow machine gets fewer, larger batches).
+SEND_SHARE = 0.2
 
 
 class LiveRecorder(Recorder):
     """Stream a run to ``path`` (.rrd), a spawned viewer (``spawn``) and/or a running one
     (``connect``, ``HOST:PORT`` or a ``rerun+http://`` URL) as it steps. The sinks open here,
     so a viewer that can't be started fails before the run. ``flush_s``: wall time (s)
-    between batches (0: every step on its own). Pass it to ``run(..., recorders=[...])``.
+    between batches, or longer so that sending takes at most :data:`SEND_SHARE` of the
+    wall time (0: every step on its own). Pass it to ``run(..., recorders=[...])``.
     A viewer that can't be reached is a ViewerError from :meth:`close` (the run's other
     recorders are closed first); with ``raise_errors=False`` it is kept in ``error``
     instead, for a caller that reports it after writing its files."""
@@ -57,7 +61,7 @@ class LiveRecorder(Recorder):
         self.writer: RecordingWriter | None = None
         self.rows = TrajectoryRecorder()
         self.steps_seen: list[int] = []
-        self._last_flush = time.perf_counter()
+        self._next_send = time.perf_counter() + self.flush_s
         self.closed = False
         self.raise_errors = raise_errors
         self.error: ViewerError | None = None
@@ -72,10 +76,11 @@ class LiveRecorder(Recorder):
         for loop in record.loops:
             self.rows.append(_row(loop, record.k, record.t, record.extras))
         self.steps_seen.append(record.k)
-        now = time.perf_counter()
-        if now - self._last_flush >= self.flush_s:
+        if self.flush_s == 0.0 or time.perf_counter() >= self._next_send:
+            t0 = time.perf_counter()
             self._send()
-            self._last_flush = now
+            t1 = time.perf_counter()
+            self._next_send = t1 + max(self.flush_s, (t1 - t0) * (1.0 / SEND_SHARE - 1.0))
 
     def _send(self) -> None:
         if self.writer is None or self.rows.rows == 0:
