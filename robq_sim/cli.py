@@ -79,11 +79,13 @@ def build_parser() -> argparse.ArgumentParser:
                    "recording) are removed first, anything else there is kept")
     r.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
     r.add_argument("--rerun", type=Path, default=None, metavar="PATH.rrd",
-                   help="also write a Rerun recording to this file")
+                   help="also write a Rerun recording to this file (after the run)")
     r.add_argument("--rerun-spawn", action="store_true",
-                   help="send the recording to a spawned Rerun viewer (needs a display)")
+                   help="stream the run live, step by step, to a spawned Rerun viewer "
+                   "(needs a display)")
     r.add_argument("--rerun-connect", default=None, metavar="ADDR",
-                   help="send the recording to a running viewer at HOST:PORT")
+                   help="stream the run live to a running Rerun viewer at HOST:PORT "
+                   "(or a rerun+http:// URL)")
     r.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", dest="set",
                    help="override one scenario value, KEY dotted, VALUE a TOML value, e.g. "
                    "--set cost.Q='[[1, 0], [0, 0.001]]' --set filter.criterion=trace "
@@ -225,15 +227,20 @@ def _cmd_run(args: argparse.Namespace) -> int:
     scenario = args.scenario
     if args.set or args.overlay:
         scenario = load_scenario(args.scenario, overrides=args.set, overlay=args.overlay)
+    live: list = []  # a LiveRecorder when streaming
+    if args.rerun_spawn or args.rerun_connect:  # rerun is imported only here
+        from robq_sim.recording.live import LiveRecorder
+
+        live.append(LiveRecorder(spawn=args.rerun_spawn, connect=args.rerun_connect,
+                                 raise_errors=False))
     result = run(scenario, seed=args.seed, controller=args.controller, backend=args.backend,
                  solver=args.solver, noise=args.noise, steps=args.steps, out=args.out,
-                 figures=not args.no_figures, overwrite=args.overwrite)
-    if args.rerun or args.rerun_spawn or args.rerun_connect:
+                 figures=not args.no_figures, overwrite=args.overwrite, recorders=live)
+    if args.rerun:
         from robq_sim.recording import record_run
 
-        record_run(result.table, result.summary, path=args.rerun, spawn=args.rerun_spawn,
-                   connect=args.rerun_connect)
-    viewer = "spawned" if args.rerun_spawn else args.rerun_connect
+        record_run(result.table, result.summary, path=args.rerun)
+    viewer = live[0].where if live and live[0].error is None else None
     s = result.summary
     print(f"{s['scenario']} seed={s['seed']} controller={s['controller']} backend={s['backend']} "
           f"noise={s['noise']} steps={s['steps']}")
@@ -241,6 +248,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
           f"median solve = {s['median_solve_ms'] * 1e3:.1f} us   "
           f"filter = {s['median_filter_ms'] * 1e3:.1f} us")
     print(run_line(s, result.table.num_rows, args.out, args.rerun, viewer))
+    if live and live[0].error is not None:
+        raise live[0].error
     return 0
 
 

@@ -108,6 +108,7 @@ def run(
     progress: bool | None = None,
     plant: Plant | None = None,
     overwrite: bool = False,
+    recorders: Sequence[Recorder] = (),
 ) -> RunResult:
     """Run one seeded closed loop; write ``trajectory.parquet``, ``summary.json`` and
     figures to ``out`` when given (a directory that holds a run is refused unless
@@ -120,7 +121,9 @@ def run(
     ``controller``: a registered name (robust, ce, ofrmpc, ofrmpc-qb, lqg), a Controller
     class or factory (one instance per loop), or an instance (scenarios of one loop).
     ``plant``: a Plant to drive instead of the one the scenario builds (one axis per
-    scenario axis). ``progress``: a bar over the steps (None: on a terminal)."""
+    scenario axis). ``progress``: a bar over the steps (None: on a terminal).
+    ``recorders``: more listeners of the steps (e.g. a live Rerun stream); each gets the
+    run's header through :meth:`Recorder.start` before the first step."""
     sc = scenario if isinstance(scenario, Scenario) else load_scenario(scenario)
     sc = _checked(sc, seed, noise, steps)
     noise_model = NoiseModel(sc.noise)
@@ -137,8 +140,10 @@ def run(
         summary[env.plant.name] = described
     table_rec = TableRecorder(summary, [lp.model for lp in loops], out_dir, figures)
     progress_rec = ProgressRecorder(sc.steps, f"{sc.name}/{label}", progress)
+    for rec in recorders:
+        rec.start(summary)
     env.seed(seed)
-    error = run_loops(env, loops, sc.steps, sc.dt, [table_rec, progress_rec])
+    error = run_loops(env, loops, sc.steps, sc.dt, [table_rec, progress_rec, *recorders])
     assert table_rec.table is not None
     result = RunResult(table_rec.table, table_rec.summary, out_dir, error)
     if error is not None:
