@@ -180,3 +180,47 @@ def test_joint_servo_velocity_feedforward_reduces_path_residuals() -> None:
     x_ff, x_no = with_ff["x_0"][m][30:55], without["x_0"][m][30:55]  # cruise at 60 mm/s
     assert np.abs(x_no).mean() > 3.0 * np.abs(x_ff).mean()
     assert math.isfinite(float(np.abs(x_ff).mean()))
+
+
+def test_ik_failure_during_a_path_stops_at_the_step_with_rows_kept(tmp_path, monkeypatch) -> None:
+    """A command the IK cannot solve mid-run (forced here from step 6 on) is a DivergenceError
+    naming the step; the rows up to it and a summary with the error are written."""
+    import json
+
+    from robq_sim.errors import DivergenceError
+    from robq_sim.plants.servo_ik import IKResult
+
+    from robq_sim.plants.servo_ik import NewtonIK
+
+    sc = scenario({**LINE, "inner_loop": "joint-servo"})
+    real = NewtonIK.solve
+
+    def failing(self, target, q0):
+        res = real(self, target, q0)
+        return res if failing.calls < failing.after else IKResult(res.q, 50, 1e-3, 0.0, False)
+
+    failing.calls = 0
+    failing.after = 10**9
+
+    def counting(self, target, q0):
+        failing.calls += 1
+        return failing(self, target, q0)
+
+    monkeypatch.setattr(NewtonIK, "solve", counting)
+    # Count the set-up's IK calls (path checks, reset), then fail 6 steps into the run.
+    from robq_sim.plants.arm_run import TrackedArmPlant
+
+    failing.calls = 0
+    plant = TrackedArmPlant(arm_config_from_scenario(sc))
+    build_task(sc, plant)
+    setup_calls = failing.calls + 1  # + the reset's IK
+    failing.calls = 0
+    failing.after = setup_calls + 1 + 6  # + run()'s own plant construction (its setpoint IK)
+    with pytest.raises(DivergenceError, match=r"control step k=\d+.*IK did not converge"):
+        run(sc, seed=1, steps=40, out=tmp_path, figures=False, progress=False)
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert "IK did not converge" in summary["status"]
+    import pyarrow.parquet as pq
+
+    rows = pq.read_table(tmp_path / "trajectory.parquet").num_rows
+    assert 3 * 3 <= rows < 3 * 41  # some steps per axis were kept, not the whole run

@@ -106,8 +106,11 @@ def report_markdown(res: ExperimentResult, scenario: str, command: str) -> str:
         f"Pose: tool at {np.round(res.pose_m, 6).tolist()} m; T = {res.T:g} s; seed {res.seed}.",
         f"Excitation: random-phase multisines of peak {st.amplitude_mm:g} mm per axis over "
         f"{st.band_hz[0]:g}-{st.band_hz[1]:g} Hz, {st.periods} periods of {st.n_period} samples; "
-        "experiments X, Y, Z (one axis, the others held), XYZ (all three, uncorrelated) for the "
-        "fits, and a held-out XYZ experiment with other phases for validation.",
+        f"experiments X, Y, Z (one axis, the others held) for the (a, b) fits; these, "
+        f"{st.joint_experiments} all-axes experiment(s) (uncorrelated, each with its own phases)"
+        + (" and command-step square waves (each axis alone, and all three with every relative "
+           f"sign, {st.amplitude_mm:g} mm)" if st.step_experiments else "")
+        + " for W; a held-out all-axes experiment with other phases for validation.",
     ]
     if res.task is not None:
         lines.append(f"Every experiment runs along the task's moving reference: {res.task.get('path')} at "
