@@ -188,9 +188,7 @@ def test_ik_failure_during_a_path_stops_at_the_step_with_rows_kept(tmp_path, mon
     import json
 
     from robq_sim.errors import DivergenceError
-    from robq_sim.plants.servo_ik import IKResult
-
-    from robq_sim.plants.servo_ik import NewtonIK
+    from robq_sim.plants.servo_ik import IKResult, NewtonIK
 
     sc = scenario({**LINE, "inner_loop": "joint-servo"})
     real = NewtonIK.solve
