@@ -239,8 +239,24 @@ def _cmd_identify(args: argparse.Namespace) -> int:
     settings = ExperimentSettings(**kw)
     argv = [a for a in sys.argv[1:]] if sys.argv and sys.argv[0] else []
     command = "robq-sim " + " ".join(shlex.quote(a) for a in argv) if argv else "robq-sim identify"
-    out = identify_scenario(args.scenario, args.out, seed=args.seed, settings=settings,
-                            overwrite=args.overwrite, command=command)
+    bar = None
+    if sys.stderr.isatty():  # a bar on a terminal only; logs get the summary lines alone
+        from tqdm import tqdm
+
+        bar = tqdm(total=None, desc="identify: experiments", unit="exp", file=sys.stderr, leave=False)
+
+    def progress(name: str, total: int) -> None:
+        if bar is not None:
+            bar.total = total
+            bar.set_postfix_str(name)
+            bar.update(1)
+
+    try:
+        out = identify_scenario(args.scenario, args.out, seed=args.seed, settings=settings,
+                                overwrite=args.overwrite, command=command, progress=progress)
+    finally:
+        if bar is not None:
+            bar.close()
     res = out.result
     print(f"{args.scenario} ({res.inner_loop}) identified at {[round(v, 4) for v in res.pose_m]} m, "
           f"seed {res.seed}")

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import json
 import math
+from collections.abc import Callable
 from importlib import resources
 from pathlib import Path
 from typing import Any, NamedTuple
@@ -105,9 +106,11 @@ def identify_scenario(
     settings: ExperimentSettings | None = None,
     overwrite: bool = False,
     command: str = "",
+    progress: Callable[[str, int], None] | None = None,
 ) -> IdentifyOutput:
     """Identify ``scenario``'s arm (module docstring) and write DIR = ``out``. An existing
-    file among the outputs is an error unless ``overwrite``."""
+    file among the outputs is an error unless ``overwrite``. ``progress`` as in
+    :func:`~robq_sim.identify.experiment.run_experiment`."""
     from robq_sim.identify.report import write_report
     from robq_sim.plants.arm_run import TrackedArmPlant
     from robq_sim.scenarios import load_scenario
@@ -129,7 +132,7 @@ def identify_scenario(
         )
     config = arm_config_from_scenario(sc)
     task = build_task(sc, TrackedArmPlant(config))  # checks a path's points before any run
-    res = run_experiment(config, None, settings, seed, task=task)
+    res = run_experiment(config, None, settings, seed, task=task, progress=progress)
     outdir.mkdir(parents=True, exist_ok=True)
     head = (f"Written by: {command}\n" if command else "") + f"Base scenario: {sc.name} ({sc.source})"
     toml_path = write_identified_scenario(

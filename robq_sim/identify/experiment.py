@@ -285,6 +285,7 @@ def run_experiment(
     seed: int = 0,
     payload: Payload | None = None,
     task: Any = None,
+    progress: Callable[[str, int], None] | None = None,
 ) -> ExperimentResult:
     """Identify the arm around the tool position ``pose_m`` (3,) m (None: the config's
     setpoint). ``plant``: an ``ArmConfig`` (inverse dynamics) or ``ServoConfig`` (joint
@@ -292,7 +293,8 @@ def run_experiment(
     result is the same for the same arguments, bit for bit). ``task``: a path task
     (:class:`robq_sim.tasks.paths.Path`, built around the same pose) to run every experiment
     along its moving reference, with the run's feed-forward, so W covers the path's
-    residuals too. See the module docstring."""
+    residuals too. ``progress(name, total)`` is called after each experiment (name, the
+    number of experiments). See the module docstring."""
     st = settings if settings is not None else ExperimentSettings()
     if not isinstance(st, ExperimentSettings):
         raise InputError(f"settings: expected ExperimentSettings, found {type(st).__name__}")
@@ -351,6 +353,8 @@ def run_experiment(
     for nm, e in ex.items():
         r = _run(arm, e.signal) if tracked is None else _run_path(tracked, task, e.signal)
         records[nm] = Record(r.states[skip:], r.inputs[skip:]) if skip else r
+        if progress is not None:
+            progress(nm, len(ex))
     val = records["validation"]
     fits: dict[str, AxisFit] = {}
     bounds: dict[str, DisturbanceBound] = {}

@@ -11,8 +11,13 @@ with the orientation held at the home orientation. The robot's controller
    URDF effort limits, plus gravity compensation if enabled (:mod:`robq_sim.plants.servo_model`).
 
 No model-based decoupling: no M(q), no J^-1 on accelerations; each joint servo sees only its
-own angle and velocity. The physics between commands is one ``mujoco.mj_step(m, d, nstep)``
-call (nstep = T / physics_dt), with no Python per physics step.
+own angle and velocity. A moving reference may add a velocity feed-forward
+(:attr:`ServoPlant.velocity_feedforward`, tool velocity m/s): the joint target velocity
+q'_t = J(q_target)^-1 [v; 0] enters each servo through its kv, torque += kv q'_t, so the PD law
+becomes kp (target - q) + kv (q'_t - q'). MuJoCo's position actuator damps against zero
+velocity only, so this term is applied as a joint torque (``qfrc_applied``, held over the
+period, each joint's share clipped to its effort limit). The physics between commands is one
+``mujoco.mj_step(m, d, nstep)`` call (nstep = T / physics_dt), with no Python per physics step.
 
 :class:`ServoPlant` has the public interface of :class:`robq_sim.plants.arm.ArmPlant` (axis
 states in mm and mm/s, commands in mm) plus :attr:`ServoPlant.joint_targets`,
