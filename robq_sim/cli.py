@@ -293,26 +293,26 @@ def _cmd_identify(args: argparse.Namespace) -> int:
     if args.band_hz is not None:
         kw["band_hz"] = tuple(args.band_hz)
     settings = ExperimentSettings(**kw)
-    argv = [a for a in sys.argv[1:]] if sys.argv and sys.argv[0] else []
-    command = "robq-sim " + " ".join(shlex.quote(a) for a in argv) if argv else "robq-sim identify"
-    bar = None
-    if sys.stderr.isatty():  # a bar on a terminal only; logs get the summary lines alone
-        from tqdm import tqdm
+    parts = ["robq-sim", "identify", str(args.scenario), "--out", str(args.out)]
+    if args.seed:
+        parts += ["--seed", str(args.seed)]
+    for flag, value in (("--amplitude-mm", args.amplitude_mm), ("--n-period", args.n_period),
+                        ("--periods", args.periods), ("--margin", args.margin)):
+        if value is not None:
+            parts += [flag, str(value)]
+    if args.band_hz is not None:
+        parts += ["--band-hz", *(str(v) for v in args.band_hz)]
+    command = " ".join(shlex.quote(p) for p in parts)  # what reproduces the outputs
+    from robq_sim.progress import progress_bar
 
-        bar = tqdm(total=None, desc="identify: experiments", unit="exp", file=sys.stderr, leave=False)
+    with progress_bar(total=None, desc="identify", unit="experiment") as bar:
 
-    def progress(name: str, total: int) -> None:
-        if bar is not None:
-            bar.total = total
-            bar.set_postfix_str(name)
-            bar.update(1)
+        def progress(name: str, total: int) -> None:
+            bar.update()
+            bar.set_postfix(done=name, of=total)
 
-    try:
         out = identify_scenario(args.scenario, args.out, seed=args.seed, settings=settings,
                                 overwrite=args.overwrite, command=command, progress=progress)
-    finally:
-        if bar is not None:
-            bar.close()
     res = out.result
     print(f"{args.scenario} ({res.inner_loop}) identified at {[round(v, 4) for v in res.pose_m]} m, "
           f"seed {res.seed}")
