@@ -38,6 +38,8 @@ __all__ = ["NOISE_MODELS", "NoiseModel", "make_noise", "maximise_quadratic_on_ba
 
 Array = NDArray[np.float64]
 NOISE_MODELS = ("uniform", "boundary", "truncated-gaussian", "adversarial")
+#: Distinct bound values whose factors a NoiseModel keeps (W and V of a few axes).
+_FACTOR_CACHE_SIZE = 32
 
 
 def maximise_quadratic_on_ball(L: Array, Q: Array, c: Array) -> Array:
@@ -87,6 +89,20 @@ class NoiseModel:
             raise ConfigError(f"noise: expected one of {list(NOISE_MODELS)}, found {name!r}")
         self.name = name
         self._kind = "boundary" if name == "adversarial" else name
+        self._factors: dict[tuple[str, tuple[int, ...], bytes], Array] = {}
+
+    def factor(self, S: Array) -> Array:
+        """sqrt_factor(S), computed once per value of S (keyed by its bytes, so a constant
+        bound is factored once per run and a time-varying one whenever it changes; the
+        factor of a value is deterministic, so the draws are the same as uncached)."""
+        key = (S.dtype.str, S.shape, S.tobytes())
+        L = self._factors.get(key)
+        if L is None:
+            if len(self._factors) >= _FACTOR_CACHE_SIZE:  # a schedule: new values each step
+                self._factors.clear()
+            L = self._factors[key] = sqrt_factor(S)
+            L.flags.writeable = False
+        return L
 
     @property
     def adversarial(self) -> bool:
@@ -101,7 +117,7 @@ class NoiseModel:
     ) -> Array:
         """w(k) in E(0, W). Adversarial: needs c = A x + B u and Q (the next-step weight)."""
         n = W.shape[0]
-        L = sqrt_factor(W)
+        L = self.factor(W)
         if self.adversarial:
             if c is None or Q is None:
                 raise ConfigError("adversarial noise needs the next-state mean c and weight Q")
@@ -117,7 +133,7 @@ class NoiseModel:
         candidates: list[Array] | None = None,
     ) -> Array:
         """v(k) in E(0, V). Adversarial: the candidate with the largest ``error_after(v)``."""
-        L = sqrt_factor(V)
+        L = self.factor(V)
         if self.adversarial:
             if error_after is None:
                 raise ConfigError("adversarial noise needs error_after(v) from the runner")
