@@ -141,6 +141,45 @@ def sample_ball(rng: np.random.Generator, n: int, count: int, kind: SampleKind =
     )
 
 
+#: The closed form of a 2 x 2 membership decides only pivots above this ratio (8 times
+#: the definiteness threshold 2 n eps; below, the general path's own test decides).
+_PIVOT_SURE_2 = 4.0 * roundoff_tolerance(2)
+
+
+def _closed_form_2x2(s00: float, s01: float, s11: float, d0: float, d1: float,
+                     limit: float) -> float | None:
+    """d' S^-1 d for S = [[s00, s01], [s01, s11]] by its Cholesky factor in scalars, or
+    None where the general path (LAPACK's Cholesky and triangular solve) might decide
+    differently: S flat or near the definiteness threshold (pivot ratio at or below
+    :data:`_PIVOT_SURE_2`), or the value within a bound on the two computations'
+    difference of ``limit`` (the membership threshold 1 + rtol).
+
+    The bound (u = eps/2): each path computes l10 = s01/l00 within 3u and the pivot
+    s11 - l10^2 within 8u (s11 + l10^2) <= 16u s11 of the exact values (l10^2 <= s11
+    for PSD S), so they differ by at most twice that; z0 = d0/l00 within 4u, the
+    residual d1 - l10 z0 within 16u (|d1| + |l10 z0|), l11 = sqrt(piv) within
+    16u s11/piv + 2u relative. The value's bound adds 2 |z| dz + dz^2 per coordinate
+    and 4u of the sum, and is doubled for margin."""
+    if not (s00 > 0.0 and s11 > 0.0):
+        return None
+    l00 = math.sqrt(s00)
+    l10 = s01 / l00
+    piv = s11 - l10 * l10
+    if not piv > _PIVOT_SURE_2 * s11:
+        return None
+    l11 = math.sqrt(piv)
+    z0 = d0 / l00
+    r1 = d1 - l10 * z0
+    z1 = r1 / l11
+    val = z0 * z0 + z1 * z1
+    dz0 = 8.0 * _U * abs(z0)
+    dz1 = abs(z1) * (32.0 * _U * s11 / piv + 4.0 * _U) + 32.0 * _U * (abs(d1) + abs(l10 * z0)) / l11
+    err = 2.0 * (2.0 * abs(z0) * dz0 + dz0 * dz0 + 2.0 * abs(z1) * dz1 + dz1 * dz1 + 4.0 * _U * val)
+    if abs(val - limit) <= err or not math.isfinite(val):
+        return None
+    return val
+
+
 @dataclass(frozen=True)
 class Ellipsoid:
     """E(c, S): centre c (n,), shape S (n, n) symmetric PSD (singular allowed)."""
@@ -176,29 +215,54 @@ class Ellipsoid:
 
         Solves with a Cholesky factor of S whenever S is numerically definite (whatever
         its condition number); only a numerically singular S is treated as flat, and then
-        a component outside range(S) must be below (rtol + 2 n eps) * sqrt(max eig S)."""
+        a component outside range(S) must be below (rtol + 2 n eps) * sqrt(max eig S).
+        For n = 2 the factor and the solve are a closed form in scalars (one point: no
+        numpy call), used only where its verdict is certain to be the general path's
+        (see :func:`_closed_form_2x2`)."""
+        if type(points) is np.ndarray and points.shape == (2,) and self.center.shape == (2,):
+            S = self.shape
+            d0, d1 = (points - self.center).tolist()
+            val = _closed_form_2x2(float(S[0, 0]), float(S[0, 1]), float(S[1, 1]), d0, d1,
+                                   1.0 + rtol)
+            if val is not None:
+                return val <= 1.0 + rtol
         pts = np.atleast_2d(np.asarray(points, dtype=float))
         inside = self._mahalanobis_rows(pts - self.center, rtol) <= 1.0 + rtol
         if np.ndim(points) == 1:
             return bool(inside[0])
         return inside
 
-    def _mahalanobis_rows(self, d: Array, rtol: float) -> Array:
-        """(z - c)^T S^+ (z - c) for rows d = z - c (count, n); inf off range(S)."""
+    def _mahalanobis_rows(self, d: Array, rtol: float, small: bool = True) -> Array:
+        """(z - c)^T S^+ (z - c) for rows d = z - c (count, n); inf off range(S).
+        ``small``: n = 2 by the closed form where it decides as the general path does
+        (rows it cannot certify, and ``small=False``, take the general path)."""
         S = self.shape
         n = S.shape[0]
-        if n == 2:
+        if n == 2 and small:
             s00, s01, s11 = float(S[0, 0]), float(S[0, 1]), float(S[1, 1])
             if s00 > 0.0 and s11 > 0.0:
+                # _closed_form_2x2 on every row (the same operations, vectorised)
                 l00 = math.sqrt(s00)
                 l10 = s01 / l00
                 piv = s11 - l10 * l10
-                if piv > roundoff_tolerance(2) * s11:
+                if piv > _PIVOT_SURE_2 * s11:
+                    l11 = math.sqrt(piv)
                     z0 = d[:, 0] / l00
-                    z1 = (d[:, 1] - l10 * z0) / math.sqrt(piv)
+                    lz = l10 * z0
+                    z1 = (d[:, 1] - lz) / l11
                     out: Array = z0 * z0 + z1 * z1
+                    dz0 = 8.0 * _U * np.abs(z0)
+                    dz1 = (np.abs(z1) * (32.0 * _U * s11 / piv + 4.0 * _U)
+                           + 32.0 * _U * (np.abs(d[:, 1]) + np.abs(lz)) / l11)
+                    err = 2.0 * (2.0 * np.abs(z0) * dz0 + dz0 * dz0 + 2.0 * np.abs(z1) * dz1
+                                 + dz1 * dz1 + 4.0 * _U * out)
+                    unsure = (np.abs(out - (1.0 + rtol)) <= err) | ~np.isfinite(out)
+                    # one row at a time: LAPACK's solve with several right-hand sides
+                    # may round differently from its solve of one
+                    for i in np.flatnonzero(unsure).tolist():
+                        out[i] = self._mahalanobis_rows(d[i : i + 1], rtol, small=False)[0]
                     return out
-        elif n > 0:
+        if n > 0:
             L = cholesky_lower(S)
             if L is not None:
                 z = lapack.dtrtrs(L, np.ascontiguousarray(d.T), lower=1)[0]
