@@ -117,18 +117,19 @@ class TableRecorder(Recorder):
     ``summary`` starts as the run's header (scenario, seed, loops' models, ...); filter
     events and fallbacks are counted from the records; ``close`` adds the status, timing,
     metrics and versions, and writes ``trajectory.parquet``, ``summary.json`` and (with
-    ``figures``) the PNGs to ``out_dir`` when given.
+    ``figures``) the PNGs to ``out_dir`` when given. ``capacity``: the rows expected
+    ((steps + 1) per loop), preallocated.
     """
 
     def __init__(self, summary: dict[str, Any], models: Sequence[LoopModel],
-                 out_dir: Path | None = None, figures: bool = True) -> None:
+                 out_dir: Path | None = None, figures: bool = True, capacity: int = 64) -> None:
         self.summary = summary
         self.summary.setdefault("filter_events", [])
         self.summary.setdefault("fallbacks", 0)
         self.models = tuple(models)
         self.out_dir = out_dir
         self.figures = figures
-        self.rows = TrajectoryRecorder()
+        self.rows = TrajectoryRecorder(capacity)  # rows preallocated (grown by doubling)
         self.table: pa.Table | None = None
 
     def on_step(self, record: StepRecord) -> None:

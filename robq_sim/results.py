@@ -13,6 +13,9 @@ from typing import Any
 import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
+from numpy.typing import NDArray
+
+Array = NDArray[np.float64]
 
 __all__ = [
     "TrajectoryRecorder",
@@ -56,58 +59,218 @@ def _column_rank(key: str) -> tuple[int, str]:
     return (len(COLUMN_ORDER), "")  # plant extras keep their order of appearance
 
 
-class TrajectoryRecorder:
-    """Collects rows (dicts of scalars / small arrays, flattened to x_0, P_0_1, ...) and
-    writes them as one Parquet table. Column order is the order of first appearance."""
+class _Column:
+    """One scalar column: values in a preallocated array of its kind ("f" float64, NaN
+    for a missing value; "b" bool, "i" int64, "s" str, each with a validity mask; "o" a
+    list of the raw values, for a column whose values do not share one kind). ``kind`` is
+    None until the first value that is not None."""
+
+    __slots__ = ("data", "kind", "valid")
 
     def __init__(self) -> None:
-        self.columns: dict[str, list[Any]] = {}
+        self.kind: str | None = None
+        self.data: Any = None
+        self.valid: NDArray[np.bool_] | None = None
+
+
+_KIND_DTYPES = {"f": np.float64, "b": np.bool_, "i": np.int64, "s": object}
+
+
+def _kind_of(v: Any) -> str:
+    """The column kind the first value fixes (the conversion rule of the table)."""
+    if isinstance(v, str):
+        return "s"
+    if isinstance(v, (bool, np.bool_)):
+        return "b"
+    if isinstance(v, (int, np.integer)):
+        return "i"
+    return "f"
+
+
+def _fits(kind: str, v: Any) -> bool:
+    """Whether v is stored exactly as the table would convert it in a column of ``kind``."""
+    t = type(v)
+    if kind == "f":
+        return t is float or t is np.float64 or (isinstance(v, (int, float, np.number))
+                                                 and not isinstance(v, complex))
+    if kind == "b":
+        return t is bool or t is np.bool_
+    if kind == "i":
+        return (t is int and -(2**63) <= v < 2**63) or isinstance(v, np.signedinteger)
+    return t is str
+
+
+class TrajectoryRecorder:
+    """Collects rows (dicts of scalars / small arrays, flattened to x_0, P_0_1, ...) into
+    preallocated columns (numpy arrays, grown by doubling) and builds one Parquet table at
+    the end. Column order: :data:`COLUMN_ORDER`, then the order of first appearance.
+
+    Conversion (the same as a list of row dicts converted once): an array's entries are
+    float64 columns; a scalar column takes the kind of its first value that is not None:
+    str, bool, int64 (None is null) or float64 (None is NaN)."""
+
+    def __init__(self, capacity: int = 64) -> None:
         self.rows = 0
+        self._cap = max(int(capacity), 1)
+        self._scalars: dict[str, _Column] = {}
+        # (key, shape) -> (flat names, block (capacity, size) float64, rows written)
+        self._blocks: dict[tuple[str, tuple[int, ...]], tuple[list[str], Array, NDArray[np.bool_]]] = {}
+        self._order: list[str] = []  # flat names in order of first appearance
+        self._seen: set[str] = set()
+
+    def _grow(self) -> None:
+        cap = self._cap * 2
+        for col in self._scalars.values():
+            if col.kind == "o":
+                col.data.extend([None] * (cap - self._cap))
+            elif col.kind is not None:
+                data = np.empty(cap, dtype=col.data.dtype)
+                data[: self._cap] = col.data
+                if col.kind == "f":
+                    data[self._cap:] = math.nan
+                col.data = data
+                if col.valid is not None:
+                    valid = np.zeros(cap, dtype=bool)
+                    valid[: self._cap] = col.valid
+                    col.valid = valid
+        for key, (names, block, written) in self._blocks.items():
+            nb = np.full((cap, block.shape[1]), math.nan)
+            nb[: self._cap] = block
+            nw = np.zeros(cap, dtype=bool)
+            nw[: self._cap] = written
+            self._blocks[key] = (names, nb, nw)
+        self._cap = cap
+
+    def _name(self, name: str) -> None:
+        if name not in self._seen:
+            self._seen.add(name)
+            self._order.append(name)
+
+    def _block(self, key: str, val: Array) -> tuple[list[str], Array, NDArray[np.bool_]]:
+        shape = val.shape
+        if val.ndim == 1:
+            names = [f"{key}_{i}" for i in range(shape[0])]
+        elif val.ndim == 2:
+            names = [f"{key}_{i}_{j}" for i in range(shape[0]) for j in range(shape[1])]
+        else:
+            raise ValueError(f"{key}: expected at most 2-D, found {val.shape}")
+        for nm in names:
+            if nm in self._scalars:
+                raise ValueError(f"{key}: column {nm!r} is also a scalar column")
+            self._name(nm)
+        entry = (names, np.full((self._cap, len(names)), math.nan), np.zeros(self._cap, dtype=bool))
+        self._blocks[(key, shape)] = entry
+        return entry
+
+    def _scalar(self, key: str) -> _Column:
+        if any(key in names for names, _, _ in self._blocks.values()):
+            raise ValueError(f"{key}: column {key!r} is also an array entry")
+        self._name(key)
+        col = self._scalars[key] = _Column()
+        return col
 
     def append(self, row: Mapping[str, Any]) -> None:
-        flat: dict[str, Any] = {}
+        r = self.rows
+        if r == self._cap:
+            self._grow()
+        blocks = self._blocks
+        scalars = self._scalars
         for key, val in row.items():
             if isinstance(val, np.ndarray):
-                if val.ndim == 1:
-                    for i, v in enumerate(val):
-                        flat[f"{key}_{i}"] = float(v)
-                elif val.ndim == 2:
-                    for i in range(val.shape[0]):
-                        for j in range(val.shape[1]):
-                            flat[f"{key}_{i}_{j}"] = float(val[i, j])
+                entry = blocks.get((key, val.shape))
+                if entry is None:
+                    entry = self._block(key, val)
+                entry[1][r] = val.reshape(-1)
+                entry[2][r] = True
+                continue
+            col = scalars.get(key)
+            if col is None:
+                col = self._scalar(key)
+            if val is None:
+                continue
+            kind = col.kind
+            if kind is None:
+                kind = col.kind = _kind_of(val)
+                col.data = np.empty(self._cap, dtype=_KIND_DTYPES[kind])
+                if kind == "f":
+                    col.data[:] = math.nan
                 else:
-                    raise ValueError(f"{key}: expected at most 2-D, found {val.shape}")
+                    col.valid = np.zeros(self._cap, dtype=bool)
+            if kind == "o" or not _fits(kind, val):
+                self._to_objects(col)
+                col.data[r] = val
+                continue
+            col.data[r] = val
+            if col.valid is not None:
+                col.valid[r] = True
+        self.rows = r + 1
+
+    def _to_objects(self, col: _Column) -> None:
+        """Keep a column of mixed kinds as its raw values (None where missing)."""
+        if col.kind == "o":
+            return
+        data = col.data
+        if col.kind == "f":
+            raw: list[Any] = [None if math.isnan(v) else v for v in data.tolist()]
+        else:
+            assert col.valid is not None
+            raw = [v if ok else None for v, ok in zip(data.tolist(), col.valid.tolist(), strict=True)]
+        col.kind, col.data, col.valid = "o", raw, None
+
+    def _arrays(self) -> dict[str, pa.Array]:
+        n = self.rows
+        out: dict[str, pa.Array] = {}
+        for key, col in self._scalars.items():
+            kind = col.kind
+            if kind is None:
+                out[key] = pa.array(np.full(n, math.nan), type=pa.float64())
+            elif kind == "f":
+                out[key] = pa.array(col.data[:n], type=pa.float64())
+            elif kind == "o":
+                out[key] = _convert(col.data[:n])
             else:
-                flat[key] = val
-        for key in flat:
-            if key not in self.columns:
-                self.columns[key] = [None] * self.rows
-        for key, col in self.columns.items():
-            col.append(flat.get(key))
-        self.rows += 1
+                assert col.valid is not None
+                mask = ~col.valid[:n]
+                typ = {"b": pa.bool_(), "i": pa.int64(), "s": pa.string()}[kind]
+                vals = col.data[:n]
+                if kind == "s":
+                    out[key] = pa.array(vals.tolist(), type=typ, mask=mask)
+                else:
+                    out[key] = pa.array(vals, type=typ, mask=mask if mask.any() else None)
+        flat: dict[str, Array] = {}
+        for names, block, written in self._blocks.values():
+            for i, nm in enumerate(names):
+                col = flat.get(nm)
+                if col is None:
+                    flat[nm] = block[:n, i].copy() if written[:n].all() else np.where(
+                        written[:n], block[:n, i], math.nan)
+                else:  # the same name from an array of another shape (rows disjoint)
+                    col[written[:n]] = block[:n, i][written[:n]]
+        for nm, vals in flat.items():
+            out[nm] = pa.array(vals, type=pa.float64())
+        return out
 
     def table(self) -> pa.Table:
-        arrays = {}
-        for key in sorted(self.columns, key=_column_rank):
-            col = self.columns[key]
-            sample = next((v for v in col if v is not None), None)
-            if isinstance(sample, str):
-                arrays[key] = pa.array(col, type=pa.string())
-            elif isinstance(sample, (bool, np.bool_)):
-                arrays[key] = pa.array([None if v is None else bool(v) for v in col], type=pa.bool_())
-            elif isinstance(sample, (int, np.integer)) and not isinstance(sample, bool):
-                arrays[key] = pa.array(col, type=pa.int64())
-            else:
-                arrays[key] = pa.array(
-                    [math.nan if v is None else float(v) for v in col], type=pa.float64()
-                )
-        return pa.table(arrays)
+        arrays = self._arrays()
+        return pa.table({key: arrays[key] for key in sorted(self._order, key=_column_rank)})
 
     def write(self, path: Path) -> None:
         path.parent.mkdir(parents=True, exist_ok=True)
         tmp = path.with_suffix(path.suffix + ".tmp")
         pq.write_table(self.table(), tmp)
         tmp.replace(path)
+
+
+def _convert(col: list[Any]) -> pa.Array:
+    """A column of raw values (None where missing) by the kind of its first value."""
+    sample = next((v for v in col if v is not None), None)
+    if isinstance(sample, str):
+        return pa.array(col, type=pa.string())
+    if isinstance(sample, (bool, np.bool_)):
+        return pa.array([None if v is None else bool(v) for v in col], type=pa.bool_())
+    if isinstance(sample, (int, np.integer)) and not isinstance(sample, bool):
+        return pa.array(col, type=pa.int64())
+    return pa.array([math.nan if v is None else float(v) for v in col], type=pa.float64())
 
 
 def read_trajectory(path: str | Path) -> pa.Table:
