@@ -1,0 +1,244 @@
+"""Per-step bookkeeping (issue 14): the noise factors cached per value, the n = 2
+membership closed form against the general path, and the columnar table recorder
+against the row-dict conversion it replaced."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pyarrow as pa
+import pytest
+
+from robq_sim.ellipsoid import Ellipsoid, _closed_form_2x2
+from robq_sim.linalg import sqrt_factor
+from robq_sim.noise import NoiseModel
+from robq_sim.results import _column_rank, TrajectoryRecorder
+
+
+# --------------------------------------------------------------------------- noise factors
+def test_cached_factor_gives_the_uncached_draws():
+    # the same seed through the cache and through sqrt_factor every step: identical bits
+    W = np.array([[9.0, 1.0], [1.0, 25.0]])
+    nm = NoiseModel("uniform")
+    r1, r2 = np.random.default_rng(7), np.random.default_rng(7)
+    for _ in range(50):
+        a = nm.w(r1, W)
+        L = sqrt_factor(W)
+        from robq_sim.ellipsoid import sample_ball
+
+        b = L @ sample_ball(r2, 2, 1, "uniform")[0]
+        assert a.tobytes() == b.tobytes()
+
+
+def test_cached_factor_follows_a_changed_value():
+    # a bound mutated in place (same object) or a schedule's new matrix is refactored
+    nm = NoiseModel("uniform")
+    W = np.diag([4.0, 9.0])
+    L1 = nm.factor(W)
+    W[0, 0] = 16.0
+    L2 = nm.factor(W)
+    np.testing.assert_array_equal(L2 @ L2.T, W)  # exact here: diagonal
+    assert not np.array_equal(L1, L2)
+    for k in range(100):  # many distinct values: the cache stays bounded and correct
+        Wk = (1.0 + k) * np.eye(2)
+        np.testing.assert_array_equal(nm.factor(Wk), sqrt_factor(Wk))
+    assert len(nm._factors) <= 32
+    with pytest.raises(ValueError):
+        nm.factor(W)[0, 0] = 1.0  # the cached factor is read-only
+
+
+# --------------------------------------------------------------------------- 2x2 membership
+def _general(e: Ellipsoid, pts: np.ndarray, rtol: float = 1e-9) -> np.ndarray:
+    """The general path's verdict, point by point (LAPACK's triangular solve of several
+    right-hand sides may round differently from that of one, so a batch could differ
+    from itself point by point within round-off of the boundary)."""
+    d = np.atleast_2d(pts) - e.center
+    return np.array([e._mahalanobis_rows(d[i : i + 1], rtol, small=False)[0] <= 1.0 + rtol
+                     for i in range(d.shape[0])])
+
+
+def _shape(rng, cond, scale):
+    th = rng.uniform(0.0, math.pi)
+    U = np.array([[math.cos(th), -math.sin(th)], [math.sin(th), math.cos(th)]])
+    S = (U * np.array([scale, scale / cond])) @ U.T
+    return 0.5 * (S + S.T), U
+
+
+def _cases(seed: int, count: int):
+    """(S, points) pairs: random and adversarial shapes (condition numbers to 1e17, scales
+    1e-150..1e150, flat rank-one, pivots near the definiteness threshold, a zero
+    diagonal), points at random radii and within 1e-17..1e-8 of the boundary."""
+    rng = np.random.default_rng(seed)
+    for i in range(count):
+        pick = i % 5
+        scale = 10 ** rng.uniform(-150, 150)
+        if pick == 0:
+            S, U = _shape(rng, 10 ** rng.uniform(0, 17), scale)
+        elif pick == 1:  # exactly flat: rank one
+            a, b = rng.standard_normal(2)
+            S = scale * np.array([[a * a, a * b], [a * b, b * b]])
+        elif pick == 2:  # correlation 1 - k eps: pivots about the threshold 2 n eps
+            rho = math.sqrt(max(1.0 - rng.uniform(0.0, 64.0) * np.finfo(float).eps, 0.0))
+            d0, d1 = scale * 10 ** rng.uniform(-3, 3), scale * 10 ** rng.uniform(-3, 3)
+            S = np.array([[d0, rho * math.sqrt(d0 * d1)], [rho * math.sqrt(d0 * d1), d1]])
+        elif pick == 3:  # a zero diagonal entry (flat along an axis)
+            S = np.diag([scale, 0.0]) if rng.uniform() < 0.5 else np.diag([0.0, scale])
+        else:
+            S, U = _shape(rng, 10 ** rng.uniform(0, 6), scale)
+        c = rng.standard_normal(2) * math.sqrt(scale)
+        w, V = np.linalg.eigh(S)
+        Lf = V * np.sqrt(np.clip(w, 0.0, None))
+        s = rng.standard_normal((8, 2))
+        s /= np.linalg.norm(s, axis=1, keepdims=True)
+        r = (1.0 + 1e-9) * (1.0 + rng.choice([-1.0, 1.0], 8) * 10 ** rng.uniform(-17, -8, 8))
+        r[:2] = rng.uniform(0.0, 2.0, 2)
+        pts = c + (s * np.sqrt(r)[:, None]) @ Lf.T
+        pts[7] = c + rng.standard_normal(2) * math.sqrt(scale)  # off a flat range, mostly
+        yield Ellipsoid.trusted(c, S), pts
+
+
+def test_closed_form_2x2_agrees_with_the_general_path():
+    unsure = raw_disagree = 0
+    for e, pts in _cases(0, 4000):
+        gen = _general(e, pts)
+        many = e.contains(pts)
+        one = np.array([e.contains(p) for p in pts])
+        assert np.array_equal(many, gen), (e.shape, pts)
+        assert np.array_equal(one, gen), (e.shape, pts)
+        S = e.shape
+        for p, g in zip(pts - e.center, gen, strict=True):
+            v = _closed_form_2x2(S[0, 0], S[0, 1], S[1, 1], p[0], p[1], 1.0 + 1e-9)
+            unsure += v is None
+            # the closed form without its certainty test (pivot and value bands)
+            if S[0, 0] > 0 and S[1, 1] > 0:
+                l00 = math.sqrt(S[0, 0])
+                l10 = S[0, 1] / l00
+                piv = S[1, 1] - l10 * l10
+                if piv > 4 * np.finfo(float).eps * S[1, 1]:
+                    z0 = p[0] / l00
+                    z1 = (p[1] - l10 * z0) / math.sqrt(piv)
+                    raw_disagree += (z0 * z0 + z1 * z1 <= 1.0 + 1e-9) != g
+    # the cases reach the bands (the test is not vacuous), and without them the closed
+    # form would disagree with the general path on some of these points
+    assert unsure > 100
+    assert raw_disagree > 0
+
+
+def test_closed_form_2x2_on_special_points():
+    e = Ellipsoid(np.array([1.0, -2.0]), np.array([[4.0, 1.0], [1.0, 2.0]]))
+    assert e.contains(e.center)
+    assert not e.contains(np.array([np.nan, 0.0]))
+    assert not e.contains(np.array([np.inf, 0.0]))
+    assert e.contains(np.array([[np.nan, 0.0], [1.0, -2.0]])).tolist() == [False, True]
+    # mahalanobis_sq of a well-conditioned shape: the closed form, to round-off
+    d = np.array([0.3, -0.4])
+    ref = float(d @ np.linalg.solve(e.shape, d))
+    assert e.mahalanobis_sq(e.center + d) == pytest.approx(ref, rel=1e-14)
+
+
+# --------------------------------------------------------------------------- table recorder
+def _reference_table(rows: list[dict]) -> pa.Table:
+    """The row-dict recorder the columnar one replaced (flatten each row, one list per
+    column, convert once by the kind of each column's first value)."""
+    columns: dict[str, list] = {}
+    n = 0
+    for row in rows:
+        flat: dict = {}
+        for key, val in row.items():
+            if isinstance(val, np.ndarray):
+                if val.ndim == 1:
+                    for i, v in enumerate(val):
+                        flat[f"{key}_{i}"] = float(v)
+                else:
+                    for i in range(val.shape[0]):
+                        for j in range(val.shape[1]):
+                            flat[f"{key}_{i}_{j}"] = float(val[i, j])
+            else:
+                flat[key] = val
+        for key in flat:
+            if key not in columns:
+                columns[key] = [None] * n
+        for key, col in columns.items():
+            col.append(flat.get(key))
+        n += 1
+    arrays = {}
+    for key in sorted(columns, key=_column_rank):
+        col = columns[key]
+        sample = next((v for v in col if v is not None), None)
+        if isinstance(sample, str):
+            arrays[key] = pa.array(col, type=pa.string())
+        elif isinstance(sample, (bool, np.bool_)):
+            arrays[key] = pa.array([None if v is None else bool(v) for v in col], type=pa.bool_())
+        elif isinstance(sample, (int, np.integer)) and not isinstance(sample, bool):
+            arrays[key] = pa.array(col, type=pa.int64())
+        else:
+            arrays[key] = pa.array([math.nan if v is None else float(v) for v in col],
+                                   type=pa.float64())
+    return pa.table(arrays)
+
+
+def _random_rows(rng, count):
+    rows = []
+    for k in range(count):
+        n = int(rng.integers(1, 4))  # loops of different sizes: families grow
+        row = {"axis": str(rng.choice(["X", "Y", "x"])), "k": k, "t": 0.01 * k,
+               "x": rng.standard_normal(n), "P": rng.standard_normal((n, n)),
+               "contained": bool(rng.uniform() < 0.5), "p": float(rng.standard_normal()),
+               "extra_i": int(rng.integers(0, 9)), "extra_f": rng.standard_normal()}
+        if rng.uniform() < 0.3:
+            row["p"] = None
+            row["contained"] = None
+            row["extra_i"] = None
+        if rng.uniform() < 0.2:
+            row["late"] = float(k)  # a column that appears late and is missing sometimes
+        if rng.uniform() < 0.2:  # mixed kinds: kept raw, converted by the first value's kind
+            row["mixed_b"] = [0, 2, 1.5, np.float32(0.0)][int(rng.integers(0, 4))]
+            row["mixed_f"] = [1, True, np.float32(0.25), np.int16(-3)][int(rng.integers(0, 4))]
+        if k == 0:
+            row["only_first"] = np.int32(3)
+            row["flag"] = np.bool_(True)
+            row["mixed_b"] = False
+            row["mixed_f"] = 0.5
+        rows.append(row)
+    return rows
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_columnar_recorder_matches_the_row_dict_conversion(seed):
+    rng = np.random.default_rng(seed)
+    rows = _random_rows(rng, int(rng.integers(1, 300)))
+    rec = TrajectoryRecorder(capacity=int(rng.integers(1, 8)))  # grows several times
+    for row in rows:
+        rec.append(row)
+    got, ref = rec.table(), _reference_table(rows)
+    assert got.column_names == ref.column_names
+    assert got.schema == ref.schema
+    for name in ref.column_names:  # values bit for bit (NaN included), nulls in place
+        a, b = got.column(name), ref.column(name)
+        assert a.null_count == b.null_count, name
+        assert a.is_null().to_pylist() == b.is_null().to_pylist(), name
+        if pa.types.is_floating(b.type):
+            assert a.to_numpy().tobytes() == b.to_numpy().tobytes(), name
+        else:
+            assert a.to_pylist() == b.to_pylist(), name
+
+
+def test_columnar_recorder_fails_as_the_conversion_did_on_unconvertible_kinds():
+    rows = [{"m": 1.5}, {"m": "text"}]
+    rec = TrajectoryRecorder()
+    for row in rows:
+        rec.append(row)
+    with pytest.raises(ValueError, match="could not convert"):
+        _reference_table(rows)
+    with pytest.raises(ValueError, match="could not convert"):
+        rec.table()
+
+
+def test_columnar_recorder_refuses_a_name_collision():
+    rec = TrajectoryRecorder()
+    rec.append({"x": np.zeros(2)})
+    with pytest.raises(ValueError, match="x_0"):
+        rec.append({"x_0": 1.0})
+    with pytest.raises(ValueError, match="at most 2-D"):
+        TrajectoryRecorder().append({"z": np.zeros((1, 1, 1))})
