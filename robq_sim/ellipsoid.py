@@ -129,6 +129,8 @@ def sample_ball(rng: np.random.Generator, n: int, count: int, kind: SampleKind =
             filled += take
         return out
     d = rng.standard_normal((count, n))
+    if count == 1 and n <= 2 and kind in ("uniform", "boundary"):
+        return _one_in_ball(rng, d[0].tolist(), kind)
     norms = np.linalg.norm(d, axis=1, keepdims=True)
     norms[norms == 0.0] = 1.0
     d = d / norms
@@ -139,6 +141,21 @@ def sample_ball(rng: np.random.Generator, n: int, count: int, kind: SampleKind =
     raise InputError(
         f"kind: expected 'uniform', 'boundary' or 'truncated-gaussian', found {kind!r}"
     )
+
+
+def _one_in_ball(rng: np.random.Generator, d: list[float], kind: str) -> Array:
+    """:func:`sample_ball` of one point for n <= 2 in scalars: the same draws and the same
+    operations (numpy's norm of two entries is sqrt(d0^2 + d1^2); its power 1/2 is sqrt,
+    its power 1 the identity), so the same bits, without the array calls."""
+    nrm = math.sqrt(sum(v * v for v in d))
+    if nrm == 0.0:
+        nrm = 1.0
+    d = [v / nrm for v in d]
+    if kind == "uniform":
+        r = float(rng.random((1, 1))[0, 0])
+        f = math.sqrt(r) if len(d) == 2 else r
+        d = [v * f for v in d]
+    return np.array([d])
 
 
 #: The closed form of a 2 x 2 membership decides only pivots above this ratio (8 times

@@ -242,3 +242,21 @@ def test_columnar_recorder_refuses_a_name_collision():
         rec.append({"x_0": 1.0})
     with pytest.raises(ValueError, match="at most 2-D"):
         TrajectoryRecorder().append({"z": np.zeros((1, 1, 1))})
+
+
+# --------------------------------------------------------------------------- one draw
+@pytest.mark.parametrize("kind", ["uniform", "boundary"])
+@pytest.mark.parametrize("n", [1, 2])
+def test_one_draw_in_scalars_gives_the_array_path_bits(n, kind):
+    # the scalar path for count = 1 against the array path (count = 2 draws the same
+    # stream: row 0 of a (2, n) normal draw is the (1, n) draw, and so on for the radii)
+    from robq_sim.ellipsoid import sample_ball
+
+    for seed in range(300):
+        a = sample_ball(np.random.default_rng(seed), n, 1, kind)
+        rng = np.random.default_rng(seed)
+        d = rng.standard_normal((1, n))
+        d = d / np.linalg.norm(d, axis=1, keepdims=True)
+        if kind == "uniform":
+            d = d * rng.random((1, 1)) ** (1.0 / n)
+        assert a.shape == (1, n) and a.tobytes() == d.tobytes()
