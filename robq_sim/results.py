@@ -48,6 +48,7 @@ COLUMN_ORDER = ("axis", "k", "t", "x_", "y_", "xhat_", "P_", "W_", "V_", "u_", "
                 "cost_bound", "stage_cost", "p", "q", "beta", "contained", "solve_ms", "filter_ms")
 
 
+@functools.lru_cache(maxsize=4096)
 def _column_rank(key: str) -> tuple[int, str]:
     for i, name in enumerate(COLUMN_ORDER):
         if name.endswith("_"):
@@ -65,15 +66,19 @@ class _Column:
     list of the raw values, for a column whose values do not share one kind). ``kind`` is
     None until the first value that is not None."""
 
-    __slots__ = ("data", "kind", "valid")
+    __slots__ = ("data", "fast", "kind", "valid")
 
     def __init__(self) -> None:
         self.kind: str | None = None
         self.data: Any = None
         self.valid: NDArray[np.bool_] | None = None
+        self.fast: frozenset[type] = frozenset()  # types stored without a check
 
 
 _KIND_DTYPES = {"f": np.float64, "b": np.bool_, "i": np.int64, "s": object}
+#: Per kind, the types a column of that kind stores as the conversion would (no check)
+_FAST_TYPES = {"f": frozenset({float, np.float64, int}), "b": frozenset({bool, np.bool_}),
+               "i": frozenset({int, np.int64}), "s": frozenset({str}), "o": frozenset()}
 
 
 def _kind_of(v: Any) -> str:
@@ -113,8 +118,8 @@ class TrajectoryRecorder:
         self.rows = 0
         self._cap = max(int(capacity), 1)
         self._scalars: dict[str, _Column] = {}
-        # (key, shape) -> (flat names, block (capacity, size) float64, rows written)
-        self._blocks: dict[tuple[str, tuple[int, ...]], tuple[list[str], Array, NDArray[np.bool_]]] = {}
+        # (key, shape) -> (flat names, block (capacity, *shape) float64, NaN where not written)
+        self._blocks: dict[tuple[str, tuple[int, ...]], tuple[list[str], Array]] = {}
         self._order: list[str] = []  # flat names in order of first appearance
         self._seen: set[str] = set()
 
@@ -133,12 +138,10 @@ class TrajectoryRecorder:
                     valid = np.zeros(cap, dtype=bool)
                     valid[: self._cap] = col.valid
                     col.valid = valid
-        for key, (names, block, written) in self._blocks.items():
-            nb = np.full((cap, block.shape[1]), math.nan)
+        for key, (names, block) in self._blocks.items():
+            nb = np.full((cap, *block.shape[1:]), math.nan)
             nb[: self._cap] = block
-            nw = np.zeros(cap, dtype=bool)
-            nw[: self._cap] = written
-            self._blocks[key] = (names, nb, nw)
+            self._blocks[key] = (names, nb)
         self._cap = cap
 
     def _name(self, name: str) -> None:
@@ -146,7 +149,7 @@ class TrajectoryRecorder:
             self._seen.add(name)
             self._order.append(name)
 
-    def _block(self, key: str, val: Array) -> tuple[list[str], Array, NDArray[np.bool_]]:
+    def _block(self, key: str, val: Array) -> Array:
         shape = val.shape
         if val.ndim == 1:
             names = [f"{key}_{i}" for i in range(shape[0])]
@@ -158,12 +161,12 @@ class TrajectoryRecorder:
             if nm in self._scalars:
                 raise ValueError(f"{key}: column {nm!r} is also a scalar column")
             self._name(nm)
-        entry = (names, np.full((self._cap, len(names)), math.nan), np.zeros(self._cap, dtype=bool))
-        self._blocks[(key, shape)] = entry
-        return entry
+        block = np.full((self._cap, *shape), math.nan)
+        self._blocks[(key, shape)] = (names, block)
+        return block
 
     def _scalar(self, key: str) -> _Column:
-        if any(key in names for names, _, _ in self._blocks.values()):
+        if any(key in names for names, _ in self._blocks.values()):
             raise ValueError(f"{key}: column {key!r} is also an array entry")
         self._name(key)
         col = self._scalars[key] = _Column()
@@ -178,32 +181,45 @@ class TrajectoryRecorder:
         for key, val in row.items():
             if isinstance(val, np.ndarray):
                 entry = blocks.get((key, val.shape))
-                if entry is None:
-                    entry = self._block(key, val)
-                entry[1][r] = val.reshape(-1)
-                entry[2][r] = True
+                block = self._block(key, val) if entry is None else entry[1]
+                block[r] = val
                 continue
             col = scalars.get(key)
             if col is None:
                 col = self._scalar(key)
             if val is None:
                 continue
-            kind = col.kind
-            if kind is None:
-                kind = col.kind = _kind_of(val)
-                col.data = np.empty(self._cap, dtype=_KIND_DTYPES[kind])
-                if kind == "f":
-                    col.data[:] = math.nan
-                else:
-                    col.valid = np.zeros(self._cap, dtype=bool)
-            if kind == "o" or not _fits(kind, val):
-                self._to_objects(col)
-                col.data[r] = val
+            if type(val) in col.fast:
+                try:
+                    col.data[r] = val
+                except OverflowError:  # an int beyond int64: kept raw
+                    self._to_objects(col)
+                    col.data[r] = val
+                    continue
+                if col.valid is not None:
+                    col.valid[r] = True
                 continue
-            col.data[r] = val
-            if col.valid is not None:
-                col.valid[r] = True
+            self._slow(col, r, val)
         self.rows = r + 1
+
+    def _slow(self, col: _Column, r: int, val: Any) -> None:
+        """Store a value whose type is not one the column takes without a check."""
+        kind = col.kind
+        if kind is None:
+            kind = col.kind = _kind_of(val)
+            col.fast = _FAST_TYPES[kind]
+            col.data = np.empty(self._cap, dtype=_KIND_DTYPES[kind])
+            if kind == "f":
+                col.data[:] = math.nan
+            else:
+                col.valid = np.zeros(self._cap, dtype=bool)
+        if kind == "o" or not _fits(kind, val):
+            self._to_objects(col)
+            col.data[r] = val
+            return
+        col.data[r] = val
+        if col.valid is not None:
+            col.valid[r] = True
 
     def _to_objects(self, col: _Column) -> None:
         """Keep a column of mixed kinds as its raw values (None where missing)."""
@@ -215,7 +231,7 @@ class TrajectoryRecorder:
         else:
             assert col.valid is not None
             raw = [v if ok else None for v, ok in zip(data.tolist(), col.valid.tolist(), strict=True)]
-        col.kind, col.data, col.valid = "o", raw, None
+        col.kind, col.data, col.valid, col.fast = "o", raw, None, _FAST_TYPES["o"]
 
     def _arrays(self) -> dict[str, pa.Array]:
         n = self.rows
@@ -238,14 +254,14 @@ class TrajectoryRecorder:
                 else:
                     out[key] = pa.array(vals, type=typ, mask=mask if mask.any() else None)
         flat: dict[str, Array] = {}
-        for names, block, written in self._blocks.values():
+        for names, block in self._blocks.values():
+            cols = block[:n].reshape(n, -1)
             for i, nm in enumerate(names):
                 col = flat.get(nm)
                 if col is None:
-                    flat[nm] = block[:n, i].copy() if written[:n].all() else np.where(
-                        written[:n], block[:n, i], math.nan)
-                else:  # the same name from an array of another shape (rows disjoint)
-                    col[written[:n]] = block[:n, i][written[:n]]
+                    flat[nm] = cols[:, i].copy()
+                else:  # the same name from an array of another shape: its rows are NaN here
+                    np.copyto(col, cols[:, i], where=np.isnan(col))
         for nm, vals in flat.items():
             out[nm] = pa.array(vals, type=pa.float64())
         return out
