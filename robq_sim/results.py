@@ -257,11 +257,11 @@ class TrajectoryRecorder:
         for names, block in self._blocks.values():
             cols = block[:n].reshape(n, -1)
             for i, nm in enumerate(names):
-                col = flat.get(nm)
-                if col is None:
+                have = flat.get(nm)
+                if have is None:
                     flat[nm] = cols[:, i].copy()
                 else:  # the same name from an array of another shape: its rows are NaN here
-                    np.copyto(col, cols[:, i], where=np.isnan(col))
+                    np.copyto(have, cols[:, i], where=np.isnan(have))
         for nm, vals in flat.items():
             out[nm] = pa.array(vals, type=pa.float64())
         return out

@@ -13,7 +13,7 @@ import pytest
 from robq_sim.ellipsoid import Ellipsoid, _closed_form_2x2
 from robq_sim.linalg import sqrt_factor
 from robq_sim.noise import NoiseModel
-from robq_sim.results import _column_rank, TrajectoryRecorder
+from robq_sim.results import TrajectoryRecorder, _column_rank
 
 
 # --------------------------------------------------------------------------- noise factors

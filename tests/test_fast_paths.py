@@ -53,7 +53,7 @@ def test_scalar_fusion_closed_form_matches_the_generic_search(seed, n):
 @settings(max_examples=200, deadline=None)
 @given(seed=st.integers(0, 2**32 - 1))
 def test_2x2_scalar_arithmetic_fusion_matches_the_numpy_form(seed):
-    from robq_sim.ellipsoid import _fuse_scalar
+    from robq_sim.fusion import _fuse_scalar
 
     rng = np.random.default_rng(seed)
     prior = Ellipsoid(rng.standard_normal(2), spd(rng, 2, 10 ** rng.uniform(-3, 3)))

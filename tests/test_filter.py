@@ -131,10 +131,10 @@ def test_seed_503_is_contained_because_of_the_inflation(monkeypatch):
     assert np.all(infl > 0.0) and np.all(infl < 1e-6)  # applied, and below 1e-6 relative
     assert infl.max() > 1e-8  # the first updates need it (beta ~ 1e-8)
     # tamper: without the inflation (prediction and fusion) the same run escapes again
-    import robq_sim.ellipsoid as ell
     import robq_sim.estimation.setmembership as sm
+    import robq_sim.fusion as fusion
 
-    monkeypatch.setattr(ell, "rounding_cover_2x2", lambda *a: 0.0)
+    monkeypatch.setattr(fusion, "rounding_cover_2x2", lambda *a: 0.0)
     monkeypatch.setattr(sm, "_prediction_cover_2", lambda *a, **k: 0.0)
     bare = run("paper-example1", seed=503, controller="robust", noise="boundary", figures=False,
                progress=False)
@@ -156,7 +156,7 @@ def test_fusion_inflation_covers_the_exact_result():
     mp = pytest.importorskip("mpmath")
     mp.mp.dps = 60
     from robq_sim.ellipsoid import Ellipsoid
-    from robq_sim.ellipsoid import fuse_measurement as fuse
+    from robq_sim.fusion import fuse_measurement as fuse
     rng = np.random.default_rng(8)
     escapes_bare = 0
     for _ in range(200):

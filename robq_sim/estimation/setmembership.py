@@ -1,16 +1,16 @@
 """The ellipsoidal set-membership filter of Huang et al. 2022, Section 3.1.
 
 Predict: xhat(k|k-1) = A xhat + B u,  P(k|k-1) = (1 + 1/p) A P A^T + (1 + p) W;
-update with y(k), V(k): the fusion in :func:`robq_sim.ellipsoid.fuse_measurement`.
+update with y(k), V(k): the fusion in :func:`robq_sim.fusion.fuse_measurement`.
 p and q minimise the volume (default) or the trace. A, B, C, W and V are passed at
 every call, so all of them may vary with k. W = 0 gives the exact image (p = inf).
 
 Outward-safe: both halves inflate their result by a bound on its own rounding error
-(:mod:`robq_sim.ellipsoid`'s module docstring gives the bound). For the prediction,
+(:mod:`robq_sim.rounding`'s module docstring gives the bound). For the prediction,
 A P A^T is two products of n terms each, so its error is at most gamma_{2n} |A||P||A^T|
 entrywise, the sum with W adds gamma_4 of each term, and the centre A xhat + B u is
 within gamma_{n+m+1} (|A||xhat| + |B||u|); P(k|k-1) is scaled by 1 + eps_pred with
-eps_pred from :func:`robq_sim.ellipsoid.rounding_cover`. The prior used by the fusion
+eps_pred from :func:`robq_sim.rounding.rounding_cover`. The prior used by the fusion
 therefore contains the exact predicted set, and the fusion's own inflation covers its
 rounding, so the true state stays inside whatever the round-off. ``FilterStep.inflation``
 reports (1 + eps_pred)(1 + eps_fuse) - 1; on the paper's examples it is about 1e-12,
@@ -28,18 +28,11 @@ import numpy as np
 from numpy.typing import NDArray
 
 from robq_sim.checks import as_matrix, as_psd, as_vector, expect_shape
-from robq_sim.ellipsoid import (
-    Ellipsoid,
-    fuse_measurement,
-    gamma,
-    minkowski_parameter,
-    minkowski_sum_error,
-    minkowski_sum_shape,
-    rounding_cover,
-    rounding_cover_2x2,
-    volume_root,
-)
+from robq_sim.ellipsoid import Ellipsoid
 from robq_sim.errors import InconsistentMeasurementError, InputError
+from robq_sim.fusion import fuse_measurement
+from robq_sim.minkowski import minkowski_parameter, minkowski_sum_error, minkowski_sum_shape, volume_root
+from robq_sim.rounding import gamma, rounding_cover, rounding_cover_2x2
 
 __all__ = ["FilterStep", "InconsistencyPolicy", "SetMembershipFilter"]
 
