@@ -260,3 +260,28 @@ def test_one_draw_in_scalars_gives_the_array_path_bits(n, kind):
         if kind == "uniform":
             d = d * rng.random((1, 1)) ** (1.0 / n)
         assert a.shape == (1, n) and a.tobytes() == d.tobytes()
+
+
+# --------------------------------------------------------------------------- module split
+def test_every_name_of_the_old_ellipsoid_module_still_imports_from_it():
+    import robq_sim.ellipsoid as ell
+    import robq_sim.fusion
+    import robq_sim.minkowski
+    import robq_sim.rounding
+
+    names = ["FAR_GAP", "Ellipsoid", "FusionResult", "fuse_measurement", "gamma",
+             "minkowski_parameter", "minkowski_sum_error", "minkowski_sum_shape",
+             "outer_minkowski_sum", "pencil_weights", "rounding_cover", "rounding_cover_2x2",
+             "sample_ball", "volume_parameter", "volume_root"]
+    assert sorted(ell.__all__) == sorted(names)
+    homes = (ell, robq_sim.fusion, robq_sim.minkowski, robq_sim.rounding)
+    for name in names:  # the same object as in its new home
+        obj = getattr(ell, name)
+        assert any(getattr(m, name, None) is obj for m in homes), name
+    with pytest.raises(AttributeError):
+        ell.no_such_name  # noqa: B018
+    # one concept per module, each under the size the issue asks for
+    import inspect
+
+    for m in homes:
+        assert len(inspect.getsource(m).splitlines()) < 500, m.__name__
