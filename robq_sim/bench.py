@@ -290,18 +290,27 @@ def bench_filter_outputs(n: int = 6, outputs: tuple[int, ...] = (1, 2, 3), steps
 
 # --------------------------------------------------------------------------- hooks
 def bench_paper_run(repeat: int = 20) -> dict[str, Any]:
-    """A whole 30-step ``paper-example2`` run (fast backend), ``repeat`` seeds: the wall time
-    of the runner's loop (controller, plant, sensor, filter and building the table rows;
-    scenario loading and writing files excluded), in ms."""
+    """A whole 30-step ``paper-example2`` run (fast backend), ``repeat`` seeds, the scenario
+    loaded once: the wall time of the runner's loop (controller, plant, sensor, filter and
+    recording the table rows; ``summary["wall_s"]``) and of the whole ``run`` call (also
+    building the table and its metrics; no files), in ms."""
     from robq_sim.runner import run
+    from robq_sim.scenarios import load_scenario
 
-    wall, comp = [], []
+    sc = load_scenario("paper-example2")
+    run(sc, seed=0, figures=False, progress=False)  # warm-up (imports, caches)
+    wall, comp, call = [], [], []
+    clock = time.perf_counter
     for i in range(repeat):
-        r = run("paper-example2", seed=i, figures=False, progress=False)
+        t0 = clock()
+        r = run(sc, seed=i, figures=False, progress=False)
+        call.append((clock() - t0) * 1e3)
         wall.append(r.summary["wall_s"] * 1e3)
         comp.append(r.summary["compute_s"] * 1e3)
     return {"steps": 30, "runs": repeat, "median_wall_ms": float(np.median(wall)),
-            "max_wall_ms": float(np.max(wall)), "median_compute_ms": float(np.median(comp))}
+            "max_wall_ms": float(np.max(wall)), "median_compute_ms": float(np.median(comp)),
+            "median_call_ms": float(np.median(call)),
+            "wall_ms_quartiles": [float(np.percentile(wall, 25)), float(np.percentile(wall, 75))]}
 
 
 def bench_arm_run(steps: int = 1000) -> dict[str, Any]:
@@ -346,6 +355,25 @@ BASELINE_PAPER_RUN_MS: tuple[float, float] = (24.1, 36.5)
 #: 10 s arm run (1000 control steps), real-time factor by the loop's wall time (1.54 s and
 #: 4.22 s of wall time; the second under load ~11).
 BASELINE_ARM_RTF: tuple[float, float] = (6.5, 2.4)
+
+#: Figures measured BEFORE the per-step bookkeeping work of issue 14 (noise factors once per
+#: run, the n = 2 membership in scalars, the table in preallocated columns). Recorded
+#: numbers, not computations: the code of commit 0fa3c49 (main, 2026-12-14) and the new
+#: code run side by side, each in its own process, run for run interleaved (order
+#: alternating), with this module's harness (``bench_paper_run``: the scenario loaded once,
+#: seeds 0..N-1), on the shared 2-core machine under load 25-30 from other jobs. Medians in
+#: ms over 80 runs each ("wall": the loop, summary wall_s; "call": the whole run call), the
+#: new code's medians from the same A/B beside them (per pair, the loop's ratio had median
+#: 1.40 and quartiles 1.16..1.93).
+BOOKKEEPING_BASELINE_COMMIT = "0fa3c49"
+BOOKKEEPING_BASELINE_DATE = "2026-12-14"
+BOOKKEEPING_BEFORE_PAPER_RUN_MS: dict[str, float] = {"wall": 33.24, "call": 39.39}
+BOOKKEEPING_AFTER_PAPER_RUN_MS: dict[str, float] = {"wall": 21.98, "call": 29.11}
+#: The 10 s arm run (1000 control steps, seed 3, inverse dynamics), loop wall time in s,
+#: before (commit 0fa3c49) and after, side by side in the same harness (medians of 4 pairs,
+#: load ~25 and the test suite running beside them; per pair the ratio had median 1.12 and
+#: quartiles 0.96..1.30). Wall minus compute time, the recording: 2.38 s before, 1.02 s after.
+BOOKKEEPING_ARM_WALL_S: dict[str, float] = {"before": 14.55, "after": 12.15}
 
 
 def _pair(v: tuple[float, float], fmt: str) -> str:
@@ -472,6 +500,13 @@ def format_table(results: dict) -> str:
                      f"filter, table rows; files excluded): median {pr['median_wall_ms']:.2f} ms, "
                      f"max {pr['max_wall_ms']:.2f} ms over {pr['runs']} seeds; before: "
                      f"{_pair(BASELINE_PAPER_RUN_MS, '.2f')} ms")
+        if "median_call_ms" in pr:
+            b, a = BOOKKEEPING_BEFORE_PAPER_RUN_MS, BOOKKEEPING_AFTER_PAPER_RUN_MS
+            lines.append(f"  this run: whole run call (table and metrics built) "
+                         f"{pr['median_call_ms']:.2f} ms. Bookkeeping, recorded side by side "
+                         f"(before = {BOOKKEEPING_BASELINE_COMMIT}, {BOOKKEEPING_BASELINE_DATE}): "
+                         f"loop {b['wall']:.2f} -> {a['wall']:.2f} ms ({b['wall'] / a['wall']:.2f}x), "
+                         f"call {b['call']:.2f} -> {a['call']:.2f} ms ({b['call'] / a['call']:.2f}x)")
     ar = results.get("arm_run")
     if ar:
         lines.append(f"arm run (inverse dynamics), {ar['steps']} control steps = {ar['sim_s']:.1f} s "
@@ -479,6 +514,10 @@ def format_table(results: dict) -> str:
                      f"{ar['realtime_factor']:.1f}x real time (containment "
                      f"{100 * ar['containment_rate']:.0f}%); before (1000 steps): "
                      f"{_pair(BASELINE_ARM_RTF, '.1f')}x")
+        ab = BOOKKEEPING_ARM_WALL_S
+        lines.append(f"  bookkeeping, recorded side by side (1000 steps, before = "
+                     f"{BOOKKEEPING_BASELINE_COMMIT}): loop wall time {ab['before']:.2f} -> "
+                     f"{ab['after']:.2f} s ({ab['before'] / ab['after']:.2f}x)")
     cp = results.get("campaign")
     if cp:
         lines.append(f"campaign of {cp['n_runs']} paper-example2 runs on {cp['workers']} Dask workers: "
