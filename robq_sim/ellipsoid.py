@@ -122,7 +122,8 @@ def _one_in_ball(rng: np.random.Generator, d: list[float], kind: str) -> Array:
     """:func:`sample_ball` of one point for n <= 2 in scalars: the same draws and the same
     operations (numpy's norm of two entries is sqrt(d0^2 + d1^2); its power 1/2 is sqrt,
     its power 1 the identity), so the same bits, without the array calls."""
-    nrm = math.sqrt(sum(v * v for v in d))
+    # d0^2 + d1^2 written out: the builtin sum of floats is compensated from Python 3.12
+    nrm = math.sqrt(d[0] * d[0] + d[1] * d[1] if len(d) == 2 else d[0] * d[0])
     if nrm == 0.0:
         nrm = 1.0
     d = [v / nrm for v in d]
