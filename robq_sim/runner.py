@@ -114,8 +114,7 @@ def run(
     summary = _header(sc, seed, controller, loops[0].controller.backend, solver)
     if described := env.describe():
         summary[env.plant.name] = described
-    table_rec = TableRecorder(summary, [lp.model for lp in loops], out_dir, figures,
-                              capacity=(sc.steps + 1) * len(loops))
+    table_rec = TableRecorder(summary, [lp.model for lp in loops], out_dir, figures)
     progress_rec = ProgressRecorder(sc.steps, f"{sc.name}/{controller}", progress)
     env.seed(seed)
     error = run_loops(env, loops, sc.steps, sc.dt, [table_rec, progress_rec])
