@@ -6,7 +6,6 @@ live stream subscribes here by being one more Recorder."""
 from __future__ import annotations
 
 import math
-import sys
 from abc import ABC, abstractmethod
 from collections.abc import Sequence
 from pathlib import Path
@@ -17,6 +16,7 @@ import pyarrow as pa
 
 from robq_sim.control.base import ControlResult
 from robq_sim.loops import LoopModel, LoopState
+from robq_sim.progress import progress_bar
 from robq_sim.results import TrajectoryRecorder, package_versions, write_summary
 
 __all__ = ["LoopRecord", "ProgressRecorder", "Recorder", "RunEnd", "StepRecord", "TableRecorder"]
@@ -66,25 +66,19 @@ class Recorder(ABC):
 
 
 class ProgressRecorder(Recorder):
-    """A tqdm bar over the steps (by default only on a terminal)."""
+    """A progress bar over the steps (:func:`robq_sim.progress.progress_bar`: by default
+    only on a terminal, and never after ``--quiet``)."""
 
     def __init__(self, total: int, desc: str, enabled: bool | None = None) -> None:
-        if enabled is None:
-            enabled = sys.stderr.isatty()
         self.total = total
-        self.bar: Any = None
-        if enabled:
-            from tqdm import tqdm
-
-            self.bar = tqdm(total=total, desc=desc, unit="step", leave=False)
+        self.bar = progress_bar(total, desc, "step", enabled=enabled)
 
     def on_step(self, record: StepRecord) -> None:
-        if self.bar is not None and record.k < self.total:
+        if record.k < self.total:
             self.bar.update(1)
 
     def close(self, end: RunEnd) -> None:
-        if self.bar is not None:
-            self.bar.close()
+        self.bar.close()
 
 
 def _row(rec: LoopRecord, k: int, t: float, extras: dict[str, Any]) -> dict[str, Any]:
@@ -142,10 +136,15 @@ class TableRecorder(Recorder):
             self.rows.append(_row(rec, record.k, record.t, record.extras))
 
     def close(self, end: RunEnd) -> None:
-        if end.interrupted:  # as before the reshaping: an interrupted run writes nothing
-            return
         summary = self.summary
-        if end.error is not None:
+        if end.interrupted:  # Ctrl-C / SIGTERM: the whole steps so far, no figures
+            self._whole_steps()
+            summary["status"] = "interrupted"
+            summary["interrupted_by"] = getattr(end.error, "signame", "SIGINT")
+            k = getattr(end.error, "k", None)
+            summary["interrupted_at_step"] = (k if k is not None
+                                              else self.rows.rows // max(len(self.models), 1))
+        elif end.error is not None:
             summary["status"] = f"error: {type(end.error).__name__}: {end.error}"
             summary["failed_at_step"] = self.rows.rows // max(len(self.models), 1)
         summary.setdefault("status", "ok")
@@ -158,11 +157,20 @@ class TableRecorder(Recorder):
             return
         self.rows.write(self.out_dir / "trajectory.parquet")
         write_summary(self.out_dir / "summary.json", summary)
-        if self.figures and table.num_rows:
+        if self.figures and table.num_rows and not end.interrupted:
             from robq_sim.figures import write_figures
 
             summary["figures"] = write_figures(table, summary, self.out_dir)
             write_summary(self.out_dir / "summary.json", summary)
+
+
+    def _whole_steps(self) -> None:
+        """Drop a step that a second signal cut short while its rows were being added."""
+        rows = self.rows
+        keep = rows.rows - rows.rows % max(len(self.models), 1)
+        for key in list(rows.columns):
+            del rows.columns[key][keep:]
+        rows.rows = keep
 
 
 def metrics(table: pa.Table, models: Sequence[LoopModel]) -> dict[str, Any]:

@@ -50,7 +50,9 @@ def table_digest(table: pa.Table) -> str:
 # (scenario, steps or None for the file's own, seed, noise or None for the file's own)
 # -> sha256 of the table. The adversarial runs pin the path where the noise reads the
 # filters (the runner's adversary); arm-waypoints runs 260 steps at 0.01 s so that two
-# waypoint switches (k = 100, 200) and their exact frame shifts are pinned.
+# waypoint switches (k = 100, 200) and their exact frame shifts are pinned. Re-pinned
+# once (issue 11): the stage cost of a switch row (k = 99, 199) is now measured in the
+# frame its bound covers, before the origin moves; no other value changed.
 PINNED = {
     ("paper-example1", None, 3, None):
         "68f718d5f08f1075ac4f409420df35efbeec8c82c45730e03a0f9f4918ca648a",
@@ -63,7 +65,7 @@ PINNED = {
     ("arm", 30, 3, "adversarial"):
         "1461734b042add2cfc2974f0a0d3d3fbef86820dfe30332294105bbb83dd8a6b",
     ("arm-waypoints", 260, 3, None):
-        "6dc84ac0f4d4e4d17530c21e6a690c1b5384b157b9c360697f6603af7f3a2ec9",
+        "a801b8c81b40517e7f5e73a4334068cd94e1ddffe32946ae418c6604b40f8177",
 }
 
 

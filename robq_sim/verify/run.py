@@ -14,7 +14,8 @@ Checks (tolerances with their reasons in ``TOLERANCES``):
   relative to the optimal lambda: u is judged by what it guarantees, not by its digits.
 - ``bound`` (robust, ofrmpc, ofrmpc-qb): the recorded cost_bound against the worst-case
   bound at the applied u.
-- ``stage``: the recorded stage cost against x(k+1)'Q x(k+1) + u'R u from the table.
+- ``stage``: the recorded stage cost against x(k+1)'Q x(k+1) + u'R u from the table, in
+  row k's frame (across a waypoint switch: x(k+1) + shift, the frame its bound covers).
 - ``stage<=bound``: the realised stage cost below the recorded bound (for laws without
   one, below the worst-case bound of their applied u), on every row where its premises
   hold (x(k) in the set, w(k) = x(k+1) - A x(k) - B u(k) in E(0, W(k)) to round-off).
@@ -35,6 +36,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from robq_sim.errors import InputError
+from robq_sim.progress import progress_bar
 from robq_sim.verify.bounds import bound_at_control, optimal_bound
 from robq_sim.verify.filter_model import recompute_filter_update
 from robq_sim.verify.geometry import CONTAINED_SLACK, mahalanobis
@@ -259,9 +261,11 @@ def _filter_error(xn: Array, Pn: Array, xt: Array, Pt: Array) -> float:
     return max(eP, ex)
 
 
-def verify_run(run_dir: str | Path, *, max_lambda: int | None = None) -> VerifyReport:
+def verify_run(run_dir: str | Path, *, max_lambda: int | None = None,
+               progress: bool | None = None) -> VerifyReport:
     """Recheck the run in ``run_dir`` (see the module docstring); ``max_lambda`` limits the
-    rows whose SDPs are solved (the first N control rows), None = all."""
+    rows whose SDPs are solved (the first N control rows), None = all; ``progress``: a bar
+    over the rows (None: on a terminal, see :mod:`robq_sim.progress`)."""
     t_start = time.perf_counter()
     run_dir = Path(run_dir)
     cols, axis, summary = _load(run_dir)
@@ -314,11 +318,13 @@ def verify_run(run_dir: str | Path, *, max_lambda: int | None = None) -> VerifyR
     sdp_rows = 0
     undecided = premise_failed = 0
     subopt_info: list[float] = []
+    bar = progress_bar(nrows, "verify", "row", enabled=progress)
     for name in names:
         A, B, C, Q, R = (mats[name][k] for k in ("A", "B", "C", "Q", "R"))
         n, m, p = A.shape[0], B.shape[1], C.shape[0]
         rows = [r for r in range(nrows) if axis[r] == name]
         for idx, r in enumerate(rows):
+            bar.update()
             k = int(kcol[r])
             where = f"axis {name} k={k}"
             x = _vec(cols, r, "x", n)
@@ -340,10 +346,12 @@ def verify_run(run_dir: str | Path, *, max_lambda: int | None = None) -> VerifyR
             r1 = rows[idx + 1]
             shift = _shift(cols, r, r1, name, n)
             x1 = _vec(cols, r1, "x", n)
-            # ---- stage cost as recorded (the table's frame at row k+1)
+            # ---- stage cost as recorded: in row k's frame, the one its bound covers
+            # (x(k+1) + shift: row k+1 is in the new frame after a reference change)
+            x1_old = x1 + shift
             st_rec = float(cols["stage_cost"][r])
-            st = float(x1 @ Q @ x1 + u @ R @ u)
-            sc = float(np.abs(x1) @ np.abs(Q) @ np.abs(x1) + np.abs(u) @ np.abs(R) @ np.abs(u))
+            st = float(x1_old @ Q @ x1_old + u @ R @ u)
+            sc = float(np.abs(x1_old) @ np.abs(Q) @ np.abs(x1_old) + np.abs(u) @ np.abs(R) @ np.abs(u))
             e = abs(st_rec - st) / max(sc, 1e-300)
             rep.checks["stage"].add(e, where, not e <= TOLERANCES["stage"][0],
                                     f"recorded {st_rec:.12g}, x(k+1)'Qx(k+1) + u'Ru = {st:.12g}")
@@ -400,7 +408,6 @@ def verify_run(run_dir: str | Path, *, max_lambda: int | None = None) -> VerifyR
             chk_f.add(ef, where1, not ef <= TOLERANCES["filter"][0],
                       f"recomputed update ({criterion}{', ' + ev if ev else ''}) differs by {ef:.3g}")
             # ---- bounds at the applied u
-            x1_old = x1 + shift
             wk = x1_old - A @ x - B @ u
             st_old = float(x1_old @ Q @ x1_old + u @ R @ u)
             if max_lambda is not None and sdp_rows >= max_lambda:
@@ -447,6 +454,7 @@ def verify_run(run_dir: str | Path, *, max_lambda: int | None = None) -> VerifyR
                                                f"stage cost {st_old:.10g} > bound {bnd:.10g}")
             else:
                 premise_failed += 1
+    bar.close()
     for (name, k), ev in sorted(events.items()):
         rep.checks["events"].add(1.0, f"axis {name} k={k}", True,
                                  f"summary lists event {ev!r} with no matching update row")
