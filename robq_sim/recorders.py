@@ -167,10 +167,7 @@ class TableRecorder(Recorder):
     def _whole_steps(self) -> None:
         """Drop a step that a second signal cut short while its rows were being added."""
         rows = self.rows
-        keep = rows.rows - rows.rows % max(len(self.models), 1)
-        for key in list(rows.columns):
-            del rows.columns[key][keep:]
-        rows.rows = keep
+        rows.truncate(rows.rows - rows.rows % max(len(self.models), 1))
 
 
 def metrics(table: pa.Table, models: Sequence[LoopModel]) -> dict[str, Any]:

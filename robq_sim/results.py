@@ -221,6 +221,22 @@ class TrajectoryRecorder:
         if col.valid is not None:
             col.valid[r] = True
 
+    def truncate(self, rows: int) -> None:
+        """Keep the first ``rows`` rows (the rest, including a row cut short while it was
+        being appended, is cleared as if never written)."""
+        keep = max(0, min(int(rows), self._cap))
+        for col in self._scalars.values():
+            if col.kind == "o":
+                col.data[keep:] = [None] * (len(col.data) - keep)
+            elif col.kind is not None:
+                if col.kind == "f":
+                    col.data[keep:] = math.nan
+                if col.valid is not None:
+                    col.valid[keep:] = False
+        for _, block in self._blocks.values():
+            block[keep:] = math.nan
+        self.rows = min(self.rows, keep)
+
     def _to_objects(self, col: _Column) -> None:
         """Keep a column of mixed kinds as its raw values (None where missing)."""
         if col.kind == "o":

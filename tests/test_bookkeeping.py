@@ -285,3 +285,31 @@ def test_every_name_of_the_old_ellipsoid_module_still_imports_from_it():
 
     for m in homes:
         assert len(inspect.getsource(m).splitlines()) < 500, m.__name__
+
+
+def test_columnar_recorder_truncates_to_whole_rows():
+    # an interrupted run keeps its whole steps: the rows after the cut read as never written
+    rng = np.random.default_rng(11)
+    rows = _random_rows(rng, 40)
+    rec = TrajectoryRecorder(capacity=4)
+    for row in rows:
+        rec.append(row)
+    rec.truncate(25)
+    assert rec.rows == 25
+    got, ref = rec.table(), _reference_table(rows[:25])
+    # the reference built from 25 rows lacks columns that first appear later; compare the
+    # columns it has, and the later ones are all missing in the truncated table
+    for name in got.column_names:
+        a = got.column(name)
+        if name in ref.column_names:
+            b = ref.column(name)
+            assert a.is_null().to_pylist() == b.is_null().to_pylist(), name
+            if pa.types.is_floating(b.type):
+                assert a.to_numpy().tobytes() == b.to_numpy().tobytes(), name
+            else:
+                assert a.to_pylist() == b.to_pylist(), name
+        else:
+            vals = a.to_pylist()
+            assert all(v is None or (isinstance(v, float) and math.isnan(v)) for v in vals), name
+    rec.append(rows[0])  # appending after a cut writes row 25 afresh
+    assert rec.rows == 26 and rec.table().column("k").to_pylist()[-1] == rows[0]["k"]
