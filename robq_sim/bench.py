@@ -315,13 +315,14 @@ def bench_paper_run(repeat: int = 20) -> dict[str, Any]:
             "wall_ms_quartiles": [float(np.percentile(wall, 25)), float(np.percentile(wall, 75))]}
 
 
-def bench_arm_run(steps: int = 1000) -> dict[str, Any]:
+def bench_arm_run(steps: int = 1000, scenario: str = "arm") -> dict[str, Any]:
     """A ``steps``-step arm run (10 s at T = 0.01 s by default; 10 physics steps per control
-    step; inverse-dynamics servo) with the fast backend. The real-time factor divides the
-    simulated time by the wall time of the whole loop, building the table rows included."""
+    step; ``arm``: the inverse-dynamics inner loop, ``arm-servo``: the joint-servo robot with
+    IK every control step) with the fast backend. The real-time factor divides the simulated
+    time by the wall time of the whole loop, building the table rows included."""
     from robq_sim.runner import run
 
-    r = run("arm", seed=3, steps=steps, figures=False, progress=False)
+    r = run(scenario, seed=3, steps=steps, figures=False, progress=False)
     sim_s = steps * r.summary["dt"]
     wall = r.summary["wall_s"]
     return {"steps": steps, "sim_s": sim_s, "wall_s": wall, "compute_s": r.summary["compute_s"],
@@ -477,6 +478,7 @@ def run_benchmarks(*, quick: bool = False, agreement_count: int = 1000, seed: in
     paper_run = bench_paper_run(3 if quick else 20)
     done("paper_run")
     arm_run = bench_arm_run(200 if quick else 1000)
+    servo_run = bench_arm_run(200 if quick else 1000, "arm-servo")
     done("arm_run")
     arm_loop = bench_arm_loop(200 if quick else 1000, repeat=1 if quick else 3)
     done("arm_loop")
@@ -494,6 +496,7 @@ def run_benchmarks(*, quick: bool = False, agreement_count: int = 1000, seed: in
         "speedup_fast_vs_param_clarabel": speedup,
         "paper_run": paper_run,
         "arm_run": arm_run,
+        "servo_run": servo_run,
         "arm_loop": arm_loop,
     }
 
@@ -587,6 +590,13 @@ def format_table(results: dict) -> str:
         lines.append(f"  bookkeeping, recorded side by side (1000 steps, before = "
                      f"{BOOKKEEPING_BASELINE_COMMIT}): loop wall time {ab['before']:.2f} -> "
                      f"{ab['after']:.2f} s ({ab['before'] / ab['after']:.2f}x)")
+    sr = results.get("servo_run")
+    if sr:
+        ratio = f"; {ar['wall_s'] / sr['wall_s']:.2f}x the inverse-dynamics run's speed" if ar else ""
+        lines.append(f"arm run (joint servo, IK every step), {sr['steps']} control steps: "
+                     f"{sr['wall_s']:.2f} s loop wall time (table rows included), "
+                     f"{sr['realtime_factor']:.1f}x real time (containment "
+                     f"{100 * sr['containment_rate']:.0f}%){ratio}")
     al = results.get("arm_loop")
     if al:
         lines.append(f"arm inner loop alone (ArmPlant.step, {al['physics_steps']} physics steps): "

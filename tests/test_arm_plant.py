@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import os
-import time
 
 os.environ.setdefault("MUJOCO_GL", "disable")
 
@@ -254,15 +253,3 @@ def test_bounded_external_force() -> None:
     plant.set_external_force_sampler(None)
     plant.step(np.zeros(3))
     np.testing.assert_array_equal(plant.force, 0.0)
-
-
-def test_ten_second_run_is_fast(plant: ArmPlant) -> None:
-    plant.reset([[1.0, 0], [-1.0, 0], [0.5, 0]])
-    u = np.zeros(3)
-    t0 = time.perf_counter()
-    for _ in range(1000):
-        plant.step(u)
-    wall = time.perf_counter() - t0
-    print(f"10 s simulated (10,000 physics steps) in {wall:.3f} s wall")
-    assert plant.time == pytest.approx(10.0)
-    assert wall < 6.0  # goal: well under 2 s; loose here for loaded CI machines

@@ -29,14 +29,15 @@ def test_bench_quick_writes_every_row(tmp_path, capsys) -> None:
     assert set(res["filter_outputs"]) == set(BASELINE_FILTER_US) == {"p=1", "p=2", "p=3"}
     ag = res["agreement"]
     assert ag["count"] > 0 and ag["fast_not_optimal"] == 0
-    pr, ar = res["paper_run"], res["arm_run"]
+    pr = res["paper_run"]
     assert pr["runs"] > 0 and pr["median_wall_ms"] > 0
-    # the real-time factor divides by the loop's whole wall time, not a compute time
-    assert math.isclose(ar["realtime_factor"], ar["sim_s"] / ar["wall_s"])
-    assert ar["wall_s"] >= ar["compute_s"]
+    for ar in (res["arm_run"], res["servo_run"]):  # inverse dynamics, then the joint servos
+        # the real-time factor divides by the loop's whole wall time, not a compute time
+        assert math.isclose(ar["realtime_factor"], ar["sim_s"] / ar["wall_s"])
+        assert ar["wall_s"] >= ar["compute_s"] and ar["containment_rate"] == 1.0
     al = res["arm_loop"]
     assert al["physics_steps"] == 10 * al["steps"] and al["median_us"] > 0
     assert al["contact_steps"] == 0  # the floor guard never handed a step to contacts
-    for label in ("n-sweep", "before", "p = 3", "paper-example2", "arm run", "12, 6",
+    for label in ("n-sweep", "before", "p = 3", "paper-example2", "arm run", "joint servo", "12, 6",
                   "arm inner loop"):
         assert label in text
