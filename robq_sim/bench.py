@@ -4,6 +4,9 @@
 timings are wall-clock ``perf_counter`` per call, in one process, on realistic Example-2
 (X axis) steps collected from a closed-loop run of the set-membership filter and the
 fast robust controller.
+
+Size (over 500 lines, on purpose): every benchmark row sits beside the recorded figure it is
+compared with, and each recorded figure carries its provenance (commit, date, conditions).
 """
 
 from __future__ import annotations

@@ -77,7 +77,7 @@ def test_example2_first_step_value_from_notes():
     data = theorem1_data(np.array([2.0, 10.0]), 100 * np.eye(2), np.diag([9.0, 25.0]), A, B,
                          0.001 * np.eye(2), np.eye(1))
     lam, *_ = solve_theorem1_cvxpy(data)
-    assert lam == pytest.approx(17.19719, rel=1e-6)  # NOTES.md: 17.19719 (6 digits given)
+    assert lam == pytest.approx(17.19719, rel=1e-6)  # docs/method.md cites this step: 17.19719 (6 digits)
 
 
 def test_zero_W_is_well_posed():

@@ -9,6 +9,9 @@ the one of ``fast._KernelW`` (the plain-LAPACK reference kernel), written out as
   S(tau) = Wh/tau1 + Xh/tau2 (feasibility: lambda_max(S) <= 1),
   S~(tau) = Wt/tau1 + Xt/tau2, y = (I - S~)^-1 c, f = tau1 + tau2 + y'S~c.
 Shapes: Wh, Wt, Xh, Xt (k, k); c, wc = Wt c, xc = Xt c (k,).
+
+Size (over 500 lines, on purpose): one compiled unit. numba caches machine code per module,
+and these kernels call one another, so splitting them would compile and cache them twice.
 """
 
 from __future__ import annotations

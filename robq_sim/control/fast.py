@@ -1,6 +1,6 @@
 """Theorem 1 without an SDP solver: a certified 2-variable convex solve (the "fast" backend).
 
-Eliminating z and lambda from the SDP (17) by Schur complements leaves (NOTES.md, "Derived")
+Eliminating z and lambda from the SDP (17) by Schur complements leaves (docs/method.md, "Controller")
   min_{tau >= 0}  f(tau) = tau1 + tau2 + h' T(tau)^-1 h,  T = tau1 M1 + tau2 M2 - Gt + F'F,
   s.t.  tau1 M1 + tau2 M2 >= Gt,
 with z* = -F T^-1 h and lambda* = f(tau*). Whitening by Q^{1/2} (Wh = Q^½ W Q^½,
@@ -33,6 +33,11 @@ Kernels (one driver, ``_core``, for all):
   tested against and the path where the compiled whitening finds B'QB + R or Qr not
   numerically definite.
 * ``solve_theorem1_fast`` (from ``Theorem1Data``): the 2n square-root form with numpy.
+
+Size (over 500 lines, on purpose): the certified driver, its n = 2 float kernel, the general
+LAPACK kernel, the certificate and the fallback are one algorithm whose invariants (the
+feasible curve, the multiplier's sign, the gap) must change together; the compiled kernels
+are in :mod:`robq_sim.control._fast_kernels`.
 """
 
 from __future__ import annotations

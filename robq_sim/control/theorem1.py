@@ -1,7 +1,7 @@
 """The data of Theorem 1's one-step problem, in the square-root form that admits singular W, P.
 
 With w = L_W s, eta = L_P r (|s|, |r| <= 1), rho = [s; r] and K = [L_W, A L_P] (n, 2n):
-x(k+1) = a + B u + K rho, a = A xhat. Then (NOTES.md, Section "Controller")
+x(k+1) = a + B u + K rho, a = A xhat. Then (docs/method.md, "Controller")
   Bt = B'QB + R, b = B'Q a, D = B'Q K, Gt = K'Q K, c = K'Q a,
   F = Bt^{-1/2} D, h = c - D' Bt^-1 b,  M1 = blkdiag(I, 0), M2 = blkdiag(0, I),
 and with u = -Bt^-1 b + Bt^{-1/2} z the reduced cost is

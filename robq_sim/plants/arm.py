@@ -25,6 +25,10 @@ only at a step where a link's bounding sphere is within the contact margin of th
 skipping it changes nothing (``contact_steps`` counts the steps that needed it).
 
 The public interface is in mm and mm/s (axis states, commands); forces in N, torques in N m.
+
+Size (over 500 lines, on purpose): the plant, its validated config and the floor guard that
+lets it skip MuJoCo's contact pass are one concept (the inverse-dynamics arm); the compiled
+law is in :mod:`robq_sim.plants._arm_kernel`.
 """
 
 from __future__ import annotations

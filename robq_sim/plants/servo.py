@@ -57,6 +57,10 @@ Defaults of :class:`ServoConfig` and their sources
   it costs little phase there.
 * ``gravity_compensation`` True: industrial controllers feed the model gravity torque forward;
   without it a PD servo sags by g(q) / kp (~mrad here).
+
+Size (over 500 lines, on purpose): the joint-servo plant and its config, with the source or
+reasoning of every default (armature, damping, friction, gains) written beside it; the model
+builder, the IK and the tuning harness are in servo_model.py, servo_ik.py, servo_tuning.py.
 """
 
 from __future__ import annotations
