@@ -328,7 +328,7 @@ def test_vector_fusion_matches_the_independent_scan(seed, n, r):
     assert res.beta_min > 0 and res.ellipsoid.contains(x)
     # the scan in 40-digit arithmetic: the float formula for beta cancels at large q
     # (error ~ q sigma eps), which would blur a minimum at q -> inf
-    mp = pytest.importorskip("mpmath")
+    import mpmath as mp  # a test dependency (pyproject [test]): no silent skip
     from scipy.optimize import minimize_scalar
 
     mp.mp.dps = 40

@@ -153,7 +153,7 @@ def test_fusion_inflation_covers_the_exact_result():
     """The inflated float result contains the same formulas evaluated at the same q in
     60-digit arithmetic (mpmath), on near-tangent measurements (beta ~ 1e-9 .. 1e-3)
     where beta's cancellation dominates; the uninflated result does not always."""
-    mp = pytest.importorskip("mpmath")
+    import mpmath as mp  # a test dependency (pyproject [test]): no silent skip
     mp.mp.dps = 60
     from robq_sim.ellipsoid import Ellipsoid
     from robq_sim.fusion import fuse_measurement as fuse
