@@ -53,6 +53,7 @@ from robq_sim.plants.arm_model import (
     TRACKER_BODY,
     scene_path,
 )
+from robq_sim.plants.tool_readouts import ToolReadouts
 
 __all__ = ["ArmConfig", "ArmPlant", "ForceSampler"]
 
@@ -293,7 +294,7 @@ class ArmConfig:
         return out
 
 
-class ArmPlant:
+class ArmPlant(ToolReadouts):
     """The UR5 with its Cartesian inner loop; one :meth:`step` is one control period.
 
     ``ArmPlant(config=None, scene=None)``: ``scene`` is the scene XML path (default
@@ -430,14 +431,6 @@ class ArmPlant:
             )
 
     # ------------------------------------------------------------------ kinematics helpers
-    def _jac(self) -> Array:
-        J = self._J
-        mujoco.mj_jacSite(self.model, self.data, J[:3], J[3:], self._site)
-        return J
-
-    def _sigma_min(self) -> float:
-        return float(np.linalg.svd(self._jac(), compute_uv=False)[-1])
-
     def _pose_error(self, target: Array, err: Array) -> None:
         d = self.data
         err[:3] = target - d.site_xpos[self._site]
@@ -653,45 +646,6 @@ class ArmPlant:
                 self._raise_divergence(f"non-finite {name} {arr.tolist()}")
 
     # ------------------------------------------------------------------ read-outs
-    def axis_states(self) -> Array:
-        """True axis states (3, 2): row j = [deviation from setpoint mm, velocity mm/s]."""
-        d = self.data
-        out = np.empty((3, 2))
-        out[:, 0] = (d.site_xpos[self._site] - self.setpoint) * _MM
-        J = self._jac()
-        out[:, 1] = (J[:3] @ d.qvel) * _MM
-        return out
-
-    def tool_position(self) -> Array:
-        """Tool-centre-point position (3,) m, world frame."""
-        return self.data.site_xpos[self._site].copy()
-
-    def tool_quat(self) -> Array:
-        """Tool orientation (4,) unit quaternion, wxyz."""
-        q = np.zeros(4)
-        mujoco.mju_mat2Quat(q, self.data.site_xmat[self._site])
-        return q
-
-    def orientation_error(self) -> float:
-        """Angle (rad) between the tool orientation and the home orientation."""
-        e = np.zeros(3)
-        mujoco.mju_subQuat(e, self._qref, self.tool_quat())
-        return float(np.linalg.norm(e))
-
-    def tracker_distance(self) -> float:
-        """Distance (m) from the laser tracker to the tool."""
-        return float(np.linalg.norm(self.data.site_xpos[self._site] - self.tracker_position))
-
-    @property
-    def qpos(self) -> Array:
-        """Joint angles (6,) rad."""
-        return self.data.qpos.copy()
-
-    @property
-    def qvel(self) -> Array:
-        """Joint velocities (6,) rad/s."""
-        return self.data.qvel.copy()
-
     @property
     def torques(self) -> Array:
         """Torques (6,) N m applied at the last physics step (after clipping)."""

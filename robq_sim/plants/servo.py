@@ -86,6 +86,7 @@ from robq_sim.plants.arm_model import (
 )
 from robq_sim.plants.servo_ik import IK_SOLVERS, IKResult, make_ik
 from robq_sim.plants.servo_model import ServoParams, servo_model
+from robq_sim.plants.tool_readouts import ToolReadouts
 
 __all__ = [
     "INNER_LOOP",
@@ -290,7 +291,7 @@ def servo_config_from_arm(arm: Mapping[str, Any], control_period: float) -> Serv
         raise
 
 
-class ServoPlant:
+class ServoPlant(ToolReadouts):
     """The joint-servo UR5; one :meth:`step` is one control period (drop-in for ArmPlant).
 
     ``ServoPlant(config=None, scene=None)``: ``scene`` is the scene XML path (default
@@ -383,14 +384,6 @@ class ServoPlant:
         self.reset(np.zeros((3, 2)))
 
     # ------------------------------------------------------------------ kinematics helpers
-    def _jac(self) -> Array:
-        J = self._J
-        mujoco.mj_jacSite(self.model, self.data, J[:3], J[3:], self._site)
-        return J
-
-    def _sigma_min(self) -> float:
-        return float(np.linalg.svd(self._jac(), compute_uv=False)[-1])
-
     def _ik_or_raise(
         self, target: Array, q0: Array, what: str, error: type[Exception]
     ) -> Array:
@@ -593,45 +586,6 @@ class ServoPlant:
                 self._raise_divergence(f"non-finite {name} {arr.tolist()}")
 
     # ------------------------------------------------------------------ read-outs
-    def axis_states(self) -> Array:
-        """True axis states (3, 2): row j = [deviation from setpoint mm, velocity mm/s]."""
-        d = self.data
-        out = np.empty((3, 2))
-        out[:, 0] = (d.site_xpos[self._site] - self.setpoint) * _MM
-        J = self._jac()
-        out[:, 1] = (J[:3] @ d.qvel) * _MM
-        return out
-
-    def tool_position(self) -> Array:
-        """Tool-centre-point position (3,) m, world frame."""
-        return self.data.site_xpos[self._site].copy()
-
-    def tool_quat(self) -> Array:
-        """Tool orientation (4,) unit quaternion, wxyz."""
-        q = np.zeros(4)
-        mujoco.mju_mat2Quat(q, self.data.site_xmat[self._site])
-        return q
-
-    def orientation_error(self) -> float:
-        """Angle (rad) between the tool orientation and the home orientation."""
-        e = np.zeros(3)
-        mujoco.mju_subQuat(e, self._qref, self.tool_quat())
-        return float(np.linalg.norm(e))
-
-    def tracker_distance(self) -> float:
-        """Distance (m) from the laser tracker to the tool."""
-        return float(np.linalg.norm(self.data.site_xpos[self._site] - self.tracker_position))
-
-    @property
-    def qpos(self) -> Array:
-        """Joint angles (6,) rad."""
-        return self.data.qpos.copy()
-
-    @property
-    def qvel(self) -> Array:
-        """Joint velocities (6,) rad/s."""
-        return self.data.qvel.copy()
-
     @property
     def joint_targets(self) -> Array:
         """Joint targets (6,) rad from the IK of the last command (before the filter)."""

@@ -1,0 +1,81 @@
+"""What both MuJoCo arms (the inverse-dynamics :class:`~robq_sim.plants.arm.ArmPlant` and the
+joint-servo :class:`~robq_sim.plants.servo.ServoPlant`) report about their tool and joints.
+
+A base class of both: it reads the MuJoCo model and data of the subclass, which provides
+``model``, ``data``, ``_site`` (the tool site), ``_J`` ((6, nv) buffer), ``_qref`` (the home
+orientation, wxyz), ``setpoint`` (3,) m and ``tracker_position`` (3,) m.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import mujoco
+import numpy as np
+from numpy.typing import NDArray
+
+__all__ = ["ToolReadouts"]
+
+Array = NDArray[np.float64]
+_MM = 1000.0  # mm per m
+
+
+class ToolReadouts:
+    """Tool pose, per-axis states and joint read-outs of a MuJoCo arm (units in each docstring)."""
+
+    model: Any
+    data: Any
+    setpoint: Array
+    tracker_position: Array
+    _site: int
+    _J: Array
+    _qref: Array
+
+    # ------------------------------------------------------------------ kinematics helpers
+    def _jac(self) -> Array:
+        J = self._J
+        mujoco.mj_jacSite(self.model, self.data, J[:3], J[3:], self._site)
+        return J
+
+    def _sigma_min(self) -> float:
+        return float(np.linalg.svd(self._jac(), compute_uv=False)[-1])
+
+    # ------------------------------------------------------------------ read-outs
+    def axis_states(self) -> Array:
+        """True axis states (3, 2): row j = [deviation from setpoint mm, velocity mm/s]."""
+        d = self.data
+        out = np.empty((3, 2))
+        out[:, 0] = (d.site_xpos[self._site] - self.setpoint) * _MM
+        J = self._jac()
+        out[:, 1] = (J[:3] @ d.qvel) * _MM
+        return out
+
+    def tool_position(self) -> Array:
+        """Tool-centre-point position (3,) m, world frame."""
+        return self.data.site_xpos[self._site].copy()
+
+    def tool_quat(self) -> Array:
+        """Tool orientation (4,) unit quaternion, wxyz."""
+        q = np.zeros(4)
+        mujoco.mju_mat2Quat(q, self.data.site_xmat[self._site])
+        return q
+
+    def orientation_error(self) -> float:
+        """Angle (rad) between the tool orientation and the home orientation."""
+        e = np.zeros(3)
+        mujoco.mju_subQuat(e, self._qref, self.tool_quat())
+        return float(np.linalg.norm(e))
+
+    def tracker_distance(self) -> float:
+        """Distance (m) from the laser tracker to the tool."""
+        return float(np.linalg.norm(self.data.site_xpos[self._site] - self.tracker_position))
+
+    @property
+    def qpos(self) -> Array:
+        """Joint angles (6,) rad."""
+        return self.data.qpos.copy()
+
+    @property
+    def qvel(self) -> Array:
+        """Joint velocities (6,) rad/s."""
+        return self.data.qvel.copy()
