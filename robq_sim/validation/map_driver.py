@@ -21,7 +21,6 @@ processes, one thread each) by default, or the scheduler at ``scheduler``.
 from __future__ import annotations
 
 import json
-import math
 import os
 import time
 import traceback
@@ -33,6 +32,7 @@ from typing import Any, NamedTuple
 import pyarrow as pa
 
 from robq_sim.errors import ConfigError, RobqError
+from robq_sim.validation.report import jsonable
 
 __all__ = ["MapPlan", "MapRun", "read_map", "run_map", "task_key"]
 
@@ -119,26 +119,7 @@ def run_task(key: str, spec: Any, settings: Any, ident: Mapping[str, Any] | None
         status = f"error: {type(exc).__name__}: {exc}"[:2000]
         result = {"traceback": traceback.format_exc()[-2000:]}
     return {"key": key, "kind": kind, "status": status, "wall_s": time.perf_counter() - t0,
-            "result": json.dumps(_plain(result), allow_nan=True)}
-
-
-def _plain(obj: Any) -> Any:
-    import numpy as np
-
-    if isinstance(obj, dict):
-        return {str(k): _plain(v) for k, v in obj.items()}
-    if isinstance(obj, list | tuple):
-        return [_plain(v) for v in obj]
-    if isinstance(obj, np.ndarray):
-        return _plain(obj.tolist())
-    if isinstance(obj, np.bool_):
-        return bool(obj)
-    if isinstance(obj, np.integer):
-        return int(obj)
-    if isinstance(obj, np.floating | float):
-        v = float(obj)
-        return v if math.isfinite(v) else None
-    return obj
+            "result": json.dumps(jsonable(result), allow_nan=True)}
 
 
 # ----------------------------------------------------------------------------- client side
