@@ -16,7 +16,6 @@ It is a benchmark, not a test: 100,000 runs take tens of minutes on 2 cores.
 
 from __future__ import annotations
 
-import logging
 import math
 import os
 import time
@@ -143,44 +142,28 @@ def containment_benchmark(
         raise ConfigError("scenarios, noises: expected at least one of each, found none")
     keys = [(*grid[i % len(grid)], i // len(grid)) for i in range(n_runs)]
     batches = [keys[i:i + batch_size] for i in range(0, n_runs, batch_size)]
-    from distributed import Client, LocalCluster, as_completed
+    from distributed import as_completed
+
+    from robq_sim.campaign.execute import dask_client
 
     t0 = time.perf_counter()
-    cluster = None
-    if scheduler is None:
-        old = {k: os.environ.get(k) for k in _WORKER_ENV}
-        os.environ.update(_WORKER_ENV)
-        try:
-            cluster = LocalCluster(n_workers=workers or 2, threads_per_worker=1, processes=True,
-                                   dashboard_address=":0", silence_logs=logging.ERROR,
-                                   env=dict(_WORKER_ENV))
-        finally:
-            for k, v in old.items():
-                if v is None:
-                    os.environ.pop(k, None)
-                else:
-                    os.environ[k] = v
     total: dict[str, Any] = {"ok": 0, "failed": 0, "rows": 0, "misses": 0, "table_misses": 0,
                              "max_m": 0.0, "first_miss": None, "errors": []}
-    try:
-        with Client(cluster if cluster is not None else scheduler) as client:
-            n_workers = len(client.scheduler_info().get("workers", {}))
-            futures = [client.submit(_run_keys, b, controller, backend, pure=False) for b in batches]
-            bar = progress_bar(n_runs, "containment", "run", enabled=progress)
-            for fut in as_completed(futures):
-                agg = fut.result()
-                for k in ("ok", "failed", "rows", "misses", "table_misses"):
-                    total[k] += agg[k]
-                total["max_m"] = max(total["max_m"], agg["max_m"])
-                if total["first_miss"] is None and agg["first_miss"] is not None:
-                    total["first_miss"] = tuple(agg["first_miss"])
-                total["errors"].extend(agg["errors"][: 5 - len(total["errors"])])
-                bar.update(agg["ok"] + agg["failed"])
-                bar.set_postfix(misses=total["misses"], failed=total["failed"])
-            bar.close()
-    finally:
-        if cluster is not None:
-            cluster.close()
+    with dask_client(scheduler, workers) as client:
+        n_workers = len(client.scheduler_info().get("workers", {}))
+        futures = [client.submit(_run_keys, b, controller, backend, pure=False) for b in batches]
+        bar = progress_bar(n_runs, "containment", "run", enabled=progress)
+        for fut in as_completed(futures):
+            agg = fut.result()
+            for k in ("ok", "failed", "rows", "misses", "table_misses"):
+                total[k] += agg[k]
+            total["max_m"] = max(total["max_m"], agg["max_m"])
+            if total["first_miss"] is None and agg["first_miss"] is not None:
+                total["first_miss"] = tuple(agg["first_miss"])
+            total["errors"].extend(agg["errors"][: 5 - len(total["errors"])])
+            bar.update(agg["ok"] + agg["failed"])
+            bar.set_postfix(misses=total["misses"], failed=total["failed"])
+        bar.close()
     return ContainmentResult(
         runs=n_runs, ok_runs=total["ok"], failed_runs=total["failed"], rows=total["rows"],
         misses=total["misses"], table_misses=total["table_misses"],

@@ -39,7 +39,7 @@ from robq_sim.campaign.store import (
 from robq_sim.errors import ConfigError, RobqError, RunInterrupted
 from robq_sim.progress import progress_bar
 
-__all__ = ["run_campaign"]
+__all__ = ["dask_client", "run_campaign"]
 
 _WORKER_ENV = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1",
                "MUJOCO_GL": "disable", "MPLBACKEND": "Agg"}
@@ -297,7 +297,7 @@ def run_campaign(
         bar = progress_bar(len(todo), f"campaign {spec.name}", "run", enabled=progress)
         bar.set_postfix(failed=0)
         try:
-            with _client(scheduler, workers) as client:
+            with dask_client(scheduler, workers) as client:
                 n_workers = len(client.scheduler_info().get("workers", {}))
                 executed = _drive(client, batches, cfg, writer, bar)
         except KeyboardInterrupt as exc:  # Ctrl-C / SIGTERM: every stored run is kept
@@ -338,7 +338,10 @@ def run_campaign(
 
 
 @contextlib.contextmanager
-def _client(scheduler: str | None, workers: int | None) -> Any:
+def dask_client(scheduler: str | None, workers: int | None) -> Any:
+    """A Dask client of the scheduler at ``scheduler``, or of a LocalCluster of ``workers``
+    (default 2) single-threaded worker processes (BLAS single-threaded, no GL, started with
+    SIGINT ignored so that the client shuts them down); the cluster closes with the block."""
     from distributed import Client, LocalCluster
 
     if scheduler is not None:

@@ -202,9 +202,9 @@ def run_map(
             if not todo:
                 continue
             if client_ctx is None:
-                from robq_sim.campaign.execute import _client
+                from robq_sim.campaign.execute import dask_client
 
-                client_ctx = _client(scheduler, workers)
+                client_ctx = dask_client(scheduler, workers)
                 client = client_ctx.__enter__()
             from distributed import as_completed
 
