@@ -221,3 +221,30 @@ def test_lqg_rejects_skipped_step_and_missing_y() -> None:
     with pytest.raises(InputError, match="finite measurement"):
         ctl.control(_step(1, xhat0, P0, Ws[1], A, B, Q, R, C, Vs[1], np.full(1, np.nan),
                           us_prev[1]))
+
+
+def test_kalman_keeps_a_small_but_resolved_variance() -> None:
+    """Definiteness by what double precision resolves, not by a fixed ratio: with C = I,
+    P = diag(1, 1e-17) and V = diag(1, 1e-17) the exact gain is diag(0.5, 0.5). The second
+    output's variance is 2e-17 of the first's, far below a 1e-12 ratio, but it is an exact
+    number on its own diagonal, so S is definite after unit-diagonal scaling and the gain
+    keeps it (a fixed-ratio test took the pseudo-inverse and set K[1, 1] = 0)."""
+    kf = KalmanFilter(np.zeros(2), np.diag([1.0, 1e-17]))
+    mean, cov = kf.update(np.array([1.0, 2e-9]), np.eye(2), np.diag([1.0, 1e-17]))
+    # exact: mean = K y = (0.5, 1e-9); cov = diag(0.5, 5e-18); round-off ~ 1e-16 relative
+    np.testing.assert_allclose(mean, [0.5, 1e-9], rtol=1e-14)
+    np.testing.assert_allclose(np.diagonal(cov), [0.5, 5e-18], rtol=1e-14)
+
+
+def test_kalman_generalised_inverse_is_exact_on_a_scaled_singular_innovation() -> None:
+    """V = 0 and a rank-one C P C' at scale 1e-30: S is singular, the gain must still give
+    K S = P C' (optimal) and the cov stay PSD, at any scale."""
+    for scale in (1.0, 1e-30, 1e30):
+        P = scale * np.array([[2.0, 1.0], [1.0, 0.5]])  # rank one
+        kf = KalmanFilter(np.zeros(2), P)
+        C = np.eye(2)
+        y = scale ** 0.5 * np.array([2.0, 1.0])  # in the range of S
+        mean, cov = kf.update(y, C, np.zeros((2, 2)))
+        # P C' S^+ y with S = P: the mean moves onto y exactly (y in range(P))
+        np.testing.assert_allclose(mean, y, rtol=1e-12)
+        assert np.min(np.linalg.eigvalsh(cov / scale)) >= -1e-12

@@ -8,9 +8,10 @@ from __future__ import annotations
 
 import numpy as np
 from numpy.typing import NDArray
+from scipy.linalg import lapack
 
-from robq_sim.checks import as_matrix, as_psd, as_vector, psd_tolerance
-from robq_sim.linalg import sym
+from robq_sim.checks import as_matrix, as_psd, as_vector
+from robq_sim.linalg import cholesky_lower, roundoff_tolerance, sym
 
 __all__ = ["KalmanFilter"]
 
@@ -22,8 +23,12 @@ class KalmanFilter:
 
     ``update`` uses the Joseph form P+ = (I - K C) P (I - K C)' + K V K', which stays
     symmetric PSD in floating point and is exact for any gain; K = P C' S^-1 with
-    S = C P C' + V (the pseudo-inverse when S is singular, e.g. V = 0 and C P C' rank
-    deficient: the minimum-norm optimal gain).
+    S = C P C' + V (a generalised inverse when S is numerically singular, e.g. V = 0 and
+    C P C' rank deficient: any generalised inverse gives an optimal gain there, since P C'
+    vanishes on the null space of S). "Singular" is decided by what
+    double precision resolves, not by a fixed ratio: S is definite when its Cholesky
+    pivots, relative to its own diagonal, exceed 2 p eps (``linalg.cholesky_lower``), so a
+    well-known small variance on one output is kept whatever the other outputs' scale.
     """
 
     def __init__(self, mean: Array, cov: Array) -> None:
@@ -54,12 +59,35 @@ class KalmanFilter:
         Vcov = as_psd("Vcov", Vcov, p)
         PCt = self.cov @ C.T
         S = sym(C @ PCt + Vcov)
-        w = np.linalg.eigvalsh(S)
-        if w.size and w[0] > psd_tolerance(S, 1e-12):
-            K = np.linalg.solve(S, PCt.T).T
-        else:
-            K = PCt @ np.linalg.pinv(S, hermitian=True)
+        L = cholesky_lower(S)
+        if L is not None:
+            X, _ = lapack.dpotrs(L, PCt.T, lower=1)  # S^-1 C P, S = L L'
+            K = X.T
+        else:  # numerically singular: a generalised inverse, directions cut in the unit-
+            # diagonal scaling at the same round-off level (zero-variance outputs drop out)
+            K = PCt @ _scaled_pinv(S)
         self.mean = self.mean + K @ (y - C @ self.mean)
         IKC = np.eye(n) - K @ C
         self.cov = sym(IKC @ self.cov @ IKC.T + K @ Vcov @ K.T)
         return self.mean.copy(), self.cov.copy()
+
+
+def _scaled_pinv(S: Array) -> Array:
+    """A generalised inverse G (S G S = S) of a symmetric PSD S (p, p): D (D S D)^+ D, the
+    pseudo-inverse taken in the unit-diagonal scaling D = diag(S_ii^-1/2) over the nonzero
+    diagonal (a zero diagonal entry of a PSD S is a zero row and column), its eigen-
+    directions below :func:`roundoff_tolerance` of the largest cut."""
+    p = S.shape[0]
+    d = np.diagonal(S).copy()
+    keep = d > 0.0
+    out = np.zeros_like(S)
+    if not keep.any():
+        return out
+    idx = np.flatnonzero(keep)
+    s = 1.0 / np.sqrt(d[idx])
+    Ss = S[np.ix_(idx, idx)] * s[:, None] * s[None, :]
+    w, U = np.linalg.eigh(sym(Ss))
+    cut = roundoff_tolerance(p) * max(float(w[-1]), 1.0)
+    inv_w = np.where(w > cut, 1.0 / np.where(w > cut, w, 1.0), 0.0)
+    out[np.ix_(idx, idx)] = (s[:, None] * (U * inv_w) @ U.T) * s[None, :]
+    return out
