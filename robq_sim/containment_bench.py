@@ -17,7 +17,6 @@ It is a benchmark, not a test: 100,000 runs take tens of minutes on 2 cores.
 from __future__ import annotations
 
 import math
-import os
 import time
 import warnings
 from collections.abc import Sequence
@@ -25,6 +24,7 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
+from robq_sim.campaign.execute import set_worker_env
 from robq_sim.errors import ConfigError
 from robq_sim.progress import progress_bar
 
@@ -35,8 +35,6 @@ DEFAULT_SCENARIOS = ("paper-example1", "paper-example2")
 DEFAULT_NOISES = ("uniform", "boundary", "adversarial")
 #: Slack of the independent test, the same as Ellipsoid.contains' default rtol.
 SLACK = 1e-9
-_WORKER_ENV = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1",
-               "MUJOCO_GL": "disable", "MPLBACKEND": "Agg"}
 
 
 class ContainmentResult(NamedTuple):
@@ -88,8 +86,7 @@ def _check_run(table: Any) -> tuple[int, int, int, float, int]:
 def _run_keys(keys: Sequence[tuple[str, str, int]], controller: str, backend: str
               ) -> dict[str, Any]:
     """Dask task: run each (scenario, noise, seed) and return the aggregated counts."""
-    for k, v in _WORKER_ENV.items():
-        os.environ.setdefault(k, v)
+    set_worker_env()
     from robq_sim.runner import run
 
     agg: dict[str, Any] = {"ok": 0, "failed": 0, "rows": 0, "misses": 0, "table_misses": 0,

@@ -39,10 +39,19 @@ from robq_sim.campaign.store import (
 from robq_sim.errors import ConfigError, RobqError, RunInterrupted
 from robq_sim.progress import progress_bar
 
-__all__ = ["dask_client", "run_campaign"]
+__all__ = ["WORKER_ENV", "dask_client", "run_campaign", "set_worker_env"]
 
-_WORKER_ENV = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1",
+#: The environment of every Dask worker process: one BLAS thread (a worker is one core),
+#: no rendering, a non-interactive matplotlib.
+WORKER_ENV = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1",
                "MUJOCO_GL": "disable", "MPLBACKEND": "Agg"}
+
+
+def set_worker_env() -> None:
+    """Give this process :data:`WORKER_ENV` where a variable is unset (first thing in a
+    Dask task: an external scheduler's workers did not start through :func:`dask_client`)."""
+    for k, v in WORKER_ENV.items():
+        os.environ.setdefault(k, v)
 #: Rough seconds per 30-step run (measured on 2 cores), used only to size batches.
 _EST_RUN_S = {"ofrmpc-qb": 2.0, "ofrmpc": 0.2, "lqg": 0.06, "robust": 0.03, "ce": 0.02}
 _TARGET_TASK_S = 2.0
@@ -138,8 +147,7 @@ def _run_batch(keys: list[Key], cfg: Mapping[str, Any], queue_name: str | None) 
     """Dask task: run each key; send the runs finished since the last message to the
     client's queue at most every ``_STREAM_S`` s (one message, a list of runs); return them
     all (the client keeps whichever copy arrives first)."""
-    for k, v in _WORKER_ENV.items():
-        os.environ.setdefault(k, v)
+    set_worker_env()
     queue = None
     if queue_name is not None:
         with contextlib.suppress(Exception):
@@ -351,15 +359,15 @@ def dask_client(scheduler: str | None, workers: int | None) -> Any:
         finally:
             client.close()
         return
-    old = {k: os.environ.get(k) for k in _WORKER_ENV}
-    os.environ.update(_WORKER_ENV)  # inherited by the spawned worker processes
+    old = {k: os.environ.get(k) for k in WORKER_ENV}
+    os.environ.update(WORKER_ENV)  # inherited by the spawned worker processes
     try:
         # the workers start with SIGINT ignored (inherited): a Ctrl-C at the terminal, sent
         # to the whole process group, stops the client, which then closes the cluster
         with _signals_ignored((signal.SIGINT,)):
             cluster = LocalCluster(n_workers=workers or 2, threads_per_worker=1, processes=True,
                                    dashboard_address=":0", silence_logs=logging.ERROR,
-                                   env=dict(_WORKER_ENV))
+                                   env=dict(WORKER_ENV))
     finally:
         for k, v in old.items():
             if v is None:
