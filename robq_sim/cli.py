@@ -354,7 +354,10 @@ def _cmd_identify(args: argparse.Namespace) -> int:
         q = f.quality_validation
         print(f"  {nm}: a = {f.a:.2f} 1/s^2  b = {f.b:.2f} 1/s  held-out NRMSE = {q.nrmse:.4f} "
               f"(VAF {q.vaf_pct:.2f} %)  held-out max d'W^-1 d = {wb.validation_max:.3f}")
-    print(f"  wrote {args.out}/identified.toml, identification.json, report.md, response.png, residuals.png")
+    from robq_sim.identify.command import FILES
+    from robq_sim.outcome import identify_line
+
+    print(identify_line(Path(args.out), FILES))
     return 0
 
 

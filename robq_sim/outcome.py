@@ -5,11 +5,11 @@ errors go to stderr, so stdout stays a clean record of the results."""
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-__all__ = ["bench_line", "campaign_line", "decoupling_line", "overrides_text", "run_line"]
+__all__ = ["bench_line", "campaign_line", "decoupling_line", "identify_line", "overrides_text", "run_line"]
 
 
 def _pct(x: Any) -> str:
@@ -90,3 +90,12 @@ def decoupling_line(result: Mapping[str, Any], out: Path) -> str:
         line += (f"; containment {_pct(tot.get('paper_W', {}).get('containment_rate'))} with the "
                  f"paper's W, {_pct(tot.get('fitted_W', {}).get('containment_rate'))} with the fitted W")
     return line
+
+
+def identify_line(out: Path, files: Sequence[str]) -> str:
+    """``wrote I: identified.toml, identification.json, report.md, 2 figures; run it with
+    robq-sim run I/identified.toml`` (the files an identify wrote, figures counted)."""
+    figs = [f for f in files if f.endswith(".png")]
+    what = [f for f in files if not f.endswith(".png")] + ([f"{len(figs)} figures"] if figs else [])
+    return (f"wrote {out}: {', '.join(what)}; run it with "
+            f"robq-sim run {out / 'identified.toml'}")

@@ -202,7 +202,7 @@ def test_bench_bar_counts_sections(tmp_path: Path) -> None:
 def test_final_lines_say_what_was_written() -> None:
     import pyarrow as pa
 
-    from robq_sim.outcome import bench_line, campaign_line, decoupling_line, run_line
+    from robq_sim.outcome import bench_line, campaign_line, decoupling_line, identify_line, run_line
 
     summary = {"J_o": 604.1, "containment_rate": 1.0, "figures": ["a.png"] * 5}
     assert run_line(summary, 3003, Path("runs/arm"), Path("runs/arm.rrd")) == (
@@ -227,3 +227,8 @@ def test_final_lines_say_what_was_written() -> None:
     assert decoupling_line(dec, Path("d")) == ("wrote d: report.md, decoupling.json, 7 figures; "
                                                "containment 100.0% with the paper's W, n/a with the fitted W")
     assert decoupling_line({"X": {}}, Path("d")) == "wrote d: report.md, decoupling.json"
+    from robq_sim.identify.command import FILES
+
+    assert identify_line(Path("I"), FILES) == (
+        "wrote I: identified.toml, identification.json, report.md, 2 figures; run it with "
+        "robq-sim run I/identified.toml")
