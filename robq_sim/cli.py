@@ -113,20 +113,22 @@ def build_parser() -> argparse.ArgumentParser:
                        "through CVXPY rebuilt, CVXPY parametrised (Clarabel, SCS) and fast; the "
                        "n-sweep (n = 2..12, fast vs CVXPY side by side, 200 instances per size); "
                        "the filter step at p = 1, 2, 3 outputs; fast-vs-CVXPY agreement over 1000 "
-                       "random instances; a 30-step paper-example2 run; a 10 s arm run. Each "
-                       "beside the figure recorded before the compiled fast kernel. About 3-5 "
-                       "minutes; --quick well under a minute.")
+                       "random instances; a 30-step paper-example2 run; 10 s arm runs (inverse "
+                       "dynamics, joint servos) and the arm's inner loop alone. Each beside the "
+                       "figure recorded before the change it measures. About 5 minutes on an idle "
+                       "2-core machine; --quick about a minute.")
     b.add_argument("--json", type=Path, default=None, metavar="PATH", help="also write the figures as JSON")
     b.add_argument("--quick", action="store_true",
                    help="fewer repetitions and instances (a smoke run, as in CI)")
     b.add_argument("--campaign-runs", type=int, default=0, metavar="N",
                    help="also time a Dask campaign of N paper-example2 runs (runs per second; "
-                   "the reference figure uses 10000, about 2-3 minutes)")
+                   "the README figure uses 2000, about a minute on 2 cores)")
     b.add_argument("--containment-runs", type=int, default=0, metavar="N",
                    help="also run the containment benchmark: N seeded in-bound runs of both paper "
                    "examples x uniform/boundary/adversarial noise (robust, fast) on Dask, every "
                    "row tested (x - xhat)' P^-1 (x - xhat) <= 1 independently; the README figure "
-                   "uses 100000 (about 15-20 minutes on 2 cores)")
+                   "uses 100000 (59 minutes on 2 workers on a shared machine; 10000 take a "
+                   "tenth of that)")
     b.add_argument("--only-extra", action="store_true",
                    help="skip the standard sections; run only --campaign-runs / --containment-runs")
 
