@@ -14,7 +14,8 @@ Accuracy contract (why these tolerances):
   units). u is compared to 1e-6 relative OR within that proven bound mapped through
   Bt^{-1/2}, whichever is larger; the larger allowance is what Clarabel can certify, not a
   loosening of the fast solver (its own gap is checked separately to 1e-9).
-* The two fast paths (float n = 2 kernel and the numpy 2n kernel) agree to 1e-9.
+* The fast paths (the compiled whitened kernel, its plain-LAPACK twin and the numpy 2n
+  kernel, the last two driven by the Python driver) agree to 1e-9.
 """
 
 from __future__ import annotations
@@ -129,7 +130,7 @@ def test_agreement_with_oracle(seed: int) -> None:
     for i, kind, step in _cases(100, seed):
         sol = solve_step_fast(step)
         _check_against_oracle(step, sol, f"seed {seed} case {i} {kind} n={step.n} m={step.m}")
-        if step.n == 2 and step.m == 1:  # the float kernel against the numpy kernel
+        if step.n == 2 and step.m == 1:  # the compiled path against the numpy 2n kernel
             gen = solve_theorem1_fast(_data(step))
             assert gen.status == "optimal"
             assert abs(gen.lam - sol.lam) <= 1e-9 * sol.lam + 1e-300
@@ -266,19 +267,35 @@ def test_fallback_on_bad_certificate(monkeypatch) -> None:
     import robq_sim.control.fast as fast
 
     step = example2_step()
-    good = fast.solve_step_fast(step)
+    good = fast._solve_compiled(step, fast._new_state(fast.DEFAULT_TOL, fast.DEFAULT_MAX_ITER))
+    assert good is not None and good[5] == 0.0  # certified by the compiled call
 
-    def broken(*args, **kwargs):
-        return good._replace(status="inaccurate", gap=1.0)
+    def broken(step, state):  # the compiled call reports an uncertified answer
+        out = good.copy()
+        out[5], out[3] = fast.STATUS_NAMES.index("inaccurate"), 1.0
+        state[0] = 0.0
+        return out
 
-    monkeypatch.setattr(fast, "solve_step_fast", broken)
+    monkeypatch.setattr(fast, "_solve_compiled", broken)
+    ctrl = fast.FastRobustController()
+    res = ctrl.control(step)
+    assert res.fallback and res.lam == pytest.approx(good[2], rel=1e-7)
+    assert ctrl._state[0] == 0.0  # no warm start from a failed step
+
+    # the plain-LAPACK route (where the compiled whitening is refused) is checked the same way
+    lap = fast._solve_lapack(step, fast.DEFAULT_TOL, fast.DEFAULT_MAX_ITER)
+    assert lap.status == "optimal"
+    monkeypatch.setattr(fast, "_solve_compiled", lambda step, state: None)
     res = fast.FastRobustController().control(step)
-    assert res.fallback and res.lam == pytest.approx(good.lam, rel=1e-7)
+    assert not res.fallback and res.lam == pytest.approx(good[2], rel=1e-9)
+    monkeypatch.setattr(fast, "_solve_lapack",
+                        lambda *args: lap._replace(status="inaccurate", gap=1.0))
+    assert fast.FastRobustController().control(step).fallback
 
     def raising(*args, **kwargs):
         raise FloatingPointError("boom")
 
-    monkeypatch.setattr(fast, "solve_step_fast", raising)
+    monkeypatch.setattr(fast, "_solve_compiled", raising)
     assert fast.FastRobustController().control(step).fallback
 
 
@@ -473,7 +490,7 @@ def test_u_bound_check_catches_a_wrong_u() -> None:
     assert (bound(ds, -z) - good) / good > U_BOUND_RTOL or np.allclose(z, 0.0)
 
 
-@pytest.mark.parametrize("shape", [(2, 2), (3, 1), (6, 3), (12, 6)])
+@pytest.mark.parametrize("shape", [(2, 1), (2, 2), (3, 1), (6, 3), (12, 6)])
 def test_compiled_kernel_matches_lapack_and_2n_kernels(shape) -> None:
     """Three implementations of the same solve agree: the compiled whitened kernel, the
     plain-LAPACK whitened kernel and the 2n square-root kernel (tolerance: each certifies
@@ -522,11 +539,12 @@ def test_compiled_kernels_are_cached_on_disk(tmp_path) -> None:
             "from robq_sim.control import fast, _fast_kernels as nb\n"
             "from robq_sim.control.base import ControlStep\n"
             "rng = np.random.default_rng(0)\n"
-            "n, m = 3, 1\n"
-            "st = ControlStep(0, rng.standard_normal(n), np.eye(n), np.eye(n), 0.5 * np.eye(n),\n"
-            "                 rng.standard_normal((n, m)), np.eye(n), np.eye(m))\n"
-            "assert fast.solve_step_fast(st).status == 'optimal'\n"
-            "print(len(nb.solve.stats.cache_misses), len(nb.solve.stats.cache_hits))\n")
+            "for n, m in ((2, 1), (3, 1)):  # the scalar k = 2 path and the general one\n"
+            "    st = ControlStep(0, rng.standard_normal(n), np.eye(n), np.eye(n), 0.5 * np.eye(n),\n"
+            "                     rng.standard_normal((n, m)), np.eye(n), np.eye(m))\n"
+            "    assert fast.FastRobustController().control(st).backend == 'fast'\n"
+            "s = [nb.control_step.stats, nb.prepare.stats]\n"
+            "print(sum(len(x.cache_misses) for x in s), sum(len(x.cache_hits) for x in s))\n")
     env = dict(os.environ, NUMBA_CACHE_DIR=str(tmp_path))
     out = []
     for _ in range(2):
@@ -534,4 +552,5 @@ def test_compiled_kernels_are_cached_on_disk(tmp_path) -> None:
                            timeout=600, check=False)
         assert r.returncode == 0, r.stderr
         out.append(r.stdout.split())
-    assert out[1][1] != "0" and out[1][0] == "0", out  # second process: hits, no misses
+    assert out[0][0] != "0", out  # the first process compiled (the cache was empty)
+    assert out[1][1] != "0" and out[1][0] == "0", out  # the second: hits, no misses

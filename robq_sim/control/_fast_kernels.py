@@ -21,7 +21,8 @@ import math
 import numpy as np
 from numba import njit
 
-__all__ = ["boundary_point", "evaluate", "lmax", "per_step", "solve_control", "whiten", "whiten_q"]
+__all__ = ["boundary_point", "control_step", "evaluate", "lmax", "per_step", "prepare", "prepare_factor",
+           "solve_control", "whiten", "whiten_q"]
 
 #: Return codes of ``evaluate``.
 OK, INFEASIBLE, DOMAIN = 0, 1, 2
@@ -108,23 +109,32 @@ def _mtm(A, B):  # pragma: no cover - compiled
 
 @njit(cache=True)
 def _congruence(E, P):  # pragma: no cover - compiled
-    """E P E' (symmetrised) for E (r, k), P (k, k)."""
+    """E P E' (symmetrised: the mean of it and its transpose) for E (r, k), P (k, k)."""
     EP = _mm(E, P)
     r = E.shape[0]
     k = E.shape[1]
     out = np.empty((r, r))
     for i in range(r):
-        for j in range(i + 1):
+        for j in range(r):
             s = 0.0
             for p in range(k):
                 s += EP[i, p] * E[j, p]
             out[i, j] = s
     for i in range(r):
         for j in range(i):
-            v = 0.5 * (out[i, j] + EP[j, :] @ E[i, :])
+            v = 0.5 * (out[i, j] + out[j, i])
             out[i, j] = v
             out[j, i] = v
     return out
+
+
+@njit(cache=True)
+def _dot(a, b):  # pragma: no cover - compiled
+    """a'b by a loop (no BLAS call: ~0.1 us each at these sizes)."""
+    s = 0.0
+    for i in range(a.shape[0]):
+        s += a[i] * b[i]
+    return s
 
 
 @njit(cache=True)
@@ -197,6 +207,89 @@ def _jacobi(S):  # pragma: no cover - compiled
 
 
 @njit(cache=True)
+def _evaluate2(K, C, i1, i2, feas_tol, check, hess):  # pragma: no cover - compiled
+    """``evaluate`` for k = 2 in scalars: the same Cholesky factorisations, solves and sums,
+    without the loops and the work arrays (the n = 2 loops of the paper and the arm)."""
+    Wh, Wt, Xh, Xt = K[0], K[1], K[2], K[3]
+    t1 = 1.0 / i1 if i1 > 0.0 else 0.0
+    t2 = 1.0 / i2 if i2 > 0.0 else 0.0
+    if check:  # (1 + feas_tol) I - S positive definite
+        c = 1.0 + feas_tol
+        m00 = c - (Wh[0, 0] * i1 + Xh[0, 0] * i2)
+        if not m00 > 0.0:
+            return INFEASIBLE, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0
+        l10 = -(Wh[1, 0] * i1 + Xh[1, 0] * i2) / math.sqrt(m00)
+        if not (c - (Wh[1, 1] * i1 + Xh[1, 1] * i2)) - l10 * l10 > 0.0:
+            return INFEASIBLE, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0
+    # I - S~ = L L'
+    a00 = 1.0 - (Wt[0, 0] * i1 + Xt[0, 0] * i2)
+    if not a00 > 0.0:
+        return DOMAIN, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0
+    l00 = math.sqrt(a00)
+    l10 = -(Wt[1, 0] * i1 + Xt[1, 0] * i2) / l00
+    d = (1.0 - (Wt[1, 1] * i1 + Xt[1, 1] * i2)) - l10 * l10
+    if not d > 0.0:
+        return DOMAIN, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0
+    l11 = math.sqrt(d)
+    c0, c1 = C[0, 0], C[0, 1]
+    v0 = c0 / l00
+    v1 = (c1 - l10 * v0) / l11
+    y1 = v1 / l11
+    y0 = (v0 - l10 * y1) / l00
+    term = y0 * (C[1, 0] * i1 + C[2, 0] * i2) + y1 * (C[1, 1] * i1 + C[2, 1] * i2)
+    f = t1 + t2 + term
+    p0 = (Wt[0, 0] * y0 + Wt[0, 1] * y1) * i1
+    p1 = (Wt[1, 0] * y0 + Wt[1, 1] * y1) * i1
+    q0 = (Xt[0, 0] * y0 + Xt[0, 1] * y1) * i2
+    q1 = (Xt[1, 0] * y0 + Xt[1, 1] * y1) * i2
+    ya = y0 * p0 + y1 * p1
+    yb = y0 * q0 + y1 * q1
+    g1, g2 = t1 - ya, t2 - yb
+    if not hess:
+        return OK, f, g1, g2, 0.0, 0.0, 0.0
+    v0 = p0 / l00
+    v1 = (p1 - l10 * v0) / l11
+    sp1 = v1 / l11
+    sp0 = (v0 - l10 * sp1) / l00
+    v0 = q0 / l00
+    v1 = (q1 - l10 * v0) / l11
+    sq1 = v1 / l11
+    sq0 = (v0 - l10 * sq1) / l00
+    gpp = p0 * sp0 + p1 * sp1
+    gpq = p0 * sq0 + p1 * sq1
+    gqq = q0 * sq0 + q1 * sq1
+    return OK, f, g1, g2, t1 + ya + 2.0 * gpp, 2.0 * gpq, t2 + yb + 2.0 * gqq
+
+
+@njit(cache=True)
+def _lmax2(K, i1, i2):  # pragma: no cover - compiled
+    """``lmax`` for k = 2 in closed form: lambda_max = mean + hypot(half difference,
+    off-diagonal), a sum of two non-negative terms for the PSD S (full relative accuracy);
+    the top eigenvector by the stable one of its two formulas (e1 where S is isotropic, as
+    the Jacobi sweep gives)."""
+    Wh, Xh = K[0], K[2]
+    a00, a01, a11 = Wh[0, 0] * i1, Wh[0, 1] * i1, Wh[1, 1] * i1
+    s00 = a00 + Xh[0, 0] * i2
+    s01 = a01 + Xh[0, 1] * i2
+    s11 = a11 + Xh[1, 1] * i2
+    hd = 0.5 * (s00 - s11)
+    d = math.hypot(hd, s01)
+    lam = 0.5 * (s00 + s11) + d
+    if i1 == 0.0:
+        return lam, 0.0
+    if not lam > 0.0:
+        return lam, 0.5
+    if hd >= 0.0:
+        v0, v1 = hd + d, s01
+    else:
+        v0, v1 = s01, d - hd
+    nv = v0 * v0 + v1 * v1
+    if nv == 0.0:
+        v0, v1, nv = 1.0, 0.0, 1.0
+    return lam, (a00 * v0 * v0 + 2.0 * a01 * v0 * v1 + a11 * v1 * v1) / (nv * lam)
+
+
+@njit(cache=True)
 def evaluate(K, C, i1, i2, feas_tol, check, hess):  # pragma: no cover - compiled
     """(code, f, g1, g2, h11, h12, h22) at 1/tau = (i1, i2) (0 for an absent block);
     K = [Wh, Wt, Xh, Xt] (4, k, k), C = [c, wc, xc] (3, k) as made by ``per_step``.
@@ -205,6 +298,8 @@ def evaluate(K, C, i1, i2, feas_tol, check, hess):  # pragma: no cover - compile
     test lambda_max(S) <= 1 + feas_tol by a Cholesky factorisation (code INFEASIBLE if not).
     code DOMAIN when I - S~ is not positive definite.
     """
+    if K.shape[1] == 2:
+        return _evaluate2(K, C, i1, i2, feas_tol, check, hess)
     Wh, Wt, Xh, Xt = K[0], K[1], K[2], K[3]
     c, wc, xc = C[0], C[1], C[2]
     k = Wt.shape[0]
@@ -266,6 +361,8 @@ def evaluate(K, C, i1, i2, feas_tol, check, hess):  # pragma: no cover - compile
 @njit(cache=True)
 def lmax(K, i1, i2):  # pragma: no cover - compiled
     """(lambda_max(S), alpha = v'(Wh i1) v / lambda_max) for the top unit eigenvector v."""
+    if K.shape[1] == 2:
+        return _lmax2(K, i1, i2)
     Wh, Xh = K[0], K[2]
     k = Wh.shape[0]
     S = np.empty((k, k))
@@ -361,7 +458,7 @@ def solve_control(K, C, N, U, UtBt, Bi, ah, i1, i2):  # pragma: no cover - compi
     c = C[0]
     k = Wt.shape[0]
     b = _mtv(U, ah)
-    const = ah @ ah - b @ _mv(UtBt, ah)
+    const = _dot(ah, ah) - _dot(b, _mv(UtBt, ah))
     SNy = np.zeros(k)
     if i1 != 0.0 or i2 != 0.0:
         M = np.empty((k, k))
@@ -693,3 +790,155 @@ def solve(K, C, p1, p2, tr1, tr2, tol, cap, has_warm, w_active, w1, w2,
     elif gap > tol * abs(f) or gap < -1e-12 * abs(f):
         code = S_INACCURATE
     return t1, t2, f, max(gap, 0.0), cnt, code, active, lam
+
+
+# --------------------------------------------------------------------------- one call per step
+# The whole control step in one compiled call: the (A, B, Q, R, W)-only arrays of ``whiten``
+# packed into one flat array (made once per model by ``prepare`` / ``prepare_factor``), the
+# warm start and the settings in a small state array that the call itself updates, and
+# ``control_step`` = ``per_step`` + ``solve`` + ``solve_control`` writing into one output
+# array: the Python side passes five arrays and reads one (each argument crossing the
+# boundary costs ~0.1 us, each returned tuple element more).
+#: Header of a pack: k, n, m, p1 (Wh != 0), tr1 (trace Wh); then Lt (k, n), E (k, n),
+#: Wh (k, k), Wt (k, k), U (k, m), N (k, k), Bi (m, m), UtBt (m, k), row-major.
+PACK_HEAD = 5
+#: The state array: has_warm, warm_active, warm_tau1, warm_tau2 (the last certified solve
+#: with both tau positive; has_warm 0 otherwise), tol, max_iter, feas_tol.
+STATE_SIZE = 7
+#: Output of ``control_step``: t1, t2, lam, gap, iterations, code, active, feas, bound, u, z.
+OUT_HEAD = 9
+
+
+@njit(cache=True)
+def _pack(Lt, E, Wh, Wt, U, N, Bi, UtBt):  # pragma: no cover - compiled
+    k, n = Lt.shape
+    m = U.shape[1]
+    size = PACK_HEAD + 2 * k * n + 3 * k * k + 2 * k * m + m * m
+    pk = np.empty(size)
+    pk[0], pk[1], pk[2] = k, n, m
+    p1 = False
+    tr1 = 0.0
+    for i in range(k):
+        tr1 += Wh[i, i]
+        for j in range(k):
+            p1 = p1 or Wh[i, j] != 0.0
+    pk[3] = 1.0 if p1 else 0.0
+    pk[4] = tr1
+    o = PACK_HEAD
+    for M in (Lt, E, Wh, Wt, U, N, Bi, UtBt):
+        for v in M.ravel():
+            pk[o] = v
+            o += 1
+    return pk
+
+
+@njit(cache=True)
+def _view(pk, o, r, c):  # pragma: no cover - compiled
+    """The (r, c) block of the pack at offset o (a view) and the next offset."""
+    return pk[o:o + r * c].reshape((r, c)), o + r * c
+
+
+@njit(cache=True)
+def prepare(A, B, Q, R, W):  # pragma: no cover - compiled
+    """(ok, pack) of ``whiten_q``: ok False when Q, Bt or Qr is not numerically definite."""
+    ok, Lt, E, Wh, Wt, U, N, _Bt, Bi, UtBt = whiten_q(A, B, Q, R, W)
+    if not ok:
+        return False, np.zeros(1)
+    return True, _pack(Lt, E, Wh, Wt, U, N, Bi, UtBt)
+
+
+@njit(cache=True)
+def prepare_factor(L, A, B, R, W):  # pragma: no cover - compiled
+    """(ok, pack) of ``whiten`` from a square factor L (n, k) of a singular Q = L L'."""
+    ok, Lt, E, Wh, Wt, U, N, _Bt, Bi, UtBt = whiten(L, A, B, R, W)
+    if not ok:
+        return False, np.zeros(1)
+    return True, _pack(Lt, E, Wh, Wt, U, N, Bi, UtBt)
+
+
+@njit(cache=True)
+def _sym_congruence22(e00, e01, e10, e11, P):  # pragma: no cover - compiled
+    """``_congruence(E, P)`` for 2 x 2 E = [[e00, e01], [e10, e11]]: (out00, out01, out11)."""
+    f00 = e00 * P[0, 0] + e01 * P[1, 0]
+    f01 = e00 * P[0, 1] + e01 * P[1, 1]
+    f10 = e10 * P[0, 0] + e11 * P[1, 0]
+    f11 = e10 * P[0, 1] + e11 * P[1, 1]
+    o01 = 0.5 * ((f10 * e00 + f11 * e01) + (f00 * e10 + f01 * e11))
+    return f00 * e00 + f01 * e01, o01, f10 * e10 + f11 * e11
+
+
+@njit(cache=True)
+def _per_step22(pk, P, xhat):  # pragma: no cover - compiled
+    """``per_step`` for k = n = 2, read from the pack in scalars."""
+    o = PACK_HEAD
+    L00, L01, L10, L11 = pk[o], pk[o + 1], pk[o + 2], pk[o + 3]
+    E00, E01, E10, E11 = pk[o + 4], pk[o + 5], pk[o + 6], pk[o + 7]
+    K = np.empty((4, 2, 2))
+    for i in range(2):
+        for j in range(2):
+            K[0, i, j] = pk[o + 8 + 2 * i + j]
+            K[1, i, j] = pk[o + 12 + 2 * i + j]
+    h00, h01, h11 = _sym_congruence22(L00, L01, L10, L11, P)
+    K[2, 0, 0], K[2, 0, 1], K[2, 1, 0], K[2, 1, 1] = h00, h01, h01, h11
+    t00, t01, t11 = _sym_congruence22(E00, E01, E10, E11, P)
+    K[3, 0, 0], K[3, 0, 1], K[3, 1, 0], K[3, 1, 1] = t00, t01, t01, t11
+    x0, x1 = xhat[0], xhat[1]
+    c0, c1 = E00 * x0 + E01 * x1, E10 * x0 + E11 * x1
+    C = np.empty((3, 2))
+    C[0, 0], C[0, 1] = c0, c1
+    C[1, 0] = K[1, 0, 0] * c0 + K[1, 0, 1] * c1
+    C[1, 1] = K[1, 1, 0] * c0 + K[1, 1, 1] * c1
+    C[2, 0] = t00 * c0 + t01 * c1
+    C[2, 1] = t01 * c0 + t11 * c1
+    ah = np.empty(2)
+    ah[0], ah[1] = L00 * x0 + L01 * x1, L10 * x0 + L11 * x1
+    p2 = h00 != 0.0 or h01 != 0.0 or h11 != 0.0
+    return K, C, ah, p2, h00 + h11
+
+
+@njit(cache=True)
+def control_step(pk, P, xhat, state, out):  # pragma: no cover - compiled
+    """One certified solve and its control from a pack and the step's P (n, n), xhat (n,),
+    warm started and set by ``state`` (STATE_SIZE,), which it updates with this solve:
+    fills ``out`` (OUT_HEAD + 2m,) with t1, t2, lam, gap, iterations, code, active, feas,
+    bound, then u (m,), z (m,) (NaN unless code is S_OPTIMAL); returns the code."""
+    k, n, m = int(pk[0]), int(pk[1]), int(pk[2])
+    p1, tr1 = pk[3] != 0.0, pk[4]
+    if k == 2 and n == 2:
+        K, C, ah, p2, tr2 = _per_step22(pk, P, xhat)
+    else:
+        Lt, o = _view(pk, PACK_HEAD, k, n)
+        E, o = _view(pk, o, k, n)
+        Wh, o = _view(pk, o, k, k)
+        Wt, o = _view(pk, o, k, k)
+        K, C, ah, p2, tr2 = per_step(Lt, E, Wh, Wt, P, xhat)
+    t1, t2, lam, gap, its, code, active, feas = solve(
+        K, C, p1, p2, tr1, tr2, state[4], int(state[5]), state[0] != 0.0, state[1] != 0.0,
+        state[2], state[3], state[6])
+    U, o = _view(pk, PACK_HEAD + 2 * k * n + 2 * k * k, k, m)
+    N, o = _view(pk, o, k, k)
+    Bi, o = _view(pk, o, m, m)
+    UtBt, o = _view(pk, o, m, k)
+    if code == S_OPTIMAL:
+        i1 = 1.0 / t1 if p1 and t1 > 0.0 else 0.0
+        i2 = 1.0 / t2 if p2 and t2 > 0.0 else 0.0
+        ok, u, z, const = solve_control(K, C, N, U, UtBt, Bi, ah, i1, i2)
+        if not ok:
+            code = S_DOMAIN
+    if code != S_OPTIMAL:
+        b = _mtv(U, ah)
+        const = _dot(ah, ah) - _dot(b, _mv(UtBt, ah))
+        u = np.full(m, math.nan)
+        z = np.full(m, math.nan)
+    out[0], out[1], out[2], out[3] = t1, t2, lam, gap
+    out[4], out[5] = its, code
+    out[6] = 1.0 if active else 0.0
+    out[7], out[8] = feas, lam + const
+    for i in range(m):
+        out[OUT_HEAD + i] = u[i]
+        out[OUT_HEAD + m + i] = z[i]
+    if code == S_OPTIMAL and t1 > 0.0 and t2 > 0.0:
+        state[0], state[1], state[2], state[3] = 1.0, out[6], t1, t2
+    else:
+        state[0] = 0.0
+    return code

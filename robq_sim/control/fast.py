@@ -20,24 +20,25 @@ iteration scale-free. The solve:
 Certificate: with Z = nu v v', L(tau) = f(tau) + nu (v' S(tau) v - 1) <= f on the feasible set
 and is convex, so f* >= L(t) + min over the triangle {tau >= 0, tau1 + tau2 <= f(t)}
 (which holds tau*) of grad L(t)'(tau - t). ``gap`` = f(t) - that bound >= f(t) - f*.
-Kernels (one driver, ``_core``, for all):
-* n = 2, m = 1: closed-form float algebra (``_Kernel22``).
-* every other shape (``solve_step_fast``): the whitened form in k = rank(Q) dimensions with
-  a second whitening by Qr = N N' so that the objective is symmetric,
-  f = tau1 + tau2 + y'S~c, S~ = N'S N, y = (I - S~)^-1 c, c = N'ah,
-  solved by compiled code (``_fast_kernels``, numba, cached on disk): the whole solve is
-  one call (``_fast_kernels.solve``, a port of ``_core`` with the same steps and constants),
-  with loops for the small Cholesky factorisations and cyclic Jacobi for lambda_max. What
-  depends only on (A, B, Q, R, W) is cached per run (``_COMPILED_CACHE``). ``_KernelW`` is the same algebra
-  on plain LAPACK calls (dpotrf, dpotrs, dsyevr), the reference the compiled kernel is
-  tested against and the path where the compiled whitening finds B'QB + R or Qr not
-  numerically definite.
-* ``solve_theorem1_fast`` (from ``Theorem1Data``): the 2n square-root form with numpy.
+Kernels:
+* every shape (``solve_step_fast``, ``FastRobustController``): the whitened form in
+  k = rank(Q) dimensions with a second whitening by Qr = N N' so that the objective is
+  symmetric, f = tau1 + tau2 + y'S~c, S~ = N'S N, y = (I - S~)^-1 c, c = N'ah, solved by
+  compiled code (``_fast_kernels``, numba, cached on disk). A control step is one compiled
+  call (``_fast_kernels.control_step``): the whitening of P and xhat, the certified solve
+  (``_fast_kernels.solve``, a port of ``_core`` with the same steps and constants), the
+  control and the bound, written into one output array. What depends only on
+  (A, B, Q, R, W) is made once per model and cached (``_COMPILED_CACHE``, one flat array).
+* ``_KernelW``: the same algebra on plain LAPACK calls (dpotrf, dpotrs, dsyevr) driven by
+  the Python ``_core``, the reference the compiled kernel is tested against and the path
+  where the compiled whitening finds B'QB + R or Qr not numerically definite.
+* ``solve_theorem1_fast`` (from ``Theorem1Data``): the 2n square-root form with numpy,
+  driven by ``_core``: the independent reference of the tests.
 
-Size (over 500 lines, on purpose): the certified driver, its n = 2 float kernel, the general
-LAPACK kernel, the certificate and the fallback are one algorithm whose invariants (the
-feasible curve, the multiplier's sign, the gap) must change together; the compiled kernels
-are in :mod:`robq_sim.control._fast_kernels`.
+Size (over 500 lines, on purpose): the certified driver, the LAPACK and 2n kernels, the
+certificate and the fallback are one algorithm whose invariants (the feasible curve, the
+multiplier's sign, the gap) must change together; the compiled kernels are in
+:mod:`robq_sim.control._fast_kernels`.
 """
 
 from __future__ import annotations
@@ -52,7 +53,7 @@ from scipy.linalg.lapack import dpotrf as _dpotrf
 from scipy.linalg.lapack import dpotrs as _dpotrs
 from scipy.linalg.lapack import dsyevr as _dsyevr
 
-from robq_sim.control.base import Controller, ControlResult, ControlStep
+from robq_sim.control.base import Controller, ControlResult, ControlStep, check_step
 from robq_sim.control.sdp_cvxpy import CvxpyTheorem1, solve_theorem1_cvxpy
 from robq_sim.control.theorem1 import Theorem1Data, theorem1_data
 from robq_sim.errors import InputError, SolverError
@@ -109,143 +110,6 @@ class _Fail(Exception):
 
 
 # --------------------------------------------------------------------------- kernels
-class _Kernel22:
-    """n = 2, m = 1 in the whitened n x n form, in Python floats."""
-
-    __slots__ = ("g1", "g2", "p1", "p2", "q11", "q12", "q22", "tr1", "tr2", "u1", "u2",
-                 "w11", "w12", "w22", "x11", "x12", "x22")
-
-    def __init__(self, Wh, Xh, Qr, g, U):
-        self.w11, self.w12, self.w22 = Wh
-        self.x11, self.x12, self.x22 = Xh
-        self.q11, self.q12, self.q22 = Qr
-        self.g1, self.g2 = g
-        self.u1, self.u2 = U
-        self.tr1 = self.w11 + self.w22
-        self.tr2 = self.x11 + self.x22
-        self.p1 = self.w11 != 0.0 or self.w12 != 0.0 or self.w22 != 0.0
-        self.p2 = self.x11 != 0.0 or self.x12 != 0.0 or self.x22 != 0.0
-
-    def lmax(self, t1, t2):
-        """(lambda_max(S), alpha = v'A1 v / lambda_max)."""
-        # S(tau) = A1/tau1 + A2/tau2, inlined (this is the hot loop)
-        if self.p1:
-            i1 = 1.0 / t1
-            a11, a12, a22 = self.w11 * i1, self.w12 * i1, self.w22 * i1
-        else:
-            a11 = a12 = a22 = 0.0
-        if self.p2:
-            i2 = 1.0 / t2
-            b11, b12, b22 = self.x11 * i2, self.x12 * i2, self.x22 * i2
-        else:
-            b11 = b12 = b22 = 0.0
-        s11, s12, s22 = a11 + b11, a12 + b12, a22 + b22
-        hd = 0.5 * (s11 - s22)
-        d = math.hypot(hd, s12)
-        lam = 0.5 * (s11 + s22) + d
-        if hd >= 0.0:
-            v1, v2 = hd + d, s12
-        else:
-            v1, v2 = s12, d - hd
-        nv = v1 * v1 + v2 * v2
-        if nv == 0.0:
-            v1, v2, nv = 1.0, 0.0, 1.0
-        wa = a11 * v1 * v1 + 2.0 * a12 * v1 * v2 + a22 * v2 * v2
-        alpha = wa / (nv * lam) if lam > 0.0 else 0.5
-        return lam, alpha
-
-    def _solve_y(self, t1, t2):
-        # S(tau) = A1/tau1 + A2/tau2, inlined (this is the hot loop)
-        if self.p1:
-            i1 = 1.0 / t1
-            a11, a12, a22 = self.w11 * i1, self.w12 * i1, self.w22 * i1
-        else:
-            a11 = a12 = a22 = 0.0
-        if self.p2:
-            i2 = 1.0 / t2
-            b11, b12, b22 = self.x11 * i2, self.x12 * i2, self.x22 * i2
-        else:
-            b11 = b12 = b22 = 0.0
-        s11, s12, s22 = a11 + b11, a12 + b12, a22 + b22
-        q11, q12, q22 = self.q11, self.q12, self.q22
-        m11 = 1.0 - (q11 * s11 + q12 * s12)
-        m12 = -(q11 * s12 + q12 * s22)
-        m21 = -(q12 * s11 + q22 * s12)
-        m22 = 1.0 - (q12 * s12 + q22 * s22)
-        det = m11 * m22 - m12 * m21
-        if not det > 0.0:
-            raise _Fail("domain")
-        g1, g2 = self.g1, self.g2
-        y1 = (m22 * g1 - m12 * g2) / det
-        y2 = (m11 * g2 - m21 * g1) / det
-        term = g1 * (s11 * y1 + s12 * y2) + g2 * (s12 * y1 + s22 * y2)
-        ya = a11 * y1 * y1 + 2.0 * a12 * y1 * y2 + a22 * y2 * y2
-        yb = b11 * y1 * y1 + 2.0 * b12 * y1 * y2 + b22 * y2 * y2
-        return (t1 + t2 + term, t1 - ya, t2 - yb, ya, yb, y1, y2,
-                (a11, a12, a22, b11, b12, b22, m11, m12, m21, m22, det))
-
-    def grad(self, t1, t2):
-        """(f, df/dtheta1, df/dtheta2)."""
-        r = self._solve_y(t1, t2)
-        return r[0], r[1], r[2]
-
-    def hess(self, t1, t2):
-        """(f, g1, g2, h11, h12, h22) in theta = log tau."""
-        return self.hess_feasible(t1, t2, check=False)
-
-    def hess_feasible(self, t1, t2, check=True):
-        """(f, g1, g2, h11, h12, h22) in theta = log tau if lambda_max(S) <= 1 + FEAS_TOL
-        (checked via trace and determinant of (1 + FEAS_TOL) I - S; skipped when ``check``
-        is false), else None. One evaluation of S serves both: the line search's step."""
-        if self.p1:
-            i1 = 1.0 / t1
-            a11, a12, a22 = self.w11 * i1, self.w12 * i1, self.w22 * i1
-        else:
-            a11 = a12 = a22 = 0.0
-        if self.p2:
-            i2 = 1.0 / t2
-            b11, b12, b22 = self.x11 * i2, self.x12 * i2, self.x22 * i2
-        else:
-            b11 = b12 = b22 = 0.0
-        s11, s12, s22 = a11 + b11, a12 + b12, a22 + b22
-        if check:
-            c = 1.0 + FEAS_TOL
-            d11, d22 = c - s11, c - s22
-            if not (d11 >= 0.0 and d22 >= 0.0 and d11 * d22 - s12 * s12 >= 0.0):
-                return None
-        q11, q12, q22 = self.q11, self.q12, self.q22
-        m11 = 1.0 - (q11 * s11 + q12 * s12)
-        m12 = -(q11 * s12 + q12 * s22)
-        m21 = -(q12 * s11 + q22 * s12)
-        m22 = 1.0 - (q12 * s12 + q22 * s22)
-        det = m11 * m22 - m12 * m21
-        if not det > 0.0:
-            raise _Fail("domain")
-        g1, g2 = self.g1, self.g2
-        y1 = (m22 * g1 - m12 * g2) / det
-        y2 = (m11 * g2 - m21 * g1) / det
-        term = g1 * (s11 * y1 + s12 * y2) + g2 * (s12 * y1 + s22 * y2)
-        ya = a11 * y1 * y1 + 2.0 * a12 * y1 * y2 + a22 * y2 * y2
-        yb = b11 * y1 * y1 + 2.0 * b12 * y1 * y2 + b22 * y2 * y2
-        f, gr1, gr2 = t1 + t2 + term, t1 - ya, t2 - yb
-        G11 = (m22 * q11 - m12 * q12) / det
-        G12 = 0.5 * ((m22 * q12 - m12 * q22) + (m11 * q12 - m21 * q11)) / det
-        G22 = (m11 * q22 - m21 * q12) / det
-        p1, p2 = a11 * y1 + a12 * y2, a12 * y1 + a22 * y2
-        r1, r2 = b11 * y1 + b12 * y2, b12 * y1 + b22 * y2
-        h11 = t1 + ya + 2.0 * (G11 * p1 * p1 + 2.0 * G12 * p1 * p2 + G22 * p2 * p2)
-        h22 = t2 + yb + 2.0 * (G11 * r1 * r1 + 2.0 * G12 * r1 * r2 + G22 * r2 * r2)
-        h12 = 2.0 * (G11 * p1 * r1 + G12 * (p1 * r2 + p2 * r1) + G22 * p2 * r2)
-        return f, gr1, gr2, h11, h12, h22
-
-    def usy(self, t1, t2):
-        """U' S y (the z numerator)."""
-        _, _, _, _, _, y1, y2, m = self._solve_y(t1, t2)
-        a11, a12, a22, b11, b12, b22 = m[:6]
-        s11, s12, s22 = a11 + b11, a12 + b12, a22 + b22
-        return self.u1 * (s11 * y1 + s12 * y2) + self.u2 * (s12 * y1 + s22 * y2)
-
-
 class _KernelN:
     """Any n, m in the 2n square-root form of Theorem1Data, with numpy."""
 
@@ -496,28 +360,15 @@ class _KernelW:
         return u, z, const
 
 
-class _Compiled(NamedTuple):
-    """The (A, B, Q, R, W)-only arrays of the compiled kernel (cached per run)."""
-
-    Lt: Array
-    E: Array
-    Wh: Array
-    Wt: Array
-    U: Array
-    N: Array
-    Bi: Array
-    UtBt: Array
-    p1: bool
-    tr1: float
-
-
 #: The words of ``_core``'s statuses, by the codes of the compiled driver
 #: (``_fast_kernels.solve``, a port of ``_core`` for the compiled kernel).
 STATUS_NAMES = ("optimal", "max_iter", "domain", "hessian", "line_search", "boundary_rounds",
                 "not finite", "infeasible", "inaccurate")
 
-#: Per (A, B, Q, R, W) bytes: the _Compiled data (bounded; cleared past 64 keys).
-_COMPILED_CACHE: dict[bytes, _Compiled | None] = {}
+#: Per (A, B, Q, R, W) bytes: the compiled kernel's (A, B, Q, R, W)-only arrays packed into
+#: one flat array (``_fast_kernels.prepare``), or None where the compiled whitening finds
+#: B'QB + R or Qr not numerically definite (bounded; cleared past 64 keys).
+_COMPILED_CACHE: dict[bytes, Array | None] = {}
 
 
 _NB = None
@@ -533,8 +384,8 @@ def _nb():
     return _NB
 
 
-def _compiled(A: Array, B: Array, Q: Array, R: Array, W: Array) -> _Compiled | None:
-    """The whitening for the compiled kernel, or None when Bt or Qr is not definite."""
+def _compiled(A: Array, B: Array, Q: Array, R: Array, W: Array) -> Array | None:
+    """The packed whitening for the compiled kernel, or None when Bt or Qr is not definite."""
     key = b"".join((A.tobytes(), B.tobytes(), Q.tobytes(), R.tobytes(), W.tobytes(),
                     bytes(A.shape + B.shape)))
     try:
@@ -545,76 +396,61 @@ def _compiled(A: Array, B: Array, Q: Array, R: Array, W: Array) -> _Compiled | N
     f64 = np.ascontiguousarray
     A, B, Q, R, W = f64(A, np.float64), f64(B, np.float64), f64(Q, np.float64), \
         f64(R, np.float64), f64(W, np.float64)
-    ok, Lt, E, Wh, Wt, U, N, _Bt, Bi, UtBt = nb.whiten_q(A, B, Q, R, W)
+    ok, pack = nb.prepare(A, B, Q, R, W)
     if not ok:  # a singular Q (or Bt, Qr not definite): an exact square factor of Q
         from robq_sim.linalg import sqrt_factor
 
         Lf = sqrt_factor(Q)
         L = f64(Lf[:, np.linalg.norm(Lf, axis=0) > 0.0])
-        ok, Lt, E, Wh, Wt, U, N, _Bt, Bi, UtBt = nb.whiten(L, A, B, R, W)
-    hit = _Compiled(Lt, E, Wh, Wt, U, N, Bi, UtBt, bool(np.any(Wh != 0.0)),
-                    float(np.trace(Wh))) if ok else None
+        ok, pack = nb.prepare_factor(L, A, B, R, W)
+    hit = pack if ok else None
     if len(_COMPILED_CACHE) > 64:
         _COMPILED_CACHE.clear()
     _COMPILED_CACHE[key] = hit
     return hit
 
 
-class _KernelNB:
-    """The whitened k x k kernel of ``_KernelW`` with each evaluation one compiled call."""
+def _f64(a: Array) -> Array:
+    """``a`` as a C-contiguous float64 array (itself when it is one already: the compiled
+    kernel is compiled, and cached, for that one layout)."""
+    if a.dtype is _F64 and a.flags.c_contiguous:
+        return a
+    return np.ascontiguousarray(a, dtype=np.float64)
 
-    __slots__ = ("C", "K", "ah", "cd", "ev", "lm", "nb", "p1", "p2", "tr1", "tr2")
 
-    def __init__(self, cd: _Compiled, P: Array, xhat: Array):
-        nb = _nb()
-        self.nb, self.cd, self.ev, self.lm = nb, cd, nb.evaluate, nb.lmax
-        self.K, self.C, self.ah, self.p2, self.tr2 = nb.per_step(
-            cd.Lt, cd.E, cd.Wh, cd.Wt, np.ascontiguousarray(P, dtype=np.float64),
-            np.ascontiguousarray(xhat, dtype=np.float64))
-        self.p1 = cd.p1
-        self.tr1 = cd.tr1
+_F64 = np.dtype(np.float64)
 
-    def lmax(self, t1, t2):
-        lam, alpha = self.lm(self.K, 1.0 / t1 if self.p1 else 0.0, 1.0 / t2 if self.p2 else 0.0)
-        return lam, (alpha if self.p1 else 0.0)
 
-    def grad(self, t1, t2):
-        r = self.ev(self.K, self.C, 1.0 / t1 if self.p1 else 0.0, 1.0 / t2 if self.p2 else 0.0,
-                    FEAS_TOL, False, False)
-        if r[0]:
-            raise _Fail("domain")
-        return r[1], r[2], r[3]
+def _new_state(tol: float, max_iter: int, warm=None) -> Array:
+    """The compiled call's state array (``_fast_kernels.STATE_SIZE``): the warm start
+    (active, tau1, tau2) or none, tol, max_iter, FEAS_TOL."""
+    if warm is None:
+        return np.array([0.0, 0.0, 1.0, 1.0, tol, max_iter, FEAS_TOL])
+    return np.array([1.0, float(warm[0]), warm[1], warm[2], tol, max_iter, FEAS_TOL])
 
-    def hess(self, t1, t2):
-        r = self.ev(self.K, self.C, 1.0 / t1 if self.p1 else 0.0, 1.0 / t2 if self.p2 else 0.0,
-                    FEAS_TOL, False, True)
-        if r[0]:
-            raise _Fail("domain")
-        return r[1:]
 
-    def hess_feasible(self, t1, t2):
-        """``hess(t1, t2)`` if lambda_max(S) <= 1 + FEAS_TOL (by Cholesky), else None."""
-        r = self.ev(self.K, self.C, 1.0 / t1 if self.p1 else 0.0, 1.0 / t2 if self.p2 else 0.0,
-                    FEAS_TOL, True, True)
-        if r[0] == 1:
-            return None
-        if r[0]:
-            raise _Fail("domain")
-        return r[1:]
+def _solve_compiled(step: ControlStep, state: Array) -> Array | None:
+    """The whole solve and its control in one compiled call: the output array of
+    ``_fast_kernels.control_step`` (t1, t2, lam, gap, iterations, code, active, feas,
+    bound, u (m,), z (m,)), or None where the compiled whitening cannot be used (then
+    ``_solve_lapack`` answers). ``state`` (see ``_new_state``) is updated with the warm
+    start for the next step."""
+    pack = _compiled(step.A, step.B, step.Q, step.R, step.W)
+    if pack is None:
+        return None
+    nb = _NB if _NB is not None else _nb()
+    out = np.empty(nb.OUT_HEAD + 2 * step.B.shape[1])
+    nb.control_step(pack, _f64(step.P), _f64(step.xhat), state, out)
+    return out
 
-    def boundary_point(self, r):
-        """``_boundary_point(self, r)`` in one compiled call."""
-        res = self.nb.boundary_point(self.K, self.C, r, self.p1, self.p2, FEAS_TOL)
-        if res[0]:
-            raise _Fail("domain")
-        return res[1:]
 
-    def control(self, t1, t2) -> tuple[bool, Array, Array, float]:
-        """(ok, u, z, const) at tau (see ``_fast_kernels.solve_control``)."""
-        cd = self.cd
-        i1 = 1.0 / t1 if self.p1 and t1 > 0.0 else 0.0
-        i2 = 1.0 / t2 if self.p2 and t2 > 0.0 else 0.0
-        return self.nb.solve_control(self.K, self.C, cd.N, cd.U, cd.UtBt, cd.Bi, self.ah, i1, i2)
+def _solution(out: Array) -> FastSolution:
+    """A FastSolution from the output array of ``_solve_compiled``."""
+    _, _, lam, gap, its, code, active, feas, bound = out[:9].tolist()
+    m = (out.size - 9) // 2
+    return FastSolution(lam=lam, tau=out[0:2].copy(), z=out[9 + m:].copy(), u=out[9:9 + m].copy(),
+                        bound=bound, status=STATUS_NAMES[int(code)], iterations=int(its),
+                        gap=gap, active=active != 0.0, feas=feas)
 
 
 def _cho_solve(L: Array, b: Array) -> Array:
@@ -699,9 +535,6 @@ def _newton_2d(ker, t1, t2, cnt, stop_at_boundary=0):
 
 def _boundary_point(ker, r):
     """(t1, t2, alpha, f, g1, g2, dphi/dr) at the boundary point with log(tau1/tau2) = r."""
-    bp = getattr(ker, "boundary_point", None)
-    if bp is not None:
-        return bp(r)
     lam, alpha = ker.lmax(math.exp(r), 1.0)
     t1, t2 = lam * math.exp(r), lam
     f, g1, g2 = ker.grad(t1, t2)
@@ -919,74 +752,6 @@ def solve_theorem1_fast(
                         gap=gap, active=active, feas=feas)
 
 
-def _sqrt22(a, b, c):
-    """Symmetric PSD square root of [[a, b], [b, c]] (floats)."""
-    s = math.sqrt(max(a * c - b * b, 0.0))
-    t = math.sqrt(max(a + c + 2.0 * s, 0.0))
-    if t == 0.0:
-        return 0.0, 0.0, 0.0
-    return (a + s) / t, b / t, (c + s) / t
-
-
-#: Per (Q, W, B, R) entries: (Q^{1/2}, Q^{1/2} W Q^{1/2}, Q^{1/2} B, B'QB + R, Q_r).
-_FIXED_CACHE: dict[tuple[float, ...], tuple] = {}
-
-
-def _congr(h, M):
-    """h M h for symmetric 2x2 given as (m11, m12, m22) triples."""
-    h11, h12, h22 = h
-    m11, m12, m22 = M
-    a11, a12 = h11 * m11 + h12 * m12, h11 * m12 + h12 * m22
-    a21, a22 = h12 * m11 + h22 * m12, h12 * m12 + h22 * m22
-    return (a11 * h11 + a12 * h12, a11 * h12 + a12 * h22, a21 * h12 + a22 * h22)
-
-
-def _solve_22(step: ControlStep, tol: float, max_iter: int, warm=None) -> FastSolution:
-    """n = 2, m = 1 from the step's matrices, float algebra only."""
-    (A11, A12), (A21, A22) = step.A.tolist()
-    (B1,), (B2,) = step.B.tolist()
-    (P11, P12), (_, P22) = step.P.tolist()
-    (W11, W12), (_, W22) = step.W.tolist()
-    (Q11, Q12), (_, Q22) = step.Q.tolist()
-    R = step.R.item()
-    x1, x2 = step.xhat.tolist()
-    # Everything that depends only on (Q, W, B, R) is constant within a run: cached by
-    # the exact entries (bounded; cleared when it grows past 64 keys).
-    ckey = (Q11, Q12, Q22, W11, W12, W22, B1, B2, R)
-    fixed = _FIXED_CACHE.get(ckey)
-    if fixed is None:
-        if len(_FIXED_CACHE) > 64:
-            _FIXED_CACHE.clear()
-        h = _sqrt22(Q11, Q12, Q22)
-        u1, u2 = h[0] * B1 + h[1] * B2, h[1] * B1 + h[2] * B2
-        bt = u1 * u1 + u2 * u2 + R
-        if not bt > 0.0:
-            raise InputError(f"B'QB + R: expected a positive number, found {bt}")
-        Qr = (1.0 - u1 * u1 / bt, -u1 * u2 / bt, 1.0 - u2 * u2 / bt)
-        fixed = _FIXED_CACHE[ckey] = (h, _congr(h, (W11, W12, W22)), u1, u2, bt, Qr)
-    h, Wh, u1, u2, bt, Qr = fixed
-    # A P A'
-    r11, r12 = A11 * P11 + A12 * P12, A11 * P12 + A12 * P22
-    r21, r22 = A21 * P11 + A22 * P12, A21 * P12 + A22 * P22
-    X = (r11 * A11 + r12 * A12, r11 * A21 + r12 * A22, r21 * A21 + r22 * A22)
-    Xh = _congr(h, X)
-    a1, a2 = A11 * x1 + A12 * x2, A21 * x1 + A22 * x2
-    ah1, ah2 = h[0] * a1 + h[1] * a2, h[1] * a1 + h[2] * a2
-    b = u1 * ah1 + u2 * ah2
-    gv = (ah1 - u1 * b / bt, ah2 - u2 * b / bt)
-    const = ah1 * ah1 + ah2 * ah2 - b * b / bt
-    ker = _Kernel22(Wh, Xh, Qr, gv, (u1, u2))
-    t1, t2, lam, gap, its, status, active, feas = _core(ker, tol, max_iter, warm)
-    if status == "optimal":
-        zv = -ker.usy(t1, t2) / math.sqrt(bt) if (ker.p1 or ker.p2) else 0.0
-    else:
-        zv = math.nan
-    uv = -b / bt + zv / math.sqrt(bt)
-    return FastSolution(lam=lam, tau=np.array([t1, t2]), z=np.array([zv]), u=np.array([uv]),
-                        bound=lam + const, status=status, iterations=its, gap=gap,
-                        active=active, feas=feas)
-
-
 def solve_step_fast(
     step: ControlStep,
     *,
@@ -994,44 +759,26 @@ def solve_step_fast(
     max_iter: int = DEFAULT_MAX_ITER,
     warm: FastSolution | None = None,
 ) -> FastSolution:
-    """Solve Theorem 1 at a control step: closed-form floats for n = 2, m = 1, else the
-    numpy path on ``theorem1_data``. ``warm``: a previous solution to start from (only a
-    starting point; the answer is certified the same way)."""
+    """Solve Theorem 1 at a control step (any n, m): the whitened form, one compiled call.
+    ``warm``: a previous solution to start from (only a starting point; the answer is
+    certified the same way). ShapeError naming the field of ``step`` that does not fit."""
+    check_step(step)
     hint = None
     if warm is not None and warm.status == "optimal":
         w1, w2 = warm.tau.tolist()
         if w1 > 0.0 and w2 > 0.0:
             hint = (warm.active, w1, w2)
-    if step.A.shape == (2, 2) and step.B.shape == (2, 1):
-        return _solve_22(step, tol, max_iter, hint)
-    return _solve_whitened(step, tol, max_iter, hint)
+    return _solve_whitened(step, float(tol), int(max_iter), hint)
 
 
 def _solve_whitened(step: ControlStep, tol: float, max_iter: int, warm=None) -> FastSolution:
     """Any (n, m) in the whitened form: compiled kernel, (A, B, Q, R, W)-only work cached
     per run; the plain-LAPACK kernel where the compiled whitening finds Bt or Qr not
     numerically definite (it then reports the input error)."""
-    cd = _compiled(step.A, step.B, step.Q, step.R, step.W)
-    if cd is None:
+    out = _solve_compiled(step, _new_state(tol, max_iter, warm))
+    if out is None:
         return _solve_lapack(step, tol, max_iter, warm)
-    ker = _KernelNB(cd, step.P, step.xhat)
-    hw = warm is not None
-    wa, w1, w2 = warm if warm is not None else (False, 1.0, 1.0)
-    t1, t2, lam, gap, its, code, active, feas = ker.nb.solve(
-        ker.K, ker.C, ker.p1, ker.p2, ker.tr1, ker.tr2, tol, max_iter, hw, wa, w1, w2, FEAS_TOL)
-    status = STATUS_NAMES[code]
-    m = step.B.shape[1]
-    if status == "optimal":
-        ok, u, z, const = ker.control(t1, t2)
-        if not ok:
-            status = "domain"
-    if status != "optimal":
-        b = cd.U.T @ ker.ah
-        const = float(ker.ah @ ker.ah - b @ (cd.UtBt @ ker.ah))
-        z = np.full(m, np.nan)
-        u = -(cd.UtBt @ ker.ah) + cd.Bi @ z
-    return FastSolution(lam=lam, tau=np.array([t1, t2]), z=z, u=u, bound=lam + const,
-                        status=status, iterations=its, gap=gap, active=active, feas=feas)
+    return _solution(out)
 
 
 def _solve_lapack(step: ControlStep, tol: float, max_iter: int, warm=None) -> FastSolution:
@@ -1072,34 +819,52 @@ class FastRobustController(Controller):
             raise InputError(f"tol: expected a positive number, found {tol!r}")
         self.solver = solver
         self.fallback = fallback
-        self.tol = tol
+        self.tol = float(tol)
         self.max_iter = int(max_iter)
         self._problems: dict[tuple[int, int, str], CvxpyTheorem1] = {}
         #: How many steps fell back to the oracle since construction / reset.
         self.fallbacks = 0
-        #: Warm start: the previous step's solution (cleared by reset).
-        self._last: FastSolution | None = None
+        #: The compiled call's state (``_new_state``): the warm start, the previous step's
+        #: certified (active, tau1, tau2) when both tau are positive (the compiled call
+        #: updates it; cleared by reset and by a failed step), and the settings.
+        self._state = _new_state(self.tol, self.max_iter)
 
     def reset(self) -> None:
         self.fallbacks = 0
-        self._last = None
+        self._state[0] = 0.0
 
     def control(self, step: ControlStep) -> ControlResult:
         self.check(step)
         t0 = time.perf_counter()
+        why = ""
         try:
-            sol = solve_step_fast(step, tol=self.tol, max_iter=self.max_iter, warm=self._last)
-            self._last = sol
-            ok = sol.status == "optimal"
-            why = "" if ok else f"status {sol.status!r}, certified gap {sol.gap:.3g}, lambda {sol.lam:.6g}"
+            out = _solve_compiled(step, self._state)
+            if out is not None:
+                _, _, lam, gap, _, code, _, _, bound = out[:9].tolist()
+                if code == 0.0:  # certified: the result straight from the output array
+                    m = (out.size - 9) // 2
+                    return ControlResult(
+                        out[9:9 + m], lam, out[0:2], out[9 + m:], bound, "optimal",
+                        (time.perf_counter() - t0) * 1e3, "fast")
+                why = f"status {STATUS_NAMES[int(code)]!r}, certified gap {gap:.3g}, lambda {lam:.6g}"
+            else:
+                st = self._state
+                warm = (st[1] != 0.0, st[2], st[3]) if st[0] != 0.0 else None
+                sol = _solve_lapack(step, self.tol, self.max_iter, warm)
+                if sol.status == "optimal":
+                    t1, t2 = sol.tau.tolist()
+                    if t1 > 0.0 and t2 > 0.0:
+                        st[:4] = (1.0, float(sol.active), t1, t2)
+                    else:
+                        st[0] = 0.0
+                    return ControlResult(
+                        u=sol.u, lam=sol.lam, tau=sol.tau, z=sol.z, bound=sol.bound,
+                        status="optimal", solve_ms=(time.perf_counter() - t0) * 1e3,
+                        backend="fast")
+                why = f"status {sol.status!r}, certified gap {sol.gap:.3g}, lambda {sol.lam:.6g}"
         except (ArithmeticError, ValueError, np.linalg.LinAlgError) as exc:
-            ok, why = False, f"{type(exc).__name__}: {exc}"
-        if ok:
-            return ControlResult(
-                u=sol.u, lam=sol.lam, tau=sol.tau, z=sol.z, bound=sol.bound, status="optimal",
-                solve_ms=(time.perf_counter() - t0) * 1e3, backend="fast",
-            )
-        self._last = None
+            why = f"{type(exc).__name__}: {exc}"
+        self._state[0] = 0.0
         if not self.fallback:
             raise SolverError(
                 f"fast Theorem-1 solve at k={step.k}: expected a certified optimum "
