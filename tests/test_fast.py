@@ -554,3 +554,65 @@ def test_compiled_kernels_are_cached_on_disk(tmp_path) -> None:
         out.append(r.stdout.split())
     assert out[0][0] != "0", out  # the first process compiled (the cache was empty)
     assert out[1][1] != "0" and out[1][0] == "0", out  # the second: hits, no misses
+
+
+# --------------------------------------------------------------------------- the k = 2 scalar paths
+def _pack_views(pk):
+    from robq_sim.control import _fast_kernels as nb
+
+    k, n, m = (int(v) for v in pk[:3])
+    o, out = nb.PACK_HEAD, []
+    for r, c in ((k, n), (k, n), (k, k), (k, k), (k, m), (k, k), (m, m), (m, k)):
+        out.append(pk[o:o + r * c].reshape(r, c))
+        o += r * c
+    return out
+
+
+@pytest.mark.parametrize("m", [1, 2])
+def test_scalar_k2_paths_match_the_loops(m) -> None:
+    """At k = n = 2 the control step runs scalar code (``_per_step22``, ``_evaluate2``,
+    ``_control22``) written as the same sums in the same order as the general loops
+    (``per_step``, ``_evaluate_k``, ``solve_control``): they must agree bit for bit.
+    ``_lmax2`` is a closed form against cyclic Jacobi, two algorithms each accurate to a few
+    ulps of lambda_max (S is PSD): 1e-14 relative; alpha (a Rayleigh quotient of the top
+    eigenvector, whose error is ~eps / gap of the eigenvalues) to 1e-9 where the gap is
+    above 1e-3 lambda_max."""
+    from robq_sim.bench import sweep_instance
+    from robq_sim.control import _fast_kernels as nb
+    from robq_sim.control import fast
+
+    rng = np.random.default_rng([111, m])
+    steps = [sweep_instance(rng, 2, m) for _ in range(40)]
+    steps += [random_step(rng, 2, m, kind=kind) for kind in SWEEP_KINDS for _ in range(3)]
+    compared = 0
+    for st in steps:
+        pk = fast._compiled(st.A, st.B, st.Q, st.R, st.W)
+        if pk is None or int(pk[0]) != 2:
+            continue
+        Lt, E, Wh, Wt, U, N, Bi, UtBt = _pack_views(pk)
+        K, C, ah, p2, tr2 = nb.per_step(Lt, E, Wh, Wt, st.P, st.xhat)
+        K2, C2, ah2, p22, tr22 = nb._per_step22(pk, st.P, st.xhat)
+        assert np.array_equal(K, K2) and np.array_equal(C, C2) and np.array_equal(ah, ah2)
+        assert (p2, tr2) == (p22, tr22)
+        lam0 = nb._lmax_k(K, 1.0, 1.0)[0]
+        for s1, s2 in ((1.0, 1.0), (3.0, 0.5), (0.2, 7.0), (1.01, 1.01)):
+            i1, i2 = 1.0 / (s1 * lam0 + 1e-300), 1.0 / (s2 * lam0 + 1e-300)
+            for check in (False, True):
+                for hess in (False, True):
+                    a = nb._evaluate_k(K, C, i1, i2, 1e-12, check, hess)
+                    b = nb._evaluate2(K, C, i1, i2, 1e-12, check, hess)
+                    assert a == b, (a, b)
+            (la, aa), (lb, ab) = nb._lmax_k(K, i1, i2), nb._lmax2(K, i1, i2)
+            assert abs(la - lb) <= 1e-14 * abs(la), (la, lb)
+            ev = np.linalg.eigvalsh(K[0] * i1 + K[2] * i2)
+            if ev[1] - ev[0] > 1e-3 * ev[1]:
+                assert abs(aa - ab) <= 1e-9, (aa, ab)
+            ok, u, z, const = nb.solve_control(K, C, N, U, UtBt, Bi, ah, i1, i2)
+            out = np.zeros(nb.OUT_HEAD + 2 * m)
+            ok2, const2 = nb._control22(pk, K, C, ah, i1, i2, True, out)
+            assert ok == ok2
+            if ok:
+                assert const == const2
+                assert np.array_equal(u, out[9:9 + m]) and np.array_equal(z, out[9 + m:])
+                compared += 1
+    assert compared >= 100, compared

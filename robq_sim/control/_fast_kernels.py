@@ -300,6 +300,12 @@ def evaluate(K, C, i1, i2, feas_tol, check, hess):  # pragma: no cover - compile
     """
     if K.shape[1] == 2:
         return _evaluate2(K, C, i1, i2, feas_tol, check, hess)
+    return _evaluate_k(K, C, i1, i2, feas_tol, check, hess)
+
+
+@njit(cache=True)
+def _evaluate_k(K, C, i1, i2, feas_tol, check, hess):  # pragma: no cover - compiled
+    """``evaluate`` for any k, by loops."""
     Wh, Wt, Xh, Xt = K[0], K[1], K[2], K[3]
     c, wc, xc = C[0], C[1], C[2]
     k = Wt.shape[0]
@@ -363,6 +369,12 @@ def lmax(K, i1, i2):  # pragma: no cover - compiled
     """(lambda_max(S), alpha = v'(Wh i1) v / lambda_max) for the top unit eigenvector v."""
     if K.shape[1] == 2:
         return _lmax2(K, i1, i2)
+    return _lmax_k(K, i1, i2)
+
+
+@njit(cache=True)
+def _lmax_k(K, i1, i2):  # pragma: no cover - compiled
+    """``lmax`` for any k, by cyclic Jacobi."""
     Wh, Xh = K[0], K[2]
     k = Wh.shape[0]
     S = np.empty((k, k))
@@ -897,11 +909,64 @@ def _per_step22(pk, P, xhat):  # pragma: no cover - compiled
 
 
 @njit(cache=True)
+def _control22(pk, K, C, ah, i1, i2, optimal, out):  # pragma: no cover - compiled
+    """``solve_control`` for k = n = 2 in scalars, u and z written into ``out`` (NaN unless
+    ``optimal``): (ok, const). The same sums in the same order as the general path."""
+    m = int(pk[2])
+    o = PACK_HEAD + 16  # U (2, m), N (2, 2), Bi (m, m), UtBt (m, 2)
+    oN = o + 2 * m
+    oB = oN + 4
+    oT = oB + m * m
+    a0, a1 = ah[0], ah[1]
+    bb = 0.0
+    for j in range(m):  # b'Bt^-1 b, b = U'ah
+        bb += (pk[o + j] * a0 + pk[o + m + j] * a1) * (pk[oT + 2 * j] * a0 + pk[oT + 2 * j + 1] * a1)
+    const = (a0 * a0 + a1 * a1) - bb
+    if not optimal:
+        for i in range(m):
+            out[OUT_HEAD + i] = math.nan
+            out[OUT_HEAD + m + i] = math.nan
+        return True, const
+    s0 = s1 = 0.0  # S N y, y = (I - S~)^-1 c
+    if i1 != 0.0 or i2 != 0.0:
+        Wh, Wt, Xh, Xt = K[0], K[1], K[2], K[3]
+        a00 = 1.0 - (Wt[0, 0] * i1 + Xt[0, 0] * i2)
+        if not a00 > 0.0:
+            return False, const
+        l00 = math.sqrt(a00)
+        l10 = -(Wt[1, 0] * i1 + Xt[1, 0] * i2) / l00
+        d = (1.0 - (Wt[1, 1] * i1 + Xt[1, 1] * i2)) - l10 * l10
+        if not d > 0.0:
+            return False, const
+        l11 = math.sqrt(d)
+        v0 = C[0, 0] / l00
+        v1 = (C[0, 1] - l10 * v0) / l11
+        y1 = v1 / l11
+        y0 = (v0 - l10 * y1) / l00
+        n0 = pk[oN] * y0 + pk[oN + 1] * y1
+        n1 = pk[oN + 2] * y0 + pk[oN + 3] * y1
+        s0 = (Wh[0, 0] * n0 + Wh[0, 1] * n1) * i1 + (Xh[0, 0] * n0 + Xh[0, 1] * n1) * i2
+        s1 = (Wh[1, 0] * n0 + Wh[1, 1] * n1) * i1 + (Xh[1, 0] * n0 + Xh[1, 1] * n1) * i2
+    for i in range(m):
+        out[OUT_HEAD + i] = -(pk[oT + 2 * i] * (a0 + s0) + pk[oT + 2 * i + 1] * (a1 + s1))
+        zi = 0.0
+        for j in range(m):
+            zi += pk[oB + m * i + j] * (pk[o + j] * s0 + pk[o + m + j] * s1)
+        out[OUT_HEAD + m + i] = -zi
+    return True, const
+
+
+@njit("int64(float64[::1], float64[:, ::1], float64[::1], float64[::1], float64[::1])",
+      cache=True)
 def control_step(pk, P, xhat, state, out):  # pragma: no cover - compiled
     """One certified solve and its control from a pack and the step's P (n, n), xhat (n,),
     warm started and set by ``state`` (STATE_SIZE,), which it updates with this solve:
     fills ``out`` (OUT_HEAD + 2m,) with t1, t2, lam, gap, iterations, code, active, feas,
-    bound, then u (m,), z (m,) (NaN unless code is S_OPTIMAL); returns the code."""
+    bound, then u (m,), z (m,) (NaN unless code is S_OPTIMAL); returns the code.
+
+    Compiled for this one signature (C-contiguous float64 arrays), at import: any other
+    argument type is a TypeError, never a new compilation (the caller converts and retries),
+    and the dispatch is cheaper than a lazy one's (~0.4 us against ~0.6 us)."""
     k, n, m = int(pk[0]), int(pk[1]), int(pk[2])
     p1, tr1 = pk[3] != 0.0, pk[4]
     if k == 2 and n == 2:
@@ -915,28 +980,34 @@ def control_step(pk, P, xhat, state, out):  # pragma: no cover - compiled
     t1, t2, lam, gap, its, code, active, feas = solve(
         K, C, p1, p2, tr1, tr2, state[4], int(state[5]), state[0] != 0.0, state[1] != 0.0,
         state[2], state[3], state[6])
-    U, o = _view(pk, PACK_HEAD + 2 * k * n + 2 * k * k, k, m)
-    N, o = _view(pk, o, k, k)
-    Bi, o = _view(pk, o, m, m)
-    UtBt, o = _view(pk, o, m, k)
-    if code == S_OPTIMAL:
-        i1 = 1.0 / t1 if p1 and t1 > 0.0 else 0.0
-        i2 = 1.0 / t2 if p2 and t2 > 0.0 else 0.0
-        ok, u, z, const = solve_control(K, C, N, U, UtBt, Bi, ah, i1, i2)
+    i1 = 1.0 / t1 if p1 and t1 > 0.0 else 0.0
+    i2 = 1.0 / t2 if p2 and t2 > 0.0 else 0.0
+    if k == 2 and n == 2:
+        ok, const = _control22(pk, K, C, ah, i1, i2, code == S_OPTIMAL, out)
         if not ok:
             code = S_DOMAIN
-    if code != S_OPTIMAL:
-        b = _mtv(U, ah)
-        const = _dot(ah, ah) - _dot(b, _mv(UtBt, ah))
-        u = np.full(m, math.nan)
-        z = np.full(m, math.nan)
+            _control22(pk, K, C, ah, i1, i2, False, out)
+    else:
+        U, o = _view(pk, PACK_HEAD + 2 * k * n + 2 * k * k, k, m)
+        N, o = _view(pk, o, k, k)
+        Bi, o = _view(pk, o, m, m)
+        UtBt, o = _view(pk, o, m, k)
+        if code == S_OPTIMAL:
+            ok, u, z, const = solve_control(K, C, N, U, UtBt, Bi, ah, i1, i2)
+            if not ok:
+                code = S_DOMAIN
+        if code != S_OPTIMAL:
+            b = _mtv(U, ah)
+            const = _dot(ah, ah) - _dot(b, _mv(UtBt, ah))
+            u = np.full(m, math.nan)
+            z = np.full(m, math.nan)
+        for i in range(m):
+            out[OUT_HEAD + i] = u[i]
+            out[OUT_HEAD + m + i] = z[i]
     out[0], out[1], out[2], out[3] = t1, t2, lam, gap
     out[4], out[5] = its, code
     out[6] = 1.0 if active else 0.0
     out[7], out[8] = feas, lam + const
-    for i in range(m):
-        out[OUT_HEAD + i] = u[i]
-        out[OUT_HEAD + m + i] = z[i]
     if code == S_OPTIMAL and t1 > 0.0 and t2 > 0.0:
         state[0], state[1], state[2], state[3] = 1.0, out[6], t1, t2
     else:

@@ -410,17 +410,6 @@ def _compiled(A: Array, B: Array, Q: Array, R: Array, W: Array) -> Array | None:
     return hit
 
 
-def _f64(a: Array) -> Array:
-    """``a`` as a C-contiguous float64 array (itself when it is one already: the compiled
-    kernel is compiled, and cached, for that one layout)."""
-    if a.dtype is _F64 and a.flags.c_contiguous:
-        return a
-    return np.ascontiguousarray(a, dtype=np.float64)
-
-
-_F64 = np.dtype(np.float64)
-
-
 def _new_state(tol: float, max_iter: int, warm=None) -> Array:
     """The compiled call's state array (``_fast_kernels.STATE_SIZE``): the warm start
     (active, tau1, tau2) or none, tol, max_iter, FEAS_TOL."""
@@ -440,7 +429,11 @@ def _solve_compiled(step: ControlStep, state: Array) -> Array | None:
         return None
     nb = _NB if _NB is not None else _nb()
     out = np.empty(nb.OUT_HEAD + 2 * step.B.shape[1])
-    nb.control_step(pack, _f64(step.P), _f64(step.xhat), state, out)
+    try:
+        nb.control_step(pack, step.P, step.xhat, state, out)
+    except TypeError:  # not C-contiguous float64, the one signature it is compiled for
+        f64 = np.ascontiguousarray
+        nb.control_step(pack, f64(step.P, np.float64), f64(step.xhat, np.float64), state, out)
     return out
 
 
