@@ -616,3 +616,99 @@ def test_scalar_k2_paths_match_the_loops(m) -> None:
                 assert np.array_equal(u, out[9:9 + m]) and np.array_equal(z, out[9 + m:])
                 compared += 1
     assert compared >= 100, compared
+
+
+# --------------------------------------------------------------------------- the paper examples
+def _run_steps(scenario: str, steps: int | None, seed: int):
+    """The (ControlStep, ControlResult) pairs of a run's fast controllers, in order (warm
+    started as in the run)."""
+    from robq_sim.control import fast
+    from robq_sim.runner import run
+
+    caught = []
+    orig = fast.FastRobustController.control
+
+    def wrap(self, step):
+        res = orig(self, step)
+        caught.append((step, res))
+        return res
+
+    fast.FastRobustController.control = wrap  # type: ignore[method-assign]
+    try:
+        run(scenario, seed=seed, steps=steps, figures=False, progress=False)
+    finally:
+        fast.FastRobustController.control = orig  # type: ignore[method-assign]
+    return caught
+
+
+@pytest.mark.parametrize(("scenario", "steps"), [("paper-example1", None),
+                                                 ("paper-example2", None), ("arm", 10)])
+def test_n2_path_agrees_on_the_paper_examples(scenario, steps) -> None:
+    """Every control step of a run at n = 2, m = 1 (Example 1 with W(0) = 0, Example 2, and
+    the arm's three per-axis loops), as the run's warm-started controller answered it: fast
+    and certified (no fallback); lambda against SCS at eps 1e-10 on the normalised instance
+    to 1e-9 relative (LAM_RTOL_SCS, retried at 1e-9 and judged at 2e-9 where SCS stops
+    short, as in the sweep test); u by its bound, the fixed-z SDP at the returned u, to
+    U_BOUND_RTOL; and lambda and u against the plain-LAPACK twin run by the Python driver
+    (cold: the same algebra, each certified to 1e-9, so 1e-9 and 1e-6 as in
+    test_compiled_kernel_matches_lapack_and_2n_kernels)."""
+    from robq_sim.control import fast
+
+    pairs = _run_steps(scenario, steps, 3)
+    assert pairs and all(st.n == 2 and st.m == 1 for st, _ in pairs)
+    bound = _FixedZBound(2)
+    worst = 0.0
+    for i, (step, res) in enumerate(pairs):
+        label = f"{scenario} step {i} (k={step.k})"
+        assert res.backend == "fast" and not res.fallback, (label, res)
+        ref = fast._solve_lapack(step, fast.DEFAULT_TOL, fast.DEFAULT_MAX_ITER)
+        assert ref.status == "optimal", label
+        assert abs(res.lam - ref.lam) <= 1e-9 * abs(ref.lam) + 1e-300, (label, res.lam, ref.lam)
+        assert np.linalg.norm(res.u - ref.u) <= 1e-6 * np.linalg.norm(ref.u) + 1e-300, label
+        if res.lam == 0.0:
+            continue
+        alpha = 1.0 / res.lam
+        ds = _data(step, alpha)
+        tol = LAM_RTOL_SCS
+        lam_n = _scs_lambda(ds)
+        if lam_n is None:
+            tol = LAM_RTOL_SCS_RETRY
+            lam_n = _scs_lambda(ds, SCS_RETRY)
+            assert lam_n is not None, (label, "SCS failed at eps 1e-9 too")
+        lam_s = lam_n / alpha
+        rel = abs(res.lam - lam_s) / lam_s
+        assert rel <= tol, (label, res.lam, lam_s, rel)
+        z = np.linalg.solve(ds.Bt_isqrt, res.u + np.linalg.solve(ds.Bt, ds.b))
+        lam_u = bound(ds, z) / alpha
+        lam_o = min(lam_s, res.lam)
+        assert (lam_u - lam_o) / lam_o <= U_BOUND_RTOL, (label, lam_u, lam_o)
+        worst = max(worst, rel)
+    print(f"{scenario}: {len(pairs)} steps, worst |lambda - lambda_SCS|/lambda = {worst:.2e}")
+
+
+def test_cached_whitening_follows_the_model_values() -> None:
+    """The (A, B, Q, R, W)-only whitening is cached by the arrays' values, not their
+    identity: a W changed in place between two steps gives the new W's answer."""
+    step = example2_step()
+    ctrl = FastRobustController()
+    first = ctrl.control(step)
+    step.W[1, 1] *= 4.0  # the same array object, new values
+    second = ctrl.control(step)
+    fresh = solve_step_fast(step)
+    assert second.lam == pytest.approx(fresh.lam, rel=1e-9)
+    assert abs(second.lam - first.lam) > 1e-3 * first.lam
+
+
+def test_other_layouts_are_converted_not_compiled() -> None:
+    """P and xhat that are not C-contiguous float64 (a Fortran-ordered P, an integer xhat)
+    give the same answer as their converted copies (the compiled call has one signature)."""
+    from robq_sim.control import _fast_kernels as nb
+
+    base = example2_step()
+    P = np.asfortranarray(base.P + np.array([[0.0, 3.0], [3.0, 0.0]]))
+    step = ControlStep(0, np.array([2, 10]), P, base.W, base.A, base.B, base.Q, base.R)
+    conv = ControlStep(0, np.array([2.0, 10.0]), np.ascontiguousarray(P), base.W, base.A,
+                       base.B, base.Q, base.R)
+    a, b = solve_step_fast(step), solve_step_fast(conv)
+    assert a.status == "optimal" and a.lam == b.lam and np.array_equal(a.u, b.u)
+    assert len(nb.control_step.signatures) == 1

@@ -22,6 +22,16 @@ relative to each column's scale: 5e-14 on the states, 4e-13 on u (1.7e-10 on
 arm-waypoints, after the flat optimum at k = 168), 1e-11 on the torques relative to the
 largest torque (3.9e-7 of torque_4's own peak, under 1e-6 N m), 1.6e-9 on the tool
 quaternion's near-zero components.
+
+Re-pinned every table for the one-call compiled control step (issue 14): the n = 2 loops
+now run the whitened compiled kernel instead of the Python float driver (a Cholesky factor
+of Q instead of its symmetric square root, lambda_max in closed form). Round-off only;
+against the previous code (commit d467283, which reproduces the previous pins bit for bit),
+largest change relative to each group of columns' scale: 1.2e-15 on the paper examples
+(u, lambda, the states, P); 1e-13 on u and 2e-14 on the states of the arm runs; on
+arm-waypoints, after the flat optimum at k = 168, 2.3e-11 on u and 1.5e-12 on the states;
+1.4e-12 on the torques relative to the largest torque (2.3e-7 of torque_4's own peak, a
+wrist torque near zero), 1.3e-9 of the tool quaternion's near-zero components' own peaks.
 """
 
 from __future__ import annotations
@@ -63,17 +73,17 @@ def table_digest(table: pa.Table) -> str:
 # frame its bound covers, before the origin moves; no other value changed.
 PINNED = {
     ("paper-example1", None, 3, None):
-        "68f718d5f08f1075ac4f409420df35efbeec8c82c45730e03a0f9f4918ca648a",
+        "d4b1ddd54c0ac3c79fc5cb9eb62373bca7d563bbc20ef63d6df91deb89ce0241",
     ("paper-example2", None, 3, None):
-        "c5579c7e99fc30d60623bf4972a5a79b37eeac2787f125bd62e98cbb996b4fcf",
+        "b826945ed87af4c70b8dd6fd405bb0b4b014de254455ff6c2cef39afb428d861",
     ("paper-example2", None, 3, "adversarial"):
-        "69ef8618f131150ceaa426a19821a95214ed99901e82bf9927947b14cb66969b",
+        "7271544f7ddc3616ed57da928c161cd8a97dfe6cb2c719e53e550c77308cd81c",
     ("arm", 60, 3, None):
-        "0d12f5ce2ac4f99af3851642503cc79203fc80bc8c92561e2e2c771f9d48976f",
+        "8c52fa0c23c9ae7b85b0ef2e3bae27c433d52eae116f9c111edc43d1e6ea9ea8",
     ("arm", 30, 3, "adversarial"):
-        "8ce7118151b8a74c4c1974d7a8cddf10c1d72b8bfd388fc19db7a0345c09789a",
+        "8466deb589948ecf018ccaf263631d9375e82667e78550e5bbbd9bba91980104",
     ("arm-waypoints", 260, 3, None):
-        "b498d55dd446e37b6b4438d967e77b468043fd889da64028db4c53f2d9642926",
+        "fd23873cf68b5c23169520c618c52b8f579de3a78267d7c59b2cc252e9814d80",
 }
 
 
