@@ -417,6 +417,22 @@ BOOKKEEPING_AFTER_PAPER_RUN_MS: dict[str, float] = {"wall": 21.98, "call": 29.11
 BOOKKEEPING_ARM_WALL_S: dict[str, float] = {"before": 14.55, "after": 12.15}
 
 
+#: ``FastRobustController.control`` BEFORE the one-call compiled control step (issue 14: the
+#: n = 2 loops on the Python float driver): ``scripts/fast_step_side_by_side.py --repeats 200``
+#: on 2026-12-14 (shared 2-core machine, load ~4 from other jobs), the fast.py and compiled
+#: kernels of commit d467283 loaded from git and the new code, call by call in one process.
+#: Medians in us, (before, after): "bench" the Example-2 steps this module times in the
+#: "fast" row (``example2_steps(500)``, in order, warm); "run" the 30 steps of
+#: ``run("paper-example2", seed=2)``, in order; "loop" ``Loop.control`` per step inside
+#: whole paper-example2 runs (ControlStep built, W(k) and the controller; seeds alternating).
+FAST_STEP_BASELINE_COMMIT = "d467283"
+FAST_STEP_US: dict[str, tuple[float, float]] = {
+    "bench": (36.82, 8.90),
+    "run": (27.62, 6.95),
+    "loop": (38.81, 12.98),
+}
+
+
 def _pair(v: tuple[float, float], fmt: str) -> str:
     return "/".join(format(x, fmt) for x in v if not math.isnan(x))
 
@@ -530,6 +546,13 @@ def format_table(results: dict) -> str:
     for key, row in results["latency"].items():
         lines.append(f"{_LABELS.get(key, key):<46} {_fmt_time(row['median_us']):>11} "
                      f"{_fmt_time(row['p99_us']):>11} {row['count']:>7d}")
+        if key == "fast":
+            fb = FAST_STEP_US
+            lines.append(f"  before ({FAST_STEP_BASELINE_COMMIT}, recorded side by side, medians): "
+                         f"these steps {fb['bench'][0]:.1f} -> {fb['bench'][1]:.1f} us "
+                         f"({fb['bench'][0] / fb['bench'][1]:.1f}x); a paper-example2 run's "
+                         f"{fb['run'][0]:.1f} -> {fb['run'][1]:.1f} us; Loop.control in runs "
+                         f"{fb['loop'][0]:.1f} -> {fb['loop'][1]:.1f} us")
     lines.append("-" * 78)
     lines.append(f"speed-up fast vs parametrised Clarabel (median): "
                  f"{results['speedup_fast_vs_param_clarabel']:.0f}x")

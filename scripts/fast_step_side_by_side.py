@@ -13,7 +13,10 @@ by call on the same steps, so that both see the same machine load:
   ``FastRobustController.control``), replayed in order by one controller each (warm start);
 - ex2-cold: the same steps, the controller reset before every call (no warm start);
 - bench: the bench's ``example2_steps(500)`` (closed-loop Example-2 runs), in order;
-- sweep n,m: ``bench.sweep_instance`` random instances at each sweep size, cold.
+- sweep n,m: ``bench.sweep_instance`` random instances at each sweep size, cold;
+- in runs: ``Loop.control`` per step (ControlStep built, W(k), the controller) and the run
+  loop's wall time of whole ``paper-example2`` runs, REV's controller class and the current
+  one taking turns seed by seed.
 
 Prints the medians in us, their ratio, and the largest differences of lambda and u between
 the two codes on those steps.
@@ -105,6 +108,49 @@ def _side_by_side(before: Any, after: Any, steps: list[Any], repeats: int,
             "calls": len(ta)}
 
 
+def _in_runs(before: Any, runs: int) -> dict[str, dict[str, float]]:
+    """``Loop.control`` per step (building the ControlStep, W(k), the controller) and the
+    run loop's wall time (``summary["wall_s"]``) of ``run("paper-example2", seed=i)``,
+    i = 0..runs-1, each seed run with REV's controller and the current one, order
+    alternating; medians in us / ms."""
+    from robq_sim import loops
+    from robq_sim.control import fast
+    from robq_sim.runner import run
+    from robq_sim.scenarios import load_scenario
+
+    sc = load_scenario("paper-example2")
+    orig_control = loops.Loop.control
+    current = fast.FastRobustController
+    clock = time.perf_counter
+    per: dict[str, list[float]] = {"before": [], "after": []}
+    wall: dict[str, list[float]] = {"before": [], "after": []}
+    sink: list[float] = []
+
+    def timed(self: Any, k: int) -> Any:
+        t0 = clock()
+        res = orig_control(self, k)
+        sink.append(clock() - t0)
+        return res
+
+    loops.Loop.control = timed  # type: ignore[method-assign]
+    try:
+        for i in range(runs):
+            order = (("before", before.FastRobustController), ("after", current))
+            for name, cls in order if i % 2 == 0 else order[::-1]:
+                fast.FastRobustController = cls  # what the controller registry builds
+                sink.clear()
+                r = run(sc, seed=i, figures=False, progress=False)
+                per[name].extend(sink)
+                wall[name].append(r.summary["wall_s"])
+    finally:
+        loops.Loop.control = orig_control  # type: ignore[method-assign]
+        fast.FastRobustController = current
+    pb, pa = float(np.median(per["before"])) * 1e6, float(np.median(per["after"])) * 1e6
+    wb, wa = float(np.median(wall["before"])) * 1e3, float(np.median(wall["after"])) * 1e3
+    return {"Loop.control": {"before": pb, "after": pa, "unit": "us", "count": len(per["after"])},
+            "run loop": {"before": wb, "after": wa, "unit": "ms", "count": runs}}
+
+
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--before", default="d467283")
@@ -127,6 +173,7 @@ def main(argv: list[str] | None = None) -> None:
             rng = np.random.default_rng([0, n, m])
             items = [bench.sweep_instance(rng, n, m) for _ in range(50)]
             figures[f"sweep {n},{m}"] = _side_by_side(before, fast, items, 2, cold=True)
+        in_runs = _in_runs(before, max(2, args.repeats // 5))
     print(f"FastRobustController.control, before = {args.before}, after = working tree; "
           f"medians in us, alternating call by call")
     print(f"{'steps':<12} {'before':>9} {'after':>9} {'ratio':>7} {'calls':>7} "
@@ -134,6 +181,10 @@ def main(argv: list[str] | None = None) -> None:
     for name, f in figures.items():
         print(f"{name:<12} {f['before_us']:>9.2f} {f['after_us']:>9.2f} {f['ratio']:>6.2f}x "
               f"{f['calls']:>7d} {f['dlam']:>13.2e} {f['du']:>11.2e}")
+    print("inside paper-example2 runs (seeds alternating before/after):")
+    for name, f in in_runs.items():
+        print(f"{name:<12} {f['before']:>9.2f} {f['after']:>9.2f} {f['before'] / f['after']:>6.2f}x "
+              f"{f['count']:>7d}  ({f['unit']}; count: {'steps' if f['unit'] == 'us' else 'runs'})")
 
 
 if __name__ == "__main__":
