@@ -1,11 +1,12 @@
 """Compiled (numba) kernels of the fast Theorem-1 solve in the whitened k x k form.
 
-Private to ``robq_sim.control.fast``, imported on first use of a shape other than
-(n, m) = (2, 1). Each function is ``@njit(cache=True)``: the first process compiles and
-writes the machine code beside this file (or under ``NUMBA_CACHE_DIR``); later processes
-load it (first compile ~20 s of CPU; loading ~0.4 s with numba's import). The algebra is
-the one of ``fast._KernelW`` (the plain-LAPACK reference kernel), written out as loops, and
-``solve`` runs the whole certified solve (a port of ``fast._core``) in one call:
+Private to ``robq_sim.control.fast``, imported on its first solve. Each function is
+``@njit(cache=True)``: the first process compiles and writes the machine code beside this
+file (or under ``NUMBA_CACHE_DIR``); later processes load it (first compile ~36 s of CPU;
+loading ~0.35 s after numba's import). The algebra is the one of ``fast._KernelW`` (the
+plain-LAPACK reference kernel), written out as loops (in scalars at k = 2, the same sums
+in the same order), ``solve`` runs the whole certified solve (a port of ``fast._core``),
+and ``control_step`` a whole control step, in one call:
   S(tau) = Wh/tau1 + Xh/tau2 (feasibility: lambda_max(S) <= 1),
   S~(tau) = Wt/tau1 + Xt/tau2, y = (I - S~)^-1 c, f = tau1 + tau2 + y'S~c.
 Shapes: Wh, Wt, Xh, Xt (k, k); c, wc = Wt c, xc = Xt c (k,).
