@@ -14,7 +14,8 @@ Accuracy contract (why these tolerances):
   units). u is compared to 1e-6 relative OR within that proven bound mapped through
   Bt^{-1/2}, whichever is larger; the larger allowance is what Clarabel can certify, not a
   loosening of the fast solver (its own gap is checked separately to 1e-9).
-* The two fast paths (float n = 2 kernel and the numpy 2n kernel) agree to 1e-9.
+* The fast paths (the compiled whitened kernel, its plain-LAPACK twin and the numpy 2n
+  kernel, the last two driven by the Python driver) agree to 1e-9.
 """
 
 from __future__ import annotations
@@ -129,7 +130,7 @@ def test_agreement_with_oracle(seed: int) -> None:
     for i, kind, step in _cases(100, seed):
         sol = solve_step_fast(step)
         _check_against_oracle(step, sol, f"seed {seed} case {i} {kind} n={step.n} m={step.m}")
-        if step.n == 2 and step.m == 1:  # the float kernel against the numpy kernel
+        if step.n == 2 and step.m == 1:  # the compiled path against the numpy 2n kernel
             gen = solve_theorem1_fast(_data(step))
             assert gen.status == "optimal"
             assert abs(gen.lam - sol.lam) <= 1e-9 * sol.lam + 1e-300
@@ -266,19 +267,35 @@ def test_fallback_on_bad_certificate(monkeypatch) -> None:
     import robq_sim.control.fast as fast
 
     step = example2_step()
-    good = fast.solve_step_fast(step)
+    good = fast._solve_compiled(step, fast._new_state(fast.DEFAULT_TOL, fast.DEFAULT_MAX_ITER))
+    assert good is not None and good[5] == 0.0  # certified by the compiled call
 
-    def broken(*args, **kwargs):
-        return good._replace(status="inaccurate", gap=1.0)
+    def broken(step, state):  # the compiled call reports an uncertified answer
+        out = good.copy()
+        out[5], out[3] = fast.STATUS_NAMES.index("inaccurate"), 1.0
+        state[0] = 0.0
+        return out
 
-    monkeypatch.setattr(fast, "solve_step_fast", broken)
+    monkeypatch.setattr(fast, "_solve_compiled", broken)
+    ctrl = fast.FastRobustController()
+    res = ctrl.control(step)
+    assert res.fallback and res.lam == pytest.approx(good[2], rel=1e-7)
+    assert ctrl._state[0] == 0.0  # no warm start from a failed step
+
+    # the plain-LAPACK route (where the compiled whitening is refused) is checked the same way
+    lap = fast._solve_lapack(step, fast.DEFAULT_TOL, fast.DEFAULT_MAX_ITER)
+    assert lap.status == "optimal"
+    monkeypatch.setattr(fast, "_solve_compiled", lambda step, state: None)
     res = fast.FastRobustController().control(step)
-    assert res.fallback and res.lam == pytest.approx(good.lam, rel=1e-7)
+    assert not res.fallback and res.lam == pytest.approx(good[2], rel=1e-9)
+    monkeypatch.setattr(fast, "_solve_lapack",
+                        lambda *args: lap._replace(status="inaccurate", gap=1.0))
+    assert fast.FastRobustController().control(step).fallback
 
     def raising(*args, **kwargs):
         raise FloatingPointError("boom")
 
-    monkeypatch.setattr(fast, "solve_step_fast", raising)
+    monkeypatch.setattr(fast, "_solve_compiled", raising)
     assert fast.FastRobustController().control(step).fallback
 
 
@@ -473,7 +490,7 @@ def test_u_bound_check_catches_a_wrong_u() -> None:
     assert (bound(ds, -z) - good) / good > U_BOUND_RTOL or np.allclose(z, 0.0)
 
 
-@pytest.mark.parametrize("shape", [(2, 2), (3, 1), (6, 3), (12, 6)])
+@pytest.mark.parametrize("shape", [(2, 1), (2, 2), (3, 1), (6, 3), (12, 6)])
 def test_compiled_kernel_matches_lapack_and_2n_kernels(shape) -> None:
     """Three implementations of the same solve agree: the compiled whitened kernel, the
     plain-LAPACK whitened kernel and the 2n square-root kernel (tolerance: each certifies
@@ -522,11 +539,12 @@ def test_compiled_kernels_are_cached_on_disk(tmp_path) -> None:
             "from robq_sim.control import fast, _fast_kernels as nb\n"
             "from robq_sim.control.base import ControlStep\n"
             "rng = np.random.default_rng(0)\n"
-            "n, m = 3, 1\n"
-            "st = ControlStep(0, rng.standard_normal(n), np.eye(n), np.eye(n), 0.5 * np.eye(n),\n"
-            "                 rng.standard_normal((n, m)), np.eye(n), np.eye(m))\n"
-            "assert fast.solve_step_fast(st).status == 'optimal'\n"
-            "print(len(nb.solve.stats.cache_misses), len(nb.solve.stats.cache_hits))\n")
+            "for n, m in ((2, 1), (3, 1)):  # the scalar k = 2 path and the general one\n"
+            "    st = ControlStep(0, rng.standard_normal(n), np.eye(n), np.eye(n), 0.5 * np.eye(n),\n"
+            "                     rng.standard_normal((n, m)), np.eye(n), np.eye(m))\n"
+            "    assert fast.FastRobustController().control(st).backend == 'fast'\n"
+            "s = [nb.control_step.stats, nb.prepare.stats]\n"
+            "print(sum(len(x.cache_misses) for x in s), sum(len(x.cache_hits) for x in s))\n")
     env = dict(os.environ, NUMBA_CACHE_DIR=str(tmp_path))
     out = []
     for _ in range(2):
@@ -534,4 +552,163 @@ def test_compiled_kernels_are_cached_on_disk(tmp_path) -> None:
                            timeout=600, check=False)
         assert r.returncode == 0, r.stderr
         out.append(r.stdout.split())
-    assert out[1][1] != "0" and out[1][0] == "0", out  # second process: hits, no misses
+    assert out[0][0] != "0", out  # the first process compiled (the cache was empty)
+    assert out[1][1] != "0" and out[1][0] == "0", out  # the second: hits, no misses
+
+
+# --------------------------------------------------------------------------- the k = 2 scalar paths
+def _pack_views(pk):
+    from robq_sim.control import _fast_kernels as nb
+
+    k, n, m = (int(v) for v in pk[:3])
+    o, out = nb.PACK_HEAD, []
+    for r, c in ((k, n), (k, n), (k, k), (k, k), (k, m), (k, k), (m, m), (m, k)):
+        out.append(pk[o:o + r * c].reshape(r, c))
+        o += r * c
+    return out
+
+
+@pytest.mark.parametrize("m", [1, 2])
+def test_scalar_k2_paths_match_the_loops(m) -> None:
+    """At k = n = 2 the control step runs scalar code (``_per_step22``, ``_evaluate2``,
+    ``_control22``) written as the same sums in the same order as the general loops
+    (``per_step``, ``_evaluate_k``, ``solve_control``): they must agree bit for bit.
+    ``_lmax2`` is a closed form against cyclic Jacobi, two algorithms each accurate to a few
+    ulps of lambda_max (S is PSD): 1e-14 relative; alpha (a Rayleigh quotient of the top
+    eigenvector, whose error is ~eps / gap of the eigenvalues) to 1e-9 where the gap is
+    above 1e-3 lambda_max."""
+    from robq_sim.bench import sweep_instance
+    from robq_sim.control import _fast_kernels as nb
+    from robq_sim.control import fast
+
+    rng = np.random.default_rng([111, m])
+    steps = [sweep_instance(rng, 2, m) for _ in range(40)]
+    steps += [random_step(rng, 2, m, kind=kind) for kind in SWEEP_KINDS for _ in range(3)]
+    compared = 0
+    for st in steps:
+        pk = fast._compiled(st.A, st.B, st.Q, st.R, st.W)
+        if pk is None or int(pk[0]) != 2:
+            continue
+        Lt, E, Wh, Wt, U, N, Bi, UtBt = _pack_views(pk)
+        K, C, ah, p2, tr2 = nb.per_step(Lt, E, Wh, Wt, st.P, st.xhat)
+        K2, C2, ah2, p22, tr22 = nb._per_step22(pk, st.P, st.xhat)
+        assert np.array_equal(K, K2) and np.array_equal(C, C2) and np.array_equal(ah, ah2)
+        assert (p2, tr2) == (p22, tr22)
+        lam0 = nb._lmax_k(K, 1.0, 1.0)[0]
+        for s1, s2 in ((1.0, 1.0), (3.0, 0.5), (0.2, 7.0), (1.01, 1.01)):
+            i1, i2 = 1.0 / (s1 * lam0 + 1e-300), 1.0 / (s2 * lam0 + 1e-300)
+            for check in (False, True):
+                for hess in (False, True):
+                    a = nb._evaluate_k(K, C, i1, i2, 1e-12, check, hess)
+                    b = nb._evaluate2(K, C, i1, i2, 1e-12, check, hess)
+                    assert a == b, (a, b)
+            (la, aa), (lb, ab) = nb._lmax_k(K, i1, i2), nb._lmax2(K, i1, i2)
+            assert abs(la - lb) <= 1e-14 * abs(la), (la, lb)
+            ev = np.linalg.eigvalsh(K[0] * i1 + K[2] * i2)
+            if ev[1] - ev[0] > 1e-3 * ev[1]:
+                assert abs(aa - ab) <= 1e-9, (aa, ab)
+            ok, u, z, const = nb.solve_control(K, C, N, U, UtBt, Bi, ah, i1, i2)
+            out = np.zeros(nb.OUT_HEAD + 2 * m)
+            ok2, const2 = nb._control22(pk, K, C, ah, i1, i2, True, out)
+            assert ok == ok2
+            if ok:
+                assert const == const2
+                assert np.array_equal(u, out[9:9 + m]) and np.array_equal(z, out[9 + m:])
+                compared += 1
+    assert compared >= 100, compared
+
+
+# --------------------------------------------------------------------------- the paper examples
+def _run_steps(scenario: str, steps: int | None, seed: int):
+    """The (ControlStep, ControlResult) pairs of a run's fast controllers, in order (warm
+    started as in the run)."""
+    from robq_sim.control import fast
+    from robq_sim.runner import run
+
+    caught = []
+    orig = fast.FastRobustController.control
+
+    def wrap(self, step):
+        res = orig(self, step)
+        caught.append((step, res))
+        return res
+
+    fast.FastRobustController.control = wrap  # type: ignore[method-assign]
+    try:
+        run(scenario, seed=seed, steps=steps, figures=False, progress=False)
+    finally:
+        fast.FastRobustController.control = orig  # type: ignore[method-assign]
+    return caught
+
+
+@pytest.mark.parametrize(("scenario", "steps"), [("paper-example1", None),
+                                                 ("paper-example2", None), ("arm", 10)])
+def test_n2_path_agrees_on_the_paper_examples(scenario, steps) -> None:
+    """Every control step of a run at n = 2, m = 1 (Example 1 with W(0) = 0, Example 2, and
+    the arm's three per-axis loops), as the run's warm-started controller answered it: fast
+    and certified (no fallback); lambda against SCS at eps 1e-10 on the normalised instance
+    to 1e-9 relative (LAM_RTOL_SCS, retried at 1e-9 and judged at 2e-9 where SCS stops
+    short, as in the sweep test); u by its bound, the fixed-z SDP at the returned u, to
+    U_BOUND_RTOL; and lambda and u against the plain-LAPACK twin run by the Python driver
+    (cold: the same algebra, each certified to 1e-9, so 1e-9 and 1e-6 as in
+    test_compiled_kernel_matches_lapack_and_2n_kernels)."""
+    from robq_sim.control import fast
+
+    pairs = _run_steps(scenario, steps, 3)
+    assert pairs and all(st.n == 2 and st.m == 1 for st, _ in pairs)
+    bound = _FixedZBound(2)
+    worst = 0.0
+    for i, (step, res) in enumerate(pairs):
+        label = f"{scenario} step {i} (k={step.k})"
+        assert res.backend == "fast" and not res.fallback, (label, res)
+        ref = fast._solve_lapack(step, fast.DEFAULT_TOL, fast.DEFAULT_MAX_ITER)
+        assert ref.status == "optimal", label
+        assert abs(res.lam - ref.lam) <= 1e-9 * abs(ref.lam) + 1e-300, (label, res.lam, ref.lam)
+        assert np.linalg.norm(res.u - ref.u) <= 1e-6 * np.linalg.norm(ref.u) + 1e-300, label
+        if res.lam == 0.0:
+            continue
+        alpha = 1.0 / res.lam
+        ds = _data(step, alpha)
+        tol = LAM_RTOL_SCS
+        lam_n = _scs_lambda(ds)
+        if lam_n is None:
+            tol = LAM_RTOL_SCS_RETRY
+            lam_n = _scs_lambda(ds, SCS_RETRY)
+            assert lam_n is not None, (label, "SCS failed at eps 1e-9 too")
+        lam_s = lam_n / alpha
+        rel = abs(res.lam - lam_s) / lam_s
+        assert rel <= tol, (label, res.lam, lam_s, rel)
+        z = np.linalg.solve(ds.Bt_isqrt, res.u + np.linalg.solve(ds.Bt, ds.b))
+        lam_u = bound(ds, z) / alpha
+        lam_o = min(lam_s, res.lam)
+        assert (lam_u - lam_o) / lam_o <= U_BOUND_RTOL, (label, lam_u, lam_o)
+        worst = max(worst, rel)
+    print(f"{scenario}: {len(pairs)} steps, worst |lambda - lambda_SCS|/lambda = {worst:.2e}")
+
+
+def test_cached_whitening_follows_the_model_values() -> None:
+    """The (A, B, Q, R, W)-only whitening is cached by the arrays' values, not their
+    identity: a W changed in place between two steps gives the new W's answer."""
+    step = example2_step()
+    ctrl = FastRobustController()
+    first = ctrl.control(step)
+    step.W[1, 1] *= 4.0  # the same array object, new values
+    second = ctrl.control(step)
+    fresh = solve_step_fast(step)
+    assert second.lam == pytest.approx(fresh.lam, rel=1e-9)
+    assert abs(second.lam - first.lam) > 1e-3 * first.lam
+
+
+def test_other_layouts_are_converted_not_compiled() -> None:
+    """P and xhat that are not C-contiguous float64 (a Fortran-ordered P, an integer xhat)
+    give the same answer as their converted copies (the compiled call has one signature)."""
+    from robq_sim.control import _fast_kernels as nb
+
+    base = example2_step()
+    P = np.asfortranarray(base.P + np.array([[0.0, 3.0], [3.0, 0.0]]))
+    step = ControlStep(0, np.array([2, 10]), P, base.W, base.A, base.B, base.Q, base.R)
+    conv = ControlStep(0, np.array([2.0, 10.0]), np.ascontiguousarray(P), base.W, base.A,
+                       base.B, base.Q, base.R)
+    a, b = solve_step_fast(step), solve_step_fast(conv)
+    assert a.status == "optimal" and a.lam == b.lam and np.array_equal(a.u, b.u)
+    assert len(nb.control_step.signatures) == 1
