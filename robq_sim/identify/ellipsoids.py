@@ -52,8 +52,14 @@ def _initial_weights(Z: Array) -> Array:
     L = np.linalg.cholesky(Z.T @ Z / N)
     Zw = np.linalg.solve(L, Z.T).T
     idx = {int(np.argmax(np.abs(Zw[:, i]))) for i in range(r)}
-    idx.add(int(np.argmax(np.sum(Zw * Zw, axis=1))))
+    norms = np.sum(Zw * Zw, axis=1)
+    idx.add(int(np.argmax(norms)))
     sel = sorted(idx)
+    if np.linalg.matrix_rank(Z[sel]) < r:
+        # One point can be the extreme of several coordinates (then the few do not span):
+        # add the next largest norms. Starting from all N instead costs ~N away steps, one
+        # per point dropped.
+        sel = sorted(idx | {int(i) for i in np.argsort(norms)[::-1][: 4 * r]})
     if np.linalg.matrix_rank(Z[sel]) < r:
         return np.full(N, 1.0 / N)
     u = np.zeros(N)
@@ -114,7 +120,9 @@ def min_volume_centred_ellipsoid(
     N, n = D.shape
     if N < 1:
         raise InputError("points: expected at least one point, found none")
-    _, s, Vt = np.linalg.svd(D, full_matrices=True)
+    # Only V is needed: the thin SVD gives all n right singular vectors when N >= n (the
+    # full one would also form U (N, N), quadratic in the number of points).
+    _, s, Vt = np.linalg.svd(D, full_matrices=N < n)
     if not s[0] > 0:
         raise InputError("points: expected a nonzero point, found all zeros (no ellipsoid is defined)")
     res = max(N, n) * _EPS * s[0]
