@@ -453,3 +453,29 @@ def test_bad_inputs_name_the_argument():
         axis_record(Record(np.zeros((11, 6)), np.zeros((10, 3))), 3)
     with pytest.raises(ShapeError, match=r"^record.states: expected \(N \+ 1, 6\)"):
         axis_record(Record(np.zeros((11, 4)), np.zeros((10, 3))), 0)
+
+
+def test_mvee_active_set_matches_cvxpy_on_many_points():
+    """The active-set Khachiyan (N = 3000 points in 3-D, well beyond its first active set
+    of 48) reaches the log-det optimum on all the points: the same check as the 300-point
+    test above, where every point is iterated on. The points fill a shell (radius 0.8 to
+    1) in every direction, so the first active set (the largest norms) misses support
+    points everywhere and the violators must be added."""
+    import cvxpy as cp
+
+    from robq_sim.identify.ellipsoids import _ACTIVE_PER_DIM
+
+    rng = np.random.default_rng(11)
+    M = np.array([[2.0, 0.3, 0.1], [0.0, 0.5, 0.2], [0.0, 0.0, 1.0]])
+    v = rng.standard_normal((3000, 3))
+    D = (v / np.linalg.norm(v, axis=1, keepdims=True) * rng.uniform(0.8, 1.0, (3000, 1))) @ M
+    assert D.shape[0] > 2 * _ACTIVE_PER_DIM * 3  # the active-set path runs
+    e = min_volume_centred_ellipsoid(D)
+    assert e.gap <= 1e-7  # the optimality condition on all 3000 points
+    X = cp.Variable((3, 3), PSD=True)
+    prob = cp.Problem(cp.Maximize(cp.log_det(X)), [cp.sum(cp.multiply(D @ X, D), axis=1) <= 1.0])
+    prob.solve(solver="CLARABEL")
+    # As above: Khachiyan's gap 1e-7, Clarabel's ~1e-8: log det agree to ~1e-6.
+    assert np.linalg.slogdet(e.W)[1] == pytest.approx(-np.linalg.slogdet(X.value)[1], abs=1e-6)
+    assert np.all(quad_form(D, e.W) <= 1.0)
+    assert np.max(quad_form(D, e.W * (1.0 - 1e-6))) > 1.0

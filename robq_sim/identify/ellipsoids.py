@@ -67,11 +67,12 @@ def _initial_weights(Z: Array) -> Array:
     return u
 
 
-def _khachiyan(Z: Array, tol: float, max_iter: int) -> tuple[Array, int, float]:
+def _khachiyan_on(Z: Array, u: Array, tol: float, max_iter: int) -> tuple[Array, int, float]:
     """Weights u (N,) of the D-optimal design on the rows of Z (N, r) (Fedorov-Wynn /
-    Khachiyan steps with Todd-Yildirim away steps): S = sum u_i z_i z_i', E(0, r S)."""
+    Khachiyan steps with Todd-Yildirim away steps) from the weights ``u`` (N,):
+    S = sum u_i z_i z_i', E(0, r S)."""
     r = Z.shape[1]
-    u = _initial_weights(Z)
+    u = u.copy()
     gap = np.inf
     it = 0
     while it < max_iter:
@@ -103,6 +104,53 @@ def _khachiyan(Z: Array, tol: float, max_iter: int) -> tuple[Array, int, float]:
             if lam == lam_min:
                 u[k] = 0.0
     return u, it, float(gap)
+
+
+#: Points the active-set Khachiyan iterates on at first, per dimension resolved.
+_ACTIVE_PER_DIM = 16
+#: Iterations per round of the active-set scheme before the check on every point.
+_ROUND_ITER = 2000
+
+
+def _khachiyan(Z: Array, tol: float, max_iter: int) -> tuple[Array, int, float]:
+    """Weights u (N,) of the D-optimal design on the rows of Z (N, r), its iterations and
+    final gap on all N points. An active-set scheme (a core set): the iterations run on the
+    points of largest whitened norm (with the start's), then every point is checked against
+    the result and those that violate the optimality condition by more than ``tol`` join
+    the set, until none does. Each iteration then costs the active set's size, not N's; the
+    answer satisfies the same condition on all N points as the plain iteration's."""
+    N, r = Z.shape
+    u0 = _initial_weights(Z)
+    n_active = _ACTIVE_PER_DIM * r
+    if N <= 2 * n_active:
+        return _khachiyan_on(Z, u0, tol, max_iter)
+    L = np.linalg.cholesky(Z.T @ Z / N)
+    norms = np.sum(np.linalg.solve(L, Z.T) ** 2, axis=0)
+    active = np.union1d(np.flatnonzero(u0 > 0), np.argsort(norms)[::-1][:n_active])
+    u_act = u0[active] / np.sum(u0[active])
+    total = 0
+    while True:
+        # A bounded round, so that violators join before the iterations on too small a set
+        # spend the whole budget.
+        u_act, it, _ = _khachiyan_on(Z[active], u_act, tol, max(min(max_iter - total, _ROUND_ITER), 1))
+        total += it
+        S = (Z[active] * u_act[:, None]).T @ Z[active]
+        G = np.linalg.solve(np.linalg.cholesky(S), Z.T)
+        M = np.sum(G * G, axis=0)
+        gap = float(np.max(M) / r - 1.0)
+        viol = np.flatnonzero(M > r * (1.0 + tol))
+        viol = np.setdiff1d(viol, active)
+        if gap <= tol or total >= max_iter:
+            u = np.zeros(N)
+            u[active] = u_act
+            return u, total, gap
+        if viol.size == 0:
+            continue  # the round ended unconverged on the active set: go on there
+        add = viol[np.argsort(M[viol])[::-1][:n_active]]
+        active = np.concatenate([active, add])
+        u_act = np.concatenate([u_act, np.zeros(add.size)])
+        order = np.argsort(active)
+        active, u_act = active[order], u_act[order]
 
 
 def min_volume_centred_ellipsoid(
