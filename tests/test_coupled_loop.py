@@ -96,3 +96,49 @@ def test_split_commands():
     assert [float(u[0]) for u in out] == [2.0, 4.0, 1.0, 3.0]
     with pytest.raises(ConfigError, match="multiple of 2"):
         split_commands([np.array([1.0, 2.0, 3.0])], [(0, 1)])
+
+
+def _coupled_servo_waypoints_doc() -> dict:
+    """The joint-servo arm (identified per-axis models and W) as one coupled loop visiting
+    waypoints: the per-axis ZOH models stacked, W 3 x their block diagonal (it contains
+    the product of the per-axis sets), waypoints 1-2 mm apart (command steps of the size
+    the identification saw, so the identified W holds) every 0.2 s: switches at k = 20
+    (X and Z move) and 40 (Y and Z)."""
+    sc = load_scenario("arm-servo")
+    doc = tomllib.loads((resources.files("robq_sim.scenarios") / "arm-servo.toml").read_text())
+    doc["coupled"] = {"A": block_diag(*[ax.system.A for ax in sc.axes]).tolist(),
+                      "B": block_diag(*[ax.system.B for ax in sc.axes]).tolist(),
+                      "W": (3.0 * block_diag(*[ax.W(0) for ax in sc.axes])).tolist()}
+    doc["arm"] = {**doc["arm"], "waypoints_mm": [[1.0, 0.0, -1.0], [1.0, 1.0, 0.0]],
+                  "waypoint_period_s": 0.2}
+    return doc
+
+
+def test_coupled_servo_waypoint_run_verifies_and_a_tampered_one_fails(tmp_path):
+    """verify undoes the waypoint shifts of a coupled loop (its shift stacks the per-axis
+    ones: [dX, 0, dY, 0, dZ, 0]); with the shift on one axis' state changed it fails at
+    that switch."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    from robq_sim.verify import verify_run
+
+    sc = parse_scenario(_coupled_servo_waypoints_doc(), "coupled-servo-waypoints")
+    out = tmp_path / "c"
+    res = run(sc, seed=2, steps=45, out=out, figures=False, progress=False)
+    assert set(res.table.column("axis").to_pylist()) == {"XYZ"}
+    assert res.summary["containment_rate"] == 1.0
+    t = pq.read_table(out / "trajectory.parquet")
+    for j in range(3):  # every axis moves at a switch
+        assert len(set(t.column(f"setpoint_{j}").to_pylist())) >= 2
+    rep = verify_run(out, max_lambda=5)
+    assert rep.ok, rep.failures
+    # tamper: Y's setpoint from its switch on moved by 1 mm more than the run's
+    k = t.column("k").to_numpy()
+    sp = np.array(t.column("setpoint_1").to_numpy())
+    sp[k >= 40] += 1e-3
+    t = t.set_column(t.column_names.index("setpoint_1"), "setpoint_1", pa.array(sp))
+    pq.write_table(t, out / "trajectory.parquet")
+    bad = verify_run(out, max_lambda=0)
+    assert not bad.checks["filter"].ok
+    assert any("k=40:" in m for m in bad.checks["filter"].messages), bad.checks["filter"].messages[:3]

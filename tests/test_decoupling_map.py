@@ -77,6 +77,11 @@ def test_quick_map_schema(quick_map):
         for design in ("decoupled", "coupled"):
             assert c[design]["status"] == "ok"
             assert isinstance(c[design]["J_o"], float) and c[design]["J_o"] > 0
+        assert (c["path"] is None) == (c["feed_mm_s"] is None)
+    on_paths = [c for c in doc["closed_loop"] if c["path"] is not None]
+    assert {c["path"] for c in on_paths} == {"line", "circle"} and all(c["feed_mm_s"] > 0 for c in on_paths)
+    assert {(r["path"], r["feed_mm_s"]) for r in doc["verdict"]["closed_loop_on_paths"]} == {
+        (c["path"], c["feed_mm_s"]) for c in on_paths}
     v = doc["verdict"]
     assert set(v["regions"]) == {"grid", "shoulder", "elbow", "wrist"}
     assert all(r["verdict"] in ("holds", "does not hold") for r in v["regions"].values())
@@ -84,13 +89,23 @@ def test_quick_map_schema(quick_map):
 
 
 def test_quick_map_closed_loop_is_contained_out_of_sample(quick_map):
-    """Containment of every out-of-sample closed-loop run: the identified W (fitted on the
-    excitation records, seed-free) must hold on the runs of seeds 1001.. at the same pose."""
+    """Containment of every out-of-sample closed-loop run, holding a pose or on a path at a
+    feed rate: the identified W (fitted on the excitation records, at rest or along that
+    path; no noise drawn) must hold on the runs of seeds 1001.. at the same pose and path,
+    over the whole run (a run the filter stopped is not ok)."""
     _, doc = quick_map
-    for c in doc["closed_loop"]:
+    cases = doc["closed_loop"]
+    assert {c["path"] for c in cases} == {None, "line", "circle"}  # holding and speed cases
+    settings = doc["meta"]["settings"]
+    for c in cases:
         assert c["seed"] >= 1000
         for design in ("decoupled", "coupled"):
-            assert c[design]["containment_rate"] == 1.0, (c["pose"], design)
+            assert c[design]["status"] == "ok", (c["pose"], c["path"], design)
+            assert c[design]["containment_rate"] == 1.0, (c["pose"], c["path"], c["feed_mm_s"], design)
+            assert c[design]["steps"] >= settings["closed_loop_steps"]
+        if c["path"] is not None:
+            assert c["model"] == "identified along the path at the feed rate"
+            assert all(v <= 1.0 for v in c["W_validation_max"].values())
 
 
 def test_quick_map_identified_W_covers_held_out_residuals(quick_map):
@@ -102,13 +117,16 @@ def test_quick_map_identified_W_covers_held_out_residuals(quick_map):
 
 
 def _tiny_plan():
+    from robq_sim.identify.experiment import ExperimentSettings
     from robq_sim.validation.map_driver import MapPlan
     from robq_sim.validation.servo_map import MapSettings
     from robq_sim.validation.workspace import PoseSpec
 
     poses = (PoseSpec("home", "grid", (0.4869, 0.10915, 0.431859)),
              PoseSpec("inside-d4", "shoulder", (0.05, 0.0, 0.4)))
-    s = MapSettings(n_period=64, periods=2, feeds_mm_s=(10.0,), cruise_s=0.2, closed_loop_steps=10)
+    s = MapSettings(experiment=ExperimentSettings(n_period=128, periods=1, joint_experiments=1),
+                    feeds_mm_s=(10.0,), cruise_s=0.2,
+                    closed_loop_steps=10)
     return MapPlan(poses, (), ("home",), ("line",), (), (1001,), s)
 
 

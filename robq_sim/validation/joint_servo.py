@@ -23,23 +23,33 @@ _PAYLOAD_POSES = ("home", "grid-r0.35-p0-z0.30", "grid-r0.65-p0-z0.30", "grid-r0
 _CLOSED_POSES = ("home", "grid-r0.35-p0-z0.30", "grid-r0.65-p0-z0.30", "grid-r0.50-p60-z0.05",
                  "grid-r0.50-p-60-z0.55", "grid-r0.20-p120-z0.30", "grid-r0.80-p-60-z0.30",
                  "shoulder-x0.050", "shoulder-x0.030", "elbow-x0.78", "wrist-q5-0.35", "wrist-q5-0.20")
-#: Closed-loop seeds: the identification draws no random numbers, so none of these was used.
+#: Closed-loop path cases (pose, path, feed mm/s): every feed at the home pose, and a
+#: faster and a slower one at poses of other regions.
+_CLOSED_PATHS = (
+    *(("home", p, f) for p in ("line", "circle") for f in (50.0, 200.0, 500.0)),
+    ("grid-r0.65-p0-z0.30", "line", 200.0), ("grid-r0.65-p0-z0.30", "circle", 500.0),
+    ("grid-r0.35-p0-z0.30", "line", 500.0), ("shoulder-x0.050", "circle", 200.0))
+#: Closed-loop seeds (the tracker's noise): the identification draws no noise (its only
+#: random numbers are the multisine phases, from MapSettings.identification_seed), so no
+#: closed-loop run reuses anything the identification saw.
 _SEEDS = (1001, 1002)
 
 
 def map_plan(quick: bool = False) -> Any:
     """The default map (full: 77 poses, 6 with a 5 kg payload, 2 paths x 8 feeds at 3 poses,
-    12 closed-loop poses x 2 seeds x 2 designs) or the quick one (8 poses, 1 payload pose,
-    2 paths x 3 feeds at 1 pose, 3 closed-loop poses x 1 seed x 2 designs)."""
+    closed loops holding 12 poses and on 10 path cases, x 2 seeds x 2 designs) or the quick
+    one (8 poses, 1 payload pose, 2 paths x 3 feeds at 1 pose, closed loops holding 3 poses
+    and on 2 path cases, x 1 seed x 2 designs)."""
     from robq_sim.validation.map_driver import MapPlan
     from robq_sim.validation.servo_map import MapSettings
     from robq_sim.validation.workspace import workspace_poses
 
     if quick:
         return MapPlan(tuple(workspace_poses(True)), ("home",), ("home",), ("line", "circle"),
-                       ("home", "grid-r0.35-p60-z0.30", "shoulder-x0.030"), (1001,), MapSettings.quick())
+                       ("home", "grid-r0.35-p60-z0.30", "shoulder-x0.030"), (1001,), MapSettings.quick(),
+                       (("home", "line", 200.0), ("home", "circle", 500.0)))
     return MapPlan(tuple(workspace_poses(False)), _PAYLOAD_POSES, _SPEED_POSES, ("line", "circle"),
-                   _CLOSED_POSES, _SEEDS, MapSettings())
+                   _CLOSED_POSES, _SEEDS, MapSettings(), _CLOSED_PATHS)
 
 
 def validate_decoupling_servo(out_dir: Path, *, quick: bool = False, scheduler: str | None = None,

@@ -6,10 +6,14 @@ A map is a set of independent tasks, each a key string:
   identification, :func:`robq_sim.validation.servo_map.identify_pose`), or the reason the
   pose is skipped;
 - ``speed|NAME|PATH|FEED``: a path at a feed rate at that pose;
-- ``closed|NAME|SEED|DESIGN``: a robust closed-loop run there.
+- ``closed|NAME|SEED|DESIGN``: a robust closed-loop run there holding the pose;
+- ``pathid|NAME|PATH|FEED``: the identification along a line or circle from the pose at a
+  feed rate (mm/s), as ``robq-sim identify`` does for a path scenario, and
+  ``closed|NAME|SEED|DESIGN|PATH|FEED``: a robust closed-loop run on that path with it.
 
-Speed and closed-loop tasks need their pose's identification, so they run in a second
-phase with the stored pose results as their input. Every finished task is written at once
+Speed, path-identification and holding closed-loop tasks need their pose's identification,
+so they run in a second phase with the stored pose results as their input; the path
+closed-loop tasks in a third, with the stored path identification. Every finished task is written at once
 as one row (key, kind, JSON result) of ``DIR/map.parquet/``, the campaign store's crash-safe
 part files (:class:`robq_sim.campaign.store.PartStore`: hidden temporary file, fsync,
 rename); running the map again skips every key stored as done ("ok", or "skipped" with
@@ -45,7 +49,9 @@ _SCHEMA = pa.schema([("key", pa.string()), ("kind", pa.string()), ("status", pa.
 class MapPlan(NamedTuple):
     """What a map runs: ``poses`` (PoseSpec, by name), ``payload_poses`` (names measured
     with every payload), ``speed_poses`` (names), ``paths``, ``closed_poses`` (names),
-    ``seeds`` of the closed loop, and the experiments' ``settings`` (MapSettings)."""
+    ``seeds`` of the closed loop, the experiments' ``settings`` (MapSettings), and
+    ``closed_paths``: closed-loop path cases (pose name, "line" | "circle", feed mm/s), run
+    with every seed and both designs like the holding ones."""
 
     poses: tuple[Any, ...]
     payload_poses: tuple[str, ...]
@@ -54,6 +60,7 @@ class MapPlan(NamedTuple):
     closed_poses: tuple[str, ...]
     seeds: tuple[int, ...]
     settings: Any
+    closed_paths: tuple[tuple[str, str, float], ...] = ()
 
 
 class MapRun(NamedTuple):
@@ -110,9 +117,13 @@ def run_task(key: str, spec: Any, settings: Any, ident: Mapping[str, Any] | None
         elif kind == "speed":
             assert ident is not None
             result = speed_case(plant, ident, parts[2], float(parts[3]), settings)
+        elif kind == "pathid":
+            result = {"identification": identify_pose(plant, settings, parts[2], float(parts[3]))}
         elif kind == "closed":
             assert ident is not None
-            result = closed_loop_case(plant, ident, int(parts[2]), parts[3], settings)
+            path, feed = (parts[4], float(parts[5])) if len(parts) == 6 else (None, None)
+            result = closed_loop_case(plant, ident, int(parts[2]), parts[3], settings,
+                                      path=path, feed_mm_s=feed)
         else:
             raise ConfigError(f"task: unknown kind {kind!r}")
     except Exception as exc:  # every failure is recorded; the map goes on
@@ -143,7 +154,7 @@ def read_map(out_dir: str | Path) -> dict[str, dict[str, Any]]:
     return out
 
 
-def _phase1(plan: MapPlan) -> list[tuple[str, Any, Any]]:
+def _phase1(plan: MapPlan, stored: Mapping[str, dict[str, Any]]) -> list[tuple[str, Any, Any]]:
     from robq_sim.validation.workspace import PAYLOADS
 
     tasks = [(task_key("pose", p.name, "0kg"), p, None) for p in plan.poses]
@@ -156,7 +167,8 @@ def _phase1(plan: MapPlan) -> list[tuple[str, Any, Any]]:
 
 def _phase2(plan: MapPlan, stored: Mapping[str, dict[str, Any]]) -> list[tuple[str, Any, Any]]:
     tasks = []
-    for name in dict.fromkeys([*plan.speed_poses, *plan.closed_poses]):
+    path_poses = [c[0] for c in plan.closed_paths]
+    for name in dict.fromkeys([*plan.speed_poses, *plan.closed_poses, *path_poses]):
         rec = stored.get(task_key("pose", name, "0kg"))
         if rec is None or rec["status"] != "ok":
             continue  # skipped or failed: the pose's own row says why
@@ -169,6 +181,22 @@ def _phase2(plan: MapPlan, stored: Mapping[str, dict[str, Any]]) -> list[tuple[s
             for seed in plan.seeds:
                 for design in ("decoupled", "coupled"):
                     tasks.append((task_key("closed", name, seed, design), spec, ident))
+        for pose, path, feed in plan.closed_paths:
+            if pose == name:
+                tasks.append((task_key("pathid", name, path, f"{feed:g}"), spec, None))
+    return tasks
+
+
+def _phase3(plan: MapPlan, stored: Mapping[str, dict[str, Any]]) -> list[tuple[str, Any, Any]]:
+    tasks = []
+    for name, path, feed in plan.closed_paths:
+        rec = stored.get(task_key("pathid", name, path, f"{feed:g}"))
+        if rec is None or rec["status"] != "ok":
+            continue  # not reached or failed: its own row says why
+        spec, ident = _pose_by_name(plan.poses, name), rec["result"]["identification"]
+        for seed in plan.seeds:
+            for design in ("decoupled", "coupled"):
+                tasks.append((task_key("closed", name, seed, design, path, f"{feed:g}"), spec, ident))
     return tasks
 
 
@@ -195,8 +223,8 @@ def run_map(
     executed = skipped = 0
     client_ctx = None
     try:
-        for phase in (1, 2):
-            tasks = _phase1(plan) if phase == 1 else _phase2(plan, stored)
+        for phase in (_phase1, _phase2, _phase3):
+            tasks = phase(plan, stored)
             todo = [t for t in tasks if t[0] not in stored]
             skipped += len(tasks) - len(todo)
             if not todo:

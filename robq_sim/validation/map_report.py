@@ -153,19 +153,30 @@ def assemble(results: dict[str, dict[str, Any]], plan: Any, meta: dict[str, Any]
 
     # ---- closed loop
     closed = []
-    for name in plan.closed_poses:
+    cases = [(name, None, None) for name in plan.closed_poses] + list(plan.closed_paths)
+    for name, path, feed in cases:
+        tail = "" if path is None else f"|{path}|{feed:g}"
         for seed in plan.seeds:
-            d = results.get(f"closed|{name}|{seed}|decoupled")
-            c = results.get(f"closed|{name}|{seed}|coupled")
+            d = results.get(f"closed|{name}|{seed}|decoupled{tail}")
+            c = results.get(f"closed|{name}|{seed}|coupled{tail}")
             if d is None or c is None:
                 continue
             keys = ("status", "J_o", "containment_rate", "tracking_rms_mm", "tracking_final_rms_mm",
-                    "median_solve_ms")
+                    "median_solve_ms", "steps")
             dd = {k: d["result"].get(k) for k in keys} if d["status"] == "ok" else {"status": d["status"]}
             cc = {k: c["result"].get(k) for k in keys} if c["status"] == "ok" else {"status": c["status"]}
             ratio = (dd["J_o"] / cc["J_o"]) if dd.get("J_o") and cc.get("J_o") else None
-            closed.append({"pose": name, "region": by_name.get(name, {}).get("region"), "seed": seed,
-                           "decoupled": dd, "coupled": cc, "J_o_ratio_decoupled_to_coupled": ratio})
+            entry = {"pose": name, "region": by_name.get(name, {}).get("region"), "seed": seed,
+                     "path": path, "feed_mm_s": None if feed is None else float(feed),
+                     "model": "identified at rest at the pose" if path is None else
+                              "identified along the path at the feed rate",
+                     "decoupled": dd, "coupled": cc, "J_o_ratio_decoupled_to_coupled": ratio}
+            pid = results.get(f"pathid|{name}{tail}")
+            if path is not None and pid is not None and pid["status"] == "ok":
+                idn = pid["result"]["identification"]
+                entry["W_validation_max"] = {**{n: idn["axes"][n]["W_validation_max"] for n in AXES},
+                                             "coupled": idn["coupled"]["W_validation_max"]}
+            closed.append(entry)
     out["closed_loop"] = closed
     out["verdict"] = _verdict(poses, closed, limits, payloads)
     out["meta"] = meta
@@ -178,7 +189,7 @@ def _verdict(poses: list[dict[str, Any]], closed: list[dict[str, Any]], limits: 
     for reg in dict.fromkeys(p["region"] for p in poses):
         ok = [p for p in poses if p["region"] == reg and p.get("status") == "ok"]
         skipped = [p["name"] for p in poses if p["region"] == reg and p.get("status") != "ok"]
-        cases = [c for c in closed if c["region"] == reg]
+        cases = [c for c in closed if c["region"] == reg and c.get("path") is None]
         if not ok:
             regions[reg] = {"verdict": "not measured", "skipped": skipped}
             continue
@@ -216,7 +227,20 @@ def _verdict(poses: list[dict[str, Any]], closed: list[dict[str, Any]], limits: 
             "coupling_max_pct_0kg": p["cross_coupling_max_pct"]["0kg"],
             "coupling_max_pct_5kg": p["cross_coupling_max_pct"]["5kg"]}
            for p in payloads if p["status"] == "ok"]
-    return {"criteria": CRITERIA, "regions": regions, "speed": speed, "payload": pay,
+    on_paths = []
+    for key in dict.fromkeys((c["path"], c["feed_mm_s"]) for c in closed if c.get("path") is not None):
+        grp = [c for c in closed if (c.get("path"), c.get("feed_mm_s")) == key]
+        row: dict[str, Any] = {"path": key[0], "feed_mm_s": key[1], "cases": len(grp),
+                               "poses": sorted({c["pose"] for c in grp})}
+        for design in ("decoupled", "coupled"):
+            cont = [c[design].get("containment_rate") for c in grp]
+            row[f"{design}_containment_min"] = min((x if x is not None else 0.0 for x in cont), default=None)
+            row[f"{design}_errors"] = sum(c[design].get("status") != "ok" for c in grp)
+        rs = [c["J_o_ratio_decoupled_to_coupled"] for c in grp if c["J_o_ratio_decoupled_to_coupled"]]
+        row["J_o_ratio_median"] = float(np.median(rs)) if rs else None
+        on_paths.append(row)
+    return {"criteria": CRITERIA, "regions": regions, "speed": speed, "closed_loop_on_paths": on_paths,
+            "payload": pay,
             "inverse_dynamics": INVERSE_DYNAMICS_STATEMENT}
 
 
@@ -306,18 +330,29 @@ def _figures(doc: dict[str, Any], out_dir: Path) -> list[str]:
 
     pairs = [c for c in doc["closed_loop"] if c["decoupled"].get("J_o") and c["coupled"].get("J_o")]
     if pairs:
-        fig, ax = plt.subplots(figsize=(5.6, 5.0))
+        fig, ax = plt.subplots(figsize=(6.2, 5.2))
         xd = np.array([c["coupled"]["J_o"] for c in pairs])
         yd = np.array([c["decoupled"]["J_o"] for c in pairs])
-        ax.scatter(xd, yd)
+        hold = np.array([c.get("path") is None for c in pairs])
+        if hold.any():
+            ax.scatter(xd[hold], yd[hold], marker="o", c="0.5", label="holding the pose")
+        feeds = sorted({float(c["feed_mm_s"]) for c in pairs if c.get("path") is not None})
+        cmap = plt.get_cmap("plasma")
+        for path, mk in (("line", "^"), ("circle", "s")):
+            for i, f in enumerate(feeds):
+                sel = np.array([c.get("path") == path and c.get("feed_mm_s") == f for c in pairs])
+                if sel.any():
+                    ax.scatter(xd[sel], yd[sel], marker=mk, color=cmap(0.85 * i / max(len(feeds) - 1, 1)),
+                               edgecolors="k", label=f"{path} {f:g} mm/s")
         lo, hi = float(min(xd.min(), yd.min())), float(max(xd.max(), yd.max()))
         ax.plot([lo, hi], [lo, hi], "k--", lw=0.8, label="equal")
         ax.set_xscale("log")
         ax.set_yscale("log")
         ax.set_xlabel("coupled design J_o")
         ax.set_ylabel("three decoupled loops J_o")
+        ax.set_title("paired by seed (colour: feed rate)", fontsize=9)
         ax.grid(alpha=0.3, which="both")
-        ax.legend()
+        ax.legend(fontsize=7)
         save(fig, "jo_decoupled_vs_coupled.png")
     return written
 
@@ -340,15 +375,22 @@ def _markdown(doc: dict[str, Any], figs: list[str]) -> str:
           "calls recorded in map.json.", ""]
     st = meta.get("settings", {})
     if st:
-        L += [f"Setup: per pose a Schroeder multisine of {st['amplitude_mm']:g} mm over {st['band_hz']} "
-              f"Hz, period {st['n_period']} x {st['dt']:g} s, {st['periods']} periods, on each axis alone "
-              "and on all three (W: margin 1.2 on the minimum-volume ellipsoid of the one-step residuals "
-              "of every record, validated on their held-out last 30%); paths with the per-axis model's "
-              "feed-forward "
+        ex = st["experiment"]
+        steps = ", command steps on each axis and on all three with every relative sign" \
+            if ex["step_experiments"] else ""
+        L += [f"Setup: per pose the experiment of `robq-sim identify` (phase seed "
+              f"{st['identification_seed']}): multisines of {ex['amplitude_mm']:g} mm over "
+              f"{ex['band_hz']} Hz, period {ex['n_period']} x {st['dt']:g} s, {ex['periods']} periods, "
+              f"on each axis alone and on all three ({ex['joint_experiments']} phase draws){steps}; "
+              f"(a, b) fitted on each axis' own record, W = {ex['margin']:g} x the minimum-volume "
+              "ellipsoid of the axis' one-step residuals over every fit experiment, validated on a "
+              "held-out multisine on all three axes; speed paths with the per-axis model's feed-forward "
               f"(line {st['line_mm']:g} mm along (1, 1, 0), circle of radius {st['circle_radius_mm']:g} mm); "
-              f"closed loops of {st['closed_loop_steps']} steps holding the pose, x(0) per axis in "
-              f"E({st['xhat0']}, diag({st['P0']})) (mm, mm/s), Q = {st['Q']:g} I, R = {st['R']:g}, "
-              f"the coupled loop's prior 3 x the block diagonal (it contains every per-axis start).", ""]
+              f"closed loops of at least {st['closed_loop_steps']} steps holding the pose or following a "
+              f"path (the run's feed-forward; to its end and {st['closed_loop_settle_steps']} steps "
+              f"beyond), x(0) per axis in E({st['xhat0']}, diag({st['P0']})) (mm, mm/s), "
+              f"Q = {st['Q']:g} I, R = {st['R']:g}, the coupled loop's prior 3 x the block diagonal "
+              "(it contains every per-axis start).", ""]
     L += ["## Verdict per region", "",
           "| region | verdict | poses | max coupling % (median) | sigma_min [m/rad] | paper W covers | "
           "closed-loop cases | decoupled containment | J_o decoupled / coupled | why |",
@@ -371,6 +413,16 @@ def _markdown(doc: dict[str, Any], figs: list[str]) -> str:
         for s in doc["verdict"]["speed"]:
             L.append(f"| {s['pose']} | {s['path']} | " + " | ".join(_fmt(s[n], ".3g") for n in AXES) + " |")
         L.append("")
+    if doc["verdict"].get("closed_loop_on_paths"):
+        L += ["## Closed loop on paths (model and W identified along the path, out-of-sample seeds)", "",
+              "| path | feed mm/s | cases | poses | containment min dec / coupled | "
+              "runs stopped dec / coupled | J_o dec / coupled (median) |", "|---|---|---|---|---|---|---|"]
+        for r in doc["verdict"]["closed_loop_on_paths"]:
+            L.append(f"| {r['path']} | {r['feed_mm_s']:g} | {r['cases']} | {', '.join(r['poses'])} | "
+                     f"{_fmt(r['decoupled_containment_min'])} / {_fmt(r['coupled_containment_min'])} | "
+                     f"{r['decoupled_errors']} / {r['coupled_errors']} | {_fmt(r['J_o_ratio_median'])} |")
+        L += ["", "A stopped run ended when its filter found a measurement inconsistent with the bounds "
+              "(the identified W missed a disturbance); its containment is over the steps it ran.", ""]
     if doc["verdict"]["payload"]:
         L += ["## Payload (5 kg cylinder, see decoupling.json payloads)", "",
               "| pose | a change % X/Y/Z | b change % X/Y/Z | max coupling % 0 kg -> 5 kg |",
@@ -382,11 +434,12 @@ def _markdown(doc: dict[str, Any], figs: list[str]) -> str:
         L.append("")
     if doc["closed_loop"]:
         L += ["## Closed loop out of sample, decoupled vs coupled (paired by seed)", "",
-              "| pose | seed | J_o dec | J_o coupled | containment dec / coupled | "
-              "tracking RMS mm dec / coupled | solve ms dec / coupled |", "|---|---|---|---|---|---|---|"]
+              "| pose | task | seed | J_o dec | J_o coupled | containment dec / coupled | "
+              "tracking RMS mm dec / coupled | solve ms dec / coupled |", "|---|---|---|---|---|---|---|---|"]
         for c in doc["closed_loop"]:
             d, cc = c["decoupled"], c["coupled"]
-            L.append(f"| {c['pose']} | {c['seed']} | {_fmt(d.get('J_o'))} | {_fmt(cc.get('J_o'))} | "
+            task = "hold" if c.get("path") is None else f"{c['path']} {c['feed_mm_s']:g} mm/s"
+            L.append(f"| {c['pose']} | {task} | {c['seed']} | {_fmt(d.get('J_o'))} | {_fmt(cc.get('J_o'))} | "
                      f"{_fmt(d.get('containment_rate'))} / {_fmt(cc.get('containment_rate'))} | "
                      f"{_fmt(d.get('tracking_rms_mm'))} / {_fmt(cc.get('tracking_rms_mm'))} | "
                      f"{_fmt(d.get('median_solve_ms'))} / {_fmt(cc.get('median_solve_ms'))} |")

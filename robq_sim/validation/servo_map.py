@@ -4,39 +4,43 @@ Units: mm, mm/s, s; the state of axis j is [tool position - pose along world axi
 its velocity (mm/s)], its input the commanded position offset (mm); the stacked state of
 the coupled model is [x, vx, y, vy, z, vz].
 
-- :func:`identify_pose`: four multisine records from rest at the pose (each axis alone with
-  the others held at 0, then all three at once with interleaved, uncorrelated lines);
-  per axis the grey-box fit of (a, b) (:func:`robq_sim.identify.fit_axis`, on its own
-  record, the last 30% held out), its W (:func:`robq_sim.identify.fit_disturbance_bound`
-  on the axis' one-step residuals over all four records: the fit part fits, the held-out
-  part validates) and whether the paper's W = diag(9, 25) covers every residual; the
-  cross-coupling matrix; the coupled 6-state model (:func:`robq_sim.identify.fit_coupled`)
-  with its own 6x6 W.
+- :func:`identify_pose`: the experiment of ``robq-sim identify``
+  (:func:`robq_sim.identify.experiment.run_experiment`) at the pose: multisines from rest
+  on each axis alone, on all three at once (several phase draws) and command steps (alone
+  and with every relative sign), then a held-out multisine on all three; per axis the
+  grey-box (a, b) fitted on its own record, its W on the one-step residuals of every fit
+  experiment (so it covers what the other axes and the command steps put on it), validated
+  on the held-out one, and whether the paper's W = diag(9, 25) covers every residual; the
+  cross-coupling matrix; the coupled 6-state model with its own 6x6 W.
 - :func:`speed_case`: a line or circle at a feed rate, the command the reference plus the
   per-axis model's feed-forward; per axis the largest d' W^-1 d of the identified model's
   one-step residuals against the W identified at rest.
 - :func:`closed_loop_case`: the robust loop at the pose (set-membership filter, Theorem 1,
   laser tracker), decoupled (three loops with the identified per-axis models and W) or
-  coupled (one loop with the identified 6-state model and its W), on a seed not used for
-  identification (the identification is deterministic and draws no random numbers).
+  coupled (one loop with the identified 6-state model and its W), holding the pose or
+  following a line or circle at a feed rate (the run's own feed-forward,
+  :class:`robq_sim.plants.arm_run.TrackedArmPlant`), on a seed not used for identification
+  (the identification's only random numbers are its multisine phases, from its own seed;
+  it draws no noise).
 
 Cross-coupling ``cross_coupling_pct[i][j]``: the response of axis i to the excitation of
 axis j alone, in % of axis j's own response; ``peak`` = max_k |x_i(k)| / max_k |x_j(k)|
-over the whole record, ``gain`` = the largest |X_i(f)| / |X_j(f)| over axis j's multisine
-lines, from the DFT of the record's last period (steady state).
+over the whole record, ``gain`` = the mean of |X_i(f)| / |X_j(f)| over axis j's multisine
+lines (the DFT of the whole record, whole periods), as ``robq-sim identify`` reports them.
 """
 
 from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
 from robq_sim.errors import RobqError
+from robq_sim.identify.experiment import ExperimentSettings
 
 __all__ = ["PAPER_W", "MapSettings", "closed_loop_case", "identify_pose", "speed_case"]
 
@@ -48,24 +52,25 @@ PAPER_W = np.diag([9.0, 25.0])
 
 @dataclass(frozen=True)
 class MapSettings:
-    """The experiments' settings. Excitation: a Schroeder multisine of ``amplitude_mm`` per
-    axis over ``band_hz``, period ``n_period`` samples of T = ``dt`` s, ``periods`` times.
-    Paths: ``feeds_mm_s``, a ``line_mm`` long line along (1, 1, 0)/sqrt 2 and a circle of
-    ``circle_radius_mm`` in the horizontal plane, each with cosine speed ramps of at most
-    ``ramp_s`` and at most ``cruise_s`` at the feed rate. Closed loop: ``closed_loop_steps``
-    steps, the initial set E(xhat0, P0) per axis, weights Q, R per axis."""
+    """The experiments' settings. Identification: ``experiment`` (ExperimentSettings, the
+    ``robq-sim identify`` defaults) with multisine phase seed ``identification_seed``, at
+    the control period ``dt`` s. Paths: ``feeds_mm_s``, a ``line_mm`` long line along
+    (1, 1, 0)/sqrt 2 and a circle of ``circle_radius_mm`` in the horizontal plane, each
+    with cosine speed ramps of at most ``ramp_s`` and at most ``cruise_s`` at the feed rate.
+    Closed loop: at least ``closed_loop_steps`` steps (a path case runs to its end and
+    ``closed_loop_settle_steps`` beyond), the initial set E(xhat0, P0) per axis, weights
+    Q, R per axis."""
 
     dt: float = 0.01
-    amplitude_mm: float = 1.0
-    band_hz: tuple[float, float] = (0.4, 10.0)
-    n_period: int = 256
-    periods: int = 2
+    experiment: ExperimentSettings = field(default_factory=ExperimentSettings)
+    identification_seed: int = 0
     feeds_mm_s: tuple[float, ...] = (10.0, 25.0, 50.0, 100.0, 200.0, 300.0, 500.0, 750.0)
     line_mm: float = 100.0
     circle_radius_mm: float = 30.0
     ramp_s: float = 0.15
     cruise_s: float = 2.0
     closed_loop_steps: int = 300
+    closed_loop_settle_steps: int = 50
     xhat0: tuple[float, float] = (0.0, 0.0)
     P0: tuple[float, float] = (1.0, 25.0)
     Q: float = 1e-3
@@ -73,7 +78,7 @@ class MapSettings:
 
     @classmethod
     def quick(cls) -> MapSettings:
-        return cls(n_period=128, feeds_mm_s=(10.0, 100.0, 500.0), cruise_s=0.6, closed_loop_steps=100)
+        return cls(feeds_mm_s=(10.0, 100.0, 500.0), cruise_s=0.6, closed_loop_steps=100)
 
     def describe(self) -> dict[str, Any]:
         from dataclasses import asdict
@@ -84,65 +89,50 @@ class MapSettings:
 # ----------------------------------------------------------------------------- identification
 
 
-def _record(plant: Any, signal: Array) -> Any:
-    """Run the command sequence (N, 3) mm from rest at the pose: Record(states (N + 1, 6), inputs)."""
-    from robq_sim.identify import make_record
-
-    plant.reset(np.zeros((3, 2)))
-    X = np.empty((signal.shape[0] + 1, 6))
-    X[0] = plant.axis_states().ravel()
-    for k in range(signal.shape[0]):
-        plant.step(signal[k])
-        X[k + 1] = plant.axis_states().ravel()
-    return make_record(X, signal, n=6, m=3)
-
-
-def _cross_coupling(rec: Any, j: int, lines_hz: Array, dt: float, n_period: int) -> tuple[Array, Array]:
-    """(peak %, gain %) (3,) of every axis' response to axis j's excitation (module docstring)."""
-    pos = rec.states[1:, 0::2]  # (N, 3) positions
-    peak = 100.0 * np.max(np.abs(pos), axis=0) / np.max(np.abs(pos[:, j]))
-    last = pos[-n_period:]
-    F = np.fft.rfft(last - last.mean(axis=0), axis=0)
-    idx = np.rint(np.asarray(lines_hz) * n_period * dt).astype(int)
-    ratio = np.abs(F[idx]) / np.abs(F[idx, j])[:, None]
-    return peak, 100.0 * np.max(ratio, axis=0)
-
-
-def identify_pose(plant: Any, s: MapSettings) -> dict[str, Any]:
-    """The identification at the plant's pose (module docstring). Returns a JSON-ready dict:
-    per axis ``a``, ``b``, ``fit`` (held-out NRMSE, VAF %), ``W``, ``W_validation_max``,
-    ``paper_W_max`` (largest d' diag(9, 25)^-1 d), ``paper_W_covers``; ``cross_coupling_pct``
-    and ``cross_coupling_gain_pct`` (3, 3); ``coupled`` (A (6, 6), B (6, 3), W (6, 6), fit,
-    block ratios); ``clip_count`` (torque saturation events); ``wall_s``."""
-    from robq_sim.identify import (
-        axis_record,
-        fit_axis,
-        fit_coupled,
-        fit_disturbance_bound,
-        multisine,
-        one_step_residuals,
-        split_record,
-    )
+def identify_pose(plant: Any, s: MapSettings, path: str | None = None,
+                  feed_mm_s: float | None = None) -> dict[str, Any]:
+    """The identification at the plant's pose: :func:`robq_sim.identify.experiment.run_experiment`
+    (what ``robq-sim identify`` runs) on this plant with ``s.experiment`` and phase seed
+    ``s.identification_seed``; with ``path`` ("line" | "circle") and ``feed_mm_s``, every
+    experiment runs along that path from the pose (:func:`path_task`) with the run's
+    feed-forward, as ``identify`` does for a path scenario (on a fresh robot of the pose's
+    config; ``clip_count`` is then None). Returns a JSON-ready dict: per axis ``a``, ``b``, ``fit``
+    (NRMSE and VAF % on the held-out "validation" experiment, NRMSE on the fitted ones),
+    ``W``, ``W_validation_max``, ``W_margin``, ``paper_W_max`` (largest d' diag(9, 25)^-1 d
+    over the axis' residuals of every experiment), ``paper_W_covers``, ``A``, ``B``;
+    ``cross_coupling_pct`` (peak) and ``cross_coupling_gain_pct`` (mean over the band) (3, 3);
+    ``coupled`` (A (6, 6), B (6, 3), its own W (6, 6) fitted like the per-axis ones, fit,
+    block ratios); ``clip_count`` (torque saturation events over all experiments);
+    ``excitation``; ``wall_s``."""
+    from robq_sim.identify import fit_disturbance_bound, one_step_residuals
     from robq_sim.identify.ellipsoids import quad_form
+    from robq_sim.identify.experiment import run_experiment
 
     t0 = time.perf_counter()
-    recs, exs, clips = [], [], 0
-    for act in ((0,), (1,), (2,), (0, 1, 2)):
-        ex = multisine(s.n_period, s.dt, s.amplitude_mm, s.band_hz, periods=s.periods, m=3, active=act)
-        recs.append(_record(plant, ex.signal))
-        clips += plant.clip_count
-        exs.append(ex)
+    T = float(plant.config.control_period)
+    if not math.isclose(T, s.dt, rel_tol=1e-12):
+        raise RobqError(f"settings.dt: expected the plant's control period {T:g} s, found {s.dt:g} s")
+    clips = [0]
+
+    def count_clips(name: str, total: int) -> None:  # after each experiment, before the next reset
+        clips[0] += int(plant.clip_count)
+
+    if path is None:
+        res = run_experiment(lambda pose: plant, None, s.experiment, s.identification_seed,
+                             progress=count_clips)
+    else:
+        if feed_mm_s is None:
+            raise RobqError("feed_mm_s: expected a feed rate in mm/s with a path, found None")
+        task = path_task(path, feed_mm_s, np.asarray(plant.setpoint, dtype=float), s)
+        res = run_experiment(plant.config, None, s.experiment, s.identification_seed, task=task)
+        clips[0] = -1
+    names = (*res.fit_experiments, "validation")
     axes: dict[str, Any] = {}
-    peak = np.zeros((3, 3))
-    gain = np.zeros((3, 3))
-    for j, name in enumerate(AXES):
-        fit = fit_axis(axis_record(recs[j], j), s.dt)
-        parts = [split_record(axis_record(r, j)) for r in recs]
-        d_fit = np.concatenate([one_step_residuals(p[0], fit.A, fit.B) for p in parts])
-        d_val = np.concatenate([one_step_residuals(p[1], fit.A, fit.B) for p in parts])
-        wb = fit_disturbance_bound(d_fit, d_val)
-        paper_max = float(np.max(quad_form(np.vstack([d_fit, d_val]), PAPER_W)))
-        axes[name] = {
+    for nm in AXES:
+        fit, wb = res.fits[nm], res.bounds[nm]
+        d_all = np.concatenate([one_step_residuals(r, fit.A, fit.B) for r in res.axis_records(nm, names)])
+        paper_max = float(np.max(quad_form(d_all, PAPER_W)))
+        axes[nm] = {
             "a": fit.a, "b": fit.b,
             "fit": {"nrmse": fit.quality_validation.nrmse, "vaf_pct": fit.quality_validation.vaf_pct,
                     "nrmse_fit": fit.quality_fit.nrmse},
@@ -150,19 +140,19 @@ def identify_pose(plant: Any, s: MapSettings) -> dict[str, Any]:
             "paper_W_max": paper_max, "paper_W_covers": bool(paper_max <= 1.0),
             "A": fit.A.tolist(), "B": fit.B.tolist(),
         }
-        pk, gn = _cross_coupling(recs[j], j, exs[j].lines_hz[0], s.dt, s.n_period)
-        peak[:, j], gain[:, j] = pk, gn
-    cf = fit_coupled(recs)
-    cw = fit_disturbance_bound(cf.residuals_fit, cf.residuals_validation)
+    cf = res.coupled
+    cw = fit_disturbance_bound(cf.residuals_fit, cf.residuals_validation, margin=s.experiment.margin)
     coupled = {"A": cf.A.tolist(), "B": cf.B.tolist(), "W": cw.W.tolist(),
                "W_validation_max": cw.validation_max,
                "fit": {"nrmse": cf.quality_validation.nrmse, "vaf_pct": cf.quality_validation.vaf_pct},
                "A_ratio": cf.A_ratio.tolist(), "B_ratio": cf.B_ratio.tolist(),
                "cross_gain_dc_pct": None if cf.cross_gain_pct is None else cf.cross_gain_pct.tolist()}
-    return {"axes": axes, "cross_coupling_pct": peak.tolist(), "cross_coupling_gain_pct": gain.tolist(),
-            "coupled": coupled, "clip_count": int(clips),
-            "excitation": {"kind": "multisine", "amplitude_mm": s.amplitude_mm,
-                           "band_hz": list(exs[0].band_hz), "n_period": s.n_period, "periods": s.periods},
+    return {"axes": axes, "cross_coupling_pct": res.cross_peak_pct.tolist(),
+            "cross_coupling_gain_pct": res.cross_gain_pct.tolist(),
+            "coupled": coupled, "clip_count": None if clips[0] < 0 else clips[0], "task": res.task,
+            "excitation": {**s.experiment.to_dict(), "seed": s.identification_seed,
+                           "experiments": list(res.excitations),
+                           "fit_experiments": list(res.fit_experiments)},
             "wall_s": time.perf_counter() - t0}
 
 
@@ -271,12 +261,46 @@ def _tracked(plant: Any, seed: int) -> Any:
     return TrackedArmPlant(plant.config, "uniform", seed)
 
 
+#: Seconds a closed-loop path case holds its start before the path sets off (the filter's
+#: first steps shrink the initial set at rest).
+PATH_START_S = 0.3
+
+
+def path_task(path: str, feed_mm_s: float, start_m: Array, s: MapSettings) -> Any:
+    """The map's ``path`` ("line" | "circle") from ``start_m`` (3,) m at ``feed_mm_s`` as a
+    run's task (:mod:`robq_sim.tasks.paths`): the line along (1, 1, 0)/sqrt 2, the circle in
+    the horizontal plane, both cut to at most ``s.cruise_s`` at the feed rate (the line to at
+    most ``s.line_mm``, the circle to one turn), cosine ramps of ``s.ramp_s`` (shorter if
+    the path is), starting after :data:`PATH_START_S`."""
+    from robq_sim.tasks.paths import Circle, Line
+
+    v = float(feed_mm_s)
+    if not v > 0:
+        raise RobqError(f"feed_mm_s: expected a positive feed rate, found {feed_mm_s!r}")
+    if path == "line":
+        length = min(s.line_mm, v * (s.ramp_s + s.cruise_s))
+        ramp = min(s.ramp_s, length / v)
+        e = np.array([1.0, 1.0, 0.0]) / math.sqrt(2.0)
+        return Line(start_m, np.asarray(start_m) + e * length / 1000.0, v, s.dt, ramp_s=ramp,
+                    start_s=PATH_START_S)
+    if path == "circle":
+        full = 2.0 * math.pi * s.circle_radius_mm
+        length = min(full, v * (s.ramp_s + s.cruise_s))
+        ramp = min(s.ramp_s, length / v)
+        return Circle(start_m, s.circle_radius_mm, "xy", v, s.dt, turns=length / full, ramp_s=ramp,
+                      start_s=PATH_START_S)
+    raise RobqError(f"path: expected 'line' or 'circle', found {path!r}")
+
+
 def closed_loop_case(plant: Any, ident: dict[str, Any], seed: int, design: str, s: MapSettings,
-                     backend: str = "fast") -> dict[str, Any]:
-    """One robust closed-loop run at the pose holding it (module docstring); ``design``
-    "decoupled" | "coupled". Returns J_o, containment_rate, tracking_rms_mm (tool position
-    error, all axes), median_solve_ms (the control decision per step: the three loops'
-    sum when decoupled), status."""
+                     backend: str = "fast", path: str | None = None,
+                     feed_mm_s: float | None = None) -> dict[str, Any]:
+    """One robust closed-loop run at the pose (module docstring), holding it (``path``
+    None) or following ``path`` at ``feed_mm_s`` (:func:`path_task`); ``design``
+    "decoupled" | "coupled". Returns J_o, containment_rate, tracking_rms_mm and
+    tracking_final_rms_mm (tool deviation from the reference, all axes; the second half of
+    the run), median_solve_ms (the control decision per step: the three loops' sum when
+    decoupled), steps, path, feed_mm_s, status."""
     from robq_sim.control import make_controller
     from robq_sim.ellipsoid import Ellipsoid
     from robq_sim.environment import Environment, block_diag
@@ -312,12 +336,23 @@ def closed_loop_case(plant: Any, ident: dict[str, Any], seed: int, design: str, 
         ctrl.reset()
         loops.append(Loop(LoopModel(name, DiscreteSystem(A, B, Cm), Qm, Rm, lambda k, W=W: W),
                           SetMembershipFilter(x0, Pm, criterion="volume", on_inconsistent="raise"), ctrl))
-    env = Environment(tp, Setpoint(tp.reference()), NoiseModel("uniform"), initial, [Q] * 3, groups)
+    steps = s.closed_loop_steps
+    if path is None:
+        task: Any = Setpoint(tp.reference())
+    else:
+        if feed_mm_s is None:
+            raise RobqError("feed_mm_s: expected a feed rate in mm/s with a path, found None")
+        task = path_task(path, feed_mm_s, tp.reference(), s)
+        for i, pt in enumerate(task.points(1e-3)):
+            tp.check_reference(pt, f"path (point {i} of the {path}, at {np.round(pt, 6).tolist()} m)")
+        steps = max(steps, task.end_step + s.closed_loop_settle_steps)
+    env = Environment(tp, task, NoiseModel("uniform"), initial, [Q] * 3, groups)
     env.seed(seed)
     rec = TableRecorder({}, [lp.model for lp in loops])
-    err = run_loops(env, loops, s.closed_loop_steps, s.dt, [rec])
-    out: dict[str, Any] = {"design": design, "seed": seed, "status": "ok" if err is None else
-                           f"error: {type(err).__name__}: {err}"}
+    err = run_loops(env, loops, steps, s.dt, [rec])
+    out: dict[str, Any] = {"design": design, "seed": seed, "path": path,
+                           "feed_mm_s": None if feed_mm_s is None else float(feed_mm_s),
+                           "status": "ok" if err is None else f"error: {type(err).__name__}: {err}"}
     summ, table = rec.summary, rec.table
     out["J_o"] = summ.get("J_o")
     out["containment_rate"] = summ.get("containment_rate")

@@ -236,12 +236,28 @@ def _mat(cols: dict[str, Array], r: int, key: str, a: int, b: int) -> Array:
     return np.array([[cols[f"{key}_{i}_{j}"][r] for j in range(b)] for i in range(a)], dtype=float)
 
 
+def _components(axis: str, n: int) -> list[tuple[int, int]]:
+    """(world axis index, position state index) of each Cartesian axis a loop named
+    ``axis`` holds: "X", "Y", "Z" (state 0), or a coupled loop named by its axes in state
+    order ("XYZ", "XZ", ...: the default name of a scenario's [coupled] loop, whose state
+    stacks the axes' [position, velocity]), n / len(axis) states each. Empty for any other
+    name (no origin to move)."""
+    if axis in _AXIS_INDEX:
+        return [(_AXIS_INDEX[axis], 0)]
+    if (not axis or len(set(axis)) != len(axis) or any(c not in _AXIS_INDEX for c in axis)
+            or n % len(axis)):
+        return []
+    per = n // len(axis)
+    return [(_AXIS_INDEX[c], i * per) for i, c in enumerate(axis)]
+
+
 def _shift(cols: dict[str, Array], r: int, r1: int, axis: str, n: int) -> Array:
-    """The origin's move (n,) between rows r and r1 (arm waypoints: setpoint_* in m -> mm)."""
+    """The origin's move (n,) between rows r and r1 (arm waypoints: setpoint_* in m -> mm),
+    on each position state of the loop's axes (:func:`_components`)."""
     s = np.zeros(n)
-    j = _AXIS_INDEX.get(axis)
-    if j is not None and f"setpoint_{j}" in cols:
-        s[0] = (cols[f"setpoint_{j}"][r1] - cols[f"setpoint_{j}"][r]) * 1000.0
+    for j, i in _components(axis, n):
+        if f"setpoint_{j}" in cols:
+            s[i] = (cols[f"setpoint_{j}"][r1] - cols[f"setpoint_{j}"][r]) * 1000.0
     return s
 
 
