@@ -13,7 +13,6 @@ from numpy.typing import NDArray
 from scipy.linalg import logm
 
 from robq_sim.errors import InputError
-from robq_sim.systems import discretise, second_order_axis
 
 __all__ = ["AXES", "PAPER_AB", "fit_accel_model", "fit_zoh_model", "model_response", "pooled_accel"]
 
@@ -30,16 +29,14 @@ PAPER_AB: dict[str, tuple[float, float]] = {
 
 def model_response(a: float, b: float, u: Array, h: float, x0: Array | None = None) -> Array:
     """Exact response (N + 1, 2) [mm, mm/s] of x'' = a (u - x) - b x' to ``u`` (N,) mm held
-    constant over each interval of ``h`` s (zero-order hold = the matrix exponential)."""
-    Ac, Bc, Cc = second_order_axis(a, b)
-    d = discretise(Ac, Bc, Cc, h, "zoh")
+    constant over each interval of ``h`` s (zero-order hold = the matrix exponential:
+    :func:`robq_sim.identify.zoh_axis` run by :func:`robq_sim.identify.simulate`)."""
+    from robq_sim.identify.axis import simulate, zoh_axis
+
+    A, B = zoh_axis(a, b, h)
     u = np.asarray(u, dtype=float)
-    out = np.zeros((u.shape[0] + 1, 2))
-    if x0 is not None:
-        out[0] = x0
-    for k in range(u.shape[0]):
-        out[k + 1] = d.A @ out[k] + d.B[:, 0] * u[k]
-    return out
+    start = np.zeros(2) if x0 is None else np.asarray(x0, dtype=float)
+    return simulate(A, B, start, u.reshape(-1, 1))
 
 
 def fit_accel_model(x: Array, u: Array, h: float) -> tuple[float, float]:
