@@ -12,9 +12,10 @@ the coupled model is [x, vx, y, vy, z, vz].
   experiment (so it covers what the other axes and the command steps put on it), validated
   on the held-out one, and whether the paper's W = diag(9, 25) covers every residual; the
   cross-coupling matrix; the coupled 6-state model with its own 6x6 W.
-- :func:`speed_case`: a line or circle at a feed rate, the command the reference plus the
-  per-axis model's feed-forward; per axis the largest d' W^-1 d of the identified model's
-  one-step residuals against the W identified at rest.
+- :func:`speed_case`: a line or circle at a feed rate (:func:`path_task`, the closed
+  loop's paths), the command the reference plus the per-axis model's feed-forward; per
+  axis the largest d' W^-1 d of the identified model's one-step residuals against the W
+  identified at rest.
 - :func:`closed_loop_case`: the robust loop at the pose (set-membership filter, Theorem 1,
   laser tracker), decoupled (three loops with the identified per-axis models and W) or
   coupled (one loop with the identified 6-state model and its W), holding the pose or
@@ -159,56 +160,15 @@ def identify_pose(plant: Any, s: MapSettings, path: str | None = None,
 # ----------------------------------------------------------------------------- paths at speed
 
 
-def _profile(length: float, v: float, ramp: float, cruise: float, dt: float
-             ) -> tuple[Array, Array, Array, Array]:
-    """Arc length s, s', s'' at t_k = k dt (and the t_k), cosine ramps up and down of
-    tr = min(ramp, length / (2 v)) s and a cruise at v of at most ``cruise`` s (the path is
-    cut short when ``length`` would take longer)."""
-    tr = min(ramp, length / (2.0 * v))
-    tc = min(cruise, max(length / v - tr, 0.0))
-    T = 2.0 * tr + tc
-    n = round(T / dt) + 1
-    t = np.arange(n + 40, dtype=np.float64) * dt  # 0.4 s of hold at the end
-    down = 0.5 * v * (1 + np.cos(np.pi * (t - tr - tc) / tr))
-    sd = np.where(t < tr, 0.5 * v * (1 - np.cos(np.pi * t / tr)),
-                  np.where(t < tr + tc, v, np.where(t < T, down, 0.0)))
-    sdd = np.where(t < tr, 0.5 * v * np.pi / tr * np.sin(np.pi * t / tr),
-                   np.where(t < tr + tc, 0.0,
-                            np.where(t < T, -0.5 * v * np.pi / tr * np.sin(np.pi * (t - tr - tc) / tr), 0.0)))
-    s1 = 0.5 * v * (t - tr / np.pi * np.sin(np.pi * t / tr))
-    s_tr = 0.5 * v * tr
-    s2 = s_tr + v * (t - tr)
-    tt = t - tr - tc
-    s3 = s_tr + v * tc + 0.5 * v * (tt + tr / np.pi * np.sin(np.pi * tt / tr))
-    s_end = 2.0 * s_tr + v * tc
-    sv = np.where(t < tr, s1, np.where(t < tr + tc, s2, np.where(t < T, s3, s_end)))
-    return t, np.asarray(sv, dtype=float), np.asarray(sd, dtype=float), np.asarray(sdd, dtype=float)
-
-
-def path_reference(path: str, v: float, s: MapSettings, t_shift: float = 0.0) -> tuple[Array, Array, Array]:
-    """Reference position, velocity, acceleration (N, 3) (mm, mm/s, mm/s^2) of ``path``
-    ("line" | "circle") at feed ``v`` mm/s, sampled at t_k + ``t_shift``, from the pose."""
-    length = s.line_mm if path == "line" else 2.0 * math.pi * s.circle_radius_mm
-    t, sv, sd, sdd = _profile(length, v, s.ramp_s, s.cruise_s, s.dt)
-    if t_shift:
-        tq = t + t_shift
-        sv, sd, sdd = (np.interp(tq, t, a) for a in (sv, sd, sdd))
-    n = t.shape[0]
-    p, pd, pdd = np.zeros((n, 3)), np.zeros((n, 3)), np.zeros((n, 3))
-    if path == "line":
-        e = np.array([1.0, 1.0, 0.0]) / math.sqrt(2.0)
-        p, pd, pdd = np.outer(sv, e), np.outer(sd, e), np.outer(sdd, e)
-    elif path == "circle":
-        R = s.circle_radius_mm
-        th = sv / R
-        p[:, 0], p[:, 1] = R * (np.cos(th) - 1.0), R * np.sin(th)
-        w, wd = sd / R, sdd / R
-        pd[:, 0], pd[:, 1] = -R * np.sin(th) * w, R * np.cos(th) * w
-        pdd[:, 0] = -R * (np.cos(th) * w * w + np.sin(th) * wd)
-        pdd[:, 1] = R * (-np.sin(th) * w * w + np.cos(th) * wd)
-    else:
-        raise RobqError(f"path: expected 'line' or 'circle', found {path!r}")
-    return p, pd, pdd
+def _path_samples(task: Any, n: int, shift: float) -> tuple[Array, Array, Array]:
+    """Position, velocity, acceleration (n, 3) (mm from the path's start, mm/s, mm/s^2) of
+    the path ``task`` at t_k + ``shift`` s, t_k = k dt."""
+    out = np.empty((3, n, 3))
+    for k in range(n):
+        m = task.at(*task.profile(k * task.dt + shift))
+        out[0, k], out[1, k], out[2, k] = m.position - task.start, m.velocity, m.acceleration
+    out *= 1000.0
+    return out[0], out[1], out[2]
 
 
 def speed_case(plant: Any, ident: dict[str, Any], path: str, v: float, s: MapSettings) -> dict[str, Any]:
@@ -218,8 +178,10 @@ def speed_case(plant: Any, ident: dict[str, Any], path: str, v: float, s: MapSet
     from robq_sim.identify.ellipsoids import quad_form
 
     t0 = time.perf_counter()
-    ref, _, _ = path_reference(path, v, s)
-    mid, vmid, amid = path_reference(path, v, s, 0.5 * s.dt)  # mid-period: the held command's best
+    task = path_task(path, v, np.asarray(plant.setpoint, dtype=float), s, start_s=0.0)
+    n = task.end_step + 41  # and 0.4 s of hold at the end
+    ref, _, _ = _path_samples(task, n, 0.0)
+    mid, vmid, amid = _path_samples(task, n, 0.5 * s.dt)  # mid-period: the held command's best
     a = np.array([ident["axes"][n]["a"] for n in AXES])
     b = np.array([ident["axes"][n]["b"] for n in AXES])
     cmd = mid + (b * vmid + amid) / a  # x'' = a (c - x) - b x' followed exactly at mid-period
@@ -266,12 +228,13 @@ def _tracked(plant: Any, seed: int) -> Any:
 PATH_START_S = 0.3
 
 
-def path_task(path: str, feed_mm_s: float, start_m: Array, s: MapSettings) -> Any:
+def path_task(path: str, feed_mm_s: float, start_m: Array, s: MapSettings,
+              start_s: float = PATH_START_S) -> Any:
     """The map's ``path`` ("line" | "circle") from ``start_m`` (3,) m at ``feed_mm_s`` as a
     run's task (:mod:`robq_sim.tasks.paths`): the line along (1, 1, 0)/sqrt 2, the circle in
     the horizontal plane, both cut to at most ``s.cruise_s`` at the feed rate (the line to at
     most ``s.line_mm``, the circle to one turn), cosine ramps of ``s.ramp_s`` (shorter if
-    the path is), starting after :data:`PATH_START_S`."""
+    the path is: at most half its time), starting after ``start_s``."""
     from robq_sim.tasks.paths import Circle, Line
 
     v = float(feed_mm_s)
@@ -279,16 +242,16 @@ def path_task(path: str, feed_mm_s: float, start_m: Array, s: MapSettings) -> An
         raise RobqError(f"feed_mm_s: expected a positive feed rate, found {feed_mm_s!r}")
     if path == "line":
         length = min(s.line_mm, v * (s.ramp_s + s.cruise_s))
-        ramp = min(s.ramp_s, length / v)
+        ramp = min(s.ramp_s, 0.5 * length / v)
         e = np.array([1.0, 1.0, 0.0]) / math.sqrt(2.0)
         return Line(start_m, np.asarray(start_m) + e * length / 1000.0, v, s.dt, ramp_s=ramp,
-                    start_s=PATH_START_S)
+                    start_s=start_s)
     if path == "circle":
         full = 2.0 * math.pi * s.circle_radius_mm
         length = min(full, v * (s.ramp_s + s.cruise_s))
-        ramp = min(s.ramp_s, length / v)
+        ramp = min(s.ramp_s, 0.5 * length / v)
         return Circle(start_m, s.circle_radius_mm, "xy", v, s.dt, turns=length / full, ramp_s=ramp,
-                      start_s=PATH_START_S)
+                      start_s=start_s)
     raise RobqError(f"path: expected 'line' or 'circle', found {path!r}")
 
 
