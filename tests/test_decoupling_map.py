@@ -209,3 +209,24 @@ def test_map_runs_on_an_external_scheduler(tmp_path):
     with LocalCluster(n_workers=1, threads_per_worker=1, processes=False, dashboard_address=":0") as cl:
         res = run_map(plan, tmp_path, scheduler=cl.scheduler_address)
     assert res.executed == 1 and res.results["pose|inside-d4|0kg"]["status"] == "skipped"
+
+
+def test_path_case_the_robot_cannot_follow_is_skipped_with_its_reason(tmp_path):
+    """A closed-loop path case whose line leaves the reachable workspace (from the elbow
+    series' x = 0.78 m, 100 mm outwards) is skipped at its path identification with the
+    reason, runs no closed loop, and is listed in the report's closed_loop_skipped."""
+    from robq_sim.validation.map_driver import run_map
+    from robq_sim.validation.map_report import assemble
+    from robq_sim.validation.workspace import D4_M, PoseSpec
+
+    plan = _tiny_plan()
+    plan = plan._replace(poses=(PoseSpec("edge", "elbow", (0.78, D4_M, 0.431859)),), speed_poses=(),
+                         closed_paths=(("edge", "line", 200.0),))
+    res = run_map(plan, tmp_path, workers=1)
+    assert res.results["pose|edge|0kg"]["status"] == "ok"
+    row = res.results["pathid|edge|line|200"]
+    assert row["status"] == "skipped" and "along the path" in row["result"]["reason"]
+    assert not [k for k in res.results if k.startswith("closed|")]
+    doc = assemble(res.results, plan, {})
+    assert doc["closed_loop"] == []
+    assert [(c["pose"], c["path"], c["feed_mm_s"]) for c in doc["closed_loop_skipped"]] == [("edge", "line", 200.0)]

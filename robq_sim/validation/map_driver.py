@@ -13,7 +13,8 @@ A map is a set of independent tasks, each a key string:
 
 Speed, path-identification and holding closed-loop tasks need their pose's identification,
 so they run in a second phase with the stored pose results as their input; the path
-closed-loop tasks in a third, with the stored path identification. Every finished task is written at once
+closed-loop tasks in a third, with the stored path identification (a path the robot
+cannot follow from the pose is skipped with the reason). Every finished task is written at once
 as one row (key, kind, JSON result) of ``DIR/map.parquet/``, the campaign store's crash-safe
 part files (:class:`robq_sim.campaign.store.PartStore`: hidden temporary file, fsync,
 rename); running the map again skips every key stored as done ("ok", or "skipped" with
@@ -118,7 +119,12 @@ def run_task(key: str, spec: Any, settings: Any, ident: Mapping[str, Any] | None
             assert ident is not None
             result = speed_case(plant, ident, parts[2], float(parts[3]), settings)
         elif kind == "pathid":
-            result = {"identification": identify_pose(plant, settings, parts[2], float(parts[3]))}
+            try:
+                result = {"identification": identify_pose(plant, settings, parts[2], float(parts[3]))}
+            except RobqError as exc:  # the robot cannot follow the path from here: a finding
+                status = "skipped"
+                result = {"reason": f"the identification along the path failed: "
+                                    f"{type(exc).__name__}: {exc}"}
         elif kind == "closed":
             assert ident is not None
             path, feed = (parts[4], float(parts[5])) if len(parts) == 6 else (None, None)

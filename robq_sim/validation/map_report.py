@@ -178,6 +178,11 @@ def assemble(results: dict[str, dict[str, Any]], plan: Any, meta: dict[str, Any]
                                              "coupled": idn["coupled"]["W_validation_max"]}
             closed.append(entry)
     out["closed_loop"] = closed
+    out["closed_loop_skipped"] = [
+        {"pose": name, "path": path, "feed_mm_s": float(feed), "status": rec["status"],
+         "reason": rec["result"].get("reason", rec["status"])}
+        for name, path, feed in plan.closed_paths
+        if (rec := results.get(f"pathid|{name}|{path}|{feed:g}")) is not None and rec["status"] != "ok"]
     out["verdict"] = _verdict(poses, closed, limits, payloads)
     out["meta"] = meta
     return out
@@ -444,6 +449,10 @@ def _markdown(doc: dict[str, Any], figs: list[str]) -> str:
                      f"{_fmt(d.get('tracking_rms_mm'))} / {_fmt(cc.get('tracking_rms_mm'))} | "
                      f"{_fmt(d.get('median_solve_ms'))} / {_fmt(cc.get('median_solve_ms'))} |")
         L.append("")
+    if doc.get("closed_loop_skipped"):
+        L += ["Closed-loop path cases not run: " + "; ".join(
+            f"{c['pose']} {c['path']} {c['feed_mm_s']:g} mm/s ({c['reason']})"
+            for c in doc["closed_loop_skipped"]), ""]
     L += ["## Figures", ""] + [f"![{f}]({f})" for f in figs] + [""]
     skipped = [p for p in doc["poses"] if p.get("status") != "ok"]
     if skipped:
