@@ -23,12 +23,12 @@ _PAYLOAD_POSES = ("home", "grid-r0.35-p0-z0.30", "grid-r0.65-p0-z0.30", "grid-r0
 _CLOSED_POSES = ("home", "grid-r0.35-p0-z0.30", "grid-r0.65-p0-z0.30", "grid-r0.50-p60-z0.05",
                  "grid-r0.50-p-60-z0.55", "grid-r0.20-p120-z0.30", "grid-r0.80-p-60-z0.30",
                  "shoulder-x0.050", "shoulder-x0.030", "elbow-x0.78", "wrist-q5-0.35", "wrist-q5-0.20")
-#: Closed-loop path cases (pose, path, feed mm/s): every feed at the home pose, and a
-#: faster and a slower one at poses of other regions.
+#: Closed-loop path cases (pose, path, feed mm/s): every feed on both paths at the home
+#: pose, and a few at poses of other regions (paths they can follow from there).
 _CLOSED_PATHS = (
     *(("home", p, f) for p in ("line", "circle") for f in (50.0, 200.0, 500.0)),
     ("grid-r0.65-p0-z0.30", "line", 200.0), ("grid-r0.65-p0-z0.30", "circle", 500.0),
-    ("grid-r0.35-p0-z0.30", "line", 500.0), ("shoulder-x0.050", "circle", 200.0))
+    ("grid-r0.35-p0-z0.30", "line", 500.0), ("shoulder-x0.050", "line", 200.0))
 #: Closed-loop seeds (the tracker's noise): the identification draws no noise (its only
 #: random numbers are the multisine phases, from MapSettings.identification_seed), so no
 #: closed-loop run reuses anything the identification saw.
