@@ -26,7 +26,6 @@ processes, one thread each) by default, or the scheduler at ``scheduler``.
 from __future__ import annotations
 
 import json
-import os
 import time
 import traceback
 import uuid
@@ -36,13 +35,12 @@ from typing import Any, NamedTuple
 
 import pyarrow as pa
 
+from robq_sim.campaign.execute import set_worker_env
 from robq_sim.errors import ConfigError, RobqError
 from robq_sim.validation.report import jsonable
 
 __all__ = ["MapPlan", "MapRun", "read_map", "run_map", "task_key"]
 
-_WORKER_ENV = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1",
-               "MUJOCO_GL": "disable", "MPLBACKEND": "Agg"}
 _SCHEMA = pa.schema([("key", pa.string()), ("kind", pa.string()), ("status", pa.string()),
                      ("wall_s", pa.float64()), ("result", pa.string())])
 
@@ -89,8 +87,7 @@ def _pose_by_name(plan_poses: Sequence[Any], name: str) -> Any:
 
 def run_task(key: str, spec: Any, settings: Any, ident: Mapping[str, Any] | None) -> dict[str, Any]:
     """One task (module docstring) -> its row; never raises (errors become its status)."""
-    for k, v in _WORKER_ENV.items():
-        os.environ.setdefault(k, v)
+    set_worker_env()
     from robq_sim.validation.servo_map import closed_loop_case, identify_pose, speed_case
     from robq_sim.validation.workspace import PAYLOADS, kinematics, pose_plant
 
