@@ -56,6 +56,7 @@ __all__ = [
     "rounding_cover",
     "rounding_cover_2x2",
     "sample_ball",
+    "sample_ball_point",
     "volume_parameter",
     "volume_root",
 ]
@@ -103,9 +104,9 @@ def sample_ball(rng: np.random.Generator, n: int, count: int, kind: SampleKind =
             out[filled : filled + take] = cand[:take]
             filled += take
         return out
-    d = rng.standard_normal((count, n))
     if count == 1 and n <= 2 and kind in ("uniform", "boundary"):
-        return _one_in_ball(rng, d[0].tolist(), kind)
+        return sample_ball_point(rng, n, kind).reshape(1, n)
+    d = rng.standard_normal((count, n))
     norms = np.linalg.norm(d, axis=1, keepdims=True)
     norms[norms == 0.0] = 1.0
     d = d / norms
@@ -118,20 +119,25 @@ def sample_ball(rng: np.random.Generator, n: int, count: int, kind: SampleKind =
     )
 
 
-def _one_in_ball(rng: np.random.Generator, d: list[float], kind: str) -> Array:
-    """:func:`sample_ball` of one point for n <= 2 in scalars: the same draws and the same
-    operations (numpy's norm of two entries is sqrt(d0^2 + d1^2); its power 1/2 is sqrt,
-    its power 1 the identity), so the same bits, without the array calls."""
+def sample_ball_point(rng: np.random.Generator, n: int, kind: SampleKind = "uniform") -> Array:
+    """One seeded point (n,) of the unit ball: ``sample_ball(rng, n, 1, kind)[0]``, the same
+    draws in the same order and the same bits. For n <= 2 (uniform, boundary) in scalars:
+    the draws are the same (numpy fills a (1, n) array from the stream as it fills (n,),
+    and ``random()`` is the first value of ``random((1, 1))``) and so are the operations
+    (numpy's norm of two entries is sqrt(d0^2 + d1^2); its power 1/2 is sqrt, its power 1
+    the identity), without the array calls."""
+    if n > 2 or kind not in ("uniform", "boundary"):
+        return sample_ball(rng, n, 1, kind)[0]
+    d = rng.standard_normal(n).tolist()
     # d0^2 + d1^2 written out: the builtin sum of floats is compensated from Python 3.12
-    nrm = math.sqrt(d[0] * d[0] + d[1] * d[1] if len(d) == 2 else d[0] * d[0])
+    nrm = math.sqrt(d[0] * d[0] + d[1] * d[1] if n == 2 else d[0] * d[0])
     if nrm == 0.0:
         nrm = 1.0
-    d = [v / nrm for v in d]
     if kind == "uniform":
-        r = float(rng.random((1, 1))[0, 0])
-        f = math.sqrt(r) if len(d) == 2 else r
-        d = [v * f for v in d]
-    return np.array([d])
+        r = rng.random()
+        f = math.sqrt(r) if n == 2 else r
+        return np.array([v / nrm * f for v in d])
+    return np.array([v / nrm for v in d])
 
 #: The closed form of a 2 x 2 membership decides only pivots above this ratio (8 times
 #: the definiteness threshold 2 n eps; below, the general path's own test decides).

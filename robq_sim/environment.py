@@ -152,11 +152,13 @@ class Environment:
             commands = split_commands(commands, self.groups)
         ws = None
         if plant.uses_disturbance:
-            ws = [
-                self.noise.w(self._rng_w, plant.disturbance_bound(j, k),
-                             c=plant.predicted_mean(j, commands[j]), Q=self.weights[j])
-                for j in range(len(plant.axes))
-            ]
+            noise, rng_w = self.noise, self._rng_w
+            if noise.adversarial:  # w's centre A x + B u and the weight Q: the adversary's only
+                ws = [noise.w(rng_w, plant.disturbance_bound(j, k),
+                              c=plant.predicted_mean(j, commands[j]), Q=self.weights[j])
+                      for j in range(len(plant.axes))]
+            else:
+                ws = [noise.w(rng_w, plant.disturbance_bound(j, k)) for j in range(len(plant.axes))]
         motion = self.task.motion(k + 1)
         if motion is not None:  # a path: the reference at k + 1, for the feed-forward
             plant.follow(motion)

@@ -33,7 +33,7 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.optimize import brentq
 
-from robq_sim.ellipsoid import Ellipsoid, sample_ball
+from robq_sim.ellipsoid import Ellipsoid, sample_ball_point
 from robq_sim.errors import ConfigError
 from robq_sim.linalg import sqrt_factor
 
@@ -144,7 +144,7 @@ class NoiseModel:
             if c is None or Q is None:
                 raise ConfigError("adversarial noise needs the next-state mean c and weight Q")
             return L @ maximise_quadratic_on_ball(L, Q, c)
-        return L @ sample_ball(rng, n, 1, self._kind)[0]  # type: ignore[arg-type]
+        return L @ sample_ball_point(rng, n, self._kind)  # type: ignore[arg-type]
 
     def v(
         self,
@@ -167,7 +167,7 @@ class NoiseModel:
                 candidates = [L @ np.ones(1), -(L @ np.ones(1))]
             errors = [error_after(cand) for cand in candidates]
             return candidates[int(np.argmax(errors))]
-        return L @ sample_ball(rng, V.shape[0], 1, self._kind)[0]  # type: ignore[arg-type]
+        return L @ sample_ball_point(rng, V.shape[0], self._kind)  # type: ignore[arg-type]
 
 
 def make_noise(name: str) -> NoiseModel:

@@ -84,27 +84,32 @@ class ProgressRecorder(Recorder):
         self.bar.close()
 
 
+_NAN = math.nan
+
+
 def _row(rec: LoopRecord, k: int, t: float, extras: dict[str, Any]) -> dict[str, Any]:
     """One table row: state part, control part, plant extras (this order fixes the columns)."""
     s = rec.state
     fs = s.filter
-    V = s.V if s.V is not None else np.full((s.y.shape[0], s.y.shape[0]), np.nan)
+    V = s.V if s.V is not None else np.full((s.y.shape[0], s.y.shape[0]), _NAN)
     est = s.estimate
+    r = rec.control
+    if fs is None:
+        p = q = beta = _NAN
+    else:
+        p, q, beta = fs.p, fs.q, fs.beta
+    if r is None:
+        u, lam, bound, stage, solve = np.full(rec.m, _NAN), _NAN, _NAN, _NAN, _NAN
+    else:
+        u, lam, bound, stage, solve = r.u, r.lam, r.bound, rec.stage_cost, r.solve_ms
     row: dict[str, Any] = {
         "axis": rec.name, "k": k, "t": t, "x": s.x, "y": s.y, "xhat": est.center, "P": est.shape,
-        "W": s.W, "V": V,
-        "p": fs.p if fs is not None else math.nan, "q": fs.q if fs is not None else math.nan,
-        "beta": fs.beta if fs is not None else math.nan,
-        "contained": bool(est.contains(s.x)), "filter_ms": s.filter_ms,
+        "W": s.W, "V": V, "p": p, "q": q, "beta": beta, "contained": bool(est.contains(s.x)),
+        "filter_ms": s.filter_ms, "u": u, "lambda": lam, "cost_bound": bound,
+        "stage_cost": stage, "solve_ms": solve,
     }
-    r = rec.control
-    if r is None:
-        row.update({"u": np.full(rec.m, np.nan), "lambda": math.nan, "cost_bound": math.nan,
-                    "stage_cost": math.nan, "solve_ms": math.nan})
-    else:
-        row.update({"u": r.u, "lambda": r.lam, "cost_bound": r.bound, "stage_cost": rec.stage_cost,
-                    "solve_ms": r.solve_ms})
-    row.update(extras)
+    if extras:
+        row.update(extras)
     return row
 
 
@@ -158,7 +163,7 @@ class TableRecorder(Recorder):
         summary["versions"] = package_versions()
         if self.out_dir is None:
             return
-        self.rows.write(self.out_dir / "trajectory.parquet")
+        self.rows.write(self.out_dir / "trajectory.parquet", table)
         write_summary(self.out_dir / "summary.json", summary)
         if self.figures and table.num_rows and not end.interrupted:
             from robq_sim.figures import write_figures

@@ -61,24 +61,23 @@ def _column_rank(key: str) -> tuple[int, str]:
 
 
 class _Column:
-    """One scalar column: values in a preallocated array of its kind ("f" float64, NaN
-    for a missing value; "b" bool, "i" int64, "s" str, each with a validity mask; "o" a
-    list of the raw values, for a column whose values do not share one kind). ``kind`` is
-    None until the first value that is not None."""
+    """One scalar column: the raw value of every row so far (None where missing; the list
+    may be shorter than the table, its tail then missing), converted once when the table
+    is built. ``hint`` is the kind of a first value that :meth:`TrajectoryRecorder.truncate`
+    cut away (the column keeps the kind that value gave it)."""
 
-    __slots__ = ("data", "fast", "kind", "valid")
+    __slots__ = ("hint", "values")
 
-    def __init__(self) -> None:
-        self.kind: str | None = None
-        self.data: Any = None
-        self.valid: NDArray[np.bool_] | None = None
-        self.fast: frozenset[type] = frozenset()  # types stored without a check
+    def __init__(self, rows: int) -> None:
+        self.values: list[Any] = [None] * rows
+        self.hint: str | None = None
 
 
-_KIND_DTYPES = {"f": np.float64, "b": np.bool_, "i": np.int64, "s": object}
 #: Per kind, the types a column of that kind stores as the conversion would (no check)
 _FAST_TYPES = {"f": frozenset({float, np.float64, int}), "b": frozenset({bool, np.bool_}),
                "i": frozenset({int, np.int64}), "s": frozenset({str}), "o": frozenset()}
+_NONE = type(None)
+_INT64 = (-(2**63), 2**63)
 
 
 def _kind_of(v: Any) -> str:
@@ -101,14 +100,68 @@ def _fits(kind: str, v: Any) -> bool:
     if kind == "b":
         return t is bool or t is np.bool_
     if kind == "i":
-        return (t is int and -(2**63) <= v < 2**63) or isinstance(v, np.signedinteger)
+        return (t is int and _INT64[0] <= v < _INT64[1]) or isinstance(v, np.signedinteger)
     return t is str
+
+
+def _first_misfit(kind: str, vals: list[Any]) -> int:
+    """Index of the first value (not None) that a column of ``kind`` cannot store as the
+    conversion would, or len(vals)."""
+    types = set(map(type, vals))
+    types.discard(_NONE)
+    fast = _FAST_TYPES[kind]
+    if types <= fast and not (kind == "i" and int in types and not all(
+            _INT64[0] <= v < _INT64[1] for v in vals if type(v) is int)):
+        return len(vals)
+    for i, v in enumerate(vals):
+        if v is not None and not _fits(kind, v):
+            return i
+    return len(vals)
+
+
+def _stored(kind: str, v: Any) -> Any:
+    """A fitting value as its kind's column holds it, read back as a Python value (None for
+    a missing value; a float column reads NaN as missing)."""
+    if v is None:
+        return None
+    if kind == "f":
+        x = float(v)
+        return None if math.isnan(x) else x
+    if kind == "b":
+        return bool(v)
+    if kind == "i":
+        return int(v)
+    return v
+
+
+def _scalar_array(vals: list[Any], hint: str | None) -> pa.Array:
+    """One scalar column's Arrow array: the kind of its first value that is not None (str,
+    bool, int64, float64: None is null, NaN for a float); from the first value that kind
+    cannot hold, the column is kept raw and converted by :func:`_convert`."""
+    kind = hint
+    if kind is None:
+        first = next((v for v in vals if v is not None), None)
+        kind = _kind_of(first) if first is not None else None
+    if kind is None:
+        return pa.array(np.full(len(vals), math.nan), type=pa.float64())
+    bad = _first_misfit(kind, vals)
+    if bad < len(vals):
+        return _convert([_stored(kind, v) for v in vals[:bad]] + vals[bad:])
+    if kind == "f":
+        return pa.array(np.array([math.nan if v is None else v for v in vals], dtype=np.float64),
+                        type=pa.float64())
+    if kind == "b":
+        return pa.array([None if v is None else bool(v) for v in vals], type=pa.bool_())
+    if kind == "i":
+        return pa.array([None if v is None else int(v) for v in vals], type=pa.int64())
+    return pa.array(vals, type=pa.string())
 
 
 class TrajectoryRecorder:
     """Collects rows (dicts of scalars / small arrays, flattened to x_0, P_0_1, ...) into
-    preallocated columns (numpy arrays, grown by doubling) and builds one Parquet table at
-    the end. Column order: :data:`COLUMN_ORDER`, then the order of first appearance.
+    columns (arrays: preallocated numpy blocks, grown by doubling; scalars: lists of the
+    raw values) and builds one Parquet table at the end. Column order:
+    :data:`COLUMN_ORDER`, then the order of first appearance.
 
     Conversion (the same as a list of row dicts converted once): an array's entries are
     float64 columns; a scalar column takes the kind of its first value that is not None:
@@ -120,28 +173,18 @@ class TrajectoryRecorder:
         self._scalars: dict[str, _Column] = {}
         # (key, shape) -> (flat names, block (capacity, *shape) float64, NaN where not written)
         self._blocks: dict[tuple[str, tuple[int, ...]], tuple[list[str], Array]] = {}
+        # key -> (shape, block) of the key's last array: the block a row of the same shape takes
+        self._last: dict[str, tuple[tuple[int, ...], Array]] = {}
         self._order: list[str] = []  # flat names in order of first appearance
         self._seen: set[str] = set()
 
     def _grow(self) -> None:
         cap = self._cap * 2
-        for col in self._scalars.values():
-            if col.kind == "o":
-                col.data.extend([None] * (cap - self._cap))
-            elif col.kind is not None:
-                data = np.empty(cap, dtype=col.data.dtype)
-                data[: self._cap] = col.data
-                if col.kind == "f":
-                    data[self._cap:] = math.nan
-                col.data = data
-                if col.valid is not None:
-                    valid = np.zeros(cap, dtype=bool)
-                    valid[: self._cap] = col.valid
-                    col.valid = valid
         for key, (names, block) in self._blocks.items():
             nb = np.full((cap, *block.shape[1:]), math.nan)
             nb[: self._cap] = block
             self._blocks[key] = (names, nb)
+        self._last.clear()
         self._cap = cap
 
     def _name(self, name: str) -> None:
@@ -150,125 +193,81 @@ class TrajectoryRecorder:
             self._order.append(name)
 
     def _block(self, key: str, val: Array) -> Array:
-        shape = val.shape
-        if val.ndim == 1:
-            names = [f"{key}_{i}" for i in range(shape[0])]
-        elif val.ndim == 2:
-            names = [f"{key}_{i}_{j}" for i in range(shape[0]) for j in range(shape[1])]
-        else:
-            raise ValueError(f"{key}: expected at most 2-D, found {val.shape}")
-        for nm in names:
-            if nm in self._scalars:
-                raise ValueError(f"{key}: column {nm!r} is also a scalar column")
-            self._name(nm)
-        block = np.full((self._cap, *shape), math.nan)
-        self._blocks[(key, shape)] = (names, block)
-        return block
+        entry = self._blocks.get((key, val.shape))
+        if entry is None:
+            shape = val.shape
+            if val.ndim == 1:
+                names = [f"{key}_{i}" for i in range(shape[0])]
+            elif val.ndim == 2:
+                names = [f"{key}_{i}_{j}" for i in range(shape[0]) for j in range(shape[1])]
+            else:
+                raise ValueError(f"{key}: expected at most 2-D, found {val.shape}")
+            for nm in names:
+                if nm in self._scalars:
+                    raise ValueError(f"{key}: column {nm!r} is also a scalar column")
+                self._name(nm)
+            entry = (names, np.full((self._cap, *shape), math.nan))
+            self._blocks[(key, shape)] = entry
+        self._last[key] = (val.shape, entry[1])
+        return entry[1]
 
     def _scalar(self, key: str) -> _Column:
         if any(key in names for names, _ in self._blocks.values()):
             raise ValueError(f"{key}: column {key!r} is also an array entry")
         self._name(key)
-        col = self._scalars[key] = _Column()
+        col = self._scalars[key] = _Column(self.rows)
         return col
 
     def append(self, row: Mapping[str, Any]) -> None:
         r = self.rows
         if r == self._cap:
             self._grow()
-        blocks = self._blocks
+        last = self._last
         scalars = self._scalars
         for key, val in row.items():
             if isinstance(val, np.ndarray):
-                entry = blocks.get((key, val.shape))
-                block = self._block(key, val) if entry is None else entry[1]
-                block[r] = val
+                slot = last.get(key)
+                if slot is not None and slot[0] == val.shape:
+                    slot[1][r] = val
+                else:
+                    self._block(key, val)[r] = val
                 continue
             col = scalars.get(key)
             if col is None:
                 col = self._scalar(key)
-            if val is None:
-                continue
-            if type(val) in col.fast:
-                try:
-                    col.data[r] = val
-                except OverflowError:  # an int beyond int64: kept raw
-                    self._to_objects(col)
-                    col.data[r] = val
-                    continue
-                if col.valid is not None:
-                    col.valid[r] = True
-                continue
-            self._slow(col, r, val)
+            vals = col.values
+            have = len(vals)
+            if have != r:
+                if have < r:  # rows without this key
+                    vals.extend([None] * (r - have))
+                else:  # a row cut short while it was being appended
+                    del vals[r:]
+            vals.append(val)
         self.rows = r + 1
-
-    def _slow(self, col: _Column, r: int, val: Any) -> None:
-        """Store a value whose type is not one the column takes without a check."""
-        kind = col.kind
-        if kind is None:
-            kind = col.kind = _kind_of(val)
-            col.fast = _FAST_TYPES[kind]
-            col.data = np.empty(self._cap, dtype=_KIND_DTYPES[kind])
-            if kind == "f":
-                col.data[:] = math.nan
-            else:
-                col.valid = np.zeros(self._cap, dtype=bool)
-        if kind == "o" or not _fits(kind, val):
-            self._to_objects(col)
-            col.data[r] = val
-            return
-        col.data[r] = val
-        if col.valid is not None:
-            col.valid[r] = True
 
     def truncate(self, rows: int) -> None:
         """Keep the first ``rows`` rows (the rest, including a row cut short while it was
         being appended, is cleared as if never written)."""
         keep = max(0, min(int(rows), self._cap))
         for col in self._scalars.values():
-            if col.kind == "o":
-                col.data[keep:] = [None] * (len(col.data) - keep)
-            elif col.kind is not None:
-                if col.kind == "f":
-                    col.data[keep:] = math.nan
-                if col.valid is not None:
-                    col.valid[keep:] = False
+            vals = col.values
+            if col.hint is None and len(vals) > keep and all(v is None for v in vals[:keep]):
+                cut = next((v for v in vals[keep:] if v is not None), None)
+                if cut is not None:  # the kind the cut value fixed stays the column's
+                    col.hint = _kind_of(cut)
+            del vals[keep:]
         for _, block in self._blocks.values():
             block[keep:] = math.nan
         self.rows = min(self.rows, keep)
-
-    def _to_objects(self, col: _Column) -> None:
-        """Keep a column of mixed kinds as its raw values (None where missing)."""
-        if col.kind == "o":
-            return
-        data = col.data
-        if col.kind == "f":
-            raw: list[Any] = [None if math.isnan(v) else v for v in data.tolist()]
-        else:
-            assert col.valid is not None
-            raw = [v if ok else None for v, ok in zip(data.tolist(), col.valid.tolist(), strict=True)]
-        col.kind, col.data, col.valid, col.fast = "o", raw, None, _FAST_TYPES["o"]
 
     def _arrays(self) -> dict[str, pa.Array]:
         n = self.rows
         out: dict[str, pa.Array] = {}
         for key, col in self._scalars.items():
-            kind = col.kind
-            if kind is None:
-                out[key] = pa.array(np.full(n, math.nan), type=pa.float64())
-            elif kind == "f":
-                out[key] = pa.array(col.data[:n], type=pa.float64())
-            elif kind == "o":
-                out[key] = _convert(col.data[:n])
-            else:
-                assert col.valid is not None
-                mask = ~col.valid[:n]
-                typ = {"b": pa.bool_(), "i": pa.int64(), "s": pa.string()}[kind]
-                vals = col.data[:n]
-                if kind == "s":
-                    out[key] = pa.array(vals.tolist(), type=typ, mask=mask)
-                else:
-                    out[key] = pa.array(vals, type=typ, mask=mask if mask.any() else None)
+            vals = col.values[:n]
+            if len(vals) < n:
+                vals = vals + [None] * (n - len(vals))
+            out[key] = _scalar_array(vals, col.hint)
         flat: dict[str, Array] = {}
         for names, block in self._blocks.values():
             cols = block[:n].reshape(n, -1)
@@ -286,10 +285,11 @@ class TrajectoryRecorder:
         arrays = self._arrays()
         return pa.table({key: arrays[key] for key in sorted(self._order, key=_column_rank)})
 
-    def write(self, path: Path) -> None:
+    def write(self, path: Path, table: pa.Table | None = None) -> None:
+        """Write the table (``table``: the one :meth:`table` built, not built again)."""
         path.parent.mkdir(parents=True, exist_ok=True)
         tmp = path.with_suffix(path.suffix + ".tmp")
-        pq.write_table(self.table(), tmp)
+        pq.write_table(self.table() if table is None else table, tmp)
         tmp.replace(path)
 
 

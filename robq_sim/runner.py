@@ -247,6 +247,41 @@ def _check_values(k: int, name: str, what: str, v: Array, S: float) -> None:
         f"round-off of x'Qx and P)", k=k)
 
 
+def _entries_within(values: list[float], limit: float) -> bool:
+    """max |entry| <= limit over ``values`` (False for NaN): :func:`_check_values`' test
+    on a vector in scalars (for the short vectors of a run, ~10x cheaper than numpy's)."""
+    for e in values:
+        if not abs(e) <= limit:
+            return False
+    return True
+
+
+def _diagonal_max(values: list[float]) -> float:
+    """max of a diagonal's entries as numpy's ``max`` takes it (NaN if any is NaN)."""
+    for e in values:
+        if e != e:
+            return math.nan
+    return max(values)
+
+
+def _within(k: int, name: str, x: Array | None, xhat: Array | None, P: Array | None,
+            S: float) -> None:
+    """:func:`_check_values` of a loop's x, xhat and P (those given), decided in scalars;
+    a value that fails goes to :func:`_check_values` for its error."""
+    limit = DIVERGENCE_FACTOR * S if S > 0.0 else math.inf
+    if x is not None and not _entries_within(x.tolist(), limit):
+        _check_values(k, name, "x", x, S)
+    if xhat is not None and not _entries_within(xhat.tolist(), limit):
+        _check_values(k, name, "xhat", xhat, S)
+    if P is not None and not math.sqrt(abs(_diagonal_max(P.diagonal().tolist()))) <= limit:
+        _check_values(k, name, "P", P, S)
+
+
+def _step_scale(s0: float, W: Array) -> float:
+    """The problem's scale at a step: max(S0, sqrt(max W_ii)) (NaN entries as numpy's max)."""
+    return max(s0, math.sqrt(abs(_diagonal_max(W.diagonal().tolist()))))
+
+
 def run_loops(env: Environment, loops: Sequence[Loop], steps: int, dt: float,
               recorders: Sequence[Recorder]) -> BaseException | None:
     """Step ``loops`` and ``env`` (seeded) for ``steps`` periods of ``dt`` s, handing every
@@ -273,18 +308,19 @@ def run_loops(env: Environment, loops: Sequence[Loop], steps: int, dt: float,
                 if sigs.signum is not None:
                     raise RunInterrupted(sigs.signum, k)
                 tk = time.perf_counter()
-                cur.controls.extend(lp.control(k) for lp in loops)
-                us = [r.u for r in cur.controls]
+                controls = cur.controls
+                for lp in loops:
+                    controls.append(lp.control(k))
+                us = [r.u for r in controls]
                 obs = env.step(us, adversary_for(loops, us, k))
-                S = [max(s0, math.sqrt(abs(float(lp.model.W(k).diagonal().max()))))
-                     for s0, lp in zip(scales, loops, strict=True)]
+                S = [_step_scale(s0, lp.model.W(k)) for s0, lp in zip(scales, loops, strict=True)]
                 for lp, x, s in zip(loops, obs.states, S, strict=True):
-                    _check_values(k + 1, lp.name, "x", x, s)
+                    _within(k + 1, lp.name, x, None, None, s)
                 for lp, lo, u in zip(loops, obs.loops, us, strict=True):
                     lp.update(k, u, lo.y, lo.V, lo.shift)  # type: ignore[arg-type]  # y, V set after a step
                 for lp, s in zip(loops, S, strict=True):
-                    _check_values(k + 1, lp.name, "xhat", lp.filter.xhat, s)
-                    _check_values(k + 1, lp.name, "P", lp.filter.P, s)
+                    f = lp.filter
+                    _within(k + 1, lp.name, None, f.xhat, f.P, s)
                 compute_s += time.perf_counter() - tk
                 # the stage cost in the frame its bound covers: before a reference change moved
                 # the origin (x(k+1) + shift, the same point)

@@ -262,6 +262,29 @@ def test_one_draw_in_scalars_gives_the_array_path_bits(n, kind):
         assert a.shape == (1, n) and a.tobytes() == d.tobytes()
 
 
+@pytest.mark.parametrize("kind", ["uniform", "boundary", "truncated-gaussian"])
+@pytest.mark.parametrize("n", [1, 2, 3])
+def test_one_point_gives_the_bits_and_the_stream_of_a_one_row_draw(n, kind):
+    # sample_ball_point (the noise model's draw) against row 0 of sample_ball(count=1) on
+    # the array path (count = 2 of the same stream: see above): the same bits, and the
+    # stream left where that draw leaves it (the next draws agree)
+    from robq_sim.ellipsoid import sample_ball, sample_ball_point
+
+    for seed in range(200):
+        r1, r2 = np.random.default_rng(seed), np.random.default_rng(seed)
+        a = sample_ball_point(r1, n, kind)
+        if kind == "truncated-gaussian" or n > 2:
+            b = sample_ball(r2, n, 1, kind)[0]
+        else:
+            d = r2.standard_normal((1, n))
+            d = d / np.linalg.norm(d, axis=1, keepdims=True)
+            if kind == "uniform":
+                d = d * r2.random((1, 1)) ** (1.0 / n)
+            b = d[0]
+        assert a.shape == (n,) and a.tobytes() == b.tobytes()
+        assert r1.random() == r2.random()
+
+
 # --------------------------------------------------------------------------- module split
 def test_every_name_of_the_old_ellipsoid_module_still_imports_from_it():
     import robq_sim.ellipsoid as ell
@@ -272,7 +295,7 @@ def test_every_name_of_the_old_ellipsoid_module_still_imports_from_it():
     names = ["FAR_GAP", "Ellipsoid", "FusionResult", "fuse_measurement", "gamma",
              "minkowski_parameter", "minkowski_sum_error", "minkowski_sum_shape",
              "outer_minkowski_sum", "pencil_weights", "rounding_cover", "rounding_cover_2x2",
-             "sample_ball", "volume_parameter", "volume_root"]
+             "sample_ball", "sample_ball_point", "volume_parameter", "volume_root"]
     assert sorted(ell.__all__) == sorted(names)
     homes = (ell, robq_sim.fusion, robq_sim.minkowski, robq_sim.rounding)
     for name in names:  # the same object as in its new home
