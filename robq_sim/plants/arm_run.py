@@ -159,8 +159,9 @@ class TrackedArmPlant(Plant):
         k: int,
         adversary: Adversary | None = None,
     ) -> Measurement:
-        pos = self.arm.tool_position()
-        r = self.tracker.radius_mm(pos)
+        pos = self.arm.tool_position()  # finite: the arm checks its state every period
+        tracker = self.tracker
+        r = tracker.radius_of(pos)
         V = np.array([[r * r]])
         direction = None
         if self.tracker.model == "worst":
@@ -171,21 +172,21 @@ class TrackedArmPlant(Plant):
                     _, err = adversary(j, V)
                     signs[j] = 1.0 if err(np.array([e])) >= err(np.array([-e])) else -1.0
             direction = signs / math.sqrt(3.0)
-        reading, r_used = self.tracker.measure(pos, rng, worst_direction=direction)
-        y = reading - self._setpoint_mm
-        self._last_r = r_used
-        return [(np.array([y[j]]), V) for j in range(3)]
+        y = (tracker.reading_of(pos, r, rng, direction) - self._setpoint_mm).tolist()
+        self._last_r = r
+        return [(np.array([y[0]]), V), (np.array([y[1]]), V), (np.array([y[2]]), V)]
 
     def extras(self) -> dict[str, Any]:
         a = self.arm
+        pos = a.tool_position()
         out: dict[str, Any] = {
-            "tool_pos": a.tool_position(),            # m, world frame
+            "tool_pos": pos,                          # m, world frame
             "tool_quat": a.tool_quat(),               # wxyz
-            "qpos": a.qpos.copy(),                    # rad
-            "torque": a.torques.copy(),               # N m, applied in the last period
-            "saturated": bool(np.any(a.saturated)),   # any joint clipped in the last period
+            "qpos": a.qpos,                           # rad (a copy)
+            "torque": a.torques,                      # N m, applied in the last period (a copy)
+            "saturated": bool(a.saturated.any()),     # any joint clipped in the last period
             "clip_count": int(a.clip_count),          # (joint, period) clips so far
-            "tracker_r_mm": float(self.tracker.radius_mm(a.tool_position())),
+            "tracker_r_mm": float(self.tracker.radius_of(pos)),
             "setpoint": self._anchor.copy(),  # m, the current setpoint (a path's start)
         }
         if self.inner_loop != "inverse-dynamics":

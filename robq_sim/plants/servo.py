@@ -65,6 +65,7 @@ builder, the IK and the tuning harness are in servo_model.py, servo_ik.py, servo
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, fields
 from pathlib import Path
@@ -110,6 +111,11 @@ _MULTIPLE_RTOL = 1e-9
 _MAX_REACH = 0.425 + 0.39225 + 0.09465 + 0.0823 + 0.13585
 # A force equal to the limit within round-off counts as saturated.
 _SAT_RTOL = 1e-9
+
+
+def _where(target: Array) -> list[float]:
+    """A target (3,) m as an error message shows it."""
+    return np.round(target, 6).tolist()  # type: ignore[no-any-return]
 
 
 def _cfg_err(exc: InputError) -> ConfigError:
@@ -322,6 +328,7 @@ class ServoPlant(ToolReadouts):
         self._sat_level = self.torque_limits * (1.0 - _SAT_RTOL)
         self._jnt_range = m.jnt_range.copy()
         self._jnt_limited = m.jnt_limited.astype(bool).copy()
+        self._jnt_lo, self._jnt_hi = self._jnt_range[:, 0].copy(), self._jnt_range[:, 1].copy()
 
         self._J = np.zeros((6, m.nv))
         self._force = np.zeros(3)
@@ -388,27 +395,27 @@ class ServoPlant(ToolReadouts):
         self, target: Array, q0: Array, what: str, error: type[Exception]
     ) -> Array:
         """IK joint angles (6,) for ``target`` (3,) m, or ``error`` with a one-line reason."""
-        where = np.round(target, 6).tolist()
-        reach = float(np.linalg.norm(target - self._shoulder))
+        d = target - self._shoulder
+        reach = math.sqrt(d.dot(d))  # np.linalg.norm of a real vector, to the bit
         if reach > _MAX_REACH:
             raise error(
-                f"{what}: unreachable: tool target {where} m is {reach:.4f} m from the shoulder, "
-                f"the arm reaches at most {_MAX_REACH:.4f} m"
+                f"{what}: unreachable: tool target {_where(target)} m is {reach:.4f} m from the "
+                f"shoulder, the arm reaches at most {_MAX_REACH:.4f} m"
             )
         res = self.ik.solve(target, q0)
         self.last_ik = res
         if not res.converged:
             raise error(
-                f"{what}: IK did not converge for tool target {where} m with the home orientation: "
-                f"position residual {res.residual_m * _MM:.3g} mm, orientation residual "
-                f"{res.residual_rad:.3g} rad after {res.iterations} iterations"
+                f"{what}: IK did not converge for tool target {_where(target)} m with the home "
+                f"orientation: position residual {res.residual_m * _MM:.3g} mm, orientation "
+                f"residual {res.residual_rad:.3g} rad after {res.iterations} iterations"
             )
-        lo, hi = self._jnt_range[:, 0], self._jnt_range[:, 1]
+        lo, hi = self._jnt_lo, self._jnt_hi
         out = self._jnt_limited & ((res.q < lo) | (res.q > hi))
         if out.any():
             j = int(np.argmax(out))
             raise error(
-                f"{what}: unreachable: tool target {where} m needs {JOINT_NAMES[j]} = "
+                f"{what}: unreachable: tool target {_where(target)} m needs {JOINT_NAMES[j]} = "
                 f"{res.q[j]:.4f} rad, outside its range [{lo[j]:.4f}, {hi[j]:.4f}] rad"
             )
         return res.q

@@ -107,7 +107,7 @@ class NewtonIK(IKSolver):
             mujoco.mj_comPos(m, d)  # the Jacobian needs it; the error check does not
             mujoco.mj_jacSite(m, d, J[:3], J[3:], self.site_id)
             dq = J.T @ np.linalg.solve(J @ J.T + self._reg, self._err)
-            nrm = float(np.linalg.norm(dq))
+            nrm = math.sqrt(dq.dot(dq))  # np.linalg.norm of a real vector, to the bit
             if nrm > _STEP_MAX:
                 dq *= _STEP_MAX / nrm
             q += dq

@@ -64,12 +64,11 @@ class LaserTracker:
 
     def distance_m(self, tool_pos_m: ArrayLike) -> float:
         """Tracker-to-tool distance (m); ``tool_pos_m`` (3,) m."""
-        p = as_vector("tool_pos_m", tool_pos_m, 3)
-        return float(np.linalg.norm(p - self.position_m))
+        return self._distance(as_vector("tool_pos_m", tool_pos_m, 3))
 
     def radius_mm(self, tool_pos_m: ArrayLike) -> float:
         """Error bound r (mm) at tool position ``tool_pos_m`` (3,) m."""
-        return self.base_mm + self.per_metre_mm * self.distance_m(tool_pos_m)
+        return self.radius_of(as_vector("tool_pos_m", tool_pos_m, 3))
 
     def V(self, tool_pos_m: ArrayLike) -> float:
         """Per-axis noise bound V = r^2 (mm^2) at ``tool_pos_m`` (3,) m."""
@@ -90,19 +89,35 @@ class LaserTracker:
         p = as_vector("tool_pos_m", tool_pos_m, 3)
         if not isinstance(rng, np.random.Generator):
             raise InputError(f"rng: expected a numpy.random.Generator, found {type(rng).__name__}")
-        r = self.base_mm + self.per_metre_mm * float(np.linalg.norm(p - self.position_m))
+        r = self.radius_of(p)
+        return self.reading_of(p, r, rng, worst_direction), r
+
+    # ---------------------------------------------------------------- checked-input kernels
+    # For a plant that reads the tool position from its own validated, finite physics state
+    # (float64 (3,)): the same arithmetic as the public methods, without their input checks.
+    def _distance(self, p: Array) -> float:
+        d = p - self.position_m
+        return math.sqrt(d.dot(d))  # np.linalg.norm of a real vector, to the bit
+
+    def radius_of(self, p: Array) -> float:
+        """r (mm) at tool position ``p``, a float64 (3,) m already checked finite."""
+        return self.base_mm + self.per_metre_mm * self._distance(p)
+
+    def reading_of(self, p: Array, r: float, rng: np.random.Generator,
+                   worst_direction: ArrayLike | None = None) -> Array:
+        """The reading (3,) mm of :meth:`measure` at a checked ``p`` with its radius ``r``
+        (:meth:`radius_of`); the same draws from ``rng``."""
         if self.model == "worst":
-            direction = self._worst(worst_direction)
-            e = r * direction
+            e = r * self._worst(worst_direction)
         else:
             g = rng.standard_normal(3)
-            n = float(np.linalg.norm(g))
+            n = math.sqrt(g.dot(g))
             while n == 0.0:  # probability zero; keeps the direction well defined
                 g = rng.standard_normal(3)
-                n = float(np.linalg.norm(g))
+                n = math.sqrt(g.dot(g))
             rho = r if self.model == "sphere" else r * float(rng.random()) ** (1.0 / 3.0)
             e = g * (rho / n)
-        return p * 1000.0 + e, r
+        return p * 1000.0 + e
 
     @staticmethod
     def _worst(direction: Any) -> Array:
