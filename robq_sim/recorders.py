@@ -87,8 +87,9 @@ class ProgressRecorder(Recorder):
 _NAN = math.nan
 
 
-def _row(rec: LoopRecord, k: int, t: float, extras: dict[str, Any]) -> dict[str, Any]:
-    """One table row: state part, control part, plant extras (this order fixes the columns)."""
+def _row(rec: LoopRecord, k: int, t: float, extras: dict[str, Any] | None) -> dict[str, Any]:
+    """One table row: state part, control part, plant extras (this order fixes the columns;
+    None: without the extras)."""
     s = rec.state
     fs = s.filter
     V = s.V if s.V is not None else np.full((s.y.shape[0], s.y.shape[0]), _NAN)
@@ -135,13 +136,16 @@ class TableRecorder(Recorder):
         self.table: pa.Table | None = None
 
     def on_step(self, record: StepRecord) -> None:
+        k, t = record.k, record.t
+        rows = []
         for rec in record.loops:
             fs = rec.state.filter
             if fs is not None and fs.event:
-                self.summary["filter_events"].append({"k": record.k, "axis": rec.name, "event": fs.event})
+                self.summary["filter_events"].append({"k": k, "axis": rec.name, "event": fs.event})
             if rec.control is not None and rec.control.fallback:
                 self.summary["fallbacks"] += 1
-            self.rows.append(_row(rec, record.k, record.t, record.extras))
+            rows.append(_row(rec, k, t, None))
+        self.rows.append_rows(rows, record.extras)  # the plant's extras once for the step's rows
 
     def close(self, end: RunEnd) -> None:
         summary = self.summary

@@ -5,7 +5,7 @@ from __future__ import annotations
 import functools
 import json
 import math
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from importlib import metadata
 from pathlib import Path
 from typing import Any
@@ -244,6 +244,41 @@ class TrajectoryRecorder:
                     del vals[r:]
             vals.append(val)
         self.rows = r + 1
+
+    def append_rows(self, rows: Sequence[Mapping[str, Any]], shared: Mapping[str, Any]) -> None:
+        """Append each of ``rows`` with the values ``shared`` after its own (the same table
+        as appending ``{**row, **shared}`` row by row): a value shared by the rows (a
+        plant's extras, one per step) is stored for all of them at once."""
+        if not rows:
+            return
+        if not shared or any(not shared.keys().isdisjoint(row) for row in rows):
+            for row in rows:
+                self.append({**row, **shared})
+            return
+        r0, n = self.rows, len(rows)
+        self.append(rows[0])  # its names first, then the shared ones: the order of appearance
+        while self._cap < r0 + n:
+            self._grow()
+        last = self._last
+        scalars = self._scalars
+        for key, val in shared.items():
+            if isinstance(val, np.ndarray):
+                slot = last.get(key)
+                block = slot[1] if slot is not None and slot[0] == val.shape else self._block(key, val)
+                block[r0:r0 + n] = val
+                continue
+            col = scalars.get(key)
+            if col is None:
+                col = self._scalar(key)
+            vals = col.values
+            if len(vals) != r0:
+                if len(vals) < r0:
+                    vals.extend([None] * (r0 - len(vals)))
+                else:
+                    del vals[r0:]
+            vals.extend([val] * n)
+        for row in rows[1:]:  # the shared columns are not in these rows: append leaves them
+            self.append(row)
 
     def truncate(self, rows: int) -> None:
         """Keep the first ``rows`` rows (the rest, including a row cut short while it was

@@ -224,6 +224,41 @@ def test_columnar_recorder_matches_the_row_dict_conversion(seed):
             assert a.to_pylist() == b.to_pylist(), name
 
 
+@pytest.mark.parametrize("seed", range(4))
+def test_rows_with_shared_values_match_the_row_by_row_conversion(seed):
+    # append_rows(rows, shared) stores a step's shared values (a plant's extras) once for
+    # all its rows: the table must be the one of {**row, **shared} row by row, column
+    # order (of first appearance) included; a shared key that a row also has (which the
+    # merge overrides in place) takes the row-by-row path
+    rng = np.random.default_rng(100 + seed)
+    rec = TrajectoryRecorder(capacity=int(rng.integers(1, 5)))  # grows inside a step too
+    merged = []
+    for k in range(int(rng.integers(1, 80))):
+        rows = _random_rows(rng, int(rng.integers(1, 4)))
+        for row in rows:
+            row["k"] = k
+        shared = {"tool": rng.standard_normal(3), "flag_s": bool(rng.uniform() < 0.5),
+                  "count": int(rng.integers(0, 5)), "r_mm": float(rng.uniform())}
+        if rng.uniform() < 0.2:
+            shared["quat"] = rng.standard_normal(int(rng.integers(3, 5)))  # shapes change
+        if rng.uniform() < 0.1:
+            shared["p"] = 2.5  # overlaps a row key
+        if rng.uniform() < 0.1:
+            shared = {}
+        rec.append_rows(rows, shared)
+        merged.extend({**row, **shared} for row in rows)
+    got, ref = rec.table(), _reference_table(merged)
+    assert got.column_names == ref.column_names
+    assert got.schema == ref.schema
+    for name in ref.column_names:
+        a, b = got.column(name), ref.column(name)
+        assert a.is_null().to_pylist() == b.is_null().to_pylist(), name
+        if pa.types.is_floating(b.type):
+            assert a.to_numpy().tobytes() == b.to_numpy().tobytes(), name
+        else:
+            assert a.to_pylist() == b.to_pylist(), name
+
+
 def test_columnar_recorder_fails_as_the_conversion_did_on_unconvertible_kinds():
     rows = [{"m": 1.5}, {"m": "text"}]
     rec = TrajectoryRecorder()
