@@ -217,10 +217,18 @@ class Ellipsoid:
         numpy call), used only where its verdict is certain to be the general path's
         (see :func:`_closed_form_2x2`)."""
         if type(points) is np.ndarray and points.shape == (2,) and self.center.shape == (2,):
+            if points.dtype == np.float64 and self.center.dtype == np.float64:
+                p0, p1 = points.tolist()
+                c0, c1 = self.center.tolist()
+                d0, d1 = p0 - c0, p1 - c1  # in floats: numpy's difference, to the bit
+            else:
+                d0, d1 = (points - self.center).tolist()
             S = self.shape
-            d0, d1 = (points - self.center).tolist()
-            val = _closed_form_2x2(float(S[0, 0]), float(S[0, 1]), float(S[1, 1]), d0, d1,
-                                   1.0 + rtol)
+            if S.dtype == np.float64:
+                (s00, s01), (_, s11) = S.tolist()
+            else:
+                s00, s01, s11 = float(S[0, 0]), float(S[0, 1]), float(S[1, 1])
+            val = _closed_form_2x2(s00, s01, s11, d0, d1, 1.0 + rtol)
             if val is not None:
                 return val <= 1.0 + rtol
         pts = np.atleast_2d(np.asarray(points, dtype=float))

@@ -303,6 +303,7 @@ def run_loops(env: Environment, loops: Sequence[Loop], steps: int, dt: float,
             for lp, lo in zip(loops, obs.loops, strict=True):
                 lp.reset(lo.V)
             scales = [_scale(lp.filter.xhat, lp.filter.P) for lp in loops]
+            adversarial = env.noise.adversarial  # only adversarial noise asks the loops
             cur = _observed(loops, obs)
             for k in range(steps):
                 if sigs.signum is not None:
@@ -312,7 +313,7 @@ def run_loops(env: Environment, loops: Sequence[Loop], steps: int, dt: float,
                 for lp in loops:
                     controls.append(lp.control(k))
                 us = [r.u for r in controls]
-                obs = env.step(us, adversary_for(loops, us, k))
+                obs = env.step(us, adversary_for(loops, us, k) if adversarial else None)
                 S = [_step_scale(s0, lp.model.W(k)) for s0, lp in zip(scales, loops, strict=True)]
                 for lp, x, s in zip(loops, obs.states, S, strict=True):
                     _within(k + 1, lp.name, x, None, None, s)

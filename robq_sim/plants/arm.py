@@ -628,7 +628,8 @@ class ArmPlant(ToolReadouts):
 
     def _check_divergence(self) -> None:
         d = self.data
-        total = self._warning_total()
+        # the counters unchanged (their bytes): the total is too
+        total = self._warn0 if self._warn_v.tobytes() == self._warn_bytes else self._warning_total()
         if total != self._warn0:
             counts = d.warning.number
             names = [
@@ -641,9 +642,9 @@ class ArmPlant(ToolReadouts):
             self._warn_bytes = self._warn_counts.tobytes()
             self._raise_divergence(f"MuJoCo warnings {names} (MuJoCo reset its state)")
         for name in ("qpos", "qvel", "qacc"):
-            arr = getattr(d, name)
-            if not np.isfinite(arr).all():
-                self._raise_divergence(f"non-finite {name} {arr.tolist()}")
+            vals = getattr(d, name).tolist()
+            if not all(map(math.isfinite, vals)):  # in scalars: np.isfinite's verdict, ~5x cheaper
+                self._raise_divergence(f"non-finite {name} {vals}")
 
     # ------------------------------------------------------------------ read-outs
     @property

@@ -588,9 +588,9 @@ class ServoPlant(ToolReadouts):
             self._warn_counts = counts.copy()
             self._raise_divergence(f"MuJoCo warnings {names} (MuJoCo reset its state)")
         for name in ("qpos", "qvel", "qacc"):
-            arr = getattr(d, name)
-            if not np.isfinite(arr).all():
-                self._raise_divergence(f"non-finite {name} {arr.tolist()}")
+            vals = getattr(d, name).tolist()
+            if not all(map(math.isfinite, vals)):  # in scalars: np.isfinite's verdict, ~5x cheaper
+                self._raise_divergence(f"non-finite {name} {vals}")
 
     # ------------------------------------------------------------------ read-outs
     @property
