@@ -85,11 +85,13 @@ class ProgressRecorder(Recorder):
 
 
 _NAN = math.nan
+#: The columns of a loop's row before the plant's extras, in order (this order fixes them).
+ROW_KEYS = ("axis", "k", "t", "x", "y", "xhat", "P", "W", "V", "p", "q", "beta", "contained",
+            "filter_ms", "u", "lambda", "cost_bound", "stage_cost", "solve_ms")
 
 
-def _row(rec: LoopRecord, k: int, t: float, extras: dict[str, Any] | None) -> dict[str, Any]:
-    """One table row: state part, control part, plant extras (this order fixes the columns;
-    None: without the extras)."""
+def _row_values(rec: LoopRecord, k: int, t: float) -> tuple[Any, ...]:
+    """One loop's row values, in the order of :data:`ROW_KEYS`: state part, control part."""
     s = rec.state
     fs = s.filter
     V = s.V if s.V is not None else np.full((s.y.shape[0], s.y.shape[0]), _NAN)
@@ -103,12 +105,14 @@ def _row(rec: LoopRecord, k: int, t: float, extras: dict[str, Any] | None) -> di
         u, lam, bound, stage, solve = np.full(rec.m, _NAN), _NAN, _NAN, _NAN, _NAN
     else:
         u, lam, bound, stage, solve = r.u, r.lam, r.bound, rec.stage_cost, r.solve_ms
-    row: dict[str, Any] = {
-        "axis": rec.name, "k": k, "t": t, "x": s.x, "y": s.y, "xhat": est.center, "P": est.shape,
-        "W": s.W, "V": V, "p": p, "q": q, "beta": beta, "contained": bool(est.contains(s.x)),
-        "filter_ms": s.filter_ms, "u": u, "lambda": lam, "cost_bound": bound,
-        "stage_cost": stage, "solve_ms": solve,
-    }
+    return (rec.name, k, t, s.x, s.y, est.center, est.shape, s.W, V, p, q, beta,
+            bool(est.contains(s.x)), s.filter_ms, u, lam, bound, stage, solve)
+
+
+def _row(rec: LoopRecord, k: int, t: float, extras: dict[str, Any] | None) -> dict[str, Any]:
+    """One table row: state part, control part, plant extras (this order fixes the columns;
+    None: without the extras)."""
+    row = dict(zip(ROW_KEYS, _row_values(rec, k, t), strict=True))
     if extras:
         row.update(extras)
     return row
@@ -144,8 +148,8 @@ class TableRecorder(Recorder):
                 self.summary["filter_events"].append({"k": k, "axis": rec.name, "event": fs.event})
             if rec.control is not None and rec.control.fallback:
                 self.summary["fallbacks"] += 1
-            rows.append(_row(rec, k, t, None))
-        self.rows.append_rows(rows, record.extras)  # the plant's extras once for the step's rows
+            rows.append(_row_values(rec, k, t))
+        self.rows.append_layout(ROW_KEYS, rows, record.extras)  # the extras once for the step
 
     def close(self, end: RunEnd) -> None:
         summary = self.summary

@@ -175,6 +175,8 @@ class TrajectoryRecorder:
         self._blocks: dict[tuple[str, tuple[int, ...]], tuple[list[str], Array]] = {}
         # key -> (shape, block) of the key's last array: the block a row of the same shape takes
         self._last: dict[str, tuple[tuple[int, ...], Array]] = {}
+        # id(keys) -> (keys, per key its array shape or None, its block or scalar list)
+        self._plans: dict[int, tuple[tuple[str, ...], tuple[Any, ...], tuple[Any, ...]]] = {}
         self._order: list[str] = []  # flat names in order of first appearance
         self._seen: set[str] = set()
 
@@ -185,6 +187,7 @@ class TrajectoryRecorder:
             nb[: self._cap] = block
             self._blocks[key] = (names, nb)
         self._last.clear()
+        self._plans.clear()
         self._cap = cap
 
     def _name(self, name: str) -> None:
@@ -257,6 +260,70 @@ class TrajectoryRecorder:
             return
         r0, n = self.rows, len(rows)
         self.append(rows[0])  # its names first, then the shared ones: the order of appearance
+        self._put_shared(shared, r0, n)
+        for row in rows[1:]:  # the shared columns are not in these rows: append leaves them
+            self.append(row)
+
+    def append_layout(self, keys: tuple[str, ...], rows: Sequence[Sequence[Any]],
+                      shared: Mapping[str, Any]) -> None:
+        """:meth:`append_rows` of the rows ``dict(zip(keys, values))`` for each ``values``
+        of ``rows`` (``keys`` distinct, the same tuple object from call to call): where
+        each key's value has the kind and shape it had in the last row of that layout, it
+        is stored without looking the column up again."""
+        n = len(rows)
+        if not n:
+            return
+        if shared and not shared.keys().isdisjoint(keys):
+            self.append_rows([dict(zip(keys, vals, strict=True)) for vals in rows], shared)
+            return
+        r0 = self.rows
+        while self._cap < r0 + n:  # the whole step fits: no block moves inside it
+            self._grow()
+        self._append_values(keys, rows[0])
+        if shared:
+            self._put_shared(shared, r0, n)
+        for vals in rows[1:]:
+            self._append_values(keys, vals)
+
+    def _append_values(self, keys: tuple[str, ...], values: Sequence[Any]) -> None:
+        """One row of a layout (:meth:`append_layout`); the row's columns exist after the
+        first row of the layout, which the general :meth:`append` stores."""
+        r = self.rows
+        entry = self._plans.get(id(keys))
+        if r < self._cap and entry is not None and entry[0] is keys and len(values) == len(keys):
+            ndarray = np.ndarray
+            for shape, store, v in zip(entry[1], entry[2], values):
+                if shape is None:  # a scalar column's list of values
+                    if not isinstance(v, ndarray):
+                        if len(store) != r:
+                            if len(store) < r:
+                                store.extend([None] * (r - len(store)))
+                            else:
+                                del store[r:]
+                        store.append(v)
+                        continue
+                elif type(v) is ndarray and v.shape == shape:  # the block of this shape
+                    store[r] = v
+                    continue
+                break  # a value of another kind or shape: the general path stores the row
+            else:
+                self.rows = r + 1
+                return
+        self.append(dict(zip(keys, values, strict=True)))
+        shapes: list[tuple[int, ...] | None] = []
+        stores: list[Any] = []
+        for key, v in zip(keys, values, strict=True):
+            if isinstance(v, np.ndarray):
+                shape, block = self._last[key]
+                shapes.append(shape)
+                stores.append(block)
+            else:
+                shapes.append(None)
+                stores.append(self._scalars[key].values)
+        self._plans[id(keys)] = (keys, tuple(shapes), tuple(stores))
+
+    def _put_shared(self, shared: Mapping[str, Any], r0: int, n: int) -> None:
+        """Store ``shared`` for rows r0 .. r0 + n - 1 (their own columns are other ones)."""
         while self._cap < r0 + n:
             self._grow()
         last = self._last
@@ -277,8 +344,6 @@ class TrajectoryRecorder:
                 else:
                     del vals[r0:]
             vals.extend([val] * n)
-        for row in rows[1:]:  # the shared columns are not in these rows: append leaves them
-            self.append(row)
 
     def truncate(self, rows: int) -> None:
         """Keep the first ``rows`` rows (the rest, including a row cut short while it was

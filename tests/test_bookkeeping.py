@@ -259,6 +259,52 @@ def test_rows_with_shared_values_match_the_row_by_row_conversion(seed):
             assert a.to_pylist() == b.to_pylist(), name
 
 
+_LAYOUT = ("axis", "k", "x", "P", "p", "flag", "late")
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_rows_of_one_layout_match_the_row_by_row_conversion(seed):
+    # append_layout stores a known layout's values by the columns of its last row; a value
+    # whose kind or shape changed (arrays of another size, None, a scalar where an array
+    # was, a bool where a float was) takes the general path: the table must still be the
+    # one of the merged rows converted row by row
+    rng = np.random.default_rng(200 + seed)
+    rec = TrajectoryRecorder(capacity=int(rng.integers(1, 5)))
+    merged = []
+    for k in range(int(rng.integers(1, 120))):
+        rows = []
+        for _ in range(int(rng.integers(1, 4))):
+            n = 2 if rng.uniform() < 0.8 else int(rng.integers(1, 4))
+            vals = [str(rng.choice(["X", "Y"])), k, rng.standard_normal(n),
+                    rng.standard_normal((n, n)), float(rng.standard_normal()),
+                    bool(rng.uniform() < 0.5), None]
+            u = rng.uniform()
+            if u < 0.05:
+                vals[2] = 1.5  # a scalar where the array was
+            elif u < 0.1:
+                vals[4] = None
+            elif u < 0.15:
+                vals[4] = True  # a bool in a float column
+            elif u < 0.2:
+                vals[6] = float(k)
+            rows.append(vals)
+        shared = {"tool": rng.standard_normal(3), "count": int(rng.integers(0, 5))}
+        if rng.uniform() < 0.1:
+            shared = {"p": 1.0}  # overlaps the layout
+        rec.append_layout(_LAYOUT, rows, shared)
+        merged.extend({**dict(zip(_LAYOUT, vals)), **shared} for vals in rows)
+    got, ref = rec.table(), _reference_table(merged)
+    assert got.column_names == ref.column_names
+    assert got.schema == ref.schema
+    for name in ref.column_names:
+        a, b = got.column(name), ref.column(name)
+        assert a.is_null().to_pylist() == b.is_null().to_pylist(), name
+        if pa.types.is_floating(b.type):
+            assert a.to_numpy().tobytes() == b.to_numpy().tobytes(), name
+        else:
+            assert a.to_pylist() == b.to_pylist(), name
+
+
 def test_columnar_recorder_fails_as_the_conversion_did_on_unconvertible_kinds():
     rows = [{"m": 1.5}, {"m": "text"}]
     rec = TrajectoryRecorder()
