@@ -417,3 +417,26 @@ def test_columnar_recorder_truncates_to_whole_rows():
             assert all(v is None or (isinstance(v, float) and math.isnan(v)) for v in vals), name
     rec.append(rows[0])  # appending after a cut writes row 25 afresh
     assert rec.rows == 26 and rec.table().column("k").to_pylist()[-1] == rows[0]["k"]
+
+
+# --------------------------------------------------------------------------- scalar twins
+def test_python_float_square_is_numpys_float64_square():
+    # the joint-servo IK's residuals square Python floats where the code before squared
+    # numpy float64 scalars: both are the C library's pow, so the bits agree (x * x does
+    # not: it differs in the last bit for about 0.1% of values)
+    rng = np.random.default_rng(5)
+    x = np.concatenate([rng.standard_normal(20000) * s for s in (1e-12, 1e-6, 1.0, 1e6, 1e150)])
+    a = np.array([np.float64(v) ** 2 for v in x])
+    b = np.array([v ** 2 for v in x.tolist()])
+    assert a.tobytes() == b.tobytes()
+
+
+def test_norm_as_sqrt_of_dot_is_numpys_norm():
+    # the tracker, the servo's reach test and the IK step cap take |x| as sqrt(x . x):
+    # numpy's norm of a real vector is that expression, to the bit
+    import math
+
+    rng = np.random.default_rng(6)
+    for _ in range(2000):
+        v = rng.standard_normal(int(rng.integers(1, 7))) * 10.0 ** rng.uniform(-9, 9)
+        assert math.sqrt(v.dot(v)) == float(np.linalg.norm(v))

@@ -81,23 +81,35 @@ class NewtonIK(IKSolver):
         self._quat = np.zeros(4)
         self._eo = np.zeros(3)
         self._reg = _LAMBDA**2 * np.eye(6)
+        # views into the solver's MjData (MuJoCo never moves its arrays for the life of data)
+        d = self.data
+        self._qpos = d.qpos
+        self._xpos = d.site_xpos[self.site_id]
+        self._xmat = d.site_xmat[self.site_id]
+        self._R = self._xmat.reshape(3, 3)
+        self._err_p, self._err_o = self._err[:3], self._err[3:]
 
     def _error(self, target: Array) -> tuple[float, float]:
-        d, sid, err = self.data, self.site_id, self._err
-        np.subtract(target, d.site_xpos[sid], out=err[:3])
-        mujoco.mju_mat2Quat(self._quat, d.site_xmat[sid])
+        err = self._err
+        np.subtract(target, self._xpos, out=self._err_p)
+        mujoco.mju_mat2Quat(self._quat, self._xmat)
         mujoco.mju_subQuat(self._eo, self.quat_ref, self._quat)  # body-frame rotation vector
-        np.dot(d.site_xmat[sid].reshape(3, 3), self._eo, out=err[3:])
-        return math.sqrt(err[0] ** 2 + err[1] ** 2 + err[2] ** 2), math.sqrt(
-            err[3] ** 2 + err[4] ** 2 + err[5] ** 2
-        )
+        np.dot(self._R, self._eo, out=self._err_o)
+        e0, e1, e2, e3, e4, e5 = err.tolist()
+        try:  # Python's float ** 2 and numpy's float64 ** 2 are the same libm pow: the same bits
+            return math.sqrt(e0 ** 2 + e1 ** 2 + e2 ** 2), math.sqrt(e3 ** 2 + e4 ** 2 + e5 ** 2)
+        except OverflowError:  # numpy's power gives inf there
+            return math.sqrt(err[0] ** 2 + err[1] ** 2 + err[2] ** 2), math.sqrt(
+                err[3] ** 2 + err[4] ** 2 + err[5] ** 2
+            )
 
     def solve(self, target_pos: Array, q0: Array) -> IKResult:
         m, d, J = self.model, self.data, self._J
         q = np.array(q0, dtype=float)
         res_p = res_o = math.inf
+        qpos = self._qpos
         for it in range(self.max_iter + 1):
-            d.qpos[:] = q
+            qpos[:] = q
             mujoco.mj_kinematics(m, d)
             res_p, res_o = self._error(target_pos)
             if res_p < self.tol_m and res_o < self.tol_rad:
