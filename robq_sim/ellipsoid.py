@@ -128,6 +128,11 @@ def sample_ball_point(rng: np.random.Generator, n: int, kind: SampleKind = "unif
     the identity), without the array calls."""
     if n > 2 or kind not in ("uniform", "boundary"):
         return sample_ball(rng, n, 1, kind)[0]
+    return np.array(_ball_point_floats(rng, n, kind))
+
+
+def _ball_point_floats(rng: np.random.Generator, n: int, kind: str) -> list[float]:
+    """:func:`sample_ball_point`'s point for n <= 2 (uniform, boundary) as Python floats."""
     d = rng.standard_normal(n).tolist()
     # d0^2 + d1^2 written out: the builtin sum of floats is compensated from Python 3.12
     nrm = math.sqrt(d[0] * d[0] + d[1] * d[1] if n == 2 else d[0] * d[0])
@@ -136,8 +141,8 @@ def sample_ball_point(rng: np.random.Generator, n: int, kind: SampleKind = "unif
     if kind == "uniform":
         r = rng.random()
         f = math.sqrt(r) if n == 2 else r
-        return np.array([v / nrm * f for v in d])
-    return np.array([v / nrm for v in d])
+        return [v / nrm * f for v in d]
+    return [v / nrm for v in d]
 
 #: The closed form of a 2 x 2 membership decides only pivots above this ratio (8 times
 #: the definiteness threshold 2 n eps; below, the general path's own test decides).

@@ -107,7 +107,12 @@ class Loop:
 
     def stage_cost(self, x_next: Array, u: Array) -> float:
         """x(k+1)' Q x(k+1) + u' R u."""
-        return float(x_next @ self.model.Q @ x_next + u @ self.model.R @ u)
+        R = self.model.R
+        if R.shape == (1, 1) and u.shape == (1,) and R.dtype == u.dtype == np.float64:
+            # m = 1: numpy's u @ R and its @ u are dots of one entry, 0 + a b: in floats
+            u0 = float(u[0])
+            return float(x_next @ self.model.Q @ x_next) + (0.0 + (0.0 + u0 * float(R[0, 0])) * u0)
+        return float(x_next @ self.model.Q @ x_next + u @ R @ u)
 
     def error_after(self, u: Array, k: int, x: Array, V: Array) -> Callable[[Array], float]:
         """|x - xhat| after this loop's update with the reading C x + v: for adversarial v."""

@@ -33,7 +33,7 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.optimize import brentq
 
-from robq_sim.ellipsoid import Ellipsoid, sample_ball_point
+from robq_sim.ellipsoid import Ellipsoid, _ball_point_floats, sample_ball_point
 from robq_sim.errors import ConfigError
 from robq_sim.linalg import sqrt_factor
 
@@ -167,6 +167,10 @@ class NoiseModel:
                 candidates = [L @ np.ones(1), -(L @ np.ones(1))]
             errors = [error_after(cand) for cand in candidates]
             return candidates[int(np.argmax(errors))]
+        if V.shape[0] == 1 and self._kind != "truncated-gaussian" and L.dtype == np.float64:
+            # a scalar reading: numpy's (1, 1) @ (1,) product is its dot of one entry, 0 + l s
+            # (the + 0 turns a -0 into +0): in floats, the same bits
+            return np.array([0.0 + float(L[0, 0]) * _ball_point_floats(rng, 1, self._kind)[0]])
         return L @ sample_ball_point(rng, V.shape[0], self._kind)  # type: ignore[arg-type]
 
 

@@ -440,3 +440,35 @@ def test_norm_as_sqrt_of_dot_is_numpys_norm():
     for _ in range(2000):
         v = rng.standard_normal(int(rng.integers(1, 7))) * 10.0 ** rng.uniform(-9, 9)
         assert math.sqrt(v.dot(v)) == float(np.linalg.norm(v))
+
+
+def test_one_entry_products_in_floats_are_numpys():
+    # m = 1 stage costs and p = 1 noise draws multiply in floats where numpy's (1,) @ (1, 1)
+    # and (1, 1) @ (1,) products are dots of one entry, 0 + a b: the same bits, the sign
+    # of a zero included (numpy's + 0 turns -0 into +0)
+    import math
+
+    from robq_sim.loops import Loop, LoopModel
+    from robq_sim.noise import NoiseModel
+    from robq_sim.systems import DiscreteSystem
+
+    rng = np.random.default_rng(7)
+    sys_ = DiscreteSystem(np.eye(2), np.ones((2, 1)), np.array([[1.0, 0.0]]))
+    specials = [0.0, -0.0, 5e-324, -5e-324, 1e-200]
+    for i in range(3000):
+        u0 = specials[i] if i < len(specials) else float(rng.standard_normal() * 10 ** rng.uniform(-6, 6))
+        R = np.array([[abs(float(rng.standard_normal())) * 10 ** rng.uniform(-6, 6)]])
+        Q = np.diag(rng.uniform(0.1, 2.0, 2))
+        lp = Loop(LoopModel("X", sys_, Q, R, lambda k: np.eye(2)), None, None)  # type: ignore[arg-type]
+        x, u = rng.standard_normal(2), np.array([u0])
+        got, want = lp.stage_cost(x, u), float(x @ Q @ x + u @ R @ u)
+        assert got == want and math.copysign(1.0, got) == math.copysign(1.0, want)
+    for kind in ("uniform", "boundary"):
+        nm = NoiseModel(kind)
+        for seed in range(300):
+            V = np.array([[float(rng.uniform(1e-8, 1e3))]])
+            a = nm.v(np.random.default_rng(seed), V)
+            from robq_sim.ellipsoid import sample_ball_point
+
+            b = nm.factor(V) @ sample_ball_point(np.random.default_rng(seed), 1, kind)
+            assert a.shape == (1,) and a.tobytes() == b.tobytes()

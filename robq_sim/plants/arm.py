@@ -350,6 +350,7 @@ class ArmPlant(ToolReadouts):
         self._pos_v = d.site_xpos[self._site]
         self._xmat_v = d.site_xmat[self._site]
         self._warn_v = d.warning.number
+        self._xfrc_v = d.xfrc_applied[self._tool_body, :3]
         # The compiled kernel (numba, ~0.5 s to import, its machine code cached on disk) is
         # imported by the first plant, not by importing this module.
         from robq_sim.plants import _arm_kernel
@@ -538,7 +539,10 @@ class ArmPlant(ToolReadouts):
         """Advance one control period with command ``u_mm`` (3,) mm (commanded position offset
         from the setpoint). ``force`` (3,) N on the tool for this period overrides the sampler.
         Raises DivergenceError (attributes ``k``, ``time``) on NaN/inf or physics warnings."""
-        u = as_vector("u_mm", u_mm, 3)
+        if not (type(u_mm) is np.ndarray and u_mm.dtype == np.float64 and u_mm.shape == (3,)
+                and all(map(math.isfinite, u_mm.tolist()))):  # a finite float64 (3,): as checked
+            u_mm = as_vector("u_mm", u_mm, 3)
+        u = u_mm
         par = self._par
         par[0:3] = u / _MM
         par[3:6] = self.setpoint  # an attribute: the waypoint task moves it between periods
@@ -549,7 +553,7 @@ class ArmPlant(ToolReadouts):
             self._force[:] = self._check_force(self._sampler(self._k, self.time))
         else:
             self._force[:] = 0.0
-        self.data.xfrc_applied[self._tool_body, :3] = self._force
+        self._xfrc_v[:] = self._force
         self._sat[:] = False
         self._physics_steps()
         self._clip_counts += self._sat
