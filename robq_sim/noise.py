@@ -144,7 +144,7 @@ class NoiseModel:
             if c is None or Q is None:
                 raise ConfigError("adversarial noise needs the next-state mean c and weight Q")
             return L @ maximise_quadratic_on_ball(L, Q, c)
-        return L @ sample_ball_point(rng, n, self._kind)  # type: ignore[arg-type]
+        return L @ sample_ball_point(rng, n, self._kind)  # type: ignore[arg-type,operator]
 
     def v(
         self,
@@ -171,7 +171,7 @@ class NoiseModel:
             # a scalar reading: numpy's (1, 1) @ (1,) product is its dot of one entry, 0 + l s
             # (the + 0 turns a -0 into +0): in floats, the same bits
             return np.array([0.0 + float(L[0, 0]) * _ball_point_floats(rng, 1, self._kind)[0]])
-        return L @ sample_ball_point(rng, V.shape[0], self._kind)  # type: ignore[arg-type]
+        return L @ sample_ball_point(rng, V.shape[0], self._kind)  # type: ignore[arg-type,operator]
 
 
 def make_noise(name: str) -> NoiseModel:

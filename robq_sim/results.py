@@ -292,7 +292,7 @@ class TrajectoryRecorder:
         entry = self._plans.get(id(keys))
         if r < self._cap and entry is not None and entry[0] is keys and len(values) == len(keys):
             ndarray = np.ndarray
-            for shape, store, v in zip(entry[1], entry[2], values):
+            for shape, store, v in zip(entry[1], entry[2], values, strict=False):  # lengths checked
                 if shape is None:  # a scalar column's list of values
                     if not isinstance(v, ndarray):
                         if len(store) != r:
@@ -377,8 +377,8 @@ class TrajectoryRecorder:
                     flat[nm] = cols[:, i].copy()
                 else:  # the same name from an array of another shape: its rows are NaN here
                     np.copyto(have, cols[:, i], where=np.isnan(have))
-        for nm, vals in flat.items():
-            out[nm] = pa.array(vals, type=pa.float64())
+        for nm, column in flat.items():
+            out[nm] = pa.array(column, type=pa.float64())
         return out
 
     def table(self) -> pa.Table:

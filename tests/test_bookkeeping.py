@@ -292,7 +292,7 @@ def test_rows_of_one_layout_match_the_row_by_row_conversion(seed):
         if rng.uniform() < 0.1:
             shared = {"p": 1.0}  # overlaps the layout
         rec.append_layout(_LAYOUT, rows, shared)
-        merged.extend({**dict(zip(_LAYOUT, vals)), **shared} for vals in rows)
+        merged.extend({**dict(zip(_LAYOUT, vals, strict=True)), **shared} for vals in rows)
     got, ref = rec.table(), _reference_table(merged)
     assert got.column_names == ref.column_names
     assert got.schema == ref.schema
