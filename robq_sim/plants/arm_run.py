@@ -148,10 +148,10 @@ class TrackedArmPlant(Plant):
             self._take_next()
 
     def states(self) -> list[Array]:
-        s = self.arm.axis_states()
+        s = self.arm.axis_states()  # a new (3, 2) array: its rows are the states (no copies)
         if self._motion is not None:
             s[:, 1] -= self._motion.velocity * 1000.0
-        return [s[j].copy() for j in range(3)]
+        return list(s)
 
     def measure(
         self,

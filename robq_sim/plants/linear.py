@@ -41,14 +41,16 @@ class LinearPlant(Plant):
         self.axes = tuple(a.name for a in axes)
         self.noise = noise
         self._x: list[Array] = [np.zeros(a.system.n) for a in self.specs]
+        self._models = [(a.system.A, a.system.B, a.system.C) for a in self.specs]  # per step
 
     def reset(self, x0: Sequence[Array]) -> None:
         self._x = [np.array(x, dtype=float) for x in x0]
 
     def step(self, us: Sequence[Array], ws: Sequence[Array] | None) -> None:
-        for j, spec in enumerate(self.specs):
+        x = self._x
+        for j, (A, B, _) in enumerate(self._models):
             w = ws[j] if ws is not None else 0.0
-            self._x[j] = spec.system.A @ self._x[j] + spec.system.B @ us[j] + w
+            x[j] = A @ x[j] + B @ us[j] + w
 
     def states(self) -> list[Array]:
         return [x.copy() for x in self._x]
@@ -74,12 +76,14 @@ class LinearPlant(Plant):
         adversary: Adversary | None = None,
     ) -> Measurement:
         out: Measurement = []
+        noise = self.noise
+        adversarial = noise.adversarial and adversary is not None
         for j, spec in enumerate(self.specs):
             V = spec.V(k)
-            if self.noise.adversarial and adversary is not None:
-                cands, err = adversary(j, V)
-                v = self.noise.v(rng, V, error_after=err, candidates=cands)
+            if adversarial:
+                cands, err = adversary(j, V)  # type: ignore[misc]  # not None: adversarial
+                v = noise.v(rng, V, error_after=err, candidates=cands)
             else:
-                v = self.noise.v(rng, V)
-            out.append((spec.system.C @ self._x[j] + v, V))
+                v = noise.v(rng, V)
+            out.append((self._models[j][2] @ self._x[j] + v, V))
         return out
