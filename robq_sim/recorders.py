@@ -171,7 +171,7 @@ class TableRecorder(Recorder):
         summary["versions"] = package_versions()
         if self.out_dir is None:
             return
-        self.rows.write(self.out_dir / "trajectory.parquet", table)
+        self.rows.write(self.out_dir / "trajectory.parquet")
         write_summary(self.out_dir / "summary.json", summary)
         if self.figures and table.num_rows and not end.interrupted:
             from robq_sim.figures import write_figures

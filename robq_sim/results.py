@@ -385,11 +385,10 @@ class TrajectoryRecorder:
         arrays = self._arrays()
         return pa.table({key: arrays[key] for key in sorted(self._order, key=_column_rank)})
 
-    def write(self, path: Path, table: pa.Table | None = None) -> None:
-        """Write the table (``table``: the one :meth:`table` built, not built again)."""
+    def write(self, path: Path) -> None:
         path.parent.mkdir(parents=True, exist_ok=True)
         tmp = path.with_suffix(path.suffix + ".tmp")
-        pq.write_table(self.table() if table is None else table, tmp)
+        pq.write_table(self.table(), tmp)
         tmp.replace(path)
 
 
