@@ -417,6 +417,39 @@ BOOKKEEPING_AFTER_PAPER_RUN_MS: dict[str, float] = {"wall": 21.98, "call": 29.11
 BOOKKEEPING_ARM_WALL_S: dict[str, float] = {"before": 14.55, "after": 12.15}
 
 
+#: Figures measured BEFORE the second per-step bookkeeping pass of issue 14 (the runner's
+#: divergence checks and scale in scalars, one-point noise draws, one-entry products in
+#: floats, the tracker read once per reading, the plant's extras once per step, rows stored
+#: by their layout). Recorded numbers, not computations: the code of commit d467283 (main,
+#: 2026-12-14) and the new code side by side with scripts/bench_side_by_side.py (each in its
+#: own process, runs interleaved one for one, order alternating), 2-core machine under load
+#: 3-4 from other jobs. Medians in ms of the loop's wall time (summary wall_s): paper-example2
+#: over 400 pairs, the 10 s arm runs (1000 steps; pair i runs seed i) over 6 pairs; per pair
+#: the ratio's median and quartiles.
+BOOKKEEPING2_BASELINE_COMMIT = "d467283"
+BOOKKEEPING2_WALL_MS: dict[str, dict[str, float | tuple[float, float]]] = {
+    "paper-example2": {"before": 5.251, "after": 4.804, "pair_median": 1.081,
+                       "pair_quartiles": (1.028, 1.161)},
+    "arm": {"before": 522.8, "after": 486.4, "pair_median": 1.093, "pair_quartiles": (0.983, 1.136)},
+    "arm-servo": {"before": 695.6, "after": 630.6, "pair_median": 1.104,
+                  "pair_quartiles": (1.079, 1.175)},
+}
+#: The same harness against commit 425c4a2 (BASELINE_COMMIT, when issue 14 was filed), same
+#: session: paper-example2 400 pairs (d467283 itself: 6.33 -> 5.28 ms, 1.20x), arm 4 pairs.
+BOOKKEEPING2_VS_BASELINE_WALL_MS: dict[str, dict[str, float | tuple[float, float]]] = {
+    "paper-example2": {"before": 6.254, "after": 4.777, "pair_median": 1.314,
+                       "pair_quartiles": (1.244, 1.383)},
+    "arm": {"before": 1014.5, "after": 518.5, "pair_median": 1.969, "pair_quartiles": (1.941, 2.006)},
+}
+#: Per step, CPU (thread) time in us of the runner's pieces outside the filter and the
+#: controller (paper-example2, 1 loop; the arm runs, 3 loops): each piece wrapped by a
+#: timer, min over 6 (arm: 4) alternating processes of before (d467283) and after; the sum of
+#: Environment.step, _emit, _observed, the checks and the rest of the loop.
+BOOKKEEPING2_NON_FILTER_US: dict[str, tuple[float, float]] = {
+    "paper-example2": (87.7, 73.2), "arm": (306.1, 256.2), "arm-servo": (378.8, 310.7),
+}
+
+
 def _pair(v: tuple[float, float], fmt: str) -> str:
     return "/".join(format(x, fmt) for x in v if not math.isnan(x))
 
@@ -513,6 +546,27 @@ _LABELS = {
 }
 
 
+def _bookkeeping2(lines: list[str], scenario: str, unit: str, scale: float) -> None:
+    """The second bookkeeping pass's recorded side-by-side figures for ``scenario``."""
+    b = BOOKKEEPING2_WALL_MS[scenario]
+    q = b["pair_quartiles"]
+    assert isinstance(q, tuple)
+    nb, na = BOOKKEEPING2_NON_FILTER_US[scenario]
+    text = (f"  bookkeeping 2, recorded side by side (before = {BOOKKEEPING2_BASELINE_COMMIT}): "
+            f"loop wall time {float(b['before']) * scale:.3g} -> {float(b['after']) * scale:.3g} "
+            f"{unit} (per pair {b['pair_median']:.2f}x, quartiles {q[0]:.2f}..{q[1]:.2f}); "
+            f"outside the filter and controller {nb:.0f} -> {na:.0f} us CPU per step")
+    lines.append(text)
+    v = BOOKKEEPING2_VS_BASELINE_WALL_MS.get(scenario)
+    if v is not None:
+        vq = v["pair_quartiles"]
+        assert isinstance(vq, tuple)
+        lines.append(f"    against {BASELINE_COMMIT} in the same session: "
+                     f"{float(v['before']) * scale:.3g} -> "
+                     f"{float(v['after']) * scale:.3g} {unit} (per pair {v['pair_median']:.2f}x, "
+                     f"quartiles {vq[0]:.2f}..{vq[1]:.2f})")
+
+
 def _fmt_time(us: float) -> str:
     if us >= 1e6:
         return f"{us / 1e6:8.3f} s "
@@ -582,6 +636,7 @@ def format_table(results: dict) -> str:
                          f"(before = {BOOKKEEPING_BASELINE_COMMIT}, {BOOKKEEPING_BASELINE_DATE}): "
                          f"loop {b['wall']:.2f} -> {a['wall']:.2f} ms ({b['wall'] / a['wall']:.2f}x), "
                          f"call {b['call']:.2f} -> {a['call']:.2f} ms ({b['call'] / a['call']:.2f}x)")
+        _bookkeeping2(lines, "paper-example2", "ms", 1.0)
     ar = results.get("arm_run")
     if ar:
         lines.append(f"arm run (inverse dynamics), {ar['steps']} control steps = {ar['sim_s']:.1f} s "
@@ -593,6 +648,7 @@ def format_table(results: dict) -> str:
         lines.append(f"  bookkeeping, recorded side by side (1000 steps, before = "
                      f"{BOOKKEEPING_BASELINE_COMMIT}): loop wall time {ab['before']:.2f} -> "
                      f"{ab['after']:.2f} s ({ab['before'] / ab['after']:.2f}x)")
+        _bookkeeping2(lines, "arm", "s", 1e-3)
     sr = results.get("servo_run")
     if sr:
         ratio = f"; {ar['wall_s'] / sr['wall_s']:.2f}x the inverse-dynamics run's speed" if ar else ""
@@ -600,6 +656,7 @@ def format_table(results: dict) -> str:
                      f"{sr['wall_s']:.2f} s loop wall time (table rows included), "
                      f"{sr['realtime_factor']:.1f}x real time (containment "
                      f"{100 * sr['containment_rate']:.0f}%){ratio}")
+        _bookkeeping2(lines, "arm-servo", "s", 1e-3)
     al = results.get("arm_loop")
     if al:
         lines.append(f"arm inner loop alone (ArmPlant.step, {al['physics_steps']} physics steps): "
