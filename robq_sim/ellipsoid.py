@@ -56,6 +56,7 @@ __all__ = [
     "rounding_cover",
     "rounding_cover_2x2",
     "sample_ball",
+    "sample_ball_point",
     "volume_parameter",
     "volume_root",
 ]
@@ -103,9 +104,9 @@ def sample_ball(rng: np.random.Generator, n: int, count: int, kind: SampleKind =
             out[filled : filled + take] = cand[:take]
             filled += take
         return out
-    d = rng.standard_normal((count, n))
     if count == 1 and n <= 2 and kind in ("uniform", "boundary"):
-        return _one_in_ball(rng, d[0].tolist(), kind)
+        return sample_ball_point(rng, n, kind).reshape(1, n)
+    d = rng.standard_normal((count, n))
     norms = np.linalg.norm(d, axis=1, keepdims=True)
     norms[norms == 0.0] = 1.0
     d = d / norms
@@ -118,20 +119,30 @@ def sample_ball(rng: np.random.Generator, n: int, count: int, kind: SampleKind =
     )
 
 
-def _one_in_ball(rng: np.random.Generator, d: list[float], kind: str) -> Array:
-    """:func:`sample_ball` of one point for n <= 2 in scalars: the same draws and the same
-    operations (numpy's norm of two entries is sqrt(d0^2 + d1^2); its power 1/2 is sqrt,
-    its power 1 the identity), so the same bits, without the array calls."""
+def sample_ball_point(rng: np.random.Generator, n: int, kind: SampleKind = "uniform") -> Array:
+    """One seeded point (n,) of the unit ball: ``sample_ball(rng, n, 1, kind)[0]``, the same
+    draws in the same order and the same bits. For n <= 2 (uniform, boundary) in scalars:
+    the draws are the same (numpy fills a (1, n) array from the stream as it fills (n,),
+    and ``random()`` is the first value of ``random((1, 1))``) and so are the operations
+    (numpy's norm of two entries is sqrt(d0^2 + d1^2); its power 1/2 is sqrt, its power 1
+    the identity), without the array calls."""
+    if n > 2 or kind not in ("uniform", "boundary"):
+        return sample_ball(rng, n, 1, kind)[0]
+    return np.array(_ball_point_floats(rng, n, kind))
+
+
+def _ball_point_floats(rng: np.random.Generator, n: int, kind: str) -> list[float]:
+    """:func:`sample_ball_point`'s point for n <= 2 (uniform, boundary) as Python floats."""
+    d = rng.standard_normal(n).tolist()
     # d0^2 + d1^2 written out: the builtin sum of floats is compensated from Python 3.12
-    nrm = math.sqrt(d[0] * d[0] + d[1] * d[1] if len(d) == 2 else d[0] * d[0])
+    nrm = math.sqrt(d[0] * d[0] + d[1] * d[1] if n == 2 else d[0] * d[0])
     if nrm == 0.0:
         nrm = 1.0
-    d = [v / nrm for v in d]
     if kind == "uniform":
-        r = float(rng.random((1, 1))[0, 0])
-        f = math.sqrt(r) if len(d) == 2 else r
-        d = [v * f for v in d]
-    return np.array([d])
+        r = rng.random()
+        f = math.sqrt(r) if n == 2 else r
+        return [v / nrm * f for v in d]
+    return [v / nrm for v in d]
 
 #: The closed form of a 2 x 2 membership decides only pivots above this ratio (8 times
 #: the definiteness threshold 2 n eps; below, the general path's own test decides).
@@ -211,10 +222,18 @@ class Ellipsoid:
         numpy call), used only where its verdict is certain to be the general path's
         (see :func:`_closed_form_2x2`)."""
         if type(points) is np.ndarray and points.shape == (2,) and self.center.shape == (2,):
+            if points.dtype == np.float64 and self.center.dtype == np.float64:
+                p0, p1 = points.tolist()
+                c0, c1 = self.center.tolist()
+                d0, d1 = p0 - c0, p1 - c1  # in floats: numpy's difference, to the bit
+            else:
+                d0, d1 = (points - self.center).tolist()
             S = self.shape
-            d0, d1 = (points - self.center).tolist()
-            val = _closed_form_2x2(float(S[0, 0]), float(S[0, 1]), float(S[1, 1]), d0, d1,
-                                   1.0 + rtol)
+            if S.dtype == np.float64:
+                (s00, s01), (_, s11) = S.tolist()
+            else:
+                s00, s01, s11 = float(S[0, 0]), float(S[0, 1]), float(S[1, 1])
+            val = _closed_form_2x2(s00, s01, s11, d0, d1, 1.0 + rtol)
             if val is not None:
                 return val <= 1.0 + rtol
         pts = np.atleast_2d(np.asarray(points, dtype=float))

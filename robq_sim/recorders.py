@@ -84,27 +84,37 @@ class ProgressRecorder(Recorder):
         self.bar.close()
 
 
-def _row(rec: LoopRecord, k: int, t: float, extras: dict[str, Any]) -> dict[str, Any]:
-    """One table row: state part, control part, plant extras (this order fixes the columns)."""
+_NAN = math.nan
+#: The columns of a loop's row before the plant's extras, in order (this order fixes them).
+ROW_KEYS = ("axis", "k", "t", "x", "y", "xhat", "P", "W", "V", "p", "q", "beta", "contained",
+            "filter_ms", "u", "lambda", "cost_bound", "stage_cost", "solve_ms")
+
+
+def _row_values(rec: LoopRecord, k: int, t: float) -> tuple[Any, ...]:
+    """One loop's row values, in the order of :data:`ROW_KEYS`: state part, control part."""
     s = rec.state
     fs = s.filter
-    V = s.V if s.V is not None else np.full((s.y.shape[0], s.y.shape[0]), np.nan)
+    V = s.V if s.V is not None else np.full((s.y.shape[0], s.y.shape[0]), _NAN)
     est = s.estimate
-    row: dict[str, Any] = {
-        "axis": rec.name, "k": k, "t": t, "x": s.x, "y": s.y, "xhat": est.center, "P": est.shape,
-        "W": s.W, "V": V,
-        "p": fs.p if fs is not None else math.nan, "q": fs.q if fs is not None else math.nan,
-        "beta": fs.beta if fs is not None else math.nan,
-        "contained": bool(est.contains(s.x)), "filter_ms": s.filter_ms,
-    }
     r = rec.control
-    if r is None:
-        row.update({"u": np.full(rec.m, np.nan), "lambda": math.nan, "cost_bound": math.nan,
-                    "stage_cost": math.nan, "solve_ms": math.nan})
+    if fs is None:
+        p = q = beta = _NAN
     else:
-        row.update({"u": r.u, "lambda": r.lam, "cost_bound": r.bound, "stage_cost": rec.stage_cost,
-                    "solve_ms": r.solve_ms})
-    row.update(extras)
+        p, q, beta = fs.p, fs.q, fs.beta
+    if r is None:
+        u, lam, bound, stage, solve = np.full(rec.m, _NAN), _NAN, _NAN, _NAN, _NAN
+    else:
+        u, lam, bound, stage, solve = r.u, r.lam, r.bound, rec.stage_cost, r.solve_ms
+    return (rec.name, k, t, s.x, s.y, est.center, est.shape, s.W, V, p, q, beta,
+            bool(est.contains(s.x)), s.filter_ms, u, lam, bound, stage, solve)
+
+
+def _row(rec: LoopRecord, k: int, t: float, extras: dict[str, Any] | None) -> dict[str, Any]:
+    """One table row: state part, control part, plant extras (this order fixes the columns;
+    None: without the extras)."""
+    row = dict(zip(ROW_KEYS, _row_values(rec, k, t), strict=True))
+    if extras:
+        row.update(extras)
     return row
 
 
@@ -130,13 +140,16 @@ class TableRecorder(Recorder):
         self.table: pa.Table | None = None
 
     def on_step(self, record: StepRecord) -> None:
+        k, t = record.k, record.t
+        rows = []
         for rec in record.loops:
             fs = rec.state.filter
             if fs is not None and fs.event:
-                self.summary["filter_events"].append({"k": record.k, "axis": rec.name, "event": fs.event})
+                self.summary["filter_events"].append({"k": k, "axis": rec.name, "event": fs.event})
             if rec.control is not None and rec.control.fallback:
                 self.summary["fallbacks"] += 1
-            self.rows.append(_row(rec, record.k, record.t, record.extras))
+            rows.append(_row_values(rec, k, t))
+        self.rows.append_layout(ROW_KEYS, rows, record.extras)  # the extras once for the step
 
     def close(self, end: RunEnd) -> None:
         summary = self.summary

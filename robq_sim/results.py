@@ -5,7 +5,7 @@ from __future__ import annotations
 import functools
 import json
 import math
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from importlib import metadata
 from pathlib import Path
 from typing import Any
@@ -61,24 +61,23 @@ def _column_rank(key: str) -> tuple[int, str]:
 
 
 class _Column:
-    """One scalar column: values in a preallocated array of its kind ("f" float64, NaN
-    for a missing value; "b" bool, "i" int64, "s" str, each with a validity mask; "o" a
-    list of the raw values, for a column whose values do not share one kind). ``kind`` is
-    None until the first value that is not None."""
+    """One scalar column: the raw value of every row so far (None where missing; the list
+    may be shorter than the table, its tail then missing), converted once when the table
+    is built. ``hint`` is the kind of a first value that :meth:`TrajectoryRecorder.truncate`
+    cut away (the column keeps the kind that value gave it)."""
 
-    __slots__ = ("data", "fast", "kind", "valid")
+    __slots__ = ("hint", "values")
 
-    def __init__(self) -> None:
-        self.kind: str | None = None
-        self.data: Any = None
-        self.valid: NDArray[np.bool_] | None = None
-        self.fast: frozenset[type] = frozenset()  # types stored without a check
+    def __init__(self, rows: int) -> None:
+        self.values: list[Any] = [None] * rows
+        self.hint: str | None = None
 
 
-_KIND_DTYPES = {"f": np.float64, "b": np.bool_, "i": np.int64, "s": object}
 #: Per kind, the types a column of that kind stores as the conversion would (no check)
 _FAST_TYPES = {"f": frozenset({float, np.float64, int}), "b": frozenset({bool, np.bool_}),
                "i": frozenset({int, np.int64}), "s": frozenset({str}), "o": frozenset()}
+_NONE = type(None)
+_INT64 = (-(2**63), 2**63)
 
 
 def _kind_of(v: Any) -> str:
@@ -101,14 +100,68 @@ def _fits(kind: str, v: Any) -> bool:
     if kind == "b":
         return t is bool or t is np.bool_
     if kind == "i":
-        return (t is int and -(2**63) <= v < 2**63) or isinstance(v, np.signedinteger)
+        return (t is int and _INT64[0] <= v < _INT64[1]) or isinstance(v, np.signedinteger)
     return t is str
+
+
+def _first_misfit(kind: str, vals: list[Any]) -> int:
+    """Index of the first value (not None) that a column of ``kind`` cannot store as the
+    conversion would, or len(vals)."""
+    types = set(map(type, vals))
+    types.discard(_NONE)
+    fast = _FAST_TYPES[kind]
+    if types <= fast and not (kind == "i" and int in types and not all(
+            _INT64[0] <= v < _INT64[1] for v in vals if type(v) is int)):
+        return len(vals)
+    for i, v in enumerate(vals):
+        if v is not None and not _fits(kind, v):
+            return i
+    return len(vals)
+
+
+def _stored(kind: str, v: Any) -> Any:
+    """A fitting value as its kind's column holds it, read back as a Python value (None for
+    a missing value; a float column reads NaN as missing)."""
+    if v is None:
+        return None
+    if kind == "f":
+        x = float(v)
+        return None if math.isnan(x) else x
+    if kind == "b":
+        return bool(v)
+    if kind == "i":
+        return int(v)
+    return v
+
+
+def _scalar_array(vals: list[Any], hint: str | None) -> pa.Array:
+    """One scalar column's Arrow array: the kind of its first value that is not None (str,
+    bool, int64, float64: None is null, NaN for a float); from the first value that kind
+    cannot hold, the column is kept raw and converted by :func:`_convert`."""
+    kind = hint
+    if kind is None:
+        first = next((v for v in vals if v is not None), None)
+        kind = _kind_of(first) if first is not None else None
+    if kind is None:
+        return pa.array(np.full(len(vals), math.nan), type=pa.float64())
+    bad = _first_misfit(kind, vals)
+    if bad < len(vals):
+        return _convert([_stored(kind, v) for v in vals[:bad]] + vals[bad:])
+    if kind == "f":
+        return pa.array(np.array([math.nan if v is None else v for v in vals], dtype=np.float64),
+                        type=pa.float64())
+    if kind == "b":
+        return pa.array([None if v is None else bool(v) for v in vals], type=pa.bool_())
+    if kind == "i":
+        return pa.array([None if v is None else int(v) for v in vals], type=pa.int64())
+    return pa.array(vals, type=pa.string())
 
 
 class TrajectoryRecorder:
     """Collects rows (dicts of scalars / small arrays, flattened to x_0, P_0_1, ...) into
-    preallocated columns (numpy arrays, grown by doubling) and builds one Parquet table at
-    the end. Column order: :data:`COLUMN_ORDER`, then the order of first appearance.
+    columns (arrays: preallocated numpy blocks, grown by doubling; scalars: lists of the
+    raw values) and builds one Parquet table at the end. Column order:
+    :data:`COLUMN_ORDER`, then the order of first appearance.
 
     Conversion (the same as a list of row dicts converted once): an array's entries are
     float64 columns; a scalar column takes the kind of its first value that is not None:
@@ -120,28 +173,21 @@ class TrajectoryRecorder:
         self._scalars: dict[str, _Column] = {}
         # (key, shape) -> (flat names, block (capacity, *shape) float64, NaN where not written)
         self._blocks: dict[tuple[str, tuple[int, ...]], tuple[list[str], Array]] = {}
+        # key -> (shape, block) of the key's last array: the block a row of the same shape takes
+        self._last: dict[str, tuple[tuple[int, ...], Array]] = {}
+        # id(keys) -> (keys, per key its array shape or None, its block or scalar list)
+        self._plans: dict[int, tuple[tuple[str, ...], tuple[Any, ...], tuple[Any, ...]]] = {}
         self._order: list[str] = []  # flat names in order of first appearance
         self._seen: set[str] = set()
 
     def _grow(self) -> None:
         cap = self._cap * 2
-        for col in self._scalars.values():
-            if col.kind == "o":
-                col.data.extend([None] * (cap - self._cap))
-            elif col.kind is not None:
-                data = np.empty(cap, dtype=col.data.dtype)
-                data[: self._cap] = col.data
-                if col.kind == "f":
-                    data[self._cap:] = math.nan
-                col.data = data
-                if col.valid is not None:
-                    valid = np.zeros(cap, dtype=bool)
-                    valid[: self._cap] = col.valid
-                    col.valid = valid
         for key, (names, block) in self._blocks.items():
             nb = np.full((cap, *block.shape[1:]), math.nan)
             nb[: self._cap] = block
             self._blocks[key] = (names, nb)
+        self._last.clear()
+        self._plans.clear()
         self._cap = cap
 
     def _name(self, name: str) -> None:
@@ -150,125 +196,178 @@ class TrajectoryRecorder:
             self._order.append(name)
 
     def _block(self, key: str, val: Array) -> Array:
-        shape = val.shape
-        if val.ndim == 1:
-            names = [f"{key}_{i}" for i in range(shape[0])]
-        elif val.ndim == 2:
-            names = [f"{key}_{i}_{j}" for i in range(shape[0]) for j in range(shape[1])]
-        else:
-            raise ValueError(f"{key}: expected at most 2-D, found {val.shape}")
-        for nm in names:
-            if nm in self._scalars:
-                raise ValueError(f"{key}: column {nm!r} is also a scalar column")
-            self._name(nm)
-        block = np.full((self._cap, *shape), math.nan)
-        self._blocks[(key, shape)] = (names, block)
-        return block
+        entry = self._blocks.get((key, val.shape))
+        if entry is None:
+            shape = val.shape
+            if val.ndim == 1:
+                names = [f"{key}_{i}" for i in range(shape[0])]
+            elif val.ndim == 2:
+                names = [f"{key}_{i}_{j}" for i in range(shape[0]) for j in range(shape[1])]
+            else:
+                raise ValueError(f"{key}: expected at most 2-D, found {val.shape}")
+            for nm in names:
+                if nm in self._scalars:
+                    raise ValueError(f"{key}: column {nm!r} is also a scalar column")
+                self._name(nm)
+            entry = (names, np.full((self._cap, *shape), math.nan))
+            self._blocks[(key, shape)] = entry
+        self._last[key] = (val.shape, entry[1])
+        return entry[1]
 
     def _scalar(self, key: str) -> _Column:
         if any(key in names for names, _ in self._blocks.values()):
             raise ValueError(f"{key}: column {key!r} is also an array entry")
         self._name(key)
-        col = self._scalars[key] = _Column()
+        col = self._scalars[key] = _Column(self.rows)
         return col
 
     def append(self, row: Mapping[str, Any]) -> None:
         r = self.rows
         if r == self._cap:
             self._grow()
-        blocks = self._blocks
+        last = self._last
         scalars = self._scalars
         for key, val in row.items():
             if isinstance(val, np.ndarray):
-                entry = blocks.get((key, val.shape))
-                block = self._block(key, val) if entry is None else entry[1]
-                block[r] = val
+                slot = last.get(key)
+                if slot is not None and slot[0] == val.shape:
+                    slot[1][r] = val
+                else:
+                    self._block(key, val)[r] = val
                 continue
             col = scalars.get(key)
             if col is None:
                 col = self._scalar(key)
-            if val is None:
-                continue
-            if type(val) in col.fast:
-                try:
-                    col.data[r] = val
-                except OverflowError:  # an int beyond int64: kept raw
-                    self._to_objects(col)
-                    col.data[r] = val
-                    continue
-                if col.valid is not None:
-                    col.valid[r] = True
-                continue
-            self._slow(col, r, val)
+            vals = col.values
+            have = len(vals)
+            if have != r:
+                if have < r:  # rows without this key
+                    vals.extend([None] * (r - have))
+                else:  # a row cut short while it was being appended
+                    del vals[r:]
+            vals.append(val)
         self.rows = r + 1
 
-    def _slow(self, col: _Column, r: int, val: Any) -> None:
-        """Store a value whose type is not one the column takes without a check."""
-        kind = col.kind
-        if kind is None:
-            kind = col.kind = _kind_of(val)
-            col.fast = _FAST_TYPES[kind]
-            col.data = np.empty(self._cap, dtype=_KIND_DTYPES[kind])
-            if kind == "f":
-                col.data[:] = math.nan
-            else:
-                col.valid = np.zeros(self._cap, dtype=bool)
-        if kind == "o" or not _fits(kind, val):
-            self._to_objects(col)
-            col.data[r] = val
+    def append_rows(self, rows: Sequence[Mapping[str, Any]], shared: Mapping[str, Any]) -> None:
+        """Append each of ``rows`` with the values ``shared`` after its own (the same table
+        as appending ``{**row, **shared}`` row by row): a value shared by the rows (a
+        plant's extras, one per step) is stored for all of them at once."""
+        if not rows:
             return
-        col.data[r] = val
-        if col.valid is not None:
-            col.valid[r] = True
+        if not shared or any(not shared.keys().isdisjoint(row) for row in rows):
+            for row in rows:
+                self.append({**row, **shared})
+            return
+        r0, n = self.rows, len(rows)
+        self.append(rows[0])  # its names first, then the shared ones: the order of appearance
+        self._put_shared(shared, r0, n)
+        for row in rows[1:]:  # the shared columns are not in these rows: append leaves them
+            self.append(row)
+
+    def append_layout(self, keys: tuple[str, ...], rows: Sequence[Sequence[Any]],
+                      shared: Mapping[str, Any]) -> None:
+        """:meth:`append_rows` of the rows ``dict(zip(keys, values))`` for each ``values``
+        of ``rows`` (``keys`` distinct, the same tuple object from call to call): where
+        each key's value has the kind and shape it had in the last row of that layout, it
+        is stored without looking the column up again."""
+        n = len(rows)
+        if not n:
+            return
+        if shared and not shared.keys().isdisjoint(keys):
+            self.append_rows([dict(zip(keys, vals, strict=True)) for vals in rows], shared)
+            return
+        r0 = self.rows
+        while self._cap < r0 + n:  # the whole step fits: no block moves inside it
+            self._grow()
+        self._append_values(keys, rows[0])
+        if shared:
+            self._put_shared(shared, r0, n)
+        for vals in rows[1:]:
+            self._append_values(keys, vals)
+
+    def _append_values(self, keys: tuple[str, ...], values: Sequence[Any]) -> None:
+        """One row of a layout (:meth:`append_layout`); the row's columns exist after the
+        first row of the layout, which the general :meth:`append` stores."""
+        r = self.rows
+        entry = self._plans.get(id(keys))
+        if r < self._cap and entry is not None and entry[0] is keys and len(values) == len(keys):
+            ndarray = np.ndarray
+            for shape, store, v in zip(entry[1], entry[2], values, strict=False):  # lengths checked
+                if shape is None:  # a scalar column's list of values
+                    if not isinstance(v, ndarray):
+                        if len(store) != r:
+                            if len(store) < r:
+                                store.extend([None] * (r - len(store)))
+                            else:
+                                del store[r:]
+                        store.append(v)
+                        continue
+                elif type(v) is ndarray and v.shape == shape:  # the block of this shape
+                    store[r] = v
+                    continue
+                break  # a value of another kind or shape: the general path stores the row
+            else:
+                self.rows = r + 1
+                return
+        self.append(dict(zip(keys, values, strict=True)))
+        shapes: list[tuple[int, ...] | None] = []
+        stores: list[Any] = []
+        for key, v in zip(keys, values, strict=True):
+            if isinstance(v, np.ndarray):
+                shape, block = self._last[key]
+                shapes.append(shape)
+                stores.append(block)
+            else:
+                shapes.append(None)
+                stores.append(self._scalars[key].values)
+        self._plans[id(keys)] = (keys, tuple(shapes), tuple(stores))
+
+    def _put_shared(self, shared: Mapping[str, Any], r0: int, n: int) -> None:
+        """Store ``shared`` for rows r0 .. r0 + n - 1 (their own columns are other ones)."""
+        while self._cap < r0 + n:
+            self._grow()
+        last = self._last
+        scalars = self._scalars
+        for key, val in shared.items():
+            if isinstance(val, np.ndarray):
+                slot = last.get(key)
+                block = slot[1] if slot is not None and slot[0] == val.shape else self._block(key, val)
+                block[r0:r0 + n] = val
+                continue
+            col = scalars.get(key)
+            if col is None:
+                col = self._scalar(key)
+            vals = col.values
+            if len(vals) != r0:
+                if len(vals) < r0:
+                    vals.extend([None] * (r0 - len(vals)))
+                else:
+                    del vals[r0:]
+            vals.extend([val] * n)
 
     def truncate(self, rows: int) -> None:
         """Keep the first ``rows`` rows (the rest, including a row cut short while it was
         being appended, is cleared as if never written)."""
         keep = max(0, min(int(rows), self._cap))
         for col in self._scalars.values():
-            if col.kind == "o":
-                col.data[keep:] = [None] * (len(col.data) - keep)
-            elif col.kind is not None:
-                if col.kind == "f":
-                    col.data[keep:] = math.nan
-                if col.valid is not None:
-                    col.valid[keep:] = False
+            vals = col.values
+            if col.hint is None and len(vals) > keep and all(v is None for v in vals[:keep]):
+                cut = next((v for v in vals[keep:] if v is not None), None)
+                if cut is not None:  # the kind the cut value fixed stays the column's
+                    col.hint = _kind_of(cut)
+            del vals[keep:]
         for _, block in self._blocks.values():
             block[keep:] = math.nan
         self.rows = min(self.rows, keep)
-
-    def _to_objects(self, col: _Column) -> None:
-        """Keep a column of mixed kinds as its raw values (None where missing)."""
-        if col.kind == "o":
-            return
-        data = col.data
-        if col.kind == "f":
-            raw: list[Any] = [None if math.isnan(v) else v for v in data.tolist()]
-        else:
-            assert col.valid is not None
-            raw = [v if ok else None for v, ok in zip(data.tolist(), col.valid.tolist(), strict=True)]
-        col.kind, col.data, col.valid, col.fast = "o", raw, None, _FAST_TYPES["o"]
 
     def _arrays(self) -> dict[str, pa.Array]:
         n = self.rows
         out: dict[str, pa.Array] = {}
         for key, col in self._scalars.items():
-            kind = col.kind
-            if kind is None:
-                out[key] = pa.array(np.full(n, math.nan), type=pa.float64())
-            elif kind == "f":
-                out[key] = pa.array(col.data[:n], type=pa.float64())
-            elif kind == "o":
-                out[key] = _convert(col.data[:n])
-            else:
-                assert col.valid is not None
-                mask = ~col.valid[:n]
-                typ = {"b": pa.bool_(), "i": pa.int64(), "s": pa.string()}[kind]
-                vals = col.data[:n]
-                if kind == "s":
-                    out[key] = pa.array(vals.tolist(), type=typ, mask=mask)
-                else:
-                    out[key] = pa.array(vals, type=typ, mask=mask if mask.any() else None)
+            vals = col.values[:n]
+            if len(vals) < n:
+                vals = vals + [None] * (n - len(vals))
+            out[key] = _scalar_array(vals, col.hint)
         flat: dict[str, Array] = {}
         for names, block in self._blocks.values():
             cols = block[:n].reshape(n, -1)
@@ -278,8 +377,8 @@ class TrajectoryRecorder:
                     flat[nm] = cols[:, i].copy()
                 else:  # the same name from an array of another shape: its rows are NaN here
                     np.copyto(have, cols[:, i], where=np.isnan(have))
-        for nm, vals in flat.items():
-            out[nm] = pa.array(vals, type=pa.float64())
+        for nm, column in flat.items():
+            out[nm] = pa.array(column, type=pa.float64())
         return out
 
     def table(self) -> pa.Table:

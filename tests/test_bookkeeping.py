@@ -224,6 +224,87 @@ def test_columnar_recorder_matches_the_row_dict_conversion(seed):
             assert a.to_pylist() == b.to_pylist(), name
 
 
+@pytest.mark.parametrize("seed", range(4))
+def test_rows_with_shared_values_match_the_row_by_row_conversion(seed):
+    # append_rows(rows, shared) stores a step's shared values (a plant's extras) once for
+    # all its rows: the table must be the one of {**row, **shared} row by row, column
+    # order (of first appearance) included; a shared key that a row also has (which the
+    # merge overrides in place) takes the row-by-row path
+    rng = np.random.default_rng(100 + seed)
+    rec = TrajectoryRecorder(capacity=int(rng.integers(1, 5)))  # grows inside a step too
+    merged = []
+    for k in range(int(rng.integers(1, 80))):
+        rows = _random_rows(rng, int(rng.integers(1, 4)))
+        for row in rows:
+            row["k"] = k
+        shared = {"tool": rng.standard_normal(3), "flag_s": bool(rng.uniform() < 0.5),
+                  "count": int(rng.integers(0, 5)), "r_mm": float(rng.uniform())}
+        if rng.uniform() < 0.2:
+            shared["quat"] = rng.standard_normal(int(rng.integers(3, 5)))  # shapes change
+        if rng.uniform() < 0.1:
+            shared["p"] = 2.5  # overlaps a row key
+        if rng.uniform() < 0.1:
+            shared = {}
+        rec.append_rows(rows, shared)
+        merged.extend({**row, **shared} for row in rows)
+    got, ref = rec.table(), _reference_table(merged)
+    assert got.column_names == ref.column_names
+    assert got.schema == ref.schema
+    for name in ref.column_names:
+        a, b = got.column(name), ref.column(name)
+        assert a.is_null().to_pylist() == b.is_null().to_pylist(), name
+        if pa.types.is_floating(b.type):
+            assert a.to_numpy().tobytes() == b.to_numpy().tobytes(), name
+        else:
+            assert a.to_pylist() == b.to_pylist(), name
+
+
+_LAYOUT = ("axis", "k", "x", "P", "p", "flag", "late")
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_rows_of_one_layout_match_the_row_by_row_conversion(seed):
+    # append_layout stores a known layout's values by the columns of its last row; a value
+    # whose kind or shape changed (arrays of another size, None, a scalar where an array
+    # was, a bool where a float was) takes the general path: the table must still be the
+    # one of the merged rows converted row by row
+    rng = np.random.default_rng(200 + seed)
+    rec = TrajectoryRecorder(capacity=int(rng.integers(1, 5)))
+    merged = []
+    for k in range(int(rng.integers(1, 120))):
+        rows = []
+        for _ in range(int(rng.integers(1, 4))):
+            n = 2 if rng.uniform() < 0.8 else int(rng.integers(1, 4))
+            vals = [str(rng.choice(["X", "Y"])), k, rng.standard_normal(n),
+                    rng.standard_normal((n, n)), float(rng.standard_normal()),
+                    bool(rng.uniform() < 0.5), None]
+            u = rng.uniform()
+            if u < 0.05:
+                vals[2] = 1.5  # a scalar where the array was
+            elif u < 0.1:
+                vals[4] = None
+            elif u < 0.15:
+                vals[4] = True  # a bool in a float column
+            elif u < 0.2:
+                vals[6] = float(k)
+            rows.append(vals)
+        shared = {"tool": rng.standard_normal(3), "count": int(rng.integers(0, 5))}
+        if rng.uniform() < 0.1:
+            shared = {"p": 1.0}  # overlaps the layout
+        rec.append_layout(_LAYOUT, rows, shared)
+        merged.extend({**dict(zip(_LAYOUT, vals, strict=True)), **shared} for vals in rows)
+    got, ref = rec.table(), _reference_table(merged)
+    assert got.column_names == ref.column_names
+    assert got.schema == ref.schema
+    for name in ref.column_names:
+        a, b = got.column(name), ref.column(name)
+        assert a.is_null().to_pylist() == b.is_null().to_pylist(), name
+        if pa.types.is_floating(b.type):
+            assert a.to_numpy().tobytes() == b.to_numpy().tobytes(), name
+        else:
+            assert a.to_pylist() == b.to_pylist(), name
+
+
 def test_columnar_recorder_fails_as_the_conversion_did_on_unconvertible_kinds():
     rows = [{"m": 1.5}, {"m": "text"}]
     rec = TrajectoryRecorder()
@@ -262,6 +343,29 @@ def test_one_draw_in_scalars_gives_the_array_path_bits(n, kind):
         assert a.shape == (1, n) and a.tobytes() == d.tobytes()
 
 
+@pytest.mark.parametrize("kind", ["uniform", "boundary", "truncated-gaussian"])
+@pytest.mark.parametrize("n", [1, 2, 3])
+def test_one_point_gives_the_bits_and_the_stream_of_a_one_row_draw(n, kind):
+    # sample_ball_point (the noise model's draw) against row 0 of sample_ball(count=1) on
+    # the array path (count = 2 of the same stream: see above): the same bits, and the
+    # stream left where that draw leaves it (the next draws agree)
+    from robq_sim.ellipsoid import sample_ball, sample_ball_point
+
+    for seed in range(200):
+        r1, r2 = np.random.default_rng(seed), np.random.default_rng(seed)
+        a = sample_ball_point(r1, n, kind)
+        if kind == "truncated-gaussian" or n > 2:
+            b = sample_ball(r2, n, 1, kind)[0]
+        else:
+            d = r2.standard_normal((1, n))
+            d = d / np.linalg.norm(d, axis=1, keepdims=True)
+            if kind == "uniform":
+                d = d * r2.random((1, 1)) ** (1.0 / n)
+            b = d[0]
+        assert a.shape == (n,) and a.tobytes() == b.tobytes()
+        assert r1.random() == r2.random()
+
+
 # --------------------------------------------------------------------------- module split
 def test_every_name_of_the_old_ellipsoid_module_still_imports_from_it():
     import robq_sim.ellipsoid as ell
@@ -272,7 +376,7 @@ def test_every_name_of_the_old_ellipsoid_module_still_imports_from_it():
     names = ["FAR_GAP", "Ellipsoid", "FusionResult", "fuse_measurement", "gamma",
              "minkowski_parameter", "minkowski_sum_error", "minkowski_sum_shape",
              "outer_minkowski_sum", "pencil_weights", "rounding_cover", "rounding_cover_2x2",
-             "sample_ball", "volume_parameter", "volume_root"]
+             "sample_ball", "sample_ball_point", "volume_parameter", "volume_root"]
     assert sorted(ell.__all__) == sorted(names)
     homes = (ell, robq_sim.fusion, robq_sim.minkowski, robq_sim.rounding)
     for name in names:  # the same object as in its new home
@@ -313,3 +417,58 @@ def test_columnar_recorder_truncates_to_whole_rows():
             assert all(v is None or (isinstance(v, float) and math.isnan(v)) for v in vals), name
     rec.append(rows[0])  # appending after a cut writes row 25 afresh
     assert rec.rows == 26 and rec.table().column("k").to_pylist()[-1] == rows[0]["k"]
+
+
+# --------------------------------------------------------------------------- scalar twins
+def test_python_float_square_is_numpys_float64_square():
+    # the joint-servo IK's residuals square Python floats where the code before squared
+    # numpy float64 scalars: both are the C library's pow, so the bits agree (x * x does
+    # not: it differs in the last bit for about 0.1% of values)
+    rng = np.random.default_rng(5)
+    x = np.concatenate([rng.standard_normal(20000) * s for s in (1e-12, 1e-6, 1.0, 1e6, 1e150)])
+    a = np.array([np.float64(v) ** 2 for v in x])
+    b = np.array([v ** 2 for v in x.tolist()])
+    assert a.tobytes() == b.tobytes()
+
+
+def test_norm_as_sqrt_of_dot_is_numpys_norm():
+    # the tracker, the servo's reach test and the IK step cap take |x| as sqrt(x . x):
+    # numpy's norm of a real vector is that expression, to the bit
+    import math
+
+    rng = np.random.default_rng(6)
+    for _ in range(2000):
+        v = rng.standard_normal(int(rng.integers(1, 7))) * 10.0 ** rng.uniform(-9, 9)
+        assert math.sqrt(v.dot(v)) == float(np.linalg.norm(v))
+
+
+def test_one_entry_products_in_floats_are_numpys():
+    # m = 1 stage costs and p = 1 noise draws multiply in floats where numpy's (1,) @ (1, 1)
+    # and (1, 1) @ (1,) products are dots of one entry, 0 + a b: the same bits, the sign
+    # of a zero included (numpy's + 0 turns -0 into +0)
+    import math
+
+    from robq_sim.loops import Loop, LoopModel
+    from robq_sim.noise import NoiseModel
+    from robq_sim.systems import DiscreteSystem
+
+    rng = np.random.default_rng(7)
+    sys_ = DiscreteSystem(np.eye(2), np.ones((2, 1)), np.array([[1.0, 0.0]]))
+    specials = [0.0, -0.0, 5e-324, -5e-324, 1e-200]
+    for i in range(3000):
+        u0 = specials[i] if i < len(specials) else float(rng.standard_normal() * 10 ** rng.uniform(-6, 6))
+        R = np.array([[abs(float(rng.standard_normal())) * 10 ** rng.uniform(-6, 6)]])
+        Q = np.diag(rng.uniform(0.1, 2.0, 2))
+        lp = Loop(LoopModel("X", sys_, Q, R, lambda k: np.eye(2)), None, None)  # type: ignore[arg-type]
+        x, u = rng.standard_normal(2), np.array([u0])
+        got, want = lp.stage_cost(x, u), float(x @ Q @ x + u @ R @ u)
+        assert got == want and math.copysign(1.0, got) == math.copysign(1.0, want)
+    for kind in ("uniform", "boundary"):
+        nm = NoiseModel(kind)
+        for seed in range(300):
+            V = np.array([[float(rng.uniform(1e-8, 1e3))]])
+            a = nm.v(np.random.default_rng(seed), V)
+            from robq_sim.ellipsoid import sample_ball_point
+
+            b = nm.factor(V) @ sample_ball_point(np.random.default_rng(seed), 1, kind)
+            assert a.shape == (1,) and a.tobytes() == b.tobytes()

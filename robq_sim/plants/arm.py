@@ -350,6 +350,7 @@ class ArmPlant(ToolReadouts):
         self._pos_v = d.site_xpos[self._site]
         self._xmat_v = d.site_xmat[self._site]
         self._warn_v = d.warning.number
+        self._xfrc_v = d.xfrc_applied[self._tool_body, :3]
         # The compiled kernel (numba, ~0.5 s to import, its machine code cached on disk) is
         # imported by the first plant, not by importing this module.
         from robq_sim.plants import _arm_kernel
@@ -538,7 +539,10 @@ class ArmPlant(ToolReadouts):
         """Advance one control period with command ``u_mm`` (3,) mm (commanded position offset
         from the setpoint). ``force`` (3,) N on the tool for this period overrides the sampler.
         Raises DivergenceError (attributes ``k``, ``time``) on NaN/inf or physics warnings."""
-        u = as_vector("u_mm", u_mm, 3)
+        if not (type(u_mm) is np.ndarray and u_mm.dtype == np.float64 and u_mm.shape == (3,)
+                and all(map(math.isfinite, u_mm.tolist()))):  # a finite float64 (3,): as checked
+            u_mm = as_vector("u_mm", u_mm, 3)
+        u = u_mm
         par = self._par
         par[0:3] = u / _MM
         par[3:6] = self.setpoint  # an attribute: the waypoint task moves it between periods
@@ -549,7 +553,7 @@ class ArmPlant(ToolReadouts):
             self._force[:] = self._check_force(self._sampler(self._k, self.time))
         else:
             self._force[:] = 0.0
-        self.data.xfrc_applied[self._tool_body, :3] = self._force
+        self._xfrc_v[:] = self._force
         self._sat[:] = False
         self._physics_steps()
         self._clip_counts += self._sat
@@ -628,7 +632,8 @@ class ArmPlant(ToolReadouts):
 
     def _check_divergence(self) -> None:
         d = self.data
-        total = self._warning_total()
+        # the counters unchanged (their bytes): the total is too
+        total = self._warn0 if self._warn_v.tobytes() == self._warn_bytes else self._warning_total()
         if total != self._warn0:
             counts = d.warning.number
             names = [
@@ -641,9 +646,9 @@ class ArmPlant(ToolReadouts):
             self._warn_bytes = self._warn_counts.tobytes()
             self._raise_divergence(f"MuJoCo warnings {names} (MuJoCo reset its state)")
         for name in ("qpos", "qvel", "qacc"):
-            arr = getattr(d, name)
-            if not np.isfinite(arr).all():
-                self._raise_divergence(f"non-finite {name} {arr.tolist()}")
+            vals = getattr(d, name).tolist()
+            if not all(map(math.isfinite, vals)):  # in scalars: np.isfinite's verdict, ~5x cheaper
+                self._raise_divergence(f"non-finite {name} {vals}")
 
     # ------------------------------------------------------------------ read-outs
     @property
