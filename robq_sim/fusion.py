@@ -368,14 +368,16 @@ def _scalar_cover(P: Array, c: Array, V: float, q: float, delta: float, S: float
     e_s = gamma(2 * n) * float(ca @ Pca) + _G[2] * (abs(S) + vq)  # error of S
     rel_s = e_s / S
     d2s = delta * delta / S
-    rel_beta = (_G[3] * (1.0 + q) + d2s * (rel_s + _G[3])) / beta
+    # the error of delta = y - c'xhat itself (a dot product of length n, one subtraction)
+    e_d = gamma(n + 1) * (float(ca @ np.abs(xh)) + abs(delta))
+    rel_beta = (_G[3] * (1.0 + q) + d2s * (rel_s + _G[3]) + (2.0 * abs(delta) + e_d) * e_d / S) / beta
     Ma = np.abs(M)
     Ka = np.abs(K)
     X = np.outer(Ka, Pca) @ Ma.T  # |K||c'||P||M'|: the error of M = I - K c' (first order)
     E = abs(beta) * (gamma(2 * n + 4) * (Ma @ Pa @ Ma.T) + _G[2] * (X + X.T)
                      + _G[4] * vq * np.outer(Ka, Ka))
     dK = gamma(n + 1) * Pca / S + Ka * rel_s
-    cerr = _G[2] * (np.abs(xh) + Ka * abs(delta)) + dK * abs(delta)
+    cerr = _G[2] * (np.abs(xh) + Ka * abs(delta)) + dK * abs(delta) + Ka * e_d
     return rounding_cover(Pn, E, cerr, rel_beta)
 
 
@@ -433,7 +435,11 @@ def _fuse_scalar_2(prior: Ellipsoid, C: Array, V: float, delta: float) -> Fusion
     pa1 = ap01 * ac0 + ap11 * ac1
     rel_s = (_G[4] * (ac0 * pa0 + ac1 * pa1) + _G[2] * (abs(S) + vq)) / S
     d2s = delta * delta / S
-    rel_beta = (_G[3] * (1.0 + q) + d2s * (rel_s + _G[3])) / beta
+    ad = abs(delta)
+    # delta = y - c'xhat itself is within e_d = gamma_2 |c||xhat| + gamma_1 |delta| of its
+    # exact value, so delta^2 / S moves by at most (2 |delta| e_d + e_d^2) / S
+    e_d = _G[3] * (ac0 * abs(float(xh[0])) + ac1 * abs(float(xh[1])) + ad)
+    rel_beta = (_G[3] * (1.0 + q) + d2s * (rel_s + _G[3]) + (2.0 * ad + e_d) * e_d / S) / beta
     # Joseph product: gamma_{2n+4} |M||P||M'| for the products, and M = I - K c' itself
     # within u |M| + gamma_2 |K||c'| (first order: 2 sym(gamma_2 |K||c'| |P| |M'|))
     ak0, ak1 = abs(k0), abs(k1)
@@ -452,10 +458,9 @@ def _fuse_scalar_2(prior: Ellipsoid, C: Array, V: float, delta: float) -> Fusion
     e00 = g8 * (t00 * b00 + t01 * b01) + g2 * 2.0 * x00 + g4 * vq * ak0 * ak0
     e01 = g8 * (t00 * b10 + t01 * b11) + g2 * (x01 + x10) + g4 * vq * ak0 * ak1
     e11 = g8 * (t10 * b10 + t11 * b11) + g2 * 2.0 * x11 + g4 * vq * ak1 * ak1
-    ad = abs(delta)
     g3 = _G[3]
-    ce0 = g2 * (abs(float(xh[0])) + ak0 * ad) + (g3 * pa0 / S + ak0 * rel_s) * ad
-    ce1 = g2 * (abs(float(xh[1])) + ak1 * ad) + (g3 * pa1 / S + ak1 * rel_s) * ad
+    ce0 = g2 * (abs(float(xh[0])) + ak0 * ad) + (g3 * pa0 / S + ak0 * rel_s) * ad + ak0 * e_d
+    ce1 = g2 * (abs(float(xh[1])) + ak1 * ad) + (g3 * pa1 / S + ak1 * rel_s) * ad + ak1 * e_d
     # cover in the unit-diagonal scaling of beta * N (E scales with beta too)
     eps = rounding_cover_2x2(n00, n01, n11, e00, e01, e11, ce0 / math.sqrt(abs(beta)),
                    ce1 / math.sqrt(abs(beta)), rel_beta)

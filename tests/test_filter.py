@@ -136,6 +136,7 @@ def test_seed_503_is_contained_because_of_the_inflation(monkeypatch):
 
     monkeypatch.setattr(fusion, "rounding_cover_2x2", lambda *a: 0.0)
     monkeypatch.setattr(sm, "_prediction_cover_2", lambda *a, **k: 0.0)
+    monkeypatch.setattr(sm, "_COVER", 0.0)  # the compiled n = 2 step's cover
     bare = run("paper-example1", seed=503, controller="robust", noise="boundary", figures=False,
                progress=False)
     assert not bare.table.column("contained").to_numpy(zero_copy_only=False).all()

@@ -22,6 +22,16 @@ relative to each column's scale: 5e-14 on the states, 4e-13 on u (1.7e-10 on
 arm-waypoints, after the flat optimum at k = 168), 1e-11 on the torques relative to the
 largest torque (3.9e-7 of torque_4's own peak, under 1e-6 N m), 1.6e-9 on the tool
 quaternion's near-zero components.
+
+Re-pinned every row for the compiled n = 2 filter step (issue 14): A P A^T and the
+centre in scalars instead of numpy's BLAS products (another summation order, no fused
+multiply-adds), and the fusion's rounding cover now also bounds the rounding of
+delta = y - C xhat (a slightly larger inflation, ~1e-12). Round-off only; against main
+(d467283), largest change relative to each column's scale: 2.2e-12 on the paper
+examples (P_1_1; 7e-13 on lambda, 3e-13 on u and xhat), 6.6e-13 on the arm's u
+(1.9e-10 on arm-waypoints), 3.6e-7 on torque_4 (the near-zero wrist torque whose
+round-off the inverse-dynamics loop amplifies, as before), 1.5e-9 on the tool
+quaternion's near-zero components.
 """
 
 from __future__ import annotations
@@ -63,17 +73,17 @@ def table_digest(table: pa.Table) -> str:
 # frame its bound covers, before the origin moves; no other value changed.
 PINNED = {
     ("paper-example1", None, 3, None):
-        "68f718d5f08f1075ac4f409420df35efbeec8c82c45730e03a0f9f4918ca648a",
+        "2c96ce45474e6ad1c3feb6437729ef9989f971d1fe5633fb543fd79afa6345eb",
     ("paper-example2", None, 3, None):
-        "c5579c7e99fc30d60623bf4972a5a79b37eeac2787f125bd62e98cbb996b4fcf",
+        "5569c5992854e3d392bc02dec7b0bc242b590593621c910d9b963c0fac433a22",
     ("paper-example2", None, 3, "adversarial"):
-        "69ef8618f131150ceaa426a19821a95214ed99901e82bf9927947b14cb66969b",
+        "def324fe5d5421ac65bc13d4bdbe5c0cf79c0e46d955cb866ebd5faa58771eb8",
     ("arm", 60, 3, None):
-        "0d12f5ce2ac4f99af3851642503cc79203fc80bc8c92561e2e2c771f9d48976f",
+        "bbf337d9b40833440d3a322d408f0ad3225b8f7789f8ddddc4706449c58bd3d7",
     ("arm", 30, 3, "adversarial"):
-        "8ce7118151b8a74c4c1974d7a8cddf10c1d72b8bfd388fc19db7a0345c09789a",
+        "1f2cfbabe97edfbf08e79716fe36d4e8de5cc081506928e283f4cc116b05e322",
     ("arm-waypoints", 260, 3, None):
-        "b498d55dd446e37b6b4438d967e77b468043fd889da64028db4c53f2d9642926",
+        "516195c5cad571295dfdc3fb5d21126fe777ce5d30a9e35a80353569808a12c8",
 }
 
 

@@ -14,15 +14,15 @@ eps_pred from :func:`robq_sim.rounding.rounding_cover`. The prior used by the fu
 therefore contains the exact predicted set, and the fusion's own inflation covers its
 rounding, so the true state stays inside whatever the round-off. ``FilterStep.inflation``
 reports (1 + eps_pred)(1 + eps_fuse) - 1; on the paper's examples it is about 1e-12,
-4.6e-7 at most (Example 1's first update with boundary noise, where beta ~ 6e-9),
+7.4e-7 at most (Example 1's first update with boundary noise, where beta ~ 6e-9),
 below 1e-6.
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
-from typing import Literal
+from types import ModuleType
+from typing import Literal, NamedTuple
 
 import numpy as np
 from numpy.typing import NDArray
@@ -45,8 +45,24 @@ _G4, _G8 = gamma(4), gamma(8)
 INFLATE_FACTOR = 1.5
 
 
-@dataclass(frozen=True)
-class FilterStep:
+#: Multiplies the compiled n = 2 step's rounding cover. Always 1: the tamper test sets it
+#: to 0 to show that containment fails without the cover.
+_COVER = 1.0
+_kernels: ModuleType | None = None
+
+
+def _kernel_module() -> ModuleType:
+    """robq_sim.estimation._filter_kernels, imported (and its machine code loaded from
+    numba's cache, compiled on a first run) on the first n = 2 step."""
+    global _kernels
+    if _kernels is None:
+        from robq_sim.estimation import _filter_kernels
+
+        _kernels = _filter_kernels
+    return _kernels
+
+
+class FilterStep(NamedTuple):
     """The estimate after one predict + update: xhat (n,), P (n, n), the parameters p
     (prediction), q (fusion; 0 = measurement unused), beta, ``event``: "" normally,
     "skipped" or "inflated:<factor>" when the measurement was inconsistent, and
@@ -139,6 +155,25 @@ def _prediction_cover_2(A: Array, P: Array, W: Array, p: float, S: Array, xhat: 
     return rounding_cover_2x2(float(S[0, 0]), float(S[0, 1]), float(S[1, 1]), e00, e01, e11, c0, c1, 0.0)
 
 
+def _call_kernel(name: str, args: tuple[object, ...], out: Array) -> int:
+    """Run the compiled n = 2 kernel ``name`` on ``args`` and ``out``: its status (0 = done),
+    or 1 (the general path) when an argument is not a float64 array of the right rank.
+    Read-only or non-float arrays are copied once and tried again."""
+    fn = getattr(_kernel_module(), name)
+    try:
+        return int(fn(*args, _COVER, out))
+    except TypeError:
+        pass
+    try:
+        arrs = [np.array(a, dtype=np.float64) for a in args]
+    except (TypeError, ValueError):
+        return 1
+    try:
+        return int(fn(*arrs, _COVER, out))
+    except TypeError:  # a rank the kernel does not take: the general path names it
+        return 1
+
+
 class SetMembershipFilter:
     """Holds E(xhat(k), P(k)) and advances it by ``step(u, y, ...)``.
 
@@ -166,6 +201,8 @@ class SetMembershipFilter:
         self.estimate = Ellipsoid(xhat0, P0)
         self.k = 0
         self._pred_inflation = 0.0
+        #: n = 2 under the volume criterion: the compiled step (robq_sim.estimation._filter_kernels)
+        self._small = self.estimate.n == 2 and criterion == "volume"
 
     @property
     def xhat(self) -> Array:
@@ -183,7 +220,8 @@ class SetMembershipFilter:
 
         ``check=False`` skips the value validation (for callers whose inputs were
         validated once, like the runner with a loaded scenario); shapes are always
-        compared, each mismatch a ShapeError naming the argument."""
+        compared, each mismatch a ShapeError naming the argument. n = 2 under the volume
+        criterion runs compiled (the same formulas; ``_filter_kernels``)."""
         n = self.estimate.n
         if check:
             A = as_matrix("A", A, (n, n))
@@ -199,6 +237,11 @@ class SetMembershipFilter:
                 expect_shape("u", u, (B.shape[1],))
                 expect_shape("W", W, nn)
         P = self.P
+        if self._small:
+            out = np.empty(13)
+            if _call_kernel("predict2", (A, B, u, P, self.xhat, W), out) == 0:
+                self._pred_inflation = float(out[10])
+                return Ellipsoid.trusted(out[0:2], out[2:6].reshape(2, 2)), float(out[6])
         X = A @ P @ A.T
         X = 0.5 * (X + X.T)
         p = math.nan
@@ -226,13 +269,38 @@ class SetMembershipFilter:
 
         NaN or inf in y is always an error, and shapes are always compared (ShapeError
         naming the argument); ``check=False`` skips the finiteness, symmetry and
-        definiteness validation of the other inputs (validated once by the caller)."""
-        prior, p = self.predict(u, A, B, W, check=check)
+        definiteness validation of the other inputs (validated once by the caller).
+
+        n = 2 with a scalar reading under the volume criterion runs as one compiled call
+        (:mod:`robq_sim.estimation._filter_kernels`: the same formulas and rounding cover,
+        the prediction's products in scalars); inconsistent readings and the cases its
+        closed forms do not cover take the general path below."""
         if check:
+            n = self.estimate.n
+            A = as_matrix("A", A, (n, n))
+            B = as_matrix("B", B, (n, None))
+            u = as_vector("u", u, B.shape[1])
+            W = as_psd("W", W, n)
             y = as_vector("y", y)
-            C = as_matrix("C", C, (y.shape[0], prior.n))
+            C = as_matrix("C", C, (y.shape[0], n))
             V = as_psd("V", V, y.shape[0], definite=True)
-        else:
+        prior: Ellipsoid | None = None
+        if self._small:
+            est = self.estimate
+            out = np.empty(13)
+            status = _call_kernel("step2", (A, B, u, est.shape, est.center, W, C, V, y), out)
+            if status == 0:
+                est = self.estimate = Ellipsoid.trusted(out[0:2], out[2:6].reshape(2, 2))
+                self.k += 1
+                return FilterStep(est.center, est.shape, float(out[6]), float(out[7]),
+                                  float(out[8]), "", float(out[12]))
+            if status == 2:  # the prediction is done; the fusion needs the general path
+                prior = Ellipsoid.trusted(out[0:2], out[2:6].reshape(2, 2))
+                p = float(out[6])
+                self._pred_inflation = float(out[10])
+        if prior is None:
+            prior, p = self.predict(u, A, B, W, check=False)
+        if not check:
             if not np.all(np.isfinite(y)):
                 y = as_vector("y", y)  # raises NotFiniteError naming y
             ys = np.shape(y)

@@ -1,0 +1,320 @@
+"""Compiled (numba) kernel of the set-membership filter step at n = 2 with a scalar reading.
+
+Private to ``robq_sim.estimation.setmembership``, imported on the first n = 2 step. Each
+function is ``@njit(cache=True)`` with explicit signatures: the first process compiles
+them and writes the machine code beside this file (or under ``NUMBA_CACHE_DIR``); later
+processes load it (first compile ~4 s of CPU; loading ~0.1 s once numba is imported).
+
+``step2`` runs a whole predict + update in one call: the prediction's parameter p (the
+cubic of ``setmembership._volume_parameter_2x2``, the same operations), the predicted
+shape and centre with their rounding cover, then the scalar fusion of
+``fusion._fuse_scalar_2`` with its cover, line for line. The prediction's products are
+written out in scalars here (numpy's 2 x 2 matmul runs in BLAS, with another summation
+order and fused multiply-adds), so the predicted shape may differ from the numpy path in
+its last bits; the cover bounds the rounding of the operations below (docs/method.md,
+"Outward-safe rounding"). Where the closed forms do not apply (W or X singular for the
+cubic, a flat cover, an inconsistent reading) the kernel returns a status and the caller
+takes the general path.
+
+``out`` (length 13): xhat (2), P row by row (4: out[2:6] is P's 2 x 2 view), p, q, beta,
+beta_min, eps_pred, eps_fuse, inflation. After FUSE_FALLBACK (the fusion needs the
+general path) it holds the prior: centre, inflated shape, p and eps_pred.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import float64, int64, njit
+
+__all__ = ["FUSE_FALLBACK", "OK", "PRED_FALLBACK", "predict2", "step2"]
+
+#: Status codes: done; the prediction needs the general path (nothing written); the
+#: prediction is in ``out`` and the fusion needs the general path.
+OK, PRED_FALLBACK, FUSE_FALLBACK = 0, 1, 2
+
+_U = 0.5 * np.finfo(np.float64).eps
+_TOL2 = 4.0 * np.finfo(np.float64).eps  # linalg.roundoff_tolerance(2)
+
+
+def _gamma(k):
+    return k * _U / (1.0 - k * _U)
+
+
+_G2, _G3, _G4, _G8 = _gamma(2), _gamma(3), _gamma(4), _gamma(8)
+
+_MAT = float64[:, :]
+_VEC = float64[:]
+
+
+@njit(cache=True)
+def _volume_root(g2, g1):  # pragma: no cover - compiled
+    """minkowski.volume_root([g2, g1], 2), the same operations."""
+    gmax = max(g2, g1)
+    lo, hi = math.sqrt(max(min(g2, g1), 0.0)), math.sqrt(gmax)
+    if hi - lo <= 1e-15 * hi:
+        return hi
+    p = 0.5 * (lo + hi)
+    for _ in range(100):
+        s1 = 0.0
+        s2 = 0.0
+        for gi in (g2, g1):
+            r = 1.0 / (gi + p)
+            s1 += r
+            s2 += r * r
+        f = p * (p + 1.0) * s1 - 2.0
+        if f > 0.0:
+            hi = p
+        else:
+            lo = p
+        df = (2.0 * p + 1.0) * s1 - p * (p + 1.0) * s2
+        step = f / df if df > 0.0 else math.inf
+        p_new = p - step
+        if not (lo < p_new < hi):
+            p_new = 0.5 * (lo + hi)
+        if abs(p_new - p) <= 1e-15 * p_new or hi - lo <= 1e-15 * hi:
+            return p_new
+        p = p_new
+    return p
+
+
+@njit(cache=True)
+def _volume_parameter(x00, x01, x11, w00, w01, w11):  # pragma: no cover - compiled
+    """setmembership._volume_parameter_2x2, the same operations; NaN: general path."""
+    if not (w00 > 0.0 and w11 > 0.0) or x00 + x11 <= 0.0:
+        return math.nan
+    s0, s1 = 1.0 / math.sqrt(w00), 1.0 / math.sqrt(w11)
+    rho = w01 * s0 * s1
+    detW = 1.0 - rho * rho
+    if not detW > 1e-8:
+        return math.nan
+    x00, x01, x11 = x00 * s0 * s0, x01 * s0 * s1, x11 * s1 * s1
+    tr = (x00 - 2.0 * rho * x01 + x11) / detW
+    det = max((x00 * x11 - x01 * x01) / detW, 0.0)
+    disc = math.sqrt(max(tr * tr - 4.0 * det, 0.0))
+    g1 = max(0.5 * (tr + disc), 0.0)
+    g2 = max(det / g1, 0.0) if g1 > 0.0 else 0.0
+    if g1 <= 0.0:
+        return math.nan
+    sg, pg = g1 + g2, g1 * g2
+    p = math.sqrt(g1)
+    for _ in range(60):
+        f = ((2.0 * p + sg) * p - sg) * p - 2.0 * pg
+        df = (6.0 * p + 2.0 * sg) * p - sg
+        if not df > 0.0:
+            return _volume_root(g2, g1)
+        step = f / df
+        p -= step
+        if abs(step) <= 4e-16 * p:
+            return p
+    return _volume_root(g2, g1)
+
+
+@njit(cache=True)
+def _cover(s00, s01, s11, e00, e01, e11, c0, c1, rel_beta):  # pragma: no cover - compiled
+    """rounding.rounding_cover_2x2's definite branch, the same operations; NaN where it
+    would fall back to the general cover (S flat to round-off)."""
+    if s00 > 0.0 and s11 > 0.0:
+        d0, d1 = math.sqrt(s00), math.sqrt(s11)
+        lam = 1.0 - abs(s01) / (d0 * d1)
+        if lam > _TOL2:
+            eps_s = math.sqrt((e00 / s00) ** 2 + 2.0 * (e01 / (d0 * d1)) ** 2 + (e11 / s11) ** 2) / lam
+            eta = math.sqrt((c0 / d0) ** 2 + (c1 / d1) ** 2) / math.sqrt(lam)
+            return 2.0 * ((1.0 + rel_beta) * (1.0 + eps_s) * (1.0 + eta) ** 2 - 1.0)
+    return math.nan
+
+
+@njit(cache=True)
+def _predict(A, B, u, P, xhat, W, cover, out):  # pragma: no cover - compiled
+    """The prediction into out[0:6] (centre, inflated shape), out[6] = p, out[10] = eps;
+    False where the general path is needed."""
+    a00, a01, a10, a11 = A[0, 0], A[0, 1], A[1, 0], A[1, 1]
+    p00, p11 = P[0, 0], P[1, 1]
+    p01 = 0.5 * (P[0, 1] + P[1, 0])  # exact for the filter's symmetric P
+    # X = (A P) A^T, entry by entry; X is symmetric by construction (x01 computed once)
+    t00, t01 = a00 * p00 + a01 * p01, a00 * p01 + a01 * p11
+    t10, t11 = a10 * p00 + a11 * p01, a10 * p01 + a11 * p11
+    x00 = t00 * a00 + t01 * a01
+    x01 = t00 * a10 + t01 * a11
+    x11 = t10 * a10 + t11 * a11
+    w00, w11 = W[0, 0], W[1, 1]
+    w01 = 0.5 * (W[0, 1] + W[1, 0])  # exact for a symmetric W
+    p = _volume_parameter(x00, x01, x11, w00, w01, w11)
+    if not p > 0.0 or math.isinf(p):
+        return False
+    fx, fw = 1.0 + 1.0 / p, 1.0 + p
+    s00 = fx * x00 + fw * w00
+    s01 = fx * x01 + fw * w01
+    s11 = fx * x11 + fw * w11
+    m = B.shape[1]
+    bu0 = 0.0
+    bu1 = 0.0
+    abu0 = 0.0
+    abu1 = 0.0
+    for j in range(m):
+        bu0 += B[0, j] * u[j]
+        bu1 += B[1, j] * u[j]
+        abu0 += abs(B[0, j]) * abs(u[j])
+        abu1 += abs(B[1, j]) * abs(u[j])
+    x0, x1 = xhat[0], xhat[1]
+    c0 = (a00 * x0 + a01 * x1) + bu0
+    c1 = (a10 * x0 + a11 * x1) + bu1
+    # cover: gamma_4 |A||P||A'| for X, times (1 + gamma_4) for fx, the product and the
+    # sum: gamma_8 on the X term; (1 + p)|W| to gamma_3 (bounded by gamma_8); the centre
+    # is a dot product of length 2 + m: gamma_{2 + m + 1} (|A||xhat| + |B||u|)
+    b00, b01, b10, b11 = abs(a00), abs(a01), abs(a10), abs(a11)
+    q00, q01, q11 = abs(p00), abs(p01), abs(p11)
+    r00, r01 = b00 * q00 + b01 * q01, b00 * q01 + b01 * q11
+    r10, r11 = b10 * q00 + b11 * q01, b10 * q01 + b11 * q11
+    y00 = r00 * b00 + r01 * b01
+    y01 = r00 * b10 + r01 * b11
+    y11 = r10 * b10 + r11 * b11
+    e00 = _G8 * (fx * y00 + fw * abs(w00))
+    e01 = _G8 * (fx * y01 + fw * abs(w01))
+    e11 = _G8 * (fx * y11 + fw * abs(w11))
+    k = 3 + m
+    gc = k * _U / (1.0 - k * _U)
+    ce0 = gc * (b00 * abs(x0) + b01 * abs(x1) + abu0)
+    ce1 = gc * (b10 * abs(x0) + b11 * abs(x1) + abu1)
+    eps = _cover(s00, s01, s11, e00, e01, e11, ce0, ce1, 0.0)
+    if math.isnan(eps):
+        return False
+    eps *= cover
+    f = 1.0 + eps
+    out[0] = c0
+    out[1] = c1
+    out[2] = s00 * f
+    out[3] = out[4] = s01 * f
+    out[5] = s11 * f
+    out[6] = p
+    out[10] = eps
+    return True
+
+
+@njit(cache=True)
+def _scalar_volume_q(sigma, e2):  # pragma: no cover - compiled
+    """fusion._scalar_volume_q for n = 2 (the same operations); sigma > 0."""
+    cc = -(1.0 + 2.0 * (e2 - 1.0) / sigma)
+    if cc >= 0.0:
+        return 0.0
+    bc = 3.0 - sigma + e2
+    ac = sigma
+    disc = math.sqrt(bc * bc - 4.0 * ac * cc)
+    return (-bc + disc) / (2.0 * ac) if bc <= 0.0 else (-2.0 * cc) / (bc + disc)
+
+
+@njit(cache=True)
+def _fuse(c0, c1, V, delta, xh0, xh1, p00, p01, p11, cover, out):  # pragma: no cover - compiled
+    """fusion._fuse_scalar_2 line for line into out[0:6], out[7:10], out[11]; False where
+    the general path is needed (an inconsistent reading, a flat cover)."""
+    pc0 = p00 * c0 + p01 * c1
+    pc1 = p01 * c0 + p11 * c1
+    cPc = c0 * pc0 + c1 * pc1
+    sigma = max(cPc / V, 0.0)
+    e2 = delta * delta / V
+    # fusion._scalar_q
+    ae = math.sqrt(e2)
+    if ae <= 1.0:
+        beta_min = 1.0
+    elif sigma <= 0.0:
+        beta_min = -math.inf
+    else:
+        beta_min = 1.0 - (ae - 1.0) ** 2 / sigma
+    if beta_min <= 0.0:
+        return False
+    q = 0.0 if sigma <= 0.0 else _scalar_volume_q(sigma, e2)
+    if not q > 0.0:  # the reading does not shrink the volume: the prior is kept
+        out[0] = xh0
+        out[1] = xh1
+        out[2] = p00
+        out[3] = out[4] = p01
+        out[5] = p11
+        out[7] = 0.0
+        out[8] = 1.0
+        out[9] = beta_min
+        out[11] = 0.0
+        return True
+    S = cPc + V / q
+    k0, k1 = pc0 / S, pc1 / S
+    beta = 1.0 + q - delta * delta / S
+    m00, m01, m10, m11 = 1.0 - k0 * c0, -k0 * c1, -k1 * c0, 1.0 - k1 * c1
+    a00 = m00 * p00 + m01 * p01
+    a01 = m00 * p01 + m01 * p11
+    a10 = m10 * p00 + m11 * p01
+    a11 = m10 * p01 + m11 * p11
+    vq = V / q
+    n00 = a00 * m00 + a01 * m01 + vq * k0 * k0
+    n01 = 0.5 * ((a00 * m10 + a01 * m11) + (a10 * m00 + a11 * m01)) + vq * k0 * k1
+    n11 = a10 * m10 + a11 * m11 + vq * k1 * k1
+    ac0, ac1 = abs(c0), abs(c1)
+    ap00, ap01, ap11 = abs(p00), abs(p01), abs(p11)
+    pa0 = ap00 * ac0 + ap01 * ac1
+    pa1 = ap01 * ac0 + ap11 * ac1
+    rel_s = (_G4 * (ac0 * pa0 + ac1 * pa1) + _G2 * (abs(S) + vq)) / S
+    d2s = delta * delta / S
+    ad = abs(delta)
+    # delta = y - c'xhat itself is within e_d = gamma_2 |c||xhat| + gamma_1 |delta| of
+    # its exact value: delta^2 / S moves by at most (2 |delta| e_d + e_d^2) / S
+    e_d = _G3 * (ac0 * abs(xh0) + ac1 * abs(xh1) + ad)
+    rel_beta = (_G3 * (1.0 + q) + d2s * (rel_s + _G3) + (2.0 * ad + e_d) * e_d / S) / beta
+    ak0, ak1 = abs(k0), abs(k1)
+    b00, b01, b10, b11 = abs(m00), abs(m01), abs(m10), abs(m11)
+    t00 = b00 * ap00 + b01 * ap01
+    t01 = b00 * ap01 + b01 * ap11
+    t10 = b10 * ap00 + b11 * ap01
+    t11 = b10 * ap01 + b11 * ap11
+    u00, u01, u10, u11 = ak0 * pa0, ak0 * pa1, ak1 * pa0, ak1 * pa1
+    x00 = u00 * b00 + u01 * b01
+    x01 = u00 * b10 + u01 * b11
+    x10 = u10 * b00 + u11 * b01
+    x11 = u10 * b10 + u11 * b11
+    e00 = _G8 * (t00 * b00 + t01 * b01) + _G2 * 2.0 * x00 + _G4 * vq * ak0 * ak0
+    e01 = _G8 * (t00 * b10 + t01 * b11) + _G2 * (x01 + x10) + _G4 * vq * ak0 * ak1
+    e11 = _G8 * (t10 * b10 + t11 * b11) + _G2 * 2.0 * x11 + _G4 * vq * ak1 * ak1
+    ce0 = _G2 * (abs(xh0) + ak0 * ad) + (_G3 * pa0 / S + ak0 * rel_s) * ad + ak0 * e_d
+    ce1 = _G2 * (abs(xh1) + ak1 * ad) + (_G3 * pa1 / S + ak1 * rel_s) * ad + ak1 * e_d
+    sb = math.sqrt(abs(beta))
+    eps = _cover(n00, n01, n11, e00, e01, e11, ce0 / sb, ce1 / sb, rel_beta)
+    if math.isnan(eps):
+        return False
+    eps *= cover
+    f = beta * (1.0 + eps)
+    out[0] = xh0 + k0 * delta
+    out[1] = xh1 + k1 * delta
+    out[2] = f * n00
+    out[3] = out[4] = f * n01
+    out[5] = f * n11
+    out[7] = q
+    out[8] = beta
+    out[9] = beta_min
+    out[11] = eps
+    return True
+
+
+@njit(int64(_MAT, _MAT, _VEC, _MAT, _VEC, _MAT, float64, _VEC), cache=True)
+def predict2(A, B, u, P, xhat, W, cover, out):  # pragma: no cover - compiled
+    """The prediction alone (``SetMembershipFilter.predict`` at n = 2): OK with out[0:7]
+    and out[10] written, or PRED_FALLBACK. Shapes are the caller's to check."""
+    return OK if _predict(A, B, u, P, xhat, W, cover, out) else PRED_FALLBACK
+
+
+@njit(int64(_MAT, _MAT, _VEC, _MAT, _VEC, _MAT, _MAT, _MAT, _VEC, float64, _VEC), cache=True)
+def step2(A, B, u, P, xhat, W, C, V, y, cover, out):  # pragma: no cover - compiled
+    """Predict + scalar update at n = 2 into ``out`` (module docstring). PRED_FALLBACK
+    also for a shape other than A, P, W (2, 2), B (2, m), u (m,), xhat (2,), C (1, 2),
+    V (1, 1), y (1,) or a non-finite y (the general path names the error)."""
+    if (A.shape[0] != 2 or A.shape[1] != 2 or P.shape[0] != 2 or P.shape[1] != 2
+            or W.shape[0] != 2 or W.shape[1] != 2 or B.shape[0] != 2 or u.shape[0] != B.shape[1]
+            or xhat.shape[0] != 2 or C.shape[0] != 1 or C.shape[1] != 2 or V.shape[0] != 1
+            or V.shape[1] != 1 or y.shape[0] != 1 or not math.isfinite(y[0])):
+        return PRED_FALLBACK
+    if not _predict(A, B, u, P, xhat, W, cover, out):
+        return PRED_FALLBACK
+    c0, c1 = C[0, 0], C[0, 1]
+    x0, x1 = out[0], out[1]
+    delta = y[0] - (c0 * x0 + c1 * x1)
+    if not _fuse(c0, c1, V[0, 0], delta, x0, x1, out[2], out[3], out[5], cover, out):
+        return FUSE_FALLBACK
+    out[12] = (1.0 + out[10]) * (1.0 + out[11]) - 1.0
+    return OK

@@ -1,0 +1,228 @@
+"""The compiled n = 2 filter step (robq_sim.estimation._filter_kernels) against the general
+(reference) path, its containment under round-off in exact arithmetic, and its fallbacks."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+import robq_sim.estimation.setmembership as sm
+from robq_sim.errors import NotFiniteError, ShapeError
+from robq_sim.estimation import SetMembershipFilter
+from robq_sim.estimation import _filter_kernels as K
+from robq_sim.fusion import fuse_measurement
+
+
+def _spd(rng, scale, cond_exp=4.0):
+    Q, _ = np.linalg.qr(rng.standard_normal((2, 2)))
+    S = (Q * (scale * np.array([1.0, 10 ** -rng.uniform(0, cond_exp)]))) @ Q.T
+    return 0.5 * (S + S.T)
+
+
+def _instance(rng, m=None, first_only=False):
+    """A random n = 2 step: A (spectral radius 0.5-1.5), B (2, m), u, P, W, xhat at scales
+    1e-3..1e3 (cond up to 1e4), a scalar reading y = C x + v with x in the prior set
+    (``first_only``: C = [c0, 0])."""
+    m = int(rng.integers(1, 3)) if m is None else m
+    A = rng.standard_normal((2, 2))
+    A *= rng.uniform(0.5, 1.5) / max(abs(np.linalg.eigvals(A)))
+    B = rng.standard_normal((2, m))
+    u = rng.standard_normal(m)
+    sp = 10 ** rng.uniform(-3, 3)
+    P = _spd(rng, sp)
+    W = _spd(rng, sp * 10 ** rng.uniform(-2, 2))
+    xh = rng.standard_normal(2) * math.sqrt(sp)
+    C = rng.standard_normal((1, 2))
+    if first_only:
+        C[0, 1] = 0.0
+    V = np.array([[sp * 10 ** rng.uniform(-3, 1)]])
+    ref = SetMembershipFilter(xh, P)
+    ref._small = False
+    prior, _ = ref.predict(u, A, B, W)
+    x = prior.sample(rng, 1)[0]
+    y = C @ x + math.sqrt(V[0, 0]) * rng.uniform(-1.0, 1.0, 1)
+    return dict(xh=xh, P=P, u=u, y=y, A=A, B=B, C=C, W=W, V=V)
+
+
+def _pair(inst):
+    fast = SetMembershipFilter(inst["xh"], inst["P"])
+    ref = SetMembershipFilter(inst["xh"], inst["P"])
+    ref._small = False  # the general numpy path: the reference
+    return fast, ref
+
+
+def _step(f, inst, check=True):
+    return f.step(inst["u"], inst["y"], A=inst["A"], B=inst["B"], C=inst["C"], W=inst["W"],
+                  V=inst["V"], check=check)
+
+
+def test_fast_step_agrees_with_the_reference_path():
+    # The two paths evaluate the same formulas; they differ only in the rounding of
+    # A P A^T and of C xhat (numpy's BLAS products use another order and fused
+    # multiply-adds): a few ulps of each entry, amplified by the conditioning of p (the
+    # cubic's root) and of beta (relative condition (1 + q) / beta; the readings here are
+    # inside the prior, not at tangency). Measured worst over these 2000 instances:
+    # 1.2e-13 on P, 4e-13 on p and q; the tolerances leave 1000x for other platforms.
+    rng = np.random.default_rng(20261214)
+    used = 0
+    for _ in range(2000):
+        inst = _instance(rng)
+        fast, ref = _pair(inst)
+        out = np.empty(13)
+        status = K.step2(inst["A"], inst["B"], inst["u"], inst["P"], inst["xh"], inst["W"],
+                         inst["C"], inst["V"], inst["y"], 1.0, out)
+        used += status == K.OK
+        a, b = _step(fast, inst), _step(ref, inst)
+        scale = float(np.max(np.abs(b.P)))
+        assert np.max(np.abs(a.P - b.P)) <= 1e-10 * scale
+        assert np.linalg.norm(a.xhat - b.xhat) <= 1e-10 * math.sqrt(scale)
+        assert a.p == pytest.approx(b.p, rel=1e-9)
+        assert a.q == pytest.approx(b.q, rel=1e-9, abs=0.0)
+        assert a.beta == pytest.approx(b.beta, rel=1e-9)
+        # the covers bound the same operations' rounding: equal to within their own round-off
+        assert a.inflation == pytest.approx(b.inflation, rel=1e-6)
+        assert a.event == b.event == ""
+    assert used >= 1900  # the compiled path is the one these instances exercise
+
+
+def test_kernel_fusion_is_the_python_fusion_line_for_line():
+    # _fuse is fusion._fuse_scalar_2 written out: on the same prior and the same delta
+    # the bits agree (numba without fastmath contracts no multiply-add). C = [c0, 0] makes
+    # delta's dot product a single product, the same in numpy and in scalars.
+    rng = np.random.default_rng(7)
+    for _ in range(300):
+        inst = _instance(rng, m=1, first_only=True)
+        f = SetMembershipFilter(inst["xh"], inst["P"])
+        prior, _ = f.predict(inst["u"], inst["A"], inst["B"], inst["W"])
+        ref = fuse_measurement(prior, inst["C"], inst["V"], inst["y"])
+        s = _step(f, inst)
+        np.testing.assert_array_equal(s.P, ref.ellipsoid.shape)
+        np.testing.assert_array_equal(s.xhat, ref.ellipsoid.center)
+        assert s.q == ref.q and s.beta == ref.beta
+
+
+def _mp_ellipsoid_inside(mp, c_ex, S_ex, center, shape, dirs):
+    """Support functions: the exact E(c_ex, S_ex) (mpmath) against the float E(center,
+    shape) in each direction; True where the exact one pokes out."""
+    out = []
+    for dv in dirs:
+        dm = mp.matrix(dv.tolist())
+        h_ex = (dm.T * c_ex)[0] + mp.sqrt(max((dm.T * S_ex * dm)[0], 0))
+        cm = mp.matrix(center.tolist())
+        Sm = mp.matrix(shape.tolist())
+        h = (dm.T * cm)[0] + mp.sqrt((dm.T * Sm * dm)[0])
+        out.append(h_ex > h)
+    return out
+
+
+@pytest.mark.parametrize("cover", [1.0, 0.0])
+def test_compiled_step_contains_the_exact_sets(monkeypatch, cover):
+    """Each half of the compiled step against the same formulas in 60-digit arithmetic at
+    the same p and q: the exact predicted set inside the computed prior, and the exact
+    fusion of that prior inside the computed posterior, on near-tangent readings
+    (beta ~ 1e-9 .. 1e-3) where beta's cancellation dominates. Tamper (cover = 0: the
+    kernel without its inflation): the exact sets escape on some instances."""
+    import mpmath as mp  # a test dependency (pyproject [test])
+
+    mp.mp.dps = 60
+    monkeypatch.setattr(sm, "_COVER", cover)
+    rng = np.random.default_rng(11)
+    dirs = [np.array([math.cos(t), math.sin(t)]) for t in np.linspace(0, 2 * np.pi, 48, endpoint=False)]
+    escapes = 0
+    done = 0
+    while done < 150:
+        inst = _instance(rng, m=1)
+        f = SetMembershipFilter(inst["xh"], inst["P"])
+        prior, p = f.predict(inst["u"], inst["A"], inst["B"], inst["W"])
+        # a reading just inside tangency: |e| close to 1 + sqrt(sigma)
+        c = inst["C"][0]
+        V = float(inst["V"][0, 0])
+        sigma = float(c @ prior.shape @ c) / V
+        gap = 10 ** rng.uniform(-9, -3)
+        y = float(c @ prior.center) + math.sqrt(V) * (1.0 + math.sqrt(sigma)) * (1.0 - gap) * rng.choice([-1, 1])
+        inst["y"] = np.array([y])
+        out = np.empty(13)
+        status = K.step2(inst["A"], inst["B"], inst["u"], inst["P"], inst["xh"], inst["W"],
+                         inst["C"], inst["V"], inst["y"], cover, out)
+        if status != K.OK or not out[7] > 0.0:
+            continue
+        done += 1
+        # step2's prior is predict's: an inconsistent reading leaves it in out (FUSE_FALLBACK)
+        o2 = np.empty(13)
+        assert K.step2(inst["A"], inst["B"], inst["u"], inst["P"], inst["xh"], inst["W"],
+                       inst["C"], inst["V"], inst["y"] + 1e9 * math.sqrt(V * (1 + sigma)), cover,
+                       o2) == K.FUSE_FALLBACK
+        np.testing.assert_array_equal(o2[:2], prior.center)
+        np.testing.assert_array_equal(o2[2:6].reshape(2, 2), prior.shape)
+        A, B, Pm = mp.matrix(inst["A"].tolist()), mp.matrix(inst["B"].tolist()), mp.matrix(inst["P"].tolist())
+        pe = mp.mpf(p)
+        S_ex = (1 + 1 / pe) * (A * Pm * A.T) + (1 + pe) * mp.matrix(inst["W"].tolist())
+        c_ex = A * mp.matrix(inst["xh"].tolist()) + B * mp.matrix(inst["u"].tolist())
+        esc = _mp_ellipsoid_inside(mp, c_ex, S_ex, prior.center, prior.shape, dirs)
+        # fusion of the float prior at the kernel's q, exactly
+        q = mp.mpf(float(out[7]))
+        P0 = mp.matrix(prior.shape.tolist())
+        cm = mp.matrix(c.tolist())
+        d = mp.mpf(y) - (cm.T * mp.matrix(prior.center.tolist()))[0]
+        Pc = P0 * cm
+        Sq = (cm.T * Pc)[0] + mp.mpf(V) / q
+        Kg = Pc / Sq
+        beta = 1 + q - d * d / Sq
+        Pf_ex = beta * (P0 - Kg * Kg.T * Sq)
+        cf_ex = mp.matrix(prior.center.tolist()) + Kg * d
+        esc += _mp_ellipsoid_inside(mp, cf_ex, Pf_ex, out[:2], out[2:6].reshape(2, 2), dirs)
+        if cover:
+            assert not any(esc), (gap, out[12])
+            assert out[12] < 1e-6 or gap < 1e-7  # small unless beta is tiny
+        escapes += any(esc)
+    if not cover:
+        assert escapes > 0  # the inflation is needed, not decoration
+
+
+def test_fallbacks_give_the_reference_results():
+    rng = np.random.default_rng(3)
+    inst = _instance(rng, m=1)
+    # W = 0: p = inf, not the cubic's case: the general path, bit for bit
+    inst0 = dict(inst, W=np.zeros((2, 2)), y=inst["C"] @ (inst["A"] @ inst["xh"] + inst["B"] @ inst["u"]))
+    fast, ref = _pair(inst0)
+    a, b = _step(fast, inst0), _step(ref, inst0)
+    np.testing.assert_array_equal(a.P, b.P)
+    assert a.p == b.p == math.inf
+    # read-only inputs are copied once and take the compiled path
+    ro = {k: (v.copy() if isinstance(v, np.ndarray) else v) for k, v in inst.items()}
+    for v in ro.values():
+        if isinstance(v, np.ndarray):
+            v.setflags(write=False)
+    fast, _ = _pair(inst)
+    fast2, _ = _pair(inst)
+    np.testing.assert_array_equal(_step(fast, ro, check=False).P, _step(fast2, inst, check=False).P)
+    # shapes and NaN are still named without value checks
+    fast, _ = _pair(inst)
+    with pytest.raises(ShapeError, match=r"W: expected \(2, 2\)"):
+        fast.step(inst["u"], inst["y"], A=inst["A"], B=inst["B"], C=inst["C"], W=np.eye(3),
+                  V=inst["V"], check=False)
+    with pytest.raises(NotFiniteError, match="y"):
+        fast.step(inst["u"], np.array([math.nan]), A=inst["A"], B=inst["B"], C=inst["C"],
+                  W=inst["W"], V=inst["V"], check=False)
+    assert fast.k == 0  # nothing was advanced by the failed calls
+
+
+@pytest.mark.parametrize("policy", ["skip", "inflate"])
+def test_inconsistent_reading_takes_the_general_fusion(policy):
+    rng = np.random.default_rng(5)
+    inst = _instance(rng, m=1)
+    far = dict(inst, y=inst["y"] + 1e3 * math.sqrt(float(np.max(np.abs(inst["P"])))) + 10.0)
+    fast = SetMembershipFilter(inst["xh"], inst["P"], on_inconsistent=policy)
+    ref = SetMembershipFilter(inst["xh"], inst["P"], on_inconsistent=policy)
+    ref._small = False
+    a, b = _step(fast, far), _step(ref, far)
+    assert a.event == b.event != ""
+    # the prior came from the compiled prediction (another rounding of A P A^T): round-off
+    # apart, as in the agreement test
+    assert np.max(np.abs(a.P - b.P)) <= 1e-10 * float(np.max(np.abs(b.P)))
+    if policy == "skip":
+        prior, _ = SetMembershipFilter(inst["xh"], inst["P"]).predict(inst["u"], inst["A"],
+                                                                      inst["B"], inst["W"])
+        np.testing.assert_array_equal(a.P, prior.shape)  # exactly the compiled prior
