@@ -238,6 +238,36 @@ def bench_sweep(count: int = 200, seed: int = 0,
     return out
 
 
+def bench_filter_n2(fsteps: list[dict[str, Any]], repeat: int = 10) -> dict[str, dict[str, float]]:
+    """``SetMembershipFilter.step`` on recorded Example-2 steps (n = 2, p = 1, ``check=False``
+    as the runner calls it), the compiled step and the general (numpy) path interleaved step
+    by step in this process: {"compiled": ..., "general": ...}, us per step."""
+    from robq_sim.estimation import SetMembershipFilter
+
+    fast = SetMembershipFilter(fsteps[0]["est"].center, fsteps[0]["est"].shape,
+                               on_inconsistent="inflate")
+    general = SetMembershipFilter(fsteps[0]["est"].center, fsteps[0]["est"].shape,
+                                  on_inconsistent="inflate")
+    general._small = False  # the general path: what every step ran before the compiled one
+    times: dict[str, list[float]] = {"compiled": [], "general": []}
+    clock = time.perf_counter
+    for r in range(repeat + 1):  # the first pass warms up (the kernel's cache load included)
+        for a in fsteps:
+            for key, filt in (("compiled", fast), ("general", general)):
+                filt.estimate = a["est"]  # replay the recorded run step by step
+                t0 = clock()
+                filt.step(a["u"], a["y"], A=a["A"], B=a["B"], C=a["C"], W=a["W"], V=a["V"],
+                          check=False)
+                if r:
+                    times[key].append(clock() - t0)
+    out = {}
+    for key, ts in times.items():
+        arr = np.asarray(ts) * 1e6
+        out[key] = {"median_us": float(np.median(arr)), "p99_us": float(np.percentile(arr, 99)),
+                    "count": int(arr.size)}
+    return out
+
+
 def bench_filter_outputs(n: int = 6, outputs: tuple[int, ...] = (1, 2, 3), steps: int = 100,
                          repeat: int = 10, seed: int = 0) -> dict[str, Any]:
     """``SetMembershipFilter.step`` (minimum-volume criterion, ``check=False`` as the runner
@@ -417,6 +447,16 @@ BOOKKEEPING_AFTER_PAPER_RUN_MS: dict[str, float] = {"wall": 21.98, "call": 29.11
 BOOKKEEPING_ARM_WALL_S: dict[str, float] = {"before": 14.55, "after": 12.15}
 
 
+#: The Example-2 filter step (n = 2, p = 1; ``run_benchmarks``' "filter_step" row) in the
+#: first session (the README's first Performance table, idle machine) and on main before the
+#: compiled step (commit d467283, with the outward-safe rounding cover in numpy and Python
+#: scalars): median us. The second is the figure this module's harness printed on
+#: 2026-12-14, idle (README), and matches the general path timed beside the compiled step.
+FILTER_STEP_FIRST_SESSION_US = 23.3
+FILTER_STEP_BEFORE_COMMIT = "d467283"
+FILTER_STEP_BEFORE_US = 36.8
+
+
 def _pair(v: tuple[float, float], fmt: str) -> str:
     return "/".join(format(x, fmt) for x in v if not math.isnan(x))
 
@@ -470,6 +510,9 @@ def run_benchmarks(*, quick: bool = False, agreement_count: int = 1000, seed: in
                   V=args["V"], check=False)  # as the runner calls it: inputs validated once
 
     lat["filter_step"] = _latency(fstep, fsteps[:100], repeat=2 if quick else 10)
+    filter_n2 = bench_filter_n2(fsteps[:100], repeat=2 if quick else 10)
+    filter_outputs_n2 = bench_filter_outputs(n=2, steps=30 if quick else 100,
+                                             repeat=2 if quick else 10, seed=seed)
     done("filter_step")
     sweep = bench_sweep(20 if quick else 200, seed)
     done("sweep")
@@ -495,6 +538,8 @@ def run_benchmarks(*, quick: bool = False, agreement_count: int = 1000, seed: in
         "latency": lat,
         "sweep": sweep,
         "filter_outputs": filter_outputs,
+        "filter_n2": filter_n2,
+        "filter_outputs_n2": filter_outputs_n2,
         "agreement": agreement,
         "speedup_fast_vs_param_clarabel": speedup,
         "paper_run": paper_run,
@@ -550,6 +595,21 @@ def format_table(results: dict) -> str:
             flag += f"  ({row['cvxpy_failed']} CVXPY inaccurate)" if row["cvxpy_failed"] else ""
             lines.append(f"{row['n']:>2}, {row['m']:<2} {row['fast_median_us']:>8.1f}us "
                          f"{row['cvxpy_median_us']:>8.0f}us {row['ratio']:>6.1f}x   {before}{flag}")
+    fn2 = results.get("filter_n2")
+    if fn2:
+        c, g = fn2["compiled"]["median_us"], fn2["general"]["median_us"]
+        lines += ["", "filter step, Example 2 (n = 2, p = 1, check=False), side by side in this run: "
+                  f"compiled {c:.1f} us, general path {g:.1f} us ({g / c:.1f}x)",
+                  f"  before: {FILTER_STEP_BEFORE_US:.1f} us on {FILTER_STEP_BEFORE_COMMIT} (rounding "
+                  f"cover in numpy), {FILTER_STEP_FIRST_SESSION_US:.1f} us in the first session "
+                  f"(no cover); recorded"]
+    fo2 = results.get("filter_outputs_n2")
+    if fo2:
+        lines += ["SetMembershipFilter.step, n = 2, p outputs (p = 1 compiled; p >= 2 the "
+                  "whitened fusion in numpy), median us"]
+        for row in fo2.values():
+            lines.append(f"p = {row['p']}: {row['median_us']:8.1f} us  (p99 {row['p99_us']:.1f}, "
+                         f"{row['ratio_to_first']:.2f}x p = 1)")
     fo = results.get("filter_outputs")
     if fo:
         lines += ["", "SetMembershipFilter.step, n = 6, p outputs (minimum volume, check=False), "

@@ -6,13 +6,17 @@ The fusion works in the basis that whitens V and P (an SVD of V^-1/2 C P^1/2), w
 beta(q), the log-volume and the result are sums of positive terms, and its q has no cap:
 it stops at infinity only when the remaining decrease of log det is below
 :data:`FAR_GAP`. A scalar measurement has a closed form (n = 2 in scalar arithmetic).
-Each result is inflated by a bound on its rounding (:mod:`robq_sim.rounding`).
+Under the volume criterion the whitened path runs as one compiled call
+(:mod:`robq_sim.estimation._filter_kernels`, the same formulas; the numpy path decides
+where it cannot). Each result is inflated by a bound on its rounding
+(:mod:`robq_sim.rounding`), including the rounding of delta = y - C xhat.
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from types import ModuleType
 
 import numpy as np
 from numpy.typing import NDArray
@@ -58,6 +62,7 @@ def fuse_measurement(
     *,
     check: bool = True,
     closed_form: bool = True,
+    compiled: bool = True,
 ) -> FusionResult:
     """Fuse E(xhat, P) with {x : (y - C x)^T V^-1 (y - C x) <= 1} (V definite).
 
@@ -71,7 +76,9 @@ def fuse_measurement(
     ``closed_form=False``; otherwise the whitened basis (an SVD of V^-1/2 C L, L L^T = P)
     gives beta, the volume, the trace and the result as sums of positive terms, and q
     by Newton's method on the stationarity condition. P+ is inflated by its rounding
-    bound (see the module docstring).
+    bound (see the module docstring). Under the volume criterion that path runs as one
+    compiled call (:func:`robq_sim.estimation._filter_kernels.fuse_whitened`, the same
+    formulas) unless ``compiled=False``; where it cannot decide, the numpy path does.
     """
     n = prior.n
     if check:
@@ -80,11 +87,52 @@ def fuse_measurement(
         y = as_vector("y", y, C.shape[0])
     if criterion not in ("volume", "trace"):
         raise InputError(f"criterion: expected 'volume' or 'trace', found {criterion!r}")
+    scalar = closed_form and C.shape[0] == 1 and criterion == "volume"
+    if compiled and criterion == "volume" and not scalar:
+        res = _fuse_compiled(prior, C, V, y)
+        if res is not None:
+            return res
     xh = prior.center
     delta = y - C @ xh
-    if closed_form and C.shape[0] == 1 and criterion == "volume":
+    if scalar:
         return _fuse_scalar(prior, C, float(V[0, 0]), float(delta[0]))
     return _fuse_whitened(prior, C, V, delta, criterion)
+
+
+_kern: ModuleType | None = None  # robq_sim.estimation._filter_kernels, on first use
+
+
+def _fuse_compiled(prior: Ellipsoid, C: Array, V: Array, y: Array) -> FusionResult | None:
+    """The whitened fusion as one compiled call, or None where the numpy path must decide
+    (or an argument is not a float64 array the kernel takes)."""
+    global _kern
+    if _kern is None:
+        from robq_sim.estimation import _filter_kernels
+
+        _kern = _filter_kernels
+    kern = _kern
+    n = prior.n
+    xo = np.empty(n)
+    Po = np.empty((n, n))
+    so = np.empty(4)
+    try:
+        status = kern.fuse_whitened(prior.shape, prior.center, C, V, y, _cover_factor(), xo,
+                                    Po, so)
+    except TypeError:
+        return None
+    if status != kern.OK:
+        return None
+    q, beta, beta_min, eps = so.tolist()
+    if q == 0.0:
+        return FusionResult(prior, 0.0, 1.0, beta_min)
+    return FusionResult(Ellipsoid.trusted(xo, Po), q, beta, beta_min, eps)
+
+
+def _cover_factor() -> float:
+    """The compiled kernels' cover factor (1; 0 only in the tamper tests)."""
+    from robq_sim.estimation import setmembership
+
+    return float(setmembership._COVER)
 
 
 class _Whitened:
@@ -215,6 +263,11 @@ def _fuse_whitened(prior: Ellipsoid, C: Array, V: Array, delta: Array, criterion
         raise NotPSDError("V: expected a positive definite matrix (its Cholesky factorisation failed)")
     M = lapack.dtrtrs(Lv, C @ Lp, lower=1)[0]
     et = lapack.dtrtrs(Lv, delta, lower=1)[0]
+    # delta = y - C xhat is within dd = gamma_{n+1} (|C||xhat| + |delta|) of its exact
+    # value; whitened, |Lv^-1| dd bounds its error
+    dd = gamma(n + 1) * (np.abs(C) @ np.abs(xh) + np.abs(delta))
+    Li = lapack.dtrtrs(Lv, np.eye(r), lower=1)[0]
+    dn = float(np.linalg.norm(np.abs(Li) @ dd))
     U, s, Wt, info = lapack.dgesdd(M)
     if info != 0:  # pragma: no cover - LAPACK's SVD does not fail on finite input
         U, s, Wt = np.linalg.svd(M)
@@ -242,10 +295,15 @@ def _fuse_whitened(prior: Ellipsoid, C: Array, V: Array, delta: Array, criterion
     # rounding: beta's cancellation, then the factor, whitening, SVD and products, each
     # backward stable with an error of a modest multiple of (n + r) eps relative to the
     # unit-diagonal scaling of the result
-    big = 1.0 + q * abs(wb.c0) + q * sum(ee / (1.0 + q * sg) for sg, ee in wb.pos)
-    rel_beta = gamma(4 * r + 2 * n + 8) * big / b
+    t2 = sum(ee / (1.0 + q * sg) for sg, ee in wb.pos)
+    big = 1.0 + q * abs(wb.c0) + q * t2
+    # delta's own error moves q e' diag(pi) e by at most q (2 |diag(pi)^1/2 e| dn + dn^2)
+    t2 += 1.0 - wb.c0
+    rel_beta = (gamma(4 * r + 2 * n + 8) * big + q * (2.0 * math.sqrt(max(t2, 0.0)) + dn) * dn) / b
     kk = (n + r + 2) ** 2
-    cerr = gamma(kk) * (np.abs(xh) + np.abs(G) @ np.abs(w))
+    dw = np.zeros(n)
+    dw[:k] = q * s * pi[:k] * dn
+    cerr = gamma(kk) * (np.abs(xh) + np.abs(G) @ np.abs(w)) + np.abs(G) @ dw
     # E = gamma_kk sqrt(P+_ii P+_jj): in the unit-diagonal scaling its Frobenius norm is
     # gamma_kk n (rounding_cover with that E, written out)
     lam = scaled_min_eigenvalue(Pn)

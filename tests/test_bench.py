@@ -27,6 +27,9 @@ def test_bench_quick_writes_every_row(tmp_path, capsys) -> None:
         assert row["fast_median_us"] > 0 and row["cvxpy_median_us"] > 0
         assert math.isclose(row["ratio"], row["cvxpy_median_us"] / row["fast_median_us"])
     assert set(res["filter_outputs"]) == set(BASELINE_FILTER_US) == {"p=1", "p=2", "p=3"}
+    # the n = 2 filter: compiled and general path timed side by side, and p = 1..3
+    assert all(res["filter_n2"][k]["median_us"] > 0 for k in ("compiled", "general"))
+    assert set(res["filter_outputs_n2"]) == {"p=1", "p=2", "p=3"}
     ag = res["agreement"]
     assert ag["count"] > 0 and ag["fast_not_optimal"] == 0
     pr = res["paper_run"]
@@ -38,6 +41,6 @@ def test_bench_quick_writes_every_row(tmp_path, capsys) -> None:
     al = res["arm_loop"]
     assert al["physics_steps"] == 10 * al["steps"] and al["median_us"] > 0
     assert al["contact_steps"] == 0  # the floor guard never handed a step to contacts
-    for label in ("n-sweep", "before", "p = 3", "paper-example2", "arm run", "joint servo", "12, 6",
+    for label in ("n-sweep", "before", "p = 3", "general path", "paper-example2", "arm run", "joint servo", "12, 6",
                   "arm inner loop"):
         assert label in text

@@ -226,3 +226,104 @@ def test_inconsistent_reading_takes_the_general_fusion(policy):
         prior, _ = SetMembershipFilter(inst["xh"], inst["P"]).predict(inst["u"], inst["A"],
                                                                       inst["B"], inst["W"])
         np.testing.assert_array_equal(a.P, prior.shape)  # exactly the compiled prior
+
+
+# --------------------------------------------------------------------------- vector readings
+def _spd_n(rng, n, scale, decades):
+    Q, _ = np.linalg.qr(rng.standard_normal((n, n)))
+    S = (Q * (scale * np.logspace(0.0, -decades, n))) @ Q.T
+    return 0.5 * (S + S.T)
+
+
+def _vector_instance(rng, n, r, near_tangent=False):
+    """A prior E(xh, P) (n), a reading y (r) through C with bound V: inside the bounds,
+    or (``near_tangent``) just inside the edge of C E(xh, P) + E(0, V) (beta_min ~ 0)."""
+    from robq_sim.ellipsoid import Ellipsoid
+
+    P = _spd_n(rng, n, 10 ** rng.uniform(-3, 3), rng.uniform(0, 4))
+    xh = rng.standard_normal(n) * math.sqrt(float(np.max(np.abs(P))))
+    C = rng.standard_normal((r, n))
+    V = _spd_n(rng, r, 10 ** rng.uniform(-3, 1) * float(np.max(np.abs(P))), rng.uniform(0, 2))
+    prior = Ellipsoid(xh, P)
+    if near_tangent:
+        d = rng.standard_normal(r)
+        X = C @ P @ C.T
+        edge = X @ d / math.sqrt(d @ X @ d) + V @ d / math.sqrt(d @ V @ d)
+        y = C @ xh + (1.0 - 10 ** rng.uniform(-9, -3)) * edge
+    else:
+        x = prior.sample(rng, 1)[0]
+        e = rng.standard_normal(r)
+        y = C @ x + np.linalg.cholesky(V) @ (e / np.linalg.norm(e) * rng.uniform() ** (1 / r))
+    return prior, C, V, y
+
+
+def test_compiled_vector_fusion_agrees_with_the_numpy_path():
+    # The same formulas; the two differ in the Cholesky factors, the triangular solves and
+    # the products (loops against LAPACK and BLAS): round-off, amplified by the conditioning
+    # of q (a root of a flat stationarity condition) and of P (cond up to 1e4 here).
+    # Measured worst over these instances: 4e-13 on P and xhat, 6e-12 on q; tolerances 100x+.
+    rng = np.random.default_rng(41)
+    compiled = 0
+    for _ in range(600):
+        n, r = int(rng.choice([2, 3, 6])), int(rng.integers(2, 4))
+        prior, C, V, y = _vector_instance(rng, n, r)
+        a = fuse_measurement(prior, C, V, y, check=False)
+        b = fuse_measurement(prior, C, V, y, check=False, compiled=False)
+        xo, Po, so = np.empty(n), np.empty((n, n)), np.empty(4)
+        compiled += K.fuse_whitened(prior.shape, prior.center, C, V, y, 1.0, xo, Po, so) == K.OK
+        scale = float(np.max(np.abs(b.ellipsoid.shape)))
+        assert np.max(np.abs(a.ellipsoid.shape - b.ellipsoid.shape)) <= 1e-10 * scale
+        assert np.linalg.norm(a.ellipsoid.center - b.ellipsoid.center) <= 1e-10 * math.sqrt(scale)
+        assert a.q == pytest.approx(b.q, rel=1e-9, abs=0.0)
+        assert a.beta_min == pytest.approx(b.beta_min, rel=1e-9, abs=1e-12)
+        assert a.inflation == pytest.approx(b.inflation, rel=1e-6)
+    assert compiled >= 550
+
+
+def test_far_gap_is_the_fusions():
+    from robq_sim.fusion import FAR_GAP
+
+    assert K.FAR_GAP == FAR_GAP
+
+
+@pytest.mark.parametrize("cover", [1.0, 0.0])
+def test_compiled_vector_fusion_contains_the_exact_set(monkeypatch, cover):
+    """The compiled whitened fusion against the same formulas in 60-digit arithmetic at
+    its q (S = C P C' + V/q, K = P C' S^-1, beta = 1 + q - delta' S^-1 delta,
+    P+ = beta (P - K S K')), near tangency; with the cover off the exact set escapes."""
+    import mpmath as mp
+
+    mp.mp.dps = 60
+    monkeypatch.setattr(sm, "_COVER", cover)
+    rng = np.random.default_rng(12)
+    escapes = done = 0
+    while done < 80:
+        n, r = int(rng.choice([2, 3])), int(rng.integers(2, 4))
+        prior, C, V, y = _vector_instance(rng, n, r, near_tangent=True)
+        res = fuse_measurement(prior, C, V, y, check=False)
+        xo, Po, so = np.empty(n), np.empty((n, n)), np.empty(4)
+        if K.fuse_whitened(prior.shape, prior.center, C, V, y, cover, xo, Po, so) != K.OK or not so[0] > 0:
+            continue
+        np.testing.assert_array_equal(res.ellipsoid.shape, Po)  # fuse_measurement ran it
+        done += 1
+        q = mp.mpf(float(so[0]))
+        Pm, Cm = mp.matrix(prior.shape.tolist()), mp.matrix(C.tolist())
+        d = mp.matrix(y.tolist()) - Cm * mp.matrix(prior.center.tolist())
+        S = Cm * Pm * Cm.T + mp.matrix(V.tolist()) / q
+        Si = S ** -1
+        Kg = Pm * Cm.T * Si
+        beta = 1 + q - (d.T * Si * d)[0]
+        Pex = beta * (Pm - Kg * S * Kg.T)
+        cex = mp.matrix(prior.center.tolist()) + Kg * d
+        dirs = rng.standard_normal((48, n))
+        esc = False
+        for dv in dirs:
+            dm = mp.matrix(dv.tolist())
+            h_ex = (dm.T * cex)[0] + mp.sqrt(max((dm.T * Pex * dm)[0], 0))
+            h = (dm.T * mp.matrix(xo.tolist()))[0] + mp.sqrt((dm.T * mp.matrix(Po.tolist()) * dm)[0])
+            esc = esc or bool(h_ex > h)
+        if cover:
+            assert not esc, (n, r, so.tolist())
+        escapes += esc
+    if not cover:
+        assert escapes > 0  # the inflation is needed, not decoration

@@ -28,7 +28,7 @@ import math
 import numpy as np
 from numba import float64, int64, njit
 
-__all__ = ["FUSE_FALLBACK", "OK", "PRED_FALLBACK", "predict2", "step2"]
+__all__ = ["FAR_GAP", "FUSE_FALLBACK", "OK", "PRED_FALLBACK", "fuse_whitened", "predict2", "step2"]
 
 #: Status codes: done; the prediction needs the general path (nothing written); the
 #: prediction is in ``out`` and the fusion needs the general path.
@@ -43,6 +43,12 @@ def _gamma(k):
 
 
 _G2, _G3, _G4, _G8 = _gamma(2), _gamma(3), _gamma(4), _gamma(8)
+
+
+@njit(cache=True)
+def _gam(k):  # pragma: no cover - compiled
+    """rounding.gamma(k), compiled."""
+    return k * _U / (1.0 - k * _U)
 
 _MAT = float64[:, :]
 _VEC = float64[:]
@@ -317,4 +323,372 @@ def step2(A, B, u, P, xhat, W, C, V, y, cover, out):  # pragma: no cover - compi
     if not _fuse(c0, c1, V[0, 0], delta, x0, x1, out[2], out[3], out[5], cover, out):
         return FUSE_FALLBACK
     out[12] = (1.0 + out[10]) * (1.0 + out[11]) - 1.0
+    return OK
+
+
+# --------------------------------------------------------------------------- vector reading
+#: fusion.FAR_GAP (kept equal by a test)
+FAR_GAP = 1e-12
+
+
+@njit(cache=True)
+def _beta(q, c0, sgp, eep):  # pragma: no cover - compiled
+    b = 1.0 + q * c0
+    for i in range(sgp.shape[0]):
+        b -= eep[i] * q / (1.0 + q * sgp[i])
+    return b
+
+
+@njit(cache=True)
+def _dvol_log(q, n, m, c0, sgp, eep):  # pragma: no cover - compiled
+    """fusion._Whitened.dvol_log, the same operations."""
+    beta = 1.0 + q * c0
+    N = -1.0
+    dN = 0.0
+    sp = 0.0
+    stp = 0.0
+    for i in range(sgp.shape[0]):
+        sg = sgp[i]
+        ee = eep[i]
+        pi = 1.0 / (1.0 + q * sg)
+        tau = q * sg * pi
+        beta -= ee * q * pi
+        N += ee * q * pi * tau
+        dN += 2.0 * ee * q * pi * pi * tau
+        sp += pi
+        stp += tau * pi
+    D = n * N / beta + (n - m) + sp
+    dD = n * dN / beta - n * N * (N + beta) / (beta * beta) - stp
+    return D, dD
+
+
+@njit(cache=True)
+def _vol_gap(q, n, c0, sgp, eep):  # pragma: no cover - compiled
+    """fusion._Whitened.vol_gap."""
+    t = 1.0 / q
+    for i in range(sgp.shape[0]):
+        t -= eep[i] / (1.0 + q * sgp[i])
+    if not t / c0 > -1.0:
+        return math.inf
+    gap = n * math.log1p(t / c0)
+    for i in range(sgp.shape[0]):
+        gap -= math.log1p(1.0 / (q * sgp[i]))
+    return gap
+
+
+@njit(cache=True)
+def _root_log(q, n, m, c0, sgp, eep, use_far, q_far):  # pragma: no cover - compiled
+    """roots.root_log on _dvol_log, with far(q) = 0 <= vol_gap(q) <= FAR_GAP when use_far."""
+    lo, hi = 0.0, math.inf
+    for _ in range(400):
+        f, df = _dvol_log(q, n, m, c0, sgp, eep)
+        if f > 0.0:
+            hi = q
+        elif f < 0.0:
+            lo = q
+            if use_far:
+                g = _vol_gap(q, n, c0, sgp, eep)
+                if 0.0 <= g <= FAR_GAP:
+                    return q
+        else:
+            return q
+        step = -f / df if df > 0.0 else (4.0 if f < 0.0 else -4.0)
+        if hi == math.inf and f < 0.0:
+            step = max(step, 0.5)
+        step = min(max(step, -4.0), 4.0)
+        qn = q * math.exp(step)
+        if f < 0.0 and hi == math.inf and use_far and q_far < math.inf:
+            qn = max(qn, q_far)
+            q_far = math.inf
+        if not lo < qn < hi:
+            if lo > 0.0 and hi < math.inf:
+                qn = math.sqrt(lo * hi)
+            elif hi < math.inf:
+                qn = hi * math.exp(-4.0)
+            else:
+                qn = lo * math.exp(4.0)
+        if abs(math.log(qn / q)) <= 1e-13 or (lo > 0.0 and hi <= lo * (1.0 + 4e-16)):
+            return qn
+        if qn > 1e300 or qn < 1e-300:
+            return q
+        q = qn
+    return q
+
+
+@njit(cache=True)
+def _scalar_volume_q_n(n, sigma, e2):  # pragma: no cover - compiled
+    """fusion._scalar_volume_q for any n."""
+    cc = -(1.0 + n * (e2 - 1.0) / sigma)
+    if cc >= 0.0:
+        return 0.0
+    bc = 2.0 * n - 1.0 - sigma + e2
+    ac = (n - 1.0) * sigma
+    if ac == 0.0:
+        return -cc / bc if bc > 0.0 else math.inf
+    disc = math.sqrt(bc * bc - 4.0 * ac * cc)
+    return (-bc + disc) / (2.0 * ac) if bc <= 0.0 else (-2.0 * cc) / (bc + disc)
+
+
+@njit(cache=True)
+def _chol(S, L):  # pragma: no cover - compiled
+    """Lower Cholesky factor of S into L; False unless every pivot ratio L_ii^2 / S_ii is
+    above 2 k eps (linalg.cholesky_lower's test)."""
+    k = S.shape[0]
+    for j in range(k):
+        s = S[j, j]
+        for p in range(j):
+            s -= L[j, p] * L[j, p]
+        if not (s > 0.0 and s / S[j, j] > 2.0 * k * 2.220446049250313e-16):
+            return False
+        d = math.sqrt(s)
+        L[j, j] = d
+        for i in range(j + 1, k):
+            t = S[i, j]
+            for p in range(j):
+                t -= L[i, p] * L[j, p]
+            L[i, j] = t / d
+    return True
+
+
+@njit(cache=True)
+def _lower_solve(L, b):  # pragma: no cover - compiled
+    """L^-1 b for lower-triangular L and b (k,) or (k, c), by forward substitution."""
+    k = L.shape[0]
+    x = np.empty_like(b)
+    for c in range(b.shape[1]):
+        for i in range(k):
+            t = b[i, c]
+            for p in range(i):
+                t -= L[i, p] * x[p, c]
+            x[i, c] = t / L[i, i]
+    return x
+
+
+@njit(int64(_MAT, _VEC, _MAT, _MAT, _VEC, float64, _VEC, _MAT, _VEC), cache=True)
+def fuse_whitened(P, xh, C, V, y, cover, xo, Po, so):  # pragma: no cover - compiled
+    """fusion._fuse_whitened under the volume criterion: the fusion of E(xh, P) (n) with
+    {x : (y - Cx)' V^-1 (y - Cx) <= 1} (r) in the whitened basis, Cholesky factors and
+    forward substitution written out, LAPACK's SVD (numba's np.linalg.svd), beta_min, q
+    and the cover line for line. Writes the centre xo (n,), the inflated shape Po (n, n)
+    and so = (q, beta, beta_min, eps). Returns OK; FUSE_FALLBACK where the general path
+    must decide (P not numerically definite, V not definite, beta_min <= 0, a flat result).
+    q = 0 (the reading does not shrink the volume) returns the prior."""
+    n = P.shape[0]
+    r = C.shape[0]
+    Lp = np.zeros((n, n))
+    if not _chol(P, Lp):
+        return FUSE_FALLBACK
+    Lv = np.zeros((r, r))
+    if not _chol(V, Lv):
+        return FUSE_FALLBACK
+    delta = np.empty((r, 1))
+    dd = np.empty(r)  # bound on the rounding of delta
+    for i in range(r):
+        t = 0.0
+        a = 0.0
+        for j in range(n):
+            t += C[i, j] * xh[j]
+            a += abs(C[i, j]) * abs(xh[j])
+        delta[i, 0] = y[i] - t
+        dd[i] = _gam(n + 1) * (a + abs(delta[i, 0]))
+    CL = np.zeros((r, n))
+    for i in range(r):
+        for j in range(n):
+            t = 0.0
+            for p in range(j, n):
+                t += C[i, p] * Lp[p, j]
+            CL[i, j] = t
+    M = np.ascontiguousarray(_lower_solve(Lv, CL))
+    et = _lower_solve(Lv, delta)[:, 0]
+    # |Lv^-1| |d delta|: a bound on the whitened error of delta
+    Li = _lower_solve(Lv, np.eye(r))
+    dn2 = 0.0
+    for i in range(r):
+        t = 0.0
+        for j in range(i + 1):
+            t += abs(Li[i, j]) * dd[j]
+        dn2 += t * t
+    dn = math.sqrt(dn2)
+    U, s, Wt = np.linalg.svd(M)
+    k = s.shape[0]
+    e = np.zeros(r)
+    for i in range(r):
+        t = 0.0
+        for j in range(r):
+            t += U[j, i] * et[j]
+        e[i] = t
+    # fusion._Whitened
+    m = 0
+    for i in range(k):
+        if s[i] * s[i] > 0.0:
+            m += 1
+    sgp = np.empty(m)
+    eep = np.empty(m)
+    j = 0
+    c0s = 0.0
+    ee = 0.0
+    sig_sum = 0.0
+    for i in range(r):
+        e2 = e[i] * e[i]
+        ee += e2
+        sg = s[i] * s[i] if i < k else 0.0
+        if i < k:
+            sig_sum += sg
+        if sg > 0.0:
+            sgp[j] = sg
+            eep[j] = e2
+            j += 1
+        else:
+            c0s += e2
+    c0 = 1.0 - c0s
+    # beta_min
+    if ee <= 1.0:
+        beta_min = 1.0
+    elif c0 < 0.0:
+        beta_min = -math.inf
+    elif c0 == 0.0:
+        beta_min = 0.0
+    else:
+        rc = math.sqrt(c0)
+        q0 = 0.0
+        for i in range(m):
+            if eep[i] > c0:
+                q0 = max(q0, (math.sqrt(eep[i]) / rc - 1.0) / sgp[i])
+        if not q0 > 0.0:
+            mx = 1.0
+            if m > 0:
+                mx = sgp[0]
+                for i in range(m):
+                    mx = max(mx, sgp[i])
+            q0 = 1.0 / mx
+        qb = q0
+        for _ in range(200):
+            f = c0
+            df = 0.0
+            for i in range(m):
+                pi = 1.0 / (1.0 + qb * sgp[i])
+                f -= eep[i] * pi * pi
+                df += 2.0 * eep[i] * sgp[i] * pi * pi * pi
+            if not (f < 0.0 and df > 0.0):
+                break
+            step = -f / df
+            qb += step
+            if step <= 1e-15 * qb:
+                break
+        beta_min = _beta(qb, c0, sgp, eep)
+    if beta_min <= 0.0:
+        return FUSE_FALLBACK
+    # volume_q
+    if n * (1.0 - ee) - sig_sum >= 0.0:  # q = 0: the reading does not shrink the volume
+        for i in range(n):
+            xo[i] = xh[i]
+            for jj in range(n):
+                Po[i, jj] = P[i, jj]
+        so[0] = 0.0
+        so[1] = 1.0
+        so[2] = beta_min
+        so[3] = 0.0
+        return OK
+    sg_max = 0.0
+    for i in range(m):
+        sg_max = max(sg_max, sgp[i])
+    q0 = _scalar_volume_q_n(n, sg_max, ee) if sg_max > 0.0 else 1.0
+    if not (0.0 < q0 < math.inf):
+        q0 = 1.0 / sg_max if sg_max > 0.0 else 1.0
+    if m != n:
+        q = _root_log(q0, n, m, c0, sgp, eep, False, math.inf)
+    else:
+        L = 0.0
+        for i in range(m):
+            L += 1.0 / sgp[i]
+        t = 0.0
+        for i in range(m):
+            t += eep[i] / sgp[i]
+        L += n * (t - 1.0) / c0
+        if L >= 0.0:
+            q = _root_log(q0, n, m, c0, sgp, eep, False, math.inf)
+        else:
+            q = _root_log(q0, n, m, c0, sgp, eep, True, -2.0 * L / FAR_GAP)
+    if not q > 0.0:
+        return FUSE_FALLBACK
+    b = _beta(q, c0, sgp, eep)
+    # G = Lp Wt', the result
+    G = np.zeros((n, n))
+    for i in range(n):
+        for jj in range(n):
+            t = 0.0
+            for p in range(i + 1):
+                t += Lp[i, p] * Wt[jj, p]
+            G[i, jj] = t
+    pi = np.empty(n)
+    w = np.zeros(n)
+    for i in range(n):
+        sg = s[i] * s[i] if i < k else 0.0
+        pi[i] = 1.0 / (1.0 + q * sg)
+        if i < k:
+            w[i] = q * s[i] * pi[i] * e[i]
+    Gs = np.empty((n, n))
+    for jj in range(n):
+        f = math.sqrt(b * pi[jj])
+        for i in range(n):
+            Gs[i, jj] = G[i, jj] * f
+    Pn = np.empty((n, n))
+    for i in range(n):
+        for jj in range(i + 1):
+            t = 0.0
+            for p in range(n):
+                t += Gs[i, p] * Gs[jj, p]
+            Pn[i, jj] = t
+            Pn[jj, i] = t
+    # rounding (fusion._fuse_whitened): beta's cancellation, the factors, the SVD and the
+    # products; and the rounding of delta, |Lv^-1| |d delta| in the whitened basis
+    t2 = 0.0
+    for i in range(m):
+        t2 += eep[i] / (1.0 + q * sgp[i])
+    big = 1.0 + q * abs(c0) + q * t2
+    t2 += 1.0 - c0
+    rel_beta = (_gam(4 * r + 2 * n + 8) * big + q * (2.0 * math.sqrt(max(t2, 0.0)) + dn) * dn) / b
+    kk = (n + r + 2) ** 2
+    gk = _gam(kk)
+    dg = np.empty(n)
+    for i in range(n):
+        if not Pn[i, i] > 0.0:
+            return FUSE_FALLBACK
+        dg[i] = math.sqrt(Pn[i, i])
+    if n == 1:
+        lam = 1.0
+    elif n == 2:
+        s0, s1 = 1.0 / math.sqrt(Pn[0, 0]), 1.0 / math.sqrt(Pn[1, 1])
+        lam = 1.0 - abs((Pn[0, 1] + Pn[1, 0]) * 0.5 * (s0 * s1))
+    else:
+        D = np.empty((n, n))
+        for i in range(n):
+            for jj in range(n):
+                D[i, jj] = Pn[i, jj] / (dg[i] * dg[jj])
+        lam = np.linalg.eigvalsh(D)[0]
+    if not lam > 2.0 * n * 2.220446049250313e-16:
+        return FUSE_FALLBACK
+    eta2 = 0.0
+    for i in range(n):
+        t = 0.0
+        for jj in range(n):
+            dw = q * s[jj] * pi[jj] * dn if jj < k else 0.0
+            t += abs(G[i, jj]) * (abs(w[jj]) * gk + dw)
+        ce = gk * abs(xh[i]) + t
+        eta2 += (ce / dg[i]) ** 2
+    eta = math.sqrt(eta2) / math.sqrt(lam)
+    eps = 2.0 * ((1.0 + rel_beta) * (1.0 + gk * n / lam) * (1.0 + eta) ** 2 - 1.0)
+    eps *= cover
+    f = 1.0 + eps
+    for i in range(n):
+        t = 0.0
+        for jj in range(n):
+            t += G[i, jj] * w[jj]
+        xo[i] = xh[i] + t
+        for jj in range(n):
+            Po[i, jj] = Pn[i, jj] * f
+    so[0] = q
+    so[1] = b
+    so[2] = beta_min
+    so[3] = eps
     return OK
