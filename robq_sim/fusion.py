@@ -287,6 +287,8 @@ def _fuse_whitened(prior: Ellipsoid, C: Array, V: Array, delta: Array, criterion
         return FusionResult(prior, 0.0, 1.0, beta_min)
     pi = 1.0 / (1.0 + q * sig)
     b = wb.beta(q)
+    if not b > 0.0:  # beta_min > 0 only by round-off: inconsistent to the precision at hand
+        return FusionResult(prior, math.nan, math.nan, min(beta_min, b))
     w = np.zeros(n)
     w[:k] = q * s * pi[:k] * e[:k]
     Gs = G * np.sqrt(b * pi)
@@ -403,6 +405,8 @@ def _fuse_scalar(prior: Ellipsoid, C: Array, V: float, delta: float, small: bool
     S = cPc + V / q
     K = Pc / S
     beta = 1.0 + q - delta * delta / S
+    if not beta > 0.0:  # beta_min > 0 only by round-off: inconsistent to the precision at hand
+        return FusionResult(prior, math.nan, math.nan, min(beta_min, beta))
     # Joseph form, as a product: PSD by construction and accurate when q sigma is large
     # (the rank-one form P - Pc Pc'/S loses ~log10(q sigma) digits to cancellation).
     M = np.eye(n) - np.outer(K, c)
@@ -476,6 +480,8 @@ def _fuse_scalar_2(prior: Ellipsoid, C: Array, V: float, delta: float) -> Fusion
     S = cPc + V / q
     k0, k1 = pc0 / S, pc1 / S
     beta = 1.0 + q - delta * delta / S
+    if not beta > 0.0:  # beta_min > 0 only by round-off: inconsistent to the precision at hand
+        return FusionResult(prior, math.nan, math.nan, min(beta_min, beta))
     # M = I - K c'; Pn = M P M' + (V/q) K K'
     m00, m01, m10, m11 = 1.0 - k0 * c0, -k0 * c1, -k1 * c0, 1.0 - k1 * c1
     a00 = m00 * p00 + m01 * p01

@@ -327,3 +327,40 @@ def test_compiled_vector_fusion_contains_the_exact_set(monkeypatch, cover):
         escapes += esc
     if not cover:
         assert escapes > 0  # the inflation is needed, not decoration
+
+
+def test_fast_step_with_vector_readings_agrees_with_the_reference_path():
+    # n = 2, r = 2, 3: the compiled prediction and whitened fusion in one call against the
+    # numpy path (prediction products by BLAS, LAPACK factors): round-off apart, as above
+    # (measured worst 3e-13 on P); inconsistent readings take the general fusion's events.
+    rng = np.random.default_rng(99)
+    used = 0
+    for i in range(400):
+        r = 2 + i % 2
+        inst = _instance(rng, m=1)
+        inst["C"] = rng.standard_normal((r, 2))
+        inst["V"] = _spd_n(rng, r, float(inst["V"][0, 0]), 1.0)
+        ref0 = SetMembershipFilter(inst["xh"], inst["P"])
+        ref0._small = False
+        prior, _ = ref0.predict(inst["u"], inst["A"], inst["B"], inst["W"])
+        x = prior.sample(rng, 1)[0]
+        e = rng.standard_normal(r)
+        inst["y"] = inst["C"] @ x + np.linalg.cholesky(inst["V"]) @ (e / np.linalg.norm(e) * rng.uniform())
+        if i % 10 == 0:  # now and then an inconsistent reading (V inflated a few times)
+            ext = math.sqrt(float(np.max(np.abs(inst["C"] @ prior.shape @ inst["C"].T))))
+            inst["y"] = inst["y"] + 3.0 * (ext + math.sqrt(float(np.max(inst["V"]))))
+        out = np.empty(13)
+        used += K.step2(inst["A"], inst["B"], inst["u"], inst["P"], inst["xh"], inst["W"],
+                        inst["C"], inst["V"], inst["y"], 1.0, out) == K.OK
+        fast = SetMembershipFilter(inst["xh"], inst["P"], on_inconsistent="inflate")
+        ref = SetMembershipFilter(inst["xh"], inst["P"], on_inconsistent="inflate")
+        ref._small = False
+        a, b = _step(fast, inst), _step(ref, inst)
+        # after an "inflate" event beta(q) can round to <= 0 where beta_min > 0 barely: that
+        # reading counts as inconsistent (V inflated once more), never a NaN P (it was)
+        assert np.all(np.isfinite(a.P)) and a.beta > 0.0
+        scale = float(np.max(np.abs(b.P)))
+        assert np.max(np.abs(a.P - b.P)) <= 1e-10 * scale
+        assert np.linalg.norm(a.xhat - b.xhat) <= 1e-10 * math.sqrt(scale)
+        assert a.q == pytest.approx(b.q, rel=1e-9, abs=0.0) and a.event == b.event
+    assert used >= 330

@@ -1,24 +1,32 @@
-"""Compiled (numba) kernel of the set-membership filter step at n = 2 with a scalar reading.
+"""Compiled (numba) kernels of the set-membership filter: the whole n = 2 step, and the
+whitened fusion of a vector reading at any n.
 
-Private to ``robq_sim.estimation.setmembership``, imported on the first n = 2 step. Each
-function is ``@njit(cache=True)`` with explicit signatures: the first process compiles
-them and writes the machine code beside this file (or under ``NUMBA_CACHE_DIR``); later
-processes load it (first compile ~4 s of CPU; loading ~0.1 s once numba is imported).
+Private to ``robq_sim.estimation.setmembership`` and ``robq_sim.fusion``, imported on the
+first n = 2 step or vector fusion. Each entry point is ``@njit(cache=True)`` with an
+explicit signature (float64 arrays of any layout; anything else gets a TypeError and the
+caller copies or takes the numpy path): the first process compiles them and writes the
+machine code beside this file (or under ``NUMBA_CACHE_DIR``), later processes load it
+(first compile ~12 s of CPU; loading ~0.5 s, numba's import included).
 
 ``step2`` runs a whole predict + update in one call: the prediction's parameter p (the
 cubic of ``setmembership._volume_parameter_2x2``, the same operations), the predicted
-shape and centre with their rounding cover, then the scalar fusion of
-``fusion._fuse_scalar_2`` with its cover, line for line. The prediction's products are
-written out in scalars here (numpy's 2 x 2 matmul runs in BLAS, with another summation
-order and fused multiply-adds), so the predicted shape may differ from the numpy path in
-its last bits; the cover bounds the rounding of the operations below (docs/method.md,
-"Outward-safe rounding"). Where the closed forms do not apply (W or X singular for the
-cubic, a flat cover, an inconsistent reading) the kernel returns a status and the caller
-takes the general path.
+shape and centre with their rounding cover, then for one output the scalar fusion of
+``fusion._fuse_scalar_2`` with its cover, line for line, and for more the whitened
+fusion (``_fuse_w``, the compiled ``fusion._fuse_whitened``; also ``fuse_whitened`` alone).
+The prediction's products are written out in scalars (numpy's 2 x 2 matmul runs in BLAS,
+with another summation order and fused multiply-adds), so the predicted shape may differ
+from the numpy path in its last bits; the cover bounds the rounding of the operations
+performed here (docs/method.md, "The cover of the compiled n = 2 step"). numba compiles
+without fast-math, so no multiply-add is contracted. Where the closed forms do not apply
+(W or X singular for the cubic, a flat cover, an inconsistent reading) the kernel returns
+a status and the caller takes the general path.
 
 ``out`` (length 13): xhat (2), P row by row (4: out[2:6] is P's 2 x 2 view), p, q, beta,
 beta_min, eps_pred, eps_fuse, inflation. After FUSE_FALLBACK (the fusion needs the
 general path) it holds the prior: centre, inflated shape, p and eps_pred.
+
+Size (over 500 lines, on purpose): one compiled unit; numba caches machine code per
+module, and the entry points share their inner functions.
 """
 
 from __future__ import annotations
@@ -244,6 +252,8 @@ def _fuse(c0, c1, V, delta, xh0, xh1, p00, p01, p11, cover, out):  # pragma: no 
     S = cPc + V / q
     k0, k1 = pc0 / S, pc1 / S
     beta = 1.0 + q - delta * delta / S
+    if not beta > 0.0:  # inconsistent to round-off: the general path decides
+        return False
     m00, m01, m10, m11 = 1.0 - k0 * c0, -k0 * c1, -k1 * c0, 1.0 - k1 * c1
     a00 = m00 * p00 + m01 * p01
     a01 = m00 * p01 + m01 * p11
@@ -303,27 +313,6 @@ def predict2(A, B, u, P, xhat, W, cover, out):  # pragma: no cover - compiled
     """The prediction alone (``SetMembershipFilter.predict`` at n = 2): OK with out[0:7]
     and out[10] written, or PRED_FALLBACK. Shapes are the caller's to check."""
     return OK if _predict(A, B, u, P, xhat, W, cover, out) else PRED_FALLBACK
-
-
-@njit(int64(_MAT, _MAT, _VEC, _MAT, _VEC, _MAT, _MAT, _MAT, _VEC, float64, _VEC), cache=True)
-def step2(A, B, u, P, xhat, W, C, V, y, cover, out):  # pragma: no cover - compiled
-    """Predict + scalar update at n = 2 into ``out`` (module docstring). PRED_FALLBACK
-    also for a shape other than A, P, W (2, 2), B (2, m), u (m,), xhat (2,), C (1, 2),
-    V (1, 1), y (1,) or a non-finite y (the general path names the error)."""
-    if (A.shape[0] != 2 or A.shape[1] != 2 or P.shape[0] != 2 or P.shape[1] != 2
-            or W.shape[0] != 2 or W.shape[1] != 2 or B.shape[0] != 2 or u.shape[0] != B.shape[1]
-            or xhat.shape[0] != 2 or C.shape[0] != 1 or C.shape[1] != 2 or V.shape[0] != 1
-            or V.shape[1] != 1 or y.shape[0] != 1 or not math.isfinite(y[0])):
-        return PRED_FALLBACK
-    if not _predict(A, B, u, P, xhat, W, cover, out):
-        return PRED_FALLBACK
-    c0, c1 = C[0, 0], C[0, 1]
-    x0, x1 = out[0], out[1]
-    delta = y[0] - (c0 * x0 + c1 * x1)
-    if not _fuse(c0, c1, V[0, 0], delta, x0, x1, out[2], out[3], out[5], cover, out):
-        return FUSE_FALLBACK
-    out[12] = (1.0 + out[10]) * (1.0 + out[11]) - 1.0
-    return OK
 
 
 # --------------------------------------------------------------------------- vector reading
@@ -464,8 +453,8 @@ def _lower_solve(L, b):  # pragma: no cover - compiled
     return x
 
 
-@njit(int64(_MAT, _VEC, _MAT, _MAT, _VEC, float64, _VEC, _MAT, _VEC), cache=True)
-def fuse_whitened(P, xh, C, V, y, cover, xo, Po, so):  # pragma: no cover - compiled
+@njit(cache=True)
+def _fuse_w(P, xh, C, V, y, cover, xo, Po, so):  # pragma: no cover - compiled
     """fusion._fuse_whitened under the volume criterion: the fusion of E(xh, P) (n) with
     {x : (y - Cx)' V^-1 (y - Cx) <= 1} (r) in the whitened basis, Cholesky factors and
     forward substitution written out, LAPACK's SVD (numba's np.linalg.svd), beta_min, q
@@ -612,6 +601,8 @@ def fuse_whitened(P, xh, C, V, y, cover, xo, Po, so):  # pragma: no cover - comp
     if not q > 0.0:
         return FUSE_FALLBACK
     b = _beta(q, c0, sgp, eep)
+    if not b > 0.0:  # inconsistent to round-off: the general path decides
+        return FUSE_FALLBACK
     # G = Lp Wt', the result
     G = np.zeros((n, n))
     for i in range(n):
@@ -691,4 +682,60 @@ def fuse_whitened(P, xh, C, V, y, cover, xo, Po, so):  # pragma: no cover - comp
     so[1] = b
     so[2] = beta_min
     so[3] = eps
+    return OK
+
+
+@njit(int64(_MAT, _VEC, _MAT, _MAT, _VEC, float64, _VEC, _MAT, _VEC), cache=True)
+def fuse_whitened(P, xh, C, V, y, cover, xo, Po, so):  # pragma: no cover - compiled
+    """The whitened fusion alone (fusion.fuse_measurement with r >= 2): see _fuse_w."""
+    return _fuse_w(P, xh, C, V, y, cover, xo, Po, so)
+
+
+@njit(int64(_MAT, _MAT, _VEC, _MAT, _VEC, _MAT, _MAT, _MAT, _VEC, float64, _VEC), cache=True)
+def step2(A, B, u, P, xhat, W, C, V, y, cover, out):  # pragma: no cover - compiled
+    """Predict + update at n = 2 into ``out`` (module docstring): the scalar fusion for
+    r = 1, the whitened one (_fuse_w) for r >= 2. PRED_FALLBACK also for a shape other
+    than A, P, W (2, 2), B (2, m), u (m,), xhat (2,), C (r, 2), V (r, r), y (r,) or a
+    non-finite y (the general path names the error)."""
+    r = y.shape[0]
+    if (A.shape[0] != 2 or A.shape[1] != 2 or P.shape[0] != 2 or P.shape[1] != 2
+            or W.shape[0] != 2 or W.shape[1] != 2 or B.shape[0] != 2 or u.shape[0] != B.shape[1]
+            or xhat.shape[0] != 2 or r < 1 or C.shape[0] != r or C.shape[1] != 2
+            or V.shape[0] != r or V.shape[1] != r):
+        return PRED_FALLBACK
+    for i in range(r):
+        if not math.isfinite(y[i]):
+            return PRED_FALLBACK
+    if not _predict(A, B, u, P, xhat, W, cover, out):
+        return PRED_FALLBACK
+    if r > 1:  # a vector reading: the whitened fusion on the prior in out
+        Pp = np.empty((2, 2))
+        Pp[0, 0] = out[2]
+        Pp[0, 1] = out[3]
+        Pp[1, 0] = out[4]
+        Pp[1, 1] = out[5]
+        xp = out[0:2].copy()
+        xo = np.empty(2)
+        Po = np.empty((2, 2))
+        so = np.empty(4)
+        if _fuse_w(Pp, xp, C, V, y, cover, xo, Po, so) != OK:
+            return FUSE_FALLBACK
+        out[0] = xo[0]
+        out[1] = xo[1]
+        out[2] = Po[0, 0]
+        out[3] = Po[0, 1]
+        out[4] = Po[1, 0]
+        out[5] = Po[1, 1]
+        out[7] = so[0]
+        out[8] = so[1]
+        out[9] = so[2]
+        out[11] = so[3]
+        out[12] = (1.0 + out[10]) * (1.0 + out[11]) - 1.0
+        return OK
+    c0, c1 = C[0, 0], C[0, 1]
+    x0, x1 = out[0], out[1]
+    delta = y[0] - (c0 * x0 + c1 * x1)
+    if not _fuse(c0, c1, V[0, 0], delta, x0, x1, out[2], out[3], out[5], cover, out):
+        return FUSE_FALLBACK
+    out[12] = (1.0 + out[10]) * (1.0 + out[11]) - 1.0
     return OK

@@ -271,10 +271,11 @@ class SetMembershipFilter:
         naming the argument); ``check=False`` skips the finiteness, symmetry and
         definiteness validation of the other inputs (validated once by the caller).
 
-        n = 2 with a scalar reading under the volume criterion runs as one compiled call
+        n = 2 under the volume criterion runs as one compiled call
         (:mod:`robq_sim.estimation._filter_kernels`: the same formulas and rounding cover,
-        the prediction's products in scalars); inconsistent readings and the cases its
-        closed forms do not cover take the general path below."""
+        the prediction's products in scalars; the scalar fusion for one output, the
+        whitened one for more); inconsistent readings and the cases its closed forms do
+        not cover take the general path below."""
         if check:
             n = self.estimate.n
             A = as_matrix("A", A, (n, n))
