@@ -35,10 +35,15 @@ from numpy.typing import NDArray
 
 from robq_sim.linalg import EPS, roundoff_tolerance, scaled_min_eigenvalue
 
-__all__ = ["gamma", "rounding_cover", "rounding_cover_2x2"]
+__all__ = ["COVER_SCALE", "gamma", "rounding_cover", "rounding_cover_2x2"]
 
 Array = NDArray[np.float64]
 _U = 0.5 * EPS  # unit round-off
+
+#: Multiplies the covers the compiled filter kernels apply (robq_sim.estimation.
+#: _filter_kernels). Always 1: the tamper tests set it to 0 to show that containment fails
+#: without the cover.
+COVER_SCALE = 1.0
 
 
 def gamma(k: int) -> float:

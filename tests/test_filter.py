@@ -133,10 +133,11 @@ def test_seed_503_is_contained_because_of_the_inflation(monkeypatch):
     # tamper: without the inflation (prediction and fusion) the same run escapes again
     import robq_sim.estimation.setmembership as sm
     import robq_sim.fusion as fusion
+    import robq_sim.rounding as rounding
 
     monkeypatch.setattr(fusion, "rounding_cover_2x2", lambda *a: 0.0)
     monkeypatch.setattr(sm, "_prediction_cover_2", lambda *a, **k: 0.0)
-    monkeypatch.setattr(sm, "_COVER", 0.0)  # the compiled n = 2 step's cover
+    monkeypatch.setattr(rounding, "COVER_SCALE", 0.0)  # the compiled n = 2 step's cover
     bare = run("paper-example1", seed=503, controller="robust", noise="boundary", figures=False,
                progress=False)
     assert not bare.table.column("contained").to_numpy(zero_copy_only=False).all()

@@ -8,7 +8,7 @@ import math
 import numpy as np
 import pytest
 
-import robq_sim.estimation.setmembership as sm
+import robq_sim.rounding as rounding
 from robq_sim.errors import NotFiniteError, ShapeError
 from robq_sim.estimation import SetMembershipFilter
 from robq_sim.estimation import _filter_kernels as K
@@ -127,7 +127,7 @@ def test_compiled_step_contains_the_exact_sets(monkeypatch, cover):
     import mpmath as mp  # a test dependency (pyproject [test])
 
     mp.mp.dps = 60
-    monkeypatch.setattr(sm, "_COVER", cover)
+    monkeypatch.setattr(rounding, "COVER_SCALE", cover)
     rng = np.random.default_rng(11)
     dirs = [np.array([math.cos(t), math.sin(t)]) for t in np.linspace(0, 2 * np.pi, 48, endpoint=False)]
     escapes = 0
@@ -294,7 +294,7 @@ def test_compiled_vector_fusion_contains_the_exact_set(monkeypatch, cover):
     import mpmath as mp
 
     mp.mp.dps = 60
-    monkeypatch.setattr(sm, "_COVER", cover)
+    monkeypatch.setattr(rounding, "COVER_SCALE", cover)
     rng = np.random.default_rng(12)
     escapes = done = 0
     while done < 80:

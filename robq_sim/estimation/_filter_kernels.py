@@ -12,7 +12,7 @@ machine code beside this file (or under ``NUMBA_CACHE_DIR``), later processes lo
 cubic of ``setmembership._volume_parameter_2x2``, the same operations), the predicted
 shape and centre with their rounding cover, then for one output the scalar fusion of
 ``fusion._fuse_scalar_2`` with its cover, line for line, and for more the whitened
-fusion (``_fuse_w``, the compiled ``fusion._fuse_whitened``; also ``fuse_whitened`` alone).
+fusion (``_fuse_w``, the compiled ``whitened.whitened_fusion``; also ``fuse_whitened`` alone).
 The prediction's products are written out in scalars (numpy's 2 x 2 matmul runs in BLAS,
 with another summation order and fused multiply-adds), so the predicted shape may differ
 from the numpy path in its last bits; the cover bounds the rounding of the operations
@@ -208,7 +208,7 @@ def _predict(A, B, u, P, xhat, W, cover, out):  # pragma: no cover - compiled
 
 @njit(cache=True)
 def _scalar_volume_q(sigma, e2):  # pragma: no cover - compiled
-    """fusion._scalar_volume_q for n = 2 (the same operations); sigma > 0."""
+    """whitened.scalar_volume_q for n = 2 (the same operations); sigma > 0."""
     cc = -(1.0 + 2.0 * (e2 - 1.0) / sigma)
     if cc >= 0.0:
         return 0.0
@@ -316,7 +316,7 @@ def predict2(A, B, u, P, xhat, W, cover, out):  # pragma: no cover - compiled
 
 
 # --------------------------------------------------------------------------- vector reading
-#: fusion.FAR_GAP (kept equal by a test)
+#: whitened.FAR_GAP (kept equal by a test)
 FAR_GAP = 1e-12
 
 
@@ -330,7 +330,7 @@ def _beta(q, c0, sgp, eep):  # pragma: no cover - compiled
 
 @njit(cache=True)
 def _dvol_log(q, n, m, c0, sgp, eep):  # pragma: no cover - compiled
-    """fusion._Whitened.dvol_log, the same operations."""
+    """whitened._Whitened.dvol_log, the same operations."""
     beta = 1.0 + q * c0
     N = -1.0
     dN = 0.0
@@ -353,7 +353,7 @@ def _dvol_log(q, n, m, c0, sgp, eep):  # pragma: no cover - compiled
 
 @njit(cache=True)
 def _vol_gap(q, n, c0, sgp, eep):  # pragma: no cover - compiled
-    """fusion._Whitened.vol_gap."""
+    """whitened._Whitened.vol_gap."""
     t = 1.0 / q
     for i in range(sgp.shape[0]):
         t -= eep[i] / (1.0 + q * sgp[i])
@@ -406,7 +406,7 @@ def _root_log(q, n, m, c0, sgp, eep, use_far, q_far):  # pragma: no cover - comp
 
 @njit(cache=True)
 def _scalar_volume_q_n(n, sigma, e2):  # pragma: no cover - compiled
-    """fusion._scalar_volume_q for any n."""
+    """whitened.scalar_volume_q for any n."""
     cc = -(1.0 + n * (e2 - 1.0) / sigma)
     if cc >= 0.0:
         return 0.0
@@ -455,7 +455,7 @@ def _lower_solve(L, b):  # pragma: no cover - compiled
 
 @njit(cache=True)
 def _fuse_w(P, xh, C, V, y, cover, xo, Po, so):  # pragma: no cover - compiled
-    """fusion._fuse_whitened under the volume criterion: the fusion of E(xh, P) (n) with
+    """whitened.whitened_fusion under the volume criterion: the fusion of E(xh, P) (n) with
     {x : (y - Cx)' V^-1 (y - Cx) <= 1} (r) in the whitened basis, Cholesky factors and
     forward substitution written out, LAPACK's SVD (numba's np.linalg.svd), beta_min, q
     and the cover line for line. Writes the centre xo (n,), the inflated shape Po (n, n)
@@ -506,7 +506,7 @@ def _fuse_w(P, xh, C, V, y, cover, xo, Po, so):  # pragma: no cover - compiled
         for j in range(r):
             t += U[j, i] * et[j]
         e[i] = t
-    # fusion._Whitened
+    # whitened._Whitened
     m = 0
     for i in range(k):
         if s[i] * s[i] > 0.0:
@@ -631,7 +631,7 @@ def _fuse_w(P, xh, C, V, y, cover, xo, Po, so):  # pragma: no cover - compiled
                 t += Gs[i, p] * Gs[jj, p]
             Pn[i, jj] = t
             Pn[jj, i] = t
-    # rounding (fusion._fuse_whitened): beta's cancellation, the factors, the SVD and the
+    # rounding (whitened.whitened_fusion): beta's cancellation, the factors, the SVD and the
     # products; and the rounding of delta, |Lv^-1| |d delta| in the whitened basis
     t2 = 0.0
     for i in range(m):

@@ -27,6 +27,7 @@ from typing import Literal, NamedTuple
 import numpy as np
 from numpy.typing import NDArray
 
+from robq_sim import rounding
 from robq_sim.checks import as_matrix, as_psd, as_vector, expect_shape
 from robq_sim.ellipsoid import Ellipsoid
 from robq_sim.errors import InconsistentMeasurementError, InputError
@@ -45,9 +46,6 @@ _G4, _G8 = gamma(4), gamma(8)
 INFLATE_FACTOR = 1.5
 
 
-#: Multiplies the compiled n = 2 step's rounding cover. Always 1: the tamper test sets it
-#: to 0 to show that containment fails without the cover.
-_COVER = 1.0
 _kernels: ModuleType | None = None
 
 
@@ -161,7 +159,7 @@ def _call_kernel(name: str, args: tuple[object, ...], out: Array) -> int:
     Read-only or non-float arrays are copied once and tried again."""
     fn = getattr(_kernel_module(), name)
     try:
-        return int(fn(*args, _COVER, out))
+        return int(fn(*args, rounding.COVER_SCALE, out))
     except TypeError:
         pass
     try:
@@ -169,7 +167,7 @@ def _call_kernel(name: str, args: tuple[object, ...], out: Array) -> int:
     except (TypeError, ValueError):
         return 1
     try:
-        return int(fn(*arrs, _COVER, out))
+        return int(fn(*arrs, rounding.COVER_SCALE, out))
     except TypeError:  # a rank the kernel does not take: the general path names it
         return 1
 
@@ -237,7 +235,7 @@ class SetMembershipFilter:
                 expect_shape("u", u, (B.shape[1],))
                 expect_shape("W", W, nn)
         P = self.P
-        if self._small:
+        if self._small and n == 2:  # (an estimate of another size may have been set)
             out = np.empty(13)
             if _call_kernel("predict2", (A, B, u, P, self.xhat, W), out) == 0:
                 self._pred_inflation = float(out[10])
