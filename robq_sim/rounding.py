@@ -10,8 +10,9 @@ and e on the error of the centre give, in the unit-diagonal scaling D S D,
 eps_S = ||D E D||_F / lambda_min(D S D) and eta = ||D e|| / sqrt(lambda_min(D S D)), and
 eps_k = 2 [(1 + eps_beta)(1 + eps_S)(1 + eta)^2 - 1], the factor 2 covering the
 second-order terms; eps_beta = |error of beta| / beta is the cancellation in
-beta = 1 + q - delta' S^-1 delta, the only large term (7.4e-7 at Example 1's first
-update with boundary noise, seed 503, where beta = 5.9e-9). On the paper's examples eps_k
+beta = 1 + q - delta' S^-1 delta (delta = y - C xhat's own rounding included), the only
+large term (7.4e-7 at Example 1's first update with boundary noise, seed 503, where
+beta = 5.9e-9). On the paper's examples eps_k
 is about 1e-12 otherwise, below the 1e-6 the results may move. Note that beta itself
 is ill-conditioned near tangency (relative condition ~ (1 + q) / beta): an inflation of
 the prior by eps moves beta, and so P+, by about eps / beta (7.6e-6 in that seed-503
