@@ -605,8 +605,8 @@ def format_table(results: dict) -> str:
                   f"(no cover); recorded"]
     fo2 = results.get("filter_outputs_n2")
     if fo2:
-        lines += ["SetMembershipFilter.step, n = 2, p outputs (p = 1 compiled; p >= 2 the "
-                  "whitened fusion in numpy), median us"]
+        lines += ["SetMembershipFilter.step, n = 2, p outputs (one compiled call: the scalar "
+                  "fusion for p = 1, the whitened one for p >= 2), median us"]
         for row in fo2.values():
             lines.append(f"p = {row['p']}: {row['median_us']:8.1f} us  (p99 {row['p99_us']:.1f}, "
                          f"{row['ratio_to_first']:.2f}x p = 1)")
