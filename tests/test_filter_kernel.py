@@ -364,3 +364,69 @@ def test_fast_step_with_vector_readings_agrees_with_the_reference_path():
         assert np.linalg.norm(a.xhat - b.xhat) <= 1e-10 * math.sqrt(scale)
         assert a.q == pytest.approx(b.q, rel=1e-9, abs=0.0) and a.event == b.event
     assert used >= 330
+
+
+# --------------------------------------------------------------------------- n > 2 prediction
+def _prediction_instance(rng, n):
+    m = int(rng.integers(1, 3))
+    A = rng.standard_normal((n, n))
+    A *= rng.uniform(0.5, 1.5) / max(abs(np.linalg.eigvals(A)))
+    sp = 10 ** rng.uniform(-3, 3)
+    return dict(A=A, B=rng.standard_normal((n, m)), u=rng.standard_normal(m),
+                P=_spd_n(rng, n, sp, rng.uniform(0, 4)),
+                W=_spd_n(rng, n, sp * 10 ** rng.uniform(-2, 2), rng.uniform(0, 3)),
+                xh=rng.standard_normal(n) * math.sqrt(sp))
+
+
+def test_compiled_prediction_agrees_with_the_numpy_path_for_n_above_2():
+    # The same formulas; loops against BLAS products and numba's LAPACK eigh against
+    # numpy's for the balanced pencil: round-off, amplified by p's conditioning (a root of
+    # the stationarity condition). Measured worst over these instances: 1e-13 on S, 2e-13
+    # on p; the tolerances leave 500x and more.
+    rng = np.random.default_rng(61)
+    compiled = 0
+    for _ in range(300):
+        n = int(rng.choice([3, 4, 6]))
+        inst = _prediction_instance(rng, n)
+        fast = SetMembershipFilter(inst["xh"], inst["P"])
+        ref = SetMembershipFilter(inst["xh"], inst["P"])
+        ref._compiled = False
+        a, pa = fast.predict(inst["u"], inst["A"], inst["B"], inst["W"])
+        b, pb = ref.predict(inst["u"], inst["A"], inst["B"], inst["W"])
+        xo, So, so = np.empty(n), np.empty((n, n)), np.empty(2)
+        compiled += K.predict_n(inst["A"], inst["B"], inst["u"], inst["P"], inst["xh"], inst["W"],
+                                1.0, xo, So, so) == K.OK
+        scale = float(np.max(np.abs(b.shape)))
+        assert np.max(np.abs(a.shape - b.shape)) <= 1e-10 * scale
+        assert np.linalg.norm(a.center - b.center) <= 1e-10 * (np.linalg.norm(b.center) + math.sqrt(scale))
+        assert pa == pytest.approx(pb, rel=1e-10)
+        assert fast._pred_inflation == pytest.approx(ref._pred_inflation, rel=1e-6)
+    assert compiled >= 290
+
+
+@pytest.mark.parametrize("cover", [1.0, 0.0])
+def test_compiled_prediction_contains_the_exact_set(monkeypatch, cover):
+    """(1 + 1/p) A P A' + (1 + p) W and A xhat + B u at the kernel's p in 60-digit
+    arithmetic lie inside the compiled prediction (n = 3); with the cover off they do not
+    always (the products round inward in some direction)."""
+    import mpmath as mp
+
+    mp.mp.dps = 60
+    monkeypatch.setattr(rounding, "COVER_SCALE", cover)
+    rng = np.random.default_rng(62)
+    escapes = 0
+    for _ in range(40):
+        inst = _prediction_instance(rng, 3)
+        f = SetMembershipFilter(inst["xh"], inst["P"])
+        prior, p = f.predict(inst["u"], inst["A"], inst["B"], inst["W"])
+        A, Pm = mp.matrix(inst["A"].tolist()), mp.matrix(inst["P"].tolist())
+        pe = mp.mpf(p)
+        S_ex = (1 + 1 / pe) * (A * Pm * A.T) + (1 + pe) * mp.matrix(inst["W"].tolist())
+        c_ex = A * mp.matrix(inst["xh"].tolist()) + mp.matrix(inst["B"].tolist()) * mp.matrix(inst["u"].tolist())
+        dirs = rng.standard_normal((64, 3))
+        esc = any(_mp_ellipsoid_inside(mp, c_ex, S_ex, prior.center, prior.shape, dirs))
+        if cover:
+            assert not esc
+        escapes += esc
+    if not cover:
+        assert escapes > 0

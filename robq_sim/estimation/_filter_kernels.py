@@ -36,7 +36,8 @@ import math
 import numpy as np
 from numba import float64, int64, njit
 
-__all__ = ["FAR_GAP", "FUSE_FALLBACK", "OK", "PRED_FALLBACK", "fuse_whitened", "predict2", "step2"]
+__all__ = ["FAR_GAP", "FUSE_FALLBACK", "OK", "PRED_FALLBACK", "fuse_whitened", "predict2", "predict_n",
+           "step2"]
 
 #: Status codes: done; the prediction needs the general path (nothing written); the
 #: prediction is in ``out`` and the fusion needs the general path.
@@ -738,4 +739,196 @@ def step2(A, B, u, P, xhat, W, C, V, y, cover, out):  # pragma: no cover - compi
     if not _fuse(c0, c1, V[0, 0], delta, x0, x1, out[2], out[3], out[5], cover, out):
         return FUSE_FALLBACK
     out[12] = (1.0 + out[10]) * (1.0 + out[11]) - 1.0
+    return OK
+
+
+# --------------------------------------------------------------------------- any n
+@njit(cache=True)
+def _volume_parameter_ab(a, b):  # pragma: no cover - compiled
+    """minkowski.volume_parameter on the balanced weights (a, b), the same iteration
+    (roots.root_log on F(p) = sum (b p^2 - a) / (a + p b), F' p)."""
+    k = a.shape[0]
+    anyb = False
+    anya = False
+    gmin = math.inf
+    gmax = 0.0
+    for i in range(k):
+        if a[i] > 0.0 or b[i] > 0.0:
+            anyb = anyb or b[i] > 0.0
+            anya = anya or a[i] > 0.0
+            if a[i] > 0.0 and b[i] > 0.0:
+                g = a[i] / b[i]
+                gmin = min(gmin, g)
+                gmax = max(gmax, g)
+    if not anyb:
+        return math.inf
+    if not anya:
+        return 0.0
+    p = math.exp(0.25 * (math.log(gmin) + math.log(gmax))) if gmax > 0.0 else 1.0
+    lo, hi = 0.0, math.inf
+    for _ in range(400):
+        f = 0.0
+        df = 0.0
+        for i in range(k):
+            ai, bi = a[i], b[i]
+            if ai > 0.0 or bi > 0.0:
+                den = ai + p * bi
+                f += (bi * p * p - ai) / den
+                df += (bi * bi * p * p + 2.0 * ai * bi * p + ai * bi) / (den * den)
+        df = p * df
+        if f > 0.0:
+            hi = p
+        elif f < 0.0:
+            lo = p
+        else:
+            return p
+        step = -f / df if df > 0.0 else (4.0 if f < 0.0 else -4.0)
+        if hi == math.inf and f < 0.0:
+            step = max(step, 0.5)
+        step = min(max(step, -4.0), 4.0)
+        pn = p * math.exp(step)
+        if not lo < pn < hi:
+            if lo > 0.0 and hi < math.inf:
+                pn = math.sqrt(lo * hi)
+            elif hi < math.inf:
+                pn = hi * math.exp(-4.0)
+            else:
+                pn = lo * math.exp(4.0)
+        if abs(math.log(pn / p)) <= 1e-13 or (lo > 0.0 and hi <= lo * (1.0 + 4e-16)):
+            return pn
+        if pn > 1e300 or pn < 1e-300:
+            return p
+        p = pn
+    return p
+
+
+@njit(int64(_MAT, _MAT, _VEC, _MAT, _VEC, _MAT, float64, _VEC, _MAT, _VEC), cache=True)
+def predict_n(A, B, u, P, xhat, W, cover, xo, So, so):  # pragma: no cover - compiled
+    """SetMembershipFilter.predict at any n under the volume criterion: X = A P A' (loops,
+    symmetric by construction), p in the balanced basis of the pencil (X, W) (LAPACK's eigh
+    twice, then minkowski.volume_parameter's iteration), S = (1 + 1/p) X + (1 + p) W, the
+    centre, and the cover of the general path (gamma_{2n+4} on the shape, gamma_{n+m+1} on
+    the centre; docs/method.md). Writes xo (n,), the inflated So (n, n), so = (p, eps).
+    PRED_FALLBACK where the general path decides (W or X zero, a direction of X + W below
+    round-off, a flat S)."""
+    n = P.shape[0]
+    m = B.shape[1]
+    T = np.zeros((n, n))  # A P
+    for i in range(n):
+        for j in range(n):
+            t = 0.0
+            for k in range(n):
+                t += A[i, k] * P[k, j]
+            T[i, j] = t
+    X = np.empty((n, n))
+    for i in range(n):
+        for j in range(i + 1):
+            t = 0.0
+            for k in range(n):
+                t += T[i, k] * A[j, k]
+            X[i, j] = t
+            X[j, i] = t
+    tX = 0.0
+    tW = 0.0
+    for i in range(n):
+        tX += X[i, i]
+        tW += W[i, i]
+    if not (tX > 0.0 and tW > 0.0):
+        return PRED_FALLBACK
+    # minkowski.pencil_weights (every direction kept)
+    s = np.empty(n)
+    for i in range(n):
+        z = X[i, i] + W[i, i]
+        if not z > 0.0:
+            return PRED_FALLBACK
+        s[i] = 1.0 / math.sqrt(z)
+    Xs = np.empty((n, n))
+    Ys = np.empty((n, n))
+    Z = np.empty((n, n))
+    for i in range(n):
+        for j in range(n):
+            Xs[i, j] = X[i, j] * s[i] * s[j]
+            Ys[i, j] = 0.5 * (W[i, j] + W[j, i]) * s[i] * s[j]
+    for i in range(n):
+        for j in range(n):
+            Z[i, j] = 0.5 * ((Xs[i, j] + Ys[i, j]) + (Xs[j, i] + Ys[j, i]))
+    w, Q = np.linalg.eigh(Z)
+    if not w[0] > 2.0 * n * 2.220446049250313e-16 * w[n - 1]:
+        return PRED_FALLBACK
+    Tb = np.empty((n, n))
+    for i in range(n):
+        for j in range(n):
+            Tb[i, j] = Q[i, j] / math.sqrt(w[j])
+    Y2 = Tb.T @ Ys @ Tb
+    Y2 = 0.5 * (Y2 + Y2.T)
+    bw, Vb = np.linalg.eigh(Y2)
+    TV = Tb @ Vb
+    XTV = Xs @ TV
+    aw = np.empty(n)
+    bb = np.empty(n)
+    for i in range(n):
+        t = 0.0
+        for j in range(n):
+            t += TV[j, i] * XTV[j, i]
+        aw[i] = max(t, 0.0)
+        bb[i] = max(bw[i], 0.0)
+    p = _volume_parameter_ab(aw, bb)
+    if not (p > 0.0) or math.isinf(p):
+        return PRED_FALLBACK
+    fx, fw = 1.0 + 1.0 / p, 1.0 + p
+    for i in range(n):
+        for j in range(i + 1):
+            v = fx * X[i, j] + fw * (0.5 * (W[i, j] + W[j, i]))
+            So[i, j] = v
+            So[j, i] = v
+    # the cover: |A||P||A'| and the centre
+    Ta = np.zeros((n, n))
+    for i in range(n):
+        for j in range(n):
+            t = 0.0
+            for k in range(n):
+                t += abs(A[i, k]) * abs(P[k, j])
+            Ta[i, j] = t
+    g = _gam(2 * n + 4)
+    gc = _gam(n + m + 1)
+    d = np.empty(n)
+    for i in range(n):
+        if not So[i, i] > 0.0:
+            return PRED_FALLBACK
+        d[i] = math.sqrt(So[i, i])
+    D = np.empty((n, n))
+    e2 = 0.0
+    for i in range(n):
+        for j in range(n):
+            t = 0.0
+            for k in range(n):
+                t += Ta[i, k] * abs(A[j, k])
+            eij = g * (fx * t + fw * abs(W[i, j]))
+            e2 += (eij / (d[i] * d[j])) ** 2
+            D[i, j] = So[i, j] / (d[i] * d[j])
+    lam = np.linalg.eigvalsh(D)[0]
+    if not lam > 2.0 * n * 2.220446049250313e-16:
+        return PRED_FALLBACK
+    c2 = 0.0
+    for i in range(n):
+        c = 0.0
+        ca = 0.0
+        for k in range(n):
+            c += A[i, k] * xhat[k]
+            ca += abs(A[i, k]) * abs(xhat[k])
+        for j in range(m):
+            c += B[i, j] * u[j]
+            ca += abs(B[i, j]) * abs(u[j])
+        xo[i] = c
+        c2 += (gc * ca / d[i]) ** 2
+    eps_s = math.sqrt(e2) / lam
+    eta = math.sqrt(c2) / math.sqrt(lam)
+    eps = 2.0 * ((1.0 + eps_s) * (1.0 + eta) ** 2 - 1.0)
+    eps *= cover
+    f = 1.0 + eps
+    for i in range(n):
+        for j in range(n):
+            So[i, j] = So[i, j] * f
+    so[0] = p
+    so[1] = eps
     return OK

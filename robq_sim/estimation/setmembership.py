@@ -153,13 +153,13 @@ def _prediction_cover_2(A: Array, P: Array, W: Array, p: float, S: Array, xhat: 
     return rounding_cover_2x2(float(S[0, 0]), float(S[0, 1]), float(S[1, 1]), e00, e01, e11, c0, c1, 0.0)
 
 
-def _call_kernel(name: str, args: tuple[object, ...], out: Array) -> int:
-    """Run the compiled n = 2 kernel ``name`` on ``args`` and ``out``: its status (0 = done),
-    or 1 (the general path) when an argument is not a float64 array of the right rank.
-    Read-only or non-float arrays are copied once and tried again."""
+def _call_kernel(name: str, args: tuple[object, ...], *outs: Array) -> int:
+    """Run the compiled kernel ``name`` on ``args``, the cover scale and ``outs``: its status
+    (0 = done), or 1 (the general path) when an argument is not a float64 array of the
+    right rank. Read-only or non-float arrays are copied once and tried again."""
     fn = getattr(_kernel_module(), name)
     try:
-        return int(fn(*args, rounding.COVER_SCALE, out))
+        return int(fn(*args, rounding.COVER_SCALE, *outs))
     except TypeError:
         pass
     try:
@@ -167,7 +167,7 @@ def _call_kernel(name: str, args: tuple[object, ...], out: Array) -> int:
     except (TypeError, ValueError):
         return 1
     try:
-        return int(fn(*arrs, rounding.COVER_SCALE, out))
+        return int(fn(*arrs, rounding.COVER_SCALE, *outs))
     except TypeError:  # a rank the kernel does not take: the general path names it
         return 1
 
@@ -199,8 +199,10 @@ class SetMembershipFilter:
         self.estimate = Ellipsoid(xhat0, P0)
         self.k = 0
         self._pred_inflation = 0.0
-        #: n = 2 under the volume criterion: the compiled step (robq_sim.estimation._filter_kernels)
-        self._small = self.estimate.n == 2 and criterion == "volume"
+        #: the compiled kernels (robq_sim.estimation._filter_kernels) under the volume
+        #: criterion: the whole step at n = 2 (``_small``), the prediction for n > 2
+        self._compiled = criterion == "volume"
+        self._small = self._compiled and self.estimate.n == 2
 
     @property
     def xhat(self) -> Array:
@@ -218,8 +220,8 @@ class SetMembershipFilter:
 
         ``check=False`` skips the value validation (for callers whose inputs were
         validated once, like the runner with a loaded scenario); shapes are always
-        compared, each mismatch a ShapeError naming the argument. n = 2 under the volume
-        criterion runs compiled (the same formulas; ``_filter_kernels``)."""
+        compared, each mismatch a ShapeError naming the argument. Under the volume
+        criterion it runs compiled (the same formulas; ``_filter_kernels``)."""
         n = self.estimate.n
         if check:
             A = as_matrix("A", A, (n, n))
@@ -240,6 +242,11 @@ class SetMembershipFilter:
             if _call_kernel("predict2", (A, B, u, P, self.xhat, W), out) == 0:
                 self._pred_inflation = float(out[10])
                 return Ellipsoid.trusted(out[0:2], out[2:6].reshape(2, 2)), float(out[6])
+        elif n > 2 and self._compiled:
+            xo, So, so = np.empty(n), np.empty((n, n)), np.empty(2)
+            if _call_kernel("predict_n", (A, B, u, P, self.xhat, W), xo, So, so) == 0:
+                p_n, self._pred_inflation = so.tolist()
+                return Ellipsoid.trusted(xo, So), p_n
         X = A @ P @ A.T
         X = 0.5 * (X + X.T)
         p = math.nan
