@@ -612,8 +612,8 @@ def format_table(results: dict) -> str:
                          f"{row['ratio_to_first']:.2f}x p = 1)")
     fo = results.get("filter_outputs")
     if fo:
-        lines += ["", "SetMembershipFilter.step, n = 6, p outputs (minimum volume, check=False), "
-                  "median us; before = recorded", "-" * 78]
+        lines += ["", "SetMembershipFilter.step, n = 6, p outputs (minimum volume, check=False, "
+                  "compiled), median us; before = recorded", "-" * 78]
         for key, row in fo.items():
             b = BASELINE_FILTER_US.get(key)
             lines.append(f"p = {row['p']}: {row['median_us']:8.1f} us  (p99 {row['p99_us']:.1f}, "

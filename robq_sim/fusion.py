@@ -90,8 +90,8 @@ def fuse_measurement(
     if criterion not in ("volume", "trace"):
         raise InputError(f"criterion: expected 'volume' or 'trace', found {criterion!r}")
     scalar = closed_form and C.shape[0] == 1 and criterion == "volume"
-    if compiled and criterion == "volume" and not scalar:
-        res = _fuse_compiled(prior, C, V, y)
+    if compiled and criterion == "volume" and (not scalar or n > 2):
+        res = _fuse_compiled(prior, C, V, y, scalar)
         if res is not None:
             return res
     xh = prior.center
@@ -111,9 +111,28 @@ def _fuse_whitened(prior: Ellipsoid, C: Array, V: Array, delta: Array, criterion
     return _wrap(prior, whitened_fusion(prior.shape, prior.center, C, V, delta, criterion))
 
 
-def _fuse_compiled(prior: Ellipsoid, C: Array, V: Array, y: Array) -> FusionResult | None:
-    res = compiled_fusion(prior.shape, prior.center, C, V, y, rounding.COVER_SCALE)
-    return None if res is None else _wrap(prior, res)
+def _fuse_compiled(prior: Ellipsoid, C: Array, V: Array, y: Array,
+                   scalar: bool) -> FusionResult | None:
+    """The compiled fusion (the scalar closed form for n > 2, else the whitened one), or None
+    where the numpy path decides."""
+    if not scalar:
+        res = compiled_fusion(prior.shape, prior.center, C, V, y, rounding.COVER_SCALE)
+        return None if res is None else _wrap(prior, res)
+    from robq_sim.estimation import _filter_kernels as kern
+
+    n = prior.n
+    xo, Po, so = np.empty(n), np.empty((n, n)), np.empty(4)
+    try:
+        status = kern.fuse_scalar_n(prior.shape, prior.center, C, V, y, rounding.COVER_SCALE,
+                                    xo, Po, so)
+    except TypeError:
+        return None
+    if status != kern.OK:
+        return None
+    q, beta, beta_min, eps = so.tolist()
+    if q == 0.0:
+        return FusionResult(prior, 0.0, 1.0, beta_min)
+    return FusionResult(Ellipsoid.trusted(xo, Po), q, beta, beta_min, eps)
 
 
 def _fuse_scalar(prior: Ellipsoid, C: Array, V: float, delta: float, small: bool = True) -> FusionResult:

@@ -430,3 +430,61 @@ def test_compiled_prediction_contains_the_exact_set(monkeypatch, cover):
         escapes += esc
     if not cover:
         assert escapes > 0
+
+
+def test_compiled_scalar_fusion_agrees_with_the_numpy_path_for_n_above_2():
+    # fusion._fuse_scalar written out (n = 3, 4, 6): round-off apart (loops against BLAS),
+    # amplified near tangency by beta's relative condition (1 + q) / beta. Measured worst
+    # over these instances: 9e-13 on P (beta > 1e-3; 3e-15 / beta below), 8e-12 on the
+    # centre, 1e-14 on q, 1.3e-7 relative on the inflation (a bound, computed in another
+    # order); the tolerances leave 10x and more.
+    rng = np.random.default_rng(63)
+    compiled = 0
+    for _ in range(400):
+        n = int(rng.choice([3, 4, 6]))
+        prior, C, V, y = _vector_instance(rng, n, 1, near_tangent=bool(rng.uniform() < 0.3))
+        a = fuse_measurement(prior, C, V, y, check=False)
+        b = fuse_measurement(prior, C, V, y, check=False, compiled=False)
+        xo, Po, so = np.empty(n), np.empty((n, n)), np.empty(4)
+        compiled += K.fuse_scalar_n(prior.shape, prior.center, C, V, y, 1.0, xo, Po, so) == K.OK
+        scale = float(np.max(np.abs(b.ellipsoid.shape)))
+        tol = 1e-10 if b.beta > 1e-3 else 1e-10 / b.beta  # beta's conditioning near tangency
+        assert np.max(np.abs(a.ellipsoid.shape - b.ellipsoid.shape)) <= tol * scale
+        assert np.linalg.norm(a.ellipsoid.center - b.ellipsoid.center) <= 1e-10 * math.sqrt(scale)
+        assert a.q == pytest.approx(b.q, rel=1e-9, abs=0.0)
+        assert a.inflation == pytest.approx(b.inflation, rel=1e-3)
+    assert compiled >= 380
+
+
+@pytest.mark.parametrize("cover", [1.0, 0.0])
+def test_compiled_scalar_fusion_contains_the_exact_set(monkeypatch, cover):
+    """The compiled scalar fusion at n = 3 against 60-digit arithmetic at its q, near
+    tangency; with the cover off the exact set escapes."""
+    import mpmath as mp
+
+    mp.mp.dps = 60
+    monkeypatch.setattr(rounding, "COVER_SCALE", cover)
+    rng = np.random.default_rng(64)
+    escapes = done = 0
+    while done < 60:
+        prior, C, V, y = _vector_instance(rng, 3, 1, near_tangent=True)
+        res = fuse_measurement(prior, C, V, y, check=False)
+        if not res.q > 0.0:
+            continue
+        done += 1
+        q = mp.mpf(res.q)
+        Pm, cm = mp.matrix(prior.shape.tolist()), mp.matrix(C[0].tolist())
+        d = mp.mpf(float(y[0])) - (cm.T * mp.matrix(prior.center.tolist()))[0]
+        Pc = Pm * cm
+        Sq = (cm.T * Pc)[0] + mp.mpf(float(V[0, 0])) / q
+        Kg = Pc / Sq
+        beta = 1 + q - d * d / Sq
+        Pex = beta * (Pm - Kg * Kg.T * Sq)
+        cex = mp.matrix(prior.center.tolist()) + Kg * d
+        esc = any(_mp_ellipsoid_inside(mp, cex, Pex, res.ellipsoid.center, res.ellipsoid.shape,
+                                       rng.standard_normal((48, 3))))
+        if cover:
+            assert not esc
+        escapes += esc
+    if not cover:
+        assert escapes > 0

@@ -1,12 +1,13 @@
-"""Compiled (numba) kernels of the set-membership filter: the whole n = 2 step, and the
-whitened fusion of a vector reading at any n.
+"""Compiled (numba) kernels of the set-membership filter: the whole n = 2 step; for any n
+the prediction (``predict_n``), the scalar fusion (``fuse_scalar_n``) and the whitened
+fusion of a vector reading (``fuse_whitened``).
 
 Private to ``robq_sim.estimation.setmembership`` and ``robq_sim.fusion``, imported on the
-first n = 2 step or vector fusion. Each entry point is ``@njit(cache=True)`` with an
+first filter step under the volume criterion. Each entry point is ``@njit(cache=True)`` with an
 explicit signature (float64 arrays of any layout; anything else gets a TypeError and the
 caller copies or takes the numpy path): the first process compiles them and writes the
 machine code beside this file (or under ``NUMBA_CACHE_DIR``), later processes load it
-(first compile ~12 s of CPU; loading ~0.5 s, numba's import included).
+(first compile ~16 s of CPU; loading 0.35-0.7 s, numba's import included).
 
 ``step2`` runs a whole predict + update in one call: the prediction's parameter p (the
 cubic of ``setmembership._volume_parameter_2x2``, the same operations), the predicted
@@ -36,8 +37,8 @@ import math
 import numpy as np
 from numba import float64, int64, njit
 
-__all__ = ["FAR_GAP", "FUSE_FALLBACK", "OK", "PRED_FALLBACK", "fuse_whitened", "predict2", "predict_n",
-           "step2"]
+__all__ = ["FAR_GAP", "FUSE_FALLBACK", "OK", "PRED_FALLBACK", "fuse_scalar_n", "fuse_whitened", "predict2",
+           "predict_n", "step2"]
 
 #: Status codes: done; the prediction needs the general path (nothing written); the
 #: prediction is in ``out`` and the fusion needs the general path.
@@ -931,4 +932,142 @@ def predict_n(A, B, u, P, xhat, W, cover, xo, So, so):  # pragma: no cover - com
             So[i, j] = So[i, j] * f
     so[0] = p
     so[1] = eps
+    return OK
+
+
+@njit(int64(_MAT, _VEC, _MAT, _MAT, _VEC, float64, _VEC, _MAT, _VEC), cache=True)
+def fuse_scalar_n(P, xh, C, V, y, cover, xo, Po, so):  # pragma: no cover - compiled
+    """fusion._fuse_scalar (the closed form of a scalar reading, Joseph product) and its
+    cover fusion._scalar_cover at any n >= 2, written out. Writes xo, the inflated Po and
+    so = (q, beta, beta_min, eps); q = 0 keeps the prior. FUSE_FALLBACK where the general
+    path decides (an inconsistent reading, a flat result)."""
+    n = P.shape[0]
+    Pc = np.empty(n)
+    Pca = np.empty(n)
+    cPc = 0.0
+    cPa = 0.0
+    cx = 0.0
+    cxa = 0.0
+    for i in range(n):
+        t = 0.0
+        ta = 0.0
+        for j in range(n):
+            t += P[i, j] * C[0, j]
+            ta += abs(P[i, j]) * abs(C[0, j])
+        Pc[i] = t
+        Pca[i] = ta
+        cx += C[0, i] * xh[i]
+        cxa += abs(C[0, i]) * abs(xh[i])
+    for i in range(n):
+        cPc += C[0, i] * Pc[i]
+        cPa += abs(C[0, i]) * Pca[i]
+    Vs = V[0, 0]
+    delta = y[0] - cx
+    sigma = max(cPc / Vs, 0.0)
+    e2 = delta * delta / Vs
+    ae = math.sqrt(e2)
+    if ae <= 1.0:
+        beta_min = 1.0
+    elif sigma <= 0.0:
+        beta_min = -math.inf
+    else:
+        beta_min = 1.0 - (ae - 1.0) ** 2 / sigma
+    if beta_min <= 0.0:
+        return FUSE_FALLBACK
+    q = 0.0 if sigma <= 0.0 else _scalar_volume_q_n(n, sigma, e2)
+    if not q > 0.0 or math.isinf(q):
+        if math.isinf(q):
+            return FUSE_FALLBACK
+        for i in range(n):
+            xo[i] = xh[i]
+            for j in range(n):
+                Po[i, j] = P[i, j]
+        so[0] = 0.0
+        so[1] = 1.0
+        so[2] = beta_min
+        so[3] = 0.0
+        return OK
+    S = cPc + Vs / q
+    K = np.empty(n)
+    for i in range(n):
+        K[i] = Pc[i] / S
+    beta = 1.0 + q - delta * delta / S
+    if not beta > 0.0:
+        return FUSE_FALLBACK
+    vq = Vs / q
+    M = np.empty((n, n))
+    for i in range(n):
+        for j in range(n):
+            M[i, j] = (1.0 if i == j else 0.0) - K[i] * C[0, j]
+    MP = np.empty((n, n))
+    MaPa = np.empty((n, n))
+    for i in range(n):
+        for j in range(n):
+            t = 0.0
+            ta = 0.0
+            for k in range(n):
+                t += M[i, k] * P[k, j]
+                ta += abs(M[i, k]) * abs(P[k, j])
+            MP[i, j] = t
+            MaPa[i, j] = ta
+    Pn = np.empty((n, n))
+    for i in range(n):
+        for j in range(i + 1):
+            t1 = 0.0
+            t2 = 0.0
+            for k in range(n):
+                t1 += MP[i, k] * M[j, k]
+                t2 += MP[j, k] * M[i, k]
+            v = beta * (0.5 * ((t1 + vq * K[i] * K[j]) + (t2 + vq * K[j] * K[i])))
+            Pn[i, j] = v
+            Pn[j, i] = v
+    # the cover (fusion._scalar_cover)
+    rel_s = (_gam(2 * n) * cPa + _G2 * (abs(S) + vq)) / S
+    d2s = delta * delta / S
+    ad = abs(delta)
+    e_d = _gam(n + 1) * (cxa + ad)
+    rel_beta = (_G3 * (1.0 + q) + d2s * (rel_s + _G3) + (2.0 * ad + e_d) * e_d / S) / beta
+    g = _gam(2 * n + 4)
+    gk = _gam(n + 1)
+    dg = np.empty(n)
+    for i in range(n):
+        if not Pn[i, i] > 0.0:
+            return FUSE_FALLBACK
+        dg[i] = math.sqrt(Pn[i, i])
+    D = np.empty((n, n))
+    e2s = 0.0
+    for i in range(n):
+        for j in range(n):
+            mpm = 0.0
+            xij = 0.0
+            xji = 0.0
+            for k in range(n):
+                mpm += MaPa[i, k] * abs(M[j, k])
+                xij += abs(K[i]) * Pca[k] * abs(M[j, k])
+                xji += abs(K[j]) * Pca[k] * abs(M[i, k])
+            eij = abs(beta) * (g * mpm + _G2 * (xij + xji) + _G4 * vq * abs(K[i]) * abs(K[j]))
+            e2s += (eij / (dg[i] * dg[j])) ** 2
+            D[i, j] = Pn[i, j] / (dg[i] * dg[j])
+    lam = np.linalg.eigvalsh(D)[0]
+    if not lam > 2.0 * n * 2.220446049250313e-16:
+        return FUSE_FALLBACK
+    c2 = 0.0
+    for i in range(n):
+        ak = abs(K[i])
+        dK = gk * Pca[i] / S + ak * rel_s
+        ce = _G2 * (abs(xh[i]) + ak * ad) + dK * ad + ak * e_d
+        c2 += (ce / dg[i]) ** 2
+    eps_s = math.sqrt(e2s) / lam
+    eta = math.sqrt(c2) / math.sqrt(lam)
+    eps = 2.0 * ((1.0 + rel_beta) * (1.0 + eps_s) * (1.0 + eta) ** 2 - 1.0)
+    eps *= cover
+    f = 1.0 + eps
+    for i in range(n):
+        xo[i] = xh[i] + K[i] * delta
+        for j in range(n):
+            Po[i, j] = Pn[i, j] * f
+    so[0] = q
+    so[1] = beta
+    so[2] = beta_min
+    so[3] = eps
     return OK

@@ -200,7 +200,8 @@ class SetMembershipFilter:
         self.k = 0
         self._pred_inflation = 0.0
         #: the compiled kernels (robq_sim.estimation._filter_kernels) under the volume
-        #: criterion: the whole step at n = 2 (``_small``), the prediction for n > 2
+        #: criterion: the whole step at n = 2 (``_small``), the prediction for n > 2 (the
+        #: fusion's own kernels serve the update there)
         self._compiled = criterion == "volume"
         self._small = self._compiled and self.estimate.n == 2
 
