@@ -7,7 +7,8 @@ alternating), so both see the same machine load.
     python scripts/filter_side_by_side.py /tmp/robq-before . --rounds 20
 
 Prints, per checkout, the median us per step over all rounds, and the ratio of the
-medians and per round (median and quartiles). Also, from one run of each checkout's
+medians and per round (median and quartiles); ``--outputs R``: ``bench_filter_outputs``
+at n = 2 and 6 (p = 1, 2, 3), R rounds interleaved. Also, from one run of each checkout's
 ``arm`` scenario (1000 steps, seed 3), the median of the table's ``filter_ms`` column
 (the filter's wall time inside a real run, three axes per control step).
 """
@@ -44,6 +45,10 @@ for line in sys.stdin:
     cmd = line.split()
     if cmd[0] == "round":
         print(json.dumps(one_round(int(cmd[1]))), flush=True)
+    elif cmd[0] == "outputs":
+        from robq_sim.bench import bench_filter_outputs
+        r = bench_filter_outputs(n=int(cmd[1]), steps=100, repeat=5)
+        print(json.dumps({k: v["median_us"] for k, v in r.items()}), flush=True)
     else:
         from robq_sim.runner import run
         r = run("arm", seed=3, steps=int(cmd[1]), figures=False, progress=False)
@@ -59,6 +64,8 @@ def main() -> None:
     ap.add_argument("--rounds", type=int, default=20)
     ap.add_argument("--repeat", type=int, default=5, help="passes over the 100 steps per round")
     ap.add_argument("--arm-steps", type=int, default=1000, help="0: no arm run")
+    ap.add_argument("--outputs", type=int, default=0, metavar="ROUNDS",
+                    help="also bench_filter_outputs at n = 2 and 6 (p = 1, 2, 3), ROUNDS rounds")
     a = ap.parse_args()
     procs = {}
     for label, root in (("before", a.before), ("after", a.after)):
@@ -85,12 +92,21 @@ def main() -> None:
             times[label] += ts
             med[label] = float(np.median(ts))
         ratios.append(med["before"] / med["after"])
-    res = {label: float(np.median(ts)) * 1e6 for label, ts in times.items()}
-    q = np.percentile(ratios, [25, 50, 75])
-    print(f"filter step (Example 2, n = 2, p = 1), median us over {a.rounds} rounds x "
-          f"{a.repeat * 100} steps: before {res['before']:.1f}, after {res['after']:.1f}, "
-          f"ratio {res['before'] / res['after']:.2f}x (per round: median {q[1]:.2f}, "
-          f"quartiles {q[0]:.2f}..{q[2]:.2f})")
+    if a.rounds > 0:
+        res = {label: float(np.median(ts)) * 1e6 for label, ts in times.items()}
+        q = np.percentile(ratios, [25, 50, 75])
+        print(f"filter step (Example 2, n = 2, p = 1), median us over {a.rounds} rounds x "
+              f"{a.repeat * 100} steps: before {res['before']:.1f}, after {res['after']:.1f}, "
+              f"ratio {res['before'] / res['after']:.2f}x (per round: median {q[1]:.2f}, "
+              f"quartiles {q[0]:.2f}..{q[2]:.2f})")
+    outs: dict[tuple[str, int], list[dict[str, float]]] = {}
+    for i in range(a.outputs):
+        for n in (2, 6):
+            for label in (("before", "after") if i % 2 == 0 else ("after", "before")):
+                outs.setdefault((label, n), []).append(ask(label, f"outputs {n}"))
+    for (label, n), rows in sorted(outs.items()):
+        meds = {k: float(np.median([r[k] for r in rows])) for k in rows[0]}
+        print(f"{label}: n = {n}, median us " + ", ".join(f"{k} {v:.1f}" for k, v in meds.items()))
     if a.arm_steps > 0:
         arm = {label: ask(label, f"arm {a.arm_steps}") for label in ("before", "after")}
         print(f"arm run ({a.arm_steps} steps, seed 3): median filter_ms per loop update "
