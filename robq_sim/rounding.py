@@ -10,8 +10,9 @@ and e on the error of the centre give, in the unit-diagonal scaling D S D,
 eps_S = ||D E D||_F / lambda_min(D S D) and eta = ||D e|| / sqrt(lambda_min(D S D)), and
 eps_k = 2 [(1 + eps_beta)(1 + eps_S)(1 + eta)^2 - 1], the factor 2 covering the
 second-order terms; eps_beta = |error of beta| / beta is the cancellation in
-beta = 1 + q - delta' S^-1 delta, the only large term (4.6e-7 at Example 1's first
-update with boundary noise, seed 503, where beta = 5.9e-9). On the paper's examples eps_k
+beta = 1 + q - delta' S^-1 delta (delta = y - C xhat's own rounding included), the only
+large term (7.4e-7 at Example 1's first update with boundary noise, seed 503, where
+beta = 5.9e-9). On the paper's examples eps_k
 is about 1e-12 otherwise, below the 1e-6 the results may move. Note that beta itself
 is ill-conditioned near tangency (relative condition ~ (1 + q) / beta): an inflation of
 the prior by eps moves beta, and so P+, by about eps / beta (7.6e-6 in that seed-503
@@ -35,10 +36,15 @@ from numpy.typing import NDArray
 
 from robq_sim.linalg import EPS, roundoff_tolerance, scaled_min_eigenvalue
 
-__all__ = ["gamma", "rounding_cover", "rounding_cover_2x2"]
+__all__ = ["COVER_SCALE", "gamma", "rounding_cover", "rounding_cover_2x2"]
 
 Array = NDArray[np.float64]
 _U = 0.5 * EPS  # unit round-off
+
+#: Multiplies the covers the compiled filter kernels apply (robq_sim.estimation.
+#: _filter_kernels). Always 1: the tamper tests set it to 0 to show that containment fails
+#: without the cover.
+COVER_SCALE = 1.0
 
 
 def gamma(k: int) -> float:

@@ -32,6 +32,20 @@ largest change relative to each group of columns' scale: 1.2e-15 on the paper ex
 arm-waypoints, after the flat optimum at k = 168, 2.3e-11 on u and 1.5e-12 on the states;
 1.4e-12 on the torques relative to the largest torque (2.3e-7 of torque_4's own peak, a
 wrist torque near zero), 1.3e-9 of the tool quaternion's near-zero components' own peaks.
+
+Then, merged with it, re-pinned every row for the compiled n = 2 filter step (issue 14): A P A^T and the
+centre in scalars instead of numpy's BLAS products (another summation order, no fused
+multiply-adds), and the fusion's rounding cover now also bounds the rounding of
+delta = y - C xhat (a slightly larger inflation, ~1e-12). Round-off only; against main
+(d467283), largest change relative to each column's scale: 2.2e-12 on the paper
+examples (P_1_1; 7e-13 on lambda, 3e-13 on u and xhat), 6.6e-13 on the arm's u
+(1.9e-10 on arm-waypoints), 3.6e-7 on torque_4 (the near-zero wrist torque whose
+round-off the inverse-dynamics loop amplifies, as before), 1.5e-9 on the tool
+quaternion's near-zero components.
+The hashes below are of the code with both. Measured for both together against d467283
+(each column's largest change relative to its own largest value): 2.2e-12 on the paper
+examples (P_1_1; lambda 6.9e-13), 3.6e-7 on torque_4 and 1.4e-9 on the tool quaternion's
+near-zero components, 1.8e-10 on u of arm-waypoints.
 """
 
 from __future__ import annotations
@@ -73,17 +87,17 @@ def table_digest(table: pa.Table) -> str:
 # frame its bound covers, before the origin moves; no other value changed.
 PINNED = {
     ("paper-example1", None, 3, None):
-        "d4b1ddd54c0ac3c79fc5cb9eb62373bca7d563bbc20ef63d6df91deb89ce0241",
+        "8947ad19abb714a86ee30909ab38aedb6cff155374f7426c5025ee32b46f6877",
     ("paper-example2", None, 3, None):
-        "b826945ed87af4c70b8dd6fd405bb0b4b014de254455ff6c2cef39afb428d861",
+        "dd84a78b1773c9f5d4c299f8920aa453047ee1caf487c7e1b3abbeeebdac8605",
     ("paper-example2", None, 3, "adversarial"):
-        "7271544f7ddc3616ed57da928c161cd8a97dfe6cb2c719e53e550c77308cd81c",
+        "c357eb59197e24f16c984f3907e0de9578e7c41d0d009288db55e31a7357880e",
     ("arm", 60, 3, None):
-        "8c52fa0c23c9ae7b85b0ef2e3bae27c433d52eae116f9c111edc43d1e6ea9ea8",
+        "cab6a11decde77990c11a5ce5cc84e7a51f9a2155f4f49e69cd94f971e7de8e9",
     ("arm", 30, 3, "adversarial"):
-        "8466deb589948ecf018ccaf263631d9375e82667e78550e5bbbd9bba91980104",
+        "d9bc523a280747ff9a063763a06989bed4c476a8f5d082ee34846c5c700ad273",
     ("arm-waypoints", 260, 3, None):
-        "fd23873cf68b5c23169520c618c52b8f579de3a78267d7c59b2cc252e9814d80",
+        "07508bc7b0900a39182ebff069d54ae4bc6e0ae20c4d1b01b592e3a88b6af15a",
 }
 
 

@@ -1,0 +1,1073 @@
+"""Compiled (numba) kernels of the set-membership filter: the whole n = 2 step; for any n
+the prediction (``predict_n``), the scalar fusion (``fuse_scalar_n``) and the whitened
+fusion of a vector reading (``fuse_whitened``).
+
+Private to ``robq_sim.estimation.setmembership`` and ``robq_sim.fusion``, imported on the
+first filter step under the volume criterion. Each entry point is ``@njit(cache=True)`` with an
+explicit signature (float64 arrays of any layout; anything else gets a TypeError and the
+caller copies or takes the numpy path): the first process compiles them and writes the
+machine code beside this file (or under ``NUMBA_CACHE_DIR``), later processes load it
+(first compile ~16 s of CPU; loading 0.35-0.7 s, numba's import included).
+
+``step2`` runs a whole predict + update in one call: the prediction's parameter p (the
+cubic of ``setmembership._volume_parameter_2x2``, the same operations), the predicted
+shape and centre with their rounding cover, then for one output the scalar fusion of
+``fusion._fuse_scalar_2`` with its cover, line for line, and for more the whitened
+fusion (``_fuse_w``, the compiled ``whitened.whitened_fusion``; also ``fuse_whitened`` alone).
+The prediction's products are written out in scalars (numpy's 2 x 2 matmul runs in BLAS,
+with another summation order and fused multiply-adds), so the predicted shape may differ
+from the numpy path in its last bits; the cover bounds the rounding of the operations
+performed here (docs/method.md, "The cover of the compiled n = 2 step"). numba compiles
+without fast-math, so no multiply-add is contracted. Where the closed forms do not apply
+(W or X singular for the cubic, a flat cover, an inconsistent reading) the kernel returns
+a status and the caller takes the general path.
+
+``out`` (length 13): xhat (2), P row by row (4: out[2:6] is P's 2 x 2 view), p, q, beta,
+beta_min, eps_pred, eps_fuse, inflation. After FUSE_FALLBACK (the fusion needs the
+general path) it holds the prior: centre, inflated shape, p and eps_pred.
+
+Size (over 500 lines, on purpose): one compiled unit; numba caches machine code per
+module, and the entry points share their inner functions.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import float64, int64, njit
+
+__all__ = ["FAR_GAP", "FUSE_FALLBACK", "OK", "PRED_FALLBACK", "fuse_scalar_n", "fuse_whitened", "predict2",
+           "predict_n", "step2"]
+
+#: Status codes: done; the prediction needs the general path (nothing written); the
+#: prediction is in ``out`` and the fusion needs the general path.
+OK, PRED_FALLBACK, FUSE_FALLBACK = 0, 1, 2
+
+_U = 0.5 * np.finfo(np.float64).eps
+_TOL2 = 4.0 * np.finfo(np.float64).eps  # linalg.roundoff_tolerance(2)
+
+
+def _gamma(k):
+    return k * _U / (1.0 - k * _U)
+
+
+_G2, _G3, _G4, _G8 = _gamma(2), _gamma(3), _gamma(4), _gamma(8)
+
+
+@njit(cache=True)
+def _gam(k):  # pragma: no cover - compiled
+    """rounding.gamma(k), compiled."""
+    return k * _U / (1.0 - k * _U)
+
+_MAT = float64[:, :]
+_VEC = float64[:]
+
+
+@njit(cache=True)
+def _volume_root(g2, g1):  # pragma: no cover - compiled
+    """minkowski.volume_root([g2, g1], 2), the same operations."""
+    gmax = max(g2, g1)
+    lo, hi = math.sqrt(max(min(g2, g1), 0.0)), math.sqrt(gmax)
+    if hi - lo <= 1e-15 * hi:
+        return hi
+    p = 0.5 * (lo + hi)
+    for _ in range(100):
+        s1 = 0.0
+        s2 = 0.0
+        for gi in (g2, g1):
+            r = 1.0 / (gi + p)
+            s1 += r
+            s2 += r * r
+        f = p * (p + 1.0) * s1 - 2.0
+        if f > 0.0:
+            hi = p
+        else:
+            lo = p
+        df = (2.0 * p + 1.0) * s1 - p * (p + 1.0) * s2
+        step = f / df if df > 0.0 else math.inf
+        p_new = p - step
+        if not (lo < p_new < hi):
+            p_new = 0.5 * (lo + hi)
+        if abs(p_new - p) <= 1e-15 * p_new or hi - lo <= 1e-15 * hi:
+            return p_new
+        p = p_new
+    return p
+
+
+@njit(cache=True)
+def _volume_parameter(x00, x01, x11, w00, w01, w11):  # pragma: no cover - compiled
+    """setmembership._volume_parameter_2x2, the same operations; NaN: general path."""
+    if not (w00 > 0.0 and w11 > 0.0) or x00 + x11 <= 0.0:
+        return math.nan
+    s0, s1 = 1.0 / math.sqrt(w00), 1.0 / math.sqrt(w11)
+    rho = w01 * s0 * s1
+    detW = 1.0 - rho * rho
+    if not detW > 1e-8:
+        return math.nan
+    x00, x01, x11 = x00 * s0 * s0, x01 * s0 * s1, x11 * s1 * s1
+    tr = (x00 - 2.0 * rho * x01 + x11) / detW
+    det = max((x00 * x11 - x01 * x01) / detW, 0.0)
+    disc = math.sqrt(max(tr * tr - 4.0 * det, 0.0))
+    g1 = max(0.5 * (tr + disc), 0.0)
+    g2 = max(det / g1, 0.0) if g1 > 0.0 else 0.0
+    if g1 <= 0.0:
+        return math.nan
+    sg, pg = g1 + g2, g1 * g2
+    p = math.sqrt(g1)
+    for _ in range(60):
+        f = ((2.0 * p + sg) * p - sg) * p - 2.0 * pg
+        df = (6.0 * p + 2.0 * sg) * p - sg
+        if not df > 0.0:
+            return _volume_root(g2, g1)
+        step = f / df
+        p -= step
+        if abs(step) <= 4e-16 * p:
+            return p
+    return _volume_root(g2, g1)
+
+
+@njit(cache=True)
+def _cover(s00, s01, s11, e00, e01, e11, c0, c1, rel_beta):  # pragma: no cover - compiled
+    """rounding.rounding_cover_2x2's definite branch, the same operations; NaN where it
+    would fall back to the general cover (S flat to round-off)."""
+    if s00 > 0.0 and s11 > 0.0:
+        d0, d1 = math.sqrt(s00), math.sqrt(s11)
+        lam = 1.0 - abs(s01) / (d0 * d1)
+        if lam > _TOL2:
+            eps_s = math.sqrt((e00 / s00) ** 2 + 2.0 * (e01 / (d0 * d1)) ** 2 + (e11 / s11) ** 2) / lam
+            eta = math.sqrt((c0 / d0) ** 2 + (c1 / d1) ** 2) / math.sqrt(lam)
+            return 2.0 * ((1.0 + rel_beta) * (1.0 + eps_s) * (1.0 + eta) ** 2 - 1.0)
+    return math.nan
+
+
+@njit(cache=True)
+def _predict(A, B, u, P, xhat, W, cover, out):  # pragma: no cover - compiled
+    """The prediction into out[0:6] (centre, inflated shape), out[6] = p, out[10] = eps;
+    False where the general path is needed."""
+    a00, a01, a10, a11 = A[0, 0], A[0, 1], A[1, 0], A[1, 1]
+    p00, p11 = P[0, 0], P[1, 1]
+    p01 = 0.5 * (P[0, 1] + P[1, 0])  # exact for the filter's symmetric P
+    # X = (A P) A^T, entry by entry; X is symmetric by construction (x01 computed once)
+    t00, t01 = a00 * p00 + a01 * p01, a00 * p01 + a01 * p11
+    t10, t11 = a10 * p00 + a11 * p01, a10 * p01 + a11 * p11
+    x00 = t00 * a00 + t01 * a01
+    x01 = t00 * a10 + t01 * a11
+    x11 = t10 * a10 + t11 * a11
+    w00, w11 = W[0, 0], W[1, 1]
+    w01 = 0.5 * (W[0, 1] + W[1, 0])  # exact for a symmetric W
+    p = _volume_parameter(x00, x01, x11, w00, w01, w11)
+    if not p > 0.0 or math.isinf(p):
+        return False
+    fx, fw = 1.0 + 1.0 / p, 1.0 + p
+    s00 = fx * x00 + fw * w00
+    s01 = fx * x01 + fw * w01
+    s11 = fx * x11 + fw * w11
+    m = B.shape[1]
+    bu0 = 0.0
+    bu1 = 0.0
+    abu0 = 0.0
+    abu1 = 0.0
+    for j in range(m):
+        bu0 += B[0, j] * u[j]
+        bu1 += B[1, j] * u[j]
+        abu0 += abs(B[0, j]) * abs(u[j])
+        abu1 += abs(B[1, j]) * abs(u[j])
+    x0, x1 = xhat[0], xhat[1]
+    c0 = (a00 * x0 + a01 * x1) + bu0
+    c1 = (a10 * x0 + a11 * x1) + bu1
+    # cover: gamma_4 |A||P||A'| for X, times (1 + gamma_4) for fx, the product and the
+    # sum: gamma_8 on the X term; (1 + p)|W| to gamma_3 (bounded by gamma_8); the centre
+    # is a dot product of length 2 + m: gamma_{2 + m + 1} (|A||xhat| + |B||u|)
+    b00, b01, b10, b11 = abs(a00), abs(a01), abs(a10), abs(a11)
+    q00, q01, q11 = abs(p00), abs(p01), abs(p11)
+    r00, r01 = b00 * q00 + b01 * q01, b00 * q01 + b01 * q11
+    r10, r11 = b10 * q00 + b11 * q01, b10 * q01 + b11 * q11
+    y00 = r00 * b00 + r01 * b01
+    y01 = r00 * b10 + r01 * b11
+    y11 = r10 * b10 + r11 * b11
+    e00 = _G8 * (fx * y00 + fw * abs(w00))
+    e01 = _G8 * (fx * y01 + fw * abs(w01))
+    e11 = _G8 * (fx * y11 + fw * abs(w11))
+    k = 3 + m
+    gc = k * _U / (1.0 - k * _U)
+    ce0 = gc * (b00 * abs(x0) + b01 * abs(x1) + abu0)
+    ce1 = gc * (b10 * abs(x0) + b11 * abs(x1) + abu1)
+    eps = _cover(s00, s01, s11, e00, e01, e11, ce0, ce1, 0.0)
+    if math.isnan(eps):
+        return False
+    eps *= cover
+    f = 1.0 + eps
+    out[0] = c0
+    out[1] = c1
+    out[2] = s00 * f
+    out[3] = out[4] = s01 * f
+    out[5] = s11 * f
+    out[6] = p
+    out[10] = eps
+    return True
+
+
+@njit(cache=True)
+def _scalar_volume_q(sigma, e2):  # pragma: no cover - compiled
+    """whitened.scalar_volume_q for n = 2 (the same operations); sigma > 0."""
+    cc = -(1.0 + 2.0 * (e2 - 1.0) / sigma)
+    if cc >= 0.0:
+        return 0.0
+    bc = 3.0 - sigma + e2
+    ac = sigma
+    disc = math.sqrt(bc * bc - 4.0 * ac * cc)
+    return (-bc + disc) / (2.0 * ac) if bc <= 0.0 else (-2.0 * cc) / (bc + disc)
+
+
+@njit(cache=True)
+def _fuse(c0, c1, V, delta, xh0, xh1, p00, p01, p11, cover, out):  # pragma: no cover - compiled
+    """fusion._fuse_scalar_2 line for line into out[0:6], out[7:10], out[11]; False where
+    the general path is needed (an inconsistent reading, a flat cover)."""
+    pc0 = p00 * c0 + p01 * c1
+    pc1 = p01 * c0 + p11 * c1
+    cPc = c0 * pc0 + c1 * pc1
+    sigma = max(cPc / V, 0.0)
+    e2 = delta * delta / V
+    # fusion._scalar_q
+    ae = math.sqrt(e2)
+    if ae <= 1.0:
+        beta_min = 1.0
+    elif sigma <= 0.0:
+        beta_min = -math.inf
+    else:
+        beta_min = 1.0 - (ae - 1.0) ** 2 / sigma
+    if beta_min <= 0.0:
+        return False
+    q = 0.0 if sigma <= 0.0 else _scalar_volume_q(sigma, e2)
+    if not q > 0.0:  # the reading does not shrink the volume: the prior is kept
+        out[0] = xh0
+        out[1] = xh1
+        out[2] = p00
+        out[3] = out[4] = p01
+        out[5] = p11
+        out[7] = 0.0
+        out[8] = 1.0
+        out[9] = beta_min
+        out[11] = 0.0
+        return True
+    S = cPc + V / q
+    k0, k1 = pc0 / S, pc1 / S
+    beta = 1.0 + q - delta * delta / S
+    if not beta > 0.0:  # inconsistent to round-off: the general path decides
+        return False
+    m00, m01, m10, m11 = 1.0 - k0 * c0, -k0 * c1, -k1 * c0, 1.0 - k1 * c1
+    a00 = m00 * p00 + m01 * p01
+    a01 = m00 * p01 + m01 * p11
+    a10 = m10 * p00 + m11 * p01
+    a11 = m10 * p01 + m11 * p11
+    vq = V / q
+    n00 = a00 * m00 + a01 * m01 + vq * k0 * k0
+    n01 = 0.5 * ((a00 * m10 + a01 * m11) + (a10 * m00 + a11 * m01)) + vq * k0 * k1
+    n11 = a10 * m10 + a11 * m11 + vq * k1 * k1
+    ac0, ac1 = abs(c0), abs(c1)
+    ap00, ap01, ap11 = abs(p00), abs(p01), abs(p11)
+    pa0 = ap00 * ac0 + ap01 * ac1
+    pa1 = ap01 * ac0 + ap11 * ac1
+    rel_s = (_G4 * (ac0 * pa0 + ac1 * pa1) + _G2 * (abs(S) + vq)) / S
+    d2s = delta * delta / S
+    ad = abs(delta)
+    # delta = y - c'xhat itself is within e_d = gamma_2 |c||xhat| + gamma_1 |delta| of
+    # its exact value: delta^2 / S moves by at most (2 |delta| e_d + e_d^2) / S
+    e_d = _G3 * (ac0 * abs(xh0) + ac1 * abs(xh1) + ad)
+    rel_beta = (_G3 * (1.0 + q) + d2s * (rel_s + _G3) + (2.0 * ad + e_d) * e_d / S) / beta
+    ak0, ak1 = abs(k0), abs(k1)
+    b00, b01, b10, b11 = abs(m00), abs(m01), abs(m10), abs(m11)
+    t00 = b00 * ap00 + b01 * ap01
+    t01 = b00 * ap01 + b01 * ap11
+    t10 = b10 * ap00 + b11 * ap01
+    t11 = b10 * ap01 + b11 * ap11
+    u00, u01, u10, u11 = ak0 * pa0, ak0 * pa1, ak1 * pa0, ak1 * pa1
+    x00 = u00 * b00 + u01 * b01
+    x01 = u00 * b10 + u01 * b11
+    x10 = u10 * b00 + u11 * b01
+    x11 = u10 * b10 + u11 * b11
+    e00 = _G8 * (t00 * b00 + t01 * b01) + _G2 * 2.0 * x00 + _G4 * vq * ak0 * ak0
+    e01 = _G8 * (t00 * b10 + t01 * b11) + _G2 * (x01 + x10) + _G4 * vq * ak0 * ak1
+    e11 = _G8 * (t10 * b10 + t11 * b11) + _G2 * 2.0 * x11 + _G4 * vq * ak1 * ak1
+    ce0 = _G2 * (abs(xh0) + ak0 * ad) + (_G3 * pa0 / S + ak0 * rel_s) * ad + ak0 * e_d
+    ce1 = _G2 * (abs(xh1) + ak1 * ad) + (_G3 * pa1 / S + ak1 * rel_s) * ad + ak1 * e_d
+    sb = math.sqrt(abs(beta))
+    eps = _cover(n00, n01, n11, e00, e01, e11, ce0 / sb, ce1 / sb, rel_beta)
+    if math.isnan(eps):
+        return False
+    eps *= cover
+    f = beta * (1.0 + eps)
+    out[0] = xh0 + k0 * delta
+    out[1] = xh1 + k1 * delta
+    out[2] = f * n00
+    out[3] = out[4] = f * n01
+    out[5] = f * n11
+    out[7] = q
+    out[8] = beta
+    out[9] = beta_min
+    out[11] = eps
+    return True
+
+
+@njit(int64(_MAT, _MAT, _VEC, _MAT, _VEC, _MAT, float64, _VEC), cache=True)
+def predict2(A, B, u, P, xhat, W, cover, out):  # pragma: no cover - compiled
+    """The prediction alone (``SetMembershipFilter.predict`` at n = 2): OK with out[0:7]
+    and out[10] written, or PRED_FALLBACK. Shapes are the caller's to check."""
+    return OK if _predict(A, B, u, P, xhat, W, cover, out) else PRED_FALLBACK
+
+
+# --------------------------------------------------------------------------- vector reading
+#: whitened.FAR_GAP (kept equal by a test)
+FAR_GAP = 1e-12
+
+
+@njit(cache=True)
+def _beta(q, c0, sgp, eep):  # pragma: no cover - compiled
+    b = 1.0 + q * c0
+    for i in range(sgp.shape[0]):
+        b -= eep[i] * q / (1.0 + q * sgp[i])
+    return b
+
+
+@njit(cache=True)
+def _dvol_log(q, n, m, c0, sgp, eep):  # pragma: no cover - compiled
+    """whitened._Whitened.dvol_log, the same operations."""
+    beta = 1.0 + q * c0
+    N = -1.0
+    dN = 0.0
+    sp = 0.0
+    stp = 0.0
+    for i in range(sgp.shape[0]):
+        sg = sgp[i]
+        ee = eep[i]
+        pi = 1.0 / (1.0 + q * sg)
+        tau = q * sg * pi
+        beta -= ee * q * pi
+        N += ee * q * pi * tau
+        dN += 2.0 * ee * q * pi * pi * tau
+        sp += pi
+        stp += tau * pi
+    D = n * N / beta + (n - m) + sp
+    dD = n * dN / beta - n * N * (N + beta) / (beta * beta) - stp
+    return D, dD
+
+
+@njit(cache=True)
+def _vol_gap(q, n, c0, sgp, eep):  # pragma: no cover - compiled
+    """whitened._Whitened.vol_gap."""
+    t = 1.0 / q
+    for i in range(sgp.shape[0]):
+        t -= eep[i] / (1.0 + q * sgp[i])
+    if not t / c0 > -1.0:
+        return math.inf
+    gap = n * math.log1p(t / c0)
+    for i in range(sgp.shape[0]):
+        gap -= math.log1p(1.0 / (q * sgp[i]))
+    return gap
+
+
+@njit(cache=True)
+def _root_log(q, n, m, c0, sgp, eep, use_far, q_far):  # pragma: no cover - compiled
+    """roots.root_log on _dvol_log, with far(q) = 0 <= vol_gap(q) <= FAR_GAP when use_far."""
+    lo, hi = 0.0, math.inf
+    for _ in range(400):
+        f, df = _dvol_log(q, n, m, c0, sgp, eep)
+        if f > 0.0:
+            hi = q
+        elif f < 0.0:
+            lo = q
+            if use_far:
+                g = _vol_gap(q, n, c0, sgp, eep)
+                if 0.0 <= g <= FAR_GAP:
+                    return q
+        else:
+            return q
+        step = -f / df if df > 0.0 else (4.0 if f < 0.0 else -4.0)
+        if hi == math.inf and f < 0.0:
+            step = max(step, 0.5)
+        step = min(max(step, -4.0), 4.0)
+        qn = q * math.exp(step)
+        if f < 0.0 and hi == math.inf and use_far and q_far < math.inf:
+            qn = max(qn, q_far)
+            q_far = math.inf
+        if not lo < qn < hi:
+            if lo > 0.0 and hi < math.inf:
+                qn = math.sqrt(lo * hi)
+            elif hi < math.inf:
+                qn = hi * math.exp(-4.0)
+            else:
+                qn = lo * math.exp(4.0)
+        if abs(math.log(qn / q)) <= 1e-13 or (lo > 0.0 and hi <= lo * (1.0 + 4e-16)):
+            return qn
+        if qn > 1e300 or qn < 1e-300:
+            return q
+        q = qn
+    return q
+
+
+@njit(cache=True)
+def _scalar_volume_q_n(n, sigma, e2):  # pragma: no cover - compiled
+    """whitened.scalar_volume_q for any n."""
+    cc = -(1.0 + n * (e2 - 1.0) / sigma)
+    if cc >= 0.0:
+        return 0.0
+    bc = 2.0 * n - 1.0 - sigma + e2
+    ac = (n - 1.0) * sigma
+    if ac == 0.0:
+        return -cc / bc if bc > 0.0 else math.inf
+    disc = math.sqrt(bc * bc - 4.0 * ac * cc)
+    return (-bc + disc) / (2.0 * ac) if bc <= 0.0 else (-2.0 * cc) / (bc + disc)
+
+
+@njit(cache=True)
+def _chol(S, L):  # pragma: no cover - compiled
+    """Lower Cholesky factor of S into L; False unless every pivot ratio L_ii^2 / S_ii is
+    above 2 k eps (linalg.cholesky_lower's test)."""
+    k = S.shape[0]
+    for j in range(k):
+        s = S[j, j]
+        for p in range(j):
+            s -= L[j, p] * L[j, p]
+        if not (s > 0.0 and s / S[j, j] > 2.0 * k * 2.220446049250313e-16):
+            return False
+        d = math.sqrt(s)
+        L[j, j] = d
+        for i in range(j + 1, k):
+            t = S[i, j]
+            for p in range(j):
+                t -= L[i, p] * L[j, p]
+            L[i, j] = t / d
+    return True
+
+
+@njit(cache=True)
+def _lower_solve(L, b):  # pragma: no cover - compiled
+    """L^-1 b for lower-triangular L and b (k,) or (k, c), by forward substitution."""
+    k = L.shape[0]
+    x = np.empty_like(b)
+    for c in range(b.shape[1]):
+        for i in range(k):
+            t = b[i, c]
+            for p in range(i):
+                t -= L[i, p] * x[p, c]
+            x[i, c] = t / L[i, i]
+    return x
+
+
+@njit(cache=True)
+def _fuse_w(P, xh, C, V, y, cover, xo, Po, so):  # pragma: no cover - compiled
+    """whitened.whitened_fusion under the volume criterion: the fusion of E(xh, P) (n) with
+    {x : (y - Cx)' V^-1 (y - Cx) <= 1} (r) in the whitened basis, Cholesky factors and
+    forward substitution written out, LAPACK's SVD (numba's np.linalg.svd), beta_min, q
+    and the cover line for line. Writes the centre xo (n,), the inflated shape Po (n, n)
+    and so = (q, beta, beta_min, eps). Returns OK; FUSE_FALLBACK where the general path
+    must decide (P not numerically definite, V not definite, beta_min <= 0, a flat result).
+    q = 0 (the reading does not shrink the volume) returns the prior."""
+    n = P.shape[0]
+    r = C.shape[0]
+    Lp = np.zeros((n, n))
+    if not _chol(P, Lp):
+        return FUSE_FALLBACK
+    Lv = np.zeros((r, r))
+    if not _chol(V, Lv):
+        return FUSE_FALLBACK
+    delta = np.empty((r, 1))
+    dd = np.empty(r)  # bound on the rounding of delta
+    for i in range(r):
+        t = 0.0
+        a = 0.0
+        for j in range(n):
+            t += C[i, j] * xh[j]
+            a += abs(C[i, j]) * abs(xh[j])
+        delta[i, 0] = y[i] - t
+        dd[i] = _gam(n + 1) * (a + abs(delta[i, 0]))
+    CL = np.zeros((r, n))
+    for i in range(r):
+        for j in range(n):
+            t = 0.0
+            for p in range(j, n):
+                t += C[i, p] * Lp[p, j]
+            CL[i, j] = t
+    M = np.ascontiguousarray(_lower_solve(Lv, CL))
+    et = _lower_solve(Lv, delta)[:, 0]
+    # |Lv^-1| |d delta|: a bound on the whitened error of delta
+    Li = _lower_solve(Lv, np.eye(r))
+    dn2 = 0.0
+    for i in range(r):
+        t = 0.0
+        for j in range(i + 1):
+            t += abs(Li[i, j]) * dd[j]
+        dn2 += t * t
+    dn = math.sqrt(dn2)
+    U, s, Wt = np.linalg.svd(M)
+    k = s.shape[0]
+    e = np.zeros(r)
+    for i in range(r):
+        t = 0.0
+        for j in range(r):
+            t += U[j, i] * et[j]
+        e[i] = t
+    # whitened._Whitened
+    m = 0
+    for i in range(k):
+        if s[i] * s[i] > 0.0:
+            m += 1
+    sgp = np.empty(m)
+    eep = np.empty(m)
+    j = 0
+    c0s = 0.0
+    ee = 0.0
+    sig_sum = 0.0
+    for i in range(r):
+        e2 = e[i] * e[i]
+        ee += e2
+        sg = s[i] * s[i] if i < k else 0.0
+        if i < k:
+            sig_sum += sg
+        if sg > 0.0:
+            sgp[j] = sg
+            eep[j] = e2
+            j += 1
+        else:
+            c0s += e2
+    c0 = 1.0 - c0s
+    # beta_min
+    if ee <= 1.0:
+        beta_min = 1.0
+    elif c0 < 0.0:
+        beta_min = -math.inf
+    elif c0 == 0.0:
+        beta_min = 0.0
+    else:
+        rc = math.sqrt(c0)
+        q0 = 0.0
+        for i in range(m):
+            if eep[i] > c0:
+                q0 = max(q0, (math.sqrt(eep[i]) / rc - 1.0) / sgp[i])
+        if not q0 > 0.0:
+            mx = 1.0
+            if m > 0:
+                mx = sgp[0]
+                for i in range(m):
+                    mx = max(mx, sgp[i])
+            q0 = 1.0 / mx
+        qb = q0
+        for _ in range(200):
+            f = c0
+            df = 0.0
+            for i in range(m):
+                pi = 1.0 / (1.0 + qb * sgp[i])
+                f -= eep[i] * pi * pi
+                df += 2.0 * eep[i] * sgp[i] * pi * pi * pi
+            if not (f < 0.0 and df > 0.0):
+                break
+            step = -f / df
+            qb += step
+            if step <= 1e-15 * qb:
+                break
+        beta_min = _beta(qb, c0, sgp, eep)
+    if beta_min <= 0.0:
+        return FUSE_FALLBACK
+    # volume_q
+    if n * (1.0 - ee) - sig_sum >= 0.0:  # q = 0: the reading does not shrink the volume
+        for i in range(n):
+            xo[i] = xh[i]
+            for jj in range(n):
+                Po[i, jj] = P[i, jj]
+        so[0] = 0.0
+        so[1] = 1.0
+        so[2] = beta_min
+        so[3] = 0.0
+        return OK
+    sg_max = 0.0
+    for i in range(m):
+        sg_max = max(sg_max, sgp[i])
+    q0 = _scalar_volume_q_n(n, sg_max, ee) if sg_max > 0.0 else 1.0
+    if not (0.0 < q0 < math.inf):
+        q0 = 1.0 / sg_max if sg_max > 0.0 else 1.0
+    if m != n:
+        q = _root_log(q0, n, m, c0, sgp, eep, False, math.inf)
+    else:
+        L = 0.0
+        for i in range(m):
+            L += 1.0 / sgp[i]
+        t = 0.0
+        for i in range(m):
+            t += eep[i] / sgp[i]
+        L += n * (t - 1.0) / c0
+        if L >= 0.0:
+            q = _root_log(q0, n, m, c0, sgp, eep, False, math.inf)
+        else:
+            q = _root_log(q0, n, m, c0, sgp, eep, True, -2.0 * L / FAR_GAP)
+    if not q > 0.0:
+        return FUSE_FALLBACK
+    b = _beta(q, c0, sgp, eep)
+    if not b > 0.0:  # inconsistent to round-off: the general path decides
+        return FUSE_FALLBACK
+    # G = Lp Wt', the result
+    G = np.zeros((n, n))
+    for i in range(n):
+        for jj in range(n):
+            t = 0.0
+            for p in range(i + 1):
+                t += Lp[i, p] * Wt[jj, p]
+            G[i, jj] = t
+    pi = np.empty(n)
+    w = np.zeros(n)
+    for i in range(n):
+        sg = s[i] * s[i] if i < k else 0.0
+        pi[i] = 1.0 / (1.0 + q * sg)
+        if i < k:
+            w[i] = q * s[i] * pi[i] * e[i]
+    Gs = np.empty((n, n))
+    for jj in range(n):
+        f = math.sqrt(b * pi[jj])
+        for i in range(n):
+            Gs[i, jj] = G[i, jj] * f
+    Pn = np.empty((n, n))
+    for i in range(n):
+        for jj in range(i + 1):
+            t = 0.0
+            for p in range(n):
+                t += Gs[i, p] * Gs[jj, p]
+            Pn[i, jj] = t
+            Pn[jj, i] = t
+    # rounding (whitened.whitened_fusion): beta's cancellation, the factors, the SVD and the
+    # products; and the rounding of delta, |Lv^-1| |d delta| in the whitened basis
+    t2 = 0.0
+    for i in range(m):
+        t2 += eep[i] / (1.0 + q * sgp[i])
+    big = 1.0 + q * abs(c0) + q * t2
+    t2 += 1.0 - c0
+    rel_beta = (_gam(4 * r + 2 * n + 8) * big + q * (2.0 * math.sqrt(max(t2, 0.0)) + dn) * dn) / b
+    kk = (n + r + 2) ** 2
+    gk = _gam(kk)
+    dg = np.empty(n)
+    for i in range(n):
+        if not Pn[i, i] > 0.0:
+            return FUSE_FALLBACK
+        dg[i] = math.sqrt(Pn[i, i])
+    if n == 1:
+        lam = 1.0
+    elif n == 2:
+        s0, s1 = 1.0 / math.sqrt(Pn[0, 0]), 1.0 / math.sqrt(Pn[1, 1])
+        lam = 1.0 - abs((Pn[0, 1] + Pn[1, 0]) * 0.5 * (s0 * s1))
+    else:
+        D = np.empty((n, n))
+        for i in range(n):
+            for jj in range(n):
+                D[i, jj] = Pn[i, jj] / (dg[i] * dg[jj])
+        lam = np.linalg.eigvalsh(D)[0]
+    if not lam > 2.0 * n * 2.220446049250313e-16:
+        return FUSE_FALLBACK
+    eta2 = 0.0
+    for i in range(n):
+        t = 0.0
+        for jj in range(n):
+            dw = q * s[jj] * pi[jj] * dn if jj < k else 0.0
+            t += abs(G[i, jj]) * (abs(w[jj]) * gk + dw)
+        ce = gk * abs(xh[i]) + t
+        eta2 += (ce / dg[i]) ** 2
+    eta = math.sqrt(eta2) / math.sqrt(lam)
+    eps = 2.0 * ((1.0 + rel_beta) * (1.0 + gk * n / lam) * (1.0 + eta) ** 2 - 1.0)
+    eps *= cover
+    f = 1.0 + eps
+    for i in range(n):
+        t = 0.0
+        for jj in range(n):
+            t += G[i, jj] * w[jj]
+        xo[i] = xh[i] + t
+        for jj in range(n):
+            Po[i, jj] = Pn[i, jj] * f
+    so[0] = q
+    so[1] = b
+    so[2] = beta_min
+    so[3] = eps
+    return OK
+
+
+@njit(int64(_MAT, _VEC, _MAT, _MAT, _VEC, float64, _VEC, _MAT, _VEC), cache=True)
+def fuse_whitened(P, xh, C, V, y, cover, xo, Po, so):  # pragma: no cover - compiled
+    """The whitened fusion alone (fusion.fuse_measurement with r >= 2): see _fuse_w."""
+    return _fuse_w(P, xh, C, V, y, cover, xo, Po, so)
+
+
+@njit(int64(_MAT, _MAT, _VEC, _MAT, _VEC, _MAT, _MAT, _MAT, _VEC, float64, _VEC), cache=True)
+def step2(A, B, u, P, xhat, W, C, V, y, cover, out):  # pragma: no cover - compiled
+    """Predict + update at n = 2 into ``out`` (module docstring): the scalar fusion for
+    r = 1, the whitened one (_fuse_w) for r >= 2. PRED_FALLBACK also for a shape other
+    than A, P, W (2, 2), B (2, m), u (m,), xhat (2,), C (r, 2), V (r, r), y (r,) or a
+    non-finite y (the general path names the error)."""
+    r = y.shape[0]
+    if (A.shape[0] != 2 or A.shape[1] != 2 or P.shape[0] != 2 or P.shape[1] != 2
+            or W.shape[0] != 2 or W.shape[1] != 2 or B.shape[0] != 2 or u.shape[0] != B.shape[1]
+            or xhat.shape[0] != 2 or r < 1 or C.shape[0] != r or C.shape[1] != 2
+            or V.shape[0] != r or V.shape[1] != r):
+        return PRED_FALLBACK
+    for i in range(r):
+        if not math.isfinite(y[i]):
+            return PRED_FALLBACK
+    if not _predict(A, B, u, P, xhat, W, cover, out):
+        return PRED_FALLBACK
+    if r > 1:  # a vector reading: the whitened fusion on the prior in out
+        Pp = np.empty((2, 2))
+        Pp[0, 0] = out[2]
+        Pp[0, 1] = out[3]
+        Pp[1, 0] = out[4]
+        Pp[1, 1] = out[5]
+        xp = out[0:2].copy()
+        xo = np.empty(2)
+        Po = np.empty((2, 2))
+        so = np.empty(4)
+        if _fuse_w(Pp, xp, C, V, y, cover, xo, Po, so) != OK:
+            return FUSE_FALLBACK
+        out[0] = xo[0]
+        out[1] = xo[1]
+        out[2] = Po[0, 0]
+        out[3] = Po[0, 1]
+        out[4] = Po[1, 0]
+        out[5] = Po[1, 1]
+        out[7] = so[0]
+        out[8] = so[1]
+        out[9] = so[2]
+        out[11] = so[3]
+        out[12] = (1.0 + out[10]) * (1.0 + out[11]) - 1.0
+        return OK
+    c0, c1 = C[0, 0], C[0, 1]
+    x0, x1 = out[0], out[1]
+    delta = y[0] - (c0 * x0 + c1 * x1)
+    if not _fuse(c0, c1, V[0, 0], delta, x0, x1, out[2], out[3], out[5], cover, out):
+        return FUSE_FALLBACK
+    out[12] = (1.0 + out[10]) * (1.0 + out[11]) - 1.0
+    return OK
+
+
+# --------------------------------------------------------------------------- any n
+@njit(cache=True)
+def _volume_parameter_ab(a, b):  # pragma: no cover - compiled
+    """minkowski.volume_parameter on the balanced weights (a, b), the same iteration
+    (roots.root_log on F(p) = sum (b p^2 - a) / (a + p b), F' p)."""
+    k = a.shape[0]
+    anyb = False
+    anya = False
+    gmin = math.inf
+    gmax = 0.0
+    for i in range(k):
+        if a[i] > 0.0 or b[i] > 0.0:
+            anyb = anyb or b[i] > 0.0
+            anya = anya or a[i] > 0.0
+            if a[i] > 0.0 and b[i] > 0.0:
+                g = a[i] / b[i]
+                gmin = min(gmin, g)
+                gmax = max(gmax, g)
+    if not anyb:
+        return math.inf
+    if not anya:
+        return 0.0
+    p = math.exp(0.25 * (math.log(gmin) + math.log(gmax))) if gmax > 0.0 else 1.0
+    lo, hi = 0.0, math.inf
+    for _ in range(400):
+        f = 0.0
+        df = 0.0
+        for i in range(k):
+            ai, bi = a[i], b[i]
+            if ai > 0.0 or bi > 0.0:
+                den = ai + p * bi
+                f += (bi * p * p - ai) / den
+                df += (bi * bi * p * p + 2.0 * ai * bi * p + ai * bi) / (den * den)
+        df = p * df
+        if f > 0.0:
+            hi = p
+        elif f < 0.0:
+            lo = p
+        else:
+            return p
+        step = -f / df if df > 0.0 else (4.0 if f < 0.0 else -4.0)
+        if hi == math.inf and f < 0.0:
+            step = max(step, 0.5)
+        step = min(max(step, -4.0), 4.0)
+        pn = p * math.exp(step)
+        if not lo < pn < hi:
+            if lo > 0.0 and hi < math.inf:
+                pn = math.sqrt(lo * hi)
+            elif hi < math.inf:
+                pn = hi * math.exp(-4.0)
+            else:
+                pn = lo * math.exp(4.0)
+        if abs(math.log(pn / p)) <= 1e-13 or (lo > 0.0 and hi <= lo * (1.0 + 4e-16)):
+            return pn
+        if pn > 1e300 or pn < 1e-300:
+            return p
+        p = pn
+    return p
+
+
+@njit(int64(_MAT, _MAT, _VEC, _MAT, _VEC, _MAT, float64, _VEC, _MAT, _VEC), cache=True)
+def predict_n(A, B, u, P, xhat, W, cover, xo, So, so):  # pragma: no cover - compiled
+    """SetMembershipFilter.predict at any n under the volume criterion: X = A P A' (loops,
+    symmetric by construction), p in the balanced basis of the pencil (X, W) (LAPACK's eigh
+    twice, then minkowski.volume_parameter's iteration), S = (1 + 1/p) X + (1 + p) W, the
+    centre, and the cover of the general path (gamma_{2n+4} on the shape, gamma_{n+m+1} on
+    the centre; docs/method.md). Writes xo (n,), the inflated So (n, n), so = (p, eps).
+    PRED_FALLBACK where the general path decides (W or X zero, a direction of X + W below
+    round-off, a flat S)."""
+    n = P.shape[0]
+    m = B.shape[1]
+    T = np.zeros((n, n))  # A P
+    for i in range(n):
+        for j in range(n):
+            t = 0.0
+            for k in range(n):
+                t += A[i, k] * P[k, j]
+            T[i, j] = t
+    X = np.empty((n, n))
+    for i in range(n):
+        for j in range(i + 1):
+            t = 0.0
+            for k in range(n):
+                t += T[i, k] * A[j, k]
+            X[i, j] = t
+            X[j, i] = t
+    tX = 0.0
+    tW = 0.0
+    for i in range(n):
+        tX += X[i, i]
+        tW += W[i, i]
+    if not (tX > 0.0 and tW > 0.0):
+        return PRED_FALLBACK
+    # minkowski.pencil_weights (every direction kept)
+    s = np.empty(n)
+    for i in range(n):
+        z = X[i, i] + W[i, i]
+        if not z > 0.0:
+            return PRED_FALLBACK
+        s[i] = 1.0 / math.sqrt(z)
+    Xs = np.empty((n, n))
+    Ys = np.empty((n, n))
+    Z = np.empty((n, n))
+    for i in range(n):
+        for j in range(n):
+            Xs[i, j] = X[i, j] * s[i] * s[j]
+            Ys[i, j] = 0.5 * (W[i, j] + W[j, i]) * s[i] * s[j]
+    for i in range(n):
+        for j in range(n):
+            Z[i, j] = 0.5 * ((Xs[i, j] + Ys[i, j]) + (Xs[j, i] + Ys[j, i]))
+    w, Q = np.linalg.eigh(Z)
+    if not w[0] > 2.0 * n * 2.220446049250313e-16 * w[n - 1]:
+        return PRED_FALLBACK
+    Tb = np.empty((n, n))
+    for i in range(n):
+        for j in range(n):
+            Tb[i, j] = Q[i, j] / math.sqrt(w[j])
+    Y2 = Tb.T @ Ys @ Tb
+    Y2 = 0.5 * (Y2 + Y2.T)
+    bw, Vb = np.linalg.eigh(Y2)
+    TV = Tb @ Vb
+    XTV = Xs @ TV
+    aw = np.empty(n)
+    bb = np.empty(n)
+    for i in range(n):
+        t = 0.0
+        for j in range(n):
+            t += TV[j, i] * XTV[j, i]
+        aw[i] = max(t, 0.0)
+        bb[i] = max(bw[i], 0.0)
+    p = _volume_parameter_ab(aw, bb)
+    if not (p > 0.0) or math.isinf(p):
+        return PRED_FALLBACK
+    fx, fw = 1.0 + 1.0 / p, 1.0 + p
+    for i in range(n):
+        for j in range(i + 1):
+            v = fx * X[i, j] + fw * (0.5 * (W[i, j] + W[j, i]))
+            So[i, j] = v
+            So[j, i] = v
+    # the cover: |A||P||A'| and the centre
+    Ta = np.zeros((n, n))
+    for i in range(n):
+        for j in range(n):
+            t = 0.0
+            for k in range(n):
+                t += abs(A[i, k]) * abs(P[k, j])
+            Ta[i, j] = t
+    g = _gam(2 * n + 4)
+    gc = _gam(n + m + 1)
+    d = np.empty(n)
+    for i in range(n):
+        if not So[i, i] > 0.0:
+            return PRED_FALLBACK
+        d[i] = math.sqrt(So[i, i])
+    D = np.empty((n, n))
+    e2 = 0.0
+    for i in range(n):
+        for j in range(n):
+            t = 0.0
+            for k in range(n):
+                t += Ta[i, k] * abs(A[j, k])
+            eij = g * (fx * t + fw * abs(W[i, j]))
+            e2 += (eij / (d[i] * d[j])) ** 2
+            D[i, j] = So[i, j] / (d[i] * d[j])
+    lam = np.linalg.eigvalsh(D)[0]
+    if not lam > 2.0 * n * 2.220446049250313e-16:
+        return PRED_FALLBACK
+    c2 = 0.0
+    for i in range(n):
+        c = 0.0
+        ca = 0.0
+        for k in range(n):
+            c += A[i, k] * xhat[k]
+            ca += abs(A[i, k]) * abs(xhat[k])
+        for j in range(m):
+            c += B[i, j] * u[j]
+            ca += abs(B[i, j]) * abs(u[j])
+        xo[i] = c
+        c2 += (gc * ca / d[i]) ** 2
+    eps_s = math.sqrt(e2) / lam
+    eta = math.sqrt(c2) / math.sqrt(lam)
+    eps = 2.0 * ((1.0 + eps_s) * (1.0 + eta) ** 2 - 1.0)
+    eps *= cover
+    f = 1.0 + eps
+    for i in range(n):
+        for j in range(n):
+            So[i, j] = So[i, j] * f
+    so[0] = p
+    so[1] = eps
+    return OK
+
+
+@njit(int64(_MAT, _VEC, _MAT, _MAT, _VEC, float64, _VEC, _MAT, _VEC), cache=True)
+def fuse_scalar_n(P, xh, C, V, y, cover, xo, Po, so):  # pragma: no cover - compiled
+    """fusion._fuse_scalar (the closed form of a scalar reading, Joseph product) and its
+    cover fusion._scalar_cover at any n >= 2, written out. Writes xo, the inflated Po and
+    so = (q, beta, beta_min, eps); q = 0 keeps the prior. FUSE_FALLBACK where the general
+    path decides (an inconsistent reading, a flat result)."""
+    n = P.shape[0]
+    Pc = np.empty(n)
+    Pca = np.empty(n)
+    cPc = 0.0
+    cPa = 0.0
+    cx = 0.0
+    cxa = 0.0
+    for i in range(n):
+        t = 0.0
+        ta = 0.0
+        for j in range(n):
+            t += P[i, j] * C[0, j]
+            ta += abs(P[i, j]) * abs(C[0, j])
+        Pc[i] = t
+        Pca[i] = ta
+        cx += C[0, i] * xh[i]
+        cxa += abs(C[0, i]) * abs(xh[i])
+    for i in range(n):
+        cPc += C[0, i] * Pc[i]
+        cPa += abs(C[0, i]) * Pca[i]
+    Vs = V[0, 0]
+    delta = y[0] - cx
+    sigma = max(cPc / Vs, 0.0)
+    e2 = delta * delta / Vs
+    ae = math.sqrt(e2)
+    if ae <= 1.0:
+        beta_min = 1.0
+    elif sigma <= 0.0:
+        beta_min = -math.inf
+    else:
+        beta_min = 1.0 - (ae - 1.0) ** 2 / sigma
+    if beta_min <= 0.0:
+        return FUSE_FALLBACK
+    q = 0.0 if sigma <= 0.0 else _scalar_volume_q_n(n, sigma, e2)
+    if not q > 0.0 or math.isinf(q):
+        if math.isinf(q):
+            return FUSE_FALLBACK
+        for i in range(n):
+            xo[i] = xh[i]
+            for j in range(n):
+                Po[i, j] = P[i, j]
+        so[0] = 0.0
+        so[1] = 1.0
+        so[2] = beta_min
+        so[3] = 0.0
+        return OK
+    S = cPc + Vs / q
+    K = np.empty(n)
+    for i in range(n):
+        K[i] = Pc[i] / S
+    beta = 1.0 + q - delta * delta / S
+    if not beta > 0.0:
+        return FUSE_FALLBACK
+    vq = Vs / q
+    M = np.empty((n, n))
+    for i in range(n):
+        for j in range(n):
+            M[i, j] = (1.0 if i == j else 0.0) - K[i] * C[0, j]
+    MP = np.empty((n, n))
+    MaPa = np.empty((n, n))
+    for i in range(n):
+        for j in range(n):
+            t = 0.0
+            ta = 0.0
+            for k in range(n):
+                t += M[i, k] * P[k, j]
+                ta += abs(M[i, k]) * abs(P[k, j])
+            MP[i, j] = t
+            MaPa[i, j] = ta
+    Pn = np.empty((n, n))
+    for i in range(n):
+        for j in range(i + 1):
+            t1 = 0.0
+            t2 = 0.0
+            for k in range(n):
+                t1 += MP[i, k] * M[j, k]
+                t2 += MP[j, k] * M[i, k]
+            v = beta * (0.5 * ((t1 + vq * K[i] * K[j]) + (t2 + vq * K[j] * K[i])))
+            Pn[i, j] = v
+            Pn[j, i] = v
+    # the cover (fusion._scalar_cover)
+    rel_s = (_gam(2 * n) * cPa + _G2 * (abs(S) + vq)) / S
+    d2s = delta * delta / S
+    ad = abs(delta)
+    e_d = _gam(n + 1) * (cxa + ad)
+    rel_beta = (_G3 * (1.0 + q) + d2s * (rel_s + _G3) + (2.0 * ad + e_d) * e_d / S) / beta
+    g = _gam(2 * n + 4)
+    gk = _gam(n + 1)
+    dg = np.empty(n)
+    for i in range(n):
+        if not Pn[i, i] > 0.0:
+            return FUSE_FALLBACK
+        dg[i] = math.sqrt(Pn[i, i])
+    D = np.empty((n, n))
+    e2s = 0.0
+    for i in range(n):
+        for j in range(n):
+            mpm = 0.0
+            xij = 0.0
+            xji = 0.0
+            for k in range(n):
+                mpm += MaPa[i, k] * abs(M[j, k])
+                xij += abs(K[i]) * Pca[k] * abs(M[j, k])
+                xji += abs(K[j]) * Pca[k] * abs(M[i, k])
+            eij = abs(beta) * (g * mpm + _G2 * (xij + xji) + _G4 * vq * abs(K[i]) * abs(K[j]))
+            e2s += (eij / (dg[i] * dg[j])) ** 2
+            D[i, j] = Pn[i, j] / (dg[i] * dg[j])
+    lam = np.linalg.eigvalsh(D)[0]
+    if not lam > 2.0 * n * 2.220446049250313e-16:
+        return FUSE_FALLBACK
+    c2 = 0.0
+    for i in range(n):
+        ak = abs(K[i])
+        dK = gk * Pca[i] / S + ak * rel_s
+        ce = _G2 * (abs(xh[i]) + ak * ad) + dK * ad + ak * e_d
+        c2 += (ce / dg[i]) ** 2
+    eps_s = math.sqrt(e2s) / lam
+    eta = math.sqrt(c2) / math.sqrt(lam)
+    eps = 2.0 * ((1.0 + rel_beta) * (1.0 + eps_s) * (1.0 + eta) ** 2 - 1.0)
+    eps *= cover
+    f = 1.0 + eps
+    for i in range(n):
+        xo[i] = xh[i] + K[i] * delta
+        for j in range(n):
+            Po[i, j] = Pn[i, j] * f
+    so[0] = q
+    so[1] = beta
+    so[2] = beta_min
+    so[3] = eps
+    return OK
