@@ -479,3 +479,26 @@ def test_mvee_active_set_matches_cvxpy_on_many_points():
     assert np.linalg.slogdet(e.W)[1] == pytest.approx(-np.linalg.slogdet(X.value)[1], abs=1e-6)
     assert np.all(quad_form(D, e.W) <= 1.0)
     assert np.max(quad_form(D, e.W * (1.0 - 1e-6))) > 1.0
+
+
+def test_mvee_of_periodic_elongated_residuals_starts_on_points_that_span():
+    """A periodic excitation gives the same residual once per period: one period of a 2-D
+    curve with one transient (the extreme of every whitened coordinate and of the norm),
+    elongated 1000:1, repeated 40 times with 1e-12 relative jitter, so the extreme point
+    comes in near-identical copies. The start must span to round-off (the earlier start
+    took two copies of the transient, and its first design matrix was singular: "lost
+    rank at iteration 1", as at four poses of the decoupling map), and the repeats must
+    not move the ellipsoid: it equals the one period's MVEE (both to the Khachiyan gap
+    1e-7, so W to ~1e-6 of its diagonal scale)."""
+    rng = np.random.default_rng(5)
+    t = np.linspace(0.0, 2.0 * np.pi, 250, endpoint=False)
+    one = 0.1 * np.stack([np.sin(t), np.cos(2 * t)], axis=1)
+    one[40] = [3.0, 3.0]
+    one = one @ np.diag([300.0, 0.3])
+    D = np.concatenate([one * (1.0 + 1e-12 * rng.standard_normal(one.shape)) for _ in range(40)])
+    e = min_volume_centred_ellipsoid(D)
+    e1 = min_volume_centred_ellipsoid(one)
+    assert e.gap <= 1e-7 and e1.gap <= 1e-7
+    assert np.all(quad_form(D, e.W) <= 1.0)
+    scale = np.sqrt(np.outer(np.diagonal(e1.W), np.diagonal(e1.W)))
+    assert np.max(np.abs(e.W - e1.W) / scale) < 1e-5

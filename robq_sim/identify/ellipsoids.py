@@ -7,6 +7,7 @@ containment they promise holds on the computed numbers (not only in exact arithm
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from typing import NamedTuple
 
@@ -15,6 +16,7 @@ from numpy.typing import NDArray
 
 from robq_sim.checks import as_matrix, as_psd
 from robq_sim.errors import InputError, SolverError
+from robq_sim.linalg import cholesky_lower
 
 __all__ = ["PointEllipsoid", "covering_centred_ellipsoid", "min_volume_centred_ellipsoid", "quad_form"]
 
@@ -44,23 +46,38 @@ def quad_form(D: Array, W: Array) -> Array:
     return np.sum(Z * Z, axis=0)
 
 
-def _initial_weights(Z: Array) -> Array:
-    """Start on a few extreme points (Kumar-Yildirim style): in coordinates whitened by the
-    sample second moment, the largest |coordinate| per axis and the largest norm. Far fewer
-    iterations than starting from all N points; all N if those do not span."""
-    N, r = Z.shape
-    L = np.linalg.cholesky(Z.T @ Z / N)
-    Zw = np.linalg.solve(L, Z.T).T
-    idx = {int(np.argmax(np.abs(Zw[:, i]))) for i in range(r)}
-    norms = np.sum(Zw * Zw, axis=1)
-    idx.add(int(np.argmax(norms)))
-    sel = sorted(idx)
-    if np.linalg.matrix_rank(Z[sel]) < r:
-        # One point can be the extreme of several coordinates (then the few do not span):
-        # add the next largest norms. Starting from all N instead costs ~N away steps, one
-        # per point dropped.
-        sel = sorted(idx | {int(i) for i in np.argsort(norms)[::-1][: 4 * r]})
-    if np.linalg.matrix_rank(Z[sel]) < r:
+def _whiten(Z: Array) -> Array:
+    """The rows of Z (N, r) in coordinates whitened by their second moment (Z'Z/N becomes I,
+    up to a rotation): the D-optimal weights are the same for any invertible linear map of the
+    points (z' S^-1 z does not change), and in these coordinates S is as well conditioned
+    as the points' spread allows, however elongated Z is."""
+    # By the thin SVD Z = U diag(s) V' (no Z'Z formed, so nothing squared): Z V diag(1/s)
+    # sqrt(N) = U sqrt(N), whose second moment is I.
+    U, _, _ = np.linalg.svd(Z, full_matrices=False)
+    return np.asarray(U * math.sqrt(Z.shape[0]))
+
+
+def _spans(Zw: Array, sel: list[int]) -> bool:
+    """Whether the equal-weight design on the rows ``sel`` of Zw is numerically definite
+    (``linalg.cholesky_lower``: pivots relative to the diagonal above 2 r eps), i.e. a
+    start the iterations can factor."""
+    Zs = Zw[sel]
+    return len(sel) >= Zw.shape[1] and cholesky_lower(Zs.T @ Zs / len(sel)) is not None
+
+
+def _initial_weights(Zw: Array) -> Array:
+    """Start on a few extreme points (Kumar-Yildirim style) of the whitened rows Zw (N, r):
+    the r rows QR with column pivoting picks first (each the farthest from the span of
+    those before it, so they span as well as the data allows, whatever repeats the data
+    holds: a periodic excitation gives the same point once per period) and the largest
+    |coordinate| per axis. Far fewer iterations than starting from all N points; all N if
+    those do not span to round-off."""
+    from scipy.linalg import qr
+
+    N, r = Zw.shape
+    _, _, piv = qr(Zw.T, mode="economic", pivoting=True)
+    sel = sorted({int(i) for i in piv[:r]} | {int(np.argmax(np.abs(Zw[:, i]))) for i in range(r)})
+    if not _spans(Zw, sel):
         return np.full(N, 1.0 / N)
     u = np.zeros(N)
     u[sel] = 1.0 / len(sel)
@@ -120,12 +137,12 @@ def _khachiyan(Z: Array, tol: float, max_iter: int) -> tuple[Array, int, float]:
     the set, until none does. Each iteration then costs the active set's size, not N's; the
     answer satisfies the same condition on all N points as the plain iteration's."""
     N, r = Z.shape
+    Z = _whiten(Z)  # the same weights, a well-conditioned S (see _whiten)
     u0 = _initial_weights(Z)
     n_active = _ACTIVE_PER_DIM * r
     if N <= 2 * n_active:
         return _khachiyan_on(Z, u0, tol, max_iter)
-    L = np.linalg.cholesky(Z.T @ Z / N)
-    norms = np.sum(np.linalg.solve(L, Z.T) ** 2, axis=0)
+    norms = np.sum(Z * Z, axis=1)
     active = np.union1d(np.flatnonzero(u0 > 0), np.argsort(norms)[::-1][:n_active])
     u_act = u0[active] / np.sum(u0[active])
     total = 0
