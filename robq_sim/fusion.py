@@ -118,7 +118,9 @@ def _fuse_compiled(prior: Ellipsoid, C: Array, V: Array, y: Array,
     if not scalar:
         res = compiled_fusion(prior.shape, prior.center, C, V, y, rounding.COVER_SCALE)
         return None if res is None else _wrap(prior, res)
-    from robq_sim.estimation import _filter_kernels as kern
+    from robq_sim.kernels import load_kernels
+
+    kern = load_kernels("robq_sim.estimation._filter_kernels")
 
     n = prior.n
     xo, Po, so = np.empty(n), np.empty((n, n)), np.empty(4)

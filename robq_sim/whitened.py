@@ -302,7 +302,9 @@ def compiled_fusion(P: Array, xh: Array, C: Array, V: Array, y: Array,
     """:func:`whitened_fusion` under the volume criterion as one compiled call, its cover
     scaled by ``cover`` (1; 0 only in the tamper tests), or None where the numpy path must
     decide (or an argument is not a float64 array the kernel takes)."""
-    from robq_sim.estimation import _filter_kernels as kern
+    from robq_sim.kernels import load_kernels
+
+    kern = load_kernels("robq_sim.estimation._filter_kernels")
 
     n = P.shape[0]
     xo = np.empty(n)

@@ -378,9 +378,9 @@ def _nb():
     """The compiled kernels module (imported, and numba with it, on first use)."""
     global _NB
     if _NB is None:
-        from robq_sim.control import _fast_kernels
+        from robq_sim.kernels import load_kernels
 
-        _NB = _fast_kernels
+        _NB = load_kernels("robq_sim.control._fast_kernels")
     return _NB
 
 

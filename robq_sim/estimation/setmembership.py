@@ -54,9 +54,9 @@ def _kernel_module() -> ModuleType:
     numba's cache, compiled on a first run) on the first n = 2 step."""
     global _kernels
     if _kernels is None:
-        from robq_sim.estimation import _filter_kernels
+        from robq_sim.kernels import load_kernels
 
-        _kernels = _filter_kernels
+        _kernels = load_kernels("robq_sim.estimation._filter_kernels")
     return _kernels
 
 
