@@ -374,11 +374,32 @@ def dask_client(scheduler: str | None, workers: int | None) -> Any:
                 os.environ.pop(k, None)
             else:
                 os.environ[k] = v
+    quieted: dict[str, int] = {}
     try:
         with Client(cluster) as client:
-            yield client
+            try:
+                yield client
+            except BaseException:
+                # stopped (Ctrl-C, SIGTERM, an error): the teardown cancels the tasks in
+                # flight, and the scheduler logs each key it can no longer gather; the caller
+                # reports the stop in its own one line
+                quieted = _quiet_distributed()
+                raise
     finally:
         cluster.close()
+        for name, level in quieted.items():
+            logging.getLogger(name).setLevel(level)
+
+
+def _quiet_distributed() -> dict[str, int]:
+    """Silence Dask's loggers (below CRITICAL); returns their previous levels."""
+    old = {}
+    for name in ("distributed", "distributed.scheduler", "distributed.client", "distributed.worker",
+                 "distributed.core", "distributed.nanny"):
+        lg = logging.getLogger(name)
+        old[name] = lg.level
+        lg.setLevel(logging.CRITICAL)
+    return old
 
 
 @contextlib.contextmanager
