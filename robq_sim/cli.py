@@ -171,10 +171,19 @@ def build_parser() -> argparse.ArgumentParser:
     s.set_defaults(_dummy=True)
 
     vd = sub.add_parser("validate-decoupling", help="test the decoupled-axis assumption on the arm",
-                        description="Step and chirp identification of (a, b) per axis, "
-                        "cross-axis coupling and a step-size sweep into torque saturation, "
-                        "closed-loop residuals d'W^-1 d for Euler and ZOH, the tightest W and a "
-                        "rerun with it. Writes OUT/report.md, OUT/decoupling.json and figures.")
+                        description="Does one decoupled second-order model per Cartesian axis, "
+                        "with a bounded W, hold on the arm? --inner-loop joint-servo (the "
+                        "industrial robot): a map over 74 tool poses (workspace grid, wrist, "
+                        "elbow and shoulder singularities), per pose the identify experiment "
+                        "(per-axis a [1/s^2], b [1/s], W, 3x3 cross-coupling in %, the coupled "
+                        "6-state model), line and circle paths at 10-750 mm/s, a 5 kg payload, "
+                        "and closed loops out of sample, decoupled against the coupled design, "
+                        "paired by seed; a verdict per region. Runs on Dask, resumes from OUT; "
+                        "about 5 minutes on 2 cores (--quick about a minute). --inner-loop "
+                        "inverse-dynamics (default; the assumption holds by construction there): "
+                        "step and chirp identification of (a, b), coupling, a step-size sweep "
+                        "into torque saturation, closed-loop residuals d'W^-1 d and the tightest "
+                        "W. Writes OUT/report.md, OUT/decoupling.json and figures.")
     vd.add_argument("--out", type=Path, default=Path("decoupling"),
                     help="output directory (default ./decoupling)")
     vd.add_argument("--seed", type=int, default=3, help="seed of the closed-loop runs (default 3)")
