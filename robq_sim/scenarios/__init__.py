@@ -47,6 +47,10 @@ the block diagonal of [cost]'s), ``xhat`` (default: the axes' stacked) and ``P``
 q x the block diagonal of the axes' P for q axes: the smallest such multiple containing
 every x(0) the per-axis sets allow, since a point of the product of q ellipsoids has
 sum_i (x_i - c_i)' P_i^-1 (x_i - c_i) <= q), ``name`` (default: the axis names joined, "XYZ").
+
+Size (over 500 lines, on purpose): the file format's one validating parser (the schema
+in its docstring, every key checked with an error naming it); plants and tasks are built
+in :mod:`robq_sim.scenarios.build`, overrides in :mod:`robq_sim.scenarios.overrides`.
 """
 
 from __future__ import annotations

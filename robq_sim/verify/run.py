@@ -21,6 +21,9 @@ Checks (tolerances with their reasons in ``TOLERANCES``):
   hold (x(k) in the set, w(k) = x(k+1) - A x(k) - B u(k) in E(0, W(k)) to round-off).
 - ``contained``: the recorded flag against a Cholesky test of (x - xhat)'P^-1 (x - xhat) <= 1.
 - ``summary``: J_o and the containment rate recomputed from the table.
+
+Size (over 500 lines, on purpose): the checks share one pass over the rows and its
+indexing helpers; split per check, each would reload and re-index the table.
 """
 
 from __future__ import annotations
