@@ -191,28 +191,30 @@ def metrics(table: pa.Table, models: Sequence[LoopModel]) -> dict[str, Any]:
     if table.num_rows == 0:
         return {"J_o": math.nan, "containment_rate": math.nan, "median_solve_ms": math.nan}
     out: dict[str, Any] = {}
-    axis = np.asarray(table.column("axis").to_pylist())
-    k = table.column("k").to_numpy()
-    stage = table.column("stage_cost").to_numpy()
+    col = table.column
+    k = col("k").to_numpy()
+    stage = col("stage_cost").to_numpy()
+    contained = col("contained").to_numpy(zero_copy_only=False)
+    one = len(models) == 1  # every row is the one loop's: no selection
+    axis = None if one else np.asarray(col("axis").to_pylist())
     J = 0.0
     per_axis: dict[str, Any] = {}
     for mod in models:
-        sel = axis == mod.name
+        sel = slice(None) if axis is None else axis == mod.name
         n = mod.system.n
-        x = np.stack([table.column(f"x_{i}").to_numpy()[sel] for i in range(n)], axis=1)
-        xh = np.stack([table.column(f"xhat_{i}").to_numpy()[sel] for i in range(n)], axis=1)
+        x = np.stack([col(f"x_{i}").to_numpy()[sel] for i in range(n)], axis=1)
+        xh = np.stack([col(f"xhat_{i}").to_numpy()[sel] for i in range(n)], axis=1)
         k0 = k[sel] == 0
         Jx = float(x[k0][0] @ mod.Q @ x[k0][0]) + float(np.nansum(stage[sel]))
         J += Jx
         err = np.linalg.norm(x - xh, axis=1)
         per_axis[mod.name] = {
             "J_o": Jx,
-            "containment_rate": float(np.mean(table.column("contained").to_numpy(zero_copy_only=False)[sel])),
+            "containment_rate": float(np.mean(contained[sel])),
             "mean_estimation_error": float(np.mean(err)),
             "max_estimation_error": float(np.max(err)),
         }
     out["J_o"] = J
-    contained = table.column("contained").to_numpy(zero_copy_only=False)
     out["containment_rate"] = float(np.mean(contained))
     lam = table.column("lambda").to_numpy()
     solve = table.column("solve_ms").to_numpy()
