@@ -492,6 +492,40 @@ BOOKKEEPING2_VS_BASELINE_WALL_MS: dict[str, dict[str, float | tuple[float, float
 BOOKKEEPING2_NON_FILTER_US: dict[str, tuple[float, float]] = {
     "paper-example2": (87.7, 73.2), "arm": (306.1, 256.2), "arm-servo": (378.8, 310.7),
 }
+#: Issue 14 as a whole: the final code (main 2026-12-14, after the compiled control and
+#: filter steps and both bookkeeping passes) side by side with the code when the issue was
+#: filed (BASELINE_COMMIT; the joint-servo robot did not exist then, so it is compared with
+#: d467283, the end of the previous session), scripts/bench_side_by_side.py on this idle
+#: 2-core machine, each A/B repeated ("runs"; paper-example2 100-200 pairs per run, the arms
+#: 6 pairs of 1000-step runs). Per run: (before median, after median, per-pair ratio median)
+#: of the loop wall time (ms) and of the whole run call (ms). Recorded numbers.
+ISSUE14_FINAL_DATE = "2026-12-14"
+ISSUE14_FINAL_VS: dict[str, dict[str, Any]] = {
+    "paper-example2": {"before_commit": "425c4a2", "loop": [
+        (6.392, 3.559, 1.80), (6.298, 2.903, 2.38), (8.750, 2.707, 2.77), (7.113, 3.296, 2.37),
+        (9.369, 3.410, 2.67)], "call": [
+        (7.268, 5.008, 1.48), (7.287, 4.270, 1.84), (10.052, 4.009, 2.21), (8.099, 4.781, 1.93),
+        (10.747, 4.984, 2.11)]},
+    "arm": {"before_commit": "425c4a2", "loop": [(1538.4, 423.0, 3.52), (909.7, 242.4, 3.74)],
+            "call": [(1571.1, 442.5, 3.43), (926.7, 255.4, 3.62)]},
+    "arm-servo": {"before_commit": "d467283", "loop": [(627.2, 312.1, 1.94), (653.8, 364.2, 1.86)],
+                  "call": [(645.7, 333.2, 1.87), (670.9, 386.6, 1.81)]},
+}
+
+
+def _issue14_line(scenario: str, unit: str, scale: float) -> str:
+    """The recorded final-vs-before figures of issue 14 for ``scenario``, one line."""
+    v = ISSUE14_FINAL_VS[scenario]
+    loop = sorted(r[2] for r in v["loop"])
+    call = sorted(r[2] for r in v["call"])
+    b = float(np.median([r[0] for r in v["loop"]])) * scale
+    a = float(np.median([r[1] for r in v["loop"]])) * scale
+    return (f"  issue 14 overall, recorded side by side with {v['before_commit']} "
+            f"({ISSUE14_FINAL_DATE}, idle, {len(loop)} A/B runs): loop {b:.3g} -> {a:.3g} {unit}, "
+            f"per-pair ratio {float(np.median(loop)):.2f}x (runs {loop[0]:.2f}..{loop[-1]:.2f}); "
+            f"whole call {float(np.median(call)):.2f}x ({call[0]:.2f}..{call[-1]:.2f})")
+
+
 #: The Example-2 filter step (n = 2, p = 1; ``run_benchmarks``' "filter_step" row) in the
 #: first session (the README's first Performance table, idle machine) and on main before the
 #: compiled step (commit d467283, with the outward-safe rounding cover in numpy and Python
@@ -716,6 +750,7 @@ def format_table(results: dict) -> str:
                          f"loop {b['wall']:.2f} -> {a['wall']:.2f} ms ({b['wall'] / a['wall']:.2f}x), "
                          f"call {b['call']:.2f} -> {a['call']:.2f} ms ({b['call'] / a['call']:.2f}x)")
         _bookkeeping2(lines, "paper-example2", "ms", 1.0)
+        lines.append(_issue14_line("paper-example2", "ms", 1.0))
     ar = results.get("arm_run")
     if ar:
         lines.append(f"arm run (inverse dynamics), {ar['steps']} control steps = {ar['sim_s']:.1f} s "
@@ -728,6 +763,7 @@ def format_table(results: dict) -> str:
                      f"{BOOKKEEPING_BASELINE_COMMIT}): loop wall time {ab['before']:.2f} -> "
                      f"{ab['after']:.2f} s ({ab['before'] / ab['after']:.2f}x)")
         _bookkeeping2(lines, "arm", "s", 1e-3)
+        lines.append(_issue14_line("arm", "s", 1e-3))
     sr = results.get("servo_run")
     if sr:
         ratio = f"; {ar['wall_s'] / sr['wall_s']:.2f}x the inverse-dynamics run's speed" if ar else ""
@@ -736,6 +772,7 @@ def format_table(results: dict) -> str:
                      f"{sr['realtime_factor']:.1f}x real time (containment "
                      f"{100 * sr['containment_rate']:.0f}%){ratio}")
         _bookkeeping2(lines, "arm-servo", "s", 1e-3)
+        lines.append(_issue14_line("arm-servo", "s", 1e-3))
     al = results.get("arm_loop")
     if al:
         lines.append(f"arm inner loop alone (ArmPlant.step, {al['physics_steps']} physics steps): "

@@ -42,6 +42,6 @@ def test_bench_quick_writes_every_row(tmp_path, capsys) -> None:
     assert al["physics_steps"] == 10 * al["steps"] and al["median_us"] > 0
     assert al["contact_steps"] == 0  # the floor guard never handed a step to contacts
     for label in ("n-sweep", "before", "p = 3", "general path", "paper-example2", "arm run", "joint servo", "12, 6",
-                  "these steps",
+                  "these steps", "issue 14 overall",
                   "arm inner loop"):
         assert label in text
