@@ -784,9 +784,23 @@ def format_table(results: dict) -> str:
                      f"{ARM_RUN_RATIO[0]:.2f}x ({ARM_RUN_RATIO[1]:.2f}-{ARM_RUN_RATIO[2]:.2f}x)")
     cp = results.get("campaign")
     if cp:
-        lines.append(f"campaign of {cp['n_runs']} paper-example2 runs on {cp['workers']} Dask workers: "
-                     f"{cp['wall_s']:.1f} s wall (cluster start-up included), "
-                     f"{cp['runs_per_s']:.1f} runs/s, {cp['ok']} ok"
-                     + (f", {cp['cpu_ms_per_run']:.1f} ms CPU per run (client, scheduler, workers)"
-                        if cp.get("cpu_ms_per_run") is not None else ""))
+        lines.append(campaign_text(cp))
     return "\n".join(lines)
+
+
+#: Campaign throughput when issue 14 was filed (the issue's figure: 2,000 paper-example2
+#: runs on 2 workers, under load), and the batching's side-by-side ratio (median, range).
+CAMPAIGN_BEFORE_RUNS_PER_S: tuple[float, float] = (50.0, 60.0)
+CAMPAIGN_BATCHING_RATIO: tuple[float, float, float] = (1.43, 1.14, 1.51)
+
+
+def campaign_text(cp: dict[str, Any]) -> str:
+    """The campaign throughput line (``campaign_throughput``'s result) with its before figure."""
+    return (f"campaign of {cp['n_runs']} paper-example2 runs on {cp['workers']} Dask workers: "
+            f"{cp['wall_s']:.1f} s wall (cluster start-up included), "
+            f"{cp['runs_per_s']:.1f} runs/s, {cp['ok']} ok"
+            + (f", {cp['cpu_ms_per_run']:.1f} ms CPU per run (client, scheduler, workers)"
+               if cp.get("cpu_ms_per_run") is not None else "")
+            + f"; before: {CAMPAIGN_BEFORE_RUNS_PER_S[0]:.0f}-{CAMPAIGN_BEFORE_RUNS_PER_S[1]:.0f} "
+            f"runs/s when issue 14 was filed (under load; recorded), the workers' batching "
+            f"{CAMPAIGN_BATCHING_RATIO[0]:.2f}x side by side")

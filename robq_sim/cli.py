@@ -303,6 +303,10 @@ def _cmd_bench(args: argparse.Namespace) -> int:
         from robq_sim.campaign import campaign_throughput
 
         res["campaign"] = campaign_throughput(args.campaign_runs, progress=None)
+        if args.only_extra:  # the standard report below prints it otherwise
+            from robq_sim.bench import campaign_text
+
+            print(campaign_text(res["campaign"]))
     if not args.only_extra:
         print(format_table(res))
     if args.json:

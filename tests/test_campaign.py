@@ -228,6 +228,23 @@ def test_throughput_small(cluster):
     res = campaign_throughput(8, scheduler=cluster, backend=BACKEND)
     assert res["executed"] == 8 and res["ok"] == 8
     assert res["runs_per_s"] > 0
+    from robq_sim.bench import campaign_text
+
+    line = campaign_text(res)
+    assert f"{res['runs_per_s']:.1f} runs/s, 8 ok" in line and "before: 50-60 runs/s" in line
+
+
+def test_bench_only_extra_prints_the_campaign_line(monkeypatch, capsys):
+    """--only-extra --campaign-runs prints the throughput (it printed only the JSON path)."""
+    import robq_sim.campaign as campaign
+    from robq_sim.cli import main
+
+    fake = {"n_runs": 5, "executed": 5, "wall_s": 1.0, "runs_per_s": 5.0, "mean_run_s": 0.01,
+            "workers": 2, "ok": 5, "cpu_ms_per_run": 3.0}
+    monkeypatch.setattr(campaign, "campaign_throughput", lambda n, progress=None: fake)
+    assert main(["bench", "--only-extra", "--campaign-runs", "5", "--quiet"]) == 0
+    out = capsys.readouterr().out.strip().splitlines()
+    assert out and out[-1].startswith("campaign of 5 paper-example2 runs on 2 Dask workers") and "5.0 runs/s" in out[-1]
 
 
 def test_builtin_paper_spec():
