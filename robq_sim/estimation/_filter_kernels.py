@@ -368,6 +368,36 @@ def _vol_gap(q, n, c0, sgp, eep):  # pragma: no cover - compiled
 
 
 @njit(cache=True)
+def _log_step(x, f, df, hi):  # pragma: no cover - compiled
+    """roots.root_log's Newton step on log x for f(x) with df = x f'(x), clamped to a factor
+    e^4 and, while no upper bracket is known and f < 0, at least e^0.5 upwards."""
+    step = -f / df if df > 0.0 else (4.0 if f < 0.0 else -4.0)
+    if hi == math.inf and f < 0.0:
+        step = max(step, 0.5)
+    step = min(max(step, -4.0), 4.0)
+    return x * math.exp(step)
+
+
+@njit(cache=True)
+def _bracketed(xn, lo, hi):  # pragma: no cover - compiled
+    """roots.root_log's safeguard: xn if inside (lo, hi), else the bracket's geometric mean
+    (or e^-4 hi, e^4 lo where one end is open)."""
+    if lo < xn < hi:
+        return xn
+    if lo > 0.0 and hi < math.inf:
+        return math.sqrt(lo * hi)
+    if hi < math.inf:
+        return hi * math.exp(-4.0)
+    return lo * math.exp(4.0)
+
+
+@njit(cache=True)
+def _log_converged(x, xn, lo, hi):  # pragma: no cover - compiled
+    """roots.root_log's stop: the step below 1e-13 in log, or the bracket within 4e-16."""
+    return abs(math.log(xn / x)) <= 1e-13 or (lo > 0.0 and hi <= lo * (1.0 + 4e-16))
+
+
+@njit(cache=True)
 def _root_log(q, n, m, c0, sgp, eep, use_far, q_far):  # pragma: no cover - compiled
     """roots.root_log on _dvol_log, with far(q) = 0 <= vol_gap(q) <= FAR_GAP when use_far."""
     lo, hi = 0.0, math.inf
@@ -383,22 +413,12 @@ def _root_log(q, n, m, c0, sgp, eep, use_far, q_far):  # pragma: no cover - comp
                     return q
         else:
             return q
-        step = -f / df if df > 0.0 else (4.0 if f < 0.0 else -4.0)
-        if hi == math.inf and f < 0.0:
-            step = max(step, 0.5)
-        step = min(max(step, -4.0), 4.0)
-        qn = q * math.exp(step)
+        qn = _log_step(q, f, df, hi)
         if f < 0.0 and hi == math.inf and use_far and q_far < math.inf:
             qn = max(qn, q_far)
             q_far = math.inf
-        if not lo < qn < hi:
-            if lo > 0.0 and hi < math.inf:
-                qn = math.sqrt(lo * hi)
-            elif hi < math.inf:
-                qn = hi * math.exp(-4.0)
-            else:
-                qn = lo * math.exp(4.0)
-        if abs(math.log(qn / q)) <= 1e-13 or (lo > 0.0 and hi <= lo * (1.0 + 4e-16)):
+        qn = _bracketed(qn, lo, hi)
+        if _log_converged(q, qn, lo, hi):
             return qn
         if qn > 1e300 or qn < 1e-300:
             return q
@@ -783,19 +803,8 @@ def _volume_parameter_ab(a, b):  # pragma: no cover - compiled
             lo = p
         else:
             return p
-        step = -f / df if df > 0.0 else (4.0 if f < 0.0 else -4.0)
-        if hi == math.inf and f < 0.0:
-            step = max(step, 0.5)
-        step = min(max(step, -4.0), 4.0)
-        pn = p * math.exp(step)
-        if not lo < pn < hi:
-            if lo > 0.0 and hi < math.inf:
-                pn = math.sqrt(lo * hi)
-            elif hi < math.inf:
-                pn = hi * math.exp(-4.0)
-            else:
-                pn = lo * math.exp(4.0)
-        if abs(math.log(pn / p)) <= 1e-13 or (lo > 0.0 and hi <= lo * (1.0 + 4e-16)):
+        pn = _bracketed(_log_step(p, f, df, hi), lo, hi)
+        if _log_converged(p, pn, lo, hi):
             return pn
         if pn > 1e300 or pn < 1e-300:
             return p
