@@ -34,7 +34,7 @@ law is in :mod:`robq_sim.plants._arm_kernel`.
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Sequence
+from collections.abc import Callable
 from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any
@@ -661,38 +661,3 @@ class ArmPlant(ToolReadouts):
         """Flags (6,): joint j's torque was clipped at some physics step of the last period."""
         return self._sat.copy()
 
-    @property
-    def clip_counts(self) -> NDArray[np.int64]:
-        """Per joint (6,): number of control periods since reset in which it was clipped."""
-        return self._clip_counts.copy()
-
-    @property
-    def clip_count(self) -> int:
-        """Total (joint, control period) clip events since reset (sum of :attr:`clip_counts`).
-        :attr:`physics_clip_count` counts (joint, physics step) events."""
-        return int(self._clip_counts.sum())
-
-    @property
-    def time(self) -> float:
-        """Simulated time s since reset (k * control_period, no float drift)."""
-        return self._k * self.config.control_period
-
-    @property
-    def k(self) -> int:
-        """Control steps taken since reset."""
-        return self._k
-
-    @property
-    def force(self) -> Array:
-        """External force (3,) N applied on the tool during the last control period."""
-        return self._force.copy()
-
-    def run(self, u_seq: Sequence[ArrayLike] | Array) -> Array:
-        """Convenience: step through ``u_seq`` (N, 3) mm; return axis states (N + 1, 3, 2)."""
-        u_arr = as_matrix("u_seq", u_seq, (None, 3))
-        out = np.empty((u_arr.shape[0] + 1, 3, 2))
-        out[0] = self.axis_states()
-        for i, u in enumerate(u_arr):
-            self.step(u)
-            out[i + 1] = self.axis_states()
-        return out

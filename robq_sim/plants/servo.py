@@ -66,7 +66,7 @@ builder, the IK and the tuning harness are in servo_model.py, servo_ik.py, servo
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any
@@ -625,38 +625,4 @@ class ServoPlant(ToolReadouts):
         physics step; at any physics step with ``check_each_physics_step``)."""
         return self._sat.copy()
 
-    @property
-    def clip_counts(self) -> NDArray[np.int64]:
-        """Per joint (6,): number of control periods since reset in which it was clipped."""
-        return self._clip_counts.copy()
-
-    @property
-    def clip_count(self) -> int:
-        """Total (joint, control period) clip events since reset (sum of :attr:`clip_counts`)."""
-        return int(self._clip_counts.sum())
-
-    @property
-    def time(self) -> float:
-        """Simulated time s since reset (k * control_period, no float drift)."""
-        return self._k * self.config.control_period
-
-    @property
-    def k(self) -> int:
-        """Control steps taken since reset."""
-        return self._k
-
-    @property
-    def force(self) -> Array:
-        """External force (3,) N applied on the tool during the last control period."""
-        return self._force.copy()
-
-    def run(self, u_seq: Sequence[ArrayLike] | Array) -> Array:
-        """Convenience: step through ``u_seq`` (N, 3) mm; return axis states (N + 1, 3, 2)."""
-        u_arr = as_matrix("u_seq", u_seq, (None, 3))
-        out = np.empty((u_arr.shape[0] + 1, 3, 2))
-        out[0] = self.axis_states()
-        for i, u in enumerate(u_arr):
-            self.step(u)
-            out[i + 1] = self.axis_states()
-        return out
 

@@ -3,16 +3,21 @@ joint-servo :class:`~robq_sim.plants.servo.ServoPlant`) report about their tool 
 
 A base class of both: it reads the MuJoCo model and data of the subclass, which provides
 ``model``, ``data``, ``_site`` (the tool site), ``_J`` ((6, nv) buffer), ``_qref`` (the home
-orientation, wxyz), ``setpoint`` (3,) m and ``tracker_position`` (3,) m.
+orientation, wxyz), ``setpoint`` (3,) m, ``tracker_position`` (3,) m, ``config`` (with
+``control_period`` s), ``step(u_mm)``, and the counters ``_k``, ``_clip_counts`` (6,) and
+``_force`` (3,) N that its step keeps.
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import mujoco
 import numpy as np
-from numpy.typing import NDArray
+from numpy.typing import ArrayLike, NDArray
+
+from robq_sim.checks import as_matrix
 
 __all__ = ["ToolReadouts"]
 
@@ -30,6 +35,11 @@ class ToolReadouts:
     _site: int
     _J: Array
     _qref: Array
+    _clip_counts: NDArray[np.int64]
+    _k: int
+    _force: Array
+    config: Any
+    step: Callable[..., None]
 
     # ------------------------------------------------------------------ kinematics helpers
     def _jac(self) -> Array:
@@ -79,3 +89,39 @@ class ToolReadouts:
     def qvel(self) -> Array:
         """Joint velocities (6,) rad/s."""
         return self.data.qvel.copy()
+
+    # ------------------------------------------------------------------ counters, time
+    @property
+    def clip_counts(self) -> NDArray[np.int64]:
+        """Per joint (6,): number of control periods since reset in which it was clipped."""
+        return self._clip_counts.copy()
+
+    @property
+    def clip_count(self) -> int:
+        """Total (joint, control period) clip events since reset (sum of :attr:`clip_counts`)."""
+        return int(self._clip_counts.sum())
+
+    @property
+    def time(self) -> float:
+        """Simulated time s since reset (k * control_period, no float drift)."""
+        return self._k * self.config.control_period
+
+    @property
+    def k(self) -> int:
+        """Control steps taken since reset."""
+        return self._k
+
+    @property
+    def force(self) -> Array:
+        """External force (3,) N applied on the tool during the last control period."""
+        return self._force.copy()
+
+    def run(self, u_seq: Sequence[ArrayLike] | Array) -> Array:
+        """Convenience: step through ``u_seq`` (N, 3) mm; return axis states (N + 1, 3, 2)."""
+        u_arr = as_matrix("u_seq", u_seq, (None, 3))
+        out = np.empty((u_arr.shape[0] + 1, 3, 2))
+        out[0] = self.axis_states()
+        for i, u in enumerate(u_arr):
+            self.step(u)
+            out[i + 1] = self.axis_states()
+        return out
