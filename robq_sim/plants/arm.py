@@ -50,7 +50,6 @@ from robq_sim.plants.arm_model import (
     JOINT_NAMES,
     TCP_SITE,
     TOOL_BODY,
-    TRACKER_BODY,
     scene_path,
 )
 from robq_sim.plants.tool_readouts import ToolReadouts
@@ -389,22 +388,7 @@ class ArmPlant(ToolReadouts):
         self._qref = np.zeros(4)
         mujoco.mju_mat2Quat(self._qref, d.site_xmat[self._site])
         self._par[28:32] = self._qref
-        self.setpoint = (
-            np.array(cfg.setpoint, dtype=np.float64)
-            if cfg.setpoint is not None
-            else self.home_tool_position.copy()
-        )
-        if cfg.tracker_position is not None:
-            self.tracker_position = np.array(cfg.tracker_position, dtype=np.float64)
-        else:
-            try:
-                tid = m.body(TRACKER_BODY).id
-            except KeyError as exc:
-                raise ConfigError(
-                    f"tracker_position: not given and the scene has no body {TRACKER_BODY!r}"
-                ) from exc
-            self.tracker_position = d.xpos[tid].copy()
-        self._shoulder = d.xpos[m.body("upper_arm_link").id].copy()
+        self._place_targets(cfg.setpoint, cfg.tracker_position)
         try:
             self._q_setpoint = self._solve_ik(self.setpoint, self._home, "setpoint")
         except InputError as exc:

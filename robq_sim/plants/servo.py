@@ -82,7 +82,6 @@ from robq_sim.plants.arm_model import (
     JOINT_NAMES,
     TCP_SITE,
     TOOL_BODY,
-    TRACKER_BODY,
     scene_path,
 )
 from robq_sim.plants.servo_ik import IK_SOLVERS, IKResult, make_ik
@@ -366,22 +365,7 @@ class ServoPlant(ToolReadouts):
             tol_rad=cfg.ik_tol_rad,
             max_iter=cfg.ik_max_iter,
         )
-        self.setpoint = (
-            np.array(cfg.setpoint, dtype=np.float64)
-            if cfg.setpoint is not None
-            else self.home_tool_position.copy()
-        )
-        if cfg.tracker_position is not None:
-            self.tracker_position = np.array(cfg.tracker_position, dtype=np.float64)
-        else:
-            try:
-                tid = m.body(TRACKER_BODY).id
-            except KeyError as exc:
-                raise ConfigError(
-                    f"tracker_position: not given and the scene has no body {TRACKER_BODY!r}"
-                ) from exc
-            self.tracker_position = d.xpos[tid].copy()
-        self._shoulder = d.xpos[m.body("upper_arm_link").id].copy()
+        self._place_targets(cfg.setpoint, cfg.tracker_position)
         try:
             self._q_setpoint = self._ik_or_raise(self.setpoint, self._home, "setpoint", InputError)
         except InputError as exc:

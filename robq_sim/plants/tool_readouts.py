@@ -18,6 +18,8 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from robq_sim.checks import as_matrix
+from robq_sim.errors import ConfigError
+from robq_sim.plants.arm_model import TRACKER_BODY
 
 __all__ = ["ToolReadouts"]
 
@@ -35,11 +37,32 @@ class ToolReadouts:
     _site: int
     _J: Array
     _qref: Array
+    _shoulder: Array
+    home_tool_position: Array
     _clip_counts: NDArray[np.int64]
     _k: int
     _force: Array
     config: Any
     step: Callable[..., None]
+
+    # ------------------------------------------------------------------ set-up
+    def _place_targets(self, setpoint: Any, tracker_position: Any) -> None:
+        """Set ``setpoint`` (3,) m (None: the home tool position), ``tracker_position`` (3,) m
+        (None: the scene's tracker body) and the shoulder's position, from the model at home."""
+        m, d = self.model, self.data
+        self.setpoint = (np.array(setpoint, dtype=np.float64) if setpoint is not None
+                         else self.home_tool_position.copy())
+        if tracker_position is not None:
+            self.tracker_position = np.array(tracker_position, dtype=np.float64)
+        else:
+            try:
+                tid = m.body(TRACKER_BODY).id
+            except KeyError as exc:
+                raise ConfigError(
+                    f"tracker_position: not given and the scene has no body {TRACKER_BODY!r}"
+                ) from exc
+            self.tracker_position = d.xpos[tid].copy()
+        self._shoulder = d.xpos[m.body("upper_arm_link").id].copy()
 
     # ------------------------------------------------------------------ kinematics helpers
     def _jac(self) -> Array:
