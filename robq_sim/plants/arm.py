@@ -34,7 +34,6 @@ law is in :mod:`robq_sim.plants._arm_kernel`.
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
 from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any
@@ -52,13 +51,12 @@ from robq_sim.plants.arm_model import (
     TOOL_BODY,
     scene_path,
 )
-from robq_sim.plants.tool_readouts import ToolReadouts
+from robq_sim.plants.tool_readouts import ForceSampler, ToolReadouts
 
 __all__ = ["ArmConfig", "ArmPlant", "ForceSampler"]
 
 Array = NDArray[np.float64]
 #: ``fn(k, t) -> (3,)`` external force on the tool (N, world frame) for control step k at time t s.
-ForceSampler = Callable[[int, float], ArrayLike]
 
 _MM = 1000.0
 _IK_TOL_M = 1e-12  # IK position tolerance (m) = 1e-9 mm
@@ -501,23 +499,6 @@ class ArmPlant(ToolReadouts):
         self._warn0 = self._warning_total()
         self._warn_counts = self.data.warning.number.copy()
         self._warn_bytes = self._warn_counts.tobytes()
-
-    def set_external_force_sampler(self, fn: ForceSampler | None) -> None:
-        """Install ``fn(k, t) -> (3,)`` N, the external force on the tool during control step k
-        (held over the period); None removes it. Each value must satisfy |f| <= force_bound."""
-        if fn is not None and not callable(fn):
-            raise InputError(f"fn: expected a callable or None, found {type(fn).__name__}")
-        self._sampler = fn
-
-    def _check_force(self, f: ArrayLike) -> Array:
-        fv = as_vector("force", f, 3)
-        bound = self.config.force_bound
-        nrm = float(np.linalg.norm(fv))
-        if nrm > bound * (1.0 + 1e-9) + 1e-12:
-            raise InputError(
-                f"force: |f| = {nrm:.6g} N exceeds force_bound={bound:g} N (ArmConfig.force_bound)"
-            )
-        return fv
 
     def step(self, u_mm: ArrayLike, force: ArrayLike | None = None) -> None:
         """Advance one control period with command ``u_mm`` (3,) mm (commanded position offset

@@ -66,7 +66,7 @@ builder, the IK and the tuning harness are in servo_model.py, servo_ik.py, servo
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Mapping
+from collections.abc import Mapping
 from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any
@@ -86,7 +86,7 @@ from robq_sim.plants.arm_model import (
 )
 from robq_sim.plants.servo_ik import IK_SOLVERS, IKResult, make_ik
 from robq_sim.plants.servo_model import ServoParams, servo_model
-from robq_sim.plants.tool_readouts import ToolReadouts
+from robq_sim.plants.tool_readouts import ForceSampler, ToolReadouts
 
 __all__ = [
     "INNER_LOOP",
@@ -99,7 +99,6 @@ __all__ = [
 
 Array = NDArray[np.float64]
 #: ``fn(k, t) -> (3,)`` external force on the tool (N, world frame) for control step k at time t s.
-ForceSampler = Callable[[int, float], ArrayLike]
 #: The scenario's ``[arm] inner_loop`` value this plant stands for.
 INNER_LOOP = "joint-servo"
 
@@ -465,23 +464,6 @@ class ServoPlant(ToolReadouts):
         self._k = 0
         self._warn0 = int(d.warning.number.sum())
         self._warn_counts = d.warning.number.copy()
-
-    def set_external_force_sampler(self, fn: ForceSampler | None) -> None:
-        """Install ``fn(k, t) -> (3,)`` N, the external force on the tool during control step k
-        (held over the period); None removes it. Each value must satisfy |f| <= force_bound."""
-        if fn is not None and not callable(fn):
-            raise InputError(f"fn: expected a callable or None, found {type(fn).__name__}")
-        self._sampler = fn
-
-    def _check_force(self, f: ArrayLike) -> Array:
-        fv = as_vector("force", f, 3)
-        bound = self.config.force_bound
-        nrm = float(np.linalg.norm(fv))
-        if nrm > bound * (1.0 + 1e-9) + 1e-12:
-            raise InputError(
-                f"force: |f| = {nrm:.6g} N exceeds force_bound={bound:g} N (ServoConfig.force_bound)"
-            )
-        return fv
 
     def _saturation(self) -> NDArray[np.bool_]:
         """Joints whose servo force or total actuator torque is at its limit now."""

@@ -17,14 +17,16 @@ import mujoco
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from robq_sim.checks import as_matrix
-from robq_sim.errors import ConfigError
+from robq_sim.checks import as_matrix, as_vector
+from robq_sim.errors import ConfigError, InputError
 from robq_sim.plants.arm_model import TRACKER_BODY
 
-__all__ = ["ToolReadouts"]
+__all__ = ["ForceSampler", "ToolReadouts"]
 
 Array = NDArray[np.float64]
 _MM = 1000.0  # mm per m
+#: ``fn(k, t) -> (3,)`` N: the external force on the tool during control step k at t s.
+ForceSampler = Callable[[int, float], ArrayLike]
 
 
 class ToolReadouts:
@@ -44,6 +46,7 @@ class ToolReadouts:
     _force: Array
     config: Any
     step: Callable[..., None]
+    _sampler: Any
 
     # ------------------------------------------------------------------ set-up
     def _place_targets(self, setpoint: Any, tracker_position: Any) -> None:
@@ -63,6 +66,25 @@ class ToolReadouts:
                 ) from exc
             self.tracker_position = d.xpos[tid].copy()
         self._shoulder = d.xpos[m.body("upper_arm_link").id].copy()
+
+    def set_external_force_sampler(self, fn: ForceSampler | None) -> None:
+        """Install ``fn(k, t) -> (3,)`` N, the external force on the tool during control step k
+        (held over the period); None removes it. Each value must satisfy |f| <= force_bound."""
+        if fn is not None and not callable(fn):
+            raise InputError(f"fn: expected a callable or None, found {type(fn).__name__}")
+        self._sampler = fn
+
+    def _check_force(self, f: ArrayLike) -> Array:
+        """``f`` (3,) N checked against the config's force_bound (N)."""
+        fv = as_vector("force", f, 3)
+        bound = self.config.force_bound
+        nrm = float(np.linalg.norm(fv))
+        if nrm > bound * (1.0 + 1e-9) + 1e-12:
+            raise InputError(
+                f"force: |f| = {nrm:.6g} N exceeds force_bound={bound:g} N "
+                f"({type(self.config).__name__}.force_bound)"
+            )
+        return fv
 
     # ------------------------------------------------------------------ kinematics helpers
     def _jac(self) -> Array:
