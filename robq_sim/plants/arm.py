@@ -42,7 +42,7 @@ import mujoco
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from robq_sim.checks import as_matrix, as_scalar, as_vector
+from robq_sim.checks import as_matrix, as_vector
 from robq_sim.errors import ConfigError, DivergenceError, InputError
 from robq_sim.plants.arm_model import (
     HOME_QPOS,
@@ -51,6 +51,7 @@ from robq_sim.plants.arm_model import (
     TOOL_BODY,
     scene_path,
 )
+from robq_sim.plants.config_fields import check_arm_fields, config_scalar, config_vector
 from robq_sim.plants.tool_readouts import ForceSampler, ToolReadouts
 
 __all__ = ["ArmConfig", "ArmPlant", "ForceSampler"]
@@ -64,21 +65,6 @@ _IK_TOL_RAD = 1e-11
 _IK_MAX_ITER = 200
 _IK_STEP_MAX = 0.3  # rad per Newton step
 _IK_LAMBDA = 1e-4
-_MULTIPLE_RTOL = 1e-9
-
-
-def _vec_field(name: str, value: Any, n: int) -> tuple[float, ...]:
-    try:
-        return tuple(float(v) for v in as_vector(name, value, n))
-    except InputError as exc:
-        raise ConfigError(str(exc)) from exc
-
-
-def _scalar_field(name: str, value: Any, **kw: bool) -> float:
-    try:
-        return as_scalar(name, value, **kw)
-    except InputError as exc:
-        raise ConfigError(str(exc)) from exc
 
 
 #: Added to each floor guard level (m): far above the round-off of a height (~1e-16 m) and far
@@ -243,39 +229,19 @@ class ArmConfig:
 
     def __post_init__(self) -> None:
         set_ = object.__setattr__
-        dt = _scalar_field("physics_dt", self.physics_dt, positive=True)
-        cp = _scalar_field("control_period", self.control_period, positive=True)
-        ratio = cp / dt
-        n = round(ratio)
-        if n < 1 or abs(ratio - n) > _MULTIPLE_RTOL * max(1.0, ratio):
-            raise ConfigError(
-                f"control_period: expected a whole multiple of physics_dt={dt:g} s, found {cp:g} s"
-            )
-        set_(self, "physics_dt", dt)
-        set_(self, "control_period", cp)
+        check_arm_fields(self)
         for name in ("a", "b"):
-            v = _vec_field(name, getattr(self, name), 3)
+            v = config_vector(name, getattr(self, name), 3)
             if min(v) <= 0:
                 raise ConfigError(f"{name}: expected positive gains, found {v}")
             set_(self, name, v)
-        set_(self, "orient_kp", _scalar_field("orient_kp", self.orient_kp, positive=True))
-        set_(self, "orient_kd", _scalar_field("orient_kd", self.orient_kd, positive=True))
-        set_(self, "home_qpos", _vec_field("home_qpos", self.home_qpos, 6))
-        for name in ("setpoint", "tracker_position"):
-            v = getattr(self, name)
-            if v is not None:
-                set_(self, name, _vec_field(name, v, 3))
+        set_(self, "orient_kp", config_scalar("orient_kp", self.orient_kp, positive=True))
+        set_(self, "orient_kd", config_scalar("orient_kd", self.orient_kd, positive=True))
         set_(
             self,
             "inverse_damping",
-            _scalar_field("inverse_damping", self.inverse_damping, nonnegative=True),
+            config_scalar("inverse_damping", self.inverse_damping, nonnegative=True),
         )
-        set_(
-            self,
-            "singular_threshold",
-            _scalar_field("singular_threshold", self.singular_threshold, positive=True),
-        )
-        set_(self, "force_bound", _scalar_field("force_bound", self.force_bound, nonnegative=True))
 
     @property
     def substeps(self) -> int:

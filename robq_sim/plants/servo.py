@@ -75,7 +75,7 @@ import mujoco
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from robq_sim.checks import as_matrix, as_scalar, as_vector
+from robq_sim.checks import as_matrix, as_vector
 from robq_sim.errors import ConfigError, DivergenceError, InputError
 from robq_sim.plants.arm_model import (
     HOME_QPOS,
@@ -84,6 +84,7 @@ from robq_sim.plants.arm_model import (
     TOOL_BODY,
     scene_path,
 )
+from robq_sim.plants.config_fields import check_arm_fields, config_flag, config_scalar, config_vector
 from robq_sim.plants.servo_ik import IK_SOLVERS, IKResult, make_ik
 from robq_sim.plants.servo_model import ServoParams, servo_model
 from robq_sim.plants.tool_readouts import ForceSampler, ToolReadouts
@@ -103,7 +104,6 @@ Array = NDArray[np.float64]
 INNER_LOOP = "joint-servo"
 
 _MM = 1000.0
-_MULTIPLE_RTOL = 1e-9
 # Generous upper bound of the distance from the shoulder joint to the tool (m): the sum of the
 # UR5's link lengths and offsets. Beyond it a target is unreachable without trying IK.
 _MAX_REACH = 0.425 + 0.39225 + 0.09465 + 0.0823 + 0.13585
@@ -114,37 +114,6 @@ _SAT_RTOL = 1e-9
 def _where(target: Array) -> list[float]:
     """A target (3,) m as an error message shows it."""
     return np.round(target, 6).tolist()  # type: ignore[no-any-return]
-
-
-def _cfg_err(exc: InputError) -> ConfigError:
-    return ConfigError(str(exc))
-
-
-def _vec(name: str, value: Any, n: int, *, positive: bool = False, nonneg: bool = False) -> tuple[float, ...]:
-    try:
-        v = as_vector(name, value, n)
-    except InputError as exc:
-        raise _cfg_err(exc) from exc
-    if positive and not np.all(v > 0):
-        raise ConfigError(f"{name}: expected positive values, found {v.tolist()}")
-    if nonneg and not np.all(v >= 0):
-        raise ConfigError(f"{name}: expected non-negative values, found {v.tolist()}")
-    return tuple(float(x) for x in v)
-
-
-def _scalar(name: str, value: Any, **kw: bool) -> float:
-    if isinstance(value, bool):
-        raise ConfigError(f"{name}: expected a number, found {value!r}")
-    try:
-        return as_scalar(name, value, **kw)
-    except InputError as exc:
-        raise _cfg_err(exc) from exc
-
-
-def _flag(name: str, value: Any) -> bool:
-    if not isinstance(value, bool):
-        raise ConfigError(f"{name}: expected true or false, found {value!r}")
-    return value
 
 
 @dataclass(frozen=True)
@@ -188,42 +157,21 @@ class ServoConfig:
 
     def __post_init__(self) -> None:
         set_ = object.__setattr__
-        dt = _scalar("physics_dt", self.physics_dt, positive=True)
-        cp = _scalar("control_period", self.control_period, positive=True)
-        ratio = cp / dt
-        n = round(ratio)
-        if n < 1 or abs(ratio - n) > _MULTIPLE_RTOL * max(1.0, ratio):
-            raise ConfigError(
-                f"control_period: expected a whole multiple of physics_dt={dt:g} s, found {cp:g} s"
-            )
-        set_(self, "physics_dt", dt)
-        set_(self, "control_period", cp)
+        check_arm_fields(self)
         for name in ("kp", "kv"):
-            set_(self, name, _vec(name, getattr(self, name), 6, positive=True))
+            set_(self, name, config_vector(name, getattr(self, name), 6, positive=True))
         for name in ("armature", "damping", "frictionloss"):
-            set_(self, name, _vec(name, getattr(self, name), 6, nonneg=True))
-        set_(self, "filter_tau", _scalar("filter_tau", self.filter_tau, nonnegative=True))
-        set_(self, "gravity_compensation", _flag("gravity_compensation", self.gravity_compensation))
-        set_(self, "contacts", _flag("contacts", self.contacts))
-        set_(self, "check_each_physics_step", _flag("check_each_physics_step", self.check_each_physics_step))
+            set_(self, name, config_vector(name, getattr(self, name), 6, nonneg=True))
+        set_(self, "filter_tau", config_scalar("filter_tau", self.filter_tau, nonnegative=True))
+        for name in ("gravity_compensation", "contacts", "check_each_physics_step"):
+            set_(self, name, config_flag(name, getattr(self, name)))
         if not isinstance(self.ik_solver, str) or self.ik_solver not in IK_SOLVERS:
             raise ConfigError(f"ik_solver: expected one of {list(IK_SOLVERS)}, found {self.ik_solver!r}")
-        set_(self, "ik_tol_m", _scalar("ik_tol_m", self.ik_tol_m, positive=True))
-        set_(self, "ik_tol_rad", _scalar("ik_tol_rad", self.ik_tol_rad, positive=True))
+        set_(self, "ik_tol_m", config_scalar("ik_tol_m", self.ik_tol_m, positive=True))
+        set_(self, "ik_tol_rad", config_scalar("ik_tol_rad", self.ik_tol_rad, positive=True))
         it = self.ik_max_iter
         if isinstance(it, bool) or not isinstance(it, int) or it < 1:
             raise ConfigError(f"ik_max_iter: expected a positive integer, found {self.ik_max_iter!r}")
-        set_(self, "home_qpos", _vec("home_qpos", self.home_qpos, 6))
-        for name in ("setpoint", "tracker_position"):
-            v = getattr(self, name)
-            if v is not None:
-                set_(self, name, _vec(name, v, 3))
-        set_(
-            self,
-            "singular_threshold",
-            _scalar("singular_threshold", self.singular_threshold, positive=True),
-        )
-        set_(self, "force_bound", _scalar("force_bound", self.force_bound, nonnegative=True))
 
     @property
     def substeps(self) -> int:
