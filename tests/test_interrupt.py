@@ -48,6 +48,12 @@ def _cli(*args: str, stderr_tty: bool) -> tuple[subprocess.Popen[bytes], int | N
     return proc, master
 
 
+#: Long enough that a signal sent after the first rows lands mid-run on a fast machine (the
+#: 1000-step arm run takes under half a second, a 400-run campaign under two): 200 s
+#: simulated, and a campaign of several seconds.
+_ARM_STEPS = 20000
+_CAMPAIGN_RUNS = 5000
+
 def _read_until(master: int, pattern: str, timeout: float) -> str:
     """Read the pty until ``pattern`` matches (the progress bar's step count)."""
     buf = b""
@@ -86,11 +92,12 @@ def _drain(master: int) -> str:
 @pytest.mark.parametrize(("sig", "code"), [(signal.SIGINT, 130), (signal.SIGTERM, 143)])
 def test_signal_during_arm_run_keeps_rows_and_says_interrupted(tmp_path, sig, code):
     out = tmp_path / "run"
-    proc, master = _cli("run", "arm", "--steps", "1000", "--out", str(out), stderr_tty=True)
+    # long enough that the signal lands mid-run: the 10 s run takes under half a second now
+    proc, master = _cli("run", "arm", "--steps", str(_ARM_STEPS), "--out", str(out), stderr_tty=True)
     assert master is not None
     try:
-        # the bar counts finished steps: once it shows >= 20 of 1000 rows exist in memory
-        _read_until(master, r"\b([2-9]\d|\d{3})/1000\b", timeout=240)
+        # the bar counts finished steps: once it shows >= 20 of them, rows exist in memory
+        _read_until(master, rf"\b([2-9]\d|\d{{3,}})/{_ARM_STEPS}\b", timeout=240)
         proc.send_signal(sig)
         rc = proc.wait(timeout=120)
         err = _drain(master)
@@ -101,7 +108,7 @@ def test_signal_during_arm_run_keeps_rows_and_says_interrupted(tmp_path, sig, co
     assert rc == code
     # one line, no traceback (the bar's carriage returns aside)
     lines = [ln for ln in re.split(r"[\r\n]+", err) if ln.strip() and "step/s" not in ln
-             and "/1000" not in ln]
+             and f"/{_ARM_STEPS}" not in ln]
     assert "Traceback" not in err
     assert len(lines) == 1, lines
     name = signal.Signals(sig).name
@@ -111,7 +118,7 @@ def test_signal_during_arm_run_keeps_rows_and_says_interrupted(tmp_path, sig, co
     assert s["status"] == "interrupted" and s["interrupted_by"] == name
     t = pq.read_table(out / "trajectory.parquet")
     k_stop = s["interrupted_at_step"]
-    assert 20 <= k_stop < 1000
+    assert 20 <= k_stop < _ARM_STEPS
     # whole steps only: k = 0..k_stop on each of X, Y, Z, in the runner's order
     assert t.column("k").to_pylist() == [k for k in range(k_stop + 1) for _ in range(3)]
     assert t.column("axis").to_pylist()[:3] == ["X", "Y", "Z"]
@@ -124,7 +131,7 @@ def test_signal_during_arm_run_keeps_rows_and_says_interrupted(tmp_path, sig, co
 def test_signal_during_campaign_leaves_a_clean_directory(tmp_path, sig, code):
     spec = tmp_path / "c.toml"
     spec.write_text('name = "c"\nscenarios = ["paper-example2"]\ncontrollers = ["robust"]\n'
-                    'noise = ["uniform"]\nseeds = 400\n')
+                    f'noise = ["uniform"]\nseeds = {_CAMPAIGN_RUNS}\n')
     out = tmp_path / "camp"
     proc, _ = _cli("campaign", str(spec), "--out", str(out), "--workers", "1", stderr_tty=False)
     try:
@@ -147,11 +154,11 @@ def test_signal_during_campaign_leaves_a_clean_directory(tmp_path, sig, code):
     lines = [ln for ln in err.splitlines() if ln.strip()]
     assert len(lines) == 1, lines
     m = re.fullmatch(rf"robq-sim: interrupted by {name}; (\d+) new runs? stored in "
-                     rf"{re.escape(str(out))} \((\d+) of the spec's 400\), run the same command "
+                     rf"{re.escape(str(out))} \((\d+) of the spec's {_CAMPAIGN_RUNS}\), run the same command "
                      r"again to resume", lines[0])
     assert m, lines[0]
     n, total = int(m.group(1)), int(m.group(2))
-    assert 1 <= n == total < 400  # a fresh directory: every stored run is new
+    assert 1 <= n == total < _CAMPAIGN_RUNS  # a fresh directory: every stored run is new
     assert not [p for p in out.rglob(".*") if p.is_file()]  # no temporary part left
     assert read_results(out).num_rows == n
     meta = json.loads((out / "campaign.json").read_text())
