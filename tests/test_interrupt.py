@@ -32,6 +32,13 @@ def _env() -> dict[str, str]:
     return env
 
 
+def _default_signals() -> None:
+    """In the child: SIGINT as a terminal's foreground job has it (the default). A test run
+    started in the background by a non-interactive shell inherits SIGINT ignored (POSIX),
+    and a process that starts with SIGINT ignored rightly keeps ignoring it."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def _cli(*args: str, stderr_tty: bool) -> tuple[subprocess.Popen[bytes], int | None]:
     """Start the CLI; with ``stderr_tty`` its stderr is a pseudo-terminal (so the progress
     bar shows how far the run is), returned as the master fd; else in its own session
@@ -39,11 +46,12 @@ def _cli(*args: str, stderr_tty: bool) -> tuple[subprocess.Popen[bytes], int | N
     cmd = [sys.executable, "-c", "import sys; from robq_sim.cli import main; sys.exit(main())", *args]
     if not stderr_tty:
         return subprocess.Popen(cmd, env=_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                                cwd=ROOT, start_new_session=True), None
+                                cwd=ROOT, start_new_session=True, preexec_fn=_default_signals), None
     master, slave = pty.openpty()
     # a window size: tqdm draws nothing on a terminal 0 columns wide
     fcntl.ioctl(slave, termios.TIOCSWINSZ, struct.pack("HHHH", 24, 120, 0, 0))
-    proc = subprocess.Popen(cmd, env=_env(), stdout=subprocess.PIPE, stderr=slave, cwd=ROOT)
+    proc = subprocess.Popen(cmd, env=_env(), stdout=subprocess.PIPE, stderr=slave, cwd=ROOT,
+                            preexec_fn=_default_signals)
     os.close(slave)
     return proc, master
 
