@@ -209,15 +209,22 @@ def _predict(A, B, u, P, xhat, W, cover, out):  # pragma: no cover - compiled
 
 
 @njit(cache=True)
-def _scalar_volume_q(sigma, e2):  # pragma: no cover - compiled
-    """whitened.scalar_volume_q for n = 2 (the same operations); sigma > 0."""
-    cc = -(1.0 + 2.0 * (e2 - 1.0) / sigma)
-    if cc >= 0.0:
-        return 0.0
-    bc = 3.0 - sigma + e2
-    ac = sigma
-    disc = math.sqrt(bc * bc - 4.0 * ac * cc)
-    return (-bc + disc) / (2.0 * ac) if bc <= 0.0 else (-2.0 * cc) / (bc + disc)
+def _scalar_beta_min(sigma, e2):  # pragma: no cover - compiled
+    """fusion._scalar_q's smallest beta over q for a scalar reading: sigma = c'Pc / V,
+    e2 = delta^2 / V (<= 0: the reading misses the prior)."""
+    ae = math.sqrt(e2)
+    if ae <= 1.0:
+        return 1.0
+    if sigma <= 0.0:
+        return -math.inf
+    return 1.0 - (ae - 1.0) ** 2 / sigma
+
+
+@njit(cache=True)
+def _scalar_rel_beta(q, d2s, rel_s, ad, e_d, S, beta):  # pragma: no cover - compiled
+    """fusion._scalar_cover's bound on beta = 1 + q - delta^2 / S relative to beta: its
+    own rounding, S's (rel_s) and delta's (e_d, |delta| = ad; d2s = delta^2 / S)."""
+    return (_G3 * (1.0 + q) + d2s * (rel_s + _G3) + (2.0 * ad + e_d) * e_d / S) / beta
 
 
 @njit(cache=True)
@@ -229,17 +236,10 @@ def _fuse(c0, c1, V, delta, xh0, xh1, p00, p01, p11, cover, out):  # pragma: no 
     cPc = c0 * pc0 + c1 * pc1
     sigma = max(cPc / V, 0.0)
     e2 = delta * delta / V
-    # fusion._scalar_q
-    ae = math.sqrt(e2)
-    if ae <= 1.0:
-        beta_min = 1.0
-    elif sigma <= 0.0:
-        beta_min = -math.inf
-    else:
-        beta_min = 1.0 - (ae - 1.0) ** 2 / sigma
+    beta_min = _scalar_beta_min(sigma, e2)
     if beta_min <= 0.0:
         return False
-    q = 0.0 if sigma <= 0.0 else _scalar_volume_q(sigma, e2)
+    q = 0.0 if sigma <= 0.0 else _scalar_volume_q_n(2, sigma, e2)
     if not q > 0.0:  # the reading does not shrink the volume: the prior is kept
         out[0] = xh0
         out[1] = xh1
@@ -275,7 +275,7 @@ def _fuse(c0, c1, V, delta, xh0, xh1, p00, p01, p11, cover, out):  # pragma: no 
     # delta = y - c'xhat itself is within e_d = gamma_2 |c||xhat| + gamma_1 |delta| of
     # its exact value: delta^2 / S moves by at most (2 |delta| e_d + e_d^2) / S
     e_d = _G3 * (ac0 * abs(xh0) + ac1 * abs(xh1) + ad)
-    rel_beta = (_G3 * (1.0 + q) + d2s * (rel_s + _G3) + (2.0 * ad + e_d) * e_d / S) / beta
+    rel_beta = _scalar_rel_beta(q, d2s, rel_s, ad, e_d, S, beta)
     ak0, ak1 = abs(k0), abs(k1)
     b00, b01, b10, b11 = abs(m00), abs(m01), abs(m10), abs(m11)
     t00 = b00 * ap00 + b01 * ap01
@@ -974,13 +974,7 @@ def fuse_scalar_n(P, xh, C, V, y, cover, xo, Po, so):  # pragma: no cover - comp
     delta = y[0] - cx
     sigma = max(cPc / Vs, 0.0)
     e2 = delta * delta / Vs
-    ae = math.sqrt(e2)
-    if ae <= 1.0:
-        beta_min = 1.0
-    elif sigma <= 0.0:
-        beta_min = -math.inf
-    else:
-        beta_min = 1.0 - (ae - 1.0) ** 2 / sigma
+    beta_min = _scalar_beta_min(sigma, e2)
     if beta_min <= 0.0:
         return FUSE_FALLBACK
     q = 0.0 if sigma <= 0.0 else _scalar_volume_q_n(n, sigma, e2)
@@ -1035,7 +1029,7 @@ def fuse_scalar_n(P, xh, C, V, y, cover, xo, Po, so):  # pragma: no cover - comp
     d2s = delta * delta / S
     ad = abs(delta)
     e_d = _gam(n + 1) * (cxa + ad)
-    rel_beta = (_G3 * (1.0 + q) + d2s * (rel_s + _G3) + (2.0 * ad + e_d) * e_d / S) / beta
+    rel_beta = _scalar_rel_beta(q, d2s, rel_s, ad, e_d, S, beta)
     g = _gam(2 * n + 4)
     gk = _gam(n + 1)
     dg = np.empty(n)
