@@ -16,6 +16,7 @@ import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
 import pytest
+from scenario_texts import example2_toml
 
 from robq_sim.campaign import (
     KEY_COLUMNS,
@@ -333,22 +334,7 @@ def test_incompatible_directory(tmp_path, cluster):
         run_campaign(spec, out2, scheduler=cluster, progress=False)
 
 
-_MINE = """steps = 3
-dt = 0.01
-[system]
-A = [[1.0, 0.01], [-11.725, 0.538]]
-B = [[0.0], [11.725]]
-C = [[1.0, 0.0]]
-[cost]
-Q = [[0.001, 0.0], [0.0, 0.001]]
-R = [[1.0]]
-[bounds]
-W = [[9.0, 0.0], [0.0, 25.0]]
-V = [[4e-4]]
-[initial]
-xhat = [2.0, 10.0]
-P = [[100.0, 0.0], [0.0, 100.0]]
-"""
+_MINE = example2_toml(3)
 
 
 def test_bad_workers(tmp_path):

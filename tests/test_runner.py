@@ -6,6 +6,7 @@ import json
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
+from scenario_texts import example2_toml
 
 from robq_sim.errors import ConfigError, InconsistentMeasurementError
 from robq_sim.runner import run
@@ -151,12 +152,7 @@ def _minimal_doc():
 
 def test_minimal_scenario_file_runs(tmp_path):
     path = tmp_path / "mini.toml"
-    path.write_text(
-        "steps = 5\ndt = 0.01\n[system]\nA = [[1.0, 0.01], [-11.725, 0.538]]\nB = [[0.0], [11.725]]\n"
-        "C = [[1.0, 0.0]]\n[cost]\nQ = [[0.001, 0.0], [0.0, 0.001]]\nR = [[1.0]]\n[bounds]\n"
-        "W = [[9.0, 0.0], [0.0, 25.0]]\nV = [[4e-4]]\n[initial]\nxhat = [2.0, 10.0]\n"
-        "P = [[100.0, 0.0], [0.0, 100.0]]\n"
-    )
+    path.write_text(example2_toml(5))
     r = run(path, seed=0, controller="ce", figures=False)
     assert r.table.num_rows == 6 and r.summary["containment_rate"] == 1.0
 

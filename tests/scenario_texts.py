@@ -1,0 +1,24 @@
+"""Scenario file texts the tests write: the paper's Example 2 as a minimal linear scenario."""
+
+from __future__ import annotations
+
+
+def example2_toml(steps: int) -> str:
+    """Example 2 (forward Euler, T = 0.01 s) as a scenario file of ``steps`` steps, every
+    key written out (the shipped ``paper-example2`` has more)."""
+    return f"""steps = {steps}
+dt = 0.01
+[system]
+A = [[1.0, 0.01], [-11.725, 0.538]]
+B = [[0.0], [11.725]]
+C = [[1.0, 0.0]]
+[cost]
+Q = [[0.001, 0.0], [0.0, 0.001]]
+R = [[1.0]]
+[bounds]
+W = [[9.0, 0.0], [0.0, 25.0]]
+V = [[4e-4]]
+[initial]
+xhat = [2.0, 10.0]
+P = [[100.0, 0.0], [0.0, 100.0]]
+"""
