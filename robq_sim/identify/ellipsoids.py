@@ -46,17 +46,6 @@ def quad_form(D: Array, W: Array) -> Array:
     return np.sum(Z * Z, axis=0)
 
 
-def _whiten(Z: Array) -> Array:
-    """The rows of Z (N, r) in coordinates whitened by their second moment (Z'Z/N becomes I,
-    up to a rotation): the D-optimal weights are the same for any invertible linear map of the
-    points (z' S^-1 z does not change), and in these coordinates S is as well conditioned
-    as the points' spread allows, however elongated Z is."""
-    # By the thin SVD Z = U diag(s) V' (no Z'Z formed, so nothing squared): Z V diag(1/s)
-    # sqrt(N) = U sqrt(N), whose second moment is I.
-    U, _, _ = np.linalg.svd(Z, full_matrices=False)
-    return np.asarray(U * math.sqrt(Z.shape[0]))
-
-
 def _spans(Zw: Array, sel: list[int]) -> bool:
     """Whether the equal-weight design on the rows ``sel`` of Zw is numerically definite
     (``linalg.cholesky_lower``: pivots relative to the diagonal above 2 r eps), i.e. a
@@ -131,13 +120,15 @@ _ROUND_ITER = 2000
 
 def _khachiyan(Z: Array, tol: float, max_iter: int) -> tuple[Array, int, float]:
     """Weights u (N,) of the D-optimal design on the rows of Z (N, r), its iterations and
-    final gap on all N points. An active-set scheme (a core set): the iterations run on the
+    final gap on all N points. Z is whitened (second moment Z'Z/N = I): the weights are
+    the same for any invertible linear map of the points (z' S^-1 z does not change), and
+    in these coordinates S is as well conditioned as the points' spread allows, however
+    elongated the data are. An active-set scheme (a core set): the iterations run on the
     points of largest whitened norm (with the start's), then every point is checked against
     the result and those that violate the optimality condition by more than ``tol`` join
     the set, until none does. Each iteration then costs the active set's size, not N's; the
     answer satisfies the same condition on all N points as the plain iteration's."""
     N, r = Z.shape
-    Z = _whiten(Z)  # the same weights, a well-conditioned S (see _whiten)
     u0 = _initial_weights(Z)
     n_active = _ACTIVE_PER_DIM * r
     if N <= 2 * n_active:
@@ -185,16 +176,18 @@ def min_volume_centred_ellipsoid(
     N, n = D.shape
     if N < 1:
         raise InputError("points: expected at least one point, found none")
-    # Only V is needed: the thin SVD gives all n right singular vectors when N >= n (the
-    # full one would also form U (N, N), quadratic in the number of points).
-    _, s, Vt = np.linalg.svd(D, full_matrices=N < n)
+    # V and the first rank columns of U are used: the thin SVD gives all n right singular
+    # vectors when N >= n (the full one would also form U (N, N), quadratic in N).
+    U, s, Vt = np.linalg.svd(D, full_matrices=N < n)
     if not s[0] > 0:
         raise InputError("points: expected a nonzero point, found all zeros (no ellipsoid is defined)")
     res = max(N, n) * _EPS * s[0]
     rank = int(np.sum(s > res))
     V = Vt.T
     Z = D @ V[:, :rank]
-    u, it, gap = _khachiyan(Z, tol, max_iter)
+    # The Khachiyan weights from the whitened rows: Z = U diag(s) over the resolved
+    # directions, so U sqrt(N) has second moment I (from this SVD: nothing squared).
+    u, it, gap = _khachiyan(U[:, :rank] * math.sqrt(N), tol, max_iter)
     Wr = rank * ((Z * u[:, None]).T @ Z)
     Wf = np.zeros((n, n))
     Wf[:rank, :rank] = Wr
