@@ -45,6 +45,7 @@ if TYPE_CHECKING:
     from robq_sim.control.lqg import LQGController
     from robq_sim.control.ofrmpc import OFRMPCController
     from robq_sim.control.sdp_cvxpy import RobustSDPController
+    from robq_sim.decoupling import validate_decoupling
     from robq_sim.environment import Environment, Observation
     from robq_sim.estimation import SetMembershipFilter
     from robq_sim.estimation.kalman import KalmanFilter
@@ -63,7 +64,6 @@ if TYPE_CHECKING:
     from robq_sim.plants.base import Plant
     from robq_sim.plants.linear import LinearModel, LinearPlant
     from robq_sim.progress import progress_bar, set_progress
-    from robq_sim.recording import record_run, view_run
     from robq_sim.runner import RunResult, run, run_loops
     from robq_sim.scenarios import (
         AxisSpec,
@@ -77,8 +77,8 @@ if TYPE_CHECKING:
     from robq_sim.sets.ellipsoid import Ellipsoid
     from robq_sim.systems import DiscreteSystem, discretise
     from robq_sim.tasks import Regulate, Setpoint, Task, Waypoints
-    from robq_sim.validation import validate_decoupling
     from robq_sim.verify import VerifyReport, format_report, verify_run
+    from robq_sim.viewer import record_run, view_run
 
 __all__ = [
     "CONTROLLERS",
@@ -219,9 +219,9 @@ _LAZY = {
     "read_steps": "robq_sim.campaign",
     "run_campaign": "robq_sim.campaign",
     "write_report": "robq_sim.campaign",
-    "record_run": "robq_sim.recording",
-    "view_run": "robq_sim.recording",
-    "validate_decoupling": "robq_sim.validation",
+    "record_run": "robq_sim.viewer",
+    "view_run": "robq_sim.viewer",
+    "validate_decoupling": "robq_sim.decoupling",
     "progress_bar": "robq_sim.progress",
     "set_progress": "robq_sim.progress",
 }

@@ -230,8 +230,8 @@ def screenshot(rrd: Path, out: Path, *, size: tuple[int, int] = (1600, 1000),
 
 
 def _case_recording(case: str, tmp: Path) -> Path:
-    from robq_sim.recording import view_run
     from robq_sim.runner import run
+    from robq_sim.viewer import view_run
 
     scenario, seed, steps = CASES[case]
     run(scenario, seed=seed, steps=steps, out=tmp / case, figures=False, progress=False)

@@ -6,16 +6,16 @@ import numpy as np
 import pytest
 
 from robq_sim.control.base import ControlStep
-from robq_sim.errors import ConfigError, InputError
-from robq_sim.validation.atlas import (
+from robq_sim.decoupling.atlas import (
     ATLAS_CRITERIA,
     atlas_entries,
     controllers_table,
     paired_ci,
     sensitivity,
 )
-from robq_sim.validation.baselines import HoldController, IntegratingLaw, TrackerPD, tune_pd
-from robq_sim.validation.w_margin import held_out_margin
+from robq_sim.decoupling.baselines import HoldController, IntegratingLaw, TrackerPD, tune_pd
+from robq_sim.decoupling.w_margin import held_out_margin
+from robq_sim.errors import ConfigError, InputError
 
 
 def test_paired_ratio_of_a_constant_factor_is_exact():
@@ -156,7 +156,7 @@ def test_pd_rule_picks_feedback_without_noise_and_none_under_heavy_noise():
 
 
 def test_atlas_slice_names_are_checked():
-    from robq_sim.validation.joint_servo import _names
+    from robq_sim.decoupling.joint_servo import _names
 
     assert _names(None, ("ur5",), "robots") == ("ur5",)
     with pytest.raises(ConfigError, match="--robots: expected some of"):
@@ -166,7 +166,7 @@ def test_atlas_slice_names_are_checked():
 def test_atlas_estimate_counts_every_task():
     """The estimate's counts equal the tasks the plan makes (poses + payload poses, the
     controllers x seeds at each closed-loop pose, both transfer runs per seed)."""
-    from robq_sim.validation.joint_servo import ATLAS_SEEDS, atlas_plans, estimate
+    from robq_sim.decoupling.joint_servo import ATLAS_SEEDS, atlas_plans, estimate
 
     plans = atlas_plans(("ur5",), ("joint-pd",), quick=True)
     est = estimate(plans, 2)
@@ -185,9 +185,9 @@ def test_robust_law_keeps_an_offset_under_the_papers_weights():
     relative (sampling falls short of the maximum, never above it); with the task weights and
     the paper's W it pulls back (u < 0)."""
     from robq_sim.control import make_controller
+    from robq_sim.decoupling.baselines import TASK_Q
     from robq_sim.identify import zoh_axis
     from robq_sim.linalg import sqrt_factor
-    from robq_sim.validation.baselines import TASK_Q
 
     A, B = zoh_axis(1835.653722695667, 59.71727201825681, 0.01)
     W = np.array([[0.032469926004366156, 5.564929183436929], [5.564929183436929, 1051.30951299341]])

@@ -49,7 +49,7 @@ def test_coupled_arm_runs_contains_and_verifies(tmp_path):
 
 def test_coupled_arm_run_records(tmp_path):
     """The Rerun recording reads a coupled arm run (one XYZ loop) as the three axes."""
-    from robq_sim.recording import view_run
+    from robq_sim.viewer import view_run
 
     sc = parse_scenario(_coupled_doc(), "coupled-arm")
     run(sc, seed=3, steps=20, out=tmp_path / "c", figures=False, progress=False)

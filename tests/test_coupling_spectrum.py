@@ -13,14 +13,14 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from robq_sim.identify import zoh_axis
-from robq_sim.validation.spectrum import (
+from robq_sim.decoupling.spectrum import (
     SpectrumSettings,
     SweepSettings,
     coupling_spectrum,
     coupling_vs_amplitude,
     spectrum_lines,
 )
+from robq_sim.identify import zoh_axis
 
 T = 0.01
 AB = ((1900.0, 80.0), (700.0, 40.0), (1800.0, 60.0))

@@ -14,15 +14,15 @@ import math
 import numpy as np
 import pytest
 
+from robq_sim.decoupling.map_report import _crossing, _verdict
 from robq_sim.errors import ConfigError
-from robq_sim.validation.map_report import _crossing, _verdict
 
 AXES = ("X", "Y", "Z")
 
 
 @pytest.fixture(scope="module")
 def quick_map(tmp_path_factory):
-    from robq_sim.validation import validate_decoupling
+    from robq_sim.decoupling import validate_decoupling
 
     out = tmp_path_factory.mktemp("map")
     doc = validate_decoupling(out, quick=True, inner_loop="joint-servo", workers=2)
@@ -38,7 +38,7 @@ def test_quick_map_schema(quick_map):
     atlas keys: per pose the coupling spectrum (F x 3 x 3 gain and phase) and at home the
     amplitude sweep; per closed-loop case every controller with J_o, rms_um, max_um,
     containment and ci95 per metric; transfer; sensitivity; atlas."""
-    from robq_sim.validation.workspace import registered_servos
+    from robq_sim.decoupling.workspace import registered_servos
 
     out, doc = quick_map
     on_disk = json.loads((out / "decoupling.json").read_text())
@@ -141,10 +141,10 @@ def test_quick_map_identified_W_covers_held_out_residuals(quick_map):
 
 
 def _tiny_plan():
+    from robq_sim.decoupling.map_driver import MapPlan
+    from robq_sim.decoupling.servo_map import MapSettings
+    from robq_sim.decoupling.workspace import PoseSpec
     from robq_sim.identify.experiment import ExperimentSettings
-    from robq_sim.validation.map_driver import MapPlan
-    from robq_sim.validation.servo_map import MapSettings
-    from robq_sim.validation.workspace import PoseSpec
 
     poses = (PoseSpec("home", "grid", (0.4869, 0.10915, 0.431859)),
              PoseSpec("inside-d4", "shoulder", (0.05, 0.0, 0.4)))
@@ -157,7 +157,7 @@ def _tiny_plan():
 def test_map_resumes_without_recomputing(tmp_path):
     """Interrupted after its first stored task, the map resumes: the stored task is not run
     again (its row is unchanged), the others are."""
-    from robq_sim.validation.map_driver import read_map, run_map
+    from robq_sim.decoupling.map_driver import read_map, run_map
 
     plan = _tiny_plan()
     seen = []
@@ -207,7 +207,7 @@ def test_verdict_flips_on_each_criterion():
 
 
 def test_payload_scene_adds_the_stated_mass_and_inertia():
-    from robq_sim.validation.workspace import PAYLOADS, PoseSpec, pose_plant
+    from robq_sim.decoupling.workspace import PAYLOADS, PoseSpec, pose_plant
 
     p5 = PAYLOADS["5kg"]
     plant, why = pose_plant(PoseSpec("home", "grid", (0.4869, 0.10915, 0.431859)), p5)
@@ -218,7 +218,7 @@ def test_payload_scene_adds_the_stated_mass_and_inertia():
 
 
 def test_bad_inner_loop_is_a_named_error(tmp_path):
-    from robq_sim.validation import validate_decoupling
+    from robq_sim.decoupling import validate_decoupling
 
     with pytest.raises(ConfigError, match="inner_loop: expected one of"):
         validate_decoupling(tmp_path, inner_loop="magic")
@@ -228,7 +228,7 @@ def test_map_runs_on_an_external_scheduler(tmp_path):
     """``scheduler=ADDRESS``: the same map on a cluster the caller started."""
     from distributed import LocalCluster
 
-    from robq_sim.validation.map_driver import run_map
+    from robq_sim.decoupling.map_driver import run_map
 
     plan = _tiny_plan()._replace(poses=_tiny_plan().poses[1:], speed_poses=())
     with LocalCluster(n_workers=1, threads_per_worker=1, processes=False, dashboard_address=None) as cl:
@@ -240,9 +240,9 @@ def test_path_case_the_robot_cannot_follow_is_skipped_with_its_reason(tmp_path):
     """A closed-loop path case whose line leaves the reachable workspace (from the elbow
     series' x = 0.78 m, 100 mm outwards) is skipped at its path identification with the
     reason, runs no closed loop, and is listed in the report's closed_loop_skipped."""
-    from robq_sim.validation.map_driver import run_map, slice_results
-    from robq_sim.validation.map_report import assemble
-    from robq_sim.validation.workspace import D4_M, PoseSpec
+    from robq_sim.decoupling.map_driver import run_map, slice_results
+    from robq_sim.decoupling.map_report import assemble
+    from robq_sim.decoupling.workspace import D4_M, PoseSpec
 
     plan = _tiny_plan()
     plan = plan._replace(poses=(PoseSpec("edge", "elbow", (0.78, D4_M, 0.431859)),), speed_poses=(),

@@ -275,7 +275,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
                                  origin="cli")
     live: list = []  # a LiveRecorder when streaming
     if args.rerun_spawn or args.rerun_connect:  # rerun is imported only here
-        from robq_sim.recording.live import LiveRecorder
+        from robq_sim.viewer.live import LiveRecorder
 
         live.append(LiveRecorder(spawn=args.rerun_spawn, connect=args.rerun_connect,
                                  raise_errors=False))
@@ -283,7 +283,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
                  solver=args.solver, noise=args.noise, steps=args.steps, out=args.out,
                  figures=not args.no_figures, overwrite=args.overwrite, recorders=live)
     if args.rerun:
-        from robq_sim.recording import record_run
+        from robq_sim.viewer import record_run
 
         record_run(result.table, result.summary, path=args.rerun)
     viewer = live[0].where if live and live[0].error is None else None
@@ -510,7 +510,7 @@ def _dispatch(args: argparse.Namespace) -> int:
         return 0
     if args.command == "validate-decoupling":
         from robq_sim.cli.outcome import decoupling_line
-        from robq_sim.validation import validate_decoupling
+        from robq_sim.decoupling import validate_decoupling
 
         vres = validate_decoupling(args.out, seed=args.seed, quick=args.quick,
                                    inner_loop=args.inner_loop, scheduler=args.scheduler,
@@ -522,7 +522,7 @@ def _dispatch(args: argparse.Namespace) -> int:
         print(decoupling_line(vres, args.out))
         return 0
     if args.command == "view":
-        from robq_sim.recording import view_run
+        from robq_sim.viewer import view_run
 
         path = view_run(args.run_dir, args.rerun)
         print(f"wrote {path} ({path.stat().st_size} bytes) from {args.run_dir}")

@@ -9,11 +9,11 @@ from typing import Any
 import numpy as np
 
 from robq_sim.arrays import Array
+from robq_sim.decoupling.coupling import CROSS_LIMIT_PCT, DEFAULT_STEP_MM
+from robq_sim.decoupling.identification import AXES
+from robq_sim.decoupling.residuals import quad_form
 from robq_sim.output.rundir import save_figure
 from robq_sim.scenarios import Scenario
-from robq_sim.validation.coupling import CROSS_LIMIT_PCT, DEFAULT_STEP_MM
-from robq_sim.validation.identification import AXES
-from robq_sim.validation.residuals import quad_form
 
 __all__ = ["jsonable", "report_markdown", "summary_table", "write_figures"]
 

@@ -15,8 +15,8 @@ from numpy.typing import NDArray
 
 from robq_sim.arrays import Array
 from robq_sim.errors import InputError
-from robq_sim.recording.rows import AxisRows, align, column, family, per_step
-from robq_sim.recording.series import (
+from robq_sim.viewer.rows import AxisRows, align, column, family, per_step
+from robq_sim.viewer.series import (
     BOUND_COLOR,
     ESTIMATE_COLOR,
     MEASURED_COLOR,

@@ -1,6 +1,6 @@
 """Rerun recordings of runs: post hoc from the saved table (:func:`record_run`,
-:func:`view_run`), or live while a run steps (:class:`~robq_sim.recording.live.LiveRecorder`).
-Both log through one :class:`~robq_sim.recording.writer.RecordingWriter`.
+:func:`view_run`), or live while a run steps (:class:`~robq_sim.viewer.live.LiveRecorder`).
+Both log through one :class:`~robq_sim.viewer.writer.RecordingWriter`.
 
 Importing this package imports rerun; the runner never does, so a run without a recording
 pays nothing. The entity tree, units and layout are described in ``docs/rerun.md``.
@@ -16,9 +16,9 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from robq_sim.errors import InputError
-from robq_sim.recording.arm import auto_feasible_set_scale
-from robq_sim.recording.blueprint import build_blueprint
-from robq_sim.recording.writer import (
+from robq_sim.viewer.arm import auto_feasible_set_scale
+from robq_sim.viewer.blueprint import build_blueprint
+from robq_sim.viewer.writer import (
     APPLICATION_ID,
     DEFAULT_TRAIL_STEPS,
     RecordingWriter,

@@ -1,7 +1,7 @@
 """The recording writer: logs a run's table rows into a Rerun stream in consecutive batches.
 
-Both paths use it: post hoc (:func:`robq_sim.recording.record_run`, the whole saved table in
-one batch) and live (:class:`robq_sim.recording.live.LiveRecorder`, the steps a run has
+Both paths use it: post hoc (:func:`robq_sim.viewer.record_run`, the whole saved table in
+one batch) and live (:class:`robq_sim.viewer.live.LiveRecorder`, the steps a run has
 finished since the last flush). Static content (geometry, styles, blueprint) is logged with
 the first batch; the arm's feasible-set magnification is chosen at the first step after the
 prior (k = 1), so rows before it are held back until that step arrives."""
@@ -16,11 +16,11 @@ import pyarrow as pa
 import rerun as rr
 
 from robq_sim.errors import InputError, ViewerError
-from robq_sim.recording.arm import ArmScene, auto_feasible_set_scale
-from robq_sim.recording.blueprint import build_blueprint, main_eye
-from robq_sim.recording.rows import check_columns, family, parse_axes, split_coupled
-from robq_sim.recording.series import Extents, range_start
-from robq_sim.recording.signals import AxisSignals, mm_states
+from robq_sim.viewer.arm import ArmScene, auto_feasible_set_scale
+from robq_sim.viewer.blueprint import build_blueprint, main_eye
+from robq_sim.viewer.rows import check_columns, family, parse_axes, split_coupled
+from robq_sim.viewer.series import Extents, range_start
+from robq_sim.viewer.signals import AxisSignals, mm_states
 
 __all__ = ["APPLICATION_ID", "DEFAULT_TRAIL_STEPS", "RecordingWriter", "open_stream"]
 

@@ -8,7 +8,7 @@ import math
 import numpy as np
 import pytest
 
-from robq_sim.validation import (
+from robq_sim.decoupling import (
     PAPER_AB,
     fit_accel_model,
     khachiyan_centred,
@@ -30,7 +30,7 @@ ACCEL_TOL_PCT = 1.0
 
 @pytest.fixture(scope="module")
 def quick_run(tmp_path_factory):
-    from robq_sim.validation import validate_decoupling
+    from robq_sim.decoupling import validate_decoupling
 
     out = tmp_path_factory.mktemp("decoupling")
     res = validate_decoupling(out, quick=True)
@@ -85,9 +85,9 @@ def test_fitted_W_contains_every_residual(quick_run):
     out, res = quick_run
     import pyarrow.parquet as pq
 
+    from robq_sim.decoupling import axis_trajectory, residuals
     from robq_sim.scenarios import load_scenario
     from robq_sim.systems import discretise
-    from robq_sim.validation import axis_trajectory, residuals
 
     sc = load_scenario("arm")
     table = pq.read_table(out / "closed_loop_paper_W" / "trajectory.parquet")

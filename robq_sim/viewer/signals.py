@@ -16,8 +16,8 @@ import numpy as np
 import rerun as rr
 
 from robq_sim.arrays import Array
-from robq_sim.recording.rows import AxisRows
-from robq_sim.recording.series import (
+from robq_sim.viewer.rows import AxisRows
+from robq_sim.viewer.series import (
     BOUND_COLOR,
     COST_BOUND_COLOR,
     ESTIMATE_COLOR,

@@ -1,8 +1,8 @@
 """``robq-sim validate-decoupling --inner-loop joint-servo``: the decoupling map of the
 joint-servo robot over its workspace, feed rates and payloads, with the coupled design
-beside the decoupled one (:mod:`~robq_sim.validation.workspace`,
-:mod:`~robq_sim.validation.servo_map`, :mod:`~robq_sim.validation.map_driver`,
-:mod:`~robq_sim.validation.map_report`)."""
+beside the decoupled one (:mod:`~robq_sim.decoupling.workspace`,
+:mod:`~robq_sim.decoupling.servo_map`, :mod:`~robq_sim.decoupling.map_driver`,
+:mod:`~robq_sim.decoupling.map_report`)."""
 
 from __future__ import annotations
 
@@ -40,9 +40,9 @@ def map_plan(quick: bool = False) -> Any:
     closed loops holding 12 poses and on 10 path cases, x 2 seeds x 2 designs) or the quick
     one (8 poses, 1 payload pose, 2 paths x 3 feeds at 1 pose, closed loops holding 3 poses
     and on 2 path cases, x 1 seed x 2 designs)."""
-    from robq_sim.validation.map_driver import MapPlan
-    from robq_sim.validation.servo_map import MapSettings
-    from robq_sim.validation.workspace import workspace_poses
+    from robq_sim.decoupling.map_driver import MapPlan
+    from robq_sim.decoupling.servo_map import MapSettings
+    from robq_sim.decoupling.workspace import workspace_poses
 
     if quick:
         return MapPlan(tuple(workspace_poses(True)), ("home",), ("home",), ("line", "circle"),
@@ -68,7 +68,7 @@ STARTUP_S = 15.0
 
 def atlas_plans(robots: tuple[str, ...], servos: tuple[str, ...], quick: bool = False) -> list[Any]:
     """The atlas: one plan per (robot, servo) slice, every slice the same experiments at its
-    own poses (:func:`robq_sim.validation.workspace.atlas_poses`): per pose the identification
+    own poses (:func:`robq_sim.decoupling.workspace.atlas_poses`): per pose the identification
     and the coupling spectrum; at home the amplitude sweep, a 5 kg payload, a line and a
     circle at the feed rates; at home and shoulder-1 (quick: home) the controllers side by
     side on :data:`ATLAS_SEEDS` (the
@@ -76,9 +76,9 @@ def atlas_plans(robots: tuple[str, ...], servos: tuple[str, ...], quick: bool = 
     option, ``robust-decoupled+i``, runs when a plan asks for it);
     transfer of the model and W from home to elbow-1 (quick: elbow-2) and from 0 kg to 5 kg
     at home on the transfer seeds."""
-    from robq_sim.validation.map_driver import MapPlan
-    from robq_sim.validation.servo_map import BASE_CONTROLLERS, MapSettings
-    from robq_sim.validation.workspace import ArmSpec, atlas_poses
+    from robq_sim.decoupling.map_driver import MapPlan
+    from robq_sim.decoupling.servo_map import BASE_CONTROLLERS, MapSettings
+    from robq_sim.decoupling.workspace import ArmSpec, atlas_poses
 
     plans = []
     for robot in robots:
@@ -133,10 +133,10 @@ def validate_decoupling_servo(out_dir: Path, *, quick: bool = False, scheduler: 
     closed_loop, verdict) are the first slice's; ``slices`` holds every slice's, ``atlas``
     and ``sensitivity`` the verdicts. Returns the JSON object."""
     from robq_sim.campaign.store import write_json
-    from robq_sim.validation.atlas import ATLAS_CRITERIA, atlas_entries, sensitivity
-    from robq_sim.validation.map_driver import run_map, slice_results
-    from robq_sim.validation.map_report import assemble, write_map_outputs
-    from robq_sim.validation.workspace import registered_robots, registered_servos
+    from robq_sim.decoupling.atlas import ATLAS_CRITERIA, atlas_entries, sensitivity
+    from robq_sim.decoupling.map_driver import run_map, slice_results
+    from robq_sim.decoupling.map_report import assemble, write_map_outputs
+    from robq_sim.decoupling.workspace import registered_robots, registered_servos
 
     out_dir = Path(out_dir)
     if out_dir.exists() and not out_dir.is_dir():

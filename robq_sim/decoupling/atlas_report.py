@@ -189,7 +189,7 @@ def atlas_markdown(doc: dict[str, Any], figs: list[str]) -> list[str]:
     crit = doc.get("atlas_criteria", {})
     if doc.get("atlas"):
         L += ["## Atlas: verdict per robot, servo and region", "",
-              f"Criteria (robq_sim/validation/atlas.py): {crit}. Coupling is the largest off-axis "
+              f"Criteria (robq_sim/decoupling/atlas.py): {crit}. Coupling is the largest off-axis "
               "gain of the 3 x 3 frequency response at f <= 2 Hz (the low-speed band); cost and accuracy "
               "are the upper 95% CI ends of robust-decoupled over robust-coupled (task-weighted J_o, RMS "
               "tool error); a criterion without data in the region is listed as not measured.", "",

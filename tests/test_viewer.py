@@ -20,9 +20,9 @@ import pytest
 from rerun.chunk import RrdReader
 
 from robq_sim.errors import InputError
-from robq_sim.recording import RECORDING_FILE, record_run, view_run
-from robq_sim.recording.live import LiveRecorder
 from robq_sim.runner import run
+from robq_sim.viewer import RECORDING_FILE, record_run, view_run
+from robq_sim.viewer.live import LiveRecorder
 
 ARM_STEPS = 30
 #: Bodies of the UR5 scene that move with the joints (one Transform3D row per step each).
@@ -262,7 +262,7 @@ def test_arm_blueprint_frames_the_tool(arm_rrd: Path, arm_table: tuple[pa.Table,
 def test_plot_ranges_leave_out_the_start(path_run: tuple[Path, pa.Table]) -> None:
     """The time series' y ranges are fitted to the steps from range_start(steps) on: lambda's
     start spike is off the top, every later value inside; lambda and the bound are apart."""
-    from robq_sim.recording.series import range_start
+    from robq_sim.viewer.series import range_start
 
     rrd, table = path_run
     views = {v["name"]: v for v in _views(rrd) if v["class"] == "TimeSeries"}
@@ -450,7 +450,7 @@ def test_run_without_rerun_never_imports_it(tmp_path: Path) -> None:
             " '--no-figures'])\n"
             "assert rc == 0, rc\n"
             "bad = sorted(m for m in sys.modules if m == 'rerun' or m.startswith('rerun.')"
-            " or m.startswith('robq_sim.recording'))\n"
+            " or m.startswith('robq_sim.viewer'))\n"
             "print('IMPORTED', bad)\n")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
                          cwd=Path(__file__).resolve().parents[1])
@@ -494,7 +494,7 @@ def test_cli_live_viewer_absent_keeps_the_files(tmp_path: Path, capsys: pytest.C
 def test_tick_range_shows_three_decade_ticks_at_any_scale() -> None:
     """The widened range holds the input and at least three multiples of its decade step
     (or half step), at 1e-8 and 1e8 scalings too; a range that has them is kept."""
-    from robq_sim.recording.blueprint import tick_range
+    from robq_sim.viewer.blueprint import tick_range
 
     rng = np.random.default_rng(4)
     for scale in (1e-8, 1.0, 1e8):

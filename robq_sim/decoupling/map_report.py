@@ -24,8 +24,8 @@ from typing import Any
 
 import numpy as np
 
+from robq_sim.decoupling.report import jsonable
 from robq_sim.output.rundir import save_figure, write_text
-from robq_sim.validation.report import jsonable
 
 __all__ = ["CRITERIA", "INVERSE_DYNAMICS_STATEMENT", "assemble", "write_map_outputs"]
 
@@ -208,8 +208,8 @@ _EVIDENCE = ("W_no_steps", "W_no_steps_validation_max", "disturbance_mean", "dis
 def _cases(results: dict[str, dict[str, Any]], plan: Any, cases: list[Any],
            by_name: dict[str, Any]) -> list[dict[str, Any]]:
     """Per closed-loop case (pose, path, feed): every controller's runs over the plan's
-    seeds side by side (:func:`robq_sim.validation.atlas.controllers_table`)."""
-    from robq_sim.validation.atlas import controllers_table
+    seeds side by side (:func:`robq_sim.decoupling.atlas.controllers_table`)."""
+    from robq_sim.decoupling.atlas import controllers_table
 
     out = []
     ctrls = tuple(getattr(plan, "controllers", ("robust-decoupled", "robust-coupled")))
@@ -234,7 +234,7 @@ def _cases(results: dict[str, dict[str, Any]], plan: Any, cases: list[Any],
 
 
 def _transfer(results: dict[str, dict[str, Any]], plan: Any) -> list[dict[str, Any]]:
-    from robq_sim.validation.atlas import transfer_table
+    from robq_sim.decoupling.atlas import transfer_table
 
     cases = tuple(getattr(plan, "transfer", ()))
     runs: dict[str, dict[str, list[dict[str, Any]]]] = {}
@@ -479,7 +479,7 @@ def _markdown(doc: dict[str, Any], figs: list[str]) -> str:
                  f"{100 * v['paper_W_covers_fraction']:.0f}% | {v['closed_loop_cases']} | "
                  f"{_fmt(v['decoupled_containment_min'])} | {_fmt(v['J_o_ratio_median'])} | "
                  f"{'; '.join(v['reasons']) or '-'} |")
-    L += ["", f"Criteria: {json.dumps(doc['verdict']['criteria'])} (see robq_sim/validation/map_report.py).",
+    L += ["", f"Criteria: {json.dumps(doc['verdict']['criteria'])} (see robq_sim/decoupling/map_report.py).",
           "", doc["verdict"]["inverse_dynamics"], ""]
     if doc["verdict"]["speed"]:
         L += ["## Speed: feed rate (mm/s) at which max d'W^-1 d passes 1", "",
@@ -532,7 +532,7 @@ def _markdown(doc: dict[str, Any], figs: list[str]) -> str:
 
 def write_map_outputs(doc: dict[str, Any], out_dir: Path) -> dict[str, Any]:
     """Write ``decoupling.json``, the figures and ``report.md``; returns the JSON object."""
-    from robq_sim.validation.atlas_report import atlas_figures, atlas_markdown
+    from robq_sim.decoupling.atlas_report import atlas_figures, atlas_markdown
 
     figs = _figures(doc, out_dir) + atlas_figures(doc, out_dir)
     doc["meta"]["figures"] = figs

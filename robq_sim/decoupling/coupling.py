@@ -13,9 +13,9 @@ from typing import Any
 import numpy as np
 
 from robq_sim.arrays import Array
+from robq_sim.decoupling.identification import AXES, PAPER_AB, fit_zoh_model, model_response, pooled_accel
 from robq_sim.errors import RobqError
 from robq_sim.scenarios import Scenario
-from robq_sim.validation.identification import AXES, PAPER_AB, fit_zoh_model, model_response, pooled_accel
 
 __all__ = [
     "CROSS_LIMIT_PCT",

@@ -1,9 +1,9 @@
 """The decoupling validation of the arm scenario, end to end (``robq-sim validate-decoupling``).
 
-Open-loop experiments per axis (:mod:`~robq_sim.validation.coupling`), then a robust
-closed loop with the paper's W whose residuals (:mod:`~robq_sim.validation.residuals`)
+Open-loop experiments per axis (:mod:`~robq_sim.decoupling.coupling`), then a robust
+closed loop with the paper's W whose residuals (:mod:`~robq_sim.decoupling.residuals`)
 give the tightest W the data support, then a rerun with that W; the report is written by
-:mod:`~robq_sim.validation.report`.
+:mod:`~robq_sim.decoupling.report`.
 """
 
 from __future__ import annotations
@@ -17,26 +17,26 @@ from typing import Any
 import numpy as np
 
 from robq_sim.arrays import Array
-from robq_sim.errors import ConfigError, RobqError
-from robq_sim.output.rundir import write_text
-from robq_sim.progress import progress_bar
-from robq_sim.scenarios import Scenario, Schedule, load_scenario
-from robq_sim.systems import discretise
-from robq_sim.validation.coupling import (
+from robq_sim.decoupling.coupling import (
     CROSS_LIMIT_PCT,
     SWEEP_MM,
     SWEEP_MM_QUICK,
     make_plant,
     open_loop_axis,
 )
-from robq_sim.validation.identification import AXES
-from robq_sim.validation.report import jsonable, report_markdown, summary_table, write_figures
-from robq_sim.validation.residuals import (
+from robq_sim.decoupling.identification import AXES
+from robq_sim.decoupling.report import jsonable, report_markdown, summary_table, write_figures
+from robq_sim.decoupling.residuals import (
     axis_trajectory,
     min_volume_centred_ellipsoid,
     quad_form,
     residuals,
 )
+from robq_sim.errors import ConfigError, RobqError
+from robq_sim.output.rundir import write_text
+from robq_sim.progress import progress_bar
+from robq_sim.scenarios import Scenario, Schedule, load_scenario
+from robq_sim.systems import discretise
 
 __all__ = ["INNER_LOOPS", "validate_decoupling"]
 
@@ -157,7 +157,7 @@ def validate_decoupling(
     runs the atlas of the joint-servo robots instead (per robot and servo architecture:
     poses, coupling spectra, speed, payload, controllers side by side, transfer, verdicts),
     on Dask, resuming an atlas already in ``out_dir``
-    (:func:`robq_sim.validation.joint_servo.validate_decoupling_servo`). Step sizes in mm,
+    (:func:`robq_sim.decoupling.joint_servo.validate_decoupling_servo`). Step sizes in mm,
     states in mm and mm/s, times in s.
 
     Parameters
@@ -190,7 +190,7 @@ def validate_decoupling(
     dict
         The JSON object written (keys "X", "Y", "Z" and "meta"; on the inverse-dynamics loop
         also "inner_loop"; on the joint-servo loop also the atlas' keys, see
-        :mod:`robq_sim.validation.joint_servo`).
+        :mod:`robq_sim.decoupling.joint_servo`).
 
     Raises
     ------
@@ -202,7 +202,7 @@ def validate_decoupling(
     if inner_loop not in INNER_LOOPS:
         raise ConfigError(f"inner_loop: expected one of {list(INNER_LOOPS)}, found {inner_loop!r}")
     if inner_loop == "joint-servo":
-        from robq_sim.validation.joint_servo import validate_decoupling_servo
+        from robq_sim.decoupling.joint_servo import validate_decoupling_servo
 
         return validate_decoupling_servo(Path(out_dir), quick=quick, scheduler=scheduler, workers=workers,
                                          progress=progress, robots=robots, servos=servos)

@@ -4,7 +4,7 @@ while it steps.
 The runner hands every finished step to the recorder; the recorder turns it into the same
 table rows the saved table holds (the runner's own row builder) and, at most every
 ``flush_s`` seconds of wall time, hands the rows gathered so far to the
-:class:`~robq_sim.recording.writer.RecordingWriter` that the post-hoc path uses too. So a
+:class:`~robq_sim.viewer.writer.RecordingWriter` that the post-hoc path uses too. So a
 viewer sees the run step by step, and a live recording holds what a post-hoc one of the same
 run holds. Only a run given a LiveRecorder imports rerun.
 
@@ -32,7 +32,7 @@ from urllib.parse import urlsplit
 from robq_sim.errors import InputError, ViewerError
 from robq_sim.output.recorders import Recorder, RunEnd, StepRecord, table_row
 from robq_sim.output.table import TrajectoryRecorder
-from robq_sim.recording.writer import (
+from robq_sim.viewer.writer import (
     DEFAULT_TRAIL_STEPS,
     RecordingWriter,
     check_options,

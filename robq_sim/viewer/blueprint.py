@@ -5,7 +5,7 @@ close-up that follows the estimate (um, robot hidden) and the normalised phase p
 tab per axis); right, two tabs per axis with its time series, one column. Linear runs: the
 axis tab (time series and phase plane), About beside. The side panels start collapsed so
 that the data has the room; the time series' y ranges are fitted to the run after its start
-(:func:`robq_sim.recording.series.range_start`) and widened to show decade ticks
+(:func:`robq_sim.viewer.series.range_start`) and widened to show decade ticks
 (:func:`tick_range`)."""
 
 from __future__ import annotations
@@ -18,7 +18,7 @@ import numpy as np
 import rerun.blueprint as rrb
 
 from robq_sim.arrays import Array
-from robq_sim.recording.signals import PHASE_EXTENT, AxisLayout
+from robq_sim.viewer.signals import PHASE_EXTENT, AxisLayout
 
 __all__ = ["CLOSEUP_EYE_UM", "build_blueprint", "main_eye", "tick_range"]
 

@@ -1,17 +1,17 @@
 """The decoupling map's tasks on Dask distributed, stored as they finish, resumable.
 
 A map is a set of independent tasks, each a key string. Every key starts with its slice,
-``ROBOT/SERVO|`` (:class:`robq_sim.validation.workspace.ArmSpec`), so one store holds an
+``ROBOT/SERVO|`` (:class:`robq_sim.decoupling.workspace.ArmSpec`), so one store holds an
 atlas of several robots and servo architectures; the rest of the key:
 
 - ``pose|NAME|PAYLOAD``: the robot at a workspace pose with a payload (kinematics and the
-  identification, :func:`robq_sim.validation.servo_map.identify_pose`), or the reason the
+  identification, :func:`robq_sim.decoupling.servo_map.identify_pose`), or the reason the
   pose is skipped;
 - ``speed|NAME|PATH|FEED``: a path at a feed rate at that pose;
 - ``closed|NAME|SEED|CONTROLLER``: a closed-loop run there holding the pose (a controller
-  of :data:`robq_sim.validation.servo_map.CONTROLLERS`);
+  of :data:`robq_sim.decoupling.servo_map.CONTROLLERS`);
 - ``sweep|NAME``: the coupling's amplitude sweep at the pose
-  (:func:`robq_sim.validation.spectrum.coupling_vs_amplitude`);
+  (:func:`robq_sim.decoupling.spectrum.coupling_vs_amplitude`);
 - ``transfer|CASE|SEED|own`` and ``transfer|CASE|SEED|other``: the robust decoupled loop at a
   case's target (pose, payload) with the model and W identified there (own) or at the
   case's source (other);
@@ -44,8 +44,8 @@ from typing import Any, NamedTuple
 import pyarrow as pa
 
 from robq_sim.campaign.execute import set_worker_env
+from robq_sim.decoupling.report import jsonable
 from robq_sim.errors import ConfigError, RobqError
-from robq_sim.validation.report import jsonable
 
 __all__ = ["MapPlan", "MapRun", "read_map", "run_map", "slice_results", "task_key"]
 
@@ -80,7 +80,7 @@ class MapPlan(NamedTuple):
     @property
     def slice(self) -> str:
         """The key prefix of this plan's tasks ("ROBOT/SERVO")."""
-        from robq_sim.validation.workspace import DEFAULT_ARM
+        from robq_sim.decoupling.workspace import DEFAULT_ARM
 
         return (self.arm or DEFAULT_ARM).label
 
@@ -112,9 +112,9 @@ def run_task(key: str, spec: Any, settings: Any, ident: Mapping[str, Any] | None
              arm: Any = None) -> dict[str, Any]:
     """One task (module docstring) -> its row; never raises (errors become its status)."""
     set_worker_env()
-    from robq_sim.validation.servo_map import closed_loop_case, identify_pose, speed_case
-    from robq_sim.validation.spectrum import coupling_spectrum, coupling_vs_amplitude
-    from robq_sim.validation.workspace import DEFAULT_ARM, PAYLOADS, kinematics, pose_plant
+    from robq_sim.decoupling.servo_map import closed_loop_case, identify_pose, speed_case
+    from robq_sim.decoupling.spectrum import coupling_spectrum, coupling_vs_amplitude
+    from robq_sim.decoupling.workspace import DEFAULT_ARM, PAYLOADS, kinematics, pose_plant
 
     arm = arm or DEFAULT_ARM
     t0 = time.perf_counter()
@@ -145,7 +145,7 @@ def run_task(key: str, spec: Any, settings: Any, ident: Mapping[str, Any] | None
                 result = {"kinematics": kin, "position_m": plant.setpoint.tolist(),
                           "payload": payload.describe(), "identification": idn}
                 if getattr(settings, "spectrum", None) is not None and parts[2] == "0kg":
-                    from robq_sim.validation.servo_map import law_probe
+                    from robq_sim.decoupling.servo_map import law_probe
 
                     result["law_probe"] = law_probe(idn, settings)
                     try:
@@ -210,7 +210,7 @@ def slice_results(results: Mapping[str, dict[str, Any]], label: str) -> dict[str
 
 
 def _phase1(plan: MapPlan, stored: Mapping[str, dict[str, Any]]) -> list[tuple[str, Any, Any]]:
-    from robq_sim.validation.workspace import PAYLOADS
+    from robq_sim.decoupling.workspace import PAYLOADS
 
     tasks = [(task_key("pose", p.name, "0kg"), p, None) for p in plan.poses]
     for name in plan.payload_poses:

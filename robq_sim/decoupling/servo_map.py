@@ -96,13 +96,13 @@ class MapSettings:
     @classmethod
     def atlas(cls, quick: bool = False) -> MapSettings:
         """The atlas' settings: every pose with the 3 x 3 coupling spectrum
-        (:class:`robq_sim.validation.spectrum.SpectrumSettings`, 0.1-49.9 Hz at 1 mm) and the
+        (:class:`robq_sim.decoupling.spectrum.SpectrumSettings`, 0.1-49.9 Hz at 1 mm) and the
         sweep where asked; closed loops of 250 steps (2.5 s) assessed after 1 s (quick: 200
         steps, after 1 s, and two multisine periods per identification experiment instead
         of three; the servo's own transients from x(0)
         in E(0, diag(1, 25)): 1 s is 5 x the slowest identified axis' open-loop 2% settling
         time 8 / b at home, b ~ 40 /s for Y)."""
-        from robq_sim.validation.spectrum import SpectrumSettings, SweepSettings
+        from robq_sim.decoupling.spectrum import SpectrumSettings, SweepSettings
 
         ex = ExperimentSettings(periods=2) if quick else ExperimentSettings()
         return cls(experiment=ex, feeds_mm_s=(100.0,) if quick else (50.0, 200.0, 500.0), cruise_s=0.6,
@@ -200,9 +200,9 @@ def _w_evidence(res: Any, axes: dict[str, Any], margin: float) -> None:
     """Per axis into ``axes``: W fitted without the command steps (``W_no_steps`` and its
     held-out max), the fit residuals' mean and its size in W (sqrt(m' W^-1 m): 0 for the
     centred set's centre, 1 on its boundary), and the held-out margin evidence
-    (:func:`robq_sim.validation.w_margin.held_out_margin`) with and without the steps."""
+    (:func:`robq_sim.decoupling.w_margin.held_out_margin`) with and without the steps."""
+    from robq_sim.decoupling.w_margin import held_out_margin
     from robq_sim.identify import fit_disturbance_bound, one_step_residuals
-    from robq_sim.validation.w_margin import held_out_margin
 
     with_steps, no_steps = _split(tuple(res.fit_experiments))
     for nm in AXES:
@@ -226,8 +226,8 @@ def _w_evidence(res: Any, axes: dict[str, Any], margin: float) -> None:
 def _coupled_evidence(res: Any, cf: Any, margin: float) -> dict[str, Any]:
     """The 6-D coupled model's W without the command steps and its held-out margin evidence,
     as :func:`_w_evidence` for an axis."""
+    from robq_sim.decoupling.w_margin import held_out_margin
     from robq_sim.identify import fit_disturbance_bound
-    from robq_sim.validation.w_margin import held_out_margin
 
     def resid(name: str) -> Array:
         r = res.records[name]
@@ -370,11 +370,11 @@ _PD_CACHE: dict[str, Any] = {}
 
 
 def pd_gains(ident: dict[str, Any], s: MapSettings, r_mm: float) -> Any:
-    """The PD's gains at the pose (:func:`robq_sim.validation.baselines.tune_pd`), cached
+    """The PD's gains at the pose (:func:`robq_sim.decoupling.baselines.tune_pd`), cached
     per identified model in the worker process."""
     import json as _json
 
-    from robq_sim.validation.baselines import tune_pd
+    from robq_sim.decoupling.baselines import tune_pd
 
     models = [(np.array(ident["axes"][n]["A"]), np.array(ident["axes"][n]["B"])) for n in AXES]
     key = _json.dumps([[m[0].tolist(), m[1].tolist()] for m in models]) + f"|{r_mm!r}|{s.closed_loop_steps}"
@@ -385,7 +385,7 @@ def pd_gains(ident: dict[str, Any], s: MapSettings, r_mm: float) -> Any:
 
 def _law(law: str, backend: str, ident: dict[str, Any], s: MapSettings, r_mm: float) -> Any:
     from robq_sim.control import make_controller
-    from robq_sim.validation.baselines import HoldController, TrackerPD
+    from robq_sim.decoupling.baselines import HoldController, TrackerPD
 
     if law == "hold":
         return HoldController()
@@ -395,7 +395,7 @@ def _law(law: str, backend: str, ident: dict[str, Any], s: MapSettings, r_mm: fl
     if law in ("robust", "robust-taskQ"):
         return make_controller("robust", backend, "clarabel")
     if law == "robust+i":
-        from robq_sim.validation.baselines import IntegratingLaw
+        from robq_sim.decoupling.baselines import IntegratingLaw
 
         return IntegratingLaw(make_controller("robust", backend, "clarabel"))
     return make_controller(law)
@@ -410,7 +410,7 @@ def law_probe(ident: dict[str, Any], s: MapSettings, backend: str = "fast",
     x'' = a (u - x) - b x'; 0: u = 0; < 0: it pulls back)."""
     from robq_sim.control import make_controller
     from robq_sim.control.base import ControlStep
-    from robq_sim.validation.baselines import TASK_Q
+    from robq_sim.decoupling.baselines import TASK_Q
 
     ctrl = make_controller("robust", backend, "clarabel")
     P = np.diag(s.P0)
@@ -447,6 +447,7 @@ def closed_loop_case(plant: Any, ident: dict[str, Any], seed: int, design: str, 
     offset, 0 is u = 0), ``tracker_bound_um`` (the tracker's error radius at the pose),
     tracking_rms_mm and tracking_final_rms_mm (all axes; the second half of the run),
     median_solve_ms (the three loops' sum when decoupled), steps, path, feed_mm_s, status."""
+    from robq_sim.decoupling.baselines import TASK_Q
     from robq_sim.environment import Environment, block_diag
     from robq_sim.estimation.setmembership import SetMembershipFilter
     from robq_sim.loops import Loop, LoopModel
@@ -456,7 +457,6 @@ def closed_loop_case(plant: Any, ident: dict[str, Any], seed: int, design: str, 
     from robq_sim.sets.ellipsoid import Ellipsoid
     from robq_sim.systems import DiscreteSystem
     from robq_sim.tasks import Setpoint
-    from robq_sim.validation.baselines import TASK_Q
 
     t0 = time.perf_counter()
     name_ = DESIGNS.get(design, design)
