@@ -81,6 +81,7 @@ from robq_sim.errors import ConfigError, InputError
 from robq_sim.estimation.setmembership import InconsistencyPolicy
 from robq_sim.noise import NOISE_MODELS
 from robq_sim.scenarios.keys import table_keys
+from robq_sim.scenarios.toml_text import read_toml_text
 from robq_sim.systems import DISCRETISATIONS, DiscreteSystem, discretise, second_order_axis
 
 __all__ = [
@@ -645,18 +646,6 @@ def builtin_scenarios() -> list[str]:
     return sorted(p.name[:-5] for p in root.iterdir() if p.name.endswith(".toml"))
 
 
-def read_toml_text(path: Path, what: str) -> str:
-    """A TOML file's text; ConfigError naming the file when it is not UTF-8 (TOML's
-    encoding) and OSError (with the path) when it cannot be read."""
-    data = path.read_bytes()
-    try:
-        return data.decode("utf-8")
-    except UnicodeDecodeError as exc:
-        line = data[: exc.start].count(b"\n") + 1
-        raise ConfigError(f"{what} {str(path)!r}: expected UTF-8 text (TOML), found byte "
-                          f"0x{data[exc.start]:02x} at offset {exc.start} (line {line})") from None
-
-
 def load_scenario(
     name_or_path: str | Path,
     *,
@@ -725,5 +714,5 @@ def load_scenario(
         from robq_sim.scenarios.overrides import apply_overrides
 
         files = [overlay] if isinstance(overlay, (str, Path)) else list(overlay)
-        return apply_overrides(doc, source, overrides, files, origin=origin)
+        return apply_overrides(doc, source, overrides, files, parse=parse_scenario, origin=origin)
     return parse_scenario(doc, source)

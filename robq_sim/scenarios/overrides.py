@@ -23,11 +23,12 @@ from __future__ import annotations
 import json
 import re
 import tomllib
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from robq_sim.errors import ConfigError
+from robq_sim.scenarios.toml_text import read_toml_text
 
 if TYPE_CHECKING:
     from robq_sim.scenarios import Scenario
@@ -178,8 +179,6 @@ def _read_overlay(path: str | Path) -> dict[str, Any]:
     if not p.is_file():
         raise ConfigError(f"--overlay: expected a TOML file, found {str(p)!r} (no such file)")
     try:
-        from robq_sim.scenarios import read_toml_text
-
         return tomllib.loads(read_toml_text(p, "--overlay"))
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"--overlay {p}: not valid TOML: {exc}") from exc
@@ -202,15 +201,16 @@ def apply_overrides(
     sets: Mapping[str, Any] | Iterable[str] = (),
     overlays: Iterable[str | Path] = (),
     *,
+    parse: Callable[[Mapping[str, Any], str], Scenario],
     origin: str = "cli",
 ) -> Scenario:
     """Merge ``overlays`` (TOML files, in order) then ``sets`` (``"KEY=VALUE"`` strings,
     or a mapping of dotted key -> value) into the parsed scenario ``doc``, and validate
-    the result. The Scenario's ``overrides`` records them ({"overlay": [...], "set": {...}}).
+    the result with ``parse(doc, source)`` (the loader's ``parse_scenario``, passed in so
+    that this module does not import the package that imports it). The Scenario's
+    ``overrides`` records them ({"overlay": [...], "set": {...}}).
     ConfigError: a malformed override, or the loader's error naming the override too
     (``origin``: ``"cli"`` names it ``--set KEY``, ``"python"`` ``overrides['KEY']``)."""
-    from robq_sim.scenarios import parse_scenario
-
     if origin not in ("cli", "python"):
         raise ConfigError(f"origin: expected 'cli' or 'python', found {origin!r}")
     ovs = _as_overrides(sets, origin)
@@ -222,7 +222,7 @@ def apply_overrides(
     for key, path, value in ovs:
         merged = _set(merged, key, path, value, origin)
     try:
-        sc = parse_scenario(merged, source)
+        sc = parse(merged, source)
     except ConfigError as exc:
         raise ConfigError(_blame(str(exc), ovs, docs, origin)) from exc
     record = {"overlay": files, "set": {k: _jsonable(v) for k, _, v in ovs}}
