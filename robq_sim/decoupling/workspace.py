@@ -34,10 +34,8 @@ Singularity measures at a pose, from the 6x6 tool Jacobian J (m/rad, rad/rad):
 from __future__ import annotations
 
 import math
-import tempfile
 from dataclasses import replace
 from functools import lru_cache
-from pathlib import Path
 from typing import Any, NamedTuple
 
 import numpy as np
@@ -237,28 +235,24 @@ def _wrist(home: tuple[float, ...], q5: float) -> PoseSpec:
     return PoseSpec(f"wrist-q5{q5:+.2f}", "wrist", None, tuple(q))
 
 
-@lru_cache(maxsize=4)
-def _scene(payload: Payload) -> str:
-    """The scene XML path, with the payload's mass and inertia on the flange body (a copy in
-    a temporary directory whose mesh paths point at the original's)."""
-    from robq_sim.plants.arm_model import scene_path
+def _mount_payload(plant: Any, payload: Payload) -> None:
+    """Mount ``payload`` on the UR5 scene's flange body (``tool0``, massless in the scene) in
+    the plant's MuJoCo model, in memory: its mass, its centre of mass ``height_m / 2`` out
+    along the tool axis, its principal inertia; the derived constants recomputed with
+    ``mj_setConst``. The model equals, array for array, the one compiled from the scene
+    with the payload written into tool0's ``<inertial>`` (tests/test_payload_mount.py)."""
+    import mujoco
 
-    base = scene_path()
-    if payload.mass_kg == 0.0:
-        return str(base)
-    text = base.read_text()
-    text = text.replace('meshdir="meshes"', f'meshdir="{(base.parent / "meshes").resolve()}"')
-    old = ('<body name="tool0" pos="0 0.0823 0" quat="0.707107 -0.707107 0 0">\n'
-           '                    <inertial pos="0 0 0" mass="0" diaginertia="0 0 0" />')
-    if old not in text:
-        raise RobqError("payload: the scene's flange body (tool0) is not where expected")
-    ix, iy, iz = payload.inertia
-    new = old.replace('<inertial pos="0 0 0" mass="0" diaginertia="0 0 0" />',
-                      f'<inertial pos="0 0 {payload.height_m / 2.0!r}" mass="{payload.mass_kg!r}" '
-                      f'diaginertia="{ix!r} {iy!r} {iz!r}" />')
-    out = Path(tempfile.mkdtemp(prefix="robq-payload-")) / f"ur5_scene_{payload.name}.xml"
-    out.write_text(text.replace(old, new))
-    return str(out)
+    m = plant.model
+    bid = m.body("tool0").id
+    if m.body_mass[bid] != 0.0 or np.any(m.body_ipos[bid] != 0.0):
+        raise RobqError("payload: expected the scene's flange body tool0 massless at the flange, "
+                        f"found mass {m.body_mass[bid]!r} kg at {m.body_ipos[bid].tolist()} m")
+    m.body_mass[bid] = payload.mass_kg
+    m.body_ipos[bid] = (0.0, 0.0, payload.height_m / 2.0)
+    m.body_iquat[bid] = (1.0, 0.0, 0.0, 0.0)
+    m.body_inertia[bid] = payload.inertia
+    mujoco.mj_setConst(m, mujoco.MjData(m))
 
 
 def _config(arm: ArmSpec, **fields: Any) -> Any:
@@ -323,7 +317,7 @@ def pose_plant(spec: PoseSpec, payload: Payload = PAYLOADS["0kg"],
                arm: ArmSpec = DEFAULT_ARM) -> tuple[Any, str]:
     """The servo robot of slice ``arm`` standing at the pose (its setpoint), with
     ``payload``: (ServoPlant, "") or (None, the reason it cannot stand there). The UR5's
-    payload is a body in its scene (:func:`_scene`); another robot's is added to its tool
+    payload is mounted on its flange body (:func:`_mount_payload`); another robot's is added to its tool
     body's mass and inertia (:func:`robq_sim.identify.experiment.add_payload`)."""
     if spec.position_m is not None and math.hypot(spec.position_m[0], spec.position_m[1]) < D4_M \
             and arm.robot == "ur5":
@@ -334,10 +328,11 @@ def pose_plant(spec: PoseSpec, payload: Payload = PAYLOADS["0kg"],
         if why:
             return None, why
         cfg = _config(arm, home_qpos=tuple(float(v) for v in q))
-        if arm.robot == "ur5":
-            return _plant(cfg, scene=_scene(payload)), ""
         plant = _plant(cfg)
-        if payload.mass_kg > 0:
+        if payload.mass_kg > 0 and arm.robot == "ur5":
+            _mount_payload(plant, payload)
+            plant.reset(np.zeros((3, 2)))  # the reset state of the loaded arm, as built
+        elif payload.mass_kg > 0:
             from robq_sim.identify.experiment import Payload as ToolPayload
             from robq_sim.identify.experiment import add_payload
 
