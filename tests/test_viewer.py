@@ -507,3 +507,44 @@ def test_tick_range_shows_three_decade_ticks_at_any_scale() -> None:
             assert max(counts) >= 3, (a, b, lo, hi)
     assert tick_range(-32.0, 32.0) == (-32.0, 32.0)  # 7 ticks of 10 inside: unchanged
     assert tick_range(-62.0, 62.0) == (-100.0, 100.0)  # only 0 inside before
+
+
+# --------------------------------------------------------------------------- the run's robot
+
+
+@pytest.mark.parametrize(("scenario", "robot"), [("arm-servo-z1", "z1"), ("arm-servo-panda", "panda")])
+def test_a_non_ur5_arm_is_drawn_as_itself(tmp_path: Path, scenario: str, robot: str) -> None:
+    """The scene draws the run's robot: its bodies under world/robot/, each posed at the
+    registry robot's forward kinematics of the table's joint angles (not the UR5's)."""
+    import mujoco
+
+    from robq_sim.robots import get_robot
+
+    d = tmp_path / scenario
+    run(scenario, seed=3, steps=5, out=d, figures=False, progress=False)
+    model = get_robot(robot).model()  # kinematics only: the inertia source does not matter
+    ents = _by_entity(_rows(view_run(d, tmp_path / f"{scenario}.rrd")))
+    drawn = {e.removeprefix("/world/robot/").split("/")[0] for e in ents if e.startswith("/world/robot/")}
+    bodies = {model.body(b).name for b in range(1, model.nbody)}
+    assert drawn and drawn <= bodies and not drawn & set(MOVING_BODIES) - bodies
+    table = pq.read_table(d / "trajectory.parquet")
+    qcols = sorted((c for c in table.column_names if c.startswith("qpos_")), key=lambda c: int(c[5:]))
+    data = mujoco.MjData(model)
+    moving = [b for b in drawn if any(s is not None for s, _ in ents[f"/world/robot/{b}"].get(
+        "Transform3D:translation", []))]
+    assert moving
+    k_last = max(s for s, _ in ents[f"/world/robot/{moving[0]}"]["Transform3D:translation"] if s is not None)
+    row = table.filter(pa.compute.equal(table.column("k"), k_last)).slice(0, 1)
+    data.qpos[:] = [row.column(c)[0].as_py() for c in qcols]
+    mujoco.mj_kinematics(model, data)
+    for b in moving:
+        logged = dict(ents[f"/world/robot/{b}"]["Transform3D:translation"])[k_last][0]
+        # float32 in the recording: 1e-6 m is ~100 float32 ulps at 1 m, far below any body's offset
+        np.testing.assert_allclose(logged, data.xpos[model.body(b).id], atol=1e-6)
+
+
+def test_an_unknown_robot_in_a_summary_is_one_line() -> None:
+    from robq_sim.viewer.arm import robot_model
+
+    with pytest.raises(InputError, match=r"arm summary: expected a registered robot .* found robot 'nao'"):
+        robot_model({"arm": {"config": {"robot": "nao"}}, "scenario_source": "builtin:x"})

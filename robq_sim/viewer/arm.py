@@ -1,11 +1,13 @@
-"""The arm's 3-D scene under ``world/`` (metres, z up), logged batch by batch: the UR5 posed
+"""The arm's 3-D scene under ``world/`` (metres, z up), logged batch by batch: the run's robot posed
 by forward kinematics, the tracker, the tool's points and trails, the magnified feasible
 set, and ``world/tool/closeup``, a frame that follows the estimate in micrometres."""
 
 from __future__ import annotations
 
 import math
+import re
 from collections.abc import Sequence
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -121,6 +123,46 @@ def _geom_archetype(model: Any, g: int) -> Any:
     return None
 
 
+_LABEL = re.compile(r"(?P<name>[\w-]+)(?: \(inertias (?P<inertias>\w+)\))?")
+
+
+def robot_model(summary: dict[str, Any]) -> Any:
+    """The MuJoCo model of the run's robot, to draw it with: the robot the summary's
+    ``arm.config.robot`` names (:meth:`robq_sim.robots.Robot.label`: a registered robot,
+    with its inertia source; or a user's URDF / MJCF, rebuilt from the run's scenario
+    file), else the shipped UR5 scene (the inverse-dynamics arm).
+
+    Raises
+    ------
+    InputError
+        A robot the summary names that is neither registered nor rebuildable from the
+        run's scenario file (one line naming it).
+    """
+    import mujoco
+
+    from robq_sim.plants.arm_model import scene_path
+    from robq_sim.robots import ROBOTS, get_robot
+
+    arm = summary.get("arm", {})
+    cfg = arm.get("config") if isinstance(arm, dict) else None
+    label = cfg.get("robot") if isinstance(cfg, dict) else None
+    if not isinstance(label, str):
+        return mujoco.MjModel.from_xml_path(str(scene_path()))
+    match = _LABEL.fullmatch(label)
+    if match is not None and match["name"] in ROBOTS:
+        return get_robot(match["name"], match["inertias"]).model()
+    source = str(summary.get("scenario_source", ""))
+    if label.startswith(("urdf ", "mjcf ")) and source and not source.startswith("builtin:"):
+        from robq_sim.robots import robot_from_arm
+        from robq_sim.scenarios import load_scenario
+
+        sc = load_scenario(source, overrides=(summary.get("overrides") or {}).get("set", {}))
+        return robot_from_arm(sc.arm, base_dir=Path(source).parent).model()
+    raise InputError(f"arm summary: expected a registered robot {sorted(ROBOTS)} or a user's "
+                     f"URDF / MJCF with its scenario file, found robot {label!r} "
+                     f"(scenario {source!r})")
+
+
 class ArmScene:
     """The 3-D scene of an arm run. ``columns``: the table's column names (checked here);
     ``summary["arm"]`` gives the setpoint and the tracker position (m)."""
@@ -129,7 +171,7 @@ class ArmScene:
                  *, trail_steps: int, extents: Extents | None = None) -> None:
         import mujoco
 
-        from robq_sim.plants.arm_model import TRACKER_BODY, scene_path
+        from robq_sim.plants.arm_model import TRACKER_BODY
 
         missing = [c for c in ARM_REQUIRED if c not in columns]
         if missing:
@@ -142,7 +184,7 @@ class ArmScene:
         if list(axis_names) != list(ARM_AXES):
             raise InputError(f"arm trajectory table: expected the axes {list(ARM_AXES)}, "
                              f"found {list(axis_names)}")
-        self.model = mujoco.MjModel.from_xml_path(str(scene_path()))
+        self.model = robot_model(summary)
         self.data = mujoco.MjData(self.model)
         self.qcols = family(columns, "qpos")
         if len(self.qcols) != self.model.nq:
