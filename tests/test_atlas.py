@@ -93,6 +93,18 @@ def test_sensitivity_flips_where_the_statistic_is():
     assert set(ATLAS_CRITERIA) == {x["criterion"] for x in sensitivity(rows) if x["region"] == "grid"}
 
 
+def test_a_rate_threshold_is_capped_at_one():
+    """A containment rate of 1 passes at every factor (a scaled threshold above 1 could not
+    be reached); 0.9 fails at x1 and passes at x0.8 (threshold 0.8)."""
+    base = np.linspace(1.0, 2.0, 20)
+    for cont, want in ((1.0, {"0.5": "pass", "0.8": "pass", "1": "pass", "1.25": "pass", "2": "pass"}),
+                       (0.9, {"0.5": "pass", "0.8": "pass", "1": "fail", "1.25": "fail", "2": "fail"})):
+        rows = atlas_entries("ur5/joint-pd", _doc(5.0, 0.5, base, base, cont=cont))
+        (s,) = [x for x in sensitivity(rows) if x["region"] == "grid" and x["criterion"] == "containment_rate"]
+        assert s["criterion_by_factor"] == want
+        assert s["threshold_by_factor"] == {"0.5": 0.5, "0.8": 0.8, "1": 1.0, "1.25": 1.0, "2": 1.0}
+
+
 @pytest.mark.parametrize("scale", [1e-8, 1.0, 1e8])
 def test_held_out_margin_on_a_known_set(scale):
     """Residuals uniform in a known 3-D ball (held-out ones from the same law): c_1 is the

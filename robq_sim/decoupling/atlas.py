@@ -38,6 +38,7 @@ __all__ = [
     "ATLAS_CRITERIA",
     "BOOT_SEED",
     "METRICS",
+    "RATE_CRITERIA",
     "SENSITIVITY_FACTORS",
     "atlas_entries",
     "controllers_table",
@@ -51,6 +52,9 @@ ATLAS_CRITERIA = {"coupling_low_band_pct": 10.0, "W_validation_max": 1.0, "conta
                   "cost_ratio": 1.25, "accuracy_ratio": 1.25}
 #: Threshold scalings of the sensitivity table.
 SENSITIVITY_FACTORS = (0.5, 0.8, 1.0, 1.25, 2.0)
+#: Criteria that are rates (at most 1): a scaled threshold is capped at 1, since a rate
+#: above 1 cannot be reached and would fail every region for no reason of its own.
+RATE_CRITERIA = frozenset({"containment_rate"})
 #: The bootstrap's random stream (a fixed seed: the CIs are reproducible).
 BOOT_SEED = 20
 #: The per-run metrics compared across controllers.
@@ -259,7 +263,8 @@ def sensitivity(atlas: Sequence[Mapping[str, Any]], crit: Mapping[str, float] = 
     """Per atlas row and criterion, with that threshold scaled by each of
     :data:`SENSITIVITY_FACTORS` (the others at their values): ``criterion_by_factor`` (that
     criterion alone: pass / fail / not measured), ``verdict_by_factor`` (the region's
-    verdict), and ``flips_at`` (the region's statistic: the threshold where that
+    verdict), ``threshold_by_factor`` (the scaled thresholds; a rate's, :data:`RATE_CRITERIA`,
+    capped at 1) and ``flips_at`` (the region's statistic: the threshold where that
     criterion's pass turns to a fail)."""
     out = []
     for row in atlas:
@@ -267,14 +272,17 @@ def sensitivity(atlas: Sequence[Mapping[str, Any]], crit: Mapping[str, float] = 
             continue
         st = row["statistics"]
         for k, thr in crit.items():
-            own, region = {}, {}
+            own, region, scaled = {}, {}, {}
             for f in SENSITIVITY_FACTORS:
+                t = min(thr * f, 1.0) if k in RATE_CRITERIA else thr * f
                 c2 = dict(crit)
-                c2[k] = thr * f
+                c2[k] = t
+                scaled[f"{f:g}"] = t
                 region[f"{f:g}"] = _decide(st, c2)[0]
                 own[f"{f:g}"] = ("not measured" if st.get(k) is None
-                                 else "pass" if not _decide({k: st[k]}, {k: thr * f})[1] else "fail")
+                                 else "pass" if not _decide({k: st[k]}, {k: t})[1] else "fail")
             out.append({"robot": row["robot"], "servo": row["servo"], "region": row["region"], "criterion": k,
                         "threshold": thr, "statistic": st.get(k), "criterion_by_factor": own,
-                        "verdict_by_factor": region, "flips_at": st.get(k)})
+                        "verdict_by_factor": region, "threshold_by_factor": scaled,
+                        "flips_at": st.get(k)})
     return out
