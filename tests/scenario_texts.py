@@ -2,6 +2,18 @@
 
 from __future__ import annotations
 
+#: Example 2's [cost], [bounds] and [initial] tables, the end of every Example-2 text.
+EXAMPLE2_TABLES = """[cost]
+Q = [[0.001, 0.0], [0.0, 0.001]]
+R = [[1.0]]
+[bounds]
+W = [[9.0, 0.0], [0.0, 25.0]]
+V = [[4e-4]]
+[initial]
+xhat = [2.0, 10.0]
+P = [[100.0, 0.0], [0.0, 100.0]]
+"""
+
 
 def example2_toml(steps: int) -> str:
     """Example 2 (forward Euler, T = 0.01 s) as a scenario file of ``steps`` steps, every
@@ -12,13 +24,4 @@ dt = 0.01
 A = [[1.0, 0.01], [-11.725, 0.538]]
 B = [[0.0], [11.725]]
 C = [[1.0, 0.0]]
-[cost]
-Q = [[0.001, 0.0], [0.0, 0.001]]
-R = [[1.0]]
-[bounds]
-W = [[9.0, 0.0], [0.0, 25.0]]
-V = [[4e-4]]
-[initial]
-xhat = [2.0, 10.0]
-P = [[100.0, 0.0], [0.0, 100.0]]
-"""
+""" + EXAMPLE2_TABLES

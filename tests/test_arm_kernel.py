@@ -9,14 +9,13 @@ from __future__ import annotations
 
 import math
 import os
-import subprocess
-import sys
 
 os.environ.setdefault("MUJOCO_GL", "disable")
 
 import mujoco
 import numpy as np
 import pytest
+from child_process import assert_loaded_from_cache
 from scipy.linalg.lapack import dgesdd
 
 from robq_sim.plants import _arm_kernel as kernel
@@ -245,12 +244,4 @@ def test_kernel_is_cached_on_disk(tmp_path) -> None:
             "from robq_sim.plants import _arm_kernel as nb\n"
             "p = ArmPlant(); p.reset(np.zeros((3, 2))); p.step(np.ones(3))\n"
             "print(len(nb.inner_law.stats.cache_misses), len(nb.inner_law.stats.cache_hits))\n")
-    env = dict(os.environ, NUMBA_CACHE_DIR=str(tmp_path))
-    out = []
-    for _ in range(2):
-        r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env,
-                           timeout=600, check=False)
-        assert r.returncode == 0, r.stderr
-        out.append(r.stdout.split())
-    assert out[0][0] != "0", out  # the first process compiled
-    assert out[1][1] != "0" and out[1][0] == "0", out  # the second: hits, no misses
+    assert_loaded_from_cache(code, tmp_path)

@@ -87,24 +87,37 @@ def test_fusion_contains_the_intersection(seed, n, p):
     assert res.ellipsoid.contains(x_true, rtol=1e-8)
 
 
+def _one_reading(rng, n, v_decades):
+    """A centred prior (cond up to 1e2), one scalar reading y = C x + v of a state x drawn
+    in it, v uniform in the bound V = 10**u, u uniform in [v_decades, 0]: (prior, C, V, x, y)."""
+    prior = Ellipsoid(np.zeros(n), random_spd(rng, n, 10 ** rng.uniform(0, 2)))
+    C = rng.standard_normal((1, n))
+    V = np.array([[10 ** rng.uniform(v_decades, 0)]])
+    x = prior.sample(rng, 1)[0]
+    y = C @ x + math.sqrt(V[0, 0]) * rng.uniform(-1, 1, 1)
+    return prior, C, V, x, y
+
+
+def _fused_shape(prior, C, V, y, q):
+    """The fused set's shape at weight q, written out: beta (P - K S K') with
+    S = C P C' + V / q, K = P C' S^-1, beta = 1 + q - d' S^-1 d."""
+    S = C @ prior.shape @ C.T + V / q
+    K = prior.shape @ C.T @ np.linalg.inv(S)
+    d = y - C @ prior.center
+    beta = 1 + q - float(d @ np.linalg.solve(S, d))
+    return beta * (prior.shape - K @ S @ K.T)
+
+
 @settings(max_examples=40, deadline=None)
 @given(seed=seeds, n=st.integers(min_value=2, max_value=4))
 def test_fusion_q_is_a_local_volume_minimum(seed, n):
-    rng = np.random.default_rng(seed)
-    prior = Ellipsoid(np.zeros(n), random_spd(rng, n, 10 ** rng.uniform(0, 2)))
-    C = rng.standard_normal((1, n))
-    V = np.array([[10 ** rng.uniform(-3, 0)]])
-    y = C @ prior.sample(rng, 1)[0] + math.sqrt(V[0, 0]) * rng.uniform(-1, 1, 1)
+    prior, C, V, _, y = _one_reading(np.random.default_rng(seed), n, -3.0)
     res = fuse_measurement(prior, C, V, y)
     if res.q == 0.0:
         return
 
     def logvol(q):
-        S = C @ prior.shape @ C.T + V / q
-        K = prior.shape @ C.T @ np.linalg.inv(S)
-        d = y - C @ prior.center
-        beta = 1 + q - float(d @ np.linalg.solve(S, d))
-        return np.linalg.slogdet(beta * (prior.shape - K @ S @ K.T))[1]
+        return np.linalg.slogdet(_fused_shape(prior, C, V, y, q))[1]
 
     v0 = logvol(res.q)
     for f in (0.98, 0.999, 1.001, 1.02):
@@ -144,23 +157,14 @@ def test_seeded_sampling_is_deterministic():
 @settings(max_examples=30, deadline=None)
 @given(seed=seeds, n=st.integers(min_value=2, max_value=3))
 def test_trace_criterion_fusion_contains_and_is_a_local_trace_minimum(seed, n):
-    rng = np.random.default_rng(seed)
-    prior = Ellipsoid(np.zeros(n), random_spd(rng, n, 10 ** rng.uniform(0, 2)))
-    C = rng.standard_normal((1, n))
-    V = np.array([[10 ** rng.uniform(-2, 0)]])
-    x_true = prior.sample(rng, 1)[0]
-    y = C @ x_true + math.sqrt(V[0, 0]) * rng.uniform(-1, 1, 1)
+    prior, C, V, x_true, y = _one_reading(np.random.default_rng(seed), n, -2.0)
     res = fuse_measurement(prior, C, V, y, criterion="trace")
     assert res.ellipsoid.contains(x_true, rtol=1e-8)
     if res.q == 0.0:
         return
 
     def trace_at(q):
-        S = C @ prior.shape @ C.T + V / q
-        K = prior.shape @ C.T @ np.linalg.inv(S)
-        d = y - C @ prior.center
-        beta = 1 + q - float(d @ np.linalg.solve(S, d))
-        return beta * np.trace(prior.shape - K @ S @ K.T)
+        return np.trace(_fused_shape(prior, C, V, y, q))
 
     t0 = trace_at(res.q)
     for f in (0.98, 1.02):

@@ -20,9 +20,13 @@ Accuracy contract (why these tolerances):
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
+from child_process import assert_loaded_from_cache
 
+from robq_sim.bench.instances import WIDE, random_problem, random_spd
 from robq_sim.control import make_controller
 from robq_sim.control.base import ControlStep
 from robq_sim.control.fast import (
@@ -41,50 +45,36 @@ ORACLE_SLACK = 1e-9
 
 
 # --------------------------------------------------------------------------- instances
-def _spd(rng: np.random.Generator, n: int, cond: float, scale: float, rank: int | None = None):
-    """Random symmetric PSD (n, n): eigenvalues log-spaced over [scale/cond, scale]; the
-    smallest n - rank set to zero when ``rank`` is given."""
-    U, _ = np.linalg.qr(rng.standard_normal((n, n)))
-    ev = scale * np.logspace(0.0, -np.log10(cond), n)
-    if rank is not None:
-        ev[rank:] = 0.0
-    S = (U * ev) @ U.T
-    return 0.5 * (S + S.T)
+#: The bench's wide spread with P's condition number up to 1e6 (the kinds add the extremes).
+TEST_SPREAD = WIDE._replace(cond=(3.0, 3.0, 6.0, 6.0))
 
 
 def random_step(rng: np.random.Generator, n: int, m: int, *, kind: str = "generic") -> ControlStep:
     """A random Theorem-1 instance.
 
     A has spectral radius in [0.7, 1.3]; Q, R, W, P are SPD with condition numbers up to
-    1e3 (Q, R), 1e6 (W) and 1e12 (P) and scales 1e-6..1e6. ``kind``: "generic",
-    "W0" (W = 0), "x0" (xhat = 0), "singular" (rank-deficient W and P), "illP" (cond P =
-    1e12), "P0" (P = 0), "iso" (W, P, Q, A multiples of I).
+    1e3 (Q, R), 1e6 (W) and 1e6 (P) and scales 1e-6..1e6 (:data:`TEST_SPREAD`). ``kind``:
+    "generic", "W0" (W = 0), "x0" (xhat = 0), "singular" (rank-deficient W and P), "illP"
+    (cond P = 1e12), "P0" (P = 0), "iso" (W, P, Q, A multiples of I).
     """
-    A = rng.standard_normal((n, n))
-    A *= rng.uniform(0.7, 1.3) / max(abs(np.linalg.eigvals(A)))
-    B = rng.standard_normal((n, m))
-    Q = _spd(rng, n, 10 ** rng.uniform(0, 3), 10 ** rng.uniform(-6, 6))
-    btqb = float(np.trace(B.T @ Q @ B))
-    R = _spd(rng, m, 10 ** rng.uniform(0, 3), btqb * 10 ** rng.uniform(-3, 3))
-    sw, sp = 10 ** rng.uniform(-6, 6), 10 ** rng.uniform(-6, 6)
-    W = _spd(rng, n, 10 ** rng.uniform(0, 6), sw)
-    P = _spd(rng, n, 10 ** rng.uniform(0, 6), sp)
-    xhat = rng.standard_normal(n) * np.sqrt(max(sw, sp)) * 10 ** rng.uniform(-2, 2)
+    pr = random_problem(rng, n, m, TEST_SPREAD)
+    step, sw, sp = pr.step, pr.w_scale, pr.p_scale
+    change: dict[str, np.ndarray] = {}
     if kind == "W0":
-        W = np.zeros((n, n))
+        change = {"W": np.zeros((n, n))}
     elif kind == "x0":
-        xhat = np.zeros(n)
+        change = {"xhat": np.zeros(n)}
     elif kind == "singular":
-        W = _spd(rng, n, 1.0, sw, rank=max(1, n // 2))
-        P = _spd(rng, n, 1.0, sp, rank=1)
+        W = random_spd(rng, n, 1.0, sw, rank=max(1, n // 2))
+        change = {"W": W, "P": random_spd(rng, n, 1.0, sp, rank=1)}
     elif kind == "illP":
-        P = _spd(rng, n, 1e12, sp)
+        change = {"P": random_spd(rng, n, 1e12, sp)}
     elif kind == "P0":
-        P = np.zeros((n, n))
+        change = {"P": np.zeros((n, n))}
     elif kind == "iso":  # multiple eigenvalues everywhere: S(tau) = I on the boundary
-        W, P, Q = sw * np.eye(n), sp * np.eye(n), Q[0, 0] * np.eye(n)
-        A = 0.9 * np.eye(n)
-    return ControlStep(k=0, xhat=xhat, P=P, W=W, A=A, B=B, Q=Q, R=R)
+        change = {"W": sw * np.eye(n), "P": sp * np.eye(n), "Q": step.Q[0, 0] * np.eye(n),
+                  "A": 0.9 * np.eye(n)}
+    return dataclasses.replace(step, **change)
 
 
 def _data(step: ControlStep, alpha: float = 1.0):
@@ -429,6 +419,32 @@ SCS_RETRY = {"eps_abs": 1e-9, "eps_rel": 1e-9, "max_iters": 200000}
 LAM_RTOL_SCS_RETRY = 2e-9
 
 
+def _check_against_scs(step: ControlStep, sol, bound, label: str) -> tuple[float, float, bool]:
+    """lambda against SCS at eps 1e-10 on the normalised instance to LAM_RTOL_SCS (retried at
+    SCS_RETRY and judged at LAM_RTOL_SCS_RETRY where SCS stops short), and u by its bound,
+    the fixed-z SDP at the returned u, to U_BOUND_RTOL; ``sol`` has lam > 0. Returns
+    lambda's relative error, u's bound suboptimality and whether SCS was retried."""
+    alpha = 1.0 / sol.lam
+    ds = _data(step, alpha)
+    tol = LAM_RTOL_SCS
+    lam_n = _scs_lambda(ds)
+    retried = lam_n is None
+    if retried:
+        tol = LAM_RTOL_SCS_RETRY
+        lam_n = _scs_lambda(ds, SCS_RETRY)
+        assert lam_n is not None, (label, "SCS failed at eps 1e-9 too")
+    lam_s = lam_n / alpha
+    rel = abs(sol.lam - lam_s) / lam_s
+    assert rel <= tol, (label, sol.lam, lam_s, rel)
+    # u by its bound: z (normalised units) from the returned u, u = -Bt^-1 b + Bt^-1/2 z
+    z = np.linalg.solve(ds.Bt_isqrt, sol.u + np.linalg.solve(ds.Bt, ds.b))
+    lam_u = bound(ds, z) / alpha
+    lam_o = min(lam_s, sol.lam)
+    sub = (lam_u - lam_o) / lam_o
+    assert sub <= U_BOUND_RTOL, (label, lam_u, lam_o, sub)
+    return rel, sub, retried
+
+
 @pytest.mark.parametrize("shape", [(2, 1), (3, 1), (4, 2), (6, 3), (8, 4), (12, 6)])
 def test_agreement_every_sweep_size(shape) -> None:
     """lambda against SCS at tight tolerance, u by its bound, on every size the bench times."""
@@ -448,24 +464,8 @@ def test_agreement_every_sweep_size(shape) -> None:
         assert sol.gap <= 1e-9 * abs(sol.lam) + 1e-300, (label, sol.gap)
         if sol.lam == 0.0:  # no noise reaches x(k+1) (P = 0 and W = 0): nothing to compare
             continue
-        alpha = 1.0 / sol.lam
-        ds = _data(step, alpha)
-        tol = LAM_RTOL_SCS
-        lam_n = _scs_lambda(ds)
-        if lam_n is None:
-            retried += 1
-            tol = LAM_RTOL_SCS_RETRY
-            lam_n = _scs_lambda(ds, SCS_RETRY)
-            assert lam_n is not None, (label, "SCS failed at eps 1e-9 too")
-        lam_s = lam_n / alpha
-        rel = abs(sol.lam - lam_s) / lam_s
-        assert rel <= tol, (label, sol.lam, lam_s, rel)
-        # u by its bound: z (normalised units) from the returned u, u = -Bt^-1 b + Bt^-1/2 z
-        z = np.linalg.solve(ds.Bt_isqrt, sol.u + np.linalg.solve(ds.Bt, ds.b))
-        lam_u = bound(ds, z) / alpha
-        lam_o = min(lam_s, sol.lam)
-        sub = (lam_u - lam_o) / lam_o
-        assert sub <= U_BOUND_RTOL, (label, lam_u, lam_o, sub)
+        rel, sub, again = _check_against_scs(step, sol, bound, label)
+        retried += again
         worst_lam, worst_sub = max(worst_lam, rel), max(worst_sub, sub)
     assert retried <= len(SWEEP_KINDS) * 2 // 3, retried
     assert bound.retries <= len(SWEEP_KINDS) * 2 // 3, bound.retries
@@ -531,10 +531,6 @@ def test_controller_sequence_n6_warm_start() -> None:
 @pytest.mark.slow  # compiles every kernel from scratch into an empty cache: 20-50 s
 def test_compiled_kernels_are_cached_on_disk(tmp_path) -> None:
     """A fresh process loads the compiled kernels from numba's cache instead of compiling."""
-    import os
-    import subprocess
-    import sys
-
     code = ("import numpy as np\n"
             "from robq_sim.control import fast, _fast_kernels as nb\n"
             "from robq_sim.control.base import ControlStep\n"
@@ -545,15 +541,7 @@ def test_compiled_kernels_are_cached_on_disk(tmp_path) -> None:
             "    assert fast.FastRobustController().control(st).backend == 'fast'\n"
             "s = [nb.control_step.stats, nb.prepare.stats]\n"
             "print(sum(len(x.cache_misses) for x in s), sum(len(x.cache_hits) for x in s))\n")
-    env = dict(os.environ, NUMBA_CACHE_DIR=str(tmp_path))
-    out = []
-    for _ in range(2):
-        r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env,
-                           timeout=600, check=False)
-        assert r.returncode == 0, r.stderr
-        out.append(r.stdout.split())
-    assert out[0][0] != "0", out  # the first process compiled (the cache was empty)
-    assert out[1][1] != "0" and out[1][0] == "0", out  # the second: hits, no misses
+    assert_loaded_from_cache(code, tmp_path)
 
 
 # --------------------------------------------------------------------------- the k = 2 scalar paths
@@ -577,7 +565,7 @@ def test_scalar_k2_paths_match_the_loops(m) -> None:
     ulps of lambda_max (S is PSD): 1e-14 relative; alpha (a Rayleigh quotient of the top
     eigenvector, whose error is ~eps / gap of the eigenvalues) to 1e-9 where the gap is
     above 1e-3 lambda_max."""
-    from robq_sim.bench.timing import sweep_instance
+    from robq_sim.bench.instances import sweep_instance
     from robq_sim.control import _fast_kernels as nb
     from robq_sim.control import fast
 
@@ -667,21 +655,7 @@ def test_n2_path_agrees_on_the_paper_examples(scenario, steps) -> None:
         assert np.linalg.norm(res.u - ref.u) <= 1e-6 * np.linalg.norm(ref.u) + 1e-300, label
         if res.lam == 0.0:
             continue
-        alpha = 1.0 / res.lam
-        ds = _data(step, alpha)
-        tol = LAM_RTOL_SCS
-        lam_n = _scs_lambda(ds)
-        if lam_n is None:
-            tol = LAM_RTOL_SCS_RETRY
-            lam_n = _scs_lambda(ds, SCS_RETRY)
-            assert lam_n is not None, (label, "SCS failed at eps 1e-9 too")
-        lam_s = lam_n / alpha
-        rel = abs(res.lam - lam_s) / lam_s
-        assert rel <= tol, (label, res.lam, lam_s, rel)
-        z = np.linalg.solve(ds.Bt_isqrt, res.u + np.linalg.solve(ds.Bt, ds.b))
-        lam_u = bound(ds, z) / alpha
-        lam_o = min(lam_s, res.lam)
-        assert (lam_u - lam_o) / lam_o <= U_BOUND_RTOL, (label, lam_u, lam_o)
+        rel, _, _ = _check_against_scs(step, res, bound, label)
         worst = max(worst, rel)
     print(f"{scenario}: {len(pairs)} steps, worst |lambda - lambda_SCS|/lambda = {worst:.2e}")
 

@@ -15,28 +15,12 @@ import subprocess
 import sys
 import termios
 import time
-from pathlib import Path
 
 import pyarrow.parquet as pq
 import pytest
+from child_process import ROOT, child_env, default_signals
 
 from robq_sim.campaign import read_results
-
-ROOT = Path(__file__).resolve().parents[1]
-
-
-def _env() -> dict[str, str]:
-    env = dict(os.environ)
-    env.update({"PYTHONPATH": str(ROOT), "MUJOCO_GL": "disable", "MPLBACKEND": "Agg"})
-    env.pop("ROBQ_DEBUG", None)
-    return env
-
-
-def _default_signals() -> None:
-    """In the child: SIGINT as a terminal's foreground job has it (the default). A test run
-    started in the background by a non-interactive shell inherits SIGINT ignored (POSIX),
-    and a process that starts with SIGINT ignored rightly keeps ignoring it."""
-    signal.signal(signal.SIGINT, signal.SIG_DFL)
 
 
 def _cli(*args: str, stderr_tty: bool) -> tuple[subprocess.Popen[bytes], int | None]:
@@ -45,13 +29,13 @@ def _cli(*args: str, stderr_tty: bool) -> tuple[subprocess.Popen[bytes], int | N
     (process group), as a terminal's foreground job."""
     cmd = [sys.executable, "-c", "import sys; from robq_sim.cli import main; sys.exit(main())", *args]
     if not stderr_tty:
-        return subprocess.Popen(cmd, env=_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                                cwd=ROOT, start_new_session=True, preexec_fn=_default_signals), None
+        return subprocess.Popen(cmd, env=child_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                                cwd=ROOT, start_new_session=True, preexec_fn=default_signals), None
     master, slave = pty.openpty()
     # a window size: tqdm draws nothing on a terminal 0 columns wide
     fcntl.ioctl(slave, termios.TIOCSWINSZ, struct.pack("HHHH", 24, 120, 0, 0))
-    proc = subprocess.Popen(cmd, env=_env(), stdout=subprocess.PIPE, stderr=slave, cwd=ROOT,
-                            preexec_fn=_default_signals)
+    proc = subprocess.Popen(cmd, env=child_env(), stdout=subprocess.PIPE, stderr=slave, cwd=ROOT,
+                            preexec_fn=default_signals)
     os.close(slave)
     return proc, master
 
@@ -62,37 +46,36 @@ def _cli(*args: str, stderr_tty: bool) -> tuple[subprocess.Popen[bytes], int | N
 _ARM_STEPS = 20000
 _CAMPAIGN_RUNS = 5000
 
+def _read_ready(master: int, wait: float) -> bytes | None:
+    """What the pty has within ``wait`` s: None when nothing came, b"" when it closed."""
+    r, _, _ = select.select([master], [], [], wait)
+    if not r:
+        return None
+    try:
+        return os.read(master, 4096)
+    except OSError:  # EIO: the child closed the terminal
+        return b""
+
+
 def _read_until(master: int, pattern: str, timeout: float) -> str:
     """Read the pty until ``pattern`` matches (the progress bar's step count)."""
     buf = b""
     end = time.monotonic() + timeout
     while time.monotonic() < end:
-        r, _, _ = select.select([master], [], [], 0.5)
-        if r:
-            try:
-                chunk = os.read(master, 4096)
-            except OSError:
-                break
-            if not chunk:
-                break
-            buf += chunk
-            if re.search(pattern, buf.decode(errors="replace")):
-                return buf.decode(errors="replace")
+        chunk = _read_ready(master, 0.5)
+        if chunk is None:
+            continue
+        if not chunk:
+            break
+        buf += chunk
+        if re.search(pattern, buf.decode(errors="replace")):
+            return buf.decode(errors="replace")
     raise AssertionError(f"no {pattern!r} within {timeout} s; read {buf[-500:]!r}")
 
 
 def _drain(master: int) -> str:
     out = b""
-    while True:
-        r, _, _ = select.select([master], [], [], 0.2)
-        if not r:
-            break
-        try:
-            chunk = os.read(master, 4096)
-        except OSError:
-            break
-        if not chunk:
-            break
+    while chunk := _read_ready(master, 0.2):
         out += chunk
     return out.decode(errors="replace")
 

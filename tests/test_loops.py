@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from scenario_texts import EXAMPLE2_TABLES
 
 from robq_sim.errors import ConfigError
 from robq_sim.runner import run
@@ -23,16 +24,7 @@ C = [[1.0, 0.0]]
 A = [[1.0, 0.01], [-2.0, 0.9]]
 B = [[0.0], [2.0]]
 C = [[1.0, 0.0]]
-[cost]
-Q = [[0.001, 0.0], [0.0, 0.001]]
-R = [[1.0]]
-[bounds]
-W = [[9.0, 0.0], [0.0, 25.0]]
-V = [[4e-4]]
-[initial]
-xhat = [2.0, 10.0]
-P = [[100.0, 0.0], [0.0, 100.0]]
-"""
+""" + EXAMPLE2_TABLES
 
 TIMING = {"solve_ms", "filter_ms"}
 

@@ -8,9 +8,9 @@ from __future__ import annotations
 import json
 
 import numpy as np
-import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
+from table_helpers import assert_same_table
 from test_divergence import _doc
 from test_step_shortcuts import _LAYOUT, _random_rows, _reference_table
 from test_table_hashes import PINNED, table_digest
@@ -20,18 +20,6 @@ from robq_sim.errors import DivergenceError
 from robq_sim.output.table import TrajectoryRecorder
 from robq_sim.runner import run
 from robq_sim.scenarios import parse_scenario
-
-
-def _same(got: pa.Table, ref: pa.Table) -> None:
-    assert got.column_names == ref.column_names
-    assert got.schema == ref.schema
-    for name in ref.column_names:  # values bit for bit (NaN included), nulls in place
-        a, b = got.column(name), ref.column(name)
-        assert a.is_null().to_pylist() == b.is_null().to_pylist(), name
-        if pa.types.is_floating(b.type):
-            assert a.to_numpy().tobytes() == b.to_numpy().tobytes(), name
-        else:
-            assert a.to_pylist() == b.to_pylist(), name
 
 
 @pytest.mark.parametrize("chunk", [1, 2, 3, 7, 50])
@@ -46,7 +34,7 @@ def test_converted_chunks_give_the_table_of_one_conversion(seed, chunk):
         rec.append(row)
         assert rec.rows <= max(chunk, 1) or rec._retry  # the buffer stays one chunk
     assert rec.total_rows == len(rows)
-    _same(rec.table(), _reference_table(rows))
+    assert_same_table(rec.table(), _reference_table(rows))
 
 
 def test_a_column_all_missing_in_early_chunks_takes_its_later_kind():
@@ -58,7 +46,7 @@ def test_a_column_all_missing_in_early_chunks_takes_its_later_kind():
     rec = TrajectoryRecorder(chunk_rows=3)
     for row in rows:
         rec.append(row)
-    _same(rec.table(), _reference_table(rows))
+    assert_same_table(rec.table(), _reference_table(rows))
 
 
 @pytest.mark.parametrize("seed", range(3))
@@ -76,7 +64,7 @@ def test_layout_rows_across_chunks_give_the_row_by_row_table(seed):
         shared = {"tool": rng.standard_normal(3), "count": int(rng.integers(0, 5))}
         rec.append_layout(_LAYOUT, rows, shared)
         merged.extend({**dict(zip(_LAYOUT, vals, strict=True)), **shared} for vals in rows)
-    _same(rec.table(), _reference_table(merged))
+    assert_same_table(rec.table(), _reference_table(merged))
 
 
 @pytest.mark.parametrize("late_column", [False, True])
@@ -97,11 +85,11 @@ def test_streamed_rows_give_the_file_of_one_conversion(tmp_path, monkeypatch, la
         assert rec._converted + rec.rows < 40
     rec.write(path)
     ref = _reference_table(rows)
-    _same(pq.read_table(path), ref)
+    assert_same_table(pq.read_table(path), ref)
     if not late_column:
         assert pq.ParquetFile(path).metadata.num_row_groups >= 4
     assert not path.with_suffix(".parquet.tmp").exists()
-    _same(rec.table(), ref)
+    assert_same_table(rec.table(), ref)
 
 
 def test_a_streamed_run_gives_the_pinned_table(tmp_path, monkeypatch):

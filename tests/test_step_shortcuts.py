@@ -9,6 +9,7 @@ import math
 import numpy as np
 import pyarrow as pa
 import pytest
+from table_helpers import assert_same_table
 
 from robq_sim.linalg import sqrt_factor
 from robq_sim.noise import NoiseModel
@@ -212,16 +213,7 @@ def test_columnar_recorder_matches_the_row_dict_conversion(seed):
     for row in rows:
         rec.append(row)
     got, ref = rec.table(), _reference_table(rows)
-    assert got.column_names == ref.column_names
-    assert got.schema == ref.schema
-    for name in ref.column_names:  # values bit for bit (NaN included), nulls in place
-        a, b = got.column(name), ref.column(name)
-        assert a.null_count == b.null_count, name
-        assert a.is_null().to_pylist() == b.is_null().to_pylist(), name
-        if pa.types.is_floating(b.type):
-            assert a.to_numpy().tobytes() == b.to_numpy().tobytes(), name
-        else:
-            assert a.to_pylist() == b.to_pylist(), name
+    assert_same_table(got, ref)
 
 
 @pytest.mark.parametrize("seed", range(4))
@@ -248,15 +240,7 @@ def test_rows_with_shared_values_match_the_row_by_row_conversion(seed):
         rec.append_rows(rows, shared)
         merged.extend({**row, **shared} for row in rows)
     got, ref = rec.table(), _reference_table(merged)
-    assert got.column_names == ref.column_names
-    assert got.schema == ref.schema
-    for name in ref.column_names:
-        a, b = got.column(name), ref.column(name)
-        assert a.is_null().to_pylist() == b.is_null().to_pylist(), name
-        if pa.types.is_floating(b.type):
-            assert a.to_numpy().tobytes() == b.to_numpy().tobytes(), name
-        else:
-            assert a.to_pylist() == b.to_pylist(), name
+    assert_same_table(got, ref)
 
 
 _LAYOUT = ("axis", "k", "x", "P", "p", "flag", "late")
@@ -294,15 +278,7 @@ def test_rows_of_one_layout_match_the_row_by_row_conversion(seed):
         rec.append_layout(_LAYOUT, rows, shared)
         merged.extend({**dict(zip(_LAYOUT, vals, strict=True)), **shared} for vals in rows)
     got, ref = rec.table(), _reference_table(merged)
-    assert got.column_names == ref.column_names
-    assert got.schema == ref.schema
-    for name in ref.column_names:
-        a, b = got.column(name), ref.column(name)
-        assert a.is_null().to_pylist() == b.is_null().to_pylist(), name
-        if pa.types.is_floating(b.type):
-            assert a.to_numpy().tobytes() == b.to_numpy().tobytes(), name
-        else:
-            assert a.to_pylist() == b.to_pylist(), name
+    assert_same_table(got, ref)
 
 
 def test_columnar_recorder_fails_as_the_conversion_does_on_unconvertible_kinds():

@@ -14,6 +14,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
+from table_helpers import edit_column
 
 from robq_sim.cli import main
 from robq_sim.errors import InputError
@@ -33,14 +34,6 @@ def ex2(tmp_path_factory):
 def _copy(src: Path, dst: Path) -> Path:
     shutil.copytree(src, dst)
     return dst
-
-
-def _edit_column(run_dir: Path, name: str, fn) -> None:
-    t = pq.read_table(run_dir / "trajectory.parquet")
-    i = t.column_names.index(name)
-    col = np.array(t.column(name).to_numpy(zero_copy_only=False))
-    t = t.set_column(i, name, pa.array(fn(col)))
-    pq.write_table(t, run_dir / "trajectory.parquet")
 
 
 def _row(run_dir: Path, k: int, axis: str = "x") -> int:
@@ -64,7 +57,7 @@ def test_untouched_run_passes_every_check(ex2):
 
 def test_flipped_u_fails_the_control_check(ex2, tmp_path):
     d = _copy(ex2, tmp_path / "flip")
-    _edit_column(d, "u_0", lambda u: -u)
+    edit_column(d, "u_0", lambda u: -u)
     rep = verify_run(d)
     assert "control" in _failed(rep) and "bound" in _failed(rep)
     assert rep.checks["control"].failed >= 25  # every row whose u is not tiny
@@ -72,7 +65,7 @@ def test_flipped_u_fails_the_control_check(ex2, tmp_path):
 
 def test_u_scaled_by_one_percent_fails_the_control_check(ex2, tmp_path):
     d = _copy(ex2, tmp_path / "scale")
-    _edit_column(d, "u_0", lambda u: u * 1.01)
+    edit_column(d, "u_0", lambda u: u * 1.01)
     rep = verify_run(d)
     assert "control" in _failed(rep)
     # the bound's loss is |dz|^2 / lambda ~ 1e-5 at k = 0 (u = 1.45): 1e-6 sees it
@@ -85,7 +78,7 @@ def test_one_small_P_entry_perturbed_fails_the_filter_check(ex2, tmp_path):
     r = _row(d, 10)
     # P_0_0 is the smallest entry (~1e-3 of P_1_1): a norm-wise comparison would miss a
     # 1e-4 relative change of it; the check is relative in every direction
-    _edit_column(d, "P_0_0", lambda c: np.where(np.arange(len(c)) == r, c * (1 + 1e-4), c))
+    edit_column(d, "P_0_0", lambda c: np.where(np.arange(len(c)) == r, c * (1 + 1e-4), c))
     rep = verify_run(d)
     assert "filter" in _failed(rep)
     assert any("k=10:" in m for m in rep.checks["filter"].messages)
@@ -94,7 +87,7 @@ def test_one_small_P_entry_perturbed_fails_the_filter_check(ex2, tmp_path):
 def test_flipped_contained_fails_the_containment_check(ex2, tmp_path):
     d = _copy(ex2, tmp_path / "cont")
     r = _row(d, 12)
-    _edit_column(d, "contained", lambda c: np.where(np.arange(len(c)) == r, ~c.astype(bool), c.astype(bool)))
+    edit_column(d, "contained", lambda c: np.where(np.arange(len(c)) == r, ~c.astype(bool), c.astype(bool)))
     rep = verify_run(d)
     assert "contained" in _failed(rep)
     assert rep.checks["contained"].messages[0].startswith("axis x k=12:")
@@ -134,7 +127,7 @@ def test_other_tampering_is_caught(ex2, tmp_path):
     for col, check in cases.items():
         d = _copy(ex2, tmp_path / col)
         r = _row(d, 3)
-        _edit_column(d, col, lambda c, r=r: np.where(np.arange(len(c)) == r, c * (1 + 1e-5), c))
+        edit_column(d, col, lambda c, r=r: np.where(np.arange(len(c)) == r, c * (1 + 1e-5), c))
         assert check in _failed(verify_run(d)), col
     d = _copy(ex2, tmp_path / "event")
     s = json.loads((d / "summary.json").read_text())
@@ -147,7 +140,7 @@ def test_a_relative_inflation_of_P_up_to_1e_6_passes_the_filter_check(ex2, tmp_p
     """The filter may inflate P outward by up to 1e-6 relative (round-off safety)."""
     d = _copy(ex2, tmp_path / "infl")
     for c in ("P_0_0", "P_0_1", "P_1_0", "P_1_1"):
-        _edit_column(d, c, lambda v: v * (1 + 1e-6))
+        edit_column(d, c, lambda v: v * (1 + 1e-6))
     rep = verify_run(d, max_lambda=0)
     assert rep.checks["filter"].ok and rep.checks["filter"].worst > 5e-7
 
@@ -191,11 +184,17 @@ def test_skip_and_inflate_runs_pass(tmp_path, monkeypatch, policy):
     assert "events" in _failed(verify_run(out, max_lambda=0))
 
 
-def test_waypoint_run_passes(tmp_path):
+def _waypoint_run(tmp_path: Path) -> Path:
+    """A 45-step arm-waypoints run whose setpoint switches at k = 20 and 40, in tmp_path/wp."""
     sc = load_scenario("arm-waypoints")
     sc = sc.with_overrides(arm={**sc.arm, "waypoint_period_s": 0.2})  # switches at k = 20, 40
     out = tmp_path / "wp"
     run(sc, seed=1, steps=45, out=out, figures=False, progress=False)
+    return out
+
+
+def test_waypoint_run_passes(tmp_path):
+    out = _waypoint_run(tmp_path)
     t = pq.read_table(out / "trajectory.parquet")
     assert len(set(t.column("setpoint_0").to_pylist())) >= 2
     rep = verify_run(out)
@@ -209,10 +208,7 @@ def test_waypoint_run_passes(tmp_path):
 
 
 def test_switch_row_stage_cost_is_in_the_frame_its_bound_covers(tmp_path):
-    sc = load_scenario("arm-waypoints")
-    sc = sc.with_overrides(arm={**sc.arm, "waypoint_period_s": 0.2})  # switches at k = 20, 40
-    out = tmp_path / "wp"
-    run(sc, seed=1, steps=45, out=out, figures=False, progress=False)
+    out = _waypoint_run(tmp_path)
     t = pq.read_table(out / "trajectory.parquet")
     axis = np.asarray(t.column("axis").to_pylist())
     k = t.column("k").to_numpy()
@@ -340,7 +336,7 @@ def test_cli_prints_each_check_and_a_summary_line(ex2, tmp_path, capsys):
     assert out[-1].startswith("verify: OK")
     assert any(line.split()[:1] == ["control"] for line in out)
     d = _copy(ex2, tmp_path / "flip")
-    _edit_column(d, "u_0", lambda u: -u)
+    edit_column(d, "u_0", lambda u: -u)
     assert main(["verify", str(d)]) == 1
     last = capsys.readouterr().out.splitlines()[-1]
     assert last.startswith("verify: FAILED") and "control" in last

@@ -15,9 +15,9 @@ import warnings
 from pathlib import Path
 
 import numpy as np
-import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
+from table_helpers import edit_column
 
 from robq_sim.runner import run
 from robq_sim.scenarios import parse_scenario
@@ -105,14 +105,6 @@ def _run(doc: dict, out: Path, seed: int = 1, noise: str = "adversarial") -> Pat
     return out
 
 
-def _edit(run_dir: Path, name: str, fn) -> None:
-    t = pq.read_table(run_dir / "trajectory.parquet")
-    i = t.column_names.index(name)
-    col = np.array(t.column(name).to_numpy(zero_copy_only=False))
-    t = t.set_column(i, name, pa.array(fn(col)))
-    pq.write_table(t, run_dir / "trajectory.parquet")
-
-
 def _failed(rep) -> set[str]:
     return {n for n, c in rep.checks.items() if not c.ok}
 
@@ -156,7 +148,7 @@ def test_tampering_is_caught_at_extreme_scales(scaled, tmp_path, s):
     for col, fn, check in cases:
         d = tmp_path / col
         shutil.copytree(src, d)
-        _edit(d, col, fn)
+        edit_column(d, col, fn)
         assert check in _failed(verify_run(d, progress=False)), (s, col)
 
 
@@ -185,12 +177,12 @@ def test_ill_conditioned_runs_still_fail_when_tampered(ill, tmp_path):
     n = len(next(iter(n.values()))["A"])
     for i in range(n):
         for j in range(n):
-            _edit(d, f"P_{i}_{j}", lambda c: np.where(np.arange(len(c)) == r, c * (1 - 1e-3), c))
+            edit_column(d, f"P_{i}_{j}", lambda c: np.where(np.arange(len(c)) == r, c * (1 - 1e-3), c))
     rep = verify_run(d, max_lambda=0, progress=False)
     assert "filter" in _failed(rep), name
     d2 = tmp_path / "lam"
     shutil.copytree(src, d2)
-    _edit(d2, "lambda", lambda c: np.where(np.arange(len(c)) == r, c * (1 + 1e-5), c))
+    edit_column(d2, "lambda", lambda c: np.where(np.arange(len(c)) == r, c * (1 + 1e-5), c))
     assert "lambda" in _failed(verify_run(d2, progress=False)), name
 
 

@@ -5,7 +5,6 @@ is killed at the end whatever happened, so this test cannot hang."""
 
 from __future__ import annotations
 
-import os
 import select
 import signal
 import socket
@@ -18,8 +17,8 @@ from pathlib import Path
 
 import pyarrow.parquet as pq
 import pytest
+from child_process import ROOT, child_env, default_signals
 
-ROOT = Path(__file__).resolve().parents[1]
 #: Long enough that the SDK's channel fills well before the end (it fills ~10-40 s into a
 #: paper-example2 run on this machine; the whole run takes minutes): the signal lands mid-run.
 STEPS = "400000"
@@ -29,17 +28,6 @@ WARN_TIMEOUT_S = 240.0
 #: After the signal: the stalled sender is given up after STALL_S (5 s) and the summary is
 #: written; 60 s for a loaded machine.
 EXIT_TIMEOUT_S = 60.0
-
-
-def _env() -> dict[str, str]:
-    env = dict(os.environ)
-    env.update({"PYTHONPATH": str(ROOT), "MUJOCO_GL": "disable", "MPLBACKEND": "Agg"})
-    env.pop("ROBQ_DEBUG", None)
-    return env
-
-
-def _default_signals() -> None:
-    signal.signal(signal.SIGINT, signal.SIG_DFL)
 
 
 @contextmanager
@@ -83,9 +71,9 @@ def test_a_viewer_that_does_not_read_neither_blocks_the_run_nor_the_signal(
         cmd = [sys.executable, "-c", "import sys; from robq_sim.cli import main; sys.exit(main())",
                "run", "paper-example2", "--steps", STEPS, "--out", str(out), "--no-figures",
                "--quiet", "--rerun-connect", f"127.0.0.1:{port}"]
-        proc = subprocess.Popen(cmd, env=_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+        proc = subprocess.Popen(cmd, env=child_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                                 text=True, cwd=ROOT, start_new_session=True,
-                                preexec_fn=_default_signals)
+                                preexec_fn=default_signals)
         try:
             warning, seen = _read_line_with(proc, "warning", WARN_TIMEOUT_S)
             assert warning, f"no warning within {WARN_TIMEOUT_S} s; stderr: {seen[-2000:]}"

@@ -23,6 +23,7 @@ from typing import Any
 
 import numpy as np
 
+from robq_sim.bench.instances import random_instance, random_spd, sweep_instance
 from robq_sim.control.base import ControlStep
 from robq_sim.control.fast import FastRobustController, solve_step_fast
 from robq_sim.control.sdp_cvxpy import RobustSDPController, solve_theorem1_cvxpy
@@ -36,7 +37,6 @@ __all__ = [
     "bench_paper_run",
     "example2_steps",
     "format_table",
-    "random_instance",
     "run_benchmarks",
 ]
 
@@ -83,39 +83,6 @@ def example2_steps(count: int, seed: int = 0) -> tuple[list[ControlStep], list[d
     return steps, fsteps
 
 
-def _spd(rng: np.random.Generator, n: int, cond: float, scale: float) -> np.ndarray:
-    U, _ = np.linalg.qr(rng.standard_normal((n, n)))
-    S = (U * (scale * np.logspace(0.0, -np.log10(cond), n))) @ U.T
-    return 0.5 * (S + S.T)
-
-
-def random_instance(rng: np.random.Generator) -> ControlStep:
-    """A random instance: n in 2..6, m in 1..min(n, 3), spectral radius of A ~ 1, scales of
-    Q, R, W, P over 1e-6..1e6, cond(P) up to 1e12; some W = 0, xhat = 0 or singular P."""
-    n = int(rng.integers(2, 7))
-    m = 1 if rng.uniform() < 0.5 else int(rng.integers(1, min(n, 3) + 1))
-    A = rng.standard_normal((n, n))
-    A *= rng.uniform(0.7, 1.3) / max(abs(np.linalg.eigvals(A)))
-    B = rng.standard_normal((n, m))
-    Q = _spd(rng, n, 10 ** rng.uniform(0, 3), 10 ** rng.uniform(-6, 6))
-    btqb = float(np.trace(B.T @ Q @ B))
-    R = _spd(rng, m, 10 ** rng.uniform(0, 3), btqb * 10 ** rng.uniform(-3, 3))
-    sw, sp = 10 ** rng.uniform(-6, 6), 10 ** rng.uniform(-6, 6)
-    W = _spd(rng, n, 10 ** rng.uniform(0, 6), sw)
-    P = _spd(rng, n, 10 ** rng.uniform(0, 12), sp)
-    xhat = rng.standard_normal(n) * math.sqrt(max(sw, sp)) * 10 ** rng.uniform(-2, 2)
-    pick = rng.uniform()
-    if pick < 0.1:
-        W = np.zeros((n, n))
-    elif pick < 0.2:
-        xhat = np.zeros(n)
-    elif pick < 0.3:
-        w, U = np.linalg.eigh(P)
-        w[: n // 2] = 0.0
-        P = (U * w) @ U.T
-    return ControlStep(0, xhat, P, W, A, B, Q, R)
-
-
 # --------------------------------------------------------------------------- timing
 def _latency(fn: Callable[[Any], Any], items: list[Any], repeat: int = 1) -> dict[str, float]:
     """Median and p99 wall time of fn(item) over the items (each ``repeat`` times), in us."""
@@ -128,7 +95,12 @@ def _latency(fn: Callable[[Any], Any], items: list[Any], repeat: int = 1) -> dic
             t0 = clock()
             fn(it)
             ts.append(clock() - t0)
-    arr = np.array(ts) * 1e6
+    return _us_stats(ts)
+
+
+def _us_stats(seconds: list[float]) -> dict[str, float]:
+    """Median, p99 (us) and count of wall times given in seconds."""
+    arr = np.asarray(seconds) * 1e6
     return {"median_us": float(np.median(arr)), "p99_us": float(np.percentile(arr, 99)),
             "count": int(arr.size)}
 
@@ -181,24 +153,6 @@ def _agreement(count: int, seed: int) -> dict[str, Any]:
 
 #: The n-sweep: (n, m) pairs timed side by side, fast against parametrised CVXPY + Clarabel.
 SWEEP_SHAPES: tuple[tuple[int, int], ...] = ((2, 1), (3, 1), (4, 2), (6, 3), (8, 4), (12, 6))
-
-
-def sweep_instance(rng: np.random.Generator, n: int, m: int) -> ControlStep:
-    """A random well-posed instance of shape (n, m): spectral radius of A in [0.7, 1.3],
-    Q, R, W, P SPD with condition numbers up to 1e2 and scales over 0.1..10 (lambda of order
-    one, where Clarabel's absolute tolerances are meaningful; the hard cases are in the
-    agreement tests)."""
-    A = rng.standard_normal((n, n))
-    A *= rng.uniform(0.7, 1.3) / max(abs(np.linalg.eigvals(A)))
-    B = rng.standard_normal((n, m))
-    Q = _spd(rng, n, 10 ** rng.uniform(0, 2), 10 ** rng.uniform(-1, 1))
-    btqb = float(np.trace(B.T @ Q @ B))
-    R = _spd(rng, m, 10 ** rng.uniform(0, 2), btqb * 10 ** rng.uniform(-1, 1))
-    sw, sp = 10 ** rng.uniform(-1, 1), 10 ** rng.uniform(-1, 1)
-    W = _spd(rng, n, 10 ** rng.uniform(0, 2), sw)
-    P = _spd(rng, n, 10 ** rng.uniform(0, 2), sp)
-    xhat = rng.standard_normal(n) * math.sqrt(max(sw, sp)) * 10 ** rng.uniform(-1, 1)
-    return ControlStep(0, xhat, P, W, A, B, Q, R)
 
 
 def bench_sweep(count: int = 200, seed: int = 0,
@@ -263,12 +217,7 @@ def bench_filter_n2(fsteps: list[dict[str, Any]], repeat: int = 10) -> dict[str,
                           check=False)
                 if r:
                     times[key].append(clock() - t0)
-    out = {}
-    for key, ts in times.items():
-        arr = np.asarray(ts) * 1e6
-        out[key] = {"median_us": float(np.median(arr)), "p99_us": float(np.percentile(arr, 99)),
-                    "count": int(arr.size)}
-    return out
+    return {key: _us_stats(ts) for key, ts in times.items()}
 
 
 def bench_filter_outputs(n: int = 6, outputs: tuple[int, ...] = (1, 2, 3), steps: int = 100,
@@ -283,12 +232,12 @@ def bench_filter_outputs(n: int = 6, outputs: tuple[int, ...] = (1, 2, 3), steps
     A = rng.standard_normal((n, n))
     A *= 0.95 / max(abs(np.linalg.eigvals(A)))
     B = rng.standard_normal((n, 1))
-    W = _spd(rng, n, 10.0, 1e-2)
+    W = random_spd(rng, n, 10.0, 1e-2)
     LW = np.linalg.cholesky(W)
     runs: dict[int, list[dict[str, Any]]] = {}
     for p in outputs:
         C = rng.standard_normal((p, n))
-        V = _spd(rng, p, 10.0, 1e-2)
+        V = random_spd(rng, p, 10.0, 1e-2)
         LV = np.linalg.cholesky(V)
         filt = SetMembershipFilter(np.zeros(n), np.eye(n), on_inconsistent="inflate")
         x = 0.5 * rng.standard_normal(n) / math.sqrt(n)
@@ -315,11 +264,7 @@ def bench_filter_outputs(n: int = 6, outputs: tuple[int, ...] = (1, 2, 3), steps
                 filt.step(a["u"], a["y"], A=a["A"], B=a["B"], C=a["C"], W=a["W"], V=a["V"],
                           check=False)
                 times[p].append(clock() - t0)
-    out = {}
-    for p in outputs:
-        arr = np.asarray(times[p]) * 1e6
-        out[f"p={p}"] = {"n": n, "p": p, "median_us": float(np.median(arr)),
-                         "p99_us": float(np.percentile(arr, 99)), "count": int(arr.size)}
+    out = {f"p={p}": {"n": n, "p": p, **_us_stats(times[p])} for p in outputs}
     base = out[f"p={outputs[0]}"]["median_us"]
     for p in outputs:
         out[f"p={p}"]["ratio_to_first"] = out[f"p={p}"]["median_us"] / base
@@ -547,6 +492,18 @@ def _fmt_time(us: float) -> str:
 def format_table(results: dict) -> str:
     """A plain-text table of the results of ``run_benchmarks``: every figure measured in
     that call, ratios taken within it."""
+    lines = _latency_lines(results)
+    lines += _sweep_lines(results.get("sweep"))
+    lines += _filter_lines(results)
+    lines += _agreement_lines(results)
+    lines += _run_lines(results)
+    lines.extend(servo_architecture_lines(results.get("servo_architectures")))
+    lines += _footprint_lines(results)
+    return "\n".join(lines)
+
+
+def _latency_lines(results: dict) -> list[str]:
+    """The per-step latency table and the fast backend's speed-up."""
     lines = [f"per-step latency on Example-2 steps ({results['meta']['example2_steps']} steps "
              f"of closed-loop runs)", f"{'':<46} {'median':>11} {'p99':>11} {'calls':>7}",
              "-" * 78]
@@ -556,18 +513,35 @@ def format_table(results: dict) -> str:
     lines.append("-" * 78)
     lines.append(f"speed-up fast vs parametrised Clarabel (median): "
                  f"{results['speedup_fast_vs_param_clarabel']:.0f}x")
-    sw = results.get("sweep")
-    if sw:
-        cnt = next(iter(sw.values()))["count"]
-        lines += ["", "n-sweep: FastRobustController.control (cold: reset ahead of each call) vs "
-                  "CVXPY parametrised + Clarabel,", f"  {cnt} random well-posed instances per "
-                  "size, interleaved call by call; medians",
-                  f"{'n, m':<6} {'fast':>10} {'CVXPY':>10} {'ratio':>7}", "-" * 40]
-        for row in sw.values():
-            flag = f"  ({row['fast_fallbacks']} fallbacks)" if row["fast_fallbacks"] else ""
-            flag += f"  ({row['cvxpy_failed']} CVXPY inaccurate)" if row["cvxpy_failed"] else ""
-            lines.append(f"{row['n']:>2}, {row['m']:<2} {row['fast_median_us']:>8.1f}us "
-                         f"{row['cvxpy_median_us']:>8.0f}us {row['ratio']:>6.1f}x{flag}")
+    return lines
+
+
+def _sweep_lines(sw: dict[str, Any] | None) -> list[str]:
+    """The n-sweep table (none without a sweep)."""
+    if not sw:
+        return []
+    cnt = next(iter(sw.values()))["count"]
+    lines = ["", "n-sweep: FastRobustController.control (cold: reset ahead of each call) vs "
+             "CVXPY parametrised + Clarabel,", f"  {cnt} random well-posed instances per "
+             "size, interleaved call by call; medians",
+             f"{'n, m':<6} {'fast':>10} {'CVXPY':>10} {'ratio':>7}", "-" * 40]
+    for row in sw.values():
+        flag = f"  ({row['fast_fallbacks']} fallbacks)" if row["fast_fallbacks"] else ""
+        flag += f"  ({row['cvxpy_failed']} CVXPY inaccurate)" if row["cvxpy_failed"] else ""
+        lines.append(f"{row['n']:>2}, {row['m']:<2} {row['fast_median_us']:>8.1f}us "
+                     f"{row['cvxpy_median_us']:>8.0f}us {row['ratio']:>6.1f}x{flag}")
+    return lines
+
+
+def _output_rows(rows: dict[str, dict[str, Any]]) -> list[str]:
+    """One line per output count p of :func:`bench_filter_outputs`."""
+    return [f"p = {row['p']}: {row['median_us']:8.1f} us  (p99 {row['p99_us']:.1f}, "
+            f"{row['ratio_to_first']:.2f}x p = 1)" for row in rows.values()]
+
+
+def _filter_lines(results: dict) -> list[str]:
+    """The filter step: compiled against general at n = 2, and p = 1..3 at n = 2 and n = 6."""
+    lines: list[str] = []
     fn2 = results.get("filter_n2")
     if fn2:
         c, g = fn2["compiled"]["median_us"], fn2["general"]["median_us"]
@@ -577,26 +551,32 @@ def format_table(results: dict) -> str:
     if fo2:
         lines += ["SetMembershipFilter.step, n = 2, p outputs (one compiled call: the scalar "
                   "fusion for p = 1, the whitened one for p >= 2), median us"]
-        for row in fo2.values():
-            lines.append(f"p = {row['p']}: {row['median_us']:8.1f} us  (p99 {row['p99_us']:.1f}, "
-                         f"{row['ratio_to_first']:.2f}x p = 1)")
+        lines += _output_rows(fo2)
     fo = results.get("filter_outputs")
     if fo:
         lines += ["", "SetMembershipFilter.step, n = 6, p outputs (minimum volume, check=False, "
                   "compiled), median us", "-" * 78]
-        for row in fo.values():
-            lines.append(f"p = {row['p']}: {row['median_us']:8.1f} us  (p99 {row['p99_us']:.1f}, "
-                         f"{row['ratio_to_first']:.2f}x p = 1)")
+        lines += _output_rows(fo)
+    return lines
+
+
+def _agreement_lines(results: dict) -> list[str]:
+    """The fast-vs-oracle agreement over random instances."""
     ag = results["agreement"]
-    lines.append("")
-    lines.append(f"agreement over {ag['count']} random instances: worst |dlambda|/lambda = "
-                 f"{ag['worst_lam_rel']:.2e} (Clarabel); worst |du|/scale(u) = "
-                 f"{ag['worst_u_rel']:.2e} vs Clarabel, {ag['worst_u_rel_scs']:.2e} vs SCS "
-                 f"({ag['scs_failed']} SCS failures); worst certified gap = "
-                 f"{ag['worst_certified_gap_rel']:.2e}")
-    lines.append(f"  fast not certified: {ag['fast_not_optimal']}, oracle failed: "
-                 f"{ag['oracle_failed']}, fallbacks in the Example-2 run: "
-                 f"{results['meta']['fast_fallbacks']}")
+    return ["",
+            f"agreement over {ag['count']} random instances: worst |dlambda|/lambda = "
+            f"{ag['worst_lam_rel']:.2e} (Clarabel); worst |du|/scale(u) = "
+            f"{ag['worst_u_rel']:.2e} vs Clarabel, {ag['worst_u_rel_scs']:.2e} vs SCS "
+            f"({ag['scs_failed']} SCS failures); worst certified gap = "
+            f"{ag['worst_certified_gap_rel']:.2e}",
+            f"  fast not certified: {ag['fast_not_optimal']}, oracle failed: "
+            f"{ag['oracle_failed']}, fallbacks in the Example-2 run: "
+            f"{results['meta']['fast_fallbacks']}"]
+
+
+def _run_lines(results: dict) -> list[str]:
+    """The whole runs: paper-example2, the two arm runs and the arm's inner loop alone."""
+    lines = []
     pr = results.get("paper_run")
     if pr:
         lines.append(f"whole 30-step paper-example2 run, loop wall time (controller, plant, "
@@ -621,7 +601,12 @@ def format_table(results: dict) -> str:
         lines.append(f"arm inner loop alone (ArmPlant.step, {al['physics_steps']} physics steps): "
                      f"{al['median_us']:.1f} us per physics step (median of {al['repeat']}, "
                      f"{al['min_us']:.1f}-{al['max_us']:.1f})")
-    lines.extend(servo_architecture_lines(results.get("servo_architectures")))
+    return lines
+
+
+def _footprint_lines(results: dict) -> list[str]:
+    """Memory per step, a whole process's cost and the campaign's throughput."""
+    lines = []
     rm = results.get("row_memory")
     if rm:
         lines.append(f"memory held per step over the second half of a {rm['steps']}-step "
@@ -637,7 +622,7 @@ def format_table(results: dict) -> str:
     cp = results.get("campaign")
     if cp:
         lines.append(campaign_text(cp))
-    return "\n".join(lines)
+    return lines
 
 
 def _floor_text(row: dict[str, Any]) -> str:

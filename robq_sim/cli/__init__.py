@@ -320,47 +320,12 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     from robq_sim.bench.timing import format_table, run_benchmarks
     from robq_sim.cli.outcome import bench_line
 
-    for flag, value in (("--campaign-runs", args.campaign_runs),
-                        ("--containment-runs", args.containment_runs)):
-        if value < 0:
-            raise ConfigError(f"{flag}: expected a whole number >= 0, found {value}")
-    if args.only_extra and not (args.campaign_runs or args.containment_runs):
-        raise ConfigError("--only-extra: expected --campaign-runs N or --containment-runs N with it, "
-                          "found neither")
+    _check_bench_args(args)
     res = {} if args.only_extra else run_benchmarks(quick=args.quick)
     if args.containment_runs:
-        from robq_sim.bench.containment import containment_benchmark
-
-        c = containment_benchmark(args.containment_runs, progress=None)
-        res["containment"] = c._asdict()
-        print(f"containment: {c.misses} misses (independent test; table column: {c.table_misses}) "
-              f"in {c.rows} rows of {c.ok_runs} runs ({c.failed_runs} failed), largest "
-              f"(x - xhat)' P^-1 (x - xhat) = {c.max_mahalanobis:.17g}, {c.wall_s:.0f} s on "
-              f"{c.workers} workers")
+        _bench_containment(args, res)
     if args.campaign_runs:
-        from robq_sim.campaign import campaign_throughput
-
-        try:
-            counts = [int(w) for w in str(args.workers).split(",")]
-        except ValueError:
-            counts = []
-        if not counts or min(counts) < 1:
-            raise ConfigError(f"--workers: expected whole numbers >= 1 separated by commas, "
-                              f"found {args.workers!r}")
-        if args.scheduler is not None:
-            counts = counts[:1]
-        rows = [campaign_throughput(args.campaign_runs, progress=None, workers=w,
-                                    scheduler=args.scheduler) for w in counts]
-        res["campaign"] = rows[-1]
-        if len(rows) > 1:
-            res["campaign_scaling"] = rows
-        if args.only_extra:  # the standard report below prints it otherwise
-            from robq_sim.bench.timing import campaign_scaling_text, campaign_text
-
-            for row in rows:
-                print(campaign_text(row))
-            if len(rows) > 1:
-                print(campaign_scaling_text(rows))
+        _bench_campaign(args, res)
     if not args.only_extra:
         print(format_table(res))
     if args.json:
@@ -372,6 +337,64 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     elif args.json:
         print(f"wrote {args.json}")
     return 0
+
+
+def _check_bench_args(args: argparse.Namespace) -> None:
+    """ConfigError for a negative run count, or --only-extra with nothing extra to run."""
+    for flag, value in (("--campaign-runs", args.campaign_runs),
+                        ("--containment-runs", args.containment_runs)):
+        if value < 0:
+            raise ConfigError(f"{flag}: expected a whole number >= 0, found {value}")
+    if args.only_extra and not (args.campaign_runs or args.containment_runs):
+        raise ConfigError("--only-extra: expected --campaign-runs N or --containment-runs N with it, "
+                          "found neither")
+
+
+def _bench_containment(args: argparse.Namespace, res: dict) -> None:
+    """Run the containment benchmark, print its line and add it to ``res``."""
+    from robq_sim.bench.containment import containment_benchmark
+
+    c = containment_benchmark(args.containment_runs, progress=None)
+    res["containment"] = c._asdict()
+    print(f"containment: {c.misses} misses (independent test; table column: {c.table_misses}) "
+          f"in {c.rows} rows of {c.ok_runs} runs ({c.failed_runs} failed), largest "
+          f"(x - xhat)' P^-1 (x - xhat) = {c.max_mahalanobis:.17g}, {c.wall_s:.0f} s on "
+          f"{c.workers} workers")
+
+
+def _worker_counts(args: argparse.Namespace) -> list[int]:
+    """The --workers counts (ConfigError unless whole numbers >= 1); the first only with
+    --scheduler."""
+    try:
+        counts = [int(w) for w in str(args.workers).split(",")]
+    except ValueError:
+        counts = []
+    if not counts or min(counts) < 1:
+        raise ConfigError(f"--workers: expected whole numbers >= 1 separated by commas, "
+                          f"found {args.workers!r}")
+    if args.scheduler is not None:
+        counts = counts[:1]
+    return counts
+
+
+def _bench_campaign(args: argparse.Namespace, res: dict) -> None:
+    """Time the campaign on each worker count and add it to ``res``; with --only-extra,
+    print its lines (the standard report prints them otherwise)."""
+    from robq_sim.campaign import campaign_throughput
+
+    counts = _worker_counts(args)
+    rows = [campaign_throughput(args.campaign_runs, progress=None, workers=w,
+                                scheduler=args.scheduler) for w in counts]
+    res["campaign"] = rows[-1]
+    if len(rows) > 1:
+        res["campaign_scaling"] = rows
+    if args.only_extra:
+        from robq_sim.bench.timing import campaign_scaling_text, campaign_text
+
+        for row in rows:
+            print(campaign_text(row))
+        if len(rows) > 1:
+            print(campaign_scaling_text(rows))
 
 
 def _raise_on_sigterm(signum: int, frame: object) -> None:
@@ -490,55 +513,72 @@ def main(argv: list[str] | None = None) -> int:
         set_progress(None)
 
 
+def _cmd_scenarios(args: argparse.Namespace) -> int:
+    from robq_sim.scenarios import builtin_scenarios, load_scenario
+
+    if args.show is not None:
+        return _show_scenario(args.show, builtin_scenarios())
+    for name in builtin_scenarios():
+        print(f"{name:16s} {load_scenario(name).description}")
+    return 0
+
+
+def _cmd_validate_decoupling(args: argparse.Namespace) -> int:
+    from robq_sim.cli.outcome import decoupling_line
+    from robq_sim.decoupling import validate_decoupling
+
+    vres = validate_decoupling(args.out, seed=args.seed, quick=args.quick,
+                               inner_loop=args.inner_loop, scheduler=args.scheduler,
+                               workers=args.workers, robots=args.robots, servos=args.servo)
+    if args.inner_loop == "joint-servo":
+        for r in vres.get("atlas", []):
+            print(f"  {r['robot']}/{r['servo']} {r['region']:9s} {r['verdict']}: "
+                  f"{'; '.join(r.get('reasons', [])) or '-'}")
+    print(decoupling_line(vres, args.out))
+    return 0
+
+
+def _cmd_view(args: argparse.Namespace) -> int:
+    from robq_sim.viewer import view_run
+
+    path = view_run(args.run_dir, args.rerun)
+    print(f"wrote {path} ({path.stat().st_size} bytes) from {args.run_dir}")
+    return 0
+
+
+def _cmd_campaign(args: argparse.Namespace) -> int:
+    from robq_sim.campaign import run_campaign
+    from robq_sim.cli.outcome import campaign_line
+
+    table = run_campaign(args.spec, args.out, scheduler=args.scheduler, workers=args.workers,
+                         dashboard=args.dashboard)
+    print(campaign_line(table, args.out))
+    return 0
+
+
+def _cmd_report(args: argparse.Namespace) -> int:
+    from robq_sim.campaign import write_report
+
+    report = write_report(args.campaign_dir)
+    print(f"wrote {report} and {report.parent / 'figures'}/")
+    return 0
+
+
+#: Each command's function, by the name the parser gives it.
+_COMMANDS = {
+    "run": _cmd_run,
+    "verify": _cmd_verify,
+    "identify": _cmd_identify,
+    "bench": _cmd_bench,
+    "scenarios": _cmd_scenarios,
+    "validate-decoupling": _cmd_validate_decoupling,
+    "view": _cmd_view,
+    "campaign": _cmd_campaign,
+    "report": _cmd_report,
+}
+
+
 def _dispatch(args: argparse.Namespace) -> int:
     """Run the chosen command."""
-    if args.command == "run":
-        return _cmd_run(args)
-    if args.command == "verify":
-        return _cmd_verify(args)
-    if args.command == "identify":
-        return _cmd_identify(args)
-    if args.command == "bench":
-        return _cmd_bench(args)
-    if args.command == "scenarios":
-        from robq_sim.scenarios import builtin_scenarios, load_scenario
-
-        if args.show is not None:
-            return _show_scenario(args.show, builtin_scenarios())
-        for name in builtin_scenarios():
-            print(f"{name:16s} {load_scenario(name).description}")
-        return 0
-    if args.command == "validate-decoupling":
-        from robq_sim.cli.outcome import decoupling_line
-        from robq_sim.decoupling import validate_decoupling
-
-        vres = validate_decoupling(args.out, seed=args.seed, quick=args.quick,
-                                   inner_loop=args.inner_loop, scheduler=args.scheduler,
-                                   workers=args.workers, robots=args.robots, servos=args.servo)
-        if args.inner_loop == "joint-servo":
-            for r in vres.get("atlas", []):
-                print(f"  {r['robot']}/{r['servo']} {r['region']:9s} {r['verdict']}: "
-                      f"{'; '.join(r.get('reasons', [])) or '-'}")
-        print(decoupling_line(vres, args.out))
-        return 0
-    if args.command == "view":
-        from robq_sim.viewer import view_run
-
-        path = view_run(args.run_dir, args.rerun)
-        print(f"wrote {path} ({path.stat().st_size} bytes) from {args.run_dir}")
-        return 0
-    if args.command == "campaign":
-        from robq_sim.campaign import run_campaign
-        from robq_sim.cli.outcome import campaign_line
-
-        table = run_campaign(args.spec, args.out, scheduler=args.scheduler, workers=args.workers,
-                             dashboard=args.dashboard)
-        print(campaign_line(table, args.out))
-        return 0
-    if args.command == "report":
-        from robq_sim.campaign import write_report
-
-        report = write_report(args.campaign_dir)
-        print(f"wrote {report} and {report.parent / 'figures'}/")
-        return 0
-    return 2
+    cmd = _COMMANDS.get(args.command)
+    return cmd(args) if cmd is not None else 2
