@@ -1,5 +1,5 @@
-"""What the tests on trajectory tables share: two tables compared bit for bit, and one
-column of a saved run's table rewritten."""
+"""What the tests on trajectory tables share: two tables (or columns) compared bit for bit,
+and one column of a saved run's table rewritten."""
 
 from __future__ import annotations
 
@@ -17,12 +17,17 @@ def assert_same_table(got: pa.Table, ref: pa.Table) -> None:
     assert got.column_names == ref.column_names
     assert got.schema == ref.schema
     for name in ref.column_names:
-        a, b = got.column(name), ref.column(name)
-        assert a.is_null().to_pylist() == b.is_null().to_pylist(), name
-        if pa.types.is_floating(b.type):
-            assert a.to_numpy().tobytes() == b.to_numpy().tobytes(), name
-        else:
-            assert a.to_pylist() == b.to_pylist(), name
+        assert_same_column(got.column(name), ref.column(name), name)
+
+
+def assert_same_column(a: pa.ChunkedArray, b: pa.ChunkedArray, name: str) -> None:
+    """Column ``name``: nulls in the same places, values bit for bit (floats by their
+    bytes, NaN included)."""
+    assert a.is_null().to_pylist() == b.is_null().to_pylist(), name
+    if pa.types.is_floating(b.type):
+        assert a.to_numpy().tobytes() == b.to_numpy().tobytes(), name
+    else:
+        assert a.to_pylist() == b.to_pylist(), name
 
 
 def edit_column(run_dir: Path, name: str, fn: Callable[[np.ndarray], np.ndarray]) -> None:

@@ -5,7 +5,7 @@ from __future__ import annotations
 import copy
 
 import pytest
-from scenario_texts import example2_toml
+from scenario_texts import example2_doc, example2_toml
 
 from robq_sim.campaign import load_spec
 from robq_sim.campaign.spec import MAX_RUNS, parse_spec
@@ -13,13 +13,7 @@ from robq_sim.cli import main
 from robq_sim.errors import ConfigError
 from robq_sim.scenarios import MAX_ENTRY, load_scenario, parse_scenario
 
-BASE = {
-    "steps": 5, "dt": 0.01,
-    "system": {"A": [[1.0, 0.01], [-11.725, 0.538]], "B": [[0.0], [11.725]], "C": [[1.0, 0.0]]},
-    "cost": {"Q": [[0.001, 0.0], [0.0, 0.001]], "R": [[1.0]]},
-    "bounds": {"W": [[9.0, 0.0], [0.0, 25.0]], "V": [[4e-4]]},
-    "initial": {"xhat": [2.0, 10.0], "P": [[100.0, 0.0], [0.0, 100.0]]},
-}
+BASE = example2_doc(5)
 TOML = example2_toml(5)
 
 

@@ -6,7 +6,7 @@ import json
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
-from scenario_texts import example2_toml
+from scenario_texts import example2_doc, example2_toml
 
 from robq_sim.errors import ConfigError, InconsistentMeasurementError
 from robq_sim.runner import run
@@ -104,7 +104,7 @@ def test_ce_differs_from_robust_by_the_compensation_term():
 
 
 def test_failing_run_keeps_its_rows(tmp_path):
-    doc = _minimal_doc()
+    doc = example2_doc(5)
     doc["bounds"]["W"] = [[0.0, 0.0], [0.0, 0.0]]
     doc["steps"] = 20
     sc = parse_scenario(doc)
@@ -140,16 +140,6 @@ def test_failing_run_keeps_its_rows(tmp_path):
     assert s["status"].startswith("error: InconsistentMeasurementError")
 
 
-def _minimal_doc():
-    return {
-        "steps": 5, "dt": 0.01,
-        "system": {"A": [[1.0, 0.01], [-11.725, 0.538]], "B": [[0.0], [11.725]], "C": [[1.0, 0.0]]},
-        "cost": {"Q": [[0.001, 0.0], [0.0, 0.001]], "R": [[1.0]]},
-        "bounds": {"W": [[9.0, 0.0], [0.0, 25.0]], "V": [[4e-4]]},
-        "initial": {"xhat": [2.0, 10.0], "P": [[100.0, 0.0], [0.0, 100.0]]},
-    }
-
-
 def test_minimal_scenario_file_runs(tmp_path):
     path = tmp_path / "mini.toml"
     path.write_text(example2_toml(5))
@@ -176,7 +166,7 @@ def test_minimal_scenario_file_runs(tmp_path):
     ],
 )
 def test_bad_scenarios_name_the_key(mutate, message):
-    doc = _minimal_doc()
+    doc = example2_doc(5)
     mutate(doc)
     with pytest.raises(ConfigError, match=message):
         parse_scenario(doc)
@@ -198,7 +188,7 @@ def test_bad_run_arguments_are_named():
 
 
 def test_euler_and_zoh_discretisations():
-    d = _minimal_doc()
+    d = example2_doc(5)
     d["system"] = {"continuous": True, "A": [[0.0, 1.0], [-1172.5, -46.2]], "B": [[0.0], [1172.5]],
                    "C": [[1.0, 0.0]], "discretisation": "euler"}
     e = parse_scenario(d).axes[0].system
@@ -210,7 +200,7 @@ def test_euler_and_zoh_discretisations():
 
 
 def test_inconsistent_measurements_are_skipped_and_recorded_when_asked():
-    doc = _minimal_doc()
+    doc = example2_doc(5)
     doc["steps"] = 10
     doc["filter"] = {"on_inconsistent": "skip"}
     sc = parse_scenario(doc)

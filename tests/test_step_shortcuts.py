@@ -9,7 +9,7 @@ import math
 import numpy as np
 import pyarrow as pa
 import pytest
-from table_helpers import assert_same_table
+from table_helpers import assert_same_column, assert_same_table
 
 from robq_sim.linalg import sqrt_factor
 from robq_sim.noise import NoiseModel
@@ -357,12 +357,7 @@ def test_columnar_recorder_truncates_to_whole_rows():
     for name in got.column_names:
         a = got.column(name)
         if name in ref.column_names:
-            b = ref.column(name)
-            assert a.is_null().to_pylist() == b.is_null().to_pylist(), name
-            if pa.types.is_floating(b.type):
-                assert a.to_numpy().tobytes() == b.to_numpy().tobytes(), name
-            else:
-                assert a.to_pylist() == b.to_pylist(), name
+            assert_same_column(a, ref.column(name), name)
         else:
             vals = a.to_pylist()
             assert all(v is None or (isinstance(v, float) and math.isnan(v)) for v in vals), name

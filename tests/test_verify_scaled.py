@@ -17,18 +17,14 @@ from pathlib import Path
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
+from scenario_texts import example2_doc
 from table_helpers import edit_column
 
 from robq_sim.runner import run
 from robq_sim.scenarios import parse_scenario
 from robq_sim.verify import verify_run
 
-EX2 = {
-    "system": {"A": [[1.0, 0.01], [-11.725, 0.538]], "B": [[0.0], [11.725]], "C": [[1.0, 0.0]]},
-    "cost": {"Q": [[0.001, 0.0], [0.0, 0.001]], "R": [[1.0]]},
-    "bounds": {"W": [[9.0, 0.0], [0.0, 25.0]], "V": [[4e-4]]},
-    "initial": {"xhat": [2.0, 10.0], "P": [[100.0, 0.0], [0.0, 100.0]]},
-}
+EX2 = example2_doc()
 
 
 def _doc(name: str, steps: int = 30, dt: float = 0.01, **parts) -> dict:
