@@ -171,19 +171,21 @@ class Circle(Path):
                 "plane": self.plane, "turns": self.turns}
 
 
-def _positive(name: str, value: Any) -> float:
+def _arm_number(name: str, value: Any, *, positive: bool) -> float:
+    """``[arm].name`` as a float, > 0 (``positive``) or >= 0; a bool is refused (TOML's
+    ``true`` is not a number here), and the checker's error is named under ``[arm]``."""
     if isinstance(value, bool):
-        raise ConfigError(f"[arm].{name}: expected a positive number, found {value!r}")
+        want = "a positive number" if positive else "a number >= 0"
+        raise ConfigError(f"[arm].{name}: expected {want}, found {value!r}")
     try:
-        return as_scalar(name, value, positive=True)
+        return as_scalar(name, value, positive=positive, nonnegative=not positive)
     except InputError as exc:
         raise ConfigError(f"[arm].{exc}") from exc
+
+
+def _positive(name: str, value: Any) -> float:
+    return _arm_number(name, value, positive=True)
 
 
 def _nonneg(name: str, value: Any) -> float:
-    if isinstance(value, bool):
-        raise ConfigError(f"[arm].{name}: expected a number >= 0, found {value!r}")
-    try:
-        return as_scalar(name, value, nonnegative=True)
-    except InputError as exc:
-        raise ConfigError(f"[arm].{exc}") from exc
+    return _arm_number(name, value, positive=False)
