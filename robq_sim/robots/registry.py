@@ -52,12 +52,11 @@ from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
 
-import mujoco
 import numpy as np
 
 from robq_sim.errors import ConfigError
 from robq_sim.robots.inertia import UR5_WRIST_FIXES
-from robq_sim.robots.robot import Robot
+from robq_sim.robots.robot import Robot, home_joint_inertia
 from robq_sim.robots.urdf import InertialFix, urdf_joints
 
 __all__ = [
@@ -152,13 +151,7 @@ def _floor2(x: float) -> float:
 def derived_acceleration_limits(robot: Robot) -> np.ndarray:
     """(n,) rad/s^2: effort_j / (M_jj(home) + armature_j) of ``robot``'s scene, rounded
     down to 2 significant digits (the registry's figure where no public one exists)."""
-    m = robot.model()
-    d = mujoco.MjData(m)
-    d.qpos[: robot.n_joints] = robot.home_q
-    mujoco.mj_forward(m, d)
-    M = np.zeros((m.nv, m.nv))
-    mujoco.mj_fullM(m, d, M)
-    inertia = np.diag(M)[: robot.n_joints] + robot.armature
+    inertia = home_joint_inertia(robot)
     return np.array([_floor2(float(e / i)) for e, i in zip(robot.effort_limits, inertia, strict=True)])
 
 

@@ -26,7 +26,7 @@ from robq_sim.arrays import Array
 from robq_sim.errors import ConfigError
 from robq_sim.robots.urdf import InertialFix, scene_spec
 
-__all__ = ["INERTIA_SOURCES", "TCP_SITE", "Robot"]
+__all__ = ["INERTIA_SOURCES", "TCP_SITE", "Robot", "home_joint_inertia"]
 
 #: The tool-centre-point site every scene carries (on the robot's tool link).
 TCP_SITE = "tcp"
@@ -272,16 +272,22 @@ def round3(x: float) -> float:
     return float(f"{x:.3g}")
 
 
-def computed_servo_gains(robot: Robot, zeta: float = 0.75) -> tuple[tuple[float, ...], tuple[float, ...]]:
-    """The default PD gains by the rule of :meth:`Robot.default_servo_gains` (computed)."""
+def home_joint_inertia(robot: Robot) -> Array:
+    """(n,) kg m^2: each joint's inertia at the home pose, the mass matrix's diagonal
+    M_jj(home) of ``robot``'s scene plus the joint's armature (the scene has no armature;
+    the servo adds it, and the gain and acceleration rules count it)."""
     m = robot.model()
     d = mujoco.MjData(m)
     d.qpos[: robot.n_joints] = robot.home_q
     mujoco.mj_forward(m, d)
     M = np.zeros((m.nv, m.nv))
     mujoco.mj_fullM(m, d, M)
-    # The scene has no armature; the servo adds it, and the rule counts it.
-    inertia = np.diag(M)[: robot.n_joints] + robot.armature
+    return np.diag(M)[: robot.n_joints] + robot.armature
+
+
+def computed_servo_gains(robot: Robot, zeta: float = 0.75) -> tuple[tuple[float, ...], tuple[float, ...]]:
+    """The default PD gains by the rule of :meth:`Robot.default_servo_gains` (computed)."""
+    inertia = home_joint_inertia(robot)
     w = robot.servo_wn
     kp = tuple(round3(v) for v in w * w * inertia)
     kv = tuple(round3(v) for v in 2.0 * zeta * w * inertia - robot.damping)
