@@ -434,12 +434,7 @@ def verify_run(run_dir: str | Path, *, max_lambda: int | None = None,
     cols, axis, summary = _load(run_dir)
     nrows = len(axis)
     controller = str(summary["controller"])
-    filt = summary["filter"] if isinstance(summary["filter"], dict) else {}
-    criterion = filt.get("criterion")
-    policy = filt.get("on_inconsistent")
-    if criterion not in ("volume", "trace") or policy not in ("raise", "skip", "inflate"):
-        raise InputError(f"{run_dir / 'summary.json'}: filter: expected a criterion 'volume' or "
-                         f"'trace' and on_inconsistent 'raise', 'skip' or 'inflate', found {filt!r}")
+    criterion, policy = _filter_settings(run_dir, summary)
     events: dict[tuple[str, int], str] = {}
     for ev in summary.get("filter_events", []) or []:
         events[(str(ev.get("axis")), int(ev.get("k", -1)))] = str(ev.get("event", ""))
@@ -448,8 +443,44 @@ def verify_run(run_dir: str | Path, *, max_lambda: int | None = None,
                        settings={"criterion": criterion, "on_inconsistent": policy,
                                  "events": len(events), "plant": summary.get("plant")})
     names, mats = _axes(run_dir, summary, cols, axis)
+    kcol, axis_arr = _check_table(rep, cols, axis, names, dt)
+    _open_checks(rep, controller)
+    tally = _Tally()
+    bar = progress_bar(nrows, "verify", "row", enabled=progress)
+    for name in names:
+        _check_loop(rep, cols, kcol, axis_arr, name, mats[name], events, str(criterion),
+                    str(policy), max_lambda, sample, tally, bar)
+    _solve_pending(tally)
+    bar.close()
+    for (name, k), ev in sorted(events.items()):
+        rep.checks["events"].add(1.0, f"axis {name} k={k}", True,
+                                 f"summary lists event {ev!r} with no matching update row")
+    rep.checks["contained"].note += f"{tally.undecided} rows"
+    rep.checks["stage<=bound"].note += f"{tally.premise_failed} rows (x outside the set or w outside W)"
+    _check_summary(rep, cols, axis, names, mats, summary)
+    if tally.subopt and controller != "robust":
+        rep.info["bound_suboptimality_of_u_max"] = float(np.max(tally.subopt))
+    _coverage_notes(rep, cols, tally, len(names), sample)
+    rep.elapsed_s = time.perf_counter() - t_start
+    return rep
 
-    # ---- table order
+
+def _filter_settings(run_dir: Path, summary: dict[str, Any]) -> tuple[Any, Any]:
+    """The summary's filter criterion and on_inconsistent policy, checked."""
+    filt = summary["filter"] if isinstance(summary["filter"], dict) else {}
+    criterion = filt.get("criterion")
+    policy = filt.get("on_inconsistent")
+    if criterion not in ("volume", "trace") or policy not in ("raise", "skip", "inflate"):
+        raise InputError(f"{run_dir / 'summary.json'}: filter: expected a criterion 'volume' or "
+                         f"'trace' and on_inconsistent 'raise', 'skip' or 'inflate', found {filt!r}")
+    return criterion, policy
+
+
+def _check_table(rep: VerifyReport, cols: dict[str, Array], axis: list[str], names: list[str],
+                 dt: float) -> tuple[Array, Array]:
+    """The ``table`` check (row order, k, axis, t = k dt); returns the k column and the axis
+    column as arrays."""
+    nrows = len(axis)
     tab = rep.check("table")
     kcol = cols["k"].astype(np.int64)
     nn = max(len(names), 1)
@@ -466,7 +497,11 @@ def verify_run(run_dir: str | Path, *, max_lambda: int | None = None,
                     f"{axis[i]} k={kcol[i]} t={float(cols['t'][i]):.6g}"))
     if nrows % nn:
         tab.add(1.0, "end", True, f"{nrows} rows is not a whole number of steps of {len(names)} axes")
+    return kcol, axis_arr
 
+
+def _open_checks(rep: VerifyReport, controller: str) -> None:
+    """The checks the controller's rows get, in the report's order, with their notes."""
     bounded = controller in _BOUNDED
     for chk in ("filter", "events", "stage", "stage<=bound", "contained", "summary"):
         rep.check(chk)
@@ -483,27 +518,23 @@ def verify_run(run_dir: str | Path, *, max_lambda: int | None = None,
                          "(computed here)")
     rep.checks["contained"].note = "undecided rows accepted either way: "
     rep.checks["stage<=bound"].note = "rows whose premises fail are not judged: "
-    tally = _Tally()
-    bar = progress_bar(nrows, "verify", "row", enabled=progress)
-    for name in names:
-        _check_loop(rep, cols, kcol, axis_arr, name, mats[name], events, str(criterion),
-                    str(policy), max_lambda, sample, tally, bar)
-    if tally.pending:  # every loop's SDPs in one batched solve
+
+
+def _solve_pending(tally: _Tally) -> None:
+    """Every loop's SDPs in one batched solve, then each loop's SDP checks."""
+    if tally.pending:
         from robq_sim.verify.bounds import solve_bounds
 
         jobs = [j for ju, jo, _ in tally.pending for j in (ju, jo)]
         solved = solve_bounds(jobs)
         for i, (_, _, finish) in enumerate(tally.pending):
             finish(solved[2 * i], solved[2 * i + 1])
-    bar.close()
-    for (name, k), ev in sorted(events.items()):
-        rep.checks["events"].add(1.0, f"axis {name} k={k}", True,
-                                 f"summary lists event {ev!r} with no matching update row")
-    rep.checks["contained"].note += f"{tally.undecided} rows"
-    rep.checks["stage<=bound"].note += f"{tally.premise_failed} rows (x outside the set or w outside W)"
-    _check_summary(rep, cols, axis, names, mats, summary)
-    if tally.subopt and controller != "robust":
-        rep.info["bound_suboptimality_of_u_max"] = float(np.max(tally.subopt))
+
+
+def _coverage_notes(rep: VerifyReport, cols: dict[str, Array], tally: _Tally, loops: int,
+                    sample: int | None) -> None:
+    """The rows the SDPs and the filter were recomputed on, as info and a note where fewer
+    than all."""
     ctrl_rows = int(np.sum(np.isfinite(cols["u_0"]))) if "u_0" in cols else 0
     sdp_rows, sampled_rows, update_rows = tally.sdp_rows, tally.sampled_rows, tally.update_rows
     rep.info["sdp_rows"] = sdp_rows
@@ -514,11 +545,9 @@ def verify_run(run_dir: str | Path, *, max_lambda: int | None = None,
                          f"{update_rows} update rows (--sample {sample}: drawn by "
                          f"numpy.random.default_rng({SAMPLE_SEED}), plus every row with a filter "
                          "event or contained = False, and each loop's first and last)")
-    elif sdp_rows < ctrl_rows - len(names):
+    elif sdp_rows < ctrl_rows - loops:
         rep.notes.append(f"SDPs solved on the first {sdp_rows} of {ctrl_rows} control rows "
                          f"(--max-lambda)")
-    rep.elapsed_s = time.perf_counter() - t_start
-    return rep
 
 
 def _filter_batch(xh: Array, P: Array, u: Array, A: Array, B: Array, C: Array, W: Array, V: Array,
@@ -559,68 +588,145 @@ class _Tally:
     pending: list[Any] = field(default_factory=list)
 
 
+@dataclass
+class _Loop:
+    """One loop's rows of the table and its model: what every check of the loop reads."""
+
+    name: str
+    rows: Array
+    ks: Array
+    X: Array
+    XH: Array
+    U: Array
+    P: Array
+    W: Array
+    M: dict[str, Array]
+
+    def at(self, i: int) -> str:
+        """Where row i of the loop is, as a check names it."""
+        return f"axis {self.name} k={int(self.ks[i])}"
+
+
 def _check_loop(rep: VerifyReport, cols: dict[str, Array], kcol: Array, axis_arr: Array, name: str,
                 M: dict[str, Array], events: dict[tuple[str, int], str], criterion: str, policy: str,
                 max_lambda: int | None, sample: int | None, tally: _Tally, bar: Any) -> None:
     """Every check of one loop (the rows of axis ``name``), batched over its rows."""
-    from robq_sim.verify.bounds import finish_bounds, multiplier_data
-    from robq_sim.verify.filter_model import recompute_filter_updates
-    from robq_sim.verify.geometry import mahalanobis_batch, verdicts
+    from robq_sim.verify.bounds import multiplier_data
 
-    controller = rep.controller
-    bounded = controller in _BOUNDED
     A, B, C, Q, R = (M[k] for k in ("A", "B", "C", "Q", "R"))
     n, m, p = A.shape[0], B.shape[1], C.shape[0]
     rows = np.flatnonzero(axis_arr == name)
     if not len(rows):
         return
-    ks = kcol[rows]
-    X, XH, U = _vecs(cols, rows, "x", n), _vecs(cols, rows, "xhat", n), _vecs(cols, rows, "u", m)
-    P, W = _mats(cols, rows, "P", n), _mats(cols, rows, "W", n)
-
-    def at(i: int) -> str:
-        return f"axis {name} k={int(ks[i])}"
-
-    # ---- containment (every row)
-    mh_m, mh_lo, mh_hi = mahalanobis_batch(X - XH, P)
-    ver = verdicts(mh_lo, mh_hi)
-    cont = np.asarray(cols["contained"][rows]).astype(bool)
-    tally.undecided += int(np.sum(ver < 0))
-    wrong = (ver >= 0) & ((ver == 1) != cont)
-    _add(rep.checks["contained"], wrong.astype(float), at, wrong,
-         lambda i, c=cont, m_=mh_m, lo=mh_lo, hi=mh_hi: (
-             f"recorded contained={bool(c[i])}, (x-xhat)'P^-1(x-xhat) = {m_[i]:.9g} "
-             f"(in [{lo[i]:.9g}, {hi[i]:.9g}])"))
+    L = _Loop(name, rows, kcol[rows], _vecs(cols, rows, "x", n), _vecs(cols, rows, "xhat", n),
+              _vecs(cols, rows, "u", m), _mats(cols, rows, "P", n), _mats(cols, rows, "W", n), M)
+    mh_lo, cont = _check_containment(rep, cols, L, tally)
     # ---- the update rows: row i -> row i + 1 of this loop, where u(i) is finite
-    i0 = np.flatnonzero(np.all(np.isfinite(U[:-1]), axis=1))
+    i0 = np.flatnonzero(np.all(np.isfinite(L.U[:-1]), axis=1))
     i1 = i0 + 1
     bar.update(len(rows))
     if not len(i0):
         return
     shift = _shifts(cols, rows[i0], rows[i1], name, n)
-    x1_old = X[i1] + shift
-    u0 = U[i0]
-    # ---- stage cost as recorded: in row k's frame, the one its bound covers
-    st_rec = np.asarray(cols["stage_cost"][rows[i0]], dtype=float)
-    st = np.einsum("ri,ij,rj->r", x1_old, Q, x1_old) + np.einsum("ri,ij,rj->r", u0, R, u0)
-    sc = (np.einsum("ri,ij,rj->r", np.abs(x1_old), np.abs(Q), np.abs(x1_old))
-          + np.einsum("ri,ij,rj->r", np.abs(u0), np.abs(R), np.abs(u0)))
-    e_st = np.abs(st_rec - st) / np.maximum(sc, 1e-300)
-    _add(rep.checks["stage"], e_st, lambda i: at(int(i0[i])), ~(e_st <= TOLERANCES["stage"][0]),
-         lambda i: f"recorded {st_rec[i]:.12g}, x(k+1)'Qx(k+1) + u'Ru = {st[i]:.12g}")
+    x1_old = L.X[i1] + shift
+    _check_stage(rep, cols, L, i0, x1_old)
     # ---- events of the update rows, and the sample
-    evs = [events.pop((name, int(ks[j]) + 1), "") for j in i1 - 1]
+    evs = [events.pop((name, int(L.ks[j]) + 1), "") for j in i1 - 1]
     flagged = np.array([bool(e) for e in evs]) | ~cont[i1] | ~cont[i0]
     sel = np.flatnonzero(_sample(len(i0), flagged, sample))
     tally.update_rows += len(i0)
     tally.sampled_rows += len(sel)
+    _check_updates(rep, cols, L, i0, sel, shift, evs, criterion, policy, p)
+    # ---- bounds at the applied u (the first max_lambda rows overall)
+    if max_lambda is not None:
+        sel_s = sel[:max(0, max_lambda - tally.sdp_rows)]
+    else:
+        sel_s = sel
+    if not len(sel_s):
+        return
+    tally.sdp_rows += len(sel_s)
+    a_s = i0[sel_s]
+    XH, P, W, U = L.XH, L.P, L.W, L.U
+    job_u = multiplier_data(XH[a_s], P[a_s], W[a_s], A, B, Q, R, U[a_s])
+    job_o = multiplier_data(XH[a_s], P[a_s], W[a_s], A, B, Q, R)
+
+    def finish(solved_u: tuple[Array, Array, Array], solved_o: tuple[Array, Array, Array]) -> None:
+        """The SDP checks of this loop, once every loop's SDPs are solved together."""
+        _check_bounds(rep, cols, L, tally, i0[sel_s], x1_old[sel_s], mh_lo,
+                      (job_u, solved_u), (job_o, solved_o))
+
+    tally.pending.append((job_u, job_o, finish))
+
+
+def _check_containment(rep: VerifyReport, cols: dict[str, Array], L: _Loop,
+                       tally: _Tally) -> tuple[Array, Array]:
+    """The ``contained`` check on every row of the loop; returns the lower end of each
+    row's (x-xhat)'P^-1(x-xhat) interval and the recorded flags."""
+    from robq_sim.verify.geometry import mahalanobis_batch, verdicts
+
+    mh_m, mh_lo, mh_hi = mahalanobis_batch(L.X - L.XH, L.P)
+    ver = verdicts(mh_lo, mh_hi)
+    cont = np.asarray(cols["contained"][L.rows]).astype(bool)
+    tally.undecided += int(np.sum(ver < 0))
+    wrong = (ver >= 0) & ((ver == 1) != cont)
+    _add(rep.checks["contained"], wrong.astype(float), L.at, wrong,
+         lambda i, c=cont, m_=mh_m, lo=mh_lo, hi=mh_hi: (
+             f"recorded contained={bool(c[i])}, (x-xhat)'P^-1(x-xhat) = {m_[i]:.9g} "
+             f"(in [{lo[i]:.9g}, {hi[i]:.9g}])"))
+    return mh_lo, cont
+
+
+def _check_stage(rep: VerifyReport, cols: dict[str, Array], L: _Loop, i0: Array, x1_old: Array) -> None:
+    """The ``stage`` check: the recorded stage cost, in row k's frame (the one its bound covers)."""
+    Q, R = L.M["Q"], L.M["R"]
+    u0 = L.U[i0]
+    st_rec = np.asarray(cols["stage_cost"][L.rows[i0]], dtype=float)
+    st = np.einsum("ri,ij,rj->r", x1_old, Q, x1_old) + np.einsum("ri,ij,rj->r", u0, R, u0)
+    sc = (np.einsum("ri,ij,rj->r", np.abs(x1_old), np.abs(Q), np.abs(x1_old))
+          + np.einsum("ri,ij,rj->r", np.abs(u0), np.abs(R), np.abs(u0)))
+    e_st = np.abs(st_rec - st) / np.maximum(sc, 1e-300)
+    _add(rep.checks["stage"], e_st, lambda i: L.at(int(i0[i])), ~(e_st <= TOLERANCES["stage"][0]),
+         lambda i: f"recorded {st_rec[i]:.12g}, x(k+1)'Qx(k+1) + u'Ru = {st[i]:.12g}")
+
+
+def _check_updates(rep: VerifyReport, cols: dict[str, Array], L: _Loop, i0: Array, sel: Array,
+                   shift: Array, evs: list[str], criterion: str, policy: str, p: int) -> None:
+    """The ``events`` and ``filter`` checks on the sampled update rows ``sel``."""
+    A, B, C = L.M["A"], L.M["B"], L.M["C"]
+    i1 = i0 + 1
+    Y = _vecs(cols, L.rows[i1[sel]], "y", p)
+    V = _mats(cols, L.rows[i1[sel]], "V", p)
+    Cs = np.einsum("ij,rj->ri", C, shift[sel])
+    skip, vfac, ev_ok, ev_msg = _recorded_events(L, i0, sel, evs, V, Y + Cs, criterion, policy)
+    # ---- filter update, batched (in the old frame: undo the shift on y, apply it after)
+    a_sel = i0[sel]
+    fr = _filter_batch(L.XH[a_sel], L.P[a_sel], L.U[a_sel], A, B, C, L.W[a_sel],
+                       V * vfac[:, None, None], Y + Cs, criterion, skip)
+    qrec = np.asarray(cols["q"][L.rows[i1[sel]]], dtype=float)
+    _judge_consistency(np.asarray(fr.beta_min), skip, qrec, [evs[j] for j in sel], ev_ok, ev_msg)
+
+    def at1(jj: int) -> str:
+        return L.at(int(i1[sel[jj]]))
+
+    _add(rep.checks["events"], (~ev_ok).astype(float), at1, ~ev_ok, lambda jj: ev_msg[jj])
+    out, inw, ex = _filter_errors(fr.xhat - shift[sel], fr.P, L.XH[i1[sel]], L.P[i1[sel]])
+    allow = _ROUNDING_MARGIN * np.asarray(fr.rounding, dtype=float)
+    tol_f = TOLERANCES["filter"][0]
+    ef = np.maximum(inw, np.maximum(np.maximum(out, ex) - allow, 0.0))
+    _add(rep.checks["filter"], ef, at1, ~(ef <= tol_f),
+         lambda jj: (f"recomputed update ({criterion}{', ' + evs[sel[jj]] if evs[sel[jj]] else ''}) "
+                     f"differs by {max(out[jj], inw[jj], ex[jj]):.3g} (outward {out[jj]:.3g}, inward "
+                     f"{inw[jj]:.3g}, centre {ex[jj]:.3g}; rounding allowance {allow[jj]:.3g})"))
+
+
+def _recorded_events(L: _Loop, i0: Array, sel: Array, evs: list[str], V: Array, Y_old: Array,
+                     criterion: str, policy: str) -> tuple[Array, Array, Array, list[str]]:
+    """Each sampled update's recorded event against the policy: returns the rows to skip,
+    the factor on V of each row, whether its event is allowed so far, and why not."""
     skip = np.zeros(len(sel), bool)
     vfac = np.ones(len(sel))
     ev_ok = np.ones(len(sel), bool)
     ev_msg = [""] * len(sel)
-    Y = _vecs(cols, rows[i1[sel]], "y", p)
-    V = _mats(cols, rows[i1[sel]], "V", p)
-    Cs = np.einsum("ij,rj->ri", C, shift[sel])
     for jj, j in enumerate(sel):
         ev = evs[j]
         if not ev:
@@ -632,138 +738,153 @@ def _check_loop(rep: VerifyReport, cols: dict[str, Array], kcol: Array, axis_arr
             if policy != "skip":
                 ev_ok[jj], ev_msg[jj] = False, f"event 'skipped' under on_inconsistent = {policy!r}"
         elif ev.startswith("inflated:"):
-            from robq_sim.estimation.setmembership import INFLATE_FACTOR
-
-            if policy != "inflate":
-                ev_ok[jj], ev_msg[jj] = False, f"event {ev!r} under on_inconsistent = {policy!r}"
-            try:
-                f = float(ev.split(":", 1)[1])
-            except ValueError:
-                f = math.nan
-            jexp = round(math.log(f) / math.log(INFLATE_FACTOR)) if f > 0 else 0
-            factor = INFLATE_FACTOR ** jexp
-            if not (jexp >= 1 and math.isclose(f, factor, rel_tol=1e-5)):
-                ev_ok[jj], ev_msg[jj] = False, f"event {ev!r}: expected a factor {INFLATE_FACTOR}^j, j >= 1"
-            else:
-                a = i0[j]
-                prev = recompute_filter_updates(
-                    XH[a:a + 1], P[a:a + 1], U[a:a + 1], A, B, C, W[a:a + 1],
-                    V[jj:jj + 1] * (factor / INFLATE_FACTOR), Y[jj:jj + 1] + Cs[jj:jj + 1],
-                    criterion, skip=np.array([True]))
-                bm = float(np.asarray(prev.beta_min)[0])
-                if bm > 1e-9:
-                    ev_ok[jj], ev_msg[jj] = False, (f"event {ev!r}: V x {factor / INFLATE_FACTOR:.6g} "
-                                                    f"was already consistent (min beta {bm:.3g})")
-                vfac[jj] = factor
+            _inflated_event(L, int(i0[j]), jj, ev, V, Y_old, criterion, policy, vfac, ev_ok, ev_msg)
         else:
             ev_ok[jj], ev_msg[jj] = False, f"unknown event {ev!r}"
-    # ---- filter update, batched (in the old frame: undo the shift on y, apply it after)
-    a_sel = i0[sel]
-    fr = _filter_batch(XH[a_sel], P[a_sel], U[a_sel], A, B, C, W[a_sel], V * vfac[:, None, None],
-                       Y + Cs, criterion, skip)
-    bmin = np.asarray(fr.beta_min)
+    return skip, vfac, ev_ok, ev_msg
+
+
+def _inflated_event(L: _Loop, a: int, jj: int, ev: str, V: Array, Y_old: Array, criterion: str,
+                    policy: str, vfac: Array, ev_ok: Array, ev_msg: list[str]) -> None:
+    """An ``inflated:<factor>`` event of update row ``a`` (sampled row ``jj``): the policy, the
+    factor a power INFLATE_FACTOR^j (j >= 1), and V x factor / INFLATE_FACTOR still
+    inconsistent; sets the row's factor on V where the event reads right."""
+    from robq_sim.estimation.setmembership import INFLATE_FACTOR
+    from robq_sim.verify.filter_model import recompute_filter_updates
+
+    if policy != "inflate":
+        ev_ok[jj], ev_msg[jj] = False, f"event {ev!r} under on_inconsistent = {policy!r}"
+    try:
+        f = float(ev.split(":", 1)[1])
+    except ValueError:
+        f = math.nan
+    jexp = round(math.log(f) / math.log(INFLATE_FACTOR)) if f > 0 else 0
+    factor = INFLATE_FACTOR ** jexp
+    if not (jexp >= 1 and math.isclose(f, factor, rel_tol=1e-5)):
+        ev_ok[jj], ev_msg[jj] = False, f"event {ev!r}: expected a factor {INFLATE_FACTOR}^j, j >= 1"
+        return
+    A, B, C = L.M["A"], L.M["B"], L.M["C"]
+    prev = recompute_filter_updates(
+        L.XH[a:a + 1], L.P[a:a + 1], L.U[a:a + 1], A, B, C, L.W[a:a + 1],
+        V[jj:jj + 1] * (factor / INFLATE_FACTOR), Y_old[jj:jj + 1],
+        criterion, skip=np.array([True]))
+    bm = float(np.asarray(prev.beta_min)[0])
+    if bm > 1e-9:
+        ev_ok[jj], ev_msg[jj] = False, (f"event {ev!r}: V x {factor / INFLATE_FACTOR:.6g} "
+                                        f"was already consistent (min beta {bm:.3g})")
+    vfac[jj] = factor
+
+
+def _judge_consistency(bmin: Array, skip: Array, qrec: Array, evs_sel: list[str], ev_ok: Array,
+                       ev_msg: list[str]) -> None:
+    """The recomputed consistency (min beta) of each update whose event is allowed: a skip
+    where the measurement was consistent, an inconsistent one not skipped or inflated
+    enough, or a skip with q != 0 fails the row."""
     consistent = bmin > 0.0
     near = np.abs(bmin) <= 1e-9
-    qrec = np.asarray(cols["q"][rows[i1[sel]]], dtype=float)
     for jj in np.flatnonzero(ev_ok).tolist():
         if skip[jj] and consistent[jj] and not near[jj]:
             ev_ok[jj], ev_msg[jj] = False, f"skipped a consistent measurement (min beta {bmin[jj]:.3g})"
         elif not skip[jj] and not consistent[jj] and not near[jj]:
             ev_ok[jj], ev_msg[jj] = False, (
                 f"measurement inconsistent (min beta {bmin[jj]:.3g}) but "
-                f"{'V inflated too little' if evs[sel[jj]] else 'no event recorded'}")
+                f"{'V inflated too little' if evs_sel[jj] else 'no event recorded'}")
         elif skip[jj] and qrec[jj] != 0.0:
             ev_ok[jj], ev_msg[jj] = False, f"skipped but q = {qrec[jj]:.3g} (expected 0)"
 
-    def at1(jj: int) -> str:
-        return at(int(i1[sel[jj]]))
 
-    _add(rep.checks["events"], (~ev_ok).astype(float), at1, ~ev_ok, lambda jj: ev_msg[jj])
-    out, inw, ex = _filter_errors(fr.xhat - shift[sel], fr.P, XH[i1[sel]], P[i1[sel]])
-    allow = _ROUNDING_MARGIN * np.asarray(fr.rounding, dtype=float)
-    tol_f = TOLERANCES["filter"][0]
-    ef = np.maximum(inw, np.maximum(np.maximum(out, ex) - allow, 0.0))
-    _add(rep.checks["filter"], ef, at1, ~(ef <= tol_f),
-         lambda jj: (f"recomputed update ({criterion}{', ' + evs[sel[jj]] if evs[sel[jj]] else ''}) "
-                     f"differs by {max(out[jj], inw[jj], ex[jj]):.3g} (outward {out[jj]:.3g}, inward "
-                     f"{inw[jj]:.3g}, centre {ex[jj]:.3g}; rounding allowance {allow[jj]:.3g})"))
-    # ---- bounds at the applied u (the first max_lambda rows overall)
-    if max_lambda is not None:
-        sel_s = sel[:max(0, max_lambda - tally.sdp_rows)]
-    else:
-        sel_s = sel
-    if not len(sel_s):
-        return
-    tally.sdp_rows += len(sel_s)
-    a_s = i0[sel_s]
-    job_u = multiplier_data(XH[a_s], P[a_s], W[a_s], A, B, Q, R, U[a_s])
-    job_o = multiplier_data(XH[a_s], P[a_s], W[a_s], A, B, Q, R)
+def _check_bounds(rep: VerifyReport, cols: dict[str, Array], L: _Loop, tally: _Tally, a_s: Array,
+                  x1_s: Array, mh_lo: Array, job_u: tuple[Any, Any], job_o: tuple[Any, Any]) -> None:
+    """The ``lambda``, ``control``, ``bound`` and ``stage<=bound`` checks of the update rows
+    ``a_s`` (their x(k+1) in row k's frame ``x1_s``), from the solved SDPs (job, solution)
+    at the applied u and at the optimum."""
+    from robq_sim.verify.bounds import finish_bounds
 
-    def finish(solved_u: tuple[Array, Array, Array], solved_o: tuple[Array, Array, Array]) -> None:
-        """The SDP checks of this loop, once every loop's SDPs are solved together."""
-        bu = finish_bounds(job_u, solved_u, XH[a_s], P[a_s], W[a_s], A, B, Q, R, U[a_s])
-        opt = finish_bounds(job_o, solved_o, XH[a_s], P[a_s], W[a_s], A, B, Q, R)
+    A, B, Q, R = (L.M[k] for k in ("A", "B", "Q", "R"))
+    XH, P, W, U = L.XH[a_s], L.P[a_s], L.W[a_s], L.U[a_s]
+    bu = finish_bounds(job_u[0], job_u[1], XH, P, W, A, B, Q, R, U)
+    opt = finish_bounds(job_o[0], job_o[1], XH, P, W, A, B, Q, R)
 
-        def at0(jj: int) -> str:
-            return at(int(i0[sel_s[jj]]))
+    def at0(jj: int) -> str:
+        return L.at(int(a_s[jj]))
 
-        solved = np.isfinite(bu.bound) & np.isfinite(opt.bound)
-        if not np.all(solved):
-            unsolved = np.flatnonzero(~solved)
-            for chk in ("control", "bound", "stage<=bound"):
-                if chk in rep.checks:
-                    _add(rep.checks[chk], np.full(len(unsolved), np.inf),
-                         lambda jj: at0(int(unsolved[jj])),
-                         np.ones(int(np.sum(~solved)), bool),
-                         lambda jj: "no independent SDP solved to optimality")
-        g = np.flatnonzero(solved)
-        bub, obb, obl = bu.bound[g], opt.bound[g], opt.lam[g]
-        denom = np.maximum(np.maximum(np.abs(obl), 1e-12 * (np.abs(obb) + np.abs(bub))), 1e-300)
-        sub = (bub - obb) / denom
-        tally.subopt.extend(sub.tolist())
-        rs = rows[a_s[g]]
-        cb = np.asarray(cols["cost_bound"][rs], dtype=float)
+    solved = np.isfinite(bu.bound) & np.isfinite(opt.bound)
+    if not np.all(solved):
+        _unsolved(rep, at0, solved)
+    g = np.flatnonzero(solved)
+    bub, obb, obl = bu.bound[g], opt.bound[g], opt.lam[g]
+    denom = np.maximum(np.maximum(np.abs(obl), 1e-12 * (np.abs(obb) + np.abs(bub))), 1e-300)
+    sub = (bub - obb) / denom
+    tally.subopt.extend(sub.tolist())
+    rs = L.rows[a_s[g]]
+    cb = np.asarray(cols["cost_bound"][rs], dtype=float)
 
-        def atg(jj: int) -> str:
-            return at0(int(g[jj]))
+    def atg(jj: int) -> str:
+        return at0(int(g[jj]))
 
-        if controller == "robust":
-            lam_rec = np.asarray(cols["lambda"][rs], dtype=float)
-            e_l = np.abs(lam_rec - obl) / np.maximum(np.abs(obl), 1e-300)
-            _add(rep.checks["lambda"], e_l, atg, ~(e_l <= TOLERANCES["lambda"][0]),
-                 lambda jj: f"recorded lambda {lam_rec[jj]:.10g}, recomputed {obl[jj]:.10g}")
-            _add(rep.checks["control"], np.abs(sub), atg, ~(np.abs(sub) <= TOLERANCES["control"][0]),
-                 lambda jj: (f"the bound at the applied u is {bub[jj]:.10g}, the optimum {obb[jj]:.10g} "
-                             f"(suboptimality {sub[jj]:.3g} of lambda)" if sub[jj] > 0 else
-                             f"the bound at the applied u {bub[jj]:.10g} is below the optimum "
-                             f"{obb[jj]:.10g}: the recomputations disagree"))
-        if bounded:
-            e_b = np.abs(bub - cb) / np.maximum(np.abs(cb), 1e-300)
-            _add(rep.checks["bound"], e_b, atg, ~(e_b <= TOLERANCES["bound"][0]),
-                 lambda jj: (f"recorded cost_bound {cb[jj]:.10g}, the bound at the applied u "
-                             f"is {bub[jj]:.10g}"))
-        bnd = cb if bounded else bub
-        # ---- the bound holds where its premises do
-        ag = a_s[g]
-        x1g = x1_old[sel_s[g]]
-        Ax, Bu = X[ag] @ A.T, U[ag] @ B.T
-        wk = x1g - Ax - Bu
-        st_old = np.einsum("ri,ij,rj->r", x1g, Q, x1g) + np.einsum("ri,ij,rj->r", U[ag], R, U[ag])
-        w_err = 8.0 * _EPS * (np.max(np.abs(x1g), axis=1) + np.max(np.abs(Ax), axis=1)
-                              + np.max(np.abs(Bu), axis=1))
-        _, mw_lo, _ = mahalanobis_batch(wk, W[ag], w_err)
-        premises = (mh_lo[ag] <= 1.0 + CONTAINED_SLACK) & (mw_lo <= 1.0 + CONTAINED_SLACK)
-        ah = XH[ag] @ A.T
-        tol = (TOLERANCES["stage<=bound"][0] * np.abs(bnd)
-               + 1e3 * _EPS * (np.einsum("ri,ij,rj->r", ah, Q, ah) + np.abs(st_old)))
-        excess = (st_old - bnd) / np.maximum(np.abs(bnd), 1e-300)
-        pm = np.flatnonzero(premises)
-        _add(rep.checks["stage<=bound"], excess[pm], lambda jj: atg(int(pm[jj])),
-             ~(st_old[pm] <= bnd[pm] + tol[pm]),
-             lambda jj: f"stage cost {st_old[pm[jj]]:.10g} > bound {bnd[pm[jj]]:.10g}")
-        tally.premise_failed += int(np.sum(~premises))
+    bounded = rep.controller in _BOUNDED
+    if rep.controller == "robust":
+        _check_lambda_control(rep, cols, rs, atg, bub, obb, obl, sub)
+    if bounded:
+        e_b = np.abs(bub - cb) / np.maximum(np.abs(cb), 1e-300)
+        _add(rep.checks["bound"], e_b, atg, ~(e_b <= TOLERANCES["bound"][0]),
+             lambda jj: (f"recorded cost_bound {cb[jj]:.10g}, the bound at the applied u "
+                         f"is {bub[jj]:.10g}"))
+    bnd = cb if bounded else bub
+    _check_stage_below_bound(rep, L, tally, a_s[g], x1_s[g], mh_lo, bnd, atg)
 
-    tally.pending.append((job_u, job_o, finish))
+
+def _unsolved(rep: VerifyReport, at0: Any, solved: Array) -> None:
+    """Rows whose independent SDPs did not solve fail each SDP check the report has."""
+    unsolved = np.flatnonzero(~solved)
+    for chk in ("control", "bound", "stage<=bound"):
+        if chk in rep.checks:
+            _add(rep.checks[chk], np.full(len(unsolved), np.inf),
+                 lambda jj: at0(int(unsolved[jj])),
+                 np.ones(int(np.sum(~solved)), bool),
+                 lambda jj: "no independent SDP solved to optimality")
+
+
+def _check_lambda_control(rep: VerifyReport, cols: dict[str, Array], rs: Array, atg: Any, bub: Array,
+                          obb: Array, obl: Array, sub: Array) -> None:
+    """The robust law's ``lambda`` (recorded against the optimum) and ``control`` (the
+    bound at its applied u against the optimal one) checks."""
+    lam_rec = np.asarray(cols["lambda"][rs], dtype=float)
+    e_l = np.abs(lam_rec - obl) / np.maximum(np.abs(obl), 1e-300)
+    _add(rep.checks["lambda"], e_l, atg, ~(e_l <= TOLERANCES["lambda"][0]),
+         lambda jj: f"recorded lambda {lam_rec[jj]:.10g}, recomputed {obl[jj]:.10g}")
+    _add(rep.checks["control"], np.abs(sub), atg, ~(np.abs(sub) <= TOLERANCES["control"][0]),
+         lambda jj: (f"the bound at the applied u is {bub[jj]:.10g}, the optimum {obb[jj]:.10g} "
+                     f"(suboptimality {sub[jj]:.3g} of lambda)" if sub[jj] > 0 else
+                     f"the bound at the applied u {bub[jj]:.10g} is below the optimum "
+                     f"{obb[jj]:.10g}: the recomputations disagree"))
+
+
+def _check_stage_below_bound(rep: VerifyReport, L: _Loop, tally: _Tally, ag: Array, x1g: Array,
+                             mh_lo: Array, bnd: Array, atg: Any) -> None:
+    """The ``stage<=bound`` check: the bound holds on the rows where its premises do (x(k)
+    in the set and w(k) in E(0, W(k)), to round-off)."""
+    from robq_sim.verify.geometry import mahalanobis_batch
+
+    A, B, Q, R = (L.M[k] for k in ("A", "B", "Q", "R"))
+    X, XH, U, W = L.X, L.XH, L.U, L.W
+    Ax, Bu = X[ag] @ A.T, U[ag] @ B.T
+    wk = x1g - Ax - Bu
+    st_old = np.einsum("ri,ij,rj->r", x1g, Q, x1g) + np.einsum("ri,ij,rj->r", U[ag], R, U[ag])
+    w_err = 8.0 * _EPS * (np.max(np.abs(x1g), axis=1) + np.max(np.abs(Ax), axis=1)
+                          + np.max(np.abs(Bu), axis=1))
+    _, mw_lo, _ = mahalanobis_batch(wk, W[ag], w_err)
+    premises = (mh_lo[ag] <= 1.0 + CONTAINED_SLACK) & (mw_lo <= 1.0 + CONTAINED_SLACK)
+    ah = XH[ag] @ A.T
+    tol = (TOLERANCES["stage<=bound"][0] * np.abs(bnd)
+           + 1e3 * _EPS * (np.einsum("ri,ij,rj->r", ah, Q, ah) + np.abs(st_old)))
+    excess = (st_old - bnd) / np.maximum(np.abs(bnd), 1e-300)
+    pm = np.flatnonzero(premises)
+    _add(rep.checks["stage<=bound"], excess[pm], lambda jj: atg(int(pm[jj])),
+         ~(st_old[pm] <= bnd[pm] + tol[pm]),
+         lambda jj: f"stage cost {st_old[pm[jj]]:.10g} > bound {bnd[pm[jj]]:.10g}")
+    tally.premise_failed += int(np.sum(~premises))
+
 
 def _check_summary(rep: VerifyReport, cols: dict[str, Array], axis: list[str], names: list[str],
                    mats: dict[str, dict[str, Array]], summary: dict[str, Any]) -> None:

@@ -73,6 +73,66 @@ def _sym(S: Array) -> Array:
     return 0.5 * (S + np.swapaxes(S, -1, -2))
 
 
+class _Group(NamedTuple):
+    """One group of rows sharing a block layout: the problem data and the block masks."""
+
+    Gt: Array
+    h: Array
+    E: Array
+    Mk: Array  # (b, d) diagonal masks of the blocks
+    has_e: bool
+
+
+def _parts(grp: _Group, tau: Array, ix: Array) -> tuple[Array, Array, Array, Array, Array, Array, Array]:
+    """N's unit-diagonal factor Lt and scale dg (identity where infeasible), T, y, f,
+    log det N, feasible, for rows ix."""
+    Mk, E = grp.Mk, grp.E
+    d = Mk.shape[1]
+    eye = np.eye(d)[None]
+    didx = np.arange(d)
+    G, hh = grp.Gt[ix], grp.h[ix]
+    ok = np.all(np.isfinite(tau), axis=1) & np.all(tau > 0.0, axis=1)
+    N = -G
+    N[:, didx, didx] += np.where(ok[:, None], tau, 1.0) @ Mk
+    N = np.where(ok[:, None, None], N, eye)
+    dg = np.sqrt(np.maximum(np.diagonal(N, axis1=1, axis2=2), 1e-300))
+    with np.errstate(over="ignore", invalid="ignore"):
+        Nt = N / (dg[:, :, None] * dg[:, None, :])
+    ok &= np.all(np.isfinite(Nt.reshape(len(tau), -1)), axis=1)
+    Nt = np.where(ok[:, None, None], Nt, eye)
+    # definiteness in the unit-diagonal scaling: Cholesky of the batch, and where one
+    # row fails it, the smallest eigenvalue of each first
+    try:
+        Lt = np.linalg.cholesky(Nt)
+        feas = ok
+    except np.linalg.LinAlgError:
+        feas = ok & (np.linalg.eigvalsh(Nt)[:, 0] > 0.0)
+        dg = np.where(feas[:, None], dg, 1.0)
+        Lt = np.linalg.cholesky(np.where(feas[:, None, None], Nt, eye))
+    Ns = (dg[:, :, None] * dg[:, None, :]) * (Lt @ np.swapaxes(Lt, 1, 2))
+    T = Ns + E[ix]
+    y = np.linalg.solve(T, hh[..., None])[..., 0]
+    f = np.sum(tau, axis=1) + np.sum(hh * y, axis=1)
+    logdet = 2.0 * np.sum(np.log(np.diagonal(Lt, axis1=1, axis2=2)) + np.log(dg), axis=1)
+    return Lt, dg, T, y, f, np.where(feas, logdet, -np.inf), feas
+
+
+def _derivs(grp: _Group, tau: Array, ix: Array) -> tuple[Array, ...]:
+    """f, log det N, feasible, the gradient and Hessian of f and of -log det N, L^-1 and
+    N^-1, for rows ix."""
+    Mk = grp.Mk
+    Lt, dg, T, y, f, logdet, feas = _parts(grp, tau, ix)
+    Li = np.linalg.inv(Lt) / dg[:, None, :]  # L^-1, L = diag(dg) Lt
+    Ni = np.swapaxes(Li, 1, 2) @ Li
+    Ti = Ni if not grp.has_e else np.linalg.inv(T)
+    Y = y[:, None, :] * Mk[None]  # (R, b, d): y on each block
+    gf = 1.0 - np.sum(Y * y[:, None, :], axis=2)
+    Hf = 2.0 * np.einsum("rid,rde,rje->rij", Y, Ti, Y)
+    gphi = -np.einsum("bd,rdd->rb", Mk, Ni)
+    Hphi = np.einsum("id,je,rde->rij", Mk, Mk, Ni * Ni)
+    return f, logdet, feas, gf, Hf, gphi, Hphi, Li, Ni
+
+
 def _solve_group(Gt: Array, h: Array, E: Array, blk: Array) -> tuple[Array, Array, Array]:
     """(f, gap, tau (R, b)) for one group of rows sharing the block layout ``blk`` (d,),
     values 0..b-1: tau_i multiplies the identity on the coordinates with blk == i."""
@@ -83,111 +143,91 @@ def _solve_group(Gt: Array, h: Array, E: Array, blk: Array) -> tuple[Array, Arra
     scale = np.maximum(np.maximum(lmax, 0.0), np.sqrt(np.sum(h * h, axis=1)))
     scale = np.where(scale > 0.0, scale, 1.0)
     tau = np.repeat((2.0 * np.maximum(lmax, 0.0) + 1e-3 * scale)[:, None], b, axis=1)
-
-    eye = np.eye(d)[None]
-    didx = np.arange(d)
-
-    def parts(tau: Array, ix: Array):
-        """N's unit-diagonal factor Lt and scale dg (identity where infeasible), T, y, f,
-        log det N, feasible, for rows ix."""
-        G, hh = Gt[ix], h[ix]
-        ok = np.all(np.isfinite(tau), axis=1) & np.all(tau > 0.0, axis=1)
-        N = -G
-        N[:, didx, didx] += np.where(ok[:, None], tau, 1.0) @ Mk
-        N = np.where(ok[:, None, None], N, eye)
-        dg = np.sqrt(np.maximum(np.diagonal(N, axis1=1, axis2=2), 1e-300))
-        with np.errstate(over="ignore", invalid="ignore"):
-            Nt = N / (dg[:, :, None] * dg[:, None, :])
-        ok &= np.all(np.isfinite(Nt.reshape(len(tau), -1)), axis=1)
-        Nt = np.where(ok[:, None, None], Nt, eye)
-        # definiteness in the unit-diagonal scaling: Cholesky of the batch, and where one
-        # row fails it, the smallest eigenvalue of each first
-        try:
-            Lt = np.linalg.cholesky(Nt)
-            feas = ok
-        except np.linalg.LinAlgError:
-            feas = ok & (np.linalg.eigvalsh(Nt)[:, 0] > 0.0)
-            dg = np.where(feas[:, None], dg, 1.0)
-            Lt = np.linalg.cholesky(np.where(feas[:, None, None], Nt, eye))
-        Ns = (dg[:, :, None] * dg[:, None, :]) * (Lt @ np.swapaxes(Lt, 1, 2))
-        T = Ns + E[ix]
-        y = np.linalg.solve(T, hh[..., None])[..., 0]
-        f = np.sum(tau, axis=1) + np.sum(hh * y, axis=1)
-        logdet = 2.0 * np.sum(np.log(np.diagonal(Lt, axis1=1, axis2=2)) + np.log(dg), axis=1)
-        return Lt, dg, T, y, f, np.where(feas, logdet, -np.inf), feas
-
-    def derivs(tau: Array, mu: Array, ix: Array):
-        Lt, dg, T, y, f, logdet, feas = parts(tau, ix)
-        Li = np.linalg.inv(Lt) / dg[:, None, :]  # L^-1, L = diag(dg) Lt
-        Ni = np.swapaxes(Li, 1, 2) @ Li
-        Ti = Ni if not has_e else np.linalg.inv(T)
-        Y = y[:, None, :] * Mk[None]  # (R, b, d): y on each block
-        gf = 1.0 - np.sum(Y * y[:, None, :], axis=2)
-        Hf = 2.0 * np.einsum("rid,rde,rje->rij", Y, Ti, Y)
-        gphi = -np.einsum("bd,rdd->rb", Mk, Ni)
-        Hphi = np.einsum("id,je,rde->rij", Mk, Mk, Ni * Ni)
-        return f, logdet, feas, gf, Hf, gphi, Hphi, Li, Ni
-
-    has_e = bool(np.any(E))
+    grp = _Group(Gt, h, E, Mk, bool(np.any(E)))
     every = np.arange(R)
-    f0 = parts(tau, every)[4]
+    f0 = _parts(grp, tau, every)[4]
     mu = np.maximum(f0, 1e-300) / d
     done = np.zeros(R, bool)
     tight = False
     for _stage in range(201):
         act = np.flatnonzero(~done) if not tight else every
-        for _ in range(_NEWTON_MAX):
-            if not len(act):
-                break
-            ta, ma = tau[act], mu[act]
-            f, logdet, feas, gf, Hf, gphi, Hphi, Li, _ = derivs(ta, ma, act)
-            psi = f - ma * logdet
-            g = gf + ma[:, None] * gphi
-            H = _sym(Hf + ma[:, None, None] * Hphi) + 1e-300 * np.eye(b)[None]
-            try:
-                step = -np.linalg.solve(H, g[..., None])[..., 0]
-            except np.linalg.LinAlgError:
-                step = -g * np.maximum(ta, 1e-300) / np.maximum(np.abs(g), 1e-300)
-            dec = -np.sum(g * step, axis=1)
-            # loose centring on the way, tight at the last stage (the certificate's)
-            last = (ma * d <= _MU_END * np.abs(f)) | tight
-            thr = np.where(last, _DECREMENT_MU * ma, _DECREMENT_MU_PATH * ma)
-            live = (dec > np.maximum(thr, _DECREMENT * np.abs(f))) & np.isfinite(dec)
-            if not np.any(live):
-                break
-            act, ta, ma, psi, dec, step, Li = (v[live] for v in (act, ta, ma, psi, dec, step, Li))
-            # the largest step keeping N > 0: N + a diag(step) singular at a = 1 / lambda_max of
-            # -L^-1 diag(step) L^-T (L L' = N); start the search at 0.95 of it (or 1)
-            Dst = step @ Mk
-            Mst = -(Li * Dst[:, None, :]) @ np.swapaxes(Li, 1, 2)
-            top = np.linalg.eigvalsh(_sym(Mst))[:, -1]
-            alpha = np.where(top > 0.0, np.minimum(1.0, 0.95 / np.where(top > 0.0, top, 1.0)), 1.0)
-            accepted = np.zeros(len(act), bool)
-            new_t = ta.copy()
-            for _h in range(_HALVINGS):
-                pend = np.flatnonzero(~accepted)
-                cand = ta[pend] + alpha[pend, None] * step[pend]
-                _, _, _, _, fc, ldc, fc_ok = parts(cand, act[pend])
-                psic = fc - ma[pend] * ldc
-                good = fc_ok & (psic <= psi[pend] - 0.25 * alpha[pend] * dec[pend]
-                                + 1e-15 * np.abs(psi[pend]))
-                new_t[pend[good]] = cand[good]
-                accepted[pend[good]] = True
-                if np.all(accepted):
-                    break
-                alpha[pend[~good]] *= 0.5
-            tau[act] = new_t
-            act = act[accepted]
+        _centre(grp, tau, mu, act, tight)
         if tight:
             break
-        f = parts(tau, every)[4]
+        f = _parts(grp, tau, every)[4]
         fin = mu * d <= _MU_END * np.maximum(np.abs(f), 1e-300)
         done |= fin | ~np.isfinite(f)
         if np.all(done):
             tight = True  # one more centring of every row at its last mu, tightly
             continue
         mu = np.where(done, mu, mu * _MU_FACTOR)
-    f, logdet, feas, gf, Hf, gphi, Hphi, _, Ni = derivs(tau, mu, every)
+    return _certified(grp, tau, mu)
+
+
+def _centre(grp: _Group, tau: Array, mu: Array, act: Array, tight: bool) -> None:
+    """Damped Newton steps on f - mu log det N for rows ``act``, tau updated in place, until
+    each row's decrement is below its threshold (loose on the way, tight at the last stage)."""
+    b, d = grp.Mk.shape
+    for _ in range(_NEWTON_MAX):
+        if not len(act):
+            break
+        ta, ma = tau[act], mu[act]
+        f, logdet, _, gf, Hf, gphi, Hphi, Li, _ = _derivs(grp, ta, act)
+        psi = f - ma * logdet
+        g = gf + ma[:, None] * gphi
+        H = _sym(Hf + ma[:, None, None] * Hphi) + 1e-300 * np.eye(b)[None]
+        try:
+            step = -np.linalg.solve(H, g[..., None])[..., 0]
+        except np.linalg.LinAlgError:
+            step = -g * np.maximum(ta, 1e-300) / np.maximum(np.abs(g), 1e-300)
+        dec = -np.sum(g * step, axis=1)
+        # loose centring on the way, tight at the last stage (the certificate's)
+        last = (ma * d <= _MU_END * np.abs(f)) | tight
+        thr = np.where(last, _DECREMENT_MU * ma, _DECREMENT_MU_PATH * ma)
+        live = (dec > np.maximum(thr, _DECREMENT * np.abs(f))) & np.isfinite(dec)
+        if not np.any(live):
+            break
+        act, ta, ma, psi, dec, step, Li = (v[live] for v in (act, ta, ma, psi, dec, step, Li))
+        new_t, accepted = _line_search(grp, act, ta, ma, psi, dec, step, Li)
+        tau[act] = new_t
+        act = act[accepted]
+
+
+def _line_search(grp: _Group, act: Array, ta: Array, ma: Array, psi: Array, dec: Array, step: Array,
+                 Li: Array) -> tuple[Array, Array]:
+    """Backtracking (Armijo) along each row's Newton step from the largest step keeping
+    N > 0; returns the new tau of rows ``act`` and which rows took a step."""
+    # the largest step keeping N > 0: N + a diag(step) singular at a = 1 / lambda_max of
+    # -L^-1 diag(step) L^-T (L L' = N); start the search at 0.95 of it (or 1)
+    Dst = step @ grp.Mk
+    Mst = -(Li * Dst[:, None, :]) @ np.swapaxes(Li, 1, 2)
+    top = np.linalg.eigvalsh(_sym(Mst))[:, -1]
+    alpha = np.where(top > 0.0, np.minimum(1.0, 0.95 / np.where(top > 0.0, top, 1.0)), 1.0)
+    accepted = np.zeros(len(act), bool)
+    new_t = ta.copy()
+    for _h in range(_HALVINGS):
+        pend = np.flatnonzero(~accepted)
+        cand = ta[pend] + alpha[pend, None] * step[pend]
+        _, _, _, _, fc, ldc, fc_ok = _parts(grp, cand, act[pend])
+        psic = fc - ma[pend] * ldc
+        good = fc_ok & (psic <= psi[pend] - 0.25 * alpha[pend] * dec[pend]
+                        + 1e-15 * np.abs(psi[pend]))
+        new_t[pend[good]] = cand[good]
+        accepted[pend[good]] = True
+        if np.all(accepted):
+            break
+        alpha[pend[~good]] *= 0.5
+    return new_t, accepted
+
+
+def _certified(grp: _Group, tau: Array, mu: Array) -> tuple[Array, Array, Array]:
+    """(f, gap, tau) at the last centre: the gap the smaller of the dual certificate's and
+    the triangle bound's (inf where infeasible)."""
+    Gt, Mk = grp.Gt, grp.Mk
+    b, d = Mk.shape
+    R = len(tau)
+    every = np.arange(R)
+    f, _, feas, gf, _, gphi, _, _, Ni = _derivs(grp, tau, every)
     # dual certificate: Z = mu C Ni C (C = blkdiag(c_i I)) scaled so that tr(M_i Z) = gf_i
     # (gf >= 0); then min over {N >= 0} of gf'tau' >= tr(Gt Z) (weak duality)
     trb = np.einsum("bd,rdd->rb", Mk, Ni)
