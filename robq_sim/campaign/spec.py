@@ -164,7 +164,6 @@ def parse_spec(doc: Mapping[str, Any], *, source: str = "<dict>", base_dir: Path
     """Validate a parsed spec document (errors name the key, what was expected and found)."""
     from robq_sim.control import BACKENDS, CONTROLLERS
     from robq_sim.noise import NOISE_MODELS
-    from robq_sim.scenarios import builtin_scenarios, load_scenario
 
     unknown = sorted(set(doc) - _SPEC_KEYS)
     if unknown:
@@ -176,7 +175,35 @@ def parse_spec(doc: Mapping[str, Any], *, source: str = "<dict>", base_dir: Path
     name = doc.get("name", default_name)
     if not isinstance(name, str) or not name:
         raise ConfigError(f"name: expected a non-empty string, found {name!r}")
-    raw_sc = _str_list("scenarios", doc["scenarios"])
+    scenarios = _spec_scenarios(doc["scenarios"], base_dir)
+    controllers = _str_list("controllers", doc["controllers"], sorted(CONTROLLERS))
+    noise = _str_list("noise", doc["noise"], NOISE_MODELS)
+    seeds = _spec_seeds(doc["seeds"])
+    backend = doc.get("backend", "fast")
+    if backend not in BACKENDS:
+        raise ConfigError(f"backend: expected one of {list(BACKENDS)}, found {backend!r}")
+    solver = doc.get("solver", "clarabel")
+    if solver not in SOLVERS:
+        raise ConfigError(f"solver: expected one of {list(SOLVERS)}, found {solver!r}")
+    steps = doc.get("steps")
+    if steps is not None and (not isinstance(steps, int) or isinstance(steps, bool) or steps < 1):
+        raise ConfigError(f"steps: expected a whole number >= 1, found {steps!r}")
+    n_runs = len(scenarios) * len(controllers) * len(noise) * len(seeds)
+    if n_runs > MAX_RUNS:
+        raise ConfigError(
+            f"campaign spec: expected at most {MAX_RUNS} runs, found {n_runs} = {len(scenarios)} "
+            f"scenarios x {len(controllers)} controllers x {len(noise)} noise x {len(seeds)} seeds")
+    return CampaignSpec(name=name, scenarios=tuple(scenarios), controllers=controllers,
+                        noise=noise, seeds=seeds, backend=backend, solver=solver, steps=steps,
+                        source=source)
+
+
+def _spec_scenarios(value: Any, base_dir: Path | None) -> list[str]:
+    """The ``scenarios`` list checked: built-in names as given, files (relative to
+    ``base_dir``) loaded once and kept as resolved paths, no two the same."""
+    from robq_sim.scenarios import builtin_scenarios, load_scenario
+
+    raw_sc = _str_list("scenarios", value)
     builtins = builtin_scenarios()
     scenarios: list[str] = []
     for i, s in enumerate(raw_sc):
@@ -196,16 +223,18 @@ def parse_spec(doc: Mapping[str, Any], *, source: str = "<dict>", base_dir: Path
         scenarios.append(str(p.resolve()))
     if len(set(scenarios)) != len(scenarios):
         raise ConfigError(f"scenarios: expected distinct entries, found duplicates in {raw_sc!r}")
-    controllers = _str_list("controllers", doc["controllers"], sorted(CONTROLLERS))
-    noise = _str_list("noise", doc["noise"], NOISE_MODELS)
-    seeds_raw = doc["seeds"]
+    return scenarios
+
+
+def _spec_seeds(seeds_raw: Any) -> tuple[int, ...]:
+    """The ``seeds`` entry checked: a count (range(count)) or a list of distinct int64 seeds."""
     if isinstance(seeds_raw, int) and not isinstance(seeds_raw, bool):
         if not 1 <= seeds_raw <= MAX_RUNS:
             raise ConfigError(f"seeds: expected a count from 1 to {MAX_RUNS} (or a list of seeds), "
                               f"found {seeds_raw!r}")
-        seeds = tuple(range(seeds_raw))
-    elif (isinstance(seeds_raw, list) and seeds_raw
-          and all(isinstance(v, int) and not isinstance(v, bool) and v >= 0 for v in seeds_raw)):
+        return tuple(range(seeds_raw))
+    if (isinstance(seeds_raw, list) and seeds_raw
+            and all(isinstance(v, int) and not isinstance(v, bool) and v >= 0 for v in seeds_raw)):
         if len(seeds_raw) > MAX_RUNS:
             raise ConfigError(f"seeds: expected at most {MAX_RUNS} seeds, found {len(seeds_raw)}")
         for i, v in enumerate(seeds_raw):
@@ -214,29 +243,11 @@ def parse_spec(doc: Mapping[str, Any], *, source: str = "<dict>", base_dir: Path
                                   f"found {v}")
         if len(set(seeds_raw)) != len(seeds_raw):
             raise ConfigError(f"seeds: expected distinct seeds, found duplicates in {seeds_raw!r}")
-        seeds = tuple(seeds_raw)
-    else:
-        raise ConfigError(
-            f"seeds: expected a count >= 1 or a non-empty list of whole numbers >= 0, "
-            f"found {seeds_raw!r}"
-        )
-    backend = doc.get("backend", "fast")
-    if backend not in BACKENDS:
-        raise ConfigError(f"backend: expected one of {list(BACKENDS)}, found {backend!r}")
-    solver = doc.get("solver", "clarabel")
-    if solver not in SOLVERS:
-        raise ConfigError(f"solver: expected one of {list(SOLVERS)}, found {solver!r}")
-    steps = doc.get("steps")
-    if steps is not None and (not isinstance(steps, int) or isinstance(steps, bool) or steps < 1):
-        raise ConfigError(f"steps: expected a whole number >= 1, found {steps!r}")
-    n_runs = len(scenarios) * len(controllers) * len(noise) * len(seeds)
-    if n_runs > MAX_RUNS:
-        raise ConfigError(
-            f"campaign spec: expected at most {MAX_RUNS} runs, found {n_runs} = {len(scenarios)} "
-            f"scenarios x {len(controllers)} controllers x {len(noise)} noise x {len(seeds)} seeds")
-    return CampaignSpec(name=name, scenarios=tuple(scenarios), controllers=controllers,
-                        noise=noise, seeds=seeds, backend=backend, solver=solver, steps=steps,
-                        source=source)
+        return tuple(seeds_raw)
+    raise ConfigError(
+        f"seeds: expected a count >= 1 or a non-empty list of whole numbers >= 0, "
+        f"found {seeds_raw!r}"
+    )
 
 
 
