@@ -28,6 +28,7 @@ from __future__ import annotations
 import os
 import textwrap
 from collections.abc import Mapping
+from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, NamedTuple
 
@@ -213,9 +214,63 @@ def _ellipse(P2: np.ndarray, npts: int = 200) -> np.ndarray:
     return L @ np.stack([np.cos(theta), np.sin(theta)])
 
 
-def build_figures(table: pa.Table, summary: Mapping[str, Any]) -> dict[str, Figure]:
-    """The figures as matplotlib Figures, by file name (the caller closes them); see the
-    module docstring for what each shows and how long runs are decimated."""
+@dataclass
+class _Page:
+    """What every figure of one run shares: the per-axis frames, units, title and layout."""
+
+    plt: Any
+    frames: dict[str, dict[str, np.ndarray]]
+    names: list[str]
+    n: int
+    m: int
+    labels: list[str]
+    in_mm: bool
+    seconds: bool
+    tlabel: str
+    tunit: str
+    title: str
+    rows_per_axis: int
+    decimated: bool
+    dec_note: str
+
+    @property
+    def cols(self) -> int:
+        """One column of panels per axis."""
+        return len(self.names)
+
+    def new(self, rows: int, height: float, width: float = 4.2, note: str = "",
+            ncols: int | None = None) -> tuple[Figure, Any]:
+        """A figure of rows x (one per axis) panels under the title (and the note)."""
+        nc = self.cols if ncols is None else ncols
+        fig, axs = self.plt.subplots(rows, nc, figsize=(width * nc, height * rows), squeeze=False,
+                                     layout="constrained")
+        lines = [self.title] + ([textwrap.fill(note, width=max(40, int(width * nc * 13)))] if note else [])
+        fig.suptitle("\n".join(lines), fontsize=10 if not note else 9)
+        return fig, axs
+
+    def legend_below(self, fig: Figure, ax: Any, ncol: int = 4) -> None:
+        """The legend of ``ax`` under the figure."""
+        handles, texts = ax.get_legend_handles_labels()
+        fig.legend(handles, texts, loc="outside lower center", ncol=ncol if self.cols > 1 else 2,
+                   fontsize=8)
+
+    def um_scale(self, i: int, f: dict[str, np.ndarray]) -> tuple[float, str]:
+        """(factor, label) of state i for error-sized values: um where the bound after the
+        prior is below 1 mm."""
+        post = f[f"P_{i}_{i}"][f["k"] >= 1]
+        finite = post[np.isfinite(post)]
+        small = (self.in_mm and i == 0 and finite.size > 0
+                 and float(np.sqrt(np.clip(finite, 0, None)).max()) < 1.0)
+        return (1000.0, self.labels[i].replace("mm", "um")) if small else (1.0, self.labels[i])
+
+    @property
+    def plain_note(self) -> str:
+        """The decimation note where the run is decimated, else nothing."""
+        return self.dec_note if self.decimated else ""
+
+
+def _page(table: pa.Table, summary: Mapping[str, Any]) -> _Page:
+    """The shared layout of a run's figures, from its table and summary."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -227,45 +282,39 @@ def build_figures(table: pa.Table, summary: Mapping[str, Any]) -> dict[str, Figu
     n = sum(1 for c in first if c.startswith("x_") and c[2:].isdigit())
     m = sum(1 for c in first if c.startswith("u_") and c[2:].isdigit())
     labels = _units(summary, n)
-    in_mm = "[mm]" in labels[0]
     seconds = summary.get("dt", 1.0) != 1.0
-    tlabel = "time [s]" if seconds else "step k"
-    tunit = " s" if seconds else " steps"
     title = f"{summary.get('scenario')} / {summary.get('controller')} / seed {summary.get('seed')}"
     rows_per_axis = len(first["k"])
-    decimated = rows_per_axis > 2 * PANEL_COLUMNS
-    dec_note = (f"{rows_per_axis} steps per axis: each series drawn as its min/max over "
-                f"{PANEL_COLUMNS} columns of ~{rows_per_axis / PANEL_COLUMNS:.0f} steps")
-    cols = len(names)
+    return _Page(plt=plt, frames=frames, names=names, n=n, m=m, labels=labels,
+                 in_mm="[mm]" in labels[0], seconds=seconds,
+                 tlabel="time [s]" if seconds else "step k", tunit=" s" if seconds else " steps",
+                 title=title, rows_per_axis=rows_per_axis,
+                 decimated=rows_per_axis > 2 * PANEL_COLUMNS,
+                 dec_note=(f"{rows_per_axis} steps per axis: each series drawn as its min/max over "
+                           f"{PANEL_COLUMNS} columns of ~{rows_per_axis / PANEL_COLUMNS:.0f} steps"))
+
+
+def build_figures(table: pa.Table, summary: Mapping[str, Any]) -> dict[str, Figure]:
+    """The figures as matplotlib Figures, by file name (the caller closes them); see the
+    module docstring for what each shows and how long runs are decimated."""
+    pg = _page(table, summary)
     figs: dict[str, Figure] = {}
+    figs["states.png"] = _states_figure(pg, summary)
+    figs["errors.png"] = _errors_figure(pg)
+    if pg.n >= 2:
+        figs["feasible_sets.png"] = _feasible_sets_figure(pg)
+    figs["control.png"] = _control_figure(pg)
+    figs["cost_bound.png"] = _cost_bound_figure(pg)
+    return figs
 
-    def new(rows: int, height: float, width: float = 4.2, note: str = "",
-            ncols: int | None = None) -> tuple[Figure, Any]:
-        nc = cols if ncols is None else ncols
-        fig, axs = plt.subplots(rows, nc, figsize=(width * nc, height * rows), squeeze=False,
-                                layout="constrained")
-        lines = [title] + ([textwrap.fill(note, width=max(40, int(width * nc * 13)))] if note else [])
-        fig.suptitle("\n".join(lines), fontsize=10 if not note else 9)
-        return fig, axs
 
-    def legend_below(fig: Figure, ax: Any, ncol: int = 4) -> None:
-        handles, texts = ax.get_legend_handles_labels()
-        fig.legend(handles, texts, loc="outside lower center", ncol=ncol if cols > 1 else 2,
-                   fontsize=8)
-
-    def um_scale(i: int, f: dict[str, np.ndarray]) -> tuple[float, str]:
-        """(factor, label) of state i for error-sized values: um where the bound after the
-        prior is below 1 mm."""
-        post = f[f"P_{i}_{i}"][f["k"] >= 1]
-        finite = post[np.isfinite(post)]
-        small = in_mm and i == 0 and finite.size > 0 and float(np.sqrt(np.clip(finite, 0, None)).max()) < 1.0
-        return (1000.0, labels[i].replace("mm", "um")) if small else (1.0, labels[i])
-
-    # states.png (the arm's states are deviations from the Cartesian setpoint / reference)
+def _states_figure(pg: _Page, summary: Mapping[str, Any]) -> Figure:
+    """states.png (the arm's states are deviations from the Cartesian setpoint / reference)."""
+    n, names, labels = pg.n, pg.names, pg.labels
     target = "setpoint (0)" if summary.get("plant") == "arm" else "target (0)"
-    fig, axs = new(n, 2.6, note=dec_note if decimated else "")
+    fig, axs = pg.new(n, 2.6, note=pg.plain_note)
     for c, name in enumerate(names):
-        f = frames[name]
+        f = pg.frames[name]
         t, post = f["t"], f["k"] >= 1
         for i in range(n):
             ax = axs[i][c]
@@ -281,29 +330,32 @@ def build_figures(table: pa.Table, summary: Mapping[str, Any]) -> dict[str, Figu
             ax.grid(alpha=0.3)
         off = steady_offset(f["t"], f["x_0"])
         if off is not None:
-            note = _offset_note(off, " mm" if in_mm else "", _weights(summary, name), tunit)
+            note = _offset_note(off, " mm" if pg.in_mm else "", _weights(summary, name), pg.tunit)
             # a legend box with the note as its title: "best" keeps it off the data
             box = axs[0][c].legend(handles=[], title=note, loc="best", title_fontsize=7,
                                    framealpha=0.85)
             box.set_gid("steady-offset")
-        axs[-1][c].set_xlabel(tlabel)
-    legend_below(fig, axs[0][0])
-    figs["states.png"] = fig
+        axs[-1][c].set_xlabel(pg.tlabel)
+    pg.legend_below(fig, axs[0][0])
+    return fig
 
-    # errors.png: from k = 1, the prior left out
+
+def _errors_figure(pg: _Page) -> Figure:
+    """errors.png: from k = 1, the prior left out."""
+    n, names, frames = pg.n, pg.names, pg.frames
     prior = [float(np.sqrt(max(frames[nm][f"P_{i}_{i}"][0], 0.0))) for nm in names for i in range(n)
              if len(frames[nm]["k"]) and frames[nm]["k"][0] == 0]
     prior_note = "from k = 1: the k = 0 prior" + (
-        f" (half-widths up to {max(prior):.3g}{' mm' if in_mm else ''})" if prior else "") + \
+        f" (half-widths up to {max(prior):.3g}{' mm' if pg.in_mm else ''})" if prior else "") + \
         " is left out, it would set the range"
-    fig, axs = new(n, 2.6, note=prior_note + (f"; {dec_note}" if decimated else ""))
+    fig, axs = pg.new(n, 2.6, note=prior_note + (f"; {pg.dec_note}" if pg.decimated else ""))
     for c, name in enumerate(names):
         f = frames[name]
         sel = f["k"] >= 1
         t = f["t"][sel]
         for i in range(n):
             ax = axs[i][c]
-            scale, label = um_scale(i, f)
+            scale, label = pg.um_scale(i, f)
             err = scale * (f[f"x_{i}"] - f[f"xhat_{i}"])[sel]
             bnd = scale * np.sqrt(np.clip(f[f"P_{i}_{i}"], 0, None))[sel]
             _band(ax, t, -bnd, bnd, color="C1", alpha=0.3, label="bound +-sqrt(P_ii)")
@@ -311,69 +363,80 @@ def build_figures(table: pa.Table, summary: Mapping[str, Any]) -> dict[str, Figu
             ax.set_ylabel(f"error {label}")
             ax.set_title(f"axis {name}")
             ax.grid(alpha=0.3)
-        axs[-1][c].set_xlabel(tlabel)
-    legend_below(fig, axs[0][0])
-    figs["errors.png"] = fig
+        axs[-1][c].set_xlabel(pg.tlabel)
+    pg.legend_below(fig, axs[0][0])
+    return fig
 
-    # feasible_sets.png: per axis a row of panels, each set about its own centre
-    if n >= 2:
-        ok_rows = {nm: np.all(np.isfinite(np.stack([frames[nm][c] for c in
-                                                    ("P_0_0", "P_0_1", "P_1_0", "P_1_1", "x_0", "x_1",
-                                                     "xhat_0", "xhat_1")])), axis=0) for nm in names}
-        picks = {nm: _set_steps(frames[nm]["k"], ok_rows[nm]) for nm in names}
-        ncol = max(1, max(len(p) for p in picks.values()))
-        # a fixed grid (inches): constrained layout costs seconds on 18 small panels
-        wi, hi, top, bottom, left = 2.45 * ncol, 2.5 * cols + 1.5, 1.0, 0.75, 0.55
-        fig, axs = plt.subplots(cols, ncol, figsize=(wi, hi), squeeze=False)
-        fig.subplots_adjust(left=left / wi, right=1 - 0.1 / wi, top=1 - top / hi,
-                            bottom=bottom / hi, wspace=0.32, hspace=0.55)
-        fig.suptitle(f"{title}\nfeasible sets E(xhat(k), P(k)) of (x1, x2), each about its own "
-                     "centre xhat(k); the dot is the true state", fontsize=10, y=1 - 0.08 / hi,
-                     va="top")
-        for r, name in enumerate(names):
-            f = frames[name]
-            s0, l0 = um_scale(0, f)
-            u0 = l0.split("[")[-1].rstrip("]") if "[" in l0 else ""
-            u1 = labels[1].split("[")[-1].rstrip("]") if "[" in labels[1] else ""
-            for j in range(ncol):
-                ax = axs[r][j]
-                if j >= len(picks[name]):
-                    ax.set_visible(False)
-                    continue
-                row = picks[name][j]
-                P2 = np.array([[f["P_0_0"][row], f["P_0_1"][row]], [f["P_1_0"][row], f["P_1_1"][row]]])
-                S = np.diag([s0, 1.0])
-                E = S @ _ellipse(P2)
-                h = np.sqrt(np.clip(np.diag(P2), 0, None)) * np.array([s0, 1.0])
-                d = np.array([f["x_0"][row] - f["xhat_0"][row], f["x_1"][row] - f["xhat_1"][row]]) * [s0, 1.0]
-                ax.fill(E[0], E[1], color="C1", alpha=0.25, lw=0)
-                ax.plot(E[0], E[1], color="C1", lw=1.2, label="E(xhat, P)")
-                ax.plot([-h[0], h[0], h[0], -h[0], -h[0]], [-h[1], -h[1], h[1], h[1], -h[1]], "--",
-                        color="0.5", lw=0.7, label="+-sqrt(P_ii)")
-                ax.plot([0], [0], "+", color="C0", ms=8, label="centre xhat")
-                ax.plot([d[0]], [d[1]], "o", color="k", ms=4, label="true state x")
-                ax.set_xlim(-1.2 * h[0] if h[0] > 0 else -1, 1.2 * h[0] if h[0] > 0 else 1)
-                ax.set_ylim(-1.2 * h[1] if h[1] > 0 else -1, 1.2 * h[1] if h[1] > 0 else 1)
-                when = f"t = {f['t'][row]:.4g} s" if seconds else ""
-                ax.set_title(f"{name}, k = {int(f['k'][row])}" + (f", {when}" if when else "")
-                             + f"\n+-{h[0]:.3g}{(' ' + u0) if u0 else ''}, "
-                             f"+-{h[1]:.3g}{(' ' + u1) if u1 else ''}", fontsize=8)
-                ax.tick_params(labelsize=7)
-                ax.ticklabel_format(axis="both", style="sci", scilimits=(-3, 4))
-                ax.grid(alpha=0.3)
-                if j == 0:
-                    ax.set_ylabel(f"x2 - xhat2{(' [' + u1 + ']') if u1 else ''}", fontsize=8)
-                if r == cols - 1 or j >= len(picks[names[min(r + 1, cols - 1)]]):
-                    ax.set_xlabel(f"x1 - xhat1{(' [' + u0 + ']') if u0 else ''}", fontsize=8)
-        set_handles, set_texts = axs[0][0].get_legend_handles_labels()
-        fig.legend(set_handles, set_texts, loc="lower center", ncol=4, fontsize=8, frameon=False)
-        figs["feasible_sets.png"] = fig
 
-    # control.png: the run, then its last ZOOM_STEPS steps
-    zoom = rows_per_axis > ZOOM_STEPS + 10
-    fig, axs = new(2 if zoom else 1, 2.6, note=dec_note if decimated else "")
-    for c, name in enumerate(names):
+def _feasible_sets_figure(pg: _Page) -> Figure:
+    """feasible_sets.png: per axis a row of panels, each set about its own centre."""
+    names, frames, cols = pg.names, pg.frames, pg.cols
+    ok_rows = {nm: np.all(np.isfinite(np.stack([frames[nm][c] for c in
+                                                ("P_0_0", "P_0_1", "P_1_0", "P_1_1", "x_0", "x_1",
+                                                 "xhat_0", "xhat_1")])), axis=0) for nm in names}
+    picks = {nm: _set_steps(frames[nm]["k"], ok_rows[nm]) for nm in names}
+    ncol = max(1, max(len(p) for p in picks.values()))
+    # a fixed grid (inches): constrained layout costs seconds on 18 small panels
+    wi, hi, top, bottom, left = 2.45 * ncol, 2.5 * cols + 1.5, 1.0, 0.75, 0.55
+    fig, axs = pg.plt.subplots(cols, ncol, figsize=(wi, hi), squeeze=False)
+    fig.subplots_adjust(left=left / wi, right=1 - 0.1 / wi, top=1 - top / hi,
+                        bottom=bottom / hi, wspace=0.32, hspace=0.55)
+    fig.suptitle(f"{pg.title}\nfeasible sets E(xhat(k), P(k)) of (x1, x2), each about its own "
+                 "centre xhat(k); the dot is the true state", fontsize=10, y=1 - 0.08 / hi,
+                 va="top")
+    for r, name in enumerate(names):
         f = frames[name]
+        s0, l0 = pg.um_scale(0, f)
+        u0 = l0.split("[")[-1].rstrip("]") if "[" in l0 else ""
+        u1 = pg.labels[1].split("[")[-1].rstrip("]") if "[" in pg.labels[1] else ""
+        for j in range(ncol):
+            ax = axs[r][j]
+            if j >= len(picks[name]):
+                ax.set_visible(False)
+                continue
+            _set_panel(pg, ax, f, name, picks[name][j], s0, u0, u1)
+            if j == 0:
+                ax.set_ylabel(f"x2 - xhat2{(' [' + u1 + ']') if u1 else ''}", fontsize=8)
+            if r == cols - 1 or j >= len(picks[names[min(r + 1, cols - 1)]]):
+                ax.set_xlabel(f"x1 - xhat1{(' [' + u0 + ']') if u0 else ''}", fontsize=8)
+    set_handles, set_texts = axs[0][0].get_legend_handles_labels()
+    fig.legend(set_handles, set_texts, loc="lower center", ncol=4, fontsize=8, frameon=False)
+    return fig
+
+
+def _set_panel(pg: _Page, ax: Any, f: dict[str, np.ndarray], name: str, row: int, s0: float,
+               u0: str, u1: str) -> None:
+    """One panel of feasible_sets.png: the set of ``row`` about its centre, its box and the
+    true state (x1 scaled by ``s0``)."""
+    P2 = np.array([[f["P_0_0"][row], f["P_0_1"][row]], [f["P_1_0"][row], f["P_1_1"][row]]])
+    S = np.diag([s0, 1.0])
+    E = S @ _ellipse(P2)
+    h = np.sqrt(np.clip(np.diag(P2), 0, None)) * np.array([s0, 1.0])
+    d = np.array([f["x_0"][row] - f["xhat_0"][row], f["x_1"][row] - f["xhat_1"][row]]) * [s0, 1.0]
+    ax.fill(E[0], E[1], color="C1", alpha=0.25, lw=0)
+    ax.plot(E[0], E[1], color="C1", lw=1.2, label="E(xhat, P)")
+    ax.plot([-h[0], h[0], h[0], -h[0], -h[0]], [-h[1], -h[1], h[1], h[1], -h[1]], "--",
+            color="0.5", lw=0.7, label="+-sqrt(P_ii)")
+    ax.plot([0], [0], "+", color="C0", ms=8, label="centre xhat")
+    ax.plot([d[0]], [d[1]], "o", color="k", ms=4, label="true state x")
+    ax.set_xlim(-1.2 * h[0] if h[0] > 0 else -1, 1.2 * h[0] if h[0] > 0 else 1)
+    ax.set_ylim(-1.2 * h[1] if h[1] > 0 else -1, 1.2 * h[1] if h[1] > 0 else 1)
+    when = f"t = {f['t'][row]:.4g} s" if pg.seconds else ""
+    ax.set_title(f"{name}, k = {int(f['k'][row])}" + (f", {when}" if when else "")
+                 + f"\n+-{h[0]:.3g}{(' ' + u0) if u0 else ''}, "
+                 f"+-{h[1]:.3g}{(' ' + u1) if u1 else ''}", fontsize=8)
+    ax.tick_params(labelsize=7)
+    ax.ticklabel_format(axis="both", style="sci", scilimits=(-3, 4))
+    ax.grid(alpha=0.3)
+
+
+def _control_figure(pg: _Page) -> Figure:
+    """control.png: the run, then its last ZOOM_STEPS steps."""
+    m, rows_per_axis = pg.m, pg.rows_per_axis
+    zoom = rows_per_axis > ZOOM_STEPS + 10
+    fig, axs = pg.new(2 if zoom else 1, 2.6, note=pg.plain_note)
+    for c, name in enumerate(pg.names):
+        f = pg.frames[name]
         ax = axs[0][c]
         for l_ in range(m):
             u = f[f"u_{l_}"]
@@ -381,7 +444,7 @@ def build_figures(table: pa.Table, summary: Mapping[str, Any]) -> dict[str, Figu
             lab = f"u{l_ + 1}" if m > 1 else "u"
             _series(ax, f["t"], u, color=col, lw=0.6, label=lab, zorder=2, alpha=0.35, mean=True)
         ax.set_title(f"axis {name}: control")
-        ax.set_ylabel("u [mm]" if in_mm else "u")
+        ax.set_ylabel("u [mm]" if pg.in_mm else "u")
         ax.grid(alpha=0.3)
         if zoom:
             z = slice(max(0, rows_per_axis - ZOOM_STEPS - 1), None)
@@ -390,18 +453,20 @@ def build_figures(table: pa.Table, summary: Mapping[str, Any]) -> dict[str, Figu
                 axz.step(f["t"][z], f[f"u_{l_}"][z], where="post", color=f"C{l_}", lw=0.8,
                          marker=".", ms=3)
             axz.set_title(f"axis {name}: the last {ZOOM_STEPS} steps", fontsize=9)
-            axz.set_ylabel("u [mm]" if in_mm else "u")
+            axz.set_ylabel("u [mm]" if pg.in_mm else "u")
             axz.grid(alpha=0.3)
             ax.axvspan(f["t"][z][0], f["t"][-1], color="0.85", zorder=0)
-        axs[-1][c].set_xlabel(tlabel)
-    if m > 1 or decimated:
-        legend_below(fig, axs[0][0])
-    figs["control.png"] = fig
+        axs[-1][c].set_xlabel(pg.tlabel)
+    if m > 1 or pg.decimated:
+        pg.legend_below(fig, axs[0][0])
+    return fig
 
-    # cost_bound.png: the bound and the realised stage cost; lambda below, on its own axis
-    fig, axs = new(2, 2.4, note=dec_note if decimated else "")
-    for c, name in enumerate(names):
-        f = frames[name]
+
+def _cost_bound_figure(pg: _Page) -> Figure:
+    """cost_bound.png: the bound and the realised stage cost; lambda below, on its own axis."""
+    fig, axs = pg.new(2, 2.4, note=pg.plain_note)
+    for c, name in enumerate(pg.names):
+        f = pg.frames[name]
         ax, axl = axs[0][c], axs[1][c]
         t = f["t"]
         if np.any(np.isfinite(f["cost_bound"])):
@@ -422,16 +487,15 @@ def build_figures(table: pa.Table, summary: Mapping[str, Any]) -> dict[str, Figu
         axl.set_title(f"axis {name}: lambda (SDP multiplier)", fontsize=9)
         axl.set_ylabel("lambda")
         axl.grid(alpha=0.3, which="both")
-        axl.set_xlabel(tlabel)
+        axl.set_xlabel(pg.tlabel)
     handles: list[Any] = []
     texts: list[str] = []
     for a in (axs[0][0], axs[1][0]):
         hs, ts = a.get_legend_handles_labels()
         handles += hs
         texts += ts
-    fig.legend(handles, texts, loc="outside lower center", ncol=3 if cols > 1 else 2, fontsize=8)
-    figs["cost_bound.png"] = fig
-    return figs
+    fig.legend(handles, texts, loc="outside lower center", ncol=3 if pg.cols > 1 else 2, fontsize=8)
+    return fig
 
 
 def write_figures(table: pa.Table, summary: Mapping[str, Any], out_dir: Path) -> list[str]:
