@@ -132,7 +132,6 @@ def validate_decoupling_servo(out_dir: Path, *, quick: bool = False, scheduler: 
     registered one). The top-level keys of today's map (X, Y, Z, poses, speeds, payloads,
     closed_loop, verdict) are the first slice's; ``slices`` holds every slice's, ``atlas``
     and ``sensitivity`` the verdicts. Returns the JSON object."""
-    from robq_sim.campaign.store import write_json
     from robq_sim.decoupling.atlas import ATLAS_CRITERIA, atlas_entries, sensitivity
     from robq_sim.decoupling.map_driver import run_map, slice_results
     from robq_sim.decoupling.map_report import assemble, write_map_outputs
@@ -164,20 +163,10 @@ def validate_decoupling_servo(out_dir: Path, *, quick: bool = False, scheduler: 
     finally:
         if bar is not None:
             bar.close()
-    cost: dict[str, list[float]] = {}
-    cpu: dict[str, list[float]] = {}
-    for r in res.results.values():
-        if r["status"] == "ok":
-            cost.setdefault(r["kind"], []).append(r["wall_s"])
-            if isinstance(r["result"].get("cpu_s"), float):
-                cpu.setdefault(r["kind"], []).append(r["result"]["cpu_s"])
-    cmd = "robq-sim validate-decoupling --inner-loop joint-servo" + (" --quick" if quick else "")
-    if robots is not None:
-        cmd += " --robots " + " ".join(rb)
-    if servos is not None:
-        cmd += " --servo " + " ".join(sv)
+    cost, cpu = _task_costs(res.results)
     meta = {
-        "command": cmd, "quick": quick, "settings": plans[0].settings.describe(),
+        "command": _command(quick, robots is not None, servos is not None, rb, sv), "quick": quick,
+        "settings": plans[0].settings.describe(),
         "scheduler": scheduler or "LocalCluster",
         "robots": list(rb), "servos": list(sv), "estimate": est,
         "tasks": len(res.results), "executed": res.executed, "skipped_stored": res.skipped,
@@ -187,20 +176,11 @@ def validate_decoupling_servo(out_dir: Path, *, quick: bool = False, scheduler: 
         "payload_model": "gravity compensation includes the payload (every body has gravcomp = 1); "
                          "servo gains unchanged",
     }
-    log_path = out_dir / "map.json"
-    log: dict[str, Any] = {}
-    if log_path.is_file():
-        try:
-            log = json.loads(log_path.read_text())
-        except (OSError, json.JSONDecodeError):
-            log = {}
-    log.setdefault("invocations", []).append({
+    meta["invocations"] = _log_call(out_dir / "map.json", {
         "started": time.strftime("%Y-%m-%dT%H:%M:%S%z", time.localtime(start)),
         "executed": res.executed, "skipped": res.skipped, "wall_s": round(res.wall_s, 3),
         "scheduler": scheduler or "LocalCluster", "slices": [p.slice for p in plans]})
-    write_json(log_path, log)
-    meta["invocations"] = log["invocations"]
-    meta["wall_s_all_invocations"] = sum(i["wall_s"] for i in log["invocations"])
+    meta["wall_s_all_invocations"] = sum(i["wall_s"] for i in meta["invocations"])
     slices = {}
     for pl in plans:
         slices[pl.slice] = assemble(slice_results(res.results, pl.slice), pl, {})
@@ -212,3 +192,42 @@ def validate_decoupling_servo(out_dir: Path, *, quick: bool = False, scheduler: 
     doc["sensitivity"] = sensitivity(atlas)
     doc["meta"] = meta
     return write_map_outputs(doc, out_dir)
+
+
+def _task_costs(results: dict[str, dict[str, Any]]) -> tuple[dict[str, list[float]], dict[str, list[float]]]:
+    """The wall and CPU seconds of the stored tasks that ran to the end, by kind."""
+    cost: dict[str, list[float]] = {}
+    cpu: dict[str, list[float]] = {}
+    for r in results.values():
+        if r["status"] == "ok":
+            cost.setdefault(r["kind"], []).append(r["wall_s"])
+            if isinstance(r["result"].get("cpu_s"), float):
+                cpu.setdefault(r["kind"], []).append(r["result"]["cpu_s"])
+    return cost, cpu
+
+
+def _command(quick: bool, robots_given: bool, servos_given: bool, rb: tuple[str, ...],
+             sv: tuple[str, ...]) -> str:
+    """The command line that reproduces the call."""
+    cmd = "robq-sim validate-decoupling --inner-loop joint-servo" + (" --quick" if quick else "")
+    if robots_given:
+        cmd += " --robots " + " ".join(rb)
+    if servos_given:
+        cmd += " --servo " + " ".join(sv)
+    return cmd
+
+
+def _log_call(log_path: Path, call: dict[str, Any]) -> list[dict[str, Any]]:
+    """Append this call to ``map.json`` (a missing or unreadable log starts afresh); returns
+    every call it records."""
+    from robq_sim.campaign.store import write_json
+
+    log: dict[str, Any] = {}
+    if log_path.is_file():
+        try:
+            log = json.loads(log_path.read_text())
+        except (OSError, json.JSONDecodeError):
+            log = {}
+    log.setdefault("invocations", []).append(call)
+    write_json(log_path, log)
+    return log["invocations"]

@@ -112,9 +112,9 @@ def run_task(key: str, spec: Any, settings: Any, ident: Mapping[str, Any] | None
              arm: Any = None) -> dict[str, Any]:
     """One task (module docstring) -> its row; never raises (errors become its status)."""
     set_worker_env()
-    from robq_sim.decoupling.servo_map import closed_loop_case, identify_pose, speed_case
-    from robq_sim.decoupling.spectrum import coupling_spectrum, coupling_vs_amplitude
-    from robq_sim.decoupling.workspace import DEFAULT_ARM, PAYLOADS, kinematics, pose_plant
+    # the task modules load here, outside the task's try: a broken install raises
+    from robq_sim.decoupling import servo_map, spectrum  # noqa: F401
+    from robq_sim.decoupling.workspace import DEFAULT_ARM, PAYLOADS, pose_plant
 
     arm = arm or DEFAULT_ARM
     t0 = time.perf_counter()
@@ -133,53 +133,74 @@ def run_task(key: str, spec: Any, settings: Any, ident: Mapping[str, Any] | None
         plant, why = pose_plant(spec, payload, arm)
         if plant is None:
             status, result = "skipped", {"reason": why}
-        elif kind == "pose":
-            kin = kinematics(plant)
-            try:
-                idn = identify_pose(plant, settings)
-            except RobqError as exc:  # the robot cannot run the experiment here: a finding
-                status = "skipped"
-                result = {"reason": f"the identification experiment failed at the pose: "
-                                    f"{type(exc).__name__}: {exc}", "kinematics": kin}
-            else:
-                result = {"kinematics": kin, "position_m": plant.setpoint.tolist(),
-                          "payload": payload.describe(), "identification": idn}
-                if getattr(settings, "spectrum", None) is not None and parts[2] == "0kg":
-                    from robq_sim.decoupling.servo_map import law_probe
-
-                    result["law_probe"] = law_probe(idn, settings)
-                    try:
-                        result["coupling_spectrum"] = coupling_spectrum(plant, settings.spectrum)
-                    except RobqError as exc:
-                        result["coupling_spectrum"] = {"status": f"error: {type(exc).__name__}: {exc}"}
-        elif kind == "sweep":
-            result = {"coupling_vs_amplitude": coupling_vs_amplitude(plant, settings.sweep)}
-        elif kind == "speed":
-            assert ident is not None
-            result = speed_case(plant, ident, parts[2], float(parts[3]), settings)
-        elif kind == "pathid":
-            try:
-                result = {"identification": identify_pose(plant, settings, parts[2], float(parts[3]))}
-            except RobqError as exc:  # the robot cannot follow the path from here: a finding
-                status = "skipped"
-                result = {"reason": f"the identification along the path failed: "
-                                    f"{type(exc).__name__}: {exc}"}
-        elif kind == "closed":
-            assert ident is not None
-            path, feed = (parts[4], float(parts[5])) if len(parts) == 6 else (None, None)
-            result = closed_loop_case(plant, ident, int(parts[2]), parts[3], settings,
-                                      path=path, feed_mm_s=feed)
-        elif kind == "transfer":
-            assert ident is not None
-            result = closed_loop_case(plant, ident[parts[3]], int(parts[2]), "robust-decoupled", settings)
         else:
-            raise ConfigError(f"task: unknown kind {kind!r}")
+            status, result = _run_kind(kind, parts, plant, payload, settings, ident)
     except Exception as exc:  # every failure is recorded; the map goes on
         status = f"error: {type(exc).__name__}: {exc}"[:2000]
         result = {"traceback": traceback.format_exc()[-2000:]}
     result["cpu_s"] = time.process_time() - c0
     return {"key": key, "kind": kind, "status": status, "wall_s": time.perf_counter() - t0,
             "result": json.dumps(jsonable(result), allow_nan=True)}
+
+
+def _run_kind(kind: str, parts: list[str], plant: Any, payload: Any, settings: Any,
+              ident: Mapping[str, Any] | None) -> tuple[str, dict[str, Any]]:
+    """(status, result) of one task of ``kind`` on its plant (raises on a failure)."""
+    from robq_sim.decoupling.servo_map import closed_loop_case, identify_pose, speed_case
+    from robq_sim.decoupling.spectrum import coupling_vs_amplitude
+
+    status = "ok"
+    if kind == "pose":
+        status, result = _pose_task(parts, plant, payload, settings)
+    elif kind == "sweep":
+        result = {"coupling_vs_amplitude": coupling_vs_amplitude(plant, settings.sweep)}
+    elif kind == "speed":
+        assert ident is not None
+        result = speed_case(plant, ident, parts[2], float(parts[3]), settings)
+    elif kind == "pathid":
+        try:
+            result = {"identification": identify_pose(plant, settings, parts[2], float(parts[3]))}
+        except RobqError as exc:  # the robot cannot follow the path from here: a finding
+            status = "skipped"
+            result = {"reason": f"the identification along the path failed: "
+                                f"{type(exc).__name__}: {exc}"}
+    elif kind == "closed":
+        assert ident is not None
+        path, feed = (parts[4], float(parts[5])) if len(parts) == 6 else (None, None)
+        result = closed_loop_case(plant, ident, int(parts[2]), parts[3], settings,
+                                  path=path, feed_mm_s=feed)
+    elif kind == "transfer":
+        assert ident is not None
+        result = closed_loop_case(plant, ident[parts[3]], int(parts[2]), "robust-decoupled", settings)
+    else:
+        raise ConfigError(f"task: unknown kind {kind!r}")
+    return status, result
+
+
+def _pose_task(parts: list[str], plant: Any, payload: Any, settings: Any) -> tuple[str, dict[str, Any]]:
+    """(status, result) of a pose task: the kinematics and the identification, and at no
+    payload (where the settings ask) the law probe and the coupling spectrum."""
+    from robq_sim.decoupling.servo_map import identify_pose
+    from robq_sim.decoupling.spectrum import coupling_spectrum
+    from robq_sim.decoupling.workspace import kinematics
+
+    kin = kinematics(plant)
+    try:
+        idn = identify_pose(plant, settings)
+    except RobqError as exc:  # the robot cannot run the experiment here: a finding
+        return "skipped", {"reason": f"the identification experiment failed at the pose: "
+                                     f"{type(exc).__name__}: {exc}", "kinematics": kin}
+    result = {"kinematics": kin, "position_m": plant.setpoint.tolist(),
+              "payload": payload.describe(), "identification": idn}
+    if getattr(settings, "spectrum", None) is not None and parts[2] == "0kg":
+        from robq_sim.decoupling.servo_map import law_probe
+
+        result["law_probe"] = law_probe(idn, settings)
+        try:
+            result["coupling_spectrum"] = coupling_spectrum(plant, settings.spectrum)
+        except RobqError as exc:
+            result["coupling_spectrum"] = {"status": f"error: {type(exc).__name__}: {exc}"}
+    return "ok", result
 
 
 # ----------------------------------------------------------------------------- client side
@@ -228,24 +249,15 @@ def _ident(stored: Mapping[str, dict[str, Any]], name: str, payload: str = "0kg"
 
 
 def _phase2(plan: MapPlan, stored: Mapping[str, dict[str, Any]]) -> list[tuple[str, Any, Any]]:
+    """The tasks that need a pose's identification: speeds, closed loops, path
+    identifications, then the transfer runs."""
     tasks = []
     path_poses = [c[0] for c in plan.closed_paths]
     for name in dict.fromkeys([*plan.speed_poses, *plan.closed_poses, *path_poses]):
         ident = _ident(stored, name)
         if ident is None:
             continue  # skipped or failed: the pose's own row says why
-        spec = _pose_by_name(plan.poses, name)
-        if name in plan.speed_poses:
-            for path in plan.paths:
-                for v in plan.settings.feeds_mm_s:
-                    tasks.append((task_key("speed", name, path, f"{v:g}"), spec, ident))
-        if name in plan.closed_poses:
-            for seed in plan.seeds:
-                for ctrl in plan.controllers:
-                    tasks.append((task_key("closed", name, seed, ctrl), spec, ident))
-        for pose, path, feed in plan.closed_paths:
-            if pose == name:
-                tasks.append((task_key("pathid", name, path, f"{feed:g}"), spec, None))
+        tasks += _identified_pose_tasks(plan, name, _pose_by_name(plan.poses, name), ident)
     for label, src, src_pl, dst, dst_pl in plan.transfer:
         own, other = _ident(stored, dst, dst_pl), _ident(stored, src, src_pl)
         if own is None or other is None:
@@ -254,6 +266,23 @@ def _phase2(plan: MapPlan, stored: Mapping[str, dict[str, Any]]) -> list[tuple[s
         for seed in plan.transfer_seeds:
             for which in ("own", "other"):
                 tasks.append((task_key("transfer", label, seed, which), _pose_by_name(plan.poses, dst), arg))
+    return tasks
+
+
+def _identified_pose_tasks(plan: MapPlan, name: str, spec: Any, ident: Any) -> list[tuple[str, Any, Any]]:
+    """One identified pose's speed, closed-loop and path-identification tasks."""
+    tasks = []
+    if name in plan.speed_poses:
+        for path in plan.paths:
+            for v in plan.settings.feeds_mm_s:
+                tasks.append((task_key("speed", name, path, f"{v:g}"), spec, ident))
+    if name in plan.closed_poses:
+        for seed in plan.seeds:
+            for ctrl in plan.controllers:
+                tasks.append((task_key("closed", name, seed, ctrl), spec, ident))
+    for pose, path, feed in plan.closed_paths:
+        if pose == name:
+            tasks.append((task_key("pathid", name, path, f"{feed:g}"), spec, None))
     return tasks
 
 

@@ -167,6 +167,7 @@ def summary_table(result: dict[str, Any]) -> str:
 
 
 def report_markdown(result: dict[str, Any]) -> str:
+    """report.md of the inverse-dynamics decoupling study (a section per step of the study)."""
     meta = result["meta"]
     h_ms = meta["physics_dt_s"] * 1e3
     L: list[str] = []
@@ -177,6 +178,21 @@ def report_markdown(result: dict[str, Any]) -> str:
         f"{meta['control_period_s'] * 1e3:g} ms, closed loop {meta['closed_loop_steps']} steps. "
         "States in mm and mm/s, commands in mm.\n"
     )
+    L += _identification_section(result, h_ms)
+    L += _sweep_section(result)
+    L += _residuals_section(result)
+    L += _fitted_w_section(result)
+    L.append("## Figures\n")
+    for f in meta.get("figures", []):
+        L.append(f"- `{f}`")
+    L.append("")
+    return "\n".join(L)
+
+
+def _identification_section(result: dict[str, Any], h_ms: float) -> list[str]:
+    """Section 1: the open-loop identification of (a, b) per axis and its reading."""
+    meta = result["meta"]
+    L: list[str] = []
     L.append("## 1. Open-loop identification and step responses\n")
     L.append(
         f"Each axis is commanded alone from rest at the setpoint (others 0), read every {h_ms:g} ms: "
@@ -209,6 +225,12 @@ def report_markdown(result: dict[str, Any]) -> str:
         "the RMS deviation measure that physics-step discretisation error (order h b / 2 and "
         "h^2 a relative), not coupling.\n"
     )
+    return L
+
+
+def _sweep_section(result: dict[str, Any]) -> list[str]:
+    """The step-size sweep: where torque saturation breaks the decoupling."""
+    L: list[str] = []
     L.append("### Step-size sweep (where torque saturation breaks the decoupling)\n")
     L.append("| axis | step mm | cross % | RMS dev % | clips (joint x 1 ms) | status |")
     L.append("|---|---|---|---|---|---|")
@@ -226,6 +248,12 @@ def report_markdown(result: dict[str, Any]) -> str:
     L.append("\nBelow saturation the axes are decoupled to numerical precision (the inverse-dynamics "
              "inner loop cancels the arm's coupling exactly); once a joint torque is clipped the "
              "commanded Cartesian acceleration is no longer realised and the other axes move.\n")
+    return L
+
+
+def _residuals_section(result: dict[str, Any]) -> list[str]:
+    """Section 2: the closed-loop residuals against W, and the verdict per axis."""
+    L: list[str] = []
     L.append("## 2. Closed-loop residuals d(k) = x(k+1) - A x(k) - B u(k)\n")
     L.append("From the robust closed loop with the paper's W = diag(9, 25) (true states). "
              "The bounded-disturbance assumption holds while d'W^-1 d <= 1.\n")
@@ -251,6 +279,12 @@ def report_markdown(result: dict[str, Any]) -> str:
              "most: the model error is proportional to the motion (the Euler truncation error "
              "grows with a dt^2 and b dt), so the assumption is a statement about the operating "
              "range, not a constant noise floor.\n")
+    return L
+
+
+def _fitted_w_section(result: dict[str, Any]) -> list[str]:
+    """Section 3: the tightest W the data support, and the rerun with it."""
+    L: list[str] = []
     L.append("## 3. Tightest W the data support (minimum-volume centred ellipsoid)\n")
     L.append("max log det X s.t. d_i' X d_i <= 1, W_fit = X^-1, fitted to the ZOH residuals "
              "(rescaled so the largest d'W_fit^-1 d is exactly 1; a floor W_fit >= 1e-8 W keeps "
@@ -288,8 +322,4 @@ def report_markdown(result: dict[str, Any]) -> str:
     L.append("W_fit is fitted to one trajectory: a rerun changes the controller (it sees a smaller W), "
              "hence the trajectory and its residuals, so W_fit carries no guarantee off that data. "
              "A containment rate below 1 or a rerun residual above 1 is that gap made visible.\n")
-    L.append("## Figures\n")
-    for f in meta.get("figures", []):
-        L.append(f"- `{f}`")
-    L.append("")
-    return "\n".join(L)
+    return L

@@ -447,16 +447,11 @@ def closed_loop_case(plant: Any, ident: dict[str, Any], seed: int, design: str, 
     offset, 0 is u = 0), ``tracker_bound_um`` (the tracker's error radius at the pose),
     tracking_rms_mm and tracking_final_rms_mm (all axes; the second half of the run),
     median_solve_ms (the three loops' sum when decoupled), steps, path, feed_mm_s, status."""
-    from robq_sim.decoupling.baselines import TASK_Q
-    from robq_sim.environment import Environment, block_diag
-    from robq_sim.estimation.setmembership import SetMembershipFilter
-    from robq_sim.loops import Loop, LoopModel
+    from robq_sim.environment import Environment
     from robq_sim.noise import NoiseModel
     from robq_sim.output.recorders import TableRecorder
     from robq_sim.runner import run_loops
     from robq_sim.sets.ellipsoid import Ellipsoid
-    from robq_sim.systems import DiscreteSystem
-    from robq_sim.tasks import Setpoint
 
     t0 = time.perf_counter()
     name_ = DESIGNS.get(design, design)
@@ -465,37 +460,10 @@ def closed_loop_case(plant: Any, ident: dict[str, Any], seed: int, design: str, 
     layout, law = CONTROLLERS[name_]
     tp = _tracked(plant, seed)
     r_mm = float(tp.tracker.radius_mm(tp.reference()))
-    P0 = np.diag(s.P0)
-    xhat0 = np.array(s.xhat0)
-    Q, R = s.Q * np.eye(2), s.R * np.eye(1)
-    Qd = TASK_Q if law == "robust-taskQ" else Q  # the law's design weights
-    C = np.array([[1.0, 0.0]])
-    initial = [Ellipsoid(xhat0, P0) for _ in AXES]
-    if layout == "decoupled":
-        specs = [(n, np.array(ident["axes"][n]["A"]), np.array(ident["axes"][n]["B"]), C,
-                  np.array(ident["axes"][n]["W"]), Qd, R, xhat0, P0) for n in AXES]
-        groups = None
-    else:
-        c = ident["coupled"]
-        specs = [("XYZ", np.array(c["A"]), np.array(c["B"]), block_diag(C, C, C), np.array(c["W"]),
-                  block_diag(Q, Q, Q), block_diag(R, R, R), np.tile(xhat0, 3), 3.0 * block_diag(P0, P0, P0))]
-        groups = [(0, 1, 2)]
-    loops = []
-    for name, A, B, Cm, W, Qm, Rm, x0, Pm in specs:
-        ctrl = _law(law, backend, ident, s, r_mm)
-        ctrl.reset()
-        loops.append(Loop(LoopModel(name, DiscreteSystem(A, B, Cm), Qm, Rm, lambda k, W=W: W),
-                          SetMembershipFilter(x0, Pm, criterion="volume", on_inconsistent="raise"), ctrl))
-    steps = s.closed_loop_steps
-    if path is None:
-        task: Any = Setpoint(tp.reference())
-    else:
-        if feed_mm_s is None:
-            raise RobqError("feed_mm_s: expected a feed rate in mm/s with a path, found None")
-        task = path_task(path, feed_mm_s, tp.reference(), s)
-        for i, pt in enumerate(task.points(1e-3)):
-            tp.check_reference(pt, f"path (point {i} of the {path}, at {np.round(pt, 6).tolist()} m)")
-        steps = max(steps, task.end_step + s.closed_loop_settle_steps)
+    Q = s.Q * np.eye(2)
+    initial = [Ellipsoid(np.array(s.xhat0), np.diag(s.P0)) for _ in AXES]
+    loops, groups = _case_loops(layout, law, ident, s, backend, r_mm)
+    task, steps = _case_task(tp, path, feed_mm_s, s)
     env = Environment(tp, task, NoiseModel("uniform"), initial, [Q] * 3, groups)
     env.seed(seed)
     rec = TableRecorder({}, [lp.model for lp in loops])
@@ -511,45 +479,102 @@ def closed_loop_case(plant: Any, ident: dict[str, Any], seed: int, design: str, 
         g = pd_gains(ident, s, r_mm)
         out["pd_gains"] = {"kp": g.kp, "kd_s": g.kd, "rule": g.rule}
     if table is not None and table.num_rows:
-        axis = np.asarray(table.column("axis").to_pylist())
-        if layout == "coupled":
-            X = np.stack([np.stack([table.column(f"x_{2 * j + i}").to_numpy() for i in (0, 1)], axis=1)
-                          for j in range(3)], axis=1)  # (N + 1, 3, 2)
-            U = np.stack([table.column(f"u_{j}").to_numpy() for j in range(3)], axis=1)
-            solve = table.column("solve_ms").to_numpy()
-        else:
-            X = np.stack([np.stack([table.column(f"x_{i}").to_numpy()[axis == n] for i in (0, 1)], axis=1)
-                          for n in AXES], axis=1)
-            U = np.stack([table.column("u_0").to_numpy()[axis == n] for n in AXES], axis=1)
-            XH = np.stack([table.column("xhat_0").to_numpy()[axis == n] for n in AXES], axis=1)
-            sm = np.stack([table.column("solve_ms").to_numpy()[axis == n] for n in AXES], axis=1)
-            solve = np.sum(sm, axis=1)
-        pos = X[:, :, 0]
-        Uf = np.nan_to_num(U[:-1]) if U.shape[0] == X.shape[0] else np.nan_to_num(U)
-        for label, Qw in (("task", TASK_Q), ("paper", Q)):
-            xq = float(np.einsum("kji,il,kjl->", X, Qw, X))
-            uq = float(s.R * np.sum(Uf**2))
-            out[f"J_o_{label}"] = xq + uq
-            if label == "paper":
-                out["effort_share_paper"] = uq / (xq + uq) if xq + uq > 0 else None
-        k_settle = min(round(s.settle_s / s.dt), pos.shape[0] - 1)
-        tail = pos[k_settle:]
-        err_um = 1000.0 * np.linalg.norm(tail, axis=1)
-        out["settle_s"] = s.settle_s
-        out["rms_um"] = float(np.sqrt(np.mean(err_um**2)))
-        out["max_um"] = float(np.max(err_um))
-        out["offset_um"] = (1000.0 * np.mean(tail, axis=0)).tolist()
-        out["x0_um"] = (1000.0 * pos[0]).tolist()
-        if layout == "decoupled":  # the law's gain in closed loop: u on xhat's position, settled window
-            xh = XH[k_settle:U.shape[0]]
-            uu = np.nan_to_num(U[k_settle:])[: xh.shape[0]]
-            den = np.sum(xh * xh, axis=0)
-            out["u_over_xhat"] = [float(v) if d > 0 else None
-                                  for v, d in zip(np.sum(uu * xh, axis=0) / np.where(den > 0, den, 1.0), den,
-                                                  strict=True)]
-        out["tracking_rms_mm"] = float(np.sqrt(np.mean(np.sum(pos**2, axis=1))))
-        out["tracking_final_rms_mm"] = float(np.sqrt(np.mean(np.sum(pos[pos.shape[0] // 2:] ** 2, axis=1))))
-        out["median_solve_ms"] = float(np.nanmedian(solve)) if np.any(np.isfinite(solve)) else None
-        out["steps"] = int(pos.shape[0] - 1)
+        _case_statistics(out, table, layout, s)
     out["wall_s"] = time.perf_counter() - t0
     return out
+
+
+def _case_loops(layout: str, law: str, ident: dict[str, Any], s: MapSettings, backend: str,
+                r_mm: float) -> tuple[list[Any], list[tuple[int, ...]] | None]:
+    """The case's loops (three per-axis ones, or one coupled over XYZ) and their groups."""
+    from robq_sim.decoupling.baselines import TASK_Q
+    from robq_sim.environment import block_diag
+    from robq_sim.estimation.setmembership import SetMembershipFilter
+    from robq_sim.loops import Loop, LoopModel
+    from robq_sim.systems import DiscreteSystem
+
+    P0 = np.diag(s.P0)
+    xhat0 = np.array(s.xhat0)
+    Q, R = s.Q * np.eye(2), s.R * np.eye(1)
+    Qd = TASK_Q if law == "robust-taskQ" else Q  # the law's design weights
+    C = np.array([[1.0, 0.0]])
+    if layout == "decoupled":
+        specs = [(n, np.array(ident["axes"][n]["A"]), np.array(ident["axes"][n]["B"]), C,
+                  np.array(ident["axes"][n]["W"]), Qd, R, xhat0, P0) for n in AXES]
+        groups = None
+    else:
+        c = ident["coupled"]
+        specs = [("XYZ", np.array(c["A"]), np.array(c["B"]), block_diag(C, C, C), np.array(c["W"]),
+                  block_diag(Q, Q, Q), block_diag(R, R, R), np.tile(xhat0, 3), 3.0 * block_diag(P0, P0, P0))]
+        groups = [(0, 1, 2)]
+    loops = []
+    for name, A, B, Cm, W, Qm, Rm, x0, Pm in specs:
+        ctrl = _law(law, backend, ident, s, r_mm)
+        ctrl.reset()
+        loops.append(Loop(LoopModel(name, DiscreteSystem(A, B, Cm), Qm, Rm, lambda k, W=W: W),
+                          SetMembershipFilter(x0, Pm, criterion="volume", on_inconsistent="raise"), ctrl))
+    return loops, groups
+
+
+def _case_task(tp: Any, path: str | None, feed_mm_s: float | None, s: MapSettings) -> tuple[Any, int]:
+    """The case's task (hold the reference, or follow ``path`` at ``feed_mm_s``, every point
+    checked reachable) and its step count."""
+    from robq_sim.tasks import Setpoint
+
+    steps = s.closed_loop_steps
+    if path is None:
+        return Setpoint(tp.reference()), steps
+    if feed_mm_s is None:
+        raise RobqError("feed_mm_s: expected a feed rate in mm/s with a path, found None")
+    task = path_task(path, feed_mm_s, tp.reference(), s)
+    for i, pt in enumerate(task.points(1e-3)):
+        tp.check_reference(pt, f"path (point {i} of the {path}, at {np.round(pt, 6).tolist()} m)")
+    return task, max(steps, task.end_step + s.closed_loop_settle_steps)
+
+
+def _case_statistics(out: dict[str, Any], table: Any, layout: str, s: MapSettings) -> None:
+    """J_o under the task and the paper's weights, the tool error after settling, the law's
+    closed-loop gain (decoupled), tracking and solve times, from the run's table into ``out``."""
+    from robq_sim.decoupling.baselines import TASK_Q
+
+    Q = s.Q * np.eye(2)
+    axis = np.asarray(table.column("axis").to_pylist())
+    if layout == "coupled":
+        X = np.stack([np.stack([table.column(f"x_{2 * j + i}").to_numpy() for i in (0, 1)], axis=1)
+                      for j in range(3)], axis=1)  # (N + 1, 3, 2)
+        U = np.stack([table.column(f"u_{j}").to_numpy() for j in range(3)], axis=1)
+        solve = table.column("solve_ms").to_numpy()
+    else:
+        X = np.stack([np.stack([table.column(f"x_{i}").to_numpy()[axis == n] for i in (0, 1)], axis=1)
+                      for n in AXES], axis=1)
+        U = np.stack([table.column("u_0").to_numpy()[axis == n] for n in AXES], axis=1)
+        XH = np.stack([table.column("xhat_0").to_numpy()[axis == n] for n in AXES], axis=1)
+        sm = np.stack([table.column("solve_ms").to_numpy()[axis == n] for n in AXES], axis=1)
+        solve = np.sum(sm, axis=1)
+    pos = X[:, :, 0]
+    Uf = np.nan_to_num(U[:-1]) if U.shape[0] == X.shape[0] else np.nan_to_num(U)
+    for label, Qw in (("task", TASK_Q), ("paper", Q)):
+        xq = float(np.einsum("kji,il,kjl->", X, Qw, X))
+        uq = float(s.R * np.sum(Uf**2))
+        out[f"J_o_{label}"] = xq + uq
+        if label == "paper":
+            out["effort_share_paper"] = uq / (xq + uq) if xq + uq > 0 else None
+    k_settle = min(round(s.settle_s / s.dt), pos.shape[0] - 1)
+    tail = pos[k_settle:]
+    err_um = 1000.0 * np.linalg.norm(tail, axis=1)
+    out["settle_s"] = s.settle_s
+    out["rms_um"] = float(np.sqrt(np.mean(err_um**2)))
+    out["max_um"] = float(np.max(err_um))
+    out["offset_um"] = (1000.0 * np.mean(tail, axis=0)).tolist()
+    out["x0_um"] = (1000.0 * pos[0]).tolist()
+    if layout == "decoupled":  # the law's gain in closed loop: u on xhat's position, settled window
+        xh = XH[k_settle:U.shape[0]]
+        uu = np.nan_to_num(U[k_settle:])[: xh.shape[0]]
+        den = np.sum(xh * xh, axis=0)
+        out["u_over_xhat"] = [float(v) if d > 0 else None
+                              for v, d in zip(np.sum(uu * xh, axis=0) / np.where(den > 0, den, 1.0), den,
+                                              strict=True)]
+    out["tracking_rms_mm"] = float(np.sqrt(np.mean(np.sum(pos**2, axis=1))))
+    out["tracking_final_rms_mm"] = float(np.sqrt(np.mean(np.sum(pos[pos.shape[0] // 2:] ** 2, axis=1))))
+    out["median_solve_ms"] = float(np.nanmedian(solve)) if np.any(np.isfinite(solve)) else None
+    out["steps"] = int(pos.shape[0] - 1)
