@@ -151,31 +151,41 @@ def split_coupled(table: pa.Table, names: Sequence[str] = ("X", "Y", "Z")) -> pa
     sizes = {f: len(family(cols, f)) for f in ("x", "u", "y")}
     if sizes != {"x": 2 * len(names), "u": len(names), "y": len(names)}:
         return table
+    fam_of = _family_of(cols)
+    return pa.concat_tables([_axis_part(table, fam_of, j, nm) for j, nm in enumerate(names)])
+
+
+def _family_of(cols: Sequence[str]) -> dict[str, str]:
+    """The per-loop family ("x", "P", ...) of each column named FAMILY_i or FAMILY_i_j."""
     fam_of: dict[str, str] = {}
     for f in (*_VECTOR_FAMILIES, *_MATRIX_FAMILIES):
         for c in cols:
             rest = c[len(f) + 1:]
             if c.startswith(f + "_") and all(part.isdigit() for part in rest.split("_")) and rest:
                 fam_of[c] = f
-    parts = []
-    for j, nm in enumerate(names):
-        data: dict[str, Any] = {}
-        for c in cols:
-            if c == "axis":
-                data[c] = pa.array([nm] * table.num_rows)
-            elif c not in fam_of:
-                data[c] = table.column(c)
-        for f, w in _VECTOR_FAMILIES.items():
-            for i in range(w):
-                src = f"{f}_{w * j + i}"
+    return fam_of
+
+
+def _axis_part(table: pa.Table, fam_of: dict[str, str], j: int, nm: str) -> pa.Table:
+    """Axis ``j`` (named ``nm``) of a coupled table: the shared columns, then its own slice
+    of each family renumbered from 0."""
+    cols = table.column_names
+    data: dict[str, Any] = {}
+    for c in cols:
+        if c == "axis":
+            data[c] = pa.array([nm] * table.num_rows)
+        elif c not in fam_of:
+            data[c] = table.column(c)
+    for f, w in _VECTOR_FAMILIES.items():
+        for i in range(w):
+            src = f"{f}_{w * j + i}"
+            if src in cols:
+                data[f"{f}_{i}"] = table.column(src)
+    for f, w in _MATRIX_FAMILIES.items():
+        for a in range(w):
+            for b in range(w):
+                src = f"{f}_{w * j + a}_{w * j + b}"
                 if src in cols:
-                    data[f"{f}_{i}"] = table.column(src)
-        for f, w in _MATRIX_FAMILIES.items():
-            for a in range(w):
-                for b in range(w):
-                    src = f"{f}_{w * j + a}_{w * j + b}"
-                    if src in cols:
-                        data[f"{f}_{a}_{b}"] = table.column(src)
-        order = [*(c for c in cols if c not in fam_of), *(c for c in data if c in fam_of)]
-        parts.append(pa.table({c: data[c] for c in order}))
-    return pa.concat_tables(parts)
+                    data[f"{f}_{a}_{b}"] = table.column(src)
+    order = [*(c for c in cols if c not in fam_of), *(c for c in data if c in fam_of)]
+    return pa.table({c: data[c] for c in order})
