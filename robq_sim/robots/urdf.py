@@ -145,44 +145,62 @@ def clean_urdf(
         for vis in list(link.findall("visual")):
             link.remove(vis)
     if "world" in links:
-        root.remove(links.pop("world"))
-        for joint in list(root.findall("joint")):
-            parent = joint.find("parent")
-            if parent is not None and parent.attrib.get("link") == "world":
-                root.remove(joint)
+        _drop_world(root, links)
     keep = set(arm_joints)
     for joint in root.findall("joint"):
         if joint.attrib.get("type") != "fixed" and joint.attrib.get("name") not in keep:
             joint.attrib["type"] = "fixed"
     for name, fix in (inertial_fixes or {}).items():
-        lk = links.get(name)
-        inertial = lk.find("inertial") if lk is not None else None
-        inertia = inertial.find("inertia") if inertial is not None else None
-        if inertia is None:
-            raise ConfigError(f"urdf: inertia correction for link {name!r}, which has no <inertia>")
-        for key, val in zip(("ixx", "iyy", "izz"), fix.moments, strict=True):
-            inertia.attrib[key] = repr(float(val))
-        for key in ("ixy", "ixz", "iyz"):
-            inertia.attrib[key] = "0.0"
+        _fix_inertia(links, name, fix)
     assets: dict[str, bytes] = {}
     for link in links.values():
-        for col in list(link.findall("collision")):
-            geom = col.find("geometry")
-            mesh = geom.find("mesh") if geom is not None else None
-            if mesh is None:
-                continue
-            path = _resolve_mesh(mesh.attrib.get("filename", ""), urdf_dir, package_root)
-            if path.suffix.lower() not in _MESH_EXT or not path.is_file():
-                link.remove(col)  # a mesh MuJoCo cannot read, or absent: collision is skipped
-                continue
-            name = f"{link.attrib.get('name')}__{path.name}"
-            mesh.attrib["filename"] = name
-            assets[name] = path.read_bytes()
+        assets.update(_collision_meshes(link, urdf_dir, package_root))
     mj = ET.Element("mujoco")
     ET.SubElement(mj, "compiler", {"fusestatic": "false", "discardvisual": "false",
                                    "strippath": "false", "balanceinertia": "false"})
     root.insert(0, mj)
     return ET.tostring(root, encoding="unicode"), assets
+
+
+def _drop_world(root: ET.Element, links: dict[str | None, ET.Element]) -> None:
+    """Remove the ``world`` link (from ``root`` and ``links``) and the joints hanging from it."""
+    root.remove(links.pop("world"))
+    for joint in list(root.findall("joint")):
+        parent = joint.find("parent")
+        if parent is not None and parent.attrib.get("link") == "world":
+            root.remove(joint)
+
+
+def _fix_inertia(links: dict[str | None, ET.Element], name: str, fix: InertialFix) -> None:
+    """Set link ``name``'s principal moments to ``fix.moments`` and its products to 0."""
+    lk = links.get(name)
+    inertial = lk.find("inertial") if lk is not None else None
+    inertia = inertial.find("inertia") if inertial is not None else None
+    if inertia is None:
+        raise ConfigError(f"urdf: inertia correction for link {name!r}, which has no <inertia>")
+    for key, val in zip(("ixx", "iyy", "izz"), fix.moments, strict=True):
+        inertia.attrib[key] = repr(float(val))
+    for key in ("ixy", "ixz", "iyz"):
+        inertia.attrib[key] = "0.0"
+
+
+def _collision_meshes(link: ET.Element, urdf_dir: Path, package_root: Path | None) -> dict[str, bytes]:
+    """A link's collision meshes as assets named LINK__FILE (its mesh elements renamed to
+    match); a collision whose mesh MuJoCo cannot read, or that is absent, is removed."""
+    assets: dict[str, bytes] = {}
+    for col in list(link.findall("collision")):
+        geom = col.find("geometry")
+        mesh = geom.find("mesh") if geom is not None else None
+        if mesh is None:
+            continue
+        path = _resolve_mesh(mesh.attrib.get("filename", ""), urdf_dir, package_root)
+        if path.suffix.lower() not in _MESH_EXT or not path.is_file():
+            link.remove(col)  # a mesh MuJoCo cannot read, or absent: collision is skipped
+            continue
+        name = f"{link.attrib.get('name')}__{path.name}"
+        mesh.attrib["filename"] = name
+        assets[name] = path.read_bytes()
+    return assets
 
 
 def scene_spec(
