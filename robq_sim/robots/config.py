@@ -144,34 +144,10 @@ def robot_from_file(
     key = "urdf" if urdf is not None else "mjcf"
     path = urdf if urdf is not None else mjcf
     assert path is not None
-    file_joints: dict[str, Any] = {}
     if urdf is not None:
-        file_joints = {j.name: j for j in urdf_joints(urdf.read_text())}
-        names = tuple(joints) if joints is not None else tuple(file_joints)
-        missing = [n for n in names if n not in file_joints]
-        if missing:
-            raise ConfigError(f"[arm].joints: {missing} are not movable joints of {path.name} "
-                              f"(found {list(file_joints)})")
+        names, file_joints = _urdf_joints(urdf, joints)
     else:
-        try:
-            spec = mujoco.MjSpec.from_file(str(path))
-        except ValueError as exc:
-            raise ConfigError(f"[arm].mjcf: MuJoCo cannot load {path}: "
-                              f"{str(exc).splitlines()[0]}") from exc
-        movable = [j for j in spec.joints
-                   if j.type in (mujoco.mjtJoint.mjJNT_HINGE, mujoco.mjtJoint.mjJNT_SLIDE)]
-        names = tuple(joints) if joints is not None else tuple(j.name for j in movable)
-        by_name = {j.name: j for j in movable}
-        missing = [n for n in names if n not in by_name]
-        if missing:
-            raise ConfigError(f"[arm].joints: {missing} are not hinge or slide joints of "
-                              f"{path.name} (found {list(by_name)})")
-        for jn in names:
-            j = by_name[jn]
-            lo, hi = (float(j.range[0]), float(j.range[1]))
-            limited = j.limited == mujoco.mjtLimited.mjLIMITED_TRUE or (
-                j.limited == mujoco.mjtLimited.mjLIMITED_AUTO and lo < hi)
-            file_joints[jn] = (lo, hi) if limited else (-math.inf, math.inf)
+        names, file_joints = _mjcf_joints(path, joints)
     n = len(names)
     if n < 6:
         raise ConfigError(f"[arm].joints: expected at least 6 actuated joints (a Cartesian pose "
@@ -180,23 +156,11 @@ def robot_from_file(
     if home is None or home.shape != (n,):
         raise ConfigError(f"[arm].home_qpos: expected {n} joint angles (rad) for "
                           f"{list(names)}, found {home_q!r}")
-
-    def from_file(what: str) -> np.ndarray | None:
-        if urdf is None:
-            return None
-        vals = [getattr(file_joints[j], what) for j in names]
-        return None if any(v is None for v in vals) else np.array(vals, dtype=float)
-
-    if position_limits is not None:
-        pos = np.asarray(position_limits, dtype=float)
-    elif urdf is not None:
-        pos = np.array([(-math.inf if file_joints[j].lower is None else file_joints[j].lower,
-                         math.inf if file_joints[j].upper is None else file_joints[j].upper)
-                        for j in names])
-    else:
-        pos = np.array([file_joints[j] for j in names], dtype=float)
-    vel = np.asarray(velocity_limits, dtype=float) if velocity_limits is not None else from_file("velocity")
-    eff = np.asarray(effort_limits, dtype=float) if effort_limits is not None else from_file("effort")
+    pos = _file_position_limits(position_limits, urdf is not None, file_joints, names)
+    vel = (np.asarray(velocity_limits, dtype=float) if velocity_limits is not None
+           else _file_limit(urdf is not None, file_joints, names, "velocity"))
+    eff = (np.asarray(effort_limits, dtype=float) if effort_limits is not None
+           else _file_limit(urdf is not None, file_joints, names, "effort"))
     lacks = ("states none (an MJCF has no such limits)" if urdf is None
              else "does not give <limit {}> for every joint")
     if vel is None:
@@ -205,21 +169,8 @@ def robot_from_file(
     if eff is None:
         raise ConfigError(f"[arm].joint_effort_limits_Nm: expected {n} limits (N m): "
                           f"{path.name} {lacks.format('effort')}")
-    src_file = f"{key} {path}"
-    sources = {
-        "kinematics, masses, inertias": src_file,
-        "position_limits": _SRC_USER.format(key="joint_position_limits_rad")
-        if position_limits is not None else src_file,
-        "velocity_limits": _SRC_USER.format(key="joint_velocity_limits_rad_s")
-        if velocity_limits is not None else src_file + " <limit velocity>",
-        "effort_limits": _SRC_USER.format(key="joint_effort_limits_Nm")
-        if effort_limits is not None else src_file + " <limit effort>",
-        "acceleration_limits": _SRC_USER.format(key="joint_acceleration_limits_rad_s2")
-        if acceleration_limits is not None
-        else "derived: effort_j / (M_jj(home) + armature_j), rounded down to 2 digits",
-        "armature, damping, frictionloss": "the UR5's size-3 drive values (robq_sim.plants.servo)",
-        "home_q": "scenario [arm].home_qpos",
-    }
+    sources = _file_sources(f"{key} {path}", position_limits is not None, velocity_limits is not None,
+                            effort_limits is not None, acceleration_limits is not None)
     try:
         robot = Robot(
             name=key, joint_names=names, position_limits=pos, velocity_limits=vel,
@@ -233,6 +184,92 @@ def robot_from_file(
         )
     except ConfigError as exc:
         raise ConfigError(_arm_prefixed(str(exc))) from exc
+    robot = _checked_model(robot, names, shoulder_link, path)
+    acc = np.asarray(acceleration_limits, dtype=float) if acceleration_limits is not None else None
+    return _finish(robot, acc, None)
+
+
+def _urdf_joints(urdf: Path, joints: Sequence[str] | None) -> tuple[tuple[str, ...], dict[str, Any]]:
+    """The chosen joint names (default: every movable joint, in file order) and the URDF's
+    movable joints by name."""
+    file_joints: dict[str, Any] = {j.name: j for j in urdf_joints(urdf.read_text())}
+    names = tuple(joints) if joints is not None else tuple(file_joints)
+    missing = [n for n in names if n not in file_joints]
+    if missing:
+        raise ConfigError(f"[arm].joints: {missing} are not movable joints of {urdf.name} "
+                          f"(found {list(file_joints)})")
+    return names, file_joints
+
+
+def _mjcf_joints(path: Path, joints: Sequence[str] | None) -> tuple[tuple[str, ...], dict[str, Any]]:
+    """The chosen joint names (default: every hinge and slide joint, in file order) and each
+    one's range in the MJCF ((-inf, inf) where unlimited)."""
+    try:
+        spec = mujoco.MjSpec.from_file(str(path))
+    except ValueError as exc:
+        raise ConfigError(f"[arm].mjcf: MuJoCo cannot load {path}: "
+                          f"{str(exc).splitlines()[0]}") from exc
+    movable = [j for j in spec.joints
+               if j.type in (mujoco.mjtJoint.mjJNT_HINGE, mujoco.mjtJoint.mjJNT_SLIDE)]
+    names = tuple(joints) if joints is not None else tuple(j.name for j in movable)
+    by_name = {j.name: j for j in movable}
+    missing = [n for n in names if n not in by_name]
+    if missing:
+        raise ConfigError(f"[arm].joints: {missing} are not hinge or slide joints of "
+                          f"{path.name} (found {list(by_name)})")
+    file_joints: dict[str, Any] = {}
+    for jn in names:
+        j = by_name[jn]
+        lo, hi = (float(j.range[0]), float(j.range[1]))
+        limited = j.limited == mujoco.mjtLimited.mjLIMITED_TRUE or (
+            j.limited == mujoco.mjtLimited.mjLIMITED_AUTO and lo < hi)
+        file_joints[jn] = (lo, hi) if limited else (-math.inf, math.inf)
+    return names, file_joints
+
+
+def _file_limit(is_urdf: bool, file_joints: dict[str, Any], names: tuple[str, ...],
+                what: str) -> np.ndarray | None:
+    """A URDF's ``<limit what>`` of every joint (None: an MJCF, or a joint without it)."""
+    if not is_urdf:
+        return None
+    vals = [getattr(file_joints[j], what) for j in names]
+    return None if any(v is None for v in vals) else np.array(vals, dtype=float)
+
+
+def _file_position_limits(position_limits: Any, is_urdf: bool, file_joints: dict[str, Any],
+                          names: tuple[str, ...]) -> np.ndarray:
+    """The given position limits, else the file's ranges (a URDF's missing bound infinite)."""
+    if position_limits is not None:
+        return np.asarray(position_limits, dtype=float)
+    if is_urdf:
+        return np.array([(-math.inf if file_joints[j].lower is None else file_joints[j].lower,
+                          math.inf if file_joints[j].upper is None else file_joints[j].upper)
+                         for j in names])
+    return np.array([file_joints[j] for j in names], dtype=float)
+
+
+def _file_sources(src_file: str, pos_given: bool, vel_given: bool, eff_given: bool,
+                  acc_given: bool) -> dict[str, str]:
+    """Where each parameter of a robot from a file comes from."""
+    return {
+        "kinematics, masses, inertias": src_file,
+        "position_limits": _SRC_USER.format(key="joint_position_limits_rad")
+        if pos_given else src_file,
+        "velocity_limits": _SRC_USER.format(key="joint_velocity_limits_rad_s")
+        if vel_given else src_file + " <limit velocity>",
+        "effort_limits": _SRC_USER.format(key="joint_effort_limits_Nm")
+        if eff_given else src_file + " <limit effort>",
+        "acceleration_limits": _SRC_USER.format(key="joint_acceleration_limits_rad_s2")
+        if acc_given
+        else "derived: effort_j / (M_jj(home) + armature_j), rounded down to 2 digits",
+        "armature, damping, frictionloss": "the UR5's size-3 drive values (robq_sim.plants.servo)",
+        "home_q": "scenario [arm].home_qpos",
+    }
+
+
+def _checked_model(robot: Robot, names: tuple[str, ...], shoulder_link: str | None, path: Path) -> Robot:
+    """The robot with its model checked, and the shoulder link (default: the second joint's
+    body) resolved."""
     m = robot.model()
     try:
         robot.check_model(m)
@@ -245,8 +282,7 @@ def robot_from_file(
     elif shoulder_link not in {m.body(b).name for b in range(m.nbody)}:
         raise ConfigError(f"[arm].shoulder_link: expected a link of {path.name}, found "
                           f"{shoulder_link!r}")
-    acc = np.asarray(acceleration_limits, dtype=float) if acceleration_limits is not None else None
-    return _finish(robot, acc, None)
+    return robot
 
 
 def _package_root(urdf: Path) -> Path | None:
@@ -286,36 +322,7 @@ def robot_from_arm(arm: Mapping[str, Any], base_dir: Path | None = None) -> Robo
     if has_file and "robot" in arm:
         raise ConfigError(f"[arm].robot: expected either robot or {has_file[0]}, found both")
     if has_file:
-        key = has_file[0]
-        path = _path(key, arm[key], base_dir)
-        if "tool_link" not in arm or not isinstance(arm["tool_link"], str):
-            raise ConfigError(f"[arm].tool_link: expected the name of the link carrying the "
-                              f"tool (with {key}), found {arm.get('tool_link')!r}")
-        if "home_qpos" not in arm:
-            raise ConfigError(f"[arm].home_qpos: expected the home joint angles (rad) with "
-                              f"{key}, found none")
-        if "inertias" in arm and arm["inertias"] != "urdf":
-            raise ConfigError(f"[arm].inertias: a {key} file has no known corrections; expected "
-                              f"'urdf' or no key, found {arm['inertias']!r}")
-        joints = _names("joints", arm["joints"]) if "joints" in arm else None
-        home = arm["home_qpos"]
-        if not isinstance(home, list) or not all(
-                isinstance(v, (int, float)) and not isinstance(v, bool) for v in home):
-            raise ConfigError(f"[arm].home_qpos: expected a list of joint angles (rad), found {home!r}")
-        n = len(joints) if joints is not None else len(home)
-        lim: dict[str, Any] = {}
-        for k, field in _LIMIT_KEYS.items():
-            if k in arm:
-                lim[field] = _vector(k, arm[k], n)
-        if "joint_position_limits_rad" in arm:
-            lim["position_limits"] = _ranges("joint_position_limits_rad",
-                                             arm["joint_position_limits_rad"], n)
-        shoulder = arm.get("shoulder_link")
-        if shoulder is not None and not isinstance(shoulder, str):
-            raise ConfigError(f"[arm].shoulder_link: expected a link name, found {shoulder!r}")
-        return robot_from_file(
-            urdf=path if key == "urdf" else None, mjcf=path if key == "mjcf" else None,
-            tool_link=arm["tool_link"], home_q=home, joints=joints, shoulder_link=shoulder, **lim)
+        return _robot_from_arm_file(arm, has_file[0], base_dir)
     extra = [k for k in _FILE_ONLY if k in arm]
     if extra:
         raise ConfigError(f"[arm].{extra[0]}: applies to urdf / mjcf robots only; with robot = "
@@ -340,3 +347,37 @@ def robot_from_arm(arm: Mapping[str, Any], base_dir: Path | None = None) -> Robo
         raise ConfigError(_arm_prefixed(str(exc))) from exc
     out._cache.update(robot._cache)
     return out
+
+
+def _robot_from_arm_file(arm: Mapping[str, Any], key: str, base_dir: Path | None) -> Robot:
+    """An ``[arm]`` table naming a ``urdf`` or ``mjcf`` file (``key``): its keys checked, then
+    :func:`robot_from_file`."""
+    path = _path(key, arm[key], base_dir)
+    if "tool_link" not in arm or not isinstance(arm["tool_link"], str):
+        raise ConfigError(f"[arm].tool_link: expected the name of the link carrying the "
+                          f"tool (with {key}), found {arm.get('tool_link')!r}")
+    if "home_qpos" not in arm:
+        raise ConfigError(f"[arm].home_qpos: expected the home joint angles (rad) with "
+                          f"{key}, found none")
+    if "inertias" in arm and arm["inertias"] != "urdf":
+        raise ConfigError(f"[arm].inertias: a {key} file has no known corrections; expected "
+                          f"'urdf' or no key, found {arm['inertias']!r}")
+    joints = _names("joints", arm["joints"]) if "joints" in arm else None
+    home = arm["home_qpos"]
+    if not isinstance(home, list) or not all(
+            isinstance(v, (int, float)) and not isinstance(v, bool) for v in home):
+        raise ConfigError(f"[arm].home_qpos: expected a list of joint angles (rad), found {home!r}")
+    n = len(joints) if joints is not None else len(home)
+    lim: dict[str, Any] = {}
+    for k, field in _LIMIT_KEYS.items():
+        if k in arm:
+            lim[field] = _vector(k, arm[k], n)
+    if "joint_position_limits_rad" in arm:
+        lim["position_limits"] = _ranges("joint_position_limits_rad",
+                                         arm["joint_position_limits_rad"], n)
+    shoulder = arm.get("shoulder_link")
+    if shoulder is not None and not isinstance(shoulder, str):
+        raise ConfigError(f"[arm].shoulder_link: expected a link name, found {shoulder!r}")
+    return robot_from_file(
+        urdf=path if key == "urdf" else None, mjcf=path if key == "mjcf" else None,
+        tool_link=arm["tool_link"], home_q=home, joints=joints, shoulder_link=shoulder, **lim)
