@@ -366,62 +366,13 @@ def run_experiment(
         pose = (float(pv[0]), float(pv[1]), float(pv[2]))
     if payload is not None and not isinstance(payload, Payload):
         raise InputError(f"payload: expected a Payload or None, found {type(payload).__name__}")
-    tracked: Any = None
-    if task is not None and task.motion(0) is not None:
-        if callable(plant):
-            raise InputError("task: a moving reference needs a plant config (ArmConfig or ServoConfig)")
-        from robq_sim.plants.arm_run import TrackedArmPlant
-
-        cfg = dataclasses.replace(plant, setpoint=pose) if pose is not None else plant
-        tracked = TrackedArmPlant(cfg)
-        arm = tracked.arm
-    else:
-        arm = plant(pose) if callable(plant) else make_arm_plant(plant, pose)
+    arm, tracked = _experiment_arm(plant, pose, task)
     if payload is not None:
         add_payload(arm, payload)
     T = float(arm.config.control_period)
-    seeds = np.random.SeedSequence(seed).generate_state(4 + st.joint_experiments)
-    ex: dict[str, Excitation] = {}
-    for j, nm in enumerate(AXES):
-        ex[nm] = multisine(st.n_period, T, st.amplitude_mm, st.band_hz, periods=st.periods, m=3,
-                           active=(j,), phases="random", seed=int(seeds[j]))
-    ex["XYZ"] = multisine(st.n_period, T, st.amplitude_mm, st.band_hz, periods=st.periods, m=3,
-                          phases="random", seed=int(seeds[3]))
-    ex["validation"] = multisine(st.n_period, T, st.amplitude_mm, st.band_hz, periods=st.periods, m=3,
-                                 phases="random", seed=int(seeds[4]))
-    for i in range(2, st.joint_experiments + 1):
-        ex[f"XYZ-{i}"] = multisine(st.n_period, T, st.amplitude_mm, st.band_hz, periods=st.periods, m=3,
-                                   phases="random", seed=int(seeds[3 + i]))
-    if st.step_experiments:
-        n_half = max(st.n_period // 2, 1)
-        k = np.arange(st.n_period * st.periods)
-        square = np.where((k // n_half) % 2 == 0, st.amplitude_mm, 0.0)
-        for j, nm in enumerate(AXES):
-            sig = np.zeros((k.size, 3))
-            sig[:, j] = square
-            ex[f"step-{nm}"] = Excitation(sig, T, (1.0 / (2 * n_half * T), 0.5 / T), st.amplitude_mm,
-                                          "steps", (j,), seed)
-        for signs in ((1, 1, 1), (1, 1, -1), (1, -1, 1), (-1, 1, 1)):  # every relative sign
-            sig = np.outer(square, np.asarray(signs, dtype=float))
-            name = "step-" + "".join("+" if v > 0 else "-" for v in signs)
-            ex[name] = Excitation(sig, T, (1.0 / (2 * n_half * T), 0.5 / T), st.amplitude_mm,
-                                  "steps", (0, 1, 2), seed)
+    ex = _excitations(st, T, seed)
     fit_names = tuple(nm for nm in ex if nm != "validation")
-    skip = st.settle_periods * st.n_period
-    records: dict[str, Record] = {}
-    tracker: Any = None
-    if st.data == "tracker":
-        from robq_sim.plants.tracker import LaserTracker
-
-        tracker = LaserTracker(arm.tracker_position)
-        trng = np.random.default_rng(np.random.SeedSequence([seed, 0x7AC]))
-    for nm, e in ex.items():
-        r, P, R = _run(arm, e.signal) if tracked is None else _run_path(tracked, task, e.signal)
-        if tracker is not None:
-            r = tracker_record(r, P, R, tracker, trng, st.tracker_latency_steps, T)
-        records[nm] = Record(r.states[skip:], r.inputs[skip:]) if skip else r
-        if progress is not None:
-            progress(nm, len(ex))
+    records = _records(arm, tracked, task, ex, st, seed, T, progress)
     val = records["validation"]
     fits: dict[str, AxisFit] = {}
     bounds: dict[str, DisturbanceBound] = {}
@@ -461,3 +412,79 @@ def run_experiment(
         servo=arm.describe() if hasattr(arm, "describe") else None,
     )
 
+
+def _experiment_arm(plant: Any, pose: tuple[float, float, float] | None, task: Any) -> tuple[Any, Any]:
+    """(the arm plant, the tracked plant running a moving reference or None) at ``pose``."""
+    tracked: Any = None
+    if task is not None and task.motion(0) is not None:
+        if callable(plant):
+            raise InputError("task: a moving reference needs a plant config (ArmConfig or ServoConfig)")
+        from robq_sim.plants.arm_run import TrackedArmPlant
+
+        cfg = dataclasses.replace(plant, setpoint=pose) if pose is not None else plant
+        tracked = TrackedArmPlant(cfg)
+        arm = tracked.arm
+    else:
+        arm = plant(pose) if callable(plant) else make_arm_plant(plant, pose)
+    return arm, tracked
+
+
+def _excitations(st: ExperimentSettings, T: float, seed: int) -> dict[str, Excitation]:
+    """Every experiment's excitation by name, in the order they run: a multisine per axis,
+    on all three, the validation multisine, the further joint draws, then the steps."""
+    seeds = np.random.SeedSequence(seed).generate_state(4 + st.joint_experiments)
+    ex: dict[str, Excitation] = {}
+    for j, nm in enumerate(AXES):
+        ex[nm] = multisine(st.n_period, T, st.amplitude_mm, st.band_hz, periods=st.periods, m=3,
+                           active=(j,), phases="random", seed=int(seeds[j]))
+    ex["XYZ"] = multisine(st.n_period, T, st.amplitude_mm, st.band_hz, periods=st.periods, m=3,
+                          phases="random", seed=int(seeds[3]))
+    ex["validation"] = multisine(st.n_period, T, st.amplitude_mm, st.band_hz, periods=st.periods, m=3,
+                                 phases="random", seed=int(seeds[4]))
+    for i in range(2, st.joint_experiments + 1):
+        ex[f"XYZ-{i}"] = multisine(st.n_period, T, st.amplitude_mm, st.band_hz, periods=st.periods, m=3,
+                                   phases="random", seed=int(seeds[3 + i]))
+    if st.step_experiments:
+        ex.update(_step_excitations(st, T, seed))
+    return ex
+
+
+def _step_excitations(st: ExperimentSettings, T: float, seed: int) -> dict[str, Excitation]:
+    """Square-wave command steps on each axis alone, then on all three with every relative sign."""
+    ex: dict[str, Excitation] = {}
+    n_half = max(st.n_period // 2, 1)
+    k = np.arange(st.n_period * st.periods)
+    square = np.where((k // n_half) % 2 == 0, st.amplitude_mm, 0.0)
+    for j, nm in enumerate(AXES):
+        sig = np.zeros((k.size, 3))
+        sig[:, j] = square
+        ex[f"step-{nm}"] = Excitation(sig, T, (1.0 / (2 * n_half * T), 0.5 / T), st.amplitude_mm,
+                                      "steps", (j,), seed)
+    for signs in ((1, 1, 1), (1, 1, -1), (1, -1, 1), (-1, 1, 1)):  # every relative sign
+        sig = np.outer(square, np.asarray(signs, dtype=float))
+        name = "step-" + "".join("+" if v > 0 else "-" for v in signs)
+        ex[name] = Excitation(sig, T, (1.0 / (2 * n_half * T), 0.5 / T), st.amplitude_mm,
+                              "steps", (0, 1, 2), seed)
+    return ex
+
+
+def _records(arm: Any, tracked: Any, task: Any, ex: dict[str, Excitation], st: ExperimentSettings,
+             seed: int, T: float, progress: Callable[[str, int], None] | None) -> dict[str, Record]:
+    """Run every experiment (along the task's reference where ``tracked``), read by the
+    tracker where the settings say so, the settling periods dropped."""
+    skip = st.settle_periods * st.n_period
+    records: dict[str, Record] = {}
+    tracker: Any = None
+    if st.data == "tracker":
+        from robq_sim.plants.tracker import LaserTracker
+
+        tracker = LaserTracker(arm.tracker_position)
+        trng = np.random.default_rng(np.random.SeedSequence([seed, 0x7AC]))
+    for nm, e in ex.items():
+        r, P, R = _run(arm, e.signal) if tracked is None else _run_path(tracked, task, e.signal)
+        if tracker is not None:
+            r = tracker_record(r, P, R, tracker, trng, st.tracker_latency_steps, T)
+        records[nm] = Record(r.states[skip:], r.inputs[skip:]) if skip else r
+        if progress is not None:
+            progress(nm, len(ex))
+    return records
