@@ -356,7 +356,8 @@ def _w_evidence_section(lab: str, ok: list[dict[str, Any]]) -> list[str]:
 
 def _w_evidence_row(pose: str, n: str, ax: dict[str, Any]) -> str:
     """One axis' (or the coupled model's) W evidence row at one pose."""
-    me, mn = ax.get("margin_evidence"), ax.get("margin_evidence_no_steps")
+    me: dict[str, Any] = ax["margin_evidence"]
+    mn = ax.get("margin_evidence_no_steps")
     W = np.asarray(ax["W"])
     Wn = np.asarray(ax["W_no_steps"]) if ax.get("W_no_steps") else np.full_like(W, np.nan)
     vel = (f"{W[1, 1]:.4g} / {Wn[1, 1]:.4g}" if n != "coupled" else "6-D")

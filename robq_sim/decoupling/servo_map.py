@@ -485,7 +485,7 @@ def closed_loop_case(plant: Any, ident: dict[str, Any], seed: int, design: str, 
 
 
 def _case_loops(layout: str, law: str, ident: dict[str, Any], s: MapSettings, backend: str,
-                r_mm: float) -> tuple[list[Any], list[tuple[int, ...]] | None]:
+                r_mm: float) -> tuple[list[Any], Any]:
     """The case's loops (three per-axis ones, or one coupled over XYZ) and their groups."""
     from robq_sim.decoupling.baselines import TASK_Q
     from robq_sim.environment import block_diag
@@ -507,7 +507,7 @@ def _case_loops(layout: str, law: str, ident: dict[str, Any], s: MapSettings, ba
         specs = [("XYZ", np.array(c["A"]), np.array(c["B"]), block_diag(C, C, C), np.array(c["W"]),
                   block_diag(Q, Q, Q), block_diag(R, R, R), np.tile(xhat0, 3), 3.0 * block_diag(P0, P0, P0))]
         groups = [(0, 1, 2)]
-    loops = []
+    loops: list[Any] = []
     for name, A, B, Cm, W, Qm, Rm, x0, Pm in specs:
         ctrl = _law(law, backend, ident, s, r_mm)
         ctrl.reset()

@@ -477,7 +477,7 @@ def _filter_settings(run_dir: Path, summary: dict[str, Any]) -> tuple[Any, Any]:
 
 
 def _check_table(rep: VerifyReport, cols: dict[str, Array], axis: list[str], names: list[str],
-                 dt: float) -> tuple[Array, Array]:
+                 dt: float) -> tuple[np.ndarray, np.ndarray]:
     """The ``table`` check (row order, k, axis, t = k dt); returns the k column and the axis
     column as arrays."""
     nrows = len(axis)

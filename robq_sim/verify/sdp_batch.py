@@ -31,7 +31,7 @@ form with a boundary search and a Lagrangian certificate; this is a different me
 
 from __future__ import annotations
 
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -83,7 +83,7 @@ class _Group(NamedTuple):
     has_e: bool
 
 
-def _parts(grp: _Group, tau: Array, ix: Array) -> tuple[Array, Array, Array, Array, Array, Array, Array]:
+def _parts(grp: _Group, tau: Array, ix: Array) -> tuple[Any, ...]:
     """N's unit-diagonal factor Lt and scale dg (identity where infeasible), T, y, f,
     log det N, feasible, for rows ix."""
     Mk, E = grp.Mk, grp.E
@@ -117,7 +117,7 @@ def _parts(grp: _Group, tau: Array, ix: Array) -> tuple[Array, Array, Array, Arr
     return Lt, dg, T, y, f, np.where(feas, logdet, -np.inf), feas
 
 
-def _derivs(grp: _Group, tau: Array, ix: Array) -> tuple[Array, ...]:
+def _derivs(grp: _Group, tau: Array, ix: Array) -> tuple[Any, ...]:
     """f, log det N, feasible, the gradient and Hessian of f and of -log det N, L^-1 and
     N^-1, for rows ix."""
     Mk = grp.Mk
