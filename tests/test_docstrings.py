@@ -132,6 +132,51 @@ def _parse(doc: str | None) -> tuple[NumpyDocString | None, list[str]]:
     return parsed, [f"numpydoc: {w.message}" for w in caught]
 
 
+def _parameter_problems(parsed: Any, sig: inspect.Signature) -> list[str]:
+    """Parameters against the signature: missing, extra, twice, out of order."""
+    problems = []
+    want = _signature_names(sig)
+    have = _documented_names(parsed["Parameters"])
+    missing = [n for n in want if n not in have]
+    extra = [n for n in have if n not in want]
+    if missing:
+        problems.append(f"Parameters: missing {missing}")
+    if extra:
+        problems.append(f"Parameters: documents {extra}, which the signature does not have")
+    if len(have) != len(set(have)):
+        problems.append(f"Parameters: a name documented twice in {have}")
+    if not missing and not extra and have != want:
+        problems.append(f"Parameters: order {have}, the signature's is {want}")
+    return problems
+
+
+def _returns_problems(parsed: Any, func: Callable[..., Any]) -> list[str]:
+    """A Returns (or Yields) section where the function returns a value (or yields)."""
+    value, generator = _returns_value(func, _function_node(func))
+    if generator and not parsed["Yields"]:
+        return ["no Yields section, and it yields"]
+    if value and not generator and not parsed["Returns"]:
+        return ["no Returns section, and it returns a value"]
+    return []
+
+
+def _raises_problems(parsed: Any, target: Callable[..., Any], strict: bool) -> list[str]:
+    """Raises: (``strict``) each RobqError subclass ``target``'s body raises is named; each
+    name is a robq_sim or builtin exception."""
+    problems = []
+    if strict and inspect.isfunction(target):
+        raised = _raised_robq_errors(target, _function_node(target))
+        named = {name.strip() for e in parsed["Raises"] for name in (e.type or e.name).split(",")}
+        if raised - named:
+            problems.append(f"Raises: missing {sorted(raised - named)}")
+    for entry in parsed["Raises"]:
+        for exc in (entry.type or entry.name).split(","):
+            exc = exc.strip()
+            if not any(isinstance(getattr(home, exc, None), type) for home in (robq_sim, errors, builtins)):
+                problems.append(f"Raises: {exc!r} is neither a robq_sim nor a builtin exception")
+    return problems
+
+
 def check_callable(func: Callable[..., Any], *, sig: inspect.Signature | None = None,
                    doc: str | None = None, wants_returns: bool = True,
                    strict_raises: bool = False, body: Callable[..., Any] | None = None) -> list[str]:
@@ -150,37 +195,10 @@ def check_callable(func: Callable[..., Any], *, sig: inspect.Signature | None = 
         except (TypeError, ValueError):
             sig = None
     if sig is not None:
-        want = _signature_names(sig)
-        have = _documented_names(parsed["Parameters"])
-        missing = [n for n in want if n not in have]
-        extra = [n for n in have if n not in want]
-        if missing:
-            problems.append(f"Parameters: missing {missing}")
-        if extra:
-            problems.append(f"Parameters: documents {extra}, which the signature does not have")
-        if len(have) != len(set(have)):
-            problems.append(f"Parameters: a name documented twice in {have}")
-        if not missing and not extra and have != want:
-            problems.append(f"Parameters: order {have}, the signature's is {want}")
+        problems += _parameter_problems(parsed, sig)
     if wants_returns and inspect.isfunction(func):
-        node = _function_node(func)
-        value, generator = _returns_value(func, node)
-        if generator and not parsed["Yields"]:
-            problems.append("no Yields section, and it yields")
-        elif value and not generator and not parsed["Returns"]:
-            problems.append("no Returns section, and it returns a value")
-    if strict_raises:
-        target = body if body is not None else func
-        if inspect.isfunction(target):
-            raised = _raised_robq_errors(target, _function_node(target))
-            named = {name.strip() for e in parsed["Raises"] for name in (e.type or e.name).split(",")}
-            if raised - named:
-                problems.append(f"Raises: missing {sorted(raised - named)}")
-    for entry in parsed["Raises"]:
-        for exc in (entry.type or entry.name).split(","):
-            exc = exc.strip()
-            if not any(isinstance(getattr(home, exc, None), type) for home in (robq_sim, errors, builtins)):
-                problems.append(f"Raises: {exc!r} is neither a robq_sim nor a builtin exception")
+        problems += _returns_problems(parsed, func)
+    problems += _raises_problems(parsed, body if body is not None else func, strict_raises)
     return problems
 
 
