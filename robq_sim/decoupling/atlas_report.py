@@ -260,7 +260,8 @@ def _sensitivity_section(doc: dict[str, Any]) -> list[str]:
     fac = list(doc["sensitivity"][0]["verdict_by_factor"])
     L = ["## Sensitivity: each criterion, and the region's verdict, as one threshold is scaled", "",
          "Cell: that criterion alone (pass / fail) / the region's verdict (holds / no) with the "
-         "threshold times the column's factor, the other thresholds at their values.", "",
+         "threshold times the column's factor, the other thresholds at their values; a rate's "
+         "threshold (containment) is capped at 1, which a rate cannot exceed.", "",
          "| robot/servo | region | criterion | threshold | statistic (flips at) | "
          + " | ".join(f"x{f}" for f in fac) + " |", "|---|---|---|---|---|" + "---|" * len(fac)]
     short = {"holds": "holds", "does not hold": "no", "pass": "pass", "fail": "fail", "not measured": "-"}
