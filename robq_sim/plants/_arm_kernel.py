@@ -24,14 +24,21 @@ import math
 import numpy as np
 from numba import njit
 
-__all__ = ["CONTACT_NEEDED", "NON_FINITE", "PAR_SIZE", "floor_clear", "inner_law",
-           "mat_to_quat", "orientation_error"]
+from robq_sim.plants._mjc import call_m_d, call_m_d_p, call_m_d_p_p_i, call_m_d_p_p_p_i
+
+__all__ = ["CONTACT_NEEDED", "DONE", "NEEDS_CONTACT", "NEW_WARNING", "NON_FINITE", "PAR_SIZE",
+           "TORQUE_NON_FINITE", "floor_clear", "inner_law", "mat_to_quat", "orientation_error",
+           "period"]
 
 PAR_SIZE = 35
 #: Return code of :func:`inner_law`: the torque is not finite (nothing written).
 NON_FINITE = -1
 #: Flag added to the return code of :func:`inner_law` when :func:`floor_clear` fails.
 CONTACT_NEEDED = 64
+#: Return codes of :func:`period`: every step done; the law's torque not finite at step
+#: ``state[0]``; the floor guard failed at step ``state[0]`` (MuJoCo's step1 and the law
+#: done, ``state[2]`` the law's code); a new MuJoCo warning after step ``state[0]``.
+DONE, TORQUE_NON_FINITE, NEEDS_CONTACT, NEW_WARNING = 0, 1, 2, 3
 #: Below this norm (MuJoCo's mjMINVAL) a rotation axis is taken as (1, 0, 0).
 _MIN_NORM = 1e-15
 
@@ -233,3 +240,52 @@ def _lu_solve(A, x):  # pragma: no cover - compiled
         for j in range(i + 1, n):
             acc -= A[i, j] * x[j]
         x[i] = acc / A[i, i]
+
+
+@njit(cache=True)
+def period(fn, m, d, i0, nsub, ptr, site, body, JJM, qvel, pos, xmat, bias, passive, par,
+           ctrl, sat, geom_xpos, guard, warn, warn_ref, motion, state):  # pragma: no cover - compiled
+    """Physics steps ``i0`` .. ``nsub - 1`` of a control period, each as the plant's Python
+    loop does it (:meth:`robq_sim.plants.arm.ArmPlant._physics_steps`): MuJoCo's ``mj_step1``,
+    ``mj_jacSite``, ``mj_jacDot`` and ``mj_fullM`` (C, :mod:`robq_sim.plants._mjc`),
+    :func:`inner_law`, ``mj_step2``, then the warning counters against ``warn_ref``.
+
+    ``fn`` (5,) the addresses of mj_step1, mj_step2, mj_jacSite, mj_jacDot, mj_fullM; ``m``,
+    ``d`` the model's and data's; ``ptr`` (6,) those of the Jacobian's translation and
+    rotation rows, of Jdot's, of M and of the tool point, all inside ``JJM`` and the data;
+    ``site``, ``body`` the tool site and body ids; ``motion`` (14,): [moving (0 or 1), the
+    setpoint (3,), r' (3,), r'' (3,), b (3,), h s]: a moving reference sets ``par[3:6]`` =
+    sp + r' t + (t^2 / 2) r'' and ``par[32:35]`` = b (r' + t r'') + r'' at t = i h before
+    step i, the Python loop's arithmetic in its order; the rest as :func:`inner_law` takes
+    them. ``state`` (3,) int64: [the step reached, torque clips counted (added to), the law's
+    code where the floor guard failed]. Returns :data:`DONE` or the code of the event the
+    plant handles (the module's codes); raises LinAlgError where :func:`inner_law` does."""
+    step1, step2, jac_site, jac_dot, full_m = fn[0], fn[1], fn[2], fn[3], fn[4]
+    moving = motion[0] != 0.0
+    h = motion[13]
+    nw = warn.shape[0]
+    for i in range(i0, nsub):
+        state[0] = i
+        if moving:
+            t_in = i * h
+            for k in range(3):
+                par[3 + k] = motion[1 + k] + motion[4 + k] * t_in + (0.5 * t_in * t_in) * motion[7 + k]
+                par[32 + k] = motion[10 + k] * (motion[4 + k] + t_in * motion[7 + k]) + motion[7 + k]
+        call_m_d(step1, m, d)
+        call_m_d_p_p_i(jac_site, m, d, ptr[0], ptr[1], site)
+        call_m_d_p_p_p_i(jac_dot, m, d, ptr[2], ptr[3], ptr[5], body)
+        call_m_d_p(full_m, m, d, ptr[4])
+        code = inner_law(JJM, qvel, pos, xmat, bias, passive, par, ctrl, sat, geom_xpos, guard)
+        if code:
+            if code < 0:
+                return TORQUE_NON_FINITE
+            if code >= CONTACT_NEEDED:
+                state[2] = code
+                return NEEDS_CONTACT
+            state[1] += code
+        call_m_d(step2, m, d)
+        for w in range(nw):
+            if warn[w] != warn_ref[w]:
+                return NEW_WARNING
+    state[0] = nsub
+    return DONE

@@ -322,6 +322,27 @@ def arm_config_from_arm(arm: Any, control_period: float, a: tuple[float, ...],
     return ArmConfig(**kw)
 
 
+class _CPeriod:
+    """What :func:`robq_sim.plants._arm_kernel.period` takes of MuJoCo: ``fn`` the addresses
+    of mj_step1, mj_step2, mj_jacSite, mj_jacDot and mj_fullM; ``m``, ``d`` those of the
+    model and data; ``ptr`` those of J's translation and rotation rows, Jdot's, M (inside
+    ``JJM``, (18, nv) C-ordered) and the tool point ``pos`` (a view into the data). MuJoCo
+    never moves a model's or data's memory for their life, nor numpy an array's."""
+
+    def __init__(self, m: Any, d: Any, JJM: Array, pos: Array) -> None:
+        from robq_sim.plants import _mjc
+
+        self.fn = np.array([_mjc.address(n) for n in
+                            ("mj_step1", "mj_step2", "mj_jacSite", "mj_jacDot", "mj_fullM")],
+                           dtype=np.int64)
+        self.m, self.d = int(m._address), int(d._address)
+        if not (JJM.flags.c_contiguous and JJM.dtype == np.float64 and JJM.shape[0] == 18):
+            raise ConfigError("JJM: expected a C-ordered float64 (18, nv) block")
+        base, row = JJM.ctypes.data, JJM.strides[0]
+        self.ptr = np.array([base, base + 3 * row, base + 6 * row, base + 9 * row,
+                             base + 12 * row, pos.ctypes.data], dtype=np.int64)
+
+
 class ArmPlant(ToolReadouts):
     """The UR5 with its Cartesian inner loop; one :meth:`step` is one control period.
 
@@ -329,6 +350,10 @@ class ArmPlant(ToolReadouts):
     :func:`robq_sim.plants.arm_model.scene_path`). The plant starts reset to x0 = 0.
     Raises ConfigError for a singular home pose or an unreachable setpoint.
     """
+
+    #: True: a period's physics steps run in one compiled call after a reset's first period
+    #: (:meth:`_physics_steps`); False: one Python call per MuJoCo function (the same bits).
+    compiled_physics = True
 
     def __init__(self, config: ArmConfig | None = None, scene: str | Path | None = None):
         self.config = config if config is not None else ArmConfig()
@@ -417,6 +442,10 @@ class ArmPlant(ToolReadouts):
         self._qref = np.zeros(4)
         mujoco.mju_mat2Quat(self._qref, d.site_xmat[self._site])
         self._par[28:32] = self._qref
+        self._c = _CPeriod(m, d, self._JJM, self._pos_v)
+        self._state = np.zeros(3, dtype=np.int64)
+        self._motion_par = np.zeros(14)
+        self._motion_par[13] = cfg.physics_dt
         self._place_targets(cfg.setpoint, cfg.tracker_position)
         try:
             self._q_setpoint = self._solve_ik(self.setpoint, self._home, "setpoint")
@@ -520,8 +549,66 @@ class ArmPlant(ToolReadouts):
 
     def _physics_steps(self) -> None:
         """The control period's physics steps: MuJoCo's kinematics and dynamics terms (C), the
-        inverse-dynamics law in one compiled call (:mod:`robq_sim.plants._arm_kernel`, which
-        writes ``ctrl``), MuJoCo's integration. Names are bound once per period."""
+        inverse-dynamics law (:mod:`robq_sim.plants._arm_kernel`, which writes ``ctrl``),
+        MuJoCo's integration. After a reset's first period (with :attr:`compiled_physics`)
+        the period is one compiled call (:func:`robq_sim.plants._arm_kernel.period`) that
+        returns here only for a step needing contacts or a new MuJoCo warning; otherwise one
+        Python call per MuJoCo function and step. The same C calls in the same order either
+        way, so the same bits (tests/test_compiled_physics.py)."""
+        if self.compiled_physics and self._k:
+            self._physics_compiled()
+        else:
+            self._physics_python(0)
+
+    def _physics_compiled(self) -> None:
+        """:meth:`_physics_steps` in compiled calls; the events they return are handled here
+        as :meth:`_physics_python` handles them."""
+        kernel = self._kernel
+        period, st, motion, c = kernel.period, self._state, self._motion_par, self._c
+        motion[0] = 0.0
+        if self.reference_motion is not None:
+            rv, ra = self.reference_motion
+            motion[0] = 1.0
+            motion[1:4] = self.setpoint
+            motion[4:7] = rv
+            motion[7:10] = ra
+            motion[10:13] = self._par[9:12]
+        d = self.data
+        i0 = 0
+        while True:
+            st[1] = 0
+            try:
+                event = period(c.fn, c.m, c.d, i0, self._nsub, c.ptr, self._site, self._tool_body,
+                               self._JJM, d.qvel, self._pos_v, self._xmat_v, d.qfrc_bias,
+                               d.qfrc_passive, self._par, d.ctrl, self._sat, d.geom_xpos,
+                               self._guard.rows, self._warn_v, self._warn_counts, motion, st)
+            except np.linalg.LinAlgError as exc:
+                self._i = int(st[0])
+                self.physics_clip_count += int(st[1])
+                self._raise_divergence(f"SVD of the tool Jacobian failed ({exc})")
+            self.physics_clip_count += int(st[1])
+            if event == kernel.DONE:
+                return
+            i = self._i = int(st[0])
+            if event == kernel.TORQUE_NON_FINITE:
+                self._raise_divergence("non-finite torque from the inner loop")
+            m = self.model
+            if event == kernel.NEEDS_CONTACT:
+                guard = self._guard
+                guard.enable(m)
+                mujoco.mj_step1(m, d)
+                self.contact_steps += 1
+                self.physics_clip_count += int(st[2]) - kernel.CONTACT_NEEDED
+                mujoco.mj_step2(m, d)
+                guard.disable(m)
+                if self._warn_v.tobytes() != self._warn_bytes:
+                    self._check_divergence()
+            else:  # NEW_WARNING after step i's mj_step2
+                self._check_divergence()
+            i0 = i + 1
+
+    def _physics_python(self, i0: int) -> None:
+        """:meth:`_physics_steps` from step ``i0`` in Python calls; names bound once."""
         m, d = self.model, self.data
         step1, step2 = mujoco.mj_step1, mujoco.mj_step2
         jac_site, jac_dot, full_m = mujoco.mj_jacSite, mujoco.mj_jacDot, mujoco.mj_fullM
@@ -539,7 +626,7 @@ class ArmPlant(ToolReadouts):
         if motion is not None:
             rv, ra = motion
             sp, bb, h = self.setpoint.copy(), par[9:12].copy(), self.config.physics_dt
-        for i in range(self._nsub):
+        for i in range(i0, self._nsub):
             self._i = i
             if motion is not None:  # r(tau) and its feed-forward at this physics step
                 t_in = i * h

@@ -364,6 +364,9 @@ class ServoPlant(ToolReadouts):
 
     inner_loop = INNER_LOOP
     architecture = "joint-pd"
+    #: True: a period's physics steps run in one compiled call after a reset's first period
+    #: (:meth:`_physics`); False: one Python call per MuJoCo step (the same bits).
+    compiled_physics = True
 
     def __init__(self, config: ServoConfig | None = None, scene: str | Path | None = None):
         self.config = config if config is not None else ServoConfig()
@@ -407,9 +410,14 @@ class ServoPlant(ToolReadouts):
         self.acceleration_limits = np.array(lim.acceleration, dtype=np.float64)
         self.limit_sources = dict(lim.sources)
         self._dq_max = self.velocity_limits * cfg.control_period
-        from robq_sim.plants import _servo_kernel  # compiled on first use, cached on disk
+        from robq_sim.plants import _mjc, _servo_kernel  # compiled on first use, cached on disk
 
         self._kernel = _servo_kernel.physics_checks
+        self._period_kernel = _servo_kernel.period
+        # MuJoCo's mj_step and this plant's model and data as the compiled period takes them
+        # (addresses; MuJoCo never moves a model's or a data's memory for their life).
+        self._c_step, self._c_m, self._c_d = _mjc.address("mj_step"), m._address, d._address
+        self._no_ctrl = np.zeros((0, n))
 
         self._J = np.zeros((6, m.nv))
         self._force = np.zeros(3)
@@ -488,15 +496,31 @@ class ServoPlant(ToolReadouts):
             self._tau_ff[:] = 0.0
             d.qfrc_applied[:] = 0.0
         sat = np.zeros(m.nu, dtype=bool)
-        if self.config.check_each_physics_step:
-            step, checks = mujoco.mj_step, self._physics_checks
-            for _ in range(self._nsub):
-                step(m, d)
-                checks(sat)
-            return sat
-        mujoco.mj_step(m, d, self._nsub)
-        self._physics_checks(sat)
+        self._physics(sat, self._no_ctrl)
         return sat
+
+    def _physics(self, sat: NDArray[np.bool_], ctrl_seq: Array) -> None:
+        """The period's ``nsub`` physics steps, ``ctrl`` = ``ctrl_seq[i]`` before step i when
+        ``ctrl_seq`` has rows (none: ctrl as it is), :meth:`_physics_checks` after each (after
+        the last one without ``check_each_physics_step``). After a reset (its first period)
+        and without :attr:`compiled_physics` one Python call per MuJoCo step; otherwise one
+        compiled call for the period (:func:`robq_sim.plants._servo_kernel.period`): the same
+        C calls in the same order, so the same bits (tests/test_compiled_physics.py)."""
+        m, d = self.model, self.data
+        each, nsub = self.config.check_each_physics_step, self._nsub
+        if self.compiled_physics and self._k:
+            self.physics_clip_count += self._period_kernel(
+                self._c_step, self._c_m, self._c_d, nsub, ctrl_seq, d.ctrl, d.actuator_force,
+                d.qfrc_actuator, d.qacc, self._sat_level, self.acceleration_limits, sat,
+                self._acc_counts, each)
+            return
+        step, checks, rows = mujoco.mj_step, self._physics_checks, len(ctrl_seq)
+        for i in range(nsub):
+            if rows:
+                d.ctrl[:] = ctrl_seq[i]
+            step(m, d)
+            if each or i == nsub - 1:
+                checks(sat)
 
     # ------------------------------------------------------------------ kinematics helpers
     def solve_target(
@@ -911,7 +935,7 @@ class IndustrialServoPlant(ServoPlant):
         self._interp_clamps[:] = 0
 
     def _period(self, q_t: Array) -> NDArray[np.bool_]:
-        m, d, cfg = self.model, self.data, self.config
+        m, cfg = self.model, self.config
         c_new = q_t
         if self.velocity_feedforward is not None:  # the lead that passes a ramp without lag
             c_new = q_t + (self._bf / self._kf) * self.joint_speeds(q_t, self.velocity_feedforward)
@@ -932,14 +956,7 @@ class IndustrialServoPlant(ServoPlant):
         if cfg.acceleration_feedforward:
             ctrl += (self._inertia * rdds) / self._kp
         sat = np.zeros(m.nu, dtype=bool)
-        each = cfg.check_each_physics_step
-        nsub = self._nsub
-        step, checks = mujoco.mj_step, self._physics_checks
-        for i in range(nsub):
-            d.ctrl[:] = ctrl[i]
-            step(m, d)
-            if each or i == nsub - 1:
-                checks(sat)
+        self._physics(sat, ctrl)
         r[:] = rs[-1]
         rd[:] = rds[-1]
         c_old[:] = c_new
