@@ -326,3 +326,27 @@ def test_servo_config_from_an_arm_table_names_the_key() -> None:
         servo_config_from_arm({"ik_solver": "pinv"}, 0.01)
     with pytest.raises(ConfigError, match=r"^control_period: expected a whole multiple"):
         servo_config_from_arm({}, 0.0105)
+
+
+def test_newton_ik_warm_start_reuse_gives_the_fresh_solvers_bits(plant: ServoPlant) -> None:
+    # A solve warm-started at the last solution reuses the kinematics its data holds there;
+    # a fresh solver (nothing to reuse) must give the same q, residuals and iterations, bit
+    # for bit, along a chain of targets and after a warm start elsewhere (no reuse).
+    ik = plant.ik
+    assert isinstance(ik, NewtonIK)
+    args = (plant.model, ik.site, ik.quat_ref)
+    kw = {"tol_m": ik.tol_m, "tol_rad": ik.tol_rad, "max_iter": ik.max_iter}
+    gen = np.random.default_rng(5)
+    q = plant._q_setpoint.copy()
+    reused = 0
+    for k in range(60):
+        target = plant.setpoint + gen.uniform(-3e-3, 3e-3, 3)
+        q0 = q if k % 7 else q + 1e-3  # every 7th: a start the data does not hold
+        reused += q0.tobytes() == ik._at
+        got = ik.solve(target, q0)
+        want = NewtonIK(*args, **kw).solve(target, q0)
+        assert got.q.tobytes() == want.q.tobytes()
+        assert (got.iterations, got.residual_m, got.residual_rad, got.converged) == \
+            (want.iterations, want.residual_m, want.residual_rad, want.converged)
+        q = got.q
+    assert reused >= 40  # the comparison covered the reuse

@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 
 from robq_sim.errors import InputError
-from robq_sim.plants.tracker import LaserTracker
+from robq_sim.plants.tracker import TRACKER_MODELS, LaserTracker
 
 TOOL = np.array([0.4869, 0.10915, 0.431859])  # m, the arm's home tool position
 N = 4000
@@ -97,3 +99,31 @@ def test_bad_inputs_name_the_argument() -> None:
         t.radius_mm([1.0])
     with pytest.raises(InputError, match=r"^rng: expected a numpy.random.Generator"):
         t.measure([1.0, 0.0, 0.0], 42)  # type: ignore[arg-type]
+
+
+@pytest.mark.parametrize("model", TRACKER_MODELS)
+@pytest.mark.parametrize("scale", [1e-8, 1.0, 1e8])
+def test_reading_list_is_the_numpy_expression_to_the_bit(model: str, scale: float) -> None:
+    # The reference: the reading as (3,) numpy expressions with the same draws; the scalar
+    # path must round every element the same way (exact comparison of the bytes).
+    tr = LaserTracker([0.5, -1.0, 0.3], model=model)
+    gen = np.random.default_rng(11)
+    for _ in range(300):
+        p = gen.uniform(-2.0, 2.0, 3) * scale
+        off = gen.uniform(-2000.0, 2000.0, 3) * scale
+        direction = gen.normal(size=3)
+        r = tr.radius_of(p)
+        seed = int(gen.integers(2**32))
+        a, b = np.random.default_rng(seed), np.random.default_rng(seed)
+        if model == "worst":
+            e = r * (direction / np.linalg.norm(direction))
+        else:
+            g = a.standard_normal(3)
+            n = math.sqrt(g.dot(g))
+            rho = r if model == "sphere" else r * float(a.random()) ** (1.0 / 3.0)
+            e = g * (rho / n)
+        want = p * 1000.0 + e - off
+        got = np.array(tr.reading_list(p, r, b, direction, off))
+        assert got.tobytes() == want.tobytes()
+        assert np.array(tr.reading_list(p, r, np.random.default_rng(seed), direction)).tobytes() \
+            == (p * 1000.0 + e).tobytes()

@@ -86,6 +86,7 @@ class TrackedArmPlant(Plant):
             )
         self.latency_steps = latency_steps
         self._past: list[Array] = []  # tool positions (m) of the last latency_steps steps
+        self._r_at: tuple[bytes, float] | None = None  # (position bytes, radius mm) of measure()
         #: Per-joint limit and clip counters of the run, updated after every step (the summary
         #: holds this dict, so summary.json has the final counts).
         self.limit_counts: dict[str, Any] = {}
@@ -226,6 +227,7 @@ class TrackedArmPlant(Plant):
             X0[:, 1] += self._motion.velocity * 1000.0
             self.arm.start_motion(self._motion.velocity, self._motion.acceleration)
         self.arm.reset(X0)
+        self._r_at = None
         self._past = [self.arm.tool_position()] * self.latency_steps
         self.limit_counts.update(self.arm.limit_counts())
 
@@ -273,21 +275,24 @@ class TrackedArmPlant(Plant):
                     _, err = adversary(j, V)
                     signs[j] = 1.0 if err(np.array([e])) >= err(np.array([-e])) else -1.0
             direction = signs / math.sqrt(3.0)
-        y = (tracker.reading_of(pos, r, rng, direction) - self._setpoint_mm).tolist()
+        y = tracker.reading_list(pos, r, rng, direction, self._setpoint_mm)
         self._last_r = r
+        self._r_at = (pos.tobytes(), r)  # for extras() at the same position
         return [(np.array([y[0]]), V), (np.array([y[1]]), V), (np.array([y[2]]), V)]
 
     def extras(self) -> dict[str, Any]:
         a = self.arm
         pos = a.tool_position()
+        at = self._r_at  # measure() has the radius if it read the tool at this position
+        r = at[1] if at is not None and at[0] == pos.tobytes() else self.tracker.radius_of(pos)
         out: dict[str, Any] = {
             "tool_pos": pos,                          # m, world frame
             "tool_quat": a.tool_quat(),               # wxyz
             "qpos": a.qpos,                           # rad (a copy)
             "torque": a.torques,                      # N m, applied in the last period (a copy)
-            "saturated": bool(a.saturated.any()),     # any joint clipped in the last period
+            "saturated": bool(a._sat.any()),          # any joint clipped in the last period
             "clip_count": int(a.clip_count),          # (joint, period) clips so far
-            "tracker_r_mm": float(self.tracker.radius_of(pos)),
+            "tracker_r_mm": float(r),
             "setpoint": self._anchor.copy(),  # m, the current setpoint (a path's start)
         }
         moving = self._motion is not None

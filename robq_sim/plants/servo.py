@@ -421,6 +421,7 @@ class ServoPlant(ToolReadouts):
 
         self._J = np.zeros((6, m.nv))
         self._force = np.zeros(3)
+        self._xfrc_v = d.xfrc_applied[self._tool_body, :3]  # a view: MuJoCo never moves it
         self._sat = np.zeros(n, dtype=bool)
         self._clip_counts = np.zeros(n, dtype=np.int64)
         self._vel_counts = np.zeros(n, dtype=np.int64)
@@ -621,7 +622,10 @@ class ServoPlant(ToolReadouts):
         from the setpoint). ``force`` (3,) N on the tool for this period overrides the sampler.
         Raises DivergenceError (attributes ``k``, ``time``) when the IK fails for the command
         (unreachable, not converged, out of joint range), on NaN/inf or on physics warnings."""
-        u = as_vector("u_mm", u_mm, 3)
+        u = u_mm
+        if not (type(u) is np.ndarray and u.dtype == np.float64 and u.shape == (3,)
+                and all(map(math.isfinite, u.tolist()))):  # a finite float64 (3,): as checked
+            u = as_vector("u_mm", u_mm, 3)
         target = self.setpoint + u / _MM
         try:
             q_t = self.solve_target(target, self._q_target, "command", InputError)
@@ -636,7 +640,7 @@ class ServoPlant(ToolReadouts):
         else:
             self._force[:] = 0.0
         m, d = self.model, self.data
-        d.xfrc_applied[self._tool_body, :3] = self._force
+        self._xfrc_v[:] = self._force
         sat = self._period(q_t)
         self._sat[:] = sat
         self._clip_counts += sat

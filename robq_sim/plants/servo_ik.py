@@ -102,20 +102,26 @@ class NewtonIK(IKSolver):
         self._xmat = d.site_xmat[self.site_id]
         self._R = self._xmat.reshape(3, 3)
         self._err_p, self._err_o = self._err[:3], self._err[3:]
+        # The joint angles (bytes) whose kinematics the solver's data holds, with their
+        # orientation error (in ``_err_o``) and its norm: the last point a solve evaluated.
+        self._at: bytes | None = None
+        self._at_res_o = math.inf
+
+    @staticmethod
+    def _norm3(v: Array) -> float:
+        """||v|| of a (3,) float64 as the sum of squares' square root."""
+        e0, e1, e2 = v.tolist()
+        try:  # Python's float ** 2 and numpy's float64 ** 2 are the same libm pow: the same bits
+            return math.sqrt(e0 ** 2 + e1 ** 2 + e2 ** 2)
+        except OverflowError:  # numpy's power gives inf there
+            return math.sqrt(v[0] ** 2 + v[1] ** 2 + v[2] ** 2)  # type: ignore[no-any-return]
 
     def _error(self, target: Array) -> tuple[float, float]:
-        err = self._err
         np.subtract(target, self._xpos, out=self._err_p)
         mujoco.mju_mat2Quat(self._quat, self._xmat)
         mujoco.mju_subQuat(self._eo, self.quat_ref, self._quat)  # body-frame rotation vector
         np.dot(self._R, self._eo, out=self._err_o)
-        e0, e1, e2, e3, e4, e5 = err.tolist()
-        try:  # Python's float ** 2 and numpy's float64 ** 2 are the same libm pow: the same bits
-            return math.sqrt(e0 ** 2 + e1 ** 2 + e2 ** 2), math.sqrt(e3 ** 2 + e4 ** 2 + e5 ** 2)
-        except OverflowError:  # numpy's power gives inf there
-            return math.sqrt(err[0] ** 2 + err[1] ** 2 + err[2] ** 2), math.sqrt(
-                err[3] ** 2 + err[4] ** 2 + err[5] ** 2
-            )
+        return self._norm3(self._err_p), self._norm3(self._err_o)
 
     def solve(self, target_pos: Array, q0: Array) -> IKResult:
         m, d, J = self.model, self.data, self._J
@@ -124,9 +130,16 @@ class NewtonIK(IKSolver):
         qpos = self._qpos
         posture_pending = self.posture is not None
         for it in range(self.max_iter + 1):
-            qpos[:] = q
-            mujoco.mj_kinematics(m, d)
-            res_p, res_o = self._error(target_pos)
+            if it == 0 and q.tobytes() == self._at:
+                # The data holds the kinematics at q0 (the last point evaluated, a warm
+                # start from the last solution): only the position error is new.
+                np.subtract(target_pos, self._xpos, out=self._err_p)
+                res_p, res_o = self._norm3(self._err_p), self._at_res_o
+            else:
+                qpos[:] = q
+                mujoco.mj_kinematics(m, d)
+                res_p, res_o = self._error(target_pos)
+                self._at, self._at_res_o = q.tobytes(), res_o
             if res_p < self.tol_m and res_o < self.tol_rad:
                 if not posture_pending:
                     return IKResult(q, it, res_p, res_o, True)

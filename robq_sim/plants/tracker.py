@@ -107,8 +107,17 @@ class LaserTracker:
                    worst_direction: ArrayLike | None = None) -> Array:
         """The reading (3,) mm of :meth:`measure` at a checked ``p`` with its radius ``r``
         (:meth:`radius_of`); the same draws from ``rng``."""
+        return np.array(self.reading_list(p, r, rng, worst_direction))
+
+    def reading_list(self, p: Array, r: float, rng: np.random.Generator,
+                     worst_direction: ArrayLike | None = None,
+                     offset_mm: Array | None = None) -> list[float]:
+        """:meth:`reading_of` minus ``offset_mm`` (3,) mm (None: nothing subtracted), as three
+        floats: the same draws and the same float64 operations element by element (a
+        numpy expression of (3,) arrays rounds each element as these scalars do)."""
         if self.model == "worst":
-            e = r * self._worst(worst_direction)
+            w0, w1, w2 = self._worst(worst_direction).tolist()
+            e0, e1, e2 = r * w0, r * w1, r * w2
         else:
             g = rng.standard_normal(3)
             n = math.sqrt(g.dot(g))
@@ -116,8 +125,15 @@ class LaserTracker:
                 g = rng.standard_normal(3)
                 n = math.sqrt(g.dot(g))
             rho = r if self.model == "sphere" else r * float(rng.random()) ** (1.0 / 3.0)
-            e = g * (rho / n)
-        return p * 1000.0 + e
+            s = rho / n
+            g0, g1, g2 = g.tolist()
+            e0, e1, e2 = g0 * s, g1 * s, g2 * s
+        p0, p1, p2 = p.tolist()
+        y = [p0 * 1000.0 + e0, p1 * 1000.0 + e1, p2 * 1000.0 + e2]
+        if offset_mm is None:
+            return y
+        o0, o1, o2 = offset_mm.tolist()
+        return [y[0] - o0, y[1] - o1, y[2] - o2]
 
     @staticmethod
     def _worst(direction: Any) -> Array:
