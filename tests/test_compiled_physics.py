@@ -124,3 +124,22 @@ def test_servo_planted_limits_are_counted_at_the_same_physics_steps(servo: str) 
     clips, accs = a[-1][1][0], sum(a[-1][1][3])
     total = 40 * p.config.substeps * p.model.nu
     assert 0 < clips < total and 0 < accs < total
+
+
+def test_stale_addresses_are_rebound_not_followed(arm: ArmPlant) -> None:
+    # The compiled calls take the model's and data's addresses; where they no longer match
+    # the plant's own (a copied plant), the plant takes them again instead of stepping
+    # another object's memory. Planted: bogus addresses, then the same run as untouched.
+    servo = make_servo_plant(ServoConfig())
+    us = _commands(6, 1.0, seed=3)
+    for p in (arm, servo):
+        want = _trace(p, us, True)
+        p.compiled_physics = True
+        p.reset(np.zeros((3, 2)))
+        p.step(us[0])
+        if p is arm:
+            arm._c.d = 8
+        else:
+            servo._c_d = 8
+        p.step(us[1])
+        assert _state(p) == want[1][0]

@@ -24,7 +24,7 @@ import math
 import numpy as np
 from numba import njit
 
-from robq_sim.plants._mjc import call_m_d, call_m_d_p, call_m_d_p_p_i, call_m_d_p_p_p_i
+from robq_sim.plants._mjc import call_pp, call_ppp, call_ppppi, call_pppppi
 
 __all__ = ["CONTACT_NEEDED", "DONE", "NEEDS_CONTACT", "NEW_WARNING", "NON_FINITE", "PAR_SIZE",
            "TORQUE_NON_FINITE", "floor_clear", "inner_law", "mat_to_quat", "orientation_error",
@@ -271,10 +271,10 @@ def period(fn, m, d, i0, nsub, ptr, site, body, JJM, qvel, pos, xmat, bias, pass
             for k in range(3):
                 par[3 + k] = motion[1 + k] + motion[4 + k] * t_in + (0.5 * t_in * t_in) * motion[7 + k]
                 par[32 + k] = motion[10 + k] * (motion[4 + k] + t_in * motion[7 + k]) + motion[7 + k]
-        call_m_d(step1, m, d)
-        call_m_d_p_p_i(jac_site, m, d, ptr[0], ptr[1], site)
-        call_m_d_p_p_p_i(jac_dot, m, d, ptr[2], ptr[3], ptr[5], body)
-        call_m_d_p(full_m, m, d, ptr[4])
+        call_pp(step1, m, d)
+        call_ppppi(jac_site, m, d, ptr[0], ptr[1], site)
+        call_pppppi(jac_dot, m, d, ptr[2], ptr[3], ptr[5], body)
+        call_ppp(full_m, m, d, ptr[4])
         code = inner_law(JJM, qvel, pos, xmat, bias, passive, par, ctrl, sat, geom_xpos, guard)
         if code:
             if code < 0:
@@ -283,7 +283,7 @@ def period(fn, m, d, i0, nsub, ptr, site, body, JJM, qvel, pos, xmat, bias, pass
                 state[2] = code
                 return NEEDS_CONTACT
             state[1] += code
-        call_m_d(step2, m, d)
+        call_pp(step2, m, d)
         for w in range(nw):
             if warn[w] != warn_ref[w]:
                 return NEW_WARNING

@@ -11,13 +11,15 @@ stay cacheable (``cache=True`` refuses a kernel that holds a ctypes function as 
 The same C functions in the same order on the same memory give the same bits as the calls
 through the Python bindings. What the bindings add is an error trap: a ``mju_error`` inside
 a binding call becomes ``mujoco.FatalError``, while one inside a compiled call ends the
-process through MuJoCo's default handler. The functions used here (``mj_step``,
-``mj_step1``, ``mj_step2``, ``mj_jacSite``, ``mj_jacDot``, ``mj_fullM``, ``mj_kinematics``,
-``mj_comPos``) raise ``mju_error`` only for an invalid id or when the arena cannot hold a
-step's stack; ids are checked at the plant's construction, and a plant's first step runs
-through the bindings (a model whose step would not fit its arena fails there, every later
-step of a contact-free step needing the same stack). Bad numbers are MuJoCo warnings
-(counted in ``mjData.warning``, which the plants check), never errors.
+process through MuJoCo's default handler. The functions called here (``mj_step``,
+``mj_step1``, ``mj_step2``, ``mj_jacSite``, ``mj_jacDot``, ``mj_fullM``) raise ``mju_error``
+only for an invalid id or when the arena cannot hold a step's stack: the ids are checked
+when a plant is built, and a plant's first period after a reset runs through the bindings
+(a model whose contact-free step does not fit its arena fails there, and every later
+contact-free step needs the same stack; a step that needs contacts returns to the bindings).
+Bad numbers are MuJoCo warnings (counted in ``mjData.warning``, which the plants check),
+never errors. The plants compare the model's and data's addresses with those they hold
+before each compiled call, so a copied plant never steps another object's memory.
 """
 
 from __future__ import annotations
@@ -31,7 +33,7 @@ from llvmlite import ir
 from numba import types
 from numba.extending import intrinsic
 
-__all__ = ["address", "call_m_d", "call_m_d_p", "call_m_d_p_p_i", "call_m_d_p_p_p_i"]
+__all__ = ["address", "call_pp", "call_ppp", "call_ppppi", "call_pppppi"]
 
 _LIB: ctypes.CDLL | None = None
 
@@ -71,24 +73,24 @@ def _codegen(kinds: str):  # type: ignore[no-untyped-def]
 
 
 @intrinsic
-def call_m_d(typingctx, fn, m, d):  # type: ignore[no-untyped-def]
+def call_pp(typingctx, fn, m, d):  # type: ignore[no-untyped-def]
     """``fn(m, d)``: mj_step, mj_step1, mj_step2, mj_kinematics, mj_comPos."""
     return types.void(fn, m, d), _codegen("pp")
 
 
 @intrinsic
-def call_m_d_p(typingctx, fn, m, d, a):  # type: ignore[no-untyped-def]
+def call_ppp(typingctx, fn, m, d, a):  # type: ignore[no-untyped-def]
     """``fn(m, d, a)``: mj_fullM."""
     return types.void(fn, m, d, a), _codegen("ppp")
 
 
 @intrinsic
-def call_m_d_p_p_i(typingctx, fn, m, d, a, b, i):  # type: ignore[no-untyped-def]
+def call_ppppi(typingctx, fn, m, d, a, b, i):  # type: ignore[no-untyped-def]
     """``fn(m, d, a, b, i)``: mj_jacSite."""
     return types.void(fn, m, d, a, b, i), _codegen("ppppi")
 
 
 @intrinsic
-def call_m_d_p_p_p_i(typingctx, fn, m, d, a, b, c, i):  # type: ignore[no-untyped-def]
+def call_pppppi(typingctx, fn, m, d, a, b, c, i):  # type: ignore[no-untyped-def]
     """``fn(m, d, a, b, c, i)``: mj_jacDot."""
     return types.void(fn, m, d, a, b, c, i), _codegen("pppppi")

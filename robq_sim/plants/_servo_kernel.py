@@ -13,7 +13,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from robq_sim.plants._mjc import call_m_d
+from robq_sim.plants._mjc import call_pp
 
 __all__ = ["period", "physics_checks"]
 
@@ -50,7 +50,7 @@ def period(step: int, m: int, d: int, nsub: int, ctrl_seq: np.ndarray, ctrl: np.
         if rows:
             for j in range(nu):
                 ctrl[j] = ctrl_seq[i, j]
-        call_m_d(step, m, d)
+        call_pp(step, m, d)
         if each or i == nsub - 1:
             n += physics_checks(actuator_force, qfrc_actuator, qacc, level, amax, sat, acc_counts)
     return n

@@ -564,6 +564,9 @@ class ArmPlant(ToolReadouts):
         """:meth:`_physics_steps` in compiled calls; the events they return are handled here
         as :meth:`_physics_python` handles them."""
         kernel = self._kernel
+        d = self.data
+        if d._address != self._c.d or self.model._address != self._c.m:  # a copied plant
+            self._c = _CPeriod(self.model, d, self._JJM, self._pos_v)
         period, st, motion, c = kernel.period, self._state, self._motion_par, self._c
         motion[0] = 0.0
         if self.reference_motion is not None:
@@ -573,7 +576,6 @@ class ArmPlant(ToolReadouts):
             motion[4:7] = rv
             motion[7:10] = ra
             motion[10:13] = self._par[9:12]
-        d = self.data
         i0 = 0
         while True:
             st[1] = 0

@@ -510,6 +510,8 @@ class ServoPlant(ToolReadouts):
         m, d = self.model, self.data
         each, nsub = self.config.check_each_physics_step, self._nsub
         if self.compiled_physics and self._k:
+            if d._address != self._c_d or m._address != self._c_m:  # a copied plant
+                self._c_m, self._c_d = m._address, d._address
             self.physics_clip_count += self._period_kernel(
                 self._c_step, self._c_m, self._c_d, nsub, ctrl_seq, d.ctrl, d.actuator_force,
                 d.qfrc_actuator, d.qacc, self._sat_level, self.acceleration_limits, sat,

@@ -121,7 +121,12 @@ class NewtonIK(IKSolver):
         mujoco.mju_mat2Quat(self._quat, self._xmat)
         mujoco.mju_subQuat(self._eo, self.quat_ref, self._quat)  # body-frame rotation vector
         np.dot(self._R, self._eo, out=self._err_o)
-        return self._norm3(self._err_p), self._norm3(self._err_o)
+        err = self._err
+        e0, e1, e2, e3, e4, e5 = err.tolist()
+        try:  # Python's float ** 2 and numpy's float64 ** 2 are the same libm pow: the same bits
+            return math.sqrt(e0 ** 2 + e1 ** 2 + e2 ** 2), math.sqrt(e3 ** 2 + e4 ** 2 + e5 ** 2)
+        except OverflowError:  # numpy's power gives inf there
+            return self._norm3(self._err_p), self._norm3(self._err_o)
 
     def solve(self, target_pos: Array, q0: Array) -> IKResult:
         m, d, J = self.model, self.data, self._J
