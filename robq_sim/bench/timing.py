@@ -644,9 +644,11 @@ def _floor_text(row: dict[str, Any]) -> str:
     fl = row.get("mj_step_floor")
     if not fl:
         return ""
+    loop_us = row["wall_s"] / row["steps"] * 1e6
     return (f"\n  raw mujoco.mj_step(m, d, {fl['nstep']}) on the same model: "
-            f"{fl['us_per_control_step']:.1f} us per control step; the whole loop runs at "
-            f"{100 * fl['loop_share']:.1f}% of that floor's speed")
+            f"{fl['us_per_control_step']:.1f} us per control step; the whole loop "
+            f"{loop_us:.1f} us per control step, {100 * fl['loop_share']:.1f}% of that "
+            f"floor's speed")
 
 
 def bench_servo_architectures(steps: int = 1000) -> dict[str, dict[str, float]]:
