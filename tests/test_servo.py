@@ -328,25 +328,46 @@ def test_servo_config_from_an_arm_table_names_the_key() -> None:
         servo_config_from_arm({}, 0.0105)
 
 
-def test_newton_ik_warm_start_reuse_gives_the_fresh_solvers_bits(plant: ServoPlant) -> None:
-    # A solve warm-started at the last solution reuses the kinematics its data holds there;
-    # a fresh solver (nothing to reuse) must give the same q, residuals and iterations, bit
+@pytest.mark.parametrize("compiled", [False, True])
+def test_newton_ik_gives_a_fresh_python_solvers_bits(plant: ServoPlant, compiled: bool) -> None:
+    # The solver reuses the kinematics its data holds at a warm start, and (compiled) runs
+    # the iteration in one compiled call with numpy's own BLAS and LAPACK; a fresh solver on
+    # the Python loop (nothing to reuse) must give the same q, residuals and iterations, bit
     # for bit, along a chain of targets and after a warm start elsewhere (no reuse).
     ik = plant.ik
     assert isinstance(ik, NewtonIK)
+    assert ik._compiled is not None  # this platform has numpy's OpenBLAS: the path is tested
+    ik.compiled = compiled
     args = (plant.model, ik.site, ik.quat_ref)
     kw = {"tol_m": ik.tol_m, "tol_rad": ik.tol_rad, "max_iter": ik.max_iter}
     gen = np.random.default_rng(5)
     q = plant._q_setpoint.copy()
     reused = 0
-    for k in range(60):
-        target = plant.setpoint + gen.uniform(-3e-3, 3e-3, 3)
-        q0 = q if k % 7 else q + 1e-3  # every 7th: a start the data does not hold
-        reused += q0.tobytes() == ik._at
-        got = ik.solve(target, q0)
-        want = NewtonIK(*args, **kw).solve(target, q0)
-        assert got.q.tobytes() == want.q.tobytes()
-        assert (got.iterations, got.residual_m, got.residual_rad, got.converged) == \
-            (want.iterations, want.residual_m, want.residual_rad, want.converged)
-        q = got.q
+    try:
+        for k in range(60):
+            target = plant.setpoint + gen.uniform(-3e-3, 3e-3, 3) * (10.0 if k % 11 == 0 else 1.0)
+            q0 = q if k % 7 else q + 1e-3  # every 7th: a start the data does not hold
+            reused += ik._at[0] == 1.0 and q0.tobytes() == ik._at_q.tobytes()
+            got = ik.solve(target, q0)
+            fresh = NewtonIK(*args, **kw)
+            fresh.compiled = False
+            want = fresh.solve(target, q0)
+            assert got.q.tobytes() == want.q.tobytes()
+            assert (got.iterations, got.residual_m, got.residual_rad, got.converged) == \
+                (want.iterations, want.residual_m, want.residual_rad, want.converged)
+            q = got.q
+    finally:
+        ik.compiled = True
     assert reused >= 40  # the comparison covered the reuse
+
+
+def test_newton_ik_unconverged_result_is_the_python_loops() -> None:
+    # Too few iterations for a far target: both paths stop at max_iter with the same state.
+    p = ServoPlant(ServoConfig(ik_max_iter=2))
+    target = p.setpoint + np.array([0.05, -0.04, 0.03])
+    got = p.ik.solve(target, p._q_setpoint)
+    p.ik.compiled = False
+    want = p.ik.solve(target, p._q_setpoint)
+    assert not got.converged and got.iterations == 2
+    assert got.q.tobytes() == want.q.tobytes()
+    assert (got.residual_m, got.residual_rad) == (want.residual_m, want.residual_rad)

@@ -10,6 +10,10 @@ the physics state):
   damped pseudo-inverse) moves the joints toward ``posture`` inside the Jacobian's null
   space, and the pose is converged again; the null-space error shrinks by about (1 - k)
   per solve (each control period), the tool pose is what it would be without it.
+  For a six-joint arm without a posture the iteration runs in one compiled call
+  (:mod:`robq_sim.plants._ik_kernel`: MuJoCo's C functions and numpy's own BLAS and LAPACK
+  with numpy's arguments, so the same bits as the Python loop, which runs wherever that
+  library is not found or its self-check fails).
 * :class:`MinkIK`: the same iteration through mink (``FrameTask`` on the tool site,
   ``ConfigurationLimit``, ``solve_ik`` with the daqp QP solver), kept for comparison.
 
@@ -102,10 +106,31 @@ class NewtonIK(IKSolver):
         self._xmat = d.site_xmat[self.site_id]
         self._R = self._xmat.reshape(3, 3)
         self._err_p, self._err_o = self._err[:3], self._err[3:]
-        # The joint angles (bytes) whose kinematics the solver's data holds, with their
-        # orientation error (in ``_err_o``) and its norm: the last point a solve evaluated.
-        self._at: bytes | None = None
-        self._at_res_o = math.inf
+        # The joint angles whose kinematics the solver's data holds (the last point a solve
+        # evaluated; its orientation error is in ``_err_o``), and [1.0 if it holds them, that
+        # orientation residual, then the last solve's residuals and converged flag].
+        self._at_q = np.zeros(self.model.nv)
+        self._at = np.zeros(5)
+        self._compiled = self._compiled_solver()
+
+    def _compiled_solver(self) -> tuple | None:
+        """The compiled solve's C functions and work arrays (:mod:`robq_sim.plants._ik_kernel`),
+        or None: with a posture, for another number of joints than six, or where numpy's own
+        BLAS is not found or its calls do not give numpy's bits (the Python loop then runs)."""
+        if self.posture is not None or self.model.nv != 6:
+            return None
+        from robq_sim.plants import _ik_kernel, _mjc
+
+        addr = [_mjc.address(n) if n.startswith("mj") else _mjc.blas_address(n)
+                for n in _ik_kernel.FN_NAMES]
+        if any(not a for a in addr):
+            return None
+        fn = np.array(addr, dtype=np.int64)
+        if not _ik_kernel.check(fn):
+            return None
+        n = self.model.nv
+        return (_ik_kernel.solve, fn, np.zeros((6, 6)), np.zeros((6, 6)), np.zeros(n),
+                np.zeros(n), np.zeros(n, dtype=np.int64), np.zeros(6, dtype=np.int64))
 
     @staticmethod
     def _norm3(v: Array) -> float:
@@ -128,23 +153,44 @@ class NewtonIK(IKSolver):
         except OverflowError:  # numpy's power gives inf there
             return self._norm3(self._err_p), self._norm3(self._err_o)
 
+    #: True: the solve runs compiled where it can (:meth:`_compiled_solver`); False: the
+    #: Python loop always (the same bits, tests/test_servo.py).
+    compiled = True
+
     def solve(self, target_pos: Array, q0: Array) -> IKResult:
+        c = self._compiled
+        if c is not None and self.compiled:
+            q = np.array(q0, dtype=float)
+            target = np.asarray(target_pos, dtype=np.float64)
+            kernel, fn, A, work, y, dq, ipiv, ints = c
+            d, at = self.data, self._at
+            it = kernel(fn, self.model._address, d._address, self.site_id, target, q,
+                        self._qpos, self._xpos, self._xmat, self._quat, self._eo, self.quat_ref,
+                        self._err, self._J, A, work, y, dq, ipiv, ints, self._reg, self._at_q, at,
+                        self.tol_m, self.tol_rad, self.max_iter, _STEP_MAX)
+            if it >= 0:
+                return IKResult(q, it, float(at[2]), float(at[3]), bool(at[4]))
+        return self._solve_python(target_pos, q0)
+
+    def _solve_python(self, target_pos: Array, q0: Array) -> IKResult:
         m, d, J = self.model, self.data, self._J
         q = np.array(q0, dtype=float)
         res_p = res_o = math.inf
         qpos = self._qpos
         posture_pending = self.posture is not None
+        at = self._at
         for it in range(self.max_iter + 1):
-            if it == 0 and q.tobytes() == self._at:
+            if it == 0 and at[0] == 1.0 and q.tobytes() == self._at_q.tobytes():
                 # The data holds the kinematics at q0 (the last point evaluated, a warm
                 # start from the last solution): only the position error is new.
                 np.subtract(target_pos, self._xpos, out=self._err_p)
-                res_p, res_o = self._norm3(self._err_p), self._at_res_o
+                res_p, res_o = self._norm3(self._err_p), float(at[1])
             else:
                 qpos[:] = q
                 mujoco.mj_kinematics(m, d)
                 res_p, res_o = self._error(target_pos)
-                self._at, self._at_res_o = q.tobytes(), res_o
+                self._at_q[:] = q
+                at[0], at[1] = 1.0, res_o
             if res_p < self.tol_m and res_o < self.tol_rad:
                 if not posture_pending:
                     return IKResult(q, it, res_p, res_o, True)
