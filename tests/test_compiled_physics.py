@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from robq_sim.errors import DivergenceError
-from robq_sim.plants.arm import ArmPlant
+from robq_sim.plants.arm import ArmConfig, ArmPlant
 from robq_sim.plants.servo import ServoConfig, make_servo_plant
 
 
@@ -35,11 +35,14 @@ def _counts(p) -> tuple:
 def _trace(p, us, compiled: bool, moving: bool = False) -> list:
     """Per period: the state's bytes and the counters, along commands ``us`` (mm)."""
     p.compiled_physics = compiled
-    sp0 = p.home_tool_position.copy()
+    sp = p.config.setpoint
+    sp0 = np.array(sp, dtype=float) if sp is not None else p.home_tool_position.copy()
     p.setpoint = sp0.copy()
     p.velocity_feedforward = None
     p.reference_motion = None
     p.reset(np.zeros((3, 2)))
+    if hasattr(p, "contact_steps"):  # counted since construction, not since reset
+        p.contact_steps = 0
     out = []
     for k, u in enumerate(us):
         if moving:  # a circle-like moving reference, 1 cm radius, 2 rad/s
@@ -77,6 +80,23 @@ def test_arm_compiled_period_is_the_python_loop_to_the_bit(arm: ArmPlant, scale:
 def test_arm_compiled_period_follows_a_moving_reference_to_the_bit(arm: ArmPlant) -> None:
     us = _commands(30, 0.2, seed=1)
     assert _trace(arm, us, False, moving=True) == _trace(arm, us, True, moving=True)
+
+
+@pytest.mark.parametrize("z", [0.09, 0.01])
+def test_arm_steps_needing_contacts_are_the_python_loops(z: float) -> None:
+    # A setpoint 9 cm above the floor and a 15 mm vertical swing: the floor guard hands some
+    # physics steps to MuJoCo's contact pass and clears others; at 1 cm the swing presses
+    # the wrist into the floor, so contacts form. The compiled period returns those steps to
+    # Python: both paths must agree to the bit, contact-step counts included.
+    p = ArmPlant(ArmConfig(setpoint=(0.49, 0.11, z)))
+    us = np.zeros((30, 3))
+    us[:, 2] = 15.0 * np.sin(np.arange(30) / 3.0) - (15.0 if z < 0.05 else 0.0)
+    a, b = _trace(p, us, False), _trace(p, us, True)
+    assert a == b
+    steps = a[-1][1][-1]
+    assert 0 < steps <= 30 * p.config.substeps
+    if z > 0.05:
+        assert steps < 30 * p.config.substeps  # both kinds of step were compared
 
 
 def test_arm_planted_warning_fails_at_the_same_physics_step(arm: ArmPlant) -> None:
