@@ -177,9 +177,20 @@ def _ops(fn, J, R, v, b, reg, out):  # pragma: no cover - compiled
     out[9, 0] = _ddot(fn[8], 6, b.ctypes.data, 1, b.ctypes.data, 1)
 
 
+_CHECKED: dict[bytes, bool] = {}
+
+
 def check(fn: np.ndarray, trials: int = 200, seed: int = 0) -> bool:
     """True when :func:`solve`'s BLAS and LAPACK calls give numpy's bits on ``trials`` random
-    inputs of the IK's shapes (J (6, 6), R (3, 3), b (6,), lam^2 = 1e-12)."""
+    inputs of the IK's shapes (J (6, 6), R (3, 3), b (6,), lam^2 = 1e-12); decided once per
+    process for the same functions (``fn``) and arguments."""
+    key = fn.tobytes() + repr((trials, seed)).encode()
+    if key not in _CHECKED:
+        _CHECKED[key] = _check(fn, trials, seed)
+    return _CHECKED[key]
+
+
+def _check(fn: np.ndarray, trials: int, seed: int) -> bool:
     gen = np.random.default_rng(seed)
     reg = 1e-12 * np.eye(6)
     out = np.zeros((10, 6))

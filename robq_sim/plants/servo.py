@@ -16,8 +16,9 @@ own angle and velocity. A moving reference may add a velocity feed-forward
 q'_t = J(q_target)^-1 [v; 0] enters each servo through its kv, torque += kv q'_t, so the PD law
 becomes kp (target - q) + kv (q'_t - q'). MuJoCo's position actuator damps against zero
 velocity only, so this term is applied as a joint torque (``qfrc_applied``, held over the
-period, each joint's share clipped to its effort limit). The physics between commands is one
-``mujoco.mj_step(m, d, nstep)`` call (nstep = T / physics_dt), with no Python per physics step.
+period, each joint's share clipped to its effort limit). The physics between commands, nstep
+= T / physics_dt MuJoCo steps with the plant's checks after each, is one compiled call
+(:meth:`ServoPlant._physics`), with no Python per physics step.
 
 :class:`ServoPlant` has the public interface of :class:`robq_sim.plants.arm.ArmPlant` (axis
 states in mm and mm/s, commands in mm) plus :attr:`ServoPlant.joint_targets`,
@@ -130,9 +131,9 @@ class ServoConfig:
     setpoint (3,) m (None: the tool at home); tracker_position (3,) m (None: the scene's);
     singular_threshold: start poses and checked targets need the 6x6 tool Jacobian's smallest
     singular value above it; force_bound N (0: no external force allowed);
-    check_each_physics_step: True (default) steps the physics one step at a time from Python
-    and checks torque saturation and joint acceleration at every physics step; False runs the
-    period in one MuJoCo call and checks at its end (the physics is the same either way).
+    check_each_physics_step: True (default) checks torque saturation and joint acceleration
+    after every physics step; False only after the period's last one (the physics is the
+    same either way).
     servo: the architecture, "joint-pd" | "industrial" | "servoj" (:data:`SERVO_ARCHITECTURES`).
     The industrial architecture's joint_bandwidth_hz Hz (the -3 dB bandwidth of each joint
     position loop), joint_zeta, interpolator_tau s, controller_cycle s, delay_cycles,
