@@ -16,8 +16,9 @@ own angle and velocity. A moving reference may add a velocity feed-forward
 q'_t = J(q_target)^-1 [v; 0] enters each servo through its kv, torque += kv q'_t, so the PD law
 becomes kp (target - q) + kv (q'_t - q'). MuJoCo's position actuator damps against zero
 velocity only, so this term is applied as a joint torque (``qfrc_applied``, held over the
-period, each joint's share clipped to its effort limit). The physics between commands is one
-``mujoco.mj_step(m, d, nstep)`` call (nstep = T / physics_dt), with no Python per physics step.
+period, each joint's share clipped to its effort limit). The physics between commands, nstep
+= T / physics_dt MuJoCo steps with the plant's checks after each, is one compiled call
+(:meth:`ServoPlant._physics`), with no Python per physics step.
 
 :class:`ServoPlant` has the public interface of :class:`robq_sim.plants.arm.ArmPlant` (axis
 states in mm and mm/s, commands in mm) plus :attr:`ServoPlant.joint_targets`,
@@ -130,9 +131,9 @@ class ServoConfig:
     setpoint (3,) m (None: the tool at home); tracker_position (3,) m (None: the scene's);
     singular_threshold: start poses and checked targets need the 6x6 tool Jacobian's smallest
     singular value above it; force_bound N (0: no external force allowed);
-    check_each_physics_step: True (default) steps the physics one step at a time from Python
-    and checks torque saturation and joint acceleration at every physics step; False runs the
-    period in one MuJoCo call and checks at its end (the physics is the same either way).
+    check_each_physics_step: True (default) checks torque saturation and joint acceleration
+    after every physics step; False only after the period's last one (the physics is the
+    same either way).
     servo: the architecture, "joint-pd" | "industrial" | "servoj" (:data:`SERVO_ARCHITECTURES`).
     The industrial architecture's joint_bandwidth_hz Hz (the -3 dB bandwidth of each joint
     position loop), joint_zeta, interpolator_tau s, controller_cycle s, delay_cycles,
@@ -364,6 +365,9 @@ class ServoPlant(ToolReadouts):
 
     inner_loop = INNER_LOOP
     architecture = "joint-pd"
+    #: True: a period's physics steps run in one compiled call after a reset's first period
+    #: (:meth:`_physics`); False: one Python call per MuJoCo step (the same bits).
+    compiled_physics = True
 
     def __init__(self, config: ServoConfig | None = None, scene: str | Path | None = None):
         self.config = config if config is not None else ServoConfig()
@@ -407,12 +411,18 @@ class ServoPlant(ToolReadouts):
         self.acceleration_limits = np.array(lim.acceleration, dtype=np.float64)
         self.limit_sources = dict(lim.sources)
         self._dq_max = self.velocity_limits * cfg.control_period
-        from robq_sim.plants import _servo_kernel  # compiled on first use, cached on disk
+        from robq_sim.plants import _mjc, _servo_kernel  # compiled on first use, cached on disk
 
         self._kernel = _servo_kernel.physics_checks
+        self._period_kernel = _servo_kernel.period
+        # MuJoCo's mj_step and this plant's model and data as the compiled period takes them
+        # (addresses; MuJoCo never moves a model's or a data's memory for their life).
+        self._c_step, self._c_m, self._c_d = _mjc.address("mj_step"), m._address, d._address
+        self._no_ctrl = np.zeros((0, n))
 
         self._J = np.zeros((6, m.nv))
         self._force = np.zeros(3)
+        self._xfrc_v = d.xfrc_applied[self._tool_body, :3]  # a view: MuJoCo never moves it
         self._sat = np.zeros(n, dtype=bool)
         self._clip_counts = np.zeros(n, dtype=np.int64)
         self._vel_counts = np.zeros(n, dtype=np.int64)
@@ -488,15 +498,33 @@ class ServoPlant(ToolReadouts):
             self._tau_ff[:] = 0.0
             d.qfrc_applied[:] = 0.0
         sat = np.zeros(m.nu, dtype=bool)
-        if self.config.check_each_physics_step:
-            step, checks = mujoco.mj_step, self._physics_checks
-            for _ in range(self._nsub):
-                step(m, d)
-                checks(sat)
-            return sat
-        mujoco.mj_step(m, d, self._nsub)
-        self._physics_checks(sat)
+        self._physics(sat, self._no_ctrl)
         return sat
+
+    def _physics(self, sat: NDArray[np.bool_], ctrl_seq: Array) -> None:
+        """The period's ``nsub`` physics steps, ``ctrl`` = ``ctrl_seq[i]`` before step i when
+        ``ctrl_seq`` has rows (none: ctrl as it is), :meth:`_physics_checks` after each (after
+        the last one without ``check_each_physics_step``). After a reset (its first period)
+        and without :attr:`compiled_physics` one Python call per MuJoCo step; otherwise one
+        compiled call for the period (:func:`robq_sim.plants._servo_kernel.period`): the same
+        C calls in the same order, so the same bits (tests/test_compiled_physics.py)."""
+        m, d = self.model, self.data
+        each, nsub = self.config.check_each_physics_step, self._nsub
+        if self.compiled_physics and self._k:
+            if d._address != self._c_d or m._address != self._c_m:  # a copied plant
+                self._c_m, self._c_d = m._address, d._address
+            self.physics_clip_count += self._period_kernel(
+                self._c_step, self._c_m, self._c_d, nsub, ctrl_seq, d.ctrl, d.actuator_force,
+                d.qfrc_actuator, d.qacc, self._sat_level, self.acceleration_limits, sat,
+                self._acc_counts, each)
+            return
+        step, checks, rows = mujoco.mj_step, self._physics_checks, len(ctrl_seq)
+        for i in range(nsub):
+            if rows:
+                d.ctrl[:] = ctrl_seq[i]
+            step(m, d)
+            if each or i == nsub - 1:
+                checks(sat)
 
     # ------------------------------------------------------------------ kinematics helpers
     def solve_target(
@@ -597,7 +625,10 @@ class ServoPlant(ToolReadouts):
         from the setpoint). ``force`` (3,) N on the tool for this period overrides the sampler.
         Raises DivergenceError (attributes ``k``, ``time``) when the IK fails for the command
         (unreachable, not converged, out of joint range), on NaN/inf or on physics warnings."""
-        u = as_vector("u_mm", u_mm, 3)
+        u = u_mm
+        if not (type(u) is np.ndarray and u.dtype == np.float64 and u.shape == (3,)
+                and all(map(math.isfinite, u.tolist()))):  # a finite float64 (3,): as checked
+            u = as_vector("u_mm", u_mm, 3)
         target = self.setpoint + u / _MM
         try:
             q_t = self.solve_target(target, self._q_target, "command", InputError)
@@ -612,7 +643,7 @@ class ServoPlant(ToolReadouts):
         else:
             self._force[:] = 0.0
         m, d = self.model, self.data
-        d.xfrc_applied[self._tool_body, :3] = self._force
+        self._xfrc_v[:] = self._force
         sat = self._period(q_t)
         self._sat[:] = sat
         self._clip_counts += sat
@@ -911,7 +942,7 @@ class IndustrialServoPlant(ServoPlant):
         self._interp_clamps[:] = 0
 
     def _period(self, q_t: Array) -> NDArray[np.bool_]:
-        m, d, cfg = self.model, self.data, self.config
+        m, cfg = self.model, self.config
         c_new = q_t
         if self.velocity_feedforward is not None:  # the lead that passes a ramp without lag
             c_new = q_t + (self._bf / self._kf) * self.joint_speeds(q_t, self.velocity_feedforward)
@@ -932,14 +963,7 @@ class IndustrialServoPlant(ServoPlant):
         if cfg.acceleration_feedforward:
             ctrl += (self._inertia * rdds) / self._kp
         sat = np.zeros(m.nu, dtype=bool)
-        each = cfg.check_each_physics_step
-        nsub = self._nsub
-        step, checks = mujoco.mj_step, self._physics_checks
-        for i in range(nsub):
-            d.ctrl[:] = ctrl[i]
-            step(m, d)
-            if each or i == nsub - 1:
-                checks(sat)
+        self._physics(sat, ctrl)
         r[:] = rs[-1]
         rd[:] = rds[-1]
         c_old[:] = c_new
