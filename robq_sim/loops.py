@@ -103,6 +103,17 @@ class Loop:
         self.u_prev: Array | None = None
         self.last: FilterStep | None = None
         self.last_ms = math.nan
+        self._bind()
+
+    def _bind(self) -> None:
+        """The controller's and the filter's paths for a run whose model arrays are fixed
+        (``_bound_path`` of the fast controller; the filter's ``_step_bound``): the same
+        numbers as ``control(step)`` and ``step(..., check=False)``, without rebuilding and
+        rechecking what the model fixed."""
+        hook = getattr(self.controller, "_bound_path", None)
+        self._control_fast = hook() if hook is not None else None
+        hook = getattr(self.filter, "_bound_path", None)
+        self._filter_fast = hook() if hook is not None else None
 
     @property
     def name(self) -> str:
@@ -127,6 +138,7 @@ class Loop:
         self.u_prev = None
         self.last = None
         self.last_ms = math.nan
+        self._bind()
 
     def control(self, k: int) -> ControlResult:
         """u(k) from the estimate at k, W(k) and the reading y(k).
@@ -141,6 +153,10 @@ class Loop:
         ControlResult
             The controller's result (u and, for the robust law, lambda and the bound).
         """
+        fast = self._control_fast
+        if fast is not None:
+            est, mod = self.filter.estimate, self.model
+            return fast(k, est.center, est.shape, mod.W(k), mod, self.control_step)
         return self.controller.control(self.control_step(k))
 
     def control_step(self, k: int) -> ControlStep:
@@ -179,8 +195,12 @@ class Loop:
             estimate's centre and (through C) to the reading; None otherwise.
         """
         s = self.model.system
+        fast = self._filter_fast
         t0 = time.perf_counter()
-        fs = self.filter.step(u, y, A=s.A, B=s.B, C=s.C, W=self.model.W(k), V=V, check=False)
+        if fast is not None:
+            fs = fast(u, y, s.A, s.B, s.C, self.model.W(k), V)
+        else:
+            fs = self.filter.step(u, y, A=s.A, B=s.B, C=s.C, W=self.model.W(k), V=V, check=False)
         self.last_ms = (time.perf_counter() - t0) * 1e3
         self.last = fs
         if shift is not None:

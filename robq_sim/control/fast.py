@@ -45,6 +45,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Callable
 from typing import TYPE_CHECKING, NamedTuple
 
 import numpy as np
@@ -848,10 +849,18 @@ class FastRobustController(Controller):
         #: certified (active, tau1, tau2) when both tau are positive (the compiled call
         #: updates it; cleared by reset and by a failed step), and the settings.
         self._state = _new_state(self.tol, self.max_iter)
+        #: ``_control_bound``'s memo: (W bytes, compiled pack, m, (n,), (n, n), model).
+        self._memo: tuple[bytes, Array | None, int, tuple[int], tuple[int, int], object] | None = None
 
     def reset(self) -> None:
         self.fallbacks = 0
         self._state[0] = 0.0
+        self._memo = None
+
+    def _bound_path(self) -> Callable[..., ControlResult] | None:
+        """The runner's way to :meth:`control` (``_control_bound``), or None for a subclass
+        whose ``control`` is its own."""
+        return self._control_bound if type(self).control is _PLAIN_CONTROL else None
 
     def control(self, step: ControlStep) -> ControlResult:
         """The control for step k by the certified fast solve, or by CVXPY when it is not certified.
@@ -876,9 +885,62 @@ class FastRobustController(Controller):
         """
         self.check(step)
         t0 = time.perf_counter()
-        why = ""
         try:
             out = _solve_compiled(step, self._state)
+        except (ArithmeticError, ValueError, np.linalg.LinAlgError) as exc:
+            return self._fall_back(step, t0, f"{type(exc).__name__}: {exc}")
+        return self._finish(step, out, t0)
+
+    def _control_bound(self, k: int, xhat: Array, P: Array, W: Array, model: object,
+                       step_of: Callable[[int], ControlStep]) -> ControlResult:
+        """:meth:`control` of ``step_of(k)`` for a caller whose model arrays (A, B, Q, R)
+        are fixed objects for the run (the runner's loops; ``model``, compared by
+        identity, is what holds them): the same numbers, with the step built and checked
+        only when W(k) is new (by value) or a step leaves the compiled path.
+
+        ``xhat``, ``P`` and ``W`` are ``step_of(k)``'s; xhat and P come from the loop's
+        filter and their shapes are compared every call, W by its bytes."""
+        wb = W.tobytes()
+        memo = self._memo
+        if memo is None or memo[0] != wb or memo[5] is not model:
+            step = step_of(k)
+            self.check(step)
+            pack = None
+            if _NB is not None or kernel_path() == "compiled":
+                try:
+                    pack = _compiled(step.A, step.B, step.Q, step.R, step.W)
+                except (ArithmeticError, ValueError, np.linalg.LinAlgError):
+                    pack = None  # control() meets the same error and falls back
+            memo = self._memo = (wb, pack, step.m, (step.n,), (step.n, step.n), model)
+        pack = memo[1]
+        if pack is None or xhat.shape != memo[3] or P.shape != memo[4]:
+            return self.control(step_of(k))  # the plain-LAPACK path, or a misfit to name
+        t0 = time.perf_counter()
+        m = memo[2]
+        out = np.empty(9 + 2 * m)
+        try:
+            try:
+                _NB.control_step(pack, P, xhat, self._state, out)  # type: ignore[union-attr]
+            except TypeError:  # not C-contiguous float64, the one signature it is compiled for
+                f64 = np.ascontiguousarray
+                _NB.control_step(pack, f64(P, np.float64), f64(xhat, np.float64),  # type: ignore[union-attr]
+                                 self._state, out)
+        except (ArithmeticError, ValueError, np.linalg.LinAlgError) as exc:
+            return self._fall_back(step_of(k), t0, f"{type(exc).__name__}: {exc}")
+        vals = out.tolist()
+        if vals[5] == 0.0 and all(map(math.isfinite, vals[9:9 + m])):
+            # certified, u finite: the ControlResult that control() builds, without its
+            # re-validation of u (just done on the same numbers)
+            return tuple.__new__(ControlResult, (  # type: ignore[return-value]
+                out[9:9 + m], vals[2], out[0:2], out[9 + m:], vals[8], "optimal",
+                (time.perf_counter() - t0) * 1e3, "fast", False))
+        return self._finish(step_of(k), out, t0)
+
+    def _finish(self, step: ControlStep, out: Array | None, t0: float) -> ControlResult:
+        """The result of the compiled call's output ``out`` (None: the plain-LAPACK path
+        answers), or of the fallback when the answer is not certified."""
+        why = ""
+        try:
             if out is not None:
                 _, _, lam, gap, _, code, _, _, bound = out[:9].tolist()
                 if code == 0.0:  # certified: the result straight from the output array
@@ -904,6 +966,11 @@ class FastRobustController(Controller):
                 why = f"status {sol.status!r}, certified gap {sol.gap:.3g}, lambda {sol.lam:.6g}"
         except (ArithmeticError, ValueError, np.linalg.LinAlgError) as exc:
             why = f"{type(exc).__name__}: {exc}"
+        return self._fall_back(step, t0, why)
+
+    def _fall_back(self, step: ControlStep, t0: float, why: str) -> ControlResult:
+        """CVXPY's answer for ``step`` (the fast one was not certified: ``why``), or
+        SolverError without the fallback."""
         self._state[0] = 0.0
         if not self.fallback:
             raise SolverError(
@@ -922,3 +989,8 @@ class FastRobustController(Controller):
             backend=f"fast->cvxpy/{self.solver.lower()}" + ("" if cv.basis == "plain" else "/balanced"),
             fallback=True,
         )
+
+
+#: FastRobustController.control as defined here: ``_bound_path`` is only for it (a subclass
+#: or a wrapper with a control of its own is called as such)
+_PLAIN_CONTROL = FastRobustController.control

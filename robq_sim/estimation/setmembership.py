@@ -21,6 +21,7 @@ below 1e-6.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from types import ModuleType
 from typing import Literal, NamedTuple
 
@@ -243,6 +244,8 @@ class SetMembershipFilter:
         #: fusion's own kernels serve the update there)
         self._compiled = criterion == "volume"
         self._small = self._compiled and self.estimate.n == 2
+        #: ``_step_bound``'s compiled n = 2 step (None: not looked up yet; False: none)
+        self._step2: object = None
 
     @property
     def xhat(self) -> Array:
@@ -331,6 +334,38 @@ class SetMembershipFilter:
             eps = rounding_cover(S, E, cerr)
         self._pred_inflation = eps
         return Ellipsoid.trusted(center, S * (1.0 + eps)), p
+
+    def _bound_path(self) -> Callable[..., FilterStep] | None:
+        """The runner's way to ``step(..., check=False)`` (``_step_bound``), or None for a
+        subclass or wrapper whose ``step`` is its own."""
+        return self._step_bound if type(self).step is _PLAIN_STEP else None
+
+    def _step_bound(self, u: Array, y: Array, A: Array, B: Array, C: Array, W: Array,
+                    V: Array) -> FilterStep:
+        """``step(u, y, A=A, ..., check=False)`` for the runner, whose inputs were validated
+        once: the compiled n = 2 step called directly, the same numbers; every other case
+        (another n or criterion, the numpy path, an argument the kernel does not take, a
+        reading its closed forms do not cover) is :meth:`step` itself."""
+        fn = self._step2
+        if fn is None:
+            fn = self._step2 = False
+            if self._small and (_kernels is not None or kernel_path() == "compiled"):
+                fn = self._step2 = _kernel_module().step2
+        est = self.estimate
+        if fn is not False and est.center.shape == (2,):
+            out = np.empty(lay.OUT_SIZE)
+            try:
+                status = fn(A, B, u, est.shape, est.center, W, C, V, y,  # type: ignore[operator]
+                            rounding.COVER_SCALE, out)
+            except TypeError:  # a dtype or rank the kernel does not take: step() converts
+                status = -1
+            if status == 0:
+                est = self.estimate = _prior_of(out)
+                self.k += 1
+                v = out.tolist()
+                return FilterStep(est.center, est.shape, v[lay.OUT_P], v[lay.OUT_Q],
+                                  v[lay.OUT_BETA], "", v[lay.OUT_INFLATION])
+        return self.step(u, y, A=A, B=B, C=C, W=W, V=V, check=False)
 
     def step(
         self, u: Array, y: Array, *, A: Array, B: Array, C: Array, W: Array, V: Array,
@@ -440,3 +475,7 @@ class SetMembershipFilter:
         self.k += 1
         infl = (1.0 + self._pred_inflation) * (1.0 + fused.inflation) - 1.0
         return FilterStep(self.xhat, self.P, p, fused.q, fused.beta, event, infl)
+
+
+#: SetMembershipFilter.step as defined here (see ``_bound_path``)
+_PLAIN_STEP = SetMembershipFilter.step
