@@ -22,6 +22,8 @@ from robq_sim.systems import DiscreteSystem
 
 __all__ = ["Loop", "LoopModel", "LoopState", "adversary_for"]
 
+_F64 = np.dtype(np.float64)
+
 
 
 class LoopModel(NamedTuple):
@@ -114,6 +116,9 @@ class Loop:
         self._control_fast = hook() if hook is not None else None
         hook = getattr(self.filter, "_bound_path", None)
         self._filter_fast = hook() if hook is not None else None
+        R = self.model.R
+        #: R's one entry for m = 1 (float64), else None: the stage cost's scalar term
+        self._r00 = float(R[0, 0]) if R.shape == (1, 1) and R.dtype == np.float64 else None
 
     @property
     def name(self) -> str:
@@ -241,12 +246,17 @@ class Loop:
         float
             The stage cost.
         """
-        R = self.model.R
-        if R.shape == (1, 1) and u.shape == (1,) and R.dtype == u.dtype == np.float64:
+        mod = self.model
+        r00 = self._r00
+        if r00 is not None and type(u) is np.ndarray and u.shape == (1,) and u.dtype is _F64:
             # m = 1: numpy's u @ R and its @ u are dots of one entry, 0 + a b: in floats
+            u0 = u.item()
+            return float(x_next @ mod.Q @ x_next) + (0.0 + (0.0 + u0 * r00) * u0)
+        R = mod.R
+        if R.shape == (1, 1) and u.shape == (1,) and R.dtype == u.dtype == np.float64:
             u0 = float(u[0])
-            return float(x_next @ self.model.Q @ x_next) + (0.0 + (0.0 + u0 * float(R[0, 0])) * u0)
-        return float(x_next @ self.model.Q @ x_next + u @ R @ u)
+            return float(x_next @ mod.Q @ x_next) + (0.0 + (0.0 + u0 * float(R[0, 0])) * u0)
+        return float(x_next @ mod.Q @ x_next + u @ R @ u)
 
     def error_after(self, u: Array, k: int, x: Array, V: Array) -> Callable[[Array], float]:
         """The estimation error after this loop's update with the reading C x + v, for adversarial v.

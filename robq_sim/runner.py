@@ -384,6 +384,31 @@ def step_scale(s0: float, W: Array) -> float:
     return max(s0, math.sqrt(abs(_diagonal_max(W.diagonal().tolist()))))
 
 
+def _limit(S: float) -> float:
+    """The divergence limit at scale S (:func:`_check_values`')."""
+    return DIVERGENCE_FACTOR * S if S > 0.0 else math.inf
+
+
+class _Scale:
+    """:func:`step_scale` of one loop, remembered for the last W(k) by its bytes (a
+    constant W is one look-up per step)."""
+
+    __slots__ = ("key", "s", "s0", "shape")
+
+    def __init__(self, s0: float) -> None:
+        self.s0 = s0
+        self.key: bytes | None = None
+        self.shape: tuple[int, ...] = ()
+        self.s = math.nan
+
+    def at(self, W: Array) -> float:
+        key = W.tobytes()
+        if key != self.key or W.shape != self.shape:
+            self.s = step_scale(self.s0, W)
+            self.key, self.shape = key, W.shape
+        return self.s
+
+
 def run_loops(env: Environment, loops: Sequence[Loop], steps: int, dt: float,
               recorders: Sequence[Recorder]) -> BaseException | None:
     """Step ``loops`` and ``env`` (seeded) for ``steps`` periods, recording every step.
@@ -425,28 +450,37 @@ def run_loops(env: Environment, loops: Sequence[Loop], steps: int, dt: float,
             scales = [problem_scale(lp.filter.xhat, lp.filter.P) for lp in loops]
             adversarial = env.noise.adversarial  # only adversarial noise asks the loops
             cur = _observed(loops, obs)
+            scaled = [_Scale(s0) for s0 in scales]
+            controls_of = [lp.control for lp in loops]
+            updates = [lp.update for lp in loops]
+            schedules = [lp.model.W for lp in loops]
+            names = [lp.name for lp in loops]
+            filters = [lp.filter for lp in loops]
+            env_step = env.step
+            perf = time.perf_counter
             for k in range(steps):
                 if sigs.signum is not None:
                     raise RunInterrupted(sigs.signum, k)
-                tk = time.perf_counter()
+                tk = perf()
                 controls = cur.controls
-                for lp in loops:
-                    controls.append(lp.control(k))
+                for ctl in controls_of:
+                    controls.append(ctl(k))
                 us = [r.u for r in controls]
-                obs = env.step(us, adversary_for(loops, us, k) if adversarial else None)
-                S = [step_scale(s0, lp.model.W(k)) for s0, lp in zip(scales, loops, strict=True)]
-                for lp, x, s in zip(loops, obs.states, S, strict=True):
-                    check_within(k + 1, lp.name, x, None, None, s)
-                for lp, lo, u in zip(loops, obs.loops, us, strict=True):
-                    lp.update(k, u, lo.y, lo.V, lo.shift)  # type: ignore[arg-type]  # y, V set after a step
-                for lp, s in zip(loops, S, strict=True):
-                    f = lp.filter
-                    check_within(k + 1, lp.name, None, f.xhat, f.P, s)
-                compute_s += time.perf_counter() - tk
+                obs = env_step(us, adversary_for(loops, us, k) if adversarial else None)
+                states, seen = obs.states, obs.loops
+                S = [sc.at(W(k)) for sc, W in zip(scaled, schedules, strict=True)]
+                for name, x, s in zip(names, states, S, strict=True):
+                    if not _entries_within(x.tolist(), _limit(s)):
+                        _check_values(k + 1, name, "x", x, s)
+                for upd, lo, u in zip(updates, seen, us, strict=True):
+                    upd(k, u, lo.y, lo.V, lo.shift)  # type: ignore[arg-type]  # y, V set after a step
+                for name, f, s in zip(names, filters, S, strict=True):
+                    check_within(k + 1, name, None, f.xhat, f.P, s)
+                compute_s += perf() - tk
                 # the stage cost in the frame its bound covers: before a reference change moved
                 # the origin (x(k+1) + shift, the same point)
                 x_old = [x if lo.shift is None else x + lo.shift
-                         for x, lo in zip(obs.states, obs.loops, strict=True)]
+                         for x, lo in zip(states, seen, strict=True)]
                 emitting = True
                 _emit(recorders, loops, cur, dt, x_old)
                 emitting = False
@@ -483,11 +517,17 @@ def run_loops(env: Environment, loops: Sequence[Loop], steps: int, dt: float,
 def _emit(recorders: Sequence[Recorder], loops: Sequence[Loop], step: _Step, dt: float,
           x_next: Sequence[Array] | None) -> None:
     """Hand ``step`` to the recorders, with the stage costs when it completed (x_next)."""
-    recs = []
-    for j, lp in enumerate(loops):
-        r = step.controls[j] if j < len(step.controls) else None
-        stage = lp.stage_cost(x_next[j], r.u) if (r is not None and x_next is not None) else math.nan
-        recs.append(LoopRecord(lp.name, step.states[j], r, stage, lp.m))
-    record = StepRecord(step.k, step.k * dt, tuple(recs), step.extras)
+    controls = step.controls
+    if x_next is not None and len(controls) == len(loops):  # a completed step
+        recs = tuple([LoopRecord(lp.model.name, st, r, lp.stage_cost(x, r.u), lp.model.system.m)
+                      for lp, st, r, x in zip(loops, step.states, controls, x_next, strict=True)])
+    else:
+        out = []
+        for j, lp in enumerate(loops):
+            r = controls[j] if j < len(controls) else None
+            stage = lp.stage_cost(x_next[j], r.u) if (r is not None and x_next is not None) else math.nan
+            out.append(LoopRecord(lp.name, step.states[j], r, stage, lp.m))
+        recs = tuple(out)
+    record = StepRecord(step.k, step.k * dt, recs, step.extras)
     for rec in recorders:
         rec.on_step(record)

@@ -305,6 +305,41 @@ def test_rows_of_one_layout_match_the_row_by_row_conversion(seed):
             assert a.to_pylist() == b.to_pylist(), name
 
 
+@pytest.mark.parametrize("seed", range(4))
+def test_shared_values_of_the_same_keys_changing_kind_match_the_row_by_row_conversion(seed):
+    # the shared values' columns are remembered for the keys of the last call: a value of
+    # the same key whose shape or kind changed (an array of another size, None, a bool
+    # where an int was) takes the general path, and a grown buffer forgets the columns
+    rng = np.random.default_rng(300 + seed)
+    rec = TrajectoryRecorder(capacity=int(rng.integers(1, 5)))
+    merged = []
+    for k in range(int(rng.integers(40, 120))):
+        rows = [[str(rng.choice(["X", "Y"])), k, rng.standard_normal(2),
+                 rng.standard_normal((2, 2)), float(rng.standard_normal()),
+                 bool(rng.uniform() < 0.5), None] for _ in range(int(rng.integers(1, 4)))]
+        shared = {"tool": rng.standard_normal(3), "count": int(rng.integers(0, 5)),
+                  "r_mm": float(rng.uniform())}
+        u = rng.uniform()
+        if u < 0.1:
+            shared["tool"] = rng.standard_normal(4)  # another shape under the same key
+        elif u < 0.2:
+            shared["count"] = None
+        elif u < 0.3:
+            shared["r_mm"] = int(rng.integers(0, 3))  # another kind, stored as a float
+        rec.append_layout(_LAYOUT, rows, shared)
+        merged.extend({**dict(zip(_LAYOUT, vals, strict=True)), **shared} for vals in rows)
+    got, ref = rec.table(), _reference_table(merged)
+    assert got.column_names == ref.column_names
+    assert got.schema == ref.schema
+    for name in ref.column_names:
+        a, b = got.column(name), ref.column(name)
+        assert a.is_null().to_pylist() == b.is_null().to_pylist(), name
+        if pa.types.is_floating(b.type):
+            assert a.to_numpy().tobytes() == b.to_numpy().tobytes(), name
+        else:
+            assert a.to_pylist() == b.to_pylist(), name
+
+
 def test_columnar_recorder_fails_as_the_conversion_does_on_unconvertible_kinds():
     rows = [{"m": 1.5}, {"m": "text"}]
     rec = TrajectoryRecorder()

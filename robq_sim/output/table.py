@@ -215,8 +215,10 @@ class TrajectoryRecorder:
         self._blocks: dict[tuple[str, tuple[int, ...]], tuple[list[str], Array]] = {}
         # key -> (shape, block) of the key's last array: the block a row of the same shape takes
         self._last: dict[str, tuple[tuple[int, ...], Array]] = {}
-        # id(keys) -> (keys, per key its array shape or None, its block or scalar list)
+        # id(keys) -> (keys, the arrays' (position, shape, block), the scalars' (position, list))
         self._plans: dict[int, tuple[tuple[str, ...], tuple[Any, ...], tuple[Any, ...]]] = {}
+        # the last shared values' keys and, per key, (array shape, block) or (None, list)
+        self._shared_plan: tuple[tuple[str, ...], tuple[Any, ...]] | None = None
         self._order: list[str] = []  # flat names in order of first appearance
         self._seen: set[str] = set()
 
@@ -233,6 +235,7 @@ class TrajectoryRecorder:
             self._blocks[key] = (names, nb)
         self._last.clear()
         self._plans.clear()
+        self._shared_plan = None
         self._cap = cap
 
     def _name(self, name: str) -> None:
@@ -352,52 +355,75 @@ class TrajectoryRecorder:
 
     def _append_values(self, keys: tuple[str, ...], values: Sequence[Any]) -> None:
         """One row of a layout (:meth:`append_layout`); the row's columns exist after the
-        first row of the layout, which the general :meth:`append` stores."""
+        first row of the layout, which the general :meth:`append` stores. The layout's
+        plan: its arrays (position, shape, block) and its scalars (position, list)."""
         r = self.rows
         entry = self._plans.get(id(keys))
         if r < self._cap and entry is not None and entry[0] is keys and len(values) == len(keys):
             ndarray = np.ndarray
-            for shape, store, v in zip(entry[1], entry[2], values, strict=False):  # lengths checked
-                if shape is None:  # a scalar column's list of values
-                    if not isinstance(v, ndarray):
-                        if len(store) != r:
-                            if len(store) < r:
-                                store.extend([None] * (r - len(store)))
-                            else:
-                                del store[r:]
-                        store.append(v)
-                        continue
-                elif type(v) is ndarray and v.shape == shape:  # the block of this shape
-                    store[r] = v
-                    continue
-                break  # a value of another kind or shape: the general path stores the row
+            for i, shape, block in entry[1]:
+                v = values[i]
+                if type(v) is not ndarray or v.shape != shape:
+                    break  # a value of another kind or shape: the general path stores the row
+                block[r] = v
             else:
-                self.rows = r + 1
-                return
+                for i, store in entry[2]:
+                    v = values[i]
+                    if isinstance(v, ndarray):
+                        break
+                    if len(store) != r:
+                        if len(store) < r:
+                            store.extend([None] * (r - len(store)))
+                        else:
+                            del store[r:]
+                    store.append(v)
+                else:
+                    self.rows = r + 1
+                    return
         self.append(dict(zip(keys, values, strict=True)))
-        shapes: list[tuple[int, ...] | None] = []
-        stores: list[Any] = []
-        for key, v in zip(keys, values, strict=True):
+        arrays: list[tuple[int, tuple[int, ...], Array]] = []
+        scalars: list[tuple[int, list[Any]]] = []
+        for i, (key, v) in enumerate(zip(keys, values, strict=True)):
             if isinstance(v, np.ndarray):
                 shape, block = self._last[key]
-                shapes.append(shape)
-                stores.append(block)
+                arrays.append((i, shape, block))
             else:
-                shapes.append(None)
-                stores.append(self._scalars[key].values)
-        self._plans[id(keys)] = (keys, tuple(shapes), tuple(stores))
+                scalars.append((i, self._scalars[key].values))
+        self._plans[id(keys)] = (keys, tuple(arrays), tuple(scalars))
 
     def _put_shared(self, shared: Mapping[str, Any], r0: int, n: int) -> None:
         """Store ``shared`` for rows r0 .. r0 + n - 1 (their own columns are other ones)."""
         while self._cap < r0 + n:
             self._grow()
+        keys = tuple(shared)
+        plan = self._shared_plan
+        if plan is not None and plan[0] == keys:  # the columns of the last call's values
+            ndarray = np.ndarray
+            for (shape, store), val in zip(plan[1], shared.values(), strict=True):
+                if shape is None:
+                    if isinstance(val, ndarray):
+                        break
+                    if len(store) != r0:
+                        if len(store) < r0:
+                            store.extend([None] * (r0 - len(store)))
+                        else:
+                            del store[r0:]
+                    store.extend([val] * n)
+                elif type(val) is ndarray and val.shape == shape:
+                    store[r0:r0 + n] = val
+                else:
+                    break  # another kind or shape: the general path stores them all
+            else:
+                return
         last = self._last
         scalars = self._scalars
+        stores: list[tuple[tuple[int, ...] | None, Any]] = []
         for key, val in shared.items():
             if isinstance(val, np.ndarray):
                 slot = last.get(key)
                 block = slot[1] if slot is not None and slot[0] == val.shape else self._block(key, val)
                 block[r0:r0 + n] = val
+                stores.append((val.shape, block))
                 continue
             col = scalars.get(key)
             if col is None:
@@ -409,6 +435,8 @@ class TrajectoryRecorder:
                 else:
                     del vals[r0:]
             vals.extend([val] * n)
+            stores.append((None, vals))
+        self._shared_plan = (keys, tuple(stores))
 
     def truncate(self, rows: int) -> None:
         """Keep the first ``rows`` rows of the buffer (the rest, including a row cut short

@@ -109,6 +109,9 @@ def ball_point_floats(rng: np.random.Generator, n: int, kind: str) -> list[float
         return [v / nrm * f for v in d]
     return [v / nrm for v in d]
 
+#: float64's dtype (an identity test before the slower equality)
+_F64 = np.dtype(np.float64)
+
 #: The closed form of a 2 x 2 membership decides only pivots above this ratio (8 times
 #: the definiteness threshold 2 n eps; below, the general path's own test decides).
 _PIVOT_SURE_2 = 4.0 * roundoff_tolerance(2)
@@ -244,15 +247,17 @@ class Ellipsoid:
         bool or ndarray of bool
             The verdict for one point, or one per row.
         """
-        if type(points) is np.ndarray and points.shape == (2,) and self.center.shape == (2,):
-            if points.dtype == np.float64 and self.center.dtype == np.float64:
+        c = self.center
+        if type(points) is np.ndarray and points.shape == (2,) and c.shape == (2,):
+            if ((points.dtype is _F64 or points.dtype == np.float64)
+                    and (c.dtype is _F64 or c.dtype == np.float64)):
                 p0, p1 = points.tolist()
-                c0, c1 = self.center.tolist()
+                c0, c1 = c.tolist()
                 d0, d1 = p0 - c0, p1 - c1  # in floats: numpy's difference, to the bit
             else:
-                d0, d1 = (points - self.center).tolist()
+                d0, d1 = (points - c).tolist()
             S = self.shape
-            if S.dtype == np.float64:
+            if S.dtype is _F64 or S.dtype == np.float64:
                 (s00, s01), (_, s11) = S.tolist()
             else:
                 s00, s01, s11 = float(S[0, 0]), float(S[0, 1]), float(S[1, 1])
