@@ -441,6 +441,7 @@ def run_loops(env: Environment, loops: Sequence[Loop], steps: int, dt: float,
     cur: _Step | None = None
     t_start = time.perf_counter()
     compute_s = 0.0
+    plant_s = 0.0
     emitting = False
     with _Signals() as sigs:
         try:
@@ -466,7 +467,9 @@ def run_loops(env: Environment, loops: Sequence[Loop], steps: int, dt: float,
                 for ctl in controls_of:
                     controls.append(ctl(k))
                 us = [r.u for r in controls]
+                tp = perf()
                 obs = env_step(us, adversary_for(loops, us, k) if adversarial else None)
+                plant_s += perf() - tp
                 states, seen = obs.states, obs.loops
                 S = [sc.at(W(k)) for sc, W in zip(scaled, schedules, strict=True)]
                 for name, x, s in zip(names, states, S, strict=True):
@@ -508,7 +511,7 @@ def run_loops(env: Environment, loops: Sequence[Loop], steps: int, dt: float,
                 _emit(recorders, loops, cur, dt, None)
         finally:
             sigs.final = True
-            end = RunEnd(error, time.perf_counter() - t_start, compute_s, interrupted)
+            end = RunEnd(error, time.perf_counter() - t_start, compute_s, interrupted, plant_s)
             for rec in recorders:
                 rec.close(end)
     return error

@@ -41,6 +41,10 @@ def test_bench_quick_writes_every_row(tmp_path, capsys) -> None:
         fl = ar["mj_step_floor"]
         assert fl["nstep"] == 10 and fl["us_per_control_step"] > 0
         assert math.isclose(fl["loop_share"], fl["us_per_control_step"] * ar["steps"] * 1e-6 / ar["wall_s"])
+        # the loop's wall split at the environment's step: the two parts add up to it
+        assert fl["us_in_plant"] > 0 and fl["us_outside_plant"] > 0
+        assert math.isclose((fl["us_in_plant"] + fl["us_outside_plant"]) * ar["steps"] * 1e-6,
+                            ar["wall_s"])
     al = res["arm_loop"]
     assert al["physics_steps"] == 10 * al["steps"] and al["median_us"] > 0
     assert al["contact_steps"] == 0  # the floor guard never handed a step to contacts

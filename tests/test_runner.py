@@ -238,3 +238,11 @@ def test_inconsistent_measurements_are_skipped_and_recorded_when_asked():
     events = r.summary["filter_events"]
     assert events and events[0]["k"] == 5 and events[0]["event"] == "skipped"
     assert r.table.num_rows == 11  # the run went on
+
+
+def test_summary_splits_the_compute_time_at_the_environment():
+    # plant_s is the environment's steps, a part of compute_s, itself a part of the wall
+    from robq_sim.runner import run
+
+    s = run("paper-example2", seed=1, figures=False, progress=False).summary
+    assert 0.0 < s["plant_s"] <= s["compute_s"] <= s["wall_s"]

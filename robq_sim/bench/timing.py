@@ -363,6 +363,9 @@ def bench_arm_run(steps: int = 1000, scenario: str = "arm") -> dict[str, Any]:
     wall = r.summary["wall_s"]
     floor = mj_step_floor(scenario, steps)
     floor["loop_share"] = floor["us_per_control_step"] * steps * 1e-6 / wall
+    # the loop's wall outside the environment's steps (the loops, the checks, the rows)
+    floor["us_outside_plant"] = (wall - r.summary["plant_s"]) / steps * 1e6
+    floor["us_in_plant"] = r.summary["plant_s"] / steps * 1e6
     return {"steps": steps, "sim_s": sim_s, "wall_s": wall, "compute_s": r.summary["compute_s"],
             "realtime_factor": sim_s / wall, "containment_rate": r.summary["containment_rate"],
             "mj_step_floor": floor}
@@ -646,7 +649,10 @@ def _floor_text(row: dict[str, Any]) -> str:
         return ""
     return (f"\n  raw mujoco.mj_step(m, d, {fl['nstep']}) on the same model: "
             f"{fl['us_per_control_step']:.1f} us per control step; the whole loop runs at "
-            f"{100 * fl['loop_share']:.1f}% of that floor's speed")
+            f"{100 * fl['loop_share']:.1f}% of that floor's speed"
+            + (f" (per control step: {fl['us_in_plant']:.0f} us in the environment's step, "
+               f"{fl['us_outside_plant']:.0f} us in the loops and the rows)"
+               if "us_in_plant" in fl else ""))
 
 
 def bench_servo_architectures(steps: int = 1000) -> dict[str, dict[str, float]]:

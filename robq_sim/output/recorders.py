@@ -80,12 +80,16 @@ class RunEnd(NamedTuple):
         Its compute time, s.
     interrupted : bool
         True when an exception other than a run failure (e.g. Ctrl-C) stopped it.
+    plant_s : float
+        The part of ``compute_s`` spent in the environment's steps (the plant, its sensor
+        and the task), s: the rest of the loop is the loops' own work and the recording.
     """
 
     error: BaseException | None
     wall_s: float
     compute_s: float
     interrupted: bool = False
+    plant_s: float = 0.0
 
 
 class Recorder(ABC):
@@ -275,6 +279,7 @@ class TableRecorder(Recorder):
         summary.setdefault("status", "ok")
         summary["wall_s"] = end.wall_s
         summary["compute_s"] = end.compute_s
+        summary["plant_s"] = end.plant_s
         summary["versions"] = package_versions()
         if self.rows.streaming:  # the rows are in the file: the metrics read their columns
             path = self.out_dir / "trajectory.parquet"  # type: ignore[operator]
