@@ -116,9 +116,11 @@ class Loop:
         self._control_fast = hook() if hook is not None else None
         hook = getattr(self.filter, "_bound_path", None)
         self._filter_fast = hook() if hook is not None else None
-        R = self.model.R
-        #: R's one entry for m = 1 (float64), else None: the stage cost's scalar term
-        self._r00 = float(R[0, 0]) if R.shape == (1, 1) and R.dtype == np.float64 else None
+        R, Q = self.model.R, self.model.Q
+        #: R's one entry for m = 1 (float64 R and Q), else None: the stage cost's scalar term
+        self._r00 = (float(R[0, 0]) if R.shape == (1, 1) and R.dtype == np.float64
+                     and type(Q) is np.ndarray and Q.dtype == np.float64 else None)
+        self._Q = Q
 
     @property
     def name(self) -> str:
@@ -248,10 +250,13 @@ class Loop:
         """
         mod = self.model
         r00 = self._r00
-        if r00 is not None and type(u) is np.ndarray and u.shape == (1,) and u.dtype is _F64:
-            # m = 1: numpy's u @ R and its @ u are dots of one entry, 0 + a b: in floats
+        if (r00 is not None and type(u) is np.ndarray and u.shape == (1,) and u.dtype is _F64
+                and type(x_next) is np.ndarray and x_next.dtype is _F64):
+            # m = 1: numpy's u @ R and its @ u are dots of one entry, 0 + a b: in floats;
+            # x' Q x by ndarray.dot, the same BLAS calls as @ for float64 (tests/test_loops.py)
+            # at half its overhead
             u0 = u.item()
-            return float(x_next @ mod.Q @ x_next) + (0.0 + (0.0 + u0 * r00) * u0)
+            return float(x_next.dot(self._Q).dot(x_next)) + (0.0 + (0.0 + u0 * r00) * u0)
         R = mod.R
         if R.shape == (1, 1) and u.shape == (1,) and R.dtype == u.dtype == np.float64:
             u0 = float(u[0])

@@ -187,3 +187,28 @@ def test_the_runners_loops_take_the_bound_paths() -> None:
     assert all(lp._control_fast is not None and lp._filter_fast is not None for lp in loops)
     cv = build_loops(load_scenario("paper-example2"), "robust", "cvxpy", "clarabel")
     assert all(lp._control_fast is None for lp in cv)
+
+
+def test_stage_cost_is_numpys_formula_bit_for_bit() -> None:
+    # the loop's stage cost (x'Qx by ndarray.dot and the m = 1 term in floats) against
+    # numpy's float(x @ Q @ x + u @ R @ u) on 20000 random draws: Q symmetric PSD and
+    # general, entries over 1e-6..1e6, n = 2 (the loops') and 3
+    from robq_sim.loops import Loop, LoopModel
+    from robq_sim.systems import DiscreteSystem
+
+    rng = np.random.default_rng(21)
+    for i in range(20000):
+        n = 2 if i % 4 else 3
+        Q = rng.standard_normal((n, n)) * 10.0 ** rng.uniform(-6, 6)
+        if i % 2:
+            Q = Q @ Q.T
+        R = np.array([[10.0 ** rng.uniform(-6, 6)]])
+        sysd = DiscreteSystem(np.eye(n), np.ones((n, 1)), np.eye(1, n))
+        lp = Loop(LoopModel("x", sysd, Q, R, lambda k, n=n: np.eye(n)),
+                  SetMembershipFilter(np.zeros(n), np.eye(n)), FastRobustController())
+        x = rng.standard_normal(n) * 10.0 ** rng.uniform(-6, 6)
+        u = rng.standard_normal(1) * 10.0 ** rng.uniform(-6, 6)
+        ref = float(x @ Q @ x + u @ R @ u)
+        got = lp.stage_cost(x, u)
+        assert repr(got) == repr(ref), (i, got, ref)
+        assert float(x.dot(Q).dot(x)) == float(x @ Q @ x)
