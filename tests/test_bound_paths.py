@@ -105,6 +105,13 @@ def test_bound_path_is_not_taken_for_a_subclass() -> None:
 
     assert Mine()._bound_path() is None
     assert FastRobustController()._bound_path() is not None
+    patched = FastRobustController()
+    patched.control = lambda step: None  # type: ignore[method-assign]  # an instance's own
+    assert patched._bound_path() is None
+    f = SetMembershipFilter(np.zeros(2), np.eye(2))
+    assert f._bound_path() is not None
+    f.step = lambda *a, **k: None  # type: ignore[method-assign]
+    assert f._bound_path() is None
 
 
 def _spd2(rng: np.random.Generator, scale: float) -> np.ndarray:

@@ -858,9 +858,10 @@ class FastRobustController(Controller):
         self._memo = None
 
     def _bound_path(self) -> Callable[..., ControlResult] | None:
-        """The runner's way to :meth:`control` (``_control_bound``), or None for a subclass
-        whose ``control`` is its own."""
-        return self._control_bound if type(self).control is _PLAIN_CONTROL else None
+        """The runner's way to :meth:`control` (``_control_bound``), or None for a subclass,
+        a class or an instance whose ``control`` is another one."""
+        plain = type(self).control is _PLAIN_CONTROL and "control" not in self.__dict__
+        return self._control_bound if plain else None
 
     def control(self, step: ControlStep) -> ControlResult:
         """The control for step k by the certified fast solve, or by CVXPY when it is not certified.

@@ -337,8 +337,9 @@ class SetMembershipFilter:
 
     def _bound_path(self) -> Callable[..., FilterStep] | None:
         """The runner's way to ``step(..., check=False)`` (``_step_bound``), or None for a
-        subclass or wrapper whose ``step`` is its own."""
-        return self._step_bound if type(self).step is _PLAIN_STEP else None
+        subclass, a class or an instance whose ``step`` is another one."""
+        plain = type(self).step is _PLAIN_STEP and "step" not in self.__dict__
+        return self._step_bound if plain else None
 
     def _step_bound(self, u: Array, y: Array, A: Array, B: Array, C: Array, W: Array,
                     V: Array) -> FilterStep:
