@@ -165,6 +165,9 @@ CHUNK_ROWS = 8192
 ROW_GROUP_ROWS = 65536
 
 
+_F64 = pa.float64()
+
+
 def _missing(arrow_type: pa.DataType, n: int) -> pa.Array:
     """n missing values of a column of ``arrow_type``: NaN for float64, else null."""
     if pa.types.is_floating(arrow_type):
@@ -515,10 +518,24 @@ class TrajectoryRecorder:
 
     def _chunk_table(self, chunks: Sequence[tuple[int, Mapping[str, pa.Array | None]]],
                      names: Sequence[str]) -> pa.Table:
-        """The converted chunks as one table of ``names`` (missing values typed)."""
+        """The converted chunks as one table of ``names`` (missing values typed); one chunk
+        is the table of its arrays as they are (no chunked arrays to build)."""
+        types = self._types
+        if len(chunks) == 1:
+            n, arrays = chunks[0]
+            one = []
+            for nm in names:
+                t = types.get(nm, _F64)
+                a = arrays.get(nm)
+                if a is None:
+                    a = _missing(t, n)
+                elif a.type != t:
+                    a = a.cast(t)
+                one.append(a)
+            return pa.Table.from_arrays(one, names=list(names))
         cols = []
         for nm in names:
-            t = self._types.get(nm, pa.float64())
+            t = types.get(nm, _F64)
             parts = []
             for n, arrays in chunks:
                 a = arrays.get(nm)
