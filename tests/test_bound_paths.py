@@ -219,3 +219,27 @@ def test_stage_cost_is_numpys_formula_bit_for_bit() -> None:
         got = lp.stage_cost(x, u)
         assert repr(got) == repr(ref), (i, got, ref)
         assert float(x.dot(Q).dot(x)) == float(x @ Q @ x)
+
+
+def test_remembered_scale_is_step_scale() -> None:
+    # the runner's per-loop scale, remembered for the last W by its bytes and shape: the
+    # same number as step_scale for a constant W, a W changed in place, another shape,
+    # NaN and -0.0 entries
+    from robq_sim.runner import _Scale, step_scale
+
+    rng = np.random.default_rng(8)
+    sc = _Scale(0.5)
+    W = np.diag([4.0, 1.0])
+    for i in range(3000):
+        pick = rng.uniform()
+        if pick < 0.3:
+            W[rng.integers(0, W.shape[0]), rng.integers(0, W.shape[0])] = rng.uniform(0, 9)
+        elif pick < 0.35:
+            W = np.diag(rng.uniform(0, 9, int(rng.integers(1, 4))))
+        elif pick < 0.37:
+            W = W.copy()
+            W[0, 0] = math.nan
+        elif pick < 0.39:
+            W = np.diag([-0.0, 0.25])
+        got, ref = sc.at(W), step_scale(0.5, W)
+        assert repr(got) == repr(ref), (i, W, got, ref)
