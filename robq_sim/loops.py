@@ -253,7 +253,7 @@ class Loop:
         if (r00 is not None and type(u) is np.ndarray and u.shape == (1,) and u.dtype is _F64
                 and type(x_next) is np.ndarray and x_next.dtype is _F64):
             # m = 1: numpy's u @ R and its @ u are dots of one entry, 0 + a b: in floats;
-            # x' Q x by ndarray.dot, the same BLAS calls as @ for float64 (tests/test_loops.py)
+            # x' Q x by ndarray.dot, the same BLAS calls as @ for float64 (tests/test_bound_paths.py)
             # at half its overhead
             u0 = u.item()
             return float(x_next.dot(self._Q).dot(x_next)) + (0.0 + (0.0 + u0 * r00) * u0)
