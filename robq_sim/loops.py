@@ -22,6 +22,8 @@ from robq_sim.systems import DiscreteSystem
 
 __all__ = ["Loop", "LoopModel", "LoopState", "adversary_for"]
 
+_F64 = np.dtype(np.float64)
+
 
 
 class LoopModel(NamedTuple):
@@ -103,6 +105,22 @@ class Loop:
         self.u_prev: Array | None = None
         self.last: FilterStep | None = None
         self.last_ms = math.nan
+        self._bind()
+
+    def _bind(self) -> None:
+        """The controller's and the filter's paths for a run whose model arrays are fixed
+        (``_bound_path`` of the fast controller; the filter's ``_step_bound``): the same
+        numbers as ``control(step)`` and ``step(..., check=False)``, without rebuilding and
+        rechecking what the model fixed."""
+        hook = getattr(self.controller, "_bound_path", None)
+        self._control_fast = hook() if hook is not None else None
+        hook = getattr(self.filter, "_bound_path", None)
+        self._filter_fast = hook() if hook is not None else None
+        R, Q = self.model.R, self.model.Q
+        #: R's one entry for m = 1 (float64 R and Q), else None: the stage cost's scalar term
+        self._r00 = (float(R[0, 0]) if R.shape == (1, 1) and R.dtype == np.float64
+                     and type(Q) is np.ndarray and Q.dtype == np.float64 else None)
+        self._Q = Q
 
     @property
     def name(self) -> str:
@@ -127,6 +145,7 @@ class Loop:
         self.u_prev = None
         self.last = None
         self.last_ms = math.nan
+        self._bind()
 
     def control(self, k: int) -> ControlResult:
         """u(k) from the estimate at k, W(k) and the reading y(k).
@@ -141,6 +160,10 @@ class Loop:
         ControlResult
             The controller's result (u and, for the robust law, lambda and the bound).
         """
+        fast = self._control_fast
+        if fast is not None:
+            est, mod = self.filter.estimate, self.model
+            return fast(k, est.center, est.shape, mod.W(k), mod, self.control_step)
         return self.controller.control(self.control_step(k))
 
     def control_step(self, k: int) -> ControlStep:
@@ -179,8 +202,12 @@ class Loop:
             estimate's centre and (through C) to the reading; None otherwise.
         """
         s = self.model.system
+        fast = self._filter_fast
         t0 = time.perf_counter()
-        fs = self.filter.step(u, y, A=s.A, B=s.B, C=s.C, W=self.model.W(k), V=V, check=False)
+        if fast is not None:
+            fs = fast(u, y, s.A, s.B, s.C, self.model.W(k), V)
+        else:
+            fs = self.filter.step(u, y, A=s.A, B=s.B, C=s.C, W=self.model.W(k), V=V, check=False)
         self.last_ms = (time.perf_counter() - t0) * 1e3
         self.last = fs
         if shift is not None:
@@ -221,12 +248,20 @@ class Loop:
         float
             The stage cost.
         """
-        R = self.model.R
+        mod = self.model
+        r00 = self._r00
+        if (r00 is not None and type(u) is np.ndarray and u.shape == (1,) and u.dtype is _F64
+                and type(x_next) is np.ndarray and x_next.dtype is _F64):
+            # m = 1: numpy's u @ R and its @ u are dots of one entry, 0 + a b: in floats;
+            # x' Q x by ndarray.dot, the same BLAS calls as @ for float64 (tests/test_bound_paths.py)
+            # at half its overhead
+            u0 = u.item()
+            return float(x_next.dot(self._Q).dot(x_next)) + (0.0 + (0.0 + u0 * r00) * u0)
+        R = mod.R
         if R.shape == (1, 1) and u.shape == (1,) and R.dtype == u.dtype == np.float64:
-            # m = 1: numpy's u @ R and its @ u are dots of one entry, 0 + a b: in floats
             u0 = float(u[0])
-            return float(x_next @ self.model.Q @ x_next) + (0.0 + (0.0 + u0 * float(R[0, 0])) * u0)
-        return float(x_next @ self.model.Q @ x_next + u @ R @ u)
+            return float(x_next @ mod.Q @ x_next) + (0.0 + (0.0 + u0 * float(R[0, 0])) * u0)
+        return float(x_next @ mod.Q @ x_next + u @ R @ u)
 
     def error_after(self, u: Array, k: int, x: Array, V: Array) -> Callable[[Array], float]:
         """The estimation error after this loop's update with the reading C x + v, for adversarial v.
