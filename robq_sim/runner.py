@@ -409,6 +409,14 @@ class _Scale:
         return self.s
 
 
+def _interruption(exc: KeyboardInterrupt, k_at: int) -> RunInterrupted:
+    """The RunInterrupted a run ends with: ``exc`` itself when it names its step, else one
+    at ``k_at`` (a Ctrl-C outside the loop's own handler is SIGINT)."""
+    if isinstance(exc, RunInterrupted):
+        return exc if exc.k is not None else RunInterrupted(exc.signum, k_at)
+    return RunInterrupted(signal.SIGINT, k_at)
+
+
 def run_loops(env: Environment, loops: Sequence[Loop], steps: int, dt: float,
               recorders: Sequence[Recorder]) -> BaseException | None:
     """Step ``loops`` and ``env`` (seeded) for ``steps`` periods, recording every step.
@@ -496,11 +504,7 @@ def run_loops(env: Environment, loops: Sequence[Loop], steps: int, dt: float,
             cur = None
         except KeyboardInterrupt as exc:  # Ctrl-C / SIGTERM: keep the rows, say where
             sigs.final = True
-            k_at = cur.k if cur is not None else 0
-            if isinstance(exc, RunInterrupted):
-                error = exc if exc.k is not None else RunInterrupted(exc.signum, k_at)
-            else:  # Ctrl-C outside the loop's own handler (another thread's handler, ...)
-                error = RunInterrupted(signal.SIGINT, k_at)
+            error = _interruption(exc, cur.k if cur is not None else 0)
             interrupted = True
             if cur is not None and not emitting:
                 _emit(recorders, loops, cur, dt, None)
