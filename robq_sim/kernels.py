@@ -1,9 +1,13 @@
 """The compiled (numba) kernel modules, imported on first use with a notice if that is slow.
 
-The kernels are ``@njit(cache=True)`` with explicit signatures: importing their module
-compiles them the first time after an install or a change of the code (about a minute of
+The kernels are ``@njit(cache=True)``, the entry points with an explicit signature: the
+first process after an install or a change of the code compiles them (about a minute of
 CPU for all of them) and writes the machine code beside the module (or under
-``NUMBA_CACHE_DIR``); later processes load it in well under a second. So that a first
+``NUMBA_CACHE_DIR``); later processes load it in well under a second. The kernel modules
+take :func:`njit` from here, not from numba: an entry point with a signature is compiled
+(or loaded from the cache) on its first call, not at import, so a process loads the
+machine code of the kernels it calls and no other (a 1-step ``paper-example2`` run: two
+of the seven). So that a first
 run does not look hung, an import still going after :data:`NOTICE_AFTER_S` prints one line
 on stderr, on its own line (a progress bar being drawn is cleared first), wherever
 progress is shown: a terminal, or the command line's progress lines off one; never under
@@ -21,6 +25,7 @@ the same seed with the same ``ROBQ_KERNELS`` reproduces its table bit for bit.
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import importlib
 import importlib.util
@@ -31,6 +36,7 @@ import threading
 import time
 from pathlib import Path
 from types import ModuleType
+from typing import Any
 
 from robq_sim.errors import ConfigError
 from robq_sim.progress import notice, progress_enabled, progress_lines
@@ -43,6 +49,7 @@ __all__ = [
     "kernels_compiled",
     "load_kernels",
     "marker_path",
+    "njit",
     "set_kernel_path",
 ]
 
@@ -54,6 +61,100 @@ KERNEL_MODULES = ("robq_sim.control._fast_kernels", "robq_sim.sets.filter_kernel
 STALE_LOCK_S = 900.0
 
 _path: str | None = None
+
+
+def njit(signature: Any = None, *, cache: bool = False) -> Any:
+    """``numba.njit``, with an explicit signature compiled on the first call, not at once.
+
+    ``@njit(sig, cache=True)`` declares the one signature the kernel takes: on its first
+    call (from Python, or when a kernel that calls it is compiled) that signature is
+    compiled, or its machine code loaded from numba's cache, and compiling is then switched
+    off, so that an argument of another type is a TypeError as with ``numba.njit(sig)``,
+    never a new compilation. Without a signature it is ``numba.njit(cache=...)``. The
+    dispatcher is built as ``numba.njit`` builds it (nopython, the default bounds check,
+    no locals): the same cache entries, the same machine code.
+
+    Parameters
+    ----------
+    signature : str, numba signature, or callable, optional
+        The signature, or the function (``@njit`` without arguments).
+    cache : bool, optional
+        Cache the machine code on disk (numba's ``cache``).
+
+    Returns
+    -------
+    callable
+        The decorator, or the dispatcher when given the function.
+    """
+    import numba
+    from numba.core import sigutils
+
+    if signature is None:
+        return numba.njit(cache=cache)
+    if not sigutils.is_signature(signature):  # @njit on the function itself
+        return numba.njit(signature, cache=cache)
+    cls = _on_first_call_class()
+
+    def wrap(func: Any) -> Any:
+        disp = cls(py_func=func, locals={}, targetoptions={"nopython": True, "boundscheck": None})
+        if cache:
+            disp.enable_caching()
+        disp._declared = (signature,)
+        return disp
+
+    return wrap
+
+
+@functools.cache
+def _on_first_call_class() -> type:
+    """numba's CPU dispatcher, compiling its declared signatures on the first use."""
+    from numba.core import typeinfer
+    from numba.core.registry import CPUDispatcher
+
+    class OnFirstCallDispatcher(CPUDispatcher):  # type: ignore[misc,valid-type]
+        _declared: tuple[Any, ...] = ()
+        _ready = False
+        _declaring = False
+        #: one for all (re-entrant: compiling a kernel may need a callee's signature)
+        _ready_lock = threading.RLock()
+
+        def _declare(self) -> None:
+            if self._ready:
+                return
+            with self._ready_lock:  # another thread waits here; this one may re-enter
+                if self._ready or self._declaring:
+                    return
+                self._declaring = True
+                try:
+                    with typeinfer.register_dispatcher(self):
+                        for sig in self._declared:
+                            self.compile(sig)
+                    self.disable_compile()
+                    self._ready = True
+                finally:
+                    self._declaring = False
+
+        def _compile_for_args(self, *args: Any, **kws: Any) -> Any:
+            if not self._ready:
+                self._declare()
+                return self(*args, **kws)
+            return super()._compile_for_args(*args, **kws)
+
+        def get_call_template(self, args: Any, kws: Any) -> Any:
+            self._declare()
+            return super().get_call_template(args, kws)
+
+        @property
+        def signatures(self) -> list[Any]:
+            self._declare()
+            return list(self.overloads)
+
+        @property
+        def nopython_signatures(self) -> list[Any]:
+            self._declare()
+            return [c.signature for c in self.overloads.values() if not c.objectmode]
+
+    return OnFirstCallDispatcher
 
 
 def _cache_dir() -> Path:

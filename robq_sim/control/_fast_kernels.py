@@ -20,7 +20,8 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit
+
+from robq_sim.kernels import njit
 
 __all__ = ["boundary_point", "control_step", "evaluate", "lmax", "per_step", "prepare", "prepare_factor",
            "solve_control", "whiten", "whiten_q"]

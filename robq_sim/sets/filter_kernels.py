@@ -36,8 +36,9 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import float64, int64, njit
+from numba import float64, int64
 
+from robq_sim.kernels import njit
 from robq_sim.sets.kernel_layout import (
     OUT_BETA,
     OUT_BETA_MIN,
