@@ -135,9 +135,11 @@ def _on_first_call_class() -> type:
                     self._declaring = False
 
         def _compile_for_args(self, *args: Any, **kws: Any) -> Any:
+            # numba calls what this returns with the arguments: once declared, the
+            # dispatcher itself (which takes them or raises TypeError)
             if not self._ready:
                 self._declare()
-                return self(*args, **kws)
+                return self
             return super()._compile_for_args(*args, **kws)
 
         def get_call_template(self, args: Any, kws: Any) -> Any:

@@ -117,3 +117,34 @@ def test_fast_run_loads_no_oracle_and_no_scipy_signal(scenario: str) -> None:
 def test_run_probe_sees_the_oracle() -> None:
     """Tamper: the same probe reports cvxpy when the run's backend is the CVXPY oracle."""
     assert "cvxpy" in _loaded_by_run("paper-example2", "cvxpy")
+
+
+_KERNELS_PROBE = """
+import json, sys
+from robq_sim.kernels import set_kernel_path
+from robq_sim.runner import run
+set_kernel_path("compiled")
+run("paper-example2", seed=1, steps={steps}, figures=False, progress=False)
+loaded = {{}}
+for name in ("robq_sim.control._fast_kernels", "robq_sim.sets.filter_kernels"):
+    mod = sys.modules[name]
+    for attr in sorted(vars(mod)):
+        disp = getattr(mod, attr)
+        if type(disp).__name__ == "OnFirstCallDispatcher":
+            loaded[attr] = len(disp.overloads)
+print(json.dumps(loaded))
+"""
+
+
+def test_a_run_loads_the_machine_code_of_the_kernels_it_calls_only() -> None:
+    """An n = 2 run calls the n = 2 filter step and the control step: the kernels of other
+    sizes (declared with a signature) are not loaded from numba's cache, as they were when
+    every declared signature was compiled at import."""
+    env = {**os.environ, "PYTHONPATH": str(REPO)}
+    proc = subprocess.run([sys.executable, "-c", _KERNELS_PROBE.format(steps=2)],
+                          capture_output=True, text=True, env=env, timeout=600, check=False)
+    assert proc.returncode == 0, proc.stderr
+    loaded = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert {"control_step", "step2", "predict_n", "fuse_scalar_n"} <= set(loaded)
+    assert loaded["control_step"] == 1 and loaded["step2"] == 1
+    assert loaded["predict_n"] == 0 and loaded["fuse_scalar_n"] == 0

@@ -114,3 +114,69 @@ def test_notice_is_on_its_own_line_below_a_bar(fake_module, capsys):
 def test_real_kernel_modules_load():
     for name in ("robq_sim.control._fast_kernels", "robq_sim.sets.filter_kernels"):
         assert kernels.load_kernels(name).__name__ == name
+
+
+def _declared_kernel() -> Any:
+    """A fresh kernel with one declared signature, not cached (a new dispatcher per test)."""
+
+    def twice(x):  # pragma: no cover - compiled
+        return 2.0 * x[0]
+
+    return kernels.njit("float64(float64[::1])")(twice)
+
+
+def test_declared_signature_is_compiled_on_the_first_call_only():
+    np = pytest.importorskip("numpy")
+    k = _declared_kernel()
+    assert len(k.overloads) == 0  # nothing compiled by the decoration
+    assert k(np.array([1.5, 0.0])) == 3.0
+    assert [str(s) for s in k.overloads] == ["(Array(float64, 1, 'C', False, aligned=True),)"]
+    # another type is refused, as with numba.njit(sig): no new compilation
+    with pytest.raises(TypeError):
+        k(np.array([1, 2]))
+    with pytest.raises(TypeError):
+        k(np.arange(4.0)[::2])  # not contiguous
+    assert len(k.overloads) == 1
+
+
+def test_eager_numba_njit_compiles_at_decoration():
+    """Tamper: numba's own njit(sig) has its overload before any call (what the probe of
+    the test above would see if the kernels took njit from numba again)."""
+    import numba
+
+    def twice(x):  # pragma: no cover - compiled
+        return 2.0 * x[0]
+
+    assert len(numba.njit("float64(float64[::1])")(twice).overloads) == 1
+
+
+def test_declared_signature_reads_as_declared_before_a_call():
+    k = _declared_kernel()
+    assert len(k.signatures) == 1 and len(k.nopython_signatures) == 1
+
+
+def test_declared_kernel_called_from_a_kernel_keeps_its_one_signature():
+    """A kernel compiled against a declared one types the call by the declared signature
+    (the caller's C-contiguous argument is taken as it is, not compiled for anew)."""
+    np = pytest.importorskip("numpy")
+    import numba
+
+    inner = _declared_kernel()
+
+    def outer(x):  # pragma: no cover - compiled
+        return inner(x) + 1.0
+
+    assert numba.njit(outer)(np.array([2.0])) == 5.0
+    assert len(inner.overloads) == 1
+    with pytest.raises(TypeError):
+        inner(np.array([1, 2]))
+
+
+def test_njit_without_a_signature_is_numbas():
+    import numba
+
+    def one():  # pragma: no cover - compiled
+        return 1
+
+    for disp in (kernels.njit(one), kernels.njit(cache=False)(one)):
+        assert type(disp) is type(numba.njit(one)) and disp() == 1
