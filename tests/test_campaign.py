@@ -233,10 +233,48 @@ def test_throughput_small(cluster):
 
     line = campaign_text(res)
     assert f"{res['runs_per_s']:.1f} runs/s, 8 ok" in line and "before" not in line
-    # CPU in every process (read in each), the run alone, and the difference per run
+    # CPU in every process (read in each), the run alone in the workers between the rounds,
+    # and per round the difference; the median and the range over the rounds
     assert res["cpu_ms_per_run"] > 0 and res["run_cpu_ms"] > 0
-    assert res["overhead_ms_per_run"] == pytest.approx(res["cpu_ms_per_run"] - res["run_cpu_ms"])
+    rounds = res["rounds"]
+    assert len(rounds) == 4 and sum(r["runs"] for r in rounds) == 8
+    for r in rounds:
+        assert r["run_cpu_ms"] > 0
+        assert r["overhead_ms"] == pytest.approx(r["cpu_ms_per_run"] - r["run_cpu_ms"])
+    over = sorted(r["overhead_ms"] for r in rounds)
+    assert res["overhead_ms_per_run"] == pytest.approx(0.5 * (over[1] + over[2]))
+    assert res["overhead_ms_range"] == (over[0], over[-1])
     assert "ms CPU per run" in line and "the campaign adds" in line
+    assert "median of 4 rounds" in line
+
+
+def test_throughput_rounds_must_be_a_whole_number():
+    for bad in (0, -1, 1.5, True):
+        with pytest.raises(ConfigError, match="rounds: expected a whole number >= 1"):
+            campaign_throughput(4, rounds=bad)  # type: ignore[arg-type]
+
+
+def _scaling_row(workers: int, runs_per_s: float) -> dict[str, float]:
+    return {"workers": workers, "runs_per_s": runs_per_s, "cpu_ms_per_run": 5.0}
+
+
+def test_scaling_pairs_each_campaign_with_its_neighbour():
+    """1, 2, 1, 2 workers: campaigns 1-2 and 3-4 are compared (not each against the first),
+    and the median of the two ratios is given."""
+    from robq_sim.bench.timing import campaign_scaling_text
+
+    rows = [_scaling_row(1, 100.0), _scaling_row(2, 190.0), _scaling_row(1, 150.0),
+            _scaling_row(2, 270.0)]
+    text = campaign_scaling_text(rows)
+    assert "campaigns 1-2: 2 workers / 1: 1.90x" in text
+    assert "campaigns 3-4: 2 workers / 1: 1.80x" in text
+    assert "median 2 workers / 1 of 2 pairs: 1.85x" in text
+    # the order within a pair does not matter; equal neighbours are not paired
+    text = campaign_scaling_text([_scaling_row(2, 200.0), _scaling_row(1, 100.0),
+                                  _scaling_row(1, 120.0)])
+    assert text == ("campaigns 1-2: 2 workers / 1: 2.00x the runs per second (wall), "
+                    "1.00x the CPU per run")
+    assert "no two adjacent" in campaign_scaling_text([_scaling_row(1, 1.0), _scaling_row(1, 2.0)])
 
 
 def test_bench_only_extra_prints_the_campaign_line(monkeypatch, capsys):

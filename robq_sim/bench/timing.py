@@ -634,9 +634,11 @@ def format_table(results: dict) -> str:
                      f"--no-figures` (median of {pc['processes']}, the child's own usage): "
                      f"{pc['wall_s']:.2f} s wall, {pc['cpu_s']:.2f} s CPU, "
                      f"{pc['peak_rss_mib']:.0f} MiB peak RSS")
-    cp = results.get("campaign")
-    if cp:
-        lines.append(campaign_text(cp))
+    rows = results.get("campaign_scaling") or ([results["campaign"]] if results.get("campaign")
+                                               else [])
+    lines.extend(campaign_text(cp) for cp in rows)
+    if len(rows) > 1:
+        lines.append(campaign_scaling_text(rows))
     return "\n".join(lines)
 
 
@@ -683,17 +685,41 @@ def campaign_text(cp: dict[str, Any]) -> str:
         line += (f", {cp['cpu_ms_per_run']:.2f} ms CPU per run (client, scheduler, workers"
                  + (f": {split}" if split else "") + ")")
     if cp.get("overhead_ms_per_run") is not None:
-        line += (f"; one run alone {cp['run_cpu_ms']:.2f} ms CPU, so the campaign adds "
-                 f"{cp['overhead_ms_per_run']:.2f} ms per run")
+        rounds = cp.get("rounds") or []
+        lo_hi = cp.get("overhead_ms_range")
+        spread = (f", median of {len(rounds)} rounds, {lo_hi[0]:.2f} to {lo_hi[1]:.2f}"
+                  if rounds and lo_hi else "")
+        line += (f"; one run alone in the workers {cp['run_cpu_ms']:.2f} ms CPU (timed between "
+                 f"the rounds), so the campaign adds {cp['overhead_ms_per_run']:.2f} ms per run"
+                 f"{spread}")
     return line
 
 
 def campaign_scaling_text(rows: list[dict[str, Any]]) -> str:
-    """Each worker count's throughput against the first's, measured in this call."""
-    base = rows[0]
-    parts = []
-    for cp in rows[1:]:
-        parts.append(f"{cp['workers']} workers / {base['workers']}: "
-                     f"{cp['runs_per_s'] / base['runs_per_s']:.2f}x the runs per second (wall), "
-                     f"{cp['cpu_ms_per_run'] / base['cpu_ms_per_run']:.2f}x the CPU per run")
+    """Each campaign against the adjacent one of another worker count (rows 1-2, 3-4, ...
+    when the counts alternate), and the median ratio, measured in this call."""
+    pairs: list[tuple[int, int]] = []
+    i = 1
+    while i < len(rows):
+        if rows[i]["workers"] != rows[i - 1]["workers"]:
+            pairs.append((i - 1, i))
+            i += 2
+        else:
+            i += 1
+    if not pairs:
+        return "no two adjacent campaigns with different worker counts"
+    parts, ratios = [], []
+    for a, b in pairs:
+        lo, hi = sorted((rows[a], rows[b]), key=lambda cp: cp["workers"])
+        r = hi["runs_per_s"] / lo["runs_per_s"]
+        ratios.append(((hi["workers"], lo["workers"]), r))
+        parts.append(f"campaigns {a + 1}-{b + 1}: {hi['workers']} workers / {lo['workers']}: "
+                     f"{r:.2f}x the runs per second (wall), "
+                     f"{hi['cpu_ms_per_run'] / lo['cpu_ms_per_run']:.2f}x the CPU per run")
+    for counts in dict.fromkeys(c for c, _ in ratios):
+        rs = [r for c, r in ratios if c == counts]
+        if len(rs) > 1:
+            parts.append(f"median {counts[0]} workers / {counts[1]} of {len(rs)} pairs: "
+                         f"{float(np.median(rs)):.2f}x")
     return "; ".join(parts)
+

@@ -1,15 +1,16 @@
 """Campaign throughput: runs per second of a campaign of paper-example2 runs on Dask, and
-the CPU it costs per run in every process (client, scheduler, workers)."""
+the CPU it costs per run in every process (client, scheduler, workers), against the same
+runs timed alone in the same worker processes, interleaved round by round."""
 
 from __future__ import annotations
 
 import contextlib
-import json
 import math
 import os
 import resource
 import tempfile
 import time
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -51,15 +52,17 @@ def _usage(client: Any) -> np.ndarray:
 
 
 def run_cpu_ms(runs: int = 50, controller: str = "robust", backend: str = "fast",
-               noise: str = "uniform") -> float:
-    """CPU per 30-step paper-example2 run in this process, ms (seeds 0..runs-1, warm).
+               noise: str = "uniform", seeds: Sequence[int] | None = None) -> float:
+    """CPU per 30-step paper-example2 run in this process, ms (warm).
 
     Parameters
     ----------
     runs : int, optional
-        The runs timed.
+        The runs timed (seeds 0..runs-1 unless ``seeds``).
     controller, backend, noise : str, optional
         As in the campaign.
+    seeds : sequence of int, optional
+        The seeds timed (then ``runs`` is ignored).
 
     Returns
     -------
@@ -69,32 +72,50 @@ def run_cpu_ms(runs: int = 50, controller: str = "robust", backend: str = "fast"
     from robq_sim.runner import run
     from robq_sim.scenarios import load_scenario
 
+    todo = list(seeds) if seeds is not None else list(range(runs))
     sc = load_scenario("paper-example2")
-    run(sc, seed=0, controller=controller, backend=backend, noise=noise, figures=False,
-        progress=False)
+    run(sc, seed=todo[0] if todo else 0, controller=controller, backend=backend, noise=noise,
+        figures=False, progress=False)
     t0 = time.process_time()
-    for s in range(runs):
+    for s in todo:
         run(sc, seed=s, controller=controller, backend=backend, noise=noise, figures=False,
             progress=False)
-    return 1e3 * (time.process_time() - t0) / runs
+    return 1e3 * (time.process_time() - t0) / max(len(todo), 1)
+
+
+#: Runs timed alone on each worker before and after every round (seeds evenly spaced over
+#: the campaign's).
+ALONE_RUNS = 20
+
+
+def _alone_ms(client: Any, seeds: Sequence[int], controller: str, backend: str,
+              noise: str) -> float:
+    """Mean CPU (ms) of one run timed alone in each worker process, over the workers."""
+    per = client.run(run_cpu_ms, 0, controller, backend, noise, list(seeds))
+    return float(np.mean(list(per.values())))
 
 
 def campaign_throughput(n_runs: int = 10000, *, controller: str = "robust", backend: str = "fast",
                         noise: str = "uniform", scheduler: str | None = None,
                         workers: int | None = None, out_dir: str | Path | None = None,
-                        progress: bool | None = False) -> dict[str, Any]:
+                        progress: bool | None = False, rounds: int = 4) -> dict[str, Any]:
     """Runs per second of a campaign of ``n_runs`` paper-example2 runs (seeds 0..n-1), and
-    its CPU per run in every process.
+    the CPU it adds to each run, interleaved with the run alone.
 
     The cluster (a LocalCluster of ``workers`` processes, or the external ``scheduler``'s)
-    is started and each worker warmed (imports, one run) first; then the campaign runs
-    through :func:`run_campaign` against that scheduler, and the CPU time of this process,
-    the scheduler and every worker (each read in its own process) is taken before and after.
+    is started and each worker warmed (imports, one run) first. The seeds are then cut into
+    ``rounds`` campaigns (round r: seeds r, r + rounds, ...), each through
+    :func:`run_campaign` against that scheduler into a directory of its own, and the CPU
+    time of this process, the scheduler and every worker (each read in its own process) is
+    taken before and after each. Before the first round and after every round,
+    :data:`ALONE_RUNS` seeds spread over the range are timed alone in each worker (the same
+    warm processes, no campaign around them); a round's overhead is its CPU per run minus
+    the mean of the alone figures on either side of it.
 
     Parameters
     ----------
     n_runs : int, optional
-        The runs (seeds 0..n_runs-1).
+        The runs (seeds 0..n_runs-1), over all rounds.
     controller, backend, noise : str, optional
         The runs' controller, backend and noise.
     scheduler : str, optional
@@ -102,31 +123,46 @@ def campaign_throughput(n_runs: int = 10000, *, controller: str = "robust", back
     workers : int, optional
         The LocalCluster's worker processes (default 2).
     out_dir : str or pathlib.Path, optional
-        Where the campaign is written (None: a temporary directory, removed).
+        Where the campaigns are written, one subdirectory per round (None: a temporary
+        directory, removed).
     progress : bool, optional
         A progress bar.
+    rounds : int, optional
+        The campaigns the seeds are cut into (default 4; at most ``n_runs``).
 
     Returns
     -------
     dict
-        n_runs, executed, wall_s (the campaign alone, s), runs_per_s, mean_run_s (s, in the
-        worker), workers, ok, cpu_ms_per_run (every process, ms), run_cpu_ms (one run in
-        this process, ms: the work itself), overhead_ms_per_run (their difference: what
-        the campaign adds per run), cpu_ms_per_run_by_process (client, scheduler, workers).
+        n_runs, executed, wall_s (the campaigns alone, s), runs_per_s, mean_run_s (s, in the
+        worker), workers, ok, cpu_ms_per_run (every process, ms, all rounds), run_cpu_ms
+        (one run alone in the workers, ms, mean of the interleaved figures),
+        overhead_ms_per_run (the median over the rounds of CPU per run minus the run alone),
+        overhead_ms_range (its min and max over the rounds), rounds (per round: runs,
+        wall_s, runs_per_s, cpu_ms_per_run, run_cpu_ms, overhead_ms), cpu_ms_per_run_by_process
+        (client, scheduler, workers).
 
     Raises
     ------
     ConfigError
-        For ``n_runs`` not a whole number >= 1.
+        For ``n_runs`` or ``rounds`` not a whole number >= 1.
     """
     if not isinstance(n_runs, int) or n_runs < 1:
         raise ConfigError(f"n_runs: expected a whole number >= 1, found {n_runs!r}")
-    spec = CampaignSpec(name=f"throughput-{n_runs}", scenarios=("paper-example2",),
-                        controllers=(controller,), noise=(noise,), seeds=tuple(range(n_runs)),
-                        backend=backend, source="campaign_throughput")
+    if not isinstance(rounds, int) or isinstance(rounds, bool) or rounds < 1:
+        raise ConfigError(f"rounds: expected a whole number >= 1, found {rounds!r}")
+    rounds = min(rounds, n_runs)
+    # every round a sample of the whole seed range (strided), as the runs timed alone are
+    seed_sets = [tuple(range(r, n_runs, rounds)) for r in range(rounds)]
+    alone_seeds = sorted({int(s) for s in np.linspace(0, n_runs - 1, min(ALONE_RUNS, n_runs))})
+
     from robq_sim.warmup import compile_kernels
 
     compile_kernels()  # the workers find them cached (and take the compiled path)
+    per_round: list[dict[str, Any]] = []
+    parts_total = np.zeros(3)
+    executed = 0
+    run_s: list[float] = []
+    statuses: list[str] = []
     with contextlib.ExitStack() as stack:
         if out_dir is None:
             root = Path(stack.enter_context(tempfile.TemporaryDirectory(prefix="robq-tp-")))
@@ -135,27 +171,44 @@ def campaign_throughput(n_runs: int = 10000, *, controller: str = "robust", back
         client = stack.enter_context(dask_client(scheduler, workers))
         address = client.scheduler.address
         client.run(_warm)
-        cpu0 = _usage(client)
-        t0 = time.perf_counter()
-        table = run_campaign(spec, root, scheduler=address, progress=progress)
-        wall = time.perf_counter() - t0
-        parts = _usage(client) - cpu0
-        cpu = float(parts.sum())
         n_workers = len(client.scheduler_info()["workers"])
-        meta = json.loads((root / "campaign.json").read_text())
-    run_s = table.column("wall_s").to_numpy()
-    executed = int(table.schema.metadata[b"executed"])
-    one = run_cpu_ms(min(50, n_runs), controller, backend, noise)
-    per_run = 1e3 * cpu / executed if executed else math.nan
+        alone = [_alone_ms(client, alone_seeds, controller, backend, noise)]
+        for r, seeds in enumerate(seed_sets):
+            spec = CampaignSpec(name=f"throughput-{n_runs}-{r}", scenarios=("paper-example2",),
+                                controllers=(controller,), noise=(noise,), seeds=seeds,
+                                backend=backend, source="campaign_throughput")
+            cpu0 = _usage(client)
+            t0 = time.perf_counter()
+            table = run_campaign(spec, root / f"round-{r}", scheduler=address,
+                                 progress=progress)
+            wall = time.perf_counter() - t0
+            parts = _usage(client) - cpu0
+            alone.append(_alone_ms(client, alone_seeds, controller, backend, noise))
+            done = int(table.schema.metadata[b"executed"])
+            per_run = 1e3 * float(parts.sum()) / done if done else math.nan
+            base = 0.5 * (alone[r] + alone[r + 1])
+            per_round.append({"runs": done, "wall_s": wall,
+                              "runs_per_s": done / wall if wall > 0 else math.nan,
+                              "cpu_ms_per_run": per_run, "run_cpu_ms": base,
+                              "overhead_ms": per_run - base})
+            parts_total += parts
+            executed += done
+            run_s.extend(table.column("wall_s").to_numpy().tolist())
+            statuses.extend(table.column("status").to_pylist())
+    wall = sum(r["wall_s"] for r in per_round)
+    over = [r["overhead_ms"] for r in per_round]
     return {
         "n_runs": n_runs, "executed": executed, "wall_s": wall,
         "runs_per_s": executed / wall if wall > 0 else math.nan,
-        "mean_run_s": float(np.nanmean(run_s)) if len(run_s) else math.nan,
+        "mean_run_s": float(np.nanmean(run_s)) if run_s else math.nan,
         "workers": n_workers, "scheduler": scheduler or "LocalCluster",
-        "ok": int(sum(s == "ok" for s in table.column("status").to_pylist())),
-        "controller": controller, "backend": backend, "invocations": len(meta["invocations"]),
-        "cpu_ms_per_run": per_run, "run_cpu_ms": one, "overhead_ms_per_run": per_run - one,
+        "ok": sum(s == "ok" for s in statuses), "controller": controller, "backend": backend,
+        "cpu_ms_per_run": 1e3 * float(parts_total.sum()) / executed if executed else math.nan,
+        "run_cpu_ms": float(np.mean(alone)),
+        "overhead_ms_per_run": float(np.median(over)),
+        "overhead_ms_range": (float(np.min(over)), float(np.max(over))),
+        "rounds": per_round,
         "cpu_ms_per_run_by_process": dict(zip(("client", "scheduler", "workers"),
-                                              (1e3 * parts / max(executed, 1)).tolist(),
+                                              (1e3 * parts_total / max(executed, 1)).tolist(),
                                               strict=True)),
     }
