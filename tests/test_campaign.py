@@ -384,3 +384,91 @@ def test_bad_workers(tmp_path):
                         noise=("uniform",), seeds=(0,))
     with pytest.raises(ConfigError, match="workers: expected a whole number >= 1, found 0"):
         run_campaign(spec, tmp_path, workers=0)
+
+
+def _bits(table: pa.Table) -> dict[str, tuple[str, list[object]]]:
+    """Each column's type and values, floats by their bit pattern (NaN included)."""
+    import struct
+
+    out = {}
+    for name in table.column_names:
+        col = table.column(name).combine_chunks()
+        out[name] = (str(col.type), [struct.pack("<d", v).hex() if isinstance(v, float) else v
+                                     for v in col.to_pylist()])
+    return out
+
+
+def test_steps_table_joined_by_column_is_the_tables_per_run_concatenated():
+    """The store's steps part, built column by column for runs of one layout, holds the same
+    types and bit patterns as one table per run concatenated (the definition); runs of
+    different layouts take that definition itself, with the missing columns null."""
+    from robq_sim.campaign import execute, store
+
+    cfg = {"backend": BACKEND, "solver": "clarabel", "steps": 5}
+    runs = [execute._run_one(("paper-example2", c, "uniform", s), cfg)[1]
+            for s in range(3) for c in ("robust", "ce")]
+    assert all(r is not None for r in runs)
+
+    def per_run(cols):
+        return pa.concat_tables([pa.table(dict(c)) for c in cols], promote_options="default")
+
+    joined = store._steps_table(runs)
+    assert joined.schema.equals(per_run(runs).schema)
+    assert _bits(joined) == _bits(per_run(runs))
+    assert joined.num_rows == 6 * 6
+    odd = dict(runs[0])
+    odd.pop("cost_bound")
+    mixed = [*runs, odd]
+    assert not store._same_layout(mixed)
+    assert _bits(store._steps_table(mixed)) == _bits(per_run(mixed))
+    assert store._steps_table(mixed).column("cost_bound").null_count == 6
+
+
+def test_runs_whose_messages_are_lost_are_run_again(tmp_path, monkeypatch):
+    """A queue that accepts every message and delivers none: each task returns only the
+    runs it did not send, so the client finds the sent ones missing and runs them again in
+    a task of their own; every key is stored once, with its steps (tamper: without the
+    retry, the runs streamed are missing from the store)."""
+    from distributed import LocalCluster, Queue
+
+    from robq_sim.campaign import execute
+
+    monkeypatch.setattr(execute, "_STREAM_S", 0.0)  # a message after every run
+    monkeypatch.setattr(Queue, "put", lambda self, value, **kw: None)
+    spec = CampaignSpec(name="lossy", scenarios=("paper-example2",), controllers=("ce",),
+                        noise=("uniform",), seeds=tuple(range(6)), steps=4, backend=BACKEND)
+    with LocalCluster(n_workers=1, threads_per_worker=1, processes=False,
+                      dashboard_address=None, silence_logs=40) as c:
+        table = run_campaign(spec, tmp_path / "out", scheduler=c.scheduler_address,
+                             progress=False, batch_size=3)
+    assert _keys(table) == [("paper-example2", "ce", "uniform", s) for s in range(6)]
+    assert set(table.column("status").to_pylist()) == {"ok"}
+    assert read_steps(tmp_path / "out").num_rows == 6 * 5
+
+
+@pytest.mark.parametrize("duplicate", [False, True])
+def test_read_steps_keeps_each_keys_last_part(tmp_path, duplicate):
+    """Parts of distinct keys are read whole; a key written again keeps only its last
+    part's rows (checked against the rows picked here key by key)."""
+    from robq_sim.campaign.store import PartStore
+
+    def part(seeds, value):
+        n = len(seeds) * 3
+        return pa.table({"scenario": ["s"] * n, "controller": ["c"] * n, "noise": ["u"] * n,
+                         "seed": pa.array(np.repeat(seeds, 3), pa.int64()),
+                         "k": pa.array(np.tile([0, 1, 2], len(seeds)), pa.int64()),
+                         "v": pa.array(np.full(n, value))})
+
+    store = PartStore(tmp_path / "steps.parquet")
+    parts = [part([0, 1], 1.0), part([2], 2.0), part([1, 3] if duplicate else [3], 3.0)]
+    for t in parts:
+        store.append(t)
+    got = read_steps(tmp_path)
+    want_rows = []
+    for i, t in enumerate(parts):
+        for row in t.to_pylist():
+            later = any(row["seed"] in u.column("seed").to_pylist() for u in parts[i + 1:])
+            if not later:
+                want_rows.append(row)
+    assert got.to_pylist() == want_rows
+    assert sum(t.num_rows for t in parts) == (15 if duplicate else 12) and got.num_rows == 12

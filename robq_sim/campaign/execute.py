@@ -1,10 +1,13 @@
 """Campaign execution on Dask: batches of runs on workers, streamed back and stored.
 
 Workers stream finished runs to the client through a Dask Queue, at most every
-:data:`_STREAM_S` s (one message for the runs finished since the last), and return them all
-with the task (the queue is only a shortcut); the client writes what has arrived at most
-every :data:`_WRITE_S` s, one part per dataset (see :mod:`robq_sim.campaign.store` for the
-layout). Running a spec again skips the keys already stored.
+:data:`_STREAM_S` s (one message for the runs finished since the last), and return the
+rest with the task; each message and each result is one pickled bytes object (one frame
+for Dask to carry, where a list of runs is a dozen frames per run). A task's keys that
+reached the client by neither way (a message lost with a failing queue) are run again in
+a task of their own. The client writes what has arrived at most every :data:`_WRITE_S` s,
+one part per dataset (see :mod:`robq_sim.campaign.store` for the layout). Running a spec
+again skips the keys already stored.
 """
 
 from __future__ import annotations
@@ -15,6 +18,7 @@ import json
 import logging
 import math
 import os
+import pickle
 import signal
 import time
 import uuid
@@ -55,9 +59,12 @@ def set_worker_env() -> None:
     for k, v in WORKER_ENV.items():
         os.environ.setdefault(k, v)
 #: Rough seconds per 30-step run (measured on 2 cores), used only to size batches.
-_EST_RUN_S = {"ofrmpc-qb": 2.0, "ofrmpc": 0.2, "lqg": 0.06, "robust": 0.03, "ce": 0.02}
-_TARGET_TASK_S = 2.0
-_MAX_BATCH = 20
+_EST_RUN_S = {"ofrmpc-qb": 2.0, "ofrmpc": 0.2, "lqg": 0.06, "robust": 0.005, "ce": 0.02}
+#: A task holds about this many seconds of runs (at most :data:`_MAX_BATCH`): each task
+#: costs the scheduler, the worker and the client some milliseconds of CPU, and a shorter
+#: last task keeps the workers' finishing times close.
+_TARGET_TASK_S = 0.5
+_MAX_BATCH = 100
 #: A worker sends its finished runs at most this often (s): one Queue message (a scheduler
 #: round trip, 1-2 ms) for each run cost about a tenth of a 30-step run.
 _STREAM_S = 0.25
@@ -79,10 +86,15 @@ def _scenario(name: str, stamp: tuple[int, int] | None) -> Any:
     return load_scenario(name)
 
 
-def _file_stamp(name: str) -> tuple[int, int] | None:
+@functools.cache
+def _builtin_names() -> frozenset[str]:
     from robq_sim.scenarios import builtin_scenarios
 
-    if name in builtin_scenarios():
+    return frozenset(builtin_scenarios())
+
+
+def _file_stamp(name: str) -> tuple[int, int] | None:
+    if name in _builtin_names():
         return None
     try:
         st = os.stat(name)
@@ -146,10 +158,20 @@ def _steps_columns(table: pa.Table, key: Key) -> dict[str, Any]:
     return cols
 
 
-def _run_batch(keys: list[Key], cfg: Mapping[str, Any], queue_name: str | None) -> list[Any]:
+def _pack(runs: list[Any]) -> bytes:
+    """Runs as one pickled bytes object (what a message or a task result carries)."""
+    return pickle.dumps(runs, protocol=pickle.HIGHEST_PROTOCOL)
+
+
+def _unpack(data: Any) -> list[Any]:
+    """The runs of a message or a task result (:func:`_pack`'s bytes)."""
+    return list(pickle.loads(data)) if isinstance(data, bytes | bytearray) else list(data)
+
+
+def _run_batch(keys: list[Key], cfg: Mapping[str, Any], queue_name: str | None) -> bytes:
     """Dask task: run each key; send the runs finished since the last message to the
-    client's queue at most every ``_STREAM_S`` s (one message, a list of runs); return them
-    all (the client keeps whichever copy arrives first)."""
+    client's queue at most every ``_STREAM_S`` s (one message, the runs packed); return the
+    runs not sent (packed). A message the queue refused is returned with the rest."""
     set_worker_env()
     queue = None
     if queue_name is not None:
@@ -164,12 +186,12 @@ def _run_batch(keys: list[Key], cfg: Mapping[str, Any], queue_name: str | None) 
         out.append(list(_run_one(tuple(key), cfg)))  # type: ignore[arg-type]
         if queue is not None and time.perf_counter() - last >= _STREAM_S:
             try:
-                queue.put(out[sent:])
+                queue.put(_pack(out[sent:]))
                 sent = len(out)
-            except Exception:  # the return value still carries them
+            except Exception:  # the return value carries them
                 queue = None
             last = time.perf_counter()
-    return out
+    return _pack(out[sent:])
 
 
 # --------------------------------------------------------------------------- client side
@@ -177,8 +199,9 @@ def _run_batch(keys: list[Key], cfg: Mapping[str, Any], queue_name: str | None) 
 
 def _batches(keys: Sequence[Key], steps_of: Mapping[str, int], batch_size: int | None
              ) -> list[tuple[float, list[Key]]]:
-    """Group by (scenario, controller, noise) and cut into tasks of about 2 s (at most
-    20 runs), or of ``batch_size`` runs; returned slowest first (est. seconds, keys)."""
+    """Group by (scenario, controller, noise) and cut into tasks of about
+    :data:`_TARGET_TASK_S` (at most :data:`_MAX_BATCH` runs), or of ``batch_size`` runs;
+    returned slowest first (est. seconds, keys)."""
     groups: dict[tuple[str, str, str], list[Key]] = {}
     for k in keys:
         groups.setdefault(k[:3], []).append(k)
@@ -285,8 +308,8 @@ def run_campaign(
     progress : bool, optional
         A progress bar (None: only on a terminal).
     batch_size : int, optional
-        Runs per Dask task (None: tasks of about 2 s, at most 20 runs, grouped by scenario,
-        controller and noise).
+        Runs per Dask task (None: tasks of about 0.5 s, at most 100 runs, grouped by
+        scenario, controller and noise).
     retry_failed : bool, optional
         Run the stored failed runs again (default False).
     dashboard : str, optional
@@ -486,6 +509,16 @@ def _signals_ignored(sigs: Sequence[int] = (signal.SIGINT, signal.SIGTERM)) -> A
             signal.signal(sig, handler)
 
 
+def _failed_row(key: Key, cfg: Mapping[str, Any], msg: str) -> dict[str, Any]:
+    """The results row of a run its task could not deliver (``msg``: the error)."""
+    row: dict[str, Any] = dict(zip(KEY_COLUMNS, key, strict=True))
+    row.update({m: math.nan for m in METRIC_COLUMNS})
+    row.update({"status": msg[:2000], "steps": cfg["steps"], "solver": cfg["solver"],
+                "backend": cfg["backend"] if key[1] == "robust" else "",
+                "fallbacks": None, "wall_s": math.nan})
+    return row
+
+
 def _drive(client: Any, batches: Sequence[tuple[float, list[Key]]], cfg: Mapping[str, Any],
            writer: RunWriter, bar: Any) -> int:
     """Submit the batches and write runs as they arrive; returns the runs written."""
@@ -496,7 +529,7 @@ def _drive(client: Any, batches: Sequence[tuple[float, list[Key]]], cfg: Mapping
         queue: Any = Queue(qname, client=client)
     except Exception:  # pragma: no cover - streaming is an optimisation only
         queue = None
-    futures = {}
+    futures: dict[Any, list[Key]] = {}
     for rank, (_, keys) in enumerate(batches):
         fut = client.submit(_run_batch, keys, dict(cfg), qname if queue is not None else None,
                             pure=False, priority=len(batches) - rank,
@@ -505,26 +538,36 @@ def _drive(client: Any, batches: Sequence[tuple[float, list[Key]]], cfg: Mapping
     pending = set(futures)
     total = 0
     records: list[Any] = []
+    received: set[Key] = set()
+
+    def arrived(runs: list[Any]) -> None:
+        records.extend(runs)
+        received.update((r["scenario"], r["controller"], r["noise"], int(r["seed"]))
+                        for r, _ in runs)
+
     last_write = time.perf_counter()
     while pending:
         done = {f for f in pending if f.done()}
-        if queue is not None:
+        if queue is not None:  # every message of a finished task is in the queue by now
             with contextlib.suppress(Exception):
                 for message in queue.get(batch=True):
-                    records.extend(message)
+                    arrived(_unpack(message))
         for f in done:
             try:
-                records.extend(f.result())
+                arrived(_unpack(f.result()))
             except Exception as exc:  # a lost worker or a broken task: record, go on
                 msg = f"error: task failed: {type(exc).__name__}: {exc}"
-                for key in futures[f]:
-                    row = dict(zip(KEY_COLUMNS, key, strict=True))
-                    row.update({m: math.nan for m in METRIC_COLUMNS})
-                    row.update({"status": msg[:2000], "steps": cfg["steps"], "solver": cfg["solver"],
-                                "backend": cfg["backend"] if key[1] == "robust" else "",
-                                "fallbacks": None, "wall_s": math.nan})
-                    records.append((row, None))
+                arrived([(_failed_row(k, cfg, msg), None) for k in futures[f]
+                         if k not in received])
         pending -= done
+        for f in done:
+            missing = [k for k in futures[f] if k not in received]
+            if missing:  # a message lost on the way: run them again, returned with the task
+                retry = client.submit(_run_batch, missing, dict(cfg), None, pure=False,
+                                      priority=len(batches) + 1,
+                                      key=f"robq-retry-{qname[-8:]}-{len(futures)}")
+                futures[retry] = missing
+                pending.add(retry)
         n = 0
         if records and (not pending or time.perf_counter() - last_write >= _WRITE_S):
             n = writer.write(records)
@@ -541,4 +584,3 @@ def _drive(client: Any, batches: Sequence[tuple[float, list[Key]]], cfg: Mapping
         with contextlib.suppress(Exception):
             queue.get(batch=True)
     return total
-

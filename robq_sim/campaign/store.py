@@ -209,6 +209,10 @@ def read_steps(campaign_dir: str | Path) -> pa.Table:
     if table is None:
         return pa.table({c: pa.array([], t) for c, t in zip(
             KEY_COLUMNS, (pa.string(), pa.string(), pa.string(), pa.int64()), strict=True)})
+    ids = table.select([*KEY_COLUMNS, "_part"])
+    if (ids.group_by([*KEY_COLUMNS, "_part"]).aggregate([]).num_rows
+            == ids.group_by(list(KEY_COLUMNS)).aggregate([]).num_rows):
+        return table.drop_columns(["_part"])  # no key in two parts: every row is kept
     keys = key_list(table)
     part = table.column("_part").to_numpy()
     last: dict[Key, int] = {}
@@ -237,7 +241,30 @@ def _results_table(rows: Iterable[Mapping[str, Any]]) -> pa.Table:
     return pa.Table.from_pylist([dict(r) for r in rows], schema=RESULT_SCHEMA)
 
 
+def _same_layout(cols: Sequence[Mapping[str, Any]]) -> bool:
+    """Whether every run has the same columns, in the same order, each of one kind (a list,
+    or a numpy array of one dtype) across the runs."""
+    first = cols[0]
+    names = list(first)
+    kinds = [(type(v), getattr(v, "dtype", None)) for v in first.values()]
+    return all(list(c) == names
+               and all((type(v), getattr(v, "dtype", None)) == k
+                       for v, k in zip(c.values(), kinds, strict=True))
+               for c in cols[1:])
+
+
 def _steps_table(cols: Sequence[Mapping[str, Any]]) -> pa.Table:
+    """The runs' steps columns as one table: joined column by column when every run has
+    the same layout (one conversion to Arrow, the same values and types as a table per run
+    concatenated), else a table per run, concatenated with the columns promoted."""
+    if cols and _same_layout(cols):
+        joined: dict[str, Any] = {}
+        for name, v in cols[0].items():
+            if isinstance(v, np.ndarray):
+                joined[name] = np.concatenate([c[name] for c in cols])
+            else:
+                joined[name] = [x for c in cols for x in c[name]]
+        return pa.table(joined)
     return pa.concat_tables([pa.table(dict(c)) for c in cols], promote_options="default")
 
 
