@@ -149,12 +149,12 @@ def _on_first_call_class() -> type:
         @property
         def signatures(self) -> list[Any]:
             self._declare()
-            return list(self.overloads)
+            return list(super().signatures)
 
         @property
         def nopython_signatures(self) -> list[Any]:
             self._declare()
-            return [c.signature for c in self.overloads.values() if not c.objectmode]
+            return list(super().nopython_signatures)
 
     return OnFirstCallDispatcher
 

@@ -103,7 +103,8 @@ def campaign_throughput(n_runs: int = 10000, *, controller: str = "robust", back
     the CPU it adds to each run, interleaved with the run alone.
 
     The cluster (a LocalCluster of ``workers`` processes, or the external ``scheduler``'s)
-    is started and each worker warmed (imports, one run) first. The seeds are then cut into
+    is started, each worker warmed (imports, one run) and the client too (a campaign of one
+    run per worker, not counted) first. The seeds are then cut into
     ``rounds`` campaigns (round r: seeds r, r + rounds, ...), each through
     :func:`run_campaign` against that scheduler into a directory of its own, and the CPU
     time of this process, the scheduler and every worker (each read in its own process) is
@@ -172,6 +173,13 @@ def campaign_throughput(n_runs: int = 10000, *, controller: str = "robust", back
         address = client.scheduler.address
         client.run(_warm)
         n_workers = len(client.scheduler_info()["workers"])
+        # and the client: a campaign of one run per worker (its imports and first writes
+        # are not per run), not counted
+        run_campaign(CampaignSpec(name="throughput-warm", scenarios=("paper-example2",),
+                                  controllers=(controller,), noise=(noise,),
+                                  seeds=tuple(range(n_runs, n_runs + n_workers)),
+                                  backend=backend, source="campaign_throughput"),
+                     root / "warm", scheduler=address, progress=False)
         alone = [_alone_ms(client, alone_seeds, controller, backend, noise)]
         for r, seeds in enumerate(seed_sets):
             spec = CampaignSpec(name=f"throughput-{n_runs}-{r}", scenarios=("paper-example2",),
