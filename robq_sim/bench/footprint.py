@@ -91,16 +91,27 @@ def process_cost(steps: int = 1, scenario: str = "paper-example2",
         median and min of wall_s, cpu_s (the child's user + system time) and
         peak_rss_mib (its maximum resident set), over the processes.
     """
+    from pathlib import Path
+
     import numpy as np
+
+    import robq_sim
 
     walls, cpus, rss = [], [], []
     code = "import sys; from robq_sim.cli import main; sys.exit(main())"
+    # the child runs this process's robq_sim: its root first on the path, and a working
+    # directory of its own (``-c`` puts the working directory first, which may hold another
+    # checkout)
+    root = str(Path(robq_sim.__file__).resolve().parents[1])
+    env = {**os.environ,
+           "PYTHONPATH": os.pathsep.join(p for p in (root, os.environ.get("PYTHONPATH")) if p)}
     for _ in range(repeat):
         with tempfile.TemporaryDirectory(prefix="robq-proc-") as tmp:
             cmd = [sys.executable, "-c", code, "run", scenario, "--steps", str(steps),
                    "--no-figures", "--quiet", "--out", os.path.join(tmp, "r")]
             t0 = time.perf_counter()
-            proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+            proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                                    cwd=tmp, env=env)
             _, status, usage = os.wait4(proc.pid, 0)
             walls.append(time.perf_counter() - t0)
             proc.returncode = os.waitstatus_to_exitcode(status)
