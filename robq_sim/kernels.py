@@ -45,6 +45,7 @@ __all__ = [
     "ENV",
     "KERNEL_MODULES",
     "NOTICE_AFTER_S",
+    "declare_all",
     "kernel_path",
     "kernels_compiled",
     "load_kernels",
@@ -103,6 +104,27 @@ def njit(signature: Any = None, *, cache: bool = False) -> Any:
         return disp
 
     return wrap
+
+
+def declare_all(module: ModuleType) -> list[str]:
+    """Compile (or load from the cache) every declared signature of ``module``'s kernels
+    now, as their first calls would (what a background compile does for later runs).
+
+    Parameters
+    ----------
+    module : module
+        A kernel module.
+
+    Returns
+    -------
+    list of str
+        The names of its kernels declared with a signature.
+    """
+    cls = _on_first_call_class()
+    names = sorted(n for n, v in vars(module).items() if isinstance(v, cls))
+    for n in names:
+        getattr(module, n)._declare()
+    return names
 
 
 @functools.cache

@@ -2,9 +2,10 @@
 
 A run on a cold cache takes the numpy path and starts this module detached
 (:func:`robq_sim.kernels.kernel_path`); run it yourself after an install to have the
-compiled path from the first run on. It imports every kernel module (compiling what has
-explicit signatures), runs two steps of ``paper-example2`` on the compiled path (so the
-helpers numba compiles on their first call are cached too), and leaves the marker that
+compiled path from the first run on. It imports every kernel module and compiles every
+kernel declared with a signature (which a run compiles only on its first call), runs two
+steps of ``paper-example2`` on the compiled path (so the helpers numba compiles on their
+first call are cached too), and leaves the marker that
 :func:`robq_sim.kernels.kernels_compiled` reads.
 """
 
@@ -15,7 +16,7 @@ import sys
 import time
 from pathlib import Path
 
-from robq_sim.kernels import KERNEL_MODULES, marker_path, set_kernel_path
+from robq_sim.kernels import KERNEL_MODULES, declare_all, marker_path, set_kernel_path
 
 __all__ = ["compile_kernels"]
 
@@ -29,7 +30,7 @@ def compile_kernels() -> Path:
         The marker file.
     """
     for name in KERNEL_MODULES:
-        importlib.import_module(name)
+        declare_all(importlib.import_module(name))
     from robq_sim.runner import run
 
     set_kernel_path("compiled")

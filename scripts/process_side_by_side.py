@@ -26,7 +26,9 @@ def one(tree: str, scenario: str, steps: int) -> tuple[float, float, float]:
         cmd = [sys.executable, "-c", CODE, "run", scenario, "--steps", str(steps), "--no-figures",
                "--quiet", "--out", os.path.join(tmp, "r")]
         t0 = time.perf_counter()
-        proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        # cwd: ``-c`` puts the working directory first on the path, which may be a checkout
+        proc = subprocess.Popen(cmd, env=env, cwd=tmp, stdout=subprocess.DEVNULL,
+                                stderr=subprocess.DEVNULL)
         _, status, ru = os.wait4(proc.pid, 0)
         wall = time.perf_counter() - t0
         if os.waitstatus_to_exitcode(status) != 0:

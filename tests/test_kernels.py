@@ -180,3 +180,28 @@ def test_njit_without_a_signature_is_numbas():
 
     for disp in (kernels.njit(one), kernels.njit(cache=False)(one)):
         assert type(disp) is type(numba.njit(one)) and disp() == 1
+
+
+def test_declare_all_compiles_every_declared_kernel(monkeypatch, tmp_path):
+    """declare_all, and so the background compile (warmup.compile_kernels), compiles each
+    kernel declared with a signature, which a run would compile only on its first call
+    (tamper: without it the module's kernels have no overload)."""
+    import robq_sim.warmup as warmup
+
+    mod = types.ModuleType("robq_sim._declared_for_test")
+    mod.a, mod.b = _declared_kernel(), _declared_kernel()
+    mod.plain = len
+    assert len(mod.a.overloads) == 0 and len(mod.b.overloads) == 0
+    assert kernels.declare_all(mod) == ["a", "b"]
+    assert len(mod.a.overloads) == 1 and len(mod.b.overloads) == 1
+
+    fresh = types.ModuleType("robq_sim._declared_for_test")
+    fresh.k = _declared_kernel()
+    monkeypatch.setitem(sys.modules, fresh.__name__, fresh)
+    monkeypatch.setattr(warmup, "KERNEL_MODULES", (fresh.__name__,))
+    monkeypatch.setattr(warmup, "marker_path", lambda: tmp_path / "marker.ok")
+    import robq_sim.runner
+
+    monkeypatch.setattr(robq_sim.runner, "run", lambda *a, **k: None)  # no real run here
+    assert warmup.compile_kernels() == tmp_path / "marker.ok"
+    assert len(fresh.k.overloads) == 1
