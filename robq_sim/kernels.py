@@ -6,10 +6,10 @@ CPU for all of them) and writes the machine code beside the module (or under
 ``NUMBA_CACHE_DIR``); later processes load it in well under a second. The kernel modules
 take :func:`njit` from here, not from numba: an entry point with a signature is compiled
 (or loaded from the cache) on its first call, not at import, so a process loads the
-machine code of the kernels it calls and no other (a 1-step ``paper-example2`` run: two
-of the seven). So that a first
-run does not look hung, an import still going after :data:`NOTICE_AFTER_S` prints one line
-on stderr, on its own line (a progress bar being drawn is cleared first), wherever
+machine code of the kernels it calls and no other (a ``paper-example2`` run: two of the
+six declared; the background compile, :mod:`robq_sim.warmup`, declares them all). So that
+a first run does not look hung, an import still going after :data:`NOTICE_AFTER_S` prints
+one line on stderr, on its own line (a progress bar being drawn is cleared first), wherever
 progress is shown: a terminal, or the command line's progress lines off one; never under
 ``--quiet``.
 
