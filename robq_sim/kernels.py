@@ -127,6 +127,11 @@ def declare_all(module: ModuleType) -> list[str]:
     return names
 
 
+def _kernel_named(module: str, name: str) -> Any:
+    """The kernel ``name`` of ``module`` (how a declared kernel is unpickled)."""
+    return getattr(importlib.import_module(module), name)
+
+
 @functools.cache
 def _on_first_call_class() -> type:
     """numba's CPU dispatcher, compiling its declared signatures on the first use."""
@@ -177,6 +182,10 @@ def _on_first_call_class() -> type:
         def nopython_signatures(self) -> list[Any]:
             self._declare()
             return list(super().nopython_signatures)
+
+        def __reduce__(self) -> tuple[Any, ...]:
+            # by reference: a kernel is a name of its module
+            return (_kernel_named, (self.py_func.__module__, self.py_func.__qualname__))
 
     return OnFirstCallDispatcher
 

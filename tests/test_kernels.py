@@ -205,3 +205,25 @@ def test_declare_all_compiles_every_declared_kernel(monkeypatch, tmp_path):
     monkeypatch.setattr(robq_sim.runner, "run", lambda *a, **k: None)  # no real run here
     assert warmup.compile_kernels() == tmp_path / "marker.ok"
     assert len(fresh.k.overloads) == 1
+
+
+def test_a_declared_kernel_pickles_by_its_name():
+    import pickle
+
+    from robq_sim.sets import filter_kernels
+
+    assert pickle.loads(pickle.dumps(filter_kernels.step2)) is filter_kernels.step2
+
+
+def test_first_calls_from_several_threads_compile_the_declared_signature_once():
+    import threading
+
+    np = pytest.importorskip("numpy")
+    k = _declared_kernel()
+    out: list[float] = []
+    threads = [threading.Thread(target=lambda: out.append(k(np.array([4.0])))) for _ in range(4)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert out == [8.0] * 4 and len(k.overloads) == 1
