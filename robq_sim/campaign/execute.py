@@ -163,9 +163,9 @@ def _pack(runs: list[Any]) -> bytes:
     return pickle.dumps(runs, protocol=pickle.HIGHEST_PROTOCOL)
 
 
-def _unpack(data: Any) -> list[Any]:
+def _unpack(data: bytes) -> list[Any]:
     """The runs of a message or a task result (:func:`_pack`'s bytes)."""
-    return list(pickle.loads(data)) if isinstance(data, bytes | bytearray) else list(data)
+    return list(pickle.loads(data))
 
 
 def _run_batch(keys: list[Key], cfg: Mapping[str, Any], queue_name: str | None) -> bytes:
