@@ -25,6 +25,7 @@ the same seed with the same ``ROBQ_KERNELS`` reproduces its table bit for bit.
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import hashlib
 import importlib
@@ -34,6 +35,7 @@ import subprocess
 import sys
 import threading
 import time
+from collections.abc import Iterator
 from pathlib import Path
 from types import ModuleType
 from typing import Any
@@ -153,7 +155,9 @@ def _on_first_call_class() -> type:
                     return
                 self._declaring = True
                 try:
-                    with typeinfer.register_dispatcher(self):
+                    with _notice_if_slow(f"{self.py_func.__module__.rsplit('.', 1)[-1]}."
+                                         f"{self.py_func.__name__}"), \
+                            typeinfer.register_dispatcher(self):
                         for sig in self._declared:
                             self.compile(sig)
                     self.disable_compile()
@@ -344,14 +348,22 @@ def load_kernels(name: str) -> ModuleType:
         mod = sys.modules.get(name)
         if mod is not None:
             return mod
-        timer = None
-        if progress_enabled() or progress_lines():
-            timer = _timer(NOTICE_AFTER_S, _notice, args=(name.rsplit(".", 1)[-1],))
-            timer.daemon = True
-            timer.start()
-        try:
+        with _notice_if_slow(name.rsplit(".", 1)[-1]):
             return importlib.import_module(name)
-        finally:
-            if timer is not None:
-                timer.cancel()
+
+
+@contextlib.contextmanager
+def _notice_if_slow(what: str) -> Iterator[None]:
+    """Show :func:`_notice` for ``what`` if the block outlasts :data:`NOTICE_AFTER_S`
+    (where progress is shown)."""
+    timer = None
+    if progress_enabled() or progress_lines():
+        timer = _timer(NOTICE_AFTER_S, _notice, args=(what,))
+        timer.daemon = True
+        timer.start()
+    try:
+        yield
+    finally:
+        if timer is not None:
+            timer.cancel()
 

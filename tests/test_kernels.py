@@ -227,3 +227,29 @@ def test_first_calls_from_several_threads_compile_the_declared_signature_once():
     for t in threads:
         t.join()
     assert out == [8.0] * 4 and len(k.overloads) == 1
+
+
+class FiringTimer(FakeTimer):
+    """A timer whose block is "slow": it fires as it starts (unless the block is done)."""
+
+    def start(self) -> None:
+        self.fn(*self.args)
+
+
+def test_a_slow_first_call_of_a_declared_kernel_prints_the_notice(monkeypatch, capsys):
+    """The declared signature compiles on the first call, not in the import: that call
+    says so where the import would have (a cold cache with ROBQ_KERNELS=compiled)."""
+    np = pytest.importorskip("numpy")
+    monkeypatch.setattr(kernels, "_timer", FiringTimer)
+    k = _declared_kernel()
+    try:
+        set_progress(True)
+        assert k(np.array([1.0])) == 2.0
+        k(np.array([1.0]))
+        err = capsys.readouterr().err
+        assert err.count("compiling the numba kernels of test_kernels.twice") == 1
+        set_progress(False)  # --quiet: nothing
+        _declared_kernel()(np.array([1.0]))
+        assert capsys.readouterr().err == ""
+    finally:
+        set_progress(None)
