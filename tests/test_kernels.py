@@ -114,3 +114,142 @@ def test_notice_is_on_its_own_line_below_a_bar(fake_module, capsys):
 def test_real_kernel_modules_load():
     for name in ("robq_sim.control._fast_kernels", "robq_sim.sets.filter_kernels"):
         assert kernels.load_kernels(name).__name__ == name
+
+
+def _declared_kernel() -> Any:
+    """A fresh kernel with one declared signature, not cached (a new dispatcher per test)."""
+
+    def twice(x):  # pragma: no cover - compiled
+        return 2.0 * x[0]
+
+    return kernels.njit("float64(float64[::1])")(twice)
+
+
+def test_declared_signature_is_compiled_on_the_first_call_only():
+    np = pytest.importorskip("numpy")
+    k = _declared_kernel()
+    assert len(k.overloads) == 0  # nothing compiled by the decoration
+    assert k(np.array([1.5, 0.0])) == 3.0
+    assert [str(s) for s in k.overloads] == ["(Array(float64, 1, 'C', False, aligned=True),)"]
+    # another type is refused, as with numba.njit(sig): no new compilation
+    with pytest.raises(TypeError):
+        k(np.array([1, 2]))
+    with pytest.raises(TypeError):
+        k(np.arange(4.0)[::2])  # not contiguous
+    assert len(k.overloads) == 1
+
+
+def test_eager_numba_njit_compiles_at_decoration():
+    """Tamper: numba's own njit(sig) has its overload before any call (what the probe of
+    the test above would see if the kernels took njit from numba again)."""
+    import numba
+
+    def twice(x):  # pragma: no cover - compiled
+        return 2.0 * x[0]
+
+    assert len(numba.njit("float64(float64[::1])")(twice).overloads) == 1
+
+
+def test_declared_signature_reads_as_declared_before_a_call():
+    k = _declared_kernel()
+    assert len(k.signatures) == 1 and len(k.nopython_signatures) == 1
+
+
+def test_declared_kernel_called_from_a_kernel_keeps_its_one_signature():
+    """A kernel compiled against a declared one types the call by the declared signature
+    (the caller's C-contiguous argument is taken as it is, not compiled for anew)."""
+    np = pytest.importorskip("numpy")
+    import numba
+
+    inner = _declared_kernel()
+
+    def outer(x):  # pragma: no cover - compiled
+        return inner(x) + 1.0
+
+    assert numba.njit(outer)(np.array([2.0])) == 5.0
+    assert len(inner.overloads) == 1
+    with pytest.raises(TypeError):
+        inner(np.array([1, 2]))
+
+
+def test_njit_without_a_signature_is_numbas():
+    import numba
+
+    def one():  # pragma: no cover - compiled
+        return 1
+
+    for disp in (kernels.njit(one), kernels.njit(cache=False)(one)):
+        assert type(disp) is type(numba.njit(one)) and disp() == 1
+
+
+def test_declare_all_compiles_every_declared_kernel(monkeypatch, tmp_path):
+    """declare_all, and so the background compile (warmup.compile_kernels), compiles each
+    kernel declared with a signature, which a run would compile only on its first call
+    (tamper: without it the module's kernels have no overload)."""
+    import robq_sim.warmup as warmup
+
+    mod = types.ModuleType("robq_sim._declared_for_test")
+    mod.a, mod.b = _declared_kernel(), _declared_kernel()
+    mod.plain = len
+    assert len(mod.a.overloads) == 0 and len(mod.b.overloads) == 0
+    assert kernels.declare_all(mod) == ["a", "b"]
+    assert len(mod.a.overloads) == 1 and len(mod.b.overloads) == 1
+
+    fresh = types.ModuleType("robq_sim._declared_for_test")
+    fresh.k = _declared_kernel()
+    monkeypatch.setitem(sys.modules, fresh.__name__, fresh)
+    monkeypatch.setattr(warmup, "KERNEL_MODULES", (fresh.__name__,))
+    monkeypatch.setattr(warmup, "marker_path", lambda: tmp_path / "marker.ok")
+    import robq_sim.runner
+
+    monkeypatch.setattr(robq_sim.runner, "run", lambda *a, **k: None)  # no real run here
+    assert warmup.compile_kernels() == tmp_path / "marker.ok"
+    assert len(fresh.k.overloads) == 1
+
+
+def test_a_declared_kernel_pickles_by_its_name():
+    import pickle
+
+    from robq_sim.sets import filter_kernels
+
+    assert pickle.loads(pickle.dumps(filter_kernels.step2)) is filter_kernels.step2
+
+
+def test_first_calls_from_several_threads_compile_the_declared_signature_once():
+    import threading
+
+    np = pytest.importorskip("numpy")
+    k = _declared_kernel()
+    out: list[float] = []
+    threads = [threading.Thread(target=lambda: out.append(k(np.array([4.0])))) for _ in range(4)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert out == [8.0] * 4 and len(k.overloads) == 1
+
+
+class FiringTimer(FakeTimer):
+    """A timer whose block is "slow": it fires as it starts (unless the block is done)."""
+
+    def start(self) -> None:
+        self.fn(*self.args)
+
+
+def test_a_slow_first_call_of_a_declared_kernel_prints_the_notice(monkeypatch, capsys):
+    """The declared signature compiles on the first call, not in the import: that call
+    says so where the import would have (a cold cache with ROBQ_KERNELS=compiled)."""
+    np = pytest.importorskip("numpy")
+    monkeypatch.setattr(kernels, "_timer", FiringTimer)
+    k = _declared_kernel()
+    try:
+        set_progress(True)
+        assert k(np.array([1.0])) == 2.0
+        k(np.array([1.0]))
+        err = capsys.readouterr().err
+        assert err.count("compiling the numba kernels of test_kernels.twice") == 1
+        set_progress(False)  # --quiet: nothing
+        _declared_kernel()(np.array([1.0]))
+        assert capsys.readouterr().err == ""
+    finally:
+        set_progress(None)
