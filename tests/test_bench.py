@@ -60,3 +60,19 @@ def test_bench_quick_writes_every_row(tmp_path, capsys) -> None:
     for word in ("before", "recorded", "commit"):
         assert word not in text.lower()
     assert format_table(res) in text  # the printed table is the JSON's figures
+
+
+def test_process_cost_peak_is_the_childs_own() -> None:
+    """The child's peak RSS does not depend on the parent's size: with 300 MiB more held
+    here it moves by far less than those 300 MiB (wait4's ru_maxrss, which Linux carries
+    over the child's exec from the forked parent, moved by all of them). 60 MiB: ten times
+    the spread between repeated 1-step processes seen here (about 5 MiB)."""
+    import numpy as np
+
+    from robq_sim.bench.footprint import process_cost
+
+    small = process_cost(repeat=1)["peak_rss_mib"]
+    held = np.ones(300 * 2**20 // 8)  # touched: resident
+    big = process_cost(repeat=1)["peak_rss_mib"]
+    assert held.sum() > 0
+    assert abs(big - small) < 60.0, (small, big)

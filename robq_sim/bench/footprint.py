@@ -89,7 +89,8 @@ def process_cost(steps: int = 1, scenario: str = "paper-example2",
     -------
     dict
         median and min of wall_s, cpu_s (the child's user + system time) and
-        peak_rss_mib (its maximum resident set), over the processes.
+        peak_rss_mib (its maximum resident set since exec, VmHWM, which the child reads
+        at its end; ``wait4``'s ru_maxrss where /proc is missing), over the processes.
     """
     from pathlib import Path
 
@@ -98,7 +99,14 @@ def process_cost(steps: int = 1, scenario: str = "paper-example2",
     import robq_sim
 
     walls, cpus, rss = [], [], []
-    code = "import sys; from robq_sim.cli import main; sys.exit(main())"
+    # The child writes its own peak RSS since exec (VmHWM) to a file at the end: the
+    # parent's wait4 ru_maxrss would also count the pages of this (large) parent that the
+    # child held between fork and exec, since Linux carries that high-water mark over exec.
+    code = ("import sys\nhwm_path = sys.argv.pop(1)\nfrom robq_sim.cli import main\ntry:\n"
+            "    rc = main()\nfinally:\n    try:\n"
+            "        hwm = [ln for ln in open('/proc/self/status') if ln.startswith('VmHWM:')]\n"
+            "        open(hwm_path, 'w').write(hwm[0].split()[1] if hwm else '')\n"
+            "    except OSError:\n        pass\nsys.exit(rc)")
     # the child runs this process's robq_sim: its root first on the path, and a working
     # directory of its own (``-c`` puts the working directory first, which may hold another
     # checkout)
@@ -107,7 +115,8 @@ def process_cost(steps: int = 1, scenario: str = "paper-example2",
            "PYTHONPATH": os.pathsep.join(p for p in (root, os.environ.get("PYTHONPATH")) if p)}
     for _ in range(repeat):
         with tempfile.TemporaryDirectory(prefix="robq-proc-") as tmp:
-            cmd = [sys.executable, "-c", code, "run", scenario, "--steps", str(steps),
+            hwm_file = os.path.join(tmp, "vmhwm_kib")
+            cmd = [sys.executable, "-c", code, hwm_file, "run", scenario, "--steps", str(steps),
                    "--no-figures", "--quiet", "--out", os.path.join(tmp, "r")]
             t0 = time.perf_counter()
             proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
@@ -119,9 +128,10 @@ def process_cost(steps: int = 1, scenario: str = "paper-example2",
             if proc.stderr:
                 proc.stderr.close()
             if proc.returncode != 0:
-                raise RuntimeError(f"{' '.join(cmd[3:])}: exit {proc.returncode}: {err.strip()}")
+                raise RuntimeError(f"{' '.join(cmd[4:])}: exit {proc.returncode}: {err.strip()}")
             cpus.append(usage.ru_utime + usage.ru_stime)
-            rss.append(usage.ru_maxrss / 1024.0)  # KiB on Linux
+            own = Path(hwm_file).read_text().strip() if os.path.exists(hwm_file) else ""
+            rss.append(float(own) / 1024.0 if own else usage.ru_maxrss / 1024.0)  # KiB
     return {"scenario": scenario, "steps": steps, "processes": repeat,
             "wall_s": float(np.median(walls)), "min_wall_s": float(np.min(walls)),
             "cpu_s": float(np.median(cpus)), "min_cpu_s": float(np.min(cpus)),
