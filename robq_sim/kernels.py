@@ -48,6 +48,7 @@ __all__ = [
     "KERNEL_MODULES",
     "NOTICE_AFTER_S",
     "declare_all",
+    "first_call_notice",
     "kernel_path",
     "kernels_compiled",
     "load_kernels",
@@ -58,8 +59,11 @@ __all__ = [
 
 #: The environment variable that picks the path: "auto", "compiled" or "numpy".
 ENV = "ROBQ_KERNELS"
-#: The kernel modules a run's solver and filter use (the background compile imports them).
-KERNEL_MODULES = ("robq_sim.control._fast_kernels", "robq_sim.sets.filter_kernels")
+#: The kernel modules a run's solver and filter use, and the arm plants' (the background
+#: compile imports them; their sources make the marker's key).
+KERNEL_MODULES = ("robq_sim.control._fast_kernels", "robq_sim.sets.filter_kernels",
+                  "robq_sim.plants._arm_kernel", "robq_sim.plants._servo_kernel",
+                  "robq_sim.plants._ik_kernel")
 #: A lock of a background compile older than this (s) is taken as left by a dead one.
 STALE_LOCK_S = 900.0
 
@@ -350,6 +354,33 @@ def load_kernels(name: str) -> ModuleType:
             return mod
         with _notice_if_slow(name.rsplit(".", 1)[-1]):
             return importlib.import_module(name)
+
+
+_first_calls: set[str] = set()
+
+
+@contextlib.contextmanager
+def first_call_notice(what: str) -> Iterator[None]:
+    """The compiling notice (:data:`NOTICE_AFTER_S`) around the first block of ``what`` in
+    this process, where a kernel numba compiles on its first call is called first (on a cold
+    cache it compiles there; later processes load it); later blocks run bare.
+
+    Parameters
+    ----------
+    what : str
+        What is compiled, as the notice names it ("the arm plant").
+
+    Yields
+    ------
+    None
+        The block runs inside.
+    """
+    if what in _first_calls:
+        yield
+        return
+    _first_calls.add(what)
+    with _notice_if_slow(what):
+        yield
 
 
 @contextlib.contextmanager

@@ -4,8 +4,9 @@ A run on a cold cache takes the numpy path and starts this module detached
 (:func:`robq_sim.kernels.kernel_path`); run it yourself after an install to have the
 compiled path from the first run on. It imports every kernel module and compiles every
 kernel declared with a signature (which a run compiles only on its first call), runs two
-steps of ``paper-example2`` on the compiled path (so the helpers numba compiles on their
-first call are cached too), and leaves the marker that
+steps of ``paper-example2``, ``arm`` and ``arm-servo`` on the compiled path (so the kernels
+numba compiles on their first call, the arm plants' among them, are cached too), and leaves
+the marker that
 :func:`robq_sim.kernels.kernels_compiled` reads.
 """
 
@@ -35,7 +36,10 @@ def compile_kernels() -> Path:
 
     set_kernel_path("compiled")
     try:
-        run("paper-example2", seed=0, steps=2, figures=False, progress=False)
+        # two steps of each loop kind: the kernels numba compiles on their first call (the
+        # solver's helpers, the arm plants' periods, the servo IK) are cached too
+        for scenario in ("paper-example2", "arm", "arm-servo"):
+            run(scenario, seed=0, steps=2, figures=False, progress=False)
     finally:
         set_kernel_path(None)
     marker = marker_path()

@@ -163,3 +163,27 @@ def test_stale_addresses_are_rebound_not_followed(arm: ArmPlant) -> None:
             servo._c_d = 8
         p.step(us[1])
         assert _state(p) == want[1][0]
+
+
+@pytest.mark.parametrize("servo", ["joint-pd", "industrial"])
+def test_the_numpy_kernel_path_steps_the_plants_in_python_with_the_same_bits(servo: str) -> None:
+    """On the numpy kernel path (a cold cache while the kernels compile in the background)
+    the plants take their Python loops and the servo IK its Python solve, so a first run
+    does not wait for those kernels; the states are the compiled path's, bit for bit."""
+    from robq_sim import kernels
+
+    us = np.random.default_rng(7).uniform(-0.5, 0.5, (40, 3))  # mm
+    traces = {}
+    try:
+        for path in ("compiled", "numpy"):
+            kernels.set_kernel_path(path)
+            arm = ArmPlant(ArmConfig())
+            sv = make_servo_plant(ServoConfig(servo=servo))
+            assert arm.compiled_physics is (path == "compiled")
+            assert sv.compiled_physics is (path == "compiled")
+            assert (sv.ik._compiled is None) is (path == "numpy")
+            traces[path] = [_trace(arm, us, arm.compiled_physics),
+                            _trace(sv, us, sv.compiled_physics)]
+    finally:
+        kernels.set_kernel_path(None)
+    assert traces["numpy"] == traces["compiled"]

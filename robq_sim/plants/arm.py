@@ -45,6 +45,7 @@ from numpy.typing import ArrayLike, NDArray
 from robq_sim.arrays import Array
 from robq_sim.checks import as_vector
 from robq_sim.errors import ConfigError, InputError
+from robq_sim.kernels import first_call_notice, kernel_path
 from robq_sim.plants.arm_model import (
     HOME_QPOS,
     JOINT_NAMES,
@@ -352,11 +353,14 @@ class ArmPlant(ToolReadouts):
     """
 
     #: True: a period's physics steps run in one compiled call after a reset's first period
+    #: (on the compiled kernel path, :func:`robq_sim.kernels.kernel_path`)
     #: (:meth:`_physics_steps`); False: one Python call per MuJoCo function (the same bits).
     compiled_physics = True
 
     def __init__(self, config: ArmConfig | None = None, scene: str | Path | None = None):
         self.config = config if config is not None else ArmConfig()
+        if kernel_path() != "compiled":  # a cold cache: the kernels compile in the background
+            self.compiled_physics = False  # the same bits, without waiting for the compile
         cfg = self.config
         path = Path(scene) if scene is not None else scene_path()
         if not path.is_file():
@@ -555,6 +559,13 @@ class ArmPlant(ToolReadouts):
         returns here only for a step needing contacts or a new MuJoCo warning; otherwise one
         Python call per MuJoCo function and step. The same C calls in the same order either
         way, so the same bits (tests/test_compiled_physics.py)."""
+        if self._k > 1:
+            self._physics_period()
+            return
+        with first_call_notice(f"the arm plant ({'compiled' if self._k else 'first'} period)"):
+            self._physics_period()  # a cold cache compiles the plant's kernels here
+
+    def _physics_period(self) -> None:
         if self.compiled_physics and self._k:
             self._physics_compiled()
         else:

@@ -79,6 +79,7 @@ from numpy.typing import ArrayLike, NDArray
 from robq_sim.arrays import Array
 from robq_sim.checks import as_vector
 from robq_sim.errors import ConfigError, InputError
+from robq_sim.kernels import first_call_notice, kernel_path
 from robq_sim.plants.arm_model import TCP_SITE
 from robq_sim.plants.bandwidth import bandwidth_3db
 from robq_sim.plants.config_fields import check_arm_fields, config_flag, config_scalar, config_vector
@@ -366,10 +367,13 @@ class ServoPlant(ToolReadouts):
     inner_loop = INNER_LOOP
     architecture = "joint-pd"
     #: True: a period's physics steps run in one compiled call after a reset's first period
+    #: (on the compiled kernel path, :func:`robq_sim.kernels.kernel_path`)
     #: (:meth:`_physics`); False: one Python call per MuJoCo step (the same bits).
     compiled_physics = True
 
     def __init__(self, config: ServoConfig | None = None, scene: str | Path | None = None):
+        if kernel_path() != "compiled":  # a cold cache: the kernels compile in the background
+            self.compiled_physics = False  # the same bits, without waiting for the compile
         self.config = config if config is not None else ServoConfig()
         if not isinstance(self.config, ServoConfig):
             raise ConfigError(f"config: expected a ServoConfig, found {type(self.config).__name__}")
@@ -508,6 +512,13 @@ class ServoPlant(ToolReadouts):
         and without :attr:`compiled_physics` one Python call per MuJoCo step; otherwise one
         compiled call for the period (:func:`robq_sim.plants._servo_kernel.period`): the same
         C calls in the same order, so the same bits (tests/test_compiled_physics.py)."""
+        if self._k > 1:
+            self._physics_period(sat, ctrl_seq)
+            return
+        with first_call_notice(f"the servo plant ({'compiled' if self._k else 'first'} period)"):
+            self._physics_period(sat, ctrl_seq)  # a cold cache compiles the plant's kernels here
+
+    def _physics_period(self, sat: NDArray[np.bool_], ctrl_seq: Array) -> None:
         m, d = self.model, self.data
         each, nsub = self.config.check_each_physics_step, self._nsub
         if self.compiled_physics and self._k:

@@ -115,9 +115,14 @@ class NewtonIK(IKSolver):
 
     def _compiled_solver(self) -> tuple | None:
         """The compiled solve's C functions and work arrays (:mod:`robq_sim.plants._ik_kernel`),
-        or None: with a posture, for another number of joints than six, or where numpy's own
+        or None: with a posture, for another number of joints than six, on the numpy kernel
+        path (:func:`robq_sim.kernels.kernel_path`), or where numpy's own
         BLAS is not found or its calls do not give numpy's bits (the Python loop then runs)."""
         if self.posture is not None or self.model.nv != 6:
+            return None
+        from robq_sim.kernels import first_call_notice, kernel_path
+
+        if kernel_path() != "compiled":  # a cold cache: the kernels compile in the background
             return None
         from robq_sim.plants import _ik_kernel, _mjc
 
@@ -126,8 +131,9 @@ class NewtonIK(IKSolver):
         if any(not a for a in addr):
             return None
         fn = np.array(addr, dtype=np.int64)
-        if not _ik_kernel.check(fn):
-            return None
+        with first_call_notice("the servo IK"):  # a cold cache compiles the solve here
+            if not _ik_kernel.check(fn):
+                return None
         n = self.model.nv
         return (_ik_kernel.solve, fn, np.zeros((6, 6)), np.zeros((6, 6)), np.zeros(n),
                 np.zeros(n), np.zeros(n, dtype=np.int64), np.zeros(6, dtype=np.int64))
