@@ -968,9 +968,10 @@ def control_step(pk, P, xhat, state, out):  # pragma: no cover - compiled
     fills ``out`` (OUT_HEAD + 2m,) with t1, t2, lam, gap, iterations, code, active, feas,
     bound, then u (m,), z (m,) (NaN unless code is S_OPTIMAL); returns the code.
 
-    Compiled for this one signature (C-contiguous float64 arrays), at import: any other
-    argument type is a TypeError, never a new compilation (the caller converts and retries),
-    and the dispatch is cheaper than a lazy one's (~0.4 us against ~0.6 us)."""
+    Compiled for this one signature (C-contiguous float64 arrays) on its first call
+    (:func:`robq_sim.kernels.njit`), then compiling is off: any other argument type is a
+    TypeError, never a new compilation (the caller converts and retries), and the dispatch
+    is cheaper than a lazy one's (~0.4 us against ~0.6 us)."""
     k, n, m = int(pk[0]), int(pk[1]), int(pk[2])
     p1, tr1 = pk[3] != 0.0, pk[4]
     if k == 2 and n == 2:
