@@ -433,18 +433,7 @@ class ArmPlant(ToolReadouts):
         self.contact_steps = 0
 
         # Home pose: orientation reference, default setpoint, conditioning.
-        d.qpos[:] = self._home
-        d.qvel[:] = 0.0
-        mujoco.mj_forward(m, d)
-        s_home = self._sigma_min()
-        if s_home < cfg.singular_threshold:
-            raise ConfigError(
-                f"home_qpos: near-singular pose, smallest singular value of the tool Jacobian "
-                f"{s_home:.4g} < singular_threshold={cfg.singular_threshold:g}"
-            )
-        self.home_tool_position = d.site_xpos[self._site].copy()
-        self._qref = np.zeros(4)
-        mujoco.mju_mat2Quat(self._qref, d.site_xmat[self._site])
+        self._stand_at_home(cfg.singular_threshold)
         self._par[28:32] = self._qref
         self._c = _CPeriod(m, d, self._JJM, self._pos_v)
         self._state = np.zeros(3, dtype=np.int64)

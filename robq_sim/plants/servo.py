@@ -443,17 +443,7 @@ class ServoPlant(ToolReadouts):
         self._J_ff = np.zeros((6, m.nv))
 
         self._home = np.array(cfg.home_qpos, dtype=np.float64)
-        d.qpos[:] = self._home
-        mujoco.mj_forward(m, d)
-        s_home = self._sigma_min()
-        if s_home < cfg.singular_threshold:
-            raise ConfigError(
-                f"home_qpos: near-singular pose, smallest singular value of the tool Jacobian "
-                f"{s_home:.4g} < singular_threshold={cfg.singular_threshold:g}"
-            )
-        self.home_tool_position = d.site_xpos[self._site].copy()
-        self._qref = np.zeros(4)
-        mujoco.mju_mat2Quat(self._qref, d.site_xmat[self._site])
+        self._stand_at_home(cfg.singular_threshold)  # a fresh MjData: qvel is 0 already
         self._configure()
         self.ik = make_ik(
             cfg.ik_solver,

@@ -66,6 +66,7 @@ class ToolReadouts:
     _site: int
     _J: Array
     _qref: Array
+    _home: Array
     _shoulder: Array
     home_tool_position: Array
     _clip_counts: NDArray[np.int64]
@@ -229,6 +230,23 @@ class ToolReadouts:
 
     def _sigma_min(self) -> float:
         return float(np.linalg.svd(self._jac(), compute_uv=False)[-1])
+
+    def _stand_at_home(self, singular_threshold: float) -> None:
+        """Put the arm at rest at its home pose (``_home``), refuse a near-singular one, and
+        take the tool's home position and its orientation reference ``_qref`` there."""
+        m, d = self.model, self.data
+        d.qpos[:] = self._home
+        d.qvel[:] = 0.0
+        mujoco.mj_forward(m, d)
+        s_home = self._sigma_min()
+        if s_home < singular_threshold:
+            raise ConfigError(
+                f"home_qpos: near-singular pose, smallest singular value of the tool Jacobian "
+                f"{s_home:.4g} < singular_threshold={singular_threshold:g}"
+            )
+        self.home_tool_position = d.site_xpos[self._site].copy()
+        self._qref = np.zeros(4)
+        mujoco.mju_mat2Quat(self._qref, d.site_xmat[self._site])
 
     # ------------------------------------------------------------------ read-outs
     def axis_states(self) -> Array:
