@@ -15,52 +15,15 @@ from pathlib import Path
 
 import grimp
 import pytest
+from graphs import cycles as graph_cycles
 
 
 def cycles(package: str) -> list[list[str]]:
     """The import cycles of ``package``: its strongly connected components of two or more
-    modules, each sorted, in sorted order (Tarjan's algorithm, iterative)."""
+    modules, each sorted, in sorted order."""
     graph = grimp.build_graph(package, include_external_packages=False,
                               exclude_type_checking_imports=True)
-    adj = {m: sorted(graph.find_modules_directly_imported_by(m)) for m in sorted(graph.modules)}
-    index: dict[str, int] = {}
-    low: dict[str, int] = {}
-    stack: list[str] = []
-    on_stack: set[str] = set()
-    found: list[list[str]] = []
-    for root in adj:
-        if root in index:
-            continue
-        work = [(root, 0)]
-        while work:
-            v, i = work.pop()
-            if i == 0:
-                index[v] = low[v] = len(index)
-                stack.append(v)
-                on_stack.add(v)
-            succ = adj[v]
-            if i < len(succ):
-                work.append((v, i + 1))
-                w = succ[i]
-                if w not in index:
-                    work.append((w, 0))
-                elif w in on_stack:
-                    low[v] = min(low[v], index[w])
-                continue
-            if low[v] == index[v]:
-                comp = []
-                while True:
-                    w = stack.pop()
-                    on_stack.discard(w)
-                    comp.append(w)
-                    if w == v:
-                        break
-                if len(comp) > 1:
-                    found.append(sorted(comp))
-            if work:
-                parent = work[-1][0]
-                low[parent] = min(low[parent], low[v])
-    return sorted(found)
+    return graph_cycles({m: graph.find_modules_directly_imported_by(m) for m in graph.modules})
 
 
 def test_robq_sim_has_no_import_cycle() -> None:

@@ -29,6 +29,8 @@ import textwrap
 from pathlib import Path
 from typing import NamedTuple
 
+from graphs import cycles as graph_cycles
+
 import robq_sim
 
 #: Calls whose first argument, a string literal, names a module that gets imported.
@@ -172,40 +174,7 @@ def cycles(edges: list[Edge], where: tuple[str, ...] = ("module",)) -> list[list
         if e.where in where and e.source != e.target:  # a package naming its own names: no edge
             graph.setdefault(e.source, set()).add(e.target)
             graph.setdefault(e.target, set())
-    index: dict[str, int] = {}
-    low: dict[str, int] = {}
-    stack: list[str] = []
-    on_stack: set[str] = set()
-    out: list[list[str]] = []
-    counter = 0
-
-    def strong(v: str) -> None:  # recursive Tarjan: the graph is ~150 modules deep at most
-        nonlocal counter
-        index[v] = low[v] = counter
-        counter += 1
-        stack.append(v)
-        on_stack.add(v)
-        for w in sorted(graph[v]):
-            if w not in index:
-                strong(w)
-                low[v] = min(low[v], low[w])
-            elif w in on_stack:
-                low[v] = min(low[v], index[w])
-        if low[v] == index[v]:
-            comp = []
-            while True:
-                w = stack.pop()
-                on_stack.discard(w)
-                comp.append(w)
-                if w == v:
-                    break
-            if len(comp) > 1:
-                out.append(sorted(comp))
-
-    for v in sorted(graph):
-        if v not in index:
-            strong(v)
-    return sorted(out)
+    return graph_cycles(graph)
 
 
 def private_reaches(modules: dict[str, Path], edges: list[Edge]) -> list[str]:
