@@ -177,7 +177,9 @@ class ServoConfig:
     servoj_lookahead: float = 0.1
     robot: Robot | None = None
 
-    def __post_init__(self) -> None:
+    def _robot_defaults(self) -> int:
+        """The robot (default: the registry's default) and, where not given, its home pose,
+        servo gains, armature, damping and friction; returns its number of joints."""
         set_ = object.__setattr__
         if self.robot is None:
             set_(self, "robot", get_robot())
@@ -185,7 +187,6 @@ class ServoConfig:
             raise ConfigError(f"robot: expected a robq_sim.robots.Robot, found {self.robot!r}")
         robot = self.robot
         assert robot is not None
-        n = robot.n_joints
         if self.home_qpos is None:
             set_(self, "home_qpos", tuple(robot.home_q.tolist()))
         if self.kp is None or self.kv is None:
@@ -195,15 +196,11 @@ class ServoConfig:
         for name in ("armature", "damping", "frictionloss"):
             if getattr(self, name) is None:
                 set_(self, name, tuple(getattr(robot, name).tolist()))
-        check_arm_fields(self, n)
-        for name in ("kp", "kv"):
-            set_(self, name, config_vector(name, getattr(self, name), n, positive=True))
-        for name in ("armature", "damping", "frictionloss"):
-            set_(self, name, config_vector(name, getattr(self, name), n, nonneg=True))
-        set_(self, "filter_tau", config_scalar("filter_tau", self.filter_tau, nonnegative=True))
-        for name in ("gravity_compensation", "contacts", "check_each_physics_step",
-                     "acceleration_feedforward"):
-            set_(self, name, config_flag(name, getattr(self, name)))
+        return robot.n_joints
+
+    def _check_architecture(self) -> None:
+        """The servo architecture's name and its parameters (industrial, servoj)."""
+        set_ = object.__setattr__
         if not isinstance(self.servo, str) or self.servo not in SERVO_ARCHITECTURES:
             raise ConfigError(f"servo: expected one of {list(SERVO_ARCHITECTURES)}, found {self.servo!r}")
         for name in ("joint_bandwidth_hz", "joint_zeta", "interpolator_tau", "controller_cycle"):
@@ -217,6 +214,20 @@ class ServoConfig:
             )
         set_(self, "servoj_gain", g)
         set_(self, "servoj_lookahead", la)
+
+    def __post_init__(self) -> None:
+        set_ = object.__setattr__
+        n = self._robot_defaults()
+        check_arm_fields(self, n)
+        for name in ("kp", "kv"):
+            set_(self, name, config_vector(name, getattr(self, name), n, positive=True))
+        for name in ("armature", "damping", "frictionloss"):
+            set_(self, name, config_vector(name, getattr(self, name), n, nonneg=True))
+        set_(self, "filter_tau", config_scalar("filter_tau", self.filter_tau, nonnegative=True))
+        for name in ("gravity_compensation", "contacts", "check_each_physics_step",
+                     "acceleration_feedforward"):
+            set_(self, name, config_flag(name, getattr(self, name)))
+        self._check_architecture()
         dc = self.delay_cycles
         if isinstance(dc, bool) or not isinstance(dc, int) or dc < 0:
             raise ConfigError(f"delay_cycles: expected a whole number >= 0, found {dc!r}")
