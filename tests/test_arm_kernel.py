@@ -1,6 +1,6 @@
-"""The arm's compiled inner loop against the law it replaced, and the floor guard.
+"""The arm's compiled inner loop against an independent reference, and the floor guard.
 
-The reference below is the inner loop as it was before the compiled kernel (commit 8cc39ed):
+The reference below is the inner loop written with the libraries' own routines:
 numpy for the law, scipy's LAPACK ``dgesdd`` for J#, MuJoCo's ``mju_mat2Quat``/``mju_subQuat``
 for the orientation error, and MuJoCo's contact pass at every physics step.
 """

@@ -44,8 +44,8 @@ def test_scalar_sign_checks():
 
 
 def test_definite_is_decided_at_any_scale():
-    # cond 1e12 but exactly definite (diagonal): accepted (was refused as "not positive
-    # definite, smallest eigenvalue 1e-06")
+    # cond 1e12 but exactly definite (diagonal): accepted (an absolute eigenvalue guard
+    # would refuse it as "not positive definite, smallest eigenvalue 1e-06")
     V = as_psd("V", np.diag([1e-6, 1e6]), definite=True)
     np.testing.assert_array_equal(V, np.diag([1e-6, 1e6]))
     as_psd("V", np.diag([1e-30, 1e30]), definite=True)
