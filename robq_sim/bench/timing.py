@@ -296,18 +296,32 @@ def bench_paper_run(repeat: int = 20) -> dict[str, Any]:
             "wall_ms_quartiles": [float(np.percentile(wall, 25)), float(np.percentile(wall, 75))]}
 
 
-def bench_arm_run(steps: int = 1000, scenario: str = "arm") -> dict[str, Any]:
+def bench_arm_run(steps: int = 1000, scenario: str = "arm", rounds: int = 3) -> dict[str, Any]:
     """A ``steps``-step arm run (10 s at T = 0.01 s by default; 10 physics steps per control
     step; ``arm``: the inverse-dynamics inner loop, ``arm-servo``: the joint-servo robot with
-    IK every control step) with the fast backend. The real-time factor divides the simulated
-    time by the wall time of the whole loop, building the table rows included."""
+    IK every control step) with the fast backend, ``rounds`` times, each between two passes
+    of :func:`mj_step_floor` (floor, run, floor, run, ..., floor: the floor is timed beside
+    the loop it is compared with). The run of the median wall time is reported; the
+    real-time factor divides the simulated time by that wall time, building the table rows
+    included. ``loop_share`` is the median floor over it; ``loop_share_range`` the spread of
+    each round's share against its two adjacent floors."""
     from robq_sim.runner import run
 
-    r = run(scenario, seed=3, steps=steps, figures=False, progress=False)
+    floors = [mj_step_floor(scenario, steps)]
+    results = []
+    for _ in range(rounds):
+        results.append(run(scenario, seed=3, steps=steps, figures=False, progress=False))
+        floors.append(mj_step_floor(scenario, steps))
+    walls = [r.summary["wall_s"] for r in results]
+    us = [f["us_per_control_step"] for f in floors]
+    shares = [0.5 * (us[i] + us[i + 1]) * steps * 1e-6 / walls[i] for i in range(rounds)]
+    r = results[int(np.argsort(walls)[(rounds - 1) // 2])]
     sim_s = steps * r.summary["dt"]
     wall = r.summary["wall_s"]
-    floor = mj_step_floor(scenario, steps)
+    floor: dict[str, Any] = {"nstep": floors[0]["nstep"], "us_per_control_step": float(np.median(us)),
+                             "us_range": [float(min(us)), float(max(us))], "rounds": rounds}
     floor["loop_share"] = floor["us_per_control_step"] * steps * 1e-6 / wall
+    floor["loop_share_range"] = [float(min(shares)), float(max(shares))]
     # the loop's wall outside the environment's steps (the loops, the checks, the rows)
     floor["us_outside_plant"] = (wall - r.summary["plant_s"]) / steps * 1e6
     floor["us_in_plant"] = r.summary["plant_s"] / steps * 1e6
@@ -639,6 +653,9 @@ def _floor_text(row: dict[str, Any]) -> str:
             f"{fl['us_per_control_step']:.1f} us per control step; the whole loop "
             f"{loop_us:.1f} us per control step, {100 * fl['loop_share']:.1f}% of that "
             f"floor's speed"
+            + (f" ({100 * fl['loop_share_range'][0]:.1f}-{100 * fl['loop_share_range'][1]:.1f}% "
+               f"over {fl['rounds']} rounds, each beside its own floor passes)"
+               if "loop_share_range" in fl else "")
             + (f" (per control step: {fl['us_in_plant']:.0f} us in the environment's step, "
                f"{fl['us_outside_plant']:.0f} us in the loops and the rows)"
                if "us_in_plant" in fl else ""))
