@@ -301,10 +301,10 @@ def bench_arm_run(steps: int = 1000, scenario: str = "arm", rounds: int = 3) -> 
     step; ``arm``: the inverse-dynamics inner loop, ``arm-servo``: the joint-servo robot with
     IK every control step) with the fast backend, ``rounds`` times, each between two passes
     of :func:`mj_step_floor` (floor, run, floor, run, ..., floor: the floor is timed beside
-    the loop it is compared with). The run of the median wall time is reported; the
-    real-time factor divides the simulated time by that wall time, building the table rows
-    included. ``loop_share`` is the median floor over it; ``loop_share_range`` the spread of
-    each round's share against its two adjacent floors."""
+    the loop it is compared with). A round's share is the mean of its two floors over its
+    loop; the round of the median share is reported (its wall time, its floor, its share;
+    the real-time factor divides the simulated time by that wall time, building the table
+    rows included), with ``loop_share_range`` the spread of the rounds' shares."""
     from robq_sim.runner import run
 
     floors = [mj_step_floor(scenario, steps)]
@@ -315,10 +315,12 @@ def bench_arm_run(steps: int = 1000, scenario: str = "arm", rounds: int = 3) -> 
     walls = [r.summary["wall_s"] for r in results]
     us = [f["us_per_control_step"] for f in floors]
     shares = [0.5 * (us[i] + us[i + 1]) * steps * 1e-6 / walls[i] for i in range(rounds)]
-    r = results[int(np.argsort(walls)[(rounds - 1) // 2])]
+    i = int(np.argsort(shares)[(rounds - 1) // 2])  # the round of the median share
+    r = results[i]
     sim_s = steps * r.summary["dt"]
     wall = r.summary["wall_s"]
-    floor: dict[str, Any] = {"nstep": floors[0]["nstep"], "us_per_control_step": float(np.median(us)),
+    floor: dict[str, Any] = {"nstep": floors[0]["nstep"],
+                             "us_per_control_step": 0.5 * (us[i] + us[i + 1]),
                              "us_range": [float(min(us)), float(max(us))], "rounds": rounds}
     floor["loop_share"] = floor["us_per_control_step"] * steps * 1e-6 / wall
     floor["loop_share_range"] = [float(min(shares)), float(max(shares))]
