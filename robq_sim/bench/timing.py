@@ -307,11 +307,12 @@ def bench_arm_run(steps: int = 1000, scenario: str = "arm", rounds: int = 3) -> 
     rows included), with ``loop_share_range`` the spread of the rounds' shares."""
     from robq_sim.runner import run
 
-    floors = [mj_step_floor(scenario, steps)]
+    floor_of = _floor_timer(scenario)
+    floors = [floor_of(steps)]
     results = []
     for _ in range(rounds):
         results.append(run(scenario, seed=3, steps=steps, figures=False, progress=False))
-        floors.append(mj_step_floor(scenario, steps))
+        floors.append(floor_of(steps))
     walls = [r.summary["wall_s"] for r in results]
     us = [f["us_per_control_step"] for f in floors]
     shares = [0.5 * (us[i] + us[i + 1]) * steps * 1e-6 / walls[i] for i in range(rounds)]
@@ -339,6 +340,13 @@ def mj_step_floor(scenario: str, steps: int = 1000) -> dict[str, Any]:
     that every call steps the same operating point. us per control step (median of 3
     passes). ``loop_share`` (filled by :func:`bench_arm_run`) is this floor's time over the
     whole closed loop's: 1.0 would be a loop that costs nothing beyond the physics."""
+    return _floor_timer(scenario)(steps)
+
+
+def _floor_timer(scenario: str) -> Callable[[int], dict[str, Any]]:
+    """:func:`mj_step_floor` for ``scenario`` as a function of ``steps``, its plant built
+    once (so that floor passes between the runs of :func:`bench_arm_run` time only
+    ``mj_step``)."""
     import mujoco
 
     from robq_sim.noise import NoiseModel
@@ -351,14 +359,18 @@ def mj_step_floor(scenario: str, steps: int = 1000) -> dict[str, Any]:
     arm = plant.arm  # type: ignore[attr-defined]  # an arm scenario's plant
     m, d, nstep = arm.model, arm.data, int(arm.config.substeps)
     q0, v0, act0 = d.qpos.copy(), d.qvel.copy(), d.act.copy()
-    per = []
-    for _ in range(3):
-        t0 = time.perf_counter()
-        for _ in range(steps):
-            d.qpos[:], d.qvel[:], d.act[:] = q0, v0, act0
-            mujoco.mj_step(m, d, nstep)
-        per.append((time.perf_counter() - t0) / steps * 1e6)
-    return {"nstep": nstep, "us_per_control_step": float(np.median(per))}
+
+    def floor(steps: int) -> dict[str, Any]:
+        per = []
+        for _ in range(3):
+            t0 = time.perf_counter()
+            for _ in range(steps):
+                d.qpos[:], d.qvel[:], d.act[:] = q0, v0, act0
+                mujoco.mj_step(m, d, nstep)
+            per.append((time.perf_counter() - t0) / steps * 1e6)
+        return {"nstep": nstep, "us_per_control_step": float(np.median(per))}
+
+    return floor
 
 
 def bench_arm_loop(steps: int = 1000, repeat: int = 3) -> dict[str, Any]:
