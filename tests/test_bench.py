@@ -6,6 +6,8 @@ from __future__ import annotations
 import json
 import math
 
+import pytest
+
 from robq_sim.bench.timing import SWEEP_SHAPES, format_table
 from robq_sim.cli import main
 
@@ -45,6 +47,9 @@ def test_bench_quick_writes_every_row(tmp_path, capsys) -> None:
         assert fl["us_in_plant"] > 0 and fl["us_outside_plant"] > 0
         assert math.isclose((fl["us_in_plant"] + fl["us_outside_plant"]) * ar["steps"] * 1e-6,
                             ar["wall_s"])
+        # the plant's own period beside the floor: the share a loop costing nothing beyond it
+        # would reach, floor over period
+        assert fl["period_us"] > 0 and 0 < fl["period_share"]
     al = res["arm_loop"]
     assert al["physics_steps"] == 10 * al["steps"] and al["median_us"] > 0
     assert al["contact_steps"] == 0  # the floor guard never handed a step to contacts
@@ -54,7 +59,7 @@ def test_bench_quick_writes_every_row(tmp_path, capsys) -> None:
     pc = res["process"]  # a child process's own wall, CPU and peak RSS
     assert pc["processes"] == 1 and pc["wall_s"] > 0 and pc["cpu_s"] > 0 and pc["peak_rss_mib"] > 0
     for label in ("memory held per step", "a process of", "n-sweep", "p = 3", "general path", "paper-example2", "arm run", "joint servo", "12, 6",
-                  "raw mujoco.mj_step", "arm inner loop"):
+                  "raw mujoco.mj_step", "arm inner loop", "the plant's own control period"):
         assert label in text
     # it prints what it measured and nothing else: no figure of earlier code
     for word in ("before", "recorded", "commit"):
@@ -76,3 +81,29 @@ def test_process_cost_peak_is_the_childs_own() -> None:
     big = process_cost(repeat=1)["peak_rss_mib"]
     assert held.sum() > 0
     assert abs(big - small) < 60.0, (small, big)
+
+
+@pytest.mark.parametrize("scenario", ["arm", "arm-servo"])
+def test_period_call_steps_the_plants_physics(scenario):
+    """The bench's period alone is the plant's whole control period: one call advances
+    MuJoCo's time by the period's physics steps and moves the arm (not a call that does
+    nothing, which would make the ceiling it reports meaningless)."""
+    import numpy as np
+
+    from robq_sim.bench.timing import _period_call
+    from robq_sim.noise import NoiseModel
+    from robq_sim.scenarios import load_scenario
+    from robq_sim.scenarios.build import build_plant
+
+    sc = load_scenario(scenario)
+    plant = build_plant(sc, NoiseModel(sc.noise), 0)
+    plant.reset([np.zeros(2)] * len(plant.axes))
+    arm = plant.arm
+    for _ in range(3):
+        arm.step(np.array([0.5, -0.5, 0.5]))  # a command off the setpoint: the arm moves
+    d = arm.data
+    t0, q0 = d.time, d.qpos.copy()
+    _period_call(arm)()
+    nstep = arm.config.substeps
+    assert math.isclose(d.time - t0, nstep * arm.model.opt.timestep, rel_tol=1e-9)
+    assert not np.array_equal(d.qpos, q0)

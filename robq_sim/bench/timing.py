@@ -307,12 +307,13 @@ def bench_arm_run(steps: int = 1000, scenario: str = "arm", rounds: int = 3) -> 
     rows included), with ``loop_share_range`` the spread of the rounds' shares."""
     from robq_sim.runner import run
 
-    floor_of = _floor_timer(scenario)
-    floors = [floor_of(steps)]
+    floor_of, period_of = _floor_timer(scenario), _period_timer(scenario)
+    floors, periods = [floor_of(steps)], [period_of(steps)]
     results = []
     for _ in range(rounds):
         results.append(run(scenario, seed=3, steps=steps, figures=False, progress=False))
         floors.append(floor_of(steps))
+    periods.append(period_of(steps))
     walls = [r.summary["wall_s"] for r in results]
     us = [f["us_per_control_step"] for f in floors]
     shares = [0.5 * (us[i] + us[i + 1]) * steps * 1e-6 / walls[i] for i in range(rounds)]
@@ -325,6 +326,10 @@ def bench_arm_run(steps: int = 1000, scenario: str = "arm", rounds: int = 3) -> 
                              "us_range": [float(min(us)), float(max(us))], "rounds": rounds}
     floor["loop_share"] = floor["us_per_control_step"] * steps * 1e-6 / wall
     floor["loop_share_range"] = [float(min(shares)), float(max(shares))]
+    # the plant's own period, timed before the first round and after the last: the floor's
+    # mean over it is the share a loop costing nothing beyond the plant's period would reach
+    floor["period_us"] = float(np.mean(periods))
+    floor["period_share"] = float(np.mean([us[0], us[-1]])) / floor["period_us"]
     # the loop's wall outside the environment's steps (the loops, the checks, the rows)
     floor["us_outside_plant"] = (wall - r.summary["plant_s"]) / steps * 1e6
     floor["us_in_plant"] = r.summary["plant_s"] / steps * 1e6
@@ -371,6 +376,53 @@ def _floor_timer(scenario: str) -> Callable[[int], dict[str, Any]]:
         return {"nstep": nstep, "us_per_control_step": float(np.median(per))}
 
     return floor
+
+
+def _period_call(arm: Any) -> Callable[[], None]:
+    """The plant's compiled control period as a call of no arguments (the servo plant's
+    takes its saturation flags and no per-step control sequence, as a constant command's
+    period does)."""
+    from robq_sim.plants.servo import ServoPlant
+
+    if isinstance(arm, ServoPlant):
+        sat = np.zeros(arm.model.nu, dtype=bool)
+        no_ctrl = np.zeros((0, arm.model.nu))
+        return lambda: arm._physics_period(sat, no_ctrl)
+    return arm._physics_period  # type: ignore[no-any-return]
+
+
+def _period_timer(scenario: str) -> Callable[[int], float]:
+    """The plant's own control period alone, as a function of ``steps``: its compiled
+    physics call (``arm``: the ``nstep`` MuJoCo steps with the inverse-dynamics law's
+    MuJoCo terms and the law at every one; ``arm-servo``: the ``nstep`` MuJoCo steps and
+    the torque checks) from the same reset state as :func:`_floor_timer`, put back every
+    call. us per control step (median of 3 passes). It is what the plant must do beyond
+    raw ``mj_step`` whatever runs around it: floor / period bounds the loop share."""
+    from robq_sim.noise import NoiseModel
+    from robq_sim.scenarios import load_scenario
+    from robq_sim.scenarios.build import build_plant
+
+    sc = load_scenario(scenario)
+    plant = build_plant(sc, NoiseModel(sc.noise), 0)
+    plant.reset([np.zeros(2)] * len(plant.axes))
+    arm = plant.arm  # type: ignore[attr-defined]  # an arm scenario's plant
+    for _ in range(3):  # past the first periods, which go through the bindings
+        arm.step(np.zeros(3))
+    d = arm.data
+    q0, v0, act0, ctrl0 = d.qpos.copy(), d.qvel.copy(), d.act.copy(), d.ctrl.copy()
+    period = _period_call(arm)
+
+    def timer(steps: int) -> float:
+        per = []
+        for _ in range(3):
+            t0 = time.perf_counter()
+            for _ in range(steps):
+                d.qpos[:], d.qvel[:], d.act[:], d.ctrl[:] = q0, v0, act0, ctrl0
+                period()
+            per.append((time.perf_counter() - t0) / steps * 1e6)
+        return float(np.median(per))
+
+    return timer
 
 
 def bench_arm_loop(steps: int = 1000, repeat: int = 3) -> dict[str, Any]:
@@ -672,7 +724,11 @@ def _floor_text(row: dict[str, Any]) -> str:
                if "loop_share_range" in fl else "")
             + (f" (per control step: {fl['us_in_plant']:.0f} us in the environment's step, "
                f"{fl['us_outside_plant']:.0f} us in the loops and the rows)"
-               if "us_in_plant" in fl else ""))
+               if "us_in_plant" in fl else "")
+            + (f"\n  the plant's own control period alone (its compiled physics call, same "
+               f"state): {fl['period_us']:.1f} us per control step, so a loop costing nothing "
+               f"beyond it would reach {100 * fl['period_share']:.1f}% of the floor's speed"
+               if "period_us" in fl else ""))
 
 
 def bench_servo_architectures(steps: int = 1000) -> dict[str, dict[str, float]]:
