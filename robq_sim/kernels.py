@@ -96,17 +96,18 @@ def njit(signature: Any = None, *, cache: bool = False) -> Any:
     import numba
     from numba.core import sigutils
 
-    if signature is None:
-        return numba.njit(cache=cache)
-    if not sigutils.is_signature(signature):  # @njit on the function itself
-        return numba.njit(signature, cache=cache)
-    cls = _on_first_call_class()
+    if getattr(numba.config, "DISABLE_JIT", False):
+        return numba.njit(cache=cache) if signature is None else numba.njit(signature, cache=cache)
+    if signature is not None and not sigutils.is_signature(signature):  # @njit on the function
+        return njit(cache=cache)(signature)
+    cls = _on_first_call_class() if signature is not None else _cache_loading_class()
 
     def wrap(func: Any) -> Any:
         disp = cls(py_func=func, locals={}, targetoptions={"nopython": True, "boundscheck": None})
         if cache:
             disp.enable_caching()
-        disp._declared = (signature,)
+        if signature is not None:
+            disp._declared = (signature,)
         return disp
 
     return wrap
@@ -139,12 +140,66 @@ def _kernel_named(module: str, name: str) -> Any:
 
 
 @functools.cache
-def _on_first_call_class() -> type:
-    """numba's CPU dispatcher, compiling its declared signatures on the first use."""
-    from numba.core import typeinfer
-    from numba.core.registry import CPUDispatcher
+def _cache_loading_class() -> type:
+    """numba's CPU dispatcher, loading machine code from numba's cache without first
+    loading numba's typing and lowering registries.
 
-    class OnFirstCallDispatcher(CPUDispatcher):  # type: ignore[misc,valid-type]
+    numba's own cache load refreshes the target context before it reads the cache: it
+    imports and installs every implementation numba has (its numpy, linalg, random, typed
+    containers, which import scipy.linalg), ~0.25 s of CPU and ~25 MiB, none of which
+    cached machine code needs. Here a cached signature is loaded from the same cache entry
+    with the runtime numba's compiled code calls (NRT) initialised, and registered as numba
+    registers it; on a miss, numba's own compile runs (its refresh included), so what is
+    compiled, and what is cached, is numba's.
+    """
+    from numba.core.compiler_lock import global_compiler_lock
+    from numba.core.registry import CPUDispatcher
+    from numba.core.runtime import nrt
+    from numba.core.sigutils import normalize_signature
+
+    class CacheLoadingDispatcher(CPUDispatcher):  # type: ignore[misc,valid-type]
+        def compile(self, sig: Any) -> Any:
+            entry = self._load_cached(sig)
+            return entry if entry is not None else super().compile(sig)
+
+        def _load_cached(self, sig: Any) -> Any:
+            """The entry point of ``sig`` loaded from the cache, or None (not cached)."""
+            disp: Any = self  # numba's attributes, untyped
+            load = getattr(disp._cache, "_load_overload", None)
+            if load is None or not disp._can_compile:  # no cache; numba's own error
+                return None
+            with global_compiler_lock:
+                args, _ = normalize_signature(sig)
+                existing = disp.overloads.get(tuple(args))
+                if existing is not None:
+                    return existing.entry_point
+                nrt.rtsys.initialize(disp.targetctx)
+                cres = None
+                with disp._cache._guard_against_spurious_io_errors():
+                    cres = load(sig, disp.targetctx)
+                if cres is None:
+                    return None
+                disp._cache_hits[sig] += 1
+                if not cres.objectmode:
+                    disp.targetctx.insert_user_function(cres.entry_point, cres.fndesc,
+                                                        [cres.library])
+                disp.add_overload(cres)
+                return cres.entry_point
+
+        def __reduce__(self) -> tuple[Any, ...]:
+            # by reference: a kernel is a name of its module
+            return (_kernel_named, (self.py_func.__module__, self.py_func.__qualname__))
+
+    return CacheLoadingDispatcher
+
+
+@functools.cache
+def _on_first_call_class() -> type:
+    """numba's CPU dispatcher, compiling its declared signatures on the first use (loading
+    them from the cache as :func:`_cache_loading_class` does)."""
+    from numba.core import typeinfer
+
+    class OnFirstCallDispatcher(_cache_loading_class()):  # type: ignore[misc]
         _declared: tuple[Any, ...] = ()
         _ready = False
         _declaring = False
@@ -190,10 +245,6 @@ def _on_first_call_class() -> type:
         def nopython_signatures(self) -> list[Any]:
             self._declare()
             return list(super().nopython_signatures)
-
-        def __reduce__(self) -> tuple[Any, ...]:
-            # by reference: a kernel is a name of its module
-            return (_kernel_named, (self.py_func.__module__, self.py_func.__qualname__))
 
     return OnFirstCallDispatcher
 

@@ -173,13 +173,85 @@ def test_declared_kernel_called_from_a_kernel_keeps_its_one_signature():
 
 
 def test_njit_without_a_signature_is_numbas():
+    """Without a signature it is numba's dispatcher (a subclass that only loads cached code
+    differently): it compiles a signature per argument type, as numba.njit does."""
     import numba
 
-    def one():  # pragma: no cover - compiled
-        return 1
+    def ident(x):  # pragma: no cover - compiled
+        return x
 
-    for disp in (kernels.njit(one), kernels.njit(cache=False)(one)):
-        assert type(disp) is type(numba.njit(one)) and disp() == 1
+    for disp in (kernels.njit(ident), kernels.njit(cache=False)(ident)):
+        assert isinstance(disp, type(numba.njit(ident)))
+        assert disp(1) == 1 and disp(2.5) == 2.5 and len(disp.overloads) == 2
+
+
+_CACHED_SOURCE = """
+import numpy as np
+from robq_sim.kernels import njit
+import numba
+
+@njit("float64(float64[::1])", cache=True)
+def declared(x):
+    return np.sum(x * x)
+
+@njit(cache=True)
+def plain(x):
+    return declared(x) + 1.0
+
+@numba.njit(cache=True)
+def numbas(x):
+    return np.sum(x) + 2.0
+"""
+
+#: Modules of numba's implementation registries that only their installation imports (a
+#: cached kernel's pickled data may name others, e.g. numba.np.arraymath for np.sum).
+REGISTRY_MODULES = ("numba.np.random.generator_methods", "numba.np.polynomial.polynomial_functions")
+
+_CACHED_PROBE = """
+import json, sys
+REGISTRY_MODULES = {registries!r}
+import numpy as np
+import cached_kernels_for_test as m
+x = np.array([1.0, 2.0])
+out = {{"values": [m.{first}(x)]}}
+out["registries"] = any(r in sys.modules for r in REGISTRY_MODULES)
+out["values"] += [m.declared(x), m.plain(x), m.numbas(x)]
+out["hits"] = sum(len(k.stats.cache_hits) for k in (m.declared, m.plain, m.numbas))
+out["misses"] = sum(len(k.stats.cache_misses) for k in (m.declared, m.plain, m.numbas))
+print(json.dumps(out))
+"""
+
+
+def _cached_probe(tmp_path, first: str) -> dict[str, Any]:
+    import json
+    import os
+    import subprocess
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    env = {**os.environ, "NUMBA_CACHE_DIR": str(tmp_path / "cache"),
+           "PYTHONPATH": os.pathsep.join((str(tmp_path), str(root)))}
+    proc = subprocess.run([sys.executable, "-c", _CACHED_PROBE.format(first=first, registries=REGISTRY_MODULES)],
+                          capture_output=True, text=True, env=env, cwd=tmp_path, timeout=300,
+                          check=False)
+    assert proc.returncode == 0, proc.stderr
+    return dict(json.loads(proc.stdout.strip().splitlines()[-1]))
+
+
+def test_cached_kernels_load_without_numbas_registries(tmp_path):
+    """A process that finds the kernels cached loads their machine code without installing
+    numba's implementation registries (the modules only that imports), and computes what
+    the process that compiled them computed; numba's own dispatcher, on a cache hit,
+    imports them (the probe sees the difference)."""
+    (tmp_path / "cached_kernels_for_test.py").write_text(_CACHED_SOURCE)
+    cold = _cached_probe(tmp_path, "plain")
+    assert cold["misses"] == 3 and cold["hits"] == 0 and cold["registries"]
+    warm = _cached_probe(tmp_path, "plain")
+    assert warm["hits"] == 3 and warm["misses"] == 0
+    assert warm["values"] == cold["values"] == [6.0, 5.0, 6.0, 5.0]
+    assert not warm["registries"]  # plain and declared loaded; numbas not yet called
+    tamper = _cached_probe(tmp_path, "numbas")
+    assert tamper["hits"] == 3 and tamper["registries"]
 
 
 def test_declare_all_compiles_every_declared_kernel(monkeypatch, tmp_path):
