@@ -12,10 +12,11 @@ or eigen-decomposition of a unit-diagonal matrix). So diag(1e-6, 1e6) is definit
 
 from __future__ import annotations
 
+import importlib
 import math
+from typing import Any
 
 import numpy as np
-from scipy.linalg import lapack
 
 from robq_sim.arrays import Array
 
@@ -23,12 +24,37 @@ __all__ = [
     "EPS",
     "cholesky_lower",
     "inv_sqrt_pd",
+    "lapack",
     "roundoff_tolerance",
     "scaled_min_eigenvalue",
     "sqrt_factor",
     "sym",
 ]
 
+
+class _LazyModule:
+    """A module imported on the first use of one of its names; each name, once read, is
+    an attribute of this object (read as fast as a module's)."""
+
+    def __init__(self, name: str) -> None:
+        self._name = name
+
+    def __getattr__(self, attr: str) -> Any:
+        if attr.startswith("__"):
+            raise AttributeError(attr)
+        value = getattr(importlib.import_module(self._name), attr)
+        setattr(self, attr, value)
+        return value
+
+    def __repr__(self) -> str:
+        return f"<{self._name}, imported on first use>"
+
+
+#: ``scipy.linalg.lapack``, imported on the first call through it: scipy.linalg's import
+#: (~0.15 s of CPU and ~29 MiB, its array-API layer importing numpy.testing and
+#: numpy.f2py) is not paid by a run that never calls LAPACK from Python (the compiled
+#: path's).
+lapack: Any = _LazyModule("scipy.linalg.lapack")
 
 #: Machine epsilon of float64 (2.2e-16).
 EPS = float(np.finfo(float).eps)

@@ -56,7 +56,7 @@ def test_help_imports_no_heavy_library(argv: list[str]) -> None:
 
 def test_the_probe_sees_a_heavy_import() -> None:
     """Tamper: the same probe reports scipy and numpy when a module that needs them loads."""
-    found = _heavy_imported_by("import robq_sim.scenarios")
+    found = _heavy_imported_by("import robq_sim.control.lqg")
     assert "scipy" in found and "numpy" in found
 
 
@@ -117,6 +117,45 @@ def test_fast_run_loads_no_oracle_and_no_scipy_signal(scenario: str) -> None:
 def test_run_probe_sees_the_oracle() -> None:
     """Tamper: the same probe reports cvxpy when the run's backend is the CVXPY oracle."""
     assert "cvxpy" in _loaded_by_run("paper-example2", "cvxpy")
+
+
+_COMPILED_RUN_PROBE = """
+import json, sys
+from robq_sim.kernels import set_kernel_path
+from robq_sim.runner import run
+set_kernel_path("compiled")
+run({scenario!r}, seed=1, steps={steps}, figures=False, progress=False)
+print(json.dumps(sorted(m for m in {modules!r} if m in sys.modules)))
+"""
+
+#: What a compiled-path paper-example2 run never calls from Python: scipy.linalg (its
+#: LAPACK serves the numpy path and the checks of other inputs), numba's implementation
+#: registries (needed to compile, not to load cached machine code).
+COMPILED_RUN_UNUSED = ("scipy.linalg", "numba.np.random.generator_methods",
+                       "numba.np.polynomial.polynomial_functions")
+
+
+def _loaded_by_compiled_run(scenario: str, steps: int) -> list[str]:
+    env = {**os.environ, "PYTHONPATH": str(REPO)}
+    code = _COMPILED_RUN_PROBE.format(scenario=scenario, steps=steps, modules=COMPILED_RUN_UNUSED)
+    out = []
+    for _ in range(2):  # the first process may compile and cache the kernels; the second loads
+        proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                              env=env, timeout=600, check=False)
+        assert proc.returncode == 0, proc.stderr
+        out = list(json.loads(proc.stdout.strip().splitlines()[-1]))
+    return out
+
+
+def test_a_compiled_run_loads_neither_scipy_linalg_nor_numbas_registries() -> None:
+    assert _loaded_by_compiled_run("paper-example2", 30) == []
+
+
+def test_compiled_run_probe_sees_scipy_linalg_and_the_registries() -> None:
+    """Tamper: the same probe reports scipy.linalg where a run calls LAPACK from Python (the
+    arm's zero-order hold, scipy.linalg.expm) and the registries where numba compiles (its
+    joint-space kernels use numba.njit itself)."""
+    assert _loaded_by_compiled_run("arm", 2) == sorted(COMPILED_RUN_UNUSED)
 
 
 _KERNELS_PROBE = """

@@ -9,6 +9,9 @@ from pathlib import Path
 
 os.environ.setdefault("MUJOCO_GL", "disable")
 os.environ.setdefault("MPLBACKEND", "Agg")
+# Arrow's buffers from the C library's malloc, not its own jemalloc arenas (~4 MiB of a
+# one-step run's 200; the command's tables are written once, no allocator-bound work)
+os.environ.setdefault("ARROW_DEFAULT_MEMORY_POOL", "system")
 
 from robq_sim.errors import ConfigError, RobqError
 

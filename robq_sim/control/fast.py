@@ -49,15 +49,13 @@ from collections.abc import Callable
 from typing import TYPE_CHECKING, NamedTuple
 
 import numpy as np
-from scipy.linalg.lapack import dpotrf as _dpotrf
-from scipy.linalg.lapack import dpotrs as _dpotrs
-from scipy.linalg.lapack import dsyevr as _dsyevr
 
 from robq_sim.arrays import Array
 from robq_sim.control.base import Controller, ControlResult, ControlStep, check_step
 from robq_sim.control.theorem1 import Theorem1Data
 from robq_sim.errors import InputError, SolverError
 from robq_sim.kernels import kernel_path
+from robq_sim.linalg import lapack as _lapack
 from robq_sim.solvers import CVXPY_SOLVER_NAMES as _SOLVERS
 
 if TYPE_CHECKING:  # cvxpy loads only when a step falls back to the oracle
@@ -225,7 +223,7 @@ def _whitened(A: Array, B: Array, Q: Array, R: Array, W: Array) -> _Whitened:
     from robq_sim.linalg import inv_sqrt_pd, sqrt_factor, sym
 
     Qs = sym(Q)
-    c, info = _dpotrf(Qs, lower=1, clean=1)
+    c, info = _lapack.dpotrf(Qs, lower=1, clean=1)
     if info == 0:
         L = c
     else:  # a singular Q: an exact square factor, null columns dropped
@@ -243,7 +241,7 @@ def _whitened(A: Array, B: Array, Q: Array, R: Array, W: Array) -> _Whitened:
     except np.linalg.LinAlgError as exc:
         raise InputError(f"B'QB + R: expected a positive definite matrix ({exc})") from exc
     Qr = sym(np.eye(k) - U @ UtBt)
-    Nc, info = _dpotrf(Qr, lower=1, clean=1)
+    Nc, info = _lapack.dpotrf(Qr, lower=1, clean=1)
     if info != 0:  # Qr = (I + U R^-1 U')^-1 is definite; round-off can still break it
         Nc = sqrt_factor(Qr)
     N = Nc
@@ -297,7 +295,7 @@ class _KernelW:
         cf = self._coef(t1, t2)
         cf[0] = 0.0
         negS = (cf @ self.Zf).reshape(self.k, self.k)  # -S, its smallest eigenpair
-        w, v, _, _, info = _dsyevr(negS, compute_v=1, range="I", il=1, iu=1, overwrite_a=1)
+        w, v, _, _, info = _lapack.dsyevr(negS, compute_v=1, range="I", il=1, iu=1, overwrite_a=1)
         if info != 0:
             raise _Fail("eigen")
         lam = -w[0]
@@ -308,15 +306,15 @@ class _KernelW:
 
     def feasible(self, t1, t2):
         M = (self._coef(t1, t2) @ self.Zf).reshape(self.k, self.k)
-        return _dpotrf(M, lower=1, clean=0, overwrite_a=1)[1] == 0
+        return _lapack.dpotrf(M, lower=1, clean=0, overwrite_a=1)[1] == 0
 
     def _solve_y(self, t1, t2):
         cf = self._coef(t1, t2)
         M = (cf @ self.Zo).reshape(self.k, self.k)
-        Lc, info = _dpotrf(M, lower=1, clean=0, overwrite_a=1)
+        Lc, info = _lapack.dpotrf(M, lower=1, clean=0, overwrite_a=1)
         if info != 0:
             raise _Fail("domain")
-        y, info = _dpotrs(Lc, self.c, lower=1)
+        y, info = _lapack.dpotrs(Lc, self.c, lower=1)
         return cf, Lc, y
 
     def grad(self, t1, t2):
@@ -340,7 +338,7 @@ class _KernelW:
         pq[:, 1] *= cf[2]
         ya = float(y @ pq[:, 0])
         yb = float(y @ pq[:, 1])
-        s, _ = _dpotrs(Lc, pq, lower=1)
+        s, _ = _lapack.dpotrs(Lc, pq, lower=1)
         G = pq.T @ s
         h11 = t1 + ya + 2.0 * G[0, 0]
         h22 = t2 + yb + 2.0 * G[1, 1]

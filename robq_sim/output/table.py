@@ -7,7 +7,6 @@ import json
 import math
 import os
 from collections.abc import Mapping, Sequence
-from importlib import metadata
 from pathlib import Path
 from typing import Any
 
@@ -25,22 +24,91 @@ __all__ = [
 ]
 
 
+#: The distributions whose versions a summary records (robq-sim and the libraries whose
+#: numbers a result depends on).
+VERSIONED = ("robq-sim", "numpy", "scipy", "cvxpy", "clarabel", "scs", "pyarrow", "mujoco",
+             "dm-control", "example-robot-data", "rerun-sdk")
+
+
 def package_versions() -> dict[str, str]:
     """Versions of robq-sim and the libraries whose numbers a result depends on (a copy of
-    a per-process cache: reading package metadata costs ~6 ms, half a short run)."""
+    a per-process cache).
+
+    Returns
+    -------
+    dict
+        Distribution name -> version, as ``importlib.metadata.version`` gives it, or
+        "not installed".
+    """
     return dict(_package_versions())
 
 
 @functools.lru_cache(maxsize=1)
 def _package_versions() -> dict[str, str]:
+    found = _scan_versions(VERSIONED)
     out: dict[str, str] = {}
-    for pkg in ("robq-sim", "numpy", "scipy", "cvxpy", "clarabel", "scs", "pyarrow", "mujoco",
-                "dm-control", "example-robot-data", "rerun-sdk"):
-        try:
-            out[pkg] = metadata.version(pkg)
-        except metadata.PackageNotFoundError:
-            out[pkg] = "not installed"
+    for pkg in VERSIONED:
+        v = found.get(_dist_key(pkg))
+        if v is None:  # not in a plain directory of sys.path: importlib.metadata decides
+            from importlib import metadata
+
+            try:
+                v = metadata.version(pkg)
+            except metadata.PackageNotFoundError:
+                v = "not installed"
+        out[pkg] = v
     return out
+
+
+def _dist_key(name: str) -> str:
+    """A distribution name as importlib.metadata matches it (runs of -_. as one _, lower)."""
+    import re
+
+    return re.sub(r"[-_.]+", "_", name).lower()
+
+
+def _scan_versions(names: Sequence[str]) -> dict[str, str | None]:
+    """The ``Version`` header of each distribution's metadata file, taken from the first
+    directory of ``sys.path`` that holds its ``.dist-info`` (or ``.egg-info``), as
+    importlib.metadata takes it, without parsing every header (a tenth of its time and
+    memory). Absent: not found in a plain directory (a zip entry, a custom finder)."""
+    import sys
+
+    want = {_dist_key(n) for n in names}
+    found: dict[str, str | None] = {}
+    for entry in sys.path:
+        try:
+            children = os.listdir(entry or ".")
+        except OSError:
+            continue
+        for child in children:
+            base, ext = os.path.splitext(child.lower())
+            key = _dist_key(base.partition("-")[0])
+            if ext not in (".dist-info", ".egg-info") or key not in want or key in found:
+                continue
+            path = os.path.join(entry or ".", child)
+            if os.path.isdir(path):
+                path = os.path.join(path, "METADATA" if ext == ".dist-info" else "PKG-INFO")
+            version = _header_version(path)
+            if version is not None:
+                found[key] = version
+        if len(found) == len(want):
+            break
+    return found
+
+
+def _header_version(path: str) -> str | None:
+    """The value of the ``Version:`` header of a core-metadata file (None: none, unreadable)."""
+    try:
+        with open(path, encoding="utf-8", errors="surrogateescape") as fh:
+            for line in fh:
+                if not line.strip():
+                    return None  # the headers end
+                if line[:8].lower() == "version:":
+                    return line[8:].strip()
+    except OSError:
+        return None
+    return None
 
 
 #: The table's leading columns, in order (prefix + "_" for indexed families).

@@ -21,12 +21,11 @@ from typing import Literal
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.linalg import lapack
 
 from robq_sim.arrays import Array
 from robq_sim.checks import as_matrix, as_psd, as_vector
 from robq_sim.errors import InputError
-from robq_sim.linalg import EPS, cholesky_lower, roundoff_tolerance, sqrt_factor, sym
+from robq_sim.linalg import EPS, cholesky_lower, lapack, roundoff_tolerance, sqrt_factor, sym
 
 __all__ = [
     "Ellipsoid",

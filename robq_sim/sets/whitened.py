@@ -16,11 +16,16 @@ import math
 from typing import NamedTuple
 
 import numpy as np
-from scipy.linalg import lapack
 
 from robq_sim.arrays import Array
 from robq_sim.errors import NotPSDError
-from robq_sim.linalg import cholesky_lower, roundoff_tolerance, scaled_min_eigenvalue, sqrt_factor
+from robq_sim.linalg import (
+    cholesky_lower,
+    lapack,
+    roundoff_tolerance,
+    scaled_min_eigenvalue,
+    sqrt_factor,
+)
 from robq_sim.sets.roots import root_log
 from robq_sim.sets.rounding import gamma, rounding_cover
 
