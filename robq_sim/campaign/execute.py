@@ -44,8 +44,8 @@ from robq_sim.campaign.store import (
 from robq_sim.errors import ConfigError, RobqError, RunInterrupted
 from robq_sim.progress import progress_bar
 
-__all__ = ["DEFAULT_DASHBOARD", "WORKER_ENV", "check_dashboard", "dask_client", "run_campaign",
-           "set_worker_env"]
+__all__ = ["DEFAULT_DASHBOARD", "LOCAL_CLUSTER_CONFIG", "WORKER_ENV", "check_dashboard",
+           "dask_client", "run_campaign", "set_worker_env"]
 
 #: The environment of every Dask worker process: one BLAS thread (a worker is one core),
 #: no rendering, a non-interactive matplotlib.
@@ -404,6 +404,23 @@ def run_campaign(
                                           "skipped": str(spec.n_runs - len(todo))})
 
 
+#: Dask settings of robq-sim's own LocalCluster (never of an external scheduler: its
+#: owner's). Measured idle on 2 cores, these cut the background CPU of the client process
+#: (which holds the scheduler and the nannies) from ~42 to ~6 ms per second and of each
+#: worker from ~38 to ~3: the event-loop health tick every 20 ms in each server, the
+#: workers' statistical profiler (a stack sample every 10 ms), the system monitor every
+#: 0.5 s, the nannies' and workers' memory check every 0.1 s, and work stealing (tasks are
+#: queued on the scheduler and go to the first free thread, so there is little to steal).
+#: A campaign's CPU that scales with its wall time, the more so on one worker.
+LOCAL_CLUSTER_CONFIG: dict[str, Any] = {
+    "distributed.admin.tick.interval": "1s",
+    "distributed.worker.profile.enabled": False,
+    "distributed.admin.system-monitor.interval": "5s",
+    "distributed.admin.system-monitor.gil.enabled": False,
+    "distributed.worker.memory.monitor-interval": "1s",
+    "distributed.scheduler.work-stealing": False,
+}
+
 #: Where the LocalCluster's dashboard listens unless told: loopback, a free port.
 DEFAULT_DASHBOARD = "127.0.0.1:0"
 
@@ -437,7 +454,9 @@ def dask_client(scheduler: str | None, workers: int | None, *,
     (default 2) single-threaded worker processes (BLAS single-threaded, no GL, started with
     SIGINT ignored so that the client shuts them down); the cluster closes with the block.
     The LocalCluster's scheduler and workers listen on 127.0.0.1 only, its dashboard at
-    ``dashboard`` (see :func:`check_dashboard`: loopback unless another address is given)."""
+    ``dashboard`` (see :func:`check_dashboard`: loopback unless another address is given);
+    it runs under :data:`LOCAL_CLUSTER_CONFIG` (an external scheduler as its owner set it)."""
+    import dask
     from distributed import Client, LocalCluster
 
     dashboard_address = check_dashboard(dashboard)
@@ -453,7 +472,7 @@ def dask_client(scheduler: str | None, workers: int | None, *,
     try:
         # the workers start with SIGINT ignored (inherited): a Ctrl-C at the terminal, sent
         # to the whole process group, stops the client, which then closes the cluster
-        with _signals_ignored((signal.SIGINT,)):
+        with _signals_ignored((signal.SIGINT,)), dask.config.set(LOCAL_CLUSTER_CONFIG):
             cluster = LocalCluster(n_workers=workers or 2, threads_per_worker=1, processes=True,
                                    host="127.0.0.1", dashboard_address=dashboard_address,
                                    silence_logs=logging.ERROR,
