@@ -706,7 +706,7 @@ def campaign_text(cp: dict[str, Any]) -> str:
     if cp.get("cpu_ms_per_run") is not None:
         by = cp.get("cpu_ms_per_run_by_process") or {}
         split = " + ".join(f"{k} {v:.2f}" for k, v in by.items())
-        line += (f", {cp['cpu_ms_per_run']:.2f} ms CPU per run (client, scheduler, workers"
+        line += (f", {cp['cpu_ms_per_run']:.2f} ms CPU per run (client, scheduler, nannies, workers"
                  + (f": {split}" if split else "") + ")")
     if cp.get("overhead_ms_per_run") is not None:
         rounds = cp.get("rounds") or []

@@ -1,5 +1,5 @@
 """Campaign throughput: runs per second of a campaign of paper-example2 runs on Dask, and
-the CPU it costs per run in every process (client, scheduler, workers), against the same
+the CPU it costs per run in every process (client, scheduler, nannies, workers), against the same
 runs timed alone in the same worker processes, interleaved round by round."""
 
 from __future__ import annotations
@@ -8,6 +8,7 @@ import contextlib
 import math
 import os
 import resource
+import socket
 import tempfile
 import time
 from collections.abc import Sequence
@@ -38,17 +39,41 @@ def _warm() -> float:
     return _cpu_s()
 
 
-def _pid_cpu() -> tuple[int, float]:
-    return os.getpid(), _cpu_s()
+def _pid_cpu() -> tuple[str, int, float]:
+    return socket.gethostname(), os.getpid(), _cpu_s()
+
+
+def _proc_cpu_s(pid: int) -> float | None:
+    """CPU time (user + system, s) of process ``pid`` of this host (None: unreadable)."""
+    try:
+        with open(f"/proc/{pid}/stat") as fh:
+            fields = fh.read().rsplit(")", 1)[1].split()
+        return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    except (OSError, ValueError, IndexError):
+        return None
+
+
+def _worker_cpu(dask_worker: Any) -> tuple[str, int, float, int, float | None]:
+    """On a worker: (host, pid, its CPU time, its parent's pid, the parent's CPU time when
+    the parent is the worker's nanny, else None)."""
+    ppid = os.getppid()
+    nanny = _proc_cpu_s(ppid) if getattr(dask_worker, "nanny", None) else None
+    return socket.gethostname(), os.getpid(), _cpu_s(), ppid, nanny
 
 
 def _usage(client: Any) -> np.ndarray:
-    """CPU time so far (s) of this process (the client), the scheduler (0 when it runs in
-    this process, as a LocalCluster's does: counted once, as the client's), all the workers."""
-    workers = client.run(_cpu_s)
-    pid, sched = client.run_on_scheduler(_pid_cpu)
-    return np.array([_cpu_s(), 0.0 if pid == os.getpid() else float(sched),
-                     float(sum(workers.values()))])
+    """CPU time so far (s) of this process (the client), the scheduler, the nannies and the
+    workers, each read in its own process (a nanny by its worker, from /proc). A process
+    counted once: a LocalCluster's scheduler and nannies run in this process (its figure
+    holds them), the nannies of an external ``dask worker`` in processes of their own."""
+    here = (socket.gethostname(), os.getpid())
+    workers = list(client.run(_worker_cpu).values())
+    s_host, s_pid, sched = client.run_on_scheduler(_pid_cpu)
+    own = {here, (s_host, s_pid)}
+    nannies = {(h, ppid): cpu for h, _, _, ppid, cpu in workers
+               if cpu is not None and (h, ppid) not in own}
+    return np.array([_cpu_s(), 0.0 if (s_host, s_pid) == here else float(sched),
+                     float(sum(nannies.values())), float(sum(w[2] for w in workers))])
 
 
 def run_cpu_ms(runs: int = 50, controller: str = "robust", backend: str = "fast",
@@ -140,7 +165,8 @@ def campaign_throughput(n_runs: int = 10000, *, controller: str = "robust", back
         overhead_ms_per_run (the median over the rounds of CPU per run minus the run alone),
         overhead_ms_range (its min and max over the rounds), rounds (per round: runs,
         wall_s, runs_per_s, cpu_ms_per_run, run_cpu_ms, overhead_ms), cpu_ms_per_run_by_process
-        (client, scheduler, workers).
+        (client, scheduler, nannies, workers: a LocalCluster's scheduler and nannies are
+        counted in the client, the process they run in).
 
     Raises
     ------
@@ -160,7 +186,7 @@ def campaign_throughput(n_runs: int = 10000, *, controller: str = "robust", back
 
     compile_kernels()  # the workers find them cached (and take the compiled path)
     per_round: list[dict[str, Any]] = []
-    parts_total = np.zeros(3)
+    parts_total = np.zeros(4)
     executed = 0
     run_s: list[float] = []
     statuses: list[str] = []
@@ -216,7 +242,7 @@ def campaign_throughput(n_runs: int = 10000, *, controller: str = "robust", back
         "overhead_ms_per_run": float(np.median(over)),
         "overhead_ms_range": (float(np.min(over)), float(np.max(over))),
         "rounds": per_round,
-        "cpu_ms_per_run_by_process": dict(zip(("client", "scheduler", "workers"),
+        "cpu_ms_per_run_by_process": dict(zip(("client", "scheduler", "nannies", "workers"),
                                               (1e3 * parts_total / max(executed, 1)).tolist(),
                                               strict=True)),
     }
