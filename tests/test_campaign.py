@@ -246,6 +246,14 @@ def test_throughput_small(cluster):
     assert res["overhead_ms_range"] == (over[0], over[-1])
     assert "ms CPU per run" in line and "the campaign adds" in line
     assert "median of 4 rounds" in line
+    # the CPU outside the runs, from the runs' own CPU read in the workers in each round
+    for r in rounds:
+        assert 0 < r["in_run_cpu_ms"] < r["cpu_ms_per_run"]
+        assert r["outside_runs_ms"] == pytest.approx(r["cpu_ms_per_run"] - r["in_run_cpu_ms"])
+    outside = sorted(r["outside_runs_ms"] for r in rounds)
+    assert res["outside_runs_ms_per_run"] == pytest.approx(0.5 * (outside[1] + outside[2]))
+    assert res["outside_runs_ms_range"] == (outside[0], outside[-1])
+    assert "outside the runs' own threads" in line
 
 
 def test_throughput_rounds_must_be_a_whole_number():

@@ -716,6 +716,10 @@ def campaign_text(cp: dict[str, Any]) -> str:
         line += (f"; one run alone in the workers {cp['run_cpu_ms']:.2f} ms CPU (timed between "
                  f"the rounds), so the campaign adds {cp['overhead_ms_per_run']:.2f} ms per run"
                  f"{spread}")
+    if cp.get("outside_runs_ms_per_run") is not None:
+        lo, hi = cp["outside_runs_ms_range"]
+        line += (f"; outside the runs' own threads (Dask, streaming, the store; the same rounds) "
+                 f"{cp['outside_runs_ms_per_run']:.2f} ms per run ({lo:.2f} to {hi:.2f})")
     return line
 
 

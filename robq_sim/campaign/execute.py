@@ -45,7 +45,7 @@ from robq_sim.errors import ConfigError, RobqError, RunInterrupted
 from robq_sim.progress import progress_bar
 
 __all__ = ["DEFAULT_DASHBOARD", "LOCAL_CLUSTER_CONFIG", "WORKER_ENV", "check_dashboard",
-           "dask_client", "run_campaign", "set_worker_env"]
+           "dask_client", "run_campaign", "runs_cpu", "set_worker_env"]
 
 #: The environment of every Dask worker process: one BLAS thread (a worker is one core),
 #: no rendering, a non-interactive matplotlib.
@@ -103,8 +103,35 @@ def _file_stamp(name: str) -> tuple[int, int] | None:
     return (st.st_mtime_ns, st.st_size)
 
 
+#: CPU time (s, of the calling thread) this process spent in :func:`_run_one`, and its calls:
+#: what a campaign's runs themselves cost, read by the throughput benchmark
+#: (:func:`runs_cpu`) so that the rest of a campaign's CPU is measured in the same rounds.
+_RUNS_CPU = [0.0, 0]
+
+
+def runs_cpu() -> tuple[float, int]:
+    """CPU time (s) this process spent inside its campaign runs so far, and their number.
+
+    Returns
+    -------
+    tuple of (float, int)
+        Seconds of CPU (each run's own thread) and the runs.
+    """
+    return float(_RUNS_CPU[0]), int(_RUNS_CPU[1])
+
+
 def _run_one(key: Key, cfg: Mapping[str, Any]) -> tuple[dict[str, Any], dict[str, Any] | None]:
     """One run -> (results row, steps columns or None); never raises."""
+    c0 = time.thread_time()
+    try:
+        return _run_one_timed(key, cfg)
+    finally:
+        _RUNS_CPU[0] += time.thread_time() - c0
+        _RUNS_CPU[1] += 1
+
+
+def _run_one_timed(key: Key, cfg: Mapping[str, Any]
+                   ) -> tuple[dict[str, Any], dict[str, Any] | None]:
     from robq_sim.runner import run
 
     scenario, controller, noise, seed = key

@@ -17,7 +17,7 @@ from typing import Any
 
 import numpy as np
 
-from robq_sim.campaign.execute import dask_client, run_campaign
+from robq_sim.campaign.execute import dask_client, run_campaign, runs_cpu
 from robq_sim.campaign.spec import CampaignSpec
 from robq_sim.errors import ConfigError
 
@@ -59,6 +59,11 @@ def _worker_cpu(dask_worker: Any) -> tuple[str, int, float, int, float | None]:
     ppid = os.getppid()
     nanny = _proc_cpu_s(ppid) if getattr(dask_worker, "nanny", None) else None
     return socket.gethostname(), os.getpid(), _cpu_s(), ppid, nanny
+
+
+def _inside(client: Any) -> float:
+    """CPU time (s) the workers have spent inside campaign runs so far (their own threads)."""
+    return float(sum(cpu for cpu, _ in client.run(runs_cpu).values()))
 
 
 def _usage(client: Any) -> np.ndarray:
@@ -163,8 +168,12 @@ def campaign_throughput(n_runs: int = 10000, *, controller: str = "robust", back
         worker), workers, ok, cpu_ms_per_run (every process, ms, all rounds), run_cpu_ms
         (one run alone in the workers, ms, mean of the interleaved figures),
         overhead_ms_per_run (the median over the rounds of CPU per run minus the run alone),
-        overhead_ms_range (its min and max over the rounds), rounds (per round: runs,
-        wall_s, runs_per_s, cpu_ms_per_run, run_cpu_ms, overhead_ms), cpu_ms_per_run_by_process
+        overhead_ms_range (its min and max over the rounds), outside_runs_ms_per_run (the
+        median over the rounds of CPU per run minus the CPU the workers' threads spent inside
+        the runs in that round: Dask's and the campaign's machinery, measured in the same
+        round, free of the noise of comparing two moments) and outside_runs_ms_range, rounds
+        (per round: runs, wall_s, runs_per_s, cpu_ms_per_run, run_cpu_ms, overhead_ms,
+        in_run_cpu_ms, outside_runs_ms), cpu_ms_per_run_by_process
         (client, scheduler, nannies, workers: a LocalCluster's scheduler and nannies are
         counted in the client, the process they run in).
 
@@ -211,26 +220,30 @@ def campaign_throughput(n_runs: int = 10000, *, controller: str = "robust", back
             spec = CampaignSpec(name=f"throughput-{n_runs}-{r}", scenarios=("paper-example2",),
                                 controllers=(controller,), noise=(noise,), seeds=seeds,
                                 backend=backend, source="campaign_throughput")
-            cpu0 = _usage(client)
+            cpu0, in0 = _usage(client), _inside(client)
             t0 = time.perf_counter()
             table = run_campaign(spec, root / f"round-{r}", scheduler=address,
                                  progress=progress)
             wall = time.perf_counter() - t0
             parts = _usage(client) - cpu0
+            inside = _inside(client) - in0
             alone.append(_alone_ms(client, alone_seeds, controller, backend, noise))
             done = int(table.schema.metadata[b"executed"])
             per_run = 1e3 * float(parts.sum()) / done if done else math.nan
             base = 0.5 * (alone[r] + alone[r + 1])
+            in_runs = 1e3 * inside / done if done else math.nan
             per_round.append({"runs": done, "wall_s": wall,
                               "runs_per_s": done / wall if wall > 0 else math.nan,
                               "cpu_ms_per_run": per_run, "run_cpu_ms": base,
-                              "overhead_ms": per_run - base})
+                              "overhead_ms": per_run - base, "in_run_cpu_ms": in_runs,
+                              "outside_runs_ms": per_run - in_runs})
             parts_total += parts
             executed += done
             run_s.extend(table.column("wall_s").to_numpy().tolist())
             statuses.extend(table.column("status").to_pylist())
     wall = sum(r["wall_s"] for r in per_round)
     over = [r["overhead_ms"] for r in per_round]
+    outside = [r["outside_runs_ms"] for r in per_round]
     return {
         "n_runs": n_runs, "executed": executed, "wall_s": wall,
         "runs_per_s": executed / wall if wall > 0 else math.nan,
@@ -241,6 +254,8 @@ def campaign_throughput(n_runs: int = 10000, *, controller: str = "robust", back
         "run_cpu_ms": float(np.mean(alone)),
         "overhead_ms_per_run": float(np.median(over)),
         "overhead_ms_range": (float(np.min(over)), float(np.max(over))),
+        "outside_runs_ms_per_run": float(np.median(outside)),
+        "outside_runs_ms_range": (float(np.min(outside)), float(np.max(outside))),
         "rounds": per_round,
         "cpu_ms_per_run_by_process": dict(zip(("client", "scheduler", "nannies", "workers"),
                                               (1e3 * parts_total / max(executed, 1)).tolist(),
