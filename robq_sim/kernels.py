@@ -7,7 +7,9 @@ CPU for all of them) and writes the machine code beside the module (or under
 take :func:`njit` from here, not from numba: an entry point with a signature is compiled
 (or loaded from the cache) on its first call, not at import, so a process loads the
 machine code of the kernels it calls and no other (a ``paper-example2`` run: two of the
-six declared; the background compile, :mod:`robq_sim.warmup`, declares them all). So that
+six declared; the background compile, :mod:`robq_sim.warmup`, declares them all), and it
+loads cached machine code without numba's registry refresh (which would import and
+install every implementation numba has, ~0.25 s and ~27 MiB a process). So that
 a first run does not look hung, an import still going after :data:`NOTICE_AFTER_S` prints
 one line on stderr, on its own line (a progress bar being drawn is cleared first), wherever
 progress is shown: a terminal, or the command line's progress lines off one; never under
@@ -77,9 +79,11 @@ def njit(signature: Any = None, *, cache: bool = False) -> Any:
     call (from Python, or when a kernel that calls it is compiled) that signature is
     compiled, or its machine code loaded from numba's cache, and compiling is then switched
     off, so that an argument of another type is a TypeError as with ``numba.njit(sig)``,
-    never a new compilation. Without a signature it is ``numba.njit(cache=...)``. The
-    dispatcher is built as ``numba.njit`` builds it (nopython, the default bounds check,
-    no locals): the same cache entries, the same machine code.
+    never a new compilation. Without a signature it compiles per argument types as
+    ``numba.njit(cache=...)`` does. Either way the dispatcher is built as ``numba.njit``
+    builds it (nopython, the default bounds check, no locals): the same cache entries, the
+    same machine code, loaded from the cache without numba's registry refresh
+    (:func:`_cache_loading_class`).
 
     Parameters
     ----------
