@@ -169,9 +169,11 @@ def _cache_loading_class() -> type:
         def _load_cached(self, sig: Any) -> Any:
             """The entry point of ``sig`` loaded from the cache, or None (not cached)."""
             disp: Any = self  # numba's attributes, untyped
-            load = getattr(disp._cache, "_load_overload", None)
-            if load is None or not disp._can_compile:  # no cache; numba's own error
-                return None
+            cache = disp._cache
+            load = getattr(cache, "_load_overload", None)
+            guard = getattr(cache, "_guard_against_spurious_io_errors", None)
+            if load is None or guard is None or not disp._can_compile:
+                return None  # no cache, or a numba without these internals: numba's own path
             with global_compiler_lock:
                 args, _ = normalize_signature(sig)
                 existing = disp.overloads.get(tuple(args))
@@ -179,7 +181,7 @@ def _cache_loading_class() -> type:
                     return existing.entry_point
                 nrt.rtsys.initialize(disp.targetctx)
                 cres = None
-                with disp._cache._guard_against_spurious_io_errors():
+                with guard():
                     cres = load(sig, disp.targetctx)
                 if cres is None:
                     return None
