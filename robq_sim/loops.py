@@ -18,12 +18,16 @@ from robq_sim.noise import vector_v_candidates
 from robq_sim.plants.base import Adversary
 from robq_sim.sets.ellipsoid import Ellipsoid
 from robq_sim.sets.fusion import fuse_measurement
+from robq_sim.sets.kernel_layout import OUT_BETA as _OUT_BETA
+from robq_sim.sets.kernel_layout import OUT_INFLATION as _OUT_INFLATION
+from robq_sim.sets.kernel_layout import OUT_P as _OUT_P
+from robq_sim.sets.kernel_layout import OUT_Q as _OUT_Q
+from robq_sim.sets.kernel_layout import OUT_SIZE as _OUT_SIZE
 from robq_sim.systems import DiscreteSystem
 
-__all__ = ["Loop", "LoopModel", "LoopState", "adversary_for"]
+__all__ = ["Loop", "LoopBank", "LoopModel", "LoopState", "adversary_for"]
 
 _F64 = np.dtype(np.float64)
-
 
 
 class LoopModel(NamedTuple):
@@ -333,3 +337,304 @@ def adversary_for(
         return adversary
 
     return at
+
+
+class LoopBank:
+    """The loops of a run stepped together: one compiled call for all their controls and
+    one for all their filter steps, with the runner's divergence checks in it.
+
+    Built by :meth:`of` when every loop takes the compiled bound paths with the same
+    shapes (the fast robust controller, the volume filter at n = 2, scheduled W); each
+    loop's numbers are those of its own :meth:`Loop.control` and :meth:`Loop.update`
+    (the same compiled functions on the same inputs, in the same order), and each loop's
+    objects (its filter's estimate, ``last``, ``y``, ``V``, ``u_prev``, the controller's
+    warm start) hold what its own calls would leave. A step the bank does not take (a
+    loop's model off the compiled path, a reading of another shape) returns None and the
+    caller steps the loops one by one. The model arrays (A, B, C, Q, R) are fixed for the
+    run; W(k) is looked up once per step and compared by its bytes.
+
+    Attributes
+    ----------
+    loops : tuple of Loop
+        The loops, in order.
+    S : list of float
+        Each loop's divergence scale at the last step (the runner's ``step_scale``).
+    us : list of ndarray
+        The controls u(k) (m,) of the last :meth:`control`, one per loop.
+    W : list of ndarray
+        W(k) (n, n) of the last :meth:`control`, one per loop.
+    """
+
+    def __init__(self, loops: Sequence[Loop], scales: Sequence[object],
+                 limit: Callable[[float], float]) -> None:
+        from robq_sim.control import fast
+        from robq_sim.sets import filter_kernels, rounding
+
+        self.loops = tuple(loops)
+        L = self._L = len(self.loops)
+        self._fk = fast._nb()
+        self._sk = filter_kernels
+        self._rounding = rounding
+        self._filters = [lp.filter for lp in self.loops]
+        self._ctls = [lp.controller for lp in self.loops]
+        self._sched = [lp.model.W for lp in self.loops]
+        #: the W objects when every schedule is constant (no look-up per step; still
+        #: compared by value)
+        self._const_W = ([w(0) for w in self._sched]
+                         if all(getattr(w, "form", None) == "constant" for w in self._sched) else None)
+        sysm = [lp.model.system for lp in self.loops]
+        self._m, self._r = sysm[0].m, sysm[0].p
+        self._A = np.array([s.A for s in sysm], dtype=np.float64)
+        self._B = np.array([s.B for s in sysm], dtype=np.float64)
+        self._C = np.array([s.C for s in sysm], dtype=np.float64)
+        self._states = np.empty((L, self._fk.STATE_SIZE))
+        for ctl, row in zip(self._ctls, self._states, strict=True):
+            ctl._share_state(row)  # type: ignore[attr-defined]
+        self._scales = list(scales)
+        self._limit = limit
+        self._keys: list[bytes | None] = [None] * L
+        self._Wst = np.empty((L, 2, 2))
+        self._lim = np.empty(L)
+        self.S: list[float] = [math.nan] * L
+        self.W: list[Array] = []
+        self._packs: Array | None = None
+        self._pk: list[Array | None] = [None] * L
+        self._fresh = False
+        self._X: Array = np.empty((L, 2))
+        self._P: Array = np.empty((L, 2, 2))
+        self.us: list[Array] = []
+        self._U: Array | None = None
+        self._out_w = self._fk.OUT_HEAD + 2 * self._m
+
+    @classmethod
+    def of(cls, loops: Sequence[Loop], scales: Sequence[object],
+           limit: Callable[[float], float]) -> LoopBank | None:
+        """The bank of ``loops``, or None when one of them does not take the compiled bound
+        paths with the others' shapes (then each loop steps alone).
+
+        Parameters
+        ----------
+        loops : sequence of Loop
+            The run's loops, reset.
+        scales : sequence
+            Per loop, the runner's remembered scale (``at(W) -> S``).
+        limit : callable
+            ``limit(S)``: the divergence limit at scale S.
+
+        Returns
+        -------
+        LoopBank or None
+            The bank, or None.
+        """
+        from robq_sim.control import fast
+        from robq_sim.kernels import kernel_path
+        from robq_sim.scenarios import Schedule
+
+        if not loops or (fast._NB is None and kernel_path() != "compiled"):
+            return None
+        ctls = [lp.controller for lp in loops]
+        filts = [lp.filter for lp in loops]
+        if len({id(c) for c in ctls}) != len(ctls) or len({id(f) for f in filts}) != len(filts):
+            return None
+        s0 = loops[0].model.system
+        for lp in loops:
+            s, f = lp.model.system, lp.filter
+            if (lp._control_fast is None or lp._filter_fast is None or not f._small
+                    or not isinstance(lp.model.W, Schedule) or lp.model.W.dim != 2
+                    or any(v.dtype != _F64 for v in lp.model.W.values)):
+                return None
+            if s.A.shape != (2, 2) or s.B.shape != s0.B.shape or s.C.shape != s0.C.shape:
+                return None
+            if any(type(a) is not np.ndarray or a.dtype != _F64
+                   for a in (s.A, s.B, s.C, lp.model.Q, lp.model.R)):
+                return None
+        return cls(loops, scales, limit)
+
+    def _refresh(self, k: int, Ws: list[Array], keys: list[bytes]) -> None:
+        """W(k) changed by value for some loop: its stacked copy, scale, limit and pack."""
+        for j, (W, key) in enumerate(zip(Ws, keys, strict=True)):
+            if key == self._keys[j]:
+                continue
+            lp = self.loops[j]
+            self._Wst[j] = W
+            self.S[j] = s = self._scales[j].at(W)  # type: ignore[attr-defined]
+            self._lim[j] = self._limit(s)
+            memo = self._ctls[j]._memo_for(k, W, lp.model, lp.control_step)  # type: ignore[attr-defined]
+            self._pk[j] = memo[1] if memo[3] == (2,) else None
+            self._keys[j] = key
+        pks = self._pk
+        size = pks[0].size if pks[0] is not None else -1
+        self._packs = (np.array(pks) if all(p is not None and p.size == size for p in pks)
+                       else None)
+
+    def _gather(self) -> bool:
+        """The stacked estimates from the filters (after a step the bank did not take)."""
+        try:
+            X = np.array([f.xhat for f in self._filters])
+            P = np.array([f.P for f in self._filters])
+        except ValueError:
+            return False
+        L = len(self.loops)
+        if X.shape != (L, 2) or P.shape != (L, 2, 2) or X.dtype != _F64 or P.dtype != _F64:
+            return False
+        self._X, self._P, self._fresh = X, P, True
+        return True
+
+    def invalidate(self) -> None:
+        """The filters were stepped outside the bank: the next call reads their estimates."""
+        self._fresh = False
+
+    def control(self, k: int) -> list[ControlResult] | None:
+        """Every loop's :meth:`Loop.control` at step k, in one compiled call.
+
+        W(k) is looked up here for the step (``W``, ``S``) whatever the answer.
+
+        Parameters
+        ----------
+        k : int
+            The step.
+
+        Returns
+        -------
+        list of ControlResult or None
+            Per loop, the result its own call gives (the wall time of the bank's call
+            shared equally: ``solve_ms``); None when the bank does not take the step
+            (a loop's model has no compiled pack).
+        """
+        Ws = self._const_W if self._const_W is not None else [w(k) for w in self._sched]
+        keys = [W.tobytes() for W in Ws]
+        if keys != self._keys:
+            self._refresh(k, Ws, keys)
+        self.W = Ws
+        packs = self._packs
+        if packs is None or (not self._fresh and not self._gather()):
+            return None
+        L, m = self._L, self._m
+        out = np.empty((L, self._out_w))
+        t0 = time.perf_counter()
+        try:
+            bad = self._fk.control_bank(packs, self._P, self._X, self._states, out)
+        except (ArithmeticError, ValueError, np.linalg.LinAlgError) as exc:
+            return self._after_error(k, out, t0, exc)
+        ms = (time.perf_counter() - t0) * 1e3 / L
+        vals = out.tolist()
+        new = tuple.__new__
+        res = []
+        us = []
+        e = 9 + m
+        for j in range(L):
+            row, v = out[j], vals[j]
+            u = row[9:e]
+            us.append(u)
+            res.append(new(ControlResult, (u, v[2], row[0:2], row[e:], v[8], "optimal", ms, "fast",
+                                           False)))
+        if bad:
+            for j, v in enumerate(vals):
+                if not (v[5] == 0.0 and all(map(math.isfinite, v[9:e]))):
+                    lp = self.loops[j]
+                    res[j] = self._ctls[j]._finish(lp.control_step(k), out[j], t0)  # type: ignore[attr-defined]
+            us = [r.u for r in res]
+            self._U = None
+        else:
+            self._U = out[:, 9:e]
+        self.us = us
+        return res  # type: ignore[return-value]
+
+    def _after_error(self, k: int, out: Array, t0: float, exc: BaseException) -> list[ControlResult]:
+        """The results after loop j's compiled step raised: the loops before j from their
+        rows, loop j's fallback (as its own call falls back), the loops after it alone."""
+        res: list[ControlResult] = []
+        m = self._m
+        codes = out[:, 5].tolist()
+        j = next(i for i, c in enumerate(codes) if not c >= 0.0)
+        for i in range(j):
+            v = out[i].tolist()
+            ctl, lp = self._ctls[i], self.loops[i]
+            if v[5] == 0.0 and all(map(math.isfinite, v[9:9 + m])):
+                res.append(ControlResult(out[i, 9:9 + m], v[2], out[i, 0:2], out[i, 9 + m:], v[8],
+                                         "optimal", (time.perf_counter() - t0) * 1e3, "fast"))
+            else:
+                res.append(ctl._finish(lp.control_step(k), out[i], t0))  # type: ignore[attr-defined]
+        lp = self.loops[j]
+        res.append(self._ctls[j]._fall_back(lp.control_step(k), t0,  # type: ignore[attr-defined]
+                                            f"{type(exc).__name__}: {exc}"))
+        res.extend(lp.control(k) for lp in self.loops[j + 1:])
+        self.us = [r.u for r in res]
+        self._U = None
+        return res
+
+    def update(self, k: int, us: list[Array], states: Sequence[Array],
+               seen: Sequence[object]) -> int | None:
+        """Every loop's :meth:`Loop.update` after step k and the runner's divergence checks,
+        in one compiled call.
+
+        Parameters
+        ----------
+        k : int
+            The step u was applied at.
+        us : list of ndarray
+            The controls u(k) (m,), one per loop.
+        states : sequence of ndarray
+            The true states x(k + 1) (n,), one per loop.
+        seen : sequence
+            Per loop, what it read at k + 1 (``y``, ``V``, ``shift``: the environment's).
+
+        Returns
+        -------
+        int or None
+            0: every loop stepped and x(k + 1), xhat and P within their limits; 1: a
+            true state beyond its limit (no loop stepped: the caller raises for it);
+            2: every loop stepped, the checks left to the caller; None: the bank does
+            not take the step (a reading of another shape or type), no loop stepped.
+        """
+        sk = self._sk
+        if not self._fresh and not self._gather():
+            return None
+        try:
+            Y = np.array([lo.y for lo in seen])  # type: ignore[attr-defined]
+            V = np.array([lo.V for lo in seen])  # type: ignore[attr-defined]
+            X = np.array(states)
+        except ValueError:
+            return None
+        U = self._U if us is self.us and self._U is not None else np.array(us)
+        L = self._L
+        xo, Po = np.empty((L, 2)), np.empty((L, 2, 2))
+        out = np.empty((L, _OUT_SIZE + 1))
+        t0 = time.perf_counter()
+        try:
+            code = sk.step2_bank(self._A, self._B, U, self._P, self._X, self._Wst, self._C, V, Y,
+                                 X, self._lim, self._rounding.COVER_SCALE, out, xo, Po)
+        except TypeError:  # a dtype or rank the kernel does not take: the loops step alone
+            return None
+        if code == sk.BANK_STATE_BEYOND:
+            return 1
+        ms = (time.perf_counter() - t0) * 1e3 / L
+        vals = out.tolist()
+        new, obj = tuple.__new__, object.__new__
+        fresh = True
+        loops, filters = self.loops, self._filters
+        for j in range(L):
+            v, lo, lp = vals[j], seen[j], loops[j]
+            if v[_OUT_SIZE] != 0.0:  # the general path, as the loop's own update takes it
+                lp.update(k, us[j], lo.y, lo.V, lo.shift)  # type: ignore[attr-defined]
+                fresh = False
+                continue
+            f = filters[j]
+            c, S = xo[j], Po[j]
+            est = obj(Ellipsoid)  # Ellipsoid.trusted(c, S), inline
+            d = est.__dict__
+            d["center"] = c
+            d["shape"] = S
+            f.estimate = est
+            f.k += 1
+            lp.last = new(FilterStep, (c, S, v[_OUT_P], v[_OUT_Q], v[_OUT_BETA], "",
+                                       v[_OUT_INFLATION]))
+            lp.last_ms = ms
+            y, shift = lo.y, lo.shift  # type: ignore[attr-defined]
+            if shift is not None:
+                f.estimate = Ellipsoid.trusted(c - shift, S)
+                y = y - lp.model.system.C @ shift
+                fresh = False
+            lp.y, lp.V, lp.u_prev = y, lo.V, us[j]  # type: ignore[attr-defined]
+        self._X, self._P, self._fresh = xo, Po, fresh
+        return 0 if code == sk.BANK_OK else 2

@@ -29,7 +29,7 @@ from robq_sim.control.function import controller_factory
 from robq_sim.environment import Environment, Observation
 from robq_sim.errors import ConfigError, DivergenceError, RobqError, RunInterrupted
 from robq_sim.kernels import kernel_path
-from robq_sim.loops import Loop, LoopState, adversary_for
+from robq_sim.loops import Loop, LoopBank, LoopState, adversary_for
 from robq_sim.noise import NOISE_MODELS, NoiseModel
 from robq_sim.output.recorders import (
     LoopRecord,
@@ -417,6 +417,42 @@ def _interruption(exc: KeyboardInterrupt, k_at: int) -> RunInterrupted:
     return RunInterrupted(signal.SIGINT, k_at)
 
 
+def _decide(bank: LoopBank | None, controls_of: Sequence[Callable[[int], ControlResult]],
+            controls: list[ControlResult], k: int) -> list[Array]:
+    """Every loop's control at k appended to ``controls`` (by the bank's one call, or loop
+    by loop where it does not take the step); the controls u(k)."""
+    banked = bank.control(k) if bank is not None else None
+    if banked is not None:
+        controls.extend(banked)
+        return bank.us  # type: ignore[union-attr]
+    for ctl in controls_of:
+        controls.append(ctl(k))
+    return [r.u for r in controls]
+
+
+def _advance(bank: LoopBank | None, loops: Sequence[Loop], scaled: Sequence[_Scale], k: int,
+             us: list[Array], states: Sequence[Array], seen: Sequence[Any]) -> None:
+    """The divergence checks of x(k + 1), every loop's filter update and the checks of its
+    new xhat and P: by the bank's one call, or loop by loop where it does not take the step
+    (also for the error's message when the bank found one)."""
+    code = bank.update(k, us, states, seen) if bank is not None else None
+    if code == 0:
+        return
+    S = (bank.S if bank is not None
+         else [sc.at(lp.model.W(k)) for sc, lp in zip(scaled, loops, strict=True)])
+    if code is None or code == 1:
+        for lp, x, s in zip(loops, states, S, strict=True):
+            if not _entries_within(x.tolist(), _limit(s)):
+                _check_values(k + 1, lp.name, "x", x, s)
+        for lp, lo, u in zip(loops, seen, us, strict=True):
+            lp.update(k, u, lo.y, lo.V, lo.shift)
+        if bank is not None:
+            bank.invalidate()
+    for lp, s in zip(loops, S, strict=True):
+        f = lp.filter
+        check_within(k + 1, lp.name, None, f.xhat, f.P, s)
+
+
 def run_loops(env: Environment, loops: Sequence[Loop], steps: int, dt: float,
               recorders: Sequence[Recorder]) -> BaseException | None:
     """Step ``loops`` and ``env`` (seeded) for ``steps`` periods, recording every step.
@@ -461,32 +497,21 @@ def run_loops(env: Environment, loops: Sequence[Loop], steps: int, dt: float,
             cur = _observed(loops, obs)
             scaled = [_Scale(s0) for s0 in scales]
             controls_of = [lp.control for lp in loops]
-            updates = [lp.update for lp in loops]
-            schedules = [lp.model.W for lp in loops]
-            names = [lp.name for lp in loops]
-            filters = [lp.filter for lp in loops]
             env_step = env.step
             perf = time.perf_counter
+            # every loop on the compiled bound paths with the same shapes: one call for the
+            # controls, one for the filter steps and checks (the same numbers)
+            bank = LoopBank.of(loops, scaled, _limit)
             for k in range(steps):
                 if sigs.signum is not None:
                     raise RunInterrupted(sigs.signum, k)
                 tk = perf()
-                controls = cur.controls
-                for ctl in controls_of:
-                    controls.append(ctl(k))
-                us = [r.u for r in controls]
+                us = _decide(bank, controls_of, cur.controls, k)
                 tp = perf()
                 obs = env_step(us, adversary_for(loops, us, k) if adversarial else None)
                 plant_s += perf() - tp
                 states, seen = obs.states, obs.loops
-                S = [sc.at(W(k)) for sc, W in zip(scaled, schedules, strict=True)]
-                for name, x, s in zip(names, states, S, strict=True):
-                    if not _entries_within(x.tolist(), _limit(s)):
-                        _check_values(k + 1, name, "x", x, s)
-                for upd, lo, u in zip(updates, seen, us, strict=True):
-                    upd(k, u, lo.y, lo.V, lo.shift)  # type: ignore[arg-type]  # y, V set after a step
-                for name, f, s in zip(names, filters, S, strict=True):
-                    check_within(k + 1, name, None, f.xhat, f.P, s)
+                _advance(bank, loops, scaled, k, us, states, seen)
                 compute_s += perf() - tk
                 # the stage cost in the frame its bound covers: before a reference change moved
                 # the origin (x(k+1) + shift, the same point)

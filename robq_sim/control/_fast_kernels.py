@@ -23,8 +23,8 @@ import numpy as np
 
 from robq_sim.kernels import njit
 
-__all__ = ["boundary_point", "control_step", "evaluate", "lmax", "per_step", "prepare", "prepare_factor",
-           "solve_control", "whiten", "whiten_q"]
+__all__ = ["boundary_point", "control_bank", "control_step", "evaluate", "lmax", "per_step", "prepare",
+           "prepare_factor", "solve_control", "whiten", "whiten_q"]
 
 #: Return codes of ``evaluate``.
 OK, INFEASIBLE, DOMAIN = 0, 1, 2
@@ -1018,3 +1018,30 @@ def control_step(pk, P, xhat, state, out):  # pragma: no cover - compiled
     else:
         state[0] = 0.0
     return code
+
+
+@njit("int64(float64[:, ::1], float64[:, :, ::1], float64[:, ::1], float64[:, ::1], "
+      "float64[:, ::1])", cache=True)
+def control_bank(packs, P, xhat, states, outs):  # pragma: no cover - compiled
+    """``control_step`` of every loop j of a bank, in loop order: ``control_step(packs[j],
+    P[j], xhat[j], states[j], outs[j])``, the same call on the same numbers.
+
+    Every row's code slot ``outs[j, 5]`` is set to -1 first, so that after an exception
+    raised by loop j's step the caller finds which rows are done (code >= 0). Returns how
+    many loops' results are not clean: a code other than S_OPTIMAL or a u (m,) entry that
+    is not finite."""
+    L = packs.shape[0]
+    for j in range(L):
+        outs[j, 5] = -1.0
+    bad = 0
+    for j in range(L):
+        code = control_step(packs[j], P[j], xhat[j], states[j], outs[j])
+        if code != S_OPTIMAL:
+            bad += 1
+            continue
+        m = int(packs[j, 2])
+        for i in range(m):
+            if not math.isfinite(outs[j, OUT_HEAD + i]):
+                bad += 1
+                break
+    return bad

@@ -901,18 +901,7 @@ class FastRobustController(Controller):
 
         ``xhat``, ``P`` and ``W`` are ``step_of(k)``'s; xhat and P come from the loop's
         filter and their shapes are compared every call, W by its bytes."""
-        wb = W.tobytes()
-        memo = self._memo
-        if memo is None or memo[0] != wb or memo[5] is not model:
-            step = step_of(k)
-            self.check(step)
-            pack = None
-            if _NB is not None or kernel_path() == "compiled":
-                try:
-                    pack = _compiled(step.A, step.B, step.Q, step.R, step.W)
-                except (ArithmeticError, ValueError, np.linalg.LinAlgError):
-                    pack = None  # control() meets the same error and falls back
-            memo = self._memo = (wb, pack, step.m, (step.n,), (step.n, step.n), model)
+        memo = self._memo_for(k, W, model, step_of)
         pack = memo[1]
         if pack is None or xhat.shape != memo[3] or P.shape != memo[4]:
             return self.control(step_of(k))  # the plain-LAPACK path, or a misfit to name
@@ -936,6 +925,33 @@ class FastRobustController(Controller):
                 out[9:9 + m], vals[2], out[0:2], out[9 + m:], vals[8], "optimal",
                 (time.perf_counter() - t0) * 1e3, "fast", False))
         return self._finish(step_of(k), out, t0)
+
+    def _memo_for(self, k: int, W: Array, model: object, step_of: Callable[[int], ControlStep]
+                  ) -> tuple[bytes, Array | None, int, tuple[int], tuple[int, int], object]:
+        """``_control_bound``'s memo for W(k) (compared by its bytes) and ``model`` (by
+        identity): kept when both are those of the last call, else made anew from
+        ``step_of(k)``, which is checked (ShapeError, ... naming what does not fit) and
+        whose compiled pack is looked up (None: the plain-LAPACK path)."""
+        wb = W.tobytes()
+        memo = self._memo
+        if memo is None or memo[0] != wb or memo[5] is not model:
+            step = step_of(k)
+            self.check(step)
+            pack = None
+            if _NB is not None or kernel_path() == "compiled":
+                try:
+                    pack = _compiled(step.A, step.B, step.Q, step.R, step.W)
+                except (ArithmeticError, ValueError, np.linalg.LinAlgError):
+                    pack = None  # control() meets the same error and falls back
+            memo = self._memo = (wb, pack, step.m, (step.n,), (step.n, step.n), model)
+        return memo
+
+    def _share_state(self, row: Array) -> None:
+        """Hold the compiled call's state in ``row`` (a C-contiguous float64 row of a bank's
+        state array, :class:`robq_sim.loops.LoopBank`), its values copied there first: the
+        bank's one call and this controller's own paths read and update the same numbers."""
+        row[:] = self._state
+        self._state = row
 
     def _finish(self, step: ControlStep, out: Array | None, t0: float) -> ControlResult:
         """The result of the compiled call's output ``out`` (None: the plain-LAPACK path

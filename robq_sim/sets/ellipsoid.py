@@ -205,8 +205,9 @@ class Ellipsoid:
             E(center, shape).
         """
         obj = object.__new__(cls)
-        object.__setattr__(obj, "center", center)
-        object.__setattr__(obj, "shape", shape)
+        d = obj.__dict__  # a frozen dataclass's fields, set as object.__setattr__ sets them
+        d["center"] = center
+        d["shape"] = shape
         return obj
 
     @property

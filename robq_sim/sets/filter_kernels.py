@@ -49,10 +49,12 @@ from robq_sim.sets.kernel_layout import (
     OUT_P,
     OUT_Q,
     OUT_SHAPE,
+    OUT_SIZE,
 )
 
-__all__ = ["FAR_GAP", "FUSE_FALLBACK", "OK", "PRED_FALLBACK", "fuse_scalar_n", "fuse_whitened", "predict2",
-           "predict_n", "step2"]
+__all__ = ["BANK_CALLER", "BANK_OK", "BANK_STATE_BEYOND", "FAR_GAP", "FUSE_FALLBACK", "OK",
+           "PRED_FALLBACK", "fuse_scalar_n", "fuse_whitened", "predict2", "predict_n", "step2",
+           "step2_bank"]
 
 #: Status codes: done; the prediction needs the general path (nothing written); the
 #: prediction is in ``out`` and the fusion needs the general path.
@@ -1200,3 +1202,61 @@ def fuse_scalar_n(P, xh, C, V, y, cover, xo, Po, so):  # pragma: no cover - comp
     so[2] = beta_min
     so[3] = eps
     return OK
+
+
+# --------------------------------------------------------------------------- a bank of loops
+#: ``step2_bank``'s return codes: every step done and every check passed; a loop's true
+#: state beyond its limit (nothing updated); some loop's step or check left to the caller.
+BANK_OK, BANK_STATE_BEYOND, BANK_CALLER = 0, 1, 2
+
+_T3 = float64[:, :, :]
+
+
+@njit(cache=True)
+def _beyond(v, limit):  # pragma: no cover - compiled
+    """The runner's divergence test of a vector: not (|v_i| <= limit) for some i (NaN too)."""
+    for i in range(v.shape[0]):
+        if not abs(v[i]) <= limit:
+            return True
+    return False
+
+
+@njit(int64(_T3, _T3, _MAT, _T3, _MAT, _T3, _T3, _T3, _MAT, _MAT, _VEC, float64, _MAT, _MAT,
+            _T3), cache=True)
+def step2_bank(A, B, U, P, xhat, W, C, V, Y, x, limit, cover, out, xo,
+               Po):  # pragma: no cover - compiled
+    """The filter steps of a bank of n = 2 loops with the runner's divergence checks.
+
+    First every loop's true state x[j] against limit[j] (max |x_i| <= limit, False for
+    NaN), in loop order: BANK_STATE_BEYOND at the first that fails, nothing updated.
+    Then, in loop order, ``step2(A[j], B[j], U[j], P[j], xhat[j], W[j], C[j], V[j], Y[j],
+    cover, out[j])``, the same call on the same numbers, its status written after the
+    slots it fills (``out[j, OUT_SIZE]``; out is (L, OUT_SIZE + 1)); a done step's centre
+    and shape are copied into xo[j] and Po[j] and checked as the runner checks them (max
+    |xhat_i| and sqrt(|max P_ii|), NaN when a diagonal entry is, against limit[j]).
+    Returns BANK_OK when every step is done and within its limit, else BANK_CALLER: the
+    caller steps the loops whose status is not OK and decides the checks."""
+    if out.shape[1] != OUT_SIZE + 1:
+        raise ValueError("out: expected OUT_SIZE + 1 columns")
+    L = A.shape[0]
+    for j in range(L):
+        if _beyond(x[j], limit[j]):
+            return BANK_STATE_BEYOND
+    ret = BANK_OK
+    for j in range(L):
+        s = step2(A[j], B[j], U[j], P[j], xhat[j], W[j], C[j], V[j], Y[j], cover, out[j])
+        out[j, OUT_SIZE] = s
+        if s != OK:
+            ret = BANK_CALLER
+            continue
+        xo[j, 0] = out[j, OUT_CENTRE]
+        xo[j, 1] = out[j, OUT_CENTRE + 1]
+        Po[j, 0, 0] = out[j, OUT_SHAPE]
+        Po[j, 0, 1] = out[j, OUT_SHAPE + 1]
+        Po[j, 1, 0] = out[j, OUT_SHAPE + 2]
+        Po[j, 1, 1] = out[j, OUT_SHAPE + 3]
+        d0, d1 = Po[j, 0, 0], Po[j, 1, 1]
+        dmax = math.nan if (d0 != d0 or d1 != d1) else max(d0, d1)
+        if _beyond(xo[j], limit[j]) or not math.sqrt(abs(dmax)) <= limit[j]:
+            ret = BANK_CALLER
+    return ret
