@@ -368,12 +368,13 @@ class LoopBank:
     def __init__(self, loops: Sequence[Loop], scales: Sequence[object],
                  limit: Callable[[float], float]) -> None:
         from robq_sim.control import fast
-        from robq_sim.sets import filter_kernels, rounding
+        from robq_sim.estimation import setmembership
+        from robq_sim.sets import rounding
 
         self.loops = tuple(loops)
         L = self._L = len(self.loops)
         self._fk = fast._nb()
-        self._sk = filter_kernels
+        self._sk = setmembership._kernel_module()
         self._rounding = rounding
         self._filters = [lp.filter for lp in self.loops]
         self._ctls = [lp.controller for lp in self.loops]
@@ -427,10 +428,15 @@ class LoopBank:
             The bank, or None.
         """
         from robq_sim.control import fast
+        from robq_sim.estimation import setmembership
         from robq_sim.kernels import kernel_path
         from robq_sim.scenarios import Schedule
 
-        if not loops or (fast._NB is None and kernel_path() != "compiled"):
+        # the kernels the loops' own bound paths would call: compiled in this process
+        # (robq_sim.kernels' path, or already loaded), for the controls and the filters both
+        compiled = kernel_path() == "compiled"
+        if not loops or not ((fast._NB is not None or compiled)
+                             and (setmembership._kernels is not None or compiled)):
             return None
         ctls = [lp.controller for lp in loops]
         filts = [lp.filter for lp in loops]
@@ -463,9 +469,15 @@ class LoopBank:
             self._pk[j] = memo[1] if memo[3] == (2,) else None
             self._keys[j] = key
         pks = self._pk
-        size = pks[0].size if pks[0] is not None else -1
-        self._packs = (np.array(pks) if all(p is not None and p.size == size for p in pks)
-                       else None)
+        if any(p is None for p in pks):
+            self._packs = None
+            return
+        # one row per pack, a shorter one (a singular Q's rank) padded with NaN that its
+        # step never reads (its header gives its own sizes)
+        packs = np.full((len(pks), max(p.size for p in pks)), math.nan)  # type: ignore[union-attr]
+        for row, p in zip(packs, pks, strict=True):
+            row[:p.size] = p  # type: ignore[union-attr]
+        self._packs = packs
 
     def _gather(self) -> bool:
         """The stacked estimates from the filters (after a step the bank did not take)."""
