@@ -339,6 +339,12 @@ def adversary_for(
     return at
 
 
+#: The rtol of the table's ``contained`` (output.recorders.CONTAINS_RTOL), for which the
+#: bank's filter call decides each new set's membership of the true state
+_CONTAINS_RTOL = 1e-9
+_INSIDE_LIMIT = 1.0 + _CONTAINS_RTOL
+
+
 class LoopBank:
     """The loops of a run stepped together: one compiled call for all their controls and
     one for all their filter steps, with the runner's divergence checks in it.
@@ -611,17 +617,21 @@ class LoopBank:
         U = self._U if us is self.us and self._U is not None else np.array(us)
         L = self._L
         xo, Po = np.empty((L, 2)), np.empty((L, 2, 2))
-        out = np.empty((L, _OUT_SIZE + 1))
+        out = np.empty((L, _OUT_SIZE + 2))
+        if X.shape != (L, 2):
+            return None
         t0 = time.perf_counter()
         try:
             code = sk.step2_bank(self._A, self._B, U, self._P, self._X, self._Wst, self._C, V, Y,
-                                 X, self._lim, self._rounding.COVER_SCALE, out, xo, Po)
+                                 X, self._lim, self._rounding.COVER_SCALE, _INSIDE_LIMIT, out, xo,
+                                 Po)
         except TypeError:  # a dtype or rank the kernel does not take: the loops step alone
             return None
         if code == sk.BANK_STATE_BEYOND:
             return 1
         ms = (time.perf_counter() - t0) * 1e3 / L
         vals = out.tolist()
+        xs = X.tolist()
         new, obj = tuple.__new__, object.__new__
         fresh = True
         loops, filters = self.loops, self._filters
@@ -637,6 +647,10 @@ class LoopBank:
             d = est.__dict__
             d["center"] = c
             d["shape"] = S
+            inside = v[_OUT_SIZE + 1]
+            if inside >= 0.0:  # x(k + 1) in the new set, as contains() decides it in closed form
+                x0, x1 = xs[j]
+                d["_inside"] = (x0, x1, _CONTAINS_RTOL, inside == 1.0)
             f.estimate = est
             f.k += 1
             lp.last = new(FilterStep, (c, S, v[_OUT_P], v[_OUT_Q], v[_OUT_BETA], "",

@@ -139,7 +139,8 @@ def _drive(rng: np.random.Generator, plant: Callable[[LoopBank], None] | None = 
            taken: list[int] | None = None) -> tuple[int, bool]:
     """One random bank of 1-4 loops against its twin loops stepped one by one, 6 steps:
     (steps compared, all bit-equal). ``plant`` alters the bank (the checker's own test);
-    ``taken`` counts the steps whose controls and whose updates the bank itself took."""
+    ``taken`` counts the steps whose controls and whose updates the bank itself took, and
+    the loop-steps whose containment verdict it carried."""
     L = int(rng.integers(1, 5))
     m, r = int(rng.integers(1, 3)), int(rng.integers(1, 3))
     sp = 10.0 ** rng.uniform(-4, 4)
@@ -179,6 +180,13 @@ def _drive(rng: np.random.Generator, plant: Callable[[LoopBank], None] | None = 
         ub = _outcome(_advance, bank, banked, sc_b, k, ob[1], states, seen)
         if ua != ub or not all(map(_loops_equal, alone, banked)):
             return steps, False
+        if ua[0] == "ok":  # the table's containment: the bank's verdict is contains()' own
+            for la, lb, x in zip(alone, banked, states, strict=True):
+                hinted = "_inside" in lb.filter.estimate.__dict__
+                if taken is not None:
+                    taken[2] += hinted
+                if la.filter.estimate.contains(x, 1e-9) is not lb.filter.estimate.contains(x, 1e-9):
+                    return steps, False
         steps += 1
         if ua[0] != "ok":
             break
@@ -191,7 +199,7 @@ def test_bank_is_the_loops_one_by_one_bit_for_bit() -> None:
     # states beyond the limit or NaN, reference shifts, a few CVXPY fallbacks), 6 steps each
     rng = np.random.default_rng(2026)
     compared = 0
-    taken = [0, 0]
+    taken = [0, 0, 0]
     for i in range(600):
         n, ok = _drive(rng, taken=taken)
         assert ok, f"bank {i} differs at step {n}"
@@ -199,6 +207,7 @@ def test_bank_is_the_loops_one_by_one_bit_for_bit() -> None:
     assert compared > 3000
     # the bank took the steps itself (a bank that gave every step back would pass trivially)
     assert taken[0] >= compared and taken[1] >= 0.9 * compared, (taken, compared)
+    assert taken[2] >= 0.9 * compared  # loop-steps whose containment the bank decided
 
 
 def test_comparison_sees_a_reassociated_sum() -> None:
@@ -209,7 +218,7 @@ def test_comparison_sees_a_reassociated_sum() -> None:
 
         def step2_bank(*args):
             code = real.step2_bank(*args)
-            xo = args[13]
+            xo = args[14]
             xo[:, 0] = (xo[:, 0] + 1.0) - 1.0
             return code
 
@@ -217,6 +226,26 @@ def test_comparison_sees_a_reassociated_sum() -> None:
                                          BANK_STATE_BEYOND=real.BANK_STATE_BEYOND)
 
     rng = np.random.default_rng(5)
+    assert not all(_drive(rng, plant)[1] for _ in range(20))
+
+
+def test_comparison_sees_a_wrong_containment_verdict() -> None:
+    # the planted bank's filter call reports every decided verdict the other way round
+    from robq_sim.sets.kernel_layout import OUT_SIZE
+
+    def plant(bank: LoopBank) -> None:
+        real = bank._sk
+
+        def step2_bank(*args):
+            code = real.step2_bank(*args)
+            col = args[13][:, OUT_SIZE + 1]
+            col[col >= 0.0] = 1.0 - col[col >= 0.0]
+            return code
+
+        bank._sk = types.SimpleNamespace(step2_bank=step2_bank, BANK_OK=real.BANK_OK,  # type: ignore[assignment]
+                                         BANK_STATE_BEYOND=real.BANK_STATE_BEYOND)
+
+    rng = np.random.default_rng(7)
     assert not all(_drive(rng, plant)[1] for _ in range(20))
 
 
@@ -330,3 +359,51 @@ def test_divergence_in_a_bank_run_is_the_per_loop_error(C, monkeypatch) -> None:
     msg2, k2 = diverge()
     assert (msg, k) == (msg2, k2)
     assert "diverged at k=" in msg
+
+
+def test_containment_verdict_is_contains_own() -> None:
+    # the verdict a bank's set carries: contains() of the same set without it, for states
+    # over the prior out to its boundary and beyond (inside and outside the fused set),
+    # scales 1e-8, 1 and 1e8
+    import robq_sim.loops as loops_mod
+    from robq_sim.output.recorders import CONTAINS_RTOL
+    from robq_sim.sets.ellipsoid import Ellipsoid
+
+    assert loops_mod._CONTAINS_RTOL == CONTAINS_RTOL  # the rtol the bank decides for
+    rng = np.random.default_rng(9)
+    spec = _Spec(rng, 1, 1, 1.0)
+    spec.policy = "skip"
+    decided = 0
+    seen_verdicts = {True: 0, False: 0}
+    for i in range(3000):
+        scale = 10.0 ** rng.choice([-8.0, 0.0, 8.0])
+        lp = spec.loop("x")
+        lp.filter.estimate = Ellipsoid.trusted(rng.standard_normal(2) * scale, _spd(rng, 2, scale * scale))
+        bank = LoopBank.of([lp], [_Scale(scale)], _limit)
+        assert bank is not None
+        W0 = spec.W(0)
+        bank._refresh(0, [W0], [W0.tobytes()])  # W(0)'s limit, as control(0) sets it (no solve)
+        u = rng.standard_normal(1) * scale
+        prior, _ = lp.filter.predict(u, spec.A, spec.B, W0, check=False)
+        # a true state in the prior, out to its boundary and a little beyond
+        d = rng.standard_normal(2)
+        d /= math.sqrt(float(d @ np.linalg.solve(prior.shape, d)))
+        x = prior.center + d * rng.uniform(0.0, 1.0) ** 0.25
+        y = spec.C @ x
+        # the state the bank is handed (the one the record tests): the reading's, or one
+        # moved out along its offset from the prior's centre (outside the fused set too)
+        if rng.uniform() < 0.5:
+            x = x + (x - prior.center) * rng.uniform(0.0, 3.0)
+        code = bank.update(0, [u], [x], [LoopObservation(y, spec.Vs * scale * scale)])
+        est = lp.filter.estimate
+        if code is None or "_inside" not in est.__dict__:
+            continue
+        plain = Ellipsoid.trusted(est.center, est.shape)
+        verdict = est.contains(x, CONTAINS_RTOL)
+        assert verdict is plain.contains(x, CONTAINS_RTOL), i
+        seen_verdicts[verdict] += 1
+        assert est.contains(x, 1e-6) is plain.contains(x, 1e-6)  # another rtol: not the verdict's
+        decided += 1
+    # most loop-steps carry a verdict (the rest: readings skipped, sets the closed form
+    # leaves to the general path), both verdicts among them
+    assert decided > 1500 and min(seen_verdicts.values()) > 200, (decided, seen_verdicts)

@@ -233,7 +233,9 @@ class Ellipsoid:
         component outside range(S) must be below (rtol + 2 n eps) sqrt(max eig S). For n = 2
         the factor and the solve are a closed form in scalars (one point: no numpy call), used
         only where its verdict is certain to be the general path's (see
-        :func:`_closed_form_2x2`).
+        :func:`_closed_form_2x2`). A set made by the loop bank may carry that closed form's
+        verdict for the true state it was made with (computed there, compiled, by the same
+        operations): the same point (by value) and rtol read it instead.
 
         Parameters
         ----------
@@ -253,6 +255,9 @@ class Ellipsoid:
             if ((points.dtype is _F64 or points.dtype == np.float64)
                     and (c.dtype is _F64 or c.dtype == np.float64)):
                 p0, p1 = points.tolist()
+                hint = self.__dict__.get("_inside")
+                if hint is not None and hint[0] == p0 and hint[1] == p1 and hint[2] == rtol:
+                    return hint[3]  # this closed form's verdict, decided where the set was made
                 c0, c1 = c.tolist()
                 d0, d1 = p0 - c0, p1 - c1  # in floats: numpy's difference, to the bit
             else:

@@ -39,6 +39,7 @@ import numpy as np
 from numba import float64, int64
 
 from robq_sim.kernels import njit
+from robq_sim.linalg import roundoff_tolerance
 from robq_sim.sets.kernel_layout import (
     OUT_BETA,
     OUT_BETA_MIN,
@@ -1210,6 +1211,35 @@ def fuse_scalar_n(P, xh, C, V, y, cover, xo, Po, so):  # pragma: no cover - comp
 BANK_OK, BANK_STATE_BEYOND, BANK_CALLER = 0, 1, 2
 
 _T3 = float64[:, :, :]
+#: ``ellipsoid._closed_form_2x2``'s constants: the unit round-off and the pivot ratio
+#: below which the closed form does not decide
+_UR = 0.5 * np.finfo(np.float64).eps
+_PIVOT_SURE_2 = 4.0 * roundoff_tolerance(2)
+
+
+@njit(cache=True)
+def _inside_2x2(s00, s01, s11, d0, d1, limit):  # pragma: no cover - compiled
+    """``Ellipsoid.contains``' verdict for one point at n = 2 by ``_closed_form_2x2`` (the
+    same operations in the same order): 1.0 inside (d' S^-1 d <= limit), 0.0 outside, -1.0
+    where the closed form does not decide (the general path would)."""
+    if not (s00 > 0.0 and s11 > 0.0):
+        return -1.0
+    l00 = math.sqrt(s00)
+    l10 = s01 / l00
+    piv = s11 - l10 * l10
+    if not piv > _PIVOT_SURE_2 * s11:
+        return -1.0
+    l11 = math.sqrt(piv)
+    z0 = d0 / l00
+    r1 = d1 - l10 * z0
+    z1 = r1 / l11
+    val = z0 * z0 + z1 * z1
+    dz0 = 8.0 * _UR * abs(z0)
+    dz1 = abs(z1) * (32.0 * _UR * s11 / piv + 4.0 * _UR) + 32.0 * _UR * (abs(d1) + abs(l10 * z0)) / l11
+    err = 2.0 * (2.0 * abs(z0) * dz0 + dz0 * dz0 + 2.0 * abs(z1) * dz1 + dz1 * dz1 + 4.0 * _UR * val)
+    if abs(val - limit) <= err or not math.isfinite(val):
+        return -1.0
+    return 1.0 if val <= limit else 0.0
 
 
 @njit(cache=True)
@@ -1221,9 +1251,9 @@ def _beyond(v, limit):  # pragma: no cover - compiled
     return False
 
 
-@njit(int64(_T3, _T3, _MAT, _T3, _MAT, _T3, _T3, _T3, _MAT, _MAT, _VEC, float64, _MAT, _MAT,
-            _T3), cache=True)
-def step2_bank(A, B, U, P, xhat, W, C, V, Y, x, limit, cover, out, xo,
+@njit(int64(_T3, _T3, _MAT, _T3, _MAT, _T3, _T3, _T3, _MAT, _MAT, _VEC, float64, float64, _MAT,
+            _MAT, _T3), cache=True)
+def step2_bank(A, B, U, P, xhat, W, C, V, Y, x, limit, cover, inside_limit, out, xo,
                Po):  # pragma: no cover - compiled
     """The filter steps of a bank of n = 2 loops with the runner's divergence checks.
 
@@ -1231,13 +1261,16 @@ def step2_bank(A, B, U, P, xhat, W, C, V, Y, x, limit, cover, out, xo,
     NaN), in loop order: BANK_STATE_BEYOND at the first that fails, nothing updated.
     Then, in loop order, ``step2(A[j], B[j], U[j], P[j], xhat[j], W[j], C[j], V[j], Y[j],
     cover, out[j])``, the same call on the same numbers, its status written after the
-    slots it fills (``out[j, OUT_SIZE]``; out is (L, OUT_SIZE + 1)); a done step's centre
+    slots it fills (``out[j, OUT_SIZE]``; out is (L, OUT_SIZE + 2)); a done step's centre
     and shape are copied into xo[j] and Po[j] and checked as the runner checks them (max
     |xhat_i| and sqrt(|max P_ii|), NaN when a diagonal entry is, against limit[j]).
+    ``out[j, OUT_SIZE + 1]`` is whether x[j] lies in the new set E(xo[j], Po[j]) as
+    ``Ellipsoid.contains(x[j], rtol)`` decides it in closed form (``inside_limit`` = 1 +
+    rtol): 1.0, 0.0, or -1.0 where the closed form leaves it to the general path.
     Returns BANK_OK when every step is done and within its limit, else BANK_CALLER: the
     caller steps the loops whose status is not OK and decides the checks."""
-    if out.shape[1] != OUT_SIZE + 1:
-        raise ValueError("out: expected OUT_SIZE + 1 columns")
+    if out.shape[1] != OUT_SIZE + 2:
+        raise ValueError("out: expected OUT_SIZE + 2 columns")
     L = A.shape[0]
     for j in range(L):
         if _beyond(x[j], limit[j]):
@@ -1259,4 +1292,6 @@ def step2_bank(A, B, U, P, xhat, W, C, V, Y, x, limit, cover, out, xo,
         dmax = math.nan if (d0 != d0 or d1 != d1) else max(d0, d1)
         if _beyond(xo[j], limit[j]) or not math.sqrt(abs(dmax)) <= limit[j]:
             ret = BANK_CALLER
+        out[j, OUT_SIZE + 1] = _inside_2x2(Po[j, 0, 0], Po[j, 0, 1], Po[j, 1, 1],
+                                           x[j, 0] - xo[j, 0], x[j, 1] - xo[j, 1], inside_limit)
     return ret
