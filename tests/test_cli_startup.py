@@ -176,14 +176,16 @@ print(json.dumps(loaded))
 
 
 def test_a_run_loads_the_machine_code_of_the_kernels_it_calls_only() -> None:
-    """An n = 2 run calls the n = 2 filter step and the control step: the kernels of other
-    sizes (declared with a signature) are not loaded from numba's cache, as they were when
-    every declared signature was compiled at import."""
+    """An n = 2 run calls the loop bank's two kernels (its control step and its n = 2
+    filter step, which hold the per-loop kernels' code): no other kernel, and none of another
+    size (declared with a signature), is loaded from numba's cache."""
     env = {**os.environ, "PYTHONPATH": str(REPO)}
     proc = subprocess.run([sys.executable, "-c", _KERNELS_PROBE.format(steps=2)],
                           capture_output=True, text=True, env=env, timeout=600, check=False)
     assert proc.returncode == 0, proc.stderr
     loaded = json.loads(proc.stdout.strip().splitlines()[-1])
-    assert {"control_step", "step2", "predict_n", "fuse_scalar_n"} <= set(loaded)
-    assert loaded["control_step"] == 1 and loaded["step2"] == 1
-    assert loaded["predict_n"] == 0 and loaded["fuse_scalar_n"] == 0
+    assert {"control_bank", "step2_bank", "control_step", "step2", "predict_n",
+            "fuse_scalar_n"} <= set(loaded)
+    assert loaded["control_bank"] == 1 and loaded["step2_bank"] == 1
+    assert {k: v for k, v in loaded.items() if k not in ("control_bank", "step2_bank")} == \
+        dict.fromkeys(set(loaded) - {"control_bank", "step2_bank"}, 0)
