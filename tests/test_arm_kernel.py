@@ -222,6 +222,21 @@ def test_floor_guard_hands_the_step_to_contacts() -> None:
     assert not np.array_equal(runs["guarded"][0], runs["never"][0])
 
 
+def test_contact_steps_restart_at_reset() -> None:
+    """Contact steps are counted since reset: a run into the floor counts some, a reset puts
+    the count back to zero, and the same run again counts the same number."""
+    p = _low_plant()
+    counts = []
+    for _ in range(2):
+        p.reset(np.zeros((3, 2)))
+        assert p.contact_steps == 0
+        for _ in range(30):
+            p.step([0.0, 0.0, -110.0])  # 110 mm down: 10 mm below the floor
+        counts.append(p.contact_steps)
+    assert counts[0] > 0
+    assert counts[0] == counts[1]
+
+
 def test_floor_guard_shape() -> None:
     """The shipped scene: the shoulder link's height never changes (it turns about the
     vertical pan axis) and its lowest vertex is 24 mm above the floor, so it is left out; the

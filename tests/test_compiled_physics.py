@@ -41,8 +41,6 @@ def _trace(p, us, compiled: bool, moving: bool = False) -> list:
     p.velocity_feedforward = None
     p.reference_motion = None
     p.reset(np.zeros((3, 2)))
-    if hasattr(p, "contact_steps"):  # counted since construction, not since reset
-        p.contact_steps = 0
     out = []
     for k, u in enumerate(us):
         if moving:  # a circle-like moving reference, 1 cm radius, 2 rad/s

@@ -153,8 +153,10 @@ def solve(fn, m, d, site, target, q, qpos, xpos, xmat, quat, eo, quat_ref, err, 
 
 @njit(cache=True)
 def _ops(fn, J, R, v, b, reg, out):  # pragma: no cover - compiled
-    """The BLAS/LAPACK steps of :func:`solve` on given inputs, for :func:`check`: out rows
-    [J J^T + reg (6 rows), solve(that, b), J^T b, R v (first 3), [b.b, ...]]."""
+    """The BLAS/LAPACK steps of :func:`solve` (and of the plants' compiled read-outs,
+    :func:`robq_sim.plants._servo_kernel.readouts`) on given inputs, for :func:`check`: out
+    rows [J J^T + reg (6 rows), solve(that, b), J^T b, R v (first 3), [b.b, v.v, ...],
+    J[:3] b (first 3)]."""
     n = J.shape[1]
     A = np.empty((6, 6))
     _dsyrk_upper_mirrored(fn[5], J, A)
@@ -175,15 +177,20 @@ def _ops(fn, J, R, v, b, reg, out):  # pragma: no cover - compiled
     _gemv(fn[6], _ROW, _NOTRANS, 3, 3, 1.0, R.ctypes.data, 3, v.ctypes.data, 1, 0.0, r.ctypes.data, 1)
     out[8, :] = r
     out[9, 0] = _ddot(fn[8], 6, b.ctypes.data, 1, b.ctypes.data, 1)
+    out[9, 1] = _ddot(fn[8], 3, v.ctypes.data, 1, v.ctypes.data, 1)
+    s = np.zeros(6)
+    _gemv(fn[6], _ROW, _NOTRANS, 3, n, 1.0, J.ctypes.data, n, b.ctypes.data, 1, 0.0, s.ctypes.data, 1)
+    out[10, :] = s
 
 
 _CHECKED: dict[bytes, bool] = {}
 
 
 def check(fn: np.ndarray, trials: int = 200, seed: int = 0) -> bool:
-    """True when :func:`solve`'s BLAS and LAPACK calls give numpy's bits on ``trials`` random
-    inputs of the IK's shapes (J (6, 6), R (3, 3), b (6,), lam^2 = 1e-12); decided once per
-    process for the same functions (``fn``) and arguments."""
+    """True when :func:`solve`'s BLAS and LAPACK calls, and those of the plants' compiled
+    read-outs, give numpy's bits on ``trials`` random inputs of their shapes (J (6, 6), R (3,
+    3), b (6,), v (3,), lam^2 = 1e-12); decided once per process for the same functions
+    (``fn``) and arguments."""
     key = fn.tobytes() + repr((trials, seed)).encode()
     if key not in _CHECKED:
         _CHECKED[key] = _check(fn, trials, seed)
@@ -193,16 +200,16 @@ def check(fn: np.ndarray, trials: int = 200, seed: int = 0) -> bool:
 def _check(fn: np.ndarray, trials: int, seed: int) -> bool:
     gen = np.random.default_rng(seed)
     reg = 1e-12 * np.eye(6)
-    out = np.zeros((10, 6))
+    out = np.zeros((11, 6))
     for _ in range(trials):
         J = gen.normal(size=(6, 6)) * 10.0 ** gen.uniform(-3, 3)
         R, v, b = gen.normal(size=(3, 3)), gen.normal(size=3), gen.normal(size=6)
         _ops(fn, J, R, v, b, reg, out)
         A = J @ J.T + reg
-        want = [A, np.linalg.solve(A, b), J.T @ b, np.dot(R, v)]
-        got = [out[0:6], out[6], out[7], out[8, :3]]
+        want = [A, np.linalg.solve(A, b), J.T @ b, np.dot(R, v), J[:3] @ b]
+        got = [out[0:6], out[6], out[7], out[8, :3], out[10, :3]]
         if any(g.tobytes() != w.tobytes() for g, w in zip(got, want, strict=True)):
             return False
-        if out[9, 0] != b.dot(b):
+        if out[9, 0] != b.dot(b) or out[9, 1] != v.dot(v):
             return False
     return True

@@ -408,6 +408,8 @@ class ArmPlant(ToolReadouts):
         self._xmat_v = d.site_xmat[self._site]
         self._warn_v = d.warning.number
         self._xfrc_v = d.xfrc_applied[self._tool_body, :3]
+        self._init_readouts()
+        self._ro_fns: tuple | None = None  # _readouts_kernel's, once looked up
         # The compiled kernel (numba, ~0.5 s to import, its machine code cached on disk) is
         # imported by the first plant, not by importing this module.
         from robq_sim.plants import _arm_kernel
@@ -429,7 +431,8 @@ class ArmPlant(ToolReadouts):
         #: of the reference at the setpoint, or None (a fixed setpoint). The inner loop then
         #: tracks r(tau) = setpoint + v tau + a tau^2 / 2 with the feed-forward b r' + r''.
         self.reference_motion: tuple[Array, Array] | None = None
-        #: Physics steps at which the floor guard failed, so that contacts were computed.
+        #: Physics steps since reset at which the floor guard failed, so that contacts were
+        #: computed.
         self.contact_steps = 0
 
         # Home pose: orientation reference, default setpoint, conditioning.
@@ -504,13 +507,14 @@ class ArmPlant(ToolReadouts):
         """Place the arm: ``x0`` (3, 2), row j = [deviation mm, velocity mm/s] of axis X, Y, Z.
 
         The tool goes to setpoint + deviation with the home orientation (damped Newton IK) and
-        qdot = J^-1 [v; 0]. Time, clip counters and warnings restart from zero.
+        qdot = J^-1 [v; 0]. Time, clip and contact-step counters and warnings restart from zero.
         Raises InputError for an unreachable target or a near-singular start pose.
         """
         self._start_pose(x0)
         self._par[0:3] = 0.0
         self._tau[:] = 0.0
         self._reset_counters()
+        self.contact_steps = 0
         self._i = 0
 
     def step(self, u_mm: ArrayLike, force: ArrayLike | None = None) -> None:
@@ -520,6 +524,7 @@ class ArmPlant(ToolReadouts):
         if not (type(u_mm) is np.ndarray and u_mm.dtype == np.float64 and u_mm.shape == (3,)
                 and all(map(math.isfinite, u_mm.tolist()))):  # a finite float64 (3,): as checked
             u_mm = as_vector("u_mm", u_mm, 3)
+        self._ro_k = -1  # the state changes: no read-outs until a compiled period leaves them
         u = u_mm
         par = self._par
         par[0:3] = u / _MM
@@ -535,10 +540,40 @@ class ArmPlant(ToolReadouts):
         self._sat[:] = False
         self._physics_steps()
         self._clip_counts += self._sat
-        mujoco.mj_forward(self.model, self.data)
         self._i = self._nsub
-        self._check_divergence()
+        ro = self._readouts_kernel()
+        if ro is None:
+            mujoco.mj_forward(self.model, self.data)
+            self._check_divergence()
+            self._k += 1
+            return
+        kernel, fn, fwd = ro
+        m, d, r = self.model, self.data, self._ro
+        tracker = self._tracker_at if self._tracker_at is not None else self.tracker_position
+        if kernel(fn, fwd, m._address, d._address, self._site, self._J, d.qvel, self._pos_v,
+                  self._xmat_v, self.setpoint, tracker, d.qpos, d.qacc, self._warn_v,
+                  self._warn_counts, r.pos, r.states, r.quat, r.work, r.dist):
+            self._check_divergence()
         self._k += 1
+        self._ro_k = self._k
+        self._ro_sp = self.setpoint.tobytes()
+        self._ro_tracker = tracker
+
+    def _readouts_kernel(self) -> tuple | None:
+        """(:func:`robq_sim.plants._servo_kernel.readouts`, the C functions it takes, the
+        address of mj_forward) for a compiled period, or None: the Python calls (the Python
+        physics, or numpy's own BLAS not found or not giving numpy's bits)."""
+        if not (self.compiled_physics and self._k):
+            return None
+        if self._ro_fns is None:
+            from robq_sim.plants import _ik_kernel, _mjc, _servo_kernel
+
+            addr = [_mjc.address(n) if n.startswith("mj") else _mjc.blas_address(n)
+                    for n in _ik_kernel.FN_NAMES]
+            fn = np.array([a or 0 for a in addr], dtype=np.int64)
+            ok = all(addr) and _ik_kernel.check(fn)
+            self._ro_fns = (_servo_kernel.readouts, fn, _mjc.address("mj_forward")) if ok else ()
+        return self._ro_fns or None
 
     def _physics_steps(self) -> None:
         """The control period's physics steps: MuJoCo's kinematics and dynamics terms (C), the

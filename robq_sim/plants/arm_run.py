@@ -96,6 +96,7 @@ class TrackedArmPlant(Plant):
                 f"found {tracker_model!r}"
             )
         self.tracker = LaserTracker(self.arm.tracker_position, model=tracker_model)
+        self.arm._tracker_at = self.tracker.position_m  # the compiled read-outs' distance
         self.axes = ("X", "Y", "Z")
         self._anchor = np.asarray(self.arm.setpoint, dtype=float).copy()
         self._setpoint_mm = np.asarray(self.arm.setpoint, dtype=float) * 1000.0
@@ -242,7 +243,9 @@ class TrackedArmPlant(Plant):
             nxt = self._next
             self.arm.step_along(u, nxt.position, nxt.velocity, nxt.acceleration)
             self._take_next()
-        self.limit_counts.update(self.arm.limit_counts())
+        arm = self.arm
+        if not (arm._counts_same and arm._ro_k == arm._k):  # else every count is as it was
+            self.limit_counts.update(arm.limit_counts())
 
     def _tool_seen(self) -> Array:
         """The tool position (3,) m the tracker reads now: ``latency_steps`` steps old."""
@@ -264,7 +267,9 @@ class TrackedArmPlant(Plant):
     ) -> Measurement:
         pos = self._tool_seen()  # finite: the arm checks its state every period
         tracker = self.tracker
-        r = tracker.radius_of(pos)
+        dist = None if self.latency_steps else self.arm.fresh_tracker_distance(tracker.position_m)
+        # the radius as radius_of(pos) computes it, from the compiled period's distance
+        r = tracker.radius_of(pos) if dist is None else tracker.base_mm + tracker.per_metre_mm * dist
         V = np.array([[r * r]])
         direction = None
         if self.tracker.model == "worst":

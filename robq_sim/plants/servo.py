@@ -430,6 +430,9 @@ class ServoPlant(ToolReadouts):
 
         self._kernel = _servo_kernel.physics_checks
         self._period_kernel = _servo_kernel.period
+        self._step_kernel = _servo_kernel.step
+        self._DONE, self._PYTHON = _servo_kernel.DONE, _servo_kernel.PYTHON
+        self._fused: tuple | None = None
         # MuJoCo's mj_step and this plant's model and data as the compiled period takes them
         # (addresses; MuJoCo never moves a model's or a data's memory for their life).
         self._c_step, self._c_m, self._c_d = _mjc.address("mj_step"), m._address, d._address
@@ -438,6 +441,7 @@ class ServoPlant(ToolReadouts):
         self._J = np.zeros((6, m.nv))
         self._force = np.zeros(3)
         self._xfrc_v = d.xfrc_applied[self._tool_body, :3]  # a view: MuJoCo never moves it
+        self._init_readouts()
         self._sat = np.zeros(n, dtype=bool)
         self._clip_counts = np.zeros(n, dtype=np.int64)
         self._vel_counts = np.zeros(n, dtype=np.int64)
@@ -641,13 +645,18 @@ class ServoPlant(ToolReadouts):
         if not (type(u) is np.ndarray and u.dtype == np.float64 and u.shape == (3,)
                 and all(map(math.isfinite, u.tolist()))):  # a finite float64 (3,): as checked
             u = as_vector("u_mm", u_mm, 3)
+        self._ro_k = -1  # the state changes: no read-outs until a compiled period leaves them
+        self._counts_same = False
+        if (force is None and self._sampler is None and self.velocity_feedforward is None
+                and self._k > 1 and self._fused_step(u)):
+            return
         target = self.setpoint + u / _MM
         try:
             q_t = self.solve_target(target, self._q_target, "command", InputError)
         except InputError as exc:
             self._raise_divergence(str(exc))
         q_t = self._limit_command(q_t)
-        self._q_target = q_t
+        self._q_target[:] = q_t
         if force is not None:
             self._force[:] = self._check_force(force)
         elif self._sampler is not None:
@@ -665,6 +674,70 @@ class ServoPlant(ToolReadouts):
         mujoco.mj_forward(m, d)
         self._check_divergence()
         self._k += 1
+
+    def _fused_args(self) -> tuple | None:
+        """The arguments of :func:`robq_sim.plants._servo_kernel.step` that stay the same
+        from period to period, or None where the period cannot run fused: another
+        architecture's period, the Python physics or the Python IK (:attr:`compiled_physics`,
+        :attr:`robq_sim.plants.servo_ik.NewtonIK.compiled`)."""
+        ik: Any = self.ik
+        compiled = getattr(ik, "_compiled", None)
+        if (type(self)._period is not ServoPlant._period or not self.compiled_physics
+                or compiled is None or not getattr(ik, "compiled", False)):
+            return None
+        m, d = self.model, self.data
+        if d._address != self._c_d or m._address != self._c_m:  # a copied plant
+            self._c_m, self._c_d = m._address, d._address
+            self._fused = None
+        if self._fused is None:
+            from robq_sim.plants import _mjc
+            from robq_sim.plants.servo_ik import _STEP_MAX
+
+            _, fn, A, work, y, dq, ipiv, ints = compiled
+            sfn = np.array([self._c_step, _mjc.address("mj_forward")], dtype=np.int64)
+            self._fused = (sfn, fn, ik.data._address, A, work, y, dq, ipiv, ints, _STEP_MAX)
+        return self._fused
+
+    def _fused_step(self, u: Array) -> bool:
+        """:meth:`step` for a period without a tool force or a velocity feed-forward in one
+        compiled call (:func:`robq_sim.plants._servo_kernel.step`: the same C and BLAS calls
+        and float64 operations in the same order as the Python step, so the same bits,
+        tests/test_compiled_physics.py), its read-outs kept for :meth:`axis_states`,
+        :meth:`tool_position`, :meth:`tool_quat` and the tracker's distance. False (nothing
+        done) where it cannot run, or where the Python step must take the period to raise
+        its error (the target out of reach, the IK not converged, a joint out of range)."""
+        fa = self._fused_args()
+        if fa is None:
+            return False
+        sfn, fn, ikd, A, work, y, dq, ipiv, ints, step_max = fa
+        d, ro = self.data, self._ro
+        ik: Any = self.ik  # a NewtonIK with its compiled solve (_fused_args)
+        tracker = self._tracker_at if self._tracker_at is not None else self.tracker_position
+        code = self._step_kernel(
+            sfn, fn, self._c_m, self._c_d, ikd, ik.site_id, self._site, self._nsub,
+            self.config.check_each_physics_step, u, self.setpoint, self._shoulder,
+            self.robot.reach, ro.target, ro.q, ik._qpos, ik._xpos, ik._xmat, ik._quat, ik._eo,
+            ik.quat_ref, ik._err, ik._J, A, work, y, dq, ipiv, ints, ik._reg, ik._at_q, ik._at,
+            ik.tol_m, ik.tol_rad, ik.max_iter, step_max, self._jnt_limited, self._jnt_lo,
+            self._jnt_hi, self._q_target, self._dq_max, self._vel_counts, self._dq_prev, d.ctrl,
+            d.qfrc_applied, self._tau_ff, self._xfrc_v, self._force, self._no_ctrl,
+            d.actuator_force, d.qfrc_actuator, d.qacc, self._sat_level, self.acceleration_limits,
+            self._sat, self._acc_counts, self._clip_counts, self._tau, self._tau_servo,
+            self._warn_v, self._warn_counts, self._J, d.qvel, self._xpos_v, self._xmat_v,
+            tracker, d.qpos, ro.pos, ro.states, ro.quat, ro.work, ro.dist, ro.res)
+        if code == self._PYTHON:
+            return False
+        at = ik._at
+        self.last_ik = IKResult(ro.q.copy(), int(ro.res[0]), float(at[2]), float(at[3]), True)
+        self.physics_clip_count += int(ro.res[1])
+        self._counts_same = not ro.res[2]
+        if code != self._DONE:
+            self._check_divergence()
+        self._k += 1
+        self._ro_k = self._k
+        self._ro_sp = self.setpoint.tobytes()
+        self._ro_tracker = tracker
+        return True
 
     def _feedforward(self, q_t: Array, v_tool: Array) -> None:
         """kv (J(q_t)^-1 [v_tool; 0]) (n,) N m into ``_tau_ff``, each joint's share clipped to
@@ -719,6 +792,7 @@ class ServoPlant(ToolReadouts):
         experiment of :func:`robq_sim.identify.joints.joint_bandwidths`."""
         m, d = self.model, self.data
         r = as_vector("reference", reference, m.nu)
+        self._ro_k = -1
         d.ctrl[:] = r
         if m.na:
             d.act[:] = r
@@ -1009,6 +1083,7 @@ class IndustrialServoPlant(ServoPlant):
     def joint_loop_step(self, reference: ArrayLike) -> None:
         m, d = self.model, self.data
         d.ctrl[:] = as_vector("reference", reference, m.nu)
+        self._ro_k = -1
         mujoco.mj_step(m, d)
 
     @property

@@ -56,8 +56,34 @@ def joint_velocity(J: Array, twist: Array) -> Array:
     return np.asarray(J.T @ np.linalg.solve(J @ J.T, twist), dtype=np.float64)
 
 
+class _Readouts:
+    """The read-outs a compiled period leaves (:func:`robq_sim.plants._servo_kernel.readouts`)
+    and its work arrays: ``pos`` (3,) m, ``states`` (3, 2) mm and mm/s, ``quat`` (4,) wxyz,
+    ``dist`` (1,) the tracker-to-tool distance m; ``target`` (3,), ``q`` (nv,), ``work``
+    (3,) and ``res`` (3,) int64 for the fused servo step."""
+
+    def __init__(self, nv: int) -> None:
+        self.pos, self.states, self.quat = np.zeros(3), np.zeros((3, 2)), np.zeros(4)
+        self.dist, self.target, self.q, self.work = np.zeros(1), np.zeros(3), np.zeros(nv), np.zeros(3)
+        self.res = np.zeros(3, dtype=np.int64)
+
+
 class ToolReadouts:
-    """Tool pose, per-axis states and joint read-outs of a MuJoCo arm (units in each docstring)."""
+    """Tool pose, per-axis states and joint read-outs of a MuJoCo arm (units in each docstring).
+
+    A compiled period leaves the read-outs of the state it ends in (:class:`_Readouts`); they
+    are served while ``_ro_k`` is the current step ``_k`` (every other change of the state
+    sets it to -1) and, for the axis states, the setpoint is the one they were taken at.
+    """
+
+    #: The step whose read-outs ``_ro`` holds (-1: none).
+    _ro_k: int = -1
+    #: The tracker position (3,) m the read-outs' distance is measured from (None: the arm's
+    #: ``tracker_position``); the tracked plant gives its tracker's.
+    _tracker_at: Array | None = None
+    #: True: the last step was compiled (``_ro_k == _k``) and left every count of
+    #: ``limit_counts()`` as it was.
+    _counts_same: bool = False
 
     model: Any
     data: Any
@@ -82,6 +108,18 @@ class ToolReadouts:
     _shoulder_link: str = "upper_arm_link"
 
     # ------------------------------------------------------------------ set-up
+    def _init_readouts(self) -> None:
+        """The read-outs' arrays and the views into the data they are taken from (after
+        ``model``, ``data`` and ``_site`` are set)."""
+        d = self.data
+        self._ro = _Readouts(self.model.nv)
+        self._ro_k = -1
+        self._ro_sp = b""
+        self._ro_tracker: Array | None = None
+        self._xpos_v = d.site_xpos[self._site]
+        self._xmat_v = d.site_xmat[self._site]
+        self._warn_v = d.warning.number
+
     def _place_targets(self, setpoint: Any, tracker_position: Any) -> None:
         """Set ``setpoint`` (3,) m (None: the home tool position), ``tracker_position`` (3,) m
         (None: the scene's tracker body) and the shoulder's position, from the model at home."""
@@ -139,6 +177,7 @@ class ToolReadouts:
         otherwise. Overwrites the kinematic state: call it before :meth:`reset`, as the run
         set-up does."""
         target = as_vector(what, target_m, 3)
+        self._ro_k = -1
         q = self.solve_target(target, self._q_setpoint, what, ConfigError)
         self.data.qpos[:] = q
         mujoco.mj_kinematics(self.model, self.data)
@@ -190,6 +229,7 @@ class ToolReadouts:
         self._force[:] = 0.0
         self.data.xfrc_applied[:] = 0.0
         self._k = 0
+        self._ro_k = -1
         self._warn0 = int(self.data.warning.number.sum())
         self._warn_counts = self.data.warning.number.copy()
         self._warn_bytes = self._warn_counts.tobytes()
@@ -251,6 +291,8 @@ class ToolReadouts:
     # ------------------------------------------------------------------ read-outs
     def axis_states(self) -> Array:
         """True axis states (3, 2): row j = [deviation from setpoint mm, velocity mm/s]."""
+        if self._ro_k == self._k and self.setpoint.tobytes() == self._ro_sp:
+            return self._ro.states.copy()
         d = self.data
         out = np.empty((3, 2))
         out[:, 0] = (d.site_xpos[self._site] - self.setpoint) * _MM
@@ -260,10 +302,14 @@ class ToolReadouts:
 
     def tool_position(self) -> Array:
         """Tool-centre-point position (3,) m, world frame."""
+        if self._ro_k == self._k:
+            return self._ro.pos.copy()
         return self.data.site_xpos[self._site].copy()
 
     def tool_quat(self) -> Array:
         """Tool orientation (4,) unit quaternion, wxyz."""
+        if self._ro_k == self._k:
+            return self._ro.quat.copy()
         q = np.zeros(4)
         mujoco.mju_mat2Quat(q, self.data.site_xmat[self._site])
         return q
@@ -273,6 +319,13 @@ class ToolReadouts:
         e = np.zeros(3)
         mujoco.mju_subQuat(e, self._qref, self.tool_quat())
         return float(np.linalg.norm(e))
+
+    def fresh_tracker_distance(self, tracker: Array) -> float | None:
+        """The distance (m) from ``tracker`` (3,) m to the tool as the last compiled period
+        took it, or None when the state changed since or it measured from another array."""
+        if self._ro_k == self._k and self._ro_tracker is tracker:
+            return float(self._ro.dist[0])
+        return None
 
     def tracker_distance(self) -> float:
         """Distance (m) from the laser tracker to the tool."""

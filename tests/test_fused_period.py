@@ -1,0 +1,253 @@
+"""The fused control period of the servo plant (IK, rate limit, physics, the checks and the
+read-outs in one compiled call) and the compiled read-outs of both arms, against the Python
+step: the same bits, the same counts, the same failure at the same step with the same message.
+
+``compiled_physics`` False runs the Python step (one Python call per MuJoCo function, the IK's
+own Python or compiled solve); True runs a period without a tool force or a feed-forward as
+one compiled call after a reset's first two periods. The comparisons are exact (bytes, counts,
+messages): the same C and BLAS calls and float64 operations in the same order must give the
+same result, so no tolerance applies.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from robq_sim.errors import DivergenceError
+from robq_sim.plants import _servo_kernel
+from robq_sim.plants.arm import ArmConfig, ArmPlant
+from robq_sim.plants.servo import ServoConfig, ServoPlant, make_servo_plant
+from robq_sim.plants.tracker import LaserTracker
+
+_TRACKER = np.array([1.2, -0.4, 0.3])  # m, a tracker position away from the arm's own
+
+
+def _readouts(p) -> bytes:
+    """The read-outs the tracked plant takes after a period, as bytes."""
+    r = [p.axis_states(), p.tool_position(), p.tool_quat()]
+    dist = p.fresh_tracker_distance(p._tracker_at)
+    if dist is None:  # the Python step: the tracker's own distance
+        dist = LaserTracker(_TRACKER)._distance(p.tool_position())
+    return b"".join(np.asarray(a).tobytes() for a in r) + np.float64(dist).tobytes()
+
+
+def _counts(p) -> tuple:
+    out = (p.physics_clip_count, p.clip_counts.tolist(), p.saturated.tolist(), p.k)
+    if hasattr(p, "velocity_limit_counts"):
+        out += (p.velocity_limit_counts.tolist(), p.acceleration_limit_counts.tolist(),
+                p.joint_targets.tobytes())
+    return out
+
+
+def _trace(p, us, compiled: bool) -> tuple[list, int]:
+    """Per period the state's bytes, the read-outs and the counts; the number of periods that
+    ran fused (compiled read-outs left)."""
+    p.compiled_physics = compiled
+    p._tracker_at = _TRACKER
+    p.reset(np.zeros((3, 2)))
+    out, fused = [], 0
+    for u in us:
+        p.step(u)
+        fused += p._ro_k == p.k
+        d = p.data
+        state = b"".join(np.asarray(a).tobytes() for a in (d.qpos, d.qvel, d.qacc, d.ctrl,
+                                                           d.actuator_force, d.qfrc_actuator))
+        out.append((state, _readouts(p), _counts(p)))
+    return out, fused
+
+
+def _commands(n: int, scale: float, seed: int = 0) -> np.ndarray:
+    return np.random.default_rng(seed).uniform(-scale, scale, size=(n, 3))
+
+
+@pytest.fixture(scope="module")
+def servo() -> ServoPlant:
+    return make_servo_plant(ServoConfig())
+
+
+@pytest.mark.parametrize("each", [True, False])
+def test_fused_servo_period_is_the_python_step_to_the_bit(each: bool) -> None:
+    p = make_servo_plant(ServoConfig(check_each_physics_step=each))
+    us = _commands(30, 3.0)
+    (a, fa), (b, fb) = _trace(p, us, False), _trace(p, us, True)
+    assert a == b
+    assert fa == 0 and fb == len(us) - 2  # every period after a reset's first two ran fused
+
+
+def test_fused_servo_counts_planted_limits_at_the_same_periods(servo: ServoPlant) -> None:
+    # Limits planted where the arm's own motion crosses them in some periods and not in
+    # others: the joint step per period at 0.5 mrad (a 5 mm command moves the joints by
+    # up to ~10 mrad, holding still by far less), the torque level at the holding
+    # torque, the acceleration figure at 2 rad/s^2.
+    p = servo
+    p.compiled_physics = False
+    p.reset(np.zeros((3, 2)))
+    p.step(np.zeros(3))
+    dq_max, level, amax = p._dq_max, p._sat_level, p.acceleration_limits
+    p._dq_max = np.full_like(dq_max, 5e-4)
+    p._sat_level = np.abs(p.data.qfrc_actuator) + 1e-3
+    p.acceleration_limits = np.full_like(amax, 2.0)
+    try:
+        us = np.zeros((40, 3))
+        us[:20, 0] = 5.0
+        (a, _), (b, fb) = _trace(p, us, False), _trace(p, us, True)
+    finally:
+        p._dq_max, p._sat_level, p.acceleration_limits = dq_max, level, amax
+    assert a == b and fb == len(us) - 2
+    vel, clips, accs = sum(a[-1][2][4]), a[-1][2][0], sum(a[-1][2][5])
+    total = 40 * p.model.nu
+    assert 0 < vel < total  # some periods were rate-limited, not all
+    assert 0 < clips < total * p.config.substeps and 0 < accs < total * p.config.substeps
+
+
+def _failure(p, compiled: bool, plant_it, k_fail: int = 5) -> tuple[str, int]:
+    """Step until ``plant_it(p, k)`` plants a violation at step ``k_fail``; the error raised."""
+    p.compiled_physics = compiled
+    p.reset(np.zeros((3, 2)))
+    u = np.array([0.4, -0.2, 0.1])
+    with pytest.raises(DivergenceError) as exc:
+        for k in range(10):
+            u_k = plant_it(p, k, u) if k == k_fail else u
+            p.step(u_k)
+    return str(exc.value), exc.value.k
+
+
+def _unreachable(p, k, u):
+    return np.array([3000.0, 0.0, 0.0])  # 3 m: beyond the reach
+
+
+def _out_of_range(p, k, u):
+    q = p.joint_targets
+    p._jnt_limited = np.ones_like(p._jnt_limited)
+    p._jnt_hi = p._jnt_hi.copy()
+    p._jnt_hi[2] = q[2] - 1e-3 if q[2] > 0 else q[2] + 1e-3  # the elbow's target beyond it
+    p._jnt_lo = np.minimum(p._jnt_lo, p._jnt_hi - 1.0)
+    return u
+
+
+def _no_convergence(p, k, u):
+    p.ik.max_iter = 0  # no Newton step: a new target is not reached
+    return u + 1.0
+
+
+def _bad_velocity(p, k, u):
+    p.data.qvel[1] = np.inf  # MuJoCo warns (BADQVEL) and resets its state
+    return u
+
+
+@pytest.mark.parametrize("plant_it", [_unreachable, _out_of_range, _no_convergence, _bad_velocity])
+def test_fused_servo_check_fails_at_the_planted_step(plant_it) -> None:
+    got = []
+    for compiled in (False, True):
+        p = make_servo_plant(ServoConfig())  # a fresh plant: the planted changes stay in it
+        got.append(_failure(p, compiled, plant_it))
+    assert got[0] == got[1]
+    assert got[0][1] == 5
+
+
+@pytest.mark.parametrize("bad", ["qpos", "qvel", "qacc", "warning", None])
+def test_readouts_kernel_names_a_planted_non_finite_value_or_warning(servo: ServoPlant, bad) -> None:
+    # The compiled read-outs' divergence verdict on the data of a real period, with one
+    # value planted non-finite (or one warning counter moved): CHECK, so that the Python
+    # check names it; DONE on the untouched data.
+    from robq_sim.plants import _ik_kernel
+
+    p = servo
+    p.compiled_physics = True
+    p.reset(np.zeros((3, 2)))
+    for _ in range(3):
+        p.step(np.array([0.3, 0.0, -0.2]))
+    fn = p._fused_args()[1]
+    assert _ik_kernel.check(fn)
+    d = p.data
+    qpos, qvel, qacc = d.qpos.copy(), d.qvel.copy(), d.qacc.copy()
+    warn_counts = p._warn_counts.copy()
+    if bad == "warning":
+        warn_counts[3] += 1
+    elif bad is not None:
+        {"qpos": qpos, "qvel": qvel, "qacc": qacc}[bad][4] = np.nan
+    ro = p._ro
+    fwd = p._fused_args()[0][1]
+    # mj_forward recomputes qacc in the data; the planted copies are what the check reads
+    code = _servo_kernel.readouts(fn, fwd, p.model._address, d._address, p._site, p._J, qvel,
+                                  p._xpos_v, p._xmat_v, p.setpoint, _TRACKER, qpos, qacc,
+                                  p._warn_v, warn_counts, ro.pos, ro.states, ro.quat, ro.work,
+                                  ro.dist)
+    assert code == (_servo_kernel.DONE if bad is None else _servo_kernel.CHECK)
+
+
+def test_readouts_follow_every_other_change_of_the_state(servo: ServoPlant) -> None:
+    # After a fused period: a moved setpoint, a joint-loop step and a reset each make the
+    # read-outs the live data's again (planted: the kept read-outs overwritten with zeros,
+    # which a stale read would return).
+    p = servo
+    p.compiled_physics = True
+    p._tracker_at = _TRACKER
+    p.reset(np.zeros((3, 2)))
+    for _ in range(4):
+        p.step(np.array([0.2, 0.1, 0.0]))
+    assert p._ro_k == p.k
+    kept = p.axis_states()
+    p._ro.states[:] = 0.0
+    assert np.array_equal(p.axis_states(), np.zeros((3, 2)))  # the kept ones are served
+    sp = p.setpoint
+    p.setpoint = sp + np.array([1e-3, 0.0, 0.0])
+    want = kept.copy()
+    want[:, 0] = (p.data.site_xpos[p._site] - p.setpoint) * 1000.0
+    assert np.array_equal(p.axis_states(), want)
+    p.setpoint = sp
+    p._ro.pos[:] = 0.0
+    p.joint_loop_step(p.data.qpos.copy())
+    assert p._ro_k == -1
+    assert np.array_equal(p.tool_position(), p.data.site_xpos[p._site])
+    p.step(np.zeros(3))
+    p.reset(np.zeros((3, 2)))
+    assert p._ro_k == -1 and p.fresh_tracker_distance(_TRACKER) is None
+
+
+@pytest.mark.parametrize("scale", [0.5, 40.0])  # mm: inside the limits, and clipping torques
+def test_arm_compiled_readouts_are_the_python_step_to_the_bit(scale: float) -> None:
+    p = ArmPlant(ArmConfig())
+    us = _commands(30, scale, seed=2)
+    (a, fa), (b, fb) = _trace(p, us, False), _trace(p, us, True)
+    assert a == b
+    assert fa == 0 and fb == len(us) - 1  # every period after a reset's first
+    if scale > 1:
+        assert a[-1][2][0] > 0  # the comparison covered clipped periods
+
+
+def test_tracked_limit_counts_are_the_arm_counts_after_every_step() -> None:
+    # The tracked plant refreshes its limit counts only after a period that moved one; with
+    # a velocity limit planted so that they move in some periods, they equal the arm's after
+    # each.
+    from robq_sim.plants.arm_run import TrackedArmPlant
+
+    tp = TrackedArmPlant(ServoConfig())
+    arm = tp.arm
+    tp.reset([np.zeros(2)] * 3)
+    tp.step([np.zeros(1)] * 3, None)
+    arm._dq_max = np.full_like(arm._dq_max, 2e-3)  # rate-limits a 5 mm step for a few periods
+    moved = same = 0
+    for k in range(30):
+        before = dict(tp.limit_counts)
+        u = 5.0 if k < 15 else 0.0
+        tp.step([np.array([u]), np.zeros(1), np.zeros(1)], None)
+        assert tp.limit_counts == arm.limit_counts()
+        moved += tp.limit_counts != before
+        same += tp.limit_counts == before
+    assert moved > 0 and same > 0
+
+
+def test_blas_calls_give_numpys_bits_on_thousands_of_random_inputs(servo: ServoPlant) -> None:
+    # The compiled IK's and read-outs' BLAS and LAPACK calls (J J^T, the solve, J^T b, R v,
+    # J[:3] b, b.b, v.v) against numpy's on 5000 random inputs, J scaled over 1e-3..1e3; and
+    # the check itself fails where a call differs (planted: BLAS's dasum, sum |b_i|, where
+    # the ddot belongs; its first three arguments are the ddot's, the others unread).
+    from robq_sim.plants import _ik_kernel, _mjc
+
+    fn = servo._fused_args()[1]
+    assert _ik_kernel.check(fn, trials=5000, seed=11)
+    bad = fn.copy()
+    bad[8] = _mjc.blas_address("cblas_dasum")
+    assert not _ik_kernel._check(bad, 3, 12)
