@@ -243,9 +243,9 @@ class Environment:
         self.k = k + 1
         target = self.task.change(self.k)
         if target is None:
-            return self.observe(tuple(LoopObservation(y, V) for y, V in meas))
+            return self.observe(tuple([LoopObservation(y, V) for y, V in meas]))
         shifts = plant.move_reference(target)
-        return self.observe(tuple(LoopObservation(y, V, s) for (y, V), s in zip(meas, shifts, strict=True)))
+        return self.observe(tuple([LoopObservation(y, V, s) for (y, V), s in zip(meas, shifts, strict=True)]))
 
     def describe(self) -> dict[str, Any]:
         """The plant's static facts for the summary.

@@ -33,7 +33,7 @@ def _readouts(p) -> bytes:
 
 
 def _counts(p) -> tuple:
-    out = (p.physics_clip_count, p.clip_counts.tolist(), p.saturated.tolist(), p.k)
+    out = (p.physics_clip_count, p.clip_counts.tolist(), p.saturated.tolist(), p.k, p.clip_state())
     if hasattr(p, "velocity_limit_counts"):
         out += (p.velocity_limit_counts.tolist(), p.acceleration_limit_counts.tolist(),
                 p.joint_targets.tobytes())

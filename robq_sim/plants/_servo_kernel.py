@@ -148,14 +148,14 @@ def _hold(q_target, ctrl, qfrc_applied, tau_ff, xfrc, force):  # pragma: no cove
 
 
 @njit(cache=True)
-def step(sfn, ikfn, m, d, ikd, ik_site, site, nsub, each, u, setpoint, shoulder, reach_max,
+def step(u, setpoint, tracker, q_target, warn_counts, limited, lo, hi, dq_max, level, amax,
+         tol_m, tol_rad, max_iter,
+         sfn, ikfn, m, d, ikd, ik_site, site, nsub, each, shoulder, reach_max,
          target, q, ik_qpos, ik_xpos, ik_xmat, ik_quat, ik_eo, quat_ref, ik_err, ik_J, A, work, y,
-         dq, ipiv, ints, reg, at_q, at, tol_m, tol_rad, max_iter, step_max,
-         limited, lo, hi, q_target, dq_max, vel_counts, dq_prev,
+         dq, ipiv, ints, reg, at_q, at, step_max, vel_counts, dq_prev,
          ctrl, qfrc_applied, tau_ff, xfrc, force, no_ctrl,
-         actuator_force, qfrc_actuator, qacc, level, amax, sat, acc_counts,
-         clip_counts, tau, tau_servo, warn, warn_counts,
-         J, qvel, xpos, xmat, tracker, qpos, pos, states, quat, dvec, dist,
+         actuator_force, qfrc_actuator, qacc, sat, acc_counts,
+         clip_counts, tau, tau_servo, warn, J, qvel, xpos, xmat, qpos, pos, states, quat, dvec, dist,
          res):  # pragma: no cover - compiled
     """One control period of the joint-pd servo plant without a velocity feed-forward or a
     tool force, as :meth:`robq_sim.plants.servo.ServoPlant.step` takes it in Python, in one
@@ -167,9 +167,13 @@ def step(sfn, ikfn, m, d, ikd, ik_site, site, nsub, each, u, setpoint, shoulder,
     torques of the last physics step, and :func:`readouts` (``sfn[1]`` that of ``mj_forward``).
     ``res`` (int64): [IK iterations, the physics steps' clip count, 1 if any limit count
     (velocity-limited periods, clipped periods, clipped or over-acceleration physics steps)
-    grew, else 0]. Returns :data:`PYTHON`
+    grew else 0, the clipped periods' total ``clip_counts.sum()``, 1 if ``sat.any()`` else
+    0]. Returns :data:`PYTHON`
     before any physics (nothing of the plant's state touched but the IK's own data) where the
-    Python step must take the period and raise, else :func:`readouts`' verdict."""
+    Python step must take the period and raise, else :func:`readouts`' verdict. The
+    arguments up to ``max_iter`` are those a caller may replace between periods (a new
+    setpoint, limits); the others are the plant's own buffers and addresses, fixed for its
+    life."""
     n = q.shape[0]
     for i in range(3):
         target[i] = setpoint[i] + u[i] / 1000.0
@@ -197,13 +201,18 @@ def step(sfn, ikfn, m, d, ikd, ik_site, site, nsub, each, u, setpoint, shoulder,
     res[1] = period(sfn[0], m, d, nsub, no_ctrl, ctrl, actuator_force, qfrc_actuator, qacc,
                     level, amax, sat, acc_counts, each)
     acc_after = 0
+    clips = 0
+    res[4] = 0
     for j in range(n):
         if sat[j]:
             clip_counts[j] += 1
             over = True
+            res[4] = 1
         acc_after += acc_counts[j]
+        clips += clip_counts[j]
         tau[j] = qfrc_actuator[j]
         tau_servo[j] = actuator_force[j]
     res[2] = 1 if (over or res[1] != 0 or acc_after != acc_before) else 0
+    res[3] = clips
     return readouts(ikfn, sfn[1], m, d, site, J, qvel, xpos, xmat, setpoint, tracker, qpos, qacc,
                     warn, warn_counts, pos, states, quat, dvec, dist)

@@ -290,13 +290,14 @@ class TrackedArmPlant(Plant):
         pos = a.tool_position()
         at = self._r_at  # measure() has the radius if it read the tool at this position
         r = at[1] if at is not None and at[0] == pos.tobytes() else self.tracker.radius_of(pos)
+        saturated, clips = a.clip_state()
         out: dict[str, Any] = {
             "tool_pos": pos,                          # m, world frame
             "tool_quat": a.tool_quat(),               # wxyz
             "qpos": a.qpos,                           # rad (a copy)
             "torque": a.torques,                      # N m, applied in the last period (a copy)
-            "saturated": bool(a._sat.any()),          # any joint clipped in the last period
-            "clip_count": int(a.clip_count),          # (joint, period) clips so far
+            "saturated": saturated,                   # any joint clipped in the last period
+            "clip_count": clips,                      # (joint, period) clips so far
             "tracker_r_mm": float(r),
             "setpoint": self._anchor.copy(),  # m, the current setpoint (a path's start)
         }

@@ -442,6 +442,7 @@ class ServoPlant(ToolReadouts):
         self._force = np.zeros(3)
         self._xfrc_v = d.xfrc_applied[self._tool_body, :3]  # a view: MuJoCo never moves it
         self._init_readouts()
+        self._ro_clips = True  # the fused period leaves the clip state
         self._sat = np.zeros(n, dtype=bool)
         self._clip_counts = np.zeros(n, dtype=np.int64)
         self._vel_counts = np.zeros(n, dtype=np.int64)
@@ -633,7 +634,7 @@ class ServoPlant(ToolReadouts):
             self._vel_counts += over
             dq = np.clip(dq, -self._dq_max, self._dq_max)
             q_t = self._q_target + dq
-        self._dq_prev = dq
+        self._dq_prev[:] = dq
         return q_t
 
     def step(self, u_mm: ArrayLike, force: ArrayLike | None = None) -> None:
@@ -676,10 +677,10 @@ class ServoPlant(ToolReadouts):
         self._k += 1
 
     def _fused_args(self) -> tuple | None:
-        """The arguments of :func:`robq_sim.plants._servo_kernel.step` that stay the same
-        from period to period, or None where the period cannot run fused: another
-        architecture's period, the Python physics or the Python IK (:attr:`compiled_physics`,
-        :attr:`robq_sim.plants.servo_ik.NewtonIK.compiled`)."""
+        """The arguments of :func:`robq_sim.plants._servo_kernel.step` after ``max_iter``,
+        the plant's own buffers and addresses, or None where the period cannot run fused:
+        another architecture's period, the Python physics or the Python IK
+        (:attr:`compiled_physics`, :attr:`robq_sim.plants.servo_ik.NewtonIK.compiled`)."""
         ik: Any = self.ik
         compiled = getattr(ik, "_compiled", None)
         if (type(self)._period is not ServoPlant._period or not self.compiled_physics
@@ -695,39 +696,39 @@ class ServoPlant(ToolReadouts):
 
             _, fn, A, work, y, dq, ipiv, ints = compiled
             sfn = np.array([self._c_step, _mjc.address("mj_forward")], dtype=np.int64)
-            self._fused = (sfn, fn, ik.data._address, A, work, y, dq, ipiv, ints, _STEP_MAX)
+            ro = self._ro
+            self._fused = (
+                sfn, fn, self._c_m, self._c_d, ik.data._address, ik.site_id, self._site,
+                self._nsub, self.config.check_each_physics_step, self._shoulder, self.robot.reach,
+                ro.target, ro.q, ik._qpos, ik._xpos, ik._xmat, ik._quat, ik._eo, ik.quat_ref,
+                ik._err, ik._J, A, work, y, dq, ipiv, ints, ik._reg, ik._at_q, ik._at, _STEP_MAX,
+                self._vel_counts, self._dq_prev, d.ctrl, d.qfrc_applied, self._tau_ff,
+                self._xfrc_v, self._force, self._no_ctrl, d.actuator_force, d.qfrc_actuator,
+                d.qacc, self._sat, self._acc_counts, self._clip_counts, self._tau,
+                self._tau_servo, self._warn_v, self._J, d.qvel, self._xpos_v, self._xmat_v,
+                d.qpos, ro.pos, ro.states, ro.quat, ro.work, ro.dist, ro.res)
         return self._fused
 
     def _fused_step(self, u: Array) -> bool:
         """:meth:`step` for a period without a tool force or a velocity feed-forward in one
         compiled call (:func:`robq_sim.plants._servo_kernel.step`: the same C and BLAS calls
         and float64 operations in the same order as the Python step, so the same bits,
-        tests/test_compiled_physics.py), its read-outs kept for :meth:`axis_states`,
+        tests/test_fused_period.py), its read-outs kept for :meth:`axis_states`,
         :meth:`tool_position`, :meth:`tool_quat` and the tracker's distance. False (nothing
         done) where it cannot run, or where the Python step must take the period to raise
         its error (the target out of reach, the IK not converged, a joint out of range)."""
         fa = self._fused_args()
         if fa is None:
             return False
-        sfn, fn, ikd, A, work, y, dq, ipiv, ints, step_max = fa
-        d, ro = self.data, self._ro
         ik: Any = self.ik  # a NewtonIK with its compiled solve (_fused_args)
         tracker = self._tracker_at if self._tracker_at is not None else self.tracker_position
         code = self._step_kernel(
-            sfn, fn, self._c_m, self._c_d, ikd, ik.site_id, self._site, self._nsub,
-            self.config.check_each_physics_step, u, self.setpoint, self._shoulder,
-            self.robot.reach, ro.target, ro.q, ik._qpos, ik._xpos, ik._xmat, ik._quat, ik._eo,
-            ik.quat_ref, ik._err, ik._J, A, work, y, dq, ipiv, ints, ik._reg, ik._at_q, ik._at,
-            ik.tol_m, ik.tol_rad, ik.max_iter, step_max, self._jnt_limited, self._jnt_lo,
-            self._jnt_hi, self._q_target, self._dq_max, self._vel_counts, self._dq_prev, d.ctrl,
-            d.qfrc_applied, self._tau_ff, self._xfrc_v, self._force, self._no_ctrl,
-            d.actuator_force, d.qfrc_actuator, d.qacc, self._sat_level, self.acceleration_limits,
-            self._sat, self._acc_counts, self._clip_counts, self._tau, self._tau_servo,
-            self._warn_v, self._warn_counts, self._J, d.qvel, self._xpos_v, self._xmat_v,
-            tracker, d.qpos, ro.pos, ro.states, ro.quat, ro.work, ro.dist, ro.res)
+            u, self.setpoint, tracker, self._q_target, self._warn_counts, self._jnt_limited,
+            self._jnt_lo, self._jnt_hi, self._dq_max, self._sat_level, self.acceleration_limits,
+            ik.tol_m, ik.tol_rad, ik.max_iter, *fa)
         if code == self._PYTHON:
             return False
-        at = ik._at
+        ro, at = self._ro, ik._at
         self.last_ik = IKResult(ro.q.copy(), int(ro.res[0]), float(at[2]), float(at[3]), True)
         self.physics_clip_count += int(ro.res[1])
         self._counts_same = not ro.res[2]

@@ -60,12 +60,12 @@ class _Readouts:
     """The read-outs a compiled period leaves (:func:`robq_sim.plants._servo_kernel.readouts`)
     and its work arrays: ``pos`` (3,) m, ``states`` (3, 2) mm and mm/s, ``quat`` (4,) wxyz,
     ``dist`` (1,) the tracker-to-tool distance m; ``target`` (3,), ``q`` (nv,), ``work``
-    (3,) and ``res`` (3,) int64 for the fused servo step."""
+    (3,) and ``res`` (5,) int64 for the fused servo step (its clip state in ``res[3:]``)."""
 
     def __init__(self, nv: int) -> None:
         self.pos, self.states, self.quat = np.zeros(3), np.zeros((3, 2)), np.zeros(4)
         self.dist, self.target, self.q, self.work = np.zeros(1), np.zeros(3), np.zeros(nv), np.zeros(3)
-        self.res = np.zeros(3, dtype=np.int64)
+        self.res = np.zeros(5, dtype=np.int64)
 
 
 class ToolReadouts:
@@ -84,6 +84,8 @@ class ToolReadouts:
     #: True: the last step was compiled (``_ro_k == _k``) and left every count of
     #: ``limit_counts()`` as it was.
     _counts_same: bool = False
+    #: True: a compiled period's read-outs include the clip state (``_ro.res[3:]``).
+    _ro_clips: bool = False
 
     model: Any
     data: Any
@@ -346,6 +348,14 @@ class ToolReadouts:
     def clip_counts(self) -> NDArray[np.int64]:
         """Per joint (6,): number of control periods since reset in which it was clipped."""
         return self._clip_counts.copy()
+
+    def clip_state(self) -> tuple[bool, int]:
+        """(any joint clipped in the last period, :attr:`clip_count`), from a compiled period's
+        read-outs where they hold them."""
+        if self._ro_clips and self._ro_k == self._k:
+            res = self._ro.res
+            return bool(res[4]), int(res[3])
+        return bool(self._sat.any()), int(self._clip_counts.sum())
 
     @property
     def clip_count(self) -> int:
