@@ -251,3 +251,33 @@ def test_blas_calls_give_numpys_bits_on_thousands_of_random_inputs(servo: ServoP
     bad = fn.copy()
     bad[8] = _mjc.blas_address("cblas_dasum")
     assert not _ik_kernel._check(bad, 3, 12)
+
+
+@pytest.mark.parametrize("where", ["qvel", "ctrl_range"])
+def test_fused_arm_planted_failure_stops_at_the_same_physics_step(where: str) -> None:
+    # Planted at step 5 of a run: a non-finite joint velocity (MuJoCo warns and resets its
+    # state in the first physics step), or torque limits of 1e-6 N m (every step clips:
+    # no failure, counted at the same physics steps). Both paths agree on the message and
+    # the step, or on every count.
+    got = []
+    for compiled in (False, True):
+        p = ArmPlant(ArmConfig())
+        p.compiled_physics = compiled
+        p.reset(np.zeros((3, 2)))
+        u = np.array([0.4, -0.2, 0.1])
+        try:
+            for k in range(8):
+                if k == 5 and where == "qvel":
+                    p.data.qvel[1] = np.inf
+                if k == 5 and where == "ctrl_range":
+                    p._par[16:22] = -1e-6
+                    p._par[22:28] = 1e-6
+                p.step(u)
+            got.append(("ran", _counts(p), _readouts(p)))
+        except DivergenceError as exc:
+            got.append((str(exc), exc.k, exc.physics_step))
+    assert got[0] == got[1]
+    if where == "qvel":
+        assert got[0][1] == 5 and "physics step 50" in got[0][0]
+    else:
+        assert got[0][1][0] > 0  # clipped physics steps were compared

@@ -25,10 +25,11 @@ import numpy as np
 from numba import njit
 
 from robq_sim.plants._mjc import call_pp, call_ppp, call_ppppi, call_pppppi
+from robq_sim.plants._servo_kernel import readouts
 
-__all__ = ["CONTACT_NEEDED", "DONE", "NEEDS_CONTACT", "NEW_WARNING", "NON_FINITE", "PAR_SIZE",
-           "TORQUE_NON_FINITE", "floor_clear", "inner_law", "mat_to_quat", "orientation_error",
-           "period"]
+__all__ = ["CONTACT_NEEDED", "DONE", "FUSED", "NEEDS_CONTACT", "NEW_WARNING", "NON_FINITE",
+           "PAR_SIZE", "TORQUE_NON_FINITE", "floor_clear", "inner_law", "mat_to_quat",
+           "orientation_error", "period", "step"]
 
 PAR_SIZE = 35
 #: Return code of :func:`inner_law`: the torque is not finite (nothing written).
@@ -39,6 +40,9 @@ CONTACT_NEEDED = 64
 #: ``state[0]``; the floor guard failed at step ``state[0]`` (MuJoCo's step1 and the law
 #: done, ``state[2]`` the law's code); a new MuJoCo warning after step ``state[0]``.
 DONE, TORQUE_NON_FINITE, NEEDS_CONTACT, NEW_WARNING = 0, 1, 2, 3
+#: :func:`step`'s return after a whole period: ``FUSED`` plus the verdict of
+#: :func:`robq_sim.plants._servo_kernel.readouts` (its DONE, or CHECK: the Python check runs).
+FUSED = 16
 #: Below this norm (MuJoCo's mjMINVAL) a rotation axis is taken as (1, 0, 0).
 _MIN_NORM = 1e-15
 
@@ -289,3 +293,37 @@ def period(fn, m, d, i0, nsub, ptr, site, body, JJM, qvel, pos, xmat, bias, pass
                 return NEW_WARNING
     state[0] = nsub
     return DONE
+
+
+@njit(cache=True)
+def step(u, setpoint, warn_ref, guard, tracker, fn, m, d, nsub, ptr, site, body, JJM, qvel, pos,
+         xmat, bias, passive, par, ctrl, sat, geom_xpos, warn, motion, state, force, xfrc,
+         clip_counts, rofn, forward, J, qpos, qacc, ro_pos, ro_states, ro_quat, ro_work,
+         ro_dist):  # pragma: no cover - compiled
+    """A control period of the plant without a tool force or a moving reference, as
+    :meth:`robq_sim.plants.arm.ArmPlant.step` takes it in Python: ``par[0:3] = u / 1000``,
+    ``par[3:6] = setpoint``, no feed-forward, the tool force zero, ``sat`` cleared, the
+    period (:func:`period` from step 0, ``state[1]`` its clips), then ``clip_counts += sat``
+    and the read-outs (:func:`robq_sim.plants._servo_kernel.readouts`, ``rofn`` the C
+    functions it takes and ``forward`` the address of mj_forward). Returns :data:`FUSED` plus
+    the read-outs' verdict, or the event of :func:`period` that stopped it (the plant then
+    goes on as after that event); raises LinAlgError where :func:`period` does."""
+    for i in range(3):
+        par[i] = u[i] / 1000.0
+        par[3 + i] = setpoint[i]
+        par[32 + i] = 0.0
+        force[i] = 0.0
+        xfrc[i] = 0.0
+    for j in range(sat.shape[0]):
+        sat[j] = False
+    motion[0] = 0.0
+    state[1] = 0
+    event = period(fn, m, d, 0, nsub, ptr, site, body, JJM, qvel, pos, xmat, bias, passive, par,
+                   ctrl, sat, geom_xpos, guard, warn, warn_ref, motion, state)
+    if event != DONE:
+        return event
+    for j in range(sat.shape[0]):
+        if sat[j]:
+            clip_counts[j] += 1
+    return FUSED + readouts(rofn, forward, m, d, site, J, qvel, pos, xmat, setpoint, tracker, qpos,
+                            qacc, warn, warn_ref, ro_pos, ro_states, ro_quat, ro_work, ro_dist)

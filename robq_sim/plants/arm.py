@@ -410,6 +410,7 @@ class ArmPlant(ToolReadouts):
         self._xfrc_v = d.xfrc_applied[self._tool_body, :3]
         self._init_readouts()
         self._ro_fns: tuple | None = None  # _readouts_kernel's, once looked up
+        self._fused: tuple | None = None  # _fused_step's fixed arguments, once built
         # The compiled kernel (numba, ~0.5 s to import, its machine code cached on disk) is
         # imported by the first plant, not by importing this module.
         from robq_sim.plants import _arm_kernel
@@ -525,6 +526,9 @@ class ArmPlant(ToolReadouts):
                 and all(map(math.isfinite, u_mm.tolist()))):  # a finite float64 (3,): as checked
             u_mm = as_vector("u_mm", u_mm, 3)
         self._ro_k = -1  # the state changes: no read-outs until a compiled period leaves them
+        if (force is None and self._sampler is None and self.reference_motion is None
+                and self._k > 1 and self._fused_step(u_mm)):
+            return
         u = u_mm
         par = self._par
         par[0:3] = u / _MM
@@ -539,6 +543,54 @@ class ArmPlant(ToolReadouts):
         self._xfrc_v[:] = self._force
         self._sat[:] = False
         self._physics_steps()
+        self._finish()
+
+    def _fused_step(self, u: Array) -> bool:
+        """:meth:`step` for a period without a tool force or a moving reference in one
+        compiled call where no event stops it (:func:`robq_sim.plants._arm_kernel.step`: the
+        same C calls and float64 operations in the same order, so the same bits,
+        tests/test_fused_period.py); an event (contacts, a warning) is handled as the
+        Python step handles it. False (nothing done) where the read-outs cannot run compiled."""
+        ro = self._readouts_kernel()
+        if ro is None:
+            return False
+        m, d, kernel, st = self.model, self.data, self._kernel, self._state
+        if d._address != self._c.d or m._address != self._c.m:  # a copied plant
+            self._c = _CPeriod(m, d, self._JJM, self._pos_v)
+            self._fused = None
+        if self._fused is None:
+            c, r = self._c, self._ro
+            self._fused = (
+                c.fn, c.m, c.d, self._nsub, c.ptr, self._site, self._tool_body, self._JJM,
+                d.qvel, self._pos_v, self._xmat_v, d.qfrc_bias, d.qfrc_passive, self._par,
+                d.ctrl, self._sat, d.geom_xpos, self._warn_v, self._motion_par, st,
+                self._force, self._xfrc_v, self._clip_counts, ro[1], ro[2], self._J, d.qpos,
+                d.qacc, r.pos, r.states, r.quat, r.work, r.dist)
+        tracker = self._tracker_at if self._tracker_at is not None else self.tracker_position
+        try:
+            event = kernel.step(u, self.setpoint, self._warn_counts, self._guard.rows, tracker,
+                                *self._fused)
+        except np.linalg.LinAlgError as exc:
+            self._i = int(st[0])
+            self.physics_clip_count += int(st[1])
+            self._raise_divergence(f"SVD of the tool Jacobian failed ({exc})")
+        self.physics_clip_count += int(st[1])
+        if event < kernel.FUSED:  # an event inside the period: on as the Python step goes
+            self._physics_compiled(event)
+            self._finish()
+            return True
+        self._i = self._nsub
+        if event != kernel.FUSED:
+            self._check_divergence()
+        self._k += 1
+        self._ro_k = self._k
+        self._ro_sp = self.setpoint.tobytes()
+        self._ro_tracker = tracker
+        return True
+
+    def _finish(self) -> None:
+        """The end of a period: the clip counts, mj_forward, the divergence check and the
+        read-outs (compiled where :meth:`_readouts_kernel` allows)."""
         self._clip_counts += self._sat
         self._i = self._nsub
         ro = self._readouts_kernel()
@@ -595,9 +647,10 @@ class ArmPlant(ToolReadouts):
         else:
             self._physics_python(0)
 
-    def _physics_compiled(self) -> None:
+    def _physics_compiled(self, event: int | None = None) -> None:
         """:meth:`_physics_steps` in compiled calls; the events they return are handled here
-        as :meth:`_physics_python` handles them."""
+        as :meth:`_physics_python` handles them; ``event``: the period's first call was made
+        (:meth:`_fused_step`) and returned it."""
         kernel = self._kernel
         d = self.data
         if d._address != self._c.d or self.model._address != self._c.m:  # a copied plant
@@ -613,17 +666,19 @@ class ArmPlant(ToolReadouts):
             motion[10:13] = self._par[9:12]
         i0 = 0
         while True:
-            st[1] = 0
-            try:
-                event = period(c.fn, c.m, c.d, i0, self._nsub, c.ptr, self._site, self._tool_body,
-                               self._JJM, d.qvel, self._pos_v, self._xmat_v, d.qfrc_bias,
-                               d.qfrc_passive, self._par, d.ctrl, self._sat, d.geom_xpos,
-                               self._guard.rows, self._warn_v, self._warn_counts, motion, st)
-            except np.linalg.LinAlgError as exc:
-                self._i = int(st[0])
+            if event is None:
+                st[1] = 0
+                try:
+                    event = period(c.fn, c.m, c.d, i0, self._nsub, c.ptr, self._site,
+                                   self._tool_body, self._JJM, d.qvel, self._pos_v, self._xmat_v,
+                                   d.qfrc_bias, d.qfrc_passive, self._par, d.ctrl, self._sat,
+                                   d.geom_xpos, self._guard.rows, self._warn_v, self._warn_counts,
+                                   motion, st)
+                except np.linalg.LinAlgError as exc:
+                    self._i = int(st[0])
+                    self.physics_clip_count += int(st[1])
+                    self._raise_divergence(f"SVD of the tool Jacobian failed ({exc})")
                 self.physics_clip_count += int(st[1])
-                self._raise_divergence(f"SVD of the tool Jacobian failed ({exc})")
-            self.physics_clip_count += int(st[1])
             if event == kernel.DONE:
                 return
             i = self._i = int(st[0])
@@ -643,6 +698,7 @@ class ArmPlant(ToolReadouts):
             else:  # NEW_WARNING after step i's mj_step2
                 self._check_divergence()
             i0 = i + 1
+            event = None
 
     def _physics_python(self, i0: int) -> None:
         """:meth:`_physics_steps` from step ``i0`` in Python calls; names bound once."""
