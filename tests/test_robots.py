@@ -304,6 +304,33 @@ def test_panda_posture_task_reaches_the_target_and_the_posture_error_decreases()
     assert _null_error(plain, q_plain, home) == pytest.approx(e0, rel=1e-6)
 
 
+@pytest.mark.parametrize("posture", [True, False])
+def test_panda_compiled_ik_gives_a_fresh_python_solvers_bits(posture: bool) -> None:
+    # The seven-joint IK (with and without the null-space posture) in one compiled call
+    # against a fresh solver on the Python loop, along a chain of targets (warm starts,
+    # every 7th from a start the data does not hold, every 11th ten times farther): the
+    # same q, iterations and residuals, bit for bit; the posture step ran (planted check:
+    # the posture moves q off the plain solution).
+    home = get_robot("panda").home_q.copy()
+    ik, target0, q = _panda_ik(home if posture else None)
+    assert ik._compiled is not None  # numpy's OpenBLAS here: the compiled path is tested
+    gen = np.random.default_rng(9)
+    for k in range(60):
+        target = target0 + gen.uniform(-3e-3, 3e-3, 3) * (10.0 if k % 11 == 0 else 1.0)
+        q0 = q if k % 7 else q + 1e-3
+        got = ik.solve(target, q0)
+        fresh, _, _ = _panda_ik(home if posture else None)
+        fresh.compiled = False
+        want = fresh.solve(target, q0)
+        assert got.q.tobytes() == want.q.tobytes()
+        assert (got.iterations, got.residual_m, got.residual_rad, got.converged) == \
+            (want.iterations, want.residual_m, want.residual_rad, want.converged)
+        q = got.q
+    plain, _, _ = _panda_ik(None)
+    moved = plain.solve(target, q0).q.tobytes() != ik.solve(target, q0).q.tobytes()
+    assert moved is posture
+
+
 def test_mink_refuses_a_redundant_arm() -> None:
     with pytest.raises(ConfigError, match="ik_solver: 'mink' expected a six-joint arm"):
         ServoPlant(ServoConfig(robot=get_robot("panda"), ik_solver="mink"))

@@ -152,7 +152,7 @@ def step(u, setpoint, tracker, q_target, warn_counts, limited, lo, hi, dq_max, l
          tol_m, tol_rad, max_iter,
          sfn, ikfn, m, d, ikd, ik_site, site, nsub, each, shoulder, reach_max,
          target, q, ik_qpos, ik_xpos, ik_xmat, ik_quat, ik_eo, quat_ref, ik_err, ik_J, A, work, y,
-         dq, ipiv, ints, reg, at_q, at, step_max, vel_counts, dq_prev,
+         dq, ipiv, ints, reg, at_q, at, step_max, posture, gain, g, Jg, vel_counts, dq_prev,
          ctrl, qfrc_applied, tau_ff, xfrc, force, no_ctrl,
          actuator_force, qfrc_actuator, qacc, sat, acc_counts,
          clip_counts, tau, tau_servo, warn, J, qvel, xpos, xmat, qpos, pos, states, quat, dvec, dist,
@@ -185,7 +185,7 @@ def step(u, setpoint, tracker, q_target, warn_counts, limited, lo, hi, dq_max, l
         q[j] = q_target[j]
     it = solve(ikfn, m, ikd, ik_site, target, q, ik_qpos, ik_xpos, ik_xmat, ik_quat, ik_eo,
                quat_ref, ik_err, ik_J, A, work, y, dq, ipiv, ints, reg, at_q, at, tol_m, tol_rad,
-               max_iter, step_max)
+               max_iter, step_max, posture, gain, g, Jg)
     if it < 0 or at[4] != 1.0:
         return PYTHON
     for j in range(n):

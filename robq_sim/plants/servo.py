@@ -692,7 +692,7 @@ class ServoPlant(ToolReadouts):
             self._fused = None
         if self._fused is None:
             from robq_sim.plants import _mjc
-            from robq_sim.plants.servo_ik import _STEP_MAX
+            from robq_sim.plants.servo_ik import _STEP_MAX, POSTURE_GAIN
 
             _, fn, A, work, y, dq, ipiv, ints = compiled
             sfn = np.array([self._c_step, _mjc.address("mj_forward")], dtype=np.int64)
@@ -702,6 +702,7 @@ class ServoPlant(ToolReadouts):
                 self._nsub, self.config.check_each_physics_step, self._shoulder, self.robot.reach,
                 ro.target, ro.q, ik._qpos, ik._xpos, ik._xmat, ik._quat, ik._eo, ik.quat_ref,
                 ik._err, ik._J, A, work, y, dq, ipiv, ints, ik._reg, ik._at_q, ik._at, _STEP_MAX,
+                ik._posture_v, POSTURE_GAIN, ik._g, ik._Jg,
                 self._vel_counts, self._dq_prev, d.ctrl, d.qfrc_applied, self._tau_ff,
                 self._xfrc_v, self._force, self._no_ctrl, d.actuator_force, d.qfrc_actuator,
                 d.qacc, self._sat, self._acc_counts, self._clip_counts, self._tau,

@@ -10,10 +10,10 @@ the physics state):
   damped pseudo-inverse) moves the joints toward ``posture`` inside the Jacobian's null
   space, and the pose is converged again; the null-space error shrinks by about (1 - k)
   per solve (each control period), the tool pose is what it would be without it.
-  For a six-joint arm without a posture the iteration runs in one compiled call
+  The iteration, the posture step included, runs in one compiled call
   (:mod:`robq_sim.plants._ik_kernel`: MuJoCo's C functions and numpy's own BLAS and LAPACK
   with numpy's arguments, so the same bits as the Python loop, which runs wherever that
-  library is not found or its self-check fails).
+  library is not found or its self-check fails at the arm's number of joints).
 * :class:`MinkIK`: the same iteration through mink (``FrameTask`` on the tool site,
   ``ConfigurationLimit``, ``solve_ik`` with the daqp QP solver), kept for comparison.
 
@@ -111,14 +111,17 @@ class NewtonIK(IKSolver):
         # orientation residual, then the last solve's residuals and converged flag].
         self._at_q = np.zeros(self.model.nv)
         self._at = np.zeros(5)
+        # the compiled solve's posture (empty: none) and its work arrays
+        self._posture_v = self.posture if self.posture is not None else np.zeros(0)
+        self._g, self._Jg = np.zeros(self.model.nv), np.zeros(6)
         self._compiled = self._compiled_solver()
 
     def _compiled_solver(self) -> tuple | None:
         """The compiled solve's C functions and work arrays (:mod:`robq_sim.plants._ik_kernel`),
-        or None: with a posture, for another number of joints than six, on the numpy kernel
-        path (:func:`robq_sim.kernels.kernel_path`), or where numpy's own
-        BLAS is not found or its calls do not give numpy's bits (the Python loop then runs)."""
-        if self.posture is not None or self.model.nv != 6:
+        or None: for fewer joints than six, on the numpy kernel path
+        (:func:`robq_sim.kernels.kernel_path`), or where numpy's own BLAS is not found or its
+        calls do not give numpy's bits at this number of joints (the Python loop then runs)."""
+        if self.model.nv < 6:
             return None
         from robq_sim.kernels import first_call_notice, kernel_path
 
@@ -131,11 +134,12 @@ class NewtonIK(IKSolver):
         if any(not a for a in addr):
             return None
         fn = np.array(addr, dtype=np.int64)
-        with first_call_notice("the servo IK"):  # a cold cache compiles the solve here
-            if not _ik_kernel.check(fn):
-                return None
         n = self.model.nv
-        return (_ik_kernel.solve, fn, np.zeros((6, 6)), np.zeros((6, 6)), np.zeros(n),
+        with first_call_notice("the servo IK"):  # a cold cache compiles the solve here
+            if not _ik_kernel.check(fn, n=n):
+                return None
+        # y is (6,): the solve's right-hand side rows (the Python loop's solve of J J^T)
+        return (_ik_kernel.solve, fn, np.zeros((6, 6)), np.zeros((6, 6)), np.zeros(6),
                 np.zeros(n), np.zeros(n, dtype=np.int64), np.zeros(6, dtype=np.int64))
 
     @staticmethod
@@ -173,7 +177,8 @@ class NewtonIK(IKSolver):
             it = kernel(fn, self.model._address, d._address, self.site_id, target, q,
                         self._qpos, self._xpos, self._xmat, self._quat, self._eo, self.quat_ref,
                         self._err, self._J, A, work, y, dq, ipiv, ints, self._reg, self._at_q, at,
-                        self.tol_m, self.tol_rad, self.max_iter, _STEP_MAX)
+                        self.tol_m, self.tol_rad, self.max_iter, _STEP_MAX, self._posture_v,
+                        POSTURE_GAIN, self._g, self._Jg)
             if it >= 0:
                 return IKResult(q, it, float(at[2]), float(at[3]), bool(at[4]))
         return self._solve_python(target_pos, q0)
