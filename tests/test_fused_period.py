@@ -281,3 +281,60 @@ def test_fused_arm_planted_failure_stops_at_the_same_physics_step(where: str) ->
         assert got[0][1] == 5 and "physics step 50" in got[0][0]
     else:
         assert got[0][1][0] > 0  # clipped physics steps were compared
+
+
+def _moving_trace(p, compiled: bool, steps: int = 30) -> tuple[list, int]:
+    """Along a circle-like moving reference (1 cm radius, 2 rad/s), per period the state's
+    bytes, the read-outs and the counts; the number of periods that ran fused."""
+    p.compiled_physics = compiled
+    p._tracker_at = _TRACKER
+    p.velocity_feedforward = None
+    sp0 = p.home_tool_position.copy()
+    p.setpoint = sp0.copy()
+    p.reset(np.zeros((3, 2)))
+    us = _commands(steps, 0.3, seed=4)
+    out, fused = [], 0
+    for k, u in enumerate(us):
+        t = (k + 1) * p.config.control_period
+        pos = sp0 + 0.01 * np.array([np.cos(2 * t) - 1.0, np.sin(2 * t), 0.0])
+        vel = 0.02 * np.array([-np.sin(2 * t), np.cos(2 * t), 0.0])
+        p.step_along(u, pos, vel, np.zeros(3))
+        fused += p._ro_k == p.k
+        d = p.data
+        state = b"".join(np.asarray(a).tobytes() for a in (d.qpos, d.qvel, d.qacc, d.ctrl,
+                                                           d.qfrc_applied, d.actuator_force))
+        out.append((state, _readouts(p), _counts(p), p.feedforward_torques.tobytes()))
+    return out, fused
+
+
+@pytest.mark.parametrize("robot", ["ur5", "panda"])  # six joints (J^-1), seven (least norm)
+def test_fused_servo_feedforward_is_the_python_step_to_the_bit(robot: str) -> None:
+    from robq_sim.robots import get_robot
+
+    p = make_servo_plant(ServoConfig(robot=get_robot(robot)))
+    (a, fa), (b, fb) = _moving_trace(p, False), _moving_trace(p, True)
+    assert a == b
+    assert fa == 0 and fb == len(a) - 2
+    assert any(np.frombuffer(r[3]).any() for r in a)  # feed-forward torques were compared
+
+
+def test_fused_servo_singular_feedforward_raises_at_the_same_step() -> None:
+    # Planted at step 5: the wrist-3 joint axis zeroed, so the tool Jacobian's last column
+    # vanishes and numpy's solve of the feed-forward finds it singular. Both paths raise
+    # LinAlgError there, with the same state left (commands, counts, torques).
+    got = []
+    for compiled in (False, True):
+        p = make_servo_plant(ServoConfig())
+        p.compiled_physics = compiled
+        p.reset(np.zeros((3, 2)))
+        v = np.array([0.01, 0.0, 0.0])
+        with pytest.raises(np.linalg.LinAlgError, match="Singular matrix"):
+            for k in range(8):
+                if k == 5:
+                    p.model.jnt_axis[5] = 0.0
+                p.step_along(np.zeros(3), p.setpoint + v * 0.01, v, np.zeros(3))
+        d = p.data
+        got.append((p.k, _counts(p), d.ctrl.tobytes(), d.qfrc_applied.tobytes(),
+                    p.feedforward_torques.tobytes(), p.last_ik.q.tobytes()))
+    assert got[0] == got[1]
+    assert got[0][0] == 5

@@ -15,10 +15,19 @@ import math
 import numpy as np
 from numba import njit
 
-from robq_sim.plants._ik_kernel import _NOTRANS, _ROW, _ddot, _gemv, solve
+from robq_sim.plants._ik_kernel import (
+    _COL,
+    _NOTRANS,
+    _ROW,
+    _ddot,
+    _dgesv,
+    _dsyrk_upper_mirrored,
+    _gemv,
+    solve,
+)
 from robq_sim.plants._mjc import call_pp, call_ppppi
 
-__all__ = ["CHECK", "DONE", "PYTHON", "period", "physics_checks", "readouts", "step"]
+__all__ = ["CHECK", "DONE", "PYTHON", "SINGULAR", "period", "physics_checks", "readouts", "step"]
 
 
 @njit(cache=True)
@@ -63,7 +72,9 @@ def period(step: int, m: int, d: int, nsub: int, ctrl_seq: np.ndarray, ctrl: np.
 #: period ran and the divergence check must run in Python (``CHECK``: a new MuJoCo warning or
 #: a non-finite qpos, qvel or qacc), or nothing ran and the Python step must take the period
 #: (``PYTHON``: the target out of reach, the IK not converged or singular, a joint out of range).
-DONE, CHECK, PYTHON = 0, 1, 2
+#: ``SINGULAR``: the Jacobian of the velocity feed-forward is singular (numpy's solve would
+#: raise LinAlgError there; the plant raises it, its state as the Python step leaves it).
+DONE, CHECK, PYTHON, SINGULAR = 0, 1, 2, 3
 
 
 @njit(cache=True)
@@ -148,21 +159,61 @@ def _hold(q_target, ctrl, qfrc_applied, tau_ff, xfrc, force):  # pragma: no cove
 
 
 @njit(cache=True)
+def _feedforward(ikfn, m, ffd, site, q_target, ff_qpos, v, J, A, work, y, twist, qd, ipiv, ints,
+                 kv, lim, tau_ff, qfrc_applied):  # pragma: no cover - compiled
+    """The velocity feed-forward of :meth:`~robq_sim.plants.servo.ServoPlant._feedforward`:
+    the joint speeds J(q_target)^-1 [v; 0] on the feed-forward data ``ffd`` (mj_kinematics,
+    mj_comPos, mj_jacSite into ``J``; numpy's dgesv for six joints, J^T solve(J J^T, .) for
+    more, as :func:`robq_sim.plants.tool_readouts.joint_velocity`), ``tau_ff`` = clip(kv qd,
+    -lim, lim) and ``qfrc_applied`` = ``tau_ff``. Returns False where LAPACK found the matrix
+    singular (``tau_ff`` and ``qfrc_applied`` untouched)."""
+    n = q_target.shape[0]
+    for j in range(n):
+        ff_qpos[j] = q_target[j]
+    call_pp(ikfn[0], m, ffd)
+    call_pp(ikfn[3], m, ffd)
+    call_ppppi(ikfn[4], m, ffd, J.ctypes.data, J.ctypes.data + 8 * 3 * n, site)
+    for i in range(3):
+        twist[i] = v[i]
+        twist[3 + i] = 0.0
+    if n == 6:
+        if _dgesv(ikfn[7], J, twist, qd, work, ipiv, ints) != 0:
+            return False
+    else:
+        _dsyrk_upper_mirrored(ikfn[5], J, A)
+        if _dgesv(ikfn[7], A, twist, y, work, ipiv, ints) != 0:
+            return False
+        _gemv(ikfn[6], _COL, _NOTRANS, n, 6, 1.0, J.ctypes.data, n, y.ctypes.data, 1, 0.0,
+              qd.ctypes.data, 1)
+    for j in range(n):
+        x = kv[j] * qd[j]
+        if x < -lim[j]:
+            x = -lim[j]
+        elif x > lim[j]:
+            x = lim[j]
+        tau_ff[j] = x
+        qfrc_applied[j] = x
+    return True
+
+
+@njit(cache=True)
 def step(u, setpoint, tracker, q_target, warn_counts, limited, lo, hi, dq_max, level, amax,
-         tol_m, tol_rad, max_iter,
+         tol_m, tol_rad, max_iter, ffv,
          sfn, ikfn, m, d, ikd, ik_site, site, nsub, each, shoulder, reach_max,
          target, q, ik_qpos, ik_xpos, ik_xmat, ik_quat, ik_eo, quat_ref, ik_err, ik_J, A, work, y,
          dq, ipiv, ints, reg, at_q, at, step_max, posture, gain, g, Jg, vel_counts, dq_prev,
          ctrl, qfrc_applied, tau_ff, xfrc, force, no_ctrl,
          actuator_force, qfrc_actuator, qacc, sat, acc_counts,
          clip_counts, tau, tau_servo, warn, J, qvel, xpos, xmat, qpos, pos, states, quat, dvec, dist,
-         res):  # pragma: no cover - compiled
-    """One control period of the joint-pd servo plant without a velocity feed-forward or a
-    tool force, as :meth:`robq_sim.plants.servo.ServoPlant.step` takes it in Python, in one
-    call: the Cartesian target ``setpoint + u / 1000``, its reach from ``shoulder`` (numpy's
+         res, ffd, ff_qpos, J_ff, twist, qd, kv, lim):  # pragma: no cover - compiled
+    """One control period of the joint-pd servo plant without a tool force, as
+    :meth:`robq_sim.plants.servo.ServoPlant.step` takes it in Python, in one call: the
+    Cartesian target ``setpoint + u / 1000``, its reach from ``shoulder`` (numpy's
     ``cblas_ddot``), the IK from ``q_target`` (:func:`robq_sim.plants._ik_kernel.solve`,
     into ``q``), the joint-range check, the rate limit (``vel_counts``, ``dq_prev``,
-    ``q_target`` updated), the tool force and feed-forward torques zeroed, ``ctrl = q_target``,
+    ``q_target`` updated), the tool force zeroed, ``ctrl = q_target``, the velocity
+    feed-forward ``ffv`` (3,) m/s (:func:`_feedforward` on the data ``ffd``; empty: none, its
+    torques zeroed where they were held),
     the physics (:func:`period`, ``sfn[0]`` the address of ``mj_step``), ``sat``'s counts, the
     torques of the last physics step, and :func:`readouts` (``sfn[1]`` that of ``mj_forward``).
     ``res`` (int64): [IK iterations, the physics steps' clip count, 1 if any limit count
@@ -193,7 +244,17 @@ def step(u, setpoint, tracker, q_target, warn_counts, limited, lo, hi, dq_max, l
             return PYTHON
     res[0] = it
     over = _rate_limit(q, q_target, dq_max, vel_counts, dq_prev)
-    _hold(q_target, ctrl, qfrc_applied, tau_ff, xfrc, force)
+    if ffv.shape[0] == 0:
+        _hold(q_target, ctrl, qfrc_applied, tau_ff, xfrc, force)
+    else:
+        for i in range(3):
+            force[i] = 0.0
+            xfrc[i] = 0.0
+        for j in range(n):
+            ctrl[j] = q_target[j]
+        if not _feedforward(ikfn, m, ffd, site, q_target, ff_qpos, ffv, J_ff, A, work, y, twist,
+                            qd, ipiv, ints, kv, lim, tau_ff, qfrc_applied):
+            return SINGULAR
     acc_before = 0
     for j in range(n):
         sat[j] = False

@@ -432,7 +432,10 @@ class ServoPlant(ToolReadouts):
         self._period_kernel = _servo_kernel.period
         self._step_kernel = _servo_kernel.step
         self._DONE, self._PYTHON = _servo_kernel.DONE, _servo_kernel.PYTHON
+        self._SINGULAR = _servo_kernel.SINGULAR
         self._fused: tuple | None = None
+        self._fused_cfg: ServoConfig | None = None
+        self._no_ff = np.zeros(0)
         # MuJoCo's mj_step and this plant's model and data as the compiled period takes them
         # (addresses; MuJoCo never moves a model's or a data's memory for their life).
         self._c_step, self._c_m, self._c_d = _mjc.address("mj_step"), m._address, d._address
@@ -648,8 +651,7 @@ class ServoPlant(ToolReadouts):
             u = as_vector("u_mm", u_mm, 3)
         self._ro_k = -1  # the state changes: no read-outs until a compiled period leaves them
         self._counts_same = False
-        if (force is None and self._sampler is None and self.velocity_feedforward is None
-                and self._k > 1 and self._fused_step(u)):
+        if force is None and self._sampler is None and self._k > 1 and self._fused_step(u):
             return
         target = self.setpoint + u / _MM
         try:
@@ -690,7 +692,7 @@ class ServoPlant(ToolReadouts):
         if d._address != self._c_d or m._address != self._c_m:  # a copied plant
             self._c_m, self._c_d = m._address, d._address
             self._fused = None
-        if self._fused is None:
+        if self._fused is None or self._fused_cfg is not self.config:
             from robq_sim.plants import _mjc
             from robq_sim.plants.servo_ik import _STEP_MAX, POSTURE_GAIN
 
@@ -707,17 +709,25 @@ class ServoPlant(ToolReadouts):
                 self._xfrc_v, self._force, self._no_ctrl, d.actuator_force, d.qfrc_actuator,
                 d.qacc, self._sat, self._acc_counts, self._clip_counts, self._tau,
                 self._tau_servo, self._warn_v, self._J, d.qvel, self._xpos_v, self._xmat_v,
-                d.qpos, ro.pos, ro.states, ro.quat, ro.work, ro.dist, ro.res)
+                d.qpos, ro.pos, ro.states, ro.quat, ro.work, ro.dist, ro.res,
+                self._ff_data._address, self._ff_data.qpos, self._J_ff, np.zeros(6),
+                np.zeros(m.nv), np.asarray(self.config.kv, dtype=np.float64), self.torque_limits)
+            self._fused_cfg = self.config
         return self._fused
 
     def _fused_step(self, u: Array) -> bool:
-        """:meth:`step` for a period without a tool force or a velocity feed-forward in one
-        compiled call (:func:`robq_sim.plants._servo_kernel.step`: the same C and BLAS calls
-        and float64 operations in the same order as the Python step, so the same bits,
+        """:meth:`step` for a period without a tool force in one compiled call
+        (:func:`robq_sim.plants._servo_kernel.step`: the same C and BLAS calls and float64
+        operations in the same order as the Python step, so the same bits,
         tests/test_fused_period.py), its read-outs kept for :meth:`axis_states`,
         :meth:`tool_position`, :meth:`tool_quat` and the tracker's distance. False (nothing
         done) where it cannot run, or where the Python step must take the period to raise
         its error (the target out of reach, the IK not converged, a joint out of range)."""
+        ff = self.velocity_feedforward
+        if ff is None:
+            ff = self._no_ff
+        elif not (type(ff) is np.ndarray and ff.dtype == np.float64 and ff.shape == (3,)):
+            return False  # the Python step takes it as it comes
         fa = self._fused_args()
         if fa is None:
             return False
@@ -726,11 +736,13 @@ class ServoPlant(ToolReadouts):
         code = self._step_kernel(
             u, self.setpoint, tracker, self._q_target, self._warn_counts, self._jnt_limited,
             self._jnt_lo, self._jnt_hi, self._dq_max, self._sat_level, self.acceleration_limits,
-            ik.tol_m, ik.tol_rad, ik.max_iter, *fa)
+            ik.tol_m, ik.tol_rad, ik.max_iter, ff, *fa)
         if code == self._PYTHON:
             return False
         ro, at = self._ro, ik._at
         self.last_ik = IKResult(ro.q.copy(), int(ro.res[0]), float(at[2]), float(at[3]), True)
+        if code == self._SINGULAR:  # where numpy's solve of the feed-forward raises
+            raise np.linalg.LinAlgError("Singular matrix")
         self.physics_clip_count += int(ro.res[1])
         self._counts_same = not ro.res[2]
         if code != self._DONE:
