@@ -552,7 +552,9 @@ class ArmPlant(ToolReadouts):
         tests/test_fused_period.py); an event (contacts, a warning) is handled as the
         Python step handles it. False (nothing done) where the read-outs cannot run compiled."""
         ro = self._readouts_kernel()
-        if ro is None:
+        sp = self.setpoint
+        if ro is None or not all(type(v) is np.ndarray and v.dtype == np.float64 and v.shape == (3,)
+                                 and v.flags.c_contiguous for v in (u, sp)):
             return False
         m, d, kernel, st = self.model, self.data, self._kernel, self._state
         if d._address != self._c.d or m._address != self._c.m:  # a copied plant

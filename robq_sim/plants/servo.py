@@ -726,8 +726,10 @@ class ServoPlant(ToolReadouts):
         ff = self.velocity_feedforward
         if ff is None:
             ff = self._no_ff
-        elif not (type(ff) is np.ndarray and ff.dtype == np.float64 and ff.shape == (3,)):
+        elif not _plain3(ff):
             return False  # the Python step takes it as it comes
+        if not (_plain3(u) and _plain3(self.setpoint)):
+            return False
         fa = self._fused_args()
         if fa is None:
             return False
@@ -910,6 +912,12 @@ class ServoPlant(ToolReadouts):
     def acceleration_limit_counts(self) -> NDArray[np.int64]:
         """Per joint (nu,): physics steps since reset with |q''| above the acceleration figure."""
         return self._acc_counts.copy()
+
+
+def _plain3(v: Any) -> bool:
+    """``v`` a C-ordered float64 (3,) array: what the compiled step takes (anything else goes
+    the Python way, so that no new machine code is compiled for it)."""
+    return type(v) is np.ndarray and v.dtype == np.float64 and v.shape == (3,) and v.flags.c_contiguous
 
 
 def _bandwidth_ratio(zeta: float) -> float:
