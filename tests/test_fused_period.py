@@ -338,3 +338,41 @@ def test_fused_servo_singular_feedforward_raises_at_the_same_step() -> None:
                     p.feedforward_torques.tobytes(), p.last_ik.q.tobytes()))
     assert got[0] == got[1]
     assert got[0][0] == 5
+
+
+def _counting(fn, calls: list[int]):
+    """``fn`` that appends to ``calls`` at each call."""
+    def wrapped(*args):
+        calls.append(1)
+        return fn(*args)
+    return wrapped
+
+
+@pytest.mark.parametrize("cls", ["servo", "arm"])
+def test_a_strided_command_goes_the_python_way_with_the_same_bits(cls: str) -> None:
+    # A command that is a strided view (not C-ordered) takes the Python step (no new machine
+    # code for its layout): the same state as the same values in a C-ordered array, which
+    # take the compiled one.
+    states, fused = [], []
+    for strided in (False, True):
+        p = make_servo_plant(ServoConfig()) if cls == "servo" else ArmPlant(ArmConfig())
+        p.compiled_physics = True
+        p.reset(np.zeros((3, 2)))
+        for _ in range(3):
+            p.step(np.zeros(3))
+        buf = np.zeros(6)
+        buf[::2] = [0.3, -0.1, 0.2]
+        u = buf[::2] if strided else buf[::2].copy()
+        assert u.flags.c_contiguous is not strided
+        calls: list[int] = []
+        if cls == "servo":
+            p._step_kernel = _counting(p._step_kernel, calls)
+        else:
+            module = p._kernel
+            p._kernel = type("K", (), {**{k: getattr(module, k) for k in module.__all__},
+                                       "step": staticmethod(_counting(module.step, calls))})
+        p.step(u)
+        fused.append(bool(calls))
+        states.append(p.data.qpos.tobytes() + p.data.qvel.tobytes() + p.axis_states().tobytes())
+    assert states[0] == states[1]
+    assert fused == [True, False]
