@@ -170,12 +170,13 @@ def test_joint_servo_velocity_feedforward_reduces_path_residuals() -> None:
 
     sc = scenario({**LINE, "path_feed_mm_s": 60.0, "path_end_mm": [40.0, 0.0, 0.0], "inner_loop": "joint-servo"})
     with_ff = columns(run(sc, seed=2, steps=60, figures=False, progress=False).table)
-    orig = servo_mod.ServoPlant._feedforward
-    try:
+    orig, fused = servo_mod.ServoPlant._feedforward, servo_mod.ServoPlant._fused_step
+    try:  # the Python step, whose feed-forward is replaced by none
         servo_mod.ServoPlant._feedforward = lambda self, q, v: self._tau_ff.fill(0.0)  # type: ignore
+        servo_mod.ServoPlant._fused_step = lambda self, u: False  # type: ignore
         without = columns(run(sc, seed=2, steps=60, figures=False, progress=False).table)
     finally:
-        servo_mod.ServoPlant._feedforward = orig
+        servo_mod.ServoPlant._feedforward, servo_mod.ServoPlant._fused_step = orig, fused
     m = with_ff["axis"] == "X"
     x_ff, x_no = with_ff["x_0"][m][30:55], without["x_0"][m][30:55]  # cruise at 60 mm/s
     assert np.abs(x_no).mean() > 3.0 * np.abs(x_ff).mean()
@@ -205,6 +206,10 @@ def test_ik_failure_during_a_path_stops_at_the_step_with_rows_kept(tmp_path, mon
         return failing(self, target, q0)
 
     monkeypatch.setattr(NewtonIK, "solve", counting)
+    from robq_sim.plants.servo import ServoPlant
+
+    # the Python step, which calls the solver's solve (the fused step runs its kernel)
+    monkeypatch.setattr(ServoPlant, "_fused_step", lambda self, u: False)
     # Count the set-up's IK calls (path checks, reset), then fail 6 steps into the run.
     from robq_sim.plants.arm_run import TrackedArmPlant
 
