@@ -4,7 +4,7 @@ step: the same bits, the same counts, the same failure at the same step with the
 
 ``compiled_physics`` False runs the Python step (one Python call per MuJoCo function, the IK's
 own Python or compiled solve); True runs a period without a tool force or a feed-forward as
-one compiled call after a reset's first two periods. The comparisons are exact (bytes, counts,
+one compiled call after a reset's first period. The comparisons are exact (bytes, counts,
 messages): the same C and BLAS calls and float64 operations in the same order must give the
 same result, so no tolerance applies.
 """
@@ -72,7 +72,7 @@ def test_fused_servo_period_is_the_python_step_to_the_bit(each: bool) -> None:
     us = _commands(30, 3.0)
     (a, fa), (b, fb) = _trace(p, us, False), _trace(p, us, True)
     assert a == b
-    assert fa == 0 and fb == len(us) - 2  # every period after a reset's first two ran fused
+    assert fa == 0 and fb == len(us) - 1  # every period after a reset's first ran fused
 
 
 def test_fused_servo_counts_planted_limits_at_the_same_periods(servo: ServoPlant) -> None:
@@ -94,7 +94,7 @@ def test_fused_servo_counts_planted_limits_at_the_same_periods(servo: ServoPlant
         (a, _), (b, fb) = _trace(p, us, False), _trace(p, us, True)
     finally:
         p._dq_max, p._sat_level, p.acceleration_limits = dq_max, level, amax
-    assert a == b and fb == len(us) - 2
+    assert a == b and fb == len(us) - 1
     vel, clips, accs = sum(a[-1][2][4]), a[-1][2][0], sum(a[-1][2][5])
     total = 40 * p.model.nu
     assert 0 < vel < total  # some periods were rate-limited, not all
@@ -314,7 +314,7 @@ def test_fused_servo_feedforward_is_the_python_step_to_the_bit(robot: str) -> No
     p = make_servo_plant(ServoConfig(robot=get_robot(robot)))
     (a, fa), (b, fb) = _moving_trace(p, False), _moving_trace(p, True)
     assert a == b
-    assert fa == 0 and fb == len(a) - 2
+    assert fa == 0 and fb == len(a) - 1
     assert any(np.frombuffer(r[3]).any() for r in a)  # feed-forward torques were compared
 
 

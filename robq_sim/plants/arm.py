@@ -526,9 +526,14 @@ class ArmPlant(ToolReadouts):
                 and all(map(math.isfinite, u_mm.tolist()))):  # a finite float64 (3,): as checked
             u_mm = as_vector("u_mm", u_mm, 3)
         self._ro_k = -1  # the state changes: no read-outs until a compiled period leaves them
-        if (force is None and self._sampler is None and self.reference_motion is None
-                and self._k > 1 and self._fused_step(u_mm)):
-            return
+        if force is None and self._sampler is None and self.reference_motion is None and self._k:
+            if self._k > 1:
+                if self._fused_step(u_mm):
+                    return
+            else:
+                with first_call_notice("the arm plant (compiled step)"):  # compiled here on a
+                    if self._fused_step(u_mm):  # cold cache
+                        return
         u = u_mm
         par = self._par
         par[0:3] = u / _MM

@@ -651,8 +651,14 @@ class ServoPlant(ToolReadouts):
             u = as_vector("u_mm", u_mm, 3)
         self._ro_k = -1  # the state changes: no read-outs until a compiled period leaves them
         self._counts_same = False
-        if force is None and self._sampler is None and self._k > 1 and self._fused_step(u):
-            return
+        if force is None and self._sampler is None and self._k:
+            if self._k > 1:
+                if self._fused_step(u):
+                    return
+            else:
+                with first_call_notice("the servo plant (compiled step)"):  # compiled here
+                    if self._fused_step(u):  # on a cold cache
+                        return
         target = self.setpoint + u / _MM
         try:
             q_t = self.solve_target(target, self._q_target, "command", InputError)
