@@ -96,6 +96,7 @@ class TrackedArmPlant(Plant):
                 f"found {tracker_model!r}"
             )
         self.tracker = LaserTracker(self.arm.tracker_position, model=tracker_model)
+        self.arm._tracker_at = self.tracker.position_m  # the compiled read-outs' distance
         self.axes = ("X", "Y", "Z")
         self._anchor = np.asarray(self.arm.setpoint, dtype=float).copy()
         self._setpoint_mm = np.asarray(self.arm.setpoint, dtype=float) * 1000.0
@@ -242,7 +243,9 @@ class TrackedArmPlant(Plant):
             nxt = self._next
             self.arm.step_along(u, nxt.position, nxt.velocity, nxt.acceleration)
             self._take_next()
-        self.limit_counts.update(self.arm.limit_counts())
+        arm = self.arm
+        if not (arm._counts_same and arm._ro_k == arm._k):  # else every count is as it was
+            self.limit_counts.update(arm.limit_counts())
 
     def _tool_seen(self) -> Array:
         """The tool position (3,) m the tracker reads now: ``latency_steps`` steps old."""
@@ -264,7 +267,9 @@ class TrackedArmPlant(Plant):
     ) -> Measurement:
         pos = self._tool_seen()  # finite: the arm checks its state every period
         tracker = self.tracker
-        r = tracker.radius_of(pos)
+        dist = None if self.latency_steps else self.arm.fresh_tracker_distance(tracker.position_m)
+        # the radius as radius_of(pos) computes it, from the compiled period's distance
+        r = tracker.radius_of(pos) if dist is None else tracker.base_mm + tracker.per_metre_mm * dist
         V = np.array([[r * r]])
         direction = None
         if self.tracker.model == "worst":
@@ -285,13 +290,14 @@ class TrackedArmPlant(Plant):
         pos = a.tool_position()
         at = self._r_at  # measure() has the radius if it read the tool at this position
         r = at[1] if at is not None and at[0] == pos.tobytes() else self.tracker.radius_of(pos)
+        saturated, clips = a.clip_state()
         out: dict[str, Any] = {
             "tool_pos": pos,                          # m, world frame
             "tool_quat": a.tool_quat(),               # wxyz
             "qpos": a.qpos,                           # rad (a copy)
             "torque": a.torques,                      # N m, applied in the last period (a copy)
-            "saturated": bool(a._sat.any()),          # any joint clipped in the last period
-            "clip_count": int(a.clip_count),          # (joint, period) clips so far
+            "saturated": saturated,                   # any joint clipped in the last period
+            "clip_count": clips,                      # (joint, period) clips so far
             "tracker_r_mm": float(r),
             "setpoint": self._anchor.copy(),  # m, the current setpoint (a path's start)
         }
