@@ -37,6 +37,7 @@ from robq_sim.output.recorders import (
     Recorder,
     RunEnd,
     StepRecord,
+    StepWriter,
     TableRecorder,
 )
 from robq_sim.output.rundir import prepare_run_dir
@@ -270,18 +271,20 @@ def _controller_choice(sc: Scenario, controller: str | Controller | Callable[...
 
 
 class _Step(NamedTuple):
-    """A step whose record is not yet complete: the loops' states at k and the plant's
-    extras, as they were at k, and the controls decided at k so far."""
+    """A step whose record is not yet complete: the loops' states at k (each the fields of
+    :meth:`Loop.state`'s LoopState) and the plant's extras, as they were at k, and the
+    controls decided at k so far."""
 
     k: int
-    states: list[LoopState]
+    states: list[tuple[Any, ...]]
     extras: dict[str, Any]
     controls: list[ControlResult]
 
 
 def _observed(loops: Sequence[Loop], obs: Observation) -> _Step:
-    return _Step(obs.k, [lp.state(obs.k, x) for lp, x in zip(loops, obs.states, strict=True)],
-                 obs.extras, [])
+    k = obs.k  # Loop.state's fields, without the LoopState (built only for a record)
+    return _Step(k, [(x, lp.y, lp.V, lp.filter.estimate, lp.model.W(k), lp.last, lp.last_ms)
+                     for lp, x in zip(loops, obs.states, strict=True)], obs.extras, [])
 
 
 _EPS = float(np.finfo(float).eps)
@@ -451,6 +454,7 @@ def run_loops(env: Environment, loops: Sequence[Loop], steps: int, dt: float,
     compute_s = 0.0
     plant_s = 0.0
     emitting = False
+    sinks: list[tuple[Recorder, StepWriter | None]] | None = None
     with _Signals() as sigs:
         try:
             obs = env.reset()
@@ -467,6 +471,7 @@ def run_loops(env: Environment, loops: Sequence[Loop], steps: int, dt: float,
             filters = [lp.filter for lp in loops]
             env_step = env.step
             perf = time.perf_counter
+            sinks = _sinks(recorders, loops)
             for k in range(steps):
                 if sigs.signum is not None:
                     raise RunInterrupted(sigs.signum, k)
@@ -493,13 +498,13 @@ def run_loops(env: Environment, loops: Sequence[Loop], steps: int, dt: float,
                 x_old = [x if lo.shift is None else x + lo.shift
                          for x, lo in zip(states, seen, strict=True)]
                 emitting = True
-                _emit(recorders, loops, cur, dt, x_old)
+                _emit(sinks, loops, cur, dt, x_old)
                 emitting = False
                 cur = _observed(loops, obs)
             if sigs.signum is not None:
                 raise RunInterrupted(sigs.signum, steps)
             emitting = True
-            _emit(recorders, loops, cur, dt, None)
+            _emit(sinks, loops, cur, dt, None)
             emitting = False
             cur = None
         except KeyboardInterrupt as exc:  # Ctrl-C / SIGTERM: keep the rows, say where
@@ -507,12 +512,12 @@ def run_loops(env: Environment, loops: Sequence[Loop], steps: int, dt: float,
             error = _interruption(exc, cur.k if cur is not None else 0)
             interrupted = True
             if cur is not None and not emitting:
-                _emit(recorders, loops, cur, dt, None)
+                _emit(_sinks(recorders, loops) if sinks is None else sinks, loops, cur, dt, None)
         except (RobqError, FloatingPointError, np.linalg.LinAlgError) as exc:
             sigs.final = True
             error = exc
             if cur is not None and not emitting:  # keep the step that failed, with its controls
-                _emit(recorders, loops, cur, dt, None)
+                _emit(_sinks(recorders, loops) if sinks is None else sinks, loops, cur, dt, None)
         finally:
             sigs.final = True
             end = RunEnd(error, time.perf_counter() - t_start, compute_s, interrupted, plant_s)
@@ -521,20 +526,30 @@ def run_loops(env: Environment, loops: Sequence[Loop], steps: int, dt: float,
     return error
 
 
-def _emit(recorders: Sequence[Recorder], loops: Sequence[Loop], step: _Step, dt: float,
-          x_next: Sequence[Array] | None) -> None:
-    """Hand ``step`` to the recorders, with the stage costs when it completed (x_next)."""
+def _sinks(recorders: Sequence[Recorder], loops: Sequence[Loop]) -> list[tuple[Recorder, StepWriter | None]]:
+    """Each recorder with its :class:`StepWriter` (None: it reads the records)."""
+    return [(rec, rec.step_writer(loops)) for rec in recorders]
+
+
+def _emit(sinks: Sequence[tuple[Recorder, StepWriter | None]], loops: Sequence[Loop], step: _Step,
+          dt: float, x_next: Sequence[Array] | None) -> None:
+    """Hand ``step`` to the recorders, with the stage costs when it completed (x_next): to
+    a recorder's writer, or as a :class:`StepRecord` (built once, only when one reads it)."""
     controls = step.controls
     if x_next is not None and len(controls) == len(loops):  # a completed step
-        recs = tuple([LoopRecord(lp.model.name, st, r, lp.stage_cost(x, r.u), lp.model.system.m)
-                      for lp, st, r, x in zip(loops, step.states, controls, x_next, strict=True)])
+        stages = [lp.stage_cost(x, r.u) for lp, r, x in zip(loops, controls, x_next, strict=True)]
     else:
-        out = []
-        for j, lp in enumerate(loops):
-            r = controls[j] if j < len(controls) else None
-            stage = lp.stage_cost(x_next[j], r.u) if (r is not None and x_next is not None) else math.nan
-            out.append(LoopRecord(lp.name, step.states[j], r, stage, lp.m))
-        recs = tuple(out)
-    record = StepRecord(step.k, step.k * dt, recs, step.extras)
-    for rec in recorders:
+        stages = [lp.stage_cost(x_next[j], controls[j].u) if (j < len(controls) and x_next is not None)
+                  else math.nan for j, lp in enumerate(loops)]
+    k, t = step.k, step.k * dt
+    record = None
+    for rec, write in sinks:
+        if write is not None:
+            write(k, t, step.states, controls, stages, step.extras)
+            continue
+        if record is None:
+            record = StepRecord(k, t, tuple(
+                [LoopRecord(lp.name, LoopState(*st), controls[j] if j < len(controls) else None,
+                            stages[j], lp.m)
+                 for j, (lp, st) in enumerate(zip(loops, step.states, strict=True))]), step.extras)
         rec.on_step(record)

@@ -7,9 +7,9 @@ from __future__ import annotations
 
 import math
 from abc import ABC, abstractmethod
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
-from typing import Any, NamedTuple
+from typing import TYPE_CHECKING, Any, NamedTuple, Protocol
 
 import numpy as np
 import pyarrow as pa
@@ -17,9 +17,13 @@ import pyarrow as pa
 from robq_sim.control.base import ControlResult
 from robq_sim.loops import LoopModel, LoopState
 from robq_sim.output.table import TrajectoryRecorder, package_versions, write_summary
-from robq_sim.progress import progress_bar
+from robq_sim.progress import _NoBar, progress_bar
 
-__all__ = ["LoopRecord", "ProgressRecorder", "Recorder", "RunEnd", "StepRecord", "TableRecorder", "table_row"]
+if TYPE_CHECKING:
+    from robq_sim.loops import Loop
+
+__all__ = ["LoopRecord", "ProgressRecorder", "Recorder", "RunEnd", "StepRecord", "StepWriter",
+           "TableRecorder", "table_row"]
 
 
 class LoopRecord(NamedTuple):
@@ -92,13 +96,50 @@ class RunEnd(NamedTuple):
     plant_s: float = 0.0
 
 
+class StepWriter(Protocol):
+    """What records a finished step straight from the loop's values, without the
+    :class:`StepRecord` objects (:meth:`Recorder.step_writer`).
+
+    Called as ``writer(k, t, states, controls, stages, extras)``: ``states`` holds each
+    loop's state at k as the fields of a :class:`~robq_sim.loops.LoopState`, in order;
+    ``controls`` the controls decided at k (fewer than the loops when the run failed
+    before all were); ``stages`` each loop's stage cost (NaN without a completed step);
+    ``extras`` the plant's extra values at k. The same values a :class:`StepRecord` of the
+    step holds.
+    """
+
+    def __call__(self, k: int, t: float, states: Sequence[tuple[Any, ...]],
+                 controls: Sequence[ControlResult], stages: Sequence[float],
+                 extras: Mapping[str, Any]) -> None: ...
+
+
 class Recorder(ABC):
     """A listener of a run.
 
     ``start`` once before step 0, ``on_step`` for every finished step, ``close`` once at the
     end (also after a failure, with the error). Subclass it and pass instances to
     :func:`robq_sim.run` (``recorders=``) or :func:`robq_sim.run_loops`.
+
+    A recorder that does not read the records may offer a :class:`StepWriter`
+    (:meth:`step_writer`): the runner then calls it in place of ``on_step`` and builds no
+    :class:`StepRecord` unless another recorder reads them.
     """
+
+    def step_writer(self, loops: Sequence[Loop]) -> StepWriter | None:
+        """The writer the runner calls for every finished step instead of :meth:`on_step`.
+
+        Parameters
+        ----------
+        loops : sequence of Loop
+            The run's loops, in the order of the records.
+
+        Returns
+        -------
+        StepWriter or None
+            None (the default): the recorder takes :class:`StepRecord` objects through
+            :meth:`on_step`.
+        """
+        return None
 
     def start(self, summary: dict[str, Any]) -> None:  # noqa: B027 - optional
         """Take the run's header before step 0.
@@ -153,8 +194,38 @@ class ProgressRecorder(Recorder):
         if record.k < self.total:
             self.bar.update(1)
 
+    def step_writer(self, loops: Sequence[Loop]) -> StepWriter:
+        """The bar moved by one for every step before the last (no records read).
+
+        Parameters
+        ----------
+        loops : sequence of Loop
+            The run's loops (not read).
+
+        Returns
+        -------
+        StepWriter
+            A no-op when no bar is shown.
+        """
+        if isinstance(self.bar, _NoBar):
+            return _skip
+        total, update = self.total, self.bar.update
+
+        def advance(k: int, t: float, states: Sequence[tuple[Any, ...]],
+                    controls: Sequence[ControlResult], stages: Sequence[float],
+                    extras: Mapping[str, Any]) -> None:
+            if k < total:
+                update(1)
+
+        return advance
+
     def close(self, end: RunEnd) -> None:
         self.bar.close()
+
+
+def _skip(k: int, t: float, states: Sequence[tuple[Any, ...]], controls: Sequence[ControlResult],
+          stages: Sequence[float], extras: Mapping[str, Any]) -> None:
+    """A :class:`StepWriter` that records nothing."""
 
 
 _NAN = math.nan
@@ -264,6 +335,22 @@ class TableRecorder(Recorder):
             rows.append(_row_values(rec, k, t))
         self.rows.append_layout(ROW_KEYS, rows, record.extras)  # the extras once for the step
 
+    def step_writer(self, loops: Sequence[Loop]) -> StepWriter:
+        """The rows of every step written straight into the table's columns: the same
+        table, to the bit, as :meth:`on_step` of the step's record builds.
+
+        Parameters
+        ----------
+        loops : sequence of Loop
+            The run's loops, in the order of the rows.
+
+        Returns
+        -------
+        StepWriter
+            The writer.
+        """
+        return _RowWriter(self, [lp.name for lp in loops], [lp.m for lp in loops])
+
     def close(self, end: RunEnd) -> None:
         summary = self.summary
         if end.interrupted:  # Ctrl-C / SIGTERM: the whole steps so far, no figures
@@ -321,6 +408,137 @@ class TableRecorder(Recorder):
         """Drop a step that a second signal cut short while its rows were being added."""
         rows = self.rows
         rows.truncate(rows.rows - rows.total_rows % max(len(self.models), 1))
+
+
+#: The array columns of a loop's row, in the order of their values in a :class:`_RowWriter` plan.
+_ARRAY_KEYS = ("x", "y", "xhat", "P", "W", "V", "u")
+#: Its scalar columns, in the order :data:`ROW_KEYS` has them.
+_SCALAR_KEYS = tuple(key for key in ROW_KEYS if key not in _ARRAY_KEYS)
+_ROW_KEY_SET = frozenset(ROW_KEYS)
+
+
+class _RowWriter:
+    """:class:`TableRecorder`'s :class:`StepWriter`: a step whose values have the kinds and
+    shapes of the last step's is written into the columns directly (each array into its
+    block, each scalar appended to its column's list: what :meth:`TableRecorder.on_step`
+    stores); any other step (k = 0, a missing control or state, a new shape, a plant extra
+    named as a row column) goes through :meth:`TableRecorder.on_step` with its record."""
+
+    __slots__ = ("cap", "m", "names", "plan", "rec", "scalars", "shapes", "tr")
+
+    def __init__(self, rec: TableRecorder, names: Sequence[str], m: Sequence[int]) -> None:
+        self.rec = rec
+        self.tr = rec.rows
+        self.names = list(names)
+        self.m = list(m)
+        self.shapes: list[tuple[tuple[int, ...], ...]] | None = None  # per loop, _ARRAY_KEYS' shapes
+        self.plan: list[tuple[Any, ...]] | None = None  # per loop, (name, the blocks in that order)
+        self.scalars: tuple[list[Any], ...] = ()  # _SCALAR_KEYS' lists
+        self.cap = -1
+
+    def _record(self, k: int, t: float, states: Sequence[tuple[Any, ...]],
+                controls: Sequence[ControlResult], stages: Sequence[float],
+                extras: Mapping[str, Any]) -> None:
+        """The step through :meth:`TableRecorder.on_step`; then the plan of its layout."""
+        loops = tuple(
+            LoopRecord(name, LoopState(*st), controls[j] if j < len(controls) else None, stages[j], m)
+            for j, (name, st, m) in enumerate(zip(self.names, states, self.m, strict=True)))
+        self.rec.on_step(StepRecord(k, t, loops, extras))
+        self.shapes = None
+        self.plan = None
+        if len(controls) != len(states) or k == 0:
+            return
+        shapes = []
+        ndarray = np.ndarray
+        for (x, y, V, est, W, fs, _), r in zip(states, controls, strict=True):
+            vals = (x, y, est.center, est.shape, W, V, r.u)
+            if fs is None or not all(type(v) is ndarray for v in vals):
+                return
+            shapes.append(tuple(v.shape for v in vals))
+        self.shapes = shapes
+        self._bind()
+
+    def _bind(self) -> None:
+        """The blocks and lists of the plan's layout (after the buffer grew: the new blocks)."""
+        tr = self.tr
+        assert self.shapes is not None
+        plan = []
+        for name, shapes in zip(self.names, self.shapes, strict=True):
+            blocks = tuple(tr.block_of(key, shape) for key, shape in zip(_ARRAY_KEYS, shapes, strict=True))
+            if any(b is None for b in blocks):
+                self.plan = self.shapes = None
+                return
+            plan.append((name, *blocks))
+        lists = tuple(tr.column_of(key) for key in _SCALAR_KEYS)
+        if any(v is None for v in lists):
+            self.plan = self.shapes = None
+            return
+        self.scalars = tuple(v for v in lists if v is not None)
+        self.plan = plan
+        self.cap = tr.capacity
+
+    def __call__(self, k: int, t: float, states: Sequence[tuple[Any, ...]],
+                 controls: Sequence[ControlResult], stages: Sequence[float],
+                 extras: Mapping[str, Any]) -> None:
+        plan, shapes = self.plan, self.shapes
+        n = len(states)
+        if plan is None or shapes is None or k == 0 or len(controls) != n or len(plan) != n or (
+                extras and not _ROW_KEY_SET.isdisjoint(extras)):
+            self._record(k, t, states, controls, stages, extras)
+            return
+        nd = np.ndarray
+        # every value checked before any is stored: a step stored in part would mix layouts
+        for (x, y, V, est, W, fs, _), r, (sx, sy, sc, sS, sW, sV, su) in zip(
+                states, controls, shapes, strict=True):
+            c, S, u = est.center, est.shape, r.u
+            if not (type(x) is nd and x.shape == sx and type(y) is nd and y.shape == sy
+                    and type(c) is nd and c.shape == sc and type(S) is nd and S.shape == sS
+                    and type(W) is nd and W.shape == sW and type(V) is nd and V.shape == sV
+                    and type(u) is nd and u.shape == su and fs is not None):
+                self._record(k, t, states, controls, stages, extras)
+                return
+        tr = self.tr
+        r0 = tr.reserve(n)
+        if tr.capacity != self.cap:
+            self._bind()
+            plan = self.plan
+            if plan is None:  # pragma: no cover - the blocks of a bound plan exist
+                self._record(k, t, states, controls, stages, extras)
+                return
+        summary = self.rec.summary
+        (axis_c, k_c, t_c, p_c, q_c, beta_c, in_c, fms_c, lam_c, bound_c, stage_c,
+         solve_c) = self.scalars
+        rtol = CONTAINS_RTOL
+        row = r0
+        for (x, y, V, est, W, fs, fms), r, stage, (name, xb, yb, cb, Sb, Wb, Vb, ub) in zip(
+                states, controls, stages, plan, strict=True):
+            if fs.event:
+                summary["filter_events"].append({"k": k, "axis": name, "event": fs.event})
+            if r.fallback:
+                summary["fallbacks"] += 1
+            xb[row] = x
+            yb[row] = y
+            cb[row] = est.center
+            Sb[row] = est.shape
+            Wb[row] = W
+            Vb[row] = V
+            ub[row] = r.u
+            axis_c.append(name)
+            k_c.append(k)
+            t_c.append(t)
+            p_c.append(fs.p)
+            q_c.append(fs.q)
+            beta_c.append(fs.beta)
+            in_c.append(bool(est.contains(x, rtol)))
+            fms_c.append(fms)
+            lam_c.append(r.lam)
+            bound_c.append(r.bound)
+            stage_c.append(stage)
+            solve_c.append(r.solve_ms)
+            row += 1
+        if extras:
+            tr.put_shared(extras, r0, n)
+        tr.commit(n)
 
 
 def metric_columns(models: Sequence[LoopModel]) -> list[str]:

@@ -356,6 +356,94 @@ class TrajectoryRecorder:
         for vals in rows[1:]:
             self._append_values(keys, vals)
 
+    def reserve(self, n: int) -> int:
+        """Make room for ``n`` more rows as :meth:`append_layout` does before a step's rows
+        (a full buffer converted, a short one grown), without adding them.
+
+        Parameters
+        ----------
+        n : int
+            The rows about to be written (:meth:`commit` counts them).
+
+        Returns
+        -------
+        int
+            The buffer index of the first of them.
+        """
+        if self.rows and self.rows + n > self._chunk:
+            self._maybe_flush()
+        r0 = self.rows
+        while self._cap < r0 + n:
+            self._grow()
+        return r0
+
+    @property
+    def capacity(self) -> int:
+        """The rows the buffer's blocks hold now (they are replaced when it grows)."""
+        return self._cap
+
+    def block_of(self, key: str, shape: tuple[int, ...]) -> Array | None:
+        """The block (capacity, *shape) that a row's array of ``key`` and ``shape`` is
+        stored in (``block[row] = value``; NaN where not written), or None when there is
+        none yet. A block is replaced when the buffer grows (:attr:`capacity`).
+
+        Parameters
+        ----------
+        key : str
+            The array's column prefix.
+        shape : tuple of int
+            Its shape.
+
+        Returns
+        -------
+        ndarray or None
+            The block.
+        """
+        entry = self._blocks.get((key, shape))
+        return None if entry is None else entry[1]
+
+    def column_of(self, key: str) -> list[Any] | None:
+        """The raw values of the scalar column ``key`` (a row's value is appended when the
+        list holds the buffer's rows before it), or None when there is no such column.
+
+        Parameters
+        ----------
+        key : str
+            The column.
+
+        Returns
+        -------
+        list or None
+            The column's values.
+        """
+        col = self._scalars.get(key)
+        return None if col is None else col.values
+
+    def commit(self, n: int) -> None:
+        """Count ``n`` rows written from :meth:`reserve`'s index into the stores of
+        :meth:`block_of` and :meth:`column_of` (every column of the layout written for each
+        row; shared values through :meth:`put_shared`).
+
+        Parameters
+        ----------
+        n : int
+            The rows written.
+        """
+        self.rows += n
+
+    def put_shared(self, shared: Mapping[str, Any], r0: int, n: int) -> None:
+        """Store ``shared`` for the rows r0 .. r0 + n - 1, as :meth:`append_layout` stores a
+        step's shared values (its columns other than the rows' own).
+
+        Parameters
+        ----------
+        shared : mapping
+            Column -> value (scalar or array).
+        r0, n : int
+            The first row and the number of rows.
+        """
+        self._put_shared(shared, r0, n)
+
     def _append_values(self, keys: tuple[str, ...], values: Sequence[Any]) -> None:
         """One row of a layout (:meth:`append_layout`); the row's columns exist after the
         first row of the layout, which the general :meth:`append` stores. The layout's
