@@ -247,7 +247,8 @@ def run(
     summary = _header(sc, seed, label, loops[0].controller.backend, solver)
     if described := env.describe():
         summary[env.plant.name] = described
-    table_rec = TableRecorder(summary, [lp.model for lp in loops], out_dir, figures)
+    table_rec = TableRecorder(summary, [lp.model for lp in loops], out_dir, figures,
+                              capacity=(sc.steps + 1) * len(loops))  # no regrowth up to a chunk
     progress_rec = ProgressRecorder(sc.steps, f"{sc.name}/{label}", progress)
     for rec in recorders:
         rec.start(summary)

@@ -14,10 +14,12 @@ from typing import TYPE_CHECKING, Any, NamedTuple, Protocol
 import numpy as np
 import pyarrow as pa
 
+from robq_sim.arrays import Array
 from robq_sim.control.base import ControlResult
 from robq_sim.loops import LoopModel, LoopState
 from robq_sim.output.table import TrajectoryRecorder, package_versions, write_summary
 from robq_sim.progress import _NoBar, progress_bar
+from robq_sim.sets.ellipsoid import _closed_form_2x2
 
 if TYPE_CHECKING:
     from robq_sim.loops import Loop
@@ -322,6 +324,7 @@ class TableRecorder(Recorder):
         self.table: pa.Table | None = None
         #: The table's file when the rows were streamed there (``table`` is then None).
         self.table_path: Path | None = None
+        self._writers: list[_RowWriter] = []
 
     def on_step(self, record: StepRecord) -> None:
         k, t = record.k, record.t
@@ -349,9 +352,13 @@ class TableRecorder(Recorder):
         StepWriter
             The writer.
         """
-        return _RowWriter(self, [lp.name for lp in loops], [lp.m for lp in loops])
+        writer = _RowWriter(self, [lp.name for lp in loops], [lp.m for lp in loops])
+        self._writers.append(writer)
+        return writer
 
     def close(self, end: RunEnd) -> None:
+        for writer in self._writers:  # the steps a writer holds go to the rows first
+            writer.drain()
         summary = self.summary
         if end.interrupted:  # Ctrl-C / SIGTERM: the whole steps so far, no figures
             self._whole_steps()
@@ -410,135 +417,260 @@ class TableRecorder(Recorder):
         rows.truncate(rows.rows - rows.total_rows % max(len(self.models), 1))
 
 
-#: The array columns of a loop's row, in the order of their values in a :class:`_RowWriter` plan.
+#: The array columns of a loop's row, in the order of their entries in a :class:`_RowWriter` step.
 _ARRAY_KEYS = ("x", "y", "xhat", "P", "W", "V", "u")
 #: Its scalar columns, in the order :data:`ROW_KEYS` has them.
 _SCALAR_KEYS = tuple(key for key in ROW_KEYS if key not in _ARRAY_KEYS)
 _ROW_KEY_SET = frozenset(ROW_KEYS)
+_F64 = np.dtype(np.float64)
+#: Whole steps a :class:`_RowWriter` holds before it moves them into the table's columns.
+WRITER_STEPS = 128
+
+
+def _size(shape: tuple[int, ...]) -> int:
+    return math.prod(shape)
 
 
 class _RowWriter:
-    """:class:`TableRecorder`'s :class:`StepWriter`: a step whose values have the kinds and
-    shapes of the last step's is written into the columns directly (each array into its
-    block, each scalar appended to its column's list: what :meth:`TableRecorder.on_step`
-    stores); any other step (k = 0, a missing control or state, a new shape, a plant extra
-    named as a row column) goes through :meth:`TableRecorder.on_step` with its record."""
+    """:class:`TableRecorder`'s :class:`StepWriter`.
 
-    __slots__ = ("cap", "m", "names", "plan", "rec", "scalars", "shapes", "tr")
+    A step whose values have the kinds and shapes of the last step's (every array float64,
+    the same plant extras) is held as Python floats and raw scalars, one list per loop, and
+    every :data:`WRITER_STEPS` steps (and before anything reads the rows) moved into the
+    table's columns in a few block copies: the values each row's ``block[row] = value`` and
+    list append would store, in the rows and at the conversions :meth:`TableRecorder.on_step`
+    gives them. Any other step (k = 0, a missing control or state, a new shape or kind, a
+    plant extra named as a row column) goes through :meth:`TableRecorder.on_step` with its
+    record, after the held steps.
+    """
+
+    __slots__ = ("fl", "inline", "layout", "m", "moving", "names", "pending", "rec", "sc", "tr",
+                 "widths", "xf", "xkeys", "xs", "xshapes", "xwidth")
 
     def __init__(self, rec: TableRecorder, names: Sequence[str], m: Sequence[int]) -> None:
         self.rec = rec
         self.tr = rec.rows
         self.names = list(names)
         self.m = list(m)
-        self.shapes: list[tuple[tuple[int, ...], ...]] | None = None  # per loop, _ARRAY_KEYS' shapes
-        self.plan: list[tuple[Any, ...]] | None = None  # per loop, (name, the blocks in that order)
-        self.scalars: tuple[list[Any], ...] = ()  # _SCALAR_KEYS' lists
-        self.cap = -1
+        #: per loop, the shapes of its _ARRAY_KEYS values (None: the next step is recorded)
+        self.layout: list[tuple[tuple[int, ...], ...]] | None = None
+        self.widths: list[int] = []  # per loop, its float entries per step
+        self.inline: list[bool] = []  # per loop, n = 2: the containment by the closed form
+        self.xkeys: tuple[str, ...] = ()  # the plant extras' keys
+        self.xshapes: tuple[tuple[int, ...] | None, ...] = ()  # their shapes (None: a scalar)
+        self.xwidth = 0
+        self.fl: list[list[float]] = []  # per loop, the held steps' array entries
+        self.sc: list[tuple[Any, ...]] = []  # per held row, its _SCALAR_KEYS values
+        self.xf: list[float] = []  # the held steps' extras' array entries
+        self.xs: list[tuple[Any, ...]] = []  # per held step, its scalar extras
+        self.pending = 0  # whole steps held
+        #: a drain under way: (steps, the table's rows before it, their arrays and columns)
+        self.moving: tuple[Any, ...] | None = None
 
     def _record(self, k: int, t: float, states: Sequence[tuple[Any, ...]],
                 controls: Sequence[ControlResult], stages: Sequence[float],
                 extras: Mapping[str, Any]) -> None:
-        """The step through :meth:`TableRecorder.on_step`; then the plan of its layout."""
+        """The step through :meth:`TableRecorder.on_step`; then the layout of its values."""
+        self.drain()
         loops = tuple(
             LoopRecord(name, LoopState(*st), controls[j] if j < len(controls) else None, stages[j], m)
             for j, (name, st, m) in enumerate(zip(self.names, states, self.m, strict=True)))
         self.rec.on_step(StepRecord(k, t, loops, extras))
-        self.shapes = None
-        self.plan = None
-        if len(controls) != len(states) or k == 0:
+        self.layout = None
+        if len(controls) != len(states) or k == 0 or (extras and not _ROW_KEY_SET.isdisjoint(extras)):
             return
-        shapes = []
-        ndarray = np.ndarray
+        layout = []
         for (x, y, V, est, W, fs, _), r in zip(states, controls, strict=True):
             vals = (x, y, est.center, est.shape, W, V, r.u)
-            if fs is None or not all(type(v) is ndarray for v in vals):
+            if fs is None or not all(type(v) is np.ndarray and v.dtype is _F64 for v in vals):
                 return
-            shapes.append(tuple(v.shape for v in vals))
-        self.shapes = shapes
-        self._bind()
-
-    def _bind(self) -> None:
-        """The blocks and lists of the plan's layout (after the buffer grew: the new blocks)."""
-        tr = self.tr
-        assert self.shapes is not None
-        plan = []
-        for name, shapes in zip(self.names, self.shapes, strict=True):
-            blocks = tuple(tr.block_of(key, shape) for key, shape in zip(_ARRAY_KEYS, shapes, strict=True))
-            if any(b is None for b in blocks):
-                self.plan = self.shapes = None
+            shapes = tuple(v.shape for v in vals)
+            if [len(sh) for sh in shapes] != [1, 1, 1, 2, 2, 2, 1]:  # x, y, xhat, P, W, V, u
                 return
-            plan.append((name, *blocks))
-        lists = tuple(tr.column_of(key) for key in _SCALAR_KEYS)
-        if any(v is None for v in lists):
-            self.plan = self.shapes = None
-            return
-        self.scalars = tuple(v for v in lists if v is not None)
-        self.plan = plan
-        self.cap = tr.capacity
+            layout.append(shapes)
+        xshapes = []
+        for v in (extras or {}).values():
+            if isinstance(v, np.ndarray):
+                if type(v) is not np.ndarray or v.dtype is not _F64 or v.ndim not in (1, 2):
+                    return
+                xshapes.append(v.shape)
+            else:
+                xshapes.append(None)
+        self.layout = layout
+        self.widths = [sum(_size(sh) for sh in shapes) for shapes in layout]
+        self.inline = [shapes[0] == (2,) and shapes[2] == (2,) and shapes[3] == (2, 2)
+                       for shapes in layout]
+        self.fl = [[] for _ in layout]
+        self.xkeys = tuple(extras) if extras else ()
+        self.xshapes = tuple(xshapes)
+        self.xwidth = sum(_size(sh) for sh in xshapes if sh is not None)
 
-    def __call__(self, k: int, t: float, states: Sequence[tuple[Any, ...]],
+    def __call__(self, k: int, t: float, states: Sequence[tuple[Any, ...]],  # noqa: C901 - the hot path, unrolled
                  controls: Sequence[ControlResult], stages: Sequence[float],
                  extras: Mapping[str, Any]) -> None:
-        plan, shapes = self.plan, self.shapes
-        n = len(states)
-        if plan is None or shapes is None or k == 0 or len(controls) != n or len(plan) != n or (
-                extras and not _ROW_KEY_SET.isdisjoint(extras)):
+        layout = self.layout
+        if (layout is None or k == 0 or len(controls) != len(layout) or len(states) != len(layout)
+                or (tuple(extras) if extras else ()) != self.xkeys):
             self._record(k, t, states, controls, stages, extras)
             return
-        nd = np.ndarray
-        # every value checked before any is stored: a step stored in part would mix layouts
-        for (x, y, V, est, W, fs, _), r, (sx, sy, sc, sS, sW, sV, su) in zip(
-                states, controls, shapes, strict=True):
+        nd, f64 = np.ndarray, _F64
+        sc = self.sc
+        rtol = CONTAINS_RTOL
+        limit = 1.0 + rtol
+        held = len(sc)
+        # each value is checked as it is held; a step that does not fit is taken back whole
+        for (x, y, V, est, W, fs, fms), r, stage, name, f, inline, shapes in zip(
+                states, controls, stages, self.names, self.fl, self.inline, layout, strict=True):
             c, S, u = est.center, est.shape, r.u
-            if not (type(x) is nd and x.shape == sx and type(y) is nd and y.shape == sy
-                    and type(c) is nd and c.shape == sc and type(S) is nd and S.shape == sS
-                    and type(W) is nd and W.shape == sW and type(V) is nd and V.shape == sV
-                    and type(u) is nd and u.shape == su and fs is not None):
+            if not (type(x) is type(y) is type(c) is type(S) is type(W) is type(V) is type(u) is nd
+                    and x.dtype is y.dtype is c.dtype is S.dtype is W.dtype is V.dtype is u.dtype is f64
+                    and (x.shape, y.shape, c.shape, S.shape, W.shape, V.shape, u.shape) == shapes
+                    and fs is not None):
+                self._take_back(held)
                 self._record(k, t, states, controls, stages, extras)
                 return
-        tr = self.tr
-        r0 = tr.reserve(n)
-        if tr.capacity != self.cap:
-            self._bind()
-            plan = self.plan
-            if plan is None:  # pragma: no cover - the blocks of a bound plan exist
+            xl = x.tolist()
+            cl = c.tolist()
+            Sl = S.tolist()
+            f += xl
+            f += y.tolist()
+            f += cl
+            for row in Sl:
+                f += row
+            for row in W.tolist():
+                f += row
+            for row in V.tolist():
+                f += row
+            f += u.tolist()
+            if inline:  # Ellipsoid.contains' closed form for n = 2, on the same floats
+                (p0, p1), (c0, c1), ((s00, s01), (_, s11)) = xl, cl, Sl
+                val = _closed_form_2x2(s00, s01, s11, p0 - c0, p1 - c1, limit)
+                inside = val <= limit if val is not None else bool(est.contains(x, rtol))
+            else:
+                inside = bool(est.contains(x, rtol))
+            sc.append((name, k, t, fs.p, fs.q, fs.beta, inside, fms, r.lam, r.bound, stage,
+                       r.solve_ms, fs.event, r.fallback))
+        if extras:
+            xf = self.xf
+            scalars = []
+            for v, shape in zip(extras.values(), self.xshapes, strict=True):
+                if shape is None:
+                    if isinstance(v, nd):
+                        break
+                    scalars.append(v)
+                elif type(v) is not nd or v.dtype is not f64 or v.shape != shape:
+                    break
+                elif len(shape) == 1:
+                    xf += v.tolist()
+                else:
+                    xf += v.ravel().tolist()
+            else:
+                if scalars:
+                    self.xs.append(tuple(scalars))
+                shape = ()
+            if shape != ():
+                self._take_back(held)
                 self._record(k, t, states, controls, stages, extras)
                 return
         summary = self.rec.summary
-        (axis_c, k_c, t_c, p_c, q_c, beta_c, in_c, fms_c, lam_c, bound_c, stage_c,
-         solve_c) = self.scalars
-        rtol = CONTAINS_RTOL
-        row = r0
-        for (x, y, V, est, W, fs, fms), r, stage, (name, xb, yb, cb, Sb, Wb, Vb, ub) in zip(
-                states, controls, stages, plan, strict=True):
-            if fs.event:
-                summary["filter_events"].append({"k": k, "axis": name, "event": fs.event})
-            if r.fallback:
+        for row_values in sc[held:]:  # the summary's counts, as on_step keeps them
+            if row_values[12]:
+                summary["filter_events"].append({"k": k, "axis": row_values[0], "event": row_values[12]})
+            if row_values[13]:
                 summary["fallbacks"] += 1
-            xb[row] = x
-            yb[row] = y
-            cb[row] = est.center
-            Sb[row] = est.shape
-            Wb[row] = W
-            Vb[row] = V
-            ub[row] = r.u
-            axis_c.append(name)
-            k_c.append(k)
-            t_c.append(t)
-            p_c.append(fs.p)
-            q_c.append(fs.q)
-            beta_c.append(fs.beta)
-            in_c.append(bool(est.contains(x, rtol)))
-            fms_c.append(fms)
-            lam_c.append(r.lam)
-            bound_c.append(r.bound)
-            stage_c.append(stage)
-            solve_c.append(r.solve_ms)
-            row += 1
-        if extras:
-            tr.put_shared(extras, r0, n)
-        tr.commit(n)
+        self.pending += 1
+        if self.pending >= WRITER_STEPS:
+            self.drain()
+
+    def _take_back(self, held: int) -> None:
+        """Drop what a step that did not fit held (the lists cut to the whole steps held;
+        ``held``: the scalar rows before it)."""
+        s = self.pending
+        for f, w in zip(self.fl, self.widths, strict=True):
+            del f[s * w:]
+        del self.sc[held:]
+        del self.xf[s * self.xwidth:]
+        del self.xs[s if self.xs and len(self.xs) > s else len(self.xs):]
+
+    def drain(self) -> None:
+        """Move the held steps into the table's columns (as their rows' appends would).
+
+        Resumable: a drain that a signal cut short goes on from the first step it had not
+        counted (:meth:`TrajectoryRecorder.commit`) at the next call."""
+        moving = self.moving
+        if moving is None:
+            s = self.pending
+            if not s:
+                return
+            n = len(self.fl)
+            F = [np.array(f[:s * w] if len(f) != s * w else f, dtype=np.float64).reshape(s, w)
+                 for f, w in zip(self.fl, self.widths, strict=True)]
+            cols = list(zip(*self.sc[:s * n], strict=True))[:len(_SCALAR_KEYS)]
+            X = np.array(self.xf[:s * self.xwidth], dtype=np.float64).reshape(s, self.xwidth)
+            xcols = list(zip(*self.xs[:s], strict=True))
+            moving = self.moving = (s, self.tr.total_rows, F, cols, X, xcols)
+        for f in self.fl:
+            f.clear()
+        self.sc.clear()
+        self.xf.clear()
+        self.xs.clear()
+        self.pending = 0
+        self._move(*moving)
+        self.moving = None
+
+    def _move(self, s: int, start: int, F: list[Array], cols: list[tuple[Any, ...]], X: Array,
+              xcols: list[tuple[Any, ...]]) -> None:
+        """The held steps' values into the columns, from the first not yet counted."""
+        layout = self.layout
+        assert layout is not None
+        n = len(layout)
+        tr = self.tr
+        i = (tr.total_rows - start) // n
+        while i < s:
+            r0 = tr.reserve(n)  # the conversion a step's rows would start with
+            m = tr.steps_that_fit(n, s - i)
+            end = r0 + m * n
+            tr.grow_to(end)
+            for j, (shapes, Fj) in enumerate(zip(layout, F, strict=True)):
+                off = 0
+                for key, shape in zip(_ARRAY_KEYS, shapes, strict=True):
+                    size = _size(shape)
+                    block = tr.block_of(key, shape)
+                    assert block is not None
+                    block[r0 + j:end:n] = Fj[i:i + m, off:off + size].reshape((m, *shape))
+                    off += size
+            for key, col in zip(_SCALAR_KEYS, cols, strict=True):
+                vals = tr.column_of(key)
+                assert vals is not None
+                _pad(vals, r0)
+                vals.extend(col[i * n:(i + m) * n])
+            off = c = 0
+            for key, shape in zip(self.xkeys, self.xshapes, strict=True):
+                if shape is None:
+                    vals = tr.column_of(key)
+                    assert vals is not None
+                    _pad(vals, r0)
+                    vals.extend([v for v in xcols[c][i:i + m] for _ in range(n)])
+                    c += 1
+                    continue
+                size = _size(shape)
+                block = tr.block_of(key, shape)
+                assert block is not None
+                block[r0:end].reshape((m, n, *shape))[...] = (
+                    X[i:i + m, off:off + size].reshape((m, 1, *shape)))
+                off += size
+            tr.commit(m * n)  # the steps counted: a resumed drain starts after them
+            i += m
+
+
+def _pad(vals: list[Any], r0: int) -> None:
+    """A scalar column's list cut or padded (missing values) to ``r0`` entries, as an
+    append at row r0 leaves it first."""
+    if len(vals) != r0:
+        if len(vals) < r0:
+            vals.extend([None] * (r0 - len(vals)))
+        else:
+            del vals[r0:]
 
 
 def metric_columns(models: Sequence[LoopModel]) -> list[str]:

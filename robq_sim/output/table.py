@@ -377,6 +377,41 @@ class TrajectoryRecorder:
             self._grow()
         return r0
 
+    def steps_that_fit(self, n: int, steps: int) -> int:
+        """How many of ``steps`` steps of ``n`` rows each go into the buffer from now on
+        before :meth:`reserve` of a later one would convert it (at least 1: the next one,
+        for which :meth:`reserve` was called).
+
+        Parameters
+        ----------
+        n : int
+            The rows of a step.
+        steps : int
+            The steps to place.
+
+        Returns
+        -------
+        int
+            The steps appended before the next conversion is tried.
+        """
+        rows = self.rows + n
+        m = 1
+        while m < steps and not (rows + n > self._chunk and rows >= self._retry):
+            m += 1
+            rows += n
+        return m
+
+    def grow_to(self, rows: int) -> None:
+        """Grow the buffer (by doubling, as appends do) until it holds ``rows`` rows.
+
+        Parameters
+        ----------
+        rows : int
+            The rows it must hold.
+        """
+        while self._cap < rows:
+            self._grow()
+
     @property
     def capacity(self) -> int:
         """The rows the buffer's blocks hold now (they are replaced when it grows)."""
