@@ -238,7 +238,7 @@ def test_closed_form_containment_is_the_ellipsoids_verdict():
     assert agree > 1000  # the closed form decided most of them
 
 
-def _synthetic_steps(rng, steps, n_loops):
+def _synthetic_steps(rng, steps, n_loops, vary=True):
     """Steps of loops with sets at 1e-8 .. 1e8, x on, just inside and just outside the
     boundary, filter events, fallbacks, scalar kinds that vary (int, np.float64, NaN) and
     an occasional 3-state loop (another layout): what the writer must store as on_step."""
@@ -249,7 +249,7 @@ def _synthetic_steps(rng, steps, n_loops):
     for k in range(steps):
         states, controls = [], []
         for j in range(n_loops):
-            n = 3 if (j == 1 and k % 11 == 7) else 2
+            n = 3 if (vary and j == 1 and k % 11 == 7) else 2
             scale = 10.0 ** rng.integers(-8, 9)
             L = rng.standard_normal((n, n))
             S = (L @ L.T + 1e-12 * np.eye(n)) * scale**2
@@ -304,3 +304,40 @@ def test_the_writer_stores_synthetic_steps_as_on_step(seed, hold, monkeypatch):
     t = ref.rows.table()
     contained = t.column("contained").to_pylist()
     assert any(contained) and not all(contained)  # both verdicts occur
+
+
+def test_a_drain_cut_short_by_a_signal_goes_on_where_it_stopped(monkeypatch):
+    # a second Ctrl-C lands inside a drain (between two of its block copies): the next
+    # drain (the recorder's close) moves the rest, and no held step is lost or doubled
+    monkeypatch.setattr(recorders, "WRITER_STEPS", 1000)
+    monkeypatch.setattr(results, "CHUNK_ROWS", 7)
+    rng = np.random.default_rng(11)
+    steps = _synthetic_steps(rng, 40, 2, vary=False)[:-1]  # one layout, every control
+    names = ["a", "b"]
+    for cut in (1, 2, 5):
+        fast, ref = TableRecorder({}, []), TableRecorder({}, [])
+        write = fast.step_writer([])
+        write.names, write.m = names, [1, 1]
+        for k, t, states, controls, stages, extras in steps:
+            write(k, t, states, controls, stages, extras)
+            ref.on_step(StepRecord(k, t, tuple(
+                recorders.LoopRecord(nm, recorders.LoopState(*st), controls[j], stages[j], 1)
+                for j, (nm, st) in enumerate(zip(names, states, strict=True))), extras))
+        assert fast.rows.total_rows < ref.rows.total_rows  # steps held
+        calls = {"n": 0}
+        orig = results.TrajectoryRecorder.reserve
+
+        def reserve(self, n, calls=calls, cut=cut, orig=orig):
+            calls["n"] += 1
+            if calls["n"] == cut:
+                raise KeyboardInterrupt
+            return orig(self, n)
+
+        monkeypatch.setattr(results.TrajectoryRecorder, "reserve", reserve)
+        assert write.pending == len(steps) - 2  # the prior and the first layout: recorded
+        with pytest.raises(KeyboardInterrupt):
+            write.drain()
+        monkeypatch.setattr(results.TrajectoryRecorder, "reserve", orig)
+        write.drain()
+        assert fast.rows.total_rows == ref.rows.total_rows
+        assert_same_table(fast.rows.table(), ref.rows.table())

@@ -645,19 +645,19 @@ class _RowWriter:
                 _pad(vals, r0)
                 vals.extend(col[i * n:(i + m) * n])
             off = c = 0
-            for key, shape in zip(self.xkeys, self.xshapes, strict=True):
-                if shape is None:
+            for key, xshape in zip(self.xkeys, self.xshapes, strict=True):
+                if xshape is None:
                     vals = tr.column_of(key)
                     assert vals is not None
                     _pad(vals, r0)
                     vals.extend([v for v in xcols[c][i:i + m] for _ in range(n)])
                     c += 1
                     continue
-                size = _size(shape)
-                block = tr.block_of(key, shape)
+                size = _size(xshape)
+                block = tr.block_of(key, xshape)
                 assert block is not None
-                block[r0:end].reshape((m, n, *shape))[...] = (
-                    X[i:i + m, off:off + size].reshape((m, 1, *shape)))
+                block[r0:end].reshape((m, n, *xshape))[...] = (
+                    X[i:i + m, off:off + size].reshape((m, 1, *xshape)))
                 off += size
             tr.commit(m * n)  # the steps counted: a resumed drain starts after them
             i += m
