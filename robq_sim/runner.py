@@ -458,6 +458,7 @@ def run_loops(env: Environment, loops: Sequence[Loop], steps: int, dt: float,
     sinks: list[tuple[Recorder, StepWriter | None]] | None = None
     with _Signals() as sigs:
         try:
+            sinks = _sinks(recorders, loops)  # who takes the steps by a writer, who by records
             obs = env.reset()
             for lp, lo in zip(loops, obs.loops, strict=True):
                 lp.reset(lo.V)
@@ -472,7 +473,6 @@ def run_loops(env: Environment, loops: Sequence[Loop], steps: int, dt: float,
             filters = [lp.filter for lp in loops]
             env_step = env.step
             perf = time.perf_counter
-            sinks = _sinks(recorders, loops)
             for k in range(steps):
                 if sigs.signum is not None:
                     raise RunInterrupted(sigs.signum, k)

@@ -341,3 +341,30 @@ def test_a_drain_cut_short_by_a_signal_goes_on_where_it_stopped(monkeypatch):
         write.drain()
         assert fast.rows.total_rows == ref.rows.total_rows
         assert_same_table(fast.rows.table(), ref.rows.table())
+
+
+def test_a_steps_states_are_the_fields_of_loop_state():
+    # the runner captures Loop.state's fields without building it: the same objects
+    import robq_sim.runner as runner_mod
+
+    sc, _ = _models("arm-servo")
+    captured = []
+
+    orig = runner_mod._observed
+
+    def observed(loops, obs):
+        step = orig(loops, obs)
+        captured.append([tuple(lp.state(obs.k, x)) for lp, x in zip(loops, obs.states, strict=True)])
+        for got, want in zip(step.states, captured[-1], strict=True):
+            assert len(got) == len(want) == len(recorders.LoopState._fields)
+            for a, b in zip(got, want, strict=True):
+                assert a is b or (isinstance(a, float) and np.isnan(a) and np.isnan(b)) or a == b
+        return step
+
+    mp = pytest.MonkeyPatch()
+    mp.setattr(runner_mod, "_observed", observed)
+    try:
+        run(sc, seed=3, steps=5, figures=False, progress=False)
+    finally:
+        mp.undo()
+    assert len(captured) == 6
