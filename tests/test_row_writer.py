@@ -368,3 +368,29 @@ def test_a_steps_states_are_the_fields_of_loop_state():
     finally:
         mp.undo()
     assert len(captured) == 6
+
+
+@pytest.mark.parametrize("steps", [1, 15, 16, 17, 40])
+def test_a_shown_bar_counts_every_step_before_the_last(steps):
+    from robq_sim.output.recorders import ProgressRecorder
+
+    class Bar:
+        def __init__(self):
+            self.n, self.calls, self.closed_at = 0, 0, None
+
+        def update(self, n=1):
+            self.n += n
+            self.calls += 1
+
+        def close(self):
+            self.closed_at = self.n
+
+    rec = ProgressRecorder(steps, "t", enabled=False)
+    rec.bar = bar = Bar()
+    write = rec.step_writer([])
+    for k in range(steps + 1):
+        write(k, 0.0, [], [], [], {})
+        assert bar.n <= k + 1
+    rec.close(recorders.RunEnd(None, 0.0, 0.0))
+    assert bar.closed_at == steps  # the last step (k = steps) is not one of the bar's
+    assert bar.calls <= steps // recorders.PROGRESS_EVERY + 1

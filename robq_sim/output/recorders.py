@@ -18,7 +18,7 @@ from robq_sim.arrays import Array
 from robq_sim.control.base import ControlResult
 from robq_sim.loops import LoopModel, LoopState
 from robq_sim.output.table import TrajectoryRecorder, package_versions, write_summary
-from robq_sim.progress import _NoBar, progress_bar
+from robq_sim.progress import _LineProgress, _NoBar, progress_bar
 from robq_sim.sets.ellipsoid import _closed_form_2x2
 
 if TYPE_CHECKING:
@@ -191,13 +191,15 @@ class ProgressRecorder(Recorder):
     def __init__(self, total: int, desc: str, enabled: bool | None = None) -> None:
         self.total = total
         self.bar = progress_bar(total, desc, "step", enabled=enabled)
+        self._held = 0  # steps counted by the writer, not yet shown
 
     def on_step(self, record: StepRecord) -> None:
         if record.k < self.total:
             self.bar.update(1)
 
     def step_writer(self, loops: Sequence[Loop]) -> StepWriter:
-        """The bar moved by one for every step before the last (no records read).
+        """The bar moved by :data:`PROGRESS_EVERY` steps at a time (the rest at ``close``;
+        progress lines step by step), counting the steps before the last (no records read).
 
         Parameters
         ----------
@@ -211,18 +213,32 @@ class ProgressRecorder(Recorder):
         """
         if isinstance(self.bar, _NoBar):
             return _skip
+        # a drawn bar redraws on its own clock: moved in steps of PROGRESS_EVERY; progress
+        # lines print at each tenth of the total: moved step by step
+        every = 1 if isinstance(self.bar, _LineProgress) else PROGRESS_EVERY
         total, update = self.total, self.bar.update
 
         def advance(k: int, t: float, states: Sequence[tuple[Any, ...]],
                     controls: Sequence[ControlResult], stages: Sequence[float],
                     extras: Mapping[str, Any]) -> None:
             if k < total:
-                update(1)
+                self._held += 1
+                if self._held >= every:
+                    update(self._held)
+                    self._held = 0
 
         return advance
 
     def close(self, end: RunEnd) -> None:
+        if self._held:
+            self.bar.update(self._held)
+            self._held = 0
         self.bar.close()
+
+
+#: Steps a shown progress bar is moved by at once from a run's writer (a bar redraws at
+#: most every 0.1 s; 16 steps of an arm loop are a few ms).
+PROGRESS_EVERY = 16
 
 
 def _skip(k: int, t: float, states: Sequence[tuple[Any, ...]], controls: Sequence[ControlResult],
