@@ -34,6 +34,7 @@ nav:
       - Gymnasium and dm_env: envs.md
       - Examples: examples.md
       - Rerun recordings: rerun.md
+      - Recorders: recorders.md
       - Figures: figures.md
       - Safety and bad input: safety.md
   - Studies:

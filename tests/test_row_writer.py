@@ -394,3 +394,16 @@ def test_a_shown_bar_counts_every_step_before_the_last(steps):
     rec.close(recorders.RunEnd(None, 0.0, 0.0))
     assert bar.closed_at == steps  # the last step (k = steps) is not one of the bar's
     assert bar.calls <= steps // recorders.PROGRESS_EVERY + 1
+
+
+def test_the_recorders_page_runs_as_written(capsys):
+    import re
+    from pathlib import Path
+
+    page = Path(__file__).resolve().parents[1] / "docs" / "recorders.md"
+    blocks = re.findall(r"```python\n(.*?)```", page.read_text(), re.S)
+    assert blocks, "docs/recorders.md: no python block"
+    for code in blocks:
+        exec(compile(code, str(page), "exec"), {})
+    inside, rows = map(int, capsys.readouterr().out.split())
+    assert rows == 31 and 0 < inside <= rows  # paper-example2: 30 steps, one loop
