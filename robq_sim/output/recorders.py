@@ -7,19 +7,25 @@ from __future__ import annotations
 
 import math
 from abc import ABC, abstractmethod
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
-from typing import Any, NamedTuple
+from typing import TYPE_CHECKING, Any, NamedTuple, Protocol
 
 import numpy as np
 import pyarrow as pa
 
+from robq_sim.arrays import Array
 from robq_sim.control.base import ControlResult
 from robq_sim.loops import LoopModel, LoopState
 from robq_sim.output.table import TrajectoryRecorder, package_versions, write_summary
-from robq_sim.progress import progress_bar
+from robq_sim.progress import _LineProgress, _NoBar, progress_bar
+from robq_sim.sets.ellipsoid import _closed_form_2x2
 
-__all__ = ["LoopRecord", "ProgressRecorder", "Recorder", "RunEnd", "StepRecord", "TableRecorder", "table_row"]
+if TYPE_CHECKING:
+    from robq_sim.loops import Loop
+
+__all__ = ["LoopRecord", "ProgressRecorder", "Recorder", "RunEnd", "StepRecord", "StepWriter",
+           "TableRecorder", "table_row"]
 
 
 class LoopRecord(NamedTuple):
@@ -92,13 +98,50 @@ class RunEnd(NamedTuple):
     plant_s: float = 0.0
 
 
+class StepWriter(Protocol):
+    """What records a finished step straight from the loop's values, without the
+    :class:`StepRecord` objects (:meth:`Recorder.step_writer`).
+
+    Called as ``writer(k, t, states, controls, stages, extras)``: ``states`` holds each
+    loop's state at k as the fields of a :class:`~robq_sim.loops.LoopState`, in order;
+    ``controls`` the controls decided at k (fewer than the loops when the run failed
+    before all were); ``stages`` each loop's stage cost (NaN without a completed step);
+    ``extras`` the plant's extra values at k. The same values a :class:`StepRecord` of the
+    step holds.
+    """
+
+    def __call__(self, k: int, t: float, states: Sequence[tuple[Any, ...]],
+                 controls: Sequence[ControlResult], stages: Sequence[float],
+                 extras: Mapping[str, Any]) -> None: ...
+
+
 class Recorder(ABC):
     """A listener of a run.
 
     ``start`` once before step 0, ``on_step`` for every finished step, ``close`` once at the
     end (also after a failure, with the error). Subclass it and pass instances to
     :func:`robq_sim.run` (``recorders=``) or :func:`robq_sim.run_loops`.
+
+    A recorder that does not read the records may offer a :class:`StepWriter`
+    (:meth:`step_writer`): the runner then calls it in place of ``on_step`` and builds no
+    :class:`StepRecord` unless another recorder reads them.
     """
+
+    def step_writer(self, loops: Sequence[Loop]) -> StepWriter | None:
+        """The writer the runner calls for every finished step instead of :meth:`on_step`.
+
+        Parameters
+        ----------
+        loops : sequence of Loop
+            The run's loops, in the order of the records.
+
+        Returns
+        -------
+        StepWriter or None
+            None (the default): the recorder takes :class:`StepRecord` objects through
+            :meth:`on_step`.
+        """
+        return None
 
     def start(self, summary: dict[str, Any]) -> None:  # noqa: B027 - optional
         """Take the run's header before step 0.
@@ -148,13 +191,59 @@ class ProgressRecorder(Recorder):
     def __init__(self, total: int, desc: str, enabled: bool | None = None) -> None:
         self.total = total
         self.bar = progress_bar(total, desc, "step", enabled=enabled)
+        self._held = 0  # steps counted by the writer, not yet shown
 
     def on_step(self, record: StepRecord) -> None:
         if record.k < self.total:
             self.bar.update(1)
 
+    def step_writer(self, loops: Sequence[Loop]) -> StepWriter:
+        """The bar moved by :data:`PROGRESS_EVERY` steps at a time (the rest at ``close``;
+        progress lines step by step), counting the steps before the last (no records read).
+
+        Parameters
+        ----------
+        loops : sequence of Loop
+            The run's loops (not read).
+
+        Returns
+        -------
+        StepWriter
+            A no-op when no bar is shown.
+        """
+        if isinstance(self.bar, _NoBar):
+            return _skip
+        # a drawn bar redraws on its own clock: moved in steps of PROGRESS_EVERY; progress
+        # lines print at each tenth of the total: moved step by step
+        every = 1 if isinstance(self.bar, _LineProgress) else PROGRESS_EVERY
+        total, update = self.total, self.bar.update
+
+        def advance(k: int, t: float, states: Sequence[tuple[Any, ...]],
+                    controls: Sequence[ControlResult], stages: Sequence[float],
+                    extras: Mapping[str, Any]) -> None:
+            if k < total:
+                self._held += 1
+                if self._held >= every:
+                    update(self._held)
+                    self._held = 0
+
+        return advance
+
     def close(self, end: RunEnd) -> None:
+        if self._held:
+            self.bar.update(self._held)
+            self._held = 0
         self.bar.close()
+
+
+#: Steps a shown progress bar is moved by at once from a run's writer (a bar redraws at
+#: most every 0.1 s; 16 steps of an arm loop are a few ms).
+PROGRESS_EVERY = 16
+
+
+def _skip(k: int, t: float, states: Sequence[tuple[Any, ...]], controls: Sequence[ControlResult],
+          stages: Sequence[float], extras: Mapping[str, Any]) -> None:
+    """A :class:`StepWriter` that records nothing."""
 
 
 _NAN = math.nan
@@ -251,6 +340,7 @@ class TableRecorder(Recorder):
         self.table: pa.Table | None = None
         #: The table's file when the rows were streamed there (``table`` is then None).
         self.table_path: Path | None = None
+        self._writers: list[_RowWriter] = []
 
     def on_step(self, record: StepRecord) -> None:
         k, t = record.k, record.t
@@ -264,7 +354,27 @@ class TableRecorder(Recorder):
             rows.append(_row_values(rec, k, t))
         self.rows.append_layout(ROW_KEYS, rows, record.extras)  # the extras once for the step
 
+    def step_writer(self, loops: Sequence[Loop]) -> StepWriter:
+        """The rows of every step written straight into the table's columns: the same
+        table, to the bit, as :meth:`on_step` of the step's record builds.
+
+        Parameters
+        ----------
+        loops : sequence of Loop
+            The run's loops, in the order of the rows.
+
+        Returns
+        -------
+        StepWriter
+            The writer.
+        """
+        writer = _RowWriter(self, [lp.name for lp in loops], [lp.m for lp in loops])
+        self._writers.append(writer)
+        return writer
+
     def close(self, end: RunEnd) -> None:
+        for writer in self._writers:  # the steps a writer holds go to the rows first
+            writer.drain()
         summary = self.summary
         if end.interrupted:  # Ctrl-C / SIGTERM: the whole steps so far, no figures
             self._whole_steps()
@@ -321,6 +431,262 @@ class TableRecorder(Recorder):
         """Drop a step that a second signal cut short while its rows were being added."""
         rows = self.rows
         rows.truncate(rows.rows - rows.total_rows % max(len(self.models), 1))
+
+
+#: The array columns of a loop's row, in the order of their entries in a :class:`_RowWriter` step.
+_ARRAY_KEYS = ("x", "y", "xhat", "P", "W", "V", "u")
+#: Its scalar columns, in the order :data:`ROW_KEYS` has them.
+_SCALAR_KEYS = tuple(key for key in ROW_KEYS if key not in _ARRAY_KEYS)
+_ROW_KEY_SET = frozenset(ROW_KEYS)
+_F64 = np.dtype(np.float64)
+#: Whole steps a :class:`_RowWriter` holds before it moves them into the table's columns.
+WRITER_STEPS = 128
+
+
+def _size(shape: tuple[int, ...]) -> int:
+    return math.prod(shape)
+
+
+class _RowWriter:
+    """:class:`TableRecorder`'s :class:`StepWriter`.
+
+    A step whose values have the kinds and shapes of the last step's (every array float64,
+    the same plant extras) is held as Python floats and raw scalars, one list per loop, and
+    every :data:`WRITER_STEPS` steps (and before anything reads the rows) moved into the
+    table's columns in a few block copies: the values each row's ``block[row] = value`` and
+    list append would store, in the rows and at the conversions :meth:`TableRecorder.on_step`
+    gives them. Any other step (k = 0, a missing control or state, a new shape or kind, a
+    plant extra named as a row column) goes through :meth:`TableRecorder.on_step` with its
+    record, after the held steps.
+    """
+
+    __slots__ = ("fl", "inline", "layout", "m", "moving", "names", "pending", "rec", "sc", "tr",
+                 "widths", "xf", "xkeys", "xs", "xshapes", "xwidth")
+
+    def __init__(self, rec: TableRecorder, names: Sequence[str], m: Sequence[int]) -> None:
+        self.rec = rec
+        self.tr = rec.rows
+        self.names = list(names)
+        self.m = list(m)
+        #: per loop, the shapes of its _ARRAY_KEYS values (None: the next step is recorded)
+        self.layout: list[tuple[tuple[int, ...], ...]] | None = None
+        self.widths: list[int] = []  # per loop, its float entries per step
+        self.inline: list[bool] = []  # per loop, n = 2: the containment by the closed form
+        self.xkeys: tuple[str, ...] = ()  # the plant extras' keys
+        self.xshapes: tuple[tuple[int, ...] | None, ...] = ()  # their shapes (None: a scalar)
+        self.xwidth = 0
+        self.fl: list[list[float]] = []  # per loop, the held steps' array entries
+        self.sc: list[tuple[Any, ...]] = []  # per held row, its _SCALAR_KEYS values
+        self.xf: list[float] = []  # the held steps' extras' array entries
+        self.xs: list[tuple[Any, ...]] = []  # per held step, its scalar extras
+        self.pending = 0  # whole steps held
+        #: a drain under way: (steps, the table's rows before it, their arrays and columns)
+        self.moving: tuple[Any, ...] | None = None
+
+    def _record(self, k: int, t: float, states: Sequence[tuple[Any, ...]],
+                controls: Sequence[ControlResult], stages: Sequence[float],
+                extras: Mapping[str, Any]) -> None:
+        """The step through :meth:`TableRecorder.on_step`; then the layout of its values."""
+        self.drain()
+        loops = tuple(
+            LoopRecord(name, LoopState(*st), controls[j] if j < len(controls) else None, stages[j], m)
+            for j, (name, st, m) in enumerate(zip(self.names, states, self.m, strict=True)))
+        self.rec.on_step(StepRecord(k, t, loops, extras))
+        self.layout = None
+        if len(controls) != len(states) or k == 0 or (extras and not _ROW_KEY_SET.isdisjoint(extras)):
+            return
+        layout = []
+        for (x, y, V, est, W, fs, _), r in zip(states, controls, strict=True):
+            vals = (x, y, est.center, est.shape, W, V, r.u)
+            if fs is None or not all(type(v) is np.ndarray and v.dtype is _F64 for v in vals):
+                return
+            shapes = tuple(v.shape for v in vals)
+            if [len(sh) for sh in shapes] != [1, 1, 1, 2, 2, 2, 1]:  # x, y, xhat, P, W, V, u
+                return
+            layout.append(shapes)
+        xshapes = []
+        for v in (extras or {}).values():
+            if isinstance(v, np.ndarray):
+                if type(v) is not np.ndarray or v.dtype is not _F64 or v.ndim not in (1, 2):
+                    return
+                xshapes.append(v.shape)
+            else:
+                xshapes.append(None)
+        self.layout = layout
+        self.widths = [sum(_size(sh) for sh in shapes) for shapes in layout]
+        self.inline = [shapes[0] == (2,) and shapes[2] == (2,) and shapes[3] == (2, 2)
+                       for shapes in layout]
+        self.fl = [[] for _ in layout]
+        self.xkeys = tuple(extras) if extras else ()
+        self.xshapes = tuple(xshapes)
+        self.xwidth = sum(_size(sh) for sh in xshapes if sh is not None)
+
+    def __call__(self, k: int, t: float, states: Sequence[tuple[Any, ...]],  # noqa: C901 - the hot path, unrolled
+                 controls: Sequence[ControlResult], stages: Sequence[float],
+                 extras: Mapping[str, Any]) -> None:
+        layout = self.layout
+        if (layout is None or k == 0 or len(controls) != len(layout) or len(states) != len(layout)
+                or (tuple(extras) if extras else ()) != self.xkeys):
+            self._record(k, t, states, controls, stages, extras)
+            return
+        nd, f64 = np.ndarray, _F64
+        sc = self.sc
+        rtol = CONTAINS_RTOL
+        limit = 1.0 + rtol
+        held = len(sc)
+        # each value is checked as it is held; a step that does not fit is taken back whole
+        for (x, y, V, est, W, fs, fms), r, stage, name, f, inline, shapes in zip(
+                states, controls, stages, self.names, self.fl, self.inline, layout, strict=True):
+            c, S, u = est.center, est.shape, r.u
+            if not (type(x) is type(y) is type(c) is type(S) is type(W) is type(V) is type(u) is nd
+                    and x.dtype is y.dtype is c.dtype is S.dtype is W.dtype is V.dtype is u.dtype is f64
+                    and (x.shape, y.shape, c.shape, S.shape, W.shape, V.shape, u.shape) == shapes
+                    and fs is not None):
+                self._take_back(held)
+                self._record(k, t, states, controls, stages, extras)
+                return
+            xl = x.tolist()
+            cl = c.tolist()
+            Sl = S.tolist()
+            f += xl
+            f += y.tolist()
+            f += cl
+            for row in Sl:
+                f += row
+            for row in W.tolist():
+                f += row
+            for row in V.tolist():
+                f += row
+            f += u.tolist()
+            if inline:  # Ellipsoid.contains' closed form for n = 2, on the same floats
+                (p0, p1), (c0, c1), ((s00, s01), (_, s11)) = xl, cl, Sl
+                val = _closed_form_2x2(s00, s01, s11, p0 - c0, p1 - c1, limit)
+                inside = val <= limit if val is not None else bool(est.contains(x, rtol))
+            else:
+                inside = bool(est.contains(x, rtol))
+            sc.append((name, k, t, fs.p, fs.q, fs.beta, inside, fms, r.lam, r.bound, stage,
+                       r.solve_ms, fs.event, r.fallback))
+        if extras:
+            xf = self.xf
+            scalars = []
+            for v, shape in zip(extras.values(), self.xshapes, strict=True):
+                if shape is None:
+                    if isinstance(v, nd):
+                        break
+                    scalars.append(v)
+                elif type(v) is not nd or v.dtype is not f64 or v.shape != shape:
+                    break
+                elif len(shape) == 1:
+                    xf += v.tolist()
+                else:
+                    xf += v.ravel().tolist()
+            else:
+                if scalars:
+                    self.xs.append(tuple(scalars))
+                shape = ()
+            if shape != ():
+                self._take_back(held)
+                self._record(k, t, states, controls, stages, extras)
+                return
+        summary = self.rec.summary
+        for row_values in sc[held:]:  # the summary's counts, as on_step keeps them
+            if row_values[12]:
+                summary["filter_events"].append({"k": k, "axis": row_values[0], "event": row_values[12]})
+            if row_values[13]:
+                summary["fallbacks"] += 1
+        self.pending += 1
+        if self.pending >= WRITER_STEPS:
+            self.drain()
+
+    def _take_back(self, held: int) -> None:
+        """Drop what a step that did not fit held (the lists cut to the whole steps held;
+        ``held``: the scalar rows before it)."""
+        s = self.pending
+        for f, w in zip(self.fl, self.widths, strict=True):
+            del f[s * w:]
+        del self.sc[held:]
+        del self.xf[s * self.xwidth:]
+        del self.xs[s if self.xs and len(self.xs) > s else len(self.xs):]
+
+    def drain(self) -> None:
+        """Move the held steps into the table's columns (as their rows' appends would).
+
+        Resumable: a drain that a signal cut short goes on from the first step it had not
+        counted (:meth:`TrajectoryRecorder.commit`) at the next call."""
+        moving = self.moving
+        if moving is None:
+            s = self.pending
+            if not s:
+                return
+            n = len(self.fl)
+            F = [np.array(f[:s * w] if len(f) != s * w else f, dtype=np.float64).reshape(s, w)
+                 for f, w in zip(self.fl, self.widths, strict=True)]
+            cols = list(zip(*self.sc[:s * n], strict=True))[:len(_SCALAR_KEYS)]
+            X = np.array(self.xf[:s * self.xwidth], dtype=np.float64).reshape(s, self.xwidth)
+            xcols = list(zip(*self.xs[:s], strict=True))
+            moving = self.moving = (s, self.tr.total_rows, F, cols, X, xcols)
+        for f in self.fl:
+            f.clear()
+        self.sc.clear()
+        self.xf.clear()
+        self.xs.clear()
+        self.pending = 0
+        self._move(*moving)
+        self.moving = None
+
+    def _move(self, s: int, start: int, F: list[Array], cols: list[tuple[Any, ...]], X: Array,
+              xcols: list[tuple[Any, ...]]) -> None:
+        """The held steps' values into the columns, from the first not yet counted."""
+        layout = self.layout
+        assert layout is not None
+        n = len(layout)
+        tr = self.tr
+        i = (tr.total_rows - start) // n
+        while i < s:
+            r0 = tr.reserve(n)  # the conversion a step's rows would start with
+            m = tr.steps_that_fit(n, s - i)
+            end = r0 + m * n
+            tr.grow_to(end)
+            for j, (shapes, Fj) in enumerate(zip(layout, F, strict=True)):
+                off = 0
+                for key, shape in zip(_ARRAY_KEYS, shapes, strict=True):
+                    size = _size(shape)
+                    block = tr.block_of(key, shape)
+                    assert block is not None
+                    block[r0 + j:end:n] = Fj[i:i + m, off:off + size].reshape((m, *shape))
+                    off += size
+            for key, col in zip(_SCALAR_KEYS, cols, strict=True):
+                vals = tr.column_of(key)
+                assert vals is not None
+                _pad(vals, r0)
+                vals.extend(col[i * n:(i + m) * n])
+            off = c = 0
+            for key, xshape in zip(self.xkeys, self.xshapes, strict=True):
+                if xshape is None:
+                    vals = tr.column_of(key)
+                    assert vals is not None
+                    _pad(vals, r0)
+                    vals.extend([v for v in xcols[c][i:i + m] for _ in range(n)])
+                    c += 1
+                    continue
+                size = _size(xshape)
+                block = tr.block_of(key, xshape)
+                assert block is not None
+                block[r0:end].reshape((m, n, *xshape))[...] = (
+                    X[i:i + m, off:off + size].reshape((m, 1, *xshape)))
+                off += size
+            tr.commit(m * n)  # the steps counted: a resumed drain starts after them
+            i += m
+
+
+def _pad(vals: list[Any], r0: int) -> None:
+    """A scalar column's list cut or padded (missing values) to ``r0`` entries, as an
+    append at row r0 leaves it first."""
+    if len(vals) != r0:
+        if len(vals) < r0:
+            vals.extend([None] * (r0 - len(vals)))
+        else:
+            del vals[r0:]
 
 
 def metric_columns(models: Sequence[LoopModel]) -> list[str]:
