@@ -11,6 +11,8 @@ same result, so no tolerance applies.
 
 from __future__ import annotations
 
+import inspect
+
 import numpy as np
 import pytest
 
@@ -158,7 +160,7 @@ def test_readouts_kernel_names_a_planted_non_finite_value_or_warning(servo: Serv
     p.reset(np.zeros((3, 2)))
     for _ in range(3):
         p.step(np.array([0.3, 0.0, -0.2]))
-    fn = p._fused_args()[1]
+    fn = p._fused_args().arrays["ikfn"]
     assert _ik_kernel.check(fn)
     d = p.data
     qpos, qvel, qacc = d.qpos.copy(), d.qvel.copy(), d.qacc.copy()
@@ -168,7 +170,7 @@ def test_readouts_kernel_names_a_planted_non_finite_value_or_warning(servo: Serv
     elif bad is not None:
         {"qpos": qpos, "qvel": qvel, "qacc": qacc}[bad][4] = np.nan
     ro = p._ro
-    fwd = p._fused_args()[0][1]
+    fwd = p._fused_args().arrays["sfn"][1]
     # mj_forward recomputes qacc in the data; the planted copies are what the check reads
     code = _servo_kernel.readouts(fn, fwd, p.model._address, d._address, p._site, p._J, qvel,
                                   p._xpos_v, p._xmat_v, p.setpoint, _TRACKER, qpos, qacc,
@@ -246,7 +248,7 @@ def test_blas_calls_give_numpys_bits_on_thousands_of_random_inputs(servo: ServoP
     # the ddot belongs; its first three arguments are the ddot's, the others unread).
     from robq_sim.plants import _ik_kernel, _mjc
 
-    fn = servo._fused_args()[1]
+    fn = servo._fused_args().arrays["ikfn"]
     assert _ik_kernel.check(fn, trials=5000, seed=11)
     bad = fn.copy()
     bad[8] = _mjc.blas_address("cblas_dasum")
@@ -376,3 +378,81 @@ def test_a_strided_command_goes_the_python_way_with_the_same_bits(cls: str) -> N
         states.append(p.data.qpos.tobytes() + p.data.qvel.tobytes() + p.axis_states().tobytes())
     assert states[0] == states[1]
     assert fused == [True, False]
+
+
+def _unpacked(p) -> tuple:
+    """The plant's packed tables (``_fused_args``) back as :func:`_servo_kernel.step`'s 70
+    arguments after ``ffv``."""
+    fa = p._fused_args()
+    out = []
+    for name in list(inspect.signature(_servo_kernel.step.py_func).parameters)[15:]:
+        if name in fa.arrays:
+            out.append(fa.arrays[name])
+        elif name in _servo_kernel.PACKED_INTS:
+            v = int(fa.ival[_servo_kernel.PACKED_INTS.index(name)])
+            out.append(bool(v) if name == "each" else v)
+        elif name in _servo_kernel.PACKED_FLOATS:
+            out.append(float(fa.fval[_servo_kernel.PACKED_FLOATS.index(name)]))
+        else:
+            assert name == "warn"
+            out.append(p._warn_v)
+    return tuple(out)
+
+
+def _kernel_trace(planted: str | None) -> tuple[list, list]:
+    """Ten periods of two plants from the same state, one through the packed kernel (with
+    ``planted`` swapped into the address of ``tau``), one through the 85-argument kernel:
+    per period the verdict and the state's and the buffers' bytes."""
+    traces = []
+    for packed in (True, False):
+        p = make_servo_plant(ServoConfig())
+        p.compiled_physics = True
+        p.reset(np.zeros((3, 2)))
+        for _ in range(3):
+            p.step(np.array([0.2, -0.1, 0.1]))
+        fa = p._fused_args()
+        ptr = fa.ptr.copy()
+        if planted is not None:
+            i, j = (_servo_kernel.PACKED_ARRAYS.index(n) for n in ("tau", planted))
+            ptr[i], ptr[j] = ptr[j], ptr[i]
+        ik, out = p.ik, []
+        for u in _commands(10, 0.5, seed=4):
+            head = (u, p.setpoint, _TRACKER, p._q_target, p._warn_counts, p._jnt_limited,
+                    p._jnt_lo, p._jnt_hi, p._dq_max, p._sat_level, p.acceleration_limits,
+                    ik.tol_m, ik.tol_rad, ik.max_iter, p._no_ff)
+            if packed:
+                code = _servo_kernel.step_packed(*head, p._warn_v, ptr, fa.shape, fa.ival, fa.fval)
+            else:
+                code = _servo_kernel.step(*head, *_unpacked(p))
+            d, ro = p.data, p._ro
+            out.append((code, b"".join(np.asarray(a).tobytes() for a in (
+                d.qpos, d.qvel, d.act, d.ctrl, p._q_target, p._tau, p._tau_servo, ro.states,
+                ro.pos, ro.quat, ro.dist, ro.res, p._clip_counts, p._vel_counts))))
+        traces.append(out)
+    return traces[0], traces[1]
+
+
+def test_packed_kernel_is_the_85_argument_kernel_to_the_bit() -> None:
+    # The packed step reads every buffer through its address: the same call of the same
+    # kernel on the same memory, so every verdict and byte agrees (no tolerance).
+    packed, direct = _kernel_trace(None)
+    assert packed == direct
+
+
+def test_packed_kernel_check_fails_on_a_planted_address() -> None:
+    # Planted: the addresses of the torques and the servo torques swapped in the table
+    # (each written where the other belongs): the comparison above sees it.
+    packed, direct = _kernel_trace("tau_servo")
+    assert packed != direct
+
+
+def test_packing_refuses_a_strided_buffer(servo: ServoPlant) -> None:
+    # A buffer the kernel cannot address as one C-contiguous block: refused when packed,
+    # naming it, never read through a wrong stride.
+    from robq_sim.plants.servo import _pack_step_args
+
+    args = list(_unpacked(servo))
+    i = list(inspect.signature(_servo_kernel.step.py_func).parameters)[15:].index("tau")
+    args[i] = np.zeros(12)[::2]
+    with pytest.raises(TypeError, match="^tau: expected a C-contiguous"):
+        _pack_step_args(tuple(args))

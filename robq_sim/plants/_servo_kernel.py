@@ -13,8 +13,9 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit
+from numba import carray, njit
 
+from robq_sim.kernels import njit as declared_njit
 from robq_sim.plants._ik_kernel import (
     _COL,
     _NOTRANS,
@@ -25,9 +26,10 @@ from robq_sim.plants._ik_kernel import (
     _gemv,
     solve,
 )
-from robq_sim.plants._mjc import call_pp, call_ppppi
+from robq_sim.plants._mjc import as_bool, as_f64, as_i64, call_pp, call_ppppi
 
-__all__ = ["CHECK", "DONE", "PYTHON", "SINGULAR", "period", "physics_checks", "readouts", "step"]
+__all__ = ["CHECK", "DONE", "PACKED_ARRAYS", "PACKED_FLOATS", "PACKED_INTS", "PYTHON", "SINGULAR",
+           "period", "physics_checks", "readouts", "step", "step_packed"]
 
 
 @njit(cache=True)
@@ -277,3 +279,105 @@ def step(u, setpoint, tracker, q_target, warn_counts, limited, lo, hi, dq_max, l
     res[3] = clips
     return readouts(ikfn, sfn[1], m, d, site, J, qvel, xpos, xmat, setpoint, tracker, qpos, qacc,
                     warn, warn_counts, pos, states, quat, dvec, dist)
+
+
+#: :func:`step_packed`'s tables: the names of :func:`step`'s arguments it takes as the
+#: addresses and shapes of their arrays (``ptr``, ``shape``), as ints (``ival``, ``each`` 0
+#: or 1) and as floats (``fval``), in these orders.
+PACKED_ARRAYS = ("sfn", "ikfn", "shoulder", "target", "q", "ik_qpos", "ik_xpos", "ik_xmat", "ik_quat",
+                 "ik_eo", "quat_ref", "ik_err", "ik_J", "A", "work", "y", "dq", "ipiv", "ints", "reg", "at_q",
+                 "at", "posture", "g", "Jg", "vel_counts", "dq_prev", "ctrl", "qfrc_applied", "tau_ff",
+                 "xfrc", "force", "no_ctrl", "actuator_force", "qfrc_actuator", "qacc", "sat", "acc_counts",
+                 "clip_counts", "tau", "tau_servo", "J", "qvel", "xpos", "xmat", "qpos", "pos", "states",
+                 "quat", "dvec", "dist", "res", "ff_qpos", "J_ff", "twist", "qd", "kv", "lim")
+PACKED_INTS = ("m", "d", "ikd", "ik_site", "site", "nsub", "each", "ffd")
+PACKED_FLOATS = ("reach_max", "step_max", "gain")
+
+
+@declared_njit(cache=True)
+def step_packed(u, setpoint, tracker, q_target, warn_counts, limited, lo, hi, dq_max, level,
+                amax, tol_m, tol_rad, max_iter, ffv, warn, ptr, shape, ival,
+                fval):  # pragma: no cover - compiled
+    """:func:`step` with the plant's fixed buffers and addresses packed: ``ptr`` (int64) the
+    data addresses of the arrays :data:`PACKED_ARRAYS` names (float64, int64 or bool, each
+    C-contiguous, alive as long as the plant that holds them), ``shape`` (int64, (len, 2))
+    their shapes (a 1-D array's second entry unused), ``ival`` the ints of
+    :data:`PACKED_INTS` and ``fval`` the floats of :data:`PACKED_FLOATS`; ``warn`` MuJoCo's
+    warning counters (strided). The same call of :func:`step` on the same memory, so the same
+    bits; one dispatch of 20 arguments instead of 85."""
+    m = ival[0]
+    d = ival[1]
+    ikd = ival[2]
+    ik_site = ival[3]
+    site = ival[4]
+    nsub = ival[5]
+    each = ival[6] != 0
+    ffd = ival[7]
+    reach_max = fval[0]
+    step_max = fval[1]
+    gain = fval[2]
+    sfn = carray(as_i64(ptr[0]), (shape[0, 0],))
+    ikfn = carray(as_i64(ptr[1]), (shape[1, 0],))
+    shoulder = carray(as_f64(ptr[2]), (shape[2, 0],))
+    target = carray(as_f64(ptr[3]), (shape[3, 0],))
+    q = carray(as_f64(ptr[4]), (shape[4, 0],))
+    ik_qpos = carray(as_f64(ptr[5]), (shape[5, 0],))
+    ik_xpos = carray(as_f64(ptr[6]), (shape[6, 0],))
+    ik_xmat = carray(as_f64(ptr[7]), (shape[7, 0],))
+    ik_quat = carray(as_f64(ptr[8]), (shape[8, 0],))
+    ik_eo = carray(as_f64(ptr[9]), (shape[9, 0],))
+    quat_ref = carray(as_f64(ptr[10]), (shape[10, 0],))
+    ik_err = carray(as_f64(ptr[11]), (shape[11, 0],))
+    ik_J = carray(as_f64(ptr[12]), (shape[12, 0], shape[12, 1]))
+    A = carray(as_f64(ptr[13]), (shape[13, 0], shape[13, 1]))
+    work = carray(as_f64(ptr[14]), (shape[14, 0], shape[14, 1]))
+    y = carray(as_f64(ptr[15]), (shape[15, 0],))
+    dq = carray(as_f64(ptr[16]), (shape[16, 0],))
+    ipiv = carray(as_i64(ptr[17]), (shape[17, 0],))
+    ints = carray(as_i64(ptr[18]), (shape[18, 0],))
+    reg = carray(as_f64(ptr[19]), (shape[19, 0], shape[19, 1]))
+    at_q = carray(as_f64(ptr[20]), (shape[20, 0],))
+    at = carray(as_f64(ptr[21]), (shape[21, 0],))
+    posture = carray(as_f64(ptr[22]), (shape[22, 0],))
+    g = carray(as_f64(ptr[23]), (shape[23, 0],))
+    Jg = carray(as_f64(ptr[24]), (shape[24, 0],))
+    vel_counts = carray(as_i64(ptr[25]), (shape[25, 0],))
+    dq_prev = carray(as_f64(ptr[26]), (shape[26, 0],))
+    ctrl = carray(as_f64(ptr[27]), (shape[27, 0],))
+    qfrc_applied = carray(as_f64(ptr[28]), (shape[28, 0],))
+    tau_ff = carray(as_f64(ptr[29]), (shape[29, 0],))
+    xfrc = carray(as_f64(ptr[30]), (shape[30, 0],))
+    force = carray(as_f64(ptr[31]), (shape[31, 0],))
+    no_ctrl = carray(as_f64(ptr[32]), (shape[32, 0], shape[32, 1]))
+    actuator_force = carray(as_f64(ptr[33]), (shape[33, 0],))
+    qfrc_actuator = carray(as_f64(ptr[34]), (shape[34, 0],))
+    qacc = carray(as_f64(ptr[35]), (shape[35, 0],))
+    sat = carray(as_bool(ptr[36]), (shape[36, 0],))
+    acc_counts = carray(as_i64(ptr[37]), (shape[37, 0],))
+    clip_counts = carray(as_i64(ptr[38]), (shape[38, 0],))
+    tau = carray(as_f64(ptr[39]), (shape[39, 0],))
+    tau_servo = carray(as_f64(ptr[40]), (shape[40, 0],))
+    J = carray(as_f64(ptr[41]), (shape[41, 0], shape[41, 1]))
+    qvel = carray(as_f64(ptr[42]), (shape[42, 0],))
+    xpos = carray(as_f64(ptr[43]), (shape[43, 0],))
+    xmat = carray(as_f64(ptr[44]), (shape[44, 0],))
+    qpos = carray(as_f64(ptr[45]), (shape[45, 0],))
+    pos = carray(as_f64(ptr[46]), (shape[46, 0],))
+    states = carray(as_f64(ptr[47]), (shape[47, 0], shape[47, 1]))
+    quat = carray(as_f64(ptr[48]), (shape[48, 0],))
+    dvec = carray(as_f64(ptr[49]), (shape[49, 0],))
+    dist = carray(as_f64(ptr[50]), (shape[50, 0],))
+    res = carray(as_i64(ptr[51]), (shape[51, 0],))
+    ff_qpos = carray(as_f64(ptr[52]), (shape[52, 0],))
+    J_ff = carray(as_f64(ptr[53]), (shape[53, 0], shape[53, 1]))
+    twist = carray(as_f64(ptr[54]), (shape[54, 0],))
+    qd = carray(as_f64(ptr[55]), (shape[55, 0],))
+    kv = carray(as_f64(ptr[56]), (shape[56, 0],))
+    lim = carray(as_f64(ptr[57]), (shape[57, 0],))
+    return step(u, setpoint, tracker, q_target, warn_counts, limited, lo, hi, dq_max, level, amax, tol_m,
+                tol_rad, max_iter, ffv, sfn, ikfn, m, d, ikd, ik_site, site, nsub, each, shoulder, reach_max,
+                target, q, ik_qpos, ik_xpos, ik_xmat, ik_quat, ik_eo, quat_ref, ik_err, ik_J, A, work, y, dq,
+                ipiv, ints, reg, at_q, at, step_max, posture, gain, g, Jg, vel_counts, dq_prev, ctrl,
+                qfrc_applied, tau_ff, xfrc, force, no_ctrl, actuator_force, qfrc_actuator, qacc, sat,
+                acc_counts, clip_counts, tau, tau_servo, warn, J, qvel, xpos, xmat, qpos, pos, states, quat,
+                dvec, dist, res, ffd, ff_qpos, J_ff, twist, qd, kv, lim)

@@ -66,11 +66,12 @@ builder, the IK and the tuning harness are in servo_model.py, servo_ik.py, servo
 
 from __future__ import annotations
 
+import inspect
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass, fields
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import mujoco
 import numpy as np
@@ -430,11 +431,13 @@ class ServoPlant(ToolReadouts):
 
         self._kernel = _servo_kernel.physics_checks
         self._period_kernel = _servo_kernel.period
-        self._step_kernel = _servo_kernel.step
+        self._step_kernel = _servo_kernel.step_packed
         self._DONE, self._PYTHON = _servo_kernel.DONE, _servo_kernel.PYTHON
         self._SINGULAR = _servo_kernel.SINGULAR
-        self._fused: tuple | None = None
+        self._fused: _Packed | None = None
         self._fused_cfg: ServoConfig | None = None
+        self._last_ik: IKResult | None = None
+        self._ik_fused = False  # True: last_ik is the fused step's, still in its buffers
         self._no_ff = np.zeros(0)
         # MuJoCo's mj_step and this plant's model and data as the compiled period takes them
         # (addresses; MuJoCo never moves a model's or a data's memory for their life).
@@ -481,7 +484,7 @@ class ServoPlant(ToolReadouts):
             raise ConfigError(str(exc)) from exc
         self._q_target = self._q_setpoint.copy()
         self._dq_prev = np.zeros(n)
-        self.last_ik: IKResult | None = None
+        self.last_ik = None
         self.reset(np.zeros((3, 2)))
 
     # ------------------------------------------------------------------ architecture hooks
@@ -684,11 +687,13 @@ class ServoPlant(ToolReadouts):
         self._check_divergence()
         self._k += 1
 
-    def _fused_args(self) -> tuple | None:
+    def _fused_args(self) -> _Packed | None:
         """The arguments of :func:`robq_sim.plants._servo_kernel.step` after ``max_iter``,
-        the plant's own buffers and addresses, or None where the period cannot run fused:
-        another architecture's period, the Python physics or the Python IK
-        (:attr:`compiled_physics`, :attr:`robq_sim.plants.servo_ik.NewtonIK.compiled`)."""
+        the plant's own buffers and addresses, packed for
+        :func:`~robq_sim.plants._servo_kernel.step_packed` (:func:`_pack_step_args`), or None
+        where the period cannot run fused: another architecture's period, the Python physics
+        or the Python IK (:attr:`compiled_physics`,
+        :attr:`robq_sim.plants.servo_ik.NewtonIK.compiled`)."""
         ik: Any = self.ik
         compiled = getattr(ik, "_compiled", None)
         if (type(self)._period is not ServoPlant._period or not self.compiled_physics
@@ -705,7 +710,7 @@ class ServoPlant(ToolReadouts):
             _, fn, A, work, y, dq, ipiv, ints = compiled
             sfn = np.array([self._c_step, _mjc.address("mj_forward")], dtype=np.int64)
             ro = self._ro
-            self._fused = (
+            args = (
                 sfn, fn, self._c_m, self._c_d, ik.data._address, ik.site_id, self._site,
                 self._nsub, self.config.check_each_physics_step, self._shoulder, self.robot.reach,
                 ro.target, ro.q, ik._qpos, ik._xpos, ik._xmat, ik._quat, ik._eo, ik.quat_ref,
@@ -718,6 +723,7 @@ class ServoPlant(ToolReadouts):
                 d.qpos, ro.pos, ro.states, ro.quat, ro.work, ro.dist, ro.res,
                 self._ff_data._address, self._ff_data.qpos, self._J_ff, np.zeros(6),
                 np.zeros(m.nv), np.asarray(self.config.kv, dtype=np.float64), self.torque_limits)
+            self._fused = _pack_step_args(args)
             self._fused_cfg = self.config
         return self._fused
 
@@ -744,15 +750,17 @@ class ServoPlant(ToolReadouts):
         code = self._step_kernel(
             u, self.setpoint, tracker, self._q_target, self._warn_counts, self._jnt_limited,
             self._jnt_lo, self._jnt_hi, self._dq_max, self._sat_level, self.acceleration_limits,
-            ik.tol_m, ik.tol_rad, ik.max_iter, ff, *fa)
+            ik.tol_m, ik.tol_rad, ik.max_iter, ff, self._warn_v, fa[0], fa[1], fa[2], fa[3])
         if code == self._PYTHON:
             return False
-        ro, at = self._ro, ik._at
-        self.last_ik = IKResult(ro.q.copy(), int(ro.res[0]), float(at[2]), float(at[3]), True)
+        self._ik_fused = True  # last_ik: the kernel's solution, built when asked for
         if code == self._SINGULAR:  # where numpy's solve of the feed-forward raises
             raise np.linalg.LinAlgError("Singular matrix")
-        self.physics_clip_count += int(ro.res[1])
-        self._counts_same = not ro.res[2]
+        res = self._ro.res
+        clips = int(res[1])
+        if clips:
+            self.physics_clip_count += clips
+        self._counts_same = not res[2]
         if code != self._DONE:
             self._check_divergence()
         self._k += 1
@@ -760,6 +768,23 @@ class ServoPlant(ToolReadouts):
         self._ro_sp = self.setpoint.tobytes()
         self._ro_tracker = tracker
         return True
+
+    @property
+    def last_ik(self) -> IKResult | None:
+        """The IK of the last command (None before the first): its joint angles (n,) rad,
+        iterations, position residual m, orientation residual rad and verdict."""
+        if self._ik_fused:  # the fused step's solution, in its buffers until the next step
+            ik: Any = self.ik  # the NewtonIK the fused step ran
+            ro, at = self._ro, ik._at
+            self._last_ik = IKResult(ro.q.copy(), int(ro.res[0]), float(at[2]), float(at[3]),
+                                     True)
+            self._ik_fused = False
+        return self._last_ik
+
+    @last_ik.setter
+    def last_ik(self, value: IKResult | None) -> None:
+        self._last_ik = value
+        self._ik_fused = False
 
     def _feedforward(self, q_t: Array, v_tool: Array) -> None:
         """kv (J(q_t)^-1 [v_tool; 0]) (n,) N m into ``_tau_ff``, each joint's share clipped to
@@ -918,6 +943,41 @@ class ServoPlant(ToolReadouts):
     def acceleration_limit_counts(self) -> NDArray[np.int64]:
         """Per joint (nu,): physics steps since reset with |q''| above the acceleration figure."""
         return self._acc_counts.copy()
+
+
+class _Packed(NamedTuple):
+    """:func:`robq_sim.plants._servo_kernel.step_packed`'s tables (its docstring) and the
+    arrays whose addresses ``ptr`` holds, by name (held: their memory lives with the tables)."""
+
+    ptr: Array
+    shape: Array
+    ival: Array
+    fval: Array
+    arrays: dict[str, Array]
+
+
+def _pack_step_args(args: tuple) -> _Packed:
+    """:func:`robq_sim.plants._servo_kernel.step`'s arguments after ``max_iter`` as
+    :func:`~robq_sim.plants._servo_kernel.step_packed` takes them: (addresses, shapes, ints,
+    floats, the arrays by name)."""
+    from robq_sim.plants import _servo_kernel as K
+
+    names = list(inspect.signature(K.step.py_func).parameters)[15:]
+    given = dict(zip(names, args, strict=True))
+    arrays = []
+    for name in K.PACKED_ARRAYS:
+        a = given[name]
+        if not (type(a) is np.ndarray and a.flags.c_contiguous and a.ndim in (1, 2)
+                and a.dtype in (np.float64, np.int64, np.bool_)):
+            raise TypeError(f"{name}: expected a C-contiguous 1-D or 2-D float64, int64 or bool "
+                            f"array, found {type(a).__name__} {getattr(a, 'dtype', '')}")
+        arrays.append(a)
+    ptr = np.array([a.ctypes.data for a in arrays], dtype=np.int64)
+    shape = np.array([(a.shape[0], a.shape[1] if a.ndim == 2 else 0) for a in arrays],
+                     dtype=np.int64)
+    ival = np.array([int(given[n]) for n in K.PACKED_INTS], dtype=np.int64)
+    fval = np.array([float(given[n]) for n in K.PACKED_FLOATS], dtype=np.float64)
+    return _Packed(ptr, shape, ival, fval, dict(zip(K.PACKED_ARRAYS, arrays, strict=True)))
 
 
 def _plain3(v: Any) -> bool:
