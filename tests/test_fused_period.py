@@ -454,5 +454,5 @@ def test_packing_refuses_a_strided_buffer(servo: ServoPlant) -> None:
     args = list(_unpacked(servo))
     i = list(inspect.signature(_servo_kernel.step.py_func).parameters)[15:].index("tau")
     args[i] = np.zeros(12)[::2]
-    with pytest.raises(TypeError, match="^tau: expected a C-contiguous"):
+    with pytest.raises(TypeError, match=r"^tau: expected a C-contiguous"):
         _pack_step_args(tuple(args))
