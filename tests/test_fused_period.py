@@ -11,8 +11,10 @@ same result, so no tolerance applies.
 
 from __future__ import annotations
 
+import copy
 import inspect
 
+import mujoco
 import numpy as np
 import pytest
 
@@ -456,3 +458,70 @@ def test_packing_refuses_a_strided_buffer(servo: ServoPlant) -> None:
     args[i] = np.zeros(12)[::2]
     with pytest.raises(TypeError, match=r"^tau: expected a C-contiguous"):
         _pack_step_args(tuple(args))
+
+
+def _after_one_step(p, base, way: str) -> tuple[bytes, bytes, int]:
+    """From a copy of ``base``: one physics step (the kinematics then lag one step behind),
+    then ``way`` ("forward": mj_forward; "settle": :func:`_servo_kernel.settle`; "kinematics":
+    mj_kinematics alone, planted); the site's pose and Jacobian as bytes, then the state after
+    ten more physics steps as bytes, and the constraints active in that first step."""
+    m = p.model
+    d = copy.copy(base)
+    mujoco.mj_step(m, d)
+    nefc = int(d.nefc)
+    fa = p._fused_args()
+    if way == "forward":
+        mujoco.mj_forward(m, d)
+    elif way == "settle":
+        assert not _servo_kernel.settle(fa.arrays["ikfn"], fa.arrays["sfn"][1], m._address,
+                                        d._address, d.qpos, d.qvel)
+    else:
+        mujoco.mj_kinematics(m, d)
+    J = np.zeros((6, m.nv))
+    mujoco.mj_jacSite(m, d, J[:3], J[3:], p._site)
+    read = d.site_xpos[p._site].tobytes() + d.site_xmat[p._site].tobytes() + J.tobytes()
+    mujoco.mj_step(m, d, 10)
+    after = b"".join(np.asarray(a).tobytes() for a in (
+        d.qpos, d.qvel, d.act, d.qacc, d.qacc_warmstart, d.qfrc_actuator, d.actuator_force))
+    return read, after, nefc
+
+
+@pytest.mark.parametrize("at_limit", [False, True])
+def test_settle_gives_the_read_outs_and_the_next_period_of_mj_forward(servo: ServoPlant,
+                                                                     at_limit: bool) -> None:
+    # A period ends in mj_kinematics + mj_comPos instead of mj_forward: the site's pose and
+    # Jacobian (the read-outs) and the next ten physics steps (state, accelerations, the
+    # solver's warm start, the torques) are the same bytes, with the constraint solver at
+    # work (the joints' friction loss; and a joint limit): it warm-starts from
+    # qacc_warmstart, which mj_forward does not write. Planted: mj_kinematics alone leaves the Jacobian stale.
+    p = servo
+    p.compiled_physics = True
+    p.reset(np.zeros((3, 2)))
+    for _ in range(3):
+        p.step(np.array([0.3, 0.0, -0.2]))
+    base = copy.copy(p.data)
+    if at_limit:
+        j = int(np.flatnonzero(p.model.jnt_limited)[1])
+        base.qpos[j] = p.model.jnt_range[j, 1] + 0.02
+    fwd, settled, planted = (_after_one_step(p, base, w) for w in ("forward", "settle", "kinematics"))
+    assert settled == fwd
+    # the solver was at work: a friction-loss row per joint, and the limit's row
+    assert fwd[2] == int((p.model.dof_frictionloss > 0).sum()) + at_limit > 0
+    assert planted[0] != fwd[0]
+
+
+def test_settle_runs_mj_forward_beyond_mujocos_bound(servo: ServoPlant) -> None:
+    # A qvel entry beyond mjMAXVAL (MuJoCo's next step warns and resets there): settle runs
+    # mj_forward itself, so the data is as mj_forward leaves it, to the bit.
+    p = servo
+    p.reset(np.zeros((3, 2)))
+    fa = p._fused_args()
+    m = p.model
+    for v in (2.0 * _servo_kernel.MAXVAL, np.nan):
+        a, b = copy.copy(p.data), copy.copy(p.data)
+        for d in (a, b):
+            d.qvel[2] = v
+        mujoco.mj_forward(m, a)
+        assert _servo_kernel.settle(fa.arrays["ikfn"], fa.arrays["sfn"][1], m._address,
+                                    b._address, b.qpos, b.qvel)
+        assert a.qacc.tobytes() == b.qacc.tobytes() and a.cdof.tobytes() == b.cdof.tobytes()

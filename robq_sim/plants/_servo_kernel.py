@@ -28,8 +28,8 @@ from robq_sim.plants._ik_kernel import (
 )
 from robq_sim.plants._mjc import as_bool, as_f64, as_i64, call_pp, call_ppppi
 
-__all__ = ["CHECK", "DONE", "PACKED_ARRAYS", "PACKED_FLOATS", "PACKED_INTS", "PYTHON", "SINGULAR",
-           "period", "physics_checks", "readouts", "step", "step_packed"]
+__all__ = ["CHECK", "DONE", "MAXVAL", "PACKED_ARRAYS", "PACKED_FLOATS", "PACKED_INTS", "PYTHON", "SINGULAR",
+           "period", "physics_checks", "readouts", "settle", "step", "step_packed"]
 
 
 @njit(cache=True)
@@ -92,6 +92,41 @@ def readouts(ikfn, forward, m, d, site, J, qvel, xpos, xmat, setpoint, tracker, 
     when ``warn`` differs from ``warn_counts`` (a new MuJoCo warning) or qpos, qvel or qacc
     holds a non-finite value (the divergence check names it), else :data:`DONE`."""
     call_pp(forward, m, d)
+    return _readouts_now(ikfn, m, d, site, J, qvel, xpos, xmat, setpoint, tracker, qpos, qacc,
+                         warn, warn_counts, pos, states, quat, dvec, dist)
+
+
+#: MuJoCo's mjMAXVAL: mj_step's checks take a qpos or qvel entry beyond it (or not finite)
+#: as bad (a warning and a reset).
+MAXVAL = 1e10
+
+
+@njit(cache=True)
+def settle(ikfn, forward, m, d, qpos, qvel):  # pragma: no cover - compiled
+    """The kinematics of the state a period ends in, for its read-outs: ``mj_kinematics`` and
+    ``mj_comPos`` (``ikfn[0]``, ``ikfn[3]``; the site's pose and its Jacobian need no more)
+    while every qpos and qvel entry is within :data:`MAXVAL`, else ``mj_forward``
+    (``forward``), as :meth:`robq_sim.plants.servo.ServoPlant._settle` does. The next
+    ``mj_step`` recomputes every other stage from qpos, qvel, act, ctrl and the applied
+    forces, and ``mj_forward`` writes none of those nor ``qacc_warmstart``, so the next
+    period is the same either way. Returns True where it ran ``mj_forward``."""
+    for i in range(qpos.shape[0]):
+        if not abs(qpos[i]) <= MAXVAL:
+            call_pp(forward, m, d)
+            return True
+    for i in range(qvel.shape[0]):
+        if not abs(qvel[i]) <= MAXVAL:
+            call_pp(forward, m, d)
+            return True
+    call_pp(ikfn[0], m, d)
+    call_pp(ikfn[3], m, d)
+    return False
+
+
+@njit(cache=True)
+def _readouts_now(ikfn, m, d, site, J, qvel, xpos, xmat, setpoint, tracker, qpos, qacc, warn,
+                  warn_counts, pos, states, quat, dvec, dist):  # pragma: no cover - compiled
+    """:func:`readouts` on the kinematics the data holds (no ``mj_forward``)."""
     nv = qvel.shape[0]
     for i in range(3):
         pos[i] = xpos[i]
@@ -217,7 +252,8 @@ def step(u, setpoint, tracker, q_target, warn_counts, limited, lo, hi, dq_max, l
     feed-forward ``ffv`` (3,) m/s (:func:`_feedforward` on the data ``ffd``; empty: none, its
     torques zeroed where they were held),
     the physics (:func:`period`, ``sfn[0]`` the address of ``mj_step``), ``sat``'s counts, the
-    torques of the last physics step, and :func:`readouts` (``sfn[1]`` that of ``mj_forward``).
+    torques of the last physics step, :func:`settle` (``sfn[1]`` the address of
+    ``mj_forward``) and the read-outs of :func:`readouts`.
     ``res`` (int64): [IK iterations, the physics steps' clip count, 1 if any limit count
     (velocity-limited periods, clipped periods, clipped or over-acceleration physics steps)
     grew else 0, the clipped periods' total ``clip_counts.sum()``, 1 if ``sat.any()`` else
@@ -277,8 +313,9 @@ def step(u, setpoint, tracker, q_target, warn_counts, limited, lo, hi, dq_max, l
         tau_servo[j] = actuator_force[j]
     res[2] = 1 if (over or res[1] != 0 or acc_after != acc_before) else 0
     res[3] = clips
-    return readouts(ikfn, sfn[1], m, d, site, J, qvel, xpos, xmat, setpoint, tracker, qpos, qacc,
-                    warn, warn_counts, pos, states, quat, dvec, dist)
+    settle(ikfn, sfn[1], m, d, qpos, qvel)
+    return _readouts_now(ikfn, m, d, site, J, qvel, xpos, xmat, setpoint, tracker, qpos, qacc,
+                         warn, warn_counts, pos, states, quat, dvec, dist)
 
 
 #: :func:`step_packed`'s tables: the names of :func:`step`'s arguments it takes as the
