@@ -304,8 +304,9 @@ def step(u, setpoint, warn_ref, guard, tracker, fn, m, d, nsub, ptr, site, body,
     :meth:`robq_sim.plants.arm.ArmPlant.step` takes it in Python: ``par[0:3] = u / 1000``,
     ``par[3:6] = setpoint``, no feed-forward, the tool force zero, ``sat`` cleared, the
     period (:func:`period` from step 0, ``state[1]`` its clips), then ``clip_counts += sat``
-    and the read-outs (:func:`robq_sim.plants._servo_kernel.readouts`, ``rofn`` the C
-    functions it takes and ``forward`` the address of mj_forward). Returns :data:`FUSED` plus
+    and the read-outs (:func:`robq_sim.plants._servo_kernel.readouts`: the kinematics of
+    :func:`~robq_sim.plants._servo_kernel.settle`, ``rofn`` the C functions it takes and
+    ``forward`` the address of mj_forward where it needs it). Returns :data:`FUSED` plus
     the read-outs' verdict, or the event of :func:`period` that stopped it (the plant then
     goes on as after that event); raises LinAlgError where :func:`period` does."""
     for i in range(3):

@@ -82,8 +82,8 @@ DONE, CHECK, PYTHON, SINGULAR = 0, 1, 2, 3
 @njit(cache=True)
 def readouts(ikfn, forward, m, d, site, J, qvel, xpos, xmat, setpoint, tracker, qpos, qacc,
              warn, warn_counts, pos, states, quat, dvec, dist):  # pragma: no cover - compiled
-    """After a period: ``mj_forward`` (``forward``, the address of it), then the tool's
-    read-outs as :class:`~robq_sim.plants.tool_readouts.ToolReadouts` computes them: ``pos``
+    """After a period: :func:`settle` (``forward`` the address of ``mj_forward``), then the
+    tool's read-outs as :class:`~robq_sim.plants.tool_readouts.ToolReadouts` computes them: ``pos``
     (3,) = the site's position (m); ``J`` (6, nv) = ``mj_jacSite`` at the site; ``states``
     (3, 2) = [(pos - setpoint) 1000, (J[:3] @ qvel) 1000] (mm, mm/s; the product numpy's
     ``cblas_dgemv``); ``quat`` (4,) = ``mju_mat2Quat`` of the site's frame; ``dist[0]`` =
@@ -91,7 +91,7 @@ def readouts(ikfn, forward, m, d, site, J, qvel, xpos, xmat, setpoint, tracker, 
     :data:`robq_sim.plants._ik_kernel.FN_NAMES`; ``dvec`` (3,) work. Returns :data:`CHECK`
     when ``warn`` differs from ``warn_counts`` (a new MuJoCo warning) or qpos, qvel or qacc
     holds a non-finite value (the divergence check names it), else :data:`DONE`."""
-    call_pp(forward, m, d)
+    settle(ikfn, forward, m, d, qpos, qvel)
     return _readouts_now(ikfn, m, d, site, J, qvel, xpos, xmat, setpoint, tracker, qpos, qacc,
                          warn, warn_counts, pos, states, quat, dvec, dist)
 
@@ -106,7 +106,7 @@ def settle(ikfn, forward, m, d, qpos, qvel):  # pragma: no cover - compiled
     """The kinematics of the state a period ends in, for its read-outs: ``mj_kinematics`` and
     ``mj_comPos`` (``ikfn[0]``, ``ikfn[3]``; the site's pose and its Jacobian need no more)
     while every qpos and qvel entry is within :data:`MAXVAL`, else ``mj_forward``
-    (``forward``), as :meth:`robq_sim.plants.servo.ServoPlant._settle` does. The next
+    (``forward``), as :meth:`robq_sim.plants.tool_readouts.ToolReadouts._settle` does. The next
     ``mj_step`` recomputes every other stage from qpos, qvel, act, ctrl and the applied
     forces, and ``mj_forward`` writes none of those nor ``qacc_warmstart``, so the next
     period is the same either way. Returns True where it ran ``mj_forward``."""
@@ -252,8 +252,8 @@ def step(u, setpoint, tracker, q_target, warn_counts, limited, lo, hi, dq_max, l
     feed-forward ``ffv`` (3,) m/s (:func:`_feedforward` on the data ``ffd``; empty: none, its
     torques zeroed where they were held),
     the physics (:func:`period`, ``sfn[0]`` the address of ``mj_step``), ``sat``'s counts, the
-    torques of the last physics step, :func:`settle` (``sfn[1]`` the address of
-    ``mj_forward``) and the read-outs of :func:`readouts`.
+    torques of the last physics step, and :func:`readouts` (``sfn[1]`` the address of
+    ``mj_forward``).
     ``res`` (int64): [IK iterations, the physics steps' clip count, 1 if any limit count
     (velocity-limited periods, clipped periods, clipped or over-acceleration physics steps)
     grew else 0, the clipped periods' total ``clip_counts.sum()``, 1 if ``sat.any()`` else
@@ -313,9 +313,8 @@ def step(u, setpoint, tracker, q_target, warn_counts, limited, lo, hi, dq_max, l
         tau_servo[j] = actuator_force[j]
     res[2] = 1 if (over or res[1] != 0 or acc_after != acc_before) else 0
     res[3] = clips
-    settle(ikfn, sfn[1], m, d, qpos, qvel)
-    return _readouts_now(ikfn, m, d, site, J, qvel, xpos, xmat, setpoint, tracker, qpos, qacc,
-                         warn, warn_counts, pos, states, quat, dvec, dist)
+    return readouts(ikfn, sfn[1], m, d, site, J, qvel, xpos, xmat, setpoint, tracker, qpos, qacc,
+                    warn, warn_counts, pos, states, quat, dvec, dist)
 
 
 #: :func:`step_packed`'s tables: the names of :func:`step`'s arguments it takes as the

@@ -526,6 +526,7 @@ class ArmPlant(ToolReadouts):
                 and all(map(math.isfinite, u_mm.tolist()))):  # a finite float64 (3,): as checked
             u_mm = as_vector("u_mm", u_mm, 3)
         self._ro_k = -1  # the state changes: no read-outs until a compiled period leaves them
+        self._counts_same = False
         if force is None and self._sampler is None and self.reference_motion is None and self._k:
             if self._k > 1:
                 if self._fused_step(u_mm):
@@ -581,7 +582,8 @@ class ArmPlant(ToolReadouts):
             self._i = int(st[0])
             self.physics_clip_count += int(st[1])
             self._raise_divergence(f"SVD of the tool Jacobian failed ({exc})")
-        self.physics_clip_count += int(st[1])
+        clips = int(st[1])
+        self.physics_clip_count += clips
         if event < kernel.FUSED:  # an event inside the period: on as the Python step goes
             self._physics_compiled(event)
             self._finish()
@@ -589,6 +591,7 @@ class ArmPlant(ToolReadouts):
         self._i = self._nsub
         if event != kernel.FUSED:
             self._check_divergence()
+        self._counts_same = not clips  # no torque clipped: no clip count moved
         self._k += 1
         self._ro_k = self._k
         self._ro_sp = self.setpoint.tobytes()
@@ -596,13 +599,13 @@ class ArmPlant(ToolReadouts):
         return True
 
     def _finish(self) -> None:
-        """The end of a period: the clip counts, mj_forward, the divergence check and the
-        read-outs (compiled where :meth:`_readouts_kernel` allows)."""
+        """The end of a period: the clip counts, the kinematics (:meth:`_settle`), the
+        divergence check and the read-outs (compiled where :meth:`_readouts_kernel` allows)."""
         self._clip_counts += self._sat
         self._i = self._nsub
         ro = self._readouts_kernel()
         if ro is None:
-            mujoco.mj_forward(self.model, self.data)
+            self._settle()
             self._check_divergence()
             self._k += 1
             return

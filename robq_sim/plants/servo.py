@@ -112,8 +112,6 @@ SERVO_ARCHITECTURES: tuple[str, ...] = ("joint-pd", "industrial", "servoj")
 _MM = 1000.0
 # A force equal to the limit within round-off counts as saturated.
 _SAT_RTOL = 1e-9
-#: MuJoCo's mjMAXVAL (mjmodel.h): its step takes a qpos or qvel entry beyond it as bad.
-_MAXVAL = 1e10
 
 
 def _where(target: Array) -> list[float]:
@@ -688,20 +686,6 @@ class ServoPlant(ToolReadouts):
         self._settle()
         self._check_divergence()
         self._k += 1
-
-    def _settle(self) -> None:
-        """The kinematics of the state a period ends in, for the read-outs: ``mj_kinematics``
-        and ``mj_comPos`` while every qpos and qvel entry is within MuJoCo's mjMAXVAL, else
-        ``mj_forward`` (:func:`robq_sim.plants._servo_kernel.settle`, the same calls: the next
-        ``mj_step`` recomputes every other stage, so the next period is the same either way;
-        the torques of the period were taken before)."""
-        m, d = self.model, self.data
-        lim = _MAXVAL
-        if all(abs(v) <= lim for v in d.qpos.tolist()) and all(abs(v) <= lim for v in d.qvel.tolist()):
-            mujoco.mj_kinematics(m, d)
-            mujoco.mj_comPos(m, d)
-        else:
-            mujoco.mj_forward(m, d)
 
     def _fused_args(self) -> _Packed | None:
         """The arguments of :func:`robq_sim.plants._servo_kernel.step` after ``max_iter``,

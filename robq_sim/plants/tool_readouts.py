@@ -31,6 +31,8 @@ from robq_sim.plants.arm_model import TRACKER_BODY
 __all__ = ["ForceSampler", "ToolReadouts", "joint_velocity"]
 
 _MM = 1000.0  # mm per m
+#: MuJoCo's mjMAXVAL (mjmodel.h): its step takes a qpos or qvel entry beyond it as bad.
+_MAXVAL = 1e10
 #: ``fn(k, t) -> (3,)`` N: the external force on the tool during control step k at t s.
 ForceSampler = Callable[[int, float], ArrayLike]
 
@@ -263,6 +265,22 @@ class ToolReadouts:
             vals = getattr(d, name).tolist()
             if not all(map(math.isfinite, vals)):  # in scalars: np.isfinite's verdict, ~5x cheaper
                 self._raise_divergence(f"non-finite {name} {vals}")
+
+    def _settle(self) -> None:
+        """The kinematics of the state a period ends in, for the read-outs and the checks:
+        ``mj_kinematics`` and ``mj_comPos`` (the site's pose and its Jacobian need no more)
+        while every qpos and qvel entry is within MuJoCo's mjMAXVAL, else ``mj_forward``
+        (:func:`robq_sim.plants._servo_kernel.settle`, the same calls). The next physics step
+        recomputes every other stage from qpos, qvel, act, ctrl and the applied forces, and
+        ``mj_forward`` writes none of those nor the solver's ``qacc_warmstart``, so the next
+        period is the same either way (tests/test_fused_period.py)."""
+        m, d = self.model, self.data
+        if (all(abs(v) <= _MAXVAL for v in d.qpos.tolist())
+                and all(abs(v) <= _MAXVAL for v in d.qvel.tolist())):
+            mujoco.mj_kinematics(m, d)
+            mujoco.mj_comPos(m, d)
+        else:
+            mujoco.mj_forward(m, d)
 
     # ------------------------------------------------------------------ kinematics helpers
     def _jac(self) -> Array:
