@@ -525,3 +525,37 @@ def test_settle_runs_mj_forward_beyond_mujocos_bound(servo: ServoPlant) -> None:
         assert _servo_kernel.settle(fa.arrays["ikfn"], fa.arrays["sfn"][1], m._address,
                                     b._address, b.qpos, b.qvel)
         assert a.qacc.tobytes() == b.qacc.tobytes() and a.cdof.tobytes() == b.cdof.tobytes()
+
+
+def _reading(tp, seed: int, slow: bool, planted: bool = False) -> bytes:
+    """The tracked plant's reading and extras after its last period, from the compiled
+    read-outs or (``slow``) from the tool position and the tracker's own distance."""
+    arm = tp.arm
+    saved = arm._ro_tracker, arm._ro.dist[0]
+    if slow:
+        arm._ro_tracker = None  # not the tracker's array: the read-outs' distance is not used
+    if planted:
+        arm._ro.dist[0] *= 1.0 + 1e-12
+    meas = tp.measure(np.random.default_rng(seed), tp.arm.k)
+    ex = tp.extras()
+    arm._ro_tracker, arm._ro.dist[0] = saved
+    out = b"".join(np.asarray(a).tobytes() for yv in meas for a in yv)
+    return out + b"".join(np.asarray(ex[k]).tobytes() for k in sorted(ex))
+
+
+def test_tracked_reading_from_the_read_outs_is_the_tool_positions_to_the_bit() -> None:
+    # After every compiled period the tracked plant reads the tool and the tracker's radius
+    # from the period's read-outs; the same reading, bounds and extras (bytes) as from the
+    # tool position and the tracker's own distance. Planted: the read-outs' distance off by
+    # one part in 1e12 (one ulp can round away in r = 15 um + 5 um/m d) changes the radius,
+    # and the comparison sees it.
+    from robq_sim.plants.arm_run import TrackedArmPlant
+
+    tp = TrackedArmPlant(ServoConfig())
+    tp.reset([np.zeros(2)] * 3)
+    for k, u in enumerate(_commands(8, 0.5, seed=6)):
+        tp.step([np.array([v]) for v in u], None)
+        if k:  # from the second period on, compiled
+            assert tp.arm._ro_k == tp.arm.k
+            assert _reading(tp, k, False) == _reading(tp, k, True)
+    assert _reading(tp, 0, False, planted=True) != _reading(tp, 0, True)

@@ -87,6 +87,8 @@ class TrackedArmPlant(Plant):
         self.latency_steps = latency_steps
         self._past: list[Array] = []  # tool positions (m) of the last latency_steps steps
         self._r_at: tuple[bytes, float] | None = None  # (position bytes, radius mm) of measure()
+        #: (the arm's step, radius mm) of a measure() from a compiled period's read-outs
+        self._r_fresh: tuple[int, float] | None = None
         #: Per-joint limit and clip counters of the run, updated after every step (the summary
         #: holds this dict, so summary.json has the final counts).
         self.limit_counts: dict[str, Any] = {}
@@ -228,7 +230,7 @@ class TrackedArmPlant(Plant):
             X0[:, 1] += self._motion.velocity * 1000.0
             self.arm.start_motion(self._motion.velocity, self._motion.acceleration)
         self.arm.reset(X0)
-        self._r_at = None
+        self._r_at = self._r_fresh = None
         self._past = [self.arm.tool_position()] * self.latency_steps
         self.limit_counts.update(self.arm.limit_counts())
 
@@ -265,11 +267,16 @@ class TrackedArmPlant(Plant):
         k: int,
         adversary: Adversary | None = None,
     ) -> Measurement:
-        pos = self._tool_seen()  # finite: the arm checks its state every period
-        tracker = self.tracker
-        dist = None if self.latency_steps else self.arm.fresh_tracker_distance(tracker.position_m)
-        # the radius as radius_of(pos) computes it, from the compiled period's distance
-        r = tracker.radius_of(pos) if dist is None else tracker.base_mm + tracker.per_metre_mm * dist
+        tracker, arm = self.tracker, self.arm
+        fresh = (not self.latency_steps and arm._ro_k == arm._k
+                 and arm._ro_tracker is tracker.position_m)
+        if fresh:  # the compiled period's read-outs: the tool now and its distance (m)
+            pos = arm._ro.pos  # read here, never kept: the next period overwrites it
+            # the radius as radius_of(pos) computes it, from the period's distance
+            r = tracker.base_mm + tracker.per_metre_mm * float(arm._ro.dist[0])
+        else:
+            pos = self._tool_seen()  # finite: the arm checks its state every period
+            r = tracker.radius_of(pos)
         V = np.array([[r * r]])
         direction = None
         if self.tracker.model == "worst":
@@ -282,18 +289,26 @@ class TrackedArmPlant(Plant):
             direction = signs / math.sqrt(3.0)
         y = tracker.reading_list(pos, r, rng, direction, self._setpoint_mm)
         self._last_r = r
-        self._r_at = (pos.tobytes(), r)  # for extras() at the same position
+        if fresh:  # for extras() while the read-outs are those of this period
+            self._r_at, self._r_fresh = None, (arm._k, r)
+        else:  # for extras() at the same position
+            self._r_at, self._r_fresh = (pos.tobytes(), r), None
         return [(np.array([y[0]]), V), (np.array([y[1]]), V), (np.array([y[2]]), V)]
 
     def extras(self) -> dict[str, Any]:
         a = self.arm
-        pos = a.tool_position()
-        at = self._r_at  # measure() has the radius if it read the tool at this position
-        r = at[1] if at is not None and at[0] == pos.tobytes() else self.tracker.radius_of(pos)
+        rf = self._r_fresh  # measure() has the radius if it read this period's read-outs
+        if rf is not None and rf[0] == a._k == a._ro_k:
+            ro = a._ro
+            pos, quat, r = ro.pos.copy(), ro.quat.copy(), rf[1]
+        else:
+            pos, quat = a.tool_position(), a.tool_quat()
+            at = self._r_at  # measure() has the radius if it read the tool at this position
+            r = at[1] if at is not None and at[0] == pos.tobytes() else self.tracker.radius_of(pos)
         saturated, clips = a.clip_state()
         out: dict[str, Any] = {
             "tool_pos": pos,                          # m, world frame
-            "tool_quat": a.tool_quat(),               # wxyz
+            "tool_quat": quat,                        # wxyz
             "qpos": a.qpos,                           # rad (a copy)
             "torque": a.torques,                      # N m, applied in the last period (a copy)
             "saturated": saturated,                   # any joint clipped in the last period

@@ -740,7 +740,7 @@ class ServoPlant(ToolReadouts):
             ff = self._no_ff
         elif not _plain3(ff):
             return False  # the Python step takes it as it comes
-        if not (_plain3(u) and _plain3(self.setpoint)):
+        if not (u.flags.c_contiguous and _plain3(self.setpoint)):  # u: a float64 (3,) (step)
             return False
         fa = self._fused_args()
         if fa is None:
