@@ -374,7 +374,8 @@ def test_a_strided_command_goes_the_python_way_with_the_same_bits(cls: str) -> N
         else:
             module = p._kernel
             p._kernel = type("K", (), {**{k: getattr(module, k) for k in module.__all__},
-                                       "step": staticmethod(_counting(module.step, calls))})
+                                       "step_packed": staticmethod(_counting(module.step_packed,
+                                                                             calls))})
         p.step(u)
         fused.append(bool(calls))
         states.append(p.data.qpos.tobytes() + p.data.qvel.tobytes() + p.axis_states().tobytes())
@@ -559,3 +560,57 @@ def test_tracked_reading_from_the_read_outs_is_the_tool_positions_to_the_bit() -
             assert tp.arm._ro_k == tp.arm.k
             assert _reading(tp, k, False) == _reading(tp, k, True)
     assert _reading(tp, 0, False, planted=True) != _reading(tp, 0, True)
+
+
+def _arm_kernel_trace(planted: bool) -> tuple[list, list]:
+    """Ten periods of two inverse-dynamics arms from the same state, one through the packed
+    kernel (``planted``: the addresses of the bias and passive forces swapped in its table,
+    so that the law reads each for the other), one through
+    the 38-argument kernel: per period the event and the state's and read-outs' bytes."""
+    from robq_sim.plants import _arm_kernel
+
+    traces = []
+    for packed in (True, False):
+        p = ArmPlant(ArmConfig())
+        p.compiled_physics = True
+        p.reset(np.zeros((3, 2)))
+        for _ in range(3):
+            p.step(np.array([0.2, -0.1, 0.1]))
+        fa = p._fused
+        ptr = fa.ptr.copy()
+        if planted:
+            i, j = (_arm_kernel.PACKED_ARRAYS.index(n) for n in ("bias", "passive"))
+            ptr[i], ptr[j] = ptr[j], ptr[i]
+        args = []
+        names = list(inspect.signature(_arm_kernel.step.py_func).parameters)[5:]
+        for name in names:
+            if name in fa.arrays:
+                args.append(fa.arrays[name])
+            elif name in _arm_kernel.PACKED_INTS:
+                args.append(int(fa.ival[_arm_kernel.PACKED_INTS.index(name)]))
+            else:
+                assert name == "warn"
+                args.append(p._warn_v)
+        out = []
+        for u in _commands(10, 0.5, seed=5):
+            head = (u, p.setpoint, p._warn_counts, p._guard.rows, _TRACKER)
+            if packed:
+                code = _arm_kernel.step_packed(*head, p._warn_v, ptr, fa.shape, fa.ival)
+            else:
+                code = _arm_kernel.step(*head, *args)
+            d, ro = p.data, p._ro
+            out.append((code, b"".join(np.asarray(a).tobytes() for a in (
+                d.qpos, d.qvel, d.ctrl, ro.states, ro.pos, ro.quat, ro.dist, p._clip_counts,
+                p._state))))
+        traces.append(out)
+    return traces[0], traces[1]
+
+
+def test_packed_arm_kernel_is_the_38_argument_kernel_to_the_bit() -> None:
+    # As for the servo: the same call on the same memory, every event and byte the same;
+    # planted, the addresses of the bias and passive forces swapped, and the comparison
+    # sees it.
+    packed, direct = _arm_kernel_trace(False)
+    assert packed == direct
+    bad, direct = _arm_kernel_trace(True)
+    assert bad != direct

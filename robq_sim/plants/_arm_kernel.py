@@ -22,14 +22,23 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit
+from numba import carray, njit
 
-from robq_sim.plants._mjc import call_pp, call_ppp, call_ppppi, call_pppppi
+from robq_sim.kernels import njit as declared_njit
+from robq_sim.plants._mjc import (
+    as_bool,
+    as_f64,
+    as_i64,
+    call_pp,
+    call_ppp,
+    call_ppppi,
+    call_pppppi,
+)
 from robq_sim.plants._servo_kernel import readouts
 
 __all__ = ["CONTACT_NEEDED", "DONE", "FUSED", "NEEDS_CONTACT", "NEW_WARNING", "NON_FINITE",
-           "PAR_SIZE", "TORQUE_NON_FINITE", "floor_clear", "inner_law", "mat_to_quat",
-           "orientation_error", "period", "step"]
+           "PACKED_ARRAYS", "PACKED_INTS", "PAR_SIZE", "TORQUE_NON_FINITE", "floor_clear",
+           "inner_law", "mat_to_quat", "orientation_error", "period", "step", "step_packed"]
 
 PAR_SIZE = 35
 #: Return code of :func:`inner_law`: the torque is not finite (nothing written).
@@ -328,3 +337,56 @@ def step(u, setpoint, warn_ref, guard, tracker, fn, m, d, nsub, ptr, site, body,
             clip_counts[j] += 1
     return FUSED + readouts(rofn, forward, m, d, site, J, qvel, pos, xmat, setpoint, tracker, qpos,
                             qacc, warn, warn_ref, ro_pos, ro_states, ro_quat, ro_work, ro_dist)
+
+
+#: :func:`step_packed`'s tables: the names of :func:`step`'s arguments it takes as the
+#: addresses and shapes of their arrays (``addr``, ``shape``) and as ints (``ival``), in
+#: these orders (:func:`robq_sim.plants._packing.pack`).
+PACKED_ARRAYS = ("fn", "ptr", "JJM", "qvel", "pos", "xmat", "bias", "passive", "par", "ctrl", "sat",
+                 "geom_xpos", "motion", "state", "force", "xfrc", "clip_counts", "rofn", "J", "qpos", "qacc",
+                 "ro_pos", "ro_states", "ro_quat", "ro_work", "ro_dist")
+PACKED_INTS = ("m", "d", "nsub", "site", "body", "forward")
+
+
+@declared_njit(cache=True)
+def step_packed(u, setpoint, warn_ref, guard, tracker, warn, addr, shape,
+                ival):  # pragma: no cover - compiled
+    """:func:`step` with the plant's fixed buffers and addresses packed (``addr`` the data
+    addresses of the arrays :data:`PACKED_ARRAYS` names, ``shape`` their shapes, ``ival`` the
+    ints of :data:`PACKED_INTS`; ``warn`` MuJoCo's warning counters, strided): the same call
+    of :func:`step` on the same memory, so the same bits; 9 arguments instead of 38."""
+    m = ival[0]
+    d = ival[1]
+    nsub = ival[2]
+    site = ival[3]
+    body = ival[4]
+    forward = ival[5]
+    fn = carray(as_i64(addr[0]), (shape[0, 0],))
+    ptr = carray(as_i64(addr[1]), (shape[1, 0],))
+    JJM = carray(as_f64(addr[2]), (shape[2, 0], shape[2, 1]))
+    qvel = carray(as_f64(addr[3]), (shape[3, 0],))
+    pos = carray(as_f64(addr[4]), (shape[4, 0],))
+    xmat = carray(as_f64(addr[5]), (shape[5, 0],))
+    bias = carray(as_f64(addr[6]), (shape[6, 0],))
+    passive = carray(as_f64(addr[7]), (shape[7, 0],))
+    par = carray(as_f64(addr[8]), (shape[8, 0],))
+    ctrl = carray(as_f64(addr[9]), (shape[9, 0],))
+    sat = carray(as_bool(addr[10]), (shape[10, 0],))
+    geom_xpos = carray(as_f64(addr[11]), (shape[11, 0], shape[11, 1]))
+    motion = carray(as_f64(addr[12]), (shape[12, 0],))
+    state = carray(as_i64(addr[13]), (shape[13, 0],))
+    force = carray(as_f64(addr[14]), (shape[14, 0],))
+    xfrc = carray(as_f64(addr[15]), (shape[15, 0],))
+    clip_counts = carray(as_i64(addr[16]), (shape[16, 0],))
+    rofn = carray(as_i64(addr[17]), (shape[17, 0],))
+    J = carray(as_f64(addr[18]), (shape[18, 0], shape[18, 1]))
+    qpos = carray(as_f64(addr[19]), (shape[19, 0],))
+    qacc = carray(as_f64(addr[20]), (shape[20, 0],))
+    ro_pos = carray(as_f64(addr[21]), (shape[21, 0],))
+    ro_states = carray(as_f64(addr[22]), (shape[22, 0], shape[22, 1]))
+    ro_quat = carray(as_f64(addr[23]), (shape[23, 0],))
+    ro_work = carray(as_f64(addr[24]), (shape[24, 0],))
+    ro_dist = carray(as_f64(addr[25]), (shape[25, 0],))
+    return step(u, setpoint, warn_ref, guard, tracker, fn, m, d, nsub, ptr, site, body, JJM, qvel, pos, xmat,
+                bias, passive, par, ctrl, sat, geom_xpos, warn, motion, state, force, xfrc, clip_counts, rofn,
+                forward, J, qpos, qacc, ro_pos, ro_states, ro_quat, ro_work, ro_dist)

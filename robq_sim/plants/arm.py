@@ -46,6 +46,7 @@ from robq_sim.arrays import Array
 from robq_sim.checks import as_vector
 from robq_sim.errors import ConfigError, InputError
 from robq_sim.kernels import first_call_notice, kernel_path
+from robq_sim.plants._packing import Packed, pack
 from robq_sim.plants.arm_model import (
     HOME_QPOS,
     JOINT_NAMES,
@@ -410,7 +411,7 @@ class ArmPlant(ToolReadouts):
         self._xfrc_v = d.xfrc_applied[self._tool_body, :3]
         self._init_readouts()
         self._ro_fns: tuple | None = None  # _readouts_kernel's, once looked up
-        self._fused: tuple | None = None  # _fused_step's fixed arguments, once built
+        self._fused: Packed | None = None  # _fused_step's fixed arguments, once packed
         # The compiled kernel (numba, ~0.5 s to import, its machine code cached on disk) is
         # imported by the first plant, not by importing this module.
         from robq_sim.plants import _arm_kernel
@@ -568,16 +569,18 @@ class ArmPlant(ToolReadouts):
             self._fused = None
         if self._fused is None:
             c, r = self._c, self._ro
-            self._fused = (
+            args = (
                 c.fn, c.m, c.d, self._nsub, c.ptr, self._site, self._tool_body, self._JJM,
                 d.qvel, self._pos_v, self._xmat_v, d.qfrc_bias, d.qfrc_passive, self._par,
                 d.ctrl, self._sat, d.geom_xpos, self._warn_v, self._motion_par, st,
                 self._force, self._xfrc_v, self._clip_counts, ro[1], ro[2], self._J, d.qpos,
                 d.qacc, r.pos, r.states, r.quat, r.work, r.dist)
+            self._fused = pack(kernel.step, 5, args, kernel.PACKED_ARRAYS, kernel.PACKED_INTS, ())
         tracker = self._tracker_at if self._tracker_at is not None else self.tracker_position
-        try:
-            event = kernel.step(u, self.setpoint, self._warn_counts, self._guard.rows, tracker,
-                                *self._fused)
+        fa = self._fused
+        try:  # the packed kernel: one dispatch of 9 arguments (robq_sim.plants._packing)
+            event = kernel.step_packed(u, self.setpoint, self._warn_counts, self._guard.rows,
+                                       tracker, self._warn_v, fa.ptr, fa.shape, fa.ival)
         except np.linalg.LinAlgError as exc:
             self._i = int(st[0])
             self.physics_clip_count += int(st[1])

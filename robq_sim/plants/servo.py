@@ -66,12 +66,11 @@ builder, the IK and the tuning harness are in servo_model.py, servo_ik.py, servo
 
 from __future__ import annotations
 
-import inspect
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass, fields
 from pathlib import Path
-from typing import Any, NamedTuple
+from typing import Any
 
 import mujoco
 import numpy as np
@@ -81,6 +80,7 @@ from robq_sim.arrays import Array
 from robq_sim.checks import as_vector
 from robq_sim.errors import ConfigError, InputError
 from robq_sim.kernels import first_call_notice, kernel_path
+from robq_sim.plants._packing import Packed, pack
 from robq_sim.plants.arm_model import TCP_SITE
 from robq_sim.plants.bandwidth import bandwidth_3db
 from robq_sim.plants.config_fields import check_arm_fields, config_flag, config_scalar, config_vector
@@ -434,7 +434,7 @@ class ServoPlant(ToolReadouts):
         self._step_kernel = _servo_kernel.step_packed
         self._DONE, self._PYTHON = _servo_kernel.DONE, _servo_kernel.PYTHON
         self._SINGULAR = _servo_kernel.SINGULAR
-        self._fused: _Packed | None = None
+        self._fused: Packed | None = None
         self._fused_cfg: ServoConfig | None = None
         self._last_ik: IKResult | None = None
         self._ik_fused = False  # True: last_ik is the fused step's, still in its buffers
@@ -687,7 +687,7 @@ class ServoPlant(ToolReadouts):
         self._check_divergence()
         self._k += 1
 
-    def _fused_args(self) -> _Packed | None:
+    def _fused_args(self) -> Packed | None:
         """The arguments of :func:`robq_sim.plants._servo_kernel.step` after ``max_iter``,
         the plant's own buffers and addresses, packed for
         :func:`~robq_sim.plants._servo_kernel.step_packed` (:func:`_pack_step_args`), or None
@@ -945,39 +945,13 @@ class ServoPlant(ToolReadouts):
         return self._acc_counts.copy()
 
 
-class _Packed(NamedTuple):
-    """:func:`robq_sim.plants._servo_kernel.step_packed`'s tables (its docstring) and the
-    arrays whose addresses ``ptr`` holds, by name (held: their memory lives with the tables)."""
-
-    ptr: Array
-    shape: Array
-    ival: Array
-    fval: Array
-    arrays: dict[str, Array]
-
-
-def _pack_step_args(args: tuple) -> _Packed:
+def _pack_step_args(args: tuple) -> Packed:
     """:func:`robq_sim.plants._servo_kernel.step`'s arguments after ``max_iter`` as
-    :func:`~robq_sim.plants._servo_kernel.step_packed` takes them: (addresses, shapes, ints,
-    floats, the arrays by name)."""
+    :func:`~robq_sim.plants._servo_kernel.step_packed` takes them
+    (:func:`robq_sim.plants._packing.pack`)."""
     from robq_sim.plants import _servo_kernel as K
 
-    names = list(inspect.signature(K.step.py_func).parameters)[15:]
-    given = dict(zip(names, args, strict=True))
-    arrays = []
-    for name in K.PACKED_ARRAYS:
-        a = given[name]
-        if not (type(a) is np.ndarray and a.flags.c_contiguous and a.ndim in (1, 2)
-                and a.dtype in (np.float64, np.int64, np.bool_)):
-            raise TypeError(f"{name}: expected a C-contiguous 1-D or 2-D float64, int64 or bool "
-                            f"array, found {type(a).__name__} {getattr(a, 'dtype', '')}")
-        arrays.append(a)
-    ptr = np.array([a.ctypes.data for a in arrays], dtype=np.int64)
-    shape = np.array([(a.shape[0], a.shape[1] if a.ndim == 2 else 0) for a in arrays],
-                     dtype=np.int64)
-    ival = np.array([int(given[n]) for n in K.PACKED_INTS], dtype=np.int64)
-    fval = np.array([float(given[n]) for n in K.PACKED_FLOATS], dtype=np.float64)
-    return _Packed(ptr, shape, ival, fval, dict(zip(K.PACKED_ARRAYS, arrays, strict=True)))
+    return pack(K.step, 15, args, K.PACKED_ARRAYS, K.PACKED_INTS, K.PACKED_FLOATS)
 
 
 def _plain3(v: Any) -> bool:
