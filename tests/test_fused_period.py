@@ -11,6 +11,10 @@ same result, so no tolerance applies.
 
 from __future__ import annotations
 
+import copy
+import inspect
+
+import mujoco
 import numpy as np
 import pytest
 
@@ -158,7 +162,7 @@ def test_readouts_kernel_names_a_planted_non_finite_value_or_warning(servo: Serv
     p.reset(np.zeros((3, 2)))
     for _ in range(3):
         p.step(np.array([0.3, 0.0, -0.2]))
-    fn = p._fused_args()[1]
+    fn = p._fused_args().arrays["ikfn"]
     assert _ik_kernel.check(fn)
     d = p.data
     qpos, qvel, qacc = d.qpos.copy(), d.qvel.copy(), d.qacc.copy()
@@ -168,7 +172,7 @@ def test_readouts_kernel_names_a_planted_non_finite_value_or_warning(servo: Serv
     elif bad is not None:
         {"qpos": qpos, "qvel": qvel, "qacc": qacc}[bad][4] = np.nan
     ro = p._ro
-    fwd = p._fused_args()[0][1]
+    fwd = p._fused_args().arrays["sfn"][1]
     # mj_forward recomputes qacc in the data; the planted copies are what the check reads
     code = _servo_kernel.readouts(fn, fwd, p.model._address, d._address, p._site, p._J, qvel,
                                   p._xpos_v, p._xmat_v, p.setpoint, _TRACKER, qpos, qacc,
@@ -246,7 +250,7 @@ def test_blas_calls_give_numpys_bits_on_thousands_of_random_inputs(servo: ServoP
     # the ddot belongs; its first three arguments are the ddot's, the others unread).
     from robq_sim.plants import _ik_kernel, _mjc
 
-    fn = servo._fused_args()[1]
+    fn = servo._fused_args().arrays["ikfn"]
     assert _ik_kernel.check(fn, trials=5000, seed=11)
     bad = fn.copy()
     bad[8] = _mjc.blas_address("cblas_dasum")
@@ -370,9 +374,243 @@ def test_a_strided_command_goes_the_python_way_with_the_same_bits(cls: str) -> N
         else:
             module = p._kernel
             p._kernel = type("K", (), {**{k: getattr(module, k) for k in module.__all__},
-                                       "step": staticmethod(_counting(module.step, calls))})
+                                       "step_packed": staticmethod(_counting(module.step_packed,
+                                                                             calls))})
         p.step(u)
         fused.append(bool(calls))
         states.append(p.data.qpos.tobytes() + p.data.qvel.tobytes() + p.axis_states().tobytes())
     assert states[0] == states[1]
     assert fused == [True, False]
+
+
+def _unpacked(p) -> tuple:
+    """The plant's packed tables (``_fused_args``) back as :func:`_servo_kernel.step`'s 70
+    arguments after ``ffv``."""
+    fa = p._fused_args()
+    out = []
+    for name in list(inspect.signature(_servo_kernel.step.py_func).parameters)[15:]:
+        if name in fa.arrays:
+            out.append(fa.arrays[name])
+        elif name in _servo_kernel.PACKED_INTS:
+            v = int(fa.ival[_servo_kernel.PACKED_INTS.index(name)])
+            out.append(bool(v) if name == "each" else v)
+        elif name in _servo_kernel.PACKED_FLOATS:
+            out.append(float(fa.fval[_servo_kernel.PACKED_FLOATS.index(name)]))
+        else:
+            assert name == "warn"
+            out.append(p._warn_v)
+    return tuple(out)
+
+
+def _kernel_trace(planted: str | None) -> tuple[list, list]:
+    """Ten periods of two plants from the same state, one through the packed kernel (with
+    ``planted`` swapped into the address of ``tau``), one through the 85-argument kernel:
+    per period the verdict and the state's and the buffers' bytes."""
+    traces = []
+    for packed in (True, False):
+        p = make_servo_plant(ServoConfig())
+        p.compiled_physics = True
+        p.reset(np.zeros((3, 2)))
+        for _ in range(3):
+            p.step(np.array([0.2, -0.1, 0.1]))
+        fa = p._fused_args()
+        ptr = fa.ptr.copy()
+        if planted is not None:
+            i, j = (_servo_kernel.PACKED_ARRAYS.index(n) for n in ("tau", planted))
+            ptr[i], ptr[j] = ptr[j], ptr[i]
+        ik, out = p.ik, []
+        for u in _commands(10, 0.5, seed=4):
+            head = (u, p.setpoint, _TRACKER, p._q_target, p._warn_counts, p._jnt_limited,
+                    p._jnt_lo, p._jnt_hi, p._dq_max, p._sat_level, p.acceleration_limits,
+                    ik.tol_m, ik.tol_rad, ik.max_iter, p._no_ff)
+            if packed:
+                code = _servo_kernel.step_packed(*head, p._warn_v, ptr, fa.shape, fa.ival, fa.fval)
+            else:
+                code = _servo_kernel.step(*head, *_unpacked(p))
+            d, ro = p.data, p._ro
+            out.append((code, b"".join(np.asarray(a).tobytes() for a in (
+                d.qpos, d.qvel, d.act, d.ctrl, p._q_target, p._tau, p._tau_servo, ro.states,
+                ro.pos, ro.quat, ro.dist, ro.res, p._clip_counts, p._vel_counts))))
+        traces.append(out)
+    return traces[0], traces[1]
+
+
+def test_packed_kernel_is_the_85_argument_kernel_to_the_bit() -> None:
+    # The packed step reads every buffer through its address: the same call of the same
+    # kernel on the same memory, so every verdict and byte agrees (no tolerance).
+    packed, direct = _kernel_trace(None)
+    assert packed == direct
+
+
+def test_packed_kernel_check_fails_on_a_planted_address() -> None:
+    # Planted: the addresses of the torques and the servo torques swapped in the table
+    # (each written where the other belongs): the comparison above sees it.
+    packed, direct = _kernel_trace("tau_servo")
+    assert packed != direct
+
+
+def test_packing_refuses_a_strided_buffer(servo: ServoPlant) -> None:
+    # A buffer the kernel cannot address as one C-contiguous block: refused when packed,
+    # naming it, never read through a wrong stride.
+    from robq_sim.plants.servo import _pack_step_args
+
+    args = list(_unpacked(servo))
+    i = list(inspect.signature(_servo_kernel.step.py_func).parameters)[15:].index("tau")
+    args[i] = np.zeros(12)[::2]
+    with pytest.raises(TypeError, match=r"^tau: expected a C-contiguous"):
+        _pack_step_args(tuple(args))
+
+
+def _after_one_step(p, base, way: str) -> tuple[bytes, bytes, int]:
+    """From a copy of ``base``: one physics step (the kinematics then lag one step behind),
+    then ``way`` ("forward": mj_forward; "settle": :func:`_servo_kernel.settle`; "kinematics":
+    mj_kinematics alone, planted); the site's pose and Jacobian as bytes, then the state after
+    ten more physics steps as bytes, and the constraints active in that first step."""
+    m = p.model
+    d = copy.copy(base)
+    mujoco.mj_step(m, d)
+    nefc = int(d.nefc)
+    fa = p._fused_args()
+    if way == "forward":
+        mujoco.mj_forward(m, d)
+    elif way == "settle":
+        assert not _servo_kernel.settle(fa.arrays["ikfn"], fa.arrays["sfn"][1], m._address,
+                                        d._address, d.qpos, d.qvel)
+    else:
+        mujoco.mj_kinematics(m, d)
+    J = np.zeros((6, m.nv))
+    mujoco.mj_jacSite(m, d, J[:3], J[3:], p._site)
+    read = d.site_xpos[p._site].tobytes() + d.site_xmat[p._site].tobytes() + J.tobytes()
+    mujoco.mj_step(m, d, 10)
+    after = b"".join(np.asarray(a).tobytes() for a in (
+        d.qpos, d.qvel, d.act, d.qacc, d.qacc_warmstart, d.qfrc_actuator, d.actuator_force))
+    return read, after, nefc
+
+
+@pytest.mark.parametrize("at_limit", [False, True])
+def test_settle_gives_the_read_outs_and_the_next_period_of_mj_forward(servo: ServoPlant,
+                                                                     at_limit: bool) -> None:
+    # A period ends in mj_kinematics + mj_comPos instead of mj_forward: the site's pose and
+    # Jacobian (the read-outs) and the next ten physics steps (state, accelerations, the
+    # solver's warm start, the torques) are the same bytes, with the constraint solver at
+    # work (the joints' friction loss; and a joint limit): it warm-starts from
+    # qacc_warmstart, which mj_forward does not write. Planted: mj_kinematics alone leaves the Jacobian stale.
+    p = servo
+    p.compiled_physics = True
+    p.reset(np.zeros((3, 2)))
+    for _ in range(3):
+        p.step(np.array([0.3, 0.0, -0.2]))
+    base = copy.copy(p.data)
+    if at_limit:
+        j = int(np.flatnonzero(p.model.jnt_limited)[1])
+        base.qpos[j] = p.model.jnt_range[j, 1] + 0.02
+    fwd, settled, planted = (_after_one_step(p, base, w) for w in ("forward", "settle", "kinematics"))
+    assert settled == fwd
+    # the solver was at work: a friction-loss row per joint, and the limit's row
+    assert fwd[2] == int((p.model.dof_frictionloss > 0).sum()) + at_limit > 0
+    assert planted[0] != fwd[0]
+
+
+def test_settle_runs_mj_forward_beyond_mujocos_bound(servo: ServoPlant) -> None:
+    # A qvel entry beyond mjMAXVAL (MuJoCo's next step warns and resets there): settle runs
+    # mj_forward itself, so the data is as mj_forward leaves it, to the bit.
+    p = servo
+    p.reset(np.zeros((3, 2)))
+    fa = p._fused_args()
+    m = p.model
+    for v in (2.0 * _servo_kernel.MAXVAL, np.nan):
+        a, b = copy.copy(p.data), copy.copy(p.data)
+        for d in (a, b):
+            d.qvel[2] = v
+        mujoco.mj_forward(m, a)
+        assert _servo_kernel.settle(fa.arrays["ikfn"], fa.arrays["sfn"][1], m._address,
+                                    b._address, b.qpos, b.qvel)
+        assert a.qacc.tobytes() == b.qacc.tobytes() and a.cdof.tobytes() == b.cdof.tobytes()
+
+
+def _reading(tp, seed: int, slow: bool, planted: bool = False) -> bytes:
+    """The tracked plant's reading and extras after its last period, from the compiled
+    read-outs or (``slow``) from the tool position and the tracker's own distance."""
+    arm = tp.arm
+    saved = arm._ro_tracker, arm._ro.dist[0]
+    if slow:
+        arm._ro_tracker = None  # not the tracker's array: the read-outs' distance is not used
+    if planted:
+        arm._ro.dist[0] *= 1.0 + 1e-12
+    meas = tp.measure(np.random.default_rng(seed), tp.arm.k)
+    ex = tp.extras()
+    arm._ro_tracker, arm._ro.dist[0] = saved
+    out = b"".join(np.asarray(a).tobytes() for yv in meas for a in yv)
+    return out + b"".join(np.asarray(ex[k]).tobytes() for k in sorted(ex))
+
+
+def test_tracked_reading_from_the_read_outs_is_the_tool_positions_to_the_bit() -> None:
+    # After every compiled period the tracked plant reads the tool and the tracker's radius
+    # from the period's read-outs; the same reading, bounds and extras (bytes) as from the
+    # tool position and the tracker's own distance. Planted: the read-outs' distance off by
+    # one part in 1e12 (one ulp can round away in r = 15 um + 5 um/m d) changes the radius,
+    # and the comparison sees it.
+    from robq_sim.plants.arm_run import TrackedArmPlant
+
+    tp = TrackedArmPlant(ServoConfig())
+    tp.reset([np.zeros(2)] * 3)
+    for k, u in enumerate(_commands(8, 0.5, seed=6)):
+        tp.step([np.array([v]) for v in u], None)
+        if k:  # from the second period on, compiled
+            assert tp.arm._ro_k == tp.arm.k
+            assert _reading(tp, k, False) == _reading(tp, k, True)
+    assert _reading(tp, 0, False, planted=True) != _reading(tp, 0, True)
+
+
+def _arm_kernel_trace(planted: bool) -> tuple[list, list]:
+    """Ten periods of two inverse-dynamics arms from the same state, one through the packed
+    kernel (``planted``: the addresses of the bias and passive forces swapped in its table,
+    so that the law reads each for the other), one through
+    the 38-argument kernel: per period the event and the state's and read-outs' bytes."""
+    from robq_sim.plants import _arm_kernel
+
+    traces = []
+    for packed in (True, False):
+        p = ArmPlant(ArmConfig())
+        p.compiled_physics = True
+        p.reset(np.zeros((3, 2)))
+        for _ in range(3):
+            p.step(np.array([0.2, -0.1, 0.1]))
+        fa = p._fused
+        ptr = fa.ptr.copy()
+        if planted:
+            i, j = (_arm_kernel.PACKED_ARRAYS.index(n) for n in ("bias", "passive"))
+            ptr[i], ptr[j] = ptr[j], ptr[i]
+        args = []
+        names = list(inspect.signature(_arm_kernel.step.py_func).parameters)[5:]
+        for name in names:
+            if name in fa.arrays:
+                args.append(fa.arrays[name])
+            elif name in _arm_kernel.PACKED_INTS:
+                args.append(int(fa.ival[_arm_kernel.PACKED_INTS.index(name)]))
+            else:
+                assert name == "warn"
+                args.append(p._warn_v)
+        out = []
+        for u in _commands(10, 0.5, seed=5):
+            head = (u, p.setpoint, p._warn_counts, p._guard.rows, _TRACKER)
+            if packed:
+                code = _arm_kernel.step_packed(*head, p._warn_v, ptr, fa.shape, fa.ival)
+            else:
+                code = _arm_kernel.step(*head, *args)
+            d, ro = p.data, p._ro
+            out.append((code, b"".join(np.asarray(a).tobytes() for a in (
+                d.qpos, d.qvel, d.ctrl, ro.states, ro.pos, ro.quat, ro.dist, p._clip_counts,
+                p._state))))
+        traces.append(out)
+    return traces[0], traces[1]
+
+
+def test_packed_arm_kernel_is_the_38_argument_kernel_to_the_bit() -> None:
+    # As for the servo: the same call on the same memory, every event and byte the same;
+    # planted, the addresses of the bias and passive forces swapped, and the comparison
+    # sees it.
+    packed, direct = _arm_kernel_trace(False)
+    assert packed == direct
+    bad, direct = _arm_kernel_trace(True)
+    assert bad != direct

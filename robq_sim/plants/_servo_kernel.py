@@ -13,8 +13,9 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit
+from numba import carray, njit
 
+from robq_sim.kernels import njit as declared_njit
 from robq_sim.plants._ik_kernel import (
     _COL,
     _NOTRANS,
@@ -25,9 +26,10 @@ from robq_sim.plants._ik_kernel import (
     _gemv,
     solve,
 )
-from robq_sim.plants._mjc import call_pp, call_ppppi
+from robq_sim.plants._mjc import as_bool, as_f64, as_i64, call_pp, call_ppppi
 
-__all__ = ["CHECK", "DONE", "PYTHON", "SINGULAR", "period", "physics_checks", "readouts", "step"]
+__all__ = ["CHECK", "DONE", "MAXVAL", "PACKED_ARRAYS", "PACKED_FLOATS", "PACKED_INTS", "PYTHON", "SINGULAR",
+           "period", "physics_checks", "readouts", "settle", "step", "step_packed"]
 
 
 @njit(cache=True)
@@ -80,8 +82,8 @@ DONE, CHECK, PYTHON, SINGULAR = 0, 1, 2, 3
 @njit(cache=True)
 def readouts(ikfn, forward, m, d, site, J, qvel, xpos, xmat, setpoint, tracker, qpos, qacc,
              warn, warn_counts, pos, states, quat, dvec, dist):  # pragma: no cover - compiled
-    """After a period: ``mj_forward`` (``forward``, the address of it), then the tool's
-    read-outs as :class:`~robq_sim.plants.tool_readouts.ToolReadouts` computes them: ``pos``
+    """After a period: :func:`settle` (``forward`` the address of ``mj_forward``), then the
+    tool's read-outs as :class:`~robq_sim.plants.tool_readouts.ToolReadouts` computes them: ``pos``
     (3,) = the site's position (m); ``J`` (6, nv) = ``mj_jacSite`` at the site; ``states``
     (3, 2) = [(pos - setpoint) 1000, (J[:3] @ qvel) 1000] (mm, mm/s; the product numpy's
     ``cblas_dgemv``); ``quat`` (4,) = ``mju_mat2Quat`` of the site's frame; ``dist[0]`` =
@@ -89,7 +91,42 @@ def readouts(ikfn, forward, m, d, site, J, qvel, xpos, xmat, setpoint, tracker, 
     :data:`robq_sim.plants._ik_kernel.FN_NAMES`; ``dvec`` (3,) work. Returns :data:`CHECK`
     when ``warn`` differs from ``warn_counts`` (a new MuJoCo warning) or qpos, qvel or qacc
     holds a non-finite value (the divergence check names it), else :data:`DONE`."""
-    call_pp(forward, m, d)
+    settle(ikfn, forward, m, d, qpos, qvel)
+    return _readouts_now(ikfn, m, d, site, J, qvel, xpos, xmat, setpoint, tracker, qpos, qacc,
+                         warn, warn_counts, pos, states, quat, dvec, dist)
+
+
+#: MuJoCo's mjMAXVAL: mj_step's checks take a qpos or qvel entry beyond it (or not finite)
+#: as bad (a warning and a reset).
+MAXVAL = 1e10
+
+
+@njit(cache=True)
+def settle(ikfn, forward, m, d, qpos, qvel):  # pragma: no cover - compiled
+    """The kinematics of the state a period ends in, for its read-outs: ``mj_kinematics`` and
+    ``mj_comPos`` (``ikfn[0]``, ``ikfn[3]``; the site's pose and its Jacobian need no more)
+    while every qpos and qvel entry is within :data:`MAXVAL`, else ``mj_forward``
+    (``forward``), as :meth:`robq_sim.plants.tool_readouts.ToolReadouts._settle` does. The next
+    ``mj_step`` recomputes every other stage from qpos, qvel, act, ctrl and the applied
+    forces, and ``mj_forward`` writes none of those nor ``qacc_warmstart``, so the next
+    period is the same either way. Returns True where it ran ``mj_forward``."""
+    for i in range(qpos.shape[0]):
+        if not abs(qpos[i]) <= MAXVAL:
+            call_pp(forward, m, d)
+            return True
+    for i in range(qvel.shape[0]):
+        if not abs(qvel[i]) <= MAXVAL:
+            call_pp(forward, m, d)
+            return True
+    call_pp(ikfn[0], m, d)
+    call_pp(ikfn[3], m, d)
+    return False
+
+
+@njit(cache=True)
+def _readouts_now(ikfn, m, d, site, J, qvel, xpos, xmat, setpoint, tracker, qpos, qacc, warn,
+                  warn_counts, pos, states, quat, dvec, dist):  # pragma: no cover - compiled
+    """:func:`readouts` on the kinematics the data holds (no ``mj_forward``)."""
     nv = qvel.shape[0]
     for i in range(3):
         pos[i] = xpos[i]
@@ -215,7 +252,8 @@ def step(u, setpoint, tracker, q_target, warn_counts, limited, lo, hi, dq_max, l
     feed-forward ``ffv`` (3,) m/s (:func:`_feedforward` on the data ``ffd``; empty: none, its
     torques zeroed where they were held),
     the physics (:func:`period`, ``sfn[0]`` the address of ``mj_step``), ``sat``'s counts, the
-    torques of the last physics step, and :func:`readouts` (``sfn[1]`` that of ``mj_forward``).
+    torques of the last physics step, and :func:`readouts` (``sfn[1]`` the address of
+    ``mj_forward``).
     ``res`` (int64): [IK iterations, the physics steps' clip count, 1 if any limit count
     (velocity-limited periods, clipped periods, clipped or over-acceleration physics steps)
     grew else 0, the clipped periods' total ``clip_counts.sum()``, 1 if ``sat.any()`` else
@@ -277,3 +315,105 @@ def step(u, setpoint, tracker, q_target, warn_counts, limited, lo, hi, dq_max, l
     res[3] = clips
     return readouts(ikfn, sfn[1], m, d, site, J, qvel, xpos, xmat, setpoint, tracker, qpos, qacc,
                     warn, warn_counts, pos, states, quat, dvec, dist)
+
+
+#: :func:`step_packed`'s tables: the names of :func:`step`'s arguments it takes as the
+#: addresses and shapes of their arrays (``ptr``, ``shape``), as ints (``ival``, ``each`` 0
+#: or 1) and as floats (``fval``), in these orders.
+PACKED_ARRAYS = ("sfn", "ikfn", "shoulder", "target", "q", "ik_qpos", "ik_xpos", "ik_xmat", "ik_quat",
+                 "ik_eo", "quat_ref", "ik_err", "ik_J", "A", "work", "y", "dq", "ipiv", "ints", "reg", "at_q",
+                 "at", "posture", "g", "Jg", "vel_counts", "dq_prev", "ctrl", "qfrc_applied", "tau_ff",
+                 "xfrc", "force", "no_ctrl", "actuator_force", "qfrc_actuator", "qacc", "sat", "acc_counts",
+                 "clip_counts", "tau", "tau_servo", "J", "qvel", "xpos", "xmat", "qpos", "pos", "states",
+                 "quat", "dvec", "dist", "res", "ff_qpos", "J_ff", "twist", "qd", "kv", "lim")
+PACKED_INTS = ("m", "d", "ikd", "ik_site", "site", "nsub", "each", "ffd")
+PACKED_FLOATS = ("reach_max", "step_max", "gain")
+
+
+@declared_njit(cache=True)
+def step_packed(u, setpoint, tracker, q_target, warn_counts, limited, lo, hi, dq_max, level,
+                amax, tol_m, tol_rad, max_iter, ffv, warn, ptr, shape, ival,
+                fval):  # pragma: no cover - compiled
+    """:func:`step` with the plant's fixed buffers and addresses packed: ``ptr`` (int64) the
+    data addresses of the arrays :data:`PACKED_ARRAYS` names (float64, int64 or bool, each
+    C-contiguous, alive as long as the plant that holds them), ``shape`` (int64, (len, 2))
+    their shapes (a 1-D array's second entry unused), ``ival`` the ints of
+    :data:`PACKED_INTS` and ``fval`` the floats of :data:`PACKED_FLOATS`; ``warn`` MuJoCo's
+    warning counters (strided). The same call of :func:`step` on the same memory, so the same
+    bits; one dispatch of 20 arguments instead of 85."""
+    m = ival[0]
+    d = ival[1]
+    ikd = ival[2]
+    ik_site = ival[3]
+    site = ival[4]
+    nsub = ival[5]
+    each = ival[6] != 0
+    ffd = ival[7]
+    reach_max = fval[0]
+    step_max = fval[1]
+    gain = fval[2]
+    sfn = carray(as_i64(ptr[0]), (shape[0, 0],))
+    ikfn = carray(as_i64(ptr[1]), (shape[1, 0],))
+    shoulder = carray(as_f64(ptr[2]), (shape[2, 0],))
+    target = carray(as_f64(ptr[3]), (shape[3, 0],))
+    q = carray(as_f64(ptr[4]), (shape[4, 0],))
+    ik_qpos = carray(as_f64(ptr[5]), (shape[5, 0],))
+    ik_xpos = carray(as_f64(ptr[6]), (shape[6, 0],))
+    ik_xmat = carray(as_f64(ptr[7]), (shape[7, 0],))
+    ik_quat = carray(as_f64(ptr[8]), (shape[8, 0],))
+    ik_eo = carray(as_f64(ptr[9]), (shape[9, 0],))
+    quat_ref = carray(as_f64(ptr[10]), (shape[10, 0],))
+    ik_err = carray(as_f64(ptr[11]), (shape[11, 0],))
+    ik_J = carray(as_f64(ptr[12]), (shape[12, 0], shape[12, 1]))
+    A = carray(as_f64(ptr[13]), (shape[13, 0], shape[13, 1]))
+    work = carray(as_f64(ptr[14]), (shape[14, 0], shape[14, 1]))
+    y = carray(as_f64(ptr[15]), (shape[15, 0],))
+    dq = carray(as_f64(ptr[16]), (shape[16, 0],))
+    ipiv = carray(as_i64(ptr[17]), (shape[17, 0],))
+    ints = carray(as_i64(ptr[18]), (shape[18, 0],))
+    reg = carray(as_f64(ptr[19]), (shape[19, 0], shape[19, 1]))
+    at_q = carray(as_f64(ptr[20]), (shape[20, 0],))
+    at = carray(as_f64(ptr[21]), (shape[21, 0],))
+    posture = carray(as_f64(ptr[22]), (shape[22, 0],))
+    g = carray(as_f64(ptr[23]), (shape[23, 0],))
+    Jg = carray(as_f64(ptr[24]), (shape[24, 0],))
+    vel_counts = carray(as_i64(ptr[25]), (shape[25, 0],))
+    dq_prev = carray(as_f64(ptr[26]), (shape[26, 0],))
+    ctrl = carray(as_f64(ptr[27]), (shape[27, 0],))
+    qfrc_applied = carray(as_f64(ptr[28]), (shape[28, 0],))
+    tau_ff = carray(as_f64(ptr[29]), (shape[29, 0],))
+    xfrc = carray(as_f64(ptr[30]), (shape[30, 0],))
+    force = carray(as_f64(ptr[31]), (shape[31, 0],))
+    no_ctrl = carray(as_f64(ptr[32]), (shape[32, 0], shape[32, 1]))
+    actuator_force = carray(as_f64(ptr[33]), (shape[33, 0],))
+    qfrc_actuator = carray(as_f64(ptr[34]), (shape[34, 0],))
+    qacc = carray(as_f64(ptr[35]), (shape[35, 0],))
+    sat = carray(as_bool(ptr[36]), (shape[36, 0],))
+    acc_counts = carray(as_i64(ptr[37]), (shape[37, 0],))
+    clip_counts = carray(as_i64(ptr[38]), (shape[38, 0],))
+    tau = carray(as_f64(ptr[39]), (shape[39, 0],))
+    tau_servo = carray(as_f64(ptr[40]), (shape[40, 0],))
+    J = carray(as_f64(ptr[41]), (shape[41, 0], shape[41, 1]))
+    qvel = carray(as_f64(ptr[42]), (shape[42, 0],))
+    xpos = carray(as_f64(ptr[43]), (shape[43, 0],))
+    xmat = carray(as_f64(ptr[44]), (shape[44, 0],))
+    qpos = carray(as_f64(ptr[45]), (shape[45, 0],))
+    pos = carray(as_f64(ptr[46]), (shape[46, 0],))
+    states = carray(as_f64(ptr[47]), (shape[47, 0], shape[47, 1]))
+    quat = carray(as_f64(ptr[48]), (shape[48, 0],))
+    dvec = carray(as_f64(ptr[49]), (shape[49, 0],))
+    dist = carray(as_f64(ptr[50]), (shape[50, 0],))
+    res = carray(as_i64(ptr[51]), (shape[51, 0],))
+    ff_qpos = carray(as_f64(ptr[52]), (shape[52, 0],))
+    J_ff = carray(as_f64(ptr[53]), (shape[53, 0], shape[53, 1]))
+    twist = carray(as_f64(ptr[54]), (shape[54, 0],))
+    qd = carray(as_f64(ptr[55]), (shape[55, 0],))
+    kv = carray(as_f64(ptr[56]), (shape[56, 0],))
+    lim = carray(as_f64(ptr[57]), (shape[57, 0],))
+    return step(u, setpoint, tracker, q_target, warn_counts, limited, lo, hi, dq_max, level, amax, tol_m,
+                tol_rad, max_iter, ffv, sfn, ikfn, m, d, ikd, ik_site, site, nsub, each, shoulder, reach_max,
+                target, q, ik_qpos, ik_xpos, ik_xmat, ik_quat, ik_eo, quat_ref, ik_err, ik_J, A, work, y, dq,
+                ipiv, ints, reg, at_q, at, step_max, posture, gain, g, Jg, vel_counts, dq_prev, ctrl,
+                qfrc_applied, tau_ff, xfrc, force, no_ctrl, actuator_force, qfrc_actuator, qacc, sat,
+                acc_counts, clip_counts, tau, tau_servo, warn, J, qvel, xpos, xmat, qpos, pos, states, quat,
+                dvec, dist, res, ffd, ff_qpos, J_ff, twist, qd, kv, lim)
