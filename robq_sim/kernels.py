@@ -48,6 +48,7 @@ from robq_sim.progress import notice, progress_enabled, progress_lines
 __all__ = [
     "ENV",
     "KERNEL_MODULES",
+    "KERNEL_SOURCES",
     "NOTICE_AFTER_S",
     "declare_all",
     "first_call_notice",
@@ -66,6 +67,11 @@ ENV = "ROBQ_KERNELS"
 KERNEL_MODULES = ("robq_sim.control._fast_kernels", "robq_sim.sets.filter_kernels",
                   "robq_sim.plants._arm_kernel", "robq_sim.plants._servo_kernel",
                   "robq_sim.plants._ik_kernel")
+#: The modules whose values the kernels' machine code holds without defining a kernel
+#: (constants, intrinsics, the slots of a kernel's output): with KERNEL_MODULES they make
+#: the marker's key, so that a change to one of them recompiles the kernels.
+KERNEL_SOURCES = (*KERNEL_MODULES, "robq_sim.plants._mjc", "robq_sim.sets.kernel_layout",
+                  "robq_sim.linalg")
 #: A lock of a background compile older than this (s) is taken as left by a dead one.
 STALE_LOCK_S = 900.0
 
@@ -264,8 +270,8 @@ def _cache_dir() -> Path:
 
 
 def _key() -> str:
-    """The sources' identity as numba's cache checks it (path, mtime, size of each kernel
-    module's file), with numba's and Python's versions."""
+    """The sources' identity as numba's cache checks it (path, mtime, size of the file of
+    each module of :data:`KERNEL_SOURCES`), with numba's and Python's versions."""
     from importlib import metadata
 
     h = hashlib.sha256()
@@ -274,7 +280,7 @@ def _key() -> str:
     except metadata.PackageNotFoundError:
         h.update(b"no numba")
     h.update(sys.version.encode() + sys.executable.encode())
-    for name in KERNEL_MODULES:
+    for name in KERNEL_SOURCES:
         spec = importlib.util.find_spec(name)
         origin = spec.origin if spec is not None else None
         if origin is None:

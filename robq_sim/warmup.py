@@ -6,8 +6,9 @@ compiled path from the first run on. It imports every kernel module and compiles
 kernel declared with a signature (which a run compiles only on its first call), runs two
 steps of ``paper-example2``, ``arm`` and ``arm-servo`` on the compiled path (so the kernels
 numba compiles on their first call, the arm plants' among them, are cached too), and leaves
-the marker that
-:func:`robq_sim.kernels.kernels_compiled` reads.
+the marker that :func:`robq_sim.kernels.kernels_compiled` reads. When the sources changed
+since the last compile it first empties numba's cache of every kernel
+(:func:`flush_stale_caches`).
 """
 
 from __future__ import annotations
@@ -19,7 +20,36 @@ from pathlib import Path
 
 from robq_sim.kernels import KERNEL_MODULES, declare_all, marker_path, set_kernel_path
 
-__all__ = ["compile_kernels"]
+__all__ = ["compile_kernels", "flush_stale_caches"]
+
+
+def flush_stale_caches() -> int:
+    """Empty numba's cache of every kernel of :data:`KERNEL_MODULES` when the sources
+    changed since the last compile (the marker of these sources is missing and one of
+    earlier sources is there).
+
+    numba keys a kernel's cache entry by its own file only: a kernel that calls a kernel of
+    another module (the servo step calls the IK's) would load its old machine code after a
+    change to that module alone. The marker's key covers every kernel source, so a compile
+    after any change recompiles every kernel from its source.
+
+    Returns
+    -------
+    int
+        The number of kernels whose cache was emptied (0 when nothing changed, or on a
+        first compile).
+    """
+    marker = marker_path()
+    if marker.exists() or not any(p != marker for p in marker.parent.glob("robq-kernels-*.ok")):
+        return 0
+    seen: set[int] = set()  # a kernel imported by another module is flushed once
+    for name in KERNEL_MODULES:
+        for obj in list(vars(importlib.import_module(name)).values()):
+            flush = getattr(getattr(obj, "_cache", None), "flush", None)
+            if callable(flush) and id(obj) not in seen:
+                flush()
+                seen.add(id(obj))
+    return len(seen)
 
 
 def compile_kernels() -> Path:
@@ -64,6 +94,7 @@ def main(argv: list[str]) -> int:
         0.
     """
     try:
+        flush_stale_caches()
         compile_kernels()
     finally:
         if argv:

@@ -325,3 +325,76 @@ def test_a_slow_first_call_of_a_declared_kernel_prints_the_notice(monkeypatch, c
         assert capsys.readouterr().err == ""
     finally:
         set_progress(None)
+
+
+_CALLEE_SOURCE = """
+from robq_sim.kernels import njit
+
+@njit(cache=True)
+def callee(x):
+    return x + {add}
+"""
+
+_CALLER_SOURCE = """
+from robq_sim.kernels import njit
+from callee_for_test import callee
+
+@njit(cache=True)
+def caller(x):
+    return 2.0 * callee(x)
+"""
+
+_CALLER_PROBE = """
+import json, sys
+import robq_sim.warmup as warmup
+flush = sys.argv[1:2] == ["flush"]
+if flush:
+    warmup.KERNEL_MODULES = ("caller_for_test", "callee_for_test")
+    warmup.marker_path = lambda: __import__("pathlib").Path(sys.argv[2]) / "robq-kernels-new.ok"
+    print(json.dumps({"flushed": warmup.flush_stale_caches()}))
+else:
+    import caller_for_test as m
+    print(json.dumps({"value": m.caller(1.0)}))
+"""
+
+
+def _caller_probe(tmp_path, *args: str) -> dict[str, Any]:
+    import json
+    import os
+    import subprocess
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    env = {**os.environ, "NUMBA_CACHE_DIR": str(tmp_path / "cache"),
+           "PYTHONPATH": os.pathsep.join((str(tmp_path), str(root)))}
+    proc = subprocess.run([sys.executable, "-c", _CALLER_PROBE, *args], capture_output=True,
+                          text=True, env=env, cwd=tmp_path, timeout=300, check=False)
+    assert proc.returncode == 0, proc.stderr
+    return dict(json.loads(proc.stdout.strip().splitlines()[-1]))
+
+
+def test_a_change_to_a_callees_module_alone_recompiles_its_callers(tmp_path):
+    """numba's cache checks a kernel's own file only: after a change to the module of a
+    kernel it calls, its old machine code is loaded (the probe sees the old value). The
+    background compile's flush (the marker of these sources missing, an earlier one there)
+    empties every kernel's cache, so the next process computes from the new source; with
+    the current marker there, or none at all, it flushes nothing."""
+    import os
+    import time
+
+    (tmp_path / "caller_for_test.py").write_text(_CALLER_SOURCE)
+    (tmp_path / "callee_for_test.py").write_text(_CALLEE_SOURCE.format(add="1.0"))
+    assert _caller_probe(tmp_path)["value"] == 4.0  # 2 (1 + 1)
+    markers = tmp_path / "markers"
+    markers.mkdir()
+    assert _caller_probe(tmp_path, "flush", str(markers))["flushed"] == 0  # no marker at all
+    callee = tmp_path / "callee_for_test.py"
+    callee.write_text(_CALLEE_SOURCE.format(add="2.0"))
+    later = time.time() + 5
+    os.utime(callee, (later, later))  # a later mtime, whatever the file system's resolution
+    assert _caller_probe(tmp_path)["value"] == 4.0  # the stale machine code numba keeps
+    (markers / "robq-kernels-old.ok").write_text("")
+    assert _caller_probe(tmp_path, "flush", str(markers))["flushed"] == 2
+    assert _caller_probe(tmp_path)["value"] == 6.0  # 2 (1 + 2): compiled from the new source
+    (markers / "robq-kernels-new.ok").write_text("")
+    assert _caller_probe(tmp_path, "flush", str(markers))["flushed"] == 0  # up to date
