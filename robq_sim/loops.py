@@ -412,6 +412,16 @@ class LoopBank:
         self.us: list[Array] = []
         self._U: Array | None = None
         self._out_w = self._fk.OUT_HEAD + 2 * self._m
+        #: the last :meth:`control` when the bank decided every loop on its compiled path:
+        #: (k, its output rows as lists, solve_ms per loop, the controls (L, m), W(k)
+        #: stacked (L, n, n), held until the next step's look-up); else None
+        self.controlled: tuple[int, list[list[float]], float, Array, Array] | None = None
+        #: the last :meth:`update` when every loop stepped in the bank with no reference
+        #: shift: (k + 1, x (L, n), y (L, p), V (L, p, p), xhat (L, n), P (L, n, n), the
+        #: filter output rows as lists, filter_ms per loop); else None. The arrays are the
+        #: bank's own for that step (not reused), the values the loops' objects hold.
+        self.updated: tuple[int, Array, Array, Array, Array, Array, list[list[float]],
+                            float] | None = None
 
     @classmethod
     def of(cls, loops: Sequence[Loop], scales: Sequence[object],
@@ -519,6 +529,7 @@ class LoopBank:
             shared equally: ``solve_ms``); None when the bank does not take the step
             (a loop's model has no compiled pack).
         """
+        self.controlled = None
         Ws = self._const_W if self._const_W is not None else [w(k) for w in self._sched]
         keys = [W.tobytes() for W in Ws]
         if keys != self._keys:
@@ -554,7 +565,8 @@ class LoopBank:
             us = [r.u for r in res]
             self._U = None
         else:
-            self._U = out[:, 9:e]
+            self._U = U = out[:, 9:e]
+            self.controlled = (k, vals, ms, U, self._Wst)
         self.us = us
         return res  # type: ignore[return-value]
 
@@ -606,6 +618,7 @@ class LoopBank:
             not take the step (a reading of another shape or type), no loop stepped.
         """
         sk = self._sk
+        self.updated = None
         if not self._fresh and not self._gather():
             return None
         try:
@@ -633,13 +646,13 @@ class LoopBank:
         vals = out.tolist()
         xs = X.tolist()
         new, obj = tuple.__new__, object.__new__
-        fresh = True
+        fresh = plain = True
         loops, filters = self.loops, self._filters
         for j in range(L):
             v, lo, lp = vals[j], seen[j], loops[j]
             if v[_OUT_SIZE] != 0.0:  # the general path, as the loop's own update takes it
                 lp.update(k, us[j], lo.y, lo.V, lo.shift)  # type: ignore[attr-defined]
-                fresh = False
+                fresh = plain = False
                 continue
             f = filters[j]
             c, S = xo[j], Po[j]
@@ -660,7 +673,9 @@ class LoopBank:
             if shift is not None:
                 f.estimate = Ellipsoid.trusted(c - shift, S)
                 y = y - lp.model.system.C @ shift
-                fresh = False
+                fresh = plain = False
             lp.y, lp.V, lp.u_prev = y, lo.V, us[j]  # type: ignore[attr-defined]
         self._X, self._P, self._fresh = xo, Po, fresh
+        if plain:
+            self.updated = (k + 1, X, Y, V, xo, Po, vals, ms)
         return 0 if code == sk.BANK_OK else 2

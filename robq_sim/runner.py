@@ -274,18 +274,22 @@ def _controller_choice(sc: Scenario, controller: str | Controller | Callable[...
 class _Step(NamedTuple):
     """A step whose record is not yet complete: the loops' states at k (each the fields of
     :meth:`Loop.state`'s LoopState) and the plant's extras, as they were at k, and the
-    controls decided at k so far."""
+    controls decided at k so far; ``banked``: the loop bank's stacked arrays of the
+    update into k (:attr:`LoopBank.updated`) when it stepped every loop, else None."""
 
     k: int
     states: list[tuple[Any, ...]]
     extras: dict[str, Any]
     controls: list[ControlResult]
+    banked: tuple[Any, ...] | None = None
 
 
-def _observed(loops: Sequence[Loop], obs: Observation) -> _Step:
+def _observed(loops: Sequence[Loop], obs: Observation, bank: LoopBank | None = None) -> _Step:
     k = obs.k  # Loop.state's fields, without the LoopState (built only for a record)
+    upd = bank.updated if bank is not None else None
     return _Step(k, [(x, lp.y, lp.V, lp.filter.estimate, lp.model.W(k), lp.last, lp.last_ms)
-                     for lp, x in zip(loops, obs.states, strict=True)], obs.extras, [])
+                     for lp, x in zip(loops, obs.states, strict=True)], obs.extras, [],
+                 upd if upd is not None and upd[0] == k else None)
 
 
 _EPS = float(np.finfo(float).eps)
@@ -524,9 +528,9 @@ def run_loops(env: Environment, loops: Sequence[Loop], steps: int, dt: float,
                 x_old = [x if lo.shift is None else x + lo.shift
                          for x, lo in zip(states, seen, strict=True)]
                 emitting = True
-                _emit(sinks, loops, cur, dt, x_old)
+                _emit(sinks, loops, cur, dt, x_old, bank)
                 emitting = False
-                cur = _observed(loops, obs)
+                cur = _observed(loops, obs, bank)
             if sigs.signum is not None:
                 raise RunInterrupted(sigs.signum, steps)
             emitting = True
@@ -558,20 +562,29 @@ def _sinks(recorders: Sequence[Recorder], loops: Sequence[Loop]) -> list[tuple[R
 
 
 def _emit(sinks: Sequence[tuple[Recorder, StepWriter | None]], loops: Sequence[Loop], step: _Step,
-          dt: float, x_next: Sequence[Array] | None) -> None:
+          dt: float, x_next: Sequence[Array] | None, bank: LoopBank | None = None) -> None:
     """Hand ``step`` to the recorders, with the stage costs when it completed (x_next): to
-    a recorder's writer, or as a :class:`StepRecord` (built once, only when one reads it)."""
+    a recorder's writer (from the loop bank's stacked arrays when the bank took both the
+    update into k and the controls at k, for a writer that reads them), or as a
+    :class:`StepRecord` (built once, only when one reads it)."""
     controls = step.controls
+    k, t = step.k, step.k * dt
     if x_next is not None and len(controls) == len(loops):  # a completed step
         stages = [lp.stage_cost(x, r.u) for lp, r, x in zip(loops, controls, x_next, strict=True)]
+        ctl = bank.controlled if bank is not None else None
+        banked = step.banked if ctl is not None and ctl[0] == k else None
     else:
         stages = [lp.stage_cost(x_next[j], controls[j].u) if (j < len(controls) and x_next is not None)
                   else math.nan for j, lp in enumerate(loops)]
-    k, t = step.k, step.k * dt
+        banked = ctl = None
     record = None
     for rec, write in sinks:
         if write is not None:
-            write(k, t, step.states, controls, stages, step.extras)
+            from_bank = getattr(write, "banked", None) if banked is not None else None
+            if from_bank is not None:
+                from_bank(k, t, step.states, controls, stages, step.extras, banked, ctl)
+            else:
+                write(k, t, step.states, controls, stages, step.extras)
             continue
         if record is None:
             record = StepRecord(k, t, tuple(

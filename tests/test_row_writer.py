@@ -349,16 +349,25 @@ def test_a_steps_states_are_the_fields_of_loop_state():
 
     sc, _ = _models("arm-servo")
     captured = []
+    banked = []
 
     orig = runner_mod._observed
 
-    def observed(loops, obs):
-        step = orig(loops, obs)
+    def observed(loops, obs, *bank):
+        step = orig(loops, obs, *bank)
         captured.append([tuple(lp.state(obs.k, x)) for lp, x in zip(loops, obs.states, strict=True)])
         for got, want in zip(step.states, captured[-1], strict=True):
             assert len(got) == len(want) == len(recorders.LoopState._fields)
             for a, b in zip(got, want, strict=True):
                 assert a is b or (isinstance(a, float) and np.isnan(a) and np.isnan(b)) or a == b
+        if step.banked is not None:  # the bank's stacked arrays hold the objects' values
+            banked.append(obs.k)
+            kb, X, Y, V, xo, Po, fvals, fms = step.banked
+            assert kb == obs.k
+            for j, (x, y, Vj, est, _, fs, ms) in enumerate(step.states):
+                for a, b in ((X[j], x), (Y[j], y), (V[j], Vj), (xo[j], est.center), (Po[j], est.shape)):
+                    assert a.tobytes() == b.tobytes()
+                assert (fvals[j][6], fvals[j][7], fvals[j][8], fms) == (fs.p, fs.q, fs.beta, ms)
         return step
 
     mp = pytest.MonkeyPatch()
@@ -368,6 +377,10 @@ def test_a_steps_states_are_the_fields_of_loop_state():
     finally:
         mp.undo()
     assert len(captured) == 6
+    from robq_sim.kernels import kernel_path
+
+    if kernel_path() == "compiled":  # every step after the prior in the bank (numpy: no bank)
+        assert banked == [1, 2, 3, 4, 5]
 
 
 @pytest.mark.parametrize("steps", [1, 15, 16, 17, 40])

@@ -20,6 +20,10 @@ from robq_sim.loops import LoopModel, LoopState
 from robq_sim.output.table import TrajectoryRecorder, package_versions, write_summary
 from robq_sim.progress import _LineProgress, _NoBar, progress_bar
 from robq_sim.sets.ellipsoid import _closed_form_2x2
+from robq_sim.sets.kernel_layout import OUT_BETA as _OUT_BETA
+from robq_sim.sets.kernel_layout import OUT_P as _OUT_P
+from robq_sim.sets.kernel_layout import OUT_Q as _OUT_Q
+from robq_sim.sets.kernel_layout import OUT_SIZE as _OUT_SIZE
 
 if TYPE_CHECKING:
     from robq_sim.loops import Loop
@@ -460,8 +464,8 @@ class _RowWriter:
     record, after the held steps.
     """
 
-    __slots__ = ("fl", "inline", "layout", "m", "moving", "names", "pending", "rec", "sc", "tr",
-                 "widths", "xf", "xkeys", "xs", "xshapes", "xwidth")
+    __slots__ = ("bkey", "fl", "inline", "layout", "m", "moving", "names", "pending", "rec", "sc",
+                 "tr", "widths", "xf", "xkeys", "xs", "xshapes", "xwidth")
 
     def __init__(self, rec: TableRecorder, names: Sequence[str], m: Sequence[int]) -> None:
         self.rec = rec
@@ -472,6 +476,9 @@ class _RowWriter:
         self.layout: list[tuple[tuple[int, ...], ...]] | None = None
         self.widths: list[int] = []  # per loop, its float entries per step
         self.inline: list[bool] = []  # per loop, n = 2: the containment by the closed form
+        #: the shapes of a loop bank's stacked x, y, V, u that fit the layout (every loop's
+        #: the same, n = 2), or None: :meth:`banked` steps go through :meth:`__call__`
+        self.bkey: tuple[tuple[int, ...], ...] | None = None
         self.xkeys: tuple[str, ...] = ()  # the plant extras' keys
         self.xshapes: tuple[tuple[int, ...] | None, ...] = ()  # their shapes (None: a scalar)
         self.xwidth = 0
@@ -516,6 +523,10 @@ class _RowWriter:
         self.widths = [sum(_size(sh) for sh in shapes) for shapes in layout]
         self.inline = [shapes[0] == (2,) and shapes[2] == (2,) and shapes[3] == (2, 2)
                        for shapes in layout]
+        L, sh = len(layout), layout[0]
+        self.bkey = (((L, *sh[0]), (L, *sh[1]), (L, *sh[5]), (L, *sh[6]))
+                     if all(shapes == sh for shapes in layout)
+                     and sh[0] == sh[2] == (2,) and sh[3] == sh[4] == (2, 2) else None)
         self.fl = [[] for _ in layout]
         self.xkeys = tuple(extras) if extras else ()
         self.xshapes = tuple(xshapes)
@@ -597,6 +608,67 @@ class _RowWriter:
         self.pending += 1
         if self.pending >= WRITER_STEPS:
             self.drain()
+
+    def banked(self, k: int, t: float, states: Sequence[tuple[Any, ...]],
+               controls: Sequence[ControlResult], stages: Sequence[float],
+               extras: Mapping[str, Any], updated: tuple[Any, ...],
+               controlled: tuple[Any, ...]) -> None:
+        """The step as :meth:`__call__` takes it, read from the loop bank's stacked arrays
+        (:attr:`robq_sim.loops.LoopBank.updated` of the update into k, ``controlled`` of
+        the controls at k): the same values the step's objects hold (the bank's own, of
+        float64 and its shapes), copied in one block; the containment is the verdict the
+        bank decided with the new set (the one :meth:`Ellipsoid.contains` reads), the
+        closed form or general path only where it left it open."""
+        layout = self.layout
+        _, X, Y, V, xo, Po, fvals, fms = updated
+        _, cvals, cms, U, Wst = controlled
+        f64 = _F64
+        if (layout is None or k == 0 or len(controls) != len(layout)
+                or (X.shape, Y.shape, V.shape, U.shape) != self.bkey
+                or not (X.dtype is Y.dtype is V.dtype is U.dtype is f64)
+                or (tuple(extras) if extras else ()) != self.xkeys):
+            self(k, t, states, controls, stages, extras)
+            return
+        L = len(layout)
+        rows = np.concatenate((X, Y, xo, Po.reshape(L, 4), Wst.reshape(L, 4), V.reshape(L, -1), U),
+                              axis=1).tolist()
+        sc = self.sc
+        held = len(sc)
+        rtol = CONTAINS_RTOL
+        for j, (f, row, fv, cv, name, stage) in enumerate(zip(self.fl, rows, fvals, cvals,
+                                                                self.names, stages, strict=True)):
+            f += row
+            inside = fv[_OUT_SIZE + 1]
+            verdict = inside == 1.0 if inside >= 0.0 else bool(states[j][3].contains(states[j][0], rtol))
+            sc.append((name, k, t, fv[_OUT_P], fv[_OUT_Q], fv[_OUT_BETA], verdict, fms, cv[2], cv[8],
+                       stage, cms, "", False))
+        if extras and not self._hold_extras(extras):
+            self._take_back(held)
+            self._record(k, t, states, controls, stages, extras)
+            return
+        self.pending += 1
+        if self.pending >= WRITER_STEPS:
+            self.drain()
+
+    def _hold_extras(self, extras: Mapping[str, Any]) -> bool:
+        """Hold a step's plant extras (True), or False when one does not fit the layout."""
+        xf = self.xf
+        nd, f64 = np.ndarray, _F64
+        scalars = []
+        for v, shape in zip(extras.values(), self.xshapes, strict=True):
+            if shape is None:
+                if isinstance(v, nd):
+                    return False
+                scalars.append(v)
+            elif type(v) is not nd or v.dtype is not f64 or v.shape != shape:
+                return False
+            elif len(shape) == 1:
+                xf += v.tolist()
+            else:
+                xf += v.ravel().tolist()
+        if scalars:
+            self.xs.append(tuple(scalars))
+        return True
 
     def _take_back(self, held: int) -> None:
         """Drop what a step that did not fit held (the lists cut to the whole steps held;
