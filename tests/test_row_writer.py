@@ -420,3 +420,70 @@ def test_the_recorders_page_runs_as_written(capsys):
         exec(compile(code, str(page), "exec"), {})
     inside, rows = map(int, capsys.readouterr().out.split())
     assert rows == 31 and 0 < inside <= rows  # paper-example2: 30 steps, one loop
+
+
+def _as_banked(step):
+    """A synthetic step made one the loop bank takes (no filter event, no fallback: its
+    objects rebuilt), with the bank's stacked arrays and output rows; None for a step the
+    bank cannot take (the prior, the last, another layout)."""
+    from robq_sim.control.base import ControlResult
+    from robq_sim.estimation.setmembership import FilterStep
+
+    k, t, states, controls, stages, extras = step
+    if k == 0 or len(controls) != len(states) or any(st[0].shape != (2,) for st in states):
+        return None
+    ms, cms = 0.01 * k, 0.1
+    fvals, cvals, new_states, new_controls = [], [], [], []
+    for j, ((x, y, V, est, W, fs, _), r) in enumerate(zip(states, controls, strict=True)):
+        p, q, beta = float(fs.p), float(fs.q), float(fs.beta)
+        # the bank's verdict slot: decided (1 / 0, as contains decides it) or left open (-1)
+        code = -1.0 if (k + j) % 3 == 0 else float(bool(est.contains(x, recorders.CONTAINS_RTOL)))
+        fvals.append([0.0] * 6 + [p, q, beta, 0.0, 0.0, 0.0, 0.0, 0.0, code])
+        lam = float(r.lam)
+        cvals.append([0.0, 0.0, lam] + [0.0] * 5 + [float(r.bound)] + r.u.tolist())
+        new_states.append((x, y, V, est, W, FilterStep(est.center, est.shape, p, q, beta, ""), ms))
+        new_controls.append(ControlResult(r.u, lam=lam, bound=float(r.bound), solve_ms=cms))
+    X = np.array([st[0] for st in new_states])
+    Y = np.array([st[1] for st in new_states])
+    V = np.array([st[2] for st in new_states])
+    xo = np.array([st[3].center for st in new_states])
+    Po = np.array([st[3].shape for st in new_states])
+    U = np.array([r.u for r in new_controls])
+    Wst = np.array([st[4] for st in new_states])
+    step = (k, t, new_states, new_controls, stages, extras)
+    return step, (k, X, Y, V, xo, Po, fvals, ms), (k, cvals, cms, U, Wst)
+
+
+@pytest.mark.parametrize("seed", range(3))
+@pytest.mark.parametrize("hold", [1, 3, 256])
+def test_bank_steps_mixed_with_others_store_as_on_step(seed, hold, monkeypatch):
+    # steps from the bank's stacked arrays (held in the writer's block) interleaved at
+    # random with steps of values (held in its lists) and of another layout: the rows,
+    # their order and the summary are the record path's
+    monkeypatch.setattr(recorders, "WRITER_STEPS", hold)
+    monkeypatch.setattr(results, "CHUNK_ROWS", 10)
+    rng = np.random.default_rng(seed)
+    names = ["a", "b", "c"]
+    fast, ref = TableRecorder({}, []), TableRecorder({}, [])
+    write = fast.step_writer([])
+    write.names, write.m = names, [1, 1, 1]
+    kinds = {"banked": 0, "values": 0}
+    for step in _synthetic_steps(rng, 80, 3):
+        as_bank = _as_banked(step) if rng.uniform() < 0.7 else None
+        if as_bank is not None:
+            step, upd, ctl = as_bank
+            write.banked(*step, upd, ctl)
+            kinds["banked"] += 1
+        else:
+            write(*step)
+            kinds["values"] += 1
+        k, t, states, controls, stages, extras = step
+        ref.on_step(StepRecord(k, t, tuple(
+            recorders.LoopRecord(nm, recorders.LoopState(*st), controls[j] if j < len(controls) else None,
+                                 stages[j], 1) for j, (nm, st) in enumerate(zip(names, states, strict=True))),
+            extras))
+    for writer in fast._writers:
+        writer.drain()
+    assert kinds["banked"] > 20 and kinds["values"] > 10
+    assert_same_table(fast.rows.table(), ref.rows.table())
+    assert fast.summary == ref.summary

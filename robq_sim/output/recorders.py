@@ -464,8 +464,8 @@ class _RowWriter:
     record, after the held steps.
     """
 
-    __slots__ = ("bkey", "fl", "inline", "layout", "m", "moving", "names", "pending", "rec", "sc",
-                 "tr", "widths", "xf", "xkeys", "xs", "xshapes", "xwidth")
+    __slots__ = ("bkey", "fl", "hb", "hold", "inline", "layout", "m", "moving", "names", "pending",
+                 "rec", "sc", "tr", "widths", "xf", "xkeys", "xs", "xshapes", "xwidth")
 
     def __init__(self, rec: TableRecorder, names: Sequence[str], m: Sequence[int]) -> None:
         self.rec = rec
@@ -479,6 +479,10 @@ class _RowWriter:
         #: the shapes of a loop bank's stacked x, y, V, u that fit the layout (every loop's
         #: the same, n = 2), or None: :meth:`banked` steps go through :meth:`__call__`
         self.bkey: tuple[tuple[int, ...], ...] | None = None
+        #: with ``bkey``: the first ``hb`` held steps' array entries, (WRITER_STEPS, loops,
+        #: width), when every held step came from the bank (``fl`` then empty)
+        self.hold: Array | None = None
+        self.hb = 0
         self.xkeys: tuple[str, ...] = ()  # the plant extras' keys
         self.xshapes: tuple[tuple[int, ...] | None, ...] = ()  # their shapes (None: a scalar)
         self.xwidth = 0
@@ -527,6 +531,8 @@ class _RowWriter:
         self.bkey = (((L, *sh[0]), (L, *sh[1]), (L, *sh[5]), (L, *sh[6]))
                      if all(shapes == sh for shapes in layout)
                      and sh[0] == sh[2] == (2,) and sh[3] == sh[4] == (2, 2) else None)
+        self.hold = np.empty((WRITER_STEPS, L, self.widths[0])) if self.bkey is not None else None
+        self.hb = 0
         self.fl = [[] for _ in layout]
         self.xkeys = tuple(extras) if extras else ()
         self.xshapes = tuple(xshapes)
@@ -545,6 +551,8 @@ class _RowWriter:
         rtol = CONTAINS_RTOL
         limit = 1.0 + rtol
         held = len(sc)
+        if self.hb:
+            self._unhold()
         # each value is checked as it is held; a step that does not fit is taken back whole
         for (x, y, V, est, W, fs, fms), r, stage, name, f, inline, shapes in zip(
                 states, controls, stages, self.names, self.fl, self.inline, layout, strict=True):
@@ -630,14 +638,20 @@ class _RowWriter:
             self(k, t, states, controls, stages, extras)
             return
         L = len(layout)
-        rows = np.concatenate((X, Y, xo, Po.reshape(L, 4), Wst.reshape(L, 4), V.reshape(L, -1), U),
-                              axis=1).tolist()
+        parts = (X, Y, xo, Po.reshape(L, 4), Wst.reshape(L, 4), V.reshape(L, -1), U)
+        hold, s = self.hold, self.pending
+        if hold is not None and self.hb == s and s < hold.shape[0]:
+            np.concatenate(parts, axis=1, out=hold[s])  # the entries in the lists' order
+            self.hb = s + 1
+        else:
+            if self.hb:
+                self._unhold()
+            for f, row in zip(self.fl, np.concatenate(parts, axis=1).tolist(), strict=True):
+                f += row
         sc = self.sc
         held = len(sc)
         rtol = CONTAINS_RTOL
-        for j, (f, row, fv, cv, name, stage) in enumerate(zip(self.fl, rows, fvals, cvals,
-                                                                self.names, stages, strict=True)):
-            f += row
+        for j, (fv, cv, name, stage) in enumerate(zip(fvals, cvals, self.names, stages, strict=True)):
             inside = fv[_OUT_SIZE + 1]
             verdict = inside == 1.0 if inside >= 0.0 else bool(states[j][3].contains(states[j][0], rtol))
             sc.append((name, k, t, fv[_OUT_P], fv[_OUT_Q], fv[_OUT_BETA], verdict, fms, cv[2], cv[8],
@@ -649,6 +663,14 @@ class _RowWriter:
         self.pending += 1
         if self.pending >= WRITER_STEPS:
             self.drain()
+
+    def _unhold(self) -> None:
+        """The steps held in ``hold`` moved to the lists (a step for the lists follows)."""
+        hold = self.hold
+        assert hold is not None
+        for j, f in enumerate(self.fl):
+            f += hold[:self.hb, j].ravel().tolist()
+        self.hb = 0
 
     def _hold_extras(self, extras: Mapping[str, Any]) -> bool:
         """Hold a step's plant extras (True), or False when one does not fit the layout."""
@@ -674,6 +696,7 @@ class _RowWriter:
         """Drop what a step that did not fit held (the lists cut to the whole steps held;
         ``held``: the scalar rows before it)."""
         s = self.pending
+        self.hb = min(self.hb, s)
         for f, w in zip(self.fl, self.widths, strict=True):
             del f[s * w:]
         del self.sc[held:]
@@ -691,8 +714,13 @@ class _RowWriter:
             if not s:
                 return
             n = len(self.fl)
-            F = [np.array(f[:s * w] if len(f) != s * w else f, dtype=np.float64).reshape(s, w)
-                 for f, w in zip(self.fl, self.widths, strict=True)]
+            if self.hb:  # every held step in the block (copied: it is reused at once; a step
+                # cut short after its entries is not counted, as in the lists)
+                assert self.hold is not None and self.hb >= s
+                F = [self.hold[:s, j].copy() for j in range(n)]
+            else:
+                F = [np.array(f[:s * w] if len(f) != s * w else f, dtype=np.float64).reshape(s, w)
+                     for f, w in zip(self.fl, self.widths, strict=True)]
             cols = list(zip(*self.sc[:s * n], strict=True))[:len(_SCALAR_KEYS)]
             X = np.array(self.xf[:s * self.xwidth], dtype=np.float64).reshape(s, self.xwidth)
             xcols = list(zip(*self.xs[:s], strict=True))
@@ -702,7 +730,7 @@ class _RowWriter:
         self.sc.clear()
         self.xf.clear()
         self.xs.clear()
-        self.pending = 0
+        self.pending = self.hb = 0
         self._move(*moving)
         self.moving = None
 
