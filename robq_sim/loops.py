@@ -548,15 +548,11 @@ class LoopBank:
         ms = (time.perf_counter() - t0) * 1e3 / L
         vals = out.tolist()
         new = tuple.__new__
-        res = []
-        us = []
         e = 9 + m
-        for j in range(L):
-            row, v = out[j], vals[j]
-            u = row[9:e]
-            us.append(u)
-            res.append(new(ControlResult, (u, v[2], row[0:2], row[e:], v[8], "optimal", ms, "fast",
-                                           False)))
+        U = out[:, 9:e]
+        us = list(U)  # the rows' views, as out[j, 9:e]
+        res = [new(ControlResult, (u, v[2], head, tail, v[8], "optimal", ms, "fast", False))
+               for u, v, head, tail in zip(us, vals, list(out[:, 0:2]), list(out[:, e:]), strict=True)]
         if bad:
             for j, v in enumerate(vals):
                 if not (v[5] == 0.0 and all(map(math.isfinite, v[9:e]))):
@@ -565,7 +561,7 @@ class LoopBank:
             us = [r.u for r in res]
             self._U = None
         else:
-            self._U = U = out[:, 9:e]
+            self._U = U
             self.controlled = (k, vals, ms, U, self._Wst)
         self.us = us
         return res  # type: ignore[return-value]
@@ -648,21 +644,19 @@ class LoopBank:
         new, obj = tuple.__new__, object.__new__
         fresh = plain = True
         loops, filters = self.loops, self._filters
-        for j in range(L):
-            v, lo, lp = vals[j], seen[j], loops[j]
+        for j, (v, lo, lp, f, c, S, xj) in enumerate(zip(vals, seen, loops, filters, list(xo),
+                                                          list(Po), xs, strict=True)):
             if v[_OUT_SIZE] != 0.0:  # the general path, as the loop's own update takes it
                 lp.update(k, us[j], lo.y, lo.V, lo.shift)  # type: ignore[attr-defined]
                 fresh = plain = False
                 continue
-            f = filters[j]
-            c, S = xo[j], Po[j]
             est = obj(Ellipsoid)  # Ellipsoid.trusted(c, S), inline
             d = est.__dict__
             d["center"] = c
             d["shape"] = S
             inside = v[_OUT_SIZE + 1]
             if inside >= 0.0:  # x(k + 1) in the new set, as contains() decides it in closed form
-                x0, x1 = xs[j]
+                x0, x1 = xj
                 d["_inside"] = (x0, x1, _CONTAINS_RTOL, inside == 1.0)
             f.estimate = est
             f.k += 1

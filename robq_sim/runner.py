@@ -495,7 +495,7 @@ def run_loops(env: Environment, loops: Sequence[Loop], steps: int, dt: float,
     compute_s = 0.0
     plant_s = 0.0
     emitting = False
-    sinks: list[tuple[Recorder, StepWriter | None]] | None = None
+    sinks: list[_Sink] | None = None
     with _Signals() as sigs:
         try:
             sinks = _sinks(recorders, loops)  # who takes the steps by a writer, who by records
@@ -556,12 +556,21 @@ def run_loops(env: Environment, loops: Sequence[Loop], steps: int, dt: float,
     return error
 
 
-def _sinks(recorders: Sequence[Recorder], loops: Sequence[Loop]) -> list[tuple[Recorder, StepWriter | None]]:
-    """Each recorder with its :class:`StepWriter` (None: it reads the records)."""
-    return [(rec, rec.step_writer(loops)) for rec in recorders]
+#: A recorder, its :class:`StepWriter` (None: it reads the records) and the writer's
+#: ``banked`` method (None: it takes every step as values)
+_Sink = tuple[Recorder, StepWriter | None, Callable[..., None] | None]
 
 
-def _emit(sinks: Sequence[tuple[Recorder, StepWriter | None]], loops: Sequence[Loop], step: _Step,
+def _sinks(recorders: Sequence[Recorder], loops: Sequence[Loop]) -> list[_Sink]:
+    """Each recorder with its :class:`StepWriter` and the writer's ``banked`` method."""
+    out: list[_Sink] = []
+    for rec in recorders:
+        write = rec.step_writer(loops)
+        out.append((rec, write, getattr(write, "banked", None) if write is not None else None))
+    return out
+
+
+def _emit(sinks: Sequence[_Sink], loops: Sequence[Loop], step: _Step,
           dt: float, x_next: Sequence[Array] | None, bank: LoopBank | None = None) -> None:
     """Hand ``step`` to the recorders, with the stage costs when it completed (x_next): to
     a recorder's writer (from the loop bank's stacked arrays when the bank took both the
@@ -578,10 +587,9 @@ def _emit(sinks: Sequence[tuple[Recorder, StepWriter | None]], loops: Sequence[L
                   else math.nan for j, lp in enumerate(loops)]
         banked = ctl = None
     record = None
-    for rec, write in sinks:
+    for rec, write, from_bank in sinks:
         if write is not None:
-            from_bank = getattr(write, "banked", None) if banked is not None else None
-            if from_bank is not None:
+            if from_bank is not None and banked is not None:
                 from_bank(k, t, step.states, controls, stages, step.extras, banked, ctl)
             else:
                 write(k, t, step.states, controls, stages, step.extras)
