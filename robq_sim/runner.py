@@ -10,6 +10,7 @@ control decided at k. A run that fails keeps the rows it had and records the err
 
 from __future__ import annotations
 
+import gc
 import math
 import signal
 import threading
@@ -496,6 +497,12 @@ def run_loops(env: Environment, loops: Sequence[Loop], steps: int, dt: float,
     plant_s = 0.0
     emitting = False
     sinks: list[_Sink] | None = None
+    # the objects alive before the run (the modules, MuJoCo's and numba's: ~1e5) out of
+    # the cyclic collector's scans while it runs (gc.freeze, undone at the end; not when
+    # something else froze them): the run's own garbage is collected as ever
+    frozen = gc.isenabled() and gc.get_freeze_count() == 0
+    if frozen:
+        gc.freeze()
     with _Signals() as sigs:
         try:
             sinks = _sinks(recorders, loops)  # who takes the steps by a writer, who by records
@@ -551,6 +558,8 @@ def run_loops(env: Environment, loops: Sequence[Loop], steps: int, dt: float,
         finally:
             sigs.final = True
             end = RunEnd(error, time.perf_counter() - t_start, compute_s, interrupted, plant_s)
+            if frozen:
+                gc.unfreeze()
             for rec in recorders:
                 rec.close(end)
     return error
