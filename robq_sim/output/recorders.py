@@ -538,7 +538,7 @@ class _RowWriter:
         self.xshapes = tuple(xshapes)
         self.xwidth = sum(_size(sh) for sh in xshapes if sh is not None)
 
-    def __call__(self, k: int, t: float, states: Sequence[tuple[Any, ...]],  # noqa: C901 - the hot path, unrolled
+    def __call__(self, k: int, t: float, states: Sequence[tuple[Any, ...]],
                  controls: Sequence[ControlResult], stages: Sequence[float],
                  extras: Mapping[str, Any]) -> None:
         layout = self.layout
@@ -585,28 +585,10 @@ class _RowWriter:
                 inside = bool(est.contains(x, rtol))
             sc.append((name, k, t, fs.p, fs.q, fs.beta, inside, fms, r.lam, r.bound, stage,
                        r.solve_ms, fs.event, r.fallback))
-        if extras:
-            xf = self.xf
-            scalars = []
-            for v, shape in zip(extras.values(), self.xshapes, strict=True):
-                if shape is None:
-                    if isinstance(v, nd):
-                        break
-                    scalars.append(v)
-                elif type(v) is not nd or v.dtype is not f64 or v.shape != shape:
-                    break
-                elif len(shape) == 1:
-                    xf += v.tolist()
-                else:
-                    xf += v.ravel().tolist()
-            else:
-                if scalars:
-                    self.xs.append(tuple(scalars))
-                shape = ()
-            if shape != ():
-                self._take_back(held)
-                self._record(k, t, states, controls, stages, extras)
-                return
+        if extras and not self._hold_extras(extras):
+            self._take_back(held)
+            self._record(k, t, states, controls, stages, extras)
+            return
         summary = self.rec.summary
         for row_values in sc[held:]:  # the summary's counts, as on_step keeps them
             if row_values[12]:
@@ -674,9 +656,9 @@ class _RowWriter:
 
     def _hold_extras(self, extras: Mapping[str, Any]) -> bool:
         """Hold a step's plant extras (True), or False when one does not fit the layout."""
-        xf = self.xf
         nd, f64 = np.ndarray, _F64
         scalars = []
+        arrays = []
         for v, shape in zip(extras.values(), self.xshapes, strict=True):
             if shape is None:
                 if isinstance(v, nd):
@@ -684,10 +666,10 @@ class _RowWriter:
                 scalars.append(v)
             elif type(v) is not nd or v.dtype is not f64 or v.shape != shape:
                 return False
-            elif len(shape) == 1:
-                xf += v.tolist()
             else:
-                xf += v.ravel().tolist()
+                arrays.append(v if len(shape) == 1 else v.ravel())
+        if arrays:  # their entries in order, in one copy
+            self.xf += (np.concatenate(arrays) if len(arrays) > 1 else arrays[0]).tolist()
         if scalars:
             self.xs.append(tuple(scalars))
         return True
