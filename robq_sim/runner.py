@@ -40,6 +40,7 @@ from robq_sim.output.recorders import (
     StepRecord,
     StepWriter,
     TableRecorder,
+    _skip,
 )
 from robq_sim.output.rundir import prepare_run_dir
 from robq_sim.plants.base import Plant
@@ -571,10 +572,13 @@ _Sink = tuple[Recorder, StepWriter | None, Callable[..., None] | None]
 
 
 def _sinks(recorders: Sequence[Recorder], loops: Sequence[Loop]) -> list[_Sink]:
-    """Each recorder with its :class:`StepWriter` and the writer's ``banked`` method."""
+    """Each recorder with its :class:`StepWriter` and the writer's ``banked`` method (a
+    writer that records nothing is left out: its recorder is only closed)."""
     out: list[_Sink] = []
     for rec in recorders:
         write = rec.step_writer(loops)
+        if write is _skip:  # a writer that records nothing (no bar shown): not called
+            continue
         out.append((rec, write, getattr(write, "banked", None) if write is not None else None))
     return out
 
