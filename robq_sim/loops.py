@@ -369,6 +369,15 @@ class LoopBank:
         The controls u(k) (m,) of the last :meth:`control`, one per loop.
     W : list of ndarray
         W(k) (n, n) of the last :meth:`control`, one per loop.
+    controlled : tuple or None
+        After a :meth:`control` at k that certified every loop's compiled step: (k, the
+        control call's output rows as lists, solve_ms per loop, u stacked (L, m), W(k)
+        stacked (L, n, n)); else None.
+    updated : tuple or None
+        After an :meth:`update` into k + 1 that stepped every loop in the bank without a
+        reference shift: (k + 1, x, y, V, xhat, P stacked over the loops, the filter
+        call's output rows as lists, filter_ms per loop); else None. The table's writer
+        reads a step from these (``output.recorders``).
     """
 
     def __init__(self, loops: Sequence[Loop], scales: Sequence[object],
