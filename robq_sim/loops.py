@@ -369,6 +369,15 @@ class LoopBank:
         The controls u(k) (m,) of the last :meth:`control`, one per loop.
     W : list of ndarray
         W(k) (n, n) of the last :meth:`control`, one per loop.
+    controlled : tuple or None
+        After a :meth:`control` at k that certified every loop's compiled step: (k, the
+        control call's output rows as lists, solve_ms per loop, u stacked (L, m), W(k)
+        stacked (L, n, n)); else None.
+    updated : tuple or None
+        After an :meth:`update` into k + 1 that stepped every loop in the bank without a
+        reference shift: (k + 1, x, y, V, xhat, P stacked over the loops, the filter
+        call's output rows as lists, filter_ms per loop); else None. The table's writer
+        reads a step from these (``output.recorders``).
     """
 
     def __init__(self, loops: Sequence[Loop], scales: Sequence[object],
@@ -412,6 +421,16 @@ class LoopBank:
         self.us: list[Array] = []
         self._U: Array | None = None
         self._out_w = self._fk.OUT_HEAD + 2 * self._m
+        #: the last :meth:`control` when the bank decided every loop on its compiled path:
+        #: (k, its output rows as lists, solve_ms per loop, the controls (L, m), W(k)
+        #: stacked (L, n, n), held until the next step's look-up); else None
+        self.controlled: tuple[int, list[list[float]], float, Array, Array] | None = None
+        #: the last :meth:`update` when every loop stepped in the bank with no reference
+        #: shift: (k + 1, x (L, n), y (L, p), V (L, p, p), xhat (L, n), P (L, n, n), the
+        #: filter output rows as lists, filter_ms per loop); else None. The arrays are the
+        #: bank's own for that step (not reused), the values the loops' objects hold.
+        self.updated: tuple[int, Array, Array, Array, Array, Array, list[list[float]],
+                            float] | None = None
 
     @classmethod
     def of(cls, loops: Sequence[Loop], scales: Sequence[object],
@@ -519,6 +538,7 @@ class LoopBank:
             shared equally: ``solve_ms``); None when the bank does not take the step
             (a loop's model has no compiled pack).
         """
+        self.controlled = None
         Ws = self._const_W if self._const_W is not None else [w(k) for w in self._sched]
         keys = [W.tobytes() for W in Ws]
         if keys != self._keys:
@@ -537,15 +557,11 @@ class LoopBank:
         ms = (time.perf_counter() - t0) * 1e3 / L
         vals = out.tolist()
         new = tuple.__new__
-        res = []
-        us = []
         e = 9 + m
-        for j in range(L):
-            row, v = out[j], vals[j]
-            u = row[9:e]
-            us.append(u)
-            res.append(new(ControlResult, (u, v[2], row[0:2], row[e:], v[8], "optimal", ms, "fast",
-                                           False)))
+        U = out[:, 9:e]
+        us = list(U)  # the rows' views, as out[j, 9:e]
+        res = [new(ControlResult, (u, v[2], head, tail, v[8], "optimal", ms, "fast", False))
+               for u, v, head, tail in zip(us, vals, list(out[:, 0:2]), list(out[:, e:]), strict=True)]
         if bad:
             for j, v in enumerate(vals):
                 if not (v[5] == 0.0 and all(map(math.isfinite, v[9:e]))):
@@ -554,7 +570,8 @@ class LoopBank:
             us = [r.u for r in res]
             self._U = None
         else:
-            self._U = out[:, 9:e]
+            self._U = U
+            self.controlled = (k, vals, ms, U, self._Wst)
         self.us = us
         return res  # type: ignore[return-value]
 
@@ -606,6 +623,7 @@ class LoopBank:
             not take the step (a reading of another shape or type), no loop stepped.
         """
         sk = self._sk
+        self.updated = None
         if not self._fresh and not self._gather():
             return None
         try:
@@ -633,23 +651,21 @@ class LoopBank:
         vals = out.tolist()
         xs = X.tolist()
         new, obj = tuple.__new__, object.__new__
-        fresh = True
+        fresh = plain = True
         loops, filters = self.loops, self._filters
-        for j in range(L):
-            v, lo, lp = vals[j], seen[j], loops[j]
+        for j, (v, lo, lp, f, c, S, xj) in enumerate(zip(vals, seen, loops, filters, list(xo),
+                                                          list(Po), xs, strict=True)):
             if v[_OUT_SIZE] != 0.0:  # the general path, as the loop's own update takes it
                 lp.update(k, us[j], lo.y, lo.V, lo.shift)  # type: ignore[attr-defined]
-                fresh = False
+                fresh = plain = False
                 continue
-            f = filters[j]
-            c, S = xo[j], Po[j]
             est = obj(Ellipsoid)  # Ellipsoid.trusted(c, S), inline
             d = est.__dict__
             d["center"] = c
             d["shape"] = S
             inside = v[_OUT_SIZE + 1]
             if inside >= 0.0:  # x(k + 1) in the new set, as contains() decides it in closed form
-                x0, x1 = xs[j]
+                x0, x1 = xj
                 d["_inside"] = (x0, x1, _CONTAINS_RTOL, inside == 1.0)
             f.estimate = est
             f.k += 1
@@ -660,7 +676,9 @@ class LoopBank:
             if shift is not None:
                 f.estimate = Ellipsoid.trusted(c - shift, S)
                 y = y - lp.model.system.C @ shift
-                fresh = False
+                fresh = plain = False
             lp.y, lp.V, lp.u_prev = y, lo.V, us[j]  # type: ignore[attr-defined]
         self._X, self._P, self._fresh = xo, Po, fresh
+        if plain:
+            self.updated = (k + 1, X, Y, V, xo, Po, vals, ms)
         return 0 if code == sk.BANK_OK else 2
