@@ -33,7 +33,8 @@ from collections.abc import Callable
 from types import TracebackType
 from typing import Any, Protocol
 
-__all__ = ["LINES_AFTER_S", "LINES_EVERY_S", "LINES_FRACTION", "Progress", "notice",
+__all__ = ["LINES_AFTER_S", "LINES_EVERY_S", "LINES_FRACTION", "LineProgress", "NoBar",
+           "Progress", "notice",
            "progress_bar", "progress_enabled", "progress_lines", "set_progress"]
 
 #: The process default for ``enabled=None``: None = "stderr is a terminal".
@@ -65,7 +66,7 @@ class Progress(Protocol):
                  tb: TracebackType | None) -> Any: ...
 
 
-class _NoBar:
+class NoBar:
     """The bar when none is shown: every call does nothing."""
 
     def update(self, n: int = 1) -> None:
@@ -80,7 +81,7 @@ class _NoBar:
     def close(self) -> None:
         pass
 
-    def __enter__(self) -> _NoBar:
+    def __enter__(self) -> NoBar:
         return self
 
     def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
@@ -97,7 +98,7 @@ def _duration(s: float) -> str:
     return f"{s / 3600:.1f} h"
 
 
-class _LineProgress:
+class LineProgress:
     """Progress as plain lines on stderr (see the module docstring); ``clock``: seconds,
     monotonic (a fake one in tests)."""
 
@@ -156,7 +157,7 @@ class _LineProgress:
             self._line(self.clock(), final=True)
             self.lines = 0
 
-    def __enter__(self) -> _LineProgress:
+    def __enter__(self) -> LineProgress:
         return self
 
     def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
@@ -242,8 +243,8 @@ def progress_bar(total: int | None, desc: str, unit: str = "it", *,
     """
     if not progress_enabled(enabled):
         if progress_lines(enabled):
-            return _LineProgress(total, desc, unit, clock=clock)
-        return _NoBar()
+            return LineProgress(total, desc, unit, clock=clock)
+        return NoBar()
     from tqdm import tqdm
 
     bar: Progress = tqdm(total=total, desc=desc, unit=unit, leave=leave, file=sys.stderr,

@@ -40,7 +40,7 @@ from robq_sim.output.recorders import (
     StepRecord,
     StepWriter,
     TableRecorder,
-    _skip,
+    skip_step,
 )
 from robq_sim.output.rundir import prepare_run_dir
 from robq_sim.plants.base import Plant
@@ -577,7 +577,7 @@ def _sinks(recorders: Sequence[Recorder], loops: Sequence[Loop]) -> list[_Sink]:
     out: list[_Sink] = []
     for rec in recorders:
         write = rec.step_writer(loops)
-        if write is _skip:  # a writer that records nothing (no bar shown): not called
+        if write is skip_step:  # a writer that records nothing (no bar shown): not called
             continue
         out.append((rec, write, getattr(write, "banked", None) if write is not None else None))
     return out

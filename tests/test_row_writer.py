@@ -216,7 +216,7 @@ def test_closed_form_containment_is_the_ellipsoids_verdict():
     # the writer decides n = 2 rows by Ellipsoid.contains' closed form on the same floats:
     # random sets and points at 1e-8 .. 1e8, points on and near the boundary
     rng = np.random.default_rng(7)
-    from robq_sim.sets.ellipsoid import _closed_form_2x2
+    from robq_sim.sets.ellipsoid import closed_form_2x2
 
     limit = 1.0 + recorders.CONTAINS_RTOL
     agree = 0
@@ -231,7 +231,7 @@ def test_closed_form_containment_is_the_ellipsoids_verdict():
         x = c + d
         E = Ellipsoid(c, S)
         (p0, p1), (c0, c1), ((s00, s01), (_, s11)) = x.tolist(), c.tolist(), S.tolist()
-        val = _closed_form_2x2(s00, s01, s11, p0 - c0, p1 - c1, limit)
+        val = closed_form_2x2(s00, s01, s11, p0 - c0, p1 - c1, limit)
         got = val <= limit if val is not None else bool(E.contains(x, recorders.CONTAINS_RTOL))
         assert got == bool(E.contains(x, recorders.CONTAINS_RTOL))
         agree += val is not None

@@ -14,7 +14,7 @@ from table_helpers import assert_same_column, assert_same_table
 from robq_sim.linalg import sqrt_factor
 from robq_sim.noise import NoiseModel
 from robq_sim.output.table import TrajectoryRecorder, _column_rank
-from robq_sim.sets.ellipsoid import Ellipsoid, _closed_form_2x2
+from robq_sim.sets.ellipsoid import Ellipsoid, closed_form_2x2
 
 
 # --------------------------------------------------------------------------- noise factors
@@ -109,7 +109,7 @@ def test_closed_form_2x2_agrees_with_the_general_path():
         assert np.array_equal(one, gen), (e.shape, pts)
         S = e.shape
         for p, g in zip(pts - e.center, gen, strict=True):
-            v = _closed_form_2x2(S[0, 0], S[0, 1], S[1, 1], p[0], p[1], 1.0 + 1e-9)
+            v = closed_form_2x2(S[0, 0], S[0, 1], S[1, 1], p[0], p[1], 1.0 + 1e-9)
             unsure += v is None
             # the closed form without its certainty test (pivot and value bands)
             if S[0, 0] > 0 and S[1, 1] > 0:

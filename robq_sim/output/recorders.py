@@ -18,8 +18,8 @@ from robq_sim.arrays import Array
 from robq_sim.control.base import ControlResult
 from robq_sim.loops import LoopModel, LoopState
 from robq_sim.output.table import TrajectoryRecorder, package_versions, write_summary
-from robq_sim.progress import _LineProgress, _NoBar, progress_bar
-from robq_sim.sets.ellipsoid import _closed_form_2x2
+from robq_sim.progress import LineProgress, NoBar, progress_bar
+from robq_sim.sets.ellipsoid import closed_form_2x2
 from robq_sim.sets.kernel_layout import OUT_BETA as _OUT_BETA
 from robq_sim.sets.kernel_layout import OUT_P as _OUT_P
 from robq_sim.sets.kernel_layout import OUT_Q as _OUT_Q
@@ -29,7 +29,7 @@ if TYPE_CHECKING:
     from robq_sim.loops import Loop
 
 __all__ = ["LoopRecord", "ProgressRecorder", "Recorder", "RunEnd", "StepRecord", "StepWriter",
-           "TableRecorder", "table_row"]
+           "TableRecorder", "skip_step", "table_row"]
 
 
 class LoopRecord(NamedTuple):
@@ -215,11 +215,11 @@ class ProgressRecorder(Recorder):
         StepWriter
             A no-op when no bar is shown.
         """
-        if isinstance(self.bar, _NoBar):
-            return _skip
+        if isinstance(self.bar, NoBar):
+            return skip_step
         # a drawn bar redraws on its own clock: moved in steps of PROGRESS_EVERY; progress
         # lines print at each tenth of the total: moved step by step
-        every = 1 if isinstance(self.bar, _LineProgress) else PROGRESS_EVERY
+        every = 1 if isinstance(self.bar, LineProgress) else PROGRESS_EVERY
         total, update = self.total, self.bar.update
 
         def advance(k: int, t: float, states: Sequence[tuple[Any, ...]],
@@ -245,9 +245,25 @@ class ProgressRecorder(Recorder):
 PROGRESS_EVERY = 16
 
 
-def _skip(k: int, t: float, states: Sequence[tuple[Any, ...]], controls: Sequence[ControlResult],
+def skip_step(k: int, t: float, states: Sequence[tuple[Any, ...]], controls: Sequence[ControlResult],
           stages: Sequence[float], extras: Mapping[str, Any]) -> None:
-    """A :class:`StepWriter` that records nothing."""
+    """A :class:`StepWriter` that records nothing (the runner does not call it).
+
+    Parameters
+    ----------
+    k : int
+        The step.
+    t : float
+        Its time, s.
+    states : sequence of tuple
+        The loops' states at k.
+    controls : sequence of ControlResult
+        The loops' controls decided at k.
+    stages : sequence of float
+        The loops' stage costs.
+    extras : mapping
+        The plant's extra values.
+    """
 
 
 _NAN = math.nan
@@ -579,7 +595,7 @@ class _RowWriter:
             f += u.tolist()
             if inline:  # Ellipsoid.contains' closed form for n = 2, on the same floats
                 (p0, p1), (c0, c1), ((s00, s01), (_, s11)) = xl, cl, Sl
-                val = _closed_form_2x2(s00, s01, s11, p0 - c0, p1 - c1, limit)
+                val = closed_form_2x2(s00, s01, s11, p0 - c0, p1 - c1, limit)
                 inside = val <= limit if val is not None else bool(est.contains(x, rtol))
             else:
                 inside = bool(est.contains(x, rtol))

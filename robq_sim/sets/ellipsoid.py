@@ -30,6 +30,7 @@ from robq_sim.linalg import EPS, cholesky_lower, lapack, roundoff_tolerance, sqr
 __all__ = [
     "Ellipsoid",
     "ball_point_floats",
+    "closed_form_2x2",
     "sample_ball",
     "sample_ball_point",
 ]
@@ -116,7 +117,7 @@ _F64 = np.dtype(np.float64)
 _PIVOT_SURE_2 = 4.0 * roundoff_tolerance(2)
 
 
-def _closed_form_2x2(s00: float, s01: float, s11: float, d0: float, d1: float,
+def closed_form_2x2(s00: float, s01: float, s11: float, d0: float, d1: float,
                      limit: float) -> float | None:
     """d' S^-1 d for S = [[s00, s01], [s01, s11]] by its Cholesky factor in scalars, or
     None where the general path (LAPACK's Cholesky and triangular solve) might decide
@@ -129,7 +130,22 @@ def _closed_form_2x2(s00: float, s01: float, s11: float, d0: float, d1: float,
     for PSD S), so they differ by at most twice that; z0 = d0/l00 within 4u, the
     residual d1 - l10 z0 within 16u (|d1| + |l10 z0|), l11 = sqrt(piv) within
     16u s11/piv + 2u relative. The value's bound adds 2 |z| dz + dz^2 per coordinate
-    and 4u of the sum, and is doubled for margin."""
+    and 4u of the sum, and is doubled for margin.
+
+    Parameters
+    ----------
+    s00, s01, s11 : float
+        The entries of the symmetric S (2, 2).
+    d0, d1 : float
+        The point's offset from the centre.
+    limit : float
+        The membership threshold (1 + rtol) the value is compared with.
+
+    Returns
+    -------
+    float or None
+        d' S^-1 d, or None where the general path decides.
+    """
     if not (s00 > 0.0 and s11 > 0.0):
         return None
     l00 = math.sqrt(s00)
@@ -232,7 +248,7 @@ class Ellipsoid:
         component outside range(S) must be below (rtol + 2 n eps) sqrt(max eig S). For n = 2
         the factor and the solve are a closed form in scalars (one point: no numpy call), used
         only where its verdict is certain to be the general path's (see
-        :func:`_closed_form_2x2`). A set made by the loop bank may carry that closed form's
+        :func:`closed_form_2x2`). A set made by the loop bank may carry that closed form's
         verdict for the true state it was made with (computed there, compiled, by the same
         operations): the same point (by value) and rtol read it instead.
 
@@ -266,7 +282,7 @@ class Ellipsoid:
                 (s00, s01), (_, s11) = S.tolist()
             else:
                 s00, s01, s11 = float(S[0, 0]), float(S[0, 1]), float(S[1, 1])
-            val = _closed_form_2x2(s00, s01, s11, d0, d1, 1.0 + rtol)
+            val = closed_form_2x2(s00, s01, s11, d0, d1, 1.0 + rtol)
             if val is not None:
                 return val <= 1.0 + rtol
         pts = np.atleast_2d(np.asarray(points, dtype=float))
@@ -284,7 +300,7 @@ class Ellipsoid:
         if n == 2 and small:
             s00, s01, s11 = float(S[0, 0]), float(S[0, 1]), float(S[1, 1])
             if s00 > 0.0 and s11 > 0.0:
-                # _closed_form_2x2 on every row (the same operations, vectorised)
+                # closed_form_2x2 on every row (the same operations, vectorised)
                 l00 = math.sqrt(s00)
                 l10 = s01 / l00
                 piv = s11 - l10 * l10

@@ -1211,7 +1211,7 @@ def fuse_scalar_n(P, xh, C, V, y, cover, xo, Po, so):  # pragma: no cover - comp
 BANK_OK, BANK_STATE_BEYOND, BANK_CALLER = 0, 1, 2
 
 _T3 = float64[:, :, :]
-#: ``ellipsoid._closed_form_2x2``'s constants: the unit round-off and the pivot ratio
+#: ``ellipsoid.closed_form_2x2``'s constants: the unit round-off and the pivot ratio
 #: below which the closed form does not decide
 _UR = 0.5 * np.finfo(np.float64).eps
 _PIVOT_SURE_2 = 4.0 * roundoff_tolerance(2)
@@ -1219,7 +1219,7 @@ _PIVOT_SURE_2 = 4.0 * roundoff_tolerance(2)
 
 @njit(cache=True)
 def _inside_2x2(s00, s01, s11, d0, d1, limit):  # pragma: no cover - compiled
-    """``Ellipsoid.contains``' verdict for one point at n = 2 by ``_closed_form_2x2`` (the
+    """``Ellipsoid.contains``' verdict for one point at n = 2 by ``closed_form_2x2`` (the
     same operations in the same order): 1.0 inside (d' S^-1 d <= limit), 0.0 outside, -1.0
     where the closed form does not decide (the general path would)."""
     if not (s00 > 0.0 and s11 > 0.0):
