@@ -48,6 +48,7 @@ nav:
   - Reference:
       - The method: method.md
       - The design: DESIGN.md
+      - The loop bank: loop-bank.md
       - OFRMPC: ofrmpc.md
   - Reports:
       - Paper campaign: paper-campaign/report.md
