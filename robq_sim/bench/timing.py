@@ -526,7 +526,7 @@ def run_benchmarks(*, quick: bool = False, agreement_count: int = 1000, seed: in
     done("arm_run")
     arm_loop = bench_arm_loop(200 if quick else 1000, repeat=1 if quick else 3)
     done("arm_loop")
-    servo_architectures = bench_servo_architectures(200 if quick else 1000)
+    servo_architectures = bench_servo_architectures(200 if quick else 1000, 1 if quick else 2)
     from robq_sim.bench.footprint import process_cost, row_memory
 
     rows_memory = row_memory(2000 if quick else 20000)
@@ -731,21 +731,22 @@ def _floor_text(row: dict[str, Any]) -> str:
                if "period_us" in fl else ""))
 
 
-def bench_servo_architectures(steps: int = 1000) -> dict[str, dict[str, float]]:
+def bench_servo_architectures(steps: int = 1000, repeats: int = 2) -> dict[str, dict[str, float]]:
     """Whole closed loops side by side in this call: the inverse-dynamics ``arm`` run and the
     ``arm-servo`` run on each servo architecture (:func:`robq_sim.plants.servo_tuning.loop_speed`,
-    seed 3, alternated, one round), compute time, real-time factor and containment each."""
+    seed 3, alternated, ``repeats`` rounds, the best kept: a case's first run in a process
+    also pays its first calls), compute time, real-time factor and containment each."""
     from robq_sim.plants.servo import SERVO_ARCHITECTURES
     from robq_sim.plants.servo_tuning import loop_speed
 
-    return loop_speed(steps=steps, repeats=1, architectures=SERVO_ARCHITECTURES)
+    return loop_speed(steps=steps, repeats=repeats, architectures=SERVO_ARCHITECTURES)
 
 
 def servo_architecture_lines(rows: dict[str, dict[str, float]] | None) -> list[str]:
     """One line per inner loop / servo architecture of :func:`bench_servo_architectures`."""
     if not rows:
         return []
-    out = ["arm runs side by side (this call; compute time of the whole loop):"]
+    out = ["arm runs side by side (this call; compute time of the whole loop, the best of the rounds):"]
     for name, r in rows.items():
         out.append(f"  {name:<24} {r['compute_s']:.2f} s = {r['realtime_factor']:.1f}x real time "
                    f"(containment {100 * r['containment_rate']:.0f}%)")
