@@ -1,5 +1,5 @@
-"""What the tests on trajectory tables share: two tables (or columns) compared bit for bit,
-and one column of a saved run's table rewritten."""
+"""What the tests on trajectory tables share: two tables (or columns), or two results'
+fields, compared bit for bit, and one column of a saved run's table rewritten."""
 
 from __future__ import annotations
 
@@ -9,6 +9,26 @@ from pathlib import Path
 import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
+
+
+def same_fields(a: object, b: object) -> bool:
+    """Bit-for-bit equality of two NamedTuples' fields (arrays by dtype, shape and bytes,
+    floats by repr so that NaN equals NaN and -0.0 differs from 0.0); the wall time
+    ``solve_ms`` is skipped."""
+    for name in a._fields:  # type: ignore[attr-defined]
+        if name == "solve_ms":
+            continue
+        x, y = getattr(a, name), getattr(b, name)
+        if isinstance(x, np.ndarray):
+            if not (isinstance(y, np.ndarray) and x.dtype == y.dtype and x.shape == y.shape
+                    and x.tobytes() == y.tobytes()):
+                return False
+        elif isinstance(x, float):
+            if not (isinstance(y, float) and repr(x) == repr(y)):
+                return False
+        elif x != y or type(x) is not type(y):
+            return False
+    return True
 
 
 def assert_same_table(got: pa.Table, ref: pa.Table) -> None:

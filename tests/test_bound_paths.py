@@ -9,31 +9,13 @@ import math
 
 import numpy as np
 import pytest
+from table_helpers import same_fields
 
 from robq_sim.bench.timing import random_instance
 from robq_sim.control.base import ControlStep
 from robq_sim.control.fast import FastRobustController
 from robq_sim.errors import NotFiniteError, ShapeError
 from robq_sim.estimation import SetMembershipFilter
-
-
-def _same(a: object, b: object) -> bool:
-    """Bit-for-bit equality of two results' fields (arrays by bytes, floats by repr so
-    that NaN equals NaN and -0.0 differs from 0.0); the wall-time field is skipped."""
-    for name in a._fields:  # type: ignore[attr-defined]
-        if name in ("solve_ms",):
-            continue
-        x, y = getattr(a, name), getattr(b, name)
-        if isinstance(x, np.ndarray):
-            if not (isinstance(y, np.ndarray) and x.dtype == y.dtype and x.shape == y.shape
-                    and x.tobytes() == y.tobytes()):
-                return False
-        elif isinstance(x, float):
-            if not (isinstance(y, float) and repr(x) == repr(y)):
-                return False
-        elif x != y or type(x) is not type(y):
-            return False
-    return True
 
 
 def _drift(rng: np.random.Generator, st: ControlStep, k: int) -> ControlStep:
@@ -61,7 +43,7 @@ def test_control_bound_is_control_bit_for_bit() -> None:
                 st = ControlStep(k, st.xhat, st.P, st.W * 1.5, st.A, st.B, st.Q, st.R)
             a = pub.control(st)
             b = bound._control_bound(k, st.xhat, st.P, st.W, model, lambda _k, s=st: s)
-            assert _same(a, b), (k, a, b)
+            assert same_fields(a, b), (k, a, b)
             assert pub._state.tobytes() == bound._state.tobytes()
             assert pub.fallbacks == bound.fallbacks
             compared += 1
@@ -95,7 +77,7 @@ def test_control_bound_memo_follows_the_model() -> None:
         ref = FastRobustController().control(st)
         c.reset()
         got = c._control_bound(0, st.xhat, st.P, st.W, tok, lambda _k, s=st: s)
-        assert _same(ref, got)
+        assert same_fields(ref, got)
 
 
 def test_bound_path_is_not_taken_for_a_subclass() -> None:
@@ -146,7 +128,7 @@ def test_step_bound_is_step_bit_for_bit() -> None:
                 y = y + 1e3 * math.sqrt(float(np.max(np.abs(prior.shape)))) + 10.0
             a = pub.step(u, y, A=A, B=B, C=C, W=W, V=V, check=False)
             b = bound._step_bound(u, y, A, B, C, W, V)
-            assert _same(a, b), (i, k, a, b)
+            assert same_fields(a, b), (i, k, a, b)
             assert pub.k == bound.k
             assert pub.xhat.tobytes() == bound.xhat.tobytes()
             assert pub.P.tobytes() == bound.P.tobytes()
@@ -172,7 +154,7 @@ def test_step_bound_refuses_what_step_refuses() -> None:
     h = SetMembershipFilter(np.zeros(2), np.eye(2), criterion="trace")
     a = g._step_bound(u, np.array([0.1]), A, B, C, W, V)
     b = h.step(u, np.array([0.1]), A=A, B=B, C=C, W=W, V=V, check=False)
-    assert _same(a, b)
+    assert same_fields(a, b)
 
 
 def test_same_sees_one_ulp_and_a_nan() -> None:
@@ -180,10 +162,10 @@ def test_same_sees_one_ulp_and_a_nan() -> None:
     # is a difference; the wall time is not
     st = random_instance(np.random.default_rng(5))
     a = FastRobustController().control(st)
-    assert _same(a, a._replace(solve_ms=a.solve_ms + 1.0))
-    assert not _same(a, a._replace(u=np.nextafter(a.u, np.inf)))
-    assert not _same(a, a._replace(lam=np.nextafter(a.lam, np.inf)))
-    assert not _same(a, a._replace(bound=math.nan))
+    assert same_fields(a, a._replace(solve_ms=a.solve_ms + 1.0))
+    assert not same_fields(a, a._replace(u=np.nextafter(a.u, np.inf)))
+    assert not same_fields(a, a._replace(lam=np.nextafter(a.lam, np.inf)))
+    assert not same_fields(a, a._replace(bound=math.nan))
 
 
 def test_the_runners_loops_take_the_bound_paths() -> None:

@@ -13,6 +13,7 @@ from collections.abc import Callable
 
 import numpy as np
 import pytest
+from table_helpers import same_fields
 
 from robq_sim.control.fast import FastRobustController
 from robq_sim.environment import LoopObservation
@@ -26,25 +27,6 @@ from robq_sim.systems import DiscreteSystem
 
 pytestmark = pytest.mark.skipif(kernel_path() != "compiled",
                                 reason="the bank runs on the compiled path only")
-
-
-def _same(a: object, b: object) -> bool:
-    """Bit-for-bit equality of two NamedTuples' fields (arrays by dtype, shape and bytes,
-    floats by repr so that NaN equals NaN and -0.0 differs from 0.0); wall times skipped."""
-    for name in a._fields:  # type: ignore[attr-defined]
-        if name == "solve_ms":
-            continue
-        x, y = getattr(a, name), getattr(b, name)
-        if isinstance(x, np.ndarray):
-            if not (isinstance(y, np.ndarray) and x.dtype == y.dtype and x.shape == y.shape
-                    and x.tobytes() == y.tobytes()):
-                return False
-        elif isinstance(x, float):
-            if not (isinstance(y, float) and repr(x) == repr(y)):
-                return False
-        elif x != y or type(x) is not type(y):
-            return False
-    return True
 
 
 def _spd(rng: np.random.Generator, d: int, scale: float, singular: bool = False) -> np.ndarray:
@@ -110,7 +92,7 @@ def _loops_equal(a: Loop, b: Loop) -> bool:
     """Two loops' states and last filter steps bit for bit."""
     if _loop_state(a) != _loop_state(b) or (a.last is None) != (b.last is None):
         return False
-    return a.last is None or _same(a.last, b.last)
+    return a.last is None or same_fields(a.last, b.last)
 
 
 def _readings(rng: np.random.Generator, loops: list[Loop], specs: list[_Spec], us: list,
@@ -168,7 +150,7 @@ def _drive(rng: np.random.Generator, plant: Callable[[LoopBank], None] | None = 
         cb: list = []
         oa = _outcome(_decide, None, [lp.control for lp in alone], ca, k)
         ob = _outcome(_decide, bank, [lp.control for lp in banked], cb, k)
-        if oa[0] != ob[0] or len(ca) != len(cb) or not all(map(_same, ca, cb)):
+        if oa[0] != ob[0] or len(ca) != len(cb) or not all(map(same_fields, ca, cb)):
             return steps, False
         if oa[0] != "ok":
             return steps, oa[1] == ob[1]
