@@ -7,7 +7,7 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Callable, Sequence
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -345,6 +345,14 @@ _CONTAINS_RTOL = 1e-9
 _INSIDE_LIMIT = 1.0 + _CONTAINS_RTOL
 
 
+class _Seen(NamedTuple):
+    """A loop's reading as :meth:`LoopBank.update` reads it from the environment's."""
+
+    y: Array
+    V: Array
+    shift: Array | None
+
+
 class LoopBank:
     """The loops of a run stepped together: one compiled call for all their controls and
     one for all their filter steps, with the runner's divergence checks in it.
@@ -420,6 +428,10 @@ class LoopBank:
         self._P: Array = np.empty((L, 2, 2))
         self.us: list[Array] = []
         self._U: Array | None = None
+        self._out: Array = np.empty((0, 0))  # the last clean control call's output rows
+        #: lane_update steps since the last sync, and the last one's (updated, us)
+        self._lane_steps = 0
+        self._lane_last: tuple[tuple[Any, ...], list[Array]] | None = None
         self._out_w = self._fk.OUT_HEAD + 2 * self._m
         #: the last :meth:`control` when the bank decided every loop on its compiled path:
         #: (k, its output rows as lists, solve_ms per loop, the controls (L, m), W(k)
@@ -431,6 +443,16 @@ class LoopBank:
         #: bank's own for that step (not reused), the values the loops' objects hold.
         self.updated: tuple[int, Array, Array, Array, Array, Array, list[list[float]],
                             float] | None = None
+
+    @property
+    def m(self) -> int:
+        """Every loop's number of inputs m."""
+        return self._m
+
+    @property
+    def p(self) -> int:
+        """Every loop's number of outputs p."""
+        return self._r
 
     @classmethod
     def of(cls, loops: Sequence[Loop], scales: Sequence[object],
@@ -538,6 +560,48 @@ class LoopBank:
             shared equally: ``solve_ms``); None when the bank does not take the step
             (a loop's model has no compiled pack).
         """
+        self.sync()
+        called = self._control_call(k)
+        if called is None:
+            return None
+        out, bad, t0, ms, exc = called
+        if exc is not None:
+            return self._after_error(k, out, t0, exc)
+        if bad:
+            return self._unclean(k, out, t0, ms)
+        return self.results()
+
+    def lane_control(self, k: int) -> Array | list[ControlResult] | None:
+        """:meth:`control` without the per-loop results when every loop's step is clean.
+
+        Parameters
+        ----------
+        k : int
+            The step.
+
+        Returns
+        -------
+        ndarray, list of ControlResult or None
+            The controls u(k) stacked (L, m) when the bank certified every loop's compiled
+            step (:attr:`controlled` is then set, and :meth:`results` builds the results
+            :meth:`control` would have returned); the results of :meth:`control` when a
+            loop fell back or its step raised; None when the bank does not take the step.
+        """
+        called = self._control_call(k)
+        if called is None:
+            return None
+        out, bad, t0, ms, exc = called
+        if exc is None and not bad:
+            return self._U
+        self.sync()  # the loops' own fallbacks read their objects
+        if exc is not None:
+            return self._after_error(k, out, t0, exc)
+        return self._unclean(k, out, t0, ms)
+
+    def _control_call(self, k: int) -> tuple[Array, int, float, float, BaseException | None] | None:
+        """The compiled call of :meth:`control`: (its output rows, how many are not clean,
+        its start time, ms per loop, the exception it raised); None when the bank does not
+        take the step. A clean call sets :attr:`controlled` and :attr:`us`."""
         self.controlled = None
         Ws = self._const_W if self._const_W is not None else [w(k) for w in self._sched]
         keys = [W.tobytes() for W in Ws]
@@ -547,32 +611,54 @@ class LoopBank:
         packs = self._packs
         if packs is None or (not self._fresh and not self._gather()):
             return None
-        L, m = self._L, self._m
+        L = self._L
         out = np.empty((L, self._out_w))
         t0 = time.perf_counter()
         try:
             bad = self._fk.control_bank(packs, self._P, self._X, self._states, out)
         except (ArithmeticError, ValueError, np.linalg.LinAlgError) as exc:
-            return self._after_error(k, out, t0, exc)
+            return out, 0, t0, math.nan, exc
         ms = (time.perf_counter() - t0) * 1e3 / L
+        if not bad:
+            self._out = out
+            U = self._U = out[:, 9:9 + self._m]
+            self.us = list(U)  # the rows' views, as out[j, 9:9 + m]
+            self.controlled = (k, out.tolist(), ms, U, self._Wst)
+        return out, bad, t0, ms, None
+
+    def results(self) -> list[ControlResult]:
+        """The results of the last clean :meth:`control` or :meth:`lane_control`
+        (:attr:`controlled`), one per loop: the same objects' values either gives.
+
+        Returns
+        -------
+        list of ControlResult
+            Per loop, u a view of the call's output row, as its own call gives it.
+        """
+        assert self.controlled is not None
+        _, vals, ms, _, _ = self.controlled
+        out = self._out
+        new = tuple.__new__
+        e = 9 + self._m
+        return [new(ControlResult, (u, v[2], head, tail, v[8], "optimal", ms, "fast", False))
+                for u, v, head, tail in zip(self.us, vals, list(out[:, 0:2]), list(out[:, e:]),
+                                            strict=True)]
+
+    def _unclean(self, k: int, out: Array, t0: float, ms: float) -> list[ControlResult]:
+        """The results of a call where some loop's step was not clean: the clean rows as
+        they are, each other loop's finished by its controller (its fallback)."""
         vals = out.tolist()
         new = tuple.__new__
-        e = 9 + m
-        U = out[:, 9:e]
-        us = list(U)  # the rows' views, as out[j, 9:e]
+        e = 9 + self._m
         res = [new(ControlResult, (u, v[2], head, tail, v[8], "optimal", ms, "fast", False))
-               for u, v, head, tail in zip(us, vals, list(out[:, 0:2]), list(out[:, e:]), strict=True)]
-        if bad:
-            for j, v in enumerate(vals):
-                if not (v[5] == 0.0 and all(map(math.isfinite, v[9:e]))):
-                    lp = self.loops[j]
-                    res[j] = self._ctls[j]._finish(lp.control_step(k), out[j], t0)  # type: ignore[attr-defined]
-            us = [r.u for r in res]
-            self._U = None
-        else:
-            self._U = U
-            self.controlled = (k, vals, ms, U, self._Wst)
-        self.us = us
+               for u, v, head, tail in zip(list(out[:, 9:e]), vals, list(out[:, 0:2]),
+                                           list(out[:, e:]), strict=True)]
+        for j, v in enumerate(vals):
+            if not (v[5] == 0.0 and all(map(math.isfinite, v[9:e]))):
+                lp = self.loops[j]
+                res[j] = self._ctls[j]._finish(lp.control_step(k), out[j], t0)  # type: ignore[attr-defined]
+        self.us = [r.u for r in res]
+        self._U = None
         return res  # type: ignore[return-value]
 
     def _after_error(self, k: int, out: Array, t0: float, exc: BaseException) -> list[ControlResult]:
@@ -624,6 +710,7 @@ class LoopBank:
         """
         sk = self._sk
         self.updated = None
+        self.sync()
         if not self._fresh and not self._gather():
             return None
         try:
@@ -648,7 +735,16 @@ class LoopBank:
         if code == sk.BANK_STATE_BEYOND:
             return 1
         ms = (time.perf_counter() - t0) * 1e3 / L
-        vals = out.tolist()
+        return self._apply(k, us, seen, X, Y, V, xo, Po, out.tolist(), ms, code)
+
+    def _apply(self, k: int, us: list[Array], seen: Sequence[object], X: Array, Y: Array,
+               V: Array, xo: Array, Po: Array, vals: list[list[float]], ms: float,
+               code: int) -> int:
+        """The loops' objects after the compiled filter call of :meth:`update` (its output
+        rows ``vals``, the new centres ``xo`` and shapes ``Po``): each loop's estimate,
+        ``last``, ``y``, ``V`` and ``u_prev``, or its own update where the call left it
+        the general path; :attr:`updated` when every loop stepped in the bank."""
+        sk = self._sk
         xs = X.tolist()
         new, obj = tuple.__new__, object.__new__
         fresh = plain = True
@@ -682,3 +778,107 @@ class LoopBank:
         if plain:
             self.updated = (k + 1, X, Y, V, xo, Po, vals, ms)
         return 0 if code == sk.BANK_OK else 2
+
+    def lane_update(self, k: int, U: Array, X: Array, Y: Array, V: Array) -> int | None:
+        """:meth:`update` from stacked arrays (the environment's :meth:`step_stacked`),
+        without the per-loop objects when every loop steps in the bank.
+
+        The loops' objects are brought up to date by :meth:`sync` (they hold the state
+        of the last :meth:`update` or :meth:`sync` until then); where a loop takes the
+        general path, they are synced first and the step is :meth:`update`'s.
+
+        Parameters
+        ----------
+        k : int
+            The step u was applied at.
+        U : ndarray
+            The controls u(k) (L, m): :meth:`lane_control`'s.
+        X : ndarray
+            The true states x(k + 1) (L, n); copied.
+        Y : ndarray
+            The readings y(k + 1) (L, p); copied.
+        V : ndarray
+            Their bounds V(k + 1) (L, p, p); copied.
+
+        Returns
+        -------
+        int or None
+            As :meth:`update`.
+        """
+        sk = self._sk
+        self.updated = None
+        X, Y, V = X.copy(), Y.copy(), V.copy()
+        L = self._L
+        xo, Po = np.empty((L, 2)), np.empty((L, 2, 2))
+        out = np.empty((L, _OUT_SIZE + 2))
+        t0 = time.perf_counter()
+        try:
+            code = sk.step2_bank(self._A, self._B, U, self._P, self._X, self._Wst, self._C, V, Y,
+                                 X, self._lim, self._rounding.COVER_SCALE, _INSIDE_LIMIT, out, xo,
+                                 Po)
+        except TypeError:  # a dtype or rank the kernel does not take: the loops step alone
+            return None
+        if code == sk.BANK_STATE_BEYOND:
+            return 1
+        ms = (time.perf_counter() - t0) * 1e3 / L
+        vals = out.tolist()
+        us = self.us
+        if code != sk.BANK_OK and any(v[_OUT_SIZE] != 0.0 for v in vals):
+            # a loop's general path: update()'s step
+            self.sync()
+            seen = [_Seen(y, v, None) for y, v in zip(list(Y), list(V), strict=True)]
+            return self._apply(k, us, seen, X, Y, V, xo, Po, vals, ms, code)
+        self._X, self._P, self._fresh = xo, Po, True
+        self.updated = last = (k + 1, X, Y, V, xo, Po, vals, ms)
+        self._lane_last = (last, us)
+        self._lane_steps += 1
+        return 0 if code == sk.BANK_OK else 2
+
+    def sync(self) -> None:
+        """The loops' objects as :meth:`update` would have left them after the
+        :meth:`lane_update` steps since the last sync (nothing when there were none)."""
+        n = self._lane_steps
+        if not n:
+            return
+        self._lane_steps = 0
+        assert self._lane_last is not None
+        updated, us = self._lane_last
+        for (est, last, y, V), lp, f, u in zip(self.built(updated), self.loops, self._filters,
+                                               us, strict=True):
+            f.estimate = est
+            f.k += n
+            lp.last, lp.last_ms = last, updated[7]
+            lp.y, lp.V, lp.u_prev = y, V, u
+
+    def built(self, updated: tuple[Any, ...]) -> list[tuple[Ellipsoid, FilterStep, Array, Array]]:
+        """Per loop, the objects :meth:`update` builds from an :attr:`updated` tuple: its
+        filter's estimate (with the membership verdict of x(k + 1) its call decided), its
+        ``last``, and its ``y`` and ``V`` (views of the stacked arrays).
+
+        Parameters
+        ----------
+        updated : tuple
+            An :attr:`updated` value.
+
+        Returns
+        -------
+        list of tuple
+            Per loop (estimate, FilterStep, y (p,), V (p, p)).
+        """
+        _, X, Y, V, xo, Po, vals, _ = updated
+        new, obj = tuple.__new__, object.__new__
+        out = []
+        for v, c, S, xj, y, Vj in zip(vals, list(xo), list(Po), X.tolist(), list(Y), list(V),
+                                      strict=True):
+            est = obj(Ellipsoid)  # Ellipsoid.trusted(c, S), inline
+            d = est.__dict__
+            d["center"] = c
+            d["shape"] = S
+            inside = v[_OUT_SIZE + 1]
+            if inside >= 0.0:  # as update() leaves it
+                x0, x1 = xj
+                d["_inside"] = (x0, x1, _CONTAINS_RTOL, inside == 1.0)
+            out.append((est, new(FilterStep, (c, S, v[_OUT_P], v[_OUT_Q], v[_OUT_BETA], "",
+                                              v[_OUT_INFLATION])), y, Vj))
+        return out
+

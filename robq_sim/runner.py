@@ -441,11 +441,14 @@ def _decide(bank: LoopBank | None, controls_of: Sequence[Callable[[int], Control
 
 
 def _advance(bank: LoopBank | None, loops: Sequence[Loop], scaled: Sequence[_Scale], k: int,
-             us: list[Array], states: Sequence[Array], seen: Sequence[Any]) -> None:
+             us: list[Array], states: Sequence[Array], seen: Sequence[Any],
+             done: int | None = None) -> None:
     """The divergence checks of x(k + 1), every loop's filter update and the checks of its
     new xhat and P: by the bank's one call, or loop by loop where it does not take the step
-    (also for the error's message when the bank found one)."""
-    code = bank.update(k, us, states, seen) if bank is not None else None
+    (also for the error's message when the bank found one). ``done``: the code of the
+    bank's update already made (:meth:`LoopBank.lane_update`): only the checks remain."""
+    code = done if done is not None else (bank.update(k, us, states, seen) if bank is not None
+                                          else None)
     if code == 0:
         return
     S = (bank.S if bank is not None
@@ -461,6 +464,191 @@ def _advance(bank: LoopBank | None, loops: Sequence[Loop], scaled: Sequence[_Sca
     for lp, s in zip(loops, S, strict=True):
         f = lp.filter
         check_within(k + 1, lp.name, None, f.xhat, f.P, s)
+
+
+class _Lane:
+    """The runner's lean lane: steps taken by the loop bank's two compiled calls and the
+    environment's stacked step (:meth:`Environment.step_stacked`), each written by the
+    table's writer from the stacked arrays (``lane``), with no per-loop object built. The
+    loops' objects are brought up to date (:meth:`LoopBank.sync`) and the step the lane
+    stopped at is built as the runner's own (:attr:`cur`) whenever it hands back: the same
+    values, so that the runner's own steps go on from there. It takes a run whose only
+    recorder with a writer is the table's, without adversarial noise."""
+
+    def __init__(self, env: Environment, bank: LoopBank, write: Any, loops: Sequence[Loop],
+                 dt: float, layout: tuple[tuple[str, tuple[int, ...] | None], ...],
+                 shapes: tuple[tuple[int, ...], ...]) -> None:
+        self.env, self.bank, self.write, self.loops, self.dt = env, bank, write, loops, dt
+        self.layout, self.shapes = layout, shapes
+        self.stage_of = [lp.stage_cost for lp in loops]
+        #: m = 1 with float64 weights: each loop's (Q, R's entry) for Loop.stage_cost's own
+        #: scalar form, inline (the same operations); else None
+        qr = [(lp._Q, lp._r00) for lp in loops]
+        self.qr = qr if bank.m == 1 and all(r is not None for _, r in qr) else None
+        self.cur: _Step | None = None
+        self.emitting = False
+        self.compute_s = self.plant_s = 0.0
+
+    @classmethod
+    def of(cls, env: Environment, bank: LoopBank | None, sinks: Sequence[_Sink],
+           loops: Sequence[Loop], dt: float) -> _Lane | None:
+        """The lane of a run, or None where it cannot take its steps."""
+        if bank is None or len(sinks) != 1:
+            return None
+        write = sinks[0][1]
+        if (write is None or getattr(write, "lane", None) is None
+                or getattr(env, "step_stacked", None) is None):
+            return None
+        layout = env.extras_layout()
+        L, p = len(loops), bank.p
+        shapes = ((L, 2), (L, p), (L, p, p), (L, bank.m))
+        return cls(env, bank, write, loops, dt, layout, shapes)
+
+    def takes(self, cur: _Step | None) -> bool:
+        """Whether the lane can go on from ``cur``: the bank took the update into it, no
+        control is decided yet and the table's layout so far fits the lane's."""
+        return (cur is not None and cur.banked is not None and not cur.controls
+                and self.write.lane_fits(self.shapes, self.layout)
+                and self._flat(cur.extras) is not None)
+
+    def _flat(self, extras: dict[str, Any]) -> tuple[list[float], tuple[Any, ...]] | None:
+        """The extras' array entries in order and their scalars, or None when they do not
+        follow the layout."""
+        if tuple(extras) != tuple(key for key, _ in self.layout):
+            return None
+        flat: list[float] = []
+        scalars = []
+        for (_, shape), v in zip(self.layout, extras.values(), strict=True):
+            if shape is None:
+                if isinstance(v, np.ndarray):
+                    return None
+                scalars.append(v)
+            elif type(v) is not np.ndarray or v.dtype != np.float64 or v.shape != shape:
+                return None
+            else:
+                flat += v.ravel().tolist()
+        return flat, tuple(scalars)
+
+    def _extras(self, flat: list[float], scalars: tuple[Any, ...]) -> dict[str, Any]:
+        """The extras dict of the flattened values (:meth:`_flat`'s inverse)."""
+        out: dict[str, Any] = {}
+        i = c = 0
+        for key, shape in self.layout:
+            if shape is None:
+                out[key] = scalars[c]
+                c += 1
+                continue
+            size = math.prod(shape)
+            out[key] = np.array(flat[i:i + size], dtype=np.float64).reshape(shape)
+            i += size
+        return out
+
+    def _cur(self, k: int, upd: tuple[Any, ...], flat: list[float], scalars: tuple[Any, ...],
+             controls: list[ControlResult]) -> _Step:
+        """Step k as the runner holds it (``_observed``'s fields): from the bank's update
+        into k, the extras at k and the controls decided at k so far."""
+        X = upd[1]
+        states = [(x, y, V, est, lp.model.W(k), last, upd[7])
+                  for (est, last, y, V), x, lp in zip(self.bank.built(upd), list(X), self.loops,
+                                                      strict=True)]
+        return _Step(k, states, self._extras(flat, scalars), controls, upd)
+
+    def _decided(self, k: int) -> list[ControlResult]:
+        ctl = self.bank.controlled
+        return self.bank.results() if ctl is not None and ctl[0] == k else []
+
+    def run(self, k: int, steps: int, cur: _Step, sigs: _Signals) -> tuple[int, tuple[Any, ...] | None]:
+        """Steps from k (``cur``) while the lane takes them. Returns the step it stopped at
+        and how the runner goes on: None at the top of that step (the end, or a signal);
+        ("top",) the step from its start; ("decided",) the controls decided
+        (``cur.controls``); ("stepped", the Observation, the bank's update code or None)
+        after the environment's step."""
+        bank, write, dt = self.bank, self.write, self.dt
+        stacked = self.env.step_stacked
+        stage_of, qr = self.stage_of, self.qr
+        perf = time.perf_counter
+        self.compute_s = self.plant_s = 0.0
+        self.emitting = False
+        self.cur = cur
+        upd = cur.banked
+        assert upd is not None
+        fl = self._flat(cur.extras)
+        assert fl is not None
+        xflat, xscal = fl
+        sx, sy, sv, _ = self.shapes
+        phase = 0
+        try:
+            while k < steps:
+                if sigs.signum is not None:
+                    break
+                phase = 0
+                tk = perf()
+                U = bank.lane_control(k)
+                if type(U) is not np.ndarray:
+                    self.compute_s += perf() - tk
+                    self.cur = self._cur(k, upd, xflat, xscal, U if U is not None else [])
+                    return k, ("decided",) if U is not None else ("top",)
+                phase = 1
+                ctl = bank.controlled
+                tp = perf()
+                s = stacked(U)
+                self.plant_s += perf() - tp
+                if s is None or s.X.shape != sx or s.Y.shape != sy or s.V.shape != sv:
+                    self.compute_s += perf() - tk
+                    self.cur = self._cur(k, upd, xflat, xscal, self._decided(k))
+                    if s is None:
+                        return k, ("decided",)
+                    return k, ("stepped", self.env.observation_of(s), None)
+                code = bank.lane_update(k, U, s.X, s.Y, s.V)
+                self.compute_s += perf() - tk
+                nxt = bank.updated
+                if code != 0 or nxt is None:
+                    self.cur = self._cur(k, upd, xflat, xscal, self._decided(k))
+                    return k, ("stepped", self.env.observation_of(s),
+                               code if code is not None and code != 1 else None)
+                phase = 2
+                if qr is not None:  # Loop.stage_cost's m = 1 form
+                    stages = [float(x.dot(Q).dot(x)) + (0.0 + (0.0 + u0 * r00) * u0)
+                              for (Q, r00), x, u0 in zip(qr, list(nxt[1]), U[:, 0].tolist(),
+                                                         strict=True)]
+                else:
+                    stages = [f(x, u) for f, x, u in zip(stage_of, list(nxt[1]), bank.us,
+                                                         strict=True)]
+                self.emitting = True
+                write.lane(k, k * dt, upd, ctl, stages, xflat, xscal)
+                self.emitting = False
+                upd = nxt
+                xflat, xscal = s.flat.tolist(), s.scalars
+                k += 1
+            self.cur = self._cur(k, upd, xflat, xscal, [])
+            return k, None
+        except BaseException:  # the step it was in, with the controls decided at it
+            self.cur = self._cur(k, upd, xflat, xscal, self._decided(k) if phase else [])
+            raise
+        finally:
+            bank.sync()
+
+
+def _go_on(resume: tuple[Any, ...] | None, bank: LoopBank | None,
+           controls_of: Sequence[Callable[[int], ControlResult]], cur: _Step, k: int,
+           env_step: Callable[..., Observation],
+           adversaries: Sequence[Loop] | None) -> tuple[list[Array], Observation, int | None, float]:
+    """Step k from where the lane handed it back (``resume``: None or ("top",) from its
+    start, ("decided",) after the controls, ("stepped", obs, code) after the environment's
+    step): (u(k), the observation at k + 1, the bank's update code when it made the update,
+    the environment's wall time)."""
+    perf = time.perf_counter
+    if resume is not None and resume[0] == "stepped":
+        assert bank is not None
+        return bank.us, resume[1], resume[2], 0.0
+    if resume is None or resume[0] == "top":
+        us = _decide(bank, controls_of, cur.controls, k)
+    else:  # "decided": the lane decided the controls at k
+        assert bank is not None
+        us = bank.us
+    tp = perf()
+    obs = env_step(us, adversary_for(adversaries, us, k) if adversaries is not None else None)
+    return us, obs, None, perf() - tp
 
 
 def run_loops(env: Environment, loops: Sequence[Loop], steps: int, dt: float,
@@ -520,16 +708,30 @@ def run_loops(env: Environment, loops: Sequence[Loop], steps: int, dt: float,
             # every loop on the compiled bound paths with the same shapes: one call for the
             # controls, one for the filter steps and checks (the same numbers)
             bank = LoopBank.of(loops, scaled, _limit)
-            for k in range(steps):
+            lane = _Lane.of(env, bank, sinks, loops, dt) if not adversarial else None
+            k = 0
+            while k < steps:
                 if sigs.signum is not None:
                     raise RunInterrupted(sigs.signum, k)
+                resume: tuple[Any, ...] | None = None
+                if lane is not None and lane.takes(cur):
+                    # the lean lane: steps held as the bank's and environment's arrays
+                    try:
+                        k, resume = lane.run(k, steps, cur, sigs)
+                    finally:
+                        cur = lane.cur  # the step the lane stopped at, as the loop holds one
+                        emitting = lane.emitting
+                        compute_s += lane.compute_s
+                        plant_s += lane.plant_s
+                    if resume is None:
+                        continue  # the end, or a signal: at the top of step k
+                assert cur is not None
                 tk = perf()
-                us = _decide(bank, controls_of, cur.controls, k)
-                tp = perf()
-                obs = env_step(us, adversary_for(loops, us, k) if adversarial else None)
-                plant_s += perf() - tp
+                us, obs, done, dp = _go_on(resume, bank, controls_of, cur, k, env_step,
+                                           loops if adversarial else None)
+                plant_s += dp
                 states, seen = obs.states, obs.loops
-                _advance(bank, loops, scaled, k, us, states, seen)
+                _advance(bank, loops, scaled, k, us, states, seen, done)
                 compute_s += perf() - tk
                 # the stage cost in the frame its bound covers: before a reference change moved
                 # the origin (x(k+1) + shift, the same point)
@@ -539,6 +741,7 @@ def run_loops(env: Environment, loops: Sequence[Loop], steps: int, dt: float,
                 _emit(sinks, loops, cur, dt, x_old, bank)
                 emitting = False
                 cur = _observed(loops, obs, bank)
+                k += 1
             if sigs.signum is not None:
                 raise RunInterrupted(sigs.signum, steps)
             emitting = True

@@ -263,14 +263,20 @@ def test_runs_with_and_without_the_bank_are_one_table(scenario, steps, monkeypat
     # the reference at k = 100 and 200 (the bank reads the shifted estimates back);
     # paper-example1's W(k) grows every step (a new pack and limit at every step)
     calls = {"bank": 0}
-    real_control = LoopBank.control
+    real_control, real_lane = LoopBank.control, LoopBank.lane_control
 
     def counted(self, k):
         res = real_control(self, k)
         calls["bank"] += res is not None
         return res
 
+    def counted_lane(self, k):  # the runner's lane (tests/test_lane.py): the same call
+        res = real_lane(self, k)
+        calls["bank"] += res is not None
+        return res
+
     monkeypatch.setattr(LoopBank, "control", counted)
+    monkeypatch.setattr(LoopBank, "lane_control", counted_lane)
     with_bank = _digest(scenario, steps)
     assert calls["bank"] == steps  # every step took the bank
     monkeypatch.setattr(LoopBank, "of", classmethod(lambda cls, *a: None))
@@ -326,17 +332,25 @@ def test_divergence_in_a_bank_run_is_the_per_loop_error(C, monkeypatch) -> None:
             run(parse_scenario(_doc(C)), seed=2, figures=False, progress=False)
         return str(info.value), info.value.k
 
-    calls = {"bank": 0}
-    real_update = LoopBank.update
+    stepped: set[int] = set()  # the steps whose update the bank took
+    real_update, real_lane = LoopBank.update, LoopBank.lane_update
 
-    def counted(self, *a):
-        code = real_update(self, *a)
-        calls["bank"] += code is not None
+    def counted(self, k, *a):
+        code = real_update(self, k, *a)
+        if code is not None:
+            stepped.add(k)
+        return code
+
+    def counted_lane(self, k, *a):  # the runner's lane (tests/test_lane.py): the same call
+        code = real_lane(self, k, *a)
+        if code is not None:
+            stepped.add(k)
         return code
 
     monkeypatch.setattr(LoopBank, "update", counted)
+    monkeypatch.setattr(LoopBank, "lane_update", counted_lane)
     msg, k = diverge()
-    assert calls["bank"] == k  # every step up to the error went through the bank
+    assert stepped == set(range(k))  # every step up to the error went through the bank
     monkeypatch.setattr(LoopBank, "of", classmethod(lambda cls, *a: None))
     msg2, k2 = diverge()
     assert (msg, k) == (msg2, k2)

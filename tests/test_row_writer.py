@@ -372,6 +372,9 @@ def test_a_steps_states_are_the_fields_of_loop_state():
 
     mp = pytest.MonkeyPatch()
     mp.setattr(runner_mod, "_observed", observed)
+    # the runner's own steps (the lane builds its steps' fields in _Lane._cur, held equal
+    # to these by tests/test_lane.py)
+    mp.setattr(runner_mod._Lane, "of", classmethod(lambda cls, *a: None))
     try:
         run(sc, seed=3, steps=5, figures=False, progress=False)
     finally:

@@ -19,7 +19,7 @@ from robq_sim.control.base import ControlResult
 from robq_sim.loops import LoopModel, LoopState
 from robq_sim.output.table import TrajectoryRecorder, package_versions, write_summary
 from robq_sim.progress import LineProgress, NoBar, progress_bar
-from robq_sim.sets.ellipsoid import closed_form_2x2
+from robq_sim.sets.ellipsoid import Ellipsoid, closed_form_2x2
 from robq_sim.sets.kernel_layout import OUT_BETA as _OUT_BETA
 from robq_sim.sets.kernel_layout import OUT_P as _OUT_P
 from robq_sim.sets.kernel_layout import OUT_Q as _OUT_Q
@@ -658,6 +658,49 @@ class _RowWriter:
             self._take_back(held)
             self._record(k, t, states, controls, stages, extras)
             return
+        self.pending += 1
+        if self.pending >= WRITER_STEPS:
+            self.drain()
+
+    def lane_fits(self, shapes: tuple[tuple[int, ...], ...],
+                  extras: tuple[tuple[str, tuple[int, ...] | None], ...]) -> bool:
+        """Whether :meth:`lane` takes the steps of a loop bank whose stacked x, y, V, u
+        have ``shapes`` with plant extras of layout ``extras`` ((key, shape or None for
+        a scalar) in order): the layout of the steps recorded so far fits them."""
+        return (self.layout is not None and self.bkey == shapes and self.hold is not None
+                and tuple(key for key, _ in extras) == self.xkeys
+                and tuple(shape for _, shape in extras) == self.xshapes)
+
+    def lane(self, k: int, t: float, updated: tuple[Any, ...], controlled: tuple[Any, ...],
+             stages: Sequence[float], xflat: list[float], xscalars: tuple[Any, ...]) -> None:
+        """:meth:`banked` for a step whose layout :meth:`lane_fits` confirmed, with the
+        plant extras as their array entries in order (``xflat``) and their scalars
+        (``xscalars``): the same values held in the same places."""
+        _, X, Y, V, xo, Po, fvals, fms = updated
+        _, cvals, cms, U, Wst = controlled
+        L = X.shape[0]
+        parts = (X, Y, xo, Po.reshape(L, 4), Wst.reshape(L, 4), V.reshape(L, -1), U)
+        hold, s = self.hold, self.pending
+        assert hold is not None
+        if self.hb == s and s < hold.shape[0]:
+            np.concatenate(parts, axis=1, out=hold[s])  # the entries in the lists' order
+            self.hb = s + 1
+        else:
+            if self.hb:
+                self._unhold()
+            for f, row in zip(self.fl, np.concatenate(parts, axis=1).tolist(), strict=True):
+                f += row
+        sc = self.sc
+        for j, (fv, cv, name, stage) in enumerate(zip(fvals, cvals, self.names, stages, strict=True)):
+            inside = fv[_OUT_SIZE + 1]
+            verdict = (inside == 1.0 if inside >= 0.0
+                       else bool(Ellipsoid.trusted(xo[j], Po[j]).contains(X[j], CONTAINS_RTOL)))
+            sc.append((name, k, t, fv[_OUT_P], fv[_OUT_Q], fv[_OUT_BETA], verdict, fms, cv[2], cv[8],
+                       stage, cms, "", False))
+        if xflat:
+            self.xf += xflat
+        if xscalars:
+            self.xs.append(xscalars)
         self.pending += 1
         if self.pending >= WRITER_STEPS:
             self.drain()

@@ -1,0 +1,186 @@
+"""The runner's lean lane (runner._Lane): steps taken from the loop bank's and the
+environment's stacked arrays give the table, the summary and the loops' objects of the
+runner's own steps, bit for bit, on whole runs and across every way the lane hands a step
+back (a control fallback, a step the environment does not stack, an update the bank does
+not take, an error or an interruption inside it)."""
+
+from __future__ import annotations
+
+import math
+import signal
+from typing import Any
+
+import numpy as np
+import pytest
+from table_helpers import same_fields
+from test_loop_bank import _loop_state
+from test_table_hashes import table_digest
+
+import robq_sim.runner as runner
+from robq_sim.environment import Environment
+from robq_sim.errors import DivergenceError, RunInterrupted
+from robq_sim.loops import LoopBank
+from robq_sim.output.recorders import _RowWriter
+
+
+def _run(monkeypatch: pytest.MonkeyPatch, scenario: str, steps: int, lane: bool,
+         count: dict[str, int] | None = None) -> tuple[Any, list[Any], BaseException | None]:
+    """(the run's result or None, its loops, the error it raised), the lane on or off;
+    ``count["lane"]``: the steps the lane took."""
+    built: list[Any] = []
+    real_build = runner.build_loops
+
+    def build(*a: Any, **kw: Any) -> Any:
+        loops = real_build(*a, **kw)
+        built.extend(loops)
+        return loops
+
+    with monkeypatch.context() as mp:
+        mp.setattr(runner, "build_loops", build)
+        if not lane:
+            mp.setattr(runner._Lane, "of", classmethod(lambda cls, *a: None))
+        elif count is not None:
+            real = runner._Lane.run
+
+            def counted(self: Any, k: int, *a: Any) -> Any:
+                out = real(self, k, *a)
+                count["lane"] += out[0] - k
+                return out
+
+            mp.setattr(runner._Lane, "run", counted)
+        try:
+            res = runner.run(scenario, seed=3, steps=steps, figures=False, progress=False)
+            return res, built, None
+        except (DivergenceError, RunInterrupted) as exc:
+            return None, built, exc
+
+
+def _same_loops(a: list[Any], b: list[Any]) -> bool:
+    """The loops' states and last filter steps bit for bit (tests/test_loop_bank.py's)."""
+    return len(a) == len(b) and all(
+        _loop_state(x) == _loop_state(y) and (x.last is None) == (y.last is None)
+        and (x.last is None or same_fields(x.last, y.last))
+        for x, y in zip(a, b, strict=True))
+
+
+@pytest.mark.parametrize(("scenario", "steps"), [("arm", 80), ("arm-servo", 80),
+                                                 ("paper-example1", 40), ("paper-example2", 40)])
+def test_lane_is_the_runners_own_steps(scenario, steps, monkeypatch) -> None:
+    count = {"lane": 0}
+    on, loops_on, _ = _run(monkeypatch, scenario, steps, True, count)
+    off, loops_off, _ = _run(monkeypatch, scenario, steps, False)
+    # k = 0 and 1 are the runner's own (the writer learns the layout at 1, the first
+    # with a filter step); the lane takes the rest
+    assert count["lane"] == steps - 2
+    assert table_digest(on.table) == table_digest(off.table)
+    assert on.summary["containment_rate"] == off.summary["containment_rate"]
+    assert on.summary["filter_events"] == off.summary["filter_events"]
+    assert _same_loops(loops_on, loops_off)
+
+
+def test_comparison_sees_one_ulp_in_a_lane_row(monkeypatch) -> None:
+    # the checker above fails when the lane writes one stage cost one ulp off
+    real = _RowWriter.lane
+
+    def off_by_one(self: Any, k: int, t: float, upd: Any, ctl: Any, stages: Any, *a: Any) -> None:
+        if k == 17:
+            stages = [math.nextafter(stages[0], math.inf), *stages[1:]]
+        real(self, k, t, upd, ctl, stages, *a)
+
+    clean, _, _ = _run(monkeypatch, "arm", 30, True)
+    monkeypatch.setattr(_RowWriter, "lane", off_by_one)
+    planted, _, _ = _run(monkeypatch, "arm", 30, True)
+    assert table_digest(planted.table) != table_digest(clean.table)
+
+
+def test_lane_hands_back_a_control_fallback(monkeypatch) -> None:
+    # loop 1's compiled step at k = 12 reported not clean: its controller's fallback
+    # decides it (the same in both runs), the runner steps on and the lane takes over again
+    real = LoopBank._control_call
+
+    def unclean(self: LoopBank, k: int) -> Any:
+        got = real(self, k)
+        if got is None or k != 12:
+            return got
+        out, bad, t0, ms, exc = got
+        out[1, 5] = 3.0  # a status other than optimal
+        self.controlled = None
+        return out, 1, t0, ms, exc
+
+    monkeypatch.setattr(LoopBank, "_control_call", unclean)
+    count = {"lane": 0}
+    on, loops_on, _ = _run(monkeypatch, "arm", 30, True, count)
+    off, loops_off, _ = _run(monkeypatch, "arm", 30, False)
+    assert on.summary["fallbacks"] == off.summary["fallbacks"] == 1
+    assert 20 < count["lane"] < 29  # handed back at 12 and taken again after
+    assert table_digest(on.table) == table_digest(off.table)
+    assert _same_loops(loops_on, loops_off)
+
+
+@pytest.mark.parametrize("where", ["env", "update"])
+def test_lane_hands_back_a_step_it_does_not_take(where, monkeypatch) -> None:
+    # the environment does not stack steps 10, 11 and 30; or the bank does not take the
+    # update after 15 (each as its contract says: nothing done)
+    if where == "env":
+        real_env = Environment.step_stacked
+
+        def stacked(self: Environment, U: np.ndarray) -> Any:
+            return None if self.k in (10, 11, 30) else real_env(self, U)
+
+        monkeypatch.setattr(Environment, "step_stacked", stacked)
+    else:
+        real_upd = LoopBank.lane_update
+
+        def update(self: LoopBank, k: int, *a: Any) -> Any:
+            return None if k == 15 else real_upd(self, k, *a)
+
+        monkeypatch.setattr(LoopBank, "lane_update", update)
+    count = {"lane": 0}
+    on, loops_on, _ = _run(monkeypatch, "arm-servo", 40, True, count)
+    off, loops_off, _ = _run(monkeypatch, "arm-servo", 40, False)
+    assert 30 < count["lane"] < 39
+    assert table_digest(on.table) == table_digest(off.table)
+    assert _same_loops(loops_on, loops_off)
+
+
+@pytest.mark.parametrize("error", ["divergence", "interrupt"])
+def test_an_error_inside_the_lane_keeps_the_runners_rows(error, monkeypatch) -> None:
+    # the environment's step into k = 25 raises (as a plant's divergence check or a
+    # second Ctrl-C does): the rows up to 25 (its stage cost NaN) and the error, as the
+    # runner's own steps keep them
+    def planted(k: int) -> BaseException:
+        return (DivergenceError("planted at k=25", k=k) if error == "divergence"
+                else RunInterrupted(signal.SIGINT, None))
+
+    real_step, real_stacked = Environment.step, Environment.step_stacked
+
+    def step(self: Environment, *a: Any) -> Any:
+        if self.k == 25:
+            raise planted(self.k)
+        return real_step(self, *a)
+
+    def stacked(self: Environment, U: np.ndarray) -> Any:
+        if self.k == 25:
+            raise planted(self.k)
+        return real_stacked(self, U)
+
+    monkeypatch.setattr(Environment, "step", step)
+    monkeypatch.setattr(Environment, "step_stacked", stacked)
+    tables = []
+    real_close = runner.TableRecorder.close
+    for lane in (True, False):
+        got: dict[str, Any] = {}
+
+        def close(self: Any, end: Any, got: dict[str, Any] = got) -> None:
+            real_close(self, end)
+            got["table"], got["summary"] = self.table, self.summary
+
+        with monkeypatch.context() as mp:
+            mp.setattr(runner.TableRecorder, "close", close)
+            _, loops, exc = _run(monkeypatch, "arm", 40, lane)
+        assert exc is not None
+        tables.append((table_digest(got["table"]), got["table"].num_rows, str(exc),
+                       getattr(exc, "k", None), got["summary"]["status"],
+                       [_loop_state(lp) for lp in loops]))
+    assert tables[0] == tables[1]
+    assert tables[0][1] == 26 * 3  # rows k = 0..25 of three loops
