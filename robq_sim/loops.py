@@ -429,9 +429,16 @@ class LoopBank:
         self.us: list[Array] = []
         self._U: Array | None = None
         self._out: Array = np.empty((0, 0))  # the last clean control call's output rows
-        #: lane_update steps since the last sync, and the last one's (updated, us)
+        #: lane steps since the last sync, the last lane_update's ``updated`` and the
+        #: controls of the last lane step
         self._lane_steps = 0
-        self._lane_last: tuple[tuple[Any, ...], list[Array]] | None = None
+        self._lane_last: tuple[Any, ...] | None = None
+        self._lane_us: list[Array] = []
+        #: lane_step's set-up (None: not looked at yet; False: not available) and whether
+        #: the estimates are those of its slots (``_slot``: step k's)
+        self._fused: dict[str, Any] | bool | None = None
+        self._in_slots = False
+        self._slot = 0
         self._out_w = self._fk.OUT_HEAD + 2 * self._m
         #: the last :meth:`control` when the bank decided every loop on its compiled path:
         #: (k, its output rows as lists, solve_ms per loop, the controls (L, m), W(k)
@@ -711,6 +718,7 @@ class LoopBank:
         sk = self._sk
         self.updated = None
         self.sync()
+        self._in_slots = False  # the estimates this call leaves are its own arrays
         if not self._fresh and not self._gather():
             return None
         try:
@@ -830,9 +838,161 @@ class LoopBank:
             return self._apply(k, us, seen, X, Y, V, xo, Po, vals, ms, code)
         self._X, self._P, self._fresh = xo, Po, True
         self.updated = last = (k + 1, X, Y, V, xo, Po, vals, ms)
-        self._lane_last = (last, us)
+        self._lane_last, self._lane_us = last, us
         self._lane_steps += 1
         return 0 if code == sk.BANK_OK else 2
+
+    def lane_updated(self) -> tuple[Any, ...]:
+        """The :attr:`updated` value of the last lane step (:meth:`lane_update`, or
+        :meth:`lane_step`'s slot of step k, copied out: the slots are reused).
+
+        Returns
+        -------
+        tuple
+            As :attr:`updated`.
+        """
+        if not self._in_slots:
+            assert self._lane_last is not None
+            return self._lane_last
+        return self.slot_updated(self._slot)
+
+    def slot_updated(self, slot: int) -> tuple[Any, ...]:
+        """The :attr:`updated` value that :meth:`lane_step`'s ``slot`` holds (0 or 1: the
+        step :meth:`lane_step` last stepped into, or the one before), copied out.
+
+        Parameters
+        ----------
+        slot : int
+            The slot.
+
+        Returns
+        -------
+        tuple
+            As :attr:`updated` (the step k of the slot, its filter_ms).
+        """
+        fu = self._fused
+        assert isinstance(fu, dict)
+        k, ms = (fu["k"], fu["ms"]) if slot == self._slot else (fu["k"] - 1, fu["ms_before"])
+        return (k, fu["Xr"][slot].copy(), fu["Yr"][slot].copy(), fu["Vr"][slot].copy(),
+                fu["xr"][slot].copy(), fu["Pr"][slot].copy(), fu["Fr"][slot].tolist(), ms)
+
+    @property
+    def in_slots(self) -> bool:
+        """Whether the estimates are those of :meth:`lane_step`'s slots (its last call
+        stepped every loop in the bank)."""
+        return self._in_slots
+
+    @property
+    def lane_ms(self) -> float:
+        """filter_ms per loop of the last :meth:`lane_step` that stepped every loop."""
+        fu = self._fused
+        return fu["ms"] if isinstance(fu, dict) else math.nan
+
+    def _fused_setup(self) -> dict[str, Any] | bool:
+        """:meth:`lane_step`'s buffers and constants, or False where it is not available
+        (m != 1, a weight not a float64 (2, 2) array, numpy's BLAS not found or not giving
+        numpy's bits)."""
+        from robq_sim import lane_kernel as lk
+
+        if self._m != 1 or any(lp._r00 is None for lp in self.loops):
+            return False
+        Q = np.array([lp._Q for lp in self.loops])
+        if Q.shape != (self._L, 2, 2) or Q.dtype != _F64:
+            return False
+        fn = lk.addresses()
+        if fn is None or not lk.check(fn):
+            return False
+        L, p = self._L, self._r
+        return {"lk": lk, "fn": fn, "Q": Q, "r00": np.array([lp._r00 for lp in self.loops]),
+                "Xr": np.empty((2, L, 2)), "Yr": np.empty((2, L, p)), "Vr": np.empty((2, L, p, p)),
+                "xr": np.empty((2, L, 2)), "Pr": np.empty((2, L, 2, 2)),
+                "Fr": np.empty((2, L, _OUT_SIZE + 2)), "work": np.empty(2), "stages": np.empty(L),
+                "k": 0, "ms": math.nan, "ms_before": math.nan}
+
+    def lane_begin(self, updated: tuple[Any, ...]) -> bool:
+        """Take the next steps by :meth:`lane_step`, from the update into k.
+
+        Parameters
+        ----------
+        updated : tuple
+            :attr:`updated` of the update into k (its arrays are copied into the slot of k).
+
+        Returns
+        -------
+        bool
+            False where :meth:`lane_step` is not available (nothing changed).
+        """
+        if self._fused is None:
+            self._fused = self._fused_setup()
+        fu = self._fused
+        if not isinstance(fu, dict):
+            return False
+        k, X, Y, V, xo, Po, vals, ms = updated
+        a = self._slot = 0
+        fu["Xr"][a], fu["Yr"][a], fu["Vr"][a] = X, Y, V
+        fu["xr"][a], fu["Pr"][a], fu["Fr"][a] = xo, Po, vals
+        fu["k"], fu["ms"] = k, ms
+        self._X, self._P = fu["xr"][a], fu["Pr"][a]
+        self._in_slots = True
+        return True
+
+    def lane_step(self, k: int, U: Array, X: Array, Y: Array, V: Array, hold_row: Array,
+                  srow: Array) -> int | None:
+        """:meth:`lane_update` and row k's numbers in one compiled call
+        (:func:`robq_sim.lane_kernel.step`), after :meth:`lane_begin`.
+
+        Parameters
+        ----------
+        k : int
+            The step u was applied at.
+        U : ndarray
+            The controls u(k) (L, 1): :meth:`lane_control`'s.
+        X, Y, V : ndarray
+            x(k + 1) (L, 2), y(k + 1) (L, p), V(k + 1) (L, p, p); copied.
+        hold_row : ndarray
+            (L, width): row k's array entries, per loop, in the table writer's order.
+        srow : ndarray
+            (L, ROW_SIZE): row k's scalars (:data:`robq_sim.lane_kernel.ROW_P` ...).
+
+        Returns
+        -------
+        int or None
+            As :meth:`update`: 0 with every loop stepped in the bank and the row written
+            (:meth:`lane_updated` then gives the update into k + 1); otherwise as
+            :meth:`update` would return after the same call (the row not written).
+        """
+        fu = self._fused
+        assert isinstance(fu, dict) and self._in_slots
+        a = self._slot
+        t0 = time.perf_counter()
+        try:
+            code = fu["lk"].step(self._A, self._B, self._C, U, self._Wst, self._lim,
+                                 self._rounding.COVER_SCALE, _INSIDE_LIMIT, X, Y, V, fu["Xr"],
+                                 fu["Yr"], fu["Vr"], fu["xr"], fu["Pr"], fu["Fr"], a, self._out,
+                                 fu["Q"], fu["r00"], fu["fn"], fu["work"], fu["stages"],
+                                 hold_row, srow)
+        except TypeError:  # a dtype or rank the kernel does not take: the loops step alone
+            return None
+        sk = self._sk
+        if code == sk.BANK_STATE_BEYOND:
+            return 1
+        ms = (time.perf_counter() - t0) * 1e3 / self._L
+        b = 1 - a
+        us = self.us
+        if code != sk.BANK_OK:  # update()'s handling of the same call, from its values
+            self.sync()
+            Xb, Yb, Vb = fu["Xr"][b].copy(), fu["Yr"][b].copy(), fu["Vr"][b].copy()
+            seen = [_Seen(y, v, None) for y, v in zip(list(Yb), list(Vb), strict=True)]
+            self._in_slots = False
+            return self._apply(k, us, seen, Xb, Yb, Vb, fu["xr"][b].copy(), fu["Pr"][b].copy(),
+                               fu["Fr"][b].tolist(), ms, code)
+        self._slot = b
+        fu["k"], fu["ms_before"], fu["ms"] = k + 1, fu["ms"], ms
+        self._X, self._P = fu["xr"][b], fu["Pr"][b]
+        self.updated = None
+        self._lane_us = us
+        self._lane_steps += 1
+        return 0
 
     def sync(self) -> None:
         """The loops' objects as :meth:`update` would have left them after the
@@ -841,8 +1001,7 @@ class LoopBank:
         if not n:
             return
         self._lane_steps = 0
-        assert self._lane_last is not None
-        updated, us = self._lane_last
+        updated, us = self.lane_updated(), self._lane_us
         for (est, last, y, V), lp, f, u in zip(self.built(updated), self.loops, self._filters,
                                                us, strict=True):
             f.estimate = est

@@ -563,10 +563,6 @@ class _Lane:
         ("top",) the step from its start; ("decided",) the controls decided
         (``cur.controls``); ("stepped", the Observation, the bank's update code or None)
         after the environment's step."""
-        bank, write, dt = self.bank, self.write, self.dt
-        stacked = self.env.step_stacked
-        stage_of, qr = self.stage_of, self.qr
-        perf = time.perf_counter
         self.compute_s = self.plant_s = 0.0
         self.emitting = False
         self.cur = cur
@@ -574,7 +570,79 @@ class _Lane:
         assert upd is not None
         fl = self._flat(cur.extras)
         assert fl is not None
-        xflat, xscal = fl
+        if self.bank.lane_begin(upd):
+            return self._run_fused(k, steps, sigs, upd[7], *fl)
+        return self._run_python(k, steps, sigs, upd, *fl)
+
+    def _run_fused(self, k: int, steps: int, sigs: _Signals, fms: float, xflat: list[float],
+                   xscal: tuple[Any, ...]) -> tuple[int, tuple[Any, ...] | None]:
+        """:meth:`run` by :meth:`LoopBank.lane_step` (the filter steps, stage costs and
+        the row's numbers in one compiled call); ``fms``: the filter_ms of the update
+        into k."""
+        from robq_sim.lane_kernel import ROW_SIZE  # compiled code: loaded with the bank's
+
+        bank, write, dt, env = self.bank, self.write, self.dt, self.env
+        stacked = env.step_stacked
+        perf = time.perf_counter
+        sx, sy, sv, _ = self.shapes
+        srow = np.empty((len(self.loops), ROW_SIZE))
+        phase = 0
+        try:
+            while k < steps:
+                if sigs.signum is not None:
+                    break
+                phase = 0
+                tk = perf()
+                U = bank.lane_control(k)
+                if type(U) is not np.ndarray:
+                    self.compute_s += perf() - tk
+                    self.cur = self._cur(k, bank.lane_updated(), xflat, xscal,
+                                         U if U is not None else [])
+                    return k, ("decided",) if U is not None else ("top",)
+                phase = 1
+                cms = bank.controlled[2]  # type: ignore[index]
+                tp = perf()
+                s = stacked(U)
+                self.plant_s += perf() - tp
+                if s is None or s.X.shape != sx or s.Y.shape != sy or s.V.shape != sv:
+                    self.compute_s += perf() - tk
+                    self.cur = self._cur(k, bank.lane_updated(), xflat, xscal, self._decided(k))
+                    if s is None:
+                        return k, ("decided",)
+                    return k, ("stepped", env.observation_of(s), None)
+                row, in_hold = write.lane_buffers()
+                code = bank.lane_step(k, U, s.X, s.Y, s.V, row, srow)
+                self.compute_s += perf() - tk
+                if code != 0 or not bank.in_slots:  # the row not written: the runner's own
+                    self.cur = self._cur(k, bank.slot_updated(bank._slot), xflat, xscal,
+                                         self._decided(k))
+                    return k, ("stepped", env.observation_of(s),
+                               code if code is not None and code != 1 else None)
+                phase = 2
+                self.emitting = True
+                write.lane_done(k, k * dt, row, in_hold, srow.tolist(), fms, cms, xflat, xscal)
+                self.emitting = False
+                fms = bank.lane_ms
+                xflat, xscal = s.flat.tolist(), s.scalars
+                k += 1
+            self.cur = self._cur(k, bank.lane_updated(), xflat, xscal, [])
+            return k, None
+        except BaseException:  # the step it was in, with the controls decided at it
+            slot = bank._slot if phase < 2 else 1 - bank._slot
+            self.cur = self._cur(k, bank.slot_updated(slot), xflat, xscal,
+                                 self._decided(k) if phase else [])
+            raise
+        finally:
+            bank.sync()
+
+    def _run_python(self, k: int, steps: int, sigs: _Signals, upd: tuple[Any, ...],
+                    xflat: list[float], xscal: tuple[Any, ...]) -> tuple[int, tuple[Any, ...] | None]:
+        """:meth:`run` by :meth:`LoopBank.lane_update` and the writer's ``lane`` (where
+        :meth:`LoopBank.lane_step` is not available)."""
+        bank, write, dt = self.bank, self.write, self.dt
+        stacked = self.env.step_stacked
+        stage_of, qr = self.stage_of, self.qr
+        perf = time.perf_counter
         sx, sy, sv, _ = self.shapes
         phase = 0
         try:

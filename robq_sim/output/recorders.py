@@ -481,7 +481,7 @@ class _RowWriter:
     """
 
     __slots__ = ("bkey", "fl", "hb", "hold", "inline", "layout", "m", "moving", "names", "pending",
-                 "rec", "sc", "tr", "widths", "xf", "xkeys", "xs", "xshapes", "xwidth")
+                 "rec", "sc", "scratch", "tr", "widths", "xf", "xkeys", "xs", "xshapes", "xwidth")
 
     def __init__(self, rec: TableRecorder, names: Sequence[str], m: Sequence[int]) -> None:
         self.rec = rec
@@ -499,6 +499,7 @@ class _RowWriter:
         #: width), when every held step came from the bank (``fl`` then empty)
         self.hold: Array | None = None
         self.hb = 0
+        self.scratch: Array | None = None  # a lane step's entries when the lists hold the steps
         self.xkeys: tuple[str, ...] = ()  # the plant extras' keys
         self.xshapes: tuple[tuple[int, ...] | None, ...] = ()  # their shapes (None: a scalar)
         self.xwidth = 0
@@ -702,6 +703,51 @@ class _RowWriter:
         if xscalars:
             self.xs.append(xscalars)
         self.pending += 1
+        if self.pending >= WRITER_STEPS:
+            self.drain()
+
+    def lane_buffers(self) -> tuple[Array, bool]:
+        """Where the next step's array entries go for :meth:`lane_done`: (hold's row of the
+        next held step, True), or (a scratch row, False) when the held steps are in the
+        lists; (loops, width) either way."""
+        hold, s = self.hold, self.pending
+        assert hold is not None
+        if self.hb == s and s < hold.shape[0]:
+            return hold[s], True
+        if self.scratch is None or self.scratch.shape != hold.shape[1:]:
+            self.scratch = np.empty(hold.shape[1:])
+        return self.scratch, False
+
+    def lane_done(self, k: int, t: float, row: Array, in_hold: bool, srow: list[list[float]],
+                  fms: float, cms: float, xflat: list[float], xscalars: tuple[Any, ...]) -> None:
+        """:meth:`lane` for a step whose numbers :func:`robq_sim.lane_kernel.step` wrote:
+        ``row`` its array entries (from :meth:`lane_buffers`, ``in_hold`` as it said),
+        ``srow`` per loop its ROW_* scalars, ``fms`` and ``cms`` the filter and control
+        ms per loop; the same values held in the same places."""
+        s = self.pending
+        if in_hold:
+            self.hb = s + 1
+        else:
+            if self.hb:
+                self._unhold()
+            for f, vals in zip(self.fl, row.tolist(), strict=True):
+                f += vals
+        sc = self.sc
+        p = self.bkey[1][1] if self.bkey is not None else 0
+        for j, (v, name) in enumerate(zip(srow, self.names, strict=True)):
+            inside = v[3]
+            if inside >= 0.0:
+                verdict = inside == 1.0
+            else:  # the general path, on x(k) and the estimate at k as the row holds them
+                r = row[j]
+                est = Ellipsoid.trusted(r[2 + p:4 + p].copy(), r[4 + p:8 + p].reshape(2, 2).copy())
+                verdict = bool(est.contains(r[0:2].copy(), CONTAINS_RTOL))
+            sc.append((name, k, t, v[0], v[1], v[2], verdict, fms, v[4], v[5], v[6], cms, "", False))
+        if xflat:
+            self.xf += xflat
+        if xscalars:
+            self.xs.append(xscalars)
+        self.pending = s + 1
         if self.pending >= WRITER_STEPS:
             self.drain()
 

@@ -1,0 +1,154 @@
+"""The runner's lane step after the environment's, in one compiled call: the loop bank's
+filter steps (:func:`robq_sim.sets.filter_kernels.step2_bank`, the same call), each loop's
+stage cost and the numbers of the table's row (:meth:`robq_sim.loops.LoopBank.lane_step`).
+
+Every step's values sit in two slots, ``a`` (step k: the state, reading and estimate the
+row of k records) and ``b = 1 - a`` (step k + 1, written here): the readings are copied
+into slot b, the filter steps read slot a's estimates and write slot b's. The stage cost
+is :meth:`robq_sim.loops.Loop.stage_cost`'s m = 1 form, ``x.dot(Q).dot(x)`` by numpy's own
+``cblas_dgemv`` and ``cblas_ddot`` (:mod:`robq_sim.cblas`, with numpy's arguments: numpy's
+bits, which :func:`check` confirms before a bank uses them) plus ``0 + (0 + u r) u``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from robq_sim.cblas import blas_address, call
+from robq_sim.kernels import njit
+from robq_sim.sets.filter_kernels import BANK_OK, step2_bank
+from robq_sim.sets.kernel_layout import OUT_BETA, OUT_P, OUT_Q, OUT_SIZE
+
+__all__ = ["FN_NAMES", "ROW_BETA", "ROW_BOUND", "ROW_INSIDE", "ROW_LAMBDA", "ROW_P", "ROW_Q",
+           "ROW_SIZE", "ROW_STAGE", "addresses", "check", "stage_costs", "step"]
+
+#: numpy's BLAS functions :func:`step` calls, in the order of its ``fn``.
+FN_NAMES = ("cblas_dgemv", "cblas_ddot")
+#: The slots of a loop's row scalars (``srow[j]``): the filter step into k (p, q, beta, the
+#: membership verdict of x(k): 1.0, 0.0 or -1.0 for the general path), the control at k
+#: (lambda, the bound) and the stage cost.
+ROW_P, ROW_Q, ROW_BETA, ROW_INSIDE, ROW_LAMBDA, ROW_BOUND, ROW_STAGE = range(7)
+ROW_SIZE = 7
+
+_gemv = call("iilldplpldpl")
+_ddot = call("lplpl", "d")
+_ROW, _TRANS = 101, 112  # numpy's arguments for x.dot(Q): Q row-major, transposed
+
+
+def addresses() -> np.ndarray | None:
+    """The addresses of :data:`FN_NAMES` in numpy's own BLAS (int64), or None where one is
+    not found."""
+    addr = [blas_address(n) for n in FN_NAMES]
+    if not all(addr):
+        return None
+    return np.array(addr, dtype=np.int64)
+
+
+@njit(cache=True)
+def stage_costs(fn, Q, r00, X, U, work, out):  # pragma: no cover - compiled
+    """out[j] = X[j]' Q[j] X[j] + (0 + (0 + u r00[j]) u), u = U[j, 0]: ``x.dot(Q).dot(x)``
+    as numpy computes it (``cblas_dgemv`` row-major transposed into ``work``, then
+    ``cblas_ddot``) for n = 2, m = 1."""
+    for j in range(X.shape[0]):
+        x = X[j]
+        _gemv(fn[0], _ROW, _TRANS, 2, 2, 1.0, Q[j].ctypes.data, 2, x.ctypes.data, 1, 0.0,
+              work.ctypes.data, 1)
+        u = U[j, 0]
+        out[j] = _ddot(fn[1], 2, work.ctypes.data, 1, x.ctypes.data, 1) + (0.0 + (0.0 + u * r00[j]) * u)
+
+
+@njit(cache=True)
+def step(A, B, C, U, W, lim, cover, inside_limit, X1, Y1, V1, Xr, Yr, Vr, xr, Pr, Fr, a, cout,
+         Q, r00, fn, work, stages, hold_row, srow):  # pragma: no cover - compiled
+    """The bank's filter steps after u(k) = U into slot b = 1 - a, then row k's numbers.
+
+    X1, Y1, V1 (the environment's x(k + 1), y(k + 1), V(k + 1)) are copied into slot b
+    of Xr, Yr, Vr; ``step2_bank`` steps every loop from slot a's estimate (xr[a], Pr[a])
+    into slot b (xr[b], Pr[b], its output rows Fr[b]). Where it returns BANK_OK, row k's
+    numbers follow: ``stages`` the stage costs of x(k + 1) and u(k); per loop j,
+    ``hold_row[j]`` x(k), y(k), xhat(k), P(k), W(k), V(k) (slot a, W) and u(k) entry by
+    entry (the table writer's order), and ``srow[j]`` the ROW_* scalars (Fr[a]: the filter
+    step into k; ``cout``: the control call's output rows at k). Returns step2_bank's code
+    (nothing of the row written unless BANK_OK)."""
+    b = 1 - a
+    L = X1.shape[0]
+    Xr[b, :, :] = X1
+    Yr[b, :, :] = Y1
+    Vr[b, :, :, :] = V1
+    code = step2_bank(A, B, U, Pr[a], xr[a], W, C, Vr[b], Yr[b], Xr[b], lim, cover, inside_limit,
+                      Fr[b], xr[b], Pr[b])
+    if code != BANK_OK:
+        return code
+    stage_costs(fn, Q, r00, Xr[b], U, work, stages)
+    p, m = Y1.shape[1], U.shape[1]
+    for j in range(L):
+        row = hold_row[j]
+        i = 0
+        for c in range(2):
+            row[i] = Xr[a, j, c]
+            i += 1
+        for c in range(p):
+            row[i] = Yr[a, j, c]
+            i += 1
+        for c in range(2):
+            row[i] = xr[a, j, c]
+            i += 1
+        for r in range(2):
+            for c in range(2):
+                row[i] = Pr[a, j, r, c]
+                i += 1
+        for r in range(2):
+            for c in range(2):
+                row[i] = W[j, r, c]
+                i += 1
+        for r in range(p):
+            for c in range(p):
+                row[i] = Vr[a, j, r, c]
+                i += 1
+        for c in range(m):
+            row[i] = U[j, c]
+            i += 1
+        f = Fr[a, j]
+        s = srow[j]
+        s[ROW_P] = f[OUT_P]
+        s[ROW_Q] = f[OUT_Q]
+        s[ROW_BETA] = f[OUT_BETA]
+        s[ROW_INSIDE] = f[OUT_SIZE + 1]
+        s[ROW_LAMBDA] = cout[j, 2]
+        s[ROW_BOUND] = cout[j, 8]
+        s[ROW_STAGE] = stages[j]
+    return code
+
+
+def check(fn: np.ndarray, cases: int = 64, seed: int = 0) -> bool:
+    """Whether :func:`stage_costs` with the addresses ``fn`` gives numpy's own
+    ``float(x.dot(Q).dot(x)) + (0.0 + (0.0 + u r) u)`` to the bit on ``cases`` random
+    cases (symmetric and general Q, entries over 16 decades): another BLAS build, or
+    arguments other than numpy's, would differ in some of them.
+
+    Parameters
+    ----------
+    fn : ndarray
+        The addresses of :data:`FN_NAMES`.
+    cases : int, optional
+        The number of random cases.
+    seed : int, optional
+        Their seed.
+
+    Returns
+    -------
+    bool
+        True when every case agrees.
+    """
+    rng = np.random.default_rng(seed)
+    X = rng.standard_normal((cases, 2)) * 10.0 ** rng.uniform(-8, 8, (cases, 1))
+    M = rng.standard_normal((cases, 2, 2))
+    Q = np.where(np.arange(cases)[:, None, None] % 2 == 0, M @ M.transpose(0, 2, 1), M)
+    Q = np.ascontiguousarray(Q * 10.0 ** rng.uniform(-4, 4, (cases, 1, 1)))
+    r00 = rng.uniform(0.0, 2.0, cases)
+    U = rng.standard_normal((cases, 1))
+    got = np.empty(cases)
+    stage_costs(fn, Q, r00, X, U, np.empty(2), got)
+    want = [float(x.dot(q).dot(x)) + (0.0 + (0.0 + float(u[0]) * r) * float(u[0]))
+            for x, q, r, u in zip(X, Q, r00.tolist(), U, strict=True)]
+    return bool(np.array_equal(got.view(np.int64), np.array(want).view(np.int64)))
