@@ -66,12 +66,12 @@ ENV = "ROBQ_KERNELS"
 #: compile imports them; their sources make the marker's key).
 KERNEL_MODULES = ("robq_sim.control._fast_kernels", "robq_sim.sets.filter_kernels",
                   "robq_sim.plants._arm_kernel", "robq_sim.plants._servo_kernel",
-                  "robq_sim.plants._ik_kernel")
+                  "robq_sim.plants._ik_kernel", "robq_sim.lane_kernel")
 #: The modules whose values the kernels' machine code holds without defining a kernel
 #: (constants, intrinsics, the slots of a kernel's output): with KERNEL_MODULES they make
 #: the marker's key, so that a change to one of them recompiles the kernels.
 KERNEL_SOURCES = (*KERNEL_MODULES, "robq_sim.plants._mjc", "robq_sim.sets.kernel_layout",
-                  "robq_sim.linalg")
+                  "robq_sim.linalg", "robq_sim.cblas")
 #: A lock of a background compile older than this (s) is taken as left by a dead one.
 STALE_LOCK_S = 900.0
 

@@ -1,6 +1,9 @@
 """The runner's lane step after the environment's, in one compiled call: the loop bank's
 filter steps (:func:`robq_sim.sets.filter_kernels.step2_bank`, the same call), each loop's
-stage cost and the numbers of the table's row (:meth:`robq_sim.loops.LoopBank.lane_step`).
+stage cost, the numbers of the table's row and the next step's controls (the control
+kernels' ``control_bank``, the same call) (:meth:`robq_sim.loops.LoopBank.lane_step`).
+The filter part and the control part are timed inside the call by the clock
+``time.perf_counter`` reads (``clock_gettime(CLOCK_MONOTONIC)``, :func:`clock_address`).
 
 Every step's values sit in two slots, ``a`` (step k: the state, reading and estimate the
 row of k records) and ``b = 1 - a`` (step k + 1, written here): the readings are copied
@@ -12,15 +15,22 @@ bits, which :func:`check` confirms before a bank uses them) plus ``0 + (0 + u r)
 
 from __future__ import annotations
 
+import ctypes
+
 import numpy as np
+from numba import boolean, float64, int64
 
 from robq_sim.cblas import blas_address, call
+from robq_sim.control import fast
 from robq_sim.kernels import njit
 from robq_sim.sets.filter_kernels import BANK_OK, step2_bank
 from robq_sim.sets.kernel_layout import OUT_BETA, OUT_P, OUT_Q, OUT_SIZE
 
-__all__ = ["FN_NAMES", "ROW_BETA", "ROW_BOUND", "ROW_INSIDE", "ROW_LAMBDA", "ROW_P", "ROW_Q",
-           "ROW_SIZE", "ROW_STAGE", "addresses", "check", "stage_costs", "step"]
+control_bank = fast.kernels_module().control_bank
+
+__all__ = ["CONTROLLED", "FN_NAMES", "ROW_BETA", "ROW_BOUND", "ROW_INSIDE", "ROW_LAMBDA", "ROW_P",
+           "ROW_Q", "ROW_SIZE", "ROW_STAGE", "addresses", "check", "clock_address", "stage_costs",
+           "step"]
 
 #: numpy's BLAS functions :func:`step` calls, in the order of its ``fn``.
 FN_NAMES = ("cblas_dgemv", "cblas_ddot")
@@ -30,9 +40,40 @@ FN_NAMES = ("cblas_dgemv", "cblas_ddot")
 ROW_P, ROW_Q, ROW_BETA, ROW_INSIDE, ROW_LAMBDA, ROW_BOUND, ROW_STAGE = range(7)
 ROW_SIZE = 7
 
+#: ``st[0]`` after :func:`step` made the filter steps and the row (a control error after
+#: them leaves it so)
+CONTROLLED = 1
+
+_V = float64[:]
+_M = float64[:, :]
+_T3 = float64[:, :, :]
+_I = int64[:]
+_MC = float64[:, ::1]
+_T3C = float64[:, :, ::1]
+_T4C = float64[:, :, :, ::1]
+
 _gemv = call("iilldplpldpl")
 _ddot = call("lplpl", "d")
+_clock = call("ip")
+_MONOTONIC = 1  # CLOCK_MONOTONIC (Linux)
 _ROW, _TRANS = 101, 112  # numpy's arguments for x.dot(Q): Q row-major, transposed
+
+
+def clock_address() -> int | None:
+    """The address of the C library's ``clock_gettime`` (the clock of
+    ``time.perf_counter`` on Linux), or None where it is not found."""
+    try:
+        fn = ctypes.CDLL(None).clock_gettime
+    except (OSError, AttributeError):
+        return None
+    return int(ctypes.cast(fn, ctypes.c_void_p).value or 0) or None
+
+
+@njit(int64(int64, _I), cache=True)
+def _now(clock, ts):  # pragma: no cover - compiled
+    """CLOCK_MONOTONIC in ns."""
+    _clock(clock, _MONOTONIC, ts.ctypes.data)
+    return ts[0] * 1_000_000_000 + ts[1]
 
 
 def addresses() -> np.ndarray | None:
@@ -44,7 +85,8 @@ def addresses() -> np.ndarray | None:
     return np.array(addr, dtype=np.int64)
 
 
-@njit(cache=True)
+@njit("void(int64[:], float64[:, :, :], float64[:], float64[:, :], float64[:, :], float64[:], "
+      "float64[:])", cache=True)
 def stage_costs(fn, Q, r00, X, U, work, out):  # pragma: no cover - compiled
     """out[j] = X[j]' Q[j] X[j] + (0 + (0 + u r00[j]) u), u = U[j, 0]: ``x.dot(Q).dot(x)``
     as numpy computes it (``cblas_dgemv`` row-major transposed into ``work``, then
@@ -57,9 +99,12 @@ def stage_costs(fn, Q, r00, X, U, work, out):  # pragma: no cover - compiled
         out[j] = _ddot(fn[1], 2, work.ctypes.data, 1, x.ctypes.data, 1) + (0.0 + (0.0 + u * r00[j]) * u)
 
 
-@njit(cache=True)
+@njit(int64(_T3, _T3, _T3, _M, _T3, _V, float64, float64, _M, _M, _T3, _T3C, _T3C, _T4C, _T3C,
+            _T4C, _T3C, int64, _M, _T3, _V, _I, _V, _V, _M, _M, _MC, _MC, _MC, int64, _I, _I,
+            boolean), cache=True)
 def step(A, B, C, U, W, lim, cover, inside_limit, X1, Y1, V1, Xr, Yr, Vr, xr, Pr, Fr, a, cout,
-         Q, r00, fn, work, stages, hold_row, srow):  # pragma: no cover - compiled
+         Q, r00, fn, work, stages, hold_row, srow, packs, cstates, cnext, clock, ts, st,
+         control):  # pragma: no cover - compiled
     """The bank's filter steps after u(k) = U into slot b = 1 - a, then row k's numbers.
 
     X1, Y1, V1 (the environment's x(k + 1), y(k + 1), V(k + 1)) are copied into slot b
@@ -68,8 +113,14 @@ def step(A, B, C, U, W, lim, cover, inside_limit, X1, Y1, V1, Xr, Yr, Vr, xr, Pr
     numbers follow: ``stages`` the stage costs of x(k + 1) and u(k); per loop j,
     ``hold_row[j]`` x(k), y(k), xhat(k), P(k), W(k), V(k) (slot a, W) and u(k) entry by
     entry (the table writer's order), and ``srow[j]`` the ROW_* scalars (Fr[a]: the filter
-    step into k; ``cout``: the control call's output rows at k). Returns step2_bank's code
-    (nothing of the row written unless BANK_OK)."""
+    step into k; ``cout``: the control call's output rows at k). Then, with ``control``,
+    ``control_bank(packs, Pr[b], xr[b], cstates, cnext)``: the controls at k + 1 (from
+    the new estimates; W fixed). ``st``: [CONTROLLED once the row is written, the control
+    call's count of unclean loops, the filter part's ns, the control part's ns]. Returns
+    step2_bank's code (nothing of the row written unless BANK_OK)."""
+    st[0] = 0
+    st[1] = 0
+    t0 = _now(clock, ts)
     b = 1 - a
     L = X1.shape[0]
     Xr[b, :, :] = X1
@@ -117,6 +168,12 @@ def step(A, B, C, U, W, lim, cover, inside_limit, X1, Y1, V1, Xr, Yr, Vr, xr, Pr
         s[ROW_LAMBDA] = cout[j, 2]
         s[ROW_BOUND] = cout[j, 8]
         s[ROW_STAGE] = stages[j]
+    t1 = _now(clock, ts)
+    st[2] = t1 - t0
+    st[0] = CONTROLLED
+    if control:
+        st[1] = control_bank(packs, Pr[b], xr[b], cstates, cnext)
+        st[3] = _now(clock, ts) - t1
     return code
 
 

@@ -439,6 +439,9 @@ class LoopBank:
         self._fused: dict[str, Any] | bool | None = None
         self._in_slots = False
         self._slot = 0
+        #: after a :meth:`lane_step` that decided the controls at k + 1: u(k + 1) stacked
+        #: (L, m) when every loop's step was clean, else the results of :meth:`control`
+        self.next_controls: Array | list[ControlResult] | None = None
         self._out_w = self._fk.OUT_HEAD + 2 * self._m
         #: the last :meth:`control` when the bank decided every loop on its compiled path:
         #: (k, its output rows as lists, solve_ms per loop, the controls (L, m), W(k)
@@ -899,14 +902,16 @@ class LoopBank:
         Q = np.array([lp._Q for lp in self.loops])
         if Q.shape != (self._L, 2, 2) or Q.dtype != _F64:
             return False
-        fn = lk.addresses()
-        if fn is None or not lk.check(fn):
+        fn, clock = lk.addresses(), lk.clock_address()
+        if fn is None or clock is None or not lk.check(fn):
             return False
         L, p = self._L, self._r
         return {"lk": lk, "fn": fn, "Q": Q, "r00": np.array([lp._r00 for lp in self.loops]),
                 "Xr": np.empty((2, L, 2)), "Yr": np.empty((2, L, p)), "Vr": np.empty((2, L, p, p)),
                 "xr": np.empty((2, L, 2)), "Pr": np.empty((2, L, 2, 2)),
                 "Fr": np.empty((2, L, _OUT_SIZE + 2)), "work": np.empty(2), "stages": np.empty(L),
+                "clock": clock, "ts": np.zeros(2, dtype=np.int64), "st": np.zeros(4, dtype=np.int64),
+                "states_before": np.empty_like(self._states),
                 "k": 0, "ms": math.nan, "ms_before": math.nan}
 
     def lane_begin(self, updated: tuple[Any, ...]) -> bool:
@@ -937,46 +942,63 @@ class LoopBank:
         return True
 
     def lane_step(self, k: int, U: Array, X: Array, Y: Array, V: Array, hold_row: Array,
-                  srow: Array) -> int | None:
-        """:meth:`lane_update` and row k's numbers in one compiled call
-        (:func:`robq_sim.lane_kernel.step`), after :meth:`lane_begin`.
+                  srow: Array, control: bool) -> int | None:
+        """:meth:`lane_update`, row k's numbers and, with ``control``, the controls at
+        k + 1 in one compiled call (:func:`robq_sim.lane_kernel.step`), after
+        :meth:`lane_begin`.
 
         Parameters
         ----------
         k : int
             The step u was applied at.
         U : ndarray
-            The controls u(k) (L, 1): :meth:`lane_control`'s.
+            The controls u(k) (L, 1): :meth:`lane_control`'s or the last call's.
         X, Y, V : ndarray
             x(k + 1) (L, 2), y(k + 1) (L, p), V(k + 1) (L, p, p); copied.
         hold_row : ndarray
             (L, width): row k's array entries, per loop, in the table writer's order.
         srow : ndarray
             (L, ROW_SIZE): row k's scalars (:data:`robq_sim.lane_kernel.ROW_P` ...).
+        control : bool
+            Whether to decide the controls at k + 1 in the same call (W(k + 1) = W(k)
+            and its pack known: :meth:`fuses`).
 
         Returns
         -------
         int or None
             As :meth:`update`: 0 with every loop stepped in the bank and the row written
-            (:meth:`lane_updated` then gives the update into k + 1); otherwise as
+            (:attr:`in_slots`; :meth:`lane_updated` then gives the update into k + 1 and,
+            with ``control``, :attr:`next_controls` the controls at k + 1); otherwise as
             :meth:`update` would return after the same call (the row not written).
         """
         fu = self._fused
         assert isinstance(fu, dict) and self._in_slots
         a = self._slot
+        st = fu["st"]
+        L = self._L
+        cnext = np.empty((L, self._out_w))
+        self.next_controls = None
+        if control:  # the warm starts before the call (drop_next_controls puts them back)
+            fu["states_before"][...] = self._states
         t0 = time.perf_counter()
+        err: BaseException | None = None
         try:
             code = fu["lk"].step(self._A, self._B, self._C, U, self._Wst, self._lim,
                                  self._rounding.COVER_SCALE, _INSIDE_LIMIT, X, Y, V, fu["Xr"],
                                  fu["Yr"], fu["Vr"], fu["xr"], fu["Pr"], fu["Fr"], a, self._out,
                                  fu["Q"], fu["r00"], fu["fn"], fu["work"], fu["stages"],
-                                 hold_row, srow)
+                                 hold_row, srow, self._packs, self._states, cnext, fu["clock"],
+                                 fu["ts"], st, control)
         except TypeError:  # a dtype or rank the kernel does not take: the loops step alone
             return None
+        except (ArithmeticError, ValueError, np.linalg.LinAlgError) as exc:
+            if st[0] != fu["lk"].CONTROLLED:  # not from the controls' part
+                raise
+            code, err = 0, exc  # the filter steps and the row made: the controls failed
         sk = self._sk
         if code == sk.BANK_STATE_BEYOND:
             return 1
-        ms = (time.perf_counter() - t0) * 1e3 / self._L
+        ms = st[2] * 1e-6 / L
         b = 1 - a
         us = self.us
         if code != sk.BANK_OK:  # update()'s handling of the same call, from its values
@@ -992,7 +1014,52 @@ class LoopBank:
         self.updated = None
         self._lane_us = us
         self._lane_steps += 1
+        if not control:
+            return 0
+        # the controls at k + 1, as control(k + 1) gives them
+        self.controlled = None
+        cms = st[3] * 1e-6 / L
+        if err is not None:
+            self.sync()  # the loops' own fallbacks read their objects
+            self.next_controls = self._after_error(k + 1, cnext, t0, err)
+        elif st[1]:
+            self.sync()
+            self.next_controls = self._unclean(k + 1, cnext, t0, cms)
+        else:
+            self._out = cnext
+            Un = self._U = cnext[:, 9:9 + self._m]
+            self.us = list(Un)
+            self.controlled = (k + 1, cnext.tolist(), cms, Un, self._Wst)
+            self.next_controls = Un
         return 0
+
+    def drop_next_controls(self) -> None:
+        """Undo the controls the last :meth:`lane_step` decided at k + 1 (a signal stopped
+        the run before step k + 1): the controllers' warm starts as before that call."""
+        fu = self._fused
+        if isinstance(fu, dict) and self.next_controls is not None:
+            self._states[...] = fu["states_before"]
+            self.next_controls = None
+            self.controlled = None
+
+    def fuses(self, k: int) -> bool:
+        """Whether :meth:`lane_step` after step k can decide the controls at k + 1: every
+        W constant and equal by value to the W of the last control call, every loop's
+        pack known.
+
+        Parameters
+        ----------
+        k : int
+            The step.
+
+        Returns
+        -------
+        bool
+            True when it can.
+        """
+        Ws = self._const_W
+        return (Ws is not None and self._packs is not None
+                and [W.tobytes() for W in Ws] == self._keys)
 
     def sync(self) -> None:
         """The loops' objects as :meth:`update` would have left them after the

@@ -587,13 +587,16 @@ class _Lane:
         sx, sy, sv, _ = self.shapes
         srow = np.empty((len(self.loops), ROW_SIZE))
         phase = 0
+        U: Any = None  # the controls at k when the last call decided them
         try:
             while k < steps:
                 if sigs.signum is not None:
+                    bank.drop_next_controls()  # stopped before step k: as if never decided
                     break
                 phase = 0
                 tk = perf()
-                U = bank.lane_control(k)
+                if U is None:
+                    U = bank.lane_control(k)
                 if type(U) is not np.ndarray:
                     self.compute_s += perf() - tk
                     self.cur = self._cur(k, bank.lane_updated(), xflat, xscal,
@@ -602,7 +605,7 @@ class _Lane:
                 phase = 1
                 cms = bank.controlled[2]  # type: ignore[index]
                 tp = perf()
-                s = stacked(U)
+                s = stacked(U.copy())  # C-ordered (U: a view of the control call's rows)
                 self.plant_s += perf() - tp
                 if s is None or s.X.shape != sx or s.Y.shape != sy or s.V.shape != sv:
                     self.compute_s += perf() - tk
@@ -611,7 +614,8 @@ class _Lane:
                         return k, ("decided",)
                     return k, ("stepped", env.observation_of(s), None)
                 row, in_hold = write.lane_buffers()
-                code = bank.lane_step(k, U, s.X, s.Y, s.V, row, srow)
+                fuse = k + 1 < steps and sigs.signum is None and bank.fuses(k)
+                code = bank.lane_step(k, U, s.X, s.Y, s.V, row, srow, fuse)
                 self.compute_s += perf() - tk
                 if code != 0 or not bank.in_slots:  # the row not written: the runner's own
                     self.cur = self._cur(k, bank.slot_updated(bank._slot), xflat, xscal,
@@ -625,12 +629,13 @@ class _Lane:
                 fms = bank.lane_ms
                 xflat, xscal = s.flat.tolist(), s.scalars
                 k += 1
+                U = bank.next_controls if fuse else None
             self.cur = self._cur(k, bank.lane_updated(), xflat, xscal, [])
             return k, None
         except BaseException:  # the step it was in, with the controls decided at it
             slot = bank._slot if phase < 2 else 1 - bank._slot
             self.cur = self._cur(k, bank.slot_updated(slot), xflat, xscal,
-                                 self._decided(k) if phase else [])
+                                 self._decided(k))
             raise
         finally:
             bank.sync()
@@ -659,7 +664,7 @@ class _Lane:
                 phase = 1
                 ctl = bank.controlled
                 tp = perf()
-                s = stacked(U)
+                s = stacked(U.copy())  # C-ordered (U: a view of the control call's rows)
                 self.plant_s += perf() - tp
                 if s is None or s.X.shape != sx or s.Y.shape != sy or s.V.shape != sv:
                     self.compute_s += perf() - tk
@@ -691,7 +696,7 @@ class _Lane:
             self.cur = self._cur(k, upd, xflat, xscal, [])
             return k, None
         except BaseException:  # the step it was in, with the controls decided at it
-            self.cur = self._cur(k, upd, xflat, xscal, self._decided(k) if phase else [])
+            self.cur = self._cur(k, upd, xflat, xscal, self._decided(k))
             raise
         finally:
             bank.sync()

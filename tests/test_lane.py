@@ -17,6 +17,7 @@ from test_loop_bank import _loop_state
 from test_table_hashes import table_digest
 
 import robq_sim.runner as runner
+from robq_sim import lane_kernel
 from robq_sim.environment import Environment
 from robq_sim.errors import DivergenceError, RunInterrupted
 from robq_sim.loops import LoopBank
@@ -80,39 +81,80 @@ def test_lane_is_the_runners_own_steps(scenario, steps, monkeypatch) -> None:
 
 def test_comparison_sees_one_ulp_in_a_lane_row(monkeypatch) -> None:
     # the checker above fails when the lane writes one stage cost one ulp off
-    real = _RowWriter.lane
+    real = _RowWriter.lane_done
 
-    def off_by_one(self: Any, k: int, t: float, upd: Any, ctl: Any, stages: Any, *a: Any) -> None:
+    def off_by_one(self: Any, k: int, t: float, row: Any, in_hold: bool, srow: Any,
+                   *a: Any) -> None:
         if k == 17:
-            stages = [math.nextafter(stages[0], math.inf), *stages[1:]]
-        real(self, k, t, upd, ctl, stages, *a)
+            srow = [list(v) for v in srow]
+            srow[0][lane_kernel.ROW_STAGE] = math.nextafter(srow[0][lane_kernel.ROW_STAGE], math.inf)
+        real(self, k, t, row, in_hold, srow, *a)
 
     clean, _, _ = _run(monkeypatch, "arm", 30, True)
-    monkeypatch.setattr(_RowWriter, "lane", off_by_one)
+    monkeypatch.setattr(_RowWriter, "lane_done", off_by_one)
     planted, _, _ = _run(monkeypatch, "arm", 30, True)
     assert table_digest(planted.table) != table_digest(clean.table)
 
 
-def test_lane_hands_back_a_control_fallback(monkeypatch) -> None:
-    # loop 1's compiled step at k = 12 reported not clean: its controller's fallback
-    # decides it (the same in both runs), the runner steps on and the lane takes over again
-    real = LoopBank._control_call
+def _plant_control_fault(monkeypatch: pytest.MonkeyPatch, how: str, at: int) -> None:
+    """At step ``at``, loop 1's compiled control reports a status other than optimal
+    ("unclean"), or raises after loop 0's ("error"), on whichever path decides it: the
+    bank's control call (the runner's own steps, the lane's first) or the lane's fused
+    call after step at - 1 (``fused``: that path; else the lane takes the control call)."""
+    real_call = LoopBank._control_call
+    real_step = lane_kernel.step
+    real_lane_step = LoopBank.lane_step
+    now = {"k": -1}
 
-    def unclean(self: LoopBank, k: int) -> Any:
-        got = real(self, k)
-        if got is None or k != 12:
+    def fault(out: np.ndarray) -> BaseException | None:
+        if how == "unclean":
+            out[1, 5] = 3.0
+            return None
+        out[1:, 5] = -1.0  # control_bank's mark of the rows not done
+        return ZeroDivisionError("planted")
+
+    def control_call(self: LoopBank, k: int) -> Any:
+        got = real_call(self, k)
+        if got is None or k != at:
             return got
         out, bad, t0, ms, exc = got
-        out[1, 5] = 3.0  # a status other than optimal
         self.controlled = None
-        return out, 1, t0, ms, exc
+        err = fault(out)
+        return (out, 0, t0, math.nan, err) if err is not None else (out, 1, t0, ms, exc)
 
-    monkeypatch.setattr(LoopBank, "_control_call", unclean)
+    def lane_step(self: LoopBank, k: int, *a: Any) -> Any:
+        now["k"] = k
+        return real_lane_step(self, k, *a)
+
+    def step(*a: Any) -> int:
+        code = real_step(*a)
+        if now["k"] + 1 == at and a[-1]:  # the fused call deciding step `at`
+            st, cnext = a[-2], a[-5]
+            err = fault(cnext)
+            if err is not None:
+                raise err
+            st[1] = 1
+        return code
+
+    monkeypatch.setattr(LoopBank, "_control_call", control_call)
+    monkeypatch.setattr(LoopBank, "lane_step", lane_step)
+    monkeypatch.setattr(lane_kernel, "step", step)
+
+
+@pytest.mark.parametrize("how", ["unclean", "error"])
+@pytest.mark.parametrize("path", ["fused", "control call"])
+def test_lane_hands_back_a_control_fallback(how, path, monkeypatch) -> None:
+    # loop 1's compiled step at k = 12 not clean, or raising: its controller's fallback
+    # decides it (the same in both runs), the runner steps on and the lane takes over again
+    _plant_control_fault(monkeypatch, how, 12)
+    if path == "control call":  # the lane decides 12 by the bank's control call
+        real_fuses = LoopBank.fuses
+        monkeypatch.setattr(LoopBank, "fuses", lambda self, k: k != 11 and real_fuses(self, k))
     count = {"lane": 0}
     on, loops_on, _ = _run(monkeypatch, "arm", 30, True, count)
     off, loops_off, _ = _run(monkeypatch, "arm", 30, False)
     assert on.summary["fallbacks"] == off.summary["fallbacks"] == 1
-    assert 20 < count["lane"] < 29  # handed back at 12 and taken again after
+    assert 20 < count["lane"] < 28  # handed back at 12 and taken again after
     assert table_digest(on.table) == table_digest(off.table)
     assert _same_loops(loops_on, loops_off)
 

@@ -46,7 +46,7 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Callable
-from typing import TYPE_CHECKING, NamedTuple
+from typing import TYPE_CHECKING, Any, NamedTuple
 
 import numpy as np
 
@@ -61,14 +61,8 @@ from robq_sim.solvers import CVXPY_SOLVER_NAMES as _SOLVERS
 if TYPE_CHECKING:  # cvxpy loads only when a step falls back to the oracle
     from robq_sim.control.sdp_cvxpy import CvxpyTheorem1
 
-__all__ = [
-    "DEFAULT_MAX_ITER",
-    "DEFAULT_TOL",
-    "FastRobustController",
-    "FastSolution",
-    "solve_step_fast",
-    "solve_theorem1_fast",
-]
+__all__ = ["DEFAULT_MAX_ITER", "DEFAULT_TOL", "FastRobustController", "FastSolution",
+           "kernels_module", "solve_step_fast", "solve_theorem1_fast"]
 
 
 #: Certified relative gap required for status "optimal": (f(tau) - lower bound) <= tol * f(tau).
@@ -373,6 +367,18 @@ _COMPILED_CACHE: dict[bytes, Array | None] = {}
 
 
 _NB = None
+
+
+def kernels_module() -> Any:
+    """The compiled kernels of this module (:mod:`robq_sim.control._fast_kernels`),
+    imported, and numba with them, on first use.
+
+    Returns
+    -------
+    module
+        The kernels module (``control_step``, ``control_bank``, ...).
+    """
+    return _nb()
 
 
 def _nb():
