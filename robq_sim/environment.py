@@ -11,10 +11,19 @@ owns the plant axes ``groups[i]`` in that order; its state, reading and shift ar
 stacked ([x_X, v_X, x_Y, v_Y, ...] on the arm), its bound V the block diagonal of theirs
 (the tracker's ball r^2 I on the arm), and its command u is cut into equal consecutive
 parts, one per axis (:func:`split_commands`, :meth:`Environment.observe`).
+
+The stacked step (:meth:`Environment.step_stacked`) is :meth:`Environment.step` for a run
+whose loops are the plant's axes, with the commands as one (L, m) array and the step's
+values written into the plant's own (L, n), (L, p), (L, p, p) and flat arrays
+(:class:`StackedStep`) instead of an Observation's tuples and dict: the same values to the
+bit, the same draws and the same state after it. :meth:`Environment.observation_of`
+turns one back into the Observation; :meth:`Environment.extras_layout` says where each
+extra lies in the flat array.
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable, Sequence
 from typing import Any, NamedTuple
 
@@ -25,10 +34,9 @@ from robq_sim.errors import ConfigError
 from robq_sim.noise import NoiseModel
 from robq_sim.plants.base import Adversary, Plant
 from robq_sim.sets.ellipsoid import Ellipsoid
-from robq_sim.tasks.base import Task
+from robq_sim.tasks.base import Task, pure_schedule
 
-__all__ = ["Environment", "LoopObservation", "Observation", "split_commands"]
-
+__all__ = ["Environment", "LoopObservation", "Observation", "StackedStep", "split_commands"]
 
 
 class LoopObservation(NamedTuple):
@@ -60,6 +68,35 @@ class Observation(NamedTuple):
     loops: tuple[LoopObservation, ...]
     states: tuple[Array, ...]
     extras: dict[str, Any]
+
+
+class StackedStep(NamedTuple):
+    """Step k + 1 of the environment as :meth:`Environment.step_stacked` returns it.
+
+    The arrays are the plant's own buffers: the next stacked step overwrites them (copy
+    what you keep).
+
+    Attributes
+    ----------
+    X : ndarray
+        float64 (L, n): row i the true state of loop i (``Observation.states[i]``).
+    Y : ndarray
+        float64 (L, p): row i the reading of loop i (``Observation.loops[i].y``).
+    V : ndarray
+        float64 (L, p, p): ``V[i]`` the bound of loop i's reading (``Observation.loops[i].V``).
+    flat : ndarray
+        float64 (w,): the extras' array values, each ravelled (C order), concatenated in
+        the extras dict's key order (:meth:`Environment.extras_layout`).
+    scalars : tuple
+        The extras' other values (bool, int, float, as :meth:`Environment.step` gives
+        them), in the extras dict's key order.
+    """
+
+    X: Array
+    Y: Array
+    V: Array
+    flat: Array
+    scalars: tuple[Any, ...]
 
 
 class Environment:
@@ -246,6 +283,89 @@ class Environment:
             return self.observe(tuple([LoopObservation(y, V) for y, V in meas]))
         shifts = plant.move_reference(target)
         return self.observe(tuple([LoopObservation(y, V, s) for (y, V), s in zip(meas, shifts, strict=True)]))
+
+    def step_stacked(self, U: Array) -> StackedStep | None:
+        """:meth:`step` with the commands stacked and the step's values in arrays, or None.
+
+        Applies u(k) for one control period and reads the sensors at k + 1 as
+        ``step(list(U))`` does: the same draws from the same streams, the same values to the
+        bit (the same float64 bytes, scalars of the same Python types), the environment,
+        plant, task and counters left as it leaves them, so that stacked and plain steps
+        may follow each other in any order.
+
+        Parameters
+        ----------
+        U : ndarray
+            float64 (L, m), C-ordered: row i the command u(k) of loop i.
+
+        Returns
+        -------
+        StackedStep or None
+            The step k + 1 (its arrays are the plant's buffers, overwritten by the next
+            stacked step: copy what you keep); or None, having done nothing (no draw, no
+            change of any state), where this step cannot be taken stacked: coupled loops
+            (``groups``), the adversarial noise model, a plant that draws a disturbance w,
+            a task whose schedule is not known pure (:func:`robq_sim.tasks.base.pure_schedule`),
+            a moving reference or a reference change at k + 1, or a step the plant cannot
+            take stacked (its :meth:`~robq_sim.plants.base.Plant.step_stacked`: on the arm,
+            a tool force, tracker latency, the "worst" tracker model, the numpy path, a
+            reset's first two periods, a command that is not a finite float64 (3, 1)
+            array). :meth:`step` then takes it (and raises what it raises).
+        """
+        plant, task = self.plant, self.task
+        if self.grouped or self.noise.adversarial or plant.uses_disturbance or not pure_schedule(task):
+            return None
+        k1 = self.k + 1
+        if task.motion(k1) is not None or task.change(k1) is not None:
+            return None
+        out = plant.step_stacked(U, self._rng_v, k1)
+        if out is None:
+            return None
+        self.k = k1
+        return tuple.__new__(StackedStep, out)  # StackedStep(*out), without its __new__'s call
+
+    def extras_layout(self) -> tuple[tuple[str, tuple[int, ...] | None], ...]:
+        """Where the extras lie in a :class:`StackedStep`: per key, in the extras dict's
+        order, an array value's shape (its values in ``flat``, ravelled) or None for a
+        scalar (in ``scalars``). Constant over a run from its reset.
+
+        Returns
+        -------
+        tuple of (str, tuple of int or None)
+            The keys with their shapes.
+        """
+        return tuple((key, v.shape if isinstance(v, np.ndarray) else None)
+                     for key, v in self.plant.extras().items())
+
+    def observation_of(self, s: StackedStep) -> Observation:
+        """The Observation :meth:`step` would have returned for the stacked step ``s``.
+
+        Built from copies of ``s``'s values: equal to the bit, of the same types, the
+        extras dict with the same keys in the same order. ``s`` must be the environment's
+        latest step (its step number is the environment's ``k``).
+
+        Parameters
+        ----------
+        s : StackedStep
+            The step :meth:`step_stacked` returned last.
+
+        Returns
+        -------
+        Observation
+            The step's observation.
+        """
+        loops = tuple(LoopObservation(y.copy(), V.copy()) for y, V in zip(s.Y, s.V, strict=True))
+        extras: dict[str, Any] = {}
+        flat, scalars = s.flat, iter(s.scalars)
+        o = 0
+        for key, shape in self.extras_layout():
+            if shape is None:
+                extras[key] = next(scalars)
+            else:
+                size = math.prod(shape)
+                extras[key] = flat[o:o + size].reshape(shape).copy()
+                o += size
+        return Observation(self.k, loops, tuple(x.copy() for x in s.X), extras)
 
     def describe(self) -> dict[str, Any]:
         """The plant's static facts for the summary.

@@ -29,7 +29,8 @@ from robq_sim.plants._ik_kernel import (
 from robq_sim.plants._mjc import as_bool, as_f64, as_i64, call_pp, call_ppppi
 
 __all__ = ["CHECK", "DONE", "MAXVAL", "PACKED_ARRAYS", "PACKED_FLOATS", "PACKED_INTS", "PYTHON", "SINGULAR",
-           "period", "physics_checks", "readouts", "settle", "step", "step_packed"]
+           "STACKED_FIXED", "period", "physics_checks", "readouts", "settle", "stacked_reading", "step",
+           "step_packed"]
 
 
 @njit(cache=True)
@@ -417,3 +418,60 @@ def step_packed(u, setpoint, tracker, q_target, warn_counts, limited, lo, hi, dq
                 qfrc_applied, tau_ff, xfrc, force, no_ctrl, actuator_force, qfrc_actuator, qacc, sat,
                 acc_counts, clip_counts, tau, tau_servo, warn, J, qvel, xpos, xmat, qpos, pos, states, quat,
                 dvec, dist, res, ffd, ff_qpos, J_ff, twist, qd, kv, lim)
+
+
+#: :func:`stacked_reading`'s address table: its first rows, in this order (the flat
+#: array's sources follow them).
+STACKED_FIXED = ("pos", "states", "dist", "offset_mm", "sat", "clip_counts", "X", "Y", "V", "flat")
+_N_FIXED = len(STACKED_FIXED)
+
+
+@declared_njit(cache=True)
+def stacked_reading(g, n, cr, base_mm, per_metre_mm, addr, shape):  # pragma: no cover - compiled
+    """The tracked arm's reading of a compiled period's read-outs and its step's values, in
+    the stacked step's arrays (:meth:`robq_sim.plants.arm_run.TrackedArmPlant.step_stacked`).
+
+    The rows of ``addr`` (int64 data addresses) and ``shape`` ((rows, 2) int64, a 1-D
+    array's second entry 0) are :data:`STACKED_FIXED`'s arrays, then the flat array's
+    sources (float64 1-D, copied into ``flat`` one after the other). With r = base_mm +
+    per_metre_mm dist[0] (mm, the tracker's radius of the period's distance) and s =
+    r cr / n: ``Y[i, 0]`` = (pos[i] 1000 + g[i] s) - offset_mm[i], ``V[i, 0, 0]`` = r r,
+    ``X[i]`` = ``states[i]``: the float64 operations of
+    :meth:`robq_sim.plants.tracker.LaserTracker.reading_list` in its order, on the draws
+    the caller made as it makes them (``g`` the three normals, ``n`` = sqrt(g . g) by numpy,
+    ``cr`` the uniform draw to the power 1/3, or 1.0 on the sphere: r 1.0 is r). Returns
+    (any ``sat``, the sum of ``clip_counts``, r): the clip state and the radius as
+    Python's bool, int and float."""
+    pos = carray(as_f64(addr[0]), (3,))
+    states = carray(as_f64(addr[1]), (shape[1, 0], shape[1, 1]))
+    dist = carray(as_f64(addr[2]), (1,))
+    offset = carray(as_f64(addr[3]), (3,))
+    sat = carray(as_bool(addr[4]), (shape[4, 0],))
+    clips = carray(as_i64(addr[5]), (shape[5, 0],))
+    X = carray(as_f64(addr[6]), (shape[6, 0], shape[6, 1]))
+    Y = carray(as_f64(addr[7]), (shape[7, 0], 1))
+    V = carray(as_f64(addr[8]), (shape[8, 0], 1, 1))
+    flat = carray(as_f64(addr[9]), (shape[9, 0],))
+    r = base_mm + per_metre_mm * dist[0]
+    s = (r * cr) / n
+    r2 = r * r
+    for i in range(3):
+        for j in range(X.shape[1]):
+            X[i, j] = states[i, j]
+        Y[i, 0] = (pos[i] * 1000.0 + g[i] * s) - offset[i]
+        V[i, 0, 0] = r2
+    o = 0
+    for row in range(_N_FIXED, addr.shape[0]):
+        m = shape[row, 0]
+        src = carray(as_f64(addr[row]), (m,))
+        for t in range(m):
+            flat[o + t] = src[t]
+        o += m
+    any_sat = False
+    for j in range(sat.shape[0]):
+        if sat[j]:
+            any_sat = True
+    total = 0
+    for j in range(clips.shape[0]):
+        total += clips[j]
+    return any_sat, total, r

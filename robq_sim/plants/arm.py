@@ -563,6 +563,31 @@ class ArmPlant(ToolReadouts):
         if ro is None or not all(type(v) is np.ndarray and v.dtype == np.float64 and v.shape == (3,)
                                  and v.flags.c_contiguous for v in (u, sp)):
             return False
+        self._fused_run(u, ro)
+        return True
+
+    def step_fused(self, u: Array) -> bool:
+        """:meth:`step` of the command ``u`` (3,) mm without a tool force, its period in one
+        compiled call (:meth:`_fused_step`); False, having done nothing, where :meth:`step`
+        would not take it so (a tool force sampler, a moving reference, a reset's first two
+        periods, the Python physics or read-outs, a setpoint that is not a C-ordered float64
+        (3,) array). ``u`` must be a finite, C-ordered float64 (3,) array: the caller has
+        checked it as :meth:`step` does."""
+        if self._k < 2 or self._sampler is not None or self.reference_motion is not None:
+            return False
+        ro = self._readouts_kernel()
+        sp = self.setpoint
+        if ro is None or not (type(sp) is np.ndarray and sp.dtype == np.float64 and sp.shape == (3,)
+                              and sp.flags.c_contiguous):
+            return False
+        self._ro_k = -1  # as step: no read-outs until the compiled period leaves them
+        self._counts_same = False
+        self._fused_run(u, ro)
+        return True
+
+    def _fused_run(self, u: Array, ro: tuple) -> None:
+        """The period of :meth:`_fused_step` once its conditions hold (``ro`` the read-outs'
+        kernel and functions, :meth:`_readouts_kernel`)."""
         m, d, kernel, st = self.model, self.data, self._kernel, self._state
         if d._address != self._c.d or m._address != self._c.m:  # a copied plant
             self._c = _CPeriod(m, d, self._JJM, self._pos_v)
@@ -590,7 +615,7 @@ class ArmPlant(ToolReadouts):
         if event < kernel.FUSED:  # an event inside the period: on as the Python step goes
             self._physics_compiled(event)
             self._finish()
-            return True
+            return
         self._i = self._nsub
         if event != kernel.FUSED:
             self._check_divergence()
@@ -599,7 +624,6 @@ class ArmPlant(ToolReadouts):
         self._ro_k = self._k
         self._ro_sp = self.setpoint.tobytes()
         self._ro_tracker = tracker
-        return True
 
     def _finish(self) -> None:
         """The end of a period: the clip counts, the kinematics (:meth:`_settle`), the
@@ -788,6 +812,11 @@ class ArmPlant(ToolReadouts):
 
     def extras_into(self, out: dict[str, Any], moving: bool) -> None:
         """No table columns beyond the arm's common ones."""
+
+    def stacked_extras(self) -> dict[str, Array]:
+        """The arrays :meth:`extras_into` copies without a moving reference, by key in its
+        order (none)."""
+        return {}
 
     def limit_counts(self) -> dict[str, Any]:
         """Per joint since reset: torque-clipped control periods and the (joint, physics

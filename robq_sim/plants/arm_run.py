@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -34,6 +34,25 @@ from robq_sim.plants.tracker import TRACKER_MODELS, LaserTracker
 from robq_sim.tasks.base import Motion
 
 __all__ = ["TrackedArmPlant"]
+
+_THIRD = 1.0 / 3.0
+#: The extras' scalar keys, in order, as :func:`robq_sim.plants._servo_kernel.stacked_reading`
+#: returns their values.
+_SCALARS = ("saturated", "clip_count", "tracker_r_mm")
+
+
+class _Stack(NamedTuple):
+    """The stacked step's arrays and the address table of its compiled reading."""
+
+    d: int  #: the arm's MjData address when packed (another: a copied plant, packed again)
+    X: Array
+    Y: Array
+    V: Array
+    flat: Array
+    ptr: Array
+    shape: Array
+    held: tuple  #: the arrays ``ptr`` addresses (kept alive with it)
+    read: Any  #: :func:`robq_sim.plants._servo_kernel.stacked_reading`
 
 
 class TrackedArmPlant(Plant):
@@ -104,6 +123,8 @@ class TrackedArmPlant(Plant):
         self._setpoint_mm = np.asarray(self.arm.setpoint, dtype=float) * 1000.0
         self._motion: Motion | None = None  # the reference the states are measured from
         self._next: Motion | None = None  # the reference at the end of the next step
+        self._stack: _Stack | None = None  # step_stacked's arrays, packed on its first call
+        self._stack_d = -1  # the MjData address they were packed for (or found unsupported)
         self._force_rng = np.random.default_rng(np.random.SeedSequence([seed, 0xF0]))
         if self.config.force_bound > 0:
             fb = self.config.force_bound
@@ -197,8 +218,8 @@ class TrackedArmPlant(Plant):
     def move_reference(self, target: Array) -> list[Array]:
         delta_mm = (target - self.arm.setpoint) * 1000.0
         self.arm.setpoint = target.copy()
-        self._anchor = target.copy()
-        self._setpoint_mm = target * 1000.0
+        self._anchor[:] = target  # in place: the stacked step's table holds their addresses
+        self._setpoint_mm[:] = target * 1000.0
         return [np.array([delta_mm[j], 0.0]) for j in range(3)]
 
     def follow(self, motion: Motion) -> None:
@@ -218,7 +239,7 @@ class TrackedArmPlant(Plant):
             self._motion = self._next
             self._next = None
             self.arm.setpoint = self._motion.position.copy()
-            self._setpoint_mm = self._motion.position * 1000.0
+            self._setpoint_mm[:] = self._motion.position * 1000.0
 
     def reset(self, x0: Sequence[Array]) -> None:
         X0 = np.stack([np.asarray(x, dtype=float) for x in x0])
@@ -248,6 +269,114 @@ class TrackedArmPlant(Plant):
         arm = self.arm
         if not (arm._counts_same and arm._ro_k == arm._k):  # else every count is as it was
             self.limit_counts.update(arm.limit_counts())
+
+    def step_stacked(self, U: Array, rng: np.random.Generator,
+                     k: int) -> tuple[Array, Array, Array, Array, tuple[Any, ...]] | None:
+        """:meth:`step`, :meth:`measure`, :meth:`states` and :meth:`extras` in the stacked
+        step's arrays (:meth:`robq_sim.plants.base.Plant.step_stacked`), or None.
+
+        The period runs compiled (the arm's ``step_fused``); the reading of its read-outs is
+        one compiled call (:func:`robq_sim.plants._servo_kernel.stacked_reading`) on the
+        draws made here as :meth:`LaserTracker.reading_list` makes them. Where the period
+        leaves no fresh read-outs (an event handled in Python), the Python calls give the
+        values.
+
+        Parameters
+        ----------
+        U : ndarray
+            float64 (3, 1), C-ordered: row j the command u_j (mm) of axis j.
+        rng : numpy.random.Generator
+            The tracker's error stream.
+        k : int
+            The step the reading belongs to.
+
+        Returns
+        -------
+        tuple or None
+            (X (3, 2), Y (3, 1), V (3, 1, 1), flat, scalars) in this plant's buffers; None,
+            having done nothing, with tracker latency, the "worst" tracker model, a moving
+            reference, a tool force, a period the arm does not take compiled (the numpy
+            path, a reset's first two periods), another architecture's extras, or ``U``
+            not a finite C-ordered float64 (3, 1) array.
+        """
+        arm, tracker = self.arm, self.tracker
+        if (self.latency_steps or self._motion is not None or self._next is not None
+                or tracker.model == "worst" or type(U) is not np.ndarray or U.dtype != np.float64
+                or U.shape != (3, 1) or not U.flags.c_contiguous):
+            return None
+        u = U.reshape(3)  # a view of the commands, as step's array of their values
+        if not all(map(math.isfinite, u.tolist())):
+            return None  # step refuses it
+        st = self._stack
+        if self._stack_d != arm.data._address:  # first call, or a copied plant
+            st = self._stack = self._stack_pack()
+            self._stack_d = arm.data._address
+        if st is None or not arm.step_fused(u):
+            return None
+        if not (arm._counts_same and arm._ro_k == arm._k):  # as step
+            self.limit_counts.update(arm.limit_counts())
+        if not (arm._ro_k == arm._k and arm._ro_tracker is tracker.position_m):
+            return self._stacked_python(st, rng, k)
+        g = rng.standard_normal(3)  # reading_list's draws, in its order
+        n = math.sqrt(g.dot(g))
+        while n == 0.0:
+            g = rng.standard_normal(3)
+            n = math.sqrt(g.dot(g))
+        cr = 1.0 if tracker.model == "sphere" else rng.random() ** _THIRD
+        sc = st.read(g, n, cr, tracker.base_mm, tracker.per_metre_mm, st.ptr, st.shape)
+        self._last_r = r = sc[2]  # as measure leaves them, for extras()
+        self._r_at, self._r_fresh = None, (arm._k, r)
+        return st.X, st.Y, st.V, st.flat, sc
+
+    def _stack_pack(self) -> _Stack | None:
+        """The stacked step's arrays and address table, or None where the extras are not the
+        ones its compiled reading writes (their keys, order and sizes, checked against
+        :meth:`extras`)."""
+        arm = self.arm
+        if not hasattr(arm, "stacked_extras"):
+            return None
+        from robq_sim.plants import _servo_kernel  # numba: imported by the first stacked step
+
+        ro = arm._ro
+        sources = {"tool_pos": ro.pos, "tool_quat": ro.quat, "qpos": arm.data.qpos,
+                   "torque": arm._tau, "setpoint": self._anchor, **arm.stacked_extras()}
+        arrays = [(key, v) for key, v in self.extras().items() if isinstance(v, np.ndarray)]
+        scalars = tuple(key for key, v in self.extras().items() if not isinstance(v, np.ndarray))
+        if ([(key, v.shape) for key, v in arrays] != [(key, v.shape) for key, v in sources.items()]
+                or scalars != _SCALARS
+                or not all(v.dtype == np.float64 and v.ndim == 1 and v.flags.c_contiguous
+                           for v in sources.values())):
+            return None
+        X, Y, V = np.zeros((3, 2)), np.zeros((3, 1)), np.zeros((3, 1, 1))
+        flat = np.zeros(sum(v.size for v in sources.values()))
+        fixed = (ro.pos, ro.states, ro.dist, self._setpoint_mm, arm._sat, arm._clip_counts,
+                 X, Y, V, flat)
+        held = (*fixed, *sources.values())
+        ptr = np.array([a.ctypes.data for a in held], dtype=np.int64)
+        shape = np.array([(a.shape[0], a.shape[1] if a.ndim > 1 else 0) for a in held],
+                         dtype=np.int64).reshape(len(held), 2)
+        return _Stack(arm.data._address, X, Y, V, flat, ptr, shape, held,
+                      _servo_kernel.stacked_reading)
+
+    def _stacked_python(self, st: _Stack, rng: np.random.Generator,
+                        k: int) -> tuple[Array, Array, Array, Array, tuple[Any, ...]]:
+        """:meth:`step_stacked` after a period that left no fresh read-outs: measure, states
+        and extras as step's Observation takes them, into the arrays."""
+        meas = self.measure(rng, k)
+        for i, x in enumerate(self.states()):
+            st.X[i] = x
+        for i, (y, V) in enumerate(meas):
+            st.Y[i] = y
+            st.V[i] = V
+        o = 0
+        scalars = []
+        for v in self.extras().values():
+            if isinstance(v, np.ndarray):
+                st.flat[o:o + v.size] = v.ravel()
+                o += v.size
+            else:
+                scalars.append(v)
+        return st.X, st.Y, st.V, st.flat, tuple(scalars)
 
     def _tool_seen(self) -> Array:
         """The tool position (3,) m the tracker reads now: ``latency_steps`` steps old."""

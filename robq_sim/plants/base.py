@@ -94,6 +94,36 @@ class Plant(ABC):
             Per axis, the reading y (p,) and its bound V (p, p).
         """
 
+    def step_stacked(self, U: Array, rng: np.random.Generator,
+                     k: int) -> tuple[Array, Array, Array, Array, tuple[Any, ...]] | None:
+        """:meth:`step` of the commands ``U`` without a disturbance, then :meth:`measure` at
+        ``k`` without an adversary, with the values :meth:`states`, :meth:`measure` and
+        :meth:`extras` then give written into the plant's own arrays; or None, having done
+        nothing, where the plant cannot take the step so (the default: always).
+
+        What :meth:`robq_sim.environment.Environment.step_stacked` calls for a run whose
+        loops are the plant's axes: the same values to the bit, the same draws from ``rng``
+        and the same state after it as ``step(list(U), None)``, ``measure(rng, k)``,
+        ``states()`` and ``extras()``.
+
+        Parameters
+        ----------
+        U : ndarray
+            float64 (L, m), C-ordered: row j the control u (m,) of axis j.
+        rng : numpy.random.Generator
+            The measurement-noise stream.
+        k : int
+            The step the reading belongs to.
+
+        Returns
+        -------
+        tuple or None
+            (X (L, n) the states, Y (L, p) the readings, V (L, p, p) their bounds, flat (w,)
+            the extras' array values ravelled in key order, the extras' other values in key
+            order): the arrays are the plant's buffers, overwritten by its next stacked step.
+        """
+        return None
+
     def bounds(self, k: int) -> list[Array | None]:
         """Per axis the sensor bound V(k) known before a reading.
 

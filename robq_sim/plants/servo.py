@@ -608,7 +608,7 @@ class ServoPlant(ToolReadouts):
         """
         _, q = self._start_pose(x0)
         d = self.data
-        self._q_target = q.copy()
+        self._q_target[:] = q  # in place: a stacked step's table holds its address
         self._dq_prev[:] = 0.0
         self._tau[:] = d.qfrc_actuator
         self._tau_servo[:] = d.actuator_force
@@ -662,6 +662,36 @@ class ServoPlant(ToolReadouts):
                 with first_call_notice("the servo plant (compiled step)"):  # compiled here
                     if self._fused_step(u):  # on a cold cache
                         return
+        self._python_step(u, force)
+
+    def step_fused(self, u: Array) -> bool:
+        """:meth:`step` of the command ``u`` (3,) mm without a tool force, its period in one
+        compiled call (:meth:`_fused_step`; where that call hands the period back, the Python
+        step as :meth:`step` takes it); False, having done nothing, where :meth:`step` would
+        not try it (a tool force sampler, a reset's first two periods, another architecture,
+        the Python physics or IK, a setpoint or feed-forward that is not a C-ordered float64
+        (3,) array). ``u`` must be a finite, C-ordered float64 (3,) array: the caller has
+        checked it as :meth:`step` does."""
+        if self._k < 2 or self._sampler is not None:
+            return False
+        ff = self.velocity_feedforward
+        if ff is None:
+            ff = self._no_ff
+        elif not _plain3(ff):
+            return False
+        if not _plain3(self.setpoint):
+            return False
+        fa = self._fused_args()
+        if fa is None:
+            return False
+        self._ro_k = -1  # as step: no read-outs until the compiled period leaves them
+        self._counts_same = False
+        if not self._fused_run(u, ff, fa):
+            self._python_step(u, None)
+        return True
+
+    def _python_step(self, u: Array, force: ArrayLike | None) -> None:
+        """:meth:`step`'s period in Python calls (``u`` checked)."""
         target = self.setpoint + u / _MM
         try:
             q_t = self.solve_target(target, self._q_target, "command", InputError)
@@ -745,6 +775,12 @@ class ServoPlant(ToolReadouts):
         fa = self._fused_args()
         if fa is None:
             return False
+        return self._fused_run(u, ff, fa)
+
+    def _fused_run(self, u: Array, ff: Array, fa: Packed) -> bool:
+        """The period of :meth:`_fused_step` once its conditions hold (``ff`` the velocity
+        feed-forward, empty for none; ``fa`` :meth:`_fused_args`); False where the kernel
+        handed it back before any physics (the Python step must take it)."""
         ik: Any = self.ik  # a NewtonIK with its compiled solve (_fused_args)
         tracker = self._tracker_at if self._tracker_at is not None else self.tracker_position
         code = self._step_kernel(
@@ -813,6 +849,11 @@ class ServoPlant(ToolReadouts):
         out["servo_torque"] = self.servo_torques  # N m, PD servo (after its clamp)
         if moving:
             out["feedforward_torque"] = self.feedforward_torques  # N m, kv J^-1 r'
+
+    def stacked_extras(self) -> dict[str, Array]:
+        """The arrays :meth:`extras_into` copies without a moving reference, by key in its
+        order (the buffers themselves, never rebound)."""
+        return {"joint_target": self._q_target, "servo_torque": self._tau_servo}
 
     def limit_counts(self) -> dict[str, Any]:
         """Per joint since reset: torque clips (control periods; and the (joint, physics

@@ -9,7 +9,7 @@ from typing import Any, NamedTuple
 
 from robq_sim.arrays import Array
 
-__all__ = ["Motion", "Task"]
+__all__ = ["Motion", "Task", "pure_schedule"]
 
 
 
@@ -33,6 +33,11 @@ class Task(ABC):
 
     #: The task's kind, as the scenario builder's registry names it.
     name: str = "task"
+    #: True on a class whose ``change(k)`` and ``motion(k)`` are pure functions of k (no
+    #: draw, no state read but what its constructor set, none written), so that they may be
+    #: asked for a step before it is taken; read from the task's own class only
+    #: (:func:`pure_schedule`): a subclass declares it again or is taken as impure.
+    pure_schedule: bool = False
 
     @abstractmethod
     def reference(self, k: int) -> Array | None:
@@ -92,3 +97,20 @@ class Task(ABC):
             that only jumps.
         """
         return None
+
+
+def pure_schedule(task: Task) -> bool:
+    """True when ``task``'s own class declares ``change`` and ``motion`` pure functions of k.
+
+    Parameters
+    ----------
+    task : Task
+        The task.
+
+    Returns
+    -------
+    bool
+        ``pure_schedule`` as ``type(task)`` itself sets it (an inherited value does not
+        count: an override of ``change`` or ``motion`` may read or draw).
+    """
+    return type(task).__dict__.get("pure_schedule") is True

@@ -117,6 +117,7 @@ class Line(Path):
     """Straight line from ``start`` (3,) m to ``end`` (3,) m at ``feed_mm_s`` mm/s."""
 
     kind = "line"
+    pure_schedule = True
 
     def __init__(self, start: ArrayLike, end: ArrayLike, feed_mm_s: float, dt: float,
                  ramp_s: float = 0.5, start_s: float = 0.0) -> None:
@@ -143,6 +144,7 @@ class Circle(Path):
     to second); the centre is ``start`` minus the radius along the plane's first axis."""
 
     kind = "circle"
+    pure_schedule = True
 
     def __init__(self, start: ArrayLike, radius_mm: float, plane: str, feed_mm_s: float, dt: float,
                  turns: float = 1.0, ramp_s: float = 0.5, start_s: float = 0.0) -> None:

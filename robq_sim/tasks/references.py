@@ -19,6 +19,7 @@ class Regulate(Task):
     """Drive every state to the origin: no reference (the linear scenarios)."""
 
     name = "regulate"
+    pure_schedule = True
 
     def reference(self, k: int) -> Array | None:
         return None
@@ -37,6 +38,7 @@ class Setpoint(Task):
     """
 
     name = "setpoint"
+    pure_schedule = True
 
     def __init__(self, setpoint: ArrayLike) -> None:
         self.setpoint = as_vector("setpoint", setpoint)
@@ -60,6 +62,7 @@ class Waypoints(Task):
     """
 
     name = "waypoints"
+    pure_schedule = True
 
     def __init__(self, start: ArrayLike, switches: Mapping[int, ArrayLike]) -> None:
         self.start = as_vector("start", start)
