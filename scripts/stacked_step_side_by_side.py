@@ -1,0 +1,202 @@
+#!/usr/bin/env python
+"""Time the environment's stacked step against its plain step, side by side in one process.
+
+Usage: ``python scripts/stacked_step_side_by_side.py [--scenario NAME ...] [--steps N]
+[--chunk N]`` (default the ``arm`` and ``arm-servo`` scenarios, 1000 steps in chunks of
+100). Two environments of the scenario, seeded alike, replay the commands of a closed-loop
+run of it (seed 3), so that both step through the same states: one by
+``Environment.step(list(U))``, the other by ``Environment.step_stacked(U)`` (the plain step
+where it returns None: a reset's first two periods). Chunk by chunk, alternating which goes
+first, each is timed over the same steps, and the plant's compiled period alone
+(:func:`robq_sim.bench.timing._period_timer`, the figure the bench calls ``period_us``) is
+timed between them. Prints per chunk and the medians: us per step of each, their ratio, and
+each one's time beyond the period (the Python around it, with the read-outs and the
+reading's compiled calls). At the end the two environments' MuJoCo states, step counts and
+tracker streams are compared byte for byte.
+
+A second pass (the same A/B chunks on two fresh environments) times the compiled calls
+from inside: each call of the plant's fused step kernel and of the stacked reading kernel
+is wrapped in two ``perf_counter`` reads, and the step's time less those calls' is the
+Python around them (the wrappers' own cost, ~0.1 us a call, counted in it: an upper bound).
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+
+import numpy as np
+
+__all__ = ["main"]
+
+
+def _env(name: str, seed: int):  # type: ignore[no-untyped-def]
+    from robq_sim.noise import NoiseModel
+    from robq_sim.scenarios import load_scenario
+    from robq_sim.scenarios.build import build_environment, build_plant
+
+    sc = load_scenario(name)
+    nm = NoiseModel(sc.noise)
+    env = build_environment(sc, nm, build_plant(sc, nm, seed))
+    env.seed(seed)
+    env.reset()
+    return env
+
+
+def _commands(name: str, steps: int) -> np.ndarray:
+    """(steps, L, 1) the controls u(k) of a closed-loop run of ``name`` (seed 3)."""
+    from robq_sim.runner import run
+
+    t = run(name, seed=3, steps=steps, figures=False, progress=False).table
+    k = np.asarray(t.column("k").to_numpy(), dtype=int)
+    u = np.asarray(t.column("u_0").to_numpy(zero_copy_only=False), dtype=float)
+    L = int(k.size // (k.max() + 1))
+    U = u.reshape(-1, L)[:-1][:steps]  # rows by k, then by axis; the last k has no control
+    return np.ascontiguousarray(U[:, :, None])
+
+
+def _warm(name: str, U: np.ndarray) -> None:
+    """A few stacked steps on a throwaway environment: the kernels' first calls (loading
+    their machine code) out of the timed chunks."""
+    env = _env(name, 3)
+    for u in U[:5]:
+        if env.step_stacked(u) is None:
+            env.step(list(u))
+
+
+class _Inside:
+    """Wraps compiled calls to sum their time (s) from inside the wrapper."""
+
+    def __init__(self) -> None:
+        self.s = 0.0
+
+    def wrap(self, fn):  # type: ignore[no-untyped-def]
+        perf = time.perf_counter
+
+        def timed(*args):  # type: ignore[no-untyped-def]
+            t0 = perf()
+            out = fn(*args)
+            self.s += perf() - t0
+            return out
+
+        return timed
+
+
+def _instrument(env, inside: _Inside) -> None:  # type: ignore[no-untyped-def]
+    """Time ``env``'s arm's fused step kernel and its stacked reading kernel."""
+    from robq_sim.plants import _arm_kernel
+    from robq_sim.plants.servo import ServoPlant
+
+    arm = env.plant.arm
+    if isinstance(arm, ServoPlant):
+        arm._step_kernel = inside.wrap(arm._step_kernel)
+    else:  # the module's entry point, looked up at every call: patched for this plant only
+        import types
+
+        mod = types.SimpleNamespace(**{k: getattr(_arm_kernel, k) for k in dir(_arm_kernel)
+                                       if not k.startswith("__")})
+        mod.step_packed = inside.wrap(_arm_kernel.step_packed)
+        arm._kernel = mod
+    env.plant._stack_d = arm.data._address
+    env.plant._stack = env.plant._stack_pack()
+    st = env.plant._stack
+    env.plant._stack = st._replace(read=inside.wrap(st.read))
+
+
+def compare(name: str, steps: int, chunk: int) -> None:
+    from robq_sim.bench.timing import _period_timer
+
+    U = _commands(name, steps + 2)
+    assert U.shape[0] == steps + 2 and np.isfinite(U).all()
+    _warm(name, U)
+    plain, stacked = _env(name, 3), _env(name, 3)
+    period_of = _period_timer(name)
+    for k in range(2):  # a reset's first two periods are plain either way
+        plain.step(list(U[k]))
+        stacked.step(list(U[k]))
+    rows = []
+    perf = time.perf_counter
+    for c, k0 in enumerate(range(2, steps + 2, chunk)):
+        block = U[k0:k0 + chunk]
+        t = {}
+        for which in (("plain", "stacked") if c % 2 == 0 else ("stacked", "plain")):
+            if which == "plain":
+                step = plain.step
+                t0 = perf()
+                for u in block:
+                    step(list(u))
+                t["plain"] = (perf() - t0) / len(block) * 1e6
+            else:
+                sstep = stacked.step_stacked
+                t0 = perf()
+                for u in block:
+                    if sstep(u) is None:
+                        raise SystemExit(f"{name}: the stacked step returned None at k = {stacked.k}")
+                t["stacked"] = (perf() - t0) / len(block) * 1e6
+        t["period"] = period_of(len(block))
+        rows.append(t)
+        print(f"{name} chunk {c:2d}: plain {t['plain']:7.2f} us  stacked {t['stacked']:7.2f} us  "
+              f"period {t['period']:6.2f} us  stacked/plain {t['stacked'] / t['plain']:.3f}")
+    med = {key: statistics.median(r[key] for r in rows) for key in ("plain", "stacked", "period")}
+    ratio = statistics.median(r["stacked"] / r["plain"] for r in rows)
+    beyond_p = statistics.median(r["plain"] - r["period"] for r in rows)
+    beyond_s = statistics.median(r["stacked"] - r["period"] for r in rows)
+    da, db = plain.plant.arm.data, stacked.plant.arm.data  # type: ignore[attr-defined]
+    same = (plain.k == stacked.k and all(getattr(da, f).tobytes() == getattr(db, f).tobytes()
+                                         for f in ("qpos", "qvel", "act", "ctrl"))
+            and plain._rng_v.bit_generator.state == stacked._rng_v.bit_generator.state)
+    print(f"{name}: medians over {len(rows)} chunks of {chunk}: plain {med['plain']:.2f} us, stacked "
+          f"{med['stacked']:.2f} us, period {med['period']:.2f} us; stacked/plain {ratio:.3f}; beyond "
+          f"the period: plain {beyond_p:.2f} us, stacked {beyond_s:.2f} us; same states: {same}")
+    _inside_pass(name, U, chunk)
+
+
+def _inside_pass(name: str, U: np.ndarray, chunk: int) -> None:
+    """The second pass: the Python around the compiled calls, plain and stacked."""
+    plain, stacked = _env(name, 3), _env(name, 3)
+    ins_p, ins_s = _Inside(), _Inside()
+    _instrument(plain, ins_p)
+    _instrument(stacked, ins_s)
+    for k in range(2):
+        plain.step(list(U[k]))
+        stacked.step(list(U[k]))
+    perf = time.perf_counter
+    rows = []
+    for c, k0 in enumerate(range(2, U.shape[0], chunk)):
+        block = U[k0:k0 + chunk]
+        t = {}
+        for which in (("plain", "stacked") if c % 2 == 0 else ("stacked", "plain")):
+            ins = ins_p if which == "plain" else ins_s
+            ins.s = 0.0
+            t0 = perf()
+            if which == "plain":
+                step = plain.step
+                for u in block:
+                    step(list(u))
+            else:
+                sstep = stacked.step_stacked
+                for u in block:
+                    sstep(u)
+            total = perf() - t0
+            t[which] = (total - ins.s) / len(block) * 1e6
+            t[which + "_in"] = ins.s / len(block) * 1e6
+        rows.append(t)
+    med = {key: statistics.median(r[key] for r in rows) for key in rows[0]}
+    print(f"{name}: inside the compiled calls: plain {med['plain_in']:.2f} us, stacked "
+          f"{med['stacked_in']:.2f} us; the Python around them: plain {med['plain']:.2f} us, "
+          f"stacked {med['stacked']:.2f} us (medians over {len(rows)} chunks)")
+
+
+def main(argv: list[str] | None = None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--scenario", nargs="*", default=["arm", "arm-servo"])
+    ap.add_argument("--steps", type=int, default=1000)
+    ap.add_argument("--chunk", type=int, default=100)
+    args = ap.parse_args(argv)
+    for name in args.scenario:
+        compare(name, args.steps, args.chunk)
+
+
+if __name__ == "__main__":
+    main()

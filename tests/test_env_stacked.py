@@ -1,0 +1,435 @@
+"""The environment's stacked step against its plain step: the same values to the bit, the
+same draws, the same state after it, and None (nothing done) wherever it cannot take the
+step.
+
+Two environments of one scenario and seed step through the same commands, one by
+``step(list(U))``, the other by ``step_stacked(U)`` (``step`` where it returns None, or
+where a pattern asks for a plain step): every state, reading, bound and extra is compared
+by dtype, shape and bytes, every scalar by its exact type and bits, and the plant's and the
+streams' state at the end. The comparisons are exact (no tolerance): the stacked step makes
+the same draws and the same float64 operations in the same order. Each checker is first
+shown to fail on planted input (a reading one ulp off, a scalar of another type, a skipped
+draw, a draw made before a None, a shared buffer).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+import pytest
+
+from robq_sim.environment import Environment, Observation, StackedStep
+from robq_sim.noise import NoiseModel
+from robq_sim.plants.arm_run import TrackedArmPlant
+from robq_sim.plants.base import Plant
+from robq_sim.runner import run
+from robq_sim.scenarios import load_scenario
+from robq_sim.scenarios.build import build_environment, build_plant
+from robq_sim.tasks.base import pure_schedule
+from robq_sim.tasks.references import Setpoint
+
+
+def _env(name: str, seed: int = 3, noise: str | None = None, **arm: Any) -> Environment:
+    """The scenario's environment, seeded and reset (``arm``: keys replacing ``[arm]``'s)."""
+    sc = load_scenario(name)
+    if arm:
+        sc = sc.with_overrides(arm={**sc.arm, **arm})
+    nm = NoiseModel(noise if noise is not None else sc.noise)
+    env = build_environment(sc, nm, build_plant(sc, nm, seed))
+    env.seed(seed)
+    env.reset()
+    return env
+
+
+def _same(a: Any, b: Any) -> bool:
+    """Bit for bit and of the same type: arrays by dtype, shape and bytes; floats by their
+    bits (NaN equal to NaN, -0.0 not 0.0); anything else by type and ==."""
+    if type(a) is not type(b):
+        return False
+    if isinstance(a, np.ndarray):
+        return a.dtype == b.dtype and a.shape == b.shape and a.tobytes() == b.tobytes()
+    if isinstance(a, float):
+        return np.float64(a).tobytes() == np.float64(b).tobytes()
+    return bool(a == b)
+
+
+def _mismatch(a: Observation, b: Observation) -> str | None:
+    """Where two observations differ (None: nowhere), bit for bit and type for type."""
+    if not _same(a.k, b.k):
+        return f"k {a.k} != {b.k}"
+    if len(a.states) != len(b.states) or len(a.loops) != len(b.loops):
+        return "loop counts"
+    for i, (x, y) in enumerate(zip(a.states, b.states, strict=True)):
+        if not _same(x, y):
+            return f"state {i} at k = {a.k}"
+    for i, (p, q) in enumerate(zip(a.loops, b.loops, strict=True)):
+        for f in ("y", "V", "shift"):
+            if not _same(getattr(p, f), getattr(q, f)):
+                return f"loop {i} {f} at k = {a.k}"
+    if list(a.extras) != list(b.extras):
+        return f"extras keys {list(a.extras)} != {list(b.extras)}"
+    for key in a.extras:
+        if not _same(a.extras[key], b.extras[key]):
+            return f"extra {key!r} at k = {a.k}"
+    return None
+
+
+def _stacked_mismatch(obs: Observation, s: StackedStep, layout: tuple) -> str | None:
+    """Where a StackedStep's own arrays differ from the plain step's Observation."""
+    for i, x in enumerate(obs.states):
+        if not _same(s.X[i], x):
+            return f"X[{i}]"
+    for i, lo in enumerate(obs.loops):
+        if not (_same(s.Y[i], lo.y) and _same(s.V[i], lo.V)):
+            return f"Y or V [{i}]"
+    arrays = [v.ravel() for v in obs.extras.values() if isinstance(v, np.ndarray)]
+    if not _same(s.flat, np.concatenate(arrays)):
+        return "flat"
+    scalars = tuple(v for v in obs.extras.values() if not isinstance(v, np.ndarray))
+    if len(s.scalars) != len(scalars) or not all(map(_same, s.scalars, scalars)):
+        return f"scalars {s.scalars} != {scalars}"
+    if layout != tuple((k, v.shape if isinstance(v, np.ndarray) else None)
+                       for k, v in obs.extras.items()):
+        return "layout"
+    return None
+
+
+def _state(env: Environment) -> bytes:
+    """The environment's, streams' and plant's state, as bytes (what a step may change)."""
+    out = [repr(env.k).encode()]
+    for rng in (env._rng_w, env._rng_v):
+        bg = getattr(rng, "bit_generator", None)
+        out.append(repr(bg.state if bg is not None else rng.__dict__).encode())
+    plant = env.plant
+    if isinstance(plant, TrackedArmPlant):
+        arm, d = plant.arm, plant.arm.data
+        out += [np.asarray(getattr(d, f)).tobytes() for f in ("qpos", "qvel", "act", "ctrl", "qacc", "time")]
+        out += [repr(plant._force_rng.bit_generator.state).encode(),
+                repr((arm._k, arm._ro_k, arm._counts_same, arm.physics_clip_count,
+                      arm._clip_counts.tolist(), plant._r_fresh, plant._r_at,
+                      plant.limit_counts)).encode(),
+                arm._ro.pos.tobytes(), arm._ro.states.tobytes(), arm.setpoint.tobytes()]
+    return b"".join(out)
+
+
+def _commands(name: str, steps: int, seed: int = 0) -> np.ndarray:
+    """(N, 3, 1) commands: a closed-loop run's u(k) (seed 3) for ``steps`` // 2 steps, then
+    uniform draws within +-3 mm, a zero command and the run's again."""
+    t = run(name, seed=3, steps=steps // 2, figures=False, progress=False).table
+    u = np.asarray(t.column("u_0").to_numpy(zero_copy_only=False), dtype=float).reshape(-1, 3)
+    u = u[:-1]  # the last row is the final state's: no control (NaN)
+    assert np.isfinite(u).all()
+    rest = np.random.default_rng(seed).uniform(-3.0, 3.0, size=(steps - u.shape[0], 3))
+    rest[5] = 0.0
+    U = np.concatenate([u, rest])[:steps]
+    return np.ascontiguousarray(U[:, :, None])
+
+
+def _twin_run(name: str, U: np.ndarray, stacked_at: Callable[[int], bool],
+              **arm: Any) -> tuple[str | None, list[int], Environment, Environment]:
+    """Step twins through ``U``: plain, and stacked where ``stacked_at(k)`` (plain where the
+    stacked step returns None). (the first mismatch or None, the steps that returned None,
+    the twins)."""
+    a, b = _env(name, **arm), _env(name, **arm)
+    nones = []
+    for k, u in enumerate(U):
+        oa = a.step(list(u))
+        if stacked_at(k):
+            s = b.step_stacked(u)
+            if s is None:
+                nones.append(k)
+                ob = b.step(list(u))
+            else:
+                why = _stacked_mismatch(oa, s, b.extras_layout())
+                if why is not None:
+                    return f"{why} at k = {k + 1}", nones, a, b
+                ob = b.observation_of(s)
+        else:
+            ob = b.step(list(u))
+        why = _mismatch(oa, ob)
+        if why is not None:
+            return why, nones, a, b
+    if _state(a) != _state(b):
+        return "the state after the run", nones, a, b
+    return None, nones, a, b
+
+
+@pytest.fixture(scope="module")
+def arm_commands() -> np.ndarray:
+    return _commands("arm", 300)
+
+
+@pytest.fixture(scope="module")
+def servo_commands() -> np.ndarray:
+    return _commands("arm-servo", 300)
+
+
+# ---------------------------------------------------------------------- the checkers
+def test_the_comparisons_fail_on_planted_differences() -> None:
+    # one ulp, a float of another type, a bool as an int, -0.0 against 0.0, a shape
+    x = np.array([1.5, -2.0])
+    assert _same(x, x.copy()) and _same(0.1, 0.1) and _same(True, True) and _same(3, 3)
+    assert not _same(x, np.array([np.nextafter(1.5, 2.0), -2.0]))
+    assert not _same(0.1, np.float64(0.1)) and not _same(True, 1) and not _same(0.0, -0.0)
+    assert not _same(x, x.reshape(2, 1)) and not _same(x, x.astype(np.float32))
+    env = _env("arm")
+    obs = env.step([np.zeros(1)] * 3)
+    y0 = obs.loops[0].y
+    off = obs._replace(loops=(obs.loops[0]._replace(y=np.nextafter(y0, np.inf)), *obs.loops[1:]))
+    assert _mismatch(obs, obs) is None and _mismatch(obs, off) == "loop 0 y at k = 1"
+    extras = dict(obs.extras)
+    extras["tracker_r_mm"] = np.float64(extras["tracker_r_mm"])
+    assert _mismatch(obs, obs._replace(extras=extras)) == "extra 'tracker_r_mm' at k = 1"
+    swapped = dict(reversed(list(obs.extras.items())))
+    assert _mismatch(obs, obs._replace(extras=swapped)).startswith("extras keys")
+
+
+# ---------------------------------------------------------------------- bit for bit
+@pytest.mark.parametrize("pattern", ["every", "alternate", "runs"])
+@pytest.mark.parametrize("name", ["arm", "arm-servo"])
+def test_stacked_steps_are_the_plain_steps_to_the_bit(name: str, pattern: str, arm_commands,
+                                                      servo_commands) -> None:
+    # every step stacked (None only at a reset's first two periods), every other step,
+    # and runs of three stacked steps then two plain ones
+    U = arm_commands if name == "arm" else servo_commands
+    at = {"every": lambda k: True, "alternate": lambda k: k % 2 == 0,
+          "runs": lambda k: k % 5 < 3}[pattern]
+    why, nones, a, b = _twin_run(name, U, at)
+    assert why is None
+    assert nones == [k for k in (0, 1) if at(k)]
+    assert a.k == b.k == len(U)
+
+
+def test_the_sphere_tracker_model_is_stacked_to_the_bit(arm_commands) -> None:
+    why, nones, _, _ = _twin_run("arm", arm_commands[:120], lambda k: True,
+                                 tracker_error_model="sphere")
+    assert why is None and nones == [0, 1]
+
+
+def test_a_reference_change_is_taken_by_the_plain_step(arm_commands) -> None:
+    # arm-waypoints switches its target at k = 100 and 200: the step into each switch
+    # (k + 1 a switch) returns None and the plain step takes it, with its shifts
+    why, nones, a, _ = _twin_run("arm-waypoints", np.concatenate([arm_commands, arm_commands])[:230],
+                                 lambda k: True)
+    assert why is None
+    assert nones == [0, 1, 99, 199]
+    assert a.plant.arm.setpoint.tobytes() != _env("arm-waypoints").plant.arm.setpoint.tobytes()
+
+
+def test_a_copied_arm_data_repacks_the_stacked_table(arm_commands) -> None:
+    # the stacked table holds addresses into the arm's MjData: a plant whose data address
+    # changed (its _stack_d no longer that address) packs it again, the same values after
+    U = arm_commands[:40]
+    a, b = _env("arm"), _env("arm")
+    for u in U[:10]:
+        a.step(list(u))
+        if b.step_stacked(u) is None:
+            b.step(list(u))
+    old = b.plant._stack
+    b.plant._stack_d = -2  # as after a copy: another MjData address than the one packed for
+    for u in U[10:]:
+        oa = a.step(list(u))
+        s = b.step_stacked(u)
+        assert s is not None and _mismatch(oa, b.observation_of(s)) is None
+    assert b.plant._stack is not old
+
+
+class _Scripted:
+    """A stand-in for the tracker's stream: standard_normal and random from scripts."""
+
+    def __init__(self) -> None:
+        g = np.random.default_rng(11)
+        self.normals = list(g.standard_normal((400, 3)))
+        self.uniforms = list(g.random(400))
+        self.calls: list[str] = []
+
+    def standard_normal(self, size: int) -> np.ndarray:
+        self.calls.append("n")
+        return np.array(self.normals.pop(0)[:size])
+
+    def random(self) -> float:
+        self.calls.append("u")
+        return float(self.uniforms.pop(0))
+
+
+def test_a_zero_normal_draw_is_drawn_again_as_the_plain_step_does(arm_commands) -> None:
+    # the direction's redraw (|g| = 0, probability zero): the same draws in the same order
+    a, b = _env("arm"), _env("arm")
+    a._rng_v, b._rng_v = _Scripted(), _Scripted()
+    for u in arm_commands[:2]:
+        a.step(list(u))
+        b.step(list(u))
+    a._rng_v.normals[:0] = [np.zeros(3), np.zeros(3)]  # two zero draws before the next reading
+    b._rng_v.normals[:0] = [np.zeros(3), np.zeros(3)]
+    for u in arm_commands[2:30]:
+        oa = a.step(list(u))
+        s = b.step_stacked(u)
+        assert s is not None and _mismatch(oa, b.observation_of(s)) is None
+    assert a._rng_v.calls == b._rng_v.calls
+    assert a._rng_v.calls[:8] == ["n", "u", "n", "u", "n", "n", "n", "u"]
+
+
+def test_the_bit_check_fails_on_a_planted_reading_and_a_skipped_draw(monkeypatch, arm_commands) -> None:
+    # the reading one ulp off in the stacked buffer; the uniform radius draw skipped
+    U = arm_commands[:20]
+    real = TrackedArmPlant.step_stacked
+
+    def ulp(self, U, rng, k):  # type: ignore[no-untyped-def]
+        out = real(self, U, rng, k)
+        if out is not None:
+            out[1][2, 0] = np.nextafter(out[1][2, 0], np.inf)
+        return out
+
+    monkeypatch.setattr(TrackedArmPlant, "step_stacked", ulp)
+    why, _, _, _ = _twin_run("arm", U, lambda k: True)
+    assert why == "Y or V [2] at k = 3"
+    monkeypatch.setattr(TrackedArmPlant, "step_stacked", real)
+
+    class NoRadiusDraw(np.random.Generator):
+        def random(self, *args, **kw):  # type: ignore[no-untyped-def]
+            return 1.0  # the radius draw skipped: rho = r
+
+    def skip(self, U, rng, k):  # type: ignore[no-untyped-def]
+        fake = NoRadiusDraw(rng.bit_generator)  # the same stream, its uniform draw skipped
+        return real(self, U, fake, k)
+
+    monkeypatch.setattr(TrackedArmPlant, "step_stacked", skip)
+    why, _, _, _ = _twin_run("arm", U, lambda k: True)
+    assert why is not None and why.startswith("Y or V [0] at k = 3")
+
+
+# ---------------------------------------------------------------------- observation_of
+def test_observation_of_is_a_copy_with_the_plain_steps_types(arm_commands) -> None:
+    a, b = _env("arm-servo"), _env("arm-servo")
+    for u in arm_commands[:3]:
+        a.step(list(u))
+        b.step(list(u))
+    u = arm_commands[3]
+    oa = a.step(list(u))
+    s = b.step_stacked(u)
+    assert s is not None
+    assert s.X.shape == (3, 2) and s.Y.shape == (3, 1) and s.V.shape == (3, 1, 1)
+    layout = b.extras_layout()
+    assert s.flat.shape == (sum(math.prod(sh) for _, sh in layout if sh is not None),)
+    assert [type(v) for v in s.scalars] == [bool, int, float]
+    ob = b.observation_of(s)
+    assert _mismatch(oa, ob) is None
+    assert [type(v) for v in ob.extras.values()] == [type(v) for v in oa.extras.values()]
+    for arr in (s.X, s.Y, s.V, s.flat):  # the observation holds copies
+        arr[...] = np.nan
+    assert _mismatch(oa, ob) is None
+    planted = Observation(ob.k, ob.loops, tuple(s.X), ob.extras)  # views of the buffers
+    assert _mismatch(oa, planted) == "state 0 at k = 4"
+    # the next stacked step writes the same buffers
+    s2 = b.step_stacked(arm_commands[4])
+    assert s2 is not None and s2.X is s.X and s2.flat is s.flat
+    assert b.extras_layout() == layout
+
+
+# ---------------------------------------------------------------------- None: nothing done
+def _grouped() -> Environment:
+    e = _env("arm")
+    env = Environment(e.plant, e.task, e.noise, e.initial_sets, e.weights, groups=[(0, 1, 2)])
+    env.seed(3)
+    env.reset()
+    return env
+
+
+class _Drifting(Setpoint):
+    """A setpoint task whose class does not itself declare its schedule pure."""
+
+
+def _impure() -> Environment:
+    env = _env("arm")
+    env.task = _Drifting(env.task.setpoint)
+    return env
+
+
+def _numpy_path() -> Environment:
+    env = _env("arm")
+    env.plant.arm.compiled_physics = False
+    return env
+
+
+_U = np.full((3, 1), 0.25)
+#: case -> (a maker of the environment, the stacked step's commands)
+NONE_CASES: dict[str, tuple[Callable[[], Environment], np.ndarray]] = {
+    "coupled loops": (_grouped, np.full((1, 3), 0.25)),
+    "adversarial noise": (lambda: _env("arm", noise="adversarial"), _U),
+    "a plant drawing w": (lambda: _env("paper-example2"), np.zeros((1, 1))),
+    "a path": (lambda: _env("arm-servo-line"), _U),
+    "an impure task": (_impure, _U),
+    "a tool force": (lambda: _env("arm", force_bound_N=1.0), _U),
+    "tracker latency": (lambda: _env("arm", tracker_latency_steps=1), _U),
+    "the worst tracker": (lambda: _env("arm", tracker_error_model="worst"), _U),
+    "the numpy path": (_numpy_path, _U),
+    "another architecture": (lambda: _env("arm-servo-industrial"), _U),
+    "a (3,) command": (lambda: _env("arm"), np.full(3, 0.25)),
+    "a (3, 2) command": (lambda: _env("arm"), np.full((3, 2), 0.25)),
+    "a float32 command": (lambda: _env("arm"), _U.astype(np.float32)),
+    "a strided command": (lambda: _env("arm"), np.full((6, 1), 0.25)[::2]),
+    "a list": (lambda: _env("arm"), [np.full(1, 0.25)] * 3),
+    "a NaN command": (lambda: _env("arm"), np.array([[0.25], [np.nan], [0.0]])),
+}
+
+
+@pytest.mark.parametrize("case", list(NONE_CASES))
+def test_a_step_it_cannot_take_is_none_and_touches_nothing(case: str) -> None:
+    make, U = NONE_CASES[case]
+    env = make()
+    plain = make()
+    cmd = [np.zeros(len(g)) for g in env.groups]  # one control per plant axis in a loop
+    for _ in range(2):
+        env.step(cmd)
+        plain.step(cmd)
+    before = _state(env)
+    assert env.step_stacked(U) is None  # type: ignore[arg-type]
+    assert _state(env) == before == _state(plain)
+    if case == "a NaN command":  # the plain step refuses it, as without the stacked try
+        with pytest.raises(Exception) as a:
+            env.step(list(U))
+        with pytest.raises(Exception) as b:
+            plain.step(list(U))
+        assert type(a.value) is type(b.value) and str(a.value) == str(b.value)
+    else:  # the plain step goes on as if the stacked one had not been tried
+        assert _mismatch(env.step(cmd), plain.step(cmd)) is None
+
+
+@pytest.mark.parametrize("k", [0, 1])
+def test_a_resets_first_two_periods_are_none(k: int) -> None:
+    env = _env("arm-servo")
+    for _ in range(k):
+        env.step([np.zeros(1)] * 3)
+    before = _state(env)
+    assert env.step_stacked(_U) is None and _state(env) == before
+    env.step(list(_U))
+    assert env.k == k + 1
+
+
+def test_the_none_check_fails_on_a_planted_draw(monkeypatch) -> None:
+    # a stacked step that draws from the tracker's stream before it finds it cannot go on
+    real = TrackedArmPlant.step_stacked
+
+    def drawing(self, U, rng, k):  # type: ignore[no-untyped-def]
+        rng.standard_normal(3)
+        return real(self, U, rng, k)
+
+    monkeypatch.setattr(TrackedArmPlant, "step_stacked", drawing)
+    env = _env("arm", tracker_latency_steps=1)
+    before = _state(env)
+    assert env.step_stacked(_U) is None and _state(env) != before
+
+
+def test_the_default_plant_has_no_stacked_step() -> None:
+    assert Plant.step_stacked(_env("arm").plant, _U, np.random.default_rng(0), 1) is None
+
+
+def test_pure_schedule_is_read_from_the_tasks_own_class() -> None:
+    env = _env("arm")
+    assert pure_schedule(env.task)
+    assert not pure_schedule(_Drifting(env.task.setpoint))
+    assert pure_schedule(_env("arm-waypoints").task) and pure_schedule(_env("arm-servo-line").task)
+
