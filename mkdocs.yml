@@ -49,6 +49,7 @@ nav:
       - The method: method.md
       - The design: DESIGN.md
       - The loop bank: loop-bank.md
+      - The stacked environment step: stacked-step.md
       - OFRMPC: ofrmpc.md
   - Reports:
       - Paper campaign: paper-campaign/report.md

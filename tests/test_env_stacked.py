@@ -219,6 +219,14 @@ def test_a_reference_change_is_taken_by_the_plain_step(arm_commands) -> None:
     assert a.plant.arm.setpoint.tobytes() != _env("arm-waypoints").plant.arm.setpoint.tobytes()
 
 
+def test_a_path_is_taken_by_the_plain_step(servo_commands) -> None:
+    # a moving reference: every stacked step is None (the reference at k + 1 is the task's
+    # motion), nothing done, and the plain steps make the same run
+    why, nones, a, _ = _twin_run("arm-servo-line", servo_commands[:60], lambda k: True)
+    assert why is None and nones == list(range(60))
+    assert a.plant._motion is not None
+
+
 def test_a_copied_arm_data_repacks_the_stacked_table(arm_commands) -> None:
     # the stacked table holds addresses into the arm's MjData: a plant whose data address
     # changed (its _stack_d no longer that address) packs it again, the same values after
