@@ -22,6 +22,7 @@ import numpy as np
 import pytest
 
 from robq_sim.environment import Environment, Observation, StackedStep
+from robq_sim.errors import DivergenceError
 from robq_sim.noise import NoiseModel
 from robq_sim.plants.arm_run import TrackedArmPlant
 from robq_sim.plants.base import Plant
@@ -117,13 +118,17 @@ def _state(env: Environment) -> bytes:
 
 def _commands(name: str, steps: int, seed: int = 0) -> np.ndarray:
     """(N, 3, 1) commands: a closed-loop run's u(k) (seed 3) for ``steps`` // 2 steps, then
-    uniform draws within +-3 mm, a zero command and the run's again."""
+    uniform draws within +-3 mm with a zero command, 20 within +-1e-8 mm and 20 within
+    +-60 mm (torques at their limits)."""
     t = run(name, seed=3, steps=steps // 2, figures=False, progress=False).table
     u = np.asarray(t.column("u_0").to_numpy(zero_copy_only=False), dtype=float).reshape(-1, 3)
     u = u[:-1]  # the last row is the final state's: no control (NaN)
     assert np.isfinite(u).all()
-    rest = np.random.default_rng(seed).uniform(-3.0, 3.0, size=(steps - u.shape[0], 3))
+    g = np.random.default_rng(seed)
+    rest = g.uniform(-3.0, 3.0, size=(steps - u.shape[0], 3))
     rest[5] = 0.0
+    rest[20:40] *= 1e-8 / 3.0
+    rest[60:80] *= 20.0
     U = np.concatenate([u, rest])[:steps]
     return np.ascontiguousarray(U[:, :, None])
 
@@ -201,6 +206,41 @@ def test_stacked_steps_are_the_plain_steps_to_the_bit(name: str, pattern: str, a
     assert why is None
     assert nones == [k for k in (0, 1) if at(k)]
     assert a.k == b.k == len(U)
+    assert b.plant.limit_counts == a.plant.limit_counts
+    assert sum(b.plant.limit_counts["torque_clip_periods"]) > 0  # the clipping branch ran
+
+
+def test_a_new_run_after_stacked_steps_is_the_plain_run(arm_commands) -> None:
+    # reset with another seed after a stacked run: the buffers and the table of addresses
+    # still serve, the values as the plain twin's
+    a, b = _env("arm-servo"), _env("arm-servo")
+    for seed in (3, 5):
+        if seed != 3:
+            a.reset(seed)
+            b.reset(seed)
+        for u in arm_commands[:40]:
+            oa = a.step(list(u))
+            s = b.step_stacked(u)
+            ob = b.step(list(u)) if s is None else b.observation_of(s)
+            assert _mismatch(oa, ob) is None
+    assert _state(a) == _state(b)
+
+
+def test_a_command_the_servo_cannot_reach_fails_as_the_plain_step_does(servo_commands) -> None:
+    # a target 2 m away: the compiled step hands the period back, the Python step raises
+    # the same DivergenceError, and the twins are left in the same state
+    a, b = _env("arm-servo"), _env("arm-servo")
+    for u in servo_commands[:6]:
+        a.step(list(u))
+        if b.step_stacked(u) is None:
+            b.step(list(u))
+    far = np.full((3, 1), 2000.0)
+    with pytest.raises(DivergenceError) as ea:
+        a.step(list(far))
+    with pytest.raises(DivergenceError) as eb:
+        b.step_stacked(far)
+    assert str(ea.value) == str(eb.value) and "unreachable" in str(ea.value)
+    assert _state(a) == _state(b)
 
 
 def test_the_sphere_tracker_model_is_stacked_to_the_bit(arm_commands) -> None:
