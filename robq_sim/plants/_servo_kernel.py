@@ -426,7 +426,8 @@ STACKED_FIXED = ("pos", "states", "dist", "offset_mm", "sat", "clip_counts", "X"
 _N_FIXED = len(STACKED_FIXED)
 
 
-@declared_njit(cache=True)
+@declared_njit("Tuple((boolean, int64, float64))(float64[::1], float64, float64, float64, float64, "
+               "int64[::1], int64[:, ::1])", cache=True)
 def stacked_reading(g, n, cr, base_mm, per_metre_mm, addr, shape):  # pragma: no cover - compiled
     """The tracked arm's reading of a compiled period's read-outs and its step's values, in
     the stacked step's arrays (:meth:`robq_sim.plants.arm_run.TrackedArmPlant.step_stacked`).
@@ -441,7 +442,8 @@ def stacked_reading(g, n, cr, base_mm, per_metre_mm, addr, shape):  # pragma: no
     the caller made as it makes them (``g`` the three normals, ``n`` = sqrt(g . g) by numpy,
     ``cr`` the uniform draw to the power 1/3, or 1.0 on the sphere: r 1.0 is r). Returns
     (any ``sat``, the sum of ``clip_counts``, r): the clip state and the radius as
-    Python's bool, int and float."""
+    Python's bool, int and float. Declared with its one signature: the background compile
+    (:mod:`robq_sim.warmup`) caches it."""
     pos = carray(as_f64(addr[0]), (3,))
     states = carray(as_f64(addr[1]), (shape[1, 0], shape[1, 1]))
     dist = carray(as_f64(addr[2]), (1,))
