@@ -226,6 +226,45 @@ def test_a_new_run_after_stacked_steps_is_the_plain_run(arm_commands) -> None:
     assert _state(a) == _state(b)
 
 
+def test_a_period_handed_back_to_python_is_read_by_the_python_calls(monkeypatch,
+                                                                     servo_commands) -> None:
+    # the servo's compiled step hands some periods back (as where LAPACK finds the IK's
+    # matrix singular): the Python step takes them, no fresh read-outs are left, and the
+    # stacked step fills its arrays from measure, states and extras: the same bits
+    from robq_sim.plants.servo import ServoPlant
+
+    real = ServoPlant._fused_run
+    handed = []
+
+    def sometimes(self, u, ff, fa):  # type: ignore[no-untyped-def]
+        if self.k in (4, 9, 10):
+            handed.append(self.k)
+            return False
+        return real(self, u, ff, fa)
+
+    monkeypatch.setattr(ServoPlant, "_fused_run", sometimes)
+    a, b = _env("arm-servo"), _env("arm-servo")
+    python_read = []
+    orig = TrackedArmPlant._stacked_python
+
+    def seen(self, st, rng, k):  # type: ignore[no-untyped-def]
+        python_read.append(k)
+        return orig(self, st, rng, k)
+
+    monkeypatch.setattr(TrackedArmPlant, "_stacked_python", seen)
+    for u in servo_commands[:20]:
+        oa = a.step(list(u))
+        s = b.step_stacked(u)
+        if s is None:
+            ob = b.step(list(u))
+        else:
+            assert _stacked_mismatch(oa, s, b.extras_layout()) is None
+            ob = b.observation_of(s)
+        assert _mismatch(oa, ob) is None
+    assert _state(a) == _state(b)
+    assert python_read == [5, 10, 11] and handed == [4, 4, 9, 9, 10, 10]  # both twins
+
+
 def test_a_command_the_servo_cannot_reach_fails_as_the_plain_step_does(servo_commands) -> None:
     # a target 2 m away: the compiled step hands the period back, the Python step raises
     # the same DivergenceError, and the twins are left in the same state
