@@ -18,6 +18,10 @@ A second pass (the same A/B chunks on two fresh environments) times the compiled
 from inside: each call of the plant's fused step kernel and of the stacked reading kernel
 is wrapped in two ``perf_counter`` reads, and the step's time less those calls' is the
 Python around them (the wrappers' own cost, ~0.1 us a call, counted in it: an upper bound).
+A third figure is the stacked step's Python outside the arm's own step alone: the arm's
+``step_fused`` replaced by a no-op (its read-outs stay fresh, so the draws and the
+reading's compiled call still run), ``timeit``'s best of 5 x 20000 calls (warm caches: a
+lower bound).
 """
 
 from __future__ import annotations
@@ -150,6 +154,22 @@ def compare(name: str, steps: int, chunk: int) -> None:
           f"{med['stacked']:.2f} us, period {med['period']:.2f} us; stacked/plain {ratio:.3f}; beyond "
           f"the period: plain {beyond_p:.2f} us, stacked {beyond_s:.2f} us; same states: {same}")
     _inside_pass(name, U, chunk)
+    _noop_pass(name, U)
+
+
+def _noop_pass(name: str, U: np.ndarray) -> None:
+    """The stacked step's Python outside the arm's step (a no-op in its place)."""
+    import timeit
+
+    env = _env(name, 3)
+    for u in U[:3]:
+        if env.step_stacked(u) is None:
+            env.step(list(u))
+    env.plant.arm.step_fused = lambda u: True
+    u = U[3]
+    n = 20000
+    best = min(timeit.repeat(lambda: env.step_stacked(u), number=n, repeat=5)) / n * 1e6
+    print(f"{name}: the stacked step with the arm's step a no-op: {best:.2f} us (best of 5 x {n})")
 
 
 def _inside_pass(name: str, U: np.ndarray, chunk: int) -> None:
