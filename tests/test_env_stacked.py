@@ -192,6 +192,31 @@ def test_the_comparisons_fail_on_planted_differences() -> None:
     assert _mismatch(obs, obs._replace(extras=swapped)).startswith("extras keys")
 
 
+def test_the_stacked_comparison_fails_on_planted_arrays() -> None:
+    # each of the StackedStep's fields one ulp off (or of another type) is found
+    a, b = _env("arm"), _env("arm")
+    for _ in range(2):
+        a.step([np.zeros(1)] * 3)
+        b.step([np.zeros(1)] * 3)
+    obs, s = a.step(list(_U)), b.step_stacked(_U)
+    assert s is not None
+    layout = b.extras_layout()
+    assert _stacked_mismatch(obs, s, layout) is None
+
+    def ulp(x: np.ndarray) -> np.ndarray:
+        y = x.copy()
+        y.flat[-1] = np.nextafter(y.flat[-1], np.inf)
+        return y
+
+    sc = list(s.scalars)
+    sc[2] = np.float64(sc[2])
+    for planted, where in ((s._replace(X=ulp(s.X)), "X[2]"), (s._replace(Y=ulp(s.Y)), "Y or V [2]"),
+                           (s._replace(V=ulp(s.V)), "Y or V [2]"), (s._replace(flat=ulp(s.flat)), "flat"),
+                           (s._replace(scalars=tuple(sc)), "scalars")):
+        assert (_stacked_mismatch(obs, planted, layout) or "").startswith(where)
+    assert _stacked_mismatch(obs, s, layout[::-1]) == "layout"
+
+
 # ---------------------------------------------------------------------- bit for bit
 @pytest.mark.parametrize("pattern", ["every", "alternate", "runs"])
 @pytest.mark.parametrize("name", ["arm", "arm-servo"])
