@@ -649,19 +649,16 @@ class _Lane:
         stage_of, qr = self.stage_of, self.qr
         perf = time.perf_counter
         sx, sy, sv, _ = self.shapes
-        phase = 0
         try:
             while k < steps:
                 if sigs.signum is not None:
                     break
-                phase = 0
                 tk = perf()
                 U = bank.lane_control(k)
                 if type(U) is not np.ndarray:
                     self.compute_s += perf() - tk
                     self.cur = self._cur(k, upd, xflat, xscal, U if U is not None else [])
                     return k, ("decided",) if U is not None else ("top",)
-                phase = 1
                 ctl = bank.controlled
                 tp = perf()
                 s = stacked(U.copy())  # C-ordered (U: a view of the control call's rows)
@@ -679,7 +676,6 @@ class _Lane:
                     self.cur = self._cur(k, upd, xflat, xscal, self._decided(k))
                     return k, ("stepped", self.env.observation_of(s),
                                code if code is not None and code != 1 else None)
-                phase = 2
                 if qr is not None:  # Loop.stage_cost's m = 1 form
                     stages = [float(x.dot(Q).dot(x)) + (0.0 + (0.0 + u0 * r00) * u0)
                               for (Q, r00), x, u0 in zip(qr, list(nxt[1]), U[:, 0].tolist(),

@@ -64,15 +64,19 @@ def _same_loops(a: list[Any], b: list[Any]) -> bool:
         for x, y in zip(a, b, strict=True))
 
 
-@pytest.mark.parametrize(("scenario", "steps"), [("arm", 80), ("arm-servo", 80),
-                                                 ("paper-example1", 40), ("paper-example2", 40)])
-def test_lane_is_the_runners_own_steps(scenario, steps, monkeypatch) -> None:
+# (scenario, steps, the steps the lane takes): k = 0 and 1 are the runner's own (the
+# writer learns the layout at 1, the first with a filter step; the arm's first two periods
+# after a reset are not stacked); arm-waypoints hands back at its reference changes (k =
+# 99 and 199 are not stacked: their steps move the origin; 100 and 200 follow a shift) and
+# at its one control fallback (k = 168, seed 3); a path is never stacked
+@pytest.mark.parametrize(("scenario", "steps", "taken"), [
+    ("arm", 80, 78), ("arm-servo", 80, 78), ("arm-waypoints", 210, 203),
+    ("arm-servo-line", 30, 0)])
+def test_lane_is_the_runners_own_steps(scenario, steps, taken, monkeypatch) -> None:
     count = {"lane": 0}
     on, loops_on, _ = _run(monkeypatch, scenario, steps, True, count)
     off, loops_off, _ = _run(monkeypatch, scenario, steps, False)
-    # k = 0 and 1 are the runner's own (the writer learns the layout at 1, the first
-    # with a filter step); the lane takes the rest
-    assert count["lane"] == steps - 2
+    assert count["lane"] == taken
     assert table_digest(on.table) == table_digest(off.table)
     assert on.summary["containment_rate"] == off.summary["containment_rate"]
     assert on.summary["filter_events"] == off.summary["filter_events"]

@@ -262,23 +262,35 @@ def test_runs_with_and_without_the_bank_are_one_table(scenario, steps, monkeypat
     # the runner's bank against its loops one by one on whole runs: arm-waypoints shifts
     # the reference at k = 100 and 200 (the bank reads the shifted estimates back);
     # paper-example1's W(k) grows every step (a new pack and limit at every step)
-    calls = {"bank": 0}
+    decided: set[int] = set()  # the steps whose controls the bank decided
     real_control, real_lane = LoopBank.control, LoopBank.lane_control
+    real_step = LoopBank.lane_step
 
     def counted(self, k):
         res = real_control(self, k)
-        calls["bank"] += res is not None
+        if res is not None:
+            decided.add(k)
         return res
 
-    def counted_lane(self, k):  # the runner's lane (tests/test_lane.py): the same call
+    # the runner's lane (tests/test_lane.py): the same calls, the controls at k + 1 also
+    # by the lane's fused call after step k
+    def counted_lane(self, k):
         res = real_lane(self, k)
-        calls["bank"] += res is not None
+        if res is not None:
+            decided.add(k)
         return res
+
+    def counted_step(self, k, *a):
+        code = real_step(self, k, *a)
+        if self.next_controls is not None:
+            decided.add(k + 1)
+        return code
 
     monkeypatch.setattr(LoopBank, "control", counted)
     monkeypatch.setattr(LoopBank, "lane_control", counted_lane)
+    monkeypatch.setattr(LoopBank, "lane_step", counted_step)
     with_bank = _digest(scenario, steps)
-    assert calls["bank"] == steps  # every step took the bank
+    assert decided == set(range(steps))  # every step took the bank
     monkeypatch.setattr(LoopBank, "of", classmethod(lambda cls, *a: None))
     assert _digest(scenario, steps) == with_bank
 

@@ -7,8 +7,9 @@ code and the same global state); their addresses are plain integers (:func:`addr
 kernel receives as arguments, and the ``call_*`` intrinsics below call them, so the kernels
 stay cacheable (``cache=True`` refuses a kernel that holds a ctypes function as a global).
 ``mjModel*`` and ``mjData*`` are ``MjModel._address`` and ``MjData._address``. The same
-holds for numpy's own OpenBLAS (:func:`blas_address`: the library numpy's wheel ships and
-has loaded), whose BLAS and LAPACK calls, made with numpy's arguments, give numpy's bits.
+holds for numpy's own OpenBLAS (:func:`robq_sim.cblas.blas_address`: the library numpy's
+wheel ships and has loaded), whose BLAS and LAPACK calls, made with numpy's arguments, give
+numpy's bits.
 
 The same C functions in the same order on the same memory give the same bits as the calls
 through the Python bindings. What the bindings add is an error trap: a ``mju_error`` inside
@@ -31,16 +32,16 @@ import os
 from typing import Any
 
 import mujoco
-import numpy as np
 from llvmlite import ir
 from numba import types
 from numba.extending import intrinsic
+
+from robq_sim.cblas import blas_address, call  # numpy's own BLAS, for the kernels here
 
 __all__ = ["address", "as_bool", "as_f64", "as_i64", "blas_address", "call", "call_pp", "call_ppp",
            "call_ppppi", "call_pppppi"]
 
 _LIB: ctypes.CDLL | None = None
-_BLAS: ctypes.CDLL | bool | None = False  # False: not looked for yet
 
 
 def _library() -> ctypes.CDLL:
@@ -59,70 +60,6 @@ def address(name: str) -> int:
     """The address of MuJoCo's C function ``name`` (an int for a kernel's argument)."""
     fn: Any = getattr(_library(), name)
     return int(ctypes.cast(fn, ctypes.c_void_p).value or 0)
-
-
-def _numpy_blas() -> ctypes.CDLL | None:
-    """numpy's own OpenBLAS (the ``scipy_openblas64_`` object its wheel ships and has loaded
-    in this process), or None (another build of numpy, another platform)."""
-    global _BLAS
-    if _BLAS is False:
-        _BLAS = None
-        folder = os.path.join(os.path.dirname(os.path.dirname(np.__file__)), "numpy.libs")
-        try:
-            names = [n for n in os.listdir(folder) if n.startswith("libscipy_openblas64_")]
-            with open("/proc/self/maps") as fh:
-                loaded = fh.read()
-        except OSError:
-            return None
-        names = [n for n in names if os.path.join(folder, n) in loaded]
-        if len(names) == 1:
-            _BLAS = ctypes.CDLL(os.path.join(folder, names[0]))
-    return _BLAS  # type: ignore[return-value]
-
-
-def blas_address(name: str) -> int | None:
-    """The address of ``name`` (e.g. "cblas_dsyrk", "dgesv_") in numpy's own OpenBLAS, whose
-    symbols carry the prefix ``scipy_`` and the 64-bit-integer suffix ``64_``; None when
-    that library or the symbol is not there."""
-    lib = _numpy_blas()
-    if lib is None:
-        return None
-    sym = "scipy_" + (name[:-1] + "_64_" if name.endswith("_") else name + "64_")
-    fn = getattr(lib, sym, None)
-    return None if fn is None else int(ctypes.cast(fn, ctypes.c_void_p).value or 0)
-
-
-def call(kinds: str, returns: str = "v"):  # type: ignore[no-untyped-def]
-    """An intrinsic ``f(fn, *args)`` calling the C function at address ``fn``: ``kinds`` one
-    letter per argument, "p" a pointer (an intp address), "i" a C int, "l" a 64-bit int
-    (intp values), "d" a double; ``returns`` "v" (void) or "d" (double)."""
-
-    @intrinsic
-    def f(typingctx, fn, *args):  # type: ignore[no-untyped-def]
-        if len(args) == 1 and isinstance(args[0], types.StarArgTuple):
-            args = tuple(args[0].types)
-        if len(args) != len(kinds):
-            return None
-        rty = types.void if returns == "v" else types.float64
-        sig = rty(fn, types.StarArgTuple.from_types(args))
-
-        def codegen(context, builder, signature, llargs):  # type: ignore[no-untyped-def]
-            i8p, i32 = ir.IntType(8).as_pointer(), ir.IntType(32)
-            lt = {"p": i8p, "i": i32, "l": ir.IntType(64), "d": ir.DoubleType()}
-            fnty = ir.FunctionType(ir.VoidType() if returns == "v" else ir.DoubleType(),
-                                   [lt[k] for k in kinds])
-            fp = builder.inttoptr(llargs[0], fnty.as_pointer())
-            vals = []
-            for j, k in enumerate(kinds):
-                v = builder.extract_value(llargs[1], j)
-                vals.append(builder.inttoptr(v, i8p) if k == "p"
-                            else builder.trunc(v, i32) if k == "i" else v)
-            r = builder.call(fp, vals)
-            return context.get_dummy_value() if returns == "v" else r
-
-        return sig, codegen
-
-    return f
 
 
 def _codegen(kinds: str):  # type: ignore[no-untyped-def]
