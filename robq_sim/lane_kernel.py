@@ -23,22 +23,27 @@ from numba import boolean, float64, int64
 from robq_sim.cblas import blas_address, call
 from robq_sim.control import fast
 from robq_sim.kernels import njit
+from robq_sim.lane_layout import (
+    ROW_BETA,
+    ROW_BOUND,
+    ROW_CMS,
+    ROW_FMS,
+    ROW_INSIDE,
+    ROW_LAMBDA,
+    ROW_P,
+    ROW_Q,
+    ROW_STAGE,
+)
 from robq_sim.sets.filter_kernels import BANK_OK, step2_bank
 from robq_sim.sets.kernel_layout import OUT_BETA, OUT_P, OUT_Q, OUT_SIZE
 
 control_bank = fast.kernels_module().control_bank
 
-__all__ = ["CONTROLLED", "FN_NAMES", "ROW_BETA", "ROW_BOUND", "ROW_INSIDE", "ROW_LAMBDA", "ROW_P",
-           "ROW_Q", "ROW_SIZE", "ROW_STAGE", "addresses", "check", "clock_address", "stage_costs",
+__all__ = ["CONTROLLED", "FN_NAMES", "addresses", "check", "clock_address", "stage_costs",
            "step"]
 
 #: numpy's BLAS functions :func:`step` calls, in the order of its ``fn``.
 FN_NAMES = ("cblas_dgemv", "cblas_ddot")
-#: The slots of a loop's row scalars (``srow[j]``): the filter step into k (p, q, beta, the
-#: membership verdict of x(k): 1.0, 0.0 or -1.0 for the general path), the control at k
-#: (lambda, the bound) and the stage cost.
-ROW_P, ROW_Q, ROW_BETA, ROW_INSIDE, ROW_LAMBDA, ROW_BOUND, ROW_STAGE = range(7)
-ROW_SIZE = 7
 
 #: ``st[0]`` after :func:`step` made the filter steps and the row (a control error after
 #: them leaves it so)
@@ -99,30 +104,34 @@ def stage_costs(fn, Q, r00, X, U, work, out):  # pragma: no cover - compiled
         out[j] = _ddot(fn[1], 2, work.ctypes.data, 1, x.ctypes.data, 1) + (0.0 + (0.0 + u * r00[j]) * u)
 
 
-@njit(int64(_T3, _T3, _T3, _M, _T3, _V, float64, float64, _M, _M, _T3, _T3C, _T3C, _T4C, _T3C,
-            _T4C, _T3C, int64, _M, _T3, _V, _I, _V, _V, _M, _M, _MC, _MC, _MC, int64, _I, _I,
+@njit(int64(_T3, _T3, _T3, _T3, _V, float64, float64, _T3C, _T3C, _T4C, _T3C, _T4C, _T3C, _T3C,
+            _T3, _V, _I, _V, _V, _MC, _MC, int64, _I, _I, _V, int64, _M, _M, _T3, _M, _M,
             boolean), cache=True)
-def step(A, B, C, U, W, lim, cover, inside_limit, X1, Y1, V1, Xr, Yr, Vr, xr, Pr, Fr, a, cout,
-         Q, r00, fn, work, stages, hold_row, srow, packs, cstates, cnext, clock, ts, st,
+def step(A, B, C, W, lim, cover, inside_limit, Xr, Yr, Vr, xr, Pr, Fr, Cr, Q, r00, fn, work,
+         stages, packs, cstates, clock, ts, st, tprev, a, X1, Y1, V1, hold_row, srow,
          control):  # pragma: no cover - compiled
-    """The bank's filter steps after u(k) = U into slot b = 1 - a, then row k's numbers.
+    """The bank's filter steps after u(k) into slot b = 1 - a, then row k's numbers and,
+    with ``control``, the controls at k + 1.
 
-    X1, Y1, V1 (the environment's x(k + 1), y(k + 1), V(k + 1)) are copied into slot b
-    of Xr, Yr, Vr; ``step2_bank`` steps every loop from slot a's estimate (xr[a], Pr[a])
-    into slot b (xr[b], Pr[b], its output rows Fr[b]). Where it returns BANK_OK, row k's
-    numbers follow: ``stages`` the stage costs of x(k + 1) and u(k); per loop j,
-    ``hold_row[j]`` x(k), y(k), xhat(k), P(k), W(k), V(k) (slot a, W) and u(k) entry by
-    entry (the table writer's order), and ``srow[j]`` the ROW_* scalars (Fr[a]: the filter
-    step into k; ``cout``: the control call's output rows at k). Then, with ``control``,
-    ``control_bank(packs, Pr[b], xr[b], cstates, cnext)``: the controls at k + 1 (from
-    the new estimates; W fixed). ``st``: [CONTROLLED once the row is written, the control
-    call's count of unclean loops, the filter part's ns, the control part's ns]. Returns
-    step2_bank's code (nothing of the row written unless BANK_OK)."""
+    Slot a of the rings holds step k: Xr, Yr, Vr its x, y, V; xr, Pr its estimate; Fr the
+    filter step into it; Cr the control call at k (u(k) = Cr[a, :, 9:9 + m]). X1, Y1, V1
+    (the environment's x(k + 1), y(k + 1), V(k + 1)) are copied into slot b;
+    ``step2_bank`` steps every loop from slot a's estimate into slot b's (Fr[b] its output
+    rows). Where it returns BANK_OK, row k's numbers follow: ``stages`` the stage costs of
+    x(k + 1) and u(k); per loop j, ``hold_row[j]`` x(k), y(k), xhat(k), P(k), W(k), V(k)
+    and u(k) entry by entry (the table writer's order) and ``srow[j]`` the ROW_* scalars,
+    the filter and control ms of step k from ``tprev``. Then, with ``control``,
+    ``control_bank(packs, Pr[b], xr[b], cstates, Cr[b])``: the controls at k + 1 from the
+    new estimates (W fixed). ``st``: [CONTROLLED once the row is written, the control
+    call's count of unclean loops, the filter part's ns, the control part's ns]; ``tprev``
+    becomes this call's (filter ms, control ms) per loop. Returns step2_bank's code
+    (nothing of the row written unless BANK_OK)."""
     st[0] = 0
     st[1] = 0
     t0 = _now(clock, ts)
     b = 1 - a
     L = X1.shape[0]
+    U = Cr[a, :, 9:10]  # m = 1 (the bank uses this step only then)
     Xr[b, :, :] = X1
     Yr[b, :, :] = Y1
     Vr[b, :, :, :] = V1
@@ -131,7 +140,7 @@ def step(A, B, C, U, W, lim, cover, inside_limit, X1, Y1, V1, Xr, Yr, Vr, xr, Pr
     if code != BANK_OK:
         return code
     stage_costs(fn, Q, r00, Xr[b], U, work, stages)
-    p, m = Y1.shape[1], U.shape[1]
+    p = Y1.shape[1]
     for j in range(L):
         row = hold_row[j]
         i = 0
@@ -156,24 +165,26 @@ def step(A, B, C, U, W, lim, cover, inside_limit, X1, Y1, V1, Xr, Yr, Vr, xr, Pr
             for c in range(p):
                 row[i] = Vr[a, j, r, c]
                 i += 1
-        for c in range(m):
-            row[i] = U[j, c]
-            i += 1
+        row[i] = Cr[a, j, 9]
         f = Fr[a, j]
         s = srow[j]
         s[ROW_P] = f[OUT_P]
         s[ROW_Q] = f[OUT_Q]
         s[ROW_BETA] = f[OUT_BETA]
         s[ROW_INSIDE] = f[OUT_SIZE + 1]
-        s[ROW_LAMBDA] = cout[j, 2]
-        s[ROW_BOUND] = cout[j, 8]
+        s[ROW_LAMBDA] = Cr[a, j, 2]
+        s[ROW_BOUND] = Cr[a, j, 8]
         s[ROW_STAGE] = stages[j]
+        s[ROW_FMS] = tprev[0]
+        s[ROW_CMS] = tprev[1]
     t1 = _now(clock, ts)
     st[2] = t1 - t0
+    tprev[0] = st[2] * 1e-6 / L
     st[0] = CONTROLLED
     if control:
-        st[1] = control_bank(packs, Pr[b], xr[b], cstates, cnext)
+        st[1] = control_bank(packs, Pr[b], xr[b], cstates, Cr[b])
         st[3] = _now(clock, ts) - t1
+        tprev[1] = st[3] * 1e-6 / L
     return code
 
 

@@ -446,13 +446,31 @@ class LoopBank:
         #: the last :meth:`control` when the bank decided every loop on its compiled path:
         #: (k, its output rows as lists, solve_ms per loop, the controls (L, m), W(k)
         #: stacked (L, n, n), held until the next step's look-up); else None
-        self.controlled: tuple[int, list[list[float]], float, Array, Array] | None = None
+        self._controlled: tuple[int, list[list[float]], float, Array, Array] | None = None
+        #: a clean control of :meth:`lane_step`: (k, ms per loop), its tuple built on demand
+        self._ctl_lazy: tuple[int, float] | None = None
         #: the last :meth:`update` when every loop stepped in the bank with no reference
         #: shift: (k + 1, x (L, n), y (L, p), V (L, p, p), xhat (L, n), P (L, n, n), the
         #: filter output rows as lists, filter_ms per loop); else None. The arrays are the
         #: bank's own for that step (not reused), the values the loops' objects hold.
         self.updated: tuple[int, Array, Array, Array, Array, Array, list[list[float]],
                             float] | None = None
+
+    @property
+    def controlled(self) -> tuple[int, list[list[float]], float, Array, Array] | None:
+        """After a :meth:`control` at k that certified every loop's compiled step: (k, the
+        control call's output rows as lists, solve_ms per loop, u stacked (L, m), W(k)
+        stacked (L, n, n)); else None."""
+        c = self._controlled
+        if c is None and self._ctl_lazy is not None:
+            k, ms = self._ctl_lazy
+            c = self._controlled = (k, self._out.tolist(), ms, self._U, self._Wst)  # type: ignore[assignment]
+        return c
+
+    @controlled.setter
+    def controlled(self, value: tuple[int, list[list[float]], float, Array, Array] | None) -> None:
+        self._controlled = value
+        self._ctl_lazy = None
 
     @property
     def m(self) -> int:
@@ -880,6 +898,11 @@ class LoopBank:
                 fu["xr"][slot].copy(), fu["Pr"][slot].copy(), fu["Fr"][slot].tolist(), ms)
 
     @property
+    def slot(self) -> int:
+        """The slot of :meth:`lane_step`'s rings that holds the current step."""
+        return self._slot
+
+    @property
     def in_slots(self) -> bool:
         """Whether the estimates are those of :meth:`lane_step`'s slots (its last call
         stepped every loop in the bank)."""
@@ -906,13 +929,27 @@ class LoopBank:
         if fn is None or clock is None or not lk.check(fn):
             return False
         L, p = self._L, self._r
-        return {"lk": lk, "fn": fn, "Q": Q, "r00": np.array([lp._r00 for lp in self.loops]),
-                "Xr": np.empty((2, L, 2)), "Yr": np.empty((2, L, p)), "Vr": np.empty((2, L, p, p)),
-                "xr": np.empty((2, L, 2)), "Pr": np.empty((2, L, 2, 2)),
-                "Fr": np.empty((2, L, _OUT_SIZE + 2)), "work": np.empty(2), "stages": np.empty(L),
-                "clock": clock, "ts": np.zeros(2, dtype=np.int64), "st": np.zeros(4, dtype=np.int64),
-                "states_before": np.empty_like(self._states),
-                "k": 0, "ms": math.nan, "ms_before": math.nan}
+        fu: dict[str, Any] = {
+            "lk": lk, "Xr": np.empty((2, L, 2)), "Yr": np.empty((2, L, p)),
+            "Vr": np.empty((2, L, p, p)), "xr": np.empty((2, L, 2)), "Pr": np.empty((2, L, 2, 2)),
+            "Fr": np.empty((2, L, _OUT_SIZE + 2)), "Cr": np.empty((2, L, self._out_w)),
+            "st": np.zeros(4, dtype=np.int64), "tprev": np.zeros(2),
+            "states_before": np.empty_like(self._states), "k": 0, "ms": math.nan,
+            "ms_before": math.nan}
+        #: per slot: its estimate's views (the bank's _X, _P), its control rows, u and the
+        #: list of u's rows (the bank's _out, _U, us while the lane runs)
+        fu["views"] = [(fu["xr"][i], fu["Pr"][i], fu["Cr"][i], fu["Cr"][i][:, 9:10],
+                        list(fu["Cr"][i][:, 9:10])) for i in (0, 1)]
+        fu["Q"], fu["r00"] = Q, np.array([lp._r00 for lp in self.loops])
+        fu["fn"], fu["clock"] = fn, clock
+        return fu
+
+    def _fixed(self, fu: dict[str, Any]) -> tuple[Any, ...]:
+        """:func:`robq_sim.lane_kernel.step`'s arguments that stay while the lane runs."""
+        return (self._A, self._B, self._C, self._Wst, self._lim, self._rounding.COVER_SCALE,
+                _INSIDE_LIMIT, fu["Xr"], fu["Yr"], fu["Vr"], fu["xr"], fu["Pr"], fu["Fr"], fu["Cr"],
+                fu["Q"], fu["r00"], fu["fn"], np.empty(2), np.empty(self._L), self._packs,
+                self._states, fu["clock"], np.zeros(2, dtype=np.int64), fu["st"], fu["tprev"])
 
     def lane_begin(self, updated: tuple[Any, ...]) -> bool:
         """Take the next steps by :meth:`lane_step`, from the update into k.
@@ -937,22 +974,38 @@ class LoopBank:
         fu["Xr"][a], fu["Yr"][a], fu["Vr"][a] = X, Y, V
         fu["xr"][a], fu["Pr"][a], fu["Fr"][a] = xo, Po, vals
         fu["k"], fu["ms"] = k, ms
+        fu["tprev"][0] = ms
+        fu["fixed"] = self._fixed(fu)  # the packs and the limits of this W
         self._X, self._P = fu["xr"][a], fu["Pr"][a]
         self._in_slots = True
         return True
 
-    def lane_step(self, k: int, U: Array, X: Array, Y: Array, V: Array, hold_row: Array,
-                  srow: Array, control: bool) -> int | None:
-        """:meth:`lane_update`, row k's numbers and, with ``control``, the controls at
-        k + 1 in one compiled call (:func:`robq_sim.lane_kernel.step`), after
-        :meth:`lane_begin`.
+    def lane_end(self) -> None:
+        """The lane hands back: the controls and estimates the bank holds become its own
+        arrays (copies of :meth:`lane_step`'s slots, which the next lane reuses)."""
+        fu = self._fused
+        if not (isinstance(fu, dict) and self._in_slots):
+            return
+        if any(self._out is v[2] for v in fu["views"]):
+            ctl = self.controlled  # built from the slot before it is left
+            out = self._out = self._out.copy()
+            if self._U is not None:
+                self._U = out[:, 9:9 + self._m]
+                self.us = list(self._U)
+            if ctl is not None:
+                self.controlled = (ctl[0], ctl[1], ctl[2], self._U, self._Wst)  # type: ignore[assignment]
+        self._X, self._P = self._X.copy(), self._P.copy()
+
+    def lane_step(self, k: int, X: Array, Y: Array, V: Array, hold_row: Array, srow: Array,
+                  control: bool) -> int | None:
+        """:meth:`lane_update` after the controls at k, row k's numbers and, with
+        ``control``, the controls at k + 1, in one compiled call
+        (:func:`robq_sim.lane_kernel.step`), after :meth:`lane_begin`.
 
         Parameters
         ----------
         k : int
-            The step u was applied at.
-        U : ndarray
-            The controls u(k) (L, 1): :meth:`lane_control`'s or the last call's.
+            The step u(k) (:meth:`lane_control`'s, or the last call's) was applied at.
         X, Y, V : ndarray
             x(k + 1) (L, 2), y(k + 1) (L, p), V(k + 1) (L, p, p); copied.
         hold_row : ndarray
@@ -974,21 +1027,19 @@ class LoopBank:
         fu = self._fused
         assert isinstance(fu, dict) and self._in_slots
         a = self._slot
-        st = fu["st"]
-        L = self._L
-        cnext = np.empty((L, self._out_w))
+        va = fu["views"][a]
+        if self._out is not va[2]:  # the controls at k from a control call: into slot a
+            va[2][...] = self._out
+            ctl = self.controlled
+            fu["tprev"][1] = ctl[2] if ctl is not None else math.nan
         self.next_controls = None
         if control:  # the warm starts before the call (drop_next_controls puts them back)
             fu["states_before"][...] = self._states
+        st = fu["st"]
         t0 = time.perf_counter()
         err: BaseException | None = None
         try:
-            code = fu["lk"].step(self._A, self._B, self._C, U, self._Wst, self._lim,
-                                 self._rounding.COVER_SCALE, _INSIDE_LIMIT, X, Y, V, fu["Xr"],
-                                 fu["Yr"], fu["Vr"], fu["xr"], fu["Pr"], fu["Fr"], a, self._out,
-                                 fu["Q"], fu["r00"], fu["fn"], fu["work"], fu["stages"],
-                                 hold_row, srow, self._packs, self._states, cnext, fu["clock"],
-                                 fu["ts"], st, control)
+            code = fu["lk"].step(*fu["fixed"], a, X, Y, V, hold_row, srow, control)
         except TypeError:  # a dtype or rank the kernel does not take: the loops step alone
             return None
         except (ArithmeticError, ValueError, np.linalg.LinAlgError) as exc:
@@ -996,41 +1047,40 @@ class LoopBank:
                 raise
             code, err = 0, exc  # the filter steps and the row made: the controls failed
         sk = self._sk
-        if code == sk.BANK_STATE_BEYOND:
-            return 1
-        ms = st[2] * 1e-6 / L
-        b = 1 - a
-        us = self.us
-        if code != sk.BANK_OK:  # update()'s handling of the same call, from its values
+        if code != 0:
+            if code == sk.BANK_STATE_BEYOND:
+                return 1
+            # update()'s handling of the same call, from its values
+            ms = (time.perf_counter() - t0) * 1e3 / self._L
+            b = 1 - a
             self.sync()
             Xb, Yb, Vb = fu["Xr"][b].copy(), fu["Yr"][b].copy(), fu["Vr"][b].copy()
             seen = [_Seen(y, v, None) for y, v in zip(list(Yb), list(Vb), strict=True)]
+            self.lane_end()
             self._in_slots = False
-            return self._apply(k, us, seen, Xb, Yb, Vb, fu["xr"][b].copy(), fu["Pr"][b].copy(),
-                               fu["Fr"][b].tolist(), ms, code)
-        self._slot = b
-        fu["k"], fu["ms_before"], fu["ms"] = k + 1, fu["ms"], ms
-        self._X, self._P = fu["xr"][b], fu["Pr"][b]
+            return self._apply(k, self.us, seen, Xb, Yb, Vb, fu["xr"][b].copy(),
+                               fu["Pr"][b].copy(), fu["Fr"][b].tolist(), ms, code)
+        b = self._slot = 1 - a
+        vb = fu["views"][b]
+        fu["k"], fu["ms_before"], fu["ms"] = k + 1, fu["ms"], fu["tprev"][0]
+        self._X, self._P = vb[0], vb[1]
         self.updated = None
-        self._lane_us = us
+        self._lane_us = self.us
         self._lane_steps += 1
         if not control:
             return 0
         # the controls at k + 1, as control(k + 1) gives them
         self.controlled = None
-        cms = st[3] * 1e-6 / L
         if err is not None:
             self.sync()  # the loops' own fallbacks read their objects
-            self.next_controls = self._after_error(k + 1, cnext, t0, err)
+            self.next_controls = self._after_error(k + 1, vb[2].copy(), t0, err)
         elif st[1]:
             self.sync()
-            self.next_controls = self._unclean(k + 1, cnext, t0, cms)
+            self.next_controls = self._unclean(k + 1, vb[2].copy(), t0, fu["tprev"][1])
         else:
-            self._out = cnext
-            Un = self._U = cnext[:, 9:9 + self._m]
-            self.us = list(Un)
-            self.controlled = (k + 1, cnext.tolist(), cms, Un, self._Wst)
-            self.next_controls = Un
+            self._out, self._U, self.us = vb[2], vb[3], vb[4]
+            self._ctl_lazy = (k + 1, fu["tprev"][1])
+            self.next_controls = vb[3]
         return 0
 
     def drop_next_controls(self) -> None:
@@ -1057,9 +1107,9 @@ class LoopBank:
         bool
             True when it can.
         """
-        Ws = self._const_W
-        return (Ws is not None and self._packs is not None
-                and [W.tobytes() for W in Ws] == self._keys)
+        Ws, fu = self._const_W, self._fused
+        return (Ws is not None and self._packs is not None and isinstance(fu, dict)
+                and fu["fixed"][19] is self._packs and [W.tobytes() for W in Ws] == self._keys)
 
     def sync(self) -> None:
         """The loops' objects as :meth:`update` would have left them after the

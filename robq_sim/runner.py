@@ -488,6 +488,11 @@ class _Lane:
         self.cur: _Step | None = None
         self.emitting = False
         self.compute_s = self.plant_s = 0.0
+        #: the environment did not stack a step the lane offered: the lane is not entered
+        #: before step ``skip_to``, the wait doubling at each such step in a row (a path
+        #: scenario's environment stacks none), back to 1 after a stacked step
+        self.skip_to = 0
+        self._wait = 1
 
     @classmethod
     def of(cls, env: Environment, bank: LoopBank | None, sinks: Sequence[_Sink],
@@ -497,7 +502,8 @@ class _Lane:
             return None
         write = sinks[0][1]
         if (write is None or getattr(write, "lane", None) is None
-                or getattr(env, "step_stacked", None) is None):
+                or getattr(env, "step_stacked", None) is None
+                or type(env.plant).step_stacked is Plant.step_stacked):  # a plant that never stacks
             return None
         layout = env.extras_layout()
         L, p = len(loops), bank.p
@@ -507,8 +513,8 @@ class _Lane:
     def takes(self, cur: _Step | None) -> bool:
         """Whether the lane can go on from ``cur``: the bank took the update into it, no
         control is decided yet and the table's layout so far fits the lane's."""
-        return (cur is not None and cur.banked is not None and not cur.controls
-                and self.write.lane_fits(self.shapes, self.layout)
+        return (cur is not None and cur.k >= self.skip_to and cur.banked is not None
+                and not cur.controls and self.write.lane_fits(self.shapes, self.layout)
                 and self._flat(cur.extras) is not None)
 
     def _flat(self, extras: dict[str, Any]) -> tuple[list[float], tuple[Any, ...]] | None:
@@ -576,69 +582,79 @@ class _Lane:
 
     def _run_fused(self, k: int, steps: int, sigs: _Signals, fms: float, xflat: list[float],
                    xscal: tuple[Any, ...]) -> tuple[int, tuple[Any, ...] | None]:
-        """:meth:`run` by :meth:`LoopBank.lane_step` (the filter steps, stage costs and
-        the row's numbers in one compiled call); ``fms``: the filter_ms of the update
-        into k."""
-        from robq_sim.lane_kernel import ROW_SIZE  # compiled code: loaded with the bank's
-
+        """:meth:`run` by :meth:`LoopBank.lane_step` (the filter steps, stage costs, the
+        row's numbers and the next controls in one compiled call, written into the table
+        writer's held block); ``fms``: the filter_ms of the update into k."""
         bank, write, dt, env = self.bank, self.write, self.dt, self.env
         stacked = env.step_stacked
         perf = time.perf_counter
         sx, sy, sv, _ = self.shapes
-        srow = np.empty((len(self.loops), ROW_SIZE))
-        phase = 0
+        hold, scal = write.hold, write.lane_scalars
+        k0 = k
         U: Any = None  # the controls at k when the last call decided them
+        upd_slot = True  # the step k whose state the bank's current slot holds
         try:
             while k < steps:
                 if sigs.signum is not None:
                     bank.drop_next_controls()  # stopped before step k: as if never decided
                     break
-                phase = 0
                 tk = perf()
                 if U is None:
                     U = bank.lane_control(k)
                 if type(U) is not np.ndarray:
                     self.compute_s += perf() - tk
-                    self.cur = self._cur(k, bank.lane_updated(), xflat, xscal,
-                                         U if U is not None else [])
+                    self._leave(k, True, xflat, xscal, U if U is not None else [])
                     return k, ("decided",) if U is not None else ("top",)
-                phase = 1
-                cms = bank.controlled[2]  # type: ignore[index]
                 tp = perf()
                 s = stacked(U.copy())  # C-ordered (U: a view of the control call's rows)
                 self.plant_s += perf() - tp
                 if s is None or s.X.shape != sx or s.Y.shape != sy or s.V.shape != sv:
                     self.compute_s += perf() - tk
-                    self.cur = self._cur(k, bank.lane_updated(), xflat, xscal, self._decided(k))
+                    self._leave(k, True, xflat, xscal, None)
                     if s is None:
+                        self._unstacked(k, k0)
                         return k, ("decided",)
                     return k, ("stepped", env.observation_of(s), None)
-                row, in_hold = write.lane_buffers()
+                i = write.lane_index()
                 fuse = k + 1 < steps and sigs.signum is None and bank.fuses(k)
-                code = bank.lane_step(k, U, s.X, s.Y, s.V, row, srow, fuse)
+                code = bank.lane_step(k, s.X, s.Y, s.V, hold[i], scal[i], fuse)
                 self.compute_s += perf() - tk
                 if code != 0 or not bank.in_slots:  # the row not written: the runner's own
-                    self.cur = self._cur(k, bank.slot_updated(bank._slot), xflat, xscal,
-                                         self._decided(k))
+                    self._leave(k, True, xflat, xscal, None)
                     return k, ("stepped", env.observation_of(s),
                                code if code is not None and code != 1 else None)
-                phase = 2
+                upd_slot = False
                 self.emitting = True
-                write.lane_done(k, k * dt, row, in_hold, srow.tolist(), fms, cms, xflat, xscal)
+                write.lane_row(k, k * dt, xflat, xscal)
                 self.emitting = False
-                fms = bank.lane_ms
                 xflat, xscal = s.flat.tolist(), s.scalars
                 k += 1
+                upd_slot = True
                 U = bank.next_controls if fuse else None
-            self.cur = self._cur(k, bank.lane_updated(), xflat, xscal, [])
+            self._leave(k, True, xflat, xscal, [])
             return k, None
         except BaseException:  # the step it was in, with the controls decided at it
-            slot = bank._slot if phase < 2 else 1 - bank._slot
-            self.cur = self._cur(k, bank.slot_updated(slot), xflat, xscal,
-                                 self._decided(k))
+            self._leave(k, upd_slot, xflat, xscal, None)
             raise
         finally:
             bank.sync()
+
+    def _unstacked(self, k: int, k0: int) -> None:
+        """The environment did not stack step k (the lane entered at k0): wait before the
+        next entry, twice as long when it was the entry's first step."""
+        self._wait = min(2 * self._wait, 256) if k == k0 else 1
+        self.skip_to = k + self._wait
+
+    def _leave(self, k: int, current: bool, xflat: list[float], xscal: tuple[Any, ...],
+               controls: list[ControlResult] | None) -> None:
+        """Hand step k back (:attr:`cur`): the bank's own arrays again, the step built from
+        the slot that holds k (``current``: the bank's current one, else the other: the
+        call made the next), with ``controls`` (None: those the bank decided at k)."""
+        bank = self.bank
+        bank.lane_end()
+        upd = bank.slot_updated(bank.slot if current else 1 - bank.slot)
+        self.cur = self._cur(k, upd, xflat, xscal,
+                             self._decided(k) if controls is None else controls)
 
     def _run_python(self, k: int, steps: int, sigs: _Signals, upd: tuple[Any, ...],
                     xflat: list[float], xscal: tuple[Any, ...]) -> tuple[int, tuple[Any, ...] | None]:
@@ -649,6 +665,7 @@ class _Lane:
         stage_of, qr = self.stage_of, self.qr
         perf = time.perf_counter
         sx, sy, sv, _ = self.shapes
+        k0 = k
         try:
             while k < steps:
                 if sigs.signum is not None:
@@ -667,6 +684,7 @@ class _Lane:
                     self.compute_s += perf() - tk
                     self.cur = self._cur(k, upd, xflat, xscal, self._decided(k))
                     if s is None:
+                        self._unstacked(k, k0)
                         return k, ("decided",)
                     return k, ("stepped", self.env.observation_of(s), None)
                 code = bank.lane_update(k, U, s.X, s.Y, s.V)

@@ -18,6 +18,7 @@ from test_table_hashes import table_digest
 
 import robq_sim.runner as runner
 from robq_sim import lane_kernel
+from robq_sim.lane_layout import ROW_STAGE
 from robq_sim.environment import Environment
 from robq_sim.errors import DivergenceError, RunInterrupted
 from robq_sim.loops import LoopBank
@@ -84,18 +85,17 @@ def test_lane_is_the_runners_own_steps(scenario, steps, taken, monkeypatch) -> N
 
 
 def test_comparison_sees_one_ulp_in_a_lane_row(monkeypatch) -> None:
-    # the checker above fails when the lane writes one stage cost one ulp off
-    real = _RowWriter.lane_done
+    # the checker above fails when the lane holds one stage cost one ulp off
+    real = _RowWriter.lane_row
 
-    def off_by_one(self: Any, k: int, t: float, row: Any, in_hold: bool, srow: Any,
-                   *a: Any) -> None:
+    def off_by_one(self: Any, k: int, *a: Any) -> None:
         if k == 17:
-            srow = [list(v) for v in srow]
-            srow[0][lane_kernel.ROW_STAGE] = math.nextafter(srow[0][lane_kernel.ROW_STAGE], math.inf)
-        real(self, k, t, row, in_hold, srow, *a)
+            row = self.lane_scalars[self.pending, 0]
+            row[ROW_STAGE] = math.nextafter(row[ROW_STAGE], math.inf)
+        real(self, k, *a)
 
     clean, _, _ = _run(monkeypatch, "arm", 30, True)
-    monkeypatch.setattr(_RowWriter, "lane_done", off_by_one)
+    monkeypatch.setattr(_RowWriter, "lane_row", off_by_one)
     planted, _, _ = _run(monkeypatch, "arm", 30, True)
     assert table_digest(planted.table) != table_digest(clean.table)
 
@@ -133,7 +133,7 @@ def _plant_control_fault(monkeypatch: pytest.MonkeyPatch, how: str, at: int) -> 
     def step(*a: Any) -> int:
         code = real_step(*a)
         if now["k"] + 1 == at and a[-1]:  # the fused call deciding step `at`
-            st, cnext = a[-2], a[-5]
+            st, cnext = a[23], a[13][1 - a[25]]  # its st and the control rows' slot b
             err = fault(cnext)
             if err is not None:
                 raise err

@@ -14,6 +14,7 @@ from typing import TYPE_CHECKING, Any, NamedTuple, Protocol
 import numpy as np
 import pyarrow as pa
 
+from robq_sim import lane_layout
 from robq_sim.arrays import Array
 from robq_sim.control.base import ControlResult
 from robq_sim.loops import LoopModel, LoopState
@@ -480,8 +481,9 @@ class _RowWriter:
     record, after the held steps.
     """
 
-    __slots__ = ("bkey", "fl", "hb", "hold", "inline", "layout", "m", "moving", "names", "pending",
-                 "rec", "sc", "scratch", "tr", "widths", "xf", "xkeys", "xs", "xshapes", "xwidth")
+    __slots__ = ("bkey", "fl", "hb", "hold", "inline", "lane_n", "lane_scalars", "layout", "lks", "m",
+                 "moving", "names", "pending", "rec", "sc", "tr", "widths", "xf", "xkeys", "xs",
+                 "xshapes", "xwidth")
 
     def __init__(self, rec: TableRecorder, names: Sequence[str], m: Sequence[int]) -> None:
         self.rec = rec
@@ -499,7 +501,11 @@ class _RowWriter:
         #: width), when every held step came from the bank (``fl`` then empty)
         self.hold: Array | None = None
         self.hb = 0
-        self.scratch: Array | None = None  # a lane step's entries when the lists hold the steps
+        #: the held steps the lane's compiled call wrote (all of them, or none): their
+        #: scalars (WRITER_STEPS, loops, lane_kernel.ROW_SIZE), (k, t) per step
+        self.lane_n = 0
+        self.lane_scalars: Array | None = None
+        self.lks: list[tuple[int, float]] = []
         self.xkeys: tuple[str, ...] = ()  # the plant extras' keys
         self.xshapes: tuple[tuple[int, ...] | None, ...] = ()  # their shapes (None: a scalar)
         self.xwidth = 0
@@ -549,6 +555,8 @@ class _RowWriter:
                      if all(shapes == sh for shapes in layout)
                      and sh[0] == sh[2] == (2,) and sh[3] == sh[4] == (2, 2) else None)
         self.hold = np.empty((WRITER_STEPS, L, self.widths[0])) if self.bkey is not None else None
+        if self.hold is not None and self.lane_scalars is None:
+            self.lane_scalars = np.empty((WRITER_STEPS, L, lane_layout.ROW_SIZE))
         self.hb = 0
         self.fl = [[] for _ in layout]
         self.xkeys = tuple(extras) if extras else ()
@@ -558,6 +566,8 @@ class _RowWriter:
     def __call__(self, k: int, t: float, states: Sequence[tuple[Any, ...]],
                  controls: Sequence[ControlResult], stages: Sequence[float],
                  extras: Mapping[str, Any]) -> None:
+        if self.lane_n:  # the lane's held steps first (a batch holds one kind)
+            self.drain()
         layout = self.layout
         if (layout is None or k == 0 or len(controls) != len(layout) or len(states) != len(layout)
                 or (tuple(extras) if extras else ()) != self.xkeys):
@@ -626,6 +636,8 @@ class _RowWriter:
         float64 and its shapes), copied in one block; the containment is the verdict the
         bank decided with the new set (the one :meth:`Ellipsoid.contains` reads), the
         closed form or general path only where it left it open."""
+        if self.lane_n:  # the lane's held steps first (a batch holds one kind)
+            self.drain()
         layout = self.layout
         _, X, Y, V, xo, Po, fvals, fms = updated
         _, cvals, cms, U, Wst = controlled
@@ -677,6 +689,8 @@ class _RowWriter:
         """:meth:`banked` for a step whose layout :meth:`lane_fits` confirmed, with the
         plant extras as their array entries in order (``xflat``) and their scalars
         (``xscalars``): the same values held in the same places."""
+        if self.lane_n:  # the lane's held steps first (a batch holds one kind)
+            self.drain()
         _, X, Y, V, xo, Po, fvals, fms = updated
         _, cvals, cms, U, Wst = controlled
         L = X.shape[0]
@@ -706,50 +720,51 @@ class _RowWriter:
         if self.pending >= WRITER_STEPS:
             self.drain()
 
-    def lane_buffers(self) -> tuple[Array, bool]:
-        """Where the next step's array entries go for :meth:`lane_done`: (hold's row of the
-        next held step, True), or (a scratch row, False) when the held steps are in the
-        lists; (loops, width) either way."""
-        hold, s = self.hold, self.pending
-        assert hold is not None
-        if self.hb == s and s < hold.shape[0]:
-            return hold[s], True
-        if self.scratch is None or self.scratch.shape != hold.shape[1:]:
-            self.scratch = np.empty(hold.shape[1:])
-        return self.scratch, False
+    def lane_index(self) -> int:
+        """The held step a :func:`robq_sim.lane_kernel.step` call writes next: its array
+        entries go to ``hold[i]`` and its scalars to ``lane_scalars[i]`` (the steps held
+        before, if not the lane's, are moved into the columns first)."""
+        if self.pending and (self.lane_n != self.pending or self.hb != self.pending):
+            self.drain()
+        return self.pending
 
-    def lane_done(self, k: int, t: float, row: Array, in_hold: bool, srow: list[list[float]],
-                  fms: float, cms: float, xflat: list[float], xscalars: tuple[Any, ...]) -> None:
-        """:meth:`lane` for a step whose numbers :func:`robq_sim.lane_kernel.step` wrote:
-        ``row`` its array entries (from :meth:`lane_buffers`, ``in_hold`` as it said),
-        ``srow`` per loop its ROW_* scalars, ``fms`` and ``cms`` the filter and control
-        ms per loop; the same values held in the same places."""
-        s = self.pending
-        if in_hold:
-            self.hb = s + 1
-        else:
-            if self.hb:
-                self._unhold()
-            for f, vals in zip(self.fl, row.tolist(), strict=True):
-                f += vals
-        sc = self.sc
-        p = self.bkey[1][1] if self.bkey is not None else 0
-        for j, (v, name) in enumerate(zip(srow, self.names, strict=True)):
-            inside = v[3]
-            if inside >= 0.0:
-                verdict = inside == 1.0
-            else:  # the general path, on x(k) and the estimate at k as the row holds them
-                r = row[j]
-                est = Ellipsoid.trusted(r[2 + p:4 + p].copy(), r[4 + p:8 + p].reshape(2, 2).copy())
-                verdict = bool(est.contains(r[0:2].copy(), CONTAINS_RTOL))
-            sc.append((name, k, t, v[0], v[1], v[2], verdict, fms, v[4], v[5], v[6], cms, "", False))
+    def lane_row(self, k: int, t: float, xflat: list[float], xscalars: tuple[Any, ...]) -> None:
+        """Count the step whose numbers the lane's compiled call wrote at :meth:`lane_index`,
+        with its step and time and the plant extras' array entries in order and scalars."""
+        s = self.pending + 1
+        self.hb = self.lane_n = self.pending = s
+        self.lks.append((k, t))
         if xflat:
             self.xf += xflat
         if xscalars:
             self.xs.append(xscalars)
-        self.pending = s + 1
-        if self.pending >= WRITER_STEPS:
+        if s >= WRITER_STEPS:
             self.drain()
+
+    def _lane_columns(self, s: int) -> list[Any]:
+        """The scalar columns (:data:`_SCALAR_KEYS`) of ``s`` held lane steps."""
+        lk = lane_layout
+        n = len(self.names)
+        assert self.lane_scalars is not None
+        blk = self.lane_scalars[:s]
+        inside = blk[:, :, lk.ROW_INSIDE].ravel()
+        contained = (inside == 1.0).tolist()
+        if (inside < 0.0).any():  # the general path, on x(k) and the estimate at k as held
+            assert self.bkey is not None and self.hold is not None
+            p = self.bkey[1][1]
+            for i in np.flatnonzero(inside < 0.0).tolist():
+                r = self.hold[i // n, i % n]
+                est = Ellipsoid.trusted(r[2 + p:4 + p].copy(), r[4 + p:8 + p].reshape(2, 2).copy())
+                contained[i] = bool(est.contains(r[0:2].copy(), CONTAINS_RTOL))
+        ks = [k for k, _ in self.lks[:s] for _ in range(n)]
+        ts = [t for _, t in self.lks[:s] for _ in range(n)]
+
+        def col(slot: int) -> list[float]:
+            return blk[:, :, slot].ravel().tolist()  # type: ignore[no-any-return]
+
+        return [self.names * s, ks, ts, col(lk.ROW_P), col(lk.ROW_Q), col(lk.ROW_BETA), contained,
+                col(lk.ROW_FMS), col(lk.ROW_LAMBDA), col(lk.ROW_BOUND), col(lk.ROW_STAGE),
+                col(lk.ROW_CMS)]
 
     def _unhold(self) -> None:
         """The steps held in ``hold`` moved to the lists (a step for the lists follows)."""
@@ -808,7 +823,8 @@ class _RowWriter:
             else:
                 F = [np.array(f[:s * w] if len(f) != s * w else f, dtype=np.float64).reshape(s, w)
                      for f, w in zip(self.fl, self.widths, strict=True)]
-            cols = list(zip(*self.sc[:s * n], strict=True))[:len(_SCALAR_KEYS)]
+            cols = (self._lane_columns(s) if self.lane_n
+                    else list(zip(*self.sc[:s * n], strict=True))[:len(_SCALAR_KEYS)])
             X = np.array(self.xf[:s * self.xwidth], dtype=np.float64).reshape(s, self.xwidth)
             xcols = list(zip(*self.xs[:s], strict=True))
             moving = self.moving = (s, self.tr.total_rows, F, cols, X, xcols)
@@ -817,7 +833,8 @@ class _RowWriter:
         self.sc.clear()
         self.xf.clear()
         self.xs.clear()
-        self.pending = self.hb = 0
+        self.lks.clear()
+        self.pending = self.hb = self.lane_n = 0
         self._move(*moving)
         self.moving = None
 
