@@ -18,9 +18,9 @@ from test_table_hashes import table_digest
 
 import robq_sim.runner as runner
 from robq_sim import lane_kernel
-from robq_sim.lane_layout import ROW_STAGE
 from robq_sim.environment import Environment
 from robq_sim.errors import DivergenceError, RunInterrupted
+from robq_sim.lane_layout import ROW_STAGE
 from robq_sim.loops import LoopBank
 from robq_sim.output.recorders import _RowWriter
 

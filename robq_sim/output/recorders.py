@@ -746,25 +746,21 @@ class _RowWriter:
         lk = lane_layout
         n = len(self.names)
         assert self.lane_scalars is not None
-        blk = self.lane_scalars[:s]
-        inside = blk[:, :, lk.ROW_INSIDE].ravel()
-        contained = (inside == 1.0).tolist()
-        if (inside < 0.0).any():  # the general path, on x(k) and the estimate at k as held
-            assert self.bkey is not None and self.hold is not None
-            p = self.bkey[1][1]
-            for i in np.flatnonzero(inside < 0.0).tolist():
+        cols = self.lane_scalars[:s].reshape(s * n, lk.ROW_SIZE).T.tolist()  # per slot
+        contained = [v == 1.0 for v in cols[lk.ROW_INSIDE]]
+        for i, v in enumerate(cols[lk.ROW_INSIDE]):
+            if v < 0.0:  # the general path, on x(k) and the estimate at k as held
+                assert self.bkey is not None and self.hold is not None
+                p = self.bkey[1][1]
                 r = self.hold[i // n, i % n]
                 est = Ellipsoid.trusted(r[2 + p:4 + p].copy(), r[4 + p:8 + p].reshape(2, 2).copy())
                 contained[i] = bool(est.contains(r[0:2].copy(), CONTAINS_RTOL))
-        ks = [k for k, _ in self.lks[:s] for _ in range(n)]
-        ts = [t for _, t in self.lks[:s] for _ in range(n)]
-
-        def col(slot: int) -> list[float]:
-            return blk[:, :, slot].ravel().tolist()  # type: ignore[no-any-return]
-
-        return [self.names * s, ks, ts, col(lk.ROW_P), col(lk.ROW_Q), col(lk.ROW_BETA), contained,
-                col(lk.ROW_FMS), col(lk.ROW_LAMBDA), col(lk.ROW_BOUND), col(lk.ROW_STAGE),
-                col(lk.ROW_CMS)]
+        steps = self.lks[:s]
+        ks = _each_times([k for k, _ in steps], n)
+        ts = _each_times([t for _, t in steps], n)
+        return [self.names * s, ks, ts, cols[lk.ROW_P], cols[lk.ROW_Q], cols[lk.ROW_BETA],
+                contained, cols[lk.ROW_FMS], cols[lk.ROW_LAMBDA], cols[lk.ROW_BOUND],
+                cols[lk.ROW_STAGE], cols[lk.ROW_CMS]]
 
     def _unhold(self) -> None:
         """The steps held in ``hold`` moved to the lists (a step for the lists follows)."""
@@ -870,7 +866,7 @@ class _RowWriter:
                     vals = tr.column_of(key)
                     assert vals is not None
                     _pad(vals, r0)
-                    vals.extend([v for v in xcols[c][i:i + m] for _ in range(n)])
+                    vals.extend(_each_times(xcols[c][i:i + m], n))
                     c += 1
                     continue
                 size = _size(xshape)
@@ -881,6 +877,14 @@ class _RowWriter:
                 off += size
             tr.commit(m * n)  # the steps counted: a resumed drain starts after them
             i += m
+
+
+def _each_times(vals: Sequence[Any], n: int) -> list[Any]:
+    """Each of ``vals`` n times in a row (the same objects): [a, a, b, b] for n = 2."""
+    out: list[Any] = [None] * (len(vals) * n)
+    for j in range(n):
+        out[j::n] = vals
+    return out
 
 
 def _pad(vals: list[Any], r0: int) -> None:
