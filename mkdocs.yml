@@ -50,6 +50,7 @@ nav:
       - The design: DESIGN.md
       - The loop bank: loop-bank.md
       - The stacked environment step: stacked-step.md
+      - The lean lane: lane.md
       - OFRMPC: ofrmpc.md
   - Reports:
       - Paper campaign: paper-campaign/report.md

@@ -1,4 +1,5 @@
-"""numpy's own BLAS called from compiled (numba) code, for results with numpy's bits.
+"""numpy's own BLAS called from compiled (numba) code, for results with numpy's bits; and
+the pointer casts that rebuild an array from its address in compiled code.
 
 numpy computes ``x.dot(Q)`` and ``v.dot(w)`` of float64 arrays in its OpenBLAS (the
 ``scipy_openblas64_`` library its wheel ships and has loaded: :func:`blas_address`), whose
@@ -19,7 +20,7 @@ from llvmlite import ir
 from numba import types
 from numba.extending import intrinsic
 
-__all__ = ["blas_address", "call"]
+__all__ = ["as_bool", "as_f64", "as_i64", "blas_address", "call"]
 
 _BLAS: ctypes.CDLL | bool | None = False  # False: not looked for yet
 
@@ -109,3 +110,27 @@ def call(kinds: str, returns: str = "v"):  # type: ignore[no-untyped-def]
         return sig, codegen
 
     return f
+
+
+def _pointer_codegen(context, builder, signature, llargs):  # type: ignore[no-untyped-def]
+    """An address (intp) as the typed pointer of ``signature``'s return type."""
+    return builder.inttoptr(llargs[0], context.get_value_type(signature.return_type))
+
+
+@intrinsic
+def as_f64(typingctx, addr):  # type: ignore[no-untyped-def]
+    """The address ``addr`` (an int) as a ``double*``, for ``numba.carray``."""
+    return types.CPointer(types.float64)(addr), _pointer_codegen
+
+
+@intrinsic
+def as_i64(typingctx, addr):  # type: ignore[no-untyped-def]
+    """The address ``addr`` (an int) as an ``int64*``, for ``numba.carray``."""
+    return types.CPointer(types.int64)(addr), _pointer_codegen
+
+
+@intrinsic
+def as_bool(typingctx, addr):  # type: ignore[no-untyped-def]
+    """The address ``addr`` (an int) as a pointer to numpy bools (one byte), for
+    ``numba.carray``."""
+    return types.CPointer(types.boolean)(addr), _pointer_codegen

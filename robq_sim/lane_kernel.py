@@ -18,9 +18,9 @@ from __future__ import annotations
 import ctypes
 
 import numpy as np
-from numba import boolean, float64, int64
+from numba import boolean, carray, float64, int64
 
-from robq_sim.cblas import blas_address, call
+from robq_sim.cblas import as_f64, as_i64, blas_address, call
 from robq_sim.control import fast
 from robq_sim.kernels import njit
 from robq_sim.lane_layout import (
@@ -39,8 +39,8 @@ from robq_sim.sets.kernel_layout import OUT_BETA, OUT_P, OUT_Q, OUT_SIZE
 
 control_bank = fast.kernels_module().control_bank
 
-__all__ = ["CONTROLLED", "FN_NAMES", "addresses", "check", "clock_address", "stage_costs",
-           "step"]
+__all__ = ["CONTROLLED", "FN_NAMES", "PACKED", "addresses", "check", "clock_address", "pack",
+           "stage_costs", "step", "step_packed"]
 
 #: numpy's BLAS functions :func:`step` calls, in the order of its ``fn``.
 FN_NAMES = ("cblas_dgemv", "cblas_ddot")
@@ -186,6 +186,90 @@ def step(A, B, C, W, lim, cover, inside_limit, Xr, Yr, Vr, xr, Pr, Fr, Cr, Q, r0
         st[3] = _now(clock, ts) - t1
         tprev[1] = st[3] * 1e-6 / L
     return code
+
+
+#: :func:`step`'s arguments that stay while a lane runs, in its order: the arrays
+#: :func:`step_packed` rebuilds from ``addr`` and ``shape`` (their dimensions), then the
+#: floats (``fval``) and the int (``ival``)
+PACKED = (("A", 3), ("B", 3), ("C", 3), ("W", 3), ("lim", 1), ("Xr", 3), ("Yr", 3), ("Vr", 4),
+          ("xr", 3), ("Pr", 4), ("Fr", 3), ("Cr", 3), ("Q", 3), ("r00", 1), ("fn", 1),
+          ("work", 1), ("stages", 1), ("packs", 2), ("cstates", 2), ("ts", 1), ("st", 1),
+          ("tprev", 1))
+_INTS = frozenset({"fn", "ts", "st"})
+
+
+def pack(arrays: dict[str, np.ndarray], cover: float, inside_limit: float,
+         clock: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, list[np.ndarray]]:
+    """:func:`step_packed`'s tables: (addr, shape, fval, ival, the arrays they address:
+    keep them alive). Every array must be C-ordered float64 (int64 for fn, ts, st) of
+    :data:`PACKED`'s dimensions.
+
+    Parameters
+    ----------
+    arrays : dict
+        :data:`PACKED`'s arrays by name.
+    cover, inside_limit : float
+        :func:`step`'s floats.
+    clock : int
+        The address of ``clock_gettime``.
+
+    Returns
+    -------
+    tuple
+        The tables and the arrays.
+
+    Raises
+    ------
+    TypeError
+        When an array is not C-ordered or not of its dtype or dimensions.
+    """
+    held = []
+    for name, ndim in PACKED:
+        a = arrays[name]
+        dt = np.int64 if name in _INTS else np.float64
+        if not (type(a) is np.ndarray and a.flags.c_contiguous and a.dtype == dt and a.ndim == ndim):
+            raise TypeError(f"{name}: expected a C-ordered {np.dtype(dt).name} {ndim}-D array, "
+                            f"found {type(a).__name__} {getattr(a, 'dtype', '')} "
+                            f"{getattr(a, 'shape', '')}")
+        held.append(a)
+    addr = np.array([a.ctypes.data for a in held], dtype=np.int64)
+    shape = np.zeros((len(held), 4), dtype=np.int64)
+    for i, a in enumerate(held):
+        shape[i, :a.ndim] = a.shape
+    return addr, shape, np.array([cover, inside_limit]), np.array([clock], dtype=np.int64), held
+
+
+@njit(int64(int64, _M, _M, _T3, _M, _M, boolean, _I, int64[:, :], _V, _I), cache=True)
+def step_packed(a, X1, Y1, V1, hold_row, srow, control, addr, shape, fval,
+                ival):  # pragma: no cover - compiled
+    """:func:`step` with its fixed arguments packed (:func:`pack`): the same call on the
+    same memory, 11 arguments instead of 32."""
+    s = shape
+    A = carray(as_f64(addr[0]), (s[0, 0], s[0, 1], s[0, 2]))
+    B = carray(as_f64(addr[1]), (s[1, 0], s[1, 1], s[1, 2]))
+    C = carray(as_f64(addr[2]), (s[2, 0], s[2, 1], s[2, 2]))
+    W = carray(as_f64(addr[3]), (s[3, 0], s[3, 1], s[3, 2]))
+    lim = carray(as_f64(addr[4]), (s[4, 0],))
+    Xr = carray(as_f64(addr[5]), (s[5, 0], s[5, 1], s[5, 2]))
+    Yr = carray(as_f64(addr[6]), (s[6, 0], s[6, 1], s[6, 2]))
+    Vr = carray(as_f64(addr[7]), (s[7, 0], s[7, 1], s[7, 2], s[7, 3]))
+    xr = carray(as_f64(addr[8]), (s[8, 0], s[8, 1], s[8, 2]))
+    Pr = carray(as_f64(addr[9]), (s[9, 0], s[9, 1], s[9, 2], s[9, 3]))
+    Fr = carray(as_f64(addr[10]), (s[10, 0], s[10, 1], s[10, 2]))
+    Cr = carray(as_f64(addr[11]), (s[11, 0], s[11, 1], s[11, 2]))
+    Q = carray(as_f64(addr[12]), (s[12, 0], s[12, 1], s[12, 2]))
+    r00 = carray(as_f64(addr[13]), (s[13, 0],))
+    fn = carray(as_i64(addr[14]), (s[14, 0],))
+    work = carray(as_f64(addr[15]), (s[15, 0],))
+    stages = carray(as_f64(addr[16]), (s[16, 0],))
+    packs = carray(as_f64(addr[17]), (s[17, 0], s[17, 1]))
+    cstates = carray(as_f64(addr[18]), (s[18, 0], s[18, 1]))
+    ts = carray(as_i64(addr[19]), (s[19, 0],))
+    st = carray(as_i64(addr[20]), (s[20, 0],))
+    tprev = carray(as_f64(addr[21]), (s[21, 0],))
+    return step(A, B, C, W, lim, fval[0], fval[1], Xr, Yr, Vr, xr, Pr, Fr, Cr, Q, r00, fn, work,
+                stages, packs, cstates, ival[0], ts, st, tprev, a, X1, Y1, V1, hold_row, srow,
+                control)
 
 
 def check(fn: np.ndarray, cases: int = 64, seed: int = 0) -> bool:

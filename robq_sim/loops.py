@@ -944,12 +944,19 @@ class LoopBank:
         fu["fn"], fu["clock"] = fn, clock
         return fu
 
-    def _fixed(self, fu: dict[str, Any]) -> tuple[Any, ...]:
-        """:func:`robq_sim.lane_kernel.step`'s arguments that stay while the lane runs."""
-        return (self._A, self._B, self._C, self._Wst, self._lim, self._rounding.COVER_SCALE,
-                _INSIDE_LIMIT, fu["Xr"], fu["Yr"], fu["Vr"], fu["xr"], fu["Pr"], fu["Fr"], fu["Cr"],
-                fu["Q"], fu["r00"], fu["fn"], np.empty(2), np.empty(self._L), self._packs,
-                self._states, fu["clock"], np.zeros(2, dtype=np.int64), fu["st"], fu["tprev"])
+    def _tables(self, fu: dict[str, Any]) -> tuple[Any, ...]:
+        """:func:`robq_sim.lane_kernel.step_packed`'s tables of the arguments that stay
+        while the lane runs (the packs and limits of this W)."""
+        arrays = {"A": self._A, "B": self._B, "C": self._C, "W": self._Wst, "lim": self._lim,
+                  "packs": self._packs, "cstates": self._states, "work": np.empty(2),
+                  "stages": np.empty(self._L), "ts": np.zeros(2, dtype=np.int64)}
+        arrays.update((k, fu[k]) for k in ("Xr", "Yr", "Vr", "xr", "Pr", "Fr", "Cr", "Q", "r00",
+                                             "fn", "st", "tprev"))
+        addr, shape, fval, ival, held = fu["lk"].pack(arrays, self._rounding.COVER_SCALE,
+                                                      _INSIDE_LIMIT, fu["clock"])
+        fu["held"] = held  # the arrays the tables address
+        fu["packs_ref"] = self._packs
+        return addr, shape, fval, ival
 
     def lane_begin(self, updated: tuple[Any, ...]) -> bool:
         """Take the next steps by :meth:`lane_step`, from the update into k.
@@ -975,7 +982,7 @@ class LoopBank:
         fu["xr"][a], fu["Pr"][a], fu["Fr"][a] = xo, Po, vals
         fu["k"], fu["ms"] = k, ms
         fu["tprev"][0] = ms
-        fu["fixed"] = self._fixed(fu)  # the packs and the limits of this W
+        fu["tables"] = self._tables(fu)  # the packs and the limits of this W
         self._X, self._P = fu["xr"][a], fu["Pr"][a]
         self._in_slots = True
         return True
@@ -1039,7 +1046,7 @@ class LoopBank:
         t0 = time.perf_counter()
         err: BaseException | None = None
         try:
-            code = fu["lk"].step(*fu["fixed"], a, X, Y, V, hold_row, srow, control)
+            code = fu["lk"].step_packed(a, X, Y, V, hold_row, srow, control, *fu["tables"])
         except TypeError:  # a dtype or rank the kernel does not take: the loops step alone
             return None
         except (ArithmeticError, ValueError, np.linalg.LinAlgError) as exc:
@@ -1109,7 +1116,7 @@ class LoopBank:
         """
         Ws, fu = self._const_W, self._fused
         return (Ws is not None and self._packs is not None and isinstance(fu, dict)
-                and fu["fixed"][19] is self._packs and [W.tobytes() for W in Ws] == self._keys)
+                and fu["packs_ref"] is self._packs and [W.tobytes() for W in Ws] == self._keys)
 
     def sync(self) -> None:
         """The loops' objects as :meth:`update` would have left them after the

@@ -106,9 +106,9 @@ def _plant_control_fault(monkeypatch: pytest.MonkeyPatch, how: str, at: int) -> 
     bank's control call (the runner's own steps, the lane's first) or the lane's fused
     call after step at - 1 (``fused``: that path; else the lane takes the control call)."""
     real_call = LoopBank._control_call
-    real_step = lane_kernel.step
+    real_step = lane_kernel.step_packed
     real_lane_step = LoopBank.lane_step
-    now = {"k": -1}
+    now: dict[str, Any] = {"k": -1, "bank": None}
 
     def fault(out: np.ndarray) -> BaseException | None:
         if how == "unclean":
@@ -127,13 +127,14 @@ def _plant_control_fault(monkeypatch: pytest.MonkeyPatch, how: str, at: int) -> 
         return (out, 0, t0, math.nan, err) if err is not None else (out, 1, t0, ms, exc)
 
     def lane_step(self: LoopBank, k: int, *a: Any) -> Any:
-        now["k"] = k
+        now["k"], now["bank"] = k, self
         return real_lane_step(self, k, *a)
 
     def step(*a: Any) -> int:
         code = real_step(*a)
-        if now["k"] + 1 == at and a[-1]:  # the fused call deciding step `at`
-            st, cnext = a[23], a[13][1 - a[25]]  # its st and the control rows' slot b
+        if now["k"] + 1 == at and a[6]:  # the fused call deciding step `at`
+            fu = now["bank"]._fused
+            st, cnext = fu["st"], fu["Cr"][1 - a[0]]  # its st and the control rows' slot b
             err = fault(cnext)
             if err is not None:
                 raise err
@@ -142,7 +143,7 @@ def _plant_control_fault(monkeypatch: pytest.MonkeyPatch, how: str, at: int) -> 
 
     monkeypatch.setattr(LoopBank, "_control_call", control_call)
     monkeypatch.setattr(LoopBank, "lane_step", lane_step)
-    monkeypatch.setattr(lane_kernel, "step", step)
+    monkeypatch.setattr(lane_kernel, "step_packed", step)
 
 
 @pytest.mark.parametrize("how", ["unclean", "error"])
