@@ -194,8 +194,8 @@ def step(A, B, C, W, lim, cover, inside_limit, Xr, Yr, Vr, xr, Pr, Fr, Cr, Q, r0
 PACKED = (("A", 3), ("B", 3), ("C", 3), ("W", 3), ("lim", 1), ("Xr", 3), ("Yr", 3), ("Vr", 4),
           ("xr", 3), ("Pr", 4), ("Fr", 3), ("Cr", 3), ("Q", 3), ("r00", 1), ("fn", 1),
           ("work", 1), ("stages", 1), ("packs", 2), ("cstates", 2), ("ts", 1), ("st", 1),
-          ("tprev", 1))
-_INTS = frozenset({"fn", "ts", "st"})
+          ("tprev", 1), ("wsrc", 1))
+_INTS = frozenset({"fn", "ts", "st", "wsrc"})
 
 
 def pack(arrays: dict[str, np.ndarray], cover: float, inside_limit: float,
@@ -243,7 +243,10 @@ def pack(arrays: dict[str, np.ndarray], cover: float, inside_limit: float,
 def step_packed(a, X1, Y1, V1, hold_row, srow, control, addr, shape, fval,
                 ival):  # pragma: no cover - compiled
     """:func:`step` with its fixed arguments packed (:func:`pack`): the same call on the
-    same memory, 11 arguments instead of 32."""
+    same memory, 11 arguments instead of 32. With ``control``, W(k + 1) must still be the
+    W the packs were made for: each loop's W (``wsrc``: the addresses of the schedule's
+    own (2, 2) arrays) is compared with W entry by entry, by its bits (as the bank
+    compares their bytes); where one differs, no control is decided and ``st[4]`` is 1."""
     s = shape
     A = carray(as_f64(addr[0]), (s[0, 0], s[0, 1], s[0, 2]))
     B = carray(as_f64(addr[1]), (s[1, 0], s[1, 1], s[1, 2]))
@@ -267,6 +270,17 @@ def step_packed(a, X1, Y1, V1, hold_row, srow, control, addr, shape, fval,
     ts = carray(as_i64(addr[19]), (s[19, 0],))
     st = carray(as_i64(addr[20]), (s[20, 0],))
     tprev = carray(as_f64(addr[21]), (s[21, 0],))
+    wsrc = carray(as_i64(addr[22]), (s[22, 0],))
+    st[4] = 0
+    if control:
+        Wbits = carray(as_i64(addr[3]), (s[3, 0], 4))
+        for j in range(wsrc.shape[0]):
+            Wj = carray(as_i64(wsrc[j]), (4,))
+            for i in range(4):
+                if Wj[i] != Wbits[j, i]:
+                    control = False
+        if not control:
+            st[4] = 1
     return step(A, B, C, W, lim, fval[0], fval[1], Xr, Yr, Vr, xr, Pr, Fr, Cr, Q, r00, fn, work,
                 stages, packs, cstates, ival[0], ts, st, tprev, a, X1, Y1, V1, hold_row, srow,
                 control)

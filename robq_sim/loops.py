@@ -933,7 +933,7 @@ class LoopBank:
             "lk": lk, "Xr": np.empty((2, L, 2)), "Yr": np.empty((2, L, p)),
             "Vr": np.empty((2, L, p, p)), "xr": np.empty((2, L, 2)), "Pr": np.empty((2, L, 2, 2)),
             "Fr": np.empty((2, L, _OUT_SIZE + 2)), "Cr": np.empty((2, L, self._out_w)),
-            "st": np.zeros(4, dtype=np.int64), "tprev": np.zeros(2),
+            "st": np.zeros(5, dtype=np.int64), "tprev": np.zeros(2),
             "states_before": np.empty_like(self._states), "k": 0, "ms": math.nan,
             "ms_before": math.nan}
         #: per slot: its estimate's views (the bank's _X, _P), its control rows, u and the
@@ -952,6 +952,11 @@ class LoopBank:
                   "stages": np.empty(self._L), "ts": np.zeros(2, dtype=np.int64)}
         arrays.update((k, fu[k]) for k in ("Xr", "Yr", "Vr", "xr", "Pr", "Fr", "Cr", "Q", "r00",
                                              "fn", "st", "tprev"))
+        Ws = self._const_W  # the schedule's own arrays, compared with W by the call
+        ok = Ws is not None and all(W.flags.c_contiguous and W.shape == (2, 2) for W in Ws)
+        arrays["wsrc"] = np.array([W.ctypes.data for W in Ws] if ok else [],  # type: ignore[union-attr]
+                                  dtype=np.int64)
+        fu["wsrc_ok"] = ok
         addr, shape, fval, ival, held = fu["lk"].pack(arrays, self._rounding.COVER_SCALE,
                                                       _INSIDE_LIMIT, fu["clock"])
         fu["held"] = held  # the arrays the tables address
@@ -1074,7 +1079,7 @@ class LoopBank:
         self.updated = None
         self._lane_us = self.us
         self._lane_steps += 1
-        if not control:
+        if not control or st[4]:  # no control decided (a W changed: control() refreshes)
             return 0
         # the controls at k + 1, as control(k + 1) gives them
         self.controlled = None
@@ -1101,8 +1106,8 @@ class LoopBank:
 
     def fuses(self, k: int) -> bool:
         """Whether :meth:`lane_step` after step k can decide the controls at k + 1: every
-        W constant and equal by value to the W of the last control call, every loop's
-        pack known.
+        W constant (the call compares each with the W of its packs, by value, and decides
+        none where one changed), every loop's pack known.
 
         Parameters
         ----------
@@ -1114,9 +1119,9 @@ class LoopBank:
         bool
             True when it can.
         """
-        Ws, fu = self._const_W, self._fused
-        return (Ws is not None and self._packs is not None and isinstance(fu, dict)
-                and fu["packs_ref"] is self._packs and [W.tobytes() for W in Ws] == self._keys)
+        fu = self._fused
+        return (isinstance(fu, dict) and fu["wsrc_ok"] and self._packs is not None
+                and fu["packs_ref"] is self._packs)
 
     def sync(self) -> None:
         """The loops' objects as :meth:`update` would have left them after the

@@ -231,3 +231,47 @@ def test_an_error_inside_the_lane_keeps_the_runners_rows(error, monkeypatch) -> 
                        [_loop_state(lp) for lp in loops]))
     assert tables[0] == tables[1]
     assert tables[0][1] == 26 * 3  # rows k = 0..25 of three loops
+
+
+def test_a_w_changed_in_place_is_seen_by_the_lane(monkeypatch) -> None:
+    # loop 0's constant W scaled in place during step 20 (a schedule's array mutated): the
+    # bank compares W by value every step, on the lane's call as in its control call
+    built: list[Any] = []
+    real_build = runner.build_loops
+
+    def build(*a: Any, **kw: Any) -> Any:
+        loops = real_build(*a, **kw)
+        built[:] = loops
+        return loops
+
+    def mutate(env: Environment) -> None:
+        if env.k == 20:
+            built[0].model.W.values[0][...] *= 1.5
+
+    real_step, real_stacked = Environment.step, Environment.step_stacked
+
+    def step(self: Environment, *a: Any) -> Any:
+        mutate(self)
+        return real_step(self, *a)
+
+    def stacked(self: Environment, U: np.ndarray) -> Any:
+        mutate(self)
+        return real_stacked(self, U)
+
+    monkeypatch.setattr(runner, "build_loops", build)
+    monkeypatch.setattr(Environment, "step", step)
+    monkeypatch.setattr(Environment, "step_stacked", stacked)
+    digests = []
+    for lane in (True, False):
+        with monkeypatch.context() as mp:
+            if not lane:
+                mp.setattr(runner._Lane, "of", classmethod(lambda cls, *a: None))
+            res = runner.run("arm", seed=3, steps=40, figures=False, progress=False)
+        digests.append(table_digest(res.table))
+    assert digests[0] == digests[1]
+    # and the change moved the table (the check above is not vacuous)
+    with monkeypatch.context() as mp:
+        mp.setattr(Environment, "step", real_step)
+        mp.setattr(Environment, "step_stacked", real_stacked)
+        plain = runner.run("arm", seed=3, steps=40, figures=False, progress=False)
+    assert table_digest(plain.table) != digests[0]
