@@ -299,7 +299,8 @@ def bench_paper_run(repeat: int = 20) -> dict[str, Any]:
 def bench_arm_run(steps: int = 1000, scenario: str = "arm", rounds: int = 3) -> dict[str, Any]:
     """A ``steps``-step arm run (10 s at T = 0.01 s by default; 10 physics steps per control
     step; ``arm``: the inverse-dynamics inner loop, ``arm-servo``: the joint-servo robot with
-    IK every control step) with the fast backend, ``rounds`` times, each between two passes
+    IK every control step) with the fast backend, after a 50-step run that takes the
+    process's first calls, ``rounds`` times, each between two passes
     of :func:`mj_step_floor` (floor, run, floor, run, ..., floor: the floor is timed beside
     the loop it is compared with). A round's share is the mean of its two floors over its
     loop; the round of the median share is reported (its wall time, its floor, its share;
@@ -307,6 +308,9 @@ def bench_arm_run(steps: int = 1000, scenario: str = "arm", rounds: int = 3) -> 
     rows included), with ``loop_share_range`` the spread of the rounds' shares."""
     from robq_sim.runner import run
 
+    # a short run first: a process's first run of a scenario also pays its first calls
+    # (cached kernels loaded, the lane's set-up), which are not the loop's
+    run(scenario, seed=3, steps=50, figures=False, progress=False)
     floor_of, period_of = _floor_timer(scenario), _period_timer(scenario)
     floors, periods = [floor_of(steps)], [period_of(steps)]
     results = []
