@@ -73,7 +73,12 @@ def _same_loops(a: list[Any], b: list[Any]) -> bool:
 @pytest.mark.parametrize(("scenario", "steps", "taken"), [
     ("arm", 80, 78), ("arm-servo", 80, 78), ("arm-waypoints", 210, 203),
     ("arm-servo-line", 30, 0)])
-def test_lane_is_the_runners_own_steps(scenario, steps, taken, monkeypatch) -> None:
+@pytest.mark.parametrize("how", ["fused", "python"])
+def test_lane_is_the_runners_own_steps(scenario, steps, taken, how, monkeypatch) -> None:
+    # "python": the lane without its compiled call (LoopBank.lane_update and the writer's
+    # lane between the bank's calls: m > 1, or numpy's BLAS not found)
+    if how == "python":
+        monkeypatch.setattr(LoopBank, "_fused_setup", lambda self: False)
     count = {"lane": 0}
     on, loops_on, _ = _run(monkeypatch, scenario, steps, True, count)
     off, loops_off, _ = _run(monkeypatch, scenario, steps, False)
