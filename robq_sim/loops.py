@@ -736,7 +736,6 @@ class LoopBank:
             2: every loop stepped, the checks left to the caller; None: the bank does
             not take the step (a reading of another shape or type), no loop stepped.
         """
-        sk = self._sk
         self.updated = None
         self.sync()
         self._in_slots = False  # the estimates this call leaves are its own arrays
@@ -749,11 +748,22 @@ class LoopBank:
         except ValueError:
             return None
         U = self._U if us is self.us and self._U is not None else np.array(us)
-        L = self._L
+        if X.shape != (self._L, 2):
+            return None
+        called = self._filter_call(U, X, Y, V)
+        if called is None or type(called) is int:
+            return called  # type: ignore[return-value]
+        code, xo, Po, out, ms = called  # type: ignore[misc]
+        return self._apply(k, us, seen, X, Y, V, xo, Po, out.tolist(), ms, code)
+
+    def _filter_call(self, U: Array, X: Array, Y: Array,
+                     V: Array) -> tuple[int, Array, Array, Array, float] | int | None:
+        """The compiled filter call of :meth:`update`: (its code, the new centres, shapes
+        and output rows, ms per loop); 1 for a true state beyond its limit (nothing
+        stepped); None when the kernel does not take the arrays."""
+        sk, L = self._sk, self._L
         xo, Po = np.empty((L, 2)), np.empty((L, 2, 2))
         out = np.empty((L, _OUT_SIZE + 2))
-        if X.shape != (L, 2):
-            return None
         t0 = time.perf_counter()
         try:
             code = sk.step2_bank(self._A, self._B, U, self._P, self._X, self._Wst, self._C, V, Y,
@@ -763,8 +773,7 @@ class LoopBank:
             return None
         if code == sk.BANK_STATE_BEYOND:
             return 1
-        ms = (time.perf_counter() - t0) * 1e3 / L
-        return self._apply(k, us, seen, X, Y, V, xo, Po, out.tolist(), ms, code)
+        return code, xo, Po, out, (time.perf_counter() - t0) * 1e3 / L
 
     def _apply(self, k: int, us: list[Array], seen: Sequence[object], X: Array, Y: Array,
                V: Array, xo: Array, Po: Array, vals: list[list[float]], ms: float,
@@ -837,19 +846,10 @@ class LoopBank:
         sk = self._sk
         self.updated = None
         X, Y, V = X.copy(), Y.copy(), V.copy()
-        L = self._L
-        xo, Po = np.empty((L, 2)), np.empty((L, 2, 2))
-        out = np.empty((L, _OUT_SIZE + 2))
-        t0 = time.perf_counter()
-        try:
-            code = sk.step2_bank(self._A, self._B, U, self._P, self._X, self._Wst, self._C, V, Y,
-                                 X, self._lim, self._rounding.COVER_SCALE, _INSIDE_LIMIT, out, xo,
-                                 Po)
-        except TypeError:  # a dtype or rank the kernel does not take: the loops step alone
-            return None
-        if code == sk.BANK_STATE_BEYOND:
-            return 1
-        ms = (time.perf_counter() - t0) * 1e3 / L
+        called = self._filter_call(U, X, Y, V)
+        if called is None or type(called) is int:
+            return called  # type: ignore[return-value]
+        code, xo, Po, out, ms = called  # type: ignore[misc]
         vals = out.tolist()
         us = self.us
         if code != sk.BANK_OK and any(v[_OUT_SIZE] != 0.0 for v in vals):

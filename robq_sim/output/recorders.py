@@ -639,8 +639,7 @@ class _RowWriter:
         if self.lane_n:  # the lane's held steps first (a batch holds one kind)
             self.drain()
         layout = self.layout
-        _, X, Y, V, xo, Po, fvals, fms = updated
-        _, cvals, cms, U, Wst = controlled
+        X, Y, V, U = updated[1], updated[2], updated[3], controlled[3]
         f64 = _F64
         if (layout is None or k == 0 or len(controls) != len(layout)
                 or (X.shape, Y.shape, V.shape, U.shape) != self.bkey
@@ -648,25 +647,8 @@ class _RowWriter:
                 or (tuple(extras) if extras else ()) != self.xkeys):
             self(k, t, states, controls, stages, extras)
             return
-        L = len(layout)
-        parts = (X, Y, xo, Po.reshape(L, 4), Wst.reshape(L, 4), V.reshape(L, -1), U)
-        hold, s = self.hold, self.pending
-        if hold is not None and self.hb == s and s < hold.shape[0]:
-            np.concatenate(parts, axis=1, out=hold[s])  # the entries in the lists' order
-            self.hb = s + 1
-        else:
-            if self.hb:
-                self._unhold()
-            for f, row in zip(self.fl, np.concatenate(parts, axis=1).tolist(), strict=True):
-                f += row
-        sc = self.sc
-        held = len(sc)
-        rtol = CONTAINS_RTOL
-        for j, (fv, cv, name, stage) in enumerate(zip(fvals, cvals, self.names, stages, strict=True)):
-            inside = fv[_OUT_SIZE + 1]
-            verdict = inside == 1.0 if inside >= 0.0 else bool(states[j][3].contains(states[j][0], rtol))
-            sc.append((name, k, t, fv[_OUT_P], fv[_OUT_Q], fv[_OUT_BETA], verdict, fms, cv[2], cv[8],
-                       stage, cms, "", False))
+        held = len(self.sc)
+        self._hold_banked(k, t, updated, controlled, stages)
         if extras and not self._hold_extras(extras):
             self._take_back(held)
             self._record(k, t, states, controls, stages, extras)
@@ -691,13 +673,26 @@ class _RowWriter:
         (``xscalars``): the same values held in the same places."""
         if self.lane_n:  # the lane's held steps first (a batch holds one kind)
             self.drain()
+        self._hold_banked(k, t, updated, controlled, stages)
+        if xflat:
+            self.xf += xflat
+        if xscalars:
+            self.xs.append(xscalars)
+        self.pending += 1
+        if self.pending >= WRITER_STEPS:
+            self.drain()
+
+    def _hold_banked(self, k: int, t: float, updated: tuple[Any, ...],
+                     controlled: tuple[Any, ...], stages: Sequence[float]) -> None:
+        """Hold a step's values from the bank's stacked arrays (:meth:`banked`, :meth:`lane`):
+        its array entries in one copy, its scalars per loop (``contained`` the bank's
+        verdict, or :meth:`Ellipsoid.contains` on the same values where it left it open)."""
         _, X, Y, V, xo, Po, fvals, fms = updated
         _, cvals, cms, U, Wst = controlled
         L = X.shape[0]
         parts = (X, Y, xo, Po.reshape(L, 4), Wst.reshape(L, 4), V.reshape(L, -1), U)
         hold, s = self.hold, self.pending
-        assert hold is not None
-        if self.hb == s and s < hold.shape[0]:
+        if hold is not None and self.hb == s and s < hold.shape[0]:
             np.concatenate(parts, axis=1, out=hold[s])  # the entries in the lists' order
             self.hb = s + 1
         else:
@@ -712,13 +707,6 @@ class _RowWriter:
                        else bool(Ellipsoid.trusted(xo[j], Po[j]).contains(X[j], CONTAINS_RTOL)))
             sc.append((name, k, t, fv[_OUT_P], fv[_OUT_Q], fv[_OUT_BETA], verdict, fms, cv[2], cv[8],
                        stage, cms, "", False))
-        if xflat:
-            self.xf += xflat
-        if xscalars:
-            self.xs.append(xscalars)
-        self.pending += 1
-        if self.pending >= WRITER_STEPS:
-            self.drain()
 
     def lane_index(self) -> int:
         """The held step a :func:`robq_sim.lane_kernel.step` call writes next: its array
