@@ -486,6 +486,8 @@ class _Lane:
         qr = [(lp._Q, lp._r00) for lp in loops]
         self.qr = qr if bank.m == 1 and all(r is not None for _, r in qr) else None
         self.cur: _Step | None = None
+        #: the writers that read a step's k alone (each called with k and t)
+        self.counters: list[StepWriter] = []
         self.emitting = False
         self.compute_s = self.plant_s = 0.0
         #: the environment did not stack a step the lane offered: the lane is not entered
@@ -498,9 +500,12 @@ class _Lane:
     def of(cls, env: Environment, bank: LoopBank | None, sinks: Sequence[_Sink],
            loops: Sequence[Loop], dt: float) -> _Lane | None:
         """The lane of a run, or None where it cannot take its steps."""
-        if bank is None or len(sinks) != 1:
+        # the table's writer, beside writers that read a step's k alone (a progress bar)
+        tables = [w for _, w, _ in sinks if getattr(w, "lane", None) is not None]
+        counters = [w for _, w, _ in sinks if w is not None and getattr(w, "steps_only", False)]
+        if bank is None or len(tables) != 1 or len(tables) + len(counters) != len(sinks):
             return None
-        write = sinks[0][1]
+        write = tables[0]
         if (write is None or getattr(write, "lane", None) is None
                 or getattr(env, "step_stacked", None) is None
                 or type(env.plant).step_stacked is Plant.step_stacked):  # a plant that never stacks
@@ -508,7 +513,9 @@ class _Lane:
         layout = env.extras_layout()
         L, p = len(loops), bank.p
         shapes = ((L, 2), (L, p), (L, p, p), (L, bank.m))
-        return cls(env, bank, write, loops, dt, layout, shapes)
+        lane = cls(env, bank, write, loops, dt, layout, shapes)
+        lane.counters = counters
+        return lane
 
     def takes(self, cur: _Step | None) -> bool:
         """Whether the lane can go on from ``cur``: the bank took the update into it, no
@@ -590,6 +597,7 @@ class _Lane:
         perf = time.perf_counter
         sx, sy, sv, _ = self.shapes
         hold, scal = write.hold, write.lane_scalars
+        counters = self.counters
         k0 = k
         U: Any = None  # the controls at k when the last call decided them
         upd_slot = True  # the step k whose state the bank's current slot holds
@@ -626,6 +634,8 @@ class _Lane:
                 upd_slot = False
                 self.emitting = True
                 write.lane_row(k, k * dt, xflat, xscal)
+                for count in counters:
+                    count(k, k * dt, (), (), (), {})
                 self.emitting = False
                 xflat, xscal = s.flat.tolist(), s.scalars
                 k += 1
@@ -703,6 +713,8 @@ class _Lane:
                                                          strict=True)]
                 self.emitting = True
                 write.lane(k, k * dt, upd, ctl, stages, xflat, xscal)
+                for count in self.counters:
+                    count(k, k * dt, (), (), (), {})
                 self.emitting = False
                 upd = nxt
                 xflat, xscal = s.flat.tolist(), s.scalars

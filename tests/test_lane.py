@@ -6,6 +6,7 @@ not take, an error or an interruption inside it)."""
 
 from __future__ import annotations
 
+import io
 import math
 import signal
 from typing import Any
@@ -280,3 +281,44 @@ def test_a_w_changed_in_place_is_seen_by_the_lane(monkeypatch) -> None:
         mp.setattr(Environment, "step_stacked", real_stacked)
         plain = runner.run("arm", seed=3, steps=40, figures=False, progress=False)
     assert table_digest(plain.table) != digests[0]
+
+
+@pytest.mark.parametrize("bar", ["drawn", "lines"])
+def test_lane_runs_beside_a_progress_bar(bar, monkeypatch, capsys) -> None:
+    # a progress bar reads a step's k alone: the lane moves it, the bar reaches the total
+    from robq_sim import progress
+    from robq_sim.output import recorders
+
+    def drawn(total: int, desc: str, unit: str, enabled: Any = None) -> Any:
+        from tqdm import tqdm
+
+        return tqdm(total=total, desc=desc, unit=unit, file=io.StringIO())
+
+    def lines(total: int, desc: str, unit: str, enabled: Any = None) -> Any:
+        return progress.LineProgress(total, desc, unit)  # moved step by step
+
+    monkeypatch.setattr(recorders, "progress_bar", drawn if bar == "drawn" else lines)
+    count = {"lane": 0}
+    real = runner._Lane.run
+
+    def counted(self: Any, k: int, *a: Any) -> Any:
+        out = real(self, k, *a)
+        count["lane"] += out[0] - k
+        return out
+
+    monkeypatch.setattr(runner._Lane, "run", counted)
+    shown = []
+    real_close = runner.ProgressRecorder.close
+
+    def close(self: Any, end: Any) -> None:
+        real_close(self, end)
+        shown.append(self.bar.n)
+
+    monkeypatch.setattr(runner.ProgressRecorder, "close", close)
+    on = runner.run("arm", seed=3, steps=60, figures=False, progress=True)
+    assert count["lane"] == 58
+    with monkeypatch.context() as mp:
+        mp.setattr(runner._Lane, "of", classmethod(lambda cls, *a: None))
+        off = runner.run("arm", seed=3, steps=60, figures=False, progress=False)
+    assert table_digest(on.table) == table_digest(off.table)
+    assert shown[0] == 60  # every step counted

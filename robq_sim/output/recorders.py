@@ -232,6 +232,7 @@ class ProgressRecorder(Recorder):
                     update(self._held)
                     self._held = 0
 
+        advance.steps_only = True  # type: ignore[attr-defined]  # reads k alone (the runner's lane)
         return advance
 
     def close(self, end: RunEnd) -> None:
