@@ -99,17 +99,24 @@ def test_unreachable_waypoint_fails_before_the_run():
 def test_divergence_stops_the_run_and_keeps_the_rows(tmp_path, monkeypatch):
     """A diverging arm (here: NaN joint velocities injected at k = 5) raises
     DivergenceError from the plant's own check; the rows up to it stay on disk."""
+    from robq_sim.environment import Environment
     from robq_sim.errors import DivergenceError
     from robq_sim.plants.arm import ArmPlant
 
-    orig = ArmPlant.step
+    orig, orig_stacked = ArmPlant.step, Environment.step_stacked
 
     def step(self, u_mm, force=None):
         if self.k == 5:
             self.data.qvel[:] = np.nan
         return orig(self, u_mm, force)
 
+    def stacked(self, U):  # the runner's lane steps the arm through the stacked step
+        if self.plant.arm.k == 5:
+            self.plant.arm.data.qvel[:] = np.nan
+        return orig_stacked(self, U)
+
     monkeypatch.setattr(ArmPlant, "step", step)
+    monkeypatch.setattr(Environment, "step_stacked", stacked)
     out = tmp_path / "div"
     with pytest.raises(DivergenceError):
         run("arm", seed=0, steps=20, out=out, figures=False)
