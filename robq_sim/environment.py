@@ -34,7 +34,7 @@ from robq_sim.errors import ConfigError
 from robq_sim.noise import NoiseModel
 from robq_sim.plants.base import Adversary, Plant
 from robq_sim.sets.ellipsoid import Ellipsoid
-from robq_sim.tasks.base import Task, pure_schedule
+from robq_sim.tasks.base import Task, pure_schedule, quiet_until
 
 __all__ = ["Environment", "LoopObservation", "Observation", "StackedStep", "split_commands"]
 
@@ -97,6 +97,26 @@ class StackedStep(NamedTuple):
     V: Array
     flat: Array
     scalars: tuple[Any, ...]
+
+
+class _Bound:
+    """The environment's stacked step bound for the steps lo .. hi - 1 of a run: the task
+    and the stream it was bound with, the plant's bound step. Never copied: a copy or an
+    unpickled environment binds its own (``copy.deepcopy`` and pickling give None)."""
+
+    __slots__ = ("hi", "lo", "rng", "step", "task")
+
+    def __init__(self, lo: int, hi: int, task: Task, rng: Any, step: Callable[[Array, int], Any]) -> None:
+        self.lo, self.hi, self.task, self.rng, self.step = lo, hi, task, rng, step
+
+    def __deepcopy__(self, memo: dict[int, Any]) -> None:
+        return None
+
+    def __copy__(self) -> None:
+        return None
+
+    def __reduce__(self) -> tuple[Any, ...]:
+        return (type(None), ())
 
 
 class Environment:
@@ -163,6 +183,7 @@ class Environment:
         self._rng_w = np.random.default_rng(0)
         self._rng_v = np.random.default_rng(0)
         self._x0: list[Array] | None = None
+        self._bound: _Bound | None = None  # step_stacked bound (_step_stacked_checked)
 
     def seed(self, seed: int) -> None:
         """Seed the streams and draw the true x(0) (the plant is not touched yet).
@@ -172,6 +193,7 @@ class Environment:
         seed : int
             The run's seed.
         """
+        self._bound = None
         rng_x0, self._rng_w, self._rng_v = (
             np.random.default_rng(s) for s in np.random.SeedSequence(seed).spawn(3)
         )
@@ -199,6 +221,7 @@ class Environment:
             self.seed(seed)
         if self._x0 is None:
             raise ConfigError("environment: reset needs a seed")
+        self._bound = None
         motion = self.task.motion(0)
         if motion is not None:  # a path: the plant starts on the moving reference
             self.plant.follow(motion)
@@ -312,16 +335,34 @@ class Environment:
             reset's first two periods, a command that is not a finite float64 (3, 1)
             array). :meth:`step` then takes it (and raises what it raises).
         """
-        plant, task = self.plant, self.task
+        b, k1 = self._bound, self.k + 1
+        if b is not None and b.lo <= k1 < b.hi and b.task is self.task and b.rng is self._rng_v:
+            out = b.step(U, k1)
+            if out is not None:
+                self.k = k1
+                return tuple.__new__(StackedStep, out)  # StackedStep(*out), without its __new__
+        return self._step_stacked_checked(U, k1)
+
+    def _step_stacked_checked(self, U: Array, k1: int) -> StackedStep | None:
+        """:meth:`step_stacked` with every check made, into step ``k1``; binding the plant's
+        stacked step (:meth:`~robq_sim.plants.base.Plant.stacked_stepper`) for the steps
+        after it that the task's schedule leaves quiet
+        (:func:`~robq_sim.tasks.base.quiet_until`)."""
+        plant, task, rng = self.plant, self.task, self._rng_v
+        self._bound = None
         if self.grouped or self.noise.adversarial or plant.uses_disturbance or not pure_schedule(task):
             return None
-        k1 = self.k + 1
         if task.motion(k1) is not None or task.change(k1) is not None:
             return None
-        out = plant.step_stacked(U, self._rng_v, k1)
+        out = plant.step_stacked(U, rng, k1)
         if out is None:
             return None
         self.k = k1
+        hi = quiet_until(task, k1 + 1)
+        if hi > k1 + 1:
+            step = plant.stacked_stepper(rng)
+            if step is not None:
+                self._bound = _Bound(k1 + 1, hi, task, rng, step)
         return tuple.__new__(StackedStep, out)  # StackedStep(*out), without its __new__'s call
 
     def extras_layout(self) -> tuple[tuple[str, tuple[int, ...] | None], ...]:

@@ -256,19 +256,22 @@ def test_a_period_handed_back_to_python_is_read_by_the_python_calls(monkeypatch,
     # the servo's compiled step hands some periods back (as where LAPACK finds the IK's
     # matrix singular): the Python step takes them, no fresh read-outs are left, and the
     # stacked step fills its arrays from measure, states and extras: the same bits
-    from robq_sim.plants.servo import ServoPlant
+    from robq_sim.plants import _servo_kernel as K
 
-    real = ServoPlant._fused_run
     handed = []
 
-    def sometimes(self, u, ff, fa):  # type: ignore[no-untyped-def]
-        if self.k in (4, 9, 10):
-            handed.append(self.k)
-            return False
-        return real(self, u, ff, fa)
+    def handing(arm, real):  # type: ignore[no-untyped-def]
+        def kernel(*args):  # type: ignore[no-untyped-def]
+            if arm._k in (4, 9, 10):
+                handed.append(arm._k)
+                return K.PYTHON  # before any physics, as the kernel hands a period back
+            return real(*args)
+        return kernel
 
-    monkeypatch.setattr(ServoPlant, "_fused_run", sometimes)
     a, b = _env("arm-servo"), _env("arm-servo")
+    a.plant.arm._step_kernel = handing(a.plant.arm, K.step_packed)  # the plain step's call
+    b.plant.arm._step_kernel = handing(b.plant.arm, K.step_packed)
+    monkeypatch.setattr(K, "stacked_period", handing(b.plant.arm, K.stacked_period))  # the bound step's
     python_read = []
     orig = TrackedArmPlant._stacked_python
 
@@ -288,6 +291,7 @@ def test_a_period_handed_back_to_python_is_read_by_the_python_calls(monkeypatch,
         assert _mismatch(oa, ob) is None
     assert _state(a) == _state(b)
     assert python_read == [5, 10, 11] and handed == [4, 4, 9, 9, 10, 10]  # both twins
+    assert b._bound is not None  # the bound step took them
 
 
 def test_a_command_the_servo_cannot_reach_fails_as_the_plain_step_does(servo_commands) -> None:
@@ -342,6 +346,7 @@ def test_a_copied_arm_data_repacks_the_stacked_table(arm_commands) -> None:
             b.step(list(u))
     old = b.plant._stack
     b.plant._stack_d = -2  # as after a copy: another MjData address than the one packed for
+    b._bound = None  # the checked step (a bound step holds its own MjData: checked per call)
     for u in U[10:]:
         oa = a.step(list(u))
         s = b.step_stacked(u)

@@ -37,8 +37,9 @@ from robq_sim.plants._mjc import (
 from robq_sim.plants._servo_kernel import readouts
 
 __all__ = ["CONTACT_NEEDED", "DONE", "FUSED", "NEEDS_CONTACT", "NEW_WARNING", "NON_FINITE",
-           "PACKED_ARRAYS", "PACKED_INTS", "PAR_SIZE", "TORQUE_NON_FINITE", "floor_clear",
-           "inner_law", "mat_to_quat", "orientation_error", "period", "step", "step_packed"]
+           "PACKED_ARRAYS", "PACKED_INTS", "PAR_SIZE", "QUIET", "REFUSED", "STACKED_ROWS",
+           "TORQUE_NON_FINITE", "floor_clear", "inner_law", "mat_to_quat", "orientation_error",
+           "period", "stacked_period", "step", "step_packed"]
 
 PAR_SIZE = 35
 #: Return code of :func:`inner_law`: the torque is not finite (nothing written).
@@ -374,7 +375,7 @@ def step_packed(u, setpoint, warn_ref, guard, tracker, warn, addr, shape,
     sat = carray(as_bool(addr[10]), (shape[10, 0],))
     geom_xpos = carray(as_f64(addr[11]), (shape[11, 0], shape[11, 1]))
     motion = carray(as_f64(addr[12]), (shape[12, 0],))
-    state = carray(as_i64(addr[13]), (shape[13, 0],))
+    state = carray(as_i64(addr[_STATE_ROW]), (shape[_STATE_ROW, 0],))
     force = carray(as_f64(addr[14]), (shape[14, 0],))
     xfrc = carray(as_f64(addr[15]), (shape[15, 0],))
     clip_counts = carray(as_i64(addr[16]), (shape[16, 0],))
@@ -390,3 +391,42 @@ def step_packed(u, setpoint, warn_ref, guard, tracker, warn, addr, shape,
     return step(u, setpoint, warn_ref, guard, tracker, fn, m, d, nsub, ptr, site, body, JJM, qvel, pos, xmat,
                 bias, passive, par, ctrl, sat, geom_xpos, warn, motion, state, force, xfrc, clip_counts, rofn,
                 forward, J, qpos, qacc, ro_pos, ro_states, ro_quat, ro_work, ro_dist)
+
+
+#: :func:`stacked_period`'s address table: :data:`PACKED_ARRAYS`'s rows, then these.
+STACKED_ROWS = ("setpoint", "guard", "tracker", "u")
+#: :func:`stacked_period`'s returns besides :func:`step`'s: the command refused (not a
+#: finite (3, 1) array: nothing done); the whole period done with no clip and the
+#: read-outs' verdict DONE (what a Python caller has nothing to do after).
+REFUSED, QUIET = -16, 1024
+_STATE_ROW = PACKED_ARRAYS.index("state")
+
+
+@declared_njit("int64(float64[:, ::1], int32[::1], int32[:], int64[::1], int64[:, ::1], int64[::1])",
+               cache=True)
+def stacked_period(U, warn_ref, warn, addr, shape, ival):  # pragma: no cover - compiled
+    """:func:`step_packed` of the stacked command ``U`` (3, 1) mm, its other arguments
+    packed: ``addr`` and ``shape`` :data:`PACKED_ARRAYS`'s rows, then
+    :data:`STACKED_ROWS`'s (the setpoint, the floor guard's rows, the tracker position and
+    a (3,) buffer the command is copied into), ``ival`` :data:`PACKED_INTS`. Returns
+    :data:`REFUSED` with nothing done where ``U`` is not (3, 1) or not finite (the Python
+    step refuses it), :data:`QUIET` where :func:`step` returned :data:`FUSED` and clipped
+    no torque (``state[1]`` 0), else :func:`step`'s return; raises what it raises. Declared
+    with its one signature: an argument of another type is a TypeError, never a compile."""
+    if U.shape[0] != 3 or U.shape[1] != 1:
+        return REFUSED
+    n = len(PACKED_ARRAYS)
+    u = carray(as_f64(addr[n + 3]), (3,))
+    for i in range(3):
+        v = U[i, 0]
+        if not math.isfinite(v):
+            return REFUSED
+        u[i] = v
+    setpoint = carray(as_f64(addr[n]), (3,))
+    guard = carray(as_f64(addr[n + 1]), (shape[n + 1, 0], shape[n + 1, 1]))
+    tracker = carray(as_f64(addr[n + 2]), (3,))
+    code = step_packed(u, setpoint, warn_ref, guard, tracker, warn, addr, shape, ival)
+    state = carray(as_i64(addr[_STATE_ROW]), (shape[_STATE_ROW, 0],))
+    if code == FUSED and state[1] == 0:
+        return QUIET
+    return code

@@ -28,9 +28,9 @@ from robq_sim.plants._ik_kernel import (
 )
 from robq_sim.plants._mjc import as_bool, as_f64, as_i64, call_pp, call_ppppi
 
-__all__ = ["CHECK", "DONE", "MAXVAL", "PACKED_ARRAYS", "PACKED_FLOATS", "PACKED_INTS", "PYTHON", "SINGULAR",
-           "STACKED_FIXED", "period", "physics_checks", "readouts", "settle", "stacked_reading", "step",
-           "step_packed"]
+__all__ = ["CHECK", "DONE", "MAXVAL", "PACKED_ARRAYS", "PACKED_FLOATS", "PACKED_INTS", "PYTHON", "QUIET",
+           "REFUSED", "SINGULAR", "STACKED_FIXED", "STACKED_ROWS", "period", "physics_checks", "readouts",
+           "settle", "stacked_period", "stacked_reading", "step", "step_packed"]
 
 
 @njit(cache=True)
@@ -418,6 +418,59 @@ def step_packed(u, setpoint, tracker, q_target, warn_counts, limited, lo, hi, dq
                 qfrc_applied, tau_ff, xfrc, force, no_ctrl, actuator_force, qfrc_actuator, qacc, sat,
                 acc_counts, clip_counts, tau, tau_servo, warn, J, qvel, xpos, xmat, qpos, pos, states, quat,
                 dvec, dist, res, ffd, ff_qpos, J_ff, twist, qd, kv, lim)
+
+
+#: :func:`stacked_period`'s address table: :data:`PACKED_ARRAYS`'s rows, then these (its
+#: ``ival`` :data:`PACKED_INTS` then ``max_iter``, its ``fval`` :data:`PACKED_FLOATS` then
+#: ``tol_m`` and ``tol_rad``).
+STACKED_ROWS = ("setpoint", "tracker", "q_target", "limited", "lo", "hi", "dq_max", "level", "amax",
+                "ffv", "u")
+#: :func:`stacked_period`'s returns besides :func:`step`'s: the command refused (not a
+#: finite (3, 1) array: nothing done); the period done with the verdict DONE, no clip and
+#: no limit count grown (``res[1]`` and ``res[2]`` 0: what a Python caller has nothing to
+#: do after).
+REFUSED, QUIET = -16, 1024
+_RES_ROW = PACKED_ARRAYS.index("res")
+
+
+@declared_njit("int64(float64[:, ::1], int32[::1], int32[:], int64[::1], int64[:, ::1], int64[::1], "
+               "float64[::1])", cache=True)
+def stacked_period(U, warn_counts, warn, ptr, shape, ival, fval):  # pragma: no cover - compiled
+    """:func:`step_packed` of the stacked command ``U`` (3, 1) mm, the arguments a caller
+    may replace between periods packed with the others (:data:`STACKED_ROWS`, the last a
+    (3,) buffer the command is copied into); ``warn_counts`` (rebound where a warning is
+    handled) and MuJoCo's strided ``warn`` given. Returns :data:`REFUSED` with nothing done
+    where ``U`` is not (3, 1) or not finite (the Python step refuses it), :data:`QUIET`
+    where :func:`step` returned DONE with ``res[1]`` and ``res[2]`` 0, else :func:`step`'s
+    return. Declared with its one signature: an argument of another type is a TypeError,
+    never a compile."""
+    if U.shape[0] != 3 or U.shape[1] != 1:
+        return REFUSED
+    n = len(PACKED_ARRAYS)
+    u = carray(as_f64(ptr[n + 10]), (3,))
+    for i in range(3):
+        v = U[i, 0]
+        if not math.isfinite(v):
+            return REFUSED
+        u[i] = v
+    setpoint = carray(as_f64(ptr[n]), (3,))
+    tracker = carray(as_f64(ptr[n + 1]), (3,))
+    q_target = carray(as_f64(ptr[n + 2]), (shape[n + 2, 0],))
+    limited = carray(as_bool(ptr[n + 3]), (shape[n + 3, 0],))
+    lo = carray(as_f64(ptr[n + 4]), (shape[n + 4, 0],))
+    hi = carray(as_f64(ptr[n + 5]), (shape[n + 5, 0],))
+    dq_max = carray(as_f64(ptr[n + 6]), (shape[n + 6, 0],))
+    level = carray(as_f64(ptr[n + 7]), (shape[n + 7, 0],))
+    amax = carray(as_f64(ptr[n + 8]), (shape[n + 8, 0],))
+    ffv = carray(as_f64(ptr[n + 9]), (shape[n + 9, 0],))
+    m = len(PACKED_INTS)
+    k = len(PACKED_FLOATS)
+    code = step_packed(u, setpoint, tracker, q_target, warn_counts, limited, lo, hi, dq_max, level, amax,
+                       fval[k], fval[k + 1], ival[m], ffv, warn, ptr, shape, ival, fval)
+    res = carray(as_i64(ptr[_RES_ROW]), (shape[_RES_ROW, 0],))
+    if code == DONE and res[1] == 0 and res[2] == 0:
+        return QUIET
+    return code
 
 
 #: :func:`stacked_reading`'s address table: its first rows, in this order (the flat

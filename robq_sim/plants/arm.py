@@ -607,9 +607,20 @@ class ArmPlant(ToolReadouts):
             event = kernel.step_packed(u, self.setpoint, self._warn_counts, self._guard.rows,
                                        tracker, self._warn_v, fa.ptr, fa.shape, fa.ival)
         except np.linalg.LinAlgError as exc:
-            self._i = int(st[0])
-            self.physics_clip_count += int(st[1])
-            self._raise_divergence(f"SVD of the tool Jacobian failed ({exc})")
+            self._fused_failed(exc)
+        self._fused_done(event, tracker)
+
+    def _fused_failed(self, exc: Exception) -> None:
+        """:meth:`_fused_run` where its kernel raised LinAlgError: the step it stopped at,
+        its clips, and the DivergenceError."""
+        st = self._state
+        self._i = int(st[0])
+        self.physics_clip_count += int(st[1])
+        self._raise_divergence(f"SVD of the tool Jacobian failed ({exc})")
+
+    def _fused_done(self, event: int, tracker: Array) -> None:
+        """:meth:`_fused_run` after its kernel returned ``event``."""
+        kernel, st = self._kernel, self._state
         clips = int(st[1])
         self.physics_clip_count += clips
         if event < kernel.FUSED:  # an event inside the period: on as the Python step goes
@@ -624,6 +635,65 @@ class ArmPlant(ToolReadouts):
         self._ro_k = self._k
         self._ro_sp = self.setpoint.tobytes()
         self._ro_tracker = tracker
+
+    def stacked_table(self) -> tuple[Any, Array, Array, Array, tuple] | None:
+        """The stacked period's call (:func:`robq_sim.plants._arm_kernel.stacked_period`) and
+        its tables (address, shape, ints) with the arrays they address, for the plant as it
+        is now; None where its period does not run as that one call now (what
+        :meth:`step_fused` would refuse, or its tables not packed yet: a period taken fused
+        packs them).
+
+        Returns
+        -------
+        tuple or None
+            (the kernel, addresses, shapes, ints, the arrays held).
+        """
+        sp, fa, kernel = self.setpoint, self._fused, self._kernel
+        if (self._k < 2 or self._sampler is not None or self.reference_motion is not None
+                or self._readouts_kernel() is None or fa is None
+                or self.data._address != self._c.d or self.model._address != self._c.m
+                or not (type(sp) is np.ndarray and sp.dtype == np.float64 and sp.shape == (3,)
+                        and sp.flags.c_contiguous)):
+            return None
+        tracker = self._tracker_at if self._tracker_at is not None else self.tracker_position
+        extra = (sp, self._guard.rows, tracker, np.zeros(3))
+        if not all(type(a) is np.ndarray and a.dtype == np.float64 and a.flags.c_contiguous
+                   for a in extra) or tracker.shape != (3,):
+            return None
+        held = (*fa.arrays.values(), *extra)
+        ptr = np.array([a.ctypes.data for a in held], dtype=np.int64)
+        shape = np.array([(a.shape[0], a.shape[1] if a.ndim == 2 else 0) for a in held],
+                         dtype=np.int64).reshape(len(held), 2)
+        return kernel.stacked_period, ptr, shape, fa.ival, held
+
+    def stacked_done(self, code: int) -> None:
+        """:meth:`step_fused` after :func:`~robq_sim.plants._arm_kernel.stacked_period`
+        returned ``code`` (not REFUSED): what :meth:`_fused_run` does after its kernel.
+
+        Raises
+        ------
+        DivergenceError
+            Where the period diverged (as :meth:`step` raises it).
+        """
+        self._ro_k = -1  # as step_fused leaves them until the period is done
+        self._counts_same = False
+        tracker = self._tracker_at if self._tracker_at is not None else self.tracker_position
+        self._fused_done(self._kernel.FUSED if code == self._kernel.QUIET else code, tracker)
+
+    def stacked_failed(self, exc: BaseException) -> None:
+        """:meth:`step_fused` where :func:`~robq_sim.plants._arm_kernel.stacked_period`
+        raised ``exc``: the plant left as :meth:`_fused_run` leaves it (the caller raises
+        ``exc`` after).
+
+        Raises
+        ------
+        DivergenceError
+            For a LinAlgError (as :meth:`step` raises it).
+        """
+        self._ro_k = -1
+        self._counts_same = False
+        if isinstance(exc, np.linalg.LinAlgError):
+            self._fused_failed(exc)
 
     def _finish(self) -> None:
         """The end of a period: the clip counts, the kinematics (:meth:`_settle`), the

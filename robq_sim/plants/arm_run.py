@@ -21,7 +21,7 @@ current position, as before any latency existed in the model.
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import Any, NamedTuple
 
 import numpy as np
@@ -125,6 +125,9 @@ class TrackedArmPlant(Plant):
         self._next: Motion | None = None  # the reference at the end of the next step
         self._stack: _Stack | None = None  # step_stacked's arrays, packed on its first call
         self._stack_d = -1  # the MjData address they were packed for (or found unsupported)
+        #: Bumped where a bound stacked step (:meth:`stacked_stepper`) stops holding: a reset,
+        #: a reference taken or moved, the stacked arrays packed again.
+        self._ver = 0
         self._force_rng = np.random.default_rng(np.random.SeedSequence([seed, 0xF0]))
         if self.config.force_bound > 0:
             fb = self.config.force_bound
@@ -216,6 +219,7 @@ class TrackedArmPlant(Plant):
         return str(self.arm.robot.joint_names[j])
 
     def move_reference(self, target: Array) -> list[Array]:
+        self._ver += 1
         delta_mm = (target - self.arm.setpoint) * 1000.0
         self.arm.setpoint = target.copy()
         self._anchor[:] = target  # in place: the stacked step's table holds their addresses
@@ -232,16 +236,19 @@ class TrackedArmPlant(Plant):
         motion : Motion
             The reference's position (3,) m, velocity (3,) m/s and acceleration (3,) m/s^2.
         """
+        self._ver += 1
         self._next = Motion(*(np.asarray(v, dtype=float).copy() for v in motion))
 
     def _take_next(self) -> None:
         if self._next is not None:
+            self._ver += 1
             self._motion = self._next
             self._next = None
             self.arm.setpoint = self._motion.position.copy()
             self._setpoint_mm[:] = self._motion.position * 1000.0
 
     def reset(self, x0: Sequence[Array]) -> None:
+        self._ver += 1
         X0 = np.stack([np.asarray(x, dtype=float) for x in x0])
         self._motion = None
         if self._next is not None:
@@ -313,6 +320,14 @@ class TrackedArmPlant(Plant):
             self._stack_d = arm.data._address
         if st is None or not arm.step_fused(u):
             return None
+        return self._stacked_tail(st, rng, k)
+
+    def _stacked_tail(self, st: _Stack, rng: np.random.Generator,
+                      k: int) -> tuple[Array, Array, Array, Array, tuple[Any, ...]]:
+        """:meth:`step_stacked` after the arm's period: the limit counts as :meth:`step`
+        updates them, then the reading (compiled from fresh read-outs, else the Python
+        calls)."""
+        arm, tracker = self.arm, self.tracker
         if not (arm._counts_same and arm._ro_k == arm._k):  # as step
             self.limit_counts.update(arm.limit_counts())
         if not (arm._ro_k == arm._k and arm._ro_tracker is tracker.position_m):
@@ -327,6 +342,112 @@ class TrackedArmPlant(Plant):
         self._last_r = r = sc[2]  # as measure leaves them, for extras()
         self._r_at, self._r_fresh = None, (arm._k, r)
         return st.X, st.Y, st.V, st.flat, sc
+
+    def stacked_stepper(self, rng: np.random.Generator) -> Callable[[Array, int], Any] | None:
+        """:meth:`step_stacked` bound to the plant as it is now and the tracker's stream
+        ``rng``: a call ``step(U, k)`` that takes the step as :meth:`step_stacked` takes it,
+        to the bit, or returns None having done nothing (where :meth:`step_stacked` may
+        take it, or refuse it). Its checks are made here, once; each call checks only what
+        a run changes between steps through this plant's own methods (their version:
+        :meth:`reset`, :meth:`follow`, :meth:`move_reference`, a reference taken, the
+        arrays packed again) and the arm's setpoint, config and MjData (by identity);
+        what the arm's compiled period and reading take is bound here (the arm's force
+        sampler, the tracker's model, the IK's settings: fixed for a plant once built).
+
+        The period, the command's check (a finite (3, 1) array) and the plant's marks are
+        one compiled call (``stacked_period`` of :mod:`robq_sim.plants._arm_kernel` or
+        :mod:`robq_sim.plants._servo_kernel`); the tracker's draws are then made from
+        ``rng`` as :meth:`LaserTracker.reading_list` makes them (after the period, as the
+        plain step makes them: a period that raises leaves the stream untouched) and read
+        by one compiled call. A period handed back to Python (an event, a warning's check,
+        a torque clip, a limit count grown) goes on as :meth:`step_stacked` goes on.
+
+        Parameters
+        ----------
+        rng : numpy.random.Generator
+            The tracker's error stream (numpy's own Generator class).
+
+        Returns
+        -------
+        callable or None
+            The bound step, or None where the plant cannot take its steps stacked now (the
+            conditions of :meth:`step_stacked`, the stacked arrays not packed yet: a step
+            taken stacked packs them) or ``rng`` is not numpy's Generator itself.
+        """
+        arm, tracker, st = self.arm, self.tracker, self._stack
+        if (st is None or self._stack_d != arm.data._address or self.latency_steps
+                or self._motion is not None or self._next is not None or tracker.model == "worst"
+                or type(rng) is not np.random.Generator or not hasattr(arm, "stacked_table")
+                or arm._ro_tracker is not tracker.position_m):
+            return None
+        tab = arm.stacked_table()
+        if tab is None:
+            return None
+        servo = len(tab) == 6
+        kern, ptr, shape, ival = tab[:4]
+        fval = tab[4] if servo else None
+        held = tab[-1]
+        from robq_sim.plants import _arm_kernel, _servo_kernel
+
+        K = _servo_kernel if servo else _arm_kernel
+        QUIET, REFUSED = K.QUIET, K.REFUSED
+        plant, ver, sp, cfg, data = self, self._ver, arm.setpoint, arm.config, arm.data
+        warn, nsub = arm._warn_v, getattr(arm, "_nsub", 0)
+        normal, uniform, sqrt = rng.standard_normal, rng.random, math.sqrt
+        sphere = tracker.model == "sphere"
+        base, per = tracker.base_mm, tracker.per_metre_mm
+        read, rptr, rshape = st.read, st.ptr, st.shape
+        X, Y, V, flat = st.X, st.Y, st.V, st.flat
+        g = np.empty(3)  # the direction's normals, drawn into it (numpy's own fill)
+
+        def after(code: int, U: Array, k: int) -> Any:
+            """A period the compiled call handed back (not QUIET)."""
+            if code == REFUSED:
+                return None
+            if servo:
+                arm.stacked_done(code, U.reshape(3))
+            else:
+                arm.stacked_done(code)
+            return plant._stacked_tail(st, rng, k)
+
+        def step(U: Array, k: int) -> Any:
+            if (plant._ver != ver or arm.setpoint is not sp or arm.config is not cfg
+                    or arm.data is not data):
+                return None
+            try:
+                if servo:
+                    code = kern(U, arm._warn_counts, warn, ptr, shape, ival, fval)
+                else:
+                    code = kern(U, arm._warn_counts, warn, ptr, shape, ival)
+            except TypeError:  # not a C-ordered float64 2-D array: refused by the dispatch
+                return None
+            except BaseException as exc:
+                arm.stacked_failed(exc)
+                raise
+            if code != QUIET:
+                return after(code, U, k)
+            n = arm._k + 1  # the marks the period leaves (_fused_run's, nothing clipped)
+            arm._k = n
+            arm._ro_k = n
+            arm._counts_same = True
+            arm._ro_sp = sp.tobytes()
+            if servo:
+                arm._ik_fused = True
+            else:
+                arm._i = nsub
+            normal(out=g)  # reading_list's draws, in its order
+            nn = sqrt(g.dot(g))
+            while nn == 0.0:
+                normal(out=g)
+                nn = sqrt(g.dot(g))
+            sc = read(g, nn, 1.0 if sphere else uniform() ** _THIRD, base, per, rptr, rshape)
+            plant._last_r = r = sc[2]
+            plant._r_at = None
+            plant._r_fresh = (n, r)
+            return X, Y, V, flat, sc
+
+        step.held = held  # type: ignore[attr-defined]  # the arrays the tables address
+        return step
 
     def _stack_pack(self) -> _Stack | None:
         """The stacked step's arrays and address table, or None where the extras are not the
@@ -355,6 +476,7 @@ class TrackedArmPlant(Plant):
         ptr = np.array([a.ctypes.data for a in held], dtype=np.int64)
         shape = np.array([(a.shape[0], a.shape[1] if a.ndim > 1 else 0) for a in held],
                          dtype=np.int64).reshape(len(held), 2)
+        self._ver += 1  # a bound stacked step holds the arrays it replaces
         return _Stack(arm.data._address, X, Y, V, flat, ptr, shape, held,
                       _servo_kernel.stacked_reading)
 

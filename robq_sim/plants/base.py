@@ -124,6 +124,24 @@ class Plant(ABC):
         """
         return None
 
+    def stacked_stepper(self, rng: np.random.Generator) -> Callable[[Array, int], Any] | None:
+        """:meth:`step_stacked` bound to the plant as it is now and the stream ``rng``: a
+        call ``step(U, k)`` returning what ``step_stacked(U, rng, k)`` returns, to the bit,
+        or None having done nothing (the caller then asks :meth:`step_stacked`); None where
+        the plant has no bound step (the default).
+
+        Parameters
+        ----------
+        rng : numpy.random.Generator
+            The measurement-noise stream the bound step draws from.
+
+        Returns
+        -------
+        callable or None
+            The bound step.
+        """
+        return None
+
     def bounds(self, k: int) -> list[Array | None]:
         """Per axis the sensor bound V(k) known before a reading.
 

@@ -789,6 +789,11 @@ class ServoPlant(ToolReadouts):
             ik.tol_m, ik.tol_rad, ik.max_iter, ff, self._warn_v, fa[0], fa[1], fa[2], fa[3])
         if code == self._PYTHON:
             return False
+        self._fused_done(code, tracker)
+        return True
+
+    def _fused_done(self, code: int, tracker: Array) -> None:
+        """:meth:`_fused_run` after its kernel returned ``code`` (not PYTHON)."""
         self._ik_fused = True  # last_ik: the kernel's solution, built when asked for
         if code == self._SINGULAR:  # where numpy's solve of the feed-forward raises
             raise np.linalg.LinAlgError("Singular matrix")
@@ -803,7 +808,69 @@ class ServoPlant(ToolReadouts):
         self._ro_k = self._k
         self._ro_sp = self.setpoint.tobytes()
         self._ro_tracker = tracker
-        return True
+
+    def stacked_table(self) -> tuple[Any, Array, Array, Array, Array, tuple] | None:
+        """The stacked period's call (:func:`robq_sim.plants._servo_kernel.stacked_period`)
+        and its tables (addresses, shapes, ints, floats) with the arrays they address, for
+        the plant as it is now; None where :meth:`step_fused` would not run its period as
+        that one call now (a tool force sampler, a reset's first two periods, a velocity
+        feed-forward, another architecture, the Python physics or IK).
+
+        Returns
+        -------
+        tuple or None
+            (the kernel, addresses, shapes, ints, floats, the arrays held).
+        """
+        if self._k < 2 or self._sampler is not None or self.velocity_feedforward is not None:
+            return None
+        sp = self.setpoint
+        fa = self._fused_args() if _plain3(sp) else None
+        if fa is None:
+            return None
+        from robq_sim.plants import _servo_kernel as K
+
+        ik: Any = self.ik
+        tracker = self._tracker_at if self._tracker_at is not None else self.tracker_position
+        extra = (sp, tracker, self._q_target, self._jnt_limited, self._jnt_lo, self._jnt_hi,
+                 self._dq_max, self._sat_level, self.acceleration_limits, self._no_ff, np.zeros(3))
+        if not (_plain3(tracker) and all(
+                type(a) is np.ndarray and a.ndim == 1 and a.flags.c_contiguous
+                and a.dtype == (np.bool_ if a is self._jnt_limited else np.float64) for a in extra)):
+            return None
+        held = (*fa.arrays.values(), *extra)
+        ptr = np.array([a.ctypes.data for a in held], dtype=np.int64)
+        shape = np.array([(a.shape[0], a.shape[1] if a.ndim == 2 else 0) for a in held],
+                         dtype=np.int64).reshape(len(held), 2)
+        ival = np.concatenate([fa.ival, np.array([int(ik.max_iter)], dtype=np.int64)])
+        fval = np.concatenate([fa.fval, np.array([float(ik.tol_m), float(ik.tol_rad)])])
+        return K.stacked_period, ptr, shape, ival, fval, held
+
+    def stacked_done(self, code: int, u: Array) -> None:
+        """:meth:`step_fused` after :func:`~robq_sim.plants._servo_kernel.stacked_period`
+        returned ``code`` (not REFUSED) for the command ``u`` (3,) mm: what it does after
+        its kernel (PYTHON: the Python step takes the period).
+
+        Raises
+        ------
+        DivergenceError
+            Where the period diverged or the target is out of reach (as :meth:`step`).
+        """
+        self._ro_k = -1  # as step_fused leaves them until the period is done
+        self._counts_same = False
+        if code == self._PYTHON:
+            self._python_step(u, None)
+            return
+        tracker = self._tracker_at if self._tracker_at is not None else self.tracker_position
+        from robq_sim.plants import _servo_kernel as K
+
+        self._fused_done(K.DONE if code == K.QUIET else code, tracker)
+
+    def stacked_failed(self, exc: BaseException) -> None:
+        """:meth:`step_fused` where :func:`~robq_sim.plants._servo_kernel.stacked_period`
+        raised ``exc``: the plant left as :meth:`_fused_run` leaves it (the caller raises
+        ``exc`` after)."""
+        self._ro_k = -1
+        self._counts_same = False
 
     @property
     def last_ik(self) -> IKResult | None:

@@ -9,7 +9,10 @@ from typing import Any, NamedTuple
 
 from robq_sim.arrays import Array
 
-__all__ = ["Motion", "Task", "pure_schedule"]
+__all__ = ["NEVER", "Motion", "Task", "pure_schedule", "quiet_until"]
+
+#: :func:`quiet_until` of a schedule with no event from k on: beyond any step of a run.
+NEVER = 2 ** 62
 
 
 
@@ -114,3 +117,30 @@ def pure_schedule(task: Task) -> bool:
         count: an override of ``change`` or ``motion`` may read or draw).
     """
     return type(task).__dict__.get("pure_schedule") is True
+
+
+def quiet_until(task: Task, k: int) -> int:
+    """The first step j >= k at which ``task``'s ``change(j)`` or ``motion(j)`` may not be
+    None: steps k .. j - 1 have neither, so that they need not be asked.
+
+    Read from the task's own class (as :func:`pure_schedule`): its ``next_event(k)``
+    (the first step j >= k with a change or a motion, or None for none), declared on a
+    class whose schedule is pure; k where the class declares none (every step asked).
+
+    Parameters
+    ----------
+    task : Task
+        The task.
+    k : int
+        The first step asked about.
+
+    Returns
+    -------
+    int
+        That step j (:data:`NEVER` where no step from k on has a change or a motion).
+    """
+    f = type(task).__dict__.get("next_event") if pure_schedule(task) else None
+    if f is None:
+        return k
+    j = f(task, k)
+    return NEVER if j is None else max(int(j), k)

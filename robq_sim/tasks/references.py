@@ -27,6 +27,10 @@ class Regulate(Task):
     def change(self, k: int) -> Array | None:
         return None
 
+    def next_event(self, k: int) -> int | None:
+        """No change and no motion at any step (:func:`robq_sim.tasks.base.quiet_until`)."""
+        return None
+
 
 class Setpoint(Task):
     """Hold ``setpoint`` for the whole run.
@@ -47,6 +51,10 @@ class Setpoint(Task):
         return self.setpoint
 
     def change(self, k: int) -> Array | None:
+        return None
+
+    def next_event(self, k: int) -> int | None:
+        """No change and no motion at any step (:func:`robq_sim.tasks.base.quiet_until`)."""
         return None
 
 
@@ -71,6 +79,10 @@ class Waypoints(Task):
 
     def change(self, k: int) -> Array | None:
         return self.switches.get(k)
+
+    def next_event(self, k: int) -> int | None:
+        """The first switch at a step >= k, or None (:func:`robq_sim.tasks.base.quiet_until`)."""
+        return min((j for j in self.switches if j >= k), default=None)
 
     def reference(self, k: int) -> Array | None:
         ref = self.start
