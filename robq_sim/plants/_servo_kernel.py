@@ -474,29 +474,35 @@ def stacked_period(U, warn_counts, warn, ptr, shape, ival, fval):  # pragma: no 
 
 
 #: :func:`stacked_reading`'s address table: its first rows, in this order (the flat
-#: array's sources follow them).
-STACKED_FIXED = ("pos", "states", "dist", "offset_mm", "sat", "clip_counts", "X", "Y", "V", "flat")
+#: array's sources follow them; ``fn`` holds the address of numpy's ``cblas_ddot``).
+STACKED_FIXED = ("pos", "states", "dist", "offset_mm", "sat", "clip_counts", "X", "Y", "V", "flat", "fn")
 _N_FIXED = len(STACKED_FIXED)
 
 
-@declared_njit("Tuple((boolean, int64, float64))(float64[::1], float64, float64, float64, float64, "
+@declared_njit("Tuple((boolean, int64, float64))(float64[::1], float64, float64, float64, "
                "int64[::1], int64[:, ::1])", cache=True)
-def stacked_reading(g, n, cr, base_mm, per_metre_mm, addr, shape):  # pragma: no cover - compiled
+def stacked_reading(g, cr, base_mm, per_metre_mm, addr, shape):  # pragma: no cover - compiled
     """The tracked arm's reading of a compiled period's read-outs and its step's values, in
     the stacked step's arrays (:meth:`robq_sim.plants.arm_run.TrackedArmPlant.step_stacked`).
 
     The rows of ``addr`` (int64 data addresses) and ``shape`` ((rows, 2) int64, a 1-D
     array's second entry 0) are :data:`STACKED_FIXED`'s arrays, then the flat array's
-    sources (float64 1-D, copied into ``flat`` one after the other). With r = base_mm +
-    per_metre_mm dist[0] (mm, the tracker's radius of the period's distance) and s =
-    r cr / n: ``Y[i, 0]`` = (pos[i] 1000 + g[i] s) - offset_mm[i], ``V[i, 0, 0]`` = r r,
-    ``X[i]`` = ``states[i]``: the float64 operations of
-    :meth:`robq_sim.plants.tracker.LaserTracker.reading_list` in its order, on the draws
-    the caller made as it makes them (``g`` the three normals, ``n`` = sqrt(g . g) by numpy,
-    ``cr`` the uniform draw to the power 1/3, or 1.0 on the sphere: r 1.0 is r). Returns
-    (any ``sat``, the sum of ``clip_counts``, r): the clip state and the radius as
-    Python's bool, int and float. Declared with its one signature: the background compile
+    sources (float64 1-D, copied into ``flat`` one after the other). With n = sqrt(g . g)
+    (numpy's ``cblas_ddot``, as ``g.dot(g)``), r = base_mm + per_metre_mm dist[0] (mm, the
+    tracker's radius of the period's distance) and s = r cr / n: ``Y[i, 0]`` = (pos[i] 1000
+    + g[i] s) - offset_mm[i], ``V[i, 0, 0]`` = r r, ``X[i]`` = ``states[i]``: the float64
+    operations of :meth:`robq_sim.plants.tracker.LaserTracker.reading_list` in its order,
+    on the draws the caller made as it makes them (``g`` the three normals, ``cr`` the
+    uniform draw to the power 1/3, or 1.0 on the sphere: r 1.0 is r). Returns (any ``sat``,
+    the sum of ``clip_counts``, r): the clip state and the radius as Python's bool, int and
+    float; or, where n = 0 (the direction drawn again), (False, 0, -1.0) with nothing
+    written. Declared with its one signature: the background compile
     (:mod:`robq_sim.warmup`) caches it."""
+    fn = carray(as_i64(addr[10]), (1,))
+    nn = _ddot(fn[0], 3, g.ctypes.data, 1, g.ctypes.data, 1)
+    if nn == 0.0:
+        return False, 0, -1.0
+    n = math.sqrt(nn)
     pos = carray(as_f64(addr[0]), (3,))
     states = carray(as_f64(addr[1]), (shape[1, 0], shape[1, 1]))
     dist = carray(as_f64(addr[2]), (1,))

@@ -333,12 +333,10 @@ class TrackedArmPlant(Plant):
         if not (arm._ro_k == arm._k and arm._ro_tracker is tracker.position_m):
             return self._stacked_python(st, rng, k)
         g = rng.standard_normal(3)  # reading_list's draws, in its order
-        n = math.sqrt(g.dot(g))
-        while n == 0.0:
+        while math.sqrt(g.dot(g)) == 0.0:
             g = rng.standard_normal(3)
-            n = math.sqrt(g.dot(g))
         cr = 1.0 if tracker.model == "sphere" else rng.random() ** _THIRD
-        sc = st.read(g, n, cr, tracker.base_mm, tracker.per_metre_mm, st.ptr, st.shape)
+        sc = st.read(g, cr, tracker.base_mm, tracker.per_metre_mm, st.ptr, st.shape)
         self._last_r = r = sc[2]  # as measure leaves them, for extras()
         self._r_at, self._r_fresh = None, (arm._k, r)
         return st.X, st.Y, st.V, st.flat, sc
@@ -378,76 +376,13 @@ class TrackedArmPlant(Plant):
         if (st is None or self._stack_d != arm.data._address or self.latency_steps
                 or self._motion is not None or self._next is not None or tracker.model == "worst"
                 or type(rng) is not np.random.Generator or not hasattr(arm, "stacked_table")
+                or (tracker.model != "sphere" and type(rng.bit_generator) is not np.random.PCG64)
                 or arm._ro_tracker is not tracker.position_m):
             return None
         tab = arm.stacked_table()
         if tab is None:
             return None
-        servo = len(tab) == 6
-        kern, ptr, shape, ival = tab[:4]
-        fval = tab[4] if servo else None
-        held = tab[-1]
-        from robq_sim.plants import _arm_kernel, _servo_kernel
-
-        K = _servo_kernel if servo else _arm_kernel
-        QUIET, REFUSED = K.QUIET, K.REFUSED
-        plant, ver, sp, cfg, data = self, self._ver, arm.setpoint, arm.config, arm.data
-        warn, nsub = arm._warn_v, getattr(arm, "_nsub", 0)
-        normal, uniform, sqrt = rng.standard_normal, rng.random, math.sqrt
-        sphere = tracker.model == "sphere"
-        base, per = tracker.base_mm, tracker.per_metre_mm
-        read, rptr, rshape = st.read, st.ptr, st.shape
-        X, Y, V, flat = st.X, st.Y, st.V, st.flat
-        g = np.empty(3)  # the direction's normals, drawn into it (numpy's own fill)
-
-        def after(code: int, U: Array, k: int) -> Any:
-            """A period the compiled call handed back (not QUIET)."""
-            if code == REFUSED:
-                return None
-            if servo:
-                arm.stacked_done(code, U.reshape(3))
-            else:
-                arm.stacked_done(code)
-            return plant._stacked_tail(st, rng, k)
-
-        def step(U: Array, k: int) -> Any:
-            if (plant._ver != ver or arm.setpoint is not sp or arm.config is not cfg
-                    or arm.data is not data):
-                return None
-            try:
-                if servo:
-                    code = kern(U, arm._warn_counts, warn, ptr, shape, ival, fval)
-                else:
-                    code = kern(U, arm._warn_counts, warn, ptr, shape, ival)
-            except TypeError:  # not a C-ordered float64 2-D array: refused by the dispatch
-                return None
-            except BaseException as exc:
-                arm.stacked_failed(exc)
-                raise
-            if code != QUIET:
-                return after(code, U, k)
-            n = arm._k + 1  # the marks the period leaves (_fused_run's, nothing clipped)
-            arm._k = n
-            arm._ro_k = n
-            arm._counts_same = True
-            arm._ro_sp = sp.tobytes()
-            if servo:
-                arm._ik_fused = True
-            else:
-                arm._i = nsub
-            normal(out=g)  # reading_list's draws, in its order
-            nn = sqrt(g.dot(g))
-            while nn == 0.0:
-                normal(out=g)
-                nn = sqrt(g.dot(g))
-            sc = read(g, nn, 1.0 if sphere else uniform() ** _THIRD, base, per, rptr, rshape)
-            plant._last_r = r = sc[2]
-            plant._r_at = None
-            plant._r_fresh = (n, r)
-            return X, Y, V, flat, sc
-
-        step.held = held  # type: ignore[attr-defined]  # the arrays the tables address
-        return step
+        return _bound_step(self, st, tab, rng)
 
     def _stack_pack(self) -> _Stack | None:
         """The stacked step's arrays and address table, or None where the extras are not the
@@ -456,7 +391,7 @@ class TrackedArmPlant(Plant):
         arm = self.arm
         if not hasattr(arm, "stacked_extras"):
             return None
-        from robq_sim.plants import _servo_kernel  # numba: imported by the first stacked step
+        from robq_sim.plants import _mjc, _servo_kernel  # numba: imported by the first stacked step
 
         ro = arm._ro
         sources = {"tool_pos": ro.pos, "tool_quat": ro.quat, "qpos": arm.data.qpos,
@@ -468,10 +403,13 @@ class TrackedArmPlant(Plant):
                 or not all(v.dtype == np.float64 and v.ndim == 1 and v.flags.c_contiguous
                            for v in sources.values())):
             return None
+        ddot = _mjc.blas_address("cblas_ddot")  # numpy's, as g.dot(g) calls it
+        if not ddot:
+            return None
         X, Y, V = np.zeros((3, 2)), np.zeros((3, 1)), np.zeros((3, 1, 1))
         flat = np.zeros(sum(v.size for v in sources.values()))
         fixed = (ro.pos, ro.states, ro.dist, self._setpoint_mm, arm._sat, arm._clip_counts,
-                 X, Y, V, flat)
+                 X, Y, V, flat, np.array([ddot], dtype=np.int64))
         held = (*fixed, *sources.values())
         ptr = np.array([a.ctypes.data for a in held], dtype=np.int64)
         shape = np.array([(a.shape[0], a.shape[1] if a.ndim > 1 else 0) for a in held],
@@ -600,3 +538,130 @@ class TrackedArmPlant(Plant):
         }
 
 
+
+
+def _bound_step(plant: TrackedArmPlant, st: _Stack, tab: tuple,
+                rng: np.random.Generator) -> Callable[[Array, int], Any]:
+    """:meth:`TrackedArmPlant.stacked_stepper`'s step, its checks made (``tab`` the arm's
+    ``stacked_table()``)."""
+    from robq_sim.plants import _arm_kernel, _servo_kernel
+
+    arm, tracker = plant.arm, plant.tracker
+    servo = len(tab) == 6
+    K: Any = _servo_kernel if servo else _arm_kernel
+    sphere = tracker.model == "sphere"
+    g = np.empty(3)  # the direction's normals, drawn into it (numpy's own fill)
+    normal, uniform, bg = rng.standard_normal, rng.random, rng.bit_generator
+    read, base, per, rptr, rshape = st.read, tracker.base_mm, tracker.per_metre_mm, st.ptr, st.shape
+
+    def redraw() -> Any:
+        """The reading where the direction drawn was zero (probability zero): the uniform
+        drawn after it given back (one PCG64 output: advanced back by one, its cached
+        32-bit half kept), the normals drawn again as reading_list draws them, then the
+        uniform."""
+        if not sphere:
+            before = bg.state
+            bg.advance(-1)
+            back = bg.state
+            back["has_uint32"], back["uinteger"] = before["has_uint32"], before["uinteger"]
+            bg.state = back
+        normal(out=g)
+        while math.sqrt(g.dot(g)) == 0.0:
+            normal(out=g)
+        return read(g, 1.0 if sphere else uniform() ** _THIRD, base, per, rptr, rshape)
+
+    def after(code: int, U: Array, k: int) -> Any:
+        """A period the compiled call handed back (not QUIET)."""
+        if code == K.REFUSED:
+            return None
+        if servo:
+            arm.stacked_done(code, U.reshape(3))
+        else:
+            arm.stacked_done(code)
+        return plant._stacked_tail(st, rng, k)
+
+    consts = (plant, arm, tab, g, normal, uniform, read, base, per, rptr, rshape, sphere, K.QUIET,
+              redraw, after, (st.X, st.Y, st.V, st.flat))
+    step = _servo_step(*consts) if servo else _arm_step(*consts)
+    step.held = tab[-1]  # type: ignore[attr-defined]  # the arrays the tables address
+    return step
+
+
+def _arm_step(plant: TrackedArmPlant, arm: Any, tab: tuple, g: Array, normal: Any, uniform: Any,
+              read: Any, base: float, per: float, rptr: Array, rshape: Array, sphere: bool,
+              QUIET: int, redraw: Any, after: Any, out: tuple) -> Callable[[Array, int], Any]:
+    """The bound step of the inverse-dynamics arm (:func:`_bound_step`)."""
+    kern, ptr, shape, ival = tab[:4]
+    ver, sp, cfg, data, warn, nsub = plant._ver, arm.setpoint, arm.config, arm.data, arm._warn_v, arm._nsub
+    X, Y, V, flat = out
+
+    def step(U: Array, k: int) -> Any:
+        if plant._ver != ver or arm.setpoint is not sp or arm.config is not cfg or arm.data is not data:
+            return None
+        try:
+            code = kern(U, arm._warn_counts, warn, ptr, shape, ival)
+        except TypeError:  # not a C-ordered float64 2-D array: refused by the dispatch
+            return None
+        except BaseException as exc:
+            arm.stacked_failed(exc)
+            raise
+        if code != QUIET:
+            return after(code, U, k)
+        n = arm._k + 1  # the marks the period leaves (_fused_run's, nothing clipped)
+        arm._k = n
+        arm._ro_k = n
+        arm._counts_same = True
+        arm._ro_sp = sp.tobytes()
+        arm._i = nsub
+        normal(out=g)  # reading_list's draws, in its order (|g| = 0: redraw)
+        sc = read(g, 1.0 if sphere else uniform() ** _THIRD, base, per, rptr, rshape)
+        r = sc[2]
+        if r < 0.0:
+            sc = redraw()
+            r = sc[2]
+        plant._last_r = r
+        plant._r_at = None
+        plant._r_fresh = (n, r)
+        return X, Y, V, flat, sc
+
+    return step
+
+
+def _servo_step(plant: TrackedArmPlant, arm: Any, tab: tuple, g: Array, normal: Any, uniform: Any,
+                read: Any, base: float, per: float, rptr: Array, rshape: Array, sphere: bool,
+                QUIET: int, redraw: Any, after: Any, out: tuple) -> Callable[[Array, int], Any]:
+    """The bound step of the joint-servo arm (:func:`_bound_step`)."""
+    kern, ptr, shape, ival, fval = tab[:5]
+    ver, sp, cfg, data, warn = plant._ver, arm.setpoint, arm.config, arm.data, arm._warn_v
+    X, Y, V, flat = out
+
+    def step(U: Array, k: int) -> Any:
+        if plant._ver != ver or arm.setpoint is not sp or arm.config is not cfg or arm.data is not data:
+            return None
+        try:
+            code = kern(U, arm._warn_counts, warn, ptr, shape, ival, fval)
+        except TypeError:  # not a C-ordered float64 2-D array: refused by the dispatch
+            return None
+        except BaseException as exc:
+            arm.stacked_failed(exc)
+            raise
+        if code != QUIET:
+            return after(code, U, k)
+        n = arm._k + 1  # the marks the period leaves (_fused_run's, nothing clipped)
+        arm._k = n
+        arm._ro_k = n
+        arm._counts_same = True
+        arm._ro_sp = sp.tobytes()
+        arm._ik_fused = True
+        normal(out=g)  # reading_list's draws, in its order (|g| = 0: redraw)
+        sc = read(g, 1.0 if sphere else uniform() ** _THIRD, base, per, rptr, rshape)
+        r = sc[2]
+        if r < 0.0:
+            sc = redraw()
+            r = sc[2]
+        plant._last_r = r
+        plant._r_at = None
+        plant._r_fresh = (n, r)
+        return X, Y, V, flat, sc
+
+    return step
