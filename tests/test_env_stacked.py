@@ -29,7 +29,7 @@ from robq_sim.plants.base import Plant
 from robq_sim.runner import run
 from robq_sim.scenarios import load_scenario
 from robq_sim.scenarios.build import build_environment, build_plant
-from robq_sim.tasks.base import pure_schedule
+from robq_sim.tasks.base import NEVER, pure_schedule, quiet_until
 from robq_sim.tasks.references import Setpoint
 
 
@@ -550,3 +550,233 @@ def test_pure_schedule_is_read_from_the_tasks_own_class() -> None:
     assert not pure_schedule(_Drifting(env.task.setpoint))
     assert pure_schedule(_env("arm-waypoints").task) and pure_schedule(_env("arm-servo-line").task)
 
+
+
+# ---------------------------------------------------------------------- the bound step
+def _bound_env(name: str) -> Environment:
+    """The scenario's environment after the two plain steps of a reset and one stacked
+    step, which binds the plant's stacked step for the steps after it."""
+    env = _env(name)
+    for _ in range(2):
+        env.step([np.zeros(1)] * 3)
+    assert env.step_stacked(np.zeros((3, 1))) is not None and env._bound is not None
+    return env
+
+
+@pytest.mark.parametrize("name", ["arm", "arm-servo"])
+def test_the_bound_step_takes_the_steps_of_a_run(monkeypatch, name: str, arm_commands,
+                                                  servo_commands) -> None:
+    # after the step that binds it, the checked step is not asked again (its calls
+    # counted) and every value is the plain step's, to the bit
+    from robq_sim.plants.arm import ArmPlant
+    from robq_sim.plants.servo import ServoPlant
+
+    U = arm_commands if name == "arm" else servo_commands
+    checked, handed = [], []
+    real = TrackedArmPlant.step_stacked
+    cls = ArmPlant if name == "arm" else ServoPlant
+    done = cls.stacked_done
+
+    def counted(self, U, rng, k):  # type: ignore[no-untyped-def]
+        checked.append(k)
+        return real(self, U, rng, k)
+
+    def handed_back(self, *args):  # type: ignore[no-untyped-def]
+        handed.append(self._k)
+        return done(self, *args)
+
+    monkeypatch.setattr(TrackedArmPlant, "step_stacked", counted)
+    monkeypatch.setattr(cls, "stacked_done", handed_back)
+    why, nones, _, b = _twin_run(name, U, lambda k: True)
+    assert why is None and nones == [0, 1]
+    assert b._bound is not None
+    # the reset's two periods (None) and the step that binds it, k = 3; the periods the
+    # compiled call hands back (a torque clipped, a limit count grown: the commands at the
+    # torque limits) are taken on by the bound step itself
+    assert checked == [1, 2, 3] and len(handed) >= 10
+
+
+BAD_COMMANDS: dict[str, Any] = {
+    "a (3,) command": np.full(3, 0.25),
+    "a (3, 2) command": np.full((3, 2), 0.25),
+    "a (2, 1) command": np.full((2, 1), 0.25),
+    "a float32 command": _U.astype(np.float32),
+    "a strided command": np.full((6, 1), 0.25)[::2],
+    "a read-only command": np.full((3, 1), 0.25),
+    "a list": [np.full(1, 0.25)] * 3,
+    "a NaN command": np.array([[0.25], [np.nan], [0.0]]),
+    "an infinite command": np.array([[0.25], [0.0], [-np.inf]]),
+}
+BAD_COMMANDS["a read-only command"].setflags(write=False)
+
+
+@pytest.mark.parametrize("name", ["arm", "arm-servo"])
+@pytest.mark.parametrize("case", list(BAD_COMMANDS))
+def test_the_bound_step_refuses_what_the_checked_step_refuses(name: str, case: str) -> None:
+    # a command the bound step's compiled call or its dispatch refuses: None where the
+    # checked step refuses it, nothing touched; a read-only one it leaves to the checked
+    # step, which takes it
+    env, plain = _bound_env(name), _bound_env(name)
+    U = BAD_COMMANDS[case]
+    before = _state(env)
+    s = env.step_stacked(U)
+    if case == "a read-only command":
+        ob = plain.step(list(U))
+        assert s is not None and _mismatch(ob, env.observation_of(s)) is None
+        return
+    assert s is None and _state(env) == before == _state(plain)
+    cmd = [np.full(1, 0.1)] * 3
+    assert _mismatch(env.step(cmd), plain.step(cmd)) is None
+    s = env.step_stacked(np.full((3, 1), 0.1))
+    assert s is not None and _mismatch(plain.step(cmd), env.observation_of(s)) is None
+
+
+def test_a_zero_direction_in_the_bound_step_is_drawn_again_in_the_plain_order() -> None:
+    # the bound step draws the uniform before its compiled call finds |g| = 0: it gives
+    # the uniform back to the stream (PCG64, one output) and draws as reading_list draws.
+    # Planted: the first normal draw of the next two readings zero (consuming nothing).
+    zeros = {"a": 0, "b": 0}
+
+    class ZeroFirst(np.random.Generator):  # the plain twin's stream
+        def standard_normal(self, *args, **kw):  # type: ignore[no-untyped-def]
+            if zeros["a"]:
+                zeros["a"] -= 1
+                return np.zeros(3)
+            return super().standard_normal(*args, **kw)
+
+    a, b = _bound_env("arm"), _bound_env("arm")
+    a._rng_v = ZeroFirst(a._rng_v.bit_generator)
+    step = b._bound.step
+    cells = dict(zip(step.__code__.co_freevars, step.__closure__, strict=True))
+    real = cells["normal"].cell_contents
+
+    def planted(out):  # type: ignore[no-untyped-def]
+        if zeros["b"]:
+            zeros["b"] -= 1
+            out[:] = 0.0
+            return out
+        return real(out=out)
+
+    cells["normal"].cell_contents = planted
+    for i, u in enumerate(_commands_fixed()):
+        if i in (3, 7):
+            zeros["a"] = zeros["b"] = 1 if i == 3 else 2
+        oa = a.step(list(u))
+        s = b.step_stacked(u)
+        assert s is not None and _mismatch(oa, b.observation_of(s)) is None
+        assert a._rng_v.bit_generator.state == b._rng_v.bit_generator.state
+    assert zeros == {"a": 0, "b": 0}
+
+
+def _commands_fixed() -> np.ndarray:
+    g = np.random.default_rng(5)
+    return np.ascontiguousarray(g.uniform(-0.5, 0.5, size=(12, 3, 1)))
+
+
+def test_the_zero_direction_check_fails_without_the_uniform_given_back() -> None:
+    # the same planted zero with the bound step's give-back skipped: the streams part
+    hit = {"a": 1, "b": 1}
+
+    class ZeroOnce(np.random.Generator):
+        def standard_normal(self, *args, **kw):  # type: ignore[no-untyped-def]
+            if hit["a"]:
+                hit["a"] = 0
+                return np.zeros(3)
+            return super().standard_normal(*args, **kw)
+
+    a, b = _bound_env("arm"), _bound_env("arm")
+    a._rng_v = ZeroOnce(a._rng_v.bit_generator)
+    step = b._bound.step
+    cells = dict(zip(step.__code__.co_freevars, step.__closure__, strict=True))
+    real = cells["normal"].cell_contents
+
+    def planted(out):  # type: ignore[no-untyped-def]
+        if hit["b"]:
+            hit["b"] = 0
+            out[:] = 0.0
+            return out
+        return real(out=out)
+
+    cells["normal"].cell_contents = planted
+    redraw = cells["redraw"].cell_contents
+    rcells = dict(zip(redraw.__code__.co_freevars, redraw.__closure__, strict=True))
+    bg = rcells["bg"].cell_contents
+
+    class NoGiveBack:  # the stream's state read and written, its advance skipped
+        state = property(lambda self: bg.state, lambda self, v: None)
+
+        def advance(self, delta: int) -> None:
+            pass
+
+    rcells["bg"].cell_contents = NoGiveBack()
+    u = _commands_fixed()[0]
+    oa = a.step(list(u))
+    s = b.step_stacked(u)
+    assert s is not None and hit == {"a": 0, "b": 0}
+    assert a._rng_v.bit_generator.state != b._rng_v.bit_generator.state
+    assert _mismatch(oa, b.observation_of(s)) is not None
+
+
+def test_a_period_that_raises_in_the_bound_step_leaves_the_plain_steps_state(servo_commands) -> None:
+    # a target 2 m away, taken by the bound step: the compiled call hands it back, the
+    # Python step raises the plain step's DivergenceError; the tracker's stream untouched
+    # (the draws come after the period)
+    a, b = _bound_env("arm-servo"), _bound_env("arm-servo")
+    a._rng_v = np.random.default_rng(7)
+    b._rng_v = np.random.default_rng(7)
+    b._bound = None
+    for u in servo_commands[:4]:
+        a.step(list(u))
+        if b.step_stacked(u) is None:
+            b.step(list(u))
+    assert b._bound is not None
+    far = np.full((3, 1), 2000.0)
+    with pytest.raises(DivergenceError) as ea:
+        a.step(list(far))
+    with pytest.raises(DivergenceError) as eb:
+        b.step_stacked(far)
+    assert str(ea.value) == str(eb.value)
+    assert _state(a) == _state(b)
+
+
+def test_a_task_without_next_event_is_asked_every_step() -> None:
+    class Undeclared(Setpoint):  # pure, but no quiet window declared on its own class
+        pure_schedule = True
+
+    a, b = _env("arm"), _env("arm")
+    b.task = Undeclared(b.task.setpoint)
+    assert quiet_until(b.task, 5) == 5 and quiet_until(a.task, 5) == NEVER
+    for u in _commands_fixed():
+        oa = a.step(list(u))
+        s = b.step_stacked(u)
+        ob = b.step(list(u)) if s is None else b.observation_of(s)
+        assert _mismatch(oa, ob) is None
+        assert b._bound is None
+    assert _state(a) == _state(b)
+
+
+def test_quiet_until_reads_the_tasks_schedule() -> None:
+    wp = _env("arm-waypoints").task
+    switches = sorted(wp.switches)
+    assert quiet_until(wp, 0) == switches[0] and quiet_until(wp, switches[0]) == switches[0]
+    assert quiet_until(wp, switches[0] + 1) == switches[1]
+    assert quiet_until(wp, switches[-1] + 1) == NEVER
+    assert quiet_until(_env("arm-servo-line").task, 4) == 4  # a path: every step moves
+    assert quiet_until(_Drifting(wp.start), 4) == 4  # not pure: no window
+
+
+def test_a_reset_or_a_new_seed_unbinds_the_step() -> None:
+    env = _bound_env("arm")
+    env.reset()
+    assert env._bound is None
+    env = _bound_env("arm")
+    env.seed(4)
+    assert env._bound is None
+
+
+def test_the_bound_step_is_never_copied() -> None:
+    import copy
+    import pickle
+
+    b = _bound_env("arm")._bound
+    assert copy.deepcopy(b) is None and copy.copy(b) is None and pickle.loads(pickle.dumps(b)) is None
