@@ -15,13 +15,14 @@ reading's compiled calls). At the end the two environments' MuJoCo states, step 
 tracker streams are compared byte for byte.
 
 A second pass (the same A/B chunks on two fresh environments) times the compiled calls
-from inside: each call of the plant's fused step kernel and of the stacked reading kernel
-is wrapped in two ``perf_counter`` reads, and the step's time less those calls' is the
-Python around them (the wrappers' own cost, ~0.1 us a call, counted in it: an upper bound).
-A third figure is the stacked step's Python outside the arm's own step alone: the arm's
-``step_fused`` replaced by a no-op (its read-outs stay fresh, so the draws and the
-reading's compiled call still run), ``timeit``'s best of 5 x 20000 calls (warm caches: a
-lower bound).
+from inside: each call of the plain plant's fused step kernel, and of the bound stacked
+step's two compiled calls (its period and its reading), is wrapped in two ``perf_counter``
+reads, and the step's time less those calls' is the Python around them (the wrappers' own
+cost, ~0.1 us a call, counted in it: an upper bound). A third figure is the stacked step's
+Python outside the arm's period alone: the bound step's period call replaced by a no-op
+returning its QUIET verdict (the read-outs stay those of the last period, so the draws and
+the reading's compiled call still run), ``timeit``'s best of 5 x 20000 calls (warm caches:
+a lower bound).
 """
 
 from __future__ import annotations
@@ -88,7 +89,7 @@ class _Inside:
 
 
 def _instrument(env, inside: _Inside) -> None:  # type: ignore[no-untyped-def]
-    """Time ``env``'s arm's fused step kernel and its stacked reading kernel."""
+    """Time the plain ``env``'s arm's fused step kernel."""
     from robq_sim.plants import _arm_kernel
     from robq_sim.plants.servo import ServoPlant
 
@@ -102,10 +103,19 @@ def _instrument(env, inside: _Inside) -> None:  # type: ignore[no-untyped-def]
                                        if not k.startswith("__")})
         mod.step_packed = inside.wrap(_arm_kernel.step_packed)
         arm._kernel = mod
-    env.plant._stack_d = arm.data._address
-    env.plant._stack = env.plant._stack_pack()
-    st = env.plant._stack
-    env.plant._stack = st._replace(read=inside.wrap(st.read))
+
+
+def _bound_cells(env) -> dict:  # type: ignore[no-untyped-def]
+    """The cells of ``env``'s bound stacked step (its compiled calls ``kern`` and ``read``)."""
+    step = env._bound.step
+    return dict(zip(step.__code__.co_freevars, step.__closure__ or (), strict=True))
+
+
+def _instrument_bound(env, inside: _Inside) -> None:  # type: ignore[no-untyped-def]
+    """Time the bound stacked step's two compiled calls (the period, the reading)."""
+    cells = _bound_cells(env)
+    for key in ("kern", "read"):
+        cells[key].cell_contents = inside.wrap(cells[key].cell_contents)
 
 
 def compare(name: str, steps: int, chunk: int) -> None:
@@ -165,7 +175,9 @@ def _noop_pass(name: str, U: np.ndarray) -> None:
     for u in U[:3]:
         if env.step_stacked(u) is None:
             env.step(list(u))
-    env.plant.arm.step_fused = lambda u: True
+    cells = _bound_cells(env)
+    quiet = cells["QUIET"].cell_contents
+    cells["kern"].cell_contents = lambda *args: quiet  # the period done, nothing to take on
     u = U[3]
     n = 20000
     best = min(timeit.repeat(lambda: env.step_stacked(u), number=n, repeat=5)) / n * 1e6
@@ -177,13 +189,14 @@ def _inside_pass(name: str, U: np.ndarray, chunk: int) -> None:
     plain, stacked = _env(name, 3), _env(name, 3)
     ins_p, ins_s = _Inside(), _Inside()
     _instrument(plain, ins_p)
-    _instrument(stacked, ins_s)
-    for k in range(2):
+    for k in range(3):  # a reset's two plain periods, then the stacked step that binds
         plain.step(list(U[k]))
-        stacked.step(list(U[k]))
+        if k < 2 or stacked.step_stacked(U[k]) is None:
+            stacked.step(list(U[k]))
+    _instrument_bound(stacked, ins_s)
     perf = time.perf_counter
     rows = []
-    for c, k0 in enumerate(range(2, U.shape[0], chunk)):
+    for c, k0 in enumerate(range(3, U.shape[0], chunk)):
         block = U[k0:k0 + chunk]
         t = {}
         for which in (("plain", "stacked") if c % 2 == 0 else ("stacked", "plain")):

@@ -594,14 +594,24 @@ def _arm_step(plant: TrackedArmPlant, arm: Any, tab: tuple, g: Array, normal: An
     kern, ptr, shape, ival = tab[:4]
     ver, sp, cfg, data, warn, nsub = plant._ver, arm.setpoint, arm.config, arm.data, arm._warn_v, arm._nsub
     X, Y, V, flat = out
+    copying = False
 
     def step(U: Array, k: int) -> Any:
         if plant._ver != ver or arm.setpoint is not sp or arm.config is not cfg or arm.data is not data:
             return None
+        nonlocal copying
+        if copying:  # read-only commands were given: copied (the dispatch's refusal is slow)
+            W = _writable(U)
+            if W is not None:
+                U = W
         try:
             code = kern(U, arm._warn_counts, warn, ptr, shape, ival)
-        except TypeError:  # not a C-ordered float64 2-D array: refused by the dispatch
-            return None
+        except TypeError:  # not a C-ordered, writable float64 2-D array: the dispatch's
+            W = _writable(U)
+            if W is None:
+                return None
+            copying = True
+            return step(W, k)
         except BaseException as exc:
             arm.stacked_failed(exc)
             raise
@@ -634,14 +644,24 @@ def _servo_step(plant: TrackedArmPlant, arm: Any, tab: tuple, g: Array, normal: 
     kern, ptr, shape, ival, fval = tab[:5]
     ver, sp, cfg, data, warn = plant._ver, arm.setpoint, arm.config, arm.data, arm._warn_v
     X, Y, V, flat = out
+    copying = False
 
     def step(U: Array, k: int) -> Any:
         if plant._ver != ver or arm.setpoint is not sp or arm.config is not cfg or arm.data is not data:
             return None
+        nonlocal copying
+        if copying:  # read-only commands were given: copied (the dispatch's refusal is slow)
+            W = _writable(U)
+            if W is not None:
+                U = W
         try:
             code = kern(U, arm._warn_counts, warn, ptr, shape, ival, fval)
-        except TypeError:  # not a C-ordered float64 2-D array: refused by the dispatch
-            return None
+        except TypeError:  # not a C-ordered, writable float64 2-D array: the dispatch's
+            W = _writable(U)
+            if W is None:
+                return None
+            copying = True
+            return step(W, k)
         except BaseException as exc:
             arm.stacked_failed(exc)
             raise
@@ -665,3 +685,12 @@ def _servo_step(plant: TrackedArmPlant, arm: Any, tab: tuple, g: Array, normal: 
         return X, Y, V, flat, sc
 
     return step
+
+
+def _writable(U: Any) -> Array | None:
+    """A writable copy of a read-only, C-ordered float64 2-D array (the values the bound
+    step's compiled call takes, whose signature is of writable arrays), else None."""
+    if (type(U) is np.ndarray and U.dtype == np.float64 and U.ndim == 2 and U.flags.c_contiguous
+            and not U.flags.writeable):
+        return U.copy()
+    return None
