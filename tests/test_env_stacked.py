@@ -620,9 +620,13 @@ def test_the_bound_step_refuses_what_the_checked_step_refuses(name: str, case: s
     U = BAD_COMMANDS[case]
     before = _state(env)
     s = env.step_stacked(U)
-    if case == "a read-only command":
-        ob = plain.step(list(U))
-        assert s is not None and _mismatch(ob, env.observation_of(s)) is None
+    if case == "a read-only command":  # copied from then on, by the same bound step
+        bound = env._bound
+        for _ in range(4):
+            ob = plain.step(list(U))
+            assert s is not None and _mismatch(ob, env.observation_of(s)) is None
+            s = env.step_stacked(U)
+        assert env._bound is bound
         return
     assert s is None and _state(env) == before == _state(plain)
     cmd = [np.full(1, 0.1)] * 3

@@ -636,7 +636,7 @@ class ArmPlant(ToolReadouts):
         self._ro_sp = self.setpoint.tobytes()
         self._ro_tracker = tracker
 
-    def stacked_table(self) -> tuple[Any, Array, Array, Array, tuple] | None:
+    def stacked_table(self) -> tuple[Any, ...] | None:
         """The stacked period's call (:func:`robq_sim.plants._arm_kernel.stacked_period`) and
         its tables (address, shape, ints) with the arrays they address, for the plant as it
         is now; None where its period does not run as that one call now (what

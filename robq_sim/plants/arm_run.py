@@ -551,7 +551,8 @@ def _bound_step(plant: TrackedArmPlant, st: _Stack, tab: tuple,
     K: Any = _servo_kernel if servo else _arm_kernel
     sphere = tracker.model == "sphere"
     g = np.empty(3)  # the direction's normals, drawn into it (numpy's own fill)
-    normal, uniform, bg = rng.standard_normal, rng.random, rng.bit_generator
+    normal, uniform = rng.standard_normal, rng.random
+    bg: Any = rng.bit_generator  # a PCG64 (stacked_stepper)
     read, base, per, rptr, rshape = st.read, tracker.base_mm, tracker.per_metre_mm, st.ptr, st.shape
 
     def redraw() -> Any:
@@ -562,7 +563,7 @@ def _bound_step(plant: TrackedArmPlant, st: _Stack, tab: tuple,
         if not sphere:
             before = bg.state
             bg.advance(-1)
-            back = bg.state
+            back = dict(bg.state)
             back["has_uint32"], back["uinteger"] = before["has_uint32"], before["uinteger"]
             bg.state = back
         normal(out=g)

@@ -809,7 +809,7 @@ class ServoPlant(ToolReadouts):
         self._ro_sp = self.setpoint.tobytes()
         self._ro_tracker = tracker
 
-    def stacked_table(self) -> tuple[Any, Array, Array, Array, Array, tuple] | None:
+    def stacked_table(self) -> tuple[Any, ...] | None:
         """The stacked period's call (:func:`robq_sim.plants._servo_kernel.stacked_period`)
         and its tables (addresses, shapes, ints, floats) with the arrays they address, for
         the plant as it is now; None where :meth:`step_fused` would not run its period as
