@@ -99,17 +99,25 @@ def test_unreachable_waypoint_fails_before_the_run():
 def test_divergence_stops_the_run_and_keeps_the_rows(tmp_path, monkeypatch):
     """A diverging arm (here: NaN joint velocities injected at k = 5) raises
     DivergenceError from the plant's own check; the rows up to it stay on disk."""
+    from robq_sim.environment import Environment
     from robq_sim.errors import DivergenceError
-    from robq_sim.plants.arm import ArmPlant
 
-    orig = ArmPlant.step
+    plain, stacked = Environment.step, Environment.step_stacked
 
-    def step(self, u_mm, force=None):
-        if self.k == 5:
-            self.data.qvel[:] = np.nan
-        return orig(self, u_mm, force)
+    def inject(env):  # the velocities NaN before the period of step 5, whichever step takes it
+        if env.k == 5:
+            env.plant.arm.data.qvel[:] = np.nan
 
-    monkeypatch.setattr(ArmPlant, "step", step)
+    def step(self, *args, **kw):
+        inject(self)
+        return plain(self, *args, **kw)
+
+    def step_stacked(self, U):
+        inject(self)
+        return stacked(self, U)
+
+    monkeypatch.setattr(Environment, "step", step)
+    monkeypatch.setattr(Environment, "step_stacked", step_stacked)
     out = tmp_path / "div"
     with pytest.raises(DivergenceError):
         run("arm", seed=0, steps=20, out=out, figures=False)
