@@ -2,7 +2,7 @@
 """Time the environment's stacked step against its plain step, side by side in one process.
 
 Usage: ``python scripts/stacked_step_side_by_side.py [--scenario NAME ...] [--steps N]
-[--chunk N]`` (default the ``arm`` and ``arm-servo`` scenarios, 1000 steps in chunks of
+[--chunk N] [--in-loop]`` (default the ``arm`` and ``arm-servo`` scenarios, 1000 steps in chunks of
 100). Two environments of the scenario, seeded alike, replay the commands of a closed-loop
 run of it (seed 3), so that both step through the same states: one by
 ``Environment.step(list(U))``, the other by ``Environment.step_stacked(U)`` (the plain step
@@ -23,6 +23,10 @@ Python outside the arm's period alone: the bound step's period call replaced by 
 returning its QUIET verdict (the read-outs stay those of the last period, so the draws and
 the reading's compiled call still run), ``timeit``'s best of 5 x 20000 calls (warm caches:
 a lower bound).
+
+``--in-loop`` times the environment's steps inside closed-loop runs instead
+(:func:`in_loop`): there MuJoCo's physics evicts the Python from the caches between steps,
+so each line costs more than in the chunks above.
 """
 
 from __future__ import annotations
@@ -221,14 +225,54 @@ def _inside_pass(name: str, U: np.ndarray, chunk: int) -> None:
           f"stacked {med['stacked']:.2f} us (medians over {len(rows)} chunks)")
 
 
+def in_loop(name: str, steps: int, runs: int = 5) -> None:
+    """The environment's steps inside closed-loop runs (``run(name, seed=3, steps)``): the
+    runner's wall time in them per step (``plant_s``, the bench's ``us_in_plant``), the plant
+    kernels' own time (each compiled entry point the steps call wrapped in two
+    ``perf_counter`` reads) and their difference, the Python in the steps (the wrappers' own
+    cost counted in it: an upper bound); the run of the median difference of ``runs``."""
+    from robq_sim.plants import _arm_kernel, _servo_kernel
+    from robq_sim.runner import run
+
+    inside = _Inside()
+    saved = []
+    for mod, key in ((_arm_kernel, "step_packed"), (_arm_kernel, "stacked_period"),
+                     (_servo_kernel, "step_packed"), (_servo_kernel, "stacked_period"),
+                     (_servo_kernel, "stacked_reading")):
+        if hasattr(mod, key):  # (a tree without the bound step has no stacked_period)
+            saved.append((mod, key, getattr(mod, key)))
+            setattr(mod, key, inside.wrap(getattr(mod, key)))
+    try:
+        run(name, seed=3, steps=50, figures=False, progress=False)  # first calls, out of the runs
+        rows = []
+        for _ in range(runs):
+            inside.s = 0.0
+            r = run(name, seed=3, steps=steps, figures=False, progress=False)
+            plant = r.summary["plant_s"] / steps * 1e6
+            rows.append((plant - inside.s / steps * 1e6, plant))
+    finally:
+        for mod, key, fn in saved:
+            setattr(mod, key, fn)
+    rows.sort()
+    py, plant = rows[len(rows) // 2]
+    print(f"{name}: in closed-loop runs ({runs} of {steps} steps, the median): {plant:.1f} us a step in "
+          f"the environment's steps, {plant - py:.1f} us of it in the plant's compiled calls, "
+          f"{py:.2f} us of Python (range {rows[0][0]:.2f}-{rows[-1][0]:.2f})")
+
+
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--scenario", nargs="*", default=["arm", "arm-servo"])
     ap.add_argument("--steps", type=int, default=1000)
     ap.add_argument("--chunk", type=int, default=100)
+    ap.add_argument("--in-loop", action="store_true",
+                    help="time the environment's steps inside closed-loop runs instead")
     args = ap.parse_args(argv)
     for name in args.scenario:
-        compare(name, args.steps, args.chunk)
+        if args.in_loop:
+            in_loop(name, args.steps)
+        else:
+            compare(name, args.steps, args.chunk)
 
 
 if __name__ == "__main__":
