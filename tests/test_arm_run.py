@@ -101,22 +101,23 @@ def test_divergence_stops_the_run_and_keeps_the_rows(tmp_path, monkeypatch):
     DivergenceError from the plant's own check; the rows up to it stay on disk."""
     from robq_sim.environment import Environment
     from robq_sim.errors import DivergenceError
-    from robq_sim.plants.arm import ArmPlant
 
-    orig, orig_stacked = ArmPlant.step, Environment.step_stacked
+    plain, stacked = Environment.step, Environment.step_stacked
 
-    def step(self, u_mm, force=None):
-        if self.k == 5:
-            self.data.qvel[:] = np.nan
-        return orig(self, u_mm, force)
+    def inject(env):  # the velocities NaN before the period of step 5, whichever step takes it
+        if env.k == 5:
+            env.plant.arm.data.qvel[:] = np.nan
 
-    def stacked(self, U):  # the runner's lane steps the arm through the stacked step
-        if self.plant.arm.k == 5:
-            self.plant.arm.data.qvel[:] = np.nan
-        return orig_stacked(self, U)
+    def step(self, *args, **kw):
+        inject(self)
+        return plain(self, *args, **kw)
 
-    monkeypatch.setattr(ArmPlant, "step", step)
-    monkeypatch.setattr(Environment, "step_stacked", stacked)
+    def step_stacked(self, U):
+        inject(self)
+        return stacked(self, U)
+
+    monkeypatch.setattr(Environment, "step", step)
+    monkeypatch.setattr(Environment, "step_stacked", step_stacked)
     out = tmp_path / "div"
     with pytest.raises(DivergenceError):
         run("arm", seed=0, steps=20, out=out, figures=False)

@@ -28,9 +28,9 @@ from robq_sim.plants._ik_kernel import (
 )
 from robq_sim.plants._mjc import as_bool, as_f64, as_i64, call_pp, call_ppppi
 
-__all__ = ["CHECK", "DONE", "MAXVAL", "PACKED_ARRAYS", "PACKED_FLOATS", "PACKED_INTS", "PYTHON", "SINGULAR",
-           "STACKED_FIXED", "period", "physics_checks", "readouts", "settle", "stacked_reading", "step",
-           "step_packed"]
+__all__ = ["CHECK", "DONE", "MAXVAL", "PACKED_ARRAYS", "PACKED_FLOATS", "PACKED_INTS", "PYTHON", "QUIET",
+           "REFUSED", "SINGULAR", "STACKED_FIXED", "STACKED_ROWS", "period", "physics_checks", "readouts",
+           "settle", "stacked_period", "stacked_reading", "step", "step_packed"]
 
 
 @njit(cache=True)
@@ -420,30 +420,89 @@ def step_packed(u, setpoint, tracker, q_target, warn_counts, limited, lo, hi, dq
                 dvec, dist, res, ffd, ff_qpos, J_ff, twist, qd, kv, lim)
 
 
+#: :func:`stacked_period`'s address table: :data:`PACKED_ARRAYS`'s rows, then these (its
+#: ``ival`` :data:`PACKED_INTS` then ``max_iter``, its ``fval`` :data:`PACKED_FLOATS` then
+#: ``tol_m`` and ``tol_rad``).
+STACKED_ROWS = ("setpoint", "tracker", "q_target", "limited", "lo", "hi", "dq_max", "level", "amax",
+                "ffv", "u")
+#: :func:`stacked_period`'s returns besides :func:`step`'s: the command refused (not a
+#: finite (3, 1) array: nothing done); the period done with the verdict DONE, no clip and
+#: no limit count grown (``res[1]`` and ``res[2]`` 0: what a Python caller has nothing to
+#: do after).
+REFUSED, QUIET = -16, 1024
+_RES_ROW = PACKED_ARRAYS.index("res")
+
+
+@declared_njit("int64(float64[:, ::1], int32[::1], int32[:], int64[::1], int64[:, ::1], int64[::1], "
+               "float64[::1])", cache=True)
+def stacked_period(U, warn_counts, warn, ptr, shape, ival, fval):  # pragma: no cover - compiled
+    """:func:`step_packed` of the stacked command ``U`` (3, 1) mm, the arguments a caller
+    may replace between periods packed with the others (:data:`STACKED_ROWS`, the last a
+    (3,) buffer the command is copied into); ``warn_counts`` (rebound where a warning is
+    handled) and MuJoCo's strided ``warn`` given. Returns :data:`REFUSED` with nothing done
+    where ``U`` is not (3, 1) or not finite (the Python step refuses it), :data:`QUIET`
+    where :func:`step` returned DONE with ``res[1]`` and ``res[2]`` 0, else :func:`step`'s
+    return. Declared with its one signature: an argument of another type is a TypeError,
+    never a compile."""
+    if U.shape[0] != 3 or U.shape[1] != 1:
+        return REFUSED
+    n = len(PACKED_ARRAYS)
+    u = carray(as_f64(ptr[n + 10]), (3,))
+    for i in range(3):
+        v = U[i, 0]
+        if not math.isfinite(v):
+            return REFUSED
+        u[i] = v
+    setpoint = carray(as_f64(ptr[n]), (3,))
+    tracker = carray(as_f64(ptr[n + 1]), (3,))
+    q_target = carray(as_f64(ptr[n + 2]), (shape[n + 2, 0],))
+    limited = carray(as_bool(ptr[n + 3]), (shape[n + 3, 0],))
+    lo = carray(as_f64(ptr[n + 4]), (shape[n + 4, 0],))
+    hi = carray(as_f64(ptr[n + 5]), (shape[n + 5, 0],))
+    dq_max = carray(as_f64(ptr[n + 6]), (shape[n + 6, 0],))
+    level = carray(as_f64(ptr[n + 7]), (shape[n + 7, 0],))
+    amax = carray(as_f64(ptr[n + 8]), (shape[n + 8, 0],))
+    ffv = carray(as_f64(ptr[n + 9]), (shape[n + 9, 0],))
+    m = len(PACKED_INTS)
+    k = len(PACKED_FLOATS)
+    code = step_packed(u, setpoint, tracker, q_target, warn_counts, limited, lo, hi, dq_max, level, amax,
+                       fval[k], fval[k + 1], ival[m], ffv, warn, ptr, shape, ival, fval)
+    res = carray(as_i64(ptr[_RES_ROW]), (shape[_RES_ROW, 0],))
+    if code == DONE and res[1] == 0 and res[2] == 0:
+        return QUIET
+    return code
+
+
 #: :func:`stacked_reading`'s address table: its first rows, in this order (the flat
-#: array's sources follow them).
-STACKED_FIXED = ("pos", "states", "dist", "offset_mm", "sat", "clip_counts", "X", "Y", "V", "flat")
+#: array's sources follow them; ``fn`` holds the address of numpy's ``cblas_ddot``).
+STACKED_FIXED = ("pos", "states", "dist", "offset_mm", "sat", "clip_counts", "X", "Y", "V", "flat", "fn")
 _N_FIXED = len(STACKED_FIXED)
 
 
-@declared_njit("Tuple((boolean, int64, float64))(float64[::1], float64, float64, float64, float64, "
+@declared_njit("Tuple((boolean, int64, float64))(float64[::1], float64, float64, float64, "
                "int64[::1], int64[:, ::1])", cache=True)
-def stacked_reading(g, n, cr, base_mm, per_metre_mm, addr, shape):  # pragma: no cover - compiled
+def stacked_reading(g, cr, base_mm, per_metre_mm, addr, shape):  # pragma: no cover - compiled
     """The tracked arm's reading of a compiled period's read-outs and its step's values, in
     the stacked step's arrays (:meth:`robq_sim.plants.arm_run.TrackedArmPlant.step_stacked`).
 
     The rows of ``addr`` (int64 data addresses) and ``shape`` ((rows, 2) int64, a 1-D
     array's second entry 0) are :data:`STACKED_FIXED`'s arrays, then the flat array's
-    sources (float64 1-D, copied into ``flat`` one after the other). With r = base_mm +
-    per_metre_mm dist[0] (mm, the tracker's radius of the period's distance) and s =
-    r cr / n: ``Y[i, 0]`` = (pos[i] 1000 + g[i] s) - offset_mm[i], ``V[i, 0, 0]`` = r r,
-    ``X[i]`` = ``states[i]``: the float64 operations of
-    :meth:`robq_sim.plants.tracker.LaserTracker.reading_list` in its order, on the draws
-    the caller made as it makes them (``g`` the three normals, ``n`` = sqrt(g . g) by numpy,
-    ``cr`` the uniform draw to the power 1/3, or 1.0 on the sphere: r 1.0 is r). Returns
-    (any ``sat``, the sum of ``clip_counts``, r): the clip state and the radius as
-    Python's bool, int and float. Declared with its one signature: the background compile
+    sources (float64 1-D, copied into ``flat`` one after the other). With n = sqrt(g . g)
+    (numpy's ``cblas_ddot``, as ``g.dot(g)``), r = base_mm + per_metre_mm dist[0] (mm, the
+    tracker's radius of the period's distance) and s = r cr / n: ``Y[i, 0]`` = (pos[i] 1000
+    + g[i] s) - offset_mm[i], ``V[i, 0, 0]`` = r r, ``X[i]`` = ``states[i]``: the float64
+    operations of :meth:`robq_sim.plants.tracker.LaserTracker.reading_list` in its order,
+    on the draws the caller made as it makes them (``g`` the three normals, ``cr`` the
+    uniform draw to the power 1/3, or 1.0 on the sphere: r 1.0 is r). Returns (any ``sat``,
+    the sum of ``clip_counts``, r): the clip state and the radius as Python's bool, int and
+    float; or, where n = 0 (the direction drawn again), (False, 0, -1.0) with nothing
+    written. Declared with its one signature: the background compile
     (:mod:`robq_sim.warmup`) caches it."""
+    fn = carray(as_i64(addr[10]), (1,))
+    nn = _ddot(fn[0], 3, g.ctypes.data, 1, g.ctypes.data, 1)
+    if nn == 0.0:
+        return False, 0, -1.0
+    n = math.sqrt(nn)
     pos = carray(as_f64(addr[0]), (3,))
     states = carray(as_f64(addr[1]), (shape[1, 0], shape[1, 1]))
     dist = carray(as_f64(addr[2]), (1,))
