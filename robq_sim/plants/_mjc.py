@@ -36,7 +36,7 @@ from llvmlite import ir
 from numba import types
 from numba.extending import intrinsic
 
-from robq_sim.cblas import blas_address, call  # numpy's own BLAS, for the kernels here
+from robq_sim.cblas import as_bool, as_f64, as_i64, blas_address, call  # the kernels' C calls
 
 __all__ = ["address", "as_bool", "as_f64", "as_i64", "blas_address", "call", "call_pp", "call_ppp",
            "call_ppppi", "call_pppppi"]
@@ -100,27 +100,3 @@ def call_ppppi(typingctx, fn, m, d, a, b, i):  # type: ignore[no-untyped-def]
 def call_pppppi(typingctx, fn, m, d, a, b, c, i):  # type: ignore[no-untyped-def]
     """``fn(m, d, a, b, c, i)``: mj_jacDot."""
     return types.void(fn, m, d, a, b, c, i), _codegen("pppppi")
-
-
-def _pointer_codegen(context, builder, signature, llargs):  # type: ignore[no-untyped-def]
-    """An address (intp) as the typed pointer of ``signature``'s return type."""
-    return builder.inttoptr(llargs[0], context.get_value_type(signature.return_type))
-
-
-@intrinsic
-def as_f64(typingctx, addr):  # type: ignore[no-untyped-def]
-    """The address ``addr`` (an int) as a ``double*``, for ``numba.carray``."""
-    return types.CPointer(types.float64)(addr), _pointer_codegen
-
-
-@intrinsic
-def as_i64(typingctx, addr):  # type: ignore[no-untyped-def]
-    """The address ``addr`` (an int) as an ``int64*``, for ``numba.carray``."""
-    return types.CPointer(types.int64)(addr), _pointer_codegen
-
-
-@intrinsic
-def as_bool(typingctx, addr):  # type: ignore[no-untyped-def]
-    """The address ``addr`` (an int) as a pointer to numpy bools (one byte), for
-    ``numba.carray``."""
-    return types.CPointer(types.boolean)(addr), _pointer_codegen
