@@ -28,7 +28,18 @@ class Regulate(Task):
         return None
 
     def next_event(self, k: int) -> int | None:
-        """No change and no motion at any step (:func:`robq_sim.tasks.base.quiet_until`)."""
+        """No change and no motion at any step (:func:`robq_sim.tasks.base.quiet_until`).
+
+        Parameters
+        ----------
+        k : int
+            The step from which to look.
+
+        Returns
+        -------
+        int or None
+            None: no event at any step.
+        """
         return None
 
 
@@ -54,7 +65,18 @@ class Setpoint(Task):
         return None
 
     def next_event(self, k: int) -> int | None:
-        """No change and no motion at any step (:func:`robq_sim.tasks.base.quiet_until`)."""
+        """No change and no motion at any step (:func:`robq_sim.tasks.base.quiet_until`).
+
+        Parameters
+        ----------
+        k : int
+            The step from which to look.
+
+        Returns
+        -------
+        int or None
+            None: no event at any step.
+        """
         return None
 
 
@@ -81,7 +103,18 @@ class Waypoints(Task):
         return self.switches.get(k)
 
     def next_event(self, k: int) -> int | None:
-        """The first switch at a step >= k, or None (:func:`robq_sim.tasks.base.quiet_until`)."""
+        """The first switch at a step >= k (:func:`robq_sim.tasks.base.quiet_until`).
+
+        Parameters
+        ----------
+        k : int
+            The step from which to look.
+
+        Returns
+        -------
+        int or None
+            The step of that switch, or None when none is left.
+        """
         return min((j for j in self.switches if j >= k), default=None)
 
     def reference(self, k: int) -> Array | None:
