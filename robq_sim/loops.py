@@ -429,10 +429,8 @@ class LoopBank:
         self.us: list[Array] = []
         self._U: Array | None = None
         self._out: Array = np.empty((0, 0))  # the last clean control call's output rows
-        #: lane steps since the last sync, the last lane_update's ``updated`` and the
-        #: controls of the last lane step
+        #: lane steps since the last sync and the controls of the last one
         self._lane_steps = 0
-        self._lane_last: tuple[Any, ...] | None = None
         self._lane_us: list[Array] = []
         #: lane_step's set-up (None: not looked at yet; False: not available) and whether
         #: the estimates are those of its slots (``_slot``: step k's)
@@ -748,20 +746,10 @@ class LoopBank:
         except ValueError:
             return None
         U = self._U if us is self.us and self._U is not None else np.array(us)
-        if X.shape != (self._L, 2):
+        L = self._L
+        if X.shape != (L, 2):
             return None
-        called = self._filter_call(U, X, Y, V)
-        if called is None or type(called) is int:
-            return called  # type: ignore[return-value]
-        code, xo, Po, out, ms = called  # type: ignore[misc]
-        return self._apply(k, us, seen, X, Y, V, xo, Po, out.tolist(), ms, code)
-
-    def _filter_call(self, U: Array, X: Array, Y: Array,
-                     V: Array) -> tuple[int, Array, Array, Array, float] | int | None:
-        """The compiled filter call of :meth:`update`: (its code, the new centres, shapes
-        and output rows, ms per loop); 1 for a true state beyond its limit (nothing
-        stepped); None when the kernel does not take the arrays."""
-        sk, L = self._sk, self._L
+        sk = self._sk
         xo, Po = np.empty((L, 2)), np.empty((L, 2, 2))
         out = np.empty((L, _OUT_SIZE + 2))
         t0 = time.perf_counter()
@@ -773,7 +761,8 @@ class LoopBank:
             return None
         if code == sk.BANK_STATE_BEYOND:
             return 1
-        return code, xo, Po, out, (time.perf_counter() - t0) * 1e3 / L
+        ms = (time.perf_counter() - t0) * 1e3 / L
+        return self._apply(k, us, seen, X, Y, V, xo, Po, out.tolist(), ms, code)
 
     def _apply(self, k: int, us: list[Array], seen: Sequence[object], X: Array, Y: Array,
                V: Array, xo: Array, Po: Array, vals: list[list[float]], ms: float,
@@ -816,66 +805,6 @@ class LoopBank:
         if plain:
             self.updated = (k + 1, X, Y, V, xo, Po, vals, ms)
         return 0 if code == sk.BANK_OK else 2
-
-    def lane_update(self, k: int, U: Array, X: Array, Y: Array, V: Array) -> int | None:
-        """:meth:`update` from stacked arrays (the environment's :meth:`step_stacked`),
-        without the per-loop objects when every loop steps in the bank.
-
-        The loops' objects are brought up to date by :meth:`sync` (they hold the state
-        of the last :meth:`update` or :meth:`sync` until then); where a loop takes the
-        general path, they are synced first and the step is :meth:`update`'s.
-
-        Parameters
-        ----------
-        k : int
-            The step u was applied at.
-        U : ndarray
-            The controls u(k) (L, m): :meth:`lane_control`'s.
-        X : ndarray
-            The true states x(k + 1) (L, n); copied.
-        Y : ndarray
-            The readings y(k + 1) (L, p); copied.
-        V : ndarray
-            Their bounds V(k + 1) (L, p, p); copied.
-
-        Returns
-        -------
-        int or None
-            As :meth:`update`.
-        """
-        sk = self._sk
-        self.updated = None
-        X, Y, V = X.copy(), Y.copy(), V.copy()
-        called = self._filter_call(U, X, Y, V)
-        if called is None or type(called) is int:
-            return called  # type: ignore[return-value]
-        code, xo, Po, out, ms = called  # type: ignore[misc]
-        vals = out.tolist()
-        us = self.us
-        if code != sk.BANK_OK and any(v[_OUT_SIZE] != 0.0 for v in vals):
-            # a loop's general path: update()'s step
-            self.sync()
-            seen = [_Seen(y, v, None) for y, v in zip(list(Y), list(V), strict=True)]
-            return self._apply(k, us, seen, X, Y, V, xo, Po, vals, ms, code)
-        self._X, self._P, self._fresh = xo, Po, True
-        self.updated = last = (k + 1, X, Y, V, xo, Po, vals, ms)
-        self._lane_last, self._lane_us = last, us
-        self._lane_steps += 1
-        return 0 if code == sk.BANK_OK else 2
-
-    def lane_updated(self) -> tuple[Any, ...]:
-        """The :attr:`updated` value of the last lane step (:meth:`lane_update`, or
-        :meth:`lane_step`'s slot of step k, copied out: the slots are reused).
-
-        Returns
-        -------
-        tuple
-            As :attr:`updated`.
-        """
-        if not self._in_slots:
-            assert self._lane_last is not None
-            return self._lane_last
-        return self.slot_updated(self._slot)
 
     def slot_updated(self, slot: int) -> tuple[Any, ...]:
         """The :attr:`updated` value that :meth:`lane_step`'s ``slot`` holds (0 or 1: the
@@ -963,24 +892,26 @@ class LoopBank:
         fu["packs_ref"] = self._packs
         return addr, shape, fval, ival
 
-    def lane_begin(self, updated: tuple[Any, ...]) -> bool:
-        """Take the next steps by :meth:`lane_step`, from the update into k.
+    @property
+    def lanes(self) -> bool:
+        """Whether :meth:`lane_step` is available (m = 1, float64 (2, 2) weights, numpy's
+        own BLAS found and giving numpy's bits, the C library's clock found); its set-up
+        is made on the first look."""
+        if self._fused is None:
+            self._fused = self._fused_setup()
+        return isinstance(self._fused, dict)
+
+    def lane_begin(self, updated: tuple[Any, ...]) -> None:
+        """Take the next steps by :meth:`lane_step`, from the update into k (where
+        :attr:`lanes`).
 
         Parameters
         ----------
         updated : tuple
             :attr:`updated` of the update into k (its arrays are copied into the slot of k).
-
-        Returns
-        -------
-        bool
-            False where :meth:`lane_step` is not available (nothing changed).
         """
-        if self._fused is None:
-            self._fused = self._fused_setup()
         fu = self._fused
-        if not isinstance(fu, dict):
-            return False
+        assert isinstance(fu, dict)
         k, X, Y, V, xo, Po, vals, ms = updated
         a = self._slot = 0
         fu["Xr"][a], fu["Yr"][a], fu["Vr"][a] = X, Y, V
@@ -990,7 +921,6 @@ class LoopBank:
         fu["tables"] = self._tables(fu)  # the packs and the limits of this W
         self._X, self._P = fu["xr"][a], fu["Pr"][a]
         self._in_slots = True
-        return True
 
     def lane_end(self) -> None:
         """The lane hands back: the controls and estimates the bank holds become its own
@@ -1010,7 +940,7 @@ class LoopBank:
 
     def lane_step(self, k: int, X: Array, Y: Array, V: Array, hold_row: Array, srow: Array,
                   control: bool) -> int | None:
-        """:meth:`lane_update` after the controls at k, row k's numbers and, with
+        """:meth:`update` after the controls at k, row k's numbers and, with
         ``control``, the controls at k + 1, in one compiled call
         (:func:`robq_sim.lane_kernel.step`), after :meth:`lane_begin`.
 
@@ -1032,7 +962,7 @@ class LoopBank:
         -------
         int or None
             As :meth:`update`: 0 with every loop stepped in the bank and the row written
-            (:attr:`in_slots`; :meth:`lane_updated` then gives the update into k + 1 and,
+            (:attr:`in_slots`; :meth:`slot_updated` then gives the update into k + 1 and,
             with ``control``, :attr:`next_controls` the controls at k + 1); otherwise as
             :meth:`update` would return after the same call (the row not written).
         """
@@ -1125,12 +1055,12 @@ class LoopBank:
 
     def sync(self) -> None:
         """The loops' objects as :meth:`update` would have left them after the
-        :meth:`lane_update` steps since the last sync (nothing when there were none)."""
+        :meth:`lane_step` steps since the last sync (nothing when there were none)."""
         n = self._lane_steps
         if not n:
             return
         self._lane_steps = 0
-        updated, us = self.lane_updated(), self._lane_us
+        updated, us = self.slot_updated(self._slot), self._lane_us
         for (est, last, y, V), lp, f, u in zip(self.built(updated), self.loops, self._filters,
                                                us, strict=True):
             f.estimate = est

@@ -446,7 +446,7 @@ def _advance(bank: LoopBank | None, loops: Sequence[Loop], scaled: Sequence[_Sca
     """The divergence checks of x(k + 1), every loop's filter update and the checks of its
     new xhat and P: by the bank's one call, or loop by loop where it does not take the step
     (also for the error's message when the bank found one). ``done``: the code of the
-    bank's update already made (:meth:`LoopBank.lane_update`): only the checks remain."""
+    bank's update already made (:meth:`LoopBank.lane_step`): only the checks remain."""
     code = done if done is not None else (bank.update(k, us, states, seen) if bank is not None
                                           else None)
     if code == 0:
@@ -467,27 +467,23 @@ def _advance(bank: LoopBank | None, loops: Sequence[Loop], scaled: Sequence[_Sca
 
 
 class _Lane:
-    """The runner's lean lane: steps taken by the loop bank's two compiled calls and the
-    environment's stacked step (:meth:`Environment.step_stacked`), each written by the
-    table's writer from the stacked arrays (``lane``), with no per-loop object built. The
-    loops' objects are brought up to date (:meth:`LoopBank.sync`) and the step the lane
-    stopped at is built as the runner's own (:attr:`cur`) whenever it hands back: the same
-    values, so that the runner's own steps go on from there. It takes a run whose only
-    recorder with a writer is the table's, without adversarial noise."""
+    """The runner's lean lane: steps taken by the environment's stacked step
+    (:meth:`Environment.step_stacked`) and the loop bank's one compiled call after it
+    (:meth:`LoopBank.lane_step`), written into the table writer's held block, with no
+    per-loop object built. The loops' objects are brought up to date
+    (:meth:`LoopBank.sync`) and the step the lane stopped at is built as the runner's own
+    (:attr:`cur`) whenever it hands back: the same values, so that the runner's own steps
+    go on from there. It takes a run whose only recorder with a writer is the table's
+    (beside a progress bar), without adversarial noise."""
 
     def __init__(self, env: Environment, bank: LoopBank, write: Any, loops: Sequence[Loop],
                  dt: float, layout: tuple[tuple[str, tuple[int, ...] | None], ...],
-                 shapes: tuple[tuple[int, ...], ...]) -> None:
+                 shapes: tuple[tuple[int, ...], ...], counters: list[StepWriter]) -> None:
         self.env, self.bank, self.write, self.loops, self.dt = env, bank, write, loops, dt
         self.layout, self.shapes = layout, shapes
-        self.stage_of = [lp.stage_cost for lp in loops]
-        #: m = 1 with float64 weights: each loop's (Q, R's entry) for Loop.stage_cost's own
-        #: scalar form, inline (the same operations); else None
-        qr = [(lp._Q, lp._r00) for lp in loops]
-        self.qr = qr if bank.m == 1 and all(r is not None for _, r in qr) else None
-        self.cur: _Step | None = None
         #: the writers that read a step's k alone (each called with k and t)
-        self.counters: list[StepWriter] = []
+        self.counters = counters
+        self.cur: _Step | None = None
         self.emitting = False
         self.compute_s = self.plant_s = 0.0
         #: the environment did not stack a step the lane offered: the lane is not entered
@@ -501,21 +497,16 @@ class _Lane:
            loops: Sequence[Loop], dt: float) -> _Lane | None:
         """The lane of a run, or None where it cannot take its steps."""
         # the table's writer, beside writers that read a step's k alone (a progress bar)
-        tables = [w for _, w, _ in sinks if getattr(w, "lane", None) is not None]
+        tables = [w for _, w, _ in sinks if getattr(w, "lane_row", None) is not None]
         counters = [w for _, w, _ in sinks if w is not None and getattr(w, "steps_only", False)]
-        if bank is None or len(tables) != 1 or len(tables) + len(counters) != len(sinks):
-            return None
-        write = tables[0]
-        if (write is None or getattr(write, "lane", None) is None
+        if (bank is None or len(tables) != 1 or len(tables) + len(counters) != len(sinks)
                 or getattr(env, "step_stacked", None) is None
-                or type(env.plant).step_stacked is Plant.step_stacked):  # a plant that never stacks
+                or type(env.plant).step_stacked is Plant.step_stacked  # a plant that never stacks
+                or not bank.lanes):
             return None
-        layout = env.extras_layout()
         L, p = len(loops), bank.p
         shapes = ((L, 2), (L, p), (L, p, p), (L, bank.m))
-        lane = cls(env, bank, write, loops, dt, layout, shapes)
-        lane.counters = counters
-        return lane
+        return cls(env, bank, tables[0], loops, dt, env.extras_layout(), shapes, counters)
 
     def takes(self, cur: _Step | None) -> bool:
         """Whether the lane can go on from ``cur``: the bank took the update into it, no
@@ -583,9 +574,8 @@ class _Lane:
         assert upd is not None
         fl = self._flat(cur.extras)
         assert fl is not None
-        if self.bank.lane_begin(upd):
-            return self._run_fused(k, steps, sigs, upd[7], *fl)
-        return self._run_python(k, steps, sigs, upd, *fl)
+        self.bank.lane_begin(upd)
+        return self._run_fused(k, steps, sigs, upd[7], *fl)
 
     def _run_fused(self, k: int, steps: int, sigs: _Signals, fms: float, xflat: list[float],
                    xscal: tuple[Any, ...]) -> tuple[int, tuple[Any, ...] | None]:
@@ -665,67 +655,6 @@ class _Lane:
         upd = bank.slot_updated(bank.slot if current else 1 - bank.slot)
         self.cur = self._cur(k, upd, xflat, xscal,
                              self._decided(k) if controls is None else controls)
-
-    def _run_python(self, k: int, steps: int, sigs: _Signals, upd: tuple[Any, ...],
-                    xflat: list[float], xscal: tuple[Any, ...]) -> tuple[int, tuple[Any, ...] | None]:
-        """:meth:`run` by :meth:`LoopBank.lane_update` and the writer's ``lane`` (where
-        :meth:`LoopBank.lane_step` is not available)."""
-        bank, write, dt = self.bank, self.write, self.dt
-        stacked = self.env.step_stacked
-        stage_of, qr = self.stage_of, self.qr
-        perf = time.perf_counter
-        sx, sy, sv, _ = self.shapes
-        k0 = k
-        try:
-            while k < steps:
-                if sigs.signum is not None:
-                    break
-                tk = perf()
-                U = bank.lane_control(k)
-                if type(U) is not np.ndarray:
-                    self.compute_s += perf() - tk
-                    self.cur = self._cur(k, upd, xflat, xscal, U if U is not None else [])
-                    return k, ("decided",) if U is not None else ("top",)
-                ctl = bank.controlled
-                tp = perf()
-                s = stacked(U.copy())  # C-ordered (U: a view of the control call's rows)
-                self.plant_s += perf() - tp
-                if s is None or s.X.shape != sx or s.Y.shape != sy or s.V.shape != sv:
-                    self.compute_s += perf() - tk
-                    self.cur = self._cur(k, upd, xflat, xscal, self._decided(k))
-                    if s is None:
-                        self._unstacked(k, k0)
-                        return k, ("decided",)
-                    return k, ("stepped", self.env.observation_of(s), None)
-                code = bank.lane_update(k, U, s.X, s.Y, s.V)
-                self.compute_s += perf() - tk
-                nxt = bank.updated
-                if code != 0 or nxt is None:
-                    self.cur = self._cur(k, upd, xflat, xscal, self._decided(k))
-                    return k, ("stepped", self.env.observation_of(s),
-                               code if code is not None and code != 1 else None)
-                if qr is not None:  # Loop.stage_cost's m = 1 form
-                    stages = [float(x.dot(Q).dot(x)) + (0.0 + (0.0 + u0 * r00) * u0)
-                              for (Q, r00), x, u0 in zip(qr, list(nxt[1]), U[:, 0].tolist(),
-                                                         strict=True)]
-                else:
-                    stages = [f(x, u) for f, x, u in zip(stage_of, list(nxt[1]), bank.us,
-                                                         strict=True)]
-                self.emitting = True
-                write.lane(k, k * dt, upd, ctl, stages, xflat, xscal)
-                for count in self.counters:
-                    count(k, k * dt, (), (), (), {})
-                self.emitting = False
-                upd = nxt
-                xflat, xscal = s.flat.tolist(), s.scalars
-                k += 1
-            self.cur = self._cur(k, upd, xflat, xscal, [])
-            return k, None
-        except BaseException:  # the step it was in, with the controls decided at it
-            self.cur = self._cur(k, upd, xflat, xscal, self._decided(k))
-            raise
-        finally:
-            bank.sync()
 
 
 def _go_on(resume: tuple[Any, ...] | None, bank: LoopBank | None,

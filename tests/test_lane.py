@@ -74,12 +74,7 @@ def _same_loops(a: list[Any], b: list[Any]) -> bool:
 @pytest.mark.parametrize(("scenario", "steps", "taken"), [
     ("arm", 80, 78), ("arm-servo", 80, 78), ("arm-waypoints", 210, 203),
     ("arm-servo-line", 30, 0)])
-@pytest.mark.parametrize("how", ["fused", "python"])
-def test_lane_is_the_runners_own_steps(scenario, steps, taken, how, monkeypatch) -> None:
-    # "python": the lane without its compiled call (LoopBank.lane_update and the writer's
-    # lane between the bank's calls: m > 1, or numpy's BLAS not found)
-    if how == "python":
-        monkeypatch.setattr(LoopBank, "_fused_setup", lambda self: False)
+def test_lane_is_the_runners_own_steps(scenario, steps, taken, monkeypatch) -> None:
     count = {"lane": 0}
     on, loops_on, _ = _run(monkeypatch, scenario, steps, True, count)
     off, loops_off, _ = _run(monkeypatch, scenario, steps, False)
@@ -182,16 +177,18 @@ def test_lane_hands_back_a_step_it_does_not_take(where, monkeypatch) -> None:
 
         monkeypatch.setattr(Environment, "step_stacked", stacked)
     else:
-        real_upd = LoopBank.lane_update
+        real_step = LoopBank.lane_step
 
         def update(self: LoopBank, k: int, *a: Any) -> Any:
-            return None if k == 15 else real_upd(self, k, *a)
+            return None if k == 15 else real_step(self, k, *a)
 
-        monkeypatch.setattr(LoopBank, "lane_update", update)
+        monkeypatch.setattr(LoopBank, "lane_step", update)
     count = {"lane": 0}
     on, loops_on, _ = _run(monkeypatch, "arm-servo", 40, True, count)
     off, loops_off, _ = _run(monkeypatch, "arm-servo", 40, False)
-    assert 30 < count["lane"] < 39
+    # of the 38 steps from k = 2: env, the runner's own at 10, 11, 30 and 12 (the lane
+    # waits a step after 11, the first step of an entry refused); update, at 15
+    assert count["lane"] == (34 if where == "env" else 37)
     assert table_digest(on.table) == table_digest(off.table)
     assert _same_loops(loops_on, loops_off)
 

@@ -344,25 +344,17 @@ def test_divergence_in_a_bank_run_is_the_per_loop_error(C, monkeypatch) -> None:
             run(parse_scenario(_doc(C)), seed=2, figures=False, progress=False)
         return str(info.value), info.value.k
 
-    stepped: set[int] = set()  # the steps whose update the bank took
-    real_update, real_lane = LoopBank.update, LoopBank.lane_update
+    calls = {"bank": 0}
+    real_update = LoopBank.update
 
-    def counted(self, k, *a):
-        code = real_update(self, k, *a)
-        if code is not None:
-            stepped.add(k)
-        return code
-
-    def counted_lane(self, k, *a):  # the runner's lane (tests/test_lane.py): the same call
-        code = real_lane(self, k, *a)
-        if code is not None:
-            stepped.add(k)
+    def counted(self, *a):
+        code = real_update(self, *a)
+        calls["bank"] += code is not None
         return code
 
     monkeypatch.setattr(LoopBank, "update", counted)
-    monkeypatch.setattr(LoopBank, "lane_update", counted_lane)
     msg, k = diverge()
-    assert stepped == set(range(k))  # every step up to the error went through the bank
+    assert calls["bank"] == k  # every step up to the error went through the bank
     monkeypatch.setattr(LoopBank, "of", classmethod(lambda cls, *a: None))
     msg2, k2 = diverge()
     assert (msg, k) == (msg2, k2)

@@ -640,7 +640,8 @@ class _RowWriter:
         if self.lane_n:  # the lane's held steps first (a batch holds one kind)
             self.drain()
         layout = self.layout
-        X, Y, V, U = updated[1], updated[2], updated[3], controlled[3]
+        _, X, Y, V, xo, Po, fvals, fms = updated
+        _, cvals, cms, U, Wst = controlled
         f64 = _F64
         if (layout is None or k == 0 or len(controls) != len(layout)
                 or (X.shape, Y.shape, V.shape, U.shape) != self.bkey
@@ -648,49 +649,7 @@ class _RowWriter:
                 or (tuple(extras) if extras else ()) != self.xkeys):
             self(k, t, states, controls, stages, extras)
             return
-        held = len(self.sc)
-        self._hold_banked(k, t, updated, controlled, stages)
-        if extras and not self._hold_extras(extras):
-            self._take_back(held)
-            self._record(k, t, states, controls, stages, extras)
-            return
-        self.pending += 1
-        if self.pending >= WRITER_STEPS:
-            self.drain()
-
-    def lane_fits(self, shapes: tuple[tuple[int, ...], ...],
-                  extras: tuple[tuple[str, tuple[int, ...] | None], ...]) -> bool:
-        """Whether :meth:`lane` takes the steps of a loop bank whose stacked x, y, V, u
-        have ``shapes`` with plant extras of layout ``extras`` ((key, shape or None for
-        a scalar) in order): the layout of the steps recorded so far fits them."""
-        return (self.layout is not None and self.bkey == shapes and self.hold is not None
-                and tuple(key for key, _ in extras) == self.xkeys
-                and tuple(shape for _, shape in extras) == self.xshapes)
-
-    def lane(self, k: int, t: float, updated: tuple[Any, ...], controlled: tuple[Any, ...],
-             stages: Sequence[float], xflat: list[float], xscalars: tuple[Any, ...]) -> None:
-        """:meth:`banked` for a step whose layout :meth:`lane_fits` confirmed, with the
-        plant extras as their array entries in order (``xflat``) and their scalars
-        (``xscalars``): the same values held in the same places."""
-        if self.lane_n:  # the lane's held steps first (a batch holds one kind)
-            self.drain()
-        self._hold_banked(k, t, updated, controlled, stages)
-        if xflat:
-            self.xf += xflat
-        if xscalars:
-            self.xs.append(xscalars)
-        self.pending += 1
-        if self.pending >= WRITER_STEPS:
-            self.drain()
-
-    def _hold_banked(self, k: int, t: float, updated: tuple[Any, ...],
-                     controlled: tuple[Any, ...], stages: Sequence[float]) -> None:
-        """Hold a step's values from the bank's stacked arrays (:meth:`banked`, :meth:`lane`):
-        its array entries in one copy, its scalars per loop (``contained`` the bank's
-        verdict, or :meth:`Ellipsoid.contains` on the same values where it left it open)."""
-        _, X, Y, V, xo, Po, fvals, fms = updated
-        _, cvals, cms, U, Wst = controlled
-        L = X.shape[0]
+        L = len(layout)
         parts = (X, Y, xo, Po.reshape(L, 4), Wst.reshape(L, 4), V.reshape(L, -1), U)
         hold, s = self.hold, self.pending
         if hold is not None and self.hb == s and s < hold.shape[0]:
@@ -702,12 +661,29 @@ class _RowWriter:
             for f, row in zip(self.fl, np.concatenate(parts, axis=1).tolist(), strict=True):
                 f += row
         sc = self.sc
+        held = len(sc)
+        rtol = CONTAINS_RTOL
         for j, (fv, cv, name, stage) in enumerate(zip(fvals, cvals, self.names, stages, strict=True)):
             inside = fv[_OUT_SIZE + 1]
-            verdict = (inside == 1.0 if inside >= 0.0
-                       else bool(Ellipsoid.trusted(xo[j], Po[j]).contains(X[j], CONTAINS_RTOL)))
+            verdict = inside == 1.0 if inside >= 0.0 else bool(states[j][3].contains(states[j][0], rtol))
             sc.append((name, k, t, fv[_OUT_P], fv[_OUT_Q], fv[_OUT_BETA], verdict, fms, cv[2], cv[8],
                        stage, cms, "", False))
+        if extras and not self._hold_extras(extras):
+            self._take_back(held)
+            self._record(k, t, states, controls, stages, extras)
+            return
+        self.pending += 1
+        if self.pending >= WRITER_STEPS:
+            self.drain()
+
+    def lane_fits(self, shapes: tuple[tuple[int, ...], ...],
+                  extras: tuple[tuple[str, tuple[int, ...] | None], ...]) -> bool:
+        """Whether :meth:`lane_row` takes the steps of a loop bank whose stacked x, y, V, u
+        have ``shapes`` with plant extras of layout ``extras`` ((key, shape or None for
+        a scalar) in order): the layout of the steps recorded so far fits them."""
+        return (self.layout is not None and self.bkey == shapes and self.hold is not None
+                and tuple(key for key, _ in extras) == self.xkeys
+                and tuple(shape for _, shape in extras) == self.xshapes)
 
     def lane_index(self) -> int:
         """The held step a :func:`robq_sim.lane_kernel.step` call writes next: its array
