@@ -583,16 +583,20 @@ def _bound_step(plant: TrackedArmPlant, st: _Stack, tab: tuple,
 
     consts = (plant, arm, tab, g, normal, uniform, read, base, per, rptr, rshape, sphere, K.QUIET,
               redraw, after, (st.X, st.Y, st.V, st.flat))
-    step = _servo_step(*consts) if servo else _arm_step(*consts)
+    step = _quiet_step(*consts, servo)
     step.held = tab[-1]  # type: ignore[attr-defined]  # the arrays the tables address
     return step
 
 
-def _arm_step(plant: TrackedArmPlant, arm: Any, tab: tuple, g: Array, normal: Any, uniform: Any,
-              read: Any, base: float, per: float, rptr: Array, rshape: Array, sphere: bool,
-              QUIET: int, redraw: Any, after: Any, out: tuple) -> Callable[[Array, int], Any]:
-    """The bound step of the inverse-dynamics arm (:func:`_bound_step`)."""
-    kern, ptr, shape, ival = tab[:4]
+def _quiet_step(plant: TrackedArmPlant, arm: Any, tab: tuple, g: Array, normal: Any,
+                uniform: Any, read: Any, base: float, per: float, rptr: Array, rshape: Array,
+                sphere: bool, QUIET: int, redraw: Any, after: Any, out: tuple,
+                servo: bool) -> Callable[[Array, int], Any]:
+    """The bound step of either arm (:func:`_bound_step`): the compiled period, the marks
+    of a quiet one (the servo's IK taken in the period; the inverse-dynamics arm's
+    substeps done) and the reading."""
+    kern = tab[0]
+    kargs = tab[1:5] if servo else tab[1:4]  # ptr, shape, ival (and the servo's fval)
     ver, sp, cfg, data, warn, nsub = plant._ver, arm.setpoint, arm.config, arm.data, arm._warn_v, arm._nsub
     X, Y, V, flat = out
     copying = False
@@ -606,7 +610,7 @@ def _arm_step(plant: TrackedArmPlant, arm: Any, tab: tuple, g: Array, normal: An
             if W is not None:
                 U = W
         try:
-            code = kern(U, arm._warn_counts, warn, ptr, shape, ival)
+            code = kern(U, arm._warn_counts, warn, *kargs)
         except TypeError:  # not a C-ordered, writable float64 2-D array: the dispatch's
             W = _writable(U)
             if W is None:
@@ -623,57 +627,10 @@ def _arm_step(plant: TrackedArmPlant, arm: Any, tab: tuple, g: Array, normal: An
         arm._ro_k = n
         arm._counts_same = True
         arm._ro_sp = sp.tobytes()
-        arm._i = nsub
-        normal(out=g)  # reading_list's draws, in its order (|g| = 0: redraw)
-        sc = read(g, 1.0 if sphere else uniform() ** _THIRD, base, per, rptr, rshape)
-        r = sc[2]
-        if r < 0.0:
-            sc = redraw()
-            r = sc[2]
-        plant._last_r = r
-        plant._r_at = None
-        plant._r_fresh = (n, r)
-        return X, Y, V, flat, sc
-
-    return step
-
-
-def _servo_step(plant: TrackedArmPlant, arm: Any, tab: tuple, g: Array, normal: Any, uniform: Any,
-                read: Any, base: float, per: float, rptr: Array, rshape: Array, sphere: bool,
-                QUIET: int, redraw: Any, after: Any, out: tuple) -> Callable[[Array, int], Any]:
-    """The bound step of the joint-servo arm (:func:`_bound_step`)."""
-    kern, ptr, shape, ival, fval = tab[:5]
-    ver, sp, cfg, data, warn = plant._ver, arm.setpoint, arm.config, arm.data, arm._warn_v
-    X, Y, V, flat = out
-    copying = False
-
-    def step(U: Array, k: int) -> Any:
-        if plant._ver != ver or arm.setpoint is not sp or arm.config is not cfg or arm.data is not data:
-            return None
-        nonlocal copying
-        if copying:  # read-only commands were given: copied (the dispatch's refusal is slow)
-            W = _writable(U)
-            if W is not None:
-                U = W
-        try:
-            code = kern(U, arm._warn_counts, warn, ptr, shape, ival, fval)
-        except TypeError:  # not a C-ordered, writable float64 2-D array: the dispatch's
-            W = _writable(U)
-            if W is None:
-                return None
-            copying = True
-            return step(W, k)
-        except BaseException as exc:
-            arm.stacked_failed(exc)
-            raise
-        if code != QUIET:
-            return after(code, U, k)
-        n = arm._k + 1  # the marks the period leaves (_fused_run's, nothing clipped)
-        arm._k = n
-        arm._ro_k = n
-        arm._counts_same = True
-        arm._ro_sp = sp.tobytes()
-        arm._ik_fused = True
+        if servo:
+            arm._ik_fused = True
+        else:
+            arm._i = nsub
         normal(out=g)  # reading_list's draws, in its order (|g| = 0: redraw)
         sc = read(g, 1.0 if sphere else uniform() ** _THIRD, base, per, rptr, rshape)
         r = sc[2]
