@@ -587,15 +587,8 @@ class LoopBank:
             (a loop's model has no compiled pack).
         """
         self.sync()
-        called = self._control_call(k)
-        if called is None:
-            return None
-        out, bad, t0, ms, exc = called
-        if exc is not None:
-            return self._after_error(k, out, t0, exc)
-        if bad:
-            return self._unclean(k, out, t0, ms)
-        return self.results()
+        got = self.lane_control(k)
+        return self.results() if isinstance(got, np.ndarray) else got
 
     def lane_control(self, k: int) -> Array | list[ControlResult] | None:
         """:meth:`control` without the per-loop results when every loop's step is clean.
@@ -663,29 +656,31 @@ class LoopBank:
         """
         assert self.controlled is not None
         _, vals, ms, _, _ = self.controlled
-        out = self._out
+        return self._as_results(self.us, self._out, vals, ms)
+
+    def _as_results(self, us: list[Array], out: Array, vals: list[list[float]],
+                    ms: float) -> list[ControlResult]:
+        """Per loop, the optimal result of its control call's output row (``us`` its u, a
+        view of the row; ``vals`` the rows as lists)."""
         new = tuple.__new__
         e = 9 + self._m
         return [new(ControlResult, (u, v[2], head, tail, v[8], "optimal", ms, "fast", False))
-                for u, v, head, tail in zip(self.us, vals, list(out[:, 0:2]), list(out[:, e:]),
+                for u, v, head, tail in zip(us, vals, list(out[:, 0:2]), list(out[:, e:]),
                                             strict=True)]
 
     def _unclean(self, k: int, out: Array, t0: float, ms: float) -> list[ControlResult]:
         """The results of a call where some loop's step was not clean: the clean rows as
         they are, each other loop's finished by its controller (its fallback)."""
         vals = out.tolist()
-        new = tuple.__new__
         e = 9 + self._m
-        res = [new(ControlResult, (u, v[2], head, tail, v[8], "optimal", ms, "fast", False))
-               for u, v, head, tail in zip(list(out[:, 9:e]), vals, list(out[:, 0:2]),
-                                           list(out[:, e:]), strict=True)]
+        res = self._as_results(list(out[:, 9:e]), out, vals, ms)
         for j, v in enumerate(vals):
             if not (v[5] == 0.0 and all(map(math.isfinite, v[9:e]))):
                 lp = self.loops[j]
                 res[j] = self._ctls[j]._finish(lp.control_step(k), out[j], t0)  # type: ignore[attr-defined]
         self.us = [r.u for r in res]
         self._U = None
-        return res  # type: ignore[return-value]
+        return res
 
     def _after_error(self, k: int, out: Array, t0: float, exc: BaseException) -> list[ControlResult]:
         """The results after loop j's compiled step raised: the loops before j from their
