@@ -841,7 +841,7 @@ class LoopBank:
     def _fused_setup(self) -> dict[str, Any] | bool:
         """:meth:`lane_step`'s buffers and constants, or False where it is not available
         (m != 1, a weight not a float64 (2, 2) array, numpy's BLAS not found or not giving
-        numpy's bits)."""
+        numpy's bits, the C library's clock not found)."""
         from robq_sim import lane_kernel as lk
 
         if self._m != 1 or any(lp._r00 is None for lp in self.loops):
